@@ -1,0 +1,190 @@
+"""The build pipeline: read scan -> register (KISS-ICP) -> assign to a place -> flush places -> store."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from . import __version__
+from .logs import log_fingerprint, open_log
+from .odometry import Odometry, OdometryConfig
+from .segment import Segmenter, SegmentConfig
+from .store import FORMAT_VERSION, StoreWriter
+from .trajectory import rotation_to_quaternion, write_kitti, write_tum
+
+FRAMES = {
+    "odometry_frame": "the sensor frame of the first registered scan (x forward, y left, z up for a level lidar)",
+    "node_position": "sensor position of the scan that created the node, odometry frame, metres",
+    "node_orientation": "quaternion qx qy qz qw of that scan, odometry frame",
+    "ply": "points in the odometry frame, metres",
+    "trajectory_stamps": "time of the latest point of each scan (KISS-ICP deskews to the scan's end); "
+                         "the header stamp when the scan has no per-point time",
+}
+
+
+class BuildConfig(BaseModel):
+    """Everything ``datagraph build`` can be told; the CLI only fills this in."""
+
+    topic: str | None = Field(None, description="PointCloud2 topic; default: the only one in the log")
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
+    segment: SegmentConfig = Field(default_factory=SegmentConfig)
+
+
+@dataclass
+class BuildResult:
+    store: Path
+    nodes: int
+    edges: int
+    scans_read: int
+    scans_registered: int
+    path_length_m: float
+    truncated: bool
+    timings: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def default_store_path(log: str | Path) -> Path:
+    """``<log stem>.datagraph`` in the working directory (a bag folder's name for a folder)."""
+    p = Path(log)
+    return Path.cwd() / f"{p.stem if p.is_file() else p.name}.datagraph"
+
+
+def build_datagraph(
+    log: str | Path,
+    out: str | Path | None = None,
+    config: BuildConfig | None = None,
+    *,
+    force: bool = False,
+    on_progress: Callable[[int, int | None], None] | None = None,
+    on_warning: Callable[[str], None] | None = None,
+) -> BuildResult:
+    """Build a datagraph store from a lidar log. Returns a summary; raises DatagraphError on bad input.
+
+    ``on_progress(scans_done, scans_total_or_None)`` is called after every scan.
+    """
+    config = config or BuildConfig()
+    log = Path(log)
+    out = Path(out) if out is not None else default_store_path(log)
+    warn = on_warning or (lambda _msg: None)
+    timings = {"decode": 0.0, "register": 0.0, "segment": 0.0, "write": 0.0}
+    t_start = time.perf_counter()
+    with open_log(log) as reader:
+        topic = reader.select_topic(config.topic)
+        total = reader.scan_count(topic)
+        with StoreWriter(out, force=force) as writer:
+            odom = Odometry(config.odometry)
+            seg = Segmenter(config.segment, writer.nodes_dir)
+            stamps: list[int] = []
+            poses: list[np.ndarray] = []
+            read = 0
+            scans = iter(reader.scans(topic))
+            while True:
+                t0 = time.perf_counter()
+                scan = next(scans, None)
+                t1 = time.perf_counter()
+                timings["decode"] += t1 - t0
+                if scan is None:
+                    break
+                read += 1
+                reg = odom.register(scan)
+                t2 = time.perf_counter()
+                timings["register"] += t2 - t1
+                if reg is not None:
+                    seg.add(reg.stamp_ns, reg.pose, reg.points)
+                    stamps.append(reg.stamp_ns)
+                    poses.append(reg.pose)
+                timings["segment"] += time.perf_counter() - t2
+                if on_progress:
+                    on_progress(read, total)
+            if not poses:
+                from .errors import LogError
+
+                raise LogError(f"no scan of {topic} in {log} could be registered ({read} read, "
+                               f"{odom.stats.skipped_too_few_points} with too few points); is this the lidar topic?")
+            t3 = time.perf_counter()
+            edges = seg.finish()
+            pose_arr = np.stack(poses)
+            write_tum(writer.tmp / "trajectory.tum", np.array(stamps, dtype=np.int64), pose_arr)
+            write_kitti(writer.tmp / "trajectory.kitti", pose_arr)
+            path_length = float(np.linalg.norm(np.diff(pose_arr[:, :3, 3], axis=0), axis=1).sum())
+            rstats = _reader_stats(reader)
+            truncated = bool(getattr(reader, "truncated", False))
+            if truncated:
+                warn(f"log is truncated ({getattr(reader, 'truncated_at', 'end unknown')}): built from the "
+                     f"{read} complete scans before the cut")
+            if rstats.get("decode_failures"):
+                warn(f"{rstats['decode_failures']} message(s) on {topic} failed to decode and were skipped")
+            skipped = odom.stats.skipped_too_few_points + odom.stats.skipped_out_of_order
+            if skipped:
+                warn(f"{skipped} scan(s) skipped: {odom.stats.skipped_too_few_points} with too few points, "
+                     f"{odom.stats.skipped_out_of_order} out of time order")
+            graph = _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated)
+            timings["write"] = time.perf_counter() - t3
+            writer.commit(graph)
+    timings["total"] = time.perf_counter() - t_start
+    return BuildResult(store=out, nodes=len(seg.places), edges=len(edges), scans_read=read,
+                       scans_registered=len(poses), path_length_m=path_length, truncated=truncated,
+                       timings=timings)
+
+
+def _reader_stats(reader: Any) -> dict[str, Any]:
+    stats = getattr(reader, "stats", None)
+    if stats is None:
+        return {}
+    if hasattr(stats, "as_dict"):
+        return stats.as_dict()
+    if hasattr(stats, "__dict__"):
+        return {k: v for k, v in vars(stats).items() if isinstance(v, (int, float, str, bool))}
+    return dict(stats)
+
+
+def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated) -> dict:
+    import hashlib
+
+    nodes = []
+    for p in seg.places:
+        ply = seg.ply_name(p.id)
+        data = (seg.nodes_dir.parent / ply).read_bytes()
+        visits = [[t0 / 1e9, t1 / 1e9] for t0, t1 in p.visits]
+        nodes.append({
+            "id": p.id,
+            "position": [round(float(v), 4) for v in p.position],
+            "orientation": [round(v, 6) for v in rotation_to_quaternion(p.pose[:3, :3])],
+            "time_range": [min(v[0] for v in visits), max(v[1] for v in visits)],
+            "visits": visits,
+            "scans": p.scans,
+            "points": p.points,
+            "voxel_size": round(p.voxel, 4),
+            "ply": ply,
+            "content_hash": hashlib.sha256(data).hexdigest(),
+        })
+    t0, t1 = stamps[0] / 1e9, stamps[-1] / 1e9
+    provenance = {
+        "format_version": FORMAT_VERSION,
+        "datagraph_version": __version__,
+        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "log": {"path": str(log.resolve()), "name": log.name, "sha256": log_fingerprint(log)},
+        "topic": topic,
+        "truncated": truncated,
+        "kiss_icp": config.odometry.kiss_config().model_dump(exclude={"out_dir"}),
+        "segmentation": config.segment.model_dump(),
+        "sensor_height_m": seg.map.sensor_height(),
+        "scans": {"read": read, **odom.stats.as_dict(), "reader": rstats},
+        "time_span": [t0, t1],
+        "duration_s": t1 - t0,
+        "path_length_m": round(path_length, 3),
+        "frames": FRAMES,
+    }
+    return {
+        "directed": False,
+        "multigraph": False,
+        "graph": provenance,
+        "nodes": nodes,
+        "edges": [{"source": u, "target": v, "distance_m": round(d, 4), "kind": k} for u, v, d, k in edges],
+    }

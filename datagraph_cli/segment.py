@@ -1,0 +1,237 @@
+"""Segmentation: cut the registered trajectory into places (nodes) and join neighbouring places.
+
+A node is a place: the pose of the scan that first reached it, plus the points of every scan taken
+there, registered into one cloud. A scan joins the nearest node within ``node_spacing`` that it can
+see (no wall in between in the free-space map); otherwise it starts a new node. Coming back to a place
+therefore joins the old node again: a revisit is one node, not two.
+
+Edges: ``traversed`` between places the robot drove between directly (consecutive scans in different
+nodes); ``proximity`` between places within ``proximity_radius`` that the robot did not drive between,
+only where the free-space map shows a robot-wide, obstacle-free corridor over observed floor.
+
+Node clouds are flushed to their PLY file when the robot leaves the place (and merged again on a
+revisit), so memory stays flat however long the log is.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from .ply import read_ply, write_ply
+
+
+class SegmentConfig(BaseModel):
+    """How the trajectory is cut into places."""
+
+    node_spacing: float = Field(3.0, gt=0, description="a new node when the robot is farther than this (m) from every node it can see")
+    snapshot_radius: float = Field(5.0, gt=0, description="a node keeps points within this horizontal distance (m) of its position")
+    node_voxel: float = Field(0.05, gt=0, description="voxel size (m) of the node snapshot")
+    max_points_per_node: int = Field(40000, ge=1000, description="point budget of one node's PLY (coarser voxels when exceeded)")
+    proximity_radius: float | None = Field(None, description="max length (m) of a proximity edge; default 1.5 x node_spacing")
+    robot_radius: float = Field(0.25, gt=0, description="half the robot's width (m): proximity edges need this much clearance")
+    robot_height: float = Field(1.2, gt=0, description="obstacles are points from 0.15 m above the floor up to this height (m)")
+    grid_cell: float = Field(0.1, gt=0, description="cell size (m) of the 2D free-space map")
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point per occupied voxel (the first one seen): cheap, deterministic, keeps real samples."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, first = np.unique(flat, return_index=True)
+    return points[np.sort(first)]
+
+
+def fit_budget(points: np.ndarray, voxel: float, budget: int) -> tuple[np.ndarray, float]:
+    """Voxel-downsample, coarsening the voxel until the cloud fits the point budget."""
+    out = voxel_downsample(points, voxel)
+    while len(out) > budget:
+        voxel *= 1.25
+        out = voxel_downsample(out, voxel)
+    return out, voxel
+
+
+class FreeSpaceMap:
+    """A 2D map of what the robot saw: obstacle cells (points at robot height) and observed floor cells."""
+
+    def __init__(self, cell: float, robot_height: float) -> None:
+        self.cell = cell
+        self.robot_height = robot_height
+        self.occupied: set[int] = set()
+        self.floor: set[int] = set()
+        self._sensor_heights: list[float] = []
+
+    @staticmethod
+    def _key(ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
+        return (ix.astype(np.int64) << 32) ^ (iy.astype(np.int64) & 0xFFFFFFFF)
+
+    def _cells(self, xy: np.ndarray) -> list[int]:
+        idx = np.floor(xy / self.cell).astype(np.int64)
+        return np.unique(self._key(idx[:, 0], idx[:, 1])).tolist()
+
+    def sensor_height(self) -> float | None:
+        """Height of the sensor above the floor, estimated from the first scans (None: no floor seen)."""
+        return float(np.median(self._sensor_heights)) if self._sensor_heights else None
+
+    def _estimate_floor(self, rel: np.ndarray) -> None:
+        # The floor is the densest horizontal layer below the sensor near the robot.
+        horiz = np.hypot(rel[:, 0], rel[:, 1])
+        below = rel[(horiz > 0.5) & (horiz < 4.0) & (rel[:, 2] < -0.15), 2]
+        if len(below) < 50:
+            return
+        hist, edges = np.histogram(below, bins=np.arange(below.min(), below.max() + 0.04, 0.02))
+        if len(hist) and hist.max() >= 0.05 * len(below):
+            k = int(np.argmax(hist))
+            self._sensor_heights.append(-(edges[k] + edges[k + 1]) / 2)
+
+    def add_scan(self, world_points: np.ndarray, sensor_pos: np.ndarray) -> None:
+        rel = world_points - sensor_pos
+        if len(self._sensor_heights) < 20:
+            self._estimate_floor(rel)
+        h = self.sensor_height()
+        if h is None:
+            band = (rel[:, 2] > -0.3) & (rel[:, 2] < 0.5)
+            self.occupied.update(self._cells(world_points[band, :2]))
+            return
+        above_floor = rel[:, 2] + h
+        self.occupied.update(self._cells(world_points[(above_floor > 0.15) & (above_floor < self.robot_height), :2]))
+        self.floor.update(self._cells(world_points[np.abs(above_floor) < 0.08, :2]))
+
+    def mark_traversed(self, xy: np.ndarray) -> None:
+        self.floor.update(self._cells(np.atleast_2d(xy)))
+
+    def segment_clear(self, a: np.ndarray, b: np.ndarray, radius: float, need_floor: float = 0.0) -> bool:
+        """True when a disc of ``radius`` can slide from a to b without touching an obstacle cell and at
+        least ``need_floor`` of the way lies over observed floor."""
+        a, b = np.asarray(a[:2], float), np.asarray(b[:2], float)
+        n = max(2, int(math.ceil(np.linalg.norm(b - a) / (self.cell / 2))) + 1)
+        samples = a + (b - a) * np.linspace(0.0, 1.0, n)[:, None]
+        r = int(math.ceil(radius / self.cell))
+        offs = [(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)
+                if (dx * dx + dy * dy) * self.cell**2 <= radius**2]
+        centre = np.floor(samples / self.cell).astype(np.int64)
+        for dx, dy in offs:
+            keys = self._key(centre[:, 0] + dx, centre[:, 1] + dy)
+            if not self.occupied.isdisjoint(keys.tolist()):
+                return False
+        if need_floor > 0 and self.floor:
+            on_floor = sum(k in self.floor for k in self._key(centre[:, 0], centre[:, 1]).tolist())
+            return on_floor >= need_floor * len(centre)
+        return True
+
+
+@dataclass
+class Place:
+    id: int
+    pose: np.ndarray  # 4x4 pose of the scan that created the place
+    visits: list[list[int]] = field(default_factory=list)  # [t0_ns, t1_ns] per visit
+    scans: int = 0
+    chunks: list[np.ndarray] = field(default_factory=list)
+    pending: int = 0
+    on_disk: bool = False
+    points: int = 0
+    voxel: float = 0.0
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.pose[:3, 3]
+
+
+class Segmenter:
+    """Assigns registered scans to places, accumulates their clouds, and derives the edges."""
+
+    def __init__(self, config: SegmentConfig, nodes_dir: Path) -> None:
+        self.config = config
+        self.nodes_dir = nodes_dir
+        self.places: list[Place] = []
+        self.traversed: dict[tuple[int, int], int] = {}
+        self.map = FreeSpaceMap(config.grid_cell, config.robot_height)
+        self._positions = np.zeros((0, 3))
+        self._current: Place | None = None
+
+    def ply_name(self, place_id: int) -> str:
+        return f"nodes/{place_id:05d}.ply"
+
+    def _choose_place(self, pos: np.ndarray) -> Place | None:
+        if not self.places:
+            return None
+        d = np.linalg.norm(self._positions[:, :2] - pos[:2], axis=1)
+        for i in np.argsort(d, kind="stable"):
+            if d[i] > self.config.node_spacing:
+                break
+            # Near enough to be the same place, unless a wall stands between (a room behind the corridor).
+            if d[i] < 0.5 or self.map.segment_clear(self._positions[i], pos, radius=0.1):
+                return self.places[i]
+        return None
+
+    def add(self, stamp_ns: int, pose: np.ndarray, sensor_points: np.ndarray) -> int:
+        """Add one registered scan (points in the sensor frame at ``pose``); returns its node id."""
+        pos = pose[:3, 3]
+        world = sensor_points @ pose[:3, :3].T + pos
+        self.map.add_scan(world, pos)
+        self.map.mark_traversed(pos[:2])
+        place = self._choose_place(pos)
+        if place is None:
+            place = Place(id=len(self.places), pose=pose.copy())
+            self.places.append(place)
+            self._positions = np.vstack([self._positions, pos])
+        prev = self._current
+        if place is not prev:
+            if prev is not None:
+                self.traversed[tuple(sorted((prev.id, place.id)))] = 1
+                self._flush(prev)
+            place.visits.append([stamp_ns, stamp_ns])
+            self._current = place
+        place.visits[-1][1] = stamp_ns
+        place.scans += 1
+        near = np.hypot(world[:, 0] - place.position[0], world[:, 1] - place.position[1]) <= self.config.snapshot_radius
+        chunk = world[near]
+        place.chunks.append(chunk)
+        place.pending += len(chunk)
+        if place.pending > 8 * self.config.max_points_per_node:
+            self._compact(place)
+        return place.id
+
+    def _compact(self, place: Place) -> None:
+        merged = np.concatenate(place.chunks) if place.chunks else np.zeros((0, 3))
+        merged = voxel_downsample(merged, self.config.node_voxel)
+        place.chunks = [merged]
+        place.pending = len(merged)
+
+    def _flush(self, place: Place) -> None:
+        """Write the place's cloud to its PLY (merging what an earlier visit wrote) and free the memory."""
+        if not place.chunks:
+            return
+        path = self.nodes_dir.parent / self.ply_name(place.id)
+        parts = ([read_ply(path)] if place.on_disk else []) + place.chunks
+        cloud, voxel = fit_budget(np.concatenate(parts), self.config.node_voxel, self.config.max_points_per_node)
+        write_ply(path, cloud)
+        place.on_disk, place.chunks, place.pending = True, [], 0
+        place.points, place.voxel = len(cloud), voxel
+
+    def finish(self) -> list[tuple[int, int, float, str]]:
+        """Flush every place and return the edges as (u, v, distance_m, kind)."""
+        for place in self.places:
+            self._flush(place)
+        edges = []
+        for u, v in sorted(self.traversed):
+            edges.append((u, v, float(np.linalg.norm(self._positions[u] - self._positions[v])), "traversed"))
+        reach = self.config.proximity_radius or 1.5 * self.config.node_spacing
+        n = len(self.places)
+        for u in range(n):
+            d = np.linalg.norm(self._positions[u + 1:] - self._positions[u], axis=1)
+            for j in np.nonzero(d <= reach)[0]:
+                v = u + 1 + int(j)
+                if (u, v) in self.traversed:
+                    continue
+                if self.map.segment_clear(self._positions[u], self._positions[v], self.config.robot_radius, need_floor=0.8):
+                    edges.append((u, v, float(d[j]), "proximity"))
+        return edges

@@ -1,0 +1,270 @@
+"""The datagraph store: a folder with ``graph.json``, ``nodes/*.ply`` and the trajectory.
+
+Layout::
+
+    STORE/
+      graph.json        networkx node-link JSON (edges key "edges"); graph attributes = provenance
+      nodes/00000.ply   one binary PLY per node, odometry frame, metres
+      trajectory.tum    every registered scan: t x y z qx qy qz qw (t in s, ns precision)
+      trajectory.kitti  the same poses, 12 values (row-major 3x4) a line
+      cache.sqlite      answers of earlier queries (created by the first query)
+
+Writing is atomic: everything goes into a temporary folder beside the target, renamed at the end.
+Reading validates ``graph.json`` against a schema before use and refuses node paths that would
+reach outside the store.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any, Literal
+
+import networkx as nx
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .errors import StoreError
+from .ply import parse_ply
+from .types import NodeSnapshot
+
+FORMAT_VERSION = 1
+GRAPH_FILE = "graph.json"
+MAX_GRAPH_BYTES = 64 * 1024 * 1024
+MAX_PLY_BYTES = 256 * 1024 * 1024
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+class NodeRecord(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    id: int = Field(ge=0)
+    position: Vec3
+    orientation: Quat
+    time_range: tuple[float, float]
+    scans: int = Field(ge=0)
+    points: int = Field(ge=0)
+    ply: str = Field(max_length=4096)
+    content_hash: str = ""
+    visits: list[tuple[float, float]] = []
+
+    @field_validator("ply")
+    @classmethod
+    def _relative_inside(cls, v: str) -> str:
+        p = Path(v)
+        if p.is_absolute() or v.startswith(("/", "\\")) or ".." in p.parts or ":" in v:
+            raise ValueError(f"ply path {v!r} must be relative to the store and stay inside it")
+        return v
+
+
+class EdgeRecord(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    source: int
+    target: int
+    distance_m: float = Field(ge=0)
+    kind: Literal["traversed", "proximity"]
+
+
+class GraphFile(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    directed: bool = False
+    multigraph: bool = False
+    graph: dict[str, Any]
+    nodes: list[NodeRecord]
+    edges: list[EdgeRecord]
+
+
+def _fmt_ids(ids: list[int]) -> str:
+    """Compact id list: 0-12, 15, 20-30."""
+    ids = sorted(ids)
+    out, i = [], 0
+    while i < len(ids):
+        j = i
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        out.append(f"{ids[i]}-{ids[j]}" if j > i else str(ids[i]))
+        i = j + 1
+    return ", ".join(out)
+
+
+class Store:
+    """A loaded datagraph store. ``graph`` is a networkx Graph with the node/edge attributes of graph.json."""
+
+    def __init__(self, root: Path, data: GraphFile) -> None:
+        self.root = root
+        self.data = data
+        self.meta: dict[str, Any] = data.graph
+        self.nodes: dict[int, NodeRecord] = {n.id: n for n in data.nodes}
+        g = nx.Graph(**data.graph)
+        for n in data.nodes:
+            g.add_node(n.id, **n.model_dump())
+        for e in data.edges:
+            g.add_edge(e.source, e.target, **e.model_dump(exclude={"source", "target"}))
+        self.graph = g
+
+    # -- nodes ---------------------------------------------------------------------------------
+    def node_path(self, node_id: int) -> Path:
+        """The node's PLY path, refused when it resolves (e.g. through a symlink) outside the store."""
+        rec = self.nodes[node_id]
+        path = (self.root / rec.ply)
+        real, root = path.resolve(), self.root.resolve()
+        if root != real and root not in real.parents:
+            raise StoreError(f"node {node_id}: ply path {rec.ply!r} resolves outside the store ({real}); refused")
+        return path
+
+    def load_points(self, node_id: int) -> tuple[np.ndarray, str]:
+        """The node's points (N,3) and the sha256 of its PLY bytes."""
+        path = self.node_path(node_id)
+        try:
+            size = path.stat().st_size
+            if size > MAX_PLY_BYTES:
+                raise StoreError(f"node {node_id}: {path.name} is {size} bytes, over the {MAX_PLY_BYTES} limit")
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise StoreError(f"node {node_id}: its cloud {self.nodes[node_id].ply} is missing; rebuild the store") from None
+        except OSError as exc:
+            raise StoreError(f"node {node_id}: cannot read {self.nodes[node_id].ply}: {exc.strerror or exc}") from None
+        return parse_ply(data, f"node {node_id} ({self.nodes[node_id].ply})"), hashlib.sha256(data).hexdigest()
+
+    def snapshot(self, node_id: int) -> NodeSnapshot:
+        rec = self.nodes[node_id]
+        points, digest = self.load_points(node_id)
+        return NodeSnapshot(
+            node_id=node_id,
+            position=np.array(rec.position),
+            orientation=np.array(rec.orientation),
+            points=points,
+            content_hash=digest,
+            extra={"neighbours": sorted(self.graph.neighbors(node_id)), "scans": rec.scans},
+        )
+
+    def check_node(self, node_id: int) -> None:
+        if node_id not in self.nodes:
+            raise StoreError(f"no node {node_id} in {self.root}; nodes are {_fmt_ids(list(self.nodes))}")
+
+    # -- summary -------------------------------------------------------------------------------
+    def info(self) -> dict[str, Any]:
+        pos = np.array([n.position for n in self.data.nodes]) if self.nodes else np.zeros((0, 3))
+        kinds: dict[str, int] = {}
+        for e in self.data.edges:
+            kinds[e.kind] = kinds.get(e.kind, 0) + 1
+        m = self.meta
+        return {
+            "store": str(self.root),
+            "nodes": len(self.nodes),
+            "edges": len(self.data.edges),
+            "edges_by_kind": kinds,
+            "components": nx.number_connected_components(self.graph) if self.nodes else 0,
+            "extent_m": (pos.max(axis=0) - pos.min(axis=0)).round(3).tolist() if len(pos) else [0, 0, 0],
+            "path_length_m": m.get("path_length_m"),
+            "scans": m.get("scans", {}),
+            "time_span": m.get("time_span"),
+            "duration_s": m.get("duration_s"),
+            "log": m.get("log", {}),
+            "topic": m.get("topic"),
+            "points": int(sum(n.points for n in self.data.nodes)),
+            "truncated": m.get("truncated", False),
+            "format_version": m.get("format_version"),
+            "datagraph_version": m.get("datagraph_version"),
+        }
+
+
+def load_store(path: str | os.PathLike) -> Store:
+    """Load and validate a store folder. Raises StoreError with a one-line reason."""
+    root = Path(path)
+    if not root.exists():
+        raise StoreError(f"no store at {root}; build one with: datagraph build LOG -o {root}")
+    if not root.is_dir():
+        raise StoreError(f"{root} is a file, not a store folder; build one with: datagraph build LOG -o STORE")
+    gfile = root / GRAPH_FILE
+    if not gfile.is_file():
+        raise StoreError(f"{root} is not a datagraph store: {GRAPH_FILE} is missing; build one with: datagraph build LOG -o {root}")
+    size = gfile.stat().st_size
+    if size > MAX_GRAPH_BYTES:
+        raise StoreError(f"{gfile} is {size} bytes, over the {MAX_GRAPH_BYTES} byte limit; refused")
+    try:
+        raw = json.loads(gfile.read_bytes())
+    except RecursionError:
+        raise StoreError(f"{gfile} is nested too deeply to be a datagraph; refused") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise StoreError(f"{gfile} is not valid JSON ({exc}); the store is corrupt, rebuild it") from None
+    if not isinstance(raw, dict):
+        raise StoreError(f"{gfile} is not a datagraph (top level is not an object); rebuild the store")
+    version = (raw.get("graph") or {}).get("format_version") if isinstance(raw.get("graph"), dict) else None
+    if isinstance(version, int) and version > FORMAT_VERSION:
+        raise StoreError(f"{root} was written in store format {version}, newer than this datagraph reads "
+                         f"({FORMAT_VERSION}); upgrade datagraph")
+    try:
+        data = GraphFile.model_validate(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(x) for x in err["loc"])
+        raise StoreError(f"{gfile} fails the store schema at {where}: {err['msg']} ({exc.error_count()} problem(s)); rebuild the store") from None
+    ids = [n.id for n in data.nodes]
+    if len(set(ids)) != len(ids):
+        raise StoreError(f"{gfile} lists a node id twice; the store is corrupt, rebuild it")
+    known = set(ids)
+    for e in data.edges:
+        if e.source not in known or e.target not in known:
+            raise StoreError(f"{gfile}: edge {e.source}-{e.target} names a node that does not exist; rebuild the store")
+    return Store(root, data)
+
+
+class StoreWriter:
+    """Builds a store in a temporary folder beside ``target`` and renames it into place on commit."""
+
+    def __init__(self, target: str | os.PathLike, force: bool = False) -> None:
+        self.target = Path(target)
+        if self.target.exists() and not force:
+            raise StoreError(f"{self.target} already exists; pass --force to replace it or -o to choose another folder")
+        if self.target.exists() and not (self.target / GRAPH_FILE).exists() and any(self.target.iterdir()):
+            raise StoreError(f"{self.target} exists and is not a datagraph store; refusing to replace it, choose another -o")
+        self.target.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.target.parent / f".{self.target.name}.tmp-{os.getpid()}"
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        (self.tmp / "nodes").mkdir(parents=True)
+
+    @property
+    def nodes_dir(self) -> Path:
+        return self.tmp / "nodes"
+
+    def commit(self, graph_data: dict[str, Any]) -> Path:
+        GraphFile.model_validate(graph_data)  # never write what we would refuse to read
+        with open(self.tmp / GRAPH_FILE, "w") as f:
+            json.dump(graph_data, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        old = None
+        if self.target.exists():
+            old = self.target.parent / f".{self.target.name}.old-{os.getpid()}"
+            os.replace(self.target, old)
+        os.replace(self.tmp, self.target)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        return self.target
+
+    def abort(self) -> None:
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def __enter__(self) -> "StoreWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self.tmp.exists():
+            self.abort()
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

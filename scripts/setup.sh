@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Set up datagraph in ./.venv: the one system library Open3D needs, then the package and its tests' tools.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+
+# Open3D imports only where libusb-1.0 is installed (Debian/Ubuntu: libusb-1.0-0).
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  echo "setup: installing libusb-1.0-0 (needed by Open3D)" >&2
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq >&2
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libusb-1.0-0 >&2
+fi
+
+if [ ! -x .venv/bin/python ]; then
+  "$PY" -c 'import sys; assert sys.version_info >= (3, 11), "datagraph needs Python 3.11+"'
+  "$PY" -m venv .venv
+fi
+.venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >&2
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]" >&2
+echo "setup: ready (.venv/bin/datagraph)" >&2
