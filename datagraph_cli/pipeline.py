@@ -114,12 +114,15 @@ def build_datagraph(
             write_kitti(writer.tmp / "trajectory.kitti", pose_arr)
             path_length = float(np.linalg.norm(np.diff(pose_arr[:, :3, 3], axis=0), axis=1).sum())
             rstats = _reader_stats(reader)
-            truncated = bool(getattr(reader, "truncated", False))
+            truncated = reader.truncated
             if truncated:
-                warn(f"log is truncated ({getattr(reader, 'truncated_at', 'end unknown')}): built from the "
-                     f"{read} complete scans before the cut")
-            if rstats.get("decode_failures"):
-                warn(f"{rstats['decode_failures']} message(s) on {topic} failed to decode and were skipped")
+                warn(f"{reader.truncation}: built from the {read} complete scans before the cut")
+            if rstats["decode_failures"]:
+                first = reader.stats.failures[0]
+                warn(f"{rstats['decode_failures']} message(s) on {topic} failed to decode and were skipped "
+                     f"(first: message {first.index}: {first.reason})")
+            if rstats["empty_scans"]:
+                warn(f"{rstats['empty_scans']} scan(s) on {topic} had no valid point and were skipped")
             skipped = odom.stats.skipped_too_few_points + odom.stats.skipped_out_of_order
             if skipped:
                 warn(f"{skipped} scan(s) skipped: {odom.stats.skipped_too_few_points} with too few points, "
@@ -134,14 +137,15 @@ def build_datagraph(
 
 
 def _reader_stats(reader: Any) -> dict[str, Any]:
-    stats = getattr(reader, "stats", None)
-    if stats is None:
-        return {}
-    if hasattr(stats, "as_dict"):
-        return stats.as_dict()
-    if hasattr(stats, "__dict__"):
-        return {k: v for k, v in vars(stats).items() if isinstance(v, (int, float, str, bool))}
-    return dict(stats)
+    """The log reader's counts, JSON-ready: messages read, scans, decode failures (first few), empty."""
+    st = reader.stats
+    return {
+        "messages_read": st.messages_read,
+        "scans_decoded": st.scans,
+        "decode_failures": len(st.failures),
+        "decode_failure_examples": [{"index": f.index, "reason": f.reason} for f in st.failures[:5]],
+        "empty_scans": len(st.empty),
+    }
 
 
 def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated) -> dict:

@@ -1,0 +1,156 @@
+"""Trajectory files and metrics: TUM / KITTI I/O, quaternions, Umeyama alignment, ATE.
+
+Conventions (the same as evo):
+- TUM: one line per pose, ``t x y z qx qy qz qw``; ``t`` in seconds with nanosecond precision,
+  quaternion scalar-last. Stamps are kept as integer nanoseconds end to end so no float rounding
+  creeps in (``1700000000.123456789`` does not survive a float64 round trip).
+- KITTI: 12 values per line, the top 3x4 of the pose, row-major.
+- ``ate_rmse`` is ``evo_ape -a``: translation RMSE after a rigid (SE(3)) least-squares alignment.
+"""
+
+from __future__ import annotations
+
+from decimal import Decimal, InvalidOperation
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+_NS_PER_S = 1_000_000_000
+
+
+def _format_stamp(ns: int) -> str:
+    """Seconds with exactly 9 decimals, formatted from integer nanoseconds (no float on the way)."""
+    sign = "-" if ns < 0 else ""
+    sec, frac = divmod(abs(int(ns)), _NS_PER_S)
+    return f"{sign}{sec}.{frac:09d}"
+
+
+def _parse_stamp(text: str) -> int:
+    """Seconds (any number of decimals, or exponent form) to integer nanoseconds, exactly."""
+    try:
+        return int((Decimal(text) * _NS_PER_S).to_integral_value())
+    except InvalidOperation as err:
+        raise InputError(f"bad TUM timestamp {text!r}: expected seconds such as 1700000000.123456789") from err
+
+
+def rotation_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
+    """3x3 rotation matrix to a unit quaternion ``(qx, qy, qz, qw)`` with ``qw >= 0`` (Shepperd's method)."""
+    m = np.asarray(R, dtype=np.float64)[:3, :3]
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0.0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = np.array([(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s])
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = np.array([0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s])
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = np.array([(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s])
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = np.array([(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s])
+    q /= np.linalg.norm(q)
+    if q[3] < 0.0:
+        q = -q
+    return float(q[0]), float(q[1]), float(q[2]), float(q[3])
+
+
+def quaternion_to_rotation(q) -> np.ndarray:
+    """Quaternion ``(qx, qy, qz, qw)`` (normalised here) to a 3x3 rotation matrix."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _as_poses(poses) -> np.ndarray:
+    arr = np.asarray(poses, dtype=np.float64)
+    if arr.ndim != 3 or arr.shape[1:] != (4, 4):
+        raise InputError(f"poses must have shape (M, 4, 4), got {arr.shape}")
+    return arr
+
+
+def write_tum(path, stamps_ns, poses) -> None:
+    """Write a TUM trajectory: ``t x y z qx qy qz qw`` per pose, ``t`` from integer nanoseconds."""
+    poses = _as_poses(poses)
+    stamps = [int(s) for s in stamps_ns]
+    if len(stamps) != len(poses):
+        raise InputError(f"{len(stamps)} stamps for {len(poses)} poses: pass one stamp per pose")
+    lines = []
+    for ns, T in zip(stamps, poses):
+        qx, qy, qz, qw = rotation_to_quaternion(T[:3, :3])
+        x, y, z = T[:3, 3]
+        lines.append(f"{_format_stamp(ns)} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}\n")
+    Path(path).write_text("".join(lines))
+
+
+def read_tum(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory: ``(stamps_ns int64 (M,), poses (M, 4, 4))``. ``#`` comments and blank lines skipped."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise InputError(f"cannot read trajectory {path}: {err.strerror}") from err
+    stamps: list[int] = []
+    poses: list[np.ndarray] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = line.replace(",", " ").split()
+        if len(fields) != 8:
+            raise InputError(f"{path}:{lineno}: expected 8 TUM fields 't x y z qx qy qz qw', got {len(fields)}")
+        stamps.append(_parse_stamp(fields[0]))
+        try:
+            vals = [float(v) for v in fields[1:]]
+        except ValueError as err:
+            raise InputError(f"{path}:{lineno}: non-numeric TUM field: {err}") from err
+        T = np.eye(4)
+        T[:3, :3] = quaternion_to_rotation(vals[3:])
+        T[:3, 3] = vals[:3]
+        poses.append(T)
+    return np.array(stamps, dtype=np.int64), np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
+
+
+def write_kitti(path, poses) -> None:
+    """Write a KITTI trajectory: the top 3x4 of each pose, 12 values row-major per line."""
+    poses = _as_poses(poses)
+    lines = [" ".join(f"{v:.9e}" for v in T[:3, :4].reshape(-1)) + "\n" for T in poses]
+    Path(path).write_text("".join(lines))
+
+
+def align_umeyama(src_xyz, dst_xyz, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares ``(R, t, s)`` with ``dst ~= s * R @ src + t`` (Umeyama 1991). ``s = 1`` unless ``with_scale``."""
+    src = np.asarray(src_xyz, dtype=np.float64).reshape(-1, 3)
+    dst = np.asarray(dst_xyz, dtype=np.float64).reshape(-1, 3)
+    if len(src) != len(dst):
+        raise InputError(f"cannot align {len(src)} positions to {len(dst)}: pass matched trajectories")
+    if len(src) < 3:
+        raise InputError(f"need at least 3 positions to align, got {len(src)}")
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0.0:
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / (xs**2).sum(axis=1).mean()) if with_scale else 1.0
+    t = mu_d - s * R @ mu_s
+    return R, t, s
+
+
+def ate_rmse(est_poses, gt_poses) -> float:
+    """Absolute trajectory error: translation RMSE (m) after rigid alignment of est onto gt (``evo_ape -a``)."""
+    est, gt = _as_poses(est_poses), _as_poses(gt_poses)
+    if len(est) != len(gt):
+        raise InputError(f"{len(est)} estimated poses for {len(gt)} ground-truth poses: associate them first")
+    R, t, _ = align_umeyama(est[:, :3, 3], gt[:, :3, 3])
+    err = (est[:, :3, 3] @ R.T + t) - gt[:, :3, 3]
+    return float(np.sqrt((err**2).sum(axis=1).mean()))

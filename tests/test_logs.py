@@ -1,0 +1,256 @@
+"""open_log over every form written by the real writers, real recordings, cut files and bad input."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from logwriters import WRITERS, expected, random_scans, write_ros1_bag, write_ros2_mcap
+
+from datagraph_cli.errors import LogError
+from datagraph_cli.logs import log_fingerprint, open_log
+
+TOPIC = "/lidar/points"
+FORMATS = sorted(WRITERS)
+
+
+def assert_scans_equal(got, scans, layout):
+    assert len(got) == len(scans)
+    for i, (g, s) in enumerate(zip(got, scans)):
+        want_p, want_t = expected(s, layout)
+        assert g.stamp_ns == s[0] and g.index == i
+        np.testing.assert_array_equal(g.points, want_p)
+        np.testing.assert_allclose(g.times, want_t, rtol=0, atol=1e-9)
+        assert g.times.size in (0, len(g.points)) and (g.times.size > 0) == (want_t.size > 0)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+@pytest.mark.parametrize(
+    "layout, opts",
+    [("ouster", {"height": 4, "row_pad": 12}), ("velodyne", {"big_endian": True}), ("hesai", {}), ("plain", {})],
+)
+def test_round_trip_every_form(tmp_path, fmt, layout, opts):
+    scans = random_scans(3, 400, seed=len(fmt))
+    path = WRITERS[fmt](tmp_path, TOPIC, scans, layout=layout, extra_topics=True, **opts)
+    with open_log(path) as log:
+        names = {t.name: t for t in log.topics()}
+        assert names[TOPIC].msgtype == "sensor_msgs/msg/PointCloud2" and names[TOPIC].count == 3
+        assert names["/status"].msgtype == "std_msgs/msg/String"
+        assert names[TOPIC].encoding == ("ros1" if "ros1" in fmt else "cdr")
+        assert log.select_topic(None) == TOPIC and log.scan_count(TOPIC) == 3
+        got = list(log.scans(TOPIC))
+        assert not log.truncated and log.stats.messages_read == 3 and log.stats.skipped == 0
+    assert_scans_equal(got, scans, layout)
+    if layout == "plain":
+        assert all(g.times.size == 0 for g in got)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_stamp_is_header_stamp_not_log_time(tmp_path, fmt):
+    scans = random_scans(2, 50)
+    path = WRITERS[fmt](tmp_path, TOPIC, scans, log_offset_ns=3_000_000_000)
+    with open_log(path) as log:
+        assert [s.stamp_ns for s in log.scans()] == [s[0] for s in scans]
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_topic_selection_errors(tmp_path, fmt):
+    scans = random_scans(2, 50)
+    path = WRITERS[fmt](tmp_path, TOPIC, scans, extra_topics=True, second_topic="/velo", second_scans=scans[:1])
+    with open_log(path) as log:
+        with pytest.raises(LogError, match=r"2 PointCloud2 topics: /lidar/points \(2 msgs\), /velo \(1 msgs\); pass --topic"):
+            log.select_topic(None)
+        with pytest.raises(LogError, match=r"no topic /nope in .*PointCloud2 topics: /lidar/points"):
+            log.select_topic("/nope")
+        with pytest.raises(LogError, match=r"topic /status is std_msgs/msg/String, not PointCloud2"):
+            log.select_topic("/status")
+        assert log.select_topic("/velo") == "/velo"
+        assert len(list(log.scans("/velo"))) == 1
+
+
+def test_no_pointcloud_topic_lists_the_topics(tmp_path):
+    from mcap_ros2.writer import Writer
+
+    path = tmp_path / "strings.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        s = w.register_msgdef("std_msgs/msg/String", "string data")
+        w.write_message("/chatter", s, {"data": "hi"}, log_time=1)
+        w.finish()
+    with open_log(path) as log, pytest.raises(LogError, match=r"no sensor_msgs/PointCloud2 topic in strings.mcap; its topics: /chatter \(std_msgs/msg/String\)"):
+        log.select_topic(None)
+
+
+def test_scans_stream_lazily(tmp_path):
+    scans = random_scans(4, 50)
+    path = write_ros2_mcap(tmp_path / "a.mcap", TOPIC, scans)
+    with open_log(path) as log:
+        it = log.scans()
+        first = next(it)
+        assert first.stamp_ns == scans[0][0] and log.stats.messages_read == 1
+
+
+def test_bad_message_is_recorded_and_skipped(tmp_path):
+    scans = random_scans(3, 50)
+    path = write_ros1_bag(tmp_path / "a.bag", TOPIC, scans)
+    with open_log(path) as log:
+        real = log._backend._reader.deserialize
+        calls = iter(range(10))
+
+        def flaky(raw, typ):
+            msg = real(raw, typ)
+            if next(calls) == 1:
+                msg.data = msg.data[:10]  # shorter than declared
+            return msg
+
+        log._backend._reader.deserialize = flaky
+        got = list(log.scans())
+    assert [g.index for g in got] == [0, 2]
+    assert log.stats.messages_read == 3 and log.stats.skipped == 1
+    assert log.stats.failures[0].index == 1 and "shorter than declared" in log.stats.failures[0].reason
+
+
+def test_empty_cloud_is_skipped_and_counted(tmp_path):
+    scans = random_scans(2, 20, invalid=False)
+    scans[0] = (scans[0][0], np.zeros((20, 3)), scans[0][2])
+    path = write_ros2_mcap(tmp_path / "a.mcap", TOPIC, scans)
+    with open_log(path) as log:
+        got = list(log.scans())
+    assert [g.index for g in got] == [1] and log.stats.empty == [0]
+
+
+# ---------------------------------------------------------------------------------------- truncation
+
+
+@pytest.mark.parametrize("chunk_size", [1 << 20, 1 << 12])
+@pytest.mark.parametrize("writer", ["ros2_mcap", "ros1_mcap"])
+def test_truncated_mcap_yields_complete_messages(tmp_path, writer, chunk_size):
+    scans = random_scans(6, 2000)  # zstd only gives back complete blocks (<= 128 KiB) of a cut chunk
+    path = WRITERS[writer](tmp_path, TOPIC, scans, extra_topics=True, chunk_size=chunk_size)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    counts = []
+    for frac in (0.3, 0.6, 0.9):
+        cut.write_bytes(data[: int(len(data) * frac)])
+        with open_log(cut) as log:
+            got = list(log.scans(TOPIC))
+            assert log.truncated and isinstance(log.truncated_at, int) and 8 <= log.truncated_at < len(data) * frac
+            assert "file ends inside" in log.truncation
+        assert_scans_equal(got, scans[: len(got)], "ouster")
+        counts.append(len(got))
+    assert counts == sorted(counts) and counts[-1] >= 4 and counts[0] >= 1
+
+
+def test_mcap_cut_in_summary_keeps_all_messages(tmp_path):
+    scans = random_scans(3, 100)
+    data = write_ros2_mcap(tmp_path / "a.mcap", TOPIC, scans).read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:-30])
+    with open_log(cut) as log:
+        assert len(list(log.scans())) == 3 and log.truncated
+
+
+@pytest.mark.parametrize("opts", [{}, {"chunk_threshold": 4096}, {"compression": "lz4"}, {"compression": "bz2", "chunk_threshold": 4096}])
+def test_truncated_ros1_bag_yields_complete_messages(tmp_path, opts):
+    scans = random_scans(6, 600)
+    data = write_ros1_bag(tmp_path / "a.bag", TOPIC, scans, extra_topics=True, **opts).read_bytes()
+    cut = tmp_path / "cut.bag"
+    for frac in (0.5, 0.95):
+        cut.write_bytes(data[: int(len(data) * frac)])
+        with open_log(cut) as log:
+            got = list(log.scans(TOPIC))
+            assert log.truncated
+        assert 1 <= len(got) < 6 or (frac == 0.95 and len(got) >= 4)
+        assert_scans_equal(got, scans[: len(got)], "ouster")
+
+
+def test_ros1_bag_cut_inside_index_keeps_all_messages(tmp_path):
+    scans = random_scans(3, 100)
+    data = write_ros1_bag(tmp_path / "a.bag", TOPIC, scans).read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[:-20])
+    with open_log(cut) as log:
+        got = list(log.scans())
+        assert log.truncated and "index" in str(log.truncated_at)
+    assert_scans_equal(got, scans, "ouster")
+
+
+def test_ros2_bag_folder_without_metadata_reads_its_mcap(tmp_path):
+    scans = random_scans(2, 100)
+    folder = WRITERS["ros2_bag_mcap"](tmp_path, TOPIC, scans)
+    (folder / "metadata.yaml").unlink()
+    with open_log(folder) as log:
+        assert_scans_equal(list(log.scans()), scans, "ouster")
+
+
+# ----------------------------------------------------------------------------------------- bad input
+
+GUIDE = "expected a ROS 2/ROS 1 .mcap, a ROS 1 .bag or a ROS 2 bag folder"
+
+
+@pytest.mark.parametrize(
+    "make, words",
+    [
+        (lambda d: d / "missing.mcap", "no such file or folder"),
+        (lambda d: (d / "empty").mkdir() or d / "empty", "not a ROS 2 bag folder"),
+        (lambda d: (d / "x.mcap").write_text("hello, world\n") and d / "x.mcap", r"not an MCAP file \(bad magic\)"),
+        (lambda d: (d / "x.bag").write_text("hello, world\n") and d / "x.bag", r"not a ROS 1 bag \(bad magic\)"),
+        (lambda d: (d / "e.mcap").write_bytes(b"") or d / "e.mcap", "empty file"),
+        (lambda d: (d / "x.txt").write_text("hello") and d / "x.txt", "unknown log format"),
+    ],
+)
+def test_bad_input_one_line_error(tmp_path, make, words):
+    path = make(tmp_path)
+    with pytest.raises(LogError, match=words) as err:
+        open_log(path)
+    msg = str(err.value)
+    assert "\n" not in msg and str(path) in msg and GUIDE in msg
+
+
+def test_fingerprint_file_and_folder(tmp_path):
+    scans = random_scans(1, 10)
+    f = write_ros2_mcap(tmp_path / "a.mcap", TOPIC, scans)
+    assert log_fingerprint(f) == hashlib.sha256(f.read_bytes()).hexdigest()
+    folder = WRITERS["ros2_bag_sqlite3"](tmp_path, TOPIC, scans)
+    fp = log_fingerprint(folder)
+    copy = tmp_path / "copy"
+    shutil.copytree(folder, copy)
+    assert log_fingerprint(copy) == fp
+    (copy / "metadata.yaml").write_text((copy / "metadata.yaml").read_text() + "\n")
+    assert log_fingerprint(copy) != fp
+
+
+# ------------------------------------------------------------------------------------- real recordings
+
+
+def test_real_ouster_ros1_mcap(shared_real):
+    path = shared_real / "ouster_os1_ros1mcap" / "test.mcap"
+    with open_log(path) as log:
+        assert log.select_topic(None) == "/os1_cloud_node/points"
+        assert log.scan_count("/os1_cloud_node/points") == 2
+        got = list(log.scans())
+    assert len(got) == 2 and not log.truncated
+    for s in got:
+        assert 45_000 < len(s.points) < 46_500  # of 64*2048 = 131072; no-returns dropped
+        assert np.isfinite(s.points).all() and (s.points != 0).any(axis=1).all()
+        assert s.times.size == len(s.points) and 0 <= s.times.min() and s.times.max() < 0.11
+        assert s.stamp_ns == 1588075038629915872 or s.stamp_ns > 1588075038629915872
+        assert np.linalg.norm(s.points, axis=1).max() < 200
+
+
+@pytest.mark.parametrize("fmt", ["ros2_mcap", "ros1_bag"])
+def test_real_kitti_bins_round_trip(shared_real, tmp_path, fmt):
+    bins = sorted((shared_real / "kitti00" / "velodyne").glob("*.bin"))[:2]
+    clouds = [np.fromfile(b, dtype=np.float32).reshape(-1, 4) for b in bins]
+    scans = [(1_317_000_000_000_000_000 + k * 100_000_000, c[:, :3].astype(np.float64), None) for k, c in enumerate(clouds)]
+    path = WRITERS[fmt](tmp_path, "/velodyne_points", scans, layout="plain")
+    with open_log(path) as log:
+        got = list(log.scans())
+    assert len(got) == 2
+    for g, c in zip(got, clouds):
+        keep = np.isfinite(c[:, :3]).all(axis=1) & (c[:, :3] != 0).any(axis=1)
+        np.testing.assert_array_equal(g.points, c[keep, :3].astype(np.float64))
+        assert len(g.points) > 100_000
