@@ -31,7 +31,7 @@ app = typer.Typer(
 cache_app = typer.Typer(help="Manage the answer cache of a store.", no_args_is_help=True)
 app.add_typer(cache_app, name="cache")
 
-err = Console(stderr=True, highlight=False)
+err = Console(stderr=True, highlight=False, soft_wrap=True)
 out = Console(highlight=False, soft_wrap=True)
 
 
@@ -229,6 +229,209 @@ def simulate(
     except DatagraphError as exc:
         raise _fail(exc) from None
     _emit_json({k: (str(v) if isinstance(v, Path) else v) for k, v in vars(res).items()})
+
+
+# ---------------------------------------------------------------------------------------------
+# query-near / query-path
+# ---------------------------------------------------------------------------------------------
+QuestionArg = Annotated[str, typer.Argument(help="the question put to every node, e.g. 'any gas cylinder?'")]
+StoreArg = Annotated[Path, typer.Argument(help="store folder written by `datagraph build`")]
+LmmOpt = Annotated[Optional[str], typer.Option("--lmm", help="backend: builtin (offline, default) or openai (env DATAGRAPH_LMM)")]
+UrlOpt = Annotated[Optional[str], typer.Option("--lmm-url", help="OpenAI-compatible endpoint, e.g. http://127.0.0.1:11434/v1 (env DATAGRAPH_LMM_URL)")]
+ModelOpt = Annotated[Optional[str], typer.Option("--model", help="model name at the endpoint (env DATAGRAPH_MODEL)")]
+ConcOpt = Annotated[int, typer.Option("--concurrency", help="parallel LMM requests (output keeps traversal order)")]
+TimeoutOpt = Annotated[float, typer.Option("--lmm-timeout", help="seconds per HTTP attempt")]
+RetryOpt = Annotated[int, typer.Option("--lmm-retries", help="retries on 429/5xx/connection reset, with backoff")]
+ImgOpt = Annotated[int, typer.Option("--lmm-image-size", help="pixel size of each rendered view sent to the LMM")]
+NoCacheOpt = Annotated[bool, typer.Option("--no-cache", help="bypass the store's answer cache")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="one JSON object per node, as soon as it is answered")]
+ViewsOpt = Annotated[Optional[Path], typer.Option("--save-views", help="keep the images of each node (as the LMM sees them) in this folder")]
+StopOpt = Annotated[bool, typer.Option("--stop-on-found", help="stop at the first node whose answer satisfies the question")]
+
+
+def _asking(store, lmm, lmm_url, model, concurrency, timeout, retries, image_size, no_cache, save_views):
+    from .ask import Asking, open_cache
+    from .lmm import make_backend, resolve_backend_settings
+
+    if concurrency < 1:
+        raise InputError(f"--concurrency must be at least 1, got {concurrency}")
+    settings = resolve_backend_settings(lmm, lmm_url, model)
+    opts = {"timeout": timeout, "max_retries": retries, "image_size": image_size} if settings.name == "openai" else {}
+    backend = make_backend(settings.name, url=settings.url, model=settings.model, api_key=settings.api_key, **opts)
+    return Asking(backend=backend, cache=open_cache(store, not no_cache), concurrency=concurrency,
+                  save_views=save_views, image_size=image_size)
+
+
+class _Printer:
+    """Prints results as they arrive: JSON lines, a live rich table on a terminal, or tab-separated lines."""
+
+    def __init__(self, as_json: bool, title: str, path_mode: bool) -> None:
+        self.as_json = as_json
+        self.path_mode = path_mode
+        self.rows: list = []
+        self.live = None
+        self.tty = sys.stdout.isatty()
+        if not as_json and self.tty:
+            from rich.live import Live
+
+            cols = ["route", "step"] if path_mode else ["hop"]
+            self.table = Table(*cols, "node", "dist m", "found", "answer", title=title, expand=True)
+            self.live = Live(self.table, console=out, refresh_per_second=8)
+            self.live.start()
+
+    def __call__(self, r) -> None:
+        self.rows.append(r)
+        if self.as_json:
+            _emit_json(r.to_json())
+            return
+        found = {True: "yes", False: "no", None: "?"}[r.found]
+        text = (f"[{r.error}] " if r.error else "") + r.answer.replace("\n", " ")
+        where = [str(r.route if r.route is not None else 0), str(r.step)] if self.path_mode else [str(r.hop)]
+        if self.live is not None:
+            style = {"yes": "bold green", "no": "", "?": "yellow"}[found]
+            self.table.add_row(*where, str(r.node), f"{r.distance_m:.1f}", found, text + (" (cached)" if r.cached else ""),
+                               style="red" if r.error else style)
+        else:
+            sys.stdout.write("\t".join([*where, str(r.node), f"{r.distance_m:.1f}", found, text]) + "\n")
+            sys.stdout.flush()
+
+    def close(self) -> None:
+        if self.live is not None:
+            self.live.stop()
+            self.live = None
+
+
+def _run_and_print(run, printer: _Printer, what: str) -> int:
+    """Drain a QueryRun through the printer; on an LMM failure keep what was printed and exit non-zero."""
+    from .errors import LMMError
+
+    code = 0
+    try:
+        for r in run:
+            printer(r)
+    except LMMError as exc:
+        printer.close()
+        err.print(f"[red]error:[/red] {exc} ({len(printer.rows)} answer(s) printed before the failure are kept and cached)")
+        code = exc.exit_code
+    except KeyboardInterrupt:
+        printer.close()
+        run.close()
+        err.print(f"interrupted after {len(printer.rows)} answer(s)")
+        code = 130
+    finally:
+        printer.close()
+    s = run.stats
+    err.print(f"{what}: {s.nodes}/{s.total} nodes asked, {s.found} found, {s.calls} LMM calls, "
+              f"{s.cache_hits} cache hits, {s.errors} node errors"
+              + (f", stopped: {s.stopped}" if s.stopped else "") + f", {s.elapsed_s:.2f} s")
+    return code
+
+
+@app.command("query-near")
+def query_near_cmd(
+    store: StoreArg,
+    question: QuestionArg,
+    node: Annotated[Optional[int], typer.Option("--node", help="start node id (the agent's place)")] = None,
+    near: Annotated[Optional[str], typer.Option("--near", help="start at the node nearest to X,Y[,Z] (odometry frame, m)")] = None,
+    order: Annotated[str, typer.Option("--order", help="hops: breadth-first (ties by distance); metric: travel distance along edges")] = "hops",
+    max_nodes: Annotated[Optional[int], typer.Option("--max-nodes", help="ask at most N nodes")] = None,
+    max_hops: Annotated[Optional[int], typer.Option("--max-hops", help="ask nodes at most H edges away")] = None,
+    radius: Annotated[Optional[float], typer.Option("--radius", help="ask nodes within this travel distance, m")] = None,
+    stop_on_found: StopOpt = False,
+    as_json: JsonOpt = False,
+    lmm: LmmOpt = None, lmm_url: UrlOpt = None, model: ModelOpt = None,
+    concurrency: ConcOpt = 4, timeout: TimeoutOpt = 120.0, retries: RetryOpt = 4, image_size: ImgOpt = 512,
+    no_cache: NoCacheOpt = False, save_views: ViewsOpt = None,
+) -> None:
+    """Algorithm 1: ask QUESTION of every node outward from a start node, nearest first.
+
+    Example: [bold]datagraph query-near building.datagraph "is there a person lying on the floor?" --node 0 --stop-on-found --json[/bold]
+    """
+    from .ask import query_near
+    from .store import load_store
+
+    try:
+        st = load_store(store)
+        xyz = _parse_floats(near, "--near", (2, 3)) if near is not None else None
+        asking = _asking(st, lmm, lmm_url, model, concurrency, timeout, retries, image_size, no_cache, save_views)
+        run, plan = query_near(st, question, asking, node=node, near=xyz, order=order, max_nodes=max_nodes,
+                               max_hops=max_hops, radius=radius, stop_on_found=stop_on_found)
+    except DatagraphError as exc:
+        raise _fail(exc) from None
+    if plan.unreachable:
+        err.print(f"note: {plan.unreachable} node(s) are not connected to node {plan.start} and are not asked")
+    printer = _Printer(as_json, f"{question}  (from node {plan.start})", path_mode=False)
+    code = _run_and_print(run, printer, "query-near")
+    if code:
+        raise typer.Exit(code)
+
+
+@app.command("query-path")
+def query_path_cmd(
+    store: StoreArg,
+    question: QuestionArg,
+    path: Annotated[Optional[str], typer.Option("--path", help="node ids along the route, e.g. 3,4,9,10 (each pair must be an edge)")] = None,
+    source: Annotated[Optional[int], typer.Option("--from", help="route start node (shortest path by edge length)")] = None,
+    target: Annotated[Optional[int], typer.Option("--to", help="route end node")] = None,
+    routes: Annotated[int, typer.Option("--routes", help="answer along the K shortest distinct routes, with a verdict per route")] = 1,
+    stop_on_found: StopOpt = False,
+    as_json: JsonOpt = False,
+    lmm: LmmOpt = None, lmm_url: UrlOpt = None, model: ModelOpt = None,
+    concurrency: ConcOpt = 4, timeout: TimeoutOpt = 120.0, retries: RetryOpt = 4, image_size: ImgOpt = 512,
+    no_cache: NoCacheOpt = False, save_views: ViewsOpt = None,
+) -> None:
+    """Algorithm 2: ask QUESTION of every node along a route, in order; compare K routes with --routes.
+
+    Example: [bold]datagraph query-path building.datagraph "is the way blocked?" --from 0 --to 12 --routes 2[/bold]
+    """
+    from .ask import query_path, route_verdicts
+    from .store import load_store
+
+    try:
+        st = load_store(store)
+        ids = None
+        if path is not None:
+            try:
+                ids = [int(v) for v in path.split(",") if v.strip()]
+            except ValueError:
+                raise InputError(f"--path {path!r} is not a comma-separated list of node ids, e.g. --path 3,4,9") from None
+        asking = _asking(st, lmm, lmm_url, model, concurrency, timeout, retries, image_size, no_cache, save_views)
+        run, plan = query_path(st, question, asking, path=ids, source=source, target=target, routes=routes,
+                               stop_on_found=stop_on_found)
+    except DatagraphError as exc:
+        raise _fail(exc) from None
+    if plan.exhausted:
+        err.print(f"note: only {len(plan.routes)} distinct route(s) exist, fewer than the {plan.requested} asked for")
+    printer = _Printer(as_json, question, path_mode=True)
+    code = _run_and_print(run, printer, "query-path")
+    verdicts = route_verdicts(plan, printer.rows)
+    if as_json:
+        for v in verdicts:
+            _emit_json({"route_summary": v})
+    elif len(verdicts) > 1 or sys.stdout.isatty():
+        table = Table("route", "length m", "nodes", "asked", "found at", "verdict", title="routes")
+        for v in verdicts:
+            table.add_row(str(v["route"]), f"{v['length_m']:.1f}", ",".join(map(str, v["nodes"])), str(v["asked"]),
+                          ",".join(map(str, v["found_at"])) or "-", v["verdict"])
+        out.print(table)
+    if code:
+        raise typer.Exit(code)
+
+
+@cache_app.command("clear")
+def cache_clear(store: StoreArg) -> None:
+    """Remove every cached answer of a store.
+
+    Example: [bold]datagraph cache clear building.datagraph[/bold]
+    """
+    from .ask import open_cache
+    from .store import load_store
+
+    try:
+        removed = open_cache(load_store(store)).clear()
+    except DatagraphError as exc:
+        raise _fail(exc) from None
+    err.print(f"removed {removed} cached answer(s)")
 
 
 def main() -> None:

@@ -1,0 +1,383 @@
+"""Put one question to a backend node by node, in traversal order, a few nodes at a time.
+
+``run_query`` walks a list of visits (from ``traverse``). For each node a worker thread loads the
+snapshot, looks the answer up in the cache, and otherwise asks the backend. Up to ``concurrency``
+nodes are worked on at once, at most ``lookahead`` nodes ahead of the one being reported, and the
+results come out strictly in traversal order, each as soon as it and every node before it are done.
+
+* An unreadable node (``load_snapshot`` raises StoreError) gives a result with ``error`` set and
+  ``found=None``; the traversal goes on.
+* A backend failure (LMMError) stops the run: the results before the failing node are yielded
+  first, then the LMMError is raised; nothing new is submitted and pending work is cancelled.
+* ``stop_on_found``: the run ends after the first result (in traversal order) with ``found`` True.
+  Nothing new is submitted, pending work is cancelled; calls already running for later nodes may
+  finish, but their results are dropped (they are counted in ``stats.discarded``).
+* The same node visited twice (a path that comes back) is asked once; the repeat reuses the answer.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Iterator, Protocol
+
+import numpy as np
+
+from .errors import InputError, StoreError
+from .traverse import Visit
+from .types import Answer, NodeSnapshot
+
+
+class Cache(Protocol):
+    """What run_query needs from a cache (``cache.AnswerCache``). Calls are serialised under a lock.
+
+    A ``key(content_hash, question, backend, model, prompt_version)`` method is optional: without
+    one, ``cache.cache_key`` makes the key.
+    """
+
+    def get(self, key: Any) -> Answer | None: ...
+    def put(self, key: Any, answer: Answer) -> None: ...
+
+
+@dataclass(slots=True)
+class QueryResult:
+    """The answer for one visited node (or the error that kept it from being asked)."""
+
+    node: int
+    hop: int
+    distance_m: float
+    position: tuple[float, float, float] | None
+    answer: str
+    found: bool | None
+    backend: str
+    model: str
+    cached: bool = False
+    error: str | None = None
+    elapsed_s: float = 0.0
+    details: dict[str, Any] = field(default_factory=dict)
+    step: int | None = None
+    route: int | None = None
+    repeat: bool = False  # the node was already asked earlier in this run; same answer reused
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON-lines object: ``hop`` for near queries, ``step`` and ``route`` for paths."""
+        out: dict[str, Any] = {"node": self.node}
+        if self.step is not None:
+            out["step"] = self.step
+            out["route"] = self.route
+        else:
+            out["hop"] = self.hop
+        out["distance_m"] = round(self.distance_m, 3)
+        out["position"] = None if self.position is None else [round(float(c), 3) for c in self.position]
+        out.update(
+            answer=self.answer,
+            found=self.found,
+            backend=self.backend,
+            model=self.model,
+            cached=self.cached,
+            elapsed_s=round(self.elapsed_s, 3),
+        )
+        if self.repeat:
+            out["repeat"] = True
+        if self.error is not None:
+            out["error"] = self.error
+        if self.details:
+            out["details"] = _jsonable(self.details)
+        return out
+
+
+@dataclass(slots=True)
+class QueryStats:
+    """Counts for one run, complete once iteration has ended.
+
+    nodes: results yielded; found: of those with found True; errors: of those with error set;
+    calls: backend calls started (including discarded ones); cache_hits: answers taken from the cache;
+    repeats: visits that reused an earlier visit's answer; discarded: calls or cache look-ups whose
+    result was never yielded (stop_on_found or an error ended the run first);
+    remaining: visits never reported; stopped: "found", "error", "closed" or None when all were asked.
+    """
+
+    total: int = 0
+    nodes: int = 0
+    found: int = 0
+    errors: int = 0
+    calls: int = 0
+    cache_hits: int = 0
+    repeats: int = 0
+    discarded: int = 0
+    remaining: int = 0
+    stopped: str | None = None
+    elapsed_s: float = 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "total": self.total,
+            "nodes": self.nodes,
+            "found": self.found,
+            "errors": self.errors,
+            "calls": self.calls,
+            "cache_hits": self.cache_hits,
+            "repeats": self.repeats,
+            "discarded": self.discarded,
+            "remaining": self.remaining,
+            "stopped": self.stopped,
+            "elapsed_s": round(self.elapsed_s, 3),
+        }
+
+
+@dataclass(slots=True)
+class _Outcome:
+    """What a worker hands back for one node."""
+
+    answer: Answer | None
+    cached: bool
+    error: str | None
+    elapsed_s: float
+
+
+_SKIPPED = _Outcome(None, False, "skipped: the run had already stopped", 0.0)
+
+
+class QueryRun:
+    """An iterator of QueryResult in traversal order; ``.stats`` holds the counts.
+
+    Use it in a for loop; if you stop early, call ``close()`` (or use ``with``) so pending work is
+    cancelled at once.
+    """
+
+    def __init__(
+        self,
+        visits: Iterable[Visit],
+        load_snapshot: Callable[[int], NodeSnapshot],
+        backend: Any,
+        question: str,
+        *,
+        cache: Cache | None = None,
+        concurrency: int = 4,
+        stop_on_found: bool = False,
+        on_result: Callable[[QueryResult], None] | None = None,
+        lookahead: int | None = None,
+    ) -> None:
+        if concurrency < 1:
+            raise InputError(f"concurrency must be at least 1, got {concurrency}")
+        lookahead = 2 * concurrency if lookahead is None else lookahead
+        if lookahead < concurrency:
+            raise InputError(f"lookahead must be at least the concurrency ({concurrency}), got {lookahead}")
+        self.visits = list(visits)
+        self.load_snapshot = load_snapshot
+        self.backend = backend
+        self.question = question
+        self.cache = cache
+        self.concurrency = concurrency
+        self.lookahead = lookahead
+        self.stop_on_found = stop_on_found
+        self.on_result = on_result
+        self.stats = QueryStats(total=len(self.visits))
+        self._lock = threading.Lock()  # guards stats counters touched by workers
+        self._cache_lock = threading.Lock()  # the cache need not be thread-safe
+        self._ended = False  # set when iteration ends: workers start nothing new
+        self._fail_pos = float("inf")  # traversal position of the first failed backend call
+        self._started: set[int] = set()  # nodes a worker began working on
+        self._gen = self._run()
+
+    # -- iterator protocol ------------------------------------------------------------------
+
+    def __iter__(self) -> Iterator[QueryResult]:
+        return self
+
+    def __next__(self) -> QueryResult:
+        return next(self._gen)
+
+    def close(self) -> None:
+        """Stop early: cancel pending work (calls already running finish in the background)."""
+        self._gen.close()
+
+    def __enter__(self) -> QueryRun:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- the work for one node (runs in a worker thread) ----------------------------------------
+
+    def _key(self, content_hash: str, question: str, name: str, model: str, version: str) -> Any:
+        """The cache's own ``key`` method when it has one, else ``cache.cache_key`` (AnswerCache)."""
+        make = getattr(self.cache, "key", None)
+        if make is None:
+            from .cache import cache_key as make
+        return make(content_hash, question, name, model, version)
+
+    def _may_start(self, pos: int) -> bool:
+        """False once the run has ended, or when a node earlier than ``pos`` already failed."""
+        return not self._ended and pos <= self._fail_pos
+
+    def _ask(self, pos: int, node: int) -> _Outcome:
+        t0 = time.monotonic()
+        with self._lock:
+            if not self._may_start(pos):
+                return _SKIPPED
+            self._started.add(node)
+        try:
+            snap = self.load_snapshot(node)
+        except StoreError as exc:
+            return _Outcome(None, False, str(exc), time.monotonic() - t0)
+        name = str(getattr(self.backend, "name", ""))
+        model = str(getattr(self.backend, "model", ""))
+        key = None
+        if self.cache is not None and snap.content_hash:
+            # No content hash, no key: an unhashed snapshot could change under the same id.
+            version = str(getattr(self.backend, "prompt_version", ""))
+            key = self._key(snap.content_hash, self.question, name, model, version)
+            with self._cache_lock:
+                hit = self.cache.get(key)
+            if hit is not None:
+                with self._lock:
+                    self.stats.cache_hits += 1
+                return _Outcome(hit, True, None, time.monotonic() - t0)
+        with self._lock:
+            # Checked again: the run may have stopped while the snapshot was loading.
+            if not self._may_start(pos):
+                return _SKIPPED
+            self.stats.calls += 1
+        try:
+            answer = self.backend.answer(snap, self.question)
+        except BaseException:
+            with self._lock:
+                self._fail_pos = min(self._fail_pos, pos)
+            raise
+        if key is not None:
+            with self._cache_lock:
+                self.cache.put(key, answer)
+        return _Outcome(answer, False, None, time.monotonic() - t0)
+
+    # -- the ordered loop (runs in the caller's thread) ---------------------------------------
+
+    def _result(self, visit: Visit, out: _Outcome, repeat: bool) -> QueryResult:
+        a = out.answer
+        return QueryResult(
+            node=visit.node,
+            hop=visit.hop,
+            distance_m=visit.distance_m,
+            position=visit.position,
+            answer=a.answer if a else "",
+            found=a.found if a else None,
+            backend=a.backend if a else str(getattr(self.backend, "name", "")),
+            model=a.model if a else str(getattr(self.backend, "model", "")),
+            cached=out.cached,
+            error=out.error,
+            elapsed_s=0.0 if repeat else out.elapsed_s,
+            details=dict(a.details) if a else {},
+            step=visit.step,
+            route=visit.route,
+            repeat=repeat,
+        )
+
+    def _run(self) -> Iterator[QueryResult]:
+        t0 = time.monotonic()
+        stats = self.stats
+        pool = ThreadPoolExecutor(max_workers=self.concurrency, thread_name_prefix="datagraph-query")
+        by_node: dict[int, Future] = {}  # one future per node for the whole run
+        window: deque[tuple[Visit, Future, bool]] = deque()
+        upcoming = iter(self.visits)
+        reported: set[int] = set()  # nodes whose outcome was yielded at least once
+
+        pos = 0  # traversal position of the next visit to submit
+
+        def fill() -> None:
+            nonlocal pos
+            while len(window) < self.lookahead and self._fail_pos == float("inf"):
+                visit = next(upcoming, None)
+                if visit is None:
+                    return
+                fut = by_node.get(visit.node)
+                repeat = fut is not None
+                if fut is None:
+                    fut = by_node[visit.node] = pool.submit(self._ask, pos, visit.node)
+                window.append((visit, fut, repeat))
+                pos += 1
+
+        try:
+            fill()
+            while window:
+                visit, fut, repeat = window.popleft()
+                out = fut.result()  # waits for this node only; raises the worker's LMMError
+                result = self._result(visit, out, repeat)
+                reported.add(visit.node)
+                stats.nodes += 1
+                stats.repeats += repeat
+                stats.found += result.found is True
+                stats.errors += result.error is not None
+                if self.on_result is not None:
+                    self.on_result(result)
+                yield result
+                if self.stop_on_found and result.found is True:
+                    stats.stopped = "found"
+                    break
+                fill()
+        except GeneratorExit:
+            stats.stopped = "closed"
+            raise
+        except BaseException:
+            stats.stopped = "error"
+            raise
+        finally:
+            with self._lock:
+                self._ended = True  # workers not yet started return at once; no new calls begin
+                stats.discarded = len(self._started - reported)
+            for _, fut, _ in window:
+                fut.cancel()
+            pool.shutdown(wait=False, cancel_futures=True)
+            stats.remaining = stats.total - stats.nodes
+            stats.elapsed_s = time.monotonic() - t0
+
+
+def run_query(
+    visits: Iterable[Visit],
+    load_snapshot: Callable[[int], NodeSnapshot],
+    backend: Any,
+    question: str,
+    *,
+    cache: Cache | None = None,
+    concurrency: int = 4,
+    stop_on_found: bool = False,
+    on_result: Callable[[QueryResult], None] | None = None,
+    lookahead: int | None = None,
+) -> QueryRun:
+    """Ask ``question`` of each visited node; iterate the returned QueryRun for results in order.
+
+    ``load_snapshot(node_id) -> NodeSnapshot`` runs in the worker threads; ``backend.answer(snapshot,
+    question) -> Answer`` too. ``on_result`` is called with each result just before it is yielded.
+    After iteration, ``run.stats`` (QueryStats) has the counts. See the module docstring for the
+    error and stop-on-found rules.
+    """
+    return QueryRun(
+        visits,
+        load_snapshot,
+        backend,
+        question,
+        cache=cache,
+        concurrency=concurrency,
+        stop_on_found=stop_on_found,
+        on_result=on_result,
+        lookahead=lookahead,
+    )
+
+
+def _jsonable(value: Any) -> Any:
+    """Make backend details JSON-safe (numpy scalars and arrays, tuples, sets, odd keys)."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, set)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, float) and value != value:
+        return None
+    if value is None or isinstance(value, (str, int, float, bool)):
+        return value
+    return str(value)

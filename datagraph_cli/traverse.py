@@ -1,0 +1,328 @@
+"""Which places to ask, in which order: the traversals behind query-near and query-path.
+
+The graph is an undirected ``nx.Graph`` with int node keys, node attribute ``position`` [x, y, z]
+and edge attribute ``distance_m``. All searches are networkx's; this module only orders, limits and
+validates, and turns bad ids into one-line InputErrors.
+
+* ``near_order``  (Algorithm 1): every node reachable from the start, nearest first. ``order="hops"``
+  sorts by hop count (BFS level), then travel distance, then id; ``order="metric"`` sorts by travel
+  distance (Dijkstra on ``distance_m``), then hops, then id. Travel distance is always the shortest
+  distance along edges, never the straight line.
+* ``check_path`` / ``shortest_path`` / ``k_routes`` (Algorithm 2): the nodes along a route in order.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from itertools import islice
+from typing import Iterable, Literal, Sequence
+
+import networkx as nx
+
+from .errors import InputError, StoreError
+
+WEIGHT = "distance_m"
+# Travel distances are sums of floats; two that agree to a micrometre count as a tie.
+_TIE_DECIMALS = 6
+
+
+@dataclass(slots=True)
+class Visit:
+    """One node to ask, where it sits in the traversal.
+
+    hop:        edges from the start (near) or the step index along the path (path).
+    distance_m: near: shortest travel distance along edges from the start;
+                path: cumulative distance along the given path up to this node.
+    step/route: set on path visits only (step = 0-based position on the path, route = 0-based
+                route index when several routes are compared, else None).
+    """
+
+    node: int
+    hop: int
+    distance_m: float
+    position: tuple[float, float, float] | None
+    step: int | None = None
+    route: int | None = None
+
+
+@dataclass(slots=True)
+class NearPlan:
+    """The outcome of ``plan_near``: the visits in order and what was left out.
+
+    reachable:   nodes in the start's connected component (the start included).
+    unreachable: nodes in other components (never visited).
+    limited:     reachable nodes dropped by max_hops / radius / max_nodes.
+    """
+
+    start: int
+    order: str
+    visits: list[Visit]
+    reachable: int
+    unreachable: int
+    limited: int = 0
+
+
+class RouteList(list):
+    """``k_routes``'s answer: a list of routes (lists of node ids), shortest first, plus
+
+    requested:  the K asked for;
+    exhausted:  True when fewer than K distinct simple routes exist (all of them are here);
+    lengths_m:  the length of each route in metres.
+    """
+
+    requested: int
+    exhausted: bool
+    lengths_m: list[float]
+
+
+# ---------------------------------------------------------------------------------------------
+# Node ids and their messages
+
+
+def format_ids(ids: Iterable[int], max_groups: int = 12) -> str:
+    """Compact range list of ids: ``[0,1,2,3,5,7,8]`` -> ``"0-3, 5, 7-8"`` (long lists are cut)."""
+    values = sorted(set(ids))
+    groups: list[str] = []
+    i = 0
+    while i < len(values):
+        j = i
+        while j + 1 < len(values) and values[j + 1] == values[j] + 1:
+            j += 1
+        groups.append(str(values[i]) if i == j else f"{values[i]}-{values[j]}")
+        i = j + 1
+    if not groups:
+        return "none"
+    if len(groups) > max_groups:
+        return ", ".join(groups[:max_groups]) + f", ... ({len(groups) - max_groups} more ranges)"
+    return ", ".join(groups)
+
+
+def _nearest_ids(G: nx.Graph, node: int, n: int = 3) -> list[int]:
+    return sorted(G.nodes, key=lambda v: (abs(v - node), v))[:n]
+
+
+def check_node(G: nx.Graph, node: object) -> int:
+    """Return ``node`` as an int id of G, or raise InputError naming the ids that exist."""
+    if isinstance(node, bool):
+        raise InputError(f"node id {node!r} is not an integer; give a node id such as 0")
+    if isinstance(node, str):
+        try:
+            node = int(node.strip())
+        except ValueError:
+            raise InputError(f"node id {node!r} is not an integer; give a node id such as 0") from None
+    if not isinstance(node, int):
+        try:
+            as_int = int(node)  # numpy integers
+        except (TypeError, ValueError):
+            raise InputError(f"node id {node!r} is not an integer; give a node id such as 0") from None
+        if as_int != node:
+            raise InputError(f"node id {node!r} is not an integer; give a node id such as 0")
+        node = as_int
+    if G.number_of_nodes() == 0:
+        raise InputError(f"node {node} does not exist: the graph has no nodes; rebuild the store from a log with more data")
+    if node not in G:
+        near = ", ".join(map(str, _nearest_ids(G, node)))
+        raise InputError(
+            f"node {node} does not exist; the graph has {G.number_of_nodes()} nodes "
+            f"with ids {format_ids(G.nodes)} (nearest ids: {near})"
+        )
+    return node
+
+
+def _position(G: nx.Graph, node: int) -> tuple[float, float, float] | None:
+    pos = G.nodes[node].get("position")
+    if pos is None:
+        return None
+    x, y, z = (float(v) for v in list(pos)[:3])
+    return (x, y, z)
+
+
+def _weight(u: int, v: int, data: dict) -> float:
+    """Edge weight for networkx: ``distance_m``, which must be a finite number >= 0."""
+    try:
+        w = float(data[WEIGHT])
+    except (KeyError, TypeError, ValueError):
+        raise StoreError(
+            f"edge {u}-{v} has no valid {WEIGHT}; rebuild the store (datagraph build)"
+        ) from None
+    if not math.isfinite(w) or w < 0:
+        raise StoreError(f"edge {u}-{v} has {WEIGHT}={w}; rebuild the store (datagraph build)")
+    return w
+
+
+def _component_summary(G: nx.Graph, node: int) -> str:
+    comp = nx.node_connected_component(G, node)
+    return f"{node} is in a part of {len(comp)} node{'s' if len(comp) != 1 else ''} ({format_ids(comp, 4)})"
+
+
+# ---------------------------------------------------------------------------------------------
+# Algorithm 1: nearest first
+
+
+def plan_near(
+    G: nx.Graph,
+    start: object,
+    *,
+    order: Literal["hops", "metric"] = "hops",
+    max_nodes: int | None = None,
+    max_hops: int | None = None,
+    radius: float | None = None,
+) -> NearPlan:
+    """Order every node reachable from ``start``, nearest first, and count what was left out.
+
+    max_hops: keep nodes at most this many edges away; radius: keep nodes whose travel distance
+    (shortest, along edges) is at most this many metres; max_nodes: keep the first N after ordering.
+    The start itself is always visit 0 (hop 0, distance 0).
+    """
+    start = check_node(G, start)
+    if order not in ("hops", "metric"):
+        raise InputError(f"order {order!r} is not known; use 'hops' or 'metric'")
+    if max_nodes is not None and max_nodes < 1:
+        raise InputError(f"max_nodes must be at least 1, got {max_nodes}")
+    if max_hops is not None and max_hops < 0:
+        raise InputError(f"max_hops must be 0 or more, got {max_hops}")
+    if radius is not None and not (radius >= 0 and math.isfinite(radius)):
+        raise InputError(f"radius must be a finite number of metres >= 0, got {radius}")
+
+    hops = nx.single_source_shortest_path_length(G, start)
+    dist = nx.single_source_dijkstra_path_length(G, start, weight=_weight)
+    reachable = len(hops)
+
+    def key(v: int) -> tuple:
+        d = round(dist[v], _TIE_DECIMALS)
+        return (hops[v], d, v) if order == "hops" else (d, hops[v], v)
+
+    keep = [
+        v
+        for v in hops
+        if (max_hops is None or hops[v] <= max_hops)
+        and (radius is None or dist[v] <= radius + 10.0**-_TIE_DECIMALS)
+    ]
+    keep.sort(key=key)
+    if max_nodes is not None:
+        keep = keep[:max_nodes]
+    visits = [Visit(v, hops[v], float(dist[v]), _position(G, v)) for v in keep]
+    return NearPlan(
+        start=start,
+        order=order,
+        visits=visits,
+        reachable=reachable,
+        unreachable=G.number_of_nodes() - reachable,
+        limited=reachable - len(visits),
+    )
+
+
+def near_order(
+    G: nx.Graph,
+    start: object,
+    *,
+    order: Literal["hops", "metric"] = "hops",
+    max_nodes: int | None = None,
+    max_hops: int | None = None,
+    radius: float | None = None,
+) -> list[Visit]:
+    """The visits of ``plan_near`` (see there); use ``plan_near`` to also learn what was left out."""
+    return plan_near(G, start, order=order, max_nodes=max_nodes, max_hops=max_hops, radius=radius).visits
+
+
+def unreachable_nodes(G: nx.Graph, start: object) -> list[int]:
+    """Nodes in other connected components than ``start`` (near_order never visits them)."""
+    start = check_node(G, start)
+    comp = nx.node_connected_component(G, start)
+    return sorted(v for v in G.nodes if v not in comp)
+
+
+def nearest_node(G: nx.Graph, xyz: Sequence[float]) -> tuple[int, float]:
+    """The node whose position is closest to ``xyz``: Euclidean in x, y (and z when given).
+
+    Ties go to the lower id. Returns (node, distance in metres).
+    """
+    coords = [float(c) for c in xyz]
+    if len(coords) not in (2, 3) or not all(math.isfinite(c) for c in coords):
+        raise InputError(f"a position needs 2 or 3 finite coordinates (x,y[,z]), got {list(xyz)}")
+    best: tuple[float, int] | None = None
+    for v in G.nodes:
+        pos = _position(G, v)
+        if pos is None:
+            continue
+        d = math.dist(coords, pos[: len(coords)])
+        if best is None or (d, v) < best:
+            best = (d, v)
+    if best is None:
+        raise InputError("the graph has no nodes with a position; rebuild the store (datagraph build)")
+    return best[1], best[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Algorithm 2: along a path
+
+
+def check_path(G: nx.Graph, ids: Sequence[object], *, route: int | None = None) -> list[Visit]:
+    """Validate a path (each consecutive pair must be an edge) and return its visits in order.
+
+    Nodes may repeat (a path may come back through a place). distance_m is cumulative along the path.
+    """
+    nodes = [check_node(G, v) for v in ids]
+    if not nodes:
+        raise InputError("the path is empty; give at least one node id")
+    visits = [Visit(nodes[0], 0, 0.0, _position(G, nodes[0]), step=0, route=route)]
+    total = 0.0
+    for i, (a, b) in enumerate(zip(nodes, nodes[1:]), start=1):
+        if a == b:
+            raise InputError(
+                f"the path repeats node {a} at steps {i - 1} and {i}; list each place once per stay"
+            )
+        if not G.has_edge(a, b):
+            nbrs = format_ids(G.neighbors(a))
+            raise InputError(
+                f"nodes {a} and {b} (steps {i - 1}-{i}) are not neighbours; neighbours of {a}: {nbrs}; "
+                f"fix the path or give only its ends to route between them"
+            )
+        total += _weight(a, b, G.edges[a, b])
+        visits.append(Visit(b, i, total, _position(G, b), step=i, route=route))
+    return visits
+
+
+def _check_connected(G: nx.Graph, a: int, b: int) -> None:
+    if not nx.has_path(G, a, b):
+        raise InputError(
+            f"no route joins nodes {a} and {b}: they are in different parts of the graph "
+            f"({_component_summary(G, a)}; {_component_summary(G, b)}); pick ends in the same part"
+        )
+
+
+def shortest_path(G: nx.Graph, a: object, b: object) -> list[int]:
+    """The shortest route from a to b by ``distance_m`` (node ids, ends included)."""
+    a, b = check_node(G, a), check_node(G, b)
+    _check_connected(G, a, b)
+    return nx.dijkstra_path(G, a, b, weight=_weight)
+
+
+def route_length(G: nx.Graph, path: Sequence[int]) -> float:
+    """Length of a route in metres (sum of ``distance_m`` along it)."""
+    return float(sum(_weight(u, v, G.edges[u, v]) for u, v in zip(path, path[1:])))
+
+
+def k_routes(G: nx.Graph, a: object, b: object, k: int) -> RouteList:
+    """The K shortest distinct simple routes from a to b by ``distance_m``, shortest first.
+
+    When fewer than K exist all of them are returned and ``.exhausted`` is True.
+    """
+    a, b = check_node(G, a), check_node(G, b)
+    if k < 1:
+        raise InputError(f"the number of routes must be at least 1, got {k}")
+    _check_connected(G, a, b)
+    routes = RouteList(islice(nx.shortest_simple_paths(G, a, b, weight=_weight), k))
+    routes.requested = k
+    routes.exhausted = len(routes) < k
+    routes.lengths_m = [route_length(G, r) for r in routes]
+    return routes
+
+
+def route_visits(G: nx.Graph, routes: Sequence[Sequence[int]]) -> list[Visit]:
+    """Visits of several routes one after the other, each tagged with its route index."""
+    out: list[Visit] = []
+    for i, r in enumerate(routes):
+        out.extend(check_path(G, r, route=i))
+    return out
