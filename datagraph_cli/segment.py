@@ -1,7 +1,8 @@
 """Segmentation: cut the registered trajectory into places (nodes) and join neighbouring places.
 
-A node is a place: the pose of the scan that first reached it, plus the points of every scan taken
-there, registered into one cloud. A scan joins the nearest node within ``node_spacing`` that it can
+A node is a place: the points of every scan taken there, registered into one cloud, and a pose: that
+of the member scan nearest the centre of the member scans (while building, the pose of the scan that
+opened the place is the reference for joining it). A scan joins the nearest node within ``node_spacing`` that it can
 see (no wall in between in the free-space map); otherwise it starts a new node. Coming back to a place
 therefore joins the old node again: a revisit is one node, not two.
 
@@ -62,11 +63,14 @@ def fit_budget(points: np.ndarray, voxel: float, budget: int) -> tuple[np.ndarra
 class FreeSpaceMap:
     """A 2D map of what the robot saw: obstacle cells (points at robot height) and observed floor cells."""
 
+    OBSERVE_RANGE = 5.0  # m: cells are marked from points this close to the sensor
+
     def __init__(self, cell: float, robot_height: float) -> None:
         self.cell = cell
         self.robot_height = robot_height
         self.occupied: set[int] = set()
         self.floor: set[int] = set()
+        self._seen_once: set[int] = set()
         self._sensor_heights: list[float] = []
 
     @staticmethod
@@ -96,24 +100,36 @@ class FreeSpaceMap:
         rel = world_points - sensor_pos
         if len(self._sensor_heights) < 20:
             self._estimate_floor(rel)
+        # Only nearby points: far away, a fraction of a degree of pitch error lifts the floor into
+        # the obstacle band. And a cell is an obstacle only once two scans agree (noise, stray returns).
+        near = np.hypot(rel[:, 0], rel[:, 1]) < self.OBSERVE_RANGE
+        rel, world_points = rel[near], world_points[near]
         h = self.sensor_height()
         if h is None:
-            band = (rel[:, 2] > -0.3) & (rel[:, 2] < 0.5)
-            self.occupied.update(self._cells(world_points[band, :2]))
-            return
-        above_floor = rel[:, 2] + h
-        self.occupied.update(self._cells(world_points[(above_floor > 0.15) & (above_floor < self.robot_height), :2]))
-        self.floor.update(self._cells(world_points[np.abs(above_floor) < 0.08, :2]))
+            obstacle = (rel[:, 2] > -0.3) & (rel[:, 2] < 0.5)
+        else:
+            above_floor = rel[:, 2] + h
+            obstacle = (above_floor > 0.2) & (above_floor < self.robot_height)
+            self.floor.update(self._cells(world_points[np.abs(above_floor) < 0.08, :2]))
+        cells = set(self._cells(world_points[obstacle, :2]))
+        self.occupied |= cells & self._seen_once
+        self._seen_once |= cells
 
     def mark_traversed(self, xy: np.ndarray) -> None:
         self.floor.update(self._cells(np.atleast_2d(xy)))
 
-    def segment_clear(self, a: np.ndarray, b: np.ndarray, radius: float, need_floor: float = 0.0) -> bool:
+    def segment_clear(self, a: np.ndarray, b: np.ndarray, radius: float, need_floor: float = 0.0,
+                      skip_ends: float = 0.0) -> bool:
         """True when a disc of ``radius`` can slide from a to b without touching an obstacle cell and at
-        least ``need_floor`` of the way lies over observed floor."""
+        least ``need_floor`` of the way lies over observed floor. ``skip_ends`` metres at either end are
+        not checked (robot positions: known free, but maybe a few cm from a door jamb)."""
         a, b = np.asarray(a[:2], float), np.asarray(b[:2], float)
-        n = max(2, int(math.ceil(np.linalg.norm(b - a) / (self.cell / 2))) + 1)
-        samples = a + (b - a) * np.linspace(0.0, 1.0, n)[:, None]
+        length = float(np.linalg.norm(b - a))
+        if length <= 2 * skip_ends:
+            return True
+        n = max(2, int(math.ceil(length / (self.cell / 2))) + 1)
+        f0 = skip_ends / length if length else 0.0
+        samples = a + (b - a) * np.linspace(f0, 1.0 - f0, n)[:, None]
         r = int(math.ceil(radius / self.cell))
         offs = [(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)
                 if (dx * dx + dy * dy) * self.cell**2 <= radius**2]
@@ -134,15 +150,22 @@ class Place:
     pose: np.ndarray  # 4x4 pose of the scan that created the place
     visits: list[list[int]] = field(default_factory=list)  # [t0_ns, t1_ns] per visit
     scans: int = 0
+    poses: list[np.ndarray] = field(default_factory=list)  # every member scan's pose (16 floats each)
     chunks: list[np.ndarray] = field(default_factory=list)
     pending: int = 0
     on_disk: bool = False
     points: int = 0
     voxel: float = 0.0
+    final_pose: np.ndarray | None = None  # set by Segmenter.finish: the medoid member pose
 
     @property
     def position(self) -> np.ndarray:
         return self.pose[:3, 3]
+
+    def medoid_pose(self) -> np.ndarray:
+        """The member scan's pose nearest the centre of all member positions: the place's representative pose."""
+        xyz = np.array([p[:3, 3] for p in self.poses])
+        return self.poses[int(np.argmin(np.linalg.norm(xyz - xyz.mean(axis=0), axis=1)))]
 
 
 class Segmenter:
@@ -168,7 +191,7 @@ class Segmenter:
             if d[i] > self.config.node_spacing:
                 break
             # Near enough to be the same place, unless a wall stands between (a room behind the corridor).
-            if d[i] < 0.5 or self.map.segment_clear(self._positions[i], pos, radius=0.1):
+            if self.map.segment_clear(self._positions[i], pos, radius=0.0, skip_ends=0.25):
                 return self.places[i]
         return None
 
@@ -192,7 +215,9 @@ class Segmenter:
             self._current = place
         place.visits[-1][1] = stamp_ns
         place.scans += 1
-        near = np.hypot(world[:, 0] - place.position[0], world[:, 1] - place.position[1]) <= self.config.snapshot_radius
+        place.poses.append(pose.copy())
+        # What the robot saw around itself while in this place (a room walked through is covered whole).
+        near = np.hypot(world[:, 0] - pos[0], world[:, 1] - pos[1]) <= self.config.snapshot_radius
         chunk = world[near]
         place.chunks.append(chunk)
         place.pending += len(chunk)
@@ -218,20 +243,22 @@ class Segmenter:
         place.points, place.voxel = len(cloud), voxel
 
     def finish(self) -> list[tuple[int, int, float, str]]:
-        """Flush every place and return the edges as (u, v, distance_m, kind)."""
+        """Flush every place, settle each on its representative pose, and return the edges as
+        (u, v, distance_m, kind)."""
         for place in self.places:
             self._flush(place)
+            place.final_pose = place.medoid_pose()
+        final = np.array([p.final_pose[:3, 3] for p in self.places])
         edges = []
         for u, v in sorted(self.traversed):
-            edges.append((u, v, float(np.linalg.norm(self._positions[u] - self._positions[v])), "traversed"))
+            edges.append((u, v, float(np.linalg.norm(final[u] - final[v])), "traversed"))
         reach = self.config.proximity_radius or 1.5 * self.config.node_spacing
-        n = len(self.places)
-        for u in range(n):
-            d = np.linalg.norm(self._positions[u + 1:] - self._positions[u], axis=1)
+        for u in range(len(self.places)):
+            d = np.linalg.norm(final[u + 1:] - final[u], axis=1)
             for j in np.nonzero(d <= reach)[0]:
                 v = u + 1 + int(j)
                 if (u, v) in self.traversed:
                     continue
-                if self.map.segment_clear(self._positions[u], self._positions[v], self.config.robot_radius, need_floor=0.8):
+                if self.map.segment_clear(final[u], final[v], self.config.robot_radius, need_floor=0.8, skip_ends=0.25):
                     edges.append((u, v, float(d[j]), "proximity"))
         return edges

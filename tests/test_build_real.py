@@ -55,7 +55,9 @@ def test_build_kitti_frames(tmp_path, kitti_scans, writer):
         pts, _ = store.load_points(nid)
         assert 0 < len(pts) == rec.points <= 40000
         horiz = np.hypot(*(pts[:, :2] - np.array(rec.position[:2])).T)
-        assert horiz.max() <= 5.0 + 1e-3  # snapshot radius
+        # Points within the snapshot radius (5 m) of a member scan; members lie within the node
+        # spacing (3 m) of the scan that opened the node, as does the node's own (medoid) position.
+        assert horiz.max() <= 5.0 + 2 * 3.0 + 1e-3
     data = json.loads((res.store / "graph.json").read_text())
     g = nx.node_link_graph(data, edges="edges")
     assert set(g.nodes) == set(store.nodes)
