@@ -1,0 +1,468 @@
+"""Headless CPU renders of node clouds and of the whole datagraph (numpy + Pillow, no display, no GPU).
+
+* ``render_node_views``: a ``top`` view (orthographic, north = +y up) and an ``oblique`` view
+  (perspective from above/behind the robot at ~45 deg) of one node, for an LMM to look at. Points are
+  coloured by height above the floor (floor faded grey, ceiling removed), with a metres scale bar, the
+  node position and heading, and a height colour key.
+* ``render_map``: every node's points (subsampled), the trajectory, edges, node markers coloured by a
+  query's answers, the start node and highlighted routes; ``MapTransform`` maps world x/y to pixels.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+from PIL import Image, ImageDraw, ImageFont
+
+BACKGROUND = (255, 255, 255)
+FLOOR_GREY = (215, 215, 215)
+TRAJECTORY = (30, 60, 200)
+EDGE_COLOUR = (90, 90, 90)
+MARKER_FILL = (185, 205, 235)  # a node without an answer
+MARKER_OUTLINE = (0, 0, 0)
+ANSWER_COLOURS = {
+    "found": (230, 20, 20),
+    "not_found": (20, 170, 60),
+    "unknown": (245, 170, 0),
+    "error": (150, 40, 200),
+}
+ROUTE_COLOURS = [(255, 0, 200), (0, 200, 230), (255, 120, 0), (120, 80, 255)]
+H_MAX = 2.0  # m above the floor at the top of the colour scale
+FLOOR_BAND = 0.08  # m: points lower than this above the floor are drawn as faded floor
+
+
+# --------------------------------------------------------------------------------------------------
+# Shared helpers
+
+
+def _font(size: int) -> ImageFont.ImageFont:
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # Pillow without FreeType
+        return ImageFont.load_default()
+
+
+def _colour_lut(n: int = 256) -> np.ndarray:
+    """Height colours, high contrast: blue (low) - cyan - green - yellow - red (high)."""
+    stops = np.array([[40, 40, 220], [0, 190, 230], [30, 200, 40], [250, 210, 0], [230, 30, 30]], float)
+    x = np.linspace(0, len(stops) - 1, n)
+    i = np.minimum(np.floor(x).astype(int), len(stops) - 2)
+    f = (x - i)[:, None]
+    return (stops[i] * (1 - f) + stops[i + 1] * f).astype(np.uint8)
+
+
+LUT = _colour_lut()
+
+
+def height_colours(h: np.ndarray) -> np.ndarray:
+    """(N,3) uint8 colours for heights above the floor (0 .. ``H_MAX`` m)."""
+    k = np.clip(h / H_MAX, 0, 1) * (len(LUT) - 1)
+    return LUT[k.astype(np.int64)]
+
+
+def estimate_floor_ceiling(z: np.ndarray) -> tuple[float, float | None]:
+    """Cheap floor/ceiling from z: lowest and highest dense 3 cm levels (ceiling >= 1.6 m above floor)."""
+    if len(z) == 0:
+        return 0.0, None
+    lo = float(z.min())
+    hist, edges = np.histogram(z, bins=np.arange(lo, float(z.max()) + 0.06, 0.03))
+    thr = max(10.0, 0.03 * len(z))
+    dense = np.flatnonzero(hist >= thr)
+    if len(dense) == 0:
+        return float(np.percentile(z, 2)), None
+    i = dense[0]
+    j = i + int(np.argmax(hist[i : i + 4]))  # the peak just above the first dense bin
+    z0 = 0.5 * (edges[j] + edges[j + 1])
+    floor = float(np.median(z[np.abs(z - z0) <= 0.05]))
+    ceiling = None
+    top = dense[dense >= 0]
+    k = top[-1]
+    zc = 0.5 * (edges[k] + edges[k + 1])
+    if zc - floor >= 1.6 and np.mean(z > zc + 0.15) < 0.02:
+        ceiling = float(np.median(z[np.abs(z - zc) <= 0.05]))
+    return floor, ceiling
+
+
+def _yaw(orientation) -> float:
+    qx, qy, qz, qw = [float(v) for v in np.asarray(orientation, float).ravel()[:4]]
+    return float(np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz)))
+
+
+def _nice_length(span_m: float) -> float:
+    target = span_m / 5
+    for v in (0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500):
+        if v >= target * 0.7:
+            return float(v)
+    return 1000.0
+
+
+def _scale_bar(draw: ImageDraw.ImageDraw, px_per_m: float, width: int, height: int, font) -> None:
+    length_m = _nice_length(width / px_per_m)
+    L = int(round(length_m * px_per_m))
+    x0, y0 = 10, height - 14
+    draw.rectangle([x0 - 3, y0 - 16, x0 + L + 3 + 40, y0 + 6], fill=(255, 255, 255))
+    draw.rectangle([x0, y0, x0 + L, y0 + 4], fill=(0, 0, 0))
+    for t in (0, L // 2, L):
+        draw.line([x0 + t, y0 - 4, x0 + t, y0 + 4], fill=(0, 0, 0), width=1)
+    draw.text((x0 + L + 5, y0 - 10), f"{length_m:g} m", fill=(0, 0, 0), font=font)
+
+
+def _north_arrow(draw: ImageDraw.ImageDraw, width: int, font, x: int | None = None, y: int = 8) -> None:
+    x = width - 22 if x is None else x
+    draw.polygon([(x, y), (x - 7, y + 18), (x, y + 13), (x + 7, y + 18)], fill=(0, 0, 0))
+    draw.text((x - 4, y + 19), "N", fill=(0, 0, 0), font=font)
+
+
+def _colour_key(draw: ImageDraw.ImageDraw, x: int, y: int, h: int, font) -> None:
+    """A vertical height key (0 .. H_MAX m above the floor)."""
+    draw.rectangle([x - 2, y - 12, x + 34, y + h + 12], fill=(255, 255, 255))
+    for k in range(h):
+        c = tuple(int(v) for v in LUT[int((h - 1 - k) / max(h - 1, 1) * (len(LUT) - 1))])
+        draw.line([x, y + k, x + 8, y + k], fill=c)
+    draw.text((x + 11, y - 6), f"{H_MAX:g}m", fill=(0, 0, 0), font=font)
+    draw.text((x + 11, y + h - 6), "0m", fill=(0, 0, 0), font=font)
+
+
+def _title(draw: ImageDraw.ImageDraw, text: str, font) -> None:
+    box = draw.textbbox((6, 4), text, font=font)
+    draw.rectangle([box[0] - 3, box[1] - 2, box[2] + 3, box[3] + 2], fill=(255, 255, 255))
+    draw.text((6, 4), text, fill=(0, 0, 0), font=font)
+
+
+def _splat(img: np.ndarray, px: np.ndarray, py: np.ndarray, colours: np.ndarray, radius: int) -> None:
+    """Draw square splats into an (H,W,3) uint8 array; where splats overlap, the later point wins."""
+    H, W = img.shape[:2]
+    n = len(px)
+    if n == 0:
+        return
+    offs = np.arange(-radius, radius + 1)
+    dx, dy = [a.ravel() for a in np.meshgrid(offs, offs)]
+    x = (px[:, None] + dx[None, :]).ravel()
+    y = (py[:, None] + dy[None, :]).ravel()
+    rank = np.repeat(np.arange(n), len(dx))
+    ok = (x >= 0) & (x < W) & (y >= 0) & (y < H)
+    pix, rank = y[ok] * W + x[ok], rank[ok]
+    order = np.lexsort((-rank, pix))  # per pixel, the latest point first
+    keep = order[np.r_[True, pix[order][1:] != pix[order][:-1]]]
+    img.reshape(-1, 3)[pix[keep]] = colours[rank[keep]]
+
+
+def png_bytes(img: Image.Image) -> bytes:
+    """PNG-encode an image."""
+    buf = io.BytesIO()
+    img.save(buf, format="PNG", optimize=False)
+    return buf.getvalue()
+
+
+# --------------------------------------------------------------------------------------------------
+# Node views
+
+
+def _prepare(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[np.isfinite(p).all(axis=1)]
+    floor, ceiling = estimate_floor_ceiling(p[:, 2])
+    h = p[:, 2] - floor
+    cut = (ceiling - floor - 0.2) if ceiling is not None else 2.3
+    keep = h <= cut
+    return p[keep], h[keep], floor
+
+
+def _top_view(p, h, position, yaw, size) -> Image.Image:
+    pos = np.asarray(position, float).ravel()[:3]
+    if len(p):
+        lo = np.minimum(np.percentile(p[:, :2], 0.5, axis=0), pos[:2]) - 0.5
+        hi = np.maximum(np.percentile(p[:, :2], 99.5, axis=0), pos[:2]) + 0.5
+    else:
+        lo, hi = pos[:2] - 3, pos[:2] + 3
+    centre = 0.5 * (lo + hi)
+    span = float(max(hi - lo)) if len(p) else 6.0
+    span = max(span, 2.0)
+    ppm = size / span
+    img = np.full((size, size, 3), BACKGROUND, dtype=np.uint8)
+    px = ((p[:, 0] - centre[0]) * ppm + size / 2).astype(np.int64)
+    py = (size / 2 - (p[:, 1] - centre[1]) * ppm).astype(np.int64)
+    radius = max(0, min(3, int(round(0.05 * ppm / 2))))
+    floor = h < FLOOR_BAND
+    _splat(img, px[floor], py[floor], np.broadcast_to(np.array(FLOOR_GREY, np.uint8), (int(floor.sum()), 3)), radius)
+    order = np.flatnonzero(~floor)[np.argsort(h[~floor], kind="stable")]  # higher points drawn last
+    _splat(img, px[order], py[order], height_colours(h[order]), radius)
+    out = Image.fromarray(img)
+    out.info["transform"] = {"centre": [float(centre[0]), float(centre[1])], "px_per_m": float(ppm)}
+    draw = ImageDraw.Draw(out)
+    font = _font(max(10, size // 40))
+    # Node position and heading.
+    cx, cy = (pos[0] - centre[0]) * ppm + size / 2, size / 2 - (pos[1] - centre[1]) * ppm
+    r = max(5, size // 70)
+    tip = (cx + np.cos(yaw) * 4 * r, cy - np.sin(yaw) * 4 * r)
+    draw.line([cx, cy, *tip], fill=(0, 0, 0), width=3)
+    draw.ellipse([cx - r, cy - r, cx + r, cy + r], fill=(255, 0, 255), outline=(0, 0, 0), width=2)
+    _scale_bar(draw, ppm, size, size, font)
+    _north_arrow(draw, size, font)
+    _colour_key(draw, size - 40, 50, size // 4, font)
+    _title(draw, "top view, north = +y up", font)
+    return out
+
+
+def _oblique_view(p, h, position, yaw, floor, size, fov_deg: float = 60.0) -> Image.Image:
+    pos = np.asarray(position, float).ravel()[:3]
+    img = np.full((size, size, 3), BACKGROUND, dtype=np.uint8)
+    if len(p):
+        span = float(np.max(np.percentile(p[:, :2], 99.5, axis=0) - np.percentile(p[:, :2], 0.5, axis=0)))
+        centre_xy = 0.5 * (np.percentile(p[:, :2], 99.5, axis=0) + np.percentile(p[:, :2], 0.5, axis=0))
+    else:
+        span, centre_xy = 6.0, pos[:2]
+    span = max(span, 2.0)
+    target = np.array([0.5 * (centre_xy[0] + pos[0]), 0.5 * (centre_xy[1] + pos[1]), floor + 0.5])
+    fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    dist = 0.9 * span
+    eye = target - fwd * dist * np.cos(np.pi / 4) + np.array([0, 0, dist * np.sin(np.pi / 4)])
+    zc = target - eye
+    zc /= np.linalg.norm(zc)
+    xc = np.cross(zc, [0, 0, 1.0])
+    xc /= np.linalg.norm(xc)
+    yc = np.cross(zc, xc)  # image down
+    R = np.stack([xc, yc, zc])
+    f = size / (2 * np.tan(np.radians(fov_deg) / 2))
+    font = _font(max(10, size // 40))
+    if len(p):
+        c = (p - eye) @ R.T
+        front = c[:, 2] > 0.2
+        c, hh = c[front], h[front]
+        u = (f * c[:, 0] / c[:, 2] + size / 2).astype(np.int64)
+        v = (f * c[:, 1] / c[:, 2] + size / 2).astype(np.int64)
+        d = c[:, 2]
+        col = height_colours(hh).astype(np.float64)
+        col[hh < FLOOR_BAND] = FLOOR_GREY
+        shade = 1.0 - 0.55 * (d - d.min()) / max(float(d.max() - d.min()), 1e-6)  # depth shading
+        col = (col * shade[:, None]).astype(np.uint8)
+        rad = np.clip(np.round(0.05 * f / d / 2), 0, 3).astype(np.int64)
+        # z-buffer: expand splats, keep the nearest sample per pixel.
+        us, vs, ds, cs = [], [], [], []
+        for rr in range(int(rad.max()) + 1):
+            sel = rad >= rr
+            for dy in range(-rr, rr + 1):
+                for dx in range(-rr, rr + 1):
+                    if max(abs(dx), abs(dy)) != rr:
+                        continue
+                    us.append(u[sel] + dx)
+                    vs.append(v[sel] + dy)
+                    ds.append(d[sel])
+                    cs.append(col[sel])
+        U, V, D, C = np.concatenate(us), np.concatenate(vs), np.concatenate(ds), np.concatenate(cs)
+        ok = (U >= 0) & (U < size) & (V >= 0) & (V < size)
+        U, V, D, C = U[ok], V[ok], D[ok], C[ok]
+        pix = V * size + U
+        order = np.lexsort((D, pix))
+        first = np.r_[True, pix[order][1:] != pix[order][:-1]]
+        win = order[first]
+        img.reshape(-1, 3)[pix[win]] = C[win]
+    out = Image.fromarray(img)
+    draw = ImageDraw.Draw(out)
+    # Node position on the floor.
+    cpos = (np.array([pos[0], pos[1], floor]) - eye) @ R.T
+    if cpos[2] > 0.2:
+        u0, v0 = f * cpos[0] / cpos[2] + size / 2, f * cpos[1] / cpos[2] + size / 2
+        r = max(5, size // 80)
+        draw.ellipse([u0 - r, v0 - r, u0 + r, v0 + r], fill=(255, 0, 255), outline=(0, 0, 0), width=2)
+    _colour_key(draw, size - 40, 50, size // 4, font)
+    _title(draw, "oblique view from behind the robot, 45 deg down", font)
+    return out
+
+
+def top_view_pixel(img: Image.Image, xy: Sequence[float]) -> tuple[float, float]:
+    """Pixel of world ``xy`` in a ``top`` view made by ``render_node_views`` (from ``img.info``)."""
+    t = img.info["transform"]
+    size = img.size[0]
+    return (
+        (float(xy[0]) - t["centre"][0]) * t["px_per_m"] + size / 2,
+        size / 2 - (float(xy[1]) - t["centre"][1]) * t["px_per_m"],
+    )
+
+
+def render_node_views(points, position, orientation, size: int = 512) -> list[tuple[str, Image.Image]]:
+    """``[("top", img), ("oblique", img)]`` of a node cloud ((N,3) odometry frame), ``size`` px square.
+
+    ~0.3-0.5 s for 40k points at 512 px on 2 cores. The top view's world-to-pixel mapping is kept in
+    ``img.info["transform"]`` (see ``top_view_pixel``).
+    """
+    p, h, floor = _prepare(points)
+    yaw = _yaw(orientation)
+    return [
+        ("top", _top_view(p, h, position, yaw, size)),
+        ("oblique", _oblique_view(p, h, position, yaw, floor, size)),
+    ]
+
+
+# --------------------------------------------------------------------------------------------------
+# Map
+
+
+@dataclass(frozen=True, slots=True)
+class MapTransform:
+    """World (odometry x, y in m) to map pixels.
+
+    px = (x - x0) * scale + margin, py = height - ((y - y0) * scale + margin); ``height`` is the plot's
+    height (the image has a 30 px legend strip below it). North (+y) is up.
+    """
+
+    x0: float
+    y0: float
+    scale: float  # px per metre
+    margin: float
+    width: int
+    height: int
+
+    def world_to_pixel(self, xy: Sequence[float]) -> tuple[float, float]:
+        x, y = float(xy[0]), float(xy[1])
+        return ((x - self.x0) * self.scale + self.margin, self.height - ((y - self.y0) * self.scale + self.margin))
+
+
+def _dashed(draw: ImageDraw.ImageDraw, a, b, fill, width: int, dash: float = 6.0) -> None:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    L = float(np.linalg.norm(b - a))
+    if L < 1e-6:
+        return
+    n = max(1, int(L // (2 * dash)))
+    for k in range(n + 1):
+        s, e = 2 * k * dash / L, min((2 * k + 1) * dash / L, 1.0)
+        if s >= 1.0:
+            break
+        draw.line([*(a + (b - a) * s), *(a + (b - a) * e)], fill=fill, width=width)
+
+
+def render_map(
+    nodes: Sequence[dict],
+    edges: Iterable[tuple],
+    trajectory,
+    *,
+    answers: dict | None = None,
+    start=None,
+    routes: Sequence[Sequence] | None = None,
+    size: int = 1600,
+    max_points: int = 1_500_000,
+) -> tuple[Image.Image, MapTransform]:
+    """Top-down map of the datagraph; ``size`` px on the long side. Returns (image, MapTransform)."""
+    answers = answers or {}
+    routes = routes or []
+    traj = np.asarray(trajectory, float).reshape(-1, 3) if trajectory is not None and len(trajectory) else np.zeros((0, 3))
+    pos = {n["id"]: np.asarray(n["position"], float).ravel()[:3] for n in nodes}
+
+    # Subsample every node's points to the budget; heights relative to each node's own floor.
+    total = sum(len(n.get("points", ())) for n in nodes)
+    step = max(1, int(np.ceil(total / max_points)))
+    xy_parts, h_parts = [], []
+    for n in nodes:
+        pts = n.get("points")
+        if pts is None or len(pts) == 0:
+            continue
+        pts = np.asarray(pts, float)[::step]
+        floor, ceiling = estimate_floor_ceiling(pts[:, 2])
+        h = pts[:, 2] - floor
+        cut = (ceiling - floor - 0.2) if ceiling is not None else 2.3
+        keep = h <= cut
+        xy_parts.append(pts[keep, :2])
+        h_parts.append(h[keep])
+    xy = np.concatenate(xy_parts) if xy_parts else np.zeros((0, 2))
+    hh = np.concatenate(h_parts) if h_parts else np.zeros(0)
+
+    anchors = [xy] + [traj[:, :2]] + [np.array([p[:2] for p in pos.values()]).reshape(-1, 2)]
+    allxy = np.concatenate([a for a in anchors if len(a)]) if any(len(a) for a in anchors) else np.zeros((1, 2))
+    lo = np.percentile(allxy, 0.1, axis=0) if len(xy) > 1000 else allxy.min(axis=0)
+    hi = np.percentile(allxy, 99.9, axis=0) if len(xy) > 1000 else allxy.max(axis=0)
+    node_xy = np.array([p[:2] for p in pos.values()]).reshape(-1, 2)
+    if len(node_xy):
+        lo, hi = np.minimum(lo, node_xy.min(0)), np.maximum(hi, node_xy.max(0))
+    span = np.maximum(hi - lo, 1.0)
+    margin = 40.0
+    scale = (size - 2 * margin) / float(span.max())
+    W = int(round(span[0] * scale + 2 * margin))
+    H = int(round(span[1] * scale + 2 * margin))
+    W, H = max(W, 200), max(H, 200)
+    T = MapTransform(x0=float(lo[0]), y0=float(lo[1]), scale=float(scale), margin=margin, width=W, height=H)
+    FOOT = 30  # strip below the plot: scale bar and legend
+
+    # Points: floor faded, others by height (the highest point per pixel wins).
+    img = np.full((H, W, 3), BACKGROUND, dtype=np.uint8)
+    if len(xy):
+        px = ((xy[:, 0] - T.x0) * scale + margin).astype(np.int64)
+        py = (H - ((xy[:, 1] - T.y0) * scale + margin)).astype(np.int64)
+        ok = (px >= 0) & (px < W) & (py >= 0) & (py < H)
+        px, py, h = px[ok], py[ok], hh[ok]
+        radius = int(np.clip(round(0.05 * scale / 2), 0, 2))
+        floor = h < FLOOR_BAND
+        grey = np.broadcast_to(np.array(FLOOR_GREY, np.uint8), (int(floor.sum()), 3))
+        _splat(img, px[floor], py[floor], grey, radius)
+        order = np.flatnonzero(~floor)[np.argsort(h[~floor], kind="stable")]  # the highest point wins
+        _splat(img, px[order], py[order], height_colours(h[order]), radius)
+
+    out = Image.new("RGB", (W, H + FOOT), BACKGROUND)
+    out.paste(Image.fromarray(img), (0, 0))
+    draw = ImageDraw.Draw(out)
+    draw.line([0, H, W, H], fill=(160, 160, 160))
+
+    # Marker size and labels scale with node density.
+    if len(node_xy) > 1:
+        d = np.sqrt(((node_xy[:, None, :] - node_xy[None, :, :]) ** 2).sum(-1))
+        np.fill_diagonal(d, np.inf)
+        spacing_px = float(np.median(d.min(axis=1))) * scale
+    else:
+        spacing_px = 60.0
+    r = int(np.clip(spacing_px / 3.0, 3, 11))
+    label_all = spacing_px >= 22
+    font = _font(int(np.clip(r * 1.6, 9, 16)))
+    lw = 1 if r <= 4 else 2
+
+    # Trajectory, edges, routes.
+    if len(traj) > 1:
+        tp = [T.world_to_pixel(p) for p in traj[:, :2]]
+        draw.line(tp, fill=TRAJECTORY, width=max(1, lw))
+    for e in edges:
+        u, v = e[0], e[1]
+        kind = e[2] if len(e) > 2 else "traversed"
+        if u not in pos or v not in pos:
+            continue
+        a, b = T.world_to_pixel(pos[u][:2]), T.world_to_pixel(pos[v][:2])
+        if kind == "proximity":
+            _dashed(draw, a, b, EDGE_COLOUR, lw)
+        else:
+            draw.line([*a, *b], fill=EDGE_COLOUR, width=lw + 1)
+    for k, route in enumerate(routes):
+        pts = [T.world_to_pixel(pos[i][:2]) for i in route if i in pos]
+        if len(pts) > 1:
+            draw.line(pts, fill=ROUTE_COLOURS[k % len(ROUTE_COLOURS)], width=max(3, r))
+
+    # Node markers (answered ones drawn last so they stay on top), start ring, labels.
+    answered = set(answers)
+    for nid in sorted(pos, key=lambda i: (i in answered, str(i))):
+        cx, cy = T.world_to_pixel(pos[nid][:2])
+        fill = ANSWER_COLOURS.get(answers.get(nid), MARKER_FILL)
+        rr = r + 1 if nid in answered else r
+        draw.ellipse([cx - rr, cy - rr, cx + rr, cy + rr], fill=fill, outline=MARKER_OUTLINE, width=lw)
+    if start is not None and start in pos:
+        cx, cy = T.world_to_pixel(pos[start][:2])
+        R0 = r + 5
+        draw.ellipse([cx - R0, cy - R0, cx + R0, cy + R0], outline=(0, 0, 0), width=3)
+        draw.text((cx + R0 + 2, cy - R0 - 12), "start", fill=(0, 0, 0), font=font)
+    route_ends = {i for rt in routes for i in (list(rt[:1]) + list(rt[-1:]))}
+    for nid in pos:
+        if label_all or nid == start or answers.get(nid) == "found" or nid in route_ends:
+            cx, cy = T.world_to_pixel(pos[nid][:2])
+            draw.text((cx + r + 1, cy + r - 2), str(nid), fill=(0, 0, 0), font=font, stroke_width=2,
+                      stroke_fill=(255, 255, 255))
+
+    # Scale bar, north arrow, legend (in the strip below the plot).
+    small = _font(13)
+    _scale_bar(draw, scale, W, H + FOOT, small)
+    _north_arrow(draw, W, small, y=6)
+    if answers:
+        items = [("no answer", MARKER_FILL)] + [(k.replace("_", " "), c) for k, c in ANSWER_COLOURS.items()]
+        x = W - 10 - 95 * len(items)
+        for k, (label, c) in enumerate(items):
+            xx, yy = x + 95 * k, H + 9
+            draw.ellipse([xx, yy, xx + 11, yy + 11], fill=c, outline=MARKER_OUTLINE)
+            draw.text((xx + 15, yy - 1), label, fill=(0, 0, 0), font=small)
+    return out, T

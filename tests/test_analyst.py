@@ -1,0 +1,471 @@
+"""The geometric analyst on synthetic rooms: uniformly sampled surfaces and ray-cast 16/32-beam lidar.
+
+Scenes are built here from boxes and vertical cylinders (floor at z=-0.5, i.e. one sensor height below
+the first scan's frame). ``lidar_cloud`` casts a spinning multi-beam sensor's rays from a few poses along
+a short path (ring patterns, occlusion, partial views of objects), adds range noise and outliers, and
+voxel-downsamples to 5 cm like the build step.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from datagraph_cli.analyst import (
+    VOCABULARY,
+    BuiltinBackend,
+    Measurements,
+    answer_question,
+    measure,
+    summary_text,
+)
+from datagraph_cli.types import Answer, NodeSnapshot
+
+FLOOR = -0.5
+ROOM_H = 2.6
+
+
+# --------------------------------------------------------------------------------------------------
+# Scene building
+
+
+def box(x0, y0, z0, x1, y1, z1):
+    return ("box", np.array([x0, y0, z0], float), np.array([x1, y1, z1], float))
+
+
+def cylinder(cx, cy, r, z0, z1):
+    return ("cyl", np.array([cx, cy], float), r, z0, z1)
+
+
+def room(sx=6.0, sy=5.0, height=ROOM_H, door=(1.0, 0.9), t=0.1):
+    """Floor, ceiling and four walls around the origin; a door gap (centre x, width) in the +y wall."""
+    x0, x1, y0, y1 = -sx / 2, sx / 2, -sy / 2, sy / 2
+    z0, z1 = FLOOR, FLOOR + height
+    dc, dw = door
+    return [
+        box(x0, y0, z0 - t, x1, y1, z0),  # floor
+        box(x0, y0, z1, x1, y1, z1 + t),  # ceiling
+        box(x0 - t, y0, z0, x0, y1, z1),
+        box(x1, y0, z0, x1 + t, y1, z1),
+        box(x0, y0 - t, z0, x1, y0, z1),
+        box(x0, y1, z0, dc - dw / 2, y1 + t, z1),
+        box(dc + dw / 2, y1, z0, x1, y1 + t, z1),
+    ]
+
+
+PERSON = box(0.6, -1.6, FLOOR, 2.35, -1.15, FLOOR + 0.30)  # lying, 1.75 x 0.45 x 0.30, centre (1.475, -1.375)
+CYLINDER = cylinder(-2.0, 1.6, 0.125, FLOOR, FLOOR + 1.4)
+TABLE = [
+    box(-1.6, -1.8, FLOOR + 0.71, -0.4, -1.0, FLOOR + 0.75),
+    *[box(x, y, FLOOR, x + 0.05, y + 0.05, FLOOR + 0.71) for x in (-1.6, -0.45) for y in (-1.8, -1.05)],
+]
+
+
+def furnished_room():
+    return room() + [PERSON, CYLINDER] + TABLE
+
+
+def voxelize(p, voxel=0.05):
+    keys = np.floor(p / voxel).astype(np.int64)
+    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    sums = np.zeros((inv.max() + 1, 3))
+    np.add.at(sums, inv, p)
+    return sums / np.bincount(inv)[:, None]
+
+
+def _ray_hits(origin, dirs, prims):
+    t_best = np.full(len(dirs), np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for prim in prims:
+            if prim[0] == "box":
+                lo, hi = prim[1], prim[2]
+                t1 = (lo - origin) / dirs
+                t2 = (hi - origin) / dirs
+                tmin = np.nanmax(np.minimum(t1, t2), axis=1)
+                tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+                ok = (tmax >= tmin) & (tmin > 1e-6)
+                t_best = np.where(ok & (tmin < t_best), tmin, t_best)
+            else:
+                _, c, r, z0, z1 = prim
+                o = origin[:2] - c
+                d = dirs[:, :2]
+                a = (d**2).sum(1)
+                b = 2 * (d @ o)
+                cc = o @ o - r * r
+                disc = b * b - 4 * a * cc
+                t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+                z = origin[2] + t * dirs[:, 2]
+                ok = (disc >= 0) & (t > 1e-6) & (z >= z0) & (z <= z1)
+                t_best = np.where(ok & (t < t_best), t, t_best)
+                tc = (z1 - origin[2]) / dirs[:, 2]  # top cap
+                pc = origin[:2] + tc[:, None] * d - c
+                okc = (tc > 1e-6) & ((pc**2).sum(1) <= r * r)
+                t_best = np.where(okc & (tc < t_best), tc, t_best)
+    return t_best
+
+
+def lidar_cloud(prims, path, beams=16, fov=15.0, seed=0, n_outliers=15, max_range=8.0):
+    """Points seen by a spinning ``beams``-line lidar (+-``fov`` deg) from poses along ``path`` (z=0)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k, (px, py) in enumerate(path):
+        origin = np.array([px, py, 0.0])
+        az = np.deg2rad(np.arange(0, 360, 0.4) + rng.uniform(0, 0.4))
+        el = np.deg2rad(np.linspace(-fov, fov, beams) + rng.normal(0, 0.3))
+        A, E = np.meshgrid(az, el)
+        dirs = np.c_[(np.cos(E) * np.cos(A)).ravel(), (np.cos(E) * np.sin(A)).ravel(), np.sin(E).ravel()]
+        t = _ray_hits(origin, dirs, prims)
+        ok = t < max_range
+        t = t[ok] + rng.normal(0, 0.01, ok.sum())
+        out.append(origin + dirs[ok] * t[:, None])
+    p = np.concatenate(out)
+    lo, hi = p.min(0), p.max(0)
+    p = np.concatenate([p, rng.uniform(lo, hi, (n_outliers, 3))])
+    return voxelize(p)
+
+
+def surface_cloud(prims, density=600, seed=0, n_outliers=15):
+    """Uniformly sampled visible surfaces (box tops/sides, cylinder sides/top) with 1 cm noise."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for prim in prims:
+        if prim[0] == "box":
+            lo, hi = prim[1], prim[2]
+            ext = hi - lo
+            structure = ext[2] >= 2.0 or ext[:2].max() >= 3.0  # walls, floor, ceiling: inner faces only
+            for axis in range(3):
+                for side in (0, 1):
+                    if axis == 2 and side == 0 and lo[2] <= FLOOR + 1e-6:
+                        continue  # bottom face on the floor is hidden
+                    face = hi[axis] if side else lo[axis]
+                    inward = (side == 0) == (face > 0)  # the face's normal points towards the origin
+                    if structure and not inward:
+                        continue
+                    u, v = [a for a in range(3) if a != axis]
+                    n = int(density * ext[u] * ext[v]) + 1
+                    s = rng.uniform(0, 1, (n, 3)) * ext + lo
+                    s[:, axis] = hi[axis] if side else lo[axis]
+                    out.append(s)
+        else:
+            _, c, r, z0, z1 = prim
+            n = int(density * 2 * np.pi * r * (z1 - z0)) + 1
+            a = rng.uniform(0, 2 * np.pi, n)
+            out.append(np.c_[c[0] + r * np.cos(a), c[1] + r * np.sin(a), rng.uniform(z0, z1, n)])
+    p = np.concatenate(out)
+    p += rng.normal(0, 0.01, p.shape)
+    lo, hi = p.min(0), p.max(0)
+    p = np.concatenate([p, rng.uniform(lo, hi, (n_outliers, 3))])
+    return voxelize(p)
+
+
+PATH = [(-1.5 + 0.5 * i, 0.0) for i in range(7)]
+
+
+@pytest.fixture(scope="module")
+def furnished_surface() -> Measurements:
+    return measure(surface_cloud(furnished_room()), position=(0.0, 0.0, 0.0))
+
+
+@pytest.fixture(scope="module")
+def furnished_lidar() -> Measurements:
+    # Ouster OS0-like: 32 beams over +-45 deg, so the ceiling of a small room is seen.
+    return measure(lidar_cloud(furnished_room(), PATH, beams=32, fov=45.0), position=(0.0, 0.0, 0.0))
+
+
+@pytest.fixture(scope="module")
+def furnished_lidar16() -> Measurements:
+    return measure(lidar_cloud(furnished_room(), PATH, beams=16, fov=15.0, seed=1), position=(0.0, 0.0, 0.0))
+
+
+def persons(m: Measurements):
+    return [o for o in m.objects if o.person_sized]
+
+
+def near(o, xy, tol=0.3):
+    return abs(o.centre[0] - xy[0]) <= tol and abs(o.centre[1] - xy[1]) <= tol
+
+
+# --------------------------------------------------------------------------------------------------
+# Floor, ceiling, room
+
+
+@pytest.mark.parametrize("scene", ["furnished_surface", "furnished_lidar"])
+def test_floor_and_ceiling_heights(scene, request):
+    m = request.getfixturevalue(scene)
+    assert m.floor_z == pytest.approx(FLOOR, abs=0.05)
+    assert m.ceiling_z == pytest.approx(FLOOR + ROOM_H, abs=0.05)
+    assert m.room_height == pytest.approx(ROOM_H, abs=0.05)
+
+
+def test_16_beam_lidar_never_reports_a_wrong_ceiling(furnished_lidar16):
+    m = furnished_lidar16
+    assert m.floor_z == pytest.approx(FLOOR, abs=0.05)
+    # +-15 deg beams barely reach a 2.1 m-high ceiling in a 6 m room: None is fine, a wrong number is not.
+    assert m.ceiling_z is None or m.ceiling_z == pytest.approx(FLOOR + ROOM_H, abs=0.05)
+
+
+def test_extent_and_floor_area(furnished_surface):
+    m = furnished_surface
+    assert m.extent.size_x == pytest.approx(6.2, abs=0.25)
+    assert m.extent.size_y == pytest.approx(5.2, abs=0.25)
+    assert 24 <= m.floor_area_seen_m2 <= 34  # 6 x 5 m inside the walls
+    assert m.free_floor_area_m2 < m.floor_area_seen_m2 - 1.0  # the objects take floor
+
+
+# --------------------------------------------------------------------------------------------------
+# Objects
+
+
+@pytest.mark.parametrize("scene", ["furnished_surface", "furnished_lidar", "furnished_lidar16"])
+def test_lying_person_detected_at_its_position(scene, request):
+    m = request.getfixturevalue(scene)
+    ps = persons(m)
+    assert len(ps) == 1, [o.model_dump() for o in m.objects]
+    p = ps[0]
+    assert p.posture == "lying"
+    assert near(p, (1.475, -1.375))
+    assert p.height == pytest.approx(0.30, abs=0.06)
+    assert 1.4 <= p.length <= 2.1
+
+
+@pytest.mark.parametrize("scene", ["furnished_surface", "furnished_lidar"])
+def test_cylinder_height_and_shape(scene, request):
+    m = request.getfixturevalue(scene)
+    cyl = [o for o in m.objects if near(o, (-2.0, 1.6))]
+    assert len(cyl) == 1, [o.model_dump() for o in m.objects]
+    c = cyl[0]
+    assert c.height == pytest.approx(1.4, abs=0.06)
+    assert c.posture == "standing"
+    assert c.shape == "vertical cylinder-like"
+    assert c.length <= 0.4
+    assert not c.person_sized
+
+
+def test_table_is_an_object_not_a_person(furnished_surface):
+    tables = [o for o in furnished_surface.objects if near(o, (-1.0, -1.4), 0.35)]
+    assert len(tables) == 1
+    assert tables[0].height == pytest.approx(0.75, abs=0.06)
+    assert not tables[0].person_sized
+    assert len(furnished_surface.objects) == 3
+
+
+@pytest.mark.parametrize("sampler", ["surface", "lidar16", "lidar32"])
+def test_empty_room_has_no_objects(sampler):
+    prims = room()
+    if sampler == "surface":
+        p = surface_cloud(prims, seed=3)
+    else:
+        p = lidar_cloud(prims, PATH, beams=16 if sampler == "lidar16" else 32, fov=15 if sampler == "lidar16" else 22.5, seed=3)
+    m = measure(p, position=(0, 0, 0))
+    assert m.objects == [], [o.model_dump() for o in m.objects]
+    assert m.floor_z == pytest.approx(FLOOR, abs=0.05)
+    assert m.passable is True
+
+
+def test_tilted_floor_is_followed():
+    rot = np.deg2rad(1.5)  # odometry drift: the whole scene pitched by 1.5 degrees about y
+    R = np.array([[np.cos(rot), 0, np.sin(rot)], [0, 1, 0], [-np.sin(rot), 0, np.cos(rot)]])
+    p = surface_cloud(room() + [PERSON], seed=5) @ R.T
+    m = measure(p, position=(0, 0, 0))
+    assert m.floor_tilt_deg == pytest.approx(1.5, abs=0.4)
+    assert len(persons(m)) == 1
+    assert m.objects and len(m.objects) == 1
+
+
+# --------------------------------------------------------------------------------------------------
+# Clearance
+
+
+def corridor(obstacle_width: float | None, length=10.0, width=1.8):
+    y0, y1 = -width / 2, width / 2
+    prims = [
+        box(-length / 2, y0, FLOOR - 0.1, length / 2, y1, FLOOR),
+        box(-length / 2, y0, FLOOR + ROOM_H, length / 2, y1, FLOOR + ROOM_H + 0.1),
+        box(-length / 2, y0 - 0.1, FLOOR, length / 2, y0, FLOOR + ROOM_H),
+        box(-length / 2, y1, FLOOR, length / 2, y1 + 0.1, FLOOR + ROOM_H),
+    ]
+    if obstacle_width:
+        prims.append(box(0.8, y0, FLOOR, 1.3, y0 + obstacle_width, FLOOR + 0.8))  # crate against the wall
+    return prims
+
+
+@pytest.mark.parametrize(
+    "obstacle,expected,passable",
+    [(None, 1.8, True), (0.9, 0.9, True), (1.4, 0.4, False)],
+)
+def test_corridor_clearance(obstacle, expected, passable):
+    path = [(-2.0 + 0.5 * i, 0.0) for i in range(6)]
+    p = lidar_cloud(corridor(obstacle), path, beams=32, fov=22.5, seed=7)
+    m = measure(p, position=(0, 0, 0))
+    assert m.clearance_m == pytest.approx(expected, abs=0.15)
+    assert m.passable is passable
+    if obstacle:
+        assert 0.6 <= m.clearance_at[0] <= 1.5  # the bottleneck is beside the crate
+        assert len(m.objects) == 1 and not m.objects[0].person_sized
+    else:
+        assert m.objects == []
+
+
+def test_robot_width_decides_passable():
+    path = [(-2.0 + 0.5 * i, 0.0) for i in range(6)]
+    p = lidar_cloud(corridor(0.9), path, beams=32, fov=22.5, seed=7)
+    assert measure(p, robot_width=0.6).passable is True
+    assert measure(p, robot_width=1.2).passable is False
+
+
+# --------------------------------------------------------------------------------------------------
+# Vocabulary
+
+
+@pytest.mark.parametrize(
+    "question,found_full,found_empty",
+    [
+        ("Is there a person lying on the floor?", True, False),
+        ("any casualty here", True, False),
+        ("Is a victim standing here?", False, False),
+        ("Any obstacles?", True, False),
+        ("How many objects?", True, False),
+        ("Is there anything taller than 1 m?", True, False),
+        ("objects higher than 50 cm", True, False),
+        ("anything taller than 2 m", False, False),
+        ("Is there a gas cylinder?", True, False),
+        ("How high is the ceiling?", True, True),
+        ("Is the ceiling lower than 2 m?", False, False),
+        ("Is the ceiling higher than 2 m?", True, True),
+        ("How big is the room?", True, True),
+        ("Can the robot pass?", True, True),
+        ("Is the corridor blocked?", False, False),
+        ("What colour is the door?", None, None),
+        ("Is there a red object?", None, None),
+        ("Who owns this building?", None, None),
+    ],
+)
+def test_vocabulary(question, found_full, found_empty, furnished_surface):
+    empty = measure(surface_cloud(room(), seed=3), position=(0, 0, 0))
+    for m, want in ((furnished_surface, found_full), (empty, found_empty)):
+        text, found, details = answer_question(question, m)
+        assert found is want, (question, text)
+        assert isinstance(text, str) and text
+        json.dumps(details)
+        if want is None:
+            assert "only answer geometric questions" in text
+
+
+def test_count_answer_names_the_number(furnished_surface):
+    text, found, details = answer_question("count objects", furnished_surface)
+    assert found is True and details["count"] == 3 and "3 object" in text
+
+
+def test_vocabulary_table_is_printable():
+    assert len(VOCABULARY) >= 7
+    for pattern, description in VOCABULARY:
+        assert isinstance(pattern, str) and isinstance(description, str) and description
+
+
+def test_summary_is_short_and_factual(furnished_surface):
+    s = summary_text(furnished_surface)
+    assert len(s) <= 800
+    assert "2.6" in s and "person-sized" in s and "3 object" in s
+
+
+def test_backend_answers_deterministically():
+    p = surface_cloud(furnished_room(), seed=9)
+    snap = NodeSnapshot(node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc")
+    b = BuiltinBackend()
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "1")
+    a1 = b.answer(snap, "Is there a person lying on the floor?")
+    a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
+    assert isinstance(a1, Answer) and a1.found is True
+    assert a1.backend == "builtin" and a1.model == "geometric-analyst-1"
+    assert a1.answer == a2.answer and a1.details == a2.details
+    assert a1.details["measurements"]["objects"]
+    json.dumps(a1.details)
+
+
+def test_too_few_points_is_undecided():
+    m = measure(np.zeros((5, 3)))
+    assert m.floor_z is None
+    text, found, _ = answer_question("any obstacles?", m)
+    assert found is None
+
+
+# --------------------------------------------------------------------------------------------------
+# Scenes like the sample building: a corridor with a casualty, a row of gas cylinders, a standing person
+
+
+@pytest.mark.parametrize("sensor_height", [0.3, 0.5, 0.8])
+def test_person_lying_in_a_corridor_seen_by_16_beams(sensor_height):
+    F = -sensor_height
+    prims = [
+        box(-5, -0.9, F - 0.1, 5, 0.9, F), box(-5, -1.0, F, 5, -0.9, F + 2.6), box(-5, 0.9, F, 5, 1.0, F + 2.6),
+        box(-5, -0.9, F + 2.6, 5, 0.9, F + 2.7),
+        box(0.5, 0.3, F, 2.25, 0.75, F + 0.3),  # a body along the corridor, beside the wall
+    ]
+    path = [(-2.0 + 0.5 * i, -0.3) for i in range(6)]
+    m = measure(lidar_cloud(prims, path, beams=16, fov=15, seed=11), position=(0, -0.3, 0))
+    assert m.floor_z == pytest.approx(F, abs=0.05)
+    assert len(m.objects) == 1
+    (p,) = persons(m)
+    assert p.posture == "lying" and near(p, (1.375, 0.525))
+    assert m.clearance_m == pytest.approx(1.2, abs=0.2)  # between the body and the far wall
+    assert m.passable is True
+    text, found, _ = answer_question("Is there a casualty lying on the floor?", m)
+    assert found is True and "person-sized" in text
+
+
+def test_row_of_gas_cylinders_is_counted_as_columns():
+    prims = room() + [cylinder(-2.85, 0.3 * k, 0.12, FLOOR, FLOOR + 1.4) for k in range(3)]
+    prims.append(cylinder(1.0, 1.5, 0.12, FLOOR, FLOOR + 1.4))
+    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
+        m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
+        cyl = [o for o in m.objects if o.shape == "vertical cylinder-like"]
+        assert len(cyl) == 4 == len(m.objects), [o.model_dump() for o in m.objects]
+        assert all(1.2 <= o.height <= 1.45 and not o.person_sized for o in cyl)
+        for k in range(3):
+            assert any(near(o, (-2.85, 0.3 * k), 0.15) for o in cyl)
+        text, found, details = answer_question("Are there gas cylinders?", m)
+        assert found is True and len(details["object_ids"]) == 4 and "not verifiable" in text
+        assert answer_question("Is there a person?", m)[1] is False
+
+
+def test_standing_person_sized_column():
+    prims = room() + [box(1.0, 1.0, FLOOR, 1.45, 1.25, FLOOR + 1.75)]
+    m = measure(lidar_cloud(prims, PATH, beams=32, fov=45.0, seed=4), position=(0, 0, 0))
+    (p,) = persons(m)
+    assert p.posture == "standing" and near(p, (1.225, 1.125))
+    assert answer_question("Is someone standing here?", m)[1] is True
+    assert answer_question("Is there a person lying on the floor?", m)[1] is False
+
+
+def test_real_kitti_scan_measures_the_road(shared_real):
+    """Real HDL-64E geometry (outdoors): the ground is found ~1.73 m below the sensor, no ceiling."""
+    raw = np.fromfile(shared_real / "kitti00" / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4)
+    p = raw[:, :3].astype(np.float64)
+    p = voxelize(p[np.abs(p[:, :2]).max(axis=1) < 6])
+    m = measure(p, position=(0, 0, 0))
+    assert m.floor_z == pytest.approx(-1.73, abs=0.1)
+    assert m.ceiling_z is None
+    assert m.objects  # parked cars, posts
+    assert len(summary_text(m)) <= 800
+
+
+def test_objects_through_a_door_belong_to_the_other_room():
+    """Two rooms joined by a 0.9 m door: the node in the empty one does not count the other's body."""
+    a = room(sx=5.0, sy=4.0, door=(0.0, 0.9))  # door in the +y wall (y = 2)
+    b = [box(-2.5, 2.1, FLOOR - 0.1, 2.5, 6.1, FLOOR), box(-2.6, 2.1, FLOOR, -2.5, 6.1, FLOOR + ROOM_H),
+         box(2.5, 2.1, FLOOR, 2.6, 6.1, FLOOR + ROOM_H), box(-2.5, 6.1, FLOOR, 2.5, 6.2, FLOOR + ROOM_H)]
+    body = box(-0.9, 4.3, FLOOR, 0.85, 4.8, FLOOR + 0.3)
+    prims = a + b + [body]
+    p = lidar_cloud(prims, [(-0.4 + 0.2 * i, 0.8) for i in range(5)] + [(0.0, 1.6)], beams=32, fov=22.5, seed=5)
+    m = measure(p, position=(0.0, 0.0, 0.0))
+    bodies = [o for o in m.objects if o.person_sized]
+    assert len(bodies) == 1 and bodies[0].in_node_area is False
+    text, found, details = answer_question("Is there a person lying on the floor?", m)
+    assert found is False and details["beyond_ids"] == [bodies[0].id] and "door opening" in text
+    assert answer_question("any obstacles?", m)[1] is False
+    # The same cloud seen from a node in the other room counts it.
+    m2 = measure(p, position=(0.0, 3.5, 0.0))
+    assert answer_question("Is there a person lying on the floor?", m2)[1] is True

@@ -1,0 +1,178 @@
+"""Headless renders: node views show points where they are, map markers land at world_to_pixel."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from datagraph_cli.render import (
+    ANSWER_COLOURS,
+    EDGE_COLOUR,
+    FLOOR_GREY,
+    MARKER_FILL,
+    height_colours,
+    png_bytes,
+    render_map,
+    render_node_views,
+    top_view_pixel,
+)
+
+FLOOR = -0.5
+
+
+def plane(rng, x0, x1, y0, y1, z, step=0.05):
+    xs, ys = np.meshgrid(np.arange(x0, x1, step), np.arange(y0, y1, step))
+    p = np.c_[xs.ravel(), ys.ravel(), np.full(xs.size, z)]
+    return p + rng.normal(0, 0.005, p.shape)
+
+
+def column(rng, cx, cy, half, z0, z1, step=0.05):
+    """Points on the four sides of a vertical square column."""
+    out = []
+    for zz in np.arange(z0, z1, step):
+        for t in np.arange(-half, half, step):
+            out += [[cx + t, cy - half, zz], [cx + t, cy + half, zz], [cx - half, cy + t, zz], [cx + half, cy + t, zz]]
+    return np.array(out) + rng.normal(0, 0.005, (len(out), 3))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A 6 x 6 m room with a ceiling at 2.6 m and a 1.0 m high column at (2, 0)."""
+    rng = np.random.default_rng(0)
+    return np.concatenate([
+        plane(rng, -3, 3, -3, 3, FLOOR),
+        plane(rng, -3, 3, -3, 3, FLOOR + 2.6),
+        column(rng, 2.0, 0.0, 0.2, FLOOR, FLOOR + 1.0),
+    ])
+
+
+def pixel(img, xy):
+    u, v = top_view_pixel(img, xy)
+    return np.asarray(img)[int(round(v)), int(round(u))]
+
+
+@pytest.mark.parametrize("size", [512, 256])
+def test_node_views_sizes(scene, size):
+    views = dict(render_node_views(scene, (0, 0, 0), (0, 0, 0, 1), size=size))
+    assert set(views) >= {"top", "oblique"}
+    for img in views.values():
+        assert isinstance(img, Image.Image) and img.size == (size, size) and img.mode == "RGB"
+
+
+def test_top_view_shows_the_object_where_it_is_and_removes_the_ceiling(scene):
+    top = dict(render_node_views(scene, (0, 0, 0), (0, 0, 0, 1)))["top"]
+    # The column's top edge (1.0 m above the floor) is drawn in its height colour at its place ...
+    edge = pixel(top, (2.0, 0.2))
+    assert np.abs(edge.astype(int) - height_colours(np.array([0.975]))[0].astype(int)).max() <= 40
+    # ... the mirrored place is floor: faded grey, not hidden by the (removed) ceiling.
+    assert tuple(pixel(top, (-2.0, 0.2))) == FLOOR_GREY
+    assert tuple(pixel(top, (1.0, -1.5))) == FLOOR_GREY
+
+
+def test_top_view_marks_the_node_position(scene):
+    top = dict(render_node_views(scene, (0.5, -1.0, 0), (0, 0, 0, 1)))["top"]
+    assert tuple(pixel(top, (0.5, -1.0))) == (255, 0, 255)
+
+
+def test_oblique_view_has_content(scene):
+    views = dict(render_node_views(scene, (0, 0, 0), (0, 0, np.sin(0.4), np.cos(0.4))))
+    ob = np.asarray(views["oblique"])
+    not_white = (ob < 250).any(axis=2).mean()
+    assert not_white > 0.3
+    # The ceiling is removed, so the floor's grey (depth-shaded) dominates, not the ceiling's red.
+    red = (ob[..., 0] > 200) & (ob[..., 1] < 80) & (ob[..., 2] < 80)
+    assert red.mean() < 0.05
+
+
+def test_empty_cloud_still_renders():
+    views = render_node_views(np.zeros((0, 3)), (0, 0, 0), (0, 0, 0, 1), size=128)
+    assert [n for n, _ in views] == ["top", "oblique"]
+
+
+def test_png_bytes_round_trip(scene):
+    top = render_node_views(scene, (0, 0, 0), (0, 0, 0, 1), size=128)[0][1]
+    data = png_bytes(top)
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert Image.open(io.BytesIO(data)).size == (128, 128)
+
+
+# --------------------------------------------------------------------------------------------------
+# Map
+
+
+def small_graph(n=6, spacing=3.0):
+    rng = np.random.default_rng(1)
+    nodes = []
+    for i in range(n):
+        x = i * spacing
+        pts = np.concatenate([plane(rng, x - 1.5, x + 1.5, -1.0, 1.0, FLOOR, 0.1),
+                              column(rng, x + 0.8, 0.7, 0.1, FLOOR, FLOOR + 0.6, 0.1)])
+        nodes.append({"id": i, "position": [x, 0.0, 0.0], "points": pts})
+    edges = [(i, i + 1, "traversed") for i in range(n - 1)] + [(0, 2, "proximity")]
+    traj = np.c_[np.linspace(0, (n - 1) * spacing, 50), np.zeros(50), np.zeros(50)]
+    return nodes, edges, traj
+
+
+def test_map_markers_at_world_to_pixel():
+    nodes, edges, traj = small_graph()
+    img, T = render_map(nodes, edges, traj, answers={3: "found", 4: "not_found"}, start=0, size=800)
+    arr = np.asarray(img)
+    assert max(img.size) == 800
+    for n in nodes:
+        u, v = T.world_to_pixel(n["position"][:2])
+        colour = tuple(arr[int(round(v)), int(round(u))])
+        want = {3: ANSWER_COLOURS["found"], 4: ANSWER_COLOURS["not_found"]}.get(n["id"], MARKER_FILL)
+        assert colour == want, (n["id"], colour)
+    # Away from the nodes no marker colour is drawn.
+    u, v = T.world_to_pixel((1.5, 0.9))
+    assert tuple(arr[int(round(v)), int(round(u))]) not in {MARKER_FILL, *ANSWER_COLOURS.values()}
+
+
+def test_map_without_answers_uses_the_plain_marker():
+    nodes, edges, traj = small_graph()
+    img, T = render_map(nodes, edges, traj, size=800)
+    u, v = T.world_to_pixel(nodes[3]["position"][:2])
+    assert tuple(np.asarray(img)[int(round(v)), int(round(u))]) == MARKER_FILL
+
+
+def _edge_fraction(arr, T, a, b):
+    hits = 0
+    ts = np.linspace(0.3, 0.7, 60)
+    for t in ts:
+        u, v = T.world_to_pixel(np.asarray(a) + t * (np.asarray(b) - np.asarray(a)))
+        hits += tuple(arr[int(round(v)), int(round(u))]) == EDGE_COLOUR
+    return hits / len(ts)
+
+
+def test_map_edges_solid_and_dashed():
+    rng = np.random.default_rng(2)
+    nodes = [{"id": i, "position": p, "points": plane(rng, -1, 7, -1, 5, FLOOR, 0.2)[:0]}
+             for i, p in enumerate([[0, 0, 0], [6, 0, 0], [0, 4, 0], [6, 4, 0]])]
+    edges = [(0, 1, "traversed"), (2, 3, "proximity")]
+    img, T = render_map(nodes, edges, np.zeros((0, 3)), size=600)
+    arr = np.asarray(img)
+    assert _edge_fraction(arr, T, [0, 0], [6, 0]) >= 0.9
+    assert 0.25 <= _edge_fraction(arr, T, [0, 4], [6, 4]) <= 0.75
+
+
+def test_map_route_is_highlighted():
+    nodes, edges, traj = small_graph()
+    img, T = render_map(nodes, edges, traj, routes=[[0, 1, 2]], size=800)
+    u, v = T.world_to_pixel((1.5, 0.0))  # between nodes 0 and 1
+    assert tuple(np.asarray(img)[int(round(v)), int(round(u))]) == (255, 0, 200)
+
+
+def test_map_of_many_nodes_keeps_markers_small():
+    rng = np.random.default_rng(3)
+    nodes = [{"id": i, "position": [3.0 * (i % 20), 3.0 * (i // 20), 0.0], "points": plane(rng, 0, 1, 0, 1, FLOOR, 0.25)
+              + [3.0 * (i % 20), 3.0 * (i // 20), 0]} for i in range(200)]
+    img, T = render_map(nodes, [], np.zeros((0, 3)), answers={57: "found"}, size=1600)
+    arr = np.asarray(img)
+    u, v = T.world_to_pixel(nodes[57]["position"][:2])
+    assert tuple(arr[int(round(v)), int(round(u))]) == ANSWER_COLOURS["found"]
+    # Markers shrink with density: 1.5 m beside a node (half the spacing) is not covered by a marker.
+    u, v = T.world_to_pixel((3.0 * 5 + 1.5, 3.0 * 5))
+    assert tuple(arr[int(round(v)), int(round(u))]) not in {MARKER_FILL, *ANSWER_COLOURS.values()}
