@@ -6,7 +6,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -20,8 +20,9 @@ from .trajectory import rotation_to_quaternion, write_kitti, write_tum
 
 FRAMES = {
     "odometry_frame": "the sensor frame of the first registered scan (x forward, y left, z up for a level lidar)",
-    "node_position": "sensor position of the scan that created the node, odometry frame, metres",
+    "node_position": "sensor position of the member scan nearest the centre of the node's scans, odometry frame, metres",
     "node_orientation": "quaternion qx qy qz qw of that scan, odometry frame",
+    "node_anchor_position": "sensor position of the scan that opened the node (the reference for joining it)",
     "ply": "points in the odometry frame, metres",
     "trajectory_stamps": "time of the latest point of each scan (KISS-ICP deskews to the scan's end); "
                          "the header stamp when the scan has no per-point time",
@@ -83,16 +84,20 @@ def build_datagraph(
             stamps: list[int] = []
             poses: list[np.ndarray] = []
             read = 0
-            scans = iter(reader.scans(topic))
+            scans = _flag_time_spikes(reader.scans(topic))
             while True:
                 t0 = time.perf_counter()
-                scan = next(scans, None)
+                scan, spike = next(scans, (None, False))
                 t1 = time.perf_counter()
                 timings["decode"] += t1 - t0
                 if scan is None:
                     break
                 read += 1
-                reg = odom.register(scan)
+                # A scan stamped far ahead of its neighbours (a clock glitch): skip it, or every
+                # later scan would look out of time order.
+                reg = None if spike else odom.register(scan)
+                if spike:
+                    odom.stats.skipped_out_of_order += 1
                 t2 = time.perf_counter()
                 timings["register"] += t2 - t1
                 if reg is not None:
@@ -136,6 +141,22 @@ def build_datagraph(
                        timings=timings)
 
 
+def _flag_time_spikes(scans: Iterator[Any]) -> Iterator[tuple[Any, bool]]:
+    """(scan, is_spike) with one scan of lookahead. A spike is a scan stamped later than the scan after
+    it while that next scan is still in order with the scans before: dropping the spike restores the
+    order. (A scan stamped too EARLY is caught by ``Odometry.register``'s out-of-order check.)"""
+    last: int | None = None  # stamp of the last scan passed on as good
+    pending = next(scans, None)
+    for nxt in scans:
+        spike = pending.stamp_ns > nxt.stamp_ns and (last is None or nxt.stamp_ns > last)
+        if not spike:
+            last = pending.stamp_ns if last is None else max(last, pending.stamp_ns)
+        yield pending, spike
+        pending = nxt
+    if pending is not None:
+        yield pending, False
+
+
 def _reader_stats(reader: Any) -> dict[str, Any]:
     """The log reader's counts, JSON-ready: messages read, scans, decode failures (first few), empty."""
     st = reader.stats
@@ -158,8 +179,9 @@ def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom,
         visits = [[t0 / 1e9, t1 / 1e9] for t0, t1 in p.visits]
         nodes.append({
             "id": p.id,
-            "position": [round(float(v), 4) for v in p.position],
-            "orientation": [round(v, 6) for v in rotation_to_quaternion(p.pose[:3, :3])],
+            "position": [round(float(v), 4) for v in p.final_pose[:3, 3]],
+            "orientation": [round(v, 6) for v in rotation_to_quaternion(p.final_pose[:3, :3])],
+            "anchor_position": [round(float(v), 4) for v in p.position],
             "time_range": [min(v[0] for v in visits), max(v[1] for v in visits)],
             "visits": visits,
             "scans": p.scans,

@@ -56,6 +56,8 @@ class NodeRecord(BaseModel):
     @field_validator("ply")
     @classmethod
     def _relative_inside(cls, v: str) -> str:
+        if any(ord(c) < 32 or ord(c) == 127 for c in v):
+            raise ValueError(f"ply path {v!r} contains a control character (NUL, newline, ...)")
         p = Path(v)
         if p.is_absolute() or v.startswith(("/", "\\")) or ".." in p.parts or ":" in v:
             raise ValueError(f"ply path {v!r} must be relative to the store and stay inside it")
@@ -142,8 +144,15 @@ class Store:
             orientation=np.array(rec.orientation),
             points=points,
             content_hash=digest,
-            extra={"neighbours": sorted(self.graph.neighbors(node_id)), "scans": rec.scans},
+            extra={"neighbours": sorted(self.graph.neighbors(node_id)), "scans": rec.scans,
+                   "nearby_nodes": self.nearby_nodes(node_id)},
         )
+
+    def nearby_nodes(self, node_id: int, radius: float = 12.0) -> dict[int, list[float]]:
+        """Other nodes within ``radius`` m (horizontal) of this one: their snapshots overlap this one's."""
+        here = np.array(self.nodes[node_id].position[:2])
+        return {nid: list(rec.position) for nid, rec in self.nodes.items()
+                if nid != node_id and float(np.linalg.norm(np.array(rec.position[:2]) - here)) <= radius}
 
     def check_node(self, node_id: int) -> None:
         if node_id not in self.nodes:

@@ -1,0 +1,201 @@
+"""Bad topics and bad scans: clear errors for the topic choice; bad scans skipped, counted, never a crash."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import logwriters
+from conftest import BUILD_OPTS, TOPIC, assert_error, drive, leftovers, run_cli
+from logwriters import write_ros2_mcap
+
+N = 30
+
+
+@pytest.fixture(scope="module")
+def scans():
+    return drive(N)
+
+
+def _build(tmp_path, log, *extra):
+    out = tmp_path / "s.datagraph"
+    proc = run_cli("build", log, "-o", out, "--json", *BUILD_OPTS, *extra)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    graph = json.loads((out / "graph.json").read_text())["graph"]
+    return proc, json.loads(proc.stdout), graph
+
+
+def _refused(tmp_path, log, *words, extra=()):
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    proc = run_cli("build", log, "-o", out_dir / "s.datagraph", "-q", *extra)
+    line = assert_error(proc, 2, *words)
+    assert list(out_dir.iterdir()) == []
+    return line
+
+
+def _string_only_log(path):
+    from mcap_ros2.writer import Writer
+
+    with path.open("wb") as f:
+        w = Writer(f)
+        s = w.register_msgdef("std_msgs/msg/String", "string data")
+        for i in range(5):
+            w.write_message("/status", s, {"data": f"ok {i}"}, log_time=i * 1000)
+        w.finish()
+    return path
+
+
+# ------------------------------------------------------------------------------------- topics
+
+
+def test_no_pointcloud2_topic(tmp_path):
+    log = _string_only_log(tmp_path / "status.mcap")
+    _refused(tmp_path, log, "no sensor_msgs/PointCloud2 topic", "/status", "std_msgs/msg/String")
+
+
+def test_several_pointcloud2_topics_and_no_topic_option(tmp_path, scans):
+    log = write_ros2_mcap(tmp_path / "two.mcap", TOPIC, scans[:5], second_topic="/rear/points", second_scans=scans[:3])
+    _refused(tmp_path, log, "2 PointCloud2 topics", TOPIC, "/rear/points", "--topic")
+
+
+def test_several_pointcloud2_topics_pick_one_with_topic(tmp_path, scans):
+    log = write_ros2_mcap(tmp_path / "two.mcap", TOPIC, scans, second_topic="/rear/points", second_scans=scans[:3])
+    _, summary, graph = _build(tmp_path, log, "--topic", TOPIC)
+    assert graph["topic"] == TOPIC and summary["scans_read"] == N
+
+
+def test_topic_that_does_not_exist(tmp_path, scans):
+    log = write_ros2_mcap(tmp_path / "one.mcap", TOPIC, scans[:5], extra_topics=True)
+    _refused(tmp_path, log, "no topic /velodyne_points", TOPIC, extra=("--topic", "/velodyne_points"))
+
+
+def test_topic_that_is_not_pointcloud2(tmp_path, scans):
+    log = write_ros2_mcap(tmp_path / "one.mcap", TOPIC, scans[:5], extra_topics=True)
+    _refused(tmp_path, log, "/status is std_msgs/msg/String, not PointCloud2", TOPIC, extra=("--topic", "/status"))
+
+
+# ------------------------------------------------------------------------------ bad messages
+
+
+def test_messages_with_corrupted_data_length_are_skipped_and_counted(tmp_path, scans, monkeypatch):
+    bad = {scans[7][0], scans[19][0]}
+    real = logwriters.make_cloud
+
+    def short_data(scan, *a, **kw):
+        c = real(scan, *a, **kw)
+        if c.stamp_ns in bad:
+            c.data = c.data[: len(c.data) // 3]  # declares width*point_step, carries a third
+        return c
+
+    monkeypatch.setattr(logwriters, "make_cloud", short_data)
+    log = write_ros2_mcap(tmp_path / "corrupt.mcap", TOPIC, scans)
+    proc, summary, graph = _build(tmp_path, log)
+    reader = graph["scans"]["reader"]
+    assert reader["decode_failures"] == 2
+    assert [e["index"] for e in reader["decode_failure_examples"]] == [7, 19]
+    assert "shorter than declared" in reader["decode_failure_examples"][0]["reason"]
+    assert summary["scans_read"] == N - 2 and summary["scans_registered"] == N - 2
+    warn = [ln for ln in proc.stderr.splitlines() if "failed to decode" in ln]
+    assert warn and "2 message(s)" in warn[0] and "message 7" in warn[0]
+
+
+def test_empty_scans_are_skipped_and_counted(tmp_path, scans):
+    mixed = [(s, np.zeros((0, 3)), None) if i in (3, 4, 11) else (s, p, t) for i, (s, p, t) in enumerate(scans)]
+    log = write_ros2_mcap(tmp_path / "empty.mcap", TOPIC, mixed)
+    proc, summary, graph = _build(tmp_path, log)
+    assert graph["scans"]["reader"]["empty_scans"] == 3
+    assert summary["scans_registered"] == N - 3
+    assert "3 scan(s)" in proc.stderr and "no valid point" in proc.stderr
+
+
+def test_all_nan_scans_are_skipped_and_counted(tmp_path, scans):
+    mixed = [(s, np.full_like(p, np.nan), t) if i in (5, 6) else (s, p, t) for i, (s, p, t) in enumerate(scans)]
+    log = write_ros2_mcap(tmp_path / "nan.mcap", TOPIC, mixed)
+    _, summary, graph = _build(tmp_path, log)
+    assert graph["scans"]["reader"]["empty_scans"] == 2
+    assert summary["scans_registered"] == N - 2
+
+
+def test_scans_with_too_few_points_are_skipped_and_counted(tmp_path, scans):
+    mixed = [(s, p[:40], t[:40]) if i in (9, 10) else (s, p, t) for i, (s, p, t) in enumerate(scans)]
+    log = write_ros2_mcap(tmp_path / "few.mcap", TOPIC, mixed)
+    proc, summary, graph = _build(tmp_path, log)
+    assert graph["scans"]["skipped_too_few_points"] == 2
+    assert summary["scans_registered"] == N - 2
+    assert "2 with too few points" in proc.stderr
+
+
+def test_log_where_no_scan_can_be_registered_is_an_error_without_store(tmp_path, scans):
+    tiny = [(s, p[:20], t[:20]) for s, p, t in scans[:5]]
+    log = write_ros2_mcap(tmp_path / "tiny.mcap", TOPIC, tiny)
+    _refused(tmp_path, log, "could be registered", "5 read")
+    assert leftovers(tmp_path) == []
+
+
+def test_equal_per_point_timestamps_do_not_abort_kiss_icp(tmp_path, scans):
+    """KISS-ICP's deskew asserts (process abort) on all-equal times: every scan here has them."""
+    same = [(s, p, np.full(len(p), 0.05)) for s, p, t in scans]
+    log = write_ros2_mcap(tmp_path / "same.mcap", TOPIC, same)
+    _, summary, graph = _build(tmp_path, log)
+    assert summary["scans_registered"] == N
+    assert graph["scans"]["no_deskew_no_times"] + graph["scans"]["no_deskew_equal_times"] == N
+
+
+def test_almost_equal_per_point_timestamps_are_not_deskewed(tmp_path, scans):
+    """Spread below a microsecond (float32 ``time`` field): the odometry guard, not the decoder, catches it."""
+    near = [(s, p, 0.05 + (np.arange(len(p)) % 3) * 4e-9) for s, p, t in scans]
+    log = write_ros2_mcap(tmp_path / "near.mcap", TOPIC, near, layout="velodyne")
+    _, summary, graph = _build(tmp_path, log)
+    assert summary["scans_registered"] == N
+    assert graph["scans"]["no_deskew_equal_times"] == N
+
+
+def test_time_field_partially_nan(tmp_path, scans):
+    """Fewer usable per-point times than points: registered without deskew, not an IndexError."""
+    rng = np.random.default_rng(3)
+    holes = []
+    for s, p, t in scans:
+        t = t.copy()
+        t[rng.choice(len(t), len(t) // 4, replace=False)] = np.nan
+        holes.append((s, p, t))
+    log = write_ros2_mcap(tmp_path / "holes.mcap", TOPIC, holes, layout="velodyne")
+    _, summary, graph = _build(tmp_path, log)
+    assert summary["scans_registered"] == N
+    st = graph["scans"]
+    assert st["no_deskew_no_times"] + st["no_deskew_time_count_mismatch"] + st["no_deskew_equal_times"] == N
+
+
+def _restamp(monkeypatch, index, shift_ns):
+    """Shift the header stamp of message ``index`` only; log times stay in order (a clock glitch)."""
+    real = logwriters._plan
+
+    def plan(topic, scans, opts):
+        out = real(topic, scans, opts)
+        out[index][2].stamp_ns += shift_ns
+        return out
+
+    monkeypatch.setattr(logwriters, "_plan", plan)
+
+
+def test_scan_far_in_the_past_is_skipped_and_counted(tmp_path, scans, monkeypatch):
+    _restamp(monkeypatch, 12, -3600 * 10**9)
+    log = write_ros2_mcap(tmp_path / "past.mcap", TOPIC, scans)
+    proc, summary, graph = _build(tmp_path, log)
+    assert graph["scans"]["skipped_out_of_order"] == 1
+    assert summary["scans_registered"] == N - 1
+    assert "out of time order" in proc.stderr
+
+
+def test_scan_far_in_the_future_does_not_discard_the_rest(tmp_path, scans, monkeypatch):
+    """One scan stamped an hour ahead (a clock glitch) must cost that scan, not every scan after it."""
+    _restamp(monkeypatch, 12, 3600 * 10**9)
+    log = write_ros2_mcap(tmp_path / "future.mcap", TOPIC, scans)
+    proc, summary, graph = _build(tmp_path, log)
+    assert graph["scans"]["skipped_out_of_order"] == 1
+    assert summary["scans_registered"] == N - 1
+    assert graph["time_span"][1] - graph["time_span"][0] < 60
+    assert "out of time order" in proc.stderr

@@ -1,0 +1,53 @@
+"""Ctrl-C during `datagraph build`: the partial temporary store is removed, nothing appears, exit 130."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import time
+
+import pytest
+
+from conftest import BUILD_OPTS, CLI, TOPIC, clean_env, drive
+from logwriters import write_ros2_mcap
+
+
+@pytest.fixture(scope="module")
+def long_log(tmp_path_factory):
+    return write_ros2_mcap(tmp_path_factory.mktemp("long") / "long.mcap", TOPIC, drive(200, step=0.3))
+
+
+def _wait_for(pred, proc, limit_s=60.0):
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.02)
+    return False
+
+
+def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
+    out = tmp_path / "long.datagraph"
+    opts = [o for o in BUILD_OPTS if o != "-q"]
+    proc = subprocess.Popen([*CLI, "build", str(long_log), "-o", str(out), *opts],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env())
+    try:
+        def mid_way():  # the temporary folder exists and the first node cloud is written
+            tmps = [p for p in tmp_path.iterdir() if p.name.startswith(".long.datagraph.tmp-")]
+            return bool(tmps) and any((tmps[0] / "nodes").glob("*.ply"))
+
+        assert _wait_for(mid_way, proc), "the build ended before it was mid-way; use a longer log"
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    assert "interrupted" in stderr
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [], "the .tmp- folder must be removed"
+    assert stdout == ""

@@ -1,0 +1,71 @@
+"""Logs cut short (the recorder died): build from every complete message, warn, record truncated."""
+
+from __future__ import annotations
+
+import json
+import re
+
+from conftest import BUILD_OPTS, TOPIC, assert_error, leftovers, run_cli
+from logwriters import write_ros1_bag, write_ros2_mcap
+
+
+def _cut(src, dst, fraction):
+    data = src.read_bytes()
+    dst.write_bytes(data[: int(len(data) * fraction)])
+    return dst
+
+
+def _check_truncated_build(tmp_path, log, total):
+    out = tmp_path / "cut.datagraph"
+    proc = run_cli("build", log, "-o", out, "--json", *BUILD_OPTS)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["truncated"] is True
+    read = summary["scans_read"]
+    assert 0 < read < total
+    warnings = [ln for ln in proc.stderr.splitlines() if ln.startswith("warning:")]
+    cut = [w for w in warnings if "cut" in w or "ends" in w]
+    assert cut, proc.stderr
+    assert str(read) in cut[0], cut[0]  # how many scans were read
+    assert re.search(r"byte \d+|no index|before the end", cut[0]), cut[0]  # where the log ends
+    graph = json.loads((out / "graph.json").read_text())["graph"]
+    assert graph["truncated"] is True
+    assert graph["scans"]["read"] == read
+    assert leftovers(tmp_path) == []
+    return read
+
+
+def test_mcap_cut_mid_chunk_without_summary(tmp_path, hall_scans):
+    full = write_ros2_mcap(tmp_path / "full.mcap", TOPIC, hall_scans, chunk_size=600_000)
+    log = _cut(full, tmp_path / "cut.mcap", 0.6)
+    assert b"\x89MCAP0\r\n" not in log.read_bytes()[-8:]
+    read = _check_truncated_build(tmp_path, log, len(hall_scans))
+    assert read >= len(hall_scans) * 0.4  # every complete message before the cut, the cut chunk's too
+
+
+def test_topics_on_cut_mcap_counts_what_is_there(tmp_path, hall_scans):
+    full = write_ros2_mcap(tmp_path / "full.mcap", TOPIC, hall_scans, chunk_size=600_000)
+    log = _cut(full, tmp_path / "cut.mcap", 0.6)
+    proc = run_cli("topics", log, "--json")
+    assert proc.returncode == 0, proc.stderr
+    row = json.loads(proc.stdout.splitlines()[0])
+    assert row["topic"] == TOPIC and 0 < row["count"] < len(hall_scans)
+
+
+def test_ros1_bag_cut_short(tmp_path, hall_scans):
+    full = write_ros1_bag(tmp_path / "full.bag", TOPIC, hall_scans)
+    log = _cut(full, tmp_path / "cut.bag", 0.55)
+    read = _check_truncated_build(tmp_path, log, len(hall_scans))
+    assert read >= len(hall_scans) * 0.4
+
+
+def test_ros1_bag_cut_inside_its_header(tmp_path, hall_scans):
+    full = write_ros1_bag(tmp_path / "full.bag", TOPIC, hall_scans[:2])
+    log = tmp_path / "cut.bag"
+    log.write_bytes(full.read_bytes()[:20])  # the magic and a few bytes of the bag header record
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    proc = run_cli("build", log, "-o", out_dir / "s.datagraph", "-q")
+    assert_error(proc, 2, "cut.bag", "cut inside its header")
+    assert list(out_dir.iterdir()) == []
