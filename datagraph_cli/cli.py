@@ -434,6 +434,39 @@ def cache_clear(store: StoreArg) -> None:
     err.print(f"removed {removed} cached answer(s)")
 
 
+@app.command()
+def render(
+    store: StoreArg,
+    output: Annotated[Path, typer.Option("-o", "--output", help="PNG file to write")],
+    answers: Annotated[Optional[Path], typer.Option("--answers", help="the --json output of query-near/query-path: colour nodes by answer, mark start and routes")] = None,
+    node: Annotated[Optional[int], typer.Option("--node", help="render this node's views exactly as the LMM receives them")] = None,
+    size: Annotated[Optional[int], typer.Option("--size", help="pixels: long side of the map (1600) or each node view (512)")] = None,
+) -> None:
+    """Draw the datagraph as a top-down map (points, trajectory, nodes, edges, answers), or one node's views.
+
+    Example: [bold]datagraph query-near building.datagraph "person lying?" --node 0 --json > answers.jsonl && datagraph render building.datagraph -o map.png --answers answers.jsonl[/bold]
+    """
+    from .render import render_node_sheet, render_store_map
+    from .store import load_store
+
+    try:
+        st = load_store(store)
+        if node is not None:
+            if answers is not None:
+                raise InputError("--answers colours the map; it does not go with --node")
+            st.check_node(node)
+            img = render_node_sheet(st, node, size=size or 512)
+        else:
+            img, _ = render_store_map(st, answers=answers, size=size or 1600)
+        if output.suffix.lower() != ".png":
+            raise InputError(f"-o {output}: the picture is written as PNG; name it something.png")
+        output.parent.mkdir(parents=True, exist_ok=True)
+        img.save(output)
+    except DatagraphError as exc:
+        raise _fail(exc) from None
+    err.print(f"wrote {output} ({img.width}x{img.height})")
+
+
 def main() -> None:
     """Console-script entry point: no tracebacks for expected errors, exit 130 on Ctrl-C."""
     try:

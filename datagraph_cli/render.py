@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import io
+import json
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
@@ -84,6 +85,33 @@ def estimate_floor_ceiling(z: np.ndarray) -> tuple[float, float | None]:
     if zc - floor >= 1.6 and np.mean(z > zc + 0.15) < 0.02:
         ceiling = float(np.median(z[np.abs(z - zc) <= 0.05]))
     return floor, ceiling
+
+
+def heights_above_floor(p: np.ndarray) -> tuple[np.ndarray, float, float | None]:
+    """Heights of (N,3) points above the floor, with the floor fitted as a plane (odometry frames
+    tilt a little, and drift: over a 10 m snapshot the floor's z may change by several cm).
+    Returns (heights, floor z at the centre, ceiling z at the centre or None)."""
+    floor, ceiling = estimate_floor_ceiling(p[:, 2])
+    if len(p) < 100:
+        return p[:, 2] - floor, floor, ceiling
+    c = p[:, :2].mean(axis=0)
+    coef = np.array([0.0, 0.0, floor])
+    band = 0.12
+    for _ in range(3):
+        plane = (p[:, :2] - c) @ coef[:2] + coef[2]
+        sel = np.abs(p[:, 2] - plane) < band
+        if sel.sum() < 50:
+            break
+        A = np.column_stack([p[sel, :2] - c, np.ones(int(sel.sum()))])
+        coef, *_ = np.linalg.lstsq(A, p[sel, 2], rcond=None)
+        if np.hypot(coef[0], coef[1]) > 0.1:  # > ~6 deg: not a floor, keep the level estimate
+            coef = np.array([0.0, 0.0, floor])
+            break
+        band = 0.06
+    h = p[:, 2] - ((p[:, :2] - c) @ coef[:2] + coef[2])
+    if ceiling is not None:
+        ceiling = float(coef[2] + (ceiling - floor))
+    return h, float(coef[2]), ceiling
 
 
 def _yaw(orientation) -> float:
@@ -164,8 +192,7 @@ def png_bytes(img: Image.Image) -> bytes:
 def _prepare(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     p = p[np.isfinite(p).all(axis=1)]
-    floor, ceiling = estimate_floor_ceiling(p[:, 2])
-    h = p[:, 2] - floor
+    h, floor, ceiling = heights_above_floor(p)
     cut = (ceiling - floor - 0.2) if ceiling is not None else 2.3
     keep = h <= cut
     return p[keep], h[keep], floor
@@ -360,8 +387,7 @@ def render_map(
         if pts is None or len(pts) == 0:
             continue
         pts = np.asarray(pts, float)[::step]
-        floor, ceiling = estimate_floor_ceiling(pts[:, 2])
-        h = pts[:, 2] - floor
+        h, floor, ceiling = heights_above_floor(pts)
         cut = (ceiling - floor - 0.2) if ceiling is not None else 2.3
         keep = h <= cut
         xy_parts.append(pts[keep, :2])
@@ -466,3 +492,78 @@ def render_map(
             draw.ellipse([xx, yy, xx + 11, yy + 11], fill=c, outline=MARKER_OUTLINE)
             draw.text((xx + 15, yy - 1), label, fill=(0, 0, 0), font=small)
     return out, T
+
+
+# --------------------------------------------------------------------------------------------------
+# Store-level pictures (what `datagraph render` draws)
+
+
+def read_answers(path) -> tuple[dict[int, str], int | None, list[list[int]]]:
+    """Read the ``--json`` output of query-near / query-path: each node's status
+    (found / not_found / unknown / error), the start node (hop 0 of a near query) and the routes
+    (path lines grouped by route, in step order)."""
+    from .errors import InputError
+
+    status: dict[int, str] = {}
+    start = None
+    steps: dict[int, list[tuple[int, int]]] = {}
+    try:
+        lines = open(path, encoding="utf-8").read().splitlines()
+    except OSError as exc:
+        raise InputError(f"cannot read answers file {path}: {exc.strerror or exc}; pass the --json output of a query") from None
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:
+            raise InputError(f"{path} line {i} is not JSON; pass the --json output of query-near/query-path") from None
+        if not isinstance(row, dict) or "node" not in row:
+            continue  # route summaries and other records
+        node = int(row["node"])
+        if row.get("error"):
+            s = "error"
+        else:
+            s = {True: "found", False: "not_found"}.get(row.get("found"), "unknown")
+        # A node asked on several routes is coloured by its most telling answer.
+        rank = {"found": 3, "error": 2, "not_found": 1, "unknown": 0}
+        if rank[s] >= rank.get(status.get(node, "unknown"), 0):
+            status[node] = s
+        if row.get("hop") == 0 and "step" not in row:
+            start = node
+        if "step" in row:
+            steps.setdefault(int(row.get("route") or 0), []).append((int(row["step"]), node))
+    routes = [[n for _, n in sorted(v)] for _, v in sorted(steps.items())]
+    if routes and start is None:
+        start = routes[0][0]
+    return status, start, routes
+
+
+def render_store_map(store, *, answers=None, size: int = 1600) -> tuple[Image.Image, MapTransform]:
+    """The top-down map of a whole store, optionally coloured by a query's answers file."""
+    from .trajectory import read_tum
+
+    nodes = []
+    for nid, rec in store.nodes.items():
+        try:
+            pts, _ = store.load_points(nid)
+        except Exception:  # an unreadable node is still drawn as a marker
+            pts = np.zeros((0, 3))
+        nodes.append({"id": nid, "position": rec.position, "points": pts})
+    edges = [(e.source, e.target, e.kind) for e in store.data.edges]
+    traj_file = store.root / "trajectory.tum"
+    trajectory = read_tum(traj_file)[1][:, :3, 3] if traj_file.is_file() else None
+    status, start, routes = read_answers(answers) if answers else ({}, None, [])
+    return render_map(nodes, edges, trajectory, answers=status or None, start=start, routes=routes or None, size=size)
+
+
+def render_node_sheet(store, node_id: int, size: int = 512) -> Image.Image:
+    """The views of one node exactly as the LMM backends receive them, side by side in one image."""
+    snap = store.snapshot(node_id)
+    views = render_node_views(snap.points, snap.position, snap.orientation, size=size)
+    sheet = Image.new("RGB", (sum(v.width for _, v in views), max(v.height for _, v in views)), "white")
+    x = 0
+    for _, v in views:
+        sheet.paste(v, (x, 0))
+        x += v.width
+    return sheet
