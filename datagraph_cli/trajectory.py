@@ -84,9 +84,9 @@ def write_tum(path, stamps_ns, poses) -> None:
         raise InputError(f"{len(stamps)} stamps for {len(poses)} poses: pass one stamp per pose")
     lines = []
     for ns, T in zip(stamps, poses):
-        qx, qy, qz, qw = rotation_to_quaternion(T[:3, :3])
-        x, y, z = T[:3, 3]
-        lines.append(f"{_format_stamp(ns)} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}\n")
+        values = [*T[:3, 3], *rotation_to_quaternion(T[:3, :3])]
+        text = " ".join(f"{v:.9f}" for v in values).replace("-0.000000000", "0.000000000")
+        lines.append(f"{_format_stamp(ns)} {text}\n")
     Path(path).write_text("".join(lines))
 
 
@@ -123,6 +123,44 @@ def write_kitti(path, poses) -> None:
     poses = _as_poses(poses)
     lines = [" ".join(f"{v:.9e}" for v in T[:3, :4].reshape(-1)) + "\n" for T in poses]
     Path(path).write_text("".join(lines))
+
+
+def interpolate_poses(stamps_ns, poses, query_ns) -> np.ndarray:
+    """Poses at ``query_ns`` (int ns): linear in translation, slerp in rotation; clamped at the ends.
+
+    Use it to compare poses taken at different instants of a scan, e.g. KISS-ICP's (the end of
+    the sweep) with a ground truth at the header stamp (its start).
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    poses = _as_poses(poses)
+    if len(stamps) != len(poses) or len(stamps) == 0:
+        raise InputError(f"{len(stamps)} stamps for {len(poses)} poses: pass one stamp per pose")
+    if np.any(np.diff(stamps) <= 0):
+        raise InputError("trajectory stamps must be strictly increasing")
+    query = np.asarray(query_ns, dtype=np.int64).reshape(-1)
+    out = np.tile(np.eye(4), (len(query), 1, 1))
+    for k, q in enumerate(query):
+        i = int(np.clip(np.searchsorted(stamps, q, side="right") - 1, 0, max(0, len(stamps) - 2)))
+        if len(stamps) == 1 or q <= stamps[0]:
+            out[k] = poses[0] if q <= stamps[0] else poses[-1]
+            continue
+        if q >= stamps[-1]:
+            out[k] = poses[-1]
+            continue
+        a = float(q - stamps[i]) / float(stamps[i + 1] - stamps[i])
+        q0 = np.array(rotation_to_quaternion(poses[i][:3, :3]))
+        q1 = np.array(rotation_to_quaternion(poses[i + 1][:3, :3]))
+        if np.dot(q0, q1) < 0.0:
+            q1 = -q1
+        dot = min(1.0, float(np.dot(q0, q1)))
+        theta = np.arccos(dot)
+        if theta < 1e-9:
+            qa = q0
+        else:
+            qa = (np.sin((1 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
+        out[k][:3, :3] = quaternion_to_rotation(qa)
+        out[k][:3, 3] = (1 - a) * poses[i][:3, 3] + a * poses[i + 1][:3, 3]
+    return out
 
 
 def align_umeyama(src_xyz, dst_xyz, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:

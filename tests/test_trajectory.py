@@ -9,6 +9,7 @@ from datagraph_cli.errors import InputError
 from datagraph_cli.trajectory import (
     align_umeyama,
     ate_rmse,
+    interpolate_poses,
     quaternion_to_rotation,
     read_tum,
     rotation_to_quaternion,
@@ -160,3 +161,25 @@ def test_ate_measures_translation_error():
 def test_ate_rejects_mismatched_lengths():
     with pytest.raises(InputError):
         ate_rmse(np.tile(np.eye(4), (3, 1, 1)), np.tile(np.eye(4), (4, 1, 1)))
+
+
+def test_interpolate_poses_midpoint_and_clamping():
+    a = np.eye(4)
+    b = np.eye(4)
+    b[:3, :3] = _rot_z(np.pi / 2)
+    b[:3, 3] = [2.0, 0.0, 0.0]
+    poses = np.array([a, b])
+    out = interpolate_poses([100, 200], poses, [50, 100, 150, 200, 250])
+    assert np.allclose(out[0], a) and np.allclose(out[1], a)
+    assert np.allclose(out[2][:3, 3], [1.0, 0.0, 0.0])
+    assert np.allclose(out[2][:3, :3], _rot_z(np.pi / 4))
+    assert np.allclose(out[3], b) and np.allclose(out[4], b)
+    with pytest.raises(InputError):
+        interpolate_poses([200, 100], poses, [150])
+
+
+def test_write_tum_has_no_negative_zero(tmp_path):
+    T = np.eye(4)
+    T[0, 3] = -1e-13
+    write_tum(tmp_path / "t.tum", [1], T[None])
+    assert "-0.000000000" not in (tmp_path / "t.tum").read_text()

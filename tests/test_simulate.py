@@ -1,0 +1,273 @@
+"""The simulator and the committed sample log: determinism, layout, ground truth, scene, and that KISS-ICP tracks it."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.reader import read_ros2_messages
+
+from datagraph_cli.simulate import (
+    FRAME_ID,
+    TOPIC,
+    Scene,
+    build_scene,
+    cast_rays,
+    drive_path,
+    main,
+    plan_route,
+    simulate_log,
+)
+from datagraph_cli.trajectory import ate_rmse, interpolate_poses, read_tum
+
+SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
+SAMPLE_GT = SAMPLE_LOG.with_name("building_gt.tum")
+SAMPLE_SCENE = SAMPLE_LOG.with_name("building_scene.json")
+VELODYNE_FIELDS = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4), ("time", 18, 7)]
+CLOUD = np.dtype(
+    {"names": ["x", "y", "z", "intensity", "ring", "time"], "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"], "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 22}
+)
+
+
+def _raw_messages(path):
+    with open(path, "rb") as fh:
+        return [(ch.topic, msg.log_time, msg.data) for _, ch, msg in make_reader(fh).iter_messages()]
+
+
+def _decoded(path):
+    """(stamp_ns, points (N,3) f64, times (N,) f64, msg) per scan, decoded independently of datagraph."""
+    out = []
+    for m in read_ros2_messages(str(path), topics=[TOPIC]):
+        msg = m.ros_msg
+        cloud = np.frombuffer(msg.data, dtype=CLOUD)
+        pts = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float64)
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        out.append((stamp, pts, cloud["time"].astype(np.float64), cloud, msg, m.log_time_ns))
+    return out
+
+
+@pytest.fixture(scope="module")
+def sample():
+    if not SAMPLE_LOG.is_file():
+        pytest.fail(f"sample log missing: {SAMPLE_LOG} (regenerate it as sample_logs/README.md says)")
+    return _decoded(SAMPLE_LOG)
+
+
+def _register(pts, times, T0, T1, period=0.2):
+    """Points of one sweep into the ground-truth frame, each with the pose interpolated to its fire time."""
+    a = np.clip(times / period, 0.0, 1.0)
+    dR = T0[:3, :3].T @ T1[:3, :3]
+    angle = np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0))
+    axis = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
+    norm = np.linalg.norm(axis)
+    axis = axis / norm if norm > 1e-12 else np.array([0.0, 0.0, 1.0])
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    th = (a * angle)[:, None, None]
+    R = np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)  # (N,3,3) partial rotations
+    local = np.einsum("nij,nj->ni", R, pts)
+    return local @ T0[:3, :3].T + T0[:3, 3] + a[:, None] * (T1[:3, 3] - T0[:3, 3])
+
+
+# ------------------------------------------------------------------------------------------------
+# the simulator
+
+
+def test_same_seed_same_bytes_other_seed_differs(tmp_path):
+    a = simulate_log(tmp_path / "a" / "x.mcap", rooms=6, seed=3, columns=60, max_scans=12)
+    b = simulate_log(tmp_path / "b" / "x.mcap", rooms=6, seed=3, columns=60, max_scans=12)
+    c = simulate_log(tmp_path / "c" / "x.mcap", rooms=6, seed=4, columns=60, max_scans=12)
+    assert a.scans == b.scans == c.scans == 12
+    ma, mb, mc = _raw_messages(a.log_path), _raw_messages(b.log_path), _raw_messages(c.log_path)
+    assert ma == mb
+    assert [m[2] for m in ma] != [m[2] for m in mc]
+    assert a.gt_path.read_text() == b.gt_path.read_text()
+    assert a.scene_path.read_text() == b.scene_path.read_text()
+
+
+def test_cli_writes_the_three_files(tmp_path, capsys):
+    out = tmp_path / "x.mcap"
+    assert main([str(out), "--rooms", "6", "--columns", "40", "--max-scans", "5", "--seed", "1"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["scans"] == 5
+    assert out.is_file() and (tmp_path / "x_gt.tum").is_file() and (tmp_path / "x_scene.json").is_file()
+    assert main([str(out), "--rooms", "2"]) == 2  # one-line error, exit code of InputError
+
+
+@pytest.mark.parametrize("rooms,laps", [(6, 2), (8, 1), (30, 1)])
+def test_the_robot_never_drives_into_anything(rooms, laps):
+    scene, plan = build_scene(rooms, np.random.default_rng([7, 1]))
+    drive = drive_path(plan_route(plan, laps))
+    xy = np.stack([drive.x, drive.y], axis=1)[::10]  # every 0.1 s
+    low = scene.bmin[:, 2] < 1.0  # anything the chassis could touch
+    lo, hi = scene.bmin[low, :2] - 0.2, scene.bmax[low, :2] + 0.2
+    touching = np.all((xy[:, None] > lo[None]) & (xy[:, None] < hi[None]), axis=2)
+    assert not touching.any()
+    c = scene.cyl
+    assert (np.hypot(xy[:, None, 0] - c[None, :, 0], xy[:, None, 1] - c[None, :, 1]) > c[None, :, 2] + 0.2).all()
+    assert np.abs(drive.v).max() <= 1.0 + 1e-9 and np.abs(drive.w).max() <= 0.6 + 1e-9
+    # every visited room is entered at least 1.5 m past its door
+    for room in plan.visited:
+        r = scene.rooms[room]
+        inside = (xy[:, 0] > r["world_min"][0]) & (xy[:, 0] < r["world_max"][0])
+        inside &= (xy[:, 1] > r["world_min"][1] + 1.5) & (xy[:, 1] < r["world_max"][1] - 1.5)
+        assert inside.any(), r["name"]
+
+
+@pytest.mark.parametrize("rooms", [7, 8])
+def test_the_building_is_closed_every_beam_returns(tmp_path, rooms):
+    res = simulate_log(tmp_path / "x.mcap", rooms=rooms, seed=2, columns=90, max_scans=40)
+    assert res.points == res.scans * 16 * 90
+
+
+def test_ray_caster_against_known_geometry():
+    scene = Scene()
+    scene.box((4.0, -1.0, 0.0), (5.0, 1.0, 2.0))
+    scene.tile = 1
+    scene.box((-3.0, -1.0, 0.0), (-2.0, 1.0, 2.0))
+    scene.cylinder(0.0, 6.0, 0.5, 0.0, 1.0, 140)
+    scene.freeze()
+    o = np.array([[0.0, 0.0, 1.0]] * 5)
+    d = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, 0, -1.0], [0, -1.0, 0]])
+    r, inten = cast_rays(scene, o, d, max_range=100.0)
+    assert r[0] == pytest.approx(4.0)  # box face
+    assert r[1] == pytest.approx(2.0)  # the other tile
+    assert r[2] == pytest.approx(5.5)  # cylinder side (z = 1.0 is its top edge)
+    assert r[3] == pytest.approx(1.0)  # floor
+    assert math.isinf(r[4])  # nothing there (no walls in this scene, ceiling not hit horizontally)
+    assert inten[2] == 140
+    r2, _ = cast_rays(scene, o[:1], d[:1], max_range=3.0)
+    assert math.isinf(r2[0])  # beyond max range: no return
+
+
+# ------------------------------------------------------------------------------------------------
+# the committed sample log
+
+
+def test_sample_log_size_and_figures():
+    assert SAMPLE_LOG.stat().st_size < 14 * 1024 * 1024
+    doc = json.loads(SAMPLE_SCENE.read_text())
+    assert doc["summary"]["bytes"] == SAMPLE_LOG.stat().st_size
+
+
+def test_sample_log_layout(sample):
+    with open(SAMPLE_LOG, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert {ch.topic for ch in summary.channels.values()} == {TOPIC}
+    assert all(ch.message_encoding == "cdr" for ch in summary.channels.values())
+    assert {s.name for s in summary.schemas.values()} == {"sensor_msgs/msg/PointCloud2"}
+    assert all(c.compression == "zstd" for c in summary.chunk_indexes)
+    assert 150 <= len(sample) <= 450
+    prev = None
+    for stamp, pts, times, cloud, msg, log_time in sample:
+        assert msg.header.frame_id == FRAME_ID
+        assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [(n, o, d, 1) for n, o, d in VELODYNE_FIELDS]
+        assert msg.height == 1 and msg.is_dense and not msg.is_bigendian
+        assert msg.point_step == 22 and msg.row_step == 22 * msg.width == len(msg.data)
+        assert msg.width > 1500
+        assert np.isfinite(pts).all()
+        rng = np.linalg.norm(pts, axis=1)
+        assert rng.min() >= 0.3 and rng.max() <= 100.0
+        assert set(np.unique(cloud["ring"])) <= set(range(16)) and len(np.unique(cloud["ring"])) >= 14
+        assert times.min() >= 0.0 and times.max() < 0.2  # seconds after the header stamp, one 5 Hz sweep
+        assert times.max() > 0.15  # spread across the sweep, not all equal
+        assert stamp + 0.2e9 <= log_time < stamp + 0.3e9  # recorded after the sweep ends
+        assert prev is None or stamp > prev
+        prev = stamp
+        # ring <-> elevation is the VLP-16's: ring r at -15 + 2r degrees
+        el = np.degrees(np.arcsin(pts[:, 2] / rng))
+        assert np.abs(el - (-15.0 + 2.0 * cloud["ring"])).max() < 0.01
+
+
+def test_sample_ground_truth_one_pose_per_scan(sample):
+    stamps, poses = read_tum(SAMPLE_GT)
+    assert stamps.tolist() == [s[0] for s in sample]
+    assert np.allclose(poses[0], np.eye(4), atol=1e-8)  # in the first scan's frame
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    assert steps.max() <= 1.0 * 0.2 + 1e-3  # top speed 1 m/s at 5 Hz
+    length = steps.sum()
+    assert 40.0 < length < 130.0
+
+
+def test_sample_scene_objects_are_where_the_points_are(sample):
+    """Register the scans with the ground truth: the person and cylinders are hit, the empty room has nothing in it."""
+    doc = json.loads(SAMPLE_SCENE.read_text())
+    objects = doc["objects"]
+    labels = [o["label"] for o in objects]
+    assert labels.count("person_lying") == 1
+    assert 2 <= labels.count("gas_cylinder") <= 3
+    for label in ("table", "chair", "shelf", "door_frame"):
+        assert label in labels
+    empty = [r for r in doc["rooms"] if r["empty"] and r["visited"]]
+    assert empty and not [o for o in objects if o["room"] == empty[0]["index"] and o["label"] != "door"]
+    assert doc["ceiling_z"]["world"] - doc["floor_z"]["world"] == pytest.approx(2.8)
+
+    _, gt = read_tum(SAMPLE_GT)
+    cloud = np.concatenate([_register(pts, times, gt[k], gt[k + 1]) for k, (_, pts, times, *_) in enumerate(sample[:-1]) if k % 2 == 0])
+    T_wf = np.array(doc["frames"]["T_world_first_scan"])
+    world = cloud @ T_wf[:3, :3].T + T_wf[:3, 3]  # points in the building frame
+
+    def mask(lo, hi):
+        return np.all((world >= np.asarray(lo)) & (world <= np.asarray(hi)), axis=1)
+
+    def inside(lo, hi):
+        return int(mask(lo, hi).sum())
+
+    for obj in objects:
+        if obj["label"] in ("person_lying", "gas_cylinder"):
+            c, s = np.array(obj["world_center"]), np.array(obj["world_size"])
+            assert inside(c - s / 2 - 0.05, c + s / 2 + 0.05) > 200, obj  # measured 708-2908
+            # the first-scan-frame centre is the world centre moved into that frame
+            assert np.allclose(np.linalg.inv(T_wf) @ [*c, 1.0], [*obj["center"], 1.0], atol=1e-3)
+    room = empty[0]
+    lo = np.array(room["world_min"]) + [0.25, 0.25, 0.15]
+    hi = np.array(room["world_max"]) - [0.25, 0.25, 0.15]
+    # nothing between floor, walls and ceiling but the open door leaf
+    (leaf,) = [o for o in objects if o["room"] == room["index"] and o["label"] == "door"]
+    c, sz = np.array(leaf["world_center"]), np.array(leaf["world_size"])
+    stray = mask(lo, hi) & ~mask(c - sz / 2 - 0.1, c + sz / 2 + 0.1)
+    assert int(stray.sum()) == 0
+    assert inside(np.array(room["world_min"]) - [0, 0, 0.1], np.array(room["world_max"]) + [0, 0, 0.1]) > 1000  # but walls seen
+
+
+# ------------------------------------------------------------------------------------------------
+# KISS-ICP on the sample log
+
+# Measured on the committed sample (371 scans, 45.6 m) with these settings (voxel 0.3 m, max_range
+# 30 m, min_range 0.4 m; poses compared at the end of each sweep, the instant KISS-ICP reports):
+# ATE 0.062 m with deskew, 0.133 m without. Seeds 1-3 of the same generator: 0.060-0.073 m and
+# 0.107-0.134 m; voxel 0.4 / 0.5 m: 0.063 / 0.083 m with deskew. The bounds leave ~2x head room for
+# platform differences and still catch a lost track (ATE > 1 m) or a scan locked onto the beam
+# pattern (path far too short).
+ATE_BOUND = {True: 0.2, False: 0.3}
+
+
+@pytest.mark.parametrize("deskew", [True, False], ids=["deskew", "no-deskew"])
+def test_kiss_icp_tracks_the_sample_log(sample, deskew):
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    cfg = load_config(None)
+    cfg.data.max_range = 30.0
+    cfg.data.min_range = 0.4
+    cfg.data.deskew = deskew
+    cfg.mapping.voxel_size = 0.3
+    odom = KissICP(config=cfg)
+    poses, ends = [], []
+    for stamp, pts, times, *_ in sample:
+        odom.register_frame(pts, times if deskew else np.array([]))
+        poses.append(odom.last_pose.copy())
+        ends.append(stamp + int(round(times.max() * 1e9)))  # KISS-ICP's pose is the sweep's end
+    poses = np.array(poses)
+    gt_stamps, gt = read_tum(SAMPLE_GT)
+    gt_end = interpolate_poses(gt_stamps, gt, ends)
+    ate = ate_rmse(poses, gt_end)
+    assert ate < ATE_BOUND[deskew], f"ATE {ate:.3f} m"
+    # really tracking: the estimated path is about as long as the true one (a lock-on reports ~0 motion)
+    est_len = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()
+    gt_len = np.linalg.norm(np.diff(gt_end[:, :3, 3], axis=0), axis=1).sum()
+    assert 0.95 * gt_len < est_len < 1.25 * gt_len
+    assert np.linalg.norm(poses[-1, :3, 3] - gt_end[-1, :3, 3]) < 0.5  # back at the start, little drift
