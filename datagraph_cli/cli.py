@@ -206,9 +206,28 @@ def info(
     if as_json:
         _emit_json(summary)
         return
+    scans = summary.get("scans") or {}
+    skipped = {k[len("skipped_"):]: v for k, v in scans.items() if k.startswith("skipped_") and v}
+    log = summary.get("log") or {}
+    t0, t1 = summary.get("time_span") or (None, None)
+    rows = [
+        ("nodes", str(summary["nodes"])),
+        ("edges", f"{summary['edges']} ({', '.join(f'{v} {k}' for k, v in summary['edges_by_kind'].items()) or 'none'})"),
+        ("components", str(summary["components"])),
+        ("node extent", " x ".join(f"{v:.1f}" for v in summary["extent_m"]) + " m"),
+        ("path length", f"{summary['path_length_m']:.1f} m" if summary.get("path_length_m") is not None else "?"),
+        ("scans", f"{scans.get('read', '?')} read, {scans.get('registered', '?')} registered"
+                  + (f", skipped: {', '.join(f'{v} {k}' for k, v in skipped.items())}" if skipped else "")),
+        ("time span", f"{t0:.3f} - {t1:.3f} s ({summary.get('duration_s') or 0:.1f} s)" if t0 is not None else "?"),
+        ("log", f"{log.get('path', '?')} (sha256 {str(log.get('sha256', ''))[:12]})"),
+        ("topic", str(summary.get("topic"))),
+        ("points", f"{summary['points']} in node snapshots"),
+        ("truncated", "yes: built from the complete messages before the cut" if summary.get("truncated") else "no"),
+        ("format", f"store format {summary.get('format_version')}, datagraph {summary.get('datagraph_version')}"),
+    ]
     table = Table("field", "value", title=str(store), show_header=False)
-    for k, v in summary.items():
-        table.add_row(k, v if isinstance(v, str) else json.dumps(v, default=_json_default))
+    for k, v in rows:
+        table.add_row(k, v)
     out.print(table)
 
 

@@ -1,0 +1,168 @@
+"""End to end on the bundled sample log: build with real KISS-ICP, check against ground truth, query.
+
+The sample log is a simulated building (see sample_logs/README.md); its ground-truth trajectory and
+scene description (object positions in the odometry frame) sit beside it.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from conftest import SAMPLE_LOG
+from datagraph_cli import build_datagraph, load_store
+from datagraph_cli.trajectory import ate_rmse, interpolate_poses, read_tum
+
+CLI = [sys.executable, "-m", "datagraph_cli.cli"]
+GT = SAMPLE_LOG.with_name("building_gt.tum")
+SCENE = SAMPLE_LOG.with_name("building_scene.json")
+
+# A direct KISS-ICP run on this log with the same settings (kiss-icp 1.3.0, voxel 0.3 m, range
+# 0.4-30 m, deskew; see sample_logs/README.md) reaches an ATE of about 0.06 m after SE(3) alignment.
+# The build feeds KISS-ICP the same scans, so its trajectory must be as good; the bound leaves room
+# for TBB's nondeterministic reductions across machines, not for a worse pipeline.
+ATE_BOUND_M = 0.15
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sample") / "building.datagraph"
+    result = build_datagraph(SAMPLE_LOG, out)
+    return result, load_store(out)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return json.loads(SCENE.read_text())
+
+
+def _run(*args):
+    r = subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=300)
+    assert "Traceback" not in r.stderr, r.stderr
+    return r
+
+
+def test_trajectory_matches_ground_truth(built):
+    result, store = built
+    stamps, poses = read_tum(store.root / "trajectory.tum")
+    gt_stamps, gt_poses = read_tum(GT)
+    assert len(stamps) == result.scans_registered == len(gt_stamps)
+    # Our poses are at each scan's latest point; the ground truth at the header stamps.
+    gt_at = interpolate_poses(gt_stamps, gt_poses, stamps)
+    ate = ate_rmse(poses, gt_at)
+    assert ate < ATE_BOUND_M, f"ATE {ate:.3f} m"
+    gt_len = float(np.linalg.norm(np.diff(gt_poses[:, :3, 3], axis=0), axis=1).sum())
+    assert abs(result.path_length_m - gt_len) / gt_len < 0.12
+    kitti = (store.root / "trajectory.kitti").read_text().splitlines()
+    assert len(kitti) == len(stamps) and len(kitti[0].split()) == 12
+
+
+def test_every_node_is_a_real_local_snapshot(built):
+    _, store = built
+    budget = store.meta["segmentation"]["max_points_per_node"]
+    for nid, rec in store.nodes.items():
+        pts, digest = store.load_points(nid)
+        assert 1000 < len(pts) == rec.points <= budget
+        assert digest == rec.content_hash
+        horiz = np.hypot(*(pts[:, :2] - np.array(rec.position[:2])).T)
+        assert np.median(horiz) < 5.0 and horiz.max() < 5.0 + 2 * 3.0 + 1e-3
+        assert rec.scans > 0 and rec.time_range[0] <= rec.time_range[1]
+
+
+def test_graph_connected_and_revisits_merged(built, scene):
+    result, store = built
+    g = store.graph
+    assert nx.is_connected(g)
+    assert {d["kind"] for _, _, d in g.edges(data=True)} <= {"traversed", "proximity"}
+    # The robot drives the corridor out and back: cut into fresh 3 m places it would make about
+    # path / 3 nodes; merged revisits make far fewer, and corridor places hold two visits or more.
+    assert result.nodes < 0.7 * result.path_length_m / 3.0
+    revisited = [n for n in store.nodes.values() if len(n.visits) >= 2]
+    assert len(revisited) >= 3
+    pos = np.array([n.position for n in store.nodes.values()])
+    d = np.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=-1) + np.eye(len(pos)) * 99
+    assert d.min() > 1.0  # no place duplicated on the way back
+    # Every room the robot entered got a node of its own inside it.
+    for room in scene["rooms"]:
+        if room["visited"]:
+            lo, hi = np.array(room["min"][:2]), np.array(room["max"][:2])
+            assert any(((p[:2] > lo) & (p[:2] < hi)).all() for p in pos), room["name"]
+
+
+def test_store_reloads_through_networkx_and_info(built):
+    _, store = built
+    data = json.loads((store.root / "graph.json").read_text())
+    g = nx.node_link_graph(data, edges="edges")
+    assert sorted(g.nodes) == sorted(store.nodes)
+    assert data["graph"]["topic"] == "/velodyne_points" and data["graph"]["truncated"] is False
+    info = json.loads(_run("info", store.root, "--json").stdout)
+    assert info["nodes"] == len(store.nodes) and info["components"] == 1
+
+
+def _nearest_node(store, xy):
+    return min(store.nodes, key=lambda n: np.hypot(*(np.array(store.nodes[n].position[:2]) - xy)))
+
+
+def test_person_lying_in_corridor_found_at_its_node_from_far_away(built, scene):
+    _, store = built
+    person = next(o for o in scene["objects"] if o["label"] == "person_lying")
+    target = _nearest_node(store, np.array(person["center"][:2]))
+    start = 0
+    hops = nx.shortest_path_length(store.graph, start, target)
+    assert hops >= 3, "the start must be several hops from the person"
+    r = _run("query-near", store.root, "is there a person lying on the floor?", "--node", start,
+             "--stop-on-found", "--json", "--no-cache")
+    assert r.returncode == 0, r.stderr
+    rows = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [row["hop"] for row in rows] == sorted(row["hop"] for row in rows)
+    assert all(row["found"] is False for row in rows[:-1])
+    assert rows[-1]["found"] is True and rows[-1]["node"] == target
+    assert rows[-1]["backend"] == "builtin" and len(rows) < len(store.nodes) + 1
+    assert "stopped: found" in r.stderr
+
+
+def _node_inside(store, room):
+    lo, hi = np.array(room["min"][:2]), np.array(room["max"][:2])
+    inside = [n for n, rec in store.nodes.items() if ((np.array(rec.position[:2]) > lo) & (np.array(rec.position[:2]) < hi)).all()]
+    assert inside, f"no node inside room {room['name']}"
+    return inside[0]
+
+
+def test_empty_room_reports_no_objects(built, scene):
+    _, store = built
+    room = next(r for r in scene["rooms"] if r["empty"] and r["visited"])
+    node = _node_inside(store, room)
+    r = _run("query-path", store.root, "how many objects are there?", "--path", node, "--json", "--no-cache")
+    row = json.loads(r.stdout.splitlines()[0])
+    assert row["node"] == node and row["found"] is False, row["answer"]
+
+
+def test_gas_cylinder_room_shows_standing_cylinders(built, scene):
+    _, store = built
+    room = next(r for r in scene["rooms"] if r["gas_cylinders"])
+    node = _node_inside(store, room)
+    r = _run("query-path", store.root, "any vertical cylinder taller than 1 m?", "--path", node, "--json", "--no-cache")
+    row = json.loads(r.stdout.splitlines()[0])
+    assert row["found"] is True, row["answer"]
+    cyl = [o for o in scene["objects"] if o["label"] == "gas_cylinder"]
+    centre = np.mean([o["center"][:2] for o in cyl], axis=0)
+    objs = row["details"]["measurements"]["objects"]
+    near = [o for o in objs if o["in_node_area"] and np.hypot(*(np.array(o["centre"][:2]) - centre)) < 0.6]
+    assert near and all(1.0 < o["height"] < 1.8 for o in near)
+
+
+def test_render_map_and_node_views_of_the_sample(built, tmp_path):
+    from PIL import Image
+
+    _, store = built
+    answers = tmp_path / "a.jsonl"
+    r = _run("query-near", store.root, "is there a person lying on the floor?", "--node", 0, "--json")
+    answers.write_text(r.stdout)
+    assert _run("render", store.root, "-o", tmp_path / "map.png", "--answers", answers).returncode == 0
+    assert _run("render", store.root, "--node", 0, "-o", tmp_path / "n.png").returncode == 0
+    assert Image.open(tmp_path / "map.png").width == 1600 and Image.open(tmp_path / "n.png").size == (1024, 512)
