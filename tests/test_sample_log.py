@@ -156,13 +156,38 @@ def test_gas_cylinder_room_shows_standing_cylinders(built, scene):
     assert near and all(1.0 < o["height"] < 1.8 for o in near)
 
 
-def test_render_map_and_node_views_of_the_sample(built, tmp_path):
+def test_render_map_colours_the_found_node_and_node_views(built, tmp_path):
     from PIL import Image
+
+    from datagraph_cli.render import ANSWER_COLOURS, render_store_map
 
     _, store = built
     answers = tmp_path / "a.jsonl"
     r = _run("query-near", store.root, "is there a person lying on the floor?", "--node", 0, "--json")
     answers.write_text(r.stdout)
+    rows = [json.loads(line) for line in r.stdout.splitlines()]
+    found = [row["node"] for row in rows if row["found"] is True]
+    not_found = [row["node"] for row in rows if row["found"] is False]
+    assert found and not_found
+    img, T = render_store_map(store, answers=answers)
+    for node, colour in [(found[0], "found"), (not_found[0], "not_found")]:
+        px, py = T.world_to_pixel(store.nodes[node].position[:2])
+        assert img.getpixel((int(round(px)), int(round(py))))[:3] == ANSWER_COLOURS[colour]
     assert _run("render", store.root, "-o", tmp_path / "map.png", "--answers", answers).returncode == 0
+    assert Image.open(tmp_path / "map.png").size == img.size
     assert _run("render", store.root, "--node", 0, "-o", tmp_path / "n.png").returncode == 0
-    assert Image.open(tmp_path / "map.png").width == 1600 and Image.open(tmp_path / "n.png").size == (1024, 512)
+    assert Image.open(tmp_path / "n.png").size == (1024, 512)
+
+
+def test_save_views_keeps_what_the_model_saw(built, tmp_path):
+    from PIL import Image
+
+    _, store = built
+    views = tmp_path / "views"
+    r = _run("query-path", store.root, "how high is the ceiling?", "--path", "0,1", "--save-views", views,
+             "--lmm-image-size", 256, "--no-cache", "--json")
+    assert r.returncode == 0, r.stderr
+    files = sorted(p.name for p in views.iterdir())
+    assert files == ["node00000_oblique.png", "node00000_top.png", "node00001_oblique.png", "node00001_top.png"]
+    img = Image.open(views / "node00001_top.png")
+    assert img.size == (256, 256) and len(np.unique(np.asarray(img.convert("RGB")).reshape(-1, 3), axis=0)) > 10
