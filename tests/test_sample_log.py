@@ -191,3 +191,24 @@ def test_save_views_keeps_what_the_model_saw(built, tmp_path):
     assert files == ["node00000_oblique.png", "node00000_top.png", "node00001_oblique.png", "node00001_top.png"]
     img = Image.open(views / "node00001_top.png")
     assert img.size == (256, 256) and len(np.unique(np.asarray(img.convert("RGB")).reshape(-1, 3), axis=0)) > 10
+
+
+def test_query_order_on_the_built_store_is_networkx_bfs(built):
+    from datagraph_cli.traverse import plan_near
+
+    _, store = built
+    g = store.graph
+    for start in g.nodes:
+        plan = plan_near(g, start)
+        hops = nx.single_source_shortest_path_length(g, start)
+        dist = nx.single_source_dijkstra_path_length(g, start, weight="distance_m")
+        assert [v.node for v in plan.visits] == sorted(hops, key=lambda v: (hops[v], round(dist[v], 6), v))
+        metric = plan_near(g, start, order="metric")
+        assert [v.distance_m for v in metric.visits] == sorted(v.distance_m for v in metric.visits)
+
+
+def test_topics_lists_the_sample_log(tmp_path):
+    r = _run("topics", SAMPLE_LOG, "--json")
+    assert r.returncode == 0
+    rows = [json.loads(line) for line in r.stdout.splitlines()]
+    assert rows == [{"topic": "/velodyne_points", "type": "sensor_msgs/msg/PointCloud2", "count": 371, "encoding": "cdr"}]
