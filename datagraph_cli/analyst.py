@@ -37,6 +37,10 @@ WALL_MIN_LENGTH = 2.4  # m: straight runs at least this long are walls (a lying 
 THIN = 0.25  # m: thin sparse footprints beside structure are wall remnants (as is anything >= 1.9 m high there)
 PANEL_WIDTH = 0.3  # m: thin, >= 0.9 m long and >= 1 m high footprints are wall segments
 # (a box taller than the sensor shows only its facing side: a thin footprint alone is no wall)
+WALL_BAND = 0.22  # m either side of a fitted wall line: wall (thickened by noise and drift)
+WALL_EXTEND = 0.4  # m: wall lines are prolonged this far past their ends (corners, jambs)
+BOUNDARY = 0.3  # m: components with most cells this close to never-observed space are walls
+BOUNDARY_WIDTH = 0.35  # m: ... if they are this thin (what hides the space behind a box is the box)
 MIN_CEILING_ABOVE_FLOOR = 1.6  # m
 AREA_CUT = 0.55  # m: openings narrower than 2 x this (doors) separate the node's area from the next
 
@@ -270,14 +274,17 @@ def _fit_floor(p: np.ndarray, z0: float) -> np.ndarray:
 # Step 3: structure (walls)
 
 
-def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> np.ndarray:
-    """Boolean per cell (centres (K,2) m, column heights (K,)): on a wall line.
+def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tuple[np.ndarray, list, float | None]:
+    """Boolean per cell (centres (K,2) m, column heights (K,)): on a wall line; the wall pieces found,
+    each (cos, sin, rho, s_lo, s_hi): points with x cos + y sin = rho, s = -x sin + y cos; and the
+    walls' main direction (normal angle mod 90, degrees; None without walls).
 
     A wall line is a straight run >= ``min_length`` (gaps <= 0.25 m), or pieces >= 0.6 m on one line
     whose columns stand >= 0.8 m high (median), with door-sized gaps (<= 1.2 m) between them."""
     on_wall = np.zeros(len(cells), dtype=bool)
+    lines: list[tuple[float, float, float, float, float]] = []
     if len(cells) < min_length / CELL * 0.5:
-        return on_wall
+        return on_wall, lines, None
     thetas = np.deg2rad(np.arange(0, 180, 1.0))
     cos, sin = np.cos(thetas), np.sin(thetas)
     rbin = 0.05
@@ -289,6 +296,7 @@ def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> n
     nr = int(ri_all.max()) - off + 1
     flat_all = (ri_all - off) + np.arange(T) * nr  # (K, T) accumulator bins of each cell
     acc = np.bincount(flat_all.ravel(), minlength=T * nr)
+    meta: list[tuple[int, bool, np.ndarray]] = []  # per piece: angle index, pieces across gaps?, cells
     for _ in range(60):
         free = ~on_wall
         if free.sum() < min_votes:
@@ -326,26 +334,67 @@ def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> n
                         if len(gs) * CELL / max(gs[-1] - gs[0], CELL) >= 0.5:
                             on_wall[gi] = True
                             found = True
+                            rho = float(np.median(cells[gi, 0] * cos[t] + cells[gi, 1] * sin[t]))
+                            lines.append((float(cos[t]), float(sin[t]), rho, float(gs[0]), float(gs[-1])))
+                            meta.append((t, len(group) > 1, gi))
             group = [(rs, ri)] if rs is not None else []
         if found:
             taken = on_wall & ~was_wall
             acc -= np.bincount(flat_all[taken].ravel(), minlength=T * nr)
         else:
             acc[best] = 0  # no wall on this line: do not try it again
-    return on_wall
+    if not lines:
+        return on_wall, lines, None
+    # Walls of a building run along two perpendicular directions. Pieces joined across gaps on a line
+    # off those directions are rows of objects (cylinders, chairs) lined up by chance, not a wall.
+    lengths = np.array([ln[4] - ln[3] for ln in lines])
+    ang = np.array([mt[0] for mt in meta]) % 90
+    votes = np.bincount(ang, weights=lengths, minlength=90)
+    votes = votes + np.roll(votes, 1) + np.roll(votes, -1)
+    dom = int(np.argmax(votes))
+    keep = []
+    for k, (t, grouped, gi) in enumerate(meta):
+        dev = abs((t - dom + 45) % 90 - 45)
+        # off-axis lines: joined pieces, or a shallow diagonal through thick walls and a corner
+        if dev > 4 and (grouped or dev < 20):
+            on_wall[gi] = False
+        else:
+            keep.append(lines[k])
+    return on_wall, keep, float(dom)
+
+
+def _door_leaf(o: "ObjectInfo", touches: bool, wall_dir: float | None) -> bool:
+    """A thin panel >= 0.5 m long and >= 0.9 m high standing out from a wall at right angles (an open
+    door leaf, a wall stub): structure."""
+    if not touches or wall_dir is None or o.width > PANEL_WIDTH or o.length < 0.5 or o.height < 0.9:
+        return False
+    dev = abs((o.yaw_deg - wall_dir + 45) % 90 - 45)  # yaw vs the wall normals (mod 90)
+    return dev <= 15
+
+
+def _near_lines(xy: np.ndarray, lines: list, tol: float, extend: float) -> np.ndarray:
+    """Boolean per cell centre (K,2): within ``tol`` of a wall piece (``_hough_walls``) prolonged by ``extend``."""
+    out = np.zeros(len(xy), dtype=bool)
+    for c, s_, rho, lo, hi in lines:
+        d = np.abs(xy[:, 0] * c + xy[:, 1] * s_ - rho)
+        sv = -xy[:, 0] * s_ + xy[:, 1] * c
+        out |= (d <= tol) & (sv >= lo - extend) & (sv <= hi + extend)
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
 # Step 4: objects
 
 
-def _split_columns(pts: np.ndarray, h: np.ndarray) -> list[np.ndarray] | None:
+def _split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = None) -> list[np.ndarray] | None:
     """Split a tall object along its long side into >= 2 similar columns (a row of cylinders), else None.
 
     Cuts where the surface facing the sensor recedes by >= 8 cm between two bulges (the gap between
-    round columns) or where >= 5 cm along the side holds (almost) no points.
+    round columns; ``context`` (M,2): other points around the object, e.g. the wall seen through the
+    gaps, count for the surface) or where >= 5 cm along the side holds (almost) no points.
     """
-    xy = pts[:, :2] - pts[:, :2].mean(axis=0)
+    mu = pts[:, :2].mean(axis=0)
+    xy = pts[:, :2] - mu
     _, v = np.linalg.eigh(np.cov(xy.T))
     s, t = xy @ v[:, 1], xy @ v[:, 0]
     binw = 0.025
@@ -353,14 +402,21 @@ def _split_columns(pts: np.ndarray, h: np.ndarray) -> list[np.ndarray] | None:
     nb = int(b.max()) + 1
     hist = np.bincount(b, minlength=nb)
     med = np.median(hist[hist > 0])
+    ds, dt, db = s, t, b
+    if context is not None and len(context):
+        cxy = context[:, :2] - mu
+        cs, ct = cxy @ v[:, 1], cxy @ v[:, 0]
+        ok_c = (cs >= s.min()) & (cs < s.min() + nb * binw) & (ct >= t.min() - 0.6) & (ct <= t.max() + 0.6)
+        cb = np.floor((cs[ok_c] - s.min()) / binw).astype(np.int64)
+        dt, db = np.r_[t, ct[ok_c]], np.r_[b, cb]
+    dhist = np.bincount(db, minlength=nb)
     depth = np.full(nb, np.nan)
-    for k in np.flatnonzero(hist >= 3):
-        depth[k] = np.median(t[b == k])
+    for k in np.flatnonzero(dhist >= 3):
+        depth[k] = np.median(dt[db == k])
     ok = np.isfinite(depth)
     if ok.sum() < 6:
         return None
-    d = depth[ok]
-    front = 1.0 if np.median(d) > 0.5 * (d.min() + d.max()) else -1.0  # arcs bulge towards the sensor
+    front = 1.0 if np.median(t) > 0.5 * (t.min() + t.max()) else -1.0  # arcs bulge towards the sensor
     rec = np.where(ok, np.nanmax(front * depth) - front * depth, np.nan)  # recession from the front
     cut = np.zeros(nb, dtype=bool)
     for k in range(2, nb - 2):
@@ -369,6 +425,24 @@ def _split_columns(pts: np.ndarray, h: np.ndarray) -> list[np.ndarray] | None:
         left, right = rec[max(0, k - 6) : k], rec[k + 1 : k + 7]
         if np.nanmin(left, initial=np.inf) < 0.03 and np.nanmin(right, initial=np.inf) < 0.03:
             cut[k] = True
+    # See-through gaps: (almost) none of the object's own points, and what is seen there (a wall) lies
+    # >= 15 cm behind the surface on both sides: separate objects standing side by side.
+    own_depth = np.full(nb, np.nan)
+    for k in np.flatnonzero(hist >= 3):
+        own_depth[k] = np.median(t[b == k])
+    see_through = np.zeros(nb, dtype=bool)
+    tall_row = float(np.sort(h)[-min(3, len(h))]) >= 1.2  # columns, not chairs (see between their legs)
+    for k in range(2, nb - 2 if tall_row else 2):
+        if hist[k] > max(2.0, 0.2 * med) or not ok[k]:
+            continue
+        left, right = own_depth[max(0, k - 4) : k], own_depth[k + 1 : k + 5]
+        if not (np.isfinite(left).any() and np.isfinite(right).any()):
+            continue
+        behind_l = front * (np.nanmedian(left) - depth[k])
+        behind_r = front * (np.nanmedian(right) - depth[k])
+        if behind_l >= 0.15 and behind_r >= 0.15:
+            see_through[k] = True
+    cut |= see_through
     sparse = hist <= max(1.0, 0.1 * med)
     for k in range(1, nb - 2):
         if sparse[k] and sparse[k + 1]:
@@ -383,7 +457,7 @@ def _split_columns(pts: np.ndarray, h: np.ndarray) -> list[np.ndarray] | None:
         idx = np.flatnonzero(np.isin(b, bins))
         if len(idx) < 10 or len(bins) * binw < 0.08:
             continue
-        if np.sort(h[idx])[-min(3, len(idx))] < 0.6 * top:
+        if np.sort(h[idx])[-min(3, len(idx))] < 0.6 * top and not see_through.any():
             return None  # parts of different heights: one object (a chair, a desk with a monitor)
         parts.append(idx)
     return parts if len(parts) >= 2 else None
@@ -690,14 +764,20 @@ def measure(
     cy, cx = np.nonzero(occupied)
     centres = np.c_[cx, cy] * CELL
     structure = tall.copy()
-    rest = ~tall[cy, cx]
-    on_line = np.zeros(len(cy), dtype=bool)
-    on_line[rest] = _hough_walls(centres[rest], colmax[cy, cx][rest], WALL_MIN_LENGTH)
+    on_line, lines, wall_dir = _hough_walls(centres, colmax[cy, cx], WALL_MIN_LENGTH)
     structure[cy[on_line], cx[on_line]] = True
+    # Walls are seen 10-20 cm thick (range noise, drift between visits) and broken at corners and
+    # door jambs: everything within WALL_BAND of a wall line (extended WALL_EXTEND past its ends,
+    # through corners) is wall too.
+    band_cells = _near_lines(centres, lines, WALL_BAND, WALL_EXTEND)
+    structure[cy[band_cells], cx[band_cells]] = True
     candidates = occupied & ~structure
     lab = _label(_dilate(candidates, 2)) if candidates.any() else np.full((H, W), -1)  # gaps <= 0.2 m
     lab = np.where(candidates, lab, -1)
     near_structure = _dilate(structure, 2)
+    # Never-observed space: beyond the walls. Cells next to it are the boundary of the observed area.
+    known = _fill_holes(_close(floor_seen | occupied, 0.6))
+    near_unknown = _disk_dilate(~known, BOUNDARY / CELL)
 
     pt_lab = np.where(band, lab[ij[:, 1], ij[:, 0]], -1)
     objects: list[ObjectInfo] = []
@@ -715,14 +795,26 @@ def measure(
         if touches and (obj.height >= 1.9 or (obj.width <= THIN and (obj.n_points < 60 or obj.height >= 1.8))):
             structure |= comp_mask  # a remnant of the wall beside it (door jamb, sparse wall bit)
             continue
-        parts = _split_columns(p[sel], h[sel]) if obj.height >= 0.8 and obj.length >= 0.45 else None
+        def split(idx: np.ndarray, o: ObjectInfo) -> list[np.ndarray] | None:
+            if o.height < 0.8 or o.length < 0.45:
+                return None
+            lo_xy, hi_xy = p[idx, :2].min(axis=0) - 0.6, p[idx, :2].max(axis=0) + 0.6
+            ctx = band & (h >= 0.3) & (p[:, :2] >= lo_xy).all(axis=1) & (p[:, :2] <= hi_xy).all(axis=1)
+            ctx[idx] = False
+            return _split_columns(p[idx], h[idx], p[ctx])
+
+        boundary = near_unknown[comp_mask].mean() >= 0.5 and obj.height >= 1.0 and obj.width <= BOUNDARY_WIDTH
+        if boundary or _door_leaf(obj, touches, wall_dir):
+            structure |= comp_mask  # the outer boundary of what was observed (walls), or a door leaf
+            continue
+        parts = split(np.flatnonzero(sel), obj)
         if parts is not None:  # a row of columns standing close together (cylinders, posts)
             todo, depth = [np.flatnonzero(sel)[k] for k in parts], 0
             while todo and depth < 4:  # parts may be rows themselves (the first cut was across them)
                 nxt = []
                 for idx in todo:
                     part = _measure_object(0, p[idx], h[idx], floor_z_at)
-                    sub = _split_columns(p[idx], h[idx]) if part.height >= 0.8 and part.length >= 0.45 else None
+                    sub = split(idx, part)
                     if sub is not None and depth < 3:
                         nxt.extend(idx[k] for k in sub)
                         continue
@@ -737,7 +829,6 @@ def measure(
             obj.person_sized = False  # door jambs, pilasters, pipes and panels on walls look the same
         objects.append(obj)
     objects.sort(key=lambda o: (round(o.centre[0], 1), round(o.centre[1], 1)))
-    known = _fill_holes(_close(floor_seen | occupied, 0.6))
     area = _node_area(known, structure, origin, pos)
     for i, o in enumerate(objects):
         o.id = i

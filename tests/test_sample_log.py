@@ -9,16 +9,17 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import networkx as nx
 import numpy as np
 import pytest
 
-from conftest import SAMPLE_LOG
 from datagraph_cli import build_datagraph, load_store
 from datagraph_cli.trajectory import ate_rmse, interpolate_poses, read_tum
 
 CLI = [sys.executable, "-m", "datagraph_cli.cli"]
+SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
 GT = SAMPLE_LOG.with_name("building_gt.tum")
 SCENE = SAMPLE_LOG.with_name("building_scene.json")
 

@@ -1,0 +1,76 @@
+"""The builtin analyst on the REAL built sample store (KISS-ICP nodes of sample_logs/building.mcap),
+scored against the labelled scene (sample_logs/building_scene.json)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagraph_cli import build_datagraph, load_store
+from datagraph_cli.analyst import measure
+
+SAMPLE_LOG = Path(__file__).parent.parent / "sample_logs" / "building.mcap"
+SCENE = json.loads(SAMPLE_LOG.with_name("building_scene.json").read_text())
+# Measured on this log: 15 of 17 in-area detections match a label (0.88); bound leaves a little room.
+PRECISION_BOUND = 0.8
+
+
+@pytest.fixture(scope="module")
+def nodes(tmp_path_factory):
+    out = tmp_path_factory.mktemp("an") / "building.datagraph"
+    build_datagraph(SAMPLE_LOG, out)
+    store = load_store(out)
+    res = {}
+    for nid, rec in store.nodes.items():
+        pts, _ = store.load_points(nid)
+        m = measure(pts, rec.position, other_nodes=store.nearby_nodes(nid))
+        res[nid] = (np.array(rec.position), [o for o in m.objects if o.in_node_area])
+    return res
+
+
+def _inside(pos, room):
+    return bool(((pos[:2] > np.array(room["min"][:2])) & (pos[:2] < np.array(room["max"][:2]))).all())
+
+
+def test_empty_room_node_has_no_objects(nodes):
+    room = next(r for r in SCENE["rooms"] if r["empty"] and r["visited"])
+    inside = [n for n, (pos, _) in nodes.items() if _inside(pos, room)]
+    assert inside
+    for n in inside:
+        assert nodes[n][1] == [], [o.model_dump() for o in nodes[n][1]]
+
+
+def test_person_found_only_at_its_nearest_node(nodes):
+    person = next(o for o in SCENE["objects"] if o["label"] == "person_lying")
+    c = np.array(person["center"][:2])
+    target = min(nodes, key=lambda n: np.hypot(*(nodes[n][0][:2] - c)))
+    with_person = [n for n, (_, objs) in nodes.items() if any(o.person_sized and o.posture == "lying" for o in objs)]
+    assert with_person == [target]
+    hit = next(o for o in nodes[target][1] if o.person_sized)
+    assert np.hypot(*(np.array(hit.centre[:2]) - c)) < 0.5
+
+
+def test_gas_cylinders_are_standing_columns(nodes):
+    room = next(r for r in SCENE["rooms"] if r["gas_cylinders"])
+    n = next(n for n, (pos, _) in nodes.items() if _inside(pos, room))
+    cyl = [np.array(o["center"][:2]) for o in SCENE["objects"] if o["label"] == "gas_cylinder"]
+    hits = [o for o in nodes[n][1] if o.shape == "vertical cylinder-like" and 1.2 <= o.height <= 1.7
+            and min(np.hypot(*(np.array(o.centre[:2]) - c)) for c in cyl) < 0.4]
+    assert len(hits) >= 2, [o.model_dump() for o in nodes[n][1]]
+
+
+def test_precision_of_in_area_objects(nodes):
+    labels = [o for o in SCENE["objects"] if o["label"] != "light_fixture"]
+    C = np.array([o["center"][:2] for o in labels])
+    tp = fp = 0
+    for _, objs in nodes.values():
+        for o in objs:
+            d = np.hypot(*(C - np.array(o.centre[:2])).T)
+            ok = d.min() < 0.5 or any(
+                np.all(np.abs(np.array(o.centre[:2]) - C[j]) <= np.abs(lab["size"][:2]) / 2 + 0.15)
+                for j, lab in enumerate(labels))
+            tp, fp = tp + ok, fp + (not ok)
+    assert tp + fp > 0 and tp / (tp + fp) >= PRECISION_BOUND, (tp, fp)
