@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import assert_error, leftovers, run_cli
+from robust_helpers import assert_error, leftovers, run_cli
 
 EXPECTED = "expected a ROS 2/ROS 1 .mcap"
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import logwriters
-from conftest import BUILD_OPTS, TOPIC, assert_error, drive, leftovers, run_cli
+from robust_helpers import BUILD_OPTS, TOPIC, assert_error, drive, leftovers, run_cli
 from logwriters import write_ros2_mcap
 
 N = 30

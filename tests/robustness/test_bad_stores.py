@@ -10,7 +10,7 @@ import os
 
 import pytest
 
-from conftest import assert_error, run_cli
+from robust_helpers import assert_error, run_cli
 from datagraph_cli.ply import write_ply
 from datagraph_cli.store import MAX_GRAPH_BYTES
 

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from conftest import BUILD_OPTS, CLI, TOPIC, clean_env, drive
+from robust_helpers import BUILD_OPTS, CLI, TOPIC, clean_env, drive
 from logwriters import write_ros2_mcap
 
 

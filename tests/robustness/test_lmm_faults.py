@@ -11,7 +11,7 @@ import socket
 
 import pytest
 
-from conftest import assert_error, run_cli
+from robust_helpers import assert_error, run_cli
 from lmm_server import FAKE_KEY, Server, closed_port
 
 Q = "is there a table?"

@@ -6,7 +6,7 @@ into several lines: scripts grep for ``error:`` / ``warning:`` lines.
 
 from __future__ import annotations
 
-from conftest import BUILD_OPTS, TOPIC, assert_error, run_cli
+from robust_helpers import BUILD_OPTS, TOPIC, assert_error, run_cli
 from lmm_server import closed_port
 from logwriters import write_ros2_mcap
 

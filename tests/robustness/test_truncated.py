@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import re
 
-from conftest import BUILD_OPTS, TOPIC, assert_error, leftovers, run_cli
+from robust_helpers import BUILD_OPTS, TOPIC, assert_error, leftovers, run_cli
 from logwriters import write_ros1_bag, write_ros2_mcap
 
 
