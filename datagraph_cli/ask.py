@@ -72,6 +72,13 @@ def _loader(store: Store, asking: Asking) -> Callable[[int], NodeSnapshot]:
     return load
 
 
+def _share_payload_cache(asking: Asking) -> None:
+    """Let a backend that prepares payloads (OpenAIBackend) keep them in the store's cache file."""
+    if asking.cache is not None and hasattr(asking.backend, "payload_cache") and asking.backend.payload_cache is None \
+            and hasattr(asking.cache, "get_payload"):
+        asking.backend.payload_cache = asking.cache
+
+
 def start_node(store: Store, node: int | None, near: list[float] | None) -> int:
     """--node ID, or the node nearest to --near X,Y[,Z]; exactly one must be given."""
     if (node is None) == (near is None):
@@ -98,6 +105,7 @@ def query_near(
     _check_question(question)
     start = start_node(store, node, near)
     plan = plan_near(store.graph, start, order=order, max_nodes=max_nodes, max_hops=max_hops, radius=radius)
+    _share_payload_cache(asking)
     run = run_query(plan.visits, _loader(store, asking), asking.backend, question, cache=asking.cache,
                     concurrency=asking.concurrency, stop_on_found=stop_on_found, on_result=asking.on_result)
     return run, plan
@@ -132,6 +140,7 @@ def query_path(
             r = shortest_path(g, source, target)
             plan = PathPlan([r], [check_path(g, r)[-1].distance_m])
         visits = route_visits(g, plan.routes) if len(plan.routes) > 1 else check_path(g, plan.routes[0])
+    _share_payload_cache(asking)
     run = run_query(visits, _loader(store, asking), asking.backend, question, cache=asking.cache,
                     concurrency=asking.concurrency, stop_on_found=stop_on_found, on_result=asking.on_result)
     return run, plan

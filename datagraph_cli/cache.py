@@ -5,6 +5,9 @@ whitespace collapsed to one space; case kept), the backend name, the model and t
 ``prompt_version``. Changing any of them is a miss, so a re-run after editing a node, switching
 model or bumping the prompt never returns a stale answer.
 
+Beside the answers, a ``payloads`` table keeps each node's prepared request (geometry summary and
+PNG views, ~100-150 KB a node at 512 px) so a new question on the same store skips the rendering.
+
 Stored per row: the key, backend and model (for ``stats()``), the answer JSON (answer, found,
 backend, model, details with anything secret-looking removed) and the creation time. The question
 and node hash are not stored in clear, only inside the key.
@@ -48,6 +51,16 @@ CREATE TABLE IF NOT EXISTS answers (
     model       TEXT NOT NULL,
     answer_json TEXT NOT NULL,
     created     REAL NOT NULL
+)
+"""
+
+# Prepared request payloads (lmm.Prepared: summary text + PNG views), keyed by node content, image
+# size and version. Question-independent: a new question on the same store skips the rendering.
+_PAYLOADS = """
+CREATE TABLE IF NOT EXISTS payloads (
+    key     TEXT PRIMARY KEY,
+    data    BLOB NOT NULL,
+    created REAL NOT NULL
 )
 """
 
@@ -107,6 +120,7 @@ class AnswerCache:
                     f"{SCHEMA_VERSION}): upgrade datagraph or use another --cache path"
                 )
             conn.execute(_SCHEMA)
+            conn.execute(_PAYLOADS)
             if version < SCHEMA_VERSION:
                 conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
             conn.execute("SELECT count(*) FROM answers").fetchone()
@@ -215,8 +229,17 @@ class AnswerCache:
             (key, answer.backend, answer.model, blob, time.time()),
         )
 
+    def get_payload(self, key: str) -> bytes | None:
+        """A prepared request payload stored by ``put_payload``, or None."""
+        row = self._run("SELECT data FROM payloads WHERE key = ?", (key,), "one")
+        return None if row is None else bytes(row[0])
+
+    def put_payload(self, key: str, data: bytes) -> None:
+        self._run("INSERT OR REPLACE INTO payloads VALUES (?, ?, ?)", (key, sqlite3.Binary(data), time.time()))
+
     def clear(self) -> int:
-        """Remove every entry; returns how many were removed."""
+        """Remove every entry (and every prepared payload); returns how many answers were removed."""
+        self._run("DELETE FROM payloads")
         return self._run("DELETE FROM answers")
 
     def __len__(self) -> int:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import base64
 import email.utils
+import hashlib
 import io
 import json
 import logging
@@ -261,6 +262,37 @@ def _parse_retry_after(value: str | None) -> float | None:
     return max(0.0, when.timestamp() - time.time())
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """The question-independent part of one node's request: the geometry summary and the PNG views."""
+
+    summary: str
+    views: list[tuple[str, int, int, bytes]]  # (name, width, height, PNG bytes)
+
+    def to_bytes(self) -> bytes:
+        head = {"summary": self.summary, "views": [[n, w, h, len(png)] for n, w, h, png in self.views]}
+        return json.dumps(head).encode() + b"\n" + b"".join(png for *_, png in self.views)
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> Prepared | None:
+        """None when the blob is not one (a damaged cache entry is just recomputed)."""
+        try:
+            head_raw, _, rest = bytes(blob).partition(b"\n")
+            head = json.loads(head_raw)
+            views, at = [], 0
+            for name, w, h, n in head["views"]:
+                png = rest[at:at + int(n)]
+                if len(png) != int(n) or not png.startswith(b"\x89PNG"):
+                    return None
+                views.append((str(name), int(w), int(h), png))
+                at += int(n)
+            if at != len(rest) or not views:
+                return None
+            return cls(str(head["summary"]), views)
+        except (ValueError, KeyError, TypeError):
+            return None
+
+
 class OpenAIBackend:
     """Ask an OpenAI-compatible chat-completions endpoint about one node at a time.
 
@@ -326,6 +358,7 @@ class OpenAIBackend:
             follow_redirects=False,
         )
         self._closed = threading.Event()
+        self.payload_cache: Any = None  # optional: get_payload(key) / put_payload(key, bytes)
 
     # -- lifecycle -------------------------------------------------------------------------------
 
@@ -346,15 +379,48 @@ class OpenAIBackend:
 
     # -- request building ------------------------------------------------------------------------
 
-    def build_messages(self, snapshot: NodeSnapshot, question: str) -> tuple[list[dict], dict[str, Any]]:
-        """The chat messages for one node, and facts about them (images, sizes, token estimate)."""
+    def prepare(self, snapshot: NodeSnapshot) -> Prepared:
+        """The question-independent part of a node's request: summary text and PNG views (CPU work).
+
+        The query engine calls this ahead of the model calls (see ``query``). With ``payload_cache``
+        set (an ``AnswerCache``; ``ask`` sets the store's) and the default describe/render, the result
+        is kept per node content, image size and version, so later questions skip the work.
+        """
+        key = self._payload_key(snapshot)
+        if key is not None:
+            blob = self.payload_cache.get_payload(key)
+            prepared = Prepared.from_bytes(blob) if blob is not None else None
+            if prepared is not None:
+                return prepared
         points = np.asarray(snapshot.points, dtype=np.float64).reshape(-1, 3)
         summary = self._describe(points, snapshot.position).strip()
         views = list(self._render(points, snapshot.position, snapshot.orientation, size=self.image_size))
         if not views:
             raise LMMError(f"the renderer returned no views for node {snapshot.node_id}: nothing to show the model")
+        prepared = Prepared(summary, [(name, *image.size, _png(image)) for name, image in views])
+        if key is not None:
+            self.payload_cache.put_payload(key, prepared.to_bytes())
+        return prepared
+
+    def _payload_key(self, snapshot: NodeSnapshot) -> str | None:
+        if self.payload_cache is None or not snapshot.content_hash:
+            return None
+        if self._describe is not _default_describe or self._render is not _default_render:
+            return None  # custom functions: nothing says their output depends only on the content
+        from . import __version__
+
+        parts = ["payload", snapshot.content_hash, self.image_size, self.prompt_version, __version__]
+        return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
+
+    def build_messages(
+        self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None
+    ) -> tuple[list[dict], dict[str, Any]]:
+        """The chat messages for one node, and facts about them (images, sizes, token estimate)."""
+        if prepared is None:
+            prepared = self.prepare(snapshot)
+        summary = prepared.summary
         pos = np.asarray(snapshot.position, dtype=float).reshape(-1)[:3]
-        names = ", ".join(name for name, _ in views)
+        names = ", ".join(view[0] for view in prepared.views)
         text = (
             f"Question: {question.strip()}\n\n"
             f"Area: node {snapshot.node_id}, centre "
@@ -365,9 +431,7 @@ class OpenAIBackend:
         parts: list[dict] = [{"type": "text", "text": text}]
         images = []
         img_tokens = 0
-        for name, image in views:
-            png = _png(image)
-            w, h = image.size
+        for name, w, h, png in prepared.views:
             img_tokens += image_tokens(w, h)
             images.append({"view": name, "width": w, "height": h, "png_bytes": len(png)})
             url = "data:image/png;base64," + base64.b64encode(png).decode("ascii")
@@ -377,13 +441,15 @@ class OpenAIBackend:
             "images": images,
             "estimated_input_tokens": text_tokens(SYSTEM_PROMPT) + text_tokens(text) + img_tokens,
             "estimated_image_tokens": img_tokens,
+            "estimated_text_tokens": text_tokens(SYSTEM_PROMPT) + text_tokens(text),
         }
         return messages, facts
 
     # -- the call --------------------------------------------------------------------------------
 
-    def answer(self, snapshot: NodeSnapshot, question: str) -> Answer:
-        messages, facts = self.build_messages(snapshot, question)
+    def answer(self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None) -> Answer:
+        """Ask about one node; ``prepared`` (from ``prepare``) skips the summary and rendering."""
+        messages, facts = self.build_messages(snapshot, question, prepared)
         body: dict[str, Any] = {
             "model": self.model,
             "messages": messages,

@@ -13,10 +13,21 @@ results come out strictly in traversal order, each as soon as it and every node 
   Nothing new is submitted, pending work is cancelled; calls already running for later nodes may
   finish, but their results are dropped (they are counted in ``stats.discarded``).
 * The same node visited twice (a path that comes back) is asked once; the repeat reuses the answer.
+
+Backends with a ``prepare(snapshot)`` method (``lmm.OpenAIBackend``: analyst summary, renders, PNG
+encoding) get a two-stage pipeline that keeps this CPU work off the critical path: a small pool of
+``prepare_workers`` threads (default: min(concurrency, CPU cores)) loads, looks up and prepares nodes
+in traversal order up to ``lookahead`` nodes ahead, while ``concurrency`` threads only wait on the
+model (``answer(snapshot, question, prepared=...)``). The first node is prepared first, the next
+node's payload is ready when a call slot frees up, and C threads never fight over the GIL and the
+cores with CPU work. During a run numpy's BLAS is held to one thread (threadpoolctl): several
+threads each starting a BLAS thread pool on a small machine made the preparation 2x slower.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 import time
 from collections import deque
@@ -160,6 +171,7 @@ class QueryRun:
         stop_on_found: bool = False,
         on_result: Callable[[QueryResult], None] | None = None,
         lookahead: int | None = None,
+        prepare_workers: int | None = None,
     ) -> None:
         if concurrency < 1:
             raise InputError(f"concurrency must be at least 1, got {concurrency}")
@@ -175,6 +187,9 @@ class QueryRun:
         self.lookahead = lookahead
         self.stop_on_found = stop_on_found
         self.on_result = on_result
+        self._prepare = getattr(backend, "prepare", None) if callable(getattr(backend, "prepare", None)) else None
+        cores = os.cpu_count() or 1
+        self.prepare_workers = max(1, prepare_workers or min(concurrency, cores))
         self.stats = QueryStats(total=len(self.visits))
         self._lock = threading.Lock()  # guards stats counters touched by workers
         self._cache_lock = threading.Lock()  # the cache need not be thread-safe
@@ -214,21 +229,22 @@ class QueryRun:
         """False once the run has ended, or when a node earlier than ``pos`` already failed."""
         return not self._ended and pos <= self._fail_pos
 
-    def _ask(self, pos: int, node: int) -> _Outcome:
+    def _lookup(self, pos: int, node: int) -> tuple[NodeSnapshot | None, Any, _Outcome | None]:
+        """Load the snapshot and look it up: (snapshot, cache key, outcome when already decided)."""
         t0 = time.monotonic()
         with self._lock:
             if not self._may_start(pos):
-                return _SKIPPED
+                return None, None, _SKIPPED
             self._started.add(node)
         try:
             snap = self.load_snapshot(node)
         except StoreError as exc:
-            return _Outcome(None, False, str(exc), time.monotonic() - t0)
-        name = str(getattr(self.backend, "name", ""))
-        model = str(getattr(self.backend, "model", ""))
+            return None, None, _Outcome(None, False, str(exc), time.monotonic() - t0)
         key = None
         if self.cache is not None and snap.content_hash:
             # No content hash, no key: an unhashed snapshot could change under the same id.
+            name = str(getattr(self.backend, "name", ""))
+            model = str(getattr(self.backend, "model", ""))
             version = str(getattr(self.backend, "prompt_version", ""))
             key = self._key(snap.content_hash, self.question, name, model, version)
             with self._cache_lock:
@@ -236,14 +252,20 @@ class QueryRun:
             if hit is not None:
                 with self._lock:
                     self.stats.cache_hits += 1
-                return _Outcome(hit, True, None, time.monotonic() - t0)
+                return snap, key, _Outcome(hit, True, None, time.monotonic() - t0)
+        return snap, key, None
+
+    def _call(self, pos: int, snap: NodeSnapshot, key: Any, t0: float, prepared: Any = None) -> _Outcome:
         with self._lock:
             # Checked again: the run may have stopped while the snapshot was loading.
             if not self._may_start(pos):
                 return _SKIPPED
             self.stats.calls += 1
         try:
-            answer = self.backend.answer(snap, self.question)
+            if self._prepare is None:
+                answer = self.backend.answer(snap, self.question)
+            else:
+                answer = self.backend.answer(snap, self.question, prepared=prepared)
         except BaseException:
             with self._lock:
                 self._fail_pos = min(self._fail_pos, pos)
@@ -252,6 +274,34 @@ class QueryRun:
             with self._cache_lock:
                 self.cache.put(key, answer)
         return _Outcome(answer, False, None, time.monotonic() - t0)
+
+    def _ask(self, pos: int, node: int) -> _Outcome:
+        """One stage: load, look up, ask (backends without ``prepare``)."""
+        t0 = time.monotonic()
+        snap, key, done = self._lookup(pos, node)
+        return done if done is not None else self._call(pos, snap, key, t0)
+
+    def _stage_prepare(self, pos: int, node: int) -> tuple[Any, ...]:
+        """Stage 1 (prepare pool): load, look up and, on a miss, prepare the payload."""
+        t0 = time.monotonic()
+        snap, key, done = self._lookup(pos, node)
+        if done is not None:
+            return t0, None, None, done, None
+        with self._lock:
+            if not self._may_start(pos):
+                return t0, None, None, _SKIPPED, None
+        try:
+            prepared = self._prepare(snap)
+        except BaseException:
+            with self._lock:
+                self._fail_pos = min(self._fail_pos, pos)
+            raise
+        return t0, snap, key, None, prepared
+
+    def _stage_call(self, pos: int, first: Future) -> _Outcome:
+        """Stage 2 (call pool): wait for the node's preparation, then ask."""
+        t0, snap, key, done, prepared = first.result()
+        return done if done is not None else self._call(pos, snap, key, t0, prepared)
 
     # -- the ordered loop (runs in the caller's thread) ---------------------------------------
 
@@ -279,6 +329,11 @@ class QueryRun:
         t0 = time.monotonic()
         stats = self.stats
         pool = ThreadPoolExecutor(max_workers=self.concurrency, thread_name_prefix="datagraph-query")
+        prep_pool = None
+        if self._prepare is not None:
+            prep_pool = ThreadPoolExecutor(max_workers=self.prepare_workers, thread_name_prefix="datagraph-prepare")
+        blas = _blas_single_thread()
+        blas.__enter__()
         by_node: dict[int, Future] = {}  # one future per node for the whole run
         window: deque[tuple[Visit, Future, bool]] = deque()
         upcoming = iter(self.visits)
@@ -295,7 +350,11 @@ class QueryRun:
                 fut = by_node.get(visit.node)
                 repeat = fut is not None
                 if fut is None:
-                    fut = by_node[visit.node] = pool.submit(self._ask, pos, visit.node)
+                    if prep_pool is None:
+                        fut = pool.submit(self._ask, pos, visit.node)
+                    else:
+                        fut = pool.submit(self._stage_call, pos, prep_pool.submit(self._stage_prepare, pos, visit.node))
+                    by_node[visit.node] = fut
                 window.append((visit, fut, repeat))
                 pos += 1
 
@@ -330,6 +389,9 @@ class QueryRun:
             for _, fut, _ in window:
                 fut.cancel()
             pool.shutdown(wait=False, cancel_futures=True)
+            if prep_pool is not None:
+                prep_pool.shutdown(wait=False, cancel_futures=True)
+            blas.__exit__(None, None, None)
             stats.remaining = stats.total - stats.nodes
             stats.elapsed_s = time.monotonic() - t0
 
@@ -345,6 +407,7 @@ def run_query(
     stop_on_found: bool = False,
     on_result: Callable[[QueryResult], None] | None = None,
     lookahead: int | None = None,
+    prepare_workers: int | None = None,
 ) -> QueryRun:
     """Ask ``question`` of each visited node; iterate the returned QueryRun for results in order.
 
@@ -363,7 +426,37 @@ def run_query(
         stop_on_found=stop_on_found,
         on_result=on_result,
         lookahead=lookahead,
+        prepare_workers=prepare_workers,
     )
+
+
+_blas_lock = threading.Lock()
+_blas_depth = 0
+_blas_limiter: Any = None
+
+
+@contextlib.contextmanager
+def _blas_single_thread() -> Iterator[None]:
+    """Hold numpy's BLAS to one thread while a run is active (restored when the last run ends).
+
+    Our worker threads are the parallelism; BLAS pools inside each of them oversubscribe the cores.
+    threadpoolctl's limit is process-wide, so nested or parallel runs share one limiter.
+    """
+    global _blas_depth, _blas_limiter
+    with _blas_lock:
+        _blas_depth += 1
+        if _blas_depth == 1:
+            from threadpoolctl import threadpool_limits
+
+            _blas_limiter = threadpool_limits(limits=1, user_api="blas")
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_depth -= 1
+            if _blas_depth == 0 and _blas_limiter is not None:
+                _blas_limiter.restore_original_limits()
+                _blas_limiter = None
 
 
 def _jsonable(value: Any) -> Any:
