@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -35,6 +37,10 @@ class BuildConfig(BaseModel):
     topic: str | None = Field(None, description="PointCloud2 topic; default: the only one in the log")
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     segment: SegmentConfig = Field(default_factory=SegmentConfig)
+    # Off by default: on a 2-core machine KISS-ICP's TBB threads keep both cores busy and the helpers'
+    # Python work contends for the GIL, so overlapping measured slower (bench/bench_build.py).
+    overlap: bool = Field(False, description="read+decode ahead and segment on two helper threads, overlapping "
+                                             "registration (KISS-ICP releases the GIL); False: all on the caller's thread")
 
 
 @dataclass
@@ -67,13 +73,16 @@ def build_datagraph(
 ) -> BuildResult:
     """Build a datagraph store from a lidar log. Returns a summary; raises DatagraphError on bad input.
 
-    ``on_progress(scans_done, scans_total_or_None)`` is called after every scan.
+    ``on_progress(scans_done, scans_total_or_None)`` is called after every scan (on the caller's thread).
+    ``timings``: seconds spent reading+decoding, registering, segmenting (each on its own thread with
+    ``overlap``, so they can add up to more than ``total``), writing the graph, and the caller's thread
+    waiting on the other two (``wait``).
     """
     config = config or BuildConfig()
     log = Path(log)
     out = Path(out) if out is not None else default_store_path(log)
     warn = on_warning or (lambda _msg: None)
-    timings = {"decode": 0.0, "register": 0.0, "segment": 0.0, "write": 0.0}
+    timings = {"decode": 0.0, "register": 0.0, "segment": 0.0, "write": 0.0, "wait": 0.0}
     t_start = time.perf_counter()
     with open_log(log) as reader:
         topic = reader.select_topic(config.topic)
@@ -84,29 +93,42 @@ def build_datagraph(
             stamps: list[int] = []
             poses: list[np.ndarray] = []
             read = 0
-            scans = _flag_time_spikes(reader.scans(topic))
-            while True:
-                t0 = time.perf_counter()
-                scan, spike = next(scans, (None, False))
-                t1 = time.perf_counter()
-                timings["decode"] += t1 - t0
-                if scan is None:
-                    break
-                read += 1
-                # A scan stamped far ahead of its neighbours (a clock glitch): skip it, or every
-                # later scan would look out of time order.
-                reg = None if spike else odom.register(scan)
-                if spike:
-                    odom.stats.skipped_out_of_order += 1
+            # read scan -> register -> assign to place: three stages, in order; with ``overlap`` the
+            # first and last run on their own threads while KISS-ICP registers (it releases the GIL).
+            scans = _ReadAhead(_flag_time_spikes(reader.scans(topic)), depth=4 if config.overlap else 0)
+            places = _InOrder(seg.add, depth=8 if config.overlap else 0)
+            try:
+                while True:
+                    t0 = time.perf_counter()
+                    scan, spike = next(scans, (None, False))
+                    t1 = time.perf_counter()
+                    timings["wait"] += t1 - t0
+                    if scan is None:
+                        break
+                    read += 1
+                    # A scan stamped far ahead of its neighbours (a clock glitch): skip it, or every
+                    # later scan would look out of time order.
+                    reg = None if spike else odom.register(scan)
+                    if spike:
+                        odom.stats.skipped_out_of_order += 1
+                    t2 = time.perf_counter()
+                    timings["register"] += t2 - t1
+                    if reg is not None:
+                        places.submit(reg.stamp_ns, reg.pose, reg.points)
+                        stamps.append(reg.stamp_ns)
+                        poses.append(reg.pose)
+                    timings["wait"] += time.perf_counter() - t2
+                    if on_progress:
+                        on_progress(read, total)
                 t2 = time.perf_counter()
-                timings["register"] += t2 - t1
-                if reg is not None:
-                    seg.add(reg.stamp_ns, reg.pose, reg.points)
-                    stamps.append(reg.stamp_ns)
-                    poses.append(reg.pose)
-                timings["segment"] += time.perf_counter() - t2
-                if on_progress:
-                    on_progress(read, total)
+                places.join()
+                timings["wait"] += time.perf_counter() - t2
+            finally:
+                scans.close()
+                places.close()
+            timings["decode"], timings["segment"] = scans.busy, places.busy
+            if not config.overlap:  # inline: the stage times were counted as waits too
+                timings["wait"] -= scans.busy + places.busy
             if not poses:
                 from .errors import LogError
 
@@ -139,6 +161,149 @@ def build_datagraph(
     return BuildResult(store=out, nodes=len(seg.places), edges=len(edges), scans_read=read,
                        scans_registered=len(poses), path_length_m=path_length, truncated=truncated,
                        timings=timings)
+
+
+_END = object()
+
+
+class _ReadAhead:
+    """Iterate ``source`` on a thread, up to ``depth`` items ahead, in order (depth 0: inline, no thread).
+
+    An exception from ``source`` is raised here at the item where it happened. ``close()`` stops the
+    thread and closes ``source`` there (so its files close); call it in a ``finally``. ``busy``: seconds
+    spent inside ``source``.
+    """
+
+    def __init__(self, source: Iterator[Any], depth: int) -> None:
+        self._source = source
+        self.busy = 0.0
+        self._thread: threading.Thread | None = None
+        if depth > 0:
+            self._q: queue.Queue = queue.Queue(maxsize=depth)
+            self._stop = threading.Event()
+            self._thread = threading.Thread(target=self._run, name="datagraph-read", daemon=True)
+            self._thread.start()
+
+    def _next(self) -> Any:
+        t = time.perf_counter()
+        try:
+            return next(self._source, _END)
+        finally:
+            self.busy += time.perf_counter() - t
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                item = self._next()
+                self._put((True, item))
+                if item is _END:
+                    return
+        except BaseException as err:  # noqa: BLE001 - handed to the consumer, raised there
+            self._put((False, err))
+        finally:
+            self._source.close()
+
+    def _put(self, entry: tuple[bool, Any]) -> None:
+        while not self._stop.is_set():
+            try:
+                self._q.put(entry, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def __iter__(self) -> _ReadAhead:
+        return self
+
+    def __next__(self) -> Any:
+        if self._thread is None:
+            item = self._next()
+        else:
+            ok, item = self._q.get()
+            if not ok:
+                raise item
+        if item is _END:
+            raise StopIteration
+        return item
+
+    def close(self) -> None:
+        if self._thread is None:
+            self._source.close()
+            return
+        self._stop.set()
+        while self._thread.is_alive():
+            try:  # unblock a producer waiting for room
+                self._q.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        self._thread.join()
+
+
+class _InOrder:
+    """Call ``fn(*args)`` on one thread, in submission order, up to ``depth`` calls queued (0: inline).
+
+    The first exception ``fn`` raises is re-raised by the next ``submit`` or by ``join``; later calls
+    are then dropped. ``busy``: seconds spent inside ``fn``.
+    """
+
+    def __init__(self, fn: Callable[..., Any], depth: int) -> None:
+        self._fn = fn
+        self.busy = 0.0
+        self._error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+        if depth > 0:
+            self._q: queue.Queue = queue.Queue(maxsize=depth)
+            self._stop = threading.Event()
+            self._thread = threading.Thread(target=self._run, name="datagraph-segment", daemon=True)
+            self._thread.start()
+
+    def _call(self, args: tuple) -> None:
+        t = time.perf_counter()
+        try:
+            self._fn(*args)
+        finally:
+            self.busy += time.perf_counter() - t
+
+    def _run(self) -> None:
+        while True:
+            args = self._q.get()
+            if args is _END or self._stop.is_set():
+                return
+            if self._error is None:
+                try:
+                    self._call(args)
+                except BaseException as err:  # noqa: BLE001 - re-raised on the caller's thread
+                    self._error = err
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
+
+    def submit(self, *args: Any) -> None:
+        if self._thread is None:
+            self._call(args)
+            return
+        self._raise()
+        self._q.put(args)
+
+    def join(self) -> None:
+        """Wait for every submitted call; raise the first error."""
+        if self._thread is not None:
+            self._q.put(_END)
+            self._thread.join()
+            self._raise()
+
+    def close(self) -> None:
+        """Stop without finishing the queue (after an error or an interrupt); idempotent."""
+        if self._thread is None or not self._thread.is_alive():
+            return
+        self._stop.set()
+        while self._thread.is_alive():
+            try:
+                self._q.put(_END, timeout=0.05)
+            except queue.Full:
+                pass
+        self._thread.join()
 
 
 def _flag_time_spikes(scans: Iterator[Any]) -> Iterator[tuple[Any, bool]]:

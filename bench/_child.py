@@ -1,0 +1,52 @@
+"""One benchmark run in a fresh process: ``_child.py MODE LOG OUT``; prints one JSON line.
+
+MODE ``bare``: the baseline, only decode the scans and call ``KissICP.register_frame``.
+MODE ``build-threads`` / ``build-serial``: ``build_datagraph`` with / without the helper threads.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+
+def bare(log: str) -> dict:
+    from kiss_icp.kiss_icp import KissICP
+
+    from datagraph_cli.logs import open_log
+    from datagraph_cli.odometry import OdometryConfig
+
+    t0 = time.perf_counter()
+    kiss = KissICP(config=OdometryConfig().kiss_config())
+    decode = register = 0.0
+    n = 0
+    with open_log(log) as reader:
+        scans = reader.scans(reader.select_topic(None))
+        while True:
+            t1 = time.perf_counter()
+            scan = next(scans, None)
+            t2 = time.perf_counter()
+            decode += t2 - t1
+            if scan is None:
+                break
+            kiss.register_frame(scan.points, scan.times)
+            register += time.perf_counter() - t2
+            n += 1
+    return {"work_s": time.perf_counter() - t0, "scans": n, "timings": {"decode": decode, "register": register}}
+
+
+def build(log: str, out: str, overlap: bool) -> dict:
+    from datagraph_cli.pipeline import BuildConfig, build_datagraph
+
+    t0 = time.perf_counter()
+    res = build_datagraph(log, out, BuildConfig(overlap=overlap), force=True)
+    return {"work_s": time.perf_counter() - t0, "scans": res.scans_registered, "nodes": res.nodes,
+            "timings": res.timings}
+
+
+if __name__ == "__main__":
+    mode, log, out = sys.argv[1:4]
+    result = bare(log) if mode == "bare" else build(log, out, overlap=mode == "build-threads")
+    result["cpu_s"] = time.process_time()
+    print(json.dumps(result))

@@ -1,0 +1,86 @@
+"""Build overhead: ``datagraph build`` against a bare decode + ``KissICP.register_frame`` loop.
+
+    .venv/bin/python bench/bench_build.py [--runs 5] [--rooms 8]
+
+Runs, interleaved round by round in fresh processes (order rotated each round): the bare loop
+(bench/_child.py bare), the CLI ``datagraph build -q --json`` (default: no helper threads), and the
+library build with the reader + segment threads (``BuildConfig(overlap=True)``). Wall times are whole processes (interpreter start, imports,
+work); the table gives best-of-N and the median per-round ratio, and the CLI's own split. Exits 1
+when the best-of-N ratio misses 1.05.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import BENCH, DATAGRAPH, PY, cached_log, log_summary, machine, run_measured, table  # noqa: E402
+
+TARGET = 1.05
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=5, help="rounds (each runs every variant once)")
+    ap.add_argument("--rooms", type=int, default=8, help="simulated building size")
+    args = ap.parse_args()
+    log = cached_log("build", rooms=args.rooms, seed=7)
+    info = log_summary(log)
+    child = str(BENCH / "_child.py")
+    runs: dict[str, list[dict]] = {"bare": [], "build": [], "threads": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = str(Path(tmp) / "b.datagraph")
+        cmds = {
+            "bare": [PY, child, "bare", str(log), out],
+            "build": [DATAGRAPH, "build", str(log), "-o", out, "--force", "-q", "--json"],
+            "threads": [PY, child, "build-threads", str(log), out],
+        }
+        order = list(cmds)
+        for r in range(args.runs):
+            for name in order[r % 3:] + order[:r % 3]:
+                m = run_measured(cmds[name])
+                m["json"] = json.loads(m["stdout"].strip().splitlines()[-1])
+                runs[name].append(m)
+                print(f"round {r + 1}/{args.runs} {name:<6} {m['wall_s']:6.2f} s", file=sys.stderr, flush=True)
+
+    best = {k: min(m["wall_s"] for m in v) for k, v in runs.items()}
+    med_ratio = statistics.median(b["wall_s"] / a["wall_s"] for a, b in zip(runs["bare"], runs["build"]))
+    med_thr = statistics.median(b["wall_s"] / a["wall_s"] for a, b in zip(runs["bare"], runs["threads"]))
+    ratio, ratio_thr = best["build"] / best["bare"], best["threads"] / best["bare"]
+    fastest = min(runs["build"], key=lambda m: m["wall_s"])
+    split = fastest["json"]["timings_s"]
+    thr = min(runs["threads"], key=lambda m: m["wall_s"])["json"]["timings"]
+    bare_fast = min(runs["bare"], key=lambda m: m["wall_s"])["json"]
+    in_ratio = split["total"] / bare_fast["work_s"]
+
+    print(f"\nbench_build: {log.name}: {info['scans']} scans, {info['path_length_m']:.0f} m, "
+          f"{info['bytes'] / 1e6:.1f} MB; {args.runs} interleaved rounds; {machine()}\n")
+    ok = table([
+        ("bare loop (decode + register_frame), best", f"{best['bare']:.2f} s", "baseline", None),
+        ("datagraph build (CLI), best", f"{best['build']:.2f} s", "", None),
+        ("build / bare, best-of-N", f"{ratio:.3f}", f"<= {TARGET}", ratio <= TARGET),
+        ("build / bare, median of rounds", f"{med_ratio:.3f}", f"<= {TARGET} (info)", None),
+        ("build / bare, in-process work only", f"{in_ratio:.3f}", "(info)", None),
+        ("split of fastest CLI build: decode", f"{split['decode']:.2f} s", "", None),
+        ("  register (KISS-ICP)", f"{split['register']:.2f} s", "", None),
+        ("  segment", f"{split['segment']:.2f} s", "", None),
+        ("  write (graph.json, trajectories)", f"{split['write']:.2f} s", "", None),
+        ("  total (in process)", f"{split['total']:.2f} s", "", None),
+        ("build with reader+segment threads, best", f"{best['threads']:.2f} s", "(info)", None),
+        ("threads / bare, best-of-N (median)", f"{ratio_thr:.3f} ({med_thr:.3f})", "(info: < 1 = below bare)", None),
+        ("  its split: decode / register / segment / wait",
+         f"{thr['decode']:.2f} / {thr['register']:.2f} / {thr['segment']:.2f} / {thr['wait']:.2f} s",
+         "(thread wall times)", None),
+        ("bare split: decode / register", f"{bare_fast['timings']['decode']:.2f} / "
+                                          f"{bare_fast['timings']['register']:.2f} s", "", None),
+    ])
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
