@@ -71,6 +71,7 @@ class FreeSpaceMap:
         self.occupied: set[int] = set()
         self.floor: set[int] = set()
         self._seen_once: set[int] = set()
+        self._height: float | None = None
         self._sensor_heights: list[float] = []
 
     @staticmethod
@@ -83,7 +84,12 @@ class FreeSpaceMap:
 
     def sensor_height(self) -> float | None:
         """Height of the sensor above the floor, estimated from the first scans (None: no floor seen)."""
-        return float(np.median(self._sensor_heights)) if self._sensor_heights else None
+        if self._height is None and self._sensor_heights:
+            h = float(np.median(self._sensor_heights))
+            if len(self._sensor_heights) < 20:
+                return h
+            self._height = h  # settled: the first 20 floor estimates decide
+        return self._height
 
     def _estimate_floor(self, rel: np.ndarray) -> None:
         # The floor is the densest horizontal layer below the sensor near the robot.
@@ -171,6 +177,9 @@ class Place:
 class Segmenter:
     """Assigns registered scans to places, accumulates their clouds, and derives the edges."""
 
+    KEEP_IN_MEMORY = 3  # places whose clouds stay in memory before the oldest is flushed
+    MAP_EVERY = 2  # update the free-space map with every n-th scan (consecutive scans overlap)
+
     def __init__(self, config: SegmentConfig, nodes_dir: Path) -> None:
         self.config = config
         self.nodes_dir = nodes_dir
@@ -179,6 +188,8 @@ class Segmenter:
         self.map = FreeSpaceMap(config.grid_cell, config.robot_height)
         self._positions = np.zeros((0, 3))
         self._current: Place | None = None
+        self._recent: list[Place] = []
+        self._count = 0  # places whose clouds are in memory, least recently entered first
 
     def ply_name(self, place_id: int) -> str:
         return f"nodes/{place_id:05d}.ply"
@@ -199,7 +210,9 @@ class Segmenter:
         """Add one registered scan (points in the sensor frame at ``pose``); returns its node id."""
         pos = pose[:3, 3]
         world = sensor_points @ pose[:3, :3].T + pos
-        self.map.add_scan(world, pos)
+        self._count += 1
+        if self._count % self.MAP_EVERY == 1 or self.MAP_EVERY == 1:
+            self.map.add_scan(world, pos)
         self.map.mark_traversed(pos[:2])
         place = self._choose_place(pos)
         if place is None:
@@ -210,7 +223,13 @@ class Segmenter:
         if place is not prev:
             if prev is not None:
                 self.traversed[tuple(sorted((prev.id, place.id)))] = 1
-                self._flush(prev)
+            # Keep the last few places in memory (the robot often flips between two at a boundary);
+            # flush the one left longest ago to its PLY.
+            if place in self._recent:
+                self._recent.remove(place)
+            self._recent.append(place)
+            if len(self._recent) > self.KEEP_IN_MEMORY:
+                self._flush(self._recent.pop(0))
             place.visits.append([stamp_ns, stamp_ns])
             self._current = place
         place.visits[-1][1] = stamp_ns
