@@ -1,6 +1,7 @@
 """Build overhead: ``datagraph build`` against a bare decode + ``KissICP.register_frame`` loop.
 
-    .venv/bin/python bench/bench_build.py [--runs 5] [--rooms 8]
+    .venv/bin/python bench/bench_build.py [--runs 5] [--rooms 8] [--columns 150] [--rate 5]
+    .venv/bin/python bench/bench_build.py --runs 3 --rooms 4 --columns 900 --rate 10   # VLP-16-like density
 
 Runs, interleaved round by round in fresh processes (order rotated each round): the bare loop
 (bench/_child.py bare), the CLI ``datagraph build -q --json`` (default: no helper threads), and the
@@ -28,8 +29,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=5, help="rounds (each runs every variant once)")
     ap.add_argument("--rooms", type=int, default=8, help="simulated building size")
+    ap.add_argument("--columns", type=int, default=150, help="lidar firings per revolution (150: the sample log; 900: VLP-16-like density)")
+    ap.add_argument("--rate", type=float, default=5.0, help="lidar revolutions per second")
     args = ap.parse_args()
-    log = cached_log("build", rooms=args.rooms, seed=7)
+    sim = {"rooms": args.rooms, "seed": 7}
+    if args.columns != 150 or args.rate != 5.0:  # the default keeps the cached name of the sample-density log
+        sim.update(columns=args.columns, rate_hz=args.rate)
+    log = cached_log("build", **sim)
     info = log_summary(log)
     child = str(BENCH / "_child.py")
     runs: dict[str, list[dict]] = {"bare": [], "build": [], "threads": []}
