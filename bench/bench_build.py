@@ -1,7 +1,7 @@
 """Build overhead: ``datagraph build`` against a bare decode + ``KissICP.register_frame`` loop.
 
     .venv/bin/python bench/bench_build.py [--runs 5] [--rooms 8] [--columns 150] [--rate 5]
-    .venv/bin/python bench/bench_build.py --runs 3 --rooms 4 --columns 900 --rate 10   # VLP-16-like density
+    .venv/bin/python bench/bench_build.py --runs 3 --rooms 6 --columns 900 --rate 10   # VLP-16-like density
 
 Runs, interleaved round by round in fresh processes (order rotated each round): the bare loop
 (bench/_child.py bare), the CLI ``datagraph build -q --json`` (default: no helper threads), and the

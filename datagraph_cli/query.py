@@ -401,33 +401,17 @@ def run_query(
     load_snapshot: Callable[[int], NodeSnapshot],
     backend: Any,
     question: str,
-    *,
-    cache: Cache | None = None,
-    concurrency: int = 4,
-    stop_on_found: bool = False,
-    on_result: Callable[[QueryResult], None] | None = None,
-    lookahead: int | None = None,
-    prepare_workers: int | None = None,
+    **options: Any,
 ) -> QueryRun:
     """Ask ``question`` of each visited node; iterate the returned QueryRun for results in order.
 
-    ``load_snapshot(node_id) -> NodeSnapshot`` runs in the worker threads; ``backend.answer(snapshot,
+    ``options`` are QueryRun's: cache, concurrency (4), stop_on_found, on_result, lookahead,
+    prepare_workers. ``load_snapshot(node_id) -> NodeSnapshot`` runs in the worker threads; ``backend.answer(snapshot,
     question) -> Answer`` too. ``on_result`` is called with each result just before it is yielded.
     After iteration, ``run.stats`` (QueryStats) has the counts. See the module docstring for the
     error and stop-on-found rules.
     """
-    return QueryRun(
-        visits,
-        load_snapshot,
-        backend,
-        question,
-        cache=cache,
-        concurrency=concurrency,
-        stop_on_found=stop_on_found,
-        on_result=on_result,
-        lookahead=lookahead,
-        prepare_workers=prepare_workers,
-    )
+    return QueryRun(visits, load_snapshot, backend, question, **options)
 
 
 _blas_lock = threading.Lock()

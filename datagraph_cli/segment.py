@@ -37,6 +37,8 @@ class SegmentConfig(BaseModel):
     robot_radius: float = Field(0.25, gt=0, description="half the robot's width (m): proximity edges need this much clearance")
     robot_height: float = Field(1.2, gt=0, description="obstacles are points from 0.15 m above the floor up to this height (m)")
     grid_cell: float = Field(0.1, gt=0, description="cell size (m) of the 2D free-space map")
+    keyframe_distance: float = Field(0.2, ge=0, description="a scan adds points once the robot moved this far (m) since the last one that did")
+    keyframe_angle: float = Field(8.0, ge=0, description="... or turned this much (degrees)")
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -178,7 +180,6 @@ class Segmenter:
     """Assigns registered scans to places, accumulates their clouds, and derives the edges."""
 
     KEEP_IN_MEMORY = 3  # places whose clouds stay in memory before the oldest is flushed
-    MAP_EVERY = 2  # update the free-space map with every n-th scan (consecutive scans overlap)
 
     def __init__(self, config: SegmentConfig, nodes_dir: Path) -> None:
         self.config = config
@@ -189,10 +190,10 @@ class Segmenter:
         self._positions = np.zeros((0, 3))
         self._current: Place | None = None
         self._recent: list[Place] = []
-        self._count = 0  # places whose clouds are in memory, least recently entered first
+        self._last_key: np.ndarray | None = None  # pose of the last keyframe  # places whose clouds are in memory, least recently entered first
 
     def ply_name(self, place_id: int) -> str:
-        return f"nodes/{place_id:05d}.ply"
+        return f"nodes/{place_id}.ply"
 
     def _choose_place(self, pos: np.ndarray) -> Place | None:
         if not self.places:
@@ -206,13 +207,19 @@ class Segmenter:
                 return self.places[i]
         return None
 
+    def _is_keyframe(self, pose: np.ndarray) -> bool:
+        """Consecutive scans overlap almost entirely: only a scan taken after the robot moved or turned
+        enough (or the first in a place) adds its points to the map and to the node cloud."""
+        last = self._last_key
+        if last is None:
+            return True
+        moved = float(np.linalg.norm(pose[:3, 3] - last[:3, 3]))
+        turned = float(np.degrees(np.arccos(np.clip((np.trace(last[:3, :3].T @ pose[:3, :3]) - 1) / 2, -1, 1))))
+        return moved >= self.config.keyframe_distance or turned >= self.config.keyframe_angle
+
     def add(self, stamp_ns: int, pose: np.ndarray, sensor_points: np.ndarray) -> int:
         """Add one registered scan (points in the sensor frame at ``pose``); returns its node id."""
         pos = pose[:3, 3]
-        world = sensor_points @ pose[:3, :3].T + pos
-        self._count += 1
-        if self._count % self.MAP_EVERY == 1 or self.MAP_EVERY == 1:
-            self.map.add_scan(world, pos)
         self.map.mark_traversed(pos[:2])
         place = self._choose_place(pos)
         if place is None:
@@ -220,7 +227,8 @@ class Segmenter:
             self.places.append(place)
             self._positions = np.vstack([self._positions, pos])
         prev = self._current
-        if place is not prev:
+        entered = place is not prev
+        if entered:
             if prev is not None:
                 self.traversed[tuple(sorted((prev.id, place.id)))] = 1
             # Keep the last few places in memory (the robot often flips between two at a boundary);
@@ -235,6 +243,11 @@ class Segmenter:
         place.visits[-1][1] = stamp_ns
         place.scans += 1
         place.poses.append(pose.copy())
+        if not (entered or self._is_keyframe(pose)):
+            return place.id
+        self._last_key = pose.copy()
+        world = sensor_points @ pose[:3, :3].T + pos
+        self.map.add_scan(world, pos)
         # What the robot saw around itself while in this place (a room walked through is covered whole).
         near = np.hypot(world[:, 0] - pos[0], world[:, 1] - pos[1]) <= self.config.snapshot_radius
         chunk = world[near]

@@ -4,7 +4,7 @@ Layout::
 
     STORE/
       graph.json        networkx node-link JSON (edges key "edges"); graph attributes = provenance
-      nodes/00000.ply   one binary PLY per node, odometry frame, metres
+      nodes/<id>.ply    one binary PLY per node (nodes/0.ply, nodes/1.ply, ...), odometry frame, metres
       trajectory.tum    every registered scan: t x y z qx qy qz qw (t in s, ns precision)
       trajectory.kitti  the same poses, 12 values (row-major 3x4) a line
       cache.sqlite      answers of earlier queries (created by the first query)

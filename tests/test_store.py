@@ -15,7 +15,7 @@ from datagraph_cli.segment import FreeSpaceMap, fit_budget, voxel_downsample
 from datagraph_cli.store import FORMAT_VERSION, StoreWriter, load_store
 
 
-def _graph(ply="nodes/00000.ply", **over):
+def _graph(ply="nodes/0.ply", **over):
     node = {"id": 0, "position": [0, 0, 0], "orientation": [0, 0, 0, 1], "time_range": [0, 1],
             "scans": 1, "points": 3, "ply": ply}
     node.update(over)
@@ -26,7 +26,7 @@ def _graph(ply="nodes/00000.ply", **over):
 def _make_store(tmp_path, graph=None, points=None):
     root = tmp_path / "s.datagraph"
     (root / "nodes").mkdir(parents=True)
-    write_ply(root / "nodes" / "00000.ply", points if points is not None else np.eye(3))
+    write_ply(root / "nodes" / "0.ply", points if points is not None else np.eye(3))
     (root / "graph.json").write_text(json.dumps(graph or _graph()))
     return root
 
@@ -81,7 +81,7 @@ def test_load_store_roundtrip(tmp_path):
     assert snap.points.shape == (3, 3) and len(snap.content_hash) == 64
     data = json.loads((root / "graph.json").read_text())
     g = nx.node_link_graph(data, edges="edges")
-    assert g.nodes[0]["ply"] == "nodes/00000.ply"
+    assert g.nodes[0]["ply"] == "nodes/0.ply"
 
 
 @pytest.mark.parametrize("ply", ["/etc/passwd", "../outside.ply", "nodes/../../x.ply", "C:\\x.ply"])
@@ -95,8 +95,8 @@ def test_symlink_outside_the_store_is_refused(tmp_path):
     root = _make_store(tmp_path)
     outside = tmp_path / "secret.ply"
     write_ply(outside, np.ones((3, 3)))
-    os.remove(root / "nodes" / "00000.ply")
-    os.symlink(outside, root / "nodes" / "00000.ply")
+    os.remove(root / "nodes" / "0.ply")
+    os.symlink(outside, root / "nodes" / "0.ply")
     store = load_store(root)
     with pytest.raises(StoreError, match="outside the store"):
         store.snapshot(0)
@@ -129,8 +129,8 @@ def test_corrupt_newer_deep_and_missing(tmp_path):
 
 def test_missing_node_cloud_is_a_clear_error(tmp_path):
     root = _make_store(tmp_path)
-    (root / "nodes" / "00000.ply").unlink()
-    with pytest.raises(StoreError, match="node 0: its cloud nodes/00000.ply is missing"):
+    (root / "nodes" / "0.ply").unlink()
+    with pytest.raises(StoreError, match="node 0: its cloud nodes/0.ply is missing"):
         load_store(root).snapshot(0)
 
 
@@ -138,17 +138,17 @@ def test_store_writer_is_atomic(tmp_path):
     target = tmp_path / "x.datagraph"
     with pytest.raises(RuntimeError):
         with StoreWriter(target) as w:
-            write_ply(w.nodes_dir / "00000.ply", np.eye(3))
+            write_ply(w.nodes_dir / "0.ply", np.eye(3))
             raise RuntimeError("crash mid-build")
     assert not target.exists() and not list(tmp_path.iterdir())
     with StoreWriter(target) as w:
-        write_ply(w.nodes_dir / "00000.ply", np.eye(3))
+        write_ply(w.nodes_dir / "0.ply", np.eye(3))
         w.commit(_graph())
     assert load_store(target).nodes[0].points == 3
     with pytest.raises(StoreError, match="--force"):
         StoreWriter(target)
     with StoreWriter(target, force=True) as w:
-        write_ply(w.nodes_dir / "00000.ply", np.ones((5, 3)))
+        write_ply(w.nodes_dir / "0.ply", np.ones((5, 3)))
         w.commit(_graph(points=5))
     assert load_store(target).nodes[0].points == 5
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.datagraph"]

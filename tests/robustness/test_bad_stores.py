@@ -111,30 +111,30 @@ def _check_skipped(proc, store, bad, *words):
 
 
 def test_query_skips_node_whose_ply_is_missing(store_copy):
-    (store_copy / "nodes" / "00002.ply").unlink()
+    (store_copy / "nodes" / "2.ply").unlink()
     _check_skipped(_near(store_copy), store_copy, 2, "node 2", "missing")
 
 
 def test_query_skips_node_whose_ply_is_garbage(store_copy):
-    (store_copy / "nodes" / "00003.ply").write_bytes(b"\x00garbage" * 100)
+    (store_copy / "nodes" / "3.ply").write_bytes(b"\x00garbage" * 100)
     _check_skipped(_near(store_copy), store_copy, 3, "not a PLY")
 
 
 def test_query_skips_node_whose_ply_is_truncated(store_copy):
-    p = store_copy / "nodes" / "00001.ply"
+    p = store_copy / "nodes" / "1.ply"
     p.write_bytes(p.read_bytes()[:500])
     _check_skipped(_near(store_copy), store_copy, 1, "truncated")
 
 
 def test_query_skips_node_whose_ply_cannot_be_read(store_copy):
-    p = store_copy / "nodes" / "00004.ply"
+    p = store_copy / "nodes" / "4.ply"
     p.unlink()
     p.mkdir()  # a folder where the file should be: reading fails (root ignores chmod)
     _check_skipped(_near(store_copy), store_copy, 4, "cannot read")
 
 
 def test_query_path_skips_unreadable_node_and_keeps_going(store_copy):
-    (store_copy / "nodes" / "00002.ply").unlink()
+    (store_copy / "nodes" / "2.ply").unlink()
     proc = run_cli("query-path", store_copy, Q, "--path", "0,1,2,3", "--json")
     assert proc.returncode == 0, proc.stderr
     rows = [r for r in _lines(proc) if "node" in r]
@@ -166,7 +166,7 @@ def test_dotdot_ply_path_is_refused(store_copy, tmp_path):
 def test_ply_symlink_outside_the_store_is_refused(store_copy, tmp_path):
     secret = tmp_path / "secret.ply"
     write_ply(secret, [[9.0, 9.0, 9.0]] * 500)
-    link = store_copy / "nodes" / "00002.ply"
+    link = store_copy / "nodes" / "2.ply"
     link.unlink()
     link.symlink_to(secret)
     proc = _near(store_copy)
@@ -205,7 +205,7 @@ def test_deeply_nested_attribute_inside_a_valid_graph_is_refused(store_copy):
 
 def test_ply_path_with_nul_byte_is_refused(store_copy):
     g = _graph(store_copy)
-    g["nodes"][0]["ply"] = "nodes/00000.ply\u0000.txt"
+    g["nodes"][0]["ply"] = "nodes/0.ply\u0000.txt"
     _put_graph(store_copy, g)
     assert_error(_near(store_copy), 2, "nodes.0.ply", "control character")
 
