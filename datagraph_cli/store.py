@@ -23,7 +23,6 @@ import shutil
 from pathlib import Path
 from typing import Any, Literal
 
-import networkx as nx
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
@@ -83,6 +82,12 @@ class GraphFile(BaseModel):
     edges: list[EdgeRecord]
 
 
+def _components(graph) -> int:
+    import networkx as nx
+
+    return nx.number_connected_components(graph)
+
+
 def _fmt_ids(ids: list[int]) -> str:
     """Compact id list: 0-12, 15, 20-30."""
     ids = sorted(ids)
@@ -104,6 +109,8 @@ class Store:
         self.data = data
         self.meta: dict[str, Any] = data.graph
         self.nodes: dict[int, NodeRecord] = {n.id: n for n in data.nodes}
+        import networkx as nx  # here, not at import: `datagraph build` never needs it
+
         g = nx.Graph(**data.graph)
         for n in data.nodes:
             g.add_node(n.id, **n.model_dump())
@@ -170,7 +177,7 @@ class Store:
             "nodes": len(self.nodes),
             "edges": len(self.data.edges),
             "edges_by_kind": kinds,
-            "components": nx.number_connected_components(self.graph) if self.nodes else 0,
+            "components": _components(self.graph) if self.nodes else 0,
             "extent_m": (pos.max(axis=0) - pos.min(axis=0)).round(3).tolist() if len(pos) else [0, 0, 0],
             "path_length_m": m.get("path_length_m"),
             "scans": m.get("scans", {}),
