@@ -28,7 +28,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-cache_app = typer.Typer(help="Manage the answer cache of a store.", no_args_is_help=True)
+cache_app = typer.Typer(help="Manage the answer cache of a store.\n\nExample: [bold]datagraph cache clear building.datagraph[/bold]", no_args_is_help=True, rich_markup_mode="rich")
 app.add_typer(cache_app, name="cache")
 
 err = Console(stderr=True, highlight=False, soft_wrap=True)
@@ -80,7 +80,7 @@ def build(
     min_range: Annotated[float, typer.Option(help="ignore points nearer than this (robot body), m")] = 0.4,
     no_deskew: Annotated[bool, typer.Option("--no-deskew", help="do not motion-compensate with per-point times")] = False,
     node_spacing: Annotated[float, typer.Option(help="new node when farther than this from every visible node, m")] = 3.0,
-    snapshot_radius: Annotated[float, typer.Option(help="a node keeps points within this horizontal radius, m")] = 5.0,
+    snapshot_radius: Annotated[float, typer.Option(help="a node keeps points within this horizontal radius of the robot while there, m")] = 5.0,
     max_points_per_node: Annotated[int, typer.Option(help="point budget of one node's PLY (LMM context size)")] = 40000,
     force: Annotated[bool, typer.Option("--force", help="replace an existing store")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
@@ -234,8 +234,11 @@ def info(
 @app.command()
 def simulate(
     output: Annotated[Path, typer.Argument(help="the .mcap log to write (ground truth and scene JSON beside it)")],
-    rooms: Annotated[int, typer.Option(help="rooms off the corridor")] = 6,
-    seed: Annotated[int, typer.Option(help="random seed (same seed, same log)")] = 0,
+    rooms: Annotated[int, typer.Option(help="rooms off the corridor (at least 6)")] = 8,
+    seed: Annotated[int, typer.Option(help="random seed (same seed, same log)")] = 7,
+    laps: Annotated[int, typer.Option(help="times the drive is repeated (longer logs, same building)")] = 1,
+    columns: Annotated[int, typer.Option(help="lidar firings per revolution (150: the sample; ~900: VLP-16 density)")] = 150,
+    rate: Annotated[float, typer.Option(help="lidar revolutions per second")] = 5.0,
 ) -> None:
     """Write a simulated building scan (ROS 2 MCAP, 16-beam lidar) for demos and benchmarks.
 
@@ -244,7 +247,7 @@ def simulate(
     from .simulate import simulate_log
 
     try:
-        res = simulate_log(output, rooms=rooms, seed=seed)
+        res = simulate_log(output, rooms=rooms, seed=seed, laps=laps, columns=columns, rate_hz=rate)
     except DatagraphError as exc:
         raise _fail(exc) from None
     _emit_json({k: (str(v) if isinstance(v, Path) else v) for k, v in vars(res).items()})

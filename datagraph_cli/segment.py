@@ -30,7 +30,7 @@ class SegmentConfig(BaseModel):
     """How the trajectory is cut into places."""
 
     node_spacing: float = Field(3.0, gt=0, description="a new node when the robot is farther than this (m) from every node it can see")
-    snapshot_radius: float = Field(5.0, gt=0, description="a node keeps points within this horizontal distance (m) of its position")
+    snapshot_radius: float = Field(5.0, gt=0, description="a node keeps points within this horizontal distance (m) of the robot while it was there")
     node_voxel: float = Field(0.05, gt=0, description="voxel size (m) of the node snapshot")
     max_points_per_node: int = Field(40000, ge=1000, description="point budget of one node's PLY (coarser voxels when exceeded)")
     proximity_radius: float | None = Field(None, description="max length (m) of a proximity edge; default 1.5 x node_spacing")
