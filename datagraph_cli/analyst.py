@@ -989,7 +989,9 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
             text = f"No person-sized object{' ' + want if want else ''} measured among {len(objs)} object(s) here."
         far = [o for o in beyond if o.person_sized and (want is None or o.posture == want)]
         if far:
-            text += " Seen beyond a wall or door opening (not counted here): " + "; ".join(_obj_line(o) for o in far) + "."
+            text += " Seen nearby but counted elsewhere: " + "; ".join(
+                _obj_line(o) + (f" (nearer node {o.nearer_node})" if o.nearer_node is not None else " (beyond a wall or door opening)")
+                for o in far) + "."
         return text, bool(hits), {"topic": topic, "posture": want, "object_ids": ids, "beyond_ids": [o.id for o in far]}
 
     if topic == "ceiling":
