@@ -6,7 +6,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SHARED_REAL = ROOT.parent / "shared" / "data" / "real"
-SAMPLE_LOG = ROOT / "sample_logs" / "building.mcap"
 
 
 @pytest.fixture(scope="session")
