@@ -14,7 +14,17 @@ fi
 
 if [ ! -x .venv/bin/python ]; then
   "$PY" -c 'import sys; assert sys.version_info >= (3, 11), "datagraph needs Python 3.11+"'
-  "$PY" -m venv .venv
+  if ! "$PY" -m venv .venv >&2; then
+    # Debian/Ubuntu's system Python keeps venv (ensurepip) in a package of its own.
+    rm -rf .venv
+    echo "setup: installing python3-venv" >&2
+    SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+    $SUDO apt-get update -qq >&2
+    ver=$("$PY" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "python${ver}-venv" >&2 \
+      || DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq python3-venv >&2
+    "$PY" -m venv .venv
+  fi
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >&2
 .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]" >&2
