@@ -56,10 +56,11 @@ def open_cache(store: Store, enabled: bool = True) -> AnswerCache | None:
 
 
 def _loader(store: Store, asking: Asking) -> Callable[[int], NodeSnapshot]:
-    if asking.save_views is None:
+    """Snapshot loading; with --save-views and a backend that sends no images of its own (builtin),
+    the views are rendered here. A backend that prepares images saves those (``_SavingViews``)."""
+    if asking.save_views is None or _prepares(asking.backend):
         return store.snapshot
-    folder = Path(asking.save_views)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = _views_folder(asking)
 
     def load(node_id: int) -> NodeSnapshot:
         from .render import render_node_views
@@ -70,6 +71,39 @@ def _loader(store: Store, asking: Asking) -> Callable[[int], NodeSnapshot]:
         return snap
 
     return load
+
+
+def _prepares(backend: Any) -> bool:
+    return callable(getattr(backend, "prepare", None))
+
+
+def _views_folder(asking: Asking) -> Path:
+    folder = Path(asking.save_views)
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+class _SavingViews:
+    """A preparing backend whose prepared PNGs are also written to --save-views: exactly the bytes sent."""
+
+    def __init__(self, backend: Any, folder: Path) -> None:
+        self._backend, self._folder = backend, folder
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._backend, name)
+
+    def prepare(self, snapshot: NodeSnapshot) -> Any:
+        prepared = self._backend.prepare(snapshot)
+        for name, _w, _h, png in prepared.views:
+            (self._folder / f"node{snapshot.node_id:05d}_{name}.png").write_bytes(png)
+        return prepared
+
+
+def _backend(asking: Asking) -> Any:
+    _share_payload_cache(asking)
+    if asking.save_views is not None and _prepares(asking.backend):
+        return _SavingViews(asking.backend, _views_folder(asking))
+    return asking.backend
 
 
 def _share_payload_cache(asking: Asking) -> None:
@@ -105,8 +139,7 @@ def query_near(
     _check_question(question)
     start = start_node(store, node, near)
     plan = plan_near(store.graph, start, order=order, max_nodes=max_nodes, max_hops=max_hops, radius=radius)
-    _share_payload_cache(asking)
-    run = run_query(plan.visits, _loader(store, asking), asking.backend, question, cache=asking.cache,
+    run = run_query(plan.visits, _loader(store, asking), _backend(asking), question, cache=asking.cache,
                     concurrency=asking.concurrency, stop_on_found=stop_on_found, on_result=asking.on_result)
     return run, plan
 
@@ -140,8 +173,7 @@ def query_path(
             r = shortest_path(g, source, target)
             plan = PathPlan([r], [check_path(g, r)[-1].distance_m])
         visits = route_visits(g, plan.routes) if len(plan.routes) > 1 else check_path(g, plan.routes[0])
-    _share_payload_cache(asking)
-    run = run_query(visits, _loader(store, asking), asking.backend, question, cache=asking.cache,
+    run = run_query(visits, _loader(store, asking), _backend(asking), question, cache=asking.cache,
                     concurrency=asking.concurrency, stop_on_found=stop_on_found, on_result=asking.on_result)
     return run, plan
 

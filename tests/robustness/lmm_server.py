@@ -6,6 +6,7 @@ Each request takes the next action from ``script`` ("ok" once the script is empt
 
 from __future__ import annotations
 
+import base64
 import json
 import socket
 import threading
@@ -79,7 +80,13 @@ class _Handler(BaseHTTPRequestHandler):
         srv = self.server
         raw = self.rfile.read(int(self.headers.get("Content-Length", "0")))
         action = srv.take()
-        node = "?"
+        node, images = "?", []
+        try:
+            for part in json.loads(raw)["messages"][-1]["content"]:
+                if part.get("type") == "image_url":
+                    images.append(base64.b64decode(part["image_url"]["url"].split(",", 1)[1]))
+        except (ValueError, KeyError, IndexError, TypeError, AttributeError):
+            pass
         try:
             text = json.dumps(json.loads(raw)["messages"][-1]["content"][0]["text"])
             node = text.split("Area: node ", 1)[1].split(",", 1)[0]
@@ -87,7 +94,7 @@ class _Handler(BaseHTTPRequestHandler):
             pass
         with srv.lock:
             srv.requests.append({"auth": self.headers.get("Authorization"), "path": self.path,
-                                 "action": action, "node": node})
+                                 "action": action, "node": node, "images": images})
         if action == "ok":
             self._ok(node)
         elif action == "die":  # the server process dies mid-request: no reply, nothing listening

@@ -199,3 +199,13 @@ def test_builtin_backend_opens_no_network_socket(small_copy, monkeypatch):
     assert attempts == []
     rows = [json.loads(ln) for ln in result.stdout.splitlines() if ln.startswith("{")]
     assert len(rows) == _nodes(small_copy)
+
+
+def test_save_views_keeps_exactly_the_images_sent(small_copy, tmp_path):
+    views = tmp_path / "views"
+    with Server() as srv:
+        r = _ask(small_copy, srv.url, "--save-views", str(views), "--no-cache")
+    assert r.returncode == 0, r.stderr
+    sent = {img for req in srv.requests for img in req["images"]}
+    saved = {p.read_bytes() for p in views.glob("*.png")}
+    assert len(saved) == 2 * _nodes(small_copy) and saved == sent
