@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from kiss_icp.pybind import kiss_icp_pybind
 from pydantic import BaseModel, Field
 
 from .ply import read_ply, write_ply
@@ -39,18 +40,21 @@ class SegmentConfig(BaseModel):
     grid_cell: float = Field(0.1, gt=0, description="cell size (m) of the 2D free-space map")
     keyframe_distance: float = Field(0.2, ge=0, description="a scan adds points once the robot moved this far (m) since the last one that did")
     keyframe_angle: float = Field(8.0, ge=0, description="... or turned this much (degrees)")
+    map_keyframe_distance: float = Field(0.5, ge=0, description="a keyframe also updates the free-space map once the "
+                                         "robot moved this far (m) since the last update (cells 5 m around stay seen many times)")
+    map_keyframe_angle: float = Field(30.0, ge=0, description="... or turned this much (degrees; matters for a lidar that does not see all around)")
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """One point per occupied voxel (the first one seen): cheap, deterministic, keeps real samples."""
+    """One point per occupied voxel (the first one seen): cheap, deterministic, keeps real samples.
+
+    KISS-ICP's C++ hash grid (the one it downsamples scans with): one pass, no sort, about 3x faster
+    than a numpy ``unique`` on this hot path. The order of the result is the grid's, fixed for an input.
+    """
     if len(points) == 0:
         return points
-    keys = np.floor(points / voxel).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, first = np.unique(flat, return_index=True)
-    return points[np.sort(first)]
+    pts = kiss_icp_pybind._Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
+    return np.asarray(kiss_icp_pybind._voxel_down_sample(pts, float(voxel)))
 
 
 def fit_budget(points: np.ndarray, voxel: float, budget: int) -> tuple[np.ndarray, float]:
@@ -75,22 +79,21 @@ class FreeSpaceMap:
         self._seen_once: set[int] = set()
         self._height: float | None = None
         self._sensor_heights: list[float] = []
+        self._median, self._median_of = 0.0, 0
 
     @staticmethod
     def _key(ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
         return (ix.astype(np.int64) << 32) ^ (iy.astype(np.int64) & 0xFFFFFFFF)
 
-    def _cells(self, xy: np.ndarray) -> list[int]:
-        idx = np.floor(xy / self.cell).astype(np.int64)
-        return np.unique(self._key(idx[:, 0], idx[:, 1])).tolist()
-
     def sensor_height(self) -> float | None:
         """Height of the sensor above the floor, estimated from the first scans (None: no floor seen)."""
         if self._height is None and self._sensor_heights:
-            h = float(np.median(self._sensor_heights))
-            if len(self._sensor_heights) < 20:
-                return h
-            self._height = h  # settled: the first 20 floor estimates decide
+            n = len(self._sensor_heights)
+            if self._median_of != n:  # recomputed only when an estimate was added
+                self._median, self._median_of = float(np.median(self._sensor_heights)), n
+            if n < 20:
+                return self._median
+            self._height = self._median  # settled: the first 20 floor estimates decide
         return self._height
 
     def _estimate_floor(self, rel: np.ndarray) -> None:
@@ -112,19 +115,23 @@ class FreeSpaceMap:
         # the obstacle band. And a cell is an obstacle only once two scans agree (noise, stray returns).
         near = np.hypot(rel[:, 0], rel[:, 1]) < self.OBSERVE_RANGE
         rel, world_points = rel[near], world_points[near]
+        idx = np.floor(world_points[:, :2] / self.cell).astype(np.int64)
+        keys = self._key(idx[:, 0], idx[:, 1])
         h = self.sensor_height()
         if h is None:
             obstacle = (rel[:, 2] > -0.3) & (rel[:, 2] < 0.5)
         else:
             above_floor = rel[:, 2] + h
             obstacle = (above_floor > 0.2) & (above_floor < self.robot_height)
-            self.floor.update(self._cells(world_points[np.abs(above_floor) < 0.08, :2]))
-        cells = set(self._cells(world_points[obstacle, :2]))
+            self.floor.update(np.unique(keys[np.abs(above_floor) < 0.08]).tolist())
+        cells = set(np.unique(keys[obstacle]).tolist())
         self.occupied |= cells & self._seen_once
         self._seen_once |= cells
 
     def mark_traversed(self, xy: np.ndarray) -> None:
-        self.floor.update(self._cells(np.atleast_2d(xy)))
+        """The robot stood here: floor (plain Python for one point: numpy's per-call cost is 10x the work)."""
+        ix, iy = math.floor(float(xy[0]) / self.cell), math.floor(float(xy[1]) / self.cell)
+        self.floor.add((ix << 32) ^ (iy & 0xFFFFFFFF))
 
     def segment_clear(self, a: np.ndarray, b: np.ndarray, radius: float, need_floor: float = 0.0,
                       skip_ends: float = 0.0) -> bool:
@@ -137,6 +144,16 @@ class FreeSpaceMap:
             return True
         n = max(2, int(math.ceil(length / (self.cell / 2))) + 1)
         f0 = skip_ends / length if length else 0.0
+        if radius <= 0 and need_floor <= 0:  # a sight line, asked for every scan: plain Python is faster
+            (ax, ay), (bx, by), c = a.tolist(), b.tolist(), self.cell
+            step = (1.0 - 2 * f0) / (n - 1)
+            occupied = self.occupied
+            for i in range(n):
+                f = f0 + i * step
+                ix, iy = math.floor((ax + (bx - ax) * f) / c), math.floor((ay + (by - ay) * f) / c)
+                if ((ix << 32) ^ (iy & 0xFFFFFFFF)) in occupied:
+                    return False
+            return True
         samples = a + (b - a) * np.linspace(f0, 1.0 - f0, n)[:, None]
         r = int(math.ceil(radius / self.cell))
         offs = [(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)
@@ -159,8 +176,8 @@ class Place:
     visits: list[list[int]] = field(default_factory=list)  # [t0_ns, t1_ns] per visit
     scans: int = 0
     poses: list[np.ndarray] = field(default_factory=list)  # every member scan's pose (16 floats each)
-    chunks: list[np.ndarray] = field(default_factory=list)
-    pending: int = 0
+    chunks: list[np.ndarray] = field(default_factory=list)  # the points gathered since the last flush
+    pending: int = 0  # points in chunks
     on_disk: bool = False
     points: int = 0
     voxel: float = 0.0
@@ -180,6 +197,7 @@ class Segmenter:
     """Assigns registered scans to places, accumulates their clouds, and derives the edges."""
 
     KEEP_IN_MEMORY = 3  # places whose clouds stay in memory before the oldest is flushed
+    THIN_AT = 4096  # a keyframe with more points near the robot is voxel-thinned as it is added
 
     def __init__(self, config: SegmentConfig, nodes_dir: Path) -> None:
         self.config = config
@@ -190,7 +208,8 @@ class Segmenter:
         self._positions = np.zeros((0, 3))
         self._current: Place | None = None
         self._recent: list[Place] = []
-        self._last_key: np.ndarray | None = None  # pose of the last keyframe  # places whose clouds are in memory, least recently entered first
+        self._last_key: np.ndarray | None = None  # pose of the last keyframe
+        self._last_map: np.ndarray | None = None  # pose of the last free-space map update
 
     def ply_name(self, place_id: int) -> str:
         return f"nodes/{place_id}.ply"
@@ -207,15 +226,21 @@ class Segmenter:
                 return self.places[i]
         return None
 
-    def _is_keyframe(self, pose: np.ndarray) -> bool:
-        """Consecutive scans overlap almost entirely: only a scan taken after the robot moved or turned
-        enough (or the first in a place) adds its points to the map and to the node cloud."""
-        last = self._last_key
+    @staticmethod
+    def _moved(last: np.ndarray | None, pose: np.ndarray, distance: float, angle_deg: float) -> bool:
+        """True when ``pose`` is at least ``distance`` m or ``angle_deg`` degrees from ``last`` (or no last)."""
         if last is None:
             return True
-        moved = float(np.linalg.norm(pose[:3, 3] - last[:3, 3]))
-        turned = float(np.degrees(np.arccos(np.clip((np.trace(last[:3, :3].T @ pose[:3, :3]) - 1) / 2, -1, 1))))
-        return moved >= self.config.keyframe_distance or turned >= self.config.keyframe_angle
+        d = pose[:3, 3] - last[:3, 3]
+        if math.sqrt(float(d @ d)) >= distance:
+            return True
+        cos = (float(np.einsum("ij,ij->", last[:3, :3], pose[:3, :3])) - 1.0) / 2.0  # trace(last^T pose)
+        return math.degrees(math.acos(min(1.0, max(-1.0, cos)))) >= angle_deg
+
+    def _is_keyframe(self, pose: np.ndarray) -> bool:
+        """Consecutive scans overlap almost entirely: only a scan taken after the robot moved or turned
+        enough (or the first in a place) adds its points to the node cloud."""
+        return self._moved(self._last_key, pose, self.config.keyframe_distance, self.config.keyframe_angle)
 
     def add(self, stamp_ns: int, pose: np.ndarray, sensor_points: np.ndarray) -> int:
         """Add one registered scan (points in the sensor frame at ``pose``); returns its node id."""
@@ -247,27 +272,37 @@ class Segmenter:
             return place.id
         self._last_key = pose.copy()
         world = sensor_points @ pose[:3, :3].T + pos
-        self.map.add_scan(world, pos)
+        # Only what lies near the robot counts (snapshot and map).
+        reach = max(self.config.snapshot_radius, self.map.OBSERVE_RANGE)
+        d2 = (world[:, 0] - pos[0]) ** 2 + (world[:, 1] - pos[1]) ** 2
+        world = world[d2 <= reach * reach]
+        # The 2D map needs fewer updates still: each 10 cm cell within 5 m is seen from many keyframes.
+        update_map = entered or self._moved(self._last_map, pose, self.config.map_keyframe_distance,
+                                            self.config.map_keyframe_angle)
+        if update_map or len(world) > self.THIN_AT:
+            # Thinned to the node voxel at once: the cloud keeps these same points (one per voxel, the
+            # first seen), held and flushed at a third of the size for a dense lidar, and the map's
+            # 10 cm cells see the same occupancy from fewer points.
+            world = voxel_downsample(world, self.config.node_voxel)
+        if update_map:
+            self._last_map = pose.copy()
+            self.map.add_scan(world, pos)
         # What the robot saw around itself while in this place (a room walked through is covered whole).
-        near = np.hypot(world[:, 0] - pos[0], world[:, 1] - pos[1]) <= self.config.snapshot_radius
-        chunk = world[near]
-        place.chunks.append(chunk)
-        place.pending += len(chunk)
-        if place.pending > 8 * self.config.max_points_per_node:
-            self._compact(place)
+        if self.config.snapshot_radius < reach:
+            world = world[np.hypot(world[:, 0] - pos[0], world[:, 1] - pos[1]) <= self.config.snapshot_radius]
+        place.chunks.append(world)
+        place.pending += len(world)
+        if place.pending > 8 * self.config.max_points_per_node:  # a long stay: thin what is held
+            place.chunks = [voxel_downsample(np.concatenate(place.chunks), self.config.node_voxel)]
+            place.pending = len(place.chunks[0])
         return place.id
-
-    def _compact(self, place: Place) -> None:
-        merged = np.concatenate(place.chunks) if place.chunks else np.zeros((0, 3))
-        merged = voxel_downsample(merged, self.config.node_voxel)
-        place.chunks = [merged]
-        place.pending = len(merged)
 
     def _flush(self, place: Place) -> None:
         """Write the place's cloud to its PLY (merging what an earlier visit wrote) and free the memory."""
         if not place.chunks:
             return
         path = self.nodes_dir.parent / self.ply_name(place.id)
+        # A revisit merges with what the earlier visits wrote (theirs first: one point per voxel is kept).
         parts = ([read_ply(path)] if place.on_disk else []) + place.chunks
         cloud, voxel = fit_budget(np.concatenate(parts), self.config.node_voxel, self.config.max_points_per_node)
         write_ply(path, cloud)
