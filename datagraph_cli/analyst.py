@@ -129,23 +129,9 @@ def _dilate(mask: np.ndarray, steps: int = 1) -> np.ndarray:
     return out
 
 
-def _label(mask: np.ndarray) -> np.ndarray:
-    """8-connected component labels 0..K-1 (-1 outside ``mask``): vectorised union-find (hook + jump)."""
-    h, w = mask.shape
-    idx = np.full((h, w), -1, dtype=np.int64)
-    n = int(mask.sum())
-    out = np.full((h, w), -1, dtype=np.int64)
-    if n == 0:
-        return out
-    idx[mask] = np.arange(n)
-    pairs = []
-    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        a = idx[: h - dy, max(0, -dx) : w - max(0, dx)]
-        b = idx[dy:, max(0, dx) : w - max(0, -dx) if dx < 0 else w][:, : a.shape[1]]
-        ok = (a >= 0) & (b >= 0)
-        pairs.append((a[ok], b[ok]))
-    ea = np.concatenate([p[0] for p in pairs])
-    eb = np.concatenate([p[1] for p in pairs])
+def _roots(n: int, ea: np.ndarray, eb: np.ndarray) -> np.ndarray:
+    """Union-find over ``n`` items joined by edges (ea[i], eb[i]), vectorised (hook + pointer jumping):
+    each item's root, the smallest item of its set."""
     parent = np.arange(n)
     while len(ea):
         ra, rb = parent[ea], parent[eb]
@@ -155,27 +141,99 @@ def _label(mask: np.ndarray) -> np.ndarray:
         ea, eb, ra, rb = ea[diff], eb[diff], ra[diff], rb[diff]
         lo, hi = np.minimum(ra, rb), np.maximum(ra, rb)
         np.minimum.at(parent, hi, lo)  # hook the larger root under the smaller
-        while True:  # pointer jumping until every node points at a root
+        while True:  # pointer jumping until every item points at a root
             nxt = parent[parent]
             if np.array_equal(nxt, parent):
                 break
             parent = nxt
-    _, inv = np.unique(parent, return_inverse=True)
-    out[mask] = inv.ravel()
+    return parent
+
+
+def _label(mask: np.ndarray) -> np.ndarray:
+    """8-connected component labels 0..K-1 (-1 outside ``mask``), numbered in raster order of each
+    component's first cell. Works on horizontal runs (a few per row instead of every cell): runs on
+    neighbouring rows that touch (diagonals included) are joined by union-find."""
+    h, w = mask.shape
+    out = np.full((h, w), -1, dtype=np.int64)
+    if h == 0 or w == 0 or not mask.any():
+        return out
+    pad = np.zeros((h, w + 2), dtype=np.int8)
+    pad[:, 1:-1] = mask
+    d = np.diff(pad, axis=1)
+    row, start = np.nonzero(d == 1)  # runs in raster order: [start, end) on their row
+    _, end = np.nonzero(d == -1)
+    stride = w + 2
+    key_start, key_end = row * stride + start, row * stride + end
+    # Runs of row r + 1 touching run a of row r: start <= end_a and end >= start_a (8-connected).
+    first = np.searchsorted(key_end, (row + 1) * stride + start, side="left")
+    last = np.searchsorted(key_start, (row + 1) * stride + end, side="right")
+    count = np.maximum(last - first, 0)
+    ea = np.repeat(np.arange(len(row)), count)
+    eb = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count) + np.repeat(first, count)
+    roots = _roots(len(row), ea, eb)
+    _, run_label = np.unique(roots, return_inverse=True)
+    length = end - start
+    cells = np.repeat(row * w + start - np.cumsum(length) + length, length) + np.arange(int(length.sum()))
+    out.reshape(-1)[cells] = np.repeat(run_label.ravel(), length)
+    return out
+
+
+def _column_distance(mask: np.ndarray, cap: int) -> np.ndarray:
+    """Per cell, the distance (cells) to the nearest True cell in the same column; > cap where none is that near."""
+    h = mask.shape[0]
+    i = np.arange(h, dtype=np.int32)[:, None]
+    far = np.int32(h + cap + 1)
+    last = np.maximum.accumulate(np.where(mask, i, -far), axis=0)
+    nxt = np.minimum.accumulate(np.where(mask, i, h + far)[::-1], axis=0)[::-1]
+    return np.minimum(i - last, nxt - i)
+
+
+def _sq_distance(mask: np.ndarray, max_cells: float) -> np.ndarray:
+    """Squared distance (in cells^2, between cell centres) from every cell to the nearest True cell
+    of ``mask``: exact up to ``floor(max_cells)`` cells, +inf beyond. Separable: per column the
+    distance to the nearest cell of the column, then per row the lower envelope over <= max_cells shifts."""
+    w = mask.shape[1]
+    r = int(np.floor(max_cells))
+    g = _column_distance(mask, r).astype(np.float64)
+    g2 = np.where(g <= r, g * g, np.inf)
+    out = g2.copy()
+    for dx in range(1, min(r, w - 1) + 1):
+        dd = float(dx * dx)
+        np.minimum(out[:, dx:], g2[:, :-dx] + dd, out=out[:, dx:])
+        np.minimum(out[:, :-dx], g2[:, dx:] + dd, out=out[:, :-dx])
     return out
 
 
 def _disk_dilate(mask: np.ndarray, radius_cells: float) -> np.ndarray:
-    """Binary dilation by a disc (FFT convolution)."""
+    """Binary dilation by a disc: every cell within ``radius_cells`` (centre to centre) of a True cell.
+
+    A cell is reached from column x + dx when that column has a True cell within
+    floor(sqrt(r^2 - dx^2)) rows: one comparison per distinct half-height and 2r + 1 shifted ORs."""
     r = int(np.floor(radius_cells))
     if r <= 0 or not mask.any():
         return mask.copy()
-    yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
-    disk = (yy**2 + xx**2 <= radius_cells**2).astype(float)
-    h, w = mask.shape
-    sh = (h + 2 * r + 1, w + 2 * r + 1)
-    conv = np.fft.irfft2(np.fft.rfft2(mask.astype(float), sh) * np.fft.rfft2(disk, sh), sh)
-    return conv[r : r + h, r : r + w] > 0.5
+    w = mask.shape[1]
+    g = _column_distance(mask, r)
+    r2 = radius_cells * radius_cells
+    reach: dict[int, np.ndarray] = {}
+    out = np.zeros_like(mask)
+    for dx in range(0, min(r, w - 1) + 1):
+        half = int(np.floor(np.sqrt(max(r2 - dx * dx, 0.0)) + 1e-9))
+        while (half + 1) ** 2 + dx * dx <= r2:  # guard against rounding in sqrt
+            half += 1
+        while half >= 0 and half * half + dx * dx > r2:
+            half -= 1
+        if half < 0:
+            continue
+        near = reach.get(half)
+        if near is None:
+            near = reach[half] = g <= half
+        if dx == 0:
+            out |= near
+        else:
+            out[:, dx:] |= near[:, :-dx]
+            out[:, :-dx] |= near[:, dx:]
+    return out
 
 
 def _remove_outliers(p: np.ndarray, voxel: float = 0.15, min_neighbours: int = 3) -> np.ndarray:
@@ -184,9 +242,14 @@ def _remove_outliers(p: np.ndarray, voxel: float = 0.15, min_neighbours: int = 3
         return p
     v = np.floor(p / voxel).astype(np.int64)
     v -= v.min(axis=0) - 1
-    dims = v.max(axis=0) + 2
+    dims = v.max(axis=0) + 2  # a free voxel layer on every side
     key = (v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]
-    uniq, counts = np.unique(key, return_counts=True)
+    if int(np.prod(dims)) <= 16_000_000:  # a node snapshot: a dense grid, box-summed axis by axis
+        grid = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(int(d) for d in dims))
+        for axis in range(3):
+            grid = grid + np.roll(grid, 1, axis=axis) + np.roll(grid, -1, axis=axis)
+        return p[grid.ravel()[key] >= min_neighbours]
+    uniq, counts = np.unique(key, return_counts=True)  # a huge extent: sparse look-ups
     total = np.zeros(len(p), dtype=np.int64)
     for dx in (-1, 0, 1):
         for dy in (-1, 0, 1):
@@ -291,10 +354,12 @@ def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> t
     min_votes = int(min_length / CELL * 0.5)
     # Accumulator over (angle, rho) computed once; cells taken by a wall are subtracted from it.
     T = len(thetas)
-    ri_all = np.round((cells[:, :1] * cos + cells[:, 1:] * sin) / rbin).astype(np.int64)
+    ri_all = np.rint((cells[:, :1] * cos + cells[:, 1:] * sin) / rbin).astype(np.int32)
     off = int(ri_all.min())
     nr = int(ri_all.max()) - off + 1
-    flat_all = (ri_all - off) + np.arange(T) * nr  # (K, T) accumulator bins of each cell
+    ri_all -= np.int32(off)
+    ri_all += (np.arange(T) * nr).astype(np.int32)
+    flat_all = ri_all  # (K, T) accumulator bins of each cell
     acc = np.bincount(flat_all.ravel(), minlength=T * nr)
     meta: list[tuple[int, bool, np.ndarray]] = []  # per piece: angle index, pieces across gaps?, cells
     for _ in range(60):
@@ -584,8 +649,16 @@ def _clearance(
     if s_max - s_min < 1.0:
         return None, None, None
 
+    radii = np.arange(CELL, 2.0 + 1e-9, CELL)
+    # Squared distance to the nearest obstacle, once: a disc of radius r fits where it exceeds r^2.
+    obstacle_d2 = _sq_distance(obstacle, radii[-1] / CELL) if obstacle.any() else np.full(obstacle.shape, np.inf)
+
+    def free_of(radius: float) -> np.ndarray:
+        rc = radius / CELL
+        return ~(obstacle_d2 <= rc * rc) if int(np.floor(rc)) > 0 else ~obstacle
+
     def passing(radius: float) -> np.ndarray | None:
-        ok = region & ~_disk_dilate(obstacle, radius / CELL)
+        ok = region & free_of(radius)
         if not ok.any():
             return None
         lab = _label(ok)
@@ -594,7 +667,6 @@ def _clearance(
         common = np.intersect1d(a, b)
         return np.isin(lab, common) & ok if len(common) else None
 
-    radii = np.arange(CELL, 2.0 + 1e-9, CELL)
     if passing(radii[0]) is None:
         return 0.0, None, None
     lo, hi = 0, len(radii) - 1  # invariant: radii[lo] passes
@@ -613,7 +685,7 @@ def _clearance(
         # Where: the cross-section (10 cm slices along the axis) whose widest free cell is the narrowest.
         depth = np.zeros(region.shape, dtype=np.int64)
         for k in range(lo + 2):
-            depth += region & ~_disk_dilate(obstacle, radii[k] / CELL)
+            depth += region & free_of(radii[k])
         comp = passing(r)
         ry, rx = np.nonzero(comp)
         sv = s_grid[ry, rx]

@@ -242,7 +242,9 @@ def _default_render(points, position, orientation, size=512):
 
 def _png(image: Any) -> bytes:
     buf = io.BytesIO()
-    image.save(buf, format="PNG")
+    # zlib level 3: half the encoding time of the default 6 for ~12% more bytes (views are mostly flat
+    # background); the model sees the same pixels either way.
+    image.save(buf, format="PNG", compress_level=3)
     return buf.getvalue()
 
 

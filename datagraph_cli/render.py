@@ -172,10 +172,10 @@ def _splat(img: np.ndarray, px: np.ndarray, py: np.ndarray, colours: np.ndarray,
     y = (py[:, None] + dy[None, :]).ravel()
     rank = np.repeat(np.arange(n), len(dx))
     ok = (x >= 0) & (x < W) & (y >= 0) & (y < H)
-    pix, rank = y[ok] * W + x[ok], rank[ok]
-    order = np.lexsort((-rank, pix))  # per pixel, the latest point first
-    keep = order[np.r_[True, pix[order][1:] != pix[order][:-1]]]
-    img.reshape(-1, 3)[pix[keep]] = colours[rank[keep]]
+    owner = np.full(H * W, -1, dtype=np.int64)
+    np.maximum.at(owner, y[ok] * W + x[ok], rank[ok])  # per pixel, the latest point
+    drawn = owner >= 0
+    img.reshape(-1, 3)[drawn] = colours[owner[drawn]]
 
 
 def png_bytes(img: Image.Image) -> bytes:
@@ -267,26 +267,29 @@ def _oblique_view(p, h, position, yaw, floor, size, fov_deg: float = 60.0) -> Im
         shade = 1.0 - 0.55 * (d - d.min()) / max(float(d.max() - d.min()), 1e-6)  # depth shading
         col = (col * shade[:, None]).astype(np.uint8)
         rad = np.clip(np.round(0.05 * f / d / 2), 0, 3).astype(np.int64)
-        # z-buffer: expand splats, keep the nearest sample per pixel.
-        us, vs, ds, cs = [], [], [], []
+        # z-buffer: expand splats, keep the nearest sample per pixel (ties: the later point).
+        n = len(d)
+        ids = np.arange(n)
+        pix_parts, id_parts = [], []
         for rr in range(int(rad.max()) + 1):
-            sel = rad >= rr
+            sel = ids[rad >= rr]
+            su, sv = u[sel], v[sel]
             for dy in range(-rr, rr + 1):
                 for dx in range(-rr, rr + 1):
                     if max(abs(dx), abs(dy)) != rr:
                         continue
-                    us.append(u[sel] + dx)
-                    vs.append(v[sel] + dy)
-                    ds.append(d[sel])
-                    cs.append(col[sel])
-        U, V, D, C = np.concatenate(us), np.concatenate(vs), np.concatenate(ds), np.concatenate(cs)
-        ok = (U >= 0) & (U < size) & (V >= 0) & (V < size)
-        U, V, D, C = U[ok], V[ok], D[ok], C[ok]
-        pix = V * size + U
-        order = np.lexsort((D, pix))
-        first = np.r_[True, pix[order][1:] != pix[order][:-1]]
-        win = order[first]
-        img.reshape(-1, 3)[pix[win]] = C[win]
+                    uu, vv = su + dx, sv + dy
+                    ok = (uu >= 0) & (uu < size) & (vv >= 0) & (vv < size)
+                    pix_parts.append(vv[ok] * size + uu[ok])
+                    id_parts.append(sel[ok])
+        pix, pid = np.concatenate(pix_parts), np.concatenate(id_parts)
+        zbuf = np.full(size * size, np.inf)
+        np.minimum.at(zbuf, pix, d[pid])
+        win = d[pid] == zbuf[pix]
+        owner = np.full(size * size, -1, dtype=np.int64)
+        np.maximum.at(owner, pix[win], pid[win])
+        drawn = owner >= 0
+        img.reshape(-1, 3)[drawn] = col[owner[drawn]]
     out = Image.fromarray(img)
     draw = ImageDraw.Draw(out)
     # Node position on the floor.
