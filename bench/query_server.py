@@ -97,6 +97,8 @@ def _inspect(body: dict) -> tuple[int, int, int, int | None]:
 class _Handler(BaseHTTPRequestHandler):
     timeout = 30  # per socket operation: a stuck client cannot hold a handler thread for ever
     protocol_version = "HTTP/1.1"  # keep-alive, as a real server (httpx reuses connections)
+    disable_nagle_algorithm = True  # TCP_NODELAY, as real servers: headers and body in separate writes
+    # otherwise wait out the client's 40 ms delayed ACK on every response
     server: DelayedServer
 
     def log_message(self, *args: object) -> None:

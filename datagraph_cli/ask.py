@@ -199,3 +199,124 @@ def route_verdicts(plan: PathPlan, results: list[QueryResult]) -> list[dict[str,
 def _check_question(question: str) -> None:
     if not question or not question.strip():
         raise InputError("the question is empty; ask something, e.g. 'is there a person lying on the floor?'")
+
+
+# --------------------------------------------------------------------------------------------------
+# Payloads ahead of time (`datagraph prepare`)
+
+
+@dataclass
+class PrepareResult:
+    """What ``prepare_store`` did: node payloads made, found already cached, failed (node -> reason)."""
+
+    nodes: int
+    prepared: int
+    cached: int
+    failed: dict[int, str]
+    bytes: int
+    workers: int
+    elapsed_s: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {"nodes": self.nodes, "prepared": self.prepared, "cached": self.cached,
+                "failed": len(self.failed), "failures": {str(k): v for k, v in sorted(self.failed.items())},
+                "payload_bytes": self.bytes, "workers": self.workers, "elapsed_s": round(self.elapsed_s, 3)}
+
+
+_job_stores: dict[str, Store] = {}  # per worker process: the store, loaded once
+
+
+def _payload_job(root: str, node_id: int, image_size: int) -> tuple[int, str | None, bytes | None, str | None]:
+    """One node's payload in a worker process: (node, cache key, payload bytes, error)."""
+    from .errors import DatagraphError
+    from .lmm import make_payload, payload_key
+    from .query import _blas_single_thread
+    from .store import load_store
+
+    try:
+        store = _job_stores.get(root) or _job_stores.setdefault(root, load_store(root))
+        snap = store.snapshot(node_id)
+        with _blas_single_thread():
+            prepared = make_payload(snap, image_size)
+    except DatagraphError as exc:
+        return node_id, None, None, str(exc)
+    return node_id, payload_key(snap.content_hash, image_size), prepared.to_bytes(), None
+
+
+def prepare_store(
+    store: Store,
+    *,
+    image_size: int = 512,
+    workers: int | None = None,
+    cache: AnswerCache | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> PrepareResult:
+    """Render every node's LMM payload (geometry summary + PNG views, as ``lmm.OpenAIBackend`` sends
+    them) into the store's cache, so the first question on the store waits only on the model.
+
+    Question- and model-independent; nodes already cached are skipped. ``workers`` processes (default:
+    one per CPU core) share the CPU work; the cache is written by this process only. A node that
+    cannot be read is reported in ``failed`` and the others are still prepared; what was prepared
+    before an interrupt stays cached. ``on_progress(done, total)`` after each node.
+    """
+    import hashlib
+    import multiprocessing
+    import os
+    import time
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from .errors import StoreError
+    from .lmm import payload_key
+
+    if not 16 <= int(image_size) <= 4096:
+        raise InputError(f"image size must be 16..4096 px, got {image_size}: fix --lmm-image-size")
+    t0 = time.monotonic()
+    cache = cache or open_cache(store, True)
+    ids = sorted(store.nodes)
+    failed: dict[int, str] = {}
+    todo, cached = [], 0
+    for n in ids:
+        try:
+            path = store.node_path(n)
+            with open(path, "rb") as f:
+                digest = hashlib.file_digest(f, "sha256").hexdigest()
+        except (OSError, StoreError) as exc:
+            failed[n] = str(exc) if isinstance(exc, StoreError) else f"node {n}: cannot read {path.name}: {exc.strerror or exc}"
+            continue
+        if cache.get_payload(payload_key(digest, image_size)) is not None:
+            cached += 1
+        else:
+            todo.append(n)
+    workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
+    done = cached + len(failed)
+    made = size = 0
+
+    def take(result: tuple[int, str | None, bytes | None, str | None]) -> None:
+        nonlocal done, made, size
+        node_id, key, blob, error = result
+        if error is not None:
+            failed[node_id] = error
+        else:
+            cache.put_payload(key, blob)
+            made += 1
+            size += len(blob)
+        done += 1
+        if on_progress:
+            on_progress(done, len(ids))
+
+    root = str(store.root)
+    if workers == 1:
+        for n in todo:
+            take(_payload_job(root, n, image_size))
+    else:
+        # spawn, not fork: the parent may run threads (progress display); each worker loads the store once.
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_payload_job, root, n, image_size) for n in todo]
+            try:
+                for fut in as_completed(futures):
+                    take(fut.result())
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+    return PrepareResult(nodes=len(ids), prepared=made, cached=cached, failed=failed, bytes=size,
+                         workers=workers, elapsed_s=time.monotonic() - t0)

@@ -440,6 +440,60 @@ def query_path_cmd(
         raise typer.Exit(code)
 
 
+@app.command()
+def prepare(
+    store: StoreArg,
+    image_size: Annotated[int, typer.Option("--lmm-image-size", help="pixel size of each view, as the queries will use it")] = 512,
+    workers: Annotated[Optional[int], typer.Option("--workers", help="processes rendering in parallel (default: one per CPU core)")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
+    quiet: Annotated[bool, typer.Option("-q", "--quiet", help="no progress on stderr")] = False,
+) -> None:
+    """Render every node's LMM payload (geometry summary + top and oblique PNG views) into the store's
+    cache ahead of time, so the first question on the store waits only on the model (openai backend).
+
+    Question- and model-independent; nodes already prepared are skipped; nothing is sent anywhere.
+
+    Example: [bold]datagraph build mission.mcap && datagraph prepare mission.datagraph[/bold]
+    """
+    from .ask import prepare_store
+    from .store import load_store
+
+    if workers is not None and workers < 1:
+        raise _fail(InputError(f"--workers must be at least 1, got {workers}"))
+    show = not quiet and sys.stderr.isatty()
+    try:
+        st = load_store(store)
+        progress = None
+        if show:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            progress = Progress(TextColumn("preparing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                                console=err, transient=True)
+            progress.start()
+            task = progress.add_task("prepare", total=len(st.nodes))
+        try:
+            res = prepare_store(st, image_size=image_size, workers=workers,
+                                on_progress=(lambda done, total: progress.update(task, completed=done)) if progress else None)
+        finally:
+            if progress is not None:
+                progress.stop()
+    except KeyboardInterrupt:
+        err.print("interrupted: the payloads prepared so far stay in the cache")
+        raise typer.Exit(130) from None
+    except DatagraphError as exc:
+        raise _fail(exc) from None
+    if as_json:
+        _emit_json(res.to_json())
+    else:
+        sys.stdout.write(f"{res.prepared} node payload(s) prepared, {res.cached} already cached, {len(res.failed)} failed "
+                         f"({res.bytes / 1e6:.1f} MB, {res.workers} worker(s), {res.elapsed_s:.1f} s)\n")
+    if res.failed:
+        first = min(res.failed)
+        err.print(f"[red]error:[/red] {len(res.failed)} node(s) could not be prepared (first: {res.failed[first]}); "
+                  f"the others are cached", markup=True)
+        raise typer.Exit(1)
+
+
 @cache_app.command("clear")
 def cache_clear(store: StoreArg) -> None:
     """Remove every cached answer of a store.

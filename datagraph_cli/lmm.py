@@ -295,6 +295,28 @@ class Prepared:
             return None
 
 
+def payload_key(content_hash: str, image_size: int, prompt_version: str = PROMPT_VERSION) -> str:
+    """Cache key of a node's prepared payload (default describe and render): its content, the image
+    size, the prompt and datagraph versions. The endpoint and model do not enter: the same payload
+    serves every model."""
+    from . import __version__
+
+    parts = ["payload", content_hash, int(image_size), prompt_version, __version__]
+    return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
+
+
+def make_payload(snapshot: NodeSnapshot, image_size: int, describe: DescribeFn | None = None,
+                 render: RenderFn | None = None) -> Prepared:
+    """A node's question-independent payload: the geometry summary and the PNG views (CPU only)."""
+    describe, render = describe or _default_describe, render or _default_render
+    points = np.asarray(snapshot.points, dtype=np.float64).reshape(-1, 3)
+    summary = describe(points, snapshot.position).strip()
+    views = list(render(points, snapshot.position, snapshot.orientation, size=int(image_size)))
+    if not views:
+        raise LMMError(f"the renderer returned no views for node {snapshot.node_id}: nothing to show the model")
+    return Prepared(summary, [(name, *image.size, _png(image)) for name, image in views])
+
+
 class OpenAIBackend:
     """Ask an OpenAI-compatible chat-completions endpoint about one node at a time.
 
@@ -353,11 +375,14 @@ class OpenAIBackend:
         self._where = _host_port(self.url)
         # Env proxies (HTTP_PROXY) are honoured for remote endpoints only: a local server's traffic,
         # key included, must not detour through a proxy.
+        # A plain-http endpoint never uses TLS (and redirects are not followed): skip loading the CA
+        # bundle, ~20-40 ms of every query's start.
         self._client = httpx.Client(
             timeout=httpx.Timeout(self.timeout),
             transport=transport,
             trust_env=not _is_loopback(self.url.host),
             follow_redirects=False,
+            verify=self.url.scheme != "http",
         )
         self._closed = threading.Event()
         self.payload_cache: Any = None  # optional: get_payload(key) / put_payload(key, bytes)
@@ -386,7 +411,8 @@ class OpenAIBackend:
 
         The query engine calls this ahead of the model calls (see ``query``). With ``payload_cache``
         set (an ``AnswerCache``; ``ask`` sets the store's) and the default describe/render, the result
-        is kept per node content, image size and version, so later questions skip the work.
+        is kept per node content, image size and version, so later questions skip the work
+        (``datagraph prepare`` fills it for a whole store ahead of time).
         """
         key = self._payload_key(snapshot)
         if key is not None:
@@ -394,12 +420,7 @@ class OpenAIBackend:
             prepared = Prepared.from_bytes(blob) if blob is not None else None
             if prepared is not None:
                 return prepared
-        points = np.asarray(snapshot.points, dtype=np.float64).reshape(-1, 3)
-        summary = self._describe(points, snapshot.position).strip()
-        views = list(self._render(points, snapshot.position, snapshot.orientation, size=self.image_size))
-        if not views:
-            raise LMMError(f"the renderer returned no views for node {snapshot.node_id}: nothing to show the model")
-        prepared = Prepared(summary, [(name, *image.size, _png(image)) for name, image in views])
+        prepared = make_payload(snapshot, self.image_size, self._describe, self._render)
         if key is not None:
             self.payload_cache.put_payload(key, prepared.to_bytes())
         return prepared
@@ -409,10 +430,7 @@ class OpenAIBackend:
             return None
         if self._describe is not _default_describe or self._render is not _default_render:
             return None  # custom functions: nothing says their output depends only on the content
-        from . import __version__
-
-        parts = ["payload", snapshot.content_hash, self.image_size, self.prompt_version, __version__]
-        return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
+        return payload_key(snapshot.content_hash, self.image_size, self.prompt_version)
 
     def build_messages(
         self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None

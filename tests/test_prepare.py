@@ -1,0 +1,112 @@
+"""`datagraph prepare`: every node's payload rendered ahead of time into the store's cache, and the
+queries that follow send exactly those bytes (real build of the sample log, real HTTP server)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from datagraph_cli import build_datagraph, load_store
+from datagraph_cli.ask import open_cache, prepare_store
+from datagraph_cli.lmm import Prepared, make_payload, payload_key
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "robustness"))
+from lmm_server import Server  # noqa: E402
+
+CLI = [sys.executable, "-m", "datagraph_cli.cli"]
+SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
+SIZE = 128  # small views: the same code path, less CPU
+
+
+def _run(*args, env=None):
+    r = subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=300, env=env)
+    assert "Traceback" not in r.stderr, r.stderr
+    return r
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("prep") / "building.datagraph"
+    build_datagraph(SAMPLE_LOG, out)
+    return out
+
+
+@pytest.fixture
+def store_copy(built, tmp_path):
+    dst = tmp_path / "s.datagraph"
+    shutil.copytree(built, dst, ignore=shutil.ignore_patterns("cache.sqlite*"))
+    return dst
+
+
+def _cached_payload(store, node: int) -> Prepared | None:
+    snap = store.snapshot(node)
+    blob = open_cache(store).get_payload(payload_key(snap.content_hash, SIZE))
+    return None if blob is None else Prepared.from_bytes(blob)
+
+
+def test_prepare_fills_the_cache_and_skips_what_is_there(store_copy):
+    r = _run("prepare", store_copy, "--lmm-image-size", SIZE, "--workers", 2, "--json")
+    assert r.returncode == 0, r.stderr
+    first = json.loads(r.stdout)
+    store = load_store(store_copy)
+    n = len(store.nodes)
+    assert first["nodes"] == first["prepared"] == n and first["cached"] == first["failed"] == 0
+    assert first["payload_bytes"] > 0
+    for node in store.nodes:
+        got = _cached_payload(store, node)
+        assert got is not None and [v[:3] for v in got.views] == [("top", SIZE, SIZE), ("oblique", SIZE, SIZE)]
+        # what a query would compute itself, byte for byte (the worker processes render the same)
+        assert got == make_payload(store.snapshot(node), SIZE)
+    again = json.loads(_run("prepare", store_copy, "--lmm-image-size", SIZE, "--json").stdout)
+    assert again["cached"] == n and again["prepared"] == 0
+    other = json.loads(_run("prepare", store_copy, "--lmm-image-size", SIZE * 2, "--json", "--workers", 1).stdout)
+    assert other["prepared"] == n  # another image size is another payload
+
+
+def test_the_query_sends_the_prepared_bytes(store_copy):
+    store = load_store(store_copy)
+    res = prepare_store(store, image_size=SIZE, workers=1)
+    assert res.prepared == len(store.nodes)
+    # Spoil the prepared PNG of node 1 (still a valid PNG header): if the query re-rendered, the
+    # server would get the real bytes; it must get these.
+    snap = store.snapshot(1)
+    key = payload_key(snap.content_hash, SIZE)
+    cache = open_cache(store)
+    p = Prepared.from_bytes(cache.get_payload(key))
+    marked = Prepared(p.summary, [(name, w, h, png + b"prepared-marker") for name, w, h, png in p.views])
+    cache.put_payload(key, marked.to_bytes())
+    cache.close()
+    with Server() as srv:
+        r = _run("query-path", store_copy, "is there a table?", "--path", "0,1", "--lmm", "openai", "--lmm-url", srv.url,
+                 "--model", "m", "--lmm-image-size", SIZE, "--json")
+        assert r.returncode == 0, r.stderr
+        sent = {q["node"]: q["images"] for q in srv.requests}
+    assert sent["1"] == [png for *_, png in marked.views]
+    assert sent["0"] == [png for *_, png in _cached_payload(store, 0).views]
+
+
+def test_an_unreadable_node_fails_alone(store_copy):
+    store = load_store(store_copy)
+    (store_copy / store.nodes[2].ply).unlink()
+    r = _run("prepare", store_copy, "--lmm-image-size", SIZE, "--json", "--workers", 2)
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "1 node(s) could not be prepared" in lines[0] and "node 2" in lines[0], r.stderr
+    out = json.loads(r.stdout)
+    assert out["failed"] == 1 and out["prepared"] == len(store.nodes) - 1 and "2" in out["failures"]
+    assert _cached_payload(store, 0) is not None
+
+
+def test_bad_arguments_are_one_line_errors(store_copy, tmp_path):
+    for args, needle in [((store_copy, "--workers", 0), "--workers"),
+                         ((store_copy, "--lmm-image-size", 8), "image size"),
+                         ((tmp_path / "nope",), "no store")]:
+        r = _run("prepare", *args)
+        assert r.returncode != 0 and r.stdout == ""
+        assert len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
+    assert not (store_copy / "cache.sqlite").exists()  # refused before anything was written
