@@ -21,8 +21,9 @@ from .cache import AnswerCache
 from .errors import InputError
 from .query import QueryResult, QueryRun, run_query
 from .store import Store
-from .traverse import NearPlan, check_node, check_path, k_routes, nearest_node, plan_near, route_visits, shortest_path
-from .types import NodeSnapshot
+from .traverse import (NearPlan, check_near_options, check_node, check_path, k_routes, nearest_node, plan_near,
+                       route_visits, shortest_path)
+from .types import NodeSnapshot, Visit
 
 CACHE_FILE = "cache.sqlite"
 
@@ -122,6 +123,36 @@ def start_node(store: Store, node: int | None, near: list[float] | None) -> int:
     return nearest_node(store.graph, near)[0]
 
 
+class LazyNearPlan:
+    """``plan_near``'s result (same attributes as ``NearPlan``), computed when first needed.
+
+    ``query_near`` asks its start node before the graph search runs: the start is always visit 0,
+    and the search (with networkx's ~0.1 s import) then overlaps the first model call.
+    """
+
+    def __init__(self, store: Store, start: int, **options: Any) -> None:
+        self.start = start
+        self._store, self._options = store, options
+        self._plan: NearPlan | None = None
+
+    def plan(self) -> NearPlan:
+        if self._plan is None:
+            self._plan = plan_near(self._store.graph, self.start, **self._options)
+        return self._plan
+
+    def __getattr__(self, name: str) -> Any:  # order, visits, reachable, unreachable, limited
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self.plan(), name)
+
+    def visits_iter(self) -> Any:
+        """The visits, the start first without waiting for the search."""
+        rec = self._store.nodes[self.start]
+        x, y, z = (float(v) for v in list(rec.position)[:3])
+        yield Visit(self.start, 0, 0.0, (x, y, z))
+        yield from self.plan().visits[1:]
+
+
 def query_near(
     store: Store,
     question: str,
@@ -134,12 +165,19 @@ def query_near(
     max_hops: int | None = None,
     radius: float | None = None,
     stop_on_found: bool = False,
-) -> tuple[QueryRun, NearPlan]:
-    """Algorithm 1: ask every node outward from the start, nearest first (see ``traverse.plan_near``)."""
+) -> tuple[QueryRun, LazyNearPlan]:
+    """Algorithm 1: ask every node outward from the start, nearest first (see ``traverse.plan_near``).
+
+    The plan is a ``LazyNearPlan``: the start node is asked at once and the search runs while the
+    model answers it; reading any of the plan's attributes (other than ``start``) runs it then."""
     _check_question(question)
-    start = start_node(store, node, near)
-    plan = plan_near(store.graph, start, order=order, max_nodes=max_nodes, max_hops=max_hops, radius=radius)
-    run = run_query(plan.visits, _loader(store, asking), _backend(asking), question, cache=asking.cache,
+    check_near_options(order, max_nodes, max_hops, radius)
+    if near is None and type(node) is int and node in store.nodes:
+        start = node  # a known id: no graph needed yet
+    else:
+        start = start_node(store, node, near)
+    plan = LazyNearPlan(store, start, order=order, max_nodes=max_nodes, max_hops=max_hops, radius=radius)
+    run = run_query(plan.visits_iter(), _loader(store, asking), _backend(asking), question, cache=asking.cache,
                     concurrency=asking.concurrency, stop_on_found=stop_on_found, on_result=asking.on_result)
     return run, plan
 

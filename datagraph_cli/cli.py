@@ -380,10 +380,11 @@ def query_near_cmd(
                                max_hops=max_hops, radius=radius, stop_on_found=stop_on_found)
     except DatagraphError as exc:
         raise _fail(exc) from None
-    if plan.unreachable:
-        err.print(f"note: {plan.unreachable} node(s) are not connected to node {plan.start} and are not asked")
     printer = _Printer(as_json, f"{question}  (from node {plan.start})", path_mode=False)
     code = _run_and_print(run, printer, "query-near")
+    # After the run: reading the plan before it would hold the first call back for the graph search.
+    if plan.unreachable:
+        err.print(f"note: {plan.unreachable} node(s) are not connected to node {plan.start} and are not asked")
     if code:
         raise typer.Exit(code)
 

@@ -38,8 +38,7 @@ from typing import Any, Callable, Iterable, Iterator, Protocol
 import numpy as np
 
 from .errors import InputError, StoreError
-from .traverse import Visit
-from .types import Answer, NodeSnapshot
+from .types import Answer, NodeSnapshot, Visit
 
 
 class Cache(Protocol):
@@ -178,7 +177,9 @@ class QueryRun:
         lookahead = 2 * concurrency if lookahead is None else lookahead
         if lookahead < concurrency:
             raise InputError(f"lookahead must be at least the concurrency ({concurrency}), got {lookahead}")
-        self.visits = list(visits)
+        # A list is counted now; another iterable is drawn from as the run goes (ask.query_near's
+        # visits: the start node first, the rest once the graph search has run).
+        self._visits = visits
         self.load_snapshot = load_snapshot
         self.backend = backend
         self.question = question
@@ -190,7 +191,7 @@ class QueryRun:
         self._prepare = getattr(backend, "prepare", None) if callable(getattr(backend, "prepare", None)) else None
         cores = os.cpu_count() or 1
         self.prepare_workers = max(1, prepare_workers or min(concurrency, cores))
-        self.stats = QueryStats(total=len(self.visits))
+        self.stats = QueryStats(total=len(visits) if isinstance(visits, (list, tuple)) else 0)
         self._lock = threading.Lock()  # guards stats counters touched by workers
         self._cache_lock = threading.Lock()  # the cache need not be thread-safe
         self._ended = False  # set when iteration ends: workers start nothing new
@@ -336,7 +337,8 @@ class QueryRun:
         blas.__enter__()
         by_node: dict[int, Future] = {}  # one future per node for the whole run
         window: deque[tuple[Visit, Future, bool]] = deque()
-        upcoming = iter(self.visits)
+        upcoming = iter(self._visits)
+        counted = isinstance(self._visits, (list, tuple))
         reported: set[int] = set()  # nodes whose outcome was yielded at least once
 
         pos = 0  # traversal position of the next visit to submit
@@ -392,6 +394,11 @@ class QueryRun:
             if prep_pool is not None:
                 prep_pool.shutdown(wait=False, cancel_futures=True)
             blas.__exit__(None, None, None)
+            if not counted:  # every planned visit counts, drawn or not (early stop, error)
+                try:
+                    stats.total = pos + sum(1 for _ in upcoming)
+                except Exception:  # noqa: BLE001 - the plan itself failed; that error is on its way up
+                    stats.total = pos
             stats.remaining = stats.total - stats.nodes
             stats.elapsed_s = time.monotonic() - t0
 

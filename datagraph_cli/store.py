@@ -20,6 +20,7 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 from pathlib import Path
 from typing import Any, Literal
 
@@ -109,14 +110,30 @@ class Store:
         self.data = data
         self.meta: dict[str, Any] = data.graph
         self.nodes: dict[int, NodeRecord] = {n.id: n for n in data.nodes}
-        import networkx as nx  # here, not at import: `datagraph build` never needs it
-
-        g = nx.Graph(**data.graph)
-        for n in data.nodes:
-            g.add_node(n.id, **n.model_dump())
+        self.neighbours: dict[int, list[int]] = {n: [] for n in self.nodes}
         for e in data.edges:
-            g.add_edge(e.source, e.target, **e.model_dump(exclude={"source", "target"}))
-        self.graph = g
+            for a, b in ((e.source, e.target), (e.target, e.source)):
+                if b not in self.neighbours[a]:
+                    self.neighbours[a].append(b)
+        self._graph = None
+        self._graph_lock = threading.Lock()
+
+    @property
+    def graph(self):
+        """The networkx Graph, built on first use (importing networkx costs ~0.1 s that `build`, and
+        a query's first node, need not wait for)."""
+        if self._graph is None:
+            with self._graph_lock:
+                if self._graph is None:
+                    import networkx as nx
+
+                    g = nx.Graph(**self.data.graph)
+                    for n in self.data.nodes:
+                        g.add_node(n.id, **n.model_dump())
+                    for e in self.data.edges:
+                        g.add_edge(e.source, e.target, **e.model_dump(exclude={"source", "target"}))
+                    self._graph = g
+        return self._graph
 
     # -- nodes ---------------------------------------------------------------------------------
     def node_path(self, node_id: int) -> Path:
@@ -151,7 +168,7 @@ class Store:
             orientation=np.array(rec.orientation),
             points=points,
             content_hash=digest,
-            extra={"neighbours": sorted(self.graph.neighbors(node_id)), "scans": rec.scans,
+            extra={"neighbours": sorted(self.neighbours[node_id]), "scans": rec.scans,
                    "nearby_nodes": self.nearby_nodes(node_id)},
         )
 

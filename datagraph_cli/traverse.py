@@ -18,32 +18,15 @@ from dataclasses import dataclass
 from itertools import islice
 from typing import Iterable, Literal, Sequence
 
-import networkx as nx
-
 from .errors import InputError, StoreError
+from .types import Visit
+
+# networkx is imported inside the functions that search: importing it costs ~0.1 s, and a near query
+# asks its start node before the search has run (see ask.query_near).
 
 WEIGHT = "distance_m"
 # Travel distances are sums of floats; two that agree to a micrometre count as a tie.
 _TIE_DECIMALS = 6
-
-
-@dataclass(slots=True)
-class Visit:
-    """One node to ask, where it sits in the traversal.
-
-    hop:        edges from the start (near) or the step index along the path (path).
-    distance_m: near: shortest travel distance along edges from the start;
-                path: cumulative distance along the given path up to this node.
-    step/route: set on path visits only (step = 0-based position on the path, route = 0-based
-                route index when several routes are compared, else None).
-    """
-
-    node: int
-    hop: int
-    distance_m: float
-    position: tuple[float, float, float] | None
-    step: int | None = None
-    route: int | None = None
 
 
 @dataclass(slots=True)
@@ -152,12 +135,26 @@ def _weight(u: int, v: int, data: dict) -> float:
 
 
 def _component_summary(G: nx.Graph, node: int) -> str:
+    import networkx as nx
+
     comp = nx.node_connected_component(G, node)
     return f"{node} is in a part of {len(comp)} node{'s' if len(comp) != 1 else ''} ({format_ids(comp, 4)})"
 
 
 # ---------------------------------------------------------------------------------------------
 # Algorithm 1: nearest first
+
+
+def check_near_options(order: str, max_nodes: int | None, max_hops: int | None, radius: float | None) -> None:
+    """InputError for an unknown order or a limit out of range (``plan_near``'s options)."""
+    if order not in ("hops", "metric"):
+        raise InputError(f"order {order!r} is not known; use 'hops' or 'metric'")
+    if max_nodes is not None and max_nodes < 1:
+        raise InputError(f"max_nodes must be at least 1, got {max_nodes}")
+    if max_hops is not None and max_hops < 0:
+        raise InputError(f"max_hops must be 0 or more, got {max_hops}")
+    if radius is not None and not (radius >= 0 and math.isfinite(radius)):
+        raise InputError(f"radius must be a finite number of metres >= 0, got {radius}")
 
 
 def plan_near(
@@ -175,16 +172,10 @@ def plan_near(
     (shortest, along edges) is at most this many metres; max_nodes: keep the first N after ordering.
     The start itself is always visit 0 (hop 0, distance 0).
     """
-    start = check_node(G, start)
-    if order not in ("hops", "metric"):
-        raise InputError(f"order {order!r} is not known; use 'hops' or 'metric'")
-    if max_nodes is not None and max_nodes < 1:
-        raise InputError(f"max_nodes must be at least 1, got {max_nodes}")
-    if max_hops is not None and max_hops < 0:
-        raise InputError(f"max_hops must be 0 or more, got {max_hops}")
-    if radius is not None and not (radius >= 0 and math.isfinite(radius)):
-        raise InputError(f"radius must be a finite number of metres >= 0, got {radius}")
+    import networkx as nx
 
+    start = check_node(G, start)
+    check_near_options(order, max_nodes, max_hops, radius)
     hops = nx.single_source_shortest_path_length(G, start)
     dist = nx.single_source_dijkstra_path_length(G, start, weight=_weight)
     reachable = len(hops)
@@ -228,6 +219,8 @@ def near_order(
 
 def unreachable_nodes(G: nx.Graph, start: object) -> list[int]:
     """Nodes in other connected components than ``start`` (near_order never visits them)."""
+    import networkx as nx
+
     start = check_node(G, start)
     comp = nx.node_connected_component(G, start)
     return sorted(v for v in G.nodes if v not in comp)
@@ -285,6 +278,8 @@ def check_path(G: nx.Graph, ids: Sequence[object], *, route: int | None = None) 
 
 
 def _check_connected(G: nx.Graph, a: int, b: int) -> None:
+    import networkx as nx
+
     if not nx.has_path(G, a, b):
         raise InputError(
             f"no route joins nodes {a} and {b}: they are in different parts of the graph "
@@ -296,6 +291,8 @@ def shortest_path(G: nx.Graph, a: object, b: object) -> list[int]:
     """The shortest route from a to b by ``distance_m`` (node ids, ends included)."""
     a, b = check_node(G, a), check_node(G, b)
     _check_connected(G, a, b)
+    import networkx as nx
+
     return nx.dijkstra_path(G, a, b, weight=_weight)
 
 
@@ -313,6 +310,8 @@ def k_routes(G: nx.Graph, a: object, b: object, k: int) -> RouteList:
     if k < 1:
         raise InputError(f"the number of routes must be at least 1, got {k}")
     _check_connected(G, a, b)
+    import networkx as nx
+
     routes = RouteList(islice(nx.shortest_simple_paths(G, a, b, weight=_weight), k))
     routes.requested = k
     routes.exhausted = len(routes) < k

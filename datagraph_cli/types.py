@@ -1,4 +1,4 @@
-"""Plain data passed between the modules: a scan read from a log, a node snapshot, an answer."""
+"""Plain data passed between the modules: a scan read from a log, a node snapshot, an answer, a visit."""
 
 from __future__ import annotations
 
@@ -48,3 +48,22 @@ class Answer:
     backend: str
     model: str
     details: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(slots=True)
+class Visit:
+    """One node to ask, where it sits in the traversal (made by ``traverse``).
+
+    hop:        edges from the start (near) or the step index along the path (path).
+    distance_m: near: shortest travel distance along edges from the start;
+                path: cumulative distance along the given path up to this node.
+    step/route: set on path visits only (step = 0-based position on the path, route = 0-based
+                route index when several routes are compared, else None).
+    """
+
+    node: int
+    hop: int
+    distance_m: float
+    position: tuple[float, float, float] | None
+    step: int | None = None
+    route: int | None = None

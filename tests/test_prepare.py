@@ -110,3 +110,38 @@ def test_bad_arguments_are_one_line_errors(store_copy, tmp_path):
         assert r.returncode != 0 and r.stdout == ""
         assert len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
     assert not (store_copy / "cache.sqlite").exists()  # refused before anything was written
+
+
+def test_query_near_asks_the_start_before_the_graph_search(built, monkeypatch):
+    """The start node is visit 0 whatever the plan: its call is under way before plan_near runs."""
+    import threading
+
+    from datagraph_cli import ask
+    from datagraph_cli.ask import Asking
+    from datagraph_cli.types import Answer
+
+    started = threading.Event()
+
+    class Backend:
+        name, model, prompt_version = "probe", "p", "1"
+
+        def answer(self, snapshot, question):
+            if snapshot.node_id == 3:
+                started.set()
+            return Answer("no", False, self.name, self.model)
+
+    real_plan = ask.plan_near
+    seen = []
+
+    def plan_near(*a, **k):
+        seen.append(started.wait(10.0))  # blocks the search until the start node is being asked
+        return real_plan(*a, **k)
+
+    monkeypatch.setattr(ask, "plan_near", plan_near)
+    store = load_store(built)
+    run, plan = ask.query_near(store, "anything?", Asking(backend=Backend(), concurrency=2), node=3)
+    results = list(run)
+    assert seen == [True]
+    assert [r.node for r in results] == [v.node for v in plan.visits] and results[0].node == 3
+    assert plan.start == 3 and run.stats.total == len(plan.visits) == plan.reachable
+    assert results[0].position == tuple(float(c) for c in store.nodes[3].position)

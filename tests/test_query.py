@@ -428,3 +428,19 @@ def test_real_answer_cache_without_a_key_method(tmp_path):
     assert sorted(first.calls) == list(range(6)) and second.calls == []
     assert all(r.cached for r in results) and run.stats.cache_hits == 6
     assert results[4].answer == "answer 4 to q"
+
+
+def test_visits_drawn_lazily_count_in_stats_even_after_an_early_stop():
+    drawn = []
+
+    def lazy():
+        for v in visits(range(6)):
+            drawn.append(v.node)
+            yield v
+
+    backend = FakeBackend(found={2})
+    run = run_query(lazy(), Loader(), backend, "q?", concurrency=2, stop_on_found=True, lookahead=2)
+    got = [r.node for r in run]
+    assert got == [0, 1, 2] and run.stats.stopped == "found"
+    assert run.stats.total == 6 and run.stats.remaining == 3  # the undrawn visits still counted
+    assert drawn == list(range(6))
