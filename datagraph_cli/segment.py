@@ -40,6 +40,8 @@ class SegmentConfig(BaseModel):
     grid_cell: float = Field(0.1, gt=0, description="cell size (m) of the 2D free-space map")
     keyframe_distance: float = Field(0.2, ge=0, description="a scan adds points once the robot moved this far (m) since the last one that did")
     keyframe_angle: float = Field(8.0, ge=0, description="... or turned this much (degrees)")
+    saturated_keyframe_factor: float = Field(2.5, ge=1, description="keyframe spacing factor in a place that already "
+                                             "holds 4x its point budget (dense lidars: the budget coarsens it anyway)")
     map_keyframe_distance: float = Field(0.5, ge=0, description="a keyframe also updates the free-space map once the "
                                          "robot moved this far (m) since the last update (cells 5 m around stay seen many times)")
     map_keyframe_angle: float = Field(30.0, ge=0, description="... or turned this much (degrees; matters for a lidar that does not see all around)")
@@ -237,10 +239,13 @@ class Segmenter:
         cos = (float(np.einsum("ij,ij->", last[:3, :3], pose[:3, :3])) - 1.0) / 2.0  # trace(last^T pose)
         return math.degrees(math.acos(min(1.0, max(-1.0, cos)))) >= angle_deg
 
-    def _is_keyframe(self, pose: np.ndarray) -> bool:
+    def _is_keyframe(self, pose: np.ndarray, place: Place) -> bool:
         """Consecutive scans overlap almost entirely: only a scan taken after the robot moved or turned
-        enough (or the first in a place) adds its points to the node cloud."""
-        return self._moved(self._last_key, pose, self.config.keyframe_distance, self.config.keyframe_angle)
+        enough (or the first in a place) adds its points to the node cloud. Once a place holds several
+        times its point budget (a dense lidar), keyframes are spaced ``saturated_keyframe_factor`` times wider:
+        the budget thins the cloud to a coarser voxel anyway."""
+        f = self.config.saturated_keyframe_factor if place.pending > 4 * self.config.max_points_per_node else 1.0
+        return self._moved(self._last_key, pose, f * self.config.keyframe_distance, f * self.config.keyframe_angle)
 
     def add(self, stamp_ns: int, pose: np.ndarray, sensor_points: np.ndarray) -> int:
         """Add one registered scan (points in the sensor frame at ``pose``); returns its node id."""
@@ -268,7 +273,7 @@ class Segmenter:
         place.visits[-1][1] = stamp_ns
         place.scans += 1
         place.poses.append(pose.copy())
-        if not (entered or self._is_keyframe(pose)):
+        if not (entered or self._is_keyframe(pose, place)):
             return place.id
         self._last_key = pose.copy()
         world = sensor_points @ pose[:3, :3].T + pos
