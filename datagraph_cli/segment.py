@@ -42,9 +42,12 @@ class SegmentConfig(BaseModel):
     keyframe_angle: float = Field(8.0, ge=0, description="... or turned this much (degrees)")
     saturated_keyframe_factor: float = Field(2.5, ge=1, description="keyframe spacing factor in a place that already "
                                              "holds 4x its point budget (dense lidars: the budget coarsens it anyway)")
-    map_keyframe_distance: float = Field(0.5, ge=0, description="a keyframe also updates the free-space map once the "
-                                         "robot moved this far (m) since the last update (cells 5 m around stay seen many times)")
-    map_keyframe_angle: float = Field(30.0, ge=0, description="... or turned this much (degrees; matters for a lidar that does not see all around)")
+    # Every keyframe by default: a cell is an obstacle once two updates saw it, and a sparse lidar
+    # (2.4 deg between columns) hits a given 10 cm cell of a wall from few places. Updating every
+    # 0.5 m instead lost a third of the wall cells on the 200-room log and merged rooms through walls.
+    map_keyframe_distance: float = Field(0.0, ge=0, description="a keyframe also updates the free-space map once the "
+                                         "robot moved this far (m) since the last update (0: every keyframe)")
+    map_keyframe_angle: float = Field(0.0, ge=0, description="... or turned this much (degrees; 0: every keyframe)")
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -110,23 +113,24 @@ class FreeSpaceMap:
             self._sensor_heights.append(-(edges[k] + edges[k + 1]) / 2)
 
     def add_scan(self, world_points: np.ndarray, sensor_pos: np.ndarray) -> None:
-        rel = world_points - sensor_pos
         if len(self._sensor_heights) < 20:
-            self._estimate_floor(rel)
+            self._estimate_floor(world_points - sensor_pos)
         # Only nearby points: far away, a fraction of a degree of pitch error lifts the floor into
         # the obstacle band. And a cell is an obstacle only once two scans agree (noise, stray returns).
-        near = np.hypot(rel[:, 0], rel[:, 1]) < self.OBSERVE_RANGE
-        rel, world_points = rel[near], world_points[near]
+        dx, dy = world_points[:, 0] - sensor_pos[0], world_points[:, 1] - sensor_pos[1]
+        near = dx * dx + dy * dy < self.OBSERVE_RANGE * self.OBSERVE_RANGE
+        world_points = world_points[near]
+        rel_z = world_points[:, 2] - sensor_pos[2]
         idx = np.floor(world_points[:, :2] / self.cell).astype(np.int64)
         keys = self._key(idx[:, 0], idx[:, 1])
         h = self.sensor_height()
         if h is None:
-            obstacle = (rel[:, 2] > -0.3) & (rel[:, 2] < 0.5)
+            obstacle = (rel_z > -0.3) & (rel_z < 0.5)
         else:
-            above_floor = rel[:, 2] + h
+            above_floor = rel_z + h
             obstacle = (above_floor > 0.2) & (above_floor < self.robot_height)
-            self.floor.update(np.unique(keys[np.abs(above_floor) < 0.08]).tolist())
-        cells = set(np.unique(keys[obstacle]).tolist())
+            self.floor.update(keys[np.abs(above_floor) < 0.08].tolist())  # a set: duplicates fold
+        cells = set(keys[obstacle].tolist())
         self.occupied |= cells & self._seen_once
         self._seen_once |= cells
 
@@ -281,13 +285,13 @@ class Segmenter:
         reach = max(self.config.snapshot_radius, self.map.OBSERVE_RANGE)
         d2 = (world[:, 0] - pos[0]) ** 2 + (world[:, 1] - pos[1]) ** 2
         world = world[d2 <= reach * reach]
-        # The 2D map needs fewer updates still: each 10 cm cell within 5 m is seen from many keyframes.
+        # The free-space map: every keyframe by default (see SegmentConfig.map_keyframe_distance).
         update_map = entered or self._moved(self._last_map, pose, self.config.map_keyframe_distance,
                                             self.config.map_keyframe_angle)
-        if update_map or len(world) > self.THIN_AT:
-            # Thinned to the node voxel at once: the cloud keeps these same points (one per voxel, the
-            # first seen), held and flushed at a third of the size for a dense lidar, and the map's
-            # 10 cm cells see the same occupancy from fewer points.
+        if len(world) > self.THIN_AT:
+            # A dense scan is thinned to the node voxel at once: the cloud keeps these same points (one
+            # per voxel, the first seen), held and flushed at a third of the size, and the map's 10 cm
+            # cells see the same occupancy from fewer points.
             world = voxel_downsample(world, self.config.node_voxel)
         if update_map:
             self._last_map = pose.copy()
