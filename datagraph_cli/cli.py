@@ -13,8 +13,6 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
 from .errors import DatagraphError, InputError
 
@@ -31,8 +29,26 @@ app = typer.Typer(
 cache_app = typer.Typer(help="Manage the answer cache of a store.\n\nExample: [bold]datagraph cache clear building.datagraph[/bold]", no_args_is_help=True, rich_markup_mode="rich")
 app.add_typer(cache_app, name="cache")
 
-err = Console(stderr=True, highlight=False, soft_wrap=True)
-out = Console(highlight=False, soft_wrap=True)
+class _LazyConsole:
+    """A rich Console made on first use: a `--json` query prints its first answer without importing rich."""
+
+    def __init__(self, **options) -> None:
+        self._options, self._console = options, None
+
+    @property
+    def real(self):
+        if self._console is None:
+            from rich.console import Console
+
+            self._console = Console(**self._options)
+        return self._console
+
+    def __getattr__(self, name: str):
+        return getattr(self.real, name)
+
+
+err = _LazyConsole(stderr=True, highlight=False, soft_wrap=True)
+out = _LazyConsole(highlight=False, soft_wrap=True)
 
 
 def _fail(exc: DatagraphError) -> typer.Exit:
@@ -146,7 +162,7 @@ class _ScanProgress:
 
         self._p = Progress(TextColumn("registering"), BarColumn(), MofNCompleteColumn(),
                            TextColumn("{task.fields[rate]} scans/s"), TimeElapsedColumn(), TextColumn("ETA"),
-                           TimeRemainingColumn(), console=err, transient=False)
+                           TimeRemainingColumn(), console=err.real, transient=False)
         self._task = None
 
     def update(self, done: int, total: int | None) -> None:
@@ -182,6 +198,8 @@ def topics(
         for r in rows:
             _emit_json(r)
         return
+    from rich.table import Table
+
     table = Table("topic", "type", "count", "encoding", title=str(log))
     for r in rows:
         table.add_row(r["topic"], r["type"], "?" if r["count"] is None else str(r["count"]), r["encoding"] or "")
@@ -225,6 +243,8 @@ def info(
         ("truncated", "yes: built from the complete messages before the cut" if summary.get("truncated") else "no"),
         ("format", f"store format {summary.get('format_version')}, datagraph {summary.get('datagraph_version')}"),
     ]
+    from rich.table import Table
+
     table = Table("field", "value", title=str(store), show_header=False)
     for k, v in rows:
         table.add_row(k, v)
@@ -295,10 +315,11 @@ class _Printer:
         self.tty = sys.stdout.isatty()
         if not as_json and self.tty:
             from rich.live import Live
+            from rich.table import Table
 
             cols = ["route", "step"] if path_mode else ["hop"]
             self.table = Table(*cols, "node", "dist m", "found", "answer", title=title, expand=True)
-            self.live = Live(self.table, console=out, refresh_per_second=8)
+            self.live = Live(self.table, console=out.real, refresh_per_second=8)
             self.live.start()
 
     def __call__(self, r) -> None:
@@ -432,6 +453,8 @@ def query_path_cmd(
         for v in verdicts:
             _emit_json({"route_summary": v})
     elif len(verdicts) > 1 or sys.stdout.isatty():
+        from rich.table import Table
+
         table = Table("route", "length m", "nodes", "asked", "found at", "verdict", title="routes")
         for v in verdicts:
             table.add_row(str(v["route"]), f"{v['length_m']:.1f}", ",".join(map(str, v["nodes"])), str(v["asked"]),
@@ -469,7 +492,7 @@ def prepare(
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
             progress = Progress(TextColumn("preparing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                                console=err, transient=True)
+                                console=err.real, transient=True)
             progress.start()
             task = progress.add_task("prepare", total=len(st.nodes))
         try:
