@@ -46,6 +46,18 @@ class _LazyConsole:
     def __getattr__(self, name: str):
         return getattr(self.real, name)
 
+    def print(self, *objects, **kwargs) -> None:
+        """Plain text straight to a stream that is not a terminal (what rich would write there too);
+        anything with markup, styling or non-text objects goes through rich."""
+        stream = sys.stderr if self._options.get("stderr") else sys.stdout
+        if (self._console is None and not stream.isatty() and "FORCE_COLOR" not in os.environ
+                and set(kwargs) <= {"markup", "highlight", "soft_wrap"}
+                and all(isinstance(o, str) and "[" not in o for o in objects)):
+            stream.write(" ".join(objects) + "\n")
+            stream.flush()
+            return
+        self.real.print(*objects, **kwargs)
+
 
 err = _LazyConsole(stderr=True, highlight=False, soft_wrap=True)
 out = _LazyConsole(highlight=False, soft_wrap=True)
@@ -569,6 +581,34 @@ def render(
 
 def main() -> None:
     """Console-script entry point: no tracebacks for expected errors, exit 130 on Ctrl-C."""
+    try:
+        _main()
+    except SystemExit as exc:
+        _exit_now(exc.code)
+    _exit_now(0)
+
+
+def _exit_now(code) -> None:
+    """Leave as ``sys.exit(code)`` would, minus the interpreter's module teardown (~0.1 s with numpy,
+    pydantic and networkx loaded, after the last answer is out): flush, run the exit handlers
+    (worker threads joined, files closed), then ``os._exit``."""
+    import atexit
+
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):
+        sys.stderr.write(f"{code}\n")
+        code = 1
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`| head`): nothing more can be written anyway
+            pass
+    atexit._run_exitfuncs()
+    os._exit(code)
+
+
+def _main() -> None:
     try:
         app()
     except KeyboardInterrupt:
