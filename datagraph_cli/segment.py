@@ -42,12 +42,14 @@ class SegmentConfig(BaseModel):
     keyframe_angle: float = Field(8.0, ge=0, description="... or turned this much (degrees)")
     saturated_keyframe_factor: float = Field(2.5, ge=1, description="keyframe spacing factor in a place that already "
                                              "holds 4x its point budget (dense lidars: the budget coarsens it anyway)")
-    # Every keyframe by default: a cell is an obstacle once two updates saw it, and a sparse lidar
-    # (2.4 deg between columns) hits a given 10 cm cell of a wall from few places. Updating every
-    # 0.5 m instead lost a third of the wall cells on the 200-room log and merged rooms through walls.
-    map_keyframe_distance: float = Field(0.0, ge=0, description="a keyframe also updates the free-space map once the "
+    # Measured on the 200-room log against its ground truth (scan positions in the scene's rooms):
+    # every 0.5 m instead of every keyframe keeps a third fewer obstacle cells (a cell counts once two
+    # updates saw it), yet no node gains scans deep inside two rooms (6 door-facing pairs either way),
+    # no proximity edge joins two rooms, 42 instead of 39 of the 44 visited rooms get a node of their
+    # own and the corridor breaks into 211 instead of 300 nodes (stray cells block fewer sight lines).
+    map_keyframe_distance: float = Field(0.5, ge=0, description="a keyframe also updates the free-space map once the "
                                          "robot moved this far (m) since the last update (0: every keyframe)")
-    map_keyframe_angle: float = Field(0.0, ge=0, description="... or turned this much (degrees; 0: every keyframe)")
+    map_keyframe_angle: float = Field(30.0, ge=0, description="... or turned this much (degrees; matters for a lidar that does not see all around)")
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -285,7 +287,7 @@ class Segmenter:
         reach = max(self.config.snapshot_radius, self.map.OBSERVE_RANGE)
         d2 = (world[:, 0] - pos[0]) ** 2 + (world[:, 1] - pos[1]) ** 2
         world = world[d2 <= reach * reach]
-        # The free-space map: every keyframe by default (see SegmentConfig.map_keyframe_distance).
+        # The free-space map: every 0.5 m by default (see SegmentConfig.map_keyframe_distance).
         update_map = entered or self._moved(self._last_map, pose, self.config.map_keyframe_distance,
                                             self.config.map_keyframe_angle)
         if len(world) > self.THIN_AT:

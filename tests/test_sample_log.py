@@ -213,3 +213,30 @@ def test_topics_lists_the_sample_log(tmp_path):
     assert r.returncode == 0
     rows = [json.loads(line) for line in r.stdout.splitlines()]
     assert rows == [{"topic": "/velodyne_points", "type": "sensor_msgs/msg/PointCloud2", "count": 371, "encoding": "cdr"}]
+
+
+def test_nodes_keep_rooms_apart_by_ground_truth(built, scene):
+    """Where the robot really was (ground truth) during each node's scans: no node spans two rooms,
+    and every room the robot entered has a node of its own (most of its scans inside that room)."""
+    _, store = built
+    stamps = read_tum(store.root / "trajectory.tum")[0] / 1e9
+    gt_xy = read_tum(GT)[1][:, :2, 3]
+    assert len(stamps) == len(gt_xy)
+
+    def room_of(xy, inset=0.3):  # 0.3 m inside the walls: a doorway is no room's
+        for r in scene["rooms"]:
+            lo, hi = np.array(r["min"][:2]) + inset, np.array(r["max"][:2]) - inset
+            if (xy >= lo).all() and (xy <= hi).all():
+                return r["name"]
+        return None
+
+    own = set()
+    for nid, rec in store.nodes.items():
+        where = [room_of(gt_xy[i]) for t0, t1 in rec.visits
+                 for i in np.flatnonzero((stamps >= t0 - 1e-6) & (stamps <= t1 + 1e-6))]
+        assert len(where) == rec.scans
+        rooms = {r for r in where if r is not None}
+        assert len(rooms) <= 1, f"node {nid} has scans in rooms {sorted(rooms)}"
+        if rooms and where.count(next(iter(rooms))) > len(where) / 2:
+            own.add(next(iter(rooms)))
+    assert own == {r["name"] for r in scene["rooms"] if r["visited"]}
