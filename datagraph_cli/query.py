@@ -149,6 +149,7 @@ class _Outcome:
 
 
 _SKIPPED = _Outcome(None, False, "skipped: the run had already stopped", 0.0)
+_FIRST_WAIT_S = 2.0  # bound on holding a lazy visit source back for the first request
 
 
 class QueryRun:
@@ -197,6 +198,10 @@ class QueryRun:
         self._ended = False  # set when iteration ends: workers start nothing new
         self._fail_pos = float("inf")  # traversal position of the first failed backend call
         self._started: set[int] = set()  # nodes a worker began working on
+        # Set once the first visit's outcome is settled or its model call begins: a lazy visit source
+        # (the rest of a near plan, a graph search) is drawn from only then, so that CPU work does not
+        # hold the first request back.
+        self._first_going = threading.Event()
         self._gen = self._run()
 
     # -- iterator protocol ------------------------------------------------------------------
@@ -232,6 +237,17 @@ class QueryRun:
 
     def _lookup(self, pos: int, node: int) -> tuple[NodeSnapshot | None, Any, _Outcome | None]:
         """Load the snapshot and look it up: (snapshot, cache key, outcome when already decided)."""
+        try:
+            snap, key, done = self._lookup_inner(pos, node)
+        except BaseException:
+            if pos == 0:
+                self._first_going.set()
+            raise
+        if pos == 0 and done is not None:
+            self._first_going.set()
+        return snap, key, done
+
+    def _lookup_inner(self, pos: int, node: int) -> tuple[NodeSnapshot | None, Any, _Outcome | None]:
         t0 = time.monotonic()
         with self._lock:
             if not self._may_start(pos):
@@ -262,6 +278,8 @@ class QueryRun:
             if not self._may_start(pos):
                 return _SKIPPED
             self.stats.calls += 1
+        if pos == 0:
+            self._first_going.set()
         try:
             if self._prepare is None:
                 answer = self.backend.answer(snap, self.question)
@@ -296,6 +314,8 @@ class QueryRun:
         except BaseException:
             with self._lock:
                 self._fail_pos = min(self._fail_pos, pos)
+            if pos == 0:
+                self._first_going.set()
             raise
         return t0, snap, key, None, prepared
 
@@ -346,6 +366,8 @@ class QueryRun:
         def fill() -> None:
             nonlocal pos
             while len(window) < self.lookahead and self._fail_pos == float("inf"):
+                if pos == 1 and not counted:
+                    self._first_going.wait(_FIRST_WAIT_S)
                 visit = next(upcoming, None)
                 if visit is None:
                     return

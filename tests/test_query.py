@@ -444,3 +444,37 @@ def test_visits_drawn_lazily_count_in_stats_even_after_an_early_stop():
     assert got == [0, 1, 2] and run.stats.stopped == "found"
     assert run.stats.total == 6 and run.stats.remaining == 3  # the undrawn visits still counted
     assert drawn == list(range(6))
+
+
+def test_a_lazy_visit_source_is_drawn_on_only_once_the_first_call_began():
+    backend = FakeBackend()
+    at_second_draw = []
+
+    def lazy():
+        vs = visits([7, 1, 2, 3])
+        yield vs[0]
+        # the rest of a plan costs CPU here: by now node 7's call has begun, and the engine knew it
+        # (not a timeout running out)
+        at_second_draw.append((backend.started[7].is_set(), run._first_going.is_set()))
+        yield from vs[1:]
+
+    run = run_query(lazy(), Loader(), backend, "q?", concurrency=4)
+    assert [r.node for r in run] == [7, 1, 2, 3]
+    assert at_second_draw == [(True, True)]
+
+
+def test_a_lazy_source_is_not_held_back_when_the_first_node_is_cached():
+    cache = DictCache()
+    list(run_query(visits([5]), Loader(), FakeBackend(), "q?", cache=cache))
+    backend = FakeBackend()
+    flags = []
+
+    def lazy():
+        vs = visits([5, 6])
+        yield vs[0]
+        flags.append(run._first_going.is_set())  # set by the cache hit: no call to wait for
+        yield vs[1]
+
+    run = run_query(lazy(), Loader(), backend, "q?", cache=cache, concurrency=2)
+    assert [(r.node, r.cached) for r in run] == [(5, True), (6, False)]
+    assert flags == [True] and backend.calls == [6]
