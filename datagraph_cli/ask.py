@@ -297,6 +297,22 @@ def prepare_store(
     cannot be read is reported in ``failed`` and the others are still prepared; what was prepared
     before an interrupt stays cached. ``on_progress(done, total)`` after each node.
     """
+    import time
+
+    if not 16 <= int(image_size) <= 4096:
+        raise InputError(f"image size must be 16..4096 px, got {image_size}: fix --lmm-image-size")
+    t0 = time.monotonic()
+    own = cache is None
+    cache = cache or open_cache(store, True)
+    try:
+        return _prepare_into(store, cache, int(image_size), workers, on_progress, t0)
+    finally:
+        if own:
+            cache.close()
+
+
+def _prepare_into(store: Store, cache: AnswerCache, image_size: int, workers: int | None,
+                  on_progress: Callable[[int, int], None] | None, t0: float) -> PrepareResult:
     import hashlib
     import multiprocessing
     import os
@@ -306,10 +322,6 @@ def prepare_store(
     from .errors import StoreError
     from .lmm import payload_key
 
-    if not 16 <= int(image_size) <= 4096:
-        raise InputError(f"image size must be 16..4096 px, got {image_size}: fix --lmm-image-size")
-    t0 = time.monotonic()
-    cache = cache or open_cache(store, True)
     ids = sorted(store.nodes)
     failed: dict[int, str] = {}
     todo, cached = [], 0

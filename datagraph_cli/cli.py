@@ -312,8 +312,17 @@ def _asking(store, lmm, lmm_url, model, concurrency, timeout, retries, image_siz
     settings = resolve_backend_settings(lmm, lmm_url, model)
     opts = {"timeout": timeout, "max_retries": retries, "image_size": image_size} if settings.name == "openai" else {}
     backend = make_backend(settings.name, url=settings.url, model=settings.model, api_key=settings.api_key, **opts)
-    return Asking(backend=backend, cache=open_cache(store, not no_cache), concurrency=concurrency,
-                  save_views=save_views, image_size=image_size)
+    cache = open_cache(store, not no_cache)
+    # The CLI leaves through os._exit (see _exit_now): close the cache (WAL checkpointed, no -wal file
+    # left behind) and the HTTP client on the way out, whatever the exit.
+    import atexit
+
+    if cache is not None:
+        atexit.register(cache.close)
+    if callable(getattr(backend, "close", None)):
+        atexit.register(backend.close)
+    return Asking(backend=backend, cache=cache, concurrency=concurrency, save_views=save_views,
+                  image_size=image_size)
 
 
 class _Printer:

@@ -87,6 +87,8 @@ def test_the_query_sends_the_prepared_bytes(store_copy):
         assert r.returncode == 0, r.stderr
         sent = {q["node"]: q["images"] for q in srv.requests}
     assert sent["1"] == [png for *_, png in marked.views]
+    # the CLI leaves through os._exit: it still closed the cache (WAL checkpointed into the file)
+    assert not (store_copy / "cache.sqlite-wal").exists()
     assert sent["0"] == [png for *_, png in _cached_payload(store, 0).views]
 
 
