@@ -549,7 +549,8 @@ def cache_clear(store: StoreArg) -> None:
     from .store import load_store
 
     try:
-        removed = open_cache(load_store(store)).clear()
+        with open_cache(load_store(store)) as cache:
+            removed = cache.clear()
     except DatagraphError as exc:
         raise _fail(exc) from None
     err.print(f"removed {removed} cached answer(s)")
