@@ -119,7 +119,9 @@ def start_node(store: Store, node: int | None, near: list[float] | None) -> int:
     if (node is None) == (near is None):
         raise InputError("give exactly one of --node ID or --near X,Y[,Z] as the starting place")
     if node is not None:
-        return check_node(store.graph, node)
+        if type(node) is int and node in store.nodes:
+            return node  # a known id: no graph needed (query_near asks it before the search)
+        return check_node(store.graph, node)  # the error names the ids that exist
     return nearest_node(store.graph, near)[0]
 
 
@@ -172,10 +174,7 @@ def query_near(
     model answers it; reading any of the plan's attributes (other than ``start``) runs it then."""
     _check_question(question)
     check_near_options(order, max_nodes, max_hops, radius)
-    if near is None and type(node) is int and node in store.nodes:
-        start = node  # a known id: no graph needed yet
-    else:
-        start = start_node(store, node, near)
+    start = start_node(store, node, near)
     plan = LazyNearPlan(store, start, order=order, max_nodes=max_nodes, max_hops=max_hops, radius=radius)
     run = run_query(plan.visits_iter(), _loader(store, asking), _backend(asking), question, cache=asking.cache,
                     concurrency=asking.concurrency, stop_on_found=stop_on_found, on_result=asking.on_result)
@@ -272,7 +271,9 @@ def _payload_job(root: str, node_id: int, image_size: int) -> tuple[int, str | N
     from .store import load_store
 
     try:
-        store = _job_stores.get(root) or _job_stores.setdefault(root, load_store(root))
+        if root not in _job_stores:
+            _job_stores[root] = load_store(root)
+        store = _job_stores[root]
         snap = store.snapshot(node_id)
         with _blas_single_thread():
             prepared = make_payload(snap, image_size)
@@ -297,39 +298,27 @@ def prepare_store(
     cannot be read is reported in ``failed`` and the others are still prepared; what was prepared
     before an interrupt stays cached. ``on_progress(done, total)`` after each node.
     """
-    import time
-
-    if not 16 <= int(image_size) <= 4096:
-        raise InputError(f"image size must be 16..4096 px, got {image_size}: fix --lmm-image-size")
-    t0 = time.monotonic()
-    own = cache is None
-    cache = cache or open_cache(store, True)
-    try:
-        return _prepare_into(store, cache, int(image_size), workers, on_progress, t0)
-    finally:
-        if own:
-            cache.close()
-
-
-def _prepare_into(store: Store, cache: AnswerCache, image_size: int, workers: int | None,
-                  on_progress: Callable[[int, int], None] | None, t0: float) -> PrepareResult:
-    import hashlib
     import multiprocessing
     import os
     import time
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from .errors import StoreError
-    from .lmm import payload_key
+    from .lmm import check_image_size, payload_key
+    from .store import sha256_file
 
+    image_size = check_image_size(image_size)
+    if cache is None:
+        with open_cache(store, True) as own:
+            return prepare_store(store, image_size=image_size, workers=workers, cache=own, on_progress=on_progress)
+    t0 = time.monotonic()
     ids = sorted(store.nodes)
     failed: dict[int, str] = {}
     todo, cached = [], 0
     for n in ids:
         try:
             path = store.node_path(n)
-            with open(path, "rb") as f:
-                digest = hashlib.file_digest(f, "sha256").hexdigest()
+            digest = sha256_file(path)  # the snapshot's content hash, without parsing the PLY
         except (OSError, StoreError) as exc:
             failed[n] = str(exc) if isinstance(exc, StoreError) else f"node {n}: cannot read {path.name}: {exc.strerror or exc}"
             continue

@@ -167,20 +167,20 @@ def _first_validation_error(exc: Exception) -> str:
 
 
 class _ScanProgress:
-    """A rich progress bar on stderr: scans done, scans/s, ETA when the count is known."""
+    """A rich progress bar on stderr: items done, items/s, ETA when the count is known."""
 
-    def __init__(self) -> None:
+    def __init__(self, label: str = "registering", unit: str = "scans", transient: bool = False) -> None:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-        self._p = Progress(TextColumn("registering"), BarColumn(), MofNCompleteColumn(),
-                           TextColumn("{task.fields[rate]} scans/s"), TimeElapsedColumn(), TextColumn("ETA"),
-                           TimeRemainingColumn(), console=err.real, transient=False)
-        self._task = None
+        self._p = Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(),
+                           TextColumn("{task.fields[rate]} " + unit + "/s"), TimeElapsedColumn(), TextColumn("ETA"),
+                           TimeRemainingColumn(), console=err.real, transient=transient)
+        self._task, self._label = None, label
 
     def update(self, done: int, total: int | None) -> None:
         if self._task is None:
             self._p.start()
-            self._task = self._p.add_task("build", total=total, rate="-")
+            self._task = self._p.add_task(self._label, total=total, rate="-")
         task = self._p.tasks[0]
         rate = f"{done / task.elapsed:.1f}" if task.elapsed else "-"
         self._p.update(self._task, completed=done, rate=rate)
@@ -505,23 +505,15 @@ def prepare(
 
     if workers is not None and workers < 1:
         raise _fail(InputError(f"--workers must be at least 1, got {workers}"))
-    show = not quiet and sys.stderr.isatty()
+    progress = _ScanProgress("preparing", "nodes", transient=True) if not quiet and sys.stderr.isatty() else None
     try:
         st = load_store(store)
-        progress = None
-        if show:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-            progress = Progress(TextColumn("preparing"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                                console=err.real, transient=True)
-            progress.start()
-            task = progress.add_task("prepare", total=len(st.nodes))
         try:
             res = prepare_store(st, image_size=image_size, workers=workers,
-                                on_progress=(lambda done, total: progress.update(task, completed=done)) if progress else None)
+                                on_progress=progress.update if progress else None)
         finally:
             if progress is not None:
-                progress.stop()
+                progress.close()
     except KeyboardInterrupt:
         err.print("interrupted: the payloads prepared so far stay in the cache")
         raise typer.Exit(130) from None

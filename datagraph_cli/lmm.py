@@ -295,6 +295,13 @@ class Prepared:
             return None
 
 
+def check_image_size(size: int) -> int:
+    """The view size in px as an int, or InputError when outside 16..4096."""
+    if not 16 <= int(size) <= 4096:
+        raise InputError(f"image size must be 16..4096 px, got {size}: fix --lmm-image-size")
+    return int(size)
+
+
 def payload_key(content_hash: str, image_size: int, prompt_version: str = PROMPT_VERSION) -> str:
     """Cache key of a node's prepared payload (default describe and render): its content, the image
     size, the prompt and datagraph versions. The endpoint and model do not enter: the same payload
@@ -357,14 +364,12 @@ class OpenAIBackend:
             raise InputError(f"LMM timeout must be > 0 seconds, got {timeout}: fix --lmm-timeout")
         if max_retries < 0:
             raise InputError(f"max retries must be >= 0, got {max_retries}")
-        if not 16 <= int(image_size) <= 4096:
-            raise InputError(f"image size must be 16..4096 px, got {image_size}: fix --lmm-image-size")
         self.url = chat_completions_url(url)
         self.model = str(model).strip()
         self.prompt_version = PROMPT_VERSION
         self.timeout = float(timeout)
         self.max_retries = int(max_retries)
-        self.image_size = int(image_size)
+        self.image_size = check_image_size(image_size)
         self.temperature = float(temperature)
         self.max_tokens = max_tokens
         self.backoff_base = float(backoff_base)

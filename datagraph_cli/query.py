@@ -198,7 +198,8 @@ class QueryRun:
         self._ended = False  # set when iteration ends: workers start nothing new
         self._fail_pos = float("inf")  # traversal position of the first failed backend call
         self._started: set[int] = set()  # nodes a worker began working on
-        # Set once the first visit's outcome is settled or its model call begins: a lazy visit source
+        # Set once the first visit's model call begins (``_call``) or its outcome is settled (a done
+        # callback on its future): a lazy visit source
         # (the rest of a near plan, a graph search) is drawn from only then, so that CPU work does not
         # hold the first request back.
         self._first_going = threading.Event()
@@ -237,17 +238,6 @@ class QueryRun:
 
     def _lookup(self, pos: int, node: int) -> tuple[NodeSnapshot | None, Any, _Outcome | None]:
         """Load the snapshot and look it up: (snapshot, cache key, outcome when already decided)."""
-        try:
-            snap, key, done = self._lookup_inner(pos, node)
-        except BaseException:
-            if pos == 0:
-                self._first_going.set()
-            raise
-        if pos == 0 and done is not None:
-            self._first_going.set()
-        return snap, key, done
-
-    def _lookup_inner(self, pos: int, node: int) -> tuple[NodeSnapshot | None, Any, _Outcome | None]:
         t0 = time.monotonic()
         with self._lock:
             if not self._may_start(pos):
@@ -314,8 +304,6 @@ class QueryRun:
         except BaseException:
             with self._lock:
                 self._fail_pos = min(self._fail_pos, pos)
-            if pos == 0:
-                self._first_going.set()
             raise
         return t0, snap, key, None, prepared
 
@@ -379,6 +367,8 @@ class QueryRun:
                     else:
                         fut = pool.submit(self._stage_call, pos, prep_pool.submit(self._stage_prepare, pos, visit.node))
                     by_node[visit.node] = fut
+                    if pos == 0:  # settled without a call (cache hit, error, skip): nothing to wait for
+                        fut.add_done_callback(lambda _f: self._first_going.set())
                 window.append((visit, fut, repeat))
                 pos += 1
 
