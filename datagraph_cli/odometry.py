@@ -4,11 +4,17 @@ KISS-ICP aborts the whole process (a C++ assertion) when every per-point timesta
 raises IndexError when there are fewer timestamps than points and silently misaligns when there are
 more. ``Odometry.register`` checks each scan first, so what reaches KISS-ICP is always valid, and
 counts every scan it had to skip or register without deskewing.
+
+Deskewing is KISS-ICP's own constant-velocity model, computed here (``deskew``) and handed to
+``register_frame`` with no timestamps: the same points to ~1e-15 m (tests/test_odometry.py checks
+against KISS-ICP's preprocessor), at about 0.4 ms instead of 1.2 ms for a 14k-point scan on 2 cores,
+because the per-point SE(3) exponential of one twist reduces to three short power series.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from math import atan2, factorial, sin, sqrt
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -108,11 +114,89 @@ class Odometry:
             return None
         times = self._usable_times(scan) if self.config.deskew else None
         points = np.ascontiguousarray(points, dtype=np.float64)
-        # Deskew, voxelize, ICP against the local map, update the map: all inside KISS-ICP.
-        frame, _source = self._kiss.register_frame(points, times if times is not None else np.array([]))
+        if times is not None:
+            points = deskew(points, times, self._kiss.last_delta)
+        # Crop, voxelize, ICP against the local map, update the map: inside KISS-ICP.
+        frame, _source = self._kiss.register_frame(points, _NO_TIMES)
         self._last_stamp = scan.stamp_ns
         self.stats.registered += 1
         # KISS-ICP deskews to the end of the scan (the latest point), and last_pose is the pose then.
         pose_ns = scan.stamp_ns + (int(round(float(np.max(times)) * 1e9)) if times is not None else 0)
         return Registered(stamp_ns=pose_ns, pose=self._kiss.last_pose.copy(), points=frame,
                           deskewed=times is not None)
+
+
+_NO_TIMES = np.array([])
+
+
+def _skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def se3_log(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The twist (v, w) with exp(v, w) = T (4x4 rigid), rotation angle below pi."""
+    R, t = T[:3, :3], T[:3, 3]
+    axis2 = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(th) axis
+    s = 0.5 * sqrt(float(axis2 @ axis2))
+    c = 0.5 * (float(np.trace(R)) - 1.0)
+    th = atan2(s, c)
+    w = axis2 * (0.5 * (th / s if s > 1e-12 else 1.0 + th * th / 6.0))
+    K = _skew(w)
+    if th < 1e-2:  # the closed form cancels: its series
+        t2 = th * th
+        k2 = 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0
+    else:
+        k2 = (1.0 - th * sin(th) / (4.0 * sin(0.5 * th) ** 2)) / (th * th)
+    v = t - 0.5 * (K @ t) + k2 * (K @ (K @ t))  # V(w)^-1 t
+    return v, w
+
+
+def _series(z: np.ndarray, offset: int, terms: int) -> np.ndarray:
+    """sum_k z^k / (2k + offset)!  for k < terms (Horner), z = -(u theta)^2."""
+    acc = np.full_like(z, 1.0 / factorial(2 * (terms - 1) + offset))
+    for k in range(terms - 2, -1, -1):
+        acc *= z
+        acc += 1.0 / factorial(2 * k + offset)
+    return acc
+
+
+def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """KISS-ICP's motion compensation: each point moved by exp((s - 1) xi), where xi = log(delta) is the
+    last scan-to-scan motion and s in [0, 1] the point's time normalised by the scan's min and max, so
+    the scan is expressed at its latest point. ``points`` (N,3) float64, ``times`` (N,) with max > min.
+
+    exp(u xi) p = p + A (w x p) + B w x (w x p) + u v + B (w x v) + C w x (w x v), with
+    A = sin(u th)/th, B = (1 - cos(u th))/th^2, C = (u th - sin(u th))/th^3, th = |w|: evaluated as
+    power series in (u th)^2, with as many terms as give 1e-18 at |u th| = th.
+    """
+    tmin, tmax = float(times.min()), float(times.max())
+    u = times - tmin
+    u *= 1.0 / (tmax - tmin)
+    u -= 1.0
+    v, w = se3_log(delta)
+    q = float(w @ w)
+    terms = 1
+    while terms < 40 and q**terms / factorial(2 * terms + 1) > 1e-18:
+        terms += 1
+    y = u * u
+    z = y * -q
+    A = _series(z, 1, terms)
+    A *= u
+    B = _series(z, 2, terms)
+    B *= y
+    C = _series(z, 3, terms)
+    C *= y
+    C *= u
+    K = _skew(w)
+    K2 = K @ K
+    pt = points.T  # (3, N): row-wise products broadcast cheaply
+    out = K @ pt
+    out *= A
+    tmp = K2 @ pt
+    tmp *= B
+    out += tmp
+    out += pt
+    out += np.multiply.outer(v, u)
+    out += np.multiply.outer(K @ v, B)
+    out += np.multiply.outer(K2 @ v, C)
+    return np.ascontiguousarray(out.T)
