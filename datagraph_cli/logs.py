@@ -127,8 +127,66 @@ def _chunk_content(body: bytes, partial: bool) -> bytes:
     return _decompress_prefix(compression, data)
 
 
+_CHUNK = -2  # a unit of _McapLog._units: a chunk's decompressed content
+
+
+def prefetch(source: Iterator[Any], depth: int) -> Iterator[Any]:
+    """Iterate ``source`` on a daemon thread, up to ``depth`` items ahead; its exception is raised here
+    at the item where it happened. Closing this generator stops the thread (and closes ``source``)."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    end = object()
+
+    def put(item: Any) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def run() -> None:
+        try:
+            for item in source:
+                if not put((True, item)):
+                    return
+            put((True, end))
+        except BaseException as err:  # noqa: BLE001 - raised on the consumer's side
+            put((False, err))
+        finally:
+            source.close()
+
+    thread = threading.Thread(target=run, name="datagraph-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            ok, item = q.get()
+            if not ok:
+                raise item
+            if item is end:
+                return
+            yield item
+    finally:
+        stop.set()
+        while thread.is_alive():
+            try:
+                q.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        thread.join()
+
+
 class _McapLog:
     """Record-by-record MCAP reading (mcap's record parsers, our loop: exact offsets, cut files)."""
+
+    # Read and decompress chunks on a thread, two chunks ahead: zstd and file reads drop the GIL, so
+    # this runs beside KISS-ICP. Measured on a 179 MB VLP-16-density log, 6 paired runs: decode 0.78 ->
+    # 0.36 s, whole build 0.45 s faster on average (bench/bench_build.py). False: all on the caller's thread.
+    prefetch = True
 
     def __init__(self, path: Path) -> None:
         from mcap_ros1.decoder import DecoderFactory as Ros1Factory
@@ -158,6 +216,22 @@ class _McapLog:
     # Records -------------------------------------------------------------------------------
     def _records(self) -> Iterator[tuple[int, bytes]]:
         """(opcode, body) of every data-section record in file order, chunks opened."""
+        units = self._units()
+        if self.prefetch:
+            units = prefetch(units, depth=2)
+        try:
+            for opcode, body in units:
+                if opcode == _CHUNK:
+                    yield from _parse_records(body)
+                else:
+                    yield opcode, body
+        finally:
+            units.close()
+
+    def _units(self) -> Iterator[tuple[int, bytes]]:
+        """The data section read in file order: (_CHUNK, a chunk's content), (-1, an error message) or
+        (opcode, body) of a record outside chunks. Reads and decompresses only (no per-message work),
+        so it can run ahead on its own thread."""
         from mcap.exceptions import McapError
 
         with self.path.open("rb", buffering=1 << 20) as f:
@@ -175,9 +249,10 @@ class _McapLog:
                     self._cut(offset, f"a record (opcode 0x{opcode:02x}, {length} bytes)")
                     if opcode == 0x06 and len(body) > 40:
                         try:  # recover the complete messages of a cut chunk
-                            yield from _parse_records(_chunk_content(body, partial=True))
+                            content = _chunk_content(body, partial=True)
                         except Exception:  # noqa: BLE001 - best effort on a cut chunk
-                            pass
+                            return
+                        yield _CHUNK, content
                     return
                 if opcode == 0x06:  # Chunk
                     try:
@@ -185,7 +260,7 @@ class _McapLog:
                     except (McapError, ValueError, struct.error, OSError) as err:
                         yield -1, f"unreadable chunk at byte {offset}: {err}".encode()
                     else:
-                        yield from _parse_records(content)
+                        yield _CHUNK, content
                 elif opcode in (0x0F, 0x02):  # DataEnd / Footer: the summary section follows
                     return
                 else:
@@ -624,6 +699,9 @@ def log_fingerprint(path: str | Path) -> str:
         if path.is_dir():
             h.update(p.relative_to(path).as_posix().encode() + b"\0")
         with p.open("rb") as f:
-            while block := f.read(1 << 20):
-                h.update(block)
+            # 8 MiB at a time into one buffer: read and hash both drop the GIL, and a hash running
+            # beside the build (pipeline.py) takes it only a few times per log.
+            buf = memoryview(bytearray(8 << 20))
+            while n := f.readinto(buf):
+                h.update(buf[:n])
     return h.hexdigest()

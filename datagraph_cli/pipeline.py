@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -85,6 +87,9 @@ def build_datagraph(
     timings = {"decode": 0.0, "register": 0.0, "segment": 0.0, "write": 0.0, "wait": 0.0}
     t_start = time.perf_counter()
     with open_log(log) as reader:
+        # The log's sha256 (provenance) on a lowest-priority thread: it runs when KISS-ICP leaves a core
+        # idle instead of adding ~0.13 s per 180 MB to the build (hashlib and reads drop the GIL).
+        fingerprint = _Background(log_fingerprint, log, nice=19)
         topic = reader.select_topic(config.topic)
         total = reader.scan_count(topic)
         with StoreWriter(out, force=force) as writer:
@@ -154,7 +159,8 @@ def build_datagraph(
             if skipped:
                 warn(f"{skipped} scan(s) skipped: {odom.stats.skipped_too_few_points} with too few points, "
                      f"{odom.stats.skipped_out_of_order} out of time order")
-            graph = _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated)
+            graph = _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated,
+                                fingerprint.result())
             timings["write"] = time.perf_counter() - t3
             writer.commit(graph)
     timings["total"] = time.perf_counter() - t_start
@@ -164,6 +170,35 @@ def build_datagraph(
 
 
 _END = object()
+
+
+class _Background:
+    """``fn(*args)`` on a daemon thread; ``result()`` waits for it and returns it or raises its error.
+    ``nice``: the thread's own scheduling niceness where the OS has per-thread niceness (Linux)."""
+
+    def __init__(self, fn: Callable[..., Any], *args: Any, nice: int = 0) -> None:
+        self._out: tuple[bool, Any] = (False, None)
+        self._nice = nice
+        self._thread = threading.Thread(target=self._run, args=(fn, args), name="datagraph-bg", daemon=True)
+        self._thread.start()
+
+    def _run(self, fn: Callable[..., Any], args: tuple) -> None:
+        if self._nice and sys.platform.startswith("linux"):
+            try:  # Linux: PRIO_PROCESS with a thread id sets that thread alone
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self._nice)
+            except OSError:
+                pass
+        try:
+            self._out = (True, fn(*args))
+        except BaseException as err:  # noqa: BLE001 - raised by result(), on the caller's thread
+            self._out = (False, err)
+
+    def result(self) -> Any:
+        self._thread.join()
+        ok, value = self._out
+        if not ok:
+            raise value
+        return value
 
 
 class _ReadAhead:
@@ -334,7 +369,8 @@ def _reader_stats(reader: Any) -> dict[str, Any]:
     }
 
 
-def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated) -> dict:
+def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated,
+                log_sha256) -> dict:
     import hashlib
 
     nodes = []
@@ -360,7 +396,7 @@ def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom,
         "format_version": FORMAT_VERSION,
         "datagraph_version": __version__,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "log": {"path": str(log.resolve()), "name": log.name, "sha256": log_fingerprint(log)},
+        "log": {"path": str(log.resolve()), "name": log.name, "sha256": log_sha256},
         "topic": topic,
         "truncated": truncated,
         "kiss_icp": config.odometry.kiss_config().model_dump(exclude={"out_dir"}),

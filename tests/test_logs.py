@@ -93,6 +93,50 @@ def test_scans_stream_lazily(tmp_path):
         assert first.stamp_ns == scans[0][0] and log.stats.messages_read == 1
 
 
+@pytest.mark.parametrize("chunk_size", [1 << 20, 1 << 12])
+def test_mcap_prefetch_reads_what_the_inline_reader_reads(tmp_path, monkeypatch, chunk_size):
+    """Chunks are read and decompressed on a thread ahead of decoding: same scans, same truncation, and
+    no thread left behind when the reader stops early or the file is cut."""
+    import threading
+
+    from datagraph_cli import logs
+
+    scans = random_scans(6, 2000)
+    path = write_ros2_mcap(tmp_path / "a.mcap", TOPIC, scans, extra_topics=True, chunk_size=chunk_size)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.7)])
+    results = {}
+    for mode in (True, False):
+        monkeypatch.setattr(logs._McapLog, "prefetch", mode)
+        with open_log(path) as log:
+            full = list(log.scans(TOPIC))
+        with open_log(cut) as log:
+            part = list(log.scans(TOPIC))
+            results[mode] = (len(full), len(part), log.truncated_at)
+        assert_scans_equal(full, scans, "ouster")
+        assert_scans_equal(part, scans[: len(part)], "ouster")
+        with open_log(path) as log:
+            it = log.scans(TOPIC)
+            next(it)
+            it.close()  # stops early: the prefetch thread ends with it
+        assert not [t for t in threading.enumerate() if t.name == "datagraph-prefetch"]
+    assert results[True] == results[False] and results[True][0] == 6 and 1 <= results[True][1] < 6
+
+
+def test_prefetch_raises_the_source_error_in_order():
+    from datagraph_cli.logs import prefetch
+
+    def source():
+        yield 1
+        yield 2
+        raise ValueError("bad chunk")
+
+    it = prefetch(source(), depth=2)
+    assert next(it) == 1 and next(it) == 2
+    with pytest.raises(ValueError, match="bad chunk"):
+        next(it)
+
+
 def test_bad_message_is_recorded_and_skipped(tmp_path):
     scans = random_scans(3, 50)
     path = write_ros1_bag(tmp_path / "a.bag", TOPIC, scans)
