@@ -16,6 +16,10 @@ import typer
 
 from .errors import DatagraphError, InputError
 
+# httpx imports its own command line (click, pygments and rich: ~50 ms, paid before the first LMM
+# request) unless that import fails, when it installs a stub. This process never runs httpx's CLI.
+sys.modules.setdefault("httpx._main", None)
+
 app = typer.Typer(
     name="datagraph",
     help="Post-mission review of robot lidar logs: build a datagraph of places with KISS-ICP, then ask an "

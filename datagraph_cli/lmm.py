@@ -472,8 +472,10 @@ class OpenAIBackend:
 
     # -- the call --------------------------------------------------------------------------------
 
-    def answer(self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None) -> Answer:
-        """Ask about one node; ``prepared`` (from ``prepare``) skips the summary and rendering."""
+    def answer(self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None,
+               on_sent: Callable[[], None] | None = None) -> Answer:
+        """Ask about one node; ``prepared`` (from ``prepare``) skips the summary and rendering.
+        ``on_sent()`` is called once the request body has gone out (then the reply is awaited)."""
         messages, facts = self.build_messages(snapshot, question, prepared)
         body: dict[str, Any] = {
             "model": self.model,
@@ -485,7 +487,7 @@ class OpenAIBackend:
             body["max_tokens"] = int(self.max_tokens)
         payload = json.dumps(body, ensure_ascii=False).encode("utf-8")
         start = time.monotonic()
-        response, attempts = self._post(payload)
+        response, attempts = self._post(payload, on_sent)
         latency = time.monotonic() - start
         data = self._decode(response)
         choice = data["choices"][0] if isinstance(data["choices"][0], Mapping) else {}
@@ -517,14 +519,22 @@ class OpenAIBackend:
             headers["Authorization"] = f"Bearer {self._api_key}"
         return headers
 
-    def _post(self, payload: bytes) -> tuple[httpx.Response, int]:
+    def _post(self, payload: bytes, on_sent: Callable[[], None] | None = None) -> tuple[httpx.Response, int]:
         """POST with retries. Returns (2xx response, attempts) or raises LMMError."""
         attempts_allowed = self.max_retries + 1
         last = ""
+        extensions = None
+        if on_sent is not None:
+            def trace(event: str, _info: Mapping[str, Any]) -> None:  # httpcore's trace extension
+                if event.endswith("send_request_body.complete"):
+                    on_sent()
+
+            extensions = {"trace": trace}
         for attempt in range(1, attempts_allowed + 1):
             retry_after: float | None = None
             try:
-                response = self._client.post(self.url, content=payload, headers=self._headers())
+                response = self._client.post(self.url, content=payload, headers=self._headers(),
+                                             extensions=extensions)
             except httpx.TimeoutException as exc:
                 raise self._timeout_error(exc) from None
             except httpx.ConnectError as exc:

@@ -190,6 +190,7 @@ class QueryRun:
         self.stop_on_found = stop_on_found
         self.on_result = on_result
         self._prepare = getattr(backend, "prepare", None) if callable(getattr(backend, "prepare", None)) else None
+        self._tells_sent = _takes(getattr(backend, "answer", None), "on_sent")
         cores = os.cpu_count() or 1
         self.prepare_workers = max(1, prepare_workers or min(concurrency, cores))
         self.stats = QueryStats(total=len(visits) if isinstance(visits, (list, tuple)) else 0)
@@ -198,10 +199,10 @@ class QueryRun:
         self._ended = False  # set when iteration ends: workers start nothing new
         self._fail_pos = float("inf")  # traversal position of the first failed backend call
         self._started: set[int] = set()  # nodes a worker began working on
-        # Set once the first visit's model call begins (``_call``) or its outcome is settled (a done
-        # callback on its future): a lazy visit source
-        # (the rest of a near plan, a graph search) is drawn from only then, so that CPU work does not
-        # hold the first request back.
+        # Set once the first visit's request is sent (a backend whose ``answer`` takes ``on_sent``),
+        # else when its model call begins, or when its outcome is settled (a done callback on its
+        # future): a lazy visit source (the rest of a near plan, a graph search) is drawn from only
+        # then, so that its CPU work does not hold the first request back.
         self._first_going = threading.Event()
         self._gen = self._run()
 
@@ -268,13 +269,16 @@ class QueryRun:
             if not self._may_start(pos):
                 return _SKIPPED
             self.stats.calls += 1
+        extra: dict[str, Any] = {}
         if pos == 0:
-            self._first_going.set()
-        try:
-            if self._prepare is None:
-                answer = self.backend.answer(snap, self.question)
+            if self._tells_sent:  # the first request is on the wire: then the rest of the plan is drawn
+                extra["on_sent"] = self._first_going.set
             else:
-                answer = self.backend.answer(snap, self.question, prepared=prepared)
+                self._first_going.set()
+        if self._prepare is not None:
+            extra["prepared"] = prepared
+        try:
+            answer = self.backend.answer(snap, self.question, **extra)
         except BaseException:
             with self._lock:
                 self._fail_pos = min(self._fail_pos, pos)
@@ -413,6 +417,17 @@ class QueryRun:
                     stats.total = pos
             stats.remaining = stats.total - stats.nodes
             stats.elapsed_s = time.monotonic() - t0
+
+
+def _takes(fn: Any, name: str) -> bool:
+    """True when callable ``fn`` names keyword argument ``name`` (a bare ``**kwargs`` does not count:
+    it may swallow the argument unused)."""
+    import inspect
+
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def run_query(

@@ -352,6 +352,28 @@ def test_reply_shapes(server, action, answer, found, how):
 # Retries
 
 
+def test_on_sent_is_called_once_the_body_is_out_before_the_reply(server):
+    """The query engine draws the rest of a plan on this signal: it must come while the reply is
+    still being held, once the whole body is out, and again for each retried attempt (harmless)."""
+    server.hold = 0.6
+    sent: list[tuple[float, int]] = []
+    with backend(server) as b:
+        t0 = time.monotonic()
+        ans = b.answer(snapshot(), "door?", on_sent=lambda: sent.append((time.monotonic() - t0, len(server.requests))))
+        total = time.monotonic() - t0
+    assert ans.answer and len(sent) == 1
+    at, requests_seen = sent[0]
+    assert at < total - 0.5  # well before the held reply came back
+    assert requests_seen in (0, 1)  # the server may not have logged it yet; it has not replied
+    server.hold = 0.0
+    server.requests.clear()
+    server.script = ["500"]
+    sent.clear()
+    with backend(server) as b:
+        b.answer(snapshot(), "door?", on_sent=lambda: sent.append((0.0, 0)))
+    assert len(server.requests) == 2 and len(sent) == 2  # each attempt's body went out
+
+
 def test_500_then_success_is_retried(server):
     server.script = ["500", "500"]
     with backend(server) as b:

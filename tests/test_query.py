@@ -478,3 +478,30 @@ def test_a_lazy_source_is_not_held_back_when_the_first_node_is_cached():
     run = run_query(lazy(), Loader(), backend, "q?", cache=cache, concurrency=2)
     assert [(r.node, r.cached) for r in run] == [(5, True), (6, False)]
     assert flags == [True] and backend.calls == [6]
+
+
+def test_a_lazy_source_waits_for_the_first_request_to_be_sent_when_the_backend_tells():
+    """A backend whose ``answer`` takes ``on_sent`` (the openai one) signals once its request body is
+    out; the rest of the plan is drawn only then, not merely once the call began."""
+    events = []
+
+    class SendingBackend(FakeBackend):
+        def answer(self, snapshot, question, on_sent=None):
+            if on_sent is not None:
+                events.append("encoding")
+                time.sleep(0.15)  # building and sending the body
+                events.append("sent")
+                on_sent()
+            return super().answer(snapshot, question)
+
+    backend = SendingBackend()
+
+    def lazy():
+        vs = visits([4, 1, 2])
+        yield vs[0]
+        events.append("drawn")
+        yield from vs[1:]
+
+    run = run_query(lazy(), Loader(), backend, "q?", concurrency=3)
+    assert [r.node for r in run] == [4, 1, 2]
+    assert events == ["encoding", "sent", "drawn"]  # only the first call is told to signal
