@@ -16,7 +16,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from . import __version__
-from .logs import log_fingerprint, open_log
+from .logs import log_fingerprint, open_log, prefetch
 from .odometry import Odometry, OdometryConfig
 from .segment import Segmenter, SegmentConfig
 from .store import FORMAT_VERSION, StoreWriter
@@ -173,8 +173,9 @@ _END = object()
 
 
 class _Background:
-    """``fn(*args)`` on a daemon thread; ``result()`` waits for it and returns it or raises its error.
-    ``nice``: the thread's own scheduling niceness where the OS has per-thread niceness (Linux)."""
+    """``fn(*args)`` on a daemon thread (a failed or interrupted build does not wait for it);
+    ``result()`` waits for it and returns its value or raises its error. ``nice``: the thread's own
+    scheduling niceness where the OS has per-thread niceness (Linux)."""
 
     def __init__(self, fn: Callable[..., Any], *args: Any, nice: int = 0) -> None:
         self._out: tuple[bool, Any] = (False, None)
@@ -202,75 +203,39 @@ class _Background:
 
 
 class _ReadAhead:
-    """Iterate ``source`` on a thread, up to ``depth`` items ahead, in order (depth 0: inline, no thread).
+    """Iterate ``source``, up to ``depth`` items ahead on a thread (``logs.prefetch``; depth 0: inline).
 
     An exception from ``source`` is raised here at the item where it happened. ``close()`` stops the
-    thread and closes ``source`` there (so its files close); call it in a ``finally``. ``busy``: seconds
+    thread and closes ``source`` (so its files close); call it in a ``finally``. ``busy``: seconds
     spent inside ``source``.
     """
 
     def __init__(self, source: Iterator[Any], depth: int) -> None:
-        self._source = source
         self.busy = 0.0
-        self._thread: threading.Thread | None = None
-        if depth > 0:
-            self._q: queue.Queue = queue.Queue(maxsize=depth)
-            self._stop = threading.Event()
-            self._thread = threading.Thread(target=self._run, name="datagraph-read", daemon=True)
-            self._thread.start()
+        self._it = prefetch(self._timed(source), depth) if depth > 0 else self._timed(source)
 
-    def _next(self) -> Any:
-        t = time.perf_counter()
+    def _timed(self, source: Iterator[Any]) -> Iterator[Any]:
         try:
-            return next(self._source, _END)
-        finally:
-            self.busy += time.perf_counter() - t
-
-    def _run(self) -> None:
-        try:
-            while not self._stop.is_set():
-                item = self._next()
-                self._put((True, item))
-                if item is _END:
+            while True:
+                t = time.perf_counter()
+                try:
+                    item = next(source)
+                except StopIteration:
                     return
-        except BaseException as err:  # noqa: BLE001 - handed to the consumer, raised there
-            self._put((False, err))
+                finally:
+                    self.busy += time.perf_counter() - t
+                yield item
         finally:
-            self._source.close()
-
-    def _put(self, entry: tuple[bool, Any]) -> None:
-        while not self._stop.is_set():
-            try:
-                self._q.put(entry, timeout=0.1)
-                return
-            except queue.Full:
-                continue
+            source.close()
 
     def __iter__(self) -> _ReadAhead:
         return self
 
     def __next__(self) -> Any:
-        if self._thread is None:
-            item = self._next()
-        else:
-            ok, item = self._q.get()
-            if not ok:
-                raise item
-        if item is _END:
-            raise StopIteration
-        return item
+        return next(self._it)
 
     def close(self) -> None:
-        if self._thread is None:
-            self._source.close()
-            return
-        self._stop.set()
-        while self._thread.is_alive():
-            try:  # unblock a producer waiting for room
-                self._q.get(timeout=0.05)
-            except queue.Empty:
-                pass
-        self._thread.join()
+        self._it.close()
 
 
 class _InOrder:

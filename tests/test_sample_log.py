@@ -240,3 +240,21 @@ def test_nodes_keep_rooms_apart_by_ground_truth(built, scene):
         if rooms and where.count(next(iter(rooms))) > len(where) / 2:
             own.add(next(iter(rooms)))
     assert own == {r["name"] for r in scene["rooms"] if r["visited"]}
+
+
+def test_overlapped_build_writes_the_same_store(built, tmp_path):
+    """``BuildConfig(overlap=True)`` (reader and segment threads) is a scheduling choice only: the same
+    trajectory, nodes, edges and node clouds as the serial build."""
+    from datagraph_cli import BuildConfig
+
+    result, store = built
+    out = tmp_path / "overlap.datagraph"
+    res2 = build_datagraph(SAMPLE_LOG, out, BuildConfig(overlap=True))
+    other = load_store(out)
+    assert (res2.nodes, res2.edges, res2.scans_registered) == (result.nodes, result.edges, result.scans_registered)
+    a, b = (json.loads((s.root / "graph.json").read_text()) for s in (store, other))
+    assert [n["content_hash"] for n in a["nodes"]] == [n["content_hash"] for n in b["nodes"]]
+    assert [(e["source"], e["target"], e["kind"]) for e in a["edges"]] == \
+           [(e["source"], e["target"], e["kind"]) for e in b["edges"]]
+    assert (store.root / "trajectory.tum").read_text() == (out / "trajectory.tum").read_text()
+    assert a["graph"]["log"]["sha256"] == b["graph"]["log"]["sha256"] and len(a["graph"]["log"]["sha256"]) == 64
