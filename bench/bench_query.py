@@ -16,7 +16,10 @@ and checks: total <= 1.1 x ceil(N/C) x L (first and new question); first JSON li
 (from the process start); repeat makes zero calls and ends within 1 s; per-node payload <= budget.
 
     .venv/bin/python bench/bench_query.py            # 60 rooms (54 nodes), L=1 s, C=1,4,8
-    .venv/bin/python bench/bench_query.py --quick    # 24 rooms (22 nodes), L=0.5 s, C=4
+    .venv/bin/python bench/bench_query.py --quick    # 24 rooms (22 nodes), L=1 s, C=4
+
+(At L = 0.5 s and 22 nodes the 10% allowance, 0.3 s, is smaller than process start and exit, ~0.4 s:
+the target form 1.1 x ceil(N/C) x L needs ceil(N/C) x L of about 4 s or more to absorb them.)
 
 Exit status 1 when any target is missed.
 """
@@ -109,6 +112,7 @@ class Table:
     def __init__(self) -> None:
         self.rows: list[tuple[str, str, str, str]] = []
         self.missed = 0
+        self.info_over = 0  # info rows (unprepared store) above their reference
 
     def add(self, what: str, value: float | int | str, target: str, ok: bool | None, fmt: str = "{:.2f}") -> None:
         shown = fmt.format(value) if isinstance(value, (int, float)) else str(value)
@@ -177,9 +181,11 @@ def bench(store: Path, latencies: list[float], concs: list[int], table: Table) -
                 r = run_cli(store, srv, Q1, c, timeout=max(60.0, 10 * budget))
                 print(f"{tag} unprepared: {r['total']:.2f} s, first {r['first']:.2f} s, {r['calls']} calls",
                       file=sys.stderr, flush=True)
-                table.add(f"{tag} unprepared store, first question: total s", r["total"], f"(info; {budget:.2f})", None)
-                table.add(f"{tag} unprepared store, first question: first answer s", r["first"],
-                          f"(info; {first_budget:.2f})", None)
+                for what, got, ref in (("total s", r["total"], budget), ("first answer s", r["first"], first_budget)):
+                    over = got > ref
+                    table.info_over += over
+                    table.add(f"{tag} unprepared store, first question: {what}", got,
+                              f"(info; {ref:.2f}{': over' if over else ''})", None)
                 if not payload_done:
                     payload_rows(table, r)
                     payload_done = True
@@ -208,14 +214,14 @@ def bench(store: Path, latencies: list[float], concs: list[int], table: Table) -
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="24 rooms, L=0.5 s, C=4 (about a minute once built)")
+    ap.add_argument("--quick", action="store_true", help="24 rooms, L=1 s, C=4 (about a minute and a half once built)")
     ap.add_argument("--rooms", type=int, help="rooms of the simulated building (default 60; 24 with --quick)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--latency", type=float, nargs="+", help="server delays L, s (default 1.0)")
     ap.add_argument("--concurrency", type=int, nargs="+", help="--concurrency values (default 1 4 8)")
     args = ap.parse_args(argv)
     rooms = args.rooms or (24 if args.quick else 60)
-    latencies = args.latency or ([0.5] if args.quick else [1.0])
+    latencies = args.latency or [1.0]
     concs = args.concurrency or ([4] if args.quick else [1, 4, 8])
     CACHE.mkdir(parents=True, exist_ok=True)
     store = make_store(rooms, args.seed)
@@ -229,7 +235,9 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(work, ignore_errors=True)
     print()
     table.print()
-    print(f"\n{table.missed} target(s) missed" if table.missed else "\nall targets met")
+    print(f"\n{table.missed} target(s) missed" if table.missed else "\nall targets met", end="")
+    print(f" ({table.info_over} unprepared-store figure(s) over their reference, reported as info)"
+          if table.info_over else "")
     return 1 if table.missed else 0
 
 
