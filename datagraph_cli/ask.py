@@ -267,7 +267,7 @@ def _payload_job(root: str, node_id: int, image_size: int) -> tuple[int, str | N
     """One node's payload in a worker process: (node, cache key, payload bytes, error)."""
     from .errors import DatagraphError
     from .lmm import make_payload, payload_key
-    from .query import _blas_single_thread
+    from .blas import single_thread as _blas_single_thread
     from .store import load_store
 
     try:

@@ -16,6 +16,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from . import __version__
+from .blas import single_thread as single_thread_blas
 from .logs import log_fingerprint, open_log, prefetch
 from .odometry import Odometry, OdometryConfig
 from .segment import Segmenter, SegmentConfig
@@ -92,7 +93,8 @@ def build_datagraph(
         fingerprint = _Background(log_fingerprint, log, nice=19)
         topic = reader.select_topic(config.topic)
         total = reader.scan_count(topic)
-        with StoreWriter(out, force=force) as writer:
+        # BLAS on one thread: KISS-ICP's TBB pool has the cores, and with overlap two threads call BLAS.
+        with StoreWriter(out, force=force) as writer, single_thread_blas():
             odom = Odometry(config.odometry)
             seg = Segmenter(config.segment, writer.nodes_dir)
             stamps: list[int] = []

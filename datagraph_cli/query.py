@@ -26,7 +26,6 @@ threads each starting a BLAS thread pool on a small machine made the preparation
 
 from __future__ import annotations
 
-import contextlib
 import os
 import threading
 import time
@@ -37,6 +36,7 @@ from typing import Any, Callable, Iterable, Iterator, Protocol
 
 import numpy as np
 
+from .blas import single_thread as _blas_single_thread
 from .errors import InputError, StoreError
 from .types import Answer, NodeSnapshot, Visit
 
@@ -448,33 +448,7 @@ def run_query(
     return QueryRun(visits, load_snapshot, backend, question, **options)
 
 
-_blas_lock = threading.Lock()
-_blas_depth = 0
-_blas_limiter: Any = None
 
-
-@contextlib.contextmanager
-def _blas_single_thread() -> Iterator[None]:
-    """Hold numpy's BLAS to one thread while a run is active (restored when the last run ends).
-
-    Our worker threads are the parallelism; BLAS pools inside each of them oversubscribe the cores.
-    threadpoolctl's limit is process-wide, so nested or parallel runs share one limiter.
-    """
-    global _blas_depth, _blas_limiter
-    with _blas_lock:
-        _blas_depth += 1
-        if _blas_depth == 1:
-            from threadpoolctl import threadpool_limits
-
-            _blas_limiter = threadpool_limits(limits=1, user_api="blas")
-    try:
-        yield
-    finally:
-        with _blas_lock:
-            _blas_depth -= 1
-            if _blas_depth == 0 and _blas_limiter is not None:
-                _blas_limiter.restore_original_limits()
-                _blas_limiter = None
 
 
 def _jsonable(value: Any) -> Any:

@@ -244,7 +244,9 @@ def test_nodes_keep_rooms_apart_by_ground_truth(built, scene):
 
 def test_overlapped_build_writes_the_same_store(built, tmp_path):
     """``BuildConfig(overlap=True)`` (reader and segment threads) is a scheduling choice only: the same
-    trajectory, nodes, edges and node clouds as the serial build."""
+    graph, trajectory and node clouds as the serial build. Not bit for bit: KISS-ICP's TBB reductions
+    sum in whatever order the threads ran, so poses can differ in the last bits under other load (and a
+    point then falls into the neighbouring voxel)."""
     from datagraph_cli import BuildConfig
 
     result, store = built
@@ -253,8 +255,12 @@ def test_overlapped_build_writes_the_same_store(built, tmp_path):
     other = load_store(out)
     assert (res2.nodes, res2.edges, res2.scans_registered) == (result.nodes, result.edges, result.scans_registered)
     a, b = (json.loads((s.root / "graph.json").read_text()) for s in (store, other))
-    assert [n["content_hash"] for n in a["nodes"]] == [n["content_hash"] for n in b["nodes"]]
     assert [(e["source"], e["target"], e["kind"]) for e in a["edges"]] == \
            [(e["source"], e["target"], e["kind"]) for e in b["edges"]]
-    assert (store.root / "trajectory.tum").read_text() == (out / "trajectory.tum").read_text()
+    for na, nb in zip(a["nodes"], b["nodes"]):
+        assert na["scans"] == nb["scans"] and na["visits"] == nb["visits"]
+        assert np.allclose(na["position"], nb["position"], atol=1e-3)
+        assert abs(na["points"] - nb["points"]) <= 0.01 * na["points"], (na["id"], na["points"], nb["points"])
+    ta, tb = read_tum(store.root / "trajectory.tum"), read_tum(out / "trajectory.tum")
+    assert np.array_equal(ta[0], tb[0]) and np.abs(ta[1] - tb[1]).max() < 1e-6
     assert a["graph"]["log"]["sha256"] == b["graph"]["log"]["sha256"] and len(a["graph"]["log"]["sha256"]) == 64
