@@ -285,7 +285,7 @@ class Segmenter:
         if not (entered or self._is_keyframe(pose, place)):
             return place.id
         self._last_key = pose.copy()
-        world = np.dot(sensor_points, pose[:3, :3].T) + pos  # np.dot: 4x faster than @ on (N,3)x(3,3)
+        world = np.dot(sensor_points, pose[:3, :3].T) + pos  # np.dot: 2x faster than @ on (N,3)x(3,3)
         # Only what lies near the robot counts (snapshot and map).
         reach = max(self.config.snapshot_radius, self.map.OBSERVE_RANGE)
         d2 = (world[:, 0] - pos[0]) ** 2 + (world[:, 1] - pos[1]) ** 2
