@@ -451,6 +451,21 @@ def _near_lines(xy: np.ndarray, lines: list, tol: float, extend: float) -> np.nd
 # Step 4: objects
 
 
+def _bin_medians(bins: np.ndarray, values: np.ndarray, nb: int, min_count: int) -> np.ndarray:
+    """Per bin 0..nb-1 the median of its ``values`` (np.median's value exactly: the middle one, or the
+    mean of the two middle ones), NaN for bins with fewer than ``min_count``. One sort, no loop."""
+    out = np.full(nb, np.nan)
+    counts = np.bincount(bins, minlength=nb)
+    ks = np.flatnonzero(counts >= min_count)
+    if len(ks) == 0:
+        return out
+    v = values[np.lexsort((values, bins))]
+    starts = np.cumsum(counts) - counts
+    n, s = counts[ks], starts[ks]
+    out[ks] = (v[s + (n - 1) // 2] + v[s + n // 2]) / 2
+    return out
+
+
 def _split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = None) -> list[np.ndarray] | None:
     """Split a tall object along its long side into >= 2 similar columns (a row of cylinders), else None.
 
@@ -474,10 +489,7 @@ def _split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = 
         ok_c = (cs >= s.min()) & (cs < s.min() + nb * binw) & (ct >= t.min() - 0.6) & (ct <= t.max() + 0.6)
         cb = np.floor((cs[ok_c] - s.min()) / binw).astype(np.int64)
         dt, db = np.r_[t, ct[ok_c]], np.r_[b, cb]
-    dhist = np.bincount(db, minlength=nb)
-    depth = np.full(nb, np.nan)
-    for k in np.flatnonzero(dhist >= 3):
-        depth[k] = np.median(dt[db == k])
+    depth = _bin_medians(db, dt, nb, min_count=3)
     ok = np.isfinite(depth)
     if ok.sum() < 6:
         return None
@@ -492,9 +504,7 @@ def _split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = 
             cut[k] = True
     # See-through gaps: (almost) none of the object's own points, and what is seen there (a wall) lies
     # >= 15 cm behind the surface on both sides: separate objects standing side by side.
-    own_depth = np.full(nb, np.nan)
-    for k in np.flatnonzero(hist >= 3):
-        own_depth[k] = np.median(t[b == k])
+    own_depth = _bin_medians(b, t, nb, min_count=3)
     see_through = np.zeros(nb, dtype=bool)
     tall_row = float(np.sort(h)[-min(3, len(h))]) >= 1.2  # columns, not chairs (see between their legs)
     for k in range(2, nb - 2 if tall_row else 2):
@@ -852,6 +862,8 @@ def measure(
     near_unknown = _disk_dilate(~known, BOUNDARY / CELL)
 
     pt_lab = np.where(band, lab[ij[:, 1], ij[:, 0]], -1)
+    ctx_pool = np.flatnonzero(band & (h >= 0.3))  # what a row of columns is split against (split below)
+    ctx_x, ctx_y = p[ctx_pool, 0], p[ctx_pool, 1]
     objects: list[ObjectInfo] = []
     for comp in np.unique(lab[lab >= 0]):
         sel = pt_lab == comp
@@ -870,9 +882,10 @@ def measure(
         def split(idx: np.ndarray, o: ObjectInfo) -> list[np.ndarray] | None:
             if o.height < 0.8 or o.length < 0.45:
                 return None
-            lo_xy, hi_xy = p[idx, :2].min(axis=0) - 0.6, p[idx, :2].max(axis=0) + 0.6
-            ctx = band & (h >= 0.3) & (p[:, :2] >= lo_xy).all(axis=1) & (p[:, :2] <= hi_xy).all(axis=1)
-            ctx[idx] = False
+            # Context: band points >= 0.3 m high within 0.6 m of the object's box, not its own.
+            (x0, y0), (x1, y1) = p[idx, :2].min(axis=0) - 0.6, p[idx, :2].max(axis=0) + 0.6
+            ctx = ctx_pool[(ctx_x >= x0) & (ctx_x <= x1) & (ctx_y >= y0) & (ctx_y <= y1)]
+            ctx = ctx[~np.isin(ctx, idx)]
             return _split_columns(p[idx], h[idx], p[ctx])
 
         boundary = near_unknown[comp_mask].mean() >= 0.5 and obj.height >= 1.0 and obj.width <= BOUNDARY_WIDTH
