@@ -4,7 +4,8 @@ Data (tables, JSON lines) goes to stdout; progress, warnings and errors go to st
 Every expected failure is one line ``error: ...`` on stderr and a non-zero exit code.
 """
 
-from __future__ import annotations
+# No `from __future__ import annotations` here: typer would eval every option's string annotation at
+# each start (~10 ms for the nine commands); real annotation objects it reads directly.
 
 import json
 import os
