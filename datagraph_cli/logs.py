@@ -699,9 +699,5 @@ def log_fingerprint(path: str | Path) -> str:
         if path.is_dir():
             h.update(p.relative_to(path).as_posix().encode() + b"\0")
         with p.open("rb") as f:
-            # 8 MiB at a time into one buffer: read and hash both drop the GIL, and a hash running
-            # beside the build (pipeline.py) takes it only a few times per log.
-            buf = memoryview(bytearray(8 << 20))
-            while n := f.readinto(buf):
-                h.update(buf[:n])
+            hashlib.file_digest(f, lambda: h)  # into the running hash (reads and hashing drop the GIL)
     return h.hexdigest()
