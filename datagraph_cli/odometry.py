@@ -1,12 +1,13 @@
-"""Lidar odometry: KISS-ICP through its Python API, with the guards its C++ core needs.
+"""Lidar odometry: KISS-ICP's registration (its C++ core, driven as its ``KissICP`` class drives it),
+with the guards that core needs.
 
 KISS-ICP aborts the whole process (a C++ assertion) when every per-point timestamp of a scan is equal,
 raises IndexError when there are fewer timestamps than points and silently misaligns when there are
 more. ``Odometry.register`` checks each scan first, so what reaches KISS-ICP is always valid, and
 counts every scan it had to skip or register without deskewing.
 
-Deskewing is KISS-ICP's own constant-velocity model, computed here (``deskew``) and handed to
-``register_frame`` with no timestamps: the same points to ~1e-15 m (tests/test_odometry.py checks
+Deskewing is KISS-ICP's own constant-velocity model, computed here (``deskew``) before the scan goes
+to the C++ core: the same points to ~1e-15 m (tests/test_odometry.py checks
 against KISS-ICP's preprocessor), at about 0.4 ms instead of 1.2 ms for a 14k-point scan on 2 cores,
 because the per-point SE(3) exponential of one twist reduces to three short power series.
 """
@@ -35,17 +36,31 @@ class OdometryConfig(BaseModel):
     max_points_per_voxel: int = Field(20, gt=0)
     max_threads: int = Field(0, ge=0, description="0 = all cores (process-wide: the first instance's value counts)")
 
+    def kiss_settings(self) -> dict:
+        """KISS-ICP's whole configuration, as its ``KISSConfig.model_dump()`` gives it (the store's
+        provenance), without importing its config module (pydantic-settings: ~55 ms a build)."""
+        return {
+            "data": {"max_range": self.max_range, "min_range": self.min_range, "deskew": self.deskew},
+            "registration": {**_KISS_REGISTRATION, "max_num_threads": self.max_threads},
+            "mapping": {"voxel_size": self.voxel_size, "max_points_per_voxel": self.max_points_per_voxel},
+            "adaptive_threshold": dict(_KISS_THRESHOLD),
+        }
+
     def kiss_config(self):
+        """The same settings as KISS-ICP's own ``KISSConfig`` (for ``kiss_icp.kiss_icp.KissICP``)."""
         from kiss_icp.config import load_config
 
         cfg = load_config(None)
-        cfg.data.max_range = self.max_range
-        cfg.data.min_range = self.min_range
-        cfg.data.deskew = self.deskew
-        cfg.mapping.voxel_size = self.voxel_size
-        cfg.mapping.max_points_per_voxel = self.max_points_per_voxel
-        cfg.registration.max_num_threads = self.max_threads
+        for section, values in self.kiss_settings().items():
+            for key, value in values.items():
+                setattr(getattr(cfg, section), key, value)
         return cfg
+
+
+# KISS-ICP's defaults for the settings OdometryConfig does not expose (kiss_icp/config/config.py, 1.x);
+# tests/test_odometry.py checks them against the installed package.
+_KISS_REGISTRATION = {"max_num_iterations": 500, "convergence_criterion": 0.0001}
+_KISS_THRESHOLD = {"fixed_threshold": None, "initial_threshold": 2.0, "min_motion_th": 0.1}
 
 
 @dataclass
@@ -77,9 +92,7 @@ class Odometry:
     config: OdometryConfig = field(default_factory=OdometryConfig)
 
     def __post_init__(self) -> None:
-        from kiss_icp.kiss_icp import KissICP
-
-        self._kiss = KissICP(config=self.config.kiss_config())
+        self._kiss = _KissCore(self.config)
         self._last_stamp: int | None = None
         self.stats = OdometryStats()
 
@@ -116,8 +129,7 @@ class Odometry:
         points = np.ascontiguousarray(points, dtype=np.float64)
         if times is not None:
             points = deskew(points, times, self._kiss.last_delta)
-        # Crop, voxelize, ICP against the local map, update the map: inside KISS-ICP.
-        frame, _source = self._kiss.register_frame(points, _NO_TIMES)
+        frame = self._kiss.register_frame(points)
         self._last_stamp = scan.stamp_ns
         self.stats.registered += 1
         # KISS-ICP deskews to the end of the scan (the latest point), and last_pose is the pose then.
@@ -126,7 +138,46 @@ class Odometry:
                           deskewed=times is not None)
 
 
-_NO_TIMES = np.array([])
+class _KissCore:
+    """``kiss_icp.kiss_icp.KissICP.register_frame``, step for step, on KISS-ICP's own C++ core.
+
+    Its Python wrapper copies each scan between numpy and C++ five times (crop, two voxel grids, ICP,
+    map update) and imports its pydantic-settings config; here the cropped scan is copied in once and
+    stays C++ through the voxel grids, the ICP and the map update: 1-1.5% of a sparse-lidar build.
+    The same calls in the same order, so the same poses (tests/test_odometry.py compares with KissICP).
+    """
+
+    def __init__(self, config: OdometryConfig) -> None:
+        from kiss_icp.pybind import kiss_icp_pybind as kiss
+
+        self._kiss = kiss
+        self.min_range, self.max_range, self.voxel = config.min_range, config.max_range, config.voxel_size
+        self.local_map = kiss._VoxelHashMap(voxel_size=config.voxel_size, max_distance=config.max_range,
+                                            max_points_per_voxel=config.max_points_per_voxel)
+        self.registration = kiss._Registration(max_num_threads=config.max_threads, **_KISS_REGISTRATION)
+        self.threshold = kiss._AdaptiveThreshold(initial_threshold=_KISS_THRESHOLD["initial_threshold"],
+                                                 min_motion_th=_KISS_THRESHOLD["min_motion_th"],
+                                                 max_range=config.max_range)
+        self.last_pose = np.eye(4)
+        self.last_delta = np.eye(4)
+
+    def register_frame(self, points: np.ndarray) -> np.ndarray:
+        """Register an (already deskewed) (N,3) float64 scan; returns it cropped to the range limits."""
+        kiss = self._kiss
+        ranges = np.sqrt(np.einsum("ij,ij->i", points, points))
+        frame = points[(ranges < self.max_range) & (ranges > self.min_range)]
+        fine = kiss._voxel_down_sample(kiss._Vector3dVector(frame), self.voxel * 0.5)  # the map's
+        source = kiss._voxel_down_sample(fine, self.voxel * 1.5)  # ICP's
+        sigma = self.threshold._compute_threshold()
+        initial_guess = self.last_pose @ self.last_delta
+        new_pose = self.registration._align_points_to_map(
+            points=source, voxel_map=self.local_map, initial_guess=initial_guess,
+            max_correspondance_distance=3 * sigma, kernel=sigma)
+        self.threshold._update_model_deviation(model_deviation=np.linalg.inv(initial_guess) @ new_pose)
+        self.local_map._update(fine, new_pose)
+        self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
+        self.last_pose = new_pose
+        return frame
 
 
 def _skew(w: np.ndarray) -> np.ndarray:

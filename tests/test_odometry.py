@@ -10,7 +10,7 @@ import pytest
 from kiss_icp.pybind import kiss_icp_pybind
 
 from datagraph_cli.logs import open_log
-from datagraph_cli.odometry import Odometry, deskew, se3_log
+from datagraph_cli.odometry import Odometry, OdometryConfig, deskew, se3_log
 
 SAMPLE = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
 
@@ -81,16 +81,37 @@ def test_se3_log_inverts_the_exponential():
         assert np.allclose(V @ v, T[:3, 3], atol=1e-12)
 
 
-def test_odometry_matches_kiss_icp_with_its_own_deskew(sample_scans):
-    """Registering through Odometry (our deskew) gives KISS-ICP's trajectory (its deskew)."""
+@pytest.mark.parametrize("deskewed, max_range", [(True, 30.0), (True, 6.0), (False, 6.0)])
+def test_odometry_matches_kiss_icp_with_its_own_deskew(deskewed, max_range):
+    """Registering through Odometry (our deskew, KISS-ICP's C++ core driven directly) gives KissICP's
+    trajectory and its cropped, deskewed points (its Python class, its deskew)."""
     from kiss_icp.kiss_icp import KissICP
 
-    ours = Odometry()
+    ours = Odometry(OdometryConfig(deskew=deskewed, max_range=max_range))
+    cropped = 0
     theirs = KissICP(config=ours.config.kiss_config())
     with open_log(SAMPLE) as reader:
         for _, scan in zip(range(60), reader.scans(reader.select_topic(None))):
             reg = ours.register(scan)
-            theirs.register_frame(scan.points, scan.times)
-            assert reg is not None and reg.deskewed
+            frame, _source = theirs.register_frame(scan.points.astype(np.float64), scan.times)
+            assert reg is not None and reg.deskewed == deskewed
             assert np.abs(reg.pose - theirs.last_pose).max() < 1e-6
+            assert reg.points.shape == frame.shape and np.abs(reg.points - frame).max() < 1e-6
+            cropped += len(scan.points) - len(frame)
     assert np.linalg.norm(theirs.last_pose[:3, 3]) > 1.0  # the robot moved
+    if max_range < 10:  # the sample building is within 10 m: only a short range crops, and that is compared
+        assert cropped > 1000
+
+
+def test_kiss_settings_are_kiss_icps_own_config():
+    """The provenance's KISS-ICP settings (written without importing its config) are its KISSConfig."""
+    from kiss_icp.config import load_config
+
+    ours = OdometryConfig(voxel_size=0.5, max_range=20.0, min_range=1.0, deskew=False,
+                          max_points_per_voxel=10, max_threads=1)
+    ref = load_config(None)
+    ref.data.max_range, ref.data.min_range, ref.data.deskew = 20.0, 1.0, False
+    ref.mapping.voxel_size, ref.mapping.max_points_per_voxel = 0.5, 10
+    ref.registration.max_num_threads = 1
+    assert ours.kiss_settings() == ref.model_dump(exclude={"out_dir"})
+    assert ours.kiss_config().model_dump() == ref.model_dump()
