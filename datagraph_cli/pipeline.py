@@ -103,7 +103,10 @@ def build_datagraph(
             # read scan -> register -> assign to place: three stages, in order; with ``overlap`` the
             # first and last run on their own threads while KISS-ICP registers (it releases the GIL).
             scans = _ReadAhead(_flag_time_spikes(reader.scans(topic)), depth=4 if config.overlap else 0)
-            places = _InOrder(seg.add, depth=8 if config.overlap else 0)
+            # Inline, scans are segmented in batches (up to 64 scans or 1M points, 24 MB): KISS-ICP then
+            # registers scans back to back with its caches and TBB threads warm, and segmentation runs
+            # with its own data warm: 0.10 instead of 0.17 s of segmenting on the sample-density log.
+            places = _InOrder(seg.add, depth=8 if config.overlap else 0, batch=64, batch_size=1_000_000)
             try:
                 while True:
                     t0 = time.perf_counter()
@@ -121,7 +124,7 @@ def build_datagraph(
                     t2 = time.perf_counter()
                     timings["register"] += t2 - t1
                     if reg is not None:
-                        places.submit(reg.stamp_ns, reg.pose, reg.points)
+                        places.submit(reg.stamp_ns, reg.pose, reg.points, size=len(reg.points))
                         stamps.append(reg.stamp_ns)
                         poses.append(reg.pose)
                     timings["wait"] += time.perf_counter() - t2
@@ -241,17 +244,22 @@ class _ReadAhead:
 
 
 class _InOrder:
-    """Call ``fn(*args)`` on one thread, in submission order, up to ``depth`` calls queued (0: inline).
+    """Call ``fn(*args)`` in submission order: on one thread with up to ``depth`` calls queued, or with
+    ``depth`` 0 on the caller's thread, in batches of up to ``batch`` calls or ``batch_size`` units
+    (each ``submit`` says its ``size``); ``join`` runs what is left.
 
-    The first exception ``fn`` raises is re-raised by the next ``submit`` or by ``join``; later calls
-    are then dropped. ``busy``: seconds spent inside ``fn``.
+    The first exception ``fn`` raises is re-raised by the ``submit`` or ``join`` that ran it (threaded:
+    the next one); later calls are then dropped. ``busy``: seconds spent inside ``fn``.
     """
 
-    def __init__(self, fn: Callable[..., Any], depth: int) -> None:
+    def __init__(self, fn: Callable[..., Any], depth: int, batch: int = 1, batch_size: float = float("inf")) -> None:
         self._fn = fn
         self.busy = 0.0
         self._error: BaseException | None = None
         self._thread: threading.Thread | None = None
+        self._batch, self._batch_size = max(1, batch), batch_size
+        self._pending: list[tuple] = []
+        self._pending_size = 0.0
         if depth > 0:
             self._q: queue.Queue = queue.Queue(maxsize=depth)
             self._stop = threading.Event()
@@ -281,16 +289,26 @@ class _InOrder:
             err, self._error = self._error, None
             raise err
 
-    def submit(self, *args: Any) -> None:
+    def submit(self, *args: Any, size: float = 0.0) -> None:
         if self._thread is None:
-            self._call(args)
+            self._pending.append(args)
+            self._pending_size += size
+            if len(self._pending) >= self._batch or self._pending_size >= self._batch_size:
+                self._run_pending()
             return
         self._raise()
         self._q.put(args)
 
+    def _run_pending(self) -> None:
+        pending, self._pending, self._pending_size = self._pending, [], 0.0
+        for args in pending:
+            self._call(args)
+
     def join(self) -> None:
-        """Wait for every submitted call; raise the first error."""
-        if self._thread is not None:
+        """Wait for (or run) every submitted call; raise the first error."""
+        if self._thread is None:
+            self._run_pending()
+        else:
             self._q.put(_END)
             self._thread.join()
             self._raise()
