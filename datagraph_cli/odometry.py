@@ -6,13 +6,17 @@ raises IndexError when there are fewer timestamps than points and silently misal
 more. ``Odometry.register`` checks each scan first, so what reaches KISS-ICP is always valid, and
 counts every scan it had to skip or register without deskewing.
 
-Deskewing and the range crop are KISS-ICP's own preprocessor; the scan then stays in KISS-ICP's C++
-point type through the voxel grids, the ICP and the map update (``_KissCore``).
+Deskewing is KISS-ICP's own constant-velocity model: for dense scans computed here in numpy
+(``deskew``, the same points as KISS-ICP's preprocessor to ~1e-15 m), for sparse ones by that
+preprocessor, whichever measured faster inside a build (``NUMPY_DESKEW_FROM``). The range crop is
+the preprocessor's, and the scan then stays in KISS-ICP's C++ point type through the voxel grids, the
+ICP and the map update (``_KissCore``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from math import atan2, factorial, sin, sqrt
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -21,6 +25,11 @@ from .types import Scan
 
 # Fewer points than this cannot be registered meaningfully (and a near-empty voxel map breaks ICP).
 MIN_POINTS = 100
+# Scans with at least this many points are deskewed in numpy, sparser ones by KISS-ICP's preprocessor
+# (TBB). Whole builds, order rotated: at 14,400 points a scan (VLP-16 density) the numpy deskew won 3
+# of 4 rounds, as the single-threaded deskew leaves the reader thread a core for its chunk
+# decompression; at 2,400 (the sample log) KISS-ICP's won 6 of 6. The crossover lies between.
+NUMPY_DESKEW_FROM = 6000
 
 
 class OdometryConfig(BaseModel):
@@ -123,7 +132,12 @@ class Odometry:
             self.stats.skipped_out_of_order += 1
             return None
         times = self._usable_times(scan) if self.config.deskew else None
-        frame = self._kiss.register_frame(np.ascontiguousarray(points, dtype=np.float64), times)
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        if times is not None and len(points) >= NUMPY_DESKEW_FROM:
+            points = deskew(points, times, self._kiss.last_delta)
+            frame = self._kiss.register_frame(points, None)
+        else:
+            frame = self._kiss.register_frame(points, times)
         self._last_stamp = scan.stamp_ns
         self.stats.registered += 1
         # KISS-ICP deskews to the end of the scan (the latest point), and last_pose is the pose then.
@@ -132,15 +146,87 @@ class Odometry:
                           deskewed=times is not None)
 
 
+def _skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def se3_log(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The twist (v, w) with exp(v, w) = T (4x4 rigid), rotation angle below pi."""
+    R, t = T[:3, :3], T[:3, 3]
+    axis2 = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(th) axis
+    s = 0.5 * sqrt(float(axis2 @ axis2))
+    c = 0.5 * (float(np.trace(R)) - 1.0)
+    th = atan2(s, c)
+    w = axis2 * (0.5 * (th / s if s > 1e-12 else 1.0 + th * th / 6.0))
+    K = _skew(w)
+    if th < 1e-2:  # the closed form cancels: its series
+        t2 = th * th
+        k2 = 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0
+    else:
+        k2 = (1.0 - th * sin(th) / (4.0 * sin(0.5 * th) ** 2)) / (th * th)
+    v = t - 0.5 * (K @ t) + k2 * (K @ (K @ t))  # V(w)^-1 t
+    return v, w
+
+
+def _series(z: np.ndarray, offset: int, terms: int) -> np.ndarray:
+    """sum_k z^k / (2k + offset)!  for k < terms (Horner), z = -(u theta)^2."""
+    acc = np.full_like(z, 1.0 / factorial(2 * (terms - 1) + offset))
+    for k in range(terms - 2, -1, -1):
+        acc *= z
+        acc += 1.0 / factorial(2 * k + offset)
+    return acc
+
+
+def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """KISS-ICP's motion compensation: each point moved by exp((s - 1) xi), where xi = log(delta) is the
+    last scan-to-scan motion and s in [0, 1] the point's time normalised by the scan's min and max, so
+    the scan is expressed at its latest point. ``points`` (N,3) float64, ``times`` (N,) with max > min.
+
+    exp(u xi) p = p + A (w x p) + B w x (w x p) + u v + B (w x v) + C w x (w x v), with
+    A = sin(u th)/th, B = (1 - cos(u th))/th^2, C = (u th - sin(u th))/th^3, th = |w|: evaluated as
+    power series in (u th)^2, with as many terms as give 1e-18 at |u th| = th.
+    """
+    tmin, tmax = float(times.min()), float(times.max())
+    u = times - tmin
+    u *= 1.0 / (tmax - tmin)
+    u -= 1.0
+    v, w = se3_log(delta)
+    q = float(w @ w)
+    terms = 1
+    while terms < 40 and q**terms / factorial(2 * terms + 1) > 1e-18:
+        terms += 1
+    y = u * u
+    z = y * -q
+    A = _series(z, 1, terms)
+    A *= u
+    B = _series(z, 2, terms)
+    B *= y
+    C = _series(z, 3, terms)
+    C *= y
+    C *= u
+    K = _skew(w)
+    K2 = K @ K
+    pt = points.T  # (3, N): row-wise products broadcast cheaply
+    out = K @ pt
+    out *= A
+    tmp = K2 @ pt
+    tmp *= B
+    out += tmp
+    out += pt
+    out += np.multiply.outer(v, u)
+    out += np.multiply.outer(K @ v, B)
+    out += np.multiply.outer(K2 @ v, C)
+    return np.ascontiguousarray(out.T)
+
+
 class _KissCore:
     """``kiss_icp.kiss_icp.KissICP.register_frame``, step for step, on KISS-ICP's own C++ core.
 
     Its Python wrapper copies each scan between numpy and C++ six times (preprocess in and out, two
     voxel grids, ICP, map update) and imports its pydantic-settings config (~55 ms a build). Here the
-    scan is copied in once and stays C++ from the preprocessor (deskew, range crop) through the voxel
-    grids, the ICP and the map update; the cropped, deskewed frame comes back as a view. Alternating
-    scan by scan with ``KissICP.register_frame`` in one process: 0.99-1.0x its time at sample and at
-    VLP-16 density. The same calls in the same order, so the same poses (tests/test_odometry.py).
+    scan is copied in once and stays C++ from the preprocessor (deskew unless ``times`` is None, range
+    crop) through the voxel grids, the ICP and the map update; the cropped frame comes back as a view.
+    The same calls in the same order, so the same poses (tests/test_odometry.py compares with KissICP).
     """
 
     def __init__(self, config: OdometryConfig) -> None:

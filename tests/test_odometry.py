@@ -1,5 +1,7 @@
 """Odometry (KISS-ICP's C++ core driven directly, behind our scan guards) against KISS-ICP's own
-``KissICP`` class on the sample log, and the KISS-ICP settings the store's provenance records."""
+``KissICP`` class, and our numpy deskew (KISS-ICP's constant-velocity motion compensation) against
+KISS-ICP's preprocessor, on scans of the sample log and on real HDL-64E frames; and the KISS-ICP
+settings the store's provenance records."""
 
 from __future__ import annotations
 
@@ -7,12 +9,79 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kiss_icp.pybind import kiss_icp_pybind
 
 from datagraph_cli.logs import open_log
-from datagraph_cli.odometry import Odometry, OdometryConfig
+from datagraph_cli.odometry import NUMPY_DESKEW_FROM, Odometry, OdometryConfig, deskew, se3_log
 from datagraph_cli.types import Scan
 
 SAMPLE = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
+
+
+def _rot(w):
+    th = np.linalg.norm(w)
+    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    if th == 0:
+        return np.eye(3)
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K
+
+
+def _motions():
+    rng = np.random.default_rng(3)
+    out = [np.eye(4)]
+    for mag in (1e-9, 1e-6, 1e-3, 0.02, 0.1, 0.5, 2.0):
+        T = np.eye(4)
+        T[:3, :3] = _rot(rng.normal(size=3) * mag)
+        T[:3, 3] = rng.normal(size=3) * mag * 2
+        out.append(T)
+    return out
+
+
+def _kiss_deskew(points, times, delta):
+    pre = kiss_icp_pybind._Preprocessor(1e12, 0.0, True, 1)  # no range crop: deskew only
+    return np.asarray(pre._preprocess(kiss_icp_pybind._Vector3dVector(points), times.ravel(), delta))
+
+
+@pytest.fixture(scope="module")
+def sample_scans():
+    with open_log(SAMPLE) as reader:
+        scans = reader.scans(reader.select_topic(None))
+        return [s for _, s in zip(range(40), scans)][::13]
+
+
+@pytest.mark.parametrize("k", range(len(_motions())))
+def test_deskew_matches_kiss_icp_on_sample_scans(sample_scans, k):
+    delta = _motions()[k]
+    for scan in sample_scans:
+        ours = deskew(scan.points, scan.times, delta)
+        ref = _kiss_deskew(scan.points, scan.times, delta)
+        assert ours.shape == ref.shape
+        assert np.abs(ours - ref).max() < 1e-9
+        if k > 1:  # a real motion moves the points: the comparison is not trivially equal inputs
+            assert np.abs(ours - scan.points).max() > 1e-9
+
+
+def test_deskew_matches_kiss_icp_on_real_frames(shared_real):
+    files = sorted((shared_real / "kitti00" / "velodyne").glob("*.bin"))[:2]
+    for f in files:
+        pts = np.fromfile(f, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+        # An HDL-64E spins once per scan: the azimuth gives each point's firing time.
+        times = (np.pi - np.arctan2(pts[:, 1], pts[:, 0])) / (2 * np.pi) * 0.1
+        for delta in _motions()[3:]:
+            assert np.abs(deskew(pts, times, delta) - _kiss_deskew(pts, times, delta)).max() < 1e-9
+
+
+def test_se3_log_inverts_the_exponential():
+    for T in _motions():
+        v, w = se3_log(T)
+        assert np.allclose(_rot(w), T[:3, :3], atol=1e-12)
+        # exp(v, w) translation: V(w) v
+        th = np.linalg.norm(w)
+        K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+        b = 2 * np.sin(th / 2) ** 2 / th**2 if th > 0 else 0.5
+        c = (th - np.sin(th)) / th**3 if th > 1e-3 else 1 / 6 - th**2 / 120
+        V = np.eye(3) + b * K + c * K @ K
+        assert np.allclose(V @ v, T[:3, 3], atol=1e-12)
 
 
 @pytest.mark.parametrize("deskewed, max_range", [(True, 30.0), (True, 6.0), (False, 6.0)])
@@ -26,6 +95,7 @@ def test_odometry_matches_kiss_icp_with_its_own_deskew(deskewed, max_range):
     theirs = KissICP(config=ours.config.kiss_config())
     with open_log(SAMPLE) as reader:
         for _, scan in zip(range(60), reader.scans(reader.select_topic(None))):
+            assert len(scan.points) < NUMPY_DESKEW_FROM  # sparse: KISS-ICP's preprocessor deskews
             reg = ours.register(scan)
             frame, _source = theirs.register_frame(scan.points.astype(np.float64), scan.times)
             assert reg is not None and reg.deskewed == deskewed
@@ -52,7 +122,8 @@ def test_kiss_settings_are_kiss_icps_own_config():
 
 
 def test_odometry_matches_kiss_icp_on_real_hdl64_frames(shared_real):
-    """Real KITTI HDL-64E frames (120k points, 80 m range): the same poses and frames as KissICP."""
+    """Real KITTI HDL-64E frames (120k points, 80 m range; deskewed in numpy): the same poses and
+    frames as KissICP with its own deskew."""
     from kiss_icp.kiss_icp import KissICP
 
     ours = Odometry(OdometryConfig(max_range=60.0))
@@ -63,6 +134,7 @@ def test_odometry_matches_kiss_icp_on_real_hdl64_frames(shared_real):
         pts = np.fromfile(f, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
         # An HDL-64E spins once per scan: the azimuth gives each point's firing time.
         times = (np.pi - np.arctan2(pts[:, 1], pts[:, 0])) / (2 * np.pi) * 0.1
+        assert len(pts) >= NUMPY_DESKEW_FROM  # dense: our numpy deskew
         reg = ours.register(Scan(stamp_ns=(i + 1) * 100_000_000, points=pts, times=times))
         frame, _source = theirs.register_frame(pts, times)
         assert reg is not None and reg.deskewed
