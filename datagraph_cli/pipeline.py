@@ -42,8 +42,9 @@ class BuildConfig(BaseModel):
     segment: SegmentConfig = Field(default_factory=SegmentConfig)
     # Off by default: on a 2-core machine KISS-ICP's TBB threads keep both cores busy and the helpers'
     # Python work contends for the GIL, so overlapping measured slower (bench/bench_build.py).
-    overlap: bool = Field(False, description="read+decode ahead and segment on two helper threads, overlapping "
-                                             "registration (KISS-ICP releases the GIL); False: all on the caller's thread")
+    overlap: bool = Field(False, description="read+decode ahead and segment on two helper threads beside "
+                                             "registration (for machines with cores to spare); False: on the caller's "
+                                             "thread, segmenting in batches")
 
 
 @dataclass
@@ -101,7 +102,8 @@ def build_datagraph(
             poses: list[np.ndarray] = []
             read = 0
             # read scan -> register -> assign to place: three stages, in order; with ``overlap`` the
-            # first and last run on their own threads while KISS-ICP registers (it releases the GIL).
+            # first and last run on their own threads beside registration (KISS-ICP's binding keeps the
+            # GIL while it registers, so they only gain where cores are spare).
             scans = _ReadAhead(_flag_time_spikes(reader.scans(topic)), depth=4 if config.overlap else 0)
             # Inline, scans are segmented in batches (up to 64 scans or 1M points, 24 MB): KISS-ICP then
             # registers scans back to back with its caches and TBB threads warm, and segmentation runs
