@@ -102,8 +102,9 @@ class Odometry:
         self._last_stamp: int | None = None
         self.stats = OdometryStats()
 
-    def _usable_times(self, scan: Scan) -> np.ndarray | None:
-        """Per-point times KISS-ICP can take, or None (counted) when they would crash or mislead it."""
+    def _usable_times(self, scan: Scan) -> tuple[np.ndarray, float] | None:
+        """Per-point times KISS-ICP can take and the latest of them, or None (counted) when they would
+        crash or mislead it."""
         times = scan.times
         if times is None or len(times) == 0:
             self.stats.no_deskew_no_times += 1
@@ -115,7 +116,7 @@ class Odometry:
         if not np.isfinite(tmin) or not np.isfinite(tmax) or tmax - tmin < 1e-6:
             self.stats.no_deskew_equal_times += 1
             return None
-        return times
+        return times, tmax
 
     def register(self, scan: Scan) -> Registered | None:
         """Register one scan; None when the scan is skipped (too few points, out of time order)."""
@@ -131,19 +132,18 @@ class Odometry:
         if self._last_stamp is not None and scan.stamp_ns <= self._last_stamp:
             self.stats.skipped_out_of_order += 1
             return None
-        times = self._usable_times(scan) if self.config.deskew else None
+        usable = self._usable_times(scan) if self.config.deskew else None
         points = np.ascontiguousarray(points, dtype=np.float64)
-        if times is not None and len(points) >= NUMPY_DESKEW_FROM:
-            points = deskew(points, times, self._kiss.last_delta)
-            frame = self._kiss.register_frame(points, None)
-        else:
-            frame = self._kiss.register_frame(points, times)
+        kiss_times = None if usable is None else usable[0]  # what KISS-ICP's preprocessor deskews with
+        if kiss_times is not None and len(points) >= NUMPY_DESKEW_FROM:
+            points, kiss_times = deskew(points, kiss_times, self._kiss.last_delta), None
+        frame = self._kiss.register_frame(points, kiss_times)
         self._last_stamp = scan.stamp_ns
         self.stats.registered += 1
         # KISS-ICP deskews to the end of the scan (the latest point), and last_pose is the pose then.
-        pose_ns = scan.stamp_ns + (int(round(float(np.max(times)) * 1e9)) if times is not None else 0)
+        pose_ns = scan.stamp_ns + (int(round(usable[1] * 1e9)) if usable is not None else 0)
         return Registered(stamp_ns=pose_ns, pose=self._kiss.last_pose.copy(), points=frame,
-                          deskewed=times is not None)
+                          deskewed=usable is not None)
 
 
 def _skew(w: np.ndarray) -> np.ndarray:

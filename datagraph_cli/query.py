@@ -448,9 +448,6 @@ def run_query(
     return QueryRun(visits, load_snapshot, backend, question, **options)
 
 
-
-
-
 def _jsonable(value: Any) -> Any:
     """Make backend details JSON-safe (numpy scalars and arrays, tuples, sets, odd keys)."""
     if isinstance(value, dict):

@@ -84,6 +84,17 @@ def test_se3_log_inverts_the_exponential():
         assert np.allclose(V @ v, T[:3, 3], atol=1e-12)
 
 
+def _register_both(ours: Odometry, theirs, scan: Scan) -> np.ndarray:
+    """Register ``scan`` through Odometry and KissICP; assert the same pose and the same cropped,
+    deskewed points; return KissICP's frame."""
+    reg = ours.register(scan)
+    frame, _source = theirs.register_frame(scan.points.astype(np.float64), scan.times)
+    assert reg is not None and reg.deskewed == ours.config.deskew
+    assert np.abs(reg.pose - theirs.last_pose).max() < 1e-6
+    assert reg.points.shape == frame.shape and np.abs(reg.points - frame).max() < 1e-6
+    return frame
+
+
 @pytest.mark.parametrize("deskewed, max_range", [(True, 30.0), (True, 6.0), (False, 6.0)])
 def test_odometry_matches_kiss_icp_with_its_own_deskew(deskewed, max_range):
     """Registering through Odometry (KISS-ICP's C++ core driven directly) gives KissICP's trajectory
@@ -96,11 +107,7 @@ def test_odometry_matches_kiss_icp_with_its_own_deskew(deskewed, max_range):
     with open_log(SAMPLE) as reader:
         for _, scan in zip(range(60), reader.scans(reader.select_topic(None))):
             assert len(scan.points) < NUMPY_DESKEW_FROM  # sparse: KISS-ICP's preprocessor deskews
-            reg = ours.register(scan)
-            frame, _source = theirs.register_frame(scan.points.astype(np.float64), scan.times)
-            assert reg is not None and reg.deskewed == deskewed
-            assert np.abs(reg.pose - theirs.last_pose).max() < 1e-6
-            assert reg.points.shape == frame.shape and np.abs(reg.points - frame).max() < 1e-6
+            frame = _register_both(ours, theirs, scan)
             cropped += len(scan.points) - len(frame)
     assert np.linalg.norm(theirs.last_pose[:3, 3]) > 1.0  # the robot moved
     if max_range < 10:  # the sample building is within 10 m: only a short range crops, and that is compared
@@ -135,10 +142,6 @@ def test_odometry_matches_kiss_icp_on_real_hdl64_frames(shared_real):
         # An HDL-64E spins once per scan: the azimuth gives each point's firing time.
         times = (np.pi - np.arctan2(pts[:, 1], pts[:, 0])) / (2 * np.pi) * 0.1
         assert len(pts) >= NUMPY_DESKEW_FROM  # dense: our numpy deskew
-        reg = ours.register(Scan(stamp_ns=(i + 1) * 100_000_000, points=pts, times=times))
-        frame, _source = theirs.register_frame(pts, times)
-        assert reg is not None and reg.deskewed
-        assert np.abs(reg.pose - theirs.last_pose).max() < 1e-6
-        assert reg.points.shape == frame.shape and np.abs(reg.points - frame).max() < 1e-6
+        frame = _register_both(ours, theirs, Scan(stamp_ns=(i + 1) * 100_000_000, points=pts, times=times))
         assert len(frame) < len(pts)  # 60 m crops a KITTI frame
     assert np.linalg.norm(theirs.last_pose[:3, 3]) > 2.0, theirs.last_pose  # the car moved
