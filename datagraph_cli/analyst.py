@@ -119,6 +119,27 @@ def _shift(a: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
 _N8 = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
 
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D float array, the same value (the middle one, or the mean of the two
+    middle ones) without its overhead: called thousands of times on small arrays."""
+    n = len(x)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2)
+
+
+def _cov(m: np.ndarray) -> np.ndarray:
+    """``np.cov(m)`` of a (2, n) array, n >= 2, the same value (the same operations in the same order)
+    without its argument handling: called for every object and object part."""
+    x = np.array(m, dtype=np.float64)
+    x -= x.mean(axis=1)[:, None]
+    c = np.dot(x, x.T.conj())
+    c *= np.true_divide(1, x.shape[1] - 1)
+    return c
+
+
 def _dilate(mask: np.ndarray, steps: int = 1) -> np.ndarray:
     out = mask.copy()
     for _ in range(steps):
@@ -181,8 +202,10 @@ def _label(mask: np.ndarray) -> np.ndarray:
 def _column_distance(mask: np.ndarray, cap: int) -> np.ndarray:
     """Per cell, the distance (cells) to the nearest True cell in the same column; > cap where none is that near."""
     h = mask.shape[0]
-    i = np.arange(h, dtype=np.int32)[:, None]
-    far = np.int32(h + cap + 1)
+    # int16 when every intermediate (up to 2h + cap + 1) fits: half the memory traffic of int32.
+    dtype = np.int16 if 2 * h + cap + 2 < np.iinfo(np.int16).max else np.int32
+    i = np.arange(h, dtype=dtype)[:, None]
+    far = dtype(h + cap + 1)
     last = np.maximum.accumulate(np.where(mask, i, -far), axis=0)
     nxt = np.minimum.accumulate(np.where(mask, i, h + far)[::-1], axis=0)[::-1]
     return np.minimum(i - last, nxt - i)
@@ -191,17 +214,24 @@ def _column_distance(mask: np.ndarray, cap: int) -> np.ndarray:
 def _sq_distance(mask: np.ndarray, max_cells: float) -> np.ndarray:
     """Squared distance (in cells^2, between cell centres) from every cell to the nearest True cell
     of ``mask``: exact up to ``floor(max_cells)`` cells, +inf beyond. Separable: per column the
-    distance to the nearest cell of the column, then per row the lower envelope over <= max_cells shifts."""
+    distance to the nearest cell of the column, then per row the lower envelope over <= max_cells shifts.
+    The envelope runs on integers (exact; a sentinel above 2 r^2 stands for "none that near"), int16
+    when it fits: a quarter of the memory traffic of float64."""
     w = mask.shape[1]
     r = int(np.floor(max_cells))
-    g = _column_distance(mask, r).astype(np.float64)
-    g2 = np.where(g <= r, g * g, np.inf)
+    none = 2 * r * r + 1  # above any squared distance within r cells along both axes
+    dtype = np.int16 if none + r * r < np.iinfo(np.int16).max else np.int64
+    g = np.minimum(_column_distance(mask, r), r + 1).astype(dtype)
+    g2 = np.where(g <= r, g * g, dtype(none))
     out = g2.copy()
+    tmp = np.empty_like(g2)
     for dx in range(1, min(r, w - 1) + 1):
-        dd = float(dx * dx)
-        np.minimum(out[:, dx:], g2[:, :-dx] + dd, out=out[:, dx:])
-        np.minimum(out[:, :-dx], g2[:, dx:] + dd, out=out[:, :-dx])
-    return out
+        dd = dtype(dx * dx)
+        np.add(g2[:, :-dx], dd, out=tmp[:, dx:])
+        np.minimum(out[:, dx:], tmp[:, dx:], out=out[:, dx:])
+        np.add(g2[:, dx:], dd, out=tmp[:, :-dx])
+        np.minimum(out[:, :-dx], tmp[:, :-dx], out=out[:, :-dx])
+    return np.where(out >= none, np.inf, out.astype(np.float64))
 
 
 def _disk_dilate(mask: np.ndarray, radius_cells: float) -> np.ndarray:
@@ -354,7 +384,11 @@ def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> t
     min_votes = int(min_length / CELL * 0.5)
     # Accumulator over (angle, rho) computed once; cells taken by a wall are subtracted from it.
     T = len(thetas)
-    ri_all = np.rint((cells[:, :1] * cos + cells[:, 1:] * sin) / rbin).astype(np.int32)
+    proj = np.multiply(cells[:, :1], cos)  # (x cos + y sin) / rbin, in place: (K, 180) float64 is big
+    np.add(proj, cells[:, 1:] * sin, out=proj)
+    np.divide(proj, rbin, out=proj)
+    ri_all = np.rint(proj, out=proj).astype(np.int32)
+    del proj
     off = int(ri_all.min())
     nr = int(ri_all.max()) - off + 1
     ri_all -= np.int32(off)
@@ -374,35 +408,42 @@ def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> t
         r0 = r * rbin
         d = cells[:, 0] * cos[t] + cells[:, 1] * sin[t] - r0
         near = np.flatnonzero(free & (np.abs(d) <= 0.08))
+        if len(near) == 0:
+            acc[best] = 0
+            continue
         was_wall = on_wall.copy()
         s = -cells[near, 0] * sin[t] + cells[near, 1] * cos[t]
         order = np.argsort(s)
         s, near = s[order], near[order]
-        splits = np.flatnonzero(np.diff(s) > 0.25) + 1
-        runs = [(rs, ri) for rs, ri in zip(np.split(s, splits), np.split(near, splits)) if len(rs)]
+        # Runs: gaps <= 0.25 m. A wall continues across door gaps (<= 1.2 m): the runs of a group
+        # count together, and only a group spanning min_length can hold a wall.
+        starts = np.flatnonzero(np.diff(s, prepend=-np.inf) > 0.25)  # the first cell of each run
+        ends = np.append(starts[1:], len(s))
+        first_s, last_s = s[starts], s[ends - 1]
+        g_first = np.flatnonzero(first_s - np.append(-np.inf, last_s[:-1]) > 1.2)  # first run of each group
+        g_last = np.append(g_first[1:], len(starts)) - 1
+        long_cells = np.where(last_s - first_s >= 0.6, ends - starts, 0)  # runs that can be wall pieces
         found = False
-        # A wall continues across door gaps (<= 1.2 m): pieces >= 0.6 m on one line count together.
-        group: list = []
-        for rs, ri in runs + [(None, None)]:
-            if rs is not None and group and rs[0] - group[-1][0][-1] <= 1.2:
-                group.append((rs, ri))
+        for g0, g1 in zip(g_first, g_last):
+            span = last_s[g1] - first_s[g0]
+            if span < min_length:
                 continue
-            if group:
-                span = group[-1][0][-1] - group[0][0][0]
-                if len(group) > 1:
-                    pieces = [(gs, gi) for gs, gi in group if gs[-1] - gs[0] >= 0.6 and np.median(heights[gi]) >= 0.8]
-                else:
-                    pieces = group
-                covered = sum(len(gs) for gs, _ in pieces) * CELL
-                if pieces and span >= min_length and covered >= 0.5 * min_length:
-                    for gs, gi in pieces:
-                        if len(gs) * CELL / max(gs[-1] - gs[0], CELL) >= 0.5:
-                            on_wall[gi] = True
-                            found = True
-                            rho = float(np.median(cells[gi, 0] * cos[t] + cells[gi, 1] * sin[t]))
-                            lines.append((float(cos[t]), float(sin[t]), rho, float(gs[0]), float(gs[-1])))
-                            meta.append((t, len(group) > 1, gi))
-            group = [(rs, ri)] if rs is not None else []
+            if g1 > g0 and long_cells[g0:g1 + 1].sum() * CELL < 0.5 * min_length:
+                continue  # too few cells in runs long enough to count: no wall, whatever their heights
+            runs = [(s[a:b], near[a:b]) for a, b in zip(starts[g0:g1 + 1], ends[g0:g1 + 1])]
+            if len(runs) > 1:
+                pieces = [(gs, gi) for gs, gi in runs if gs[-1] - gs[0] >= 0.6 and _median(heights[gi]) >= 0.8]
+            else:
+                pieces = runs
+            covered = sum(len(gs) for gs, _ in pieces) * CELL
+            if pieces and covered >= 0.5 * min_length:
+                for gs, gi in pieces:
+                    if len(gs) * CELL / max(gs[-1] - gs[0], CELL) >= 0.5:
+                        on_wall[gi] = True
+                        found = True
+                        rho = _median(cells[gi, 0] * cos[t] + cells[gi, 1] * sin[t])
+                        lines.append((float(cos[t]), float(sin[t]), rho, float(gs[0]), float(gs[-1])))
+                        meta.append((t, len(runs) > 1, gi))
         if found:
             taken = on_wall & ~was_wall
             acc -= np.bincount(flat_all[taken].ravel(), minlength=T * nr)
@@ -475,7 +516,7 @@ def _split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = 
     """
     mu = pts[:, :2].mean(axis=0)
     xy = pts[:, :2] - mu
-    _, v = np.linalg.eigh(np.cov(xy.T))
+    _, v = np.linalg.eigh(_cov(xy.T))
     s, t = xy @ v[:, 1], xy @ v[:, 0]
     binw = 0.025
     b = np.floor((s - s.min()) / binw).astype(np.int64)
@@ -495,13 +536,16 @@ def _split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = 
         return None
     front = 1.0 if np.median(t) > 0.5 * (t.min() + t.max()) else -1.0  # arcs bulge towards the sensor
     rec = np.where(ok, np.nanmax(front * depth) - front * depth, np.nan)  # recession from the front
+    # Cut at bin k (2 <= k < nb - 2) where the recession peaks (the largest within 2 bins) and the
+    # surface comes back to the front (< 3 cm) within 6 bins on either side. Bins without a depth
+    # take no part (NaN: -inf in the peak test, +inf in the return test).
     cut = np.zeros(nb, dtype=bool)
-    for k in range(2, nb - 2):
-        if not ok[k] or rec[k] < 0.08 or rec[k] < np.nanmax(rec[max(0, k - 2) : k + 3]):
-            continue
-        left, right = rec[max(0, k - 6) : k], rec[k + 1 : k + 7]
-        if np.nanmin(left, initial=np.inf) < 0.03 and np.nanmin(right, initial=np.inf) < 0.03:
-            cut[k] = True
+    if nb >= 5:
+        peak = np.lib.stride_tricks.sliding_window_view(np.where(ok, rec, -np.inf), 5).max(axis=1)
+        back = np.lib.stride_tricks.sliding_window_view(
+            np.concatenate([np.full(6, np.inf), np.where(ok, rec, np.inf), np.full(6, np.inf)]), 6).min(axis=1)
+        k = np.arange(2, nb - 2)
+        cut[k] = ok[k] & (rec[k] >= 0.08) & (rec[k] >= peak[k - 2]) & (back[k] < 0.03) & (back[k + 7] < 0.03)
     # See-through gaps: (almost) none of the object's own points, and what is seen there (a wall) lies
     # >= 15 cm behind the surface on both sides: separate objects standing side by side.
     own_depth = _bin_medians(b, t, nb, min_count=3)
@@ -529,7 +573,7 @@ def _split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = 
     parts = []
     for g in np.unique(seg[~cut]):
         bins = np.flatnonzero((seg == g) & ~cut)
-        idx = np.flatnonzero(np.isin(b, bins))
+        idx = np.flatnonzero((b >= bins[0]) & (b <= bins[-1]))  # a segment's bins are consecutive
         if len(idx) < 10 or len(bins) * binw < 0.08:
             continue
         if np.sort(h[idx])[-min(3, len(idx))] < 0.6 * top and not see_through.any():
@@ -574,10 +618,10 @@ def _describe(length: float, width: float, height: float) -> tuple[str, str, boo
 def _measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> ObjectInfo:
     xy = pts[:, :2]
     mu = xy.mean(axis=0)
-    cov = np.cov((xy - mu).T) if len(xy) > 2 else np.eye(2)
+    cov = _cov((xy - mu).T) if len(xy) > 2 else np.eye(2)
     w, v = np.linalg.eigh(cov)
     major = v[:, 1]
-    rot = np.c_[major, [-major[1], major[0]]]
+    rot = np.array([[major[0], -major[1]], [major[1], major[0]]])  # columns: major axis, its normal
     uv = (xy - mu) @ rot
     lo, hi = np.percentile(uv, [1, 99], axis=0)  # robust to a few stray points
     length, width = float(hi[0] - lo[0] + CELL), float(hi[1] - lo[1] + CELL)
@@ -651,7 +695,7 @@ def _clearance(
     iy, ix = np.nonzero(area)
     xy = np.c_[ix, iy].astype(float) * CELL
     mu = xy.mean(axis=0)
-    _, v = np.linalg.eigh(np.cov((xy - mu).T))
+    _, v = np.linalg.eigh(_cov((xy - mu).T))
     axis = v[:, 1]
     s_grid = np.full(region.shape, np.nan)
     s_grid[iy, ix] = (xy - mu) @ axis
@@ -865,12 +909,12 @@ def measure(
     ctx_pool = np.flatnonzero(band & (h >= 0.3))  # what a row of columns is split against (split below)
     ctx_x, ctx_y = p[ctx_pool, 0], p[ctx_pool, 1]
     objects: list[ObjectInfo] = []
-    for comp in np.unique(lab[lab >= 0]):
-        sel = pt_lab == comp
-        n = int(sel.sum())
-        ncells = int((lab == comp).sum())
-        if n < 12 or ncells < 3:
+    cell_counts = np.bincount(lab[lab >= 0])
+    point_counts = np.bincount(pt_lab[pt_lab >= 0], minlength=len(cell_counts))
+    for comp in np.flatnonzero(cell_counts):
+        if point_counts[comp] < 12 or cell_counts[comp] < 3:
             continue
+        sel = pt_lab == comp
         obj = _measure_object(0, p[sel], h[sel], floor_z_at)
         if obj.height < 0.12:
             continue  # floor bump, cable, noise

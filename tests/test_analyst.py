@@ -471,3 +471,57 @@ def test_objects_through_a_door_belong_to_the_other_room():
     # The same cloud seen from a node in the other room counts it.
     m2 = measure(p, position=(0.0, 3.5, 0.0))
     assert answer_question("Is there a person lying on the floor?", m2)[1] is True
+
+
+# --------------------------------------------------------------------------------------------------
+# The grid and statistics helpers against their plain definitions (they replace slower exact forms)
+
+
+def _brute_sq_distance(mask: np.ndarray, r: int) -> np.ndarray:
+    ys, xs = np.nonzero(mask)
+    gy, gx = np.mgrid[: mask.shape[0], : mask.shape[1]]
+    out = np.full(mask.shape, np.inf)
+    for y, x in zip(ys, xs):
+        dy, dx = np.abs(gy - y), np.abs(gx - x)
+        d2 = np.where((dy <= r) & (dx <= r), dy * dy + dx * dx, np.inf)
+        out = np.minimum(out, d2)
+    return out
+
+
+@pytest.mark.parametrize("shape, density, r", [((40, 55), 0.02, 6), ((23, 31), 0.01, 40), ((9, 140), 0.03, 110)])
+def test_sq_distance_is_the_exact_squared_distance_within_reach(shape, density, r):
+    # Exact where the nearest cell is within r cells along both axes (the envelope's reach), +inf
+    # where no cell is; the r = 110 case takes the wide-integer path (2 r^2 + r^2 beyond int16).
+    from datagraph_cli.analyst import _sq_distance
+
+    rng = np.random.default_rng(r)
+    mask = rng.random(shape) < density
+    mask[rng.integers(shape[0]), rng.integers(shape[1])] = True
+    got, want = _sq_distance(mask, r + 0.5), _brute_sq_distance(mask, r)
+    assert got.dtype == np.float64
+    finite = np.isfinite(want)
+    assert np.array_equal(got[finite], want[finite])
+    assert np.all(got[~finite] > r * r)  # beyond reach: nothing nearer than r cells
+
+
+def test_column_distance_tall_grid_takes_the_wide_integers():
+    from datagraph_cli.analyst import _column_distance
+
+    mask = np.zeros((17_000, 3), dtype=bool)  # 2 h + cap beyond int16
+    mask[[5, 16_990], 0] = True
+    mask[8_000, 1] = True
+    d = _column_distance(mask, 40)
+    assert d[0, 0] == 5 and d[16_999, 0] == 9 and d[8_000 + 37, 1] == 37
+    assert d[100, 0] == 95 and d[:, 2].min() > 40  # an empty column: beyond the cap everywhere
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 11, 1000])
+def test_median_and_cov_equal_numpy_bit_for_bit(n):
+    from datagraph_cli.analyst import _cov, _median
+
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=n) * 3.7
+    assert _median(x) == np.median(x)
+    if n >= 2:
+        m = rng.normal(size=(2, n)) * [[2.0], [0.3]] + [[5.0], [-1.0]]
+        assert np.array_equal(_cov(m), np.cov(m))
