@@ -180,9 +180,10 @@ def _label(mask: np.ndarray) -> np.ndarray:
         return out
     pad = np.zeros((h, w + 2), dtype=np.int8)
     pad[:, 1:-1] = mask
-    d = np.diff(pad, axis=1)
-    row, start = np.nonzero(d == 1)  # runs in raster order: [start, end) on their row
-    _, end = np.nonzero(d == -1)
+    # Runs in raster order, [start, end) on their row: +1 / -1 steps of the padded row, which
+    # alternate along each row (the padding closes every run), so one nonzero pass finds both.
+    row, step = np.nonzero(np.diff(pad, axis=1))
+    row, start, end = row[0::2], step[0::2], step[1::2]
     stride = w + 2
     key_start, key_end = row * stride + start, row * stride + end
     # Runs of row r + 1 touching run a of row r: start <= end_a and end >= start_a (8-connected).
@@ -815,7 +816,7 @@ def measure(
     robot_height: float = 1.2,
     other_nodes: dict[int, Any] | None = None,
 ) -> Measurements:
-    """Measure a node's cloud ((N,3) odometry frame, z up). Deterministic; ~0.2-0.5 s for 40k points.
+    """Measure a node's cloud ((N,3) odometry frame, z up). Deterministic; ~55 ms for 25k points (one core).
 
     ``other_nodes`` ({id: position}) are the datagraph's other places nearby. Snapshots overlap, so an
     object near the boundary of two places in the same open space (a corridor) is seen by both; it is
