@@ -23,7 +23,6 @@ from __future__ import annotations
 import base64
 import email.utils
 import hashlib
-import io
 import json
 import logging
 import math
@@ -241,11 +240,9 @@ def _default_render(points, position, orientation, size=512):
 
 
 def _png(image: Any) -> bytes:
-    buf = io.BytesIO()
-    # zlib level 3: half the encoding time of the default 6 for ~12% more bytes (views are mostly flat
-    # background); the model sees the same pixels either way.
-    image.save(buf, format="PNG", compress_level=3)
-    return buf.getvalue()
+    from . import render
+
+    return render.png_bytes(image)  # unfiltered, zlib level 3: see there
 
 
 def _parse_retry_after(value: str | None) -> float | None:

@@ -96,7 +96,26 @@ def test_png_bytes_round_trip(scene):
     top = render_node_views(scene, (0, 0, 0), (0, 0, 0, 1), size=128)[0][1]
     data = png_bytes(top)
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    assert Image.open(io.BytesIO(data)).size == (128, 128)
+    back = Image.open(io.BytesIO(data))
+    back.load()  # decodes every chunk: a wrong length or CRC raises here
+    assert back.size == (128, 128) and back.mode == "RGB" and back.tobytes() == top.tobytes()
+
+
+@pytest.mark.parametrize("mode", ["L", "RGB", "RGBA", "P", "I;16"])
+def test_png_bytes_keeps_every_pixel(mode):
+    # L/RGB/RGBA are written by png_bytes itself (unfiltered rows, zlib); other modes go through Pillow.
+    rng = np.random.default_rng(3)
+    bands = {"L": 1, "RGB": 3, "RGBA": 4, "P": 1}.get(mode)
+    if bands is None:
+        img = Image.fromarray(rng.integers(0, 65535, size=(37, 53), dtype=np.uint16))  # I;16
+    else:
+        arr = rng.integers(0, 256, size=(37, 53, bands), dtype=np.uint8).squeeze()
+        img = Image.fromarray(arr, mode="L" if mode == "P" else mode)
+        if mode == "P":
+            img = img.convert("P")
+    back = Image.open(io.BytesIO(png_bytes(img)))
+    back.load()
+    assert back.mode == img.mode and back.size == (53, 37) and back.tobytes() == img.tobytes()
 
 
 # --------------------------------------------------------------------------------------------------
