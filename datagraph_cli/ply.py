@@ -31,7 +31,7 @@ def write_ply(path: str | os.PathLike, points: np.ndarray) -> int:
     ).encode("ascii")
     with open(path, "wb") as f:
         f.write(header)
-        f.write(pts.tobytes())
+        f.write(pts.data)  # the array's own buffer: tobytes() would copy it first (~2x the write's cost)
     return len(header) + pts.nbytes
 
 

@@ -88,9 +88,16 @@ class FreeSpaceMap:
         self._sensor_heights: list[float] = []
         self._median, self._median_of = 0.0, 0
 
+    # A cell's key, one int per cell (|ix|, |iy| < 2**31): ix in the high 32 bits and, in the low 32,
+    # iy plus ix times an odd constant. A set puts an int in the slot its low bits pick (an int hashes
+    # to itself), so with iy alone there every cell of a map row started in the same slot: set
+    # updates and lookups, most of the map's cost, ran 2.5-4x slower.
+    KEY_MIX = 0x9E3779B1
+
     @staticmethod
-    def _key(ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
-        return (ix.astype(np.int64) << 32) ^ (iy.astype(np.int64) & 0xFFFFFFFF)
+    def _key(ix, iy):
+        """The cell key of int64 arrays ``ix``, ``iy`` (or of two Python ints: the same value)."""
+        return (ix << 32) | ((iy + ix * FreeSpaceMap.KEY_MIX) & 0xFFFFFFFF)
 
     def sensor_height(self) -> float | None:
         """Height of the sensor above the floor, estimated from the first scans (None: no floor seen)."""
@@ -103,10 +110,11 @@ class FreeSpaceMap:
             self._height = self._median  # settled: the first 20 floor estimates decide
         return self._height
 
-    def _estimate_floor(self, rel: np.ndarray) -> None:
-        # The floor is the densest horizontal layer below the sensor near the robot.
-        horiz = np.hypot(rel[:, 0], rel[:, 1])
-        below = rel[(horiz > 0.5) & (horiz < 4.0) & (rel[:, 2] < -0.15), 2]
+    def _estimate_floor(self, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray) -> None:
+        """From the points' offsets from the sensor: the floor is the densest horizontal layer below
+        the sensor near the robot."""
+        horiz = np.hypot(dx, dy)
+        below = dz[(horiz > 0.5) & (horiz < 4.0) & (dz < -0.15)]
         if len(below) < 50:
             return
         hist, edges = np.histogram(below, bins=np.arange(below.min(), below.max() + 0.04, 0.02))
@@ -115,31 +123,45 @@ class FreeSpaceMap:
             self._sensor_heights.append(-(edges[k] + edges[k + 1]) / 2)
 
     def add_scan(self, world_points: np.ndarray, sensor_pos: np.ndarray) -> None:
+        x, y = world_points[:, 0], world_points[:, 1]
+        dx, dy, rel_z = x - sensor_pos[0], y - sensor_pos[1], world_points[:, 2] - sensor_pos[2]
         if len(self._sensor_heights) < 20:
-            self._estimate_floor(world_points - sensor_pos)
+            self._estimate_floor(dx, dy, rel_z)
         # Only nearby points: far away, a fraction of a degree of pitch error lifts the floor into
         # the obstacle band. And a cell is an obstacle only once two scans agree (noise, stray returns).
-        dx, dy = world_points[:, 0] - sensor_pos[0], world_points[:, 1] - sensor_pos[1]
+        # The tests are masks over all points, and only the points they pick get a cell: cheaper than
+        # copying the near points first (the caller has usually cropped to this range already).
         near = dx * dx + dy * dy < self.OBSERVE_RANGE * self.OBSERVE_RANGE
-        world_points = world_points[near]
-        rel_z = world_points[:, 2] - sensor_pos[2]
-        idx = np.floor(world_points[:, :2] / self.cell).astype(np.int64)
-        keys = self._key(idx[:, 0], idx[:, 1])
         h = self.sensor_height()
         if h is None:
-            obstacle = (rel_z > -0.3) & (rel_z < 0.5)
+            obstacle = near & (rel_z > -0.3) & (rel_z < 0.5)
         else:
             above_floor = rel_z + h
-            obstacle = (above_floor > 0.2) & (above_floor < self.robot_height)
-            self.floor.update(keys[np.abs(above_floor) < 0.08].tolist())  # a set: duplicates fold
-        cells = set(keys[obstacle].tolist())
-        self.occupied |= cells & self._seen_once
-        self._seen_once |= cells
+            obstacle = near & (above_floor > 0.2) & (above_floor < self.robot_height)
+            self.floor.update(self._cells(x, y, near & (np.abs(above_floor) < 0.08)))
+        cells = self._cells(x, y, obstacle)
+        self.occupied.update(self._seen_once.intersection(cells))
+        self._seen_once.update(cells)
+
+    def _cells(self, x: np.ndarray, y: np.ndarray, mask: np.ndarray) -> list[int]:
+        """The distinct cell keys of the points ``mask`` picks. A wall's beams stack many points in
+        one cell: sorted, the duplicates are neighbours and drop out in numpy, before the (costly)
+        Python ints are made and hashed."""
+        ix = np.floor(np.compress(mask, x) / self.cell).astype(np.int64)
+        iy = np.floor(np.compress(mask, y) / self.cell).astype(np.int64)
+        keys = self._key(ix, iy)
+        if len(keys) < 2:
+            return keys.tolist()
+        keys.sort()
+        keep = np.empty(len(keys), dtype=bool)
+        keep[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=keep[1:])
+        return keys[keep].tolist()
 
     def mark_traversed(self, xy: np.ndarray) -> None:
         """The robot stood here: floor (plain Python for one point: numpy's per-call cost is 10x the work)."""
         ix, iy = math.floor(float(xy[0]) / self.cell), math.floor(float(xy[1]) / self.cell)
-        self.floor.add((ix << 32) ^ (iy & 0xFFFFFFFF))
+        self.floor.add(self._key(ix, iy))
 
     def segment_clear(self, a: np.ndarray, b: np.ndarray, radius: float, need_floor: float = 0.0,
                       skip_ends: float = 0.0) -> bool:
@@ -147,19 +169,20 @@ class FreeSpaceMap:
         least ``need_floor`` of the way lies over observed floor. ``skip_ends`` metres at either end are
         not checked (robot positions: known free, but maybe a few cm from a door jamb)."""
         a, b = np.asarray(a[:2], float), np.asarray(b[:2], float)
-        length = float(np.linalg.norm(b - a))
+        ab = b - a
+        length = math.sqrt(ab.dot(ab))  # what np.linalg.norm(ab) computes, without its argument handling
         if length <= 2 * skip_ends:
             return True
         n = max(2, int(math.ceil(length / (self.cell / 2))) + 1)
         f0 = skip_ends / length if length else 0.0
         if radius <= 0 and need_floor <= 0:  # a sight line, asked for every scan: plain Python is faster
-            (ax, ay), (bx, by), c = a.tolist(), b.tolist(), self.cell
+            (ax, ay), (abx, aby), c = a.tolist(), ab.tolist(), self.cell
             step = (1.0 - 2 * f0) / (n - 1)
-            occupied = self.occupied
+            occupied, mix, floor = self.occupied, self.KEY_MIX, math.floor
             for i in range(n):
                 f = f0 + i * step
-                ix, iy = math.floor((ax + (bx - ax) * f) / c), math.floor((ay + (by - ay) * f) / c)
-                if ((ix << 32) ^ (iy & 0xFFFFFFFF)) in occupied:
+                ix, iy = floor((ax + abx * f) / c), floor((ay + aby * f) / c)
+                if ((ix << 32) | ((iy + ix * mix) & 0xFFFFFFFF)) in occupied:  # _key, inline
                     return False
             return True
         samples = a + (b - a) * np.linspace(f0, 1.0 - f0, n)[:, None]
@@ -285,11 +308,13 @@ class Segmenter:
         if not (entered or self._is_keyframe(pose, place)):
             return place.id
         self._last_key = pose.copy()
-        world = np.dot(sensor_points, pose[:3, :3].T) + pos  # np.dot: 2x faster than @ on (N,3)x(3,3)
+        world = np.dot(sensor_points, pose[:3, :3].T)  # np.dot: 2x faster than @ on (N,3)x(3,3)
+        for k in range(3):  # + pos by column: adding a (3,) to each row runs numpy's loop per row, 3x slower
+            world[:, k] += pos[k]
         # Only what lies near the robot counts (snapshot and map).
         reach = max(self.config.snapshot_radius, self.map.OBSERVE_RANGE)
         d2 = (world[:, 0] - pos[0]) ** 2 + (world[:, 1] - pos[1]) ** 2
-        world = world[d2 <= reach * reach]
+        world = np.compress(d2 <= reach * reach, world, axis=0)  # the rows world[mask] picks, 3-5x faster
         # The free-space map: every 0.5 m by default (see SegmentConfig.map_keyframe_distance).
         update_map = entered or self._moved(self._last_map, pose, self.config.map_keyframe_distance,
                                             self.config.map_keyframe_angle)
@@ -303,7 +328,8 @@ class Segmenter:
             self.map.add_scan(world, pos)
         # What the robot saw around itself while in this place (a room walked through is covered whole).
         if self.config.snapshot_radius < reach:
-            world = world[np.hypot(world[:, 0] - pos[0], world[:, 1] - pos[1]) <= self.config.snapshot_radius]
+            world = np.compress(np.hypot(world[:, 0] - pos[0], world[:, 1] - pos[1]) <= self.config.snapshot_radius,
+                                world, axis=0)
         place.chunks.append(world)
         place.pending += len(world)
         if place.pending > 8 * self.config.max_points_per_node:  # a long stay: thin what is held
