@@ -277,8 +277,13 @@ def _remove_outliers(p: np.ndarray, voxel: float = 0.15, min_neighbours: int = 3
     key = (v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]
     if int(np.prod(dims)) <= 16_000_000:  # a node snapshot: a dense grid, box-summed axis by axis
         grid = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(int(d) for d in dims))
-        for axis in range(3):
-            grid = grid + np.roll(grid, 1, axis=axis) + np.roll(grid, -1, axis=axis)
+        for axis in range(3):  # each voxel plus its neighbours along the axis (the free layers stay 0)
+            total = grid.copy()
+            lo, hi = [slice(None)] * 3, [slice(None)] * 3
+            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+            total[tuple(hi)] += grid[tuple(lo)]
+            total[tuple(lo)] += grid[tuple(hi)]
+            grid = total
         return p[grid.ravel()[key] >= min_neighbours]
     uniq, counts = np.unique(key, return_counts=True)  # a huge extent: sparse look-ups
     total = np.zeros(len(p), dtype=np.int64)
@@ -314,6 +319,16 @@ def _open_columns(p: np.ndarray) -> np.ndarray:
     return levels[cid] < 3
 
 
+def _distinct_cells(ij: np.ndarray) -> int:
+    """The number of distinct rows of an (N,2) int array: ``len(np.unique(ij, axis=0))`` through one
+    int key per row (unique on rows sorts structured items, ~5x slower)."""
+    if len(ij) == 0:
+        return 0
+    lo = ij.min(axis=0)
+    span = int(ij[:, 1].max() - lo[1]) + 1
+    return len(np.unique((ij[:, 0] - lo[0]) * span + (ij[:, 1] - lo[1])))
+
+
 def _horizontal_levels(p: np.ndarray) -> list[tuple[float, int]]:
     """Heights of wide horizontal surfaces (z, support), lowest first."""
     z = p[:, 2]
@@ -332,7 +347,7 @@ def _horizontal_levels(p: np.ndarray) -> list[tuple[float, int]]:
         if len(slab) < thr:
             continue
         q = np.percentile(slab[:, :2], [10, 90], axis=0)
-        cells = len(np.unique(np.floor(slab[:, :2] / 0.2).astype(np.int64), axis=0))
+        cells = _distinct_cells(np.floor(slab[:, :2] / 0.2).astype(np.int64))
         if (q[1] - q[0]).min() < 0.4 or cells < 10:
             continue
         zm = float(np.median(slab[:, 2]))

@@ -525,3 +525,12 @@ def test_median_and_cov_equal_numpy_bit_for_bit(n):
     if n >= 2:
         m = rng.normal(size=(2, n)) * [[2.0], [0.3]] + [[5.0], [-1.0]]
         assert np.array_equal(_cov(m), np.cov(m))
+
+
+def test_distinct_cells_counts_unique_rows():
+    from datagraph_cli.analyst import _distinct_cells
+
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 7, 500):
+        ij = rng.integers(-40, 40, size=(n, 2))
+        assert _distinct_cells(ij) == len(np.unique(ij, axis=0))
