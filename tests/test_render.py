@@ -101,6 +101,28 @@ def test_png_bytes_round_trip(scene):
     assert back.size == (128, 128) and back.mode == "RGB" and back.tobytes() == top.tobytes()
 
 
+@pytest.mark.parametrize("per_point", [False, True])
+def test_splat_paints_squares_in_order(per_point):
+    # The splats are drawn by dilating a canvas of point centres: the same picture as painting each
+    # point's (2r+1)^2 square in order, the later point winning, squares clipped at the border.
+    from datagraph_cli.render import _splat
+
+    rng = np.random.default_rng(11)
+    n, H, W = 400, 37, 53
+    px, py = rng.integers(-5, W + 5, n), rng.integers(-5, H + 5, n)
+    radius = rng.integers(0, 4, n) if per_point else 2
+    colours = rng.integers(0, 256, (n, 3), dtype=np.uint8)
+    got = np.full((H, W, 3), 255, dtype=np.uint8)
+    _splat(got, px, py, colours, radius)
+    want = np.full((H, W, 3), 255, dtype=np.uint8)
+    for k in range(n):
+        r = int(radius[k]) if per_point else radius
+        y0, y1, x0, x1 = max(py[k] - r, 0), min(py[k] + r + 1, H), max(px[k] - r, 0), min(px[k] + r + 1, W)
+        if y0 < y1 and x0 < x1:
+            want[y0:y1, x0:x1] = colours[k]
+    assert np.array_equal(got, want)
+
+
 @pytest.mark.parametrize("mode", ["L", "RGB", "RGBA", "P", "I;16"])
 def test_png_bytes_keeps_every_pixel(mode):
     # L/RGB/RGBA are written by png_bytes itself (unfiltered rows, zlib); other modes go through Pillow.
