@@ -13,6 +13,8 @@ stop), answers from an ``lmm`` backend, caching from ``cache``. The CLI prints w
 
 from __future__ import annotations
 
+import os
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Literal
@@ -40,7 +42,11 @@ class PathPlan:
 
 @dataclass
 class Asking:
-    """How to ask: the backend, the cache, parallel calls, and where to keep the images sent."""
+    """How to ask: the backend, the cache, parallel calls, and where to keep the images sent.
+
+    ``payload_workers``: processes that make LMM payloads (openai backend) beside the query's own
+    threads when the store's payloads are not cached yet; None: one per CPU core but one, and none
+    at concurrency 1 (see ``_PayloadWorkers``). ``close()`` stops them (they stop at exit anyway)."""
 
     backend: Any
     cache: AnswerCache | None = None
@@ -49,6 +55,14 @@ class Asking:
     image_size: int = 512
     on_result: Callable[[QueryResult], None] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    payload_workers: int | None = None
+    _workers: dict[str, _PayloadWorkers] = field(default_factory=dict, init=False, repr=False)
+
+    def close(self) -> None:
+        """Stop the payload worker processes (if any were started)."""
+        for workers in self._workers.values():
+            workers.close()
+        self._workers.clear()
 
 
 def open_cache(store: Store, enabled: bool = True) -> AnswerCache | None:
@@ -100,11 +114,137 @@ class _SavingViews:
         return prepared
 
 
-def _backend(asking: Asking) -> Any:
+def _backend(asking: Asking, store: Store) -> Any:
     _share_payload_cache(asking)
-    if asking.save_views is not None and _prepares(asking.backend):
-        return _SavingViews(asking.backend, _views_folder(asking))
-    return asking.backend
+    backend = asking.backend
+    count = _payload_worker_count(asking)
+    if count > 0 and callable(getattr(backend, "_payload_key", None)) and getattr(backend, "payload_cache", None) is not None:
+        key = str(store.root)
+        if key not in asking._workers:
+            asking._workers[key] = _PayloadWorkers(backend, key, count)
+        backend = asking._workers[key]
+    if asking.save_views is not None and _prepares(backend):
+        return _SavingViews(backend, _views_folder(asking))
+    return backend
+
+
+def _payload_worker_count(asking: Asking) -> int:
+    if asking.payload_workers is not None:
+        return max(0, int(asking.payload_workers))
+    if asking.concurrency <= 1:
+        return 0  # one call at a time: the query's own thread makes payloads faster than they are asked for
+    return max(0, (os.cpu_count() or 1) - 1)
+
+
+class _PayloadWorkers:
+    """Payloads from worker processes beside the query's own prepare threads, on a cold store.
+
+    Payloads (analyst summary, renders, PNG) are small numpy calls under the GIL: the query's prepare
+    threads make ~12 a second on any number of cores, fewer than a high --concurrency asks for, and
+    they hold back the threads that talk to the model. On the second payload not in the cache (the
+    first node's, which the first answer waits on, keeps the CPU to itself) this spawns ``count``
+    processes (spawn: safe beside threads). While they start (~0.4 s: interpreter and imports, on an
+    otherwise idle core) the threads carry on alone. Then a prepare thread hands its node to a free
+    worker and waits (GIL released) while the others go on in-thread: the capacities add up. A
+    worker's payload is ``_payload_job``'s, the same bytes as the thread's (same code, same node
+    content, cached under the same key); if a worker fails or the pool breaks, the node is made in
+    the thread, which raises its errors.
+    """
+
+    def __init__(self, backend: Any, root: str, count: int) -> None:
+        self._backend, self._root, self._count = backend, root, count
+        self._lock = threading.Lock()
+        self._pool: Any = None
+        self._ready: Any = None  # a future done once a worker has started
+        self._busy = 0
+        self._misses = 0  # payloads not in the cache before the workers started
+        self._broken = False
+        self.made = 0  # payloads the workers made
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._backend, name)
+
+    def prepare(self, snapshot: NodeSnapshot) -> Any:
+        from .lmm import Prepared
+
+        backend = self._backend
+        key = backend._payload_key(snapshot)
+        if key is not None:
+            blob = backend.payload_cache.get_payload(key)
+            prepared = Prepared.from_bytes(blob) if blob is not None else None
+            if prepared is not None:
+                return prepared
+            job = self._submit(snapshot.node_id)
+            if job is not None:
+                made_key = blob = None
+                try:
+                    _node, made_key, blob, _error = job.result()  # an error: made_key None
+                except Exception:  # noqa: BLE001 - a broken pool or a worker's failure: the thread makes it
+                    self._broken = True
+                finally:
+                    with self._lock:
+                        self._busy -= 1
+                prepared = Prepared.from_bytes(blob) if made_key == key and blob is not None else None
+                if prepared is not None:
+                    backend.payload_cache.put_payload(key, blob)
+                    with self._lock:
+                        self.made += 1
+                    return prepared
+        return backend.prepare(snapshot)
+
+    def _submit(self, node_id: int) -> Any:
+        """A worker's future for this node, or None: make it in this thread."""
+        with self._lock:
+            if self._broken:
+                return None
+            if self._pool is None:
+                self._misses += 1
+                if self._misses >= 2:  # not on the first: a process starting beside it slows the first answer
+                    try:
+                        self._start()
+                    except Exception:  # noqa: BLE001 - no processes here (limits, platform): threads only
+                        self._broken = True
+                return None
+            if not self._ready.done() or self._busy >= self._count:
+                return None
+            self._busy += 1
+        try:
+            return self._pool.submit(_payload_job, self._root, node_id, int(self._backend.image_size))
+        except Exception:  # noqa: BLE001 - the pool is shut down or broken
+            with self._lock:
+                self._busy -= 1
+                self._broken = True
+            return None
+
+    def start(self, wait: float | None = None) -> None:
+        """Start the workers now rather than on the first miss; ``wait`` seconds for one to be up."""
+        with self._lock:
+            if self._pool is None and not self._broken:
+                self._start()  # raises here: the caller asked for workers explicitly
+            ready = self._ready
+        if wait is not None and ready is not None:
+            ready.result(timeout=wait)
+
+    def _start(self) -> None:
+        import atexit
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._pool = ProcessPoolExecutor(max_workers=self._count, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_payload_worker_init, initargs=(self._root,))
+        self._ready = self._pool.submit(int, 0)  # done once a worker is up (its initializer has run)
+        atexit.register(self.close)  # the CLI leaves through os._exit: workers must not outlive it
+
+    def close(self) -> None:
+        """Stop the workers now (a payload being made is dropped; nothing is half-written)."""
+        with self._lock:
+            pool, self._pool, self._broken = self._pool, None, True
+        if pool is None:
+            return
+        procs = list((getattr(pool, "_processes", None) or {}).values())  # shutdown forgets them
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.kill()  # ProcessPoolExecutor has no public terminate before Python 3.14
 
 
 def _share_payload_cache(asking: Asking) -> None:
@@ -176,7 +316,7 @@ def query_near(
     check_near_options(order, max_nodes, max_hops, radius)
     start = start_node(store, node, near)
     plan = LazyNearPlan(store, start, order=order, max_nodes=max_nodes, max_hops=max_hops, radius=radius)
-    run = run_query(plan.visits_iter(), _loader(store, asking), _backend(asking), question, cache=asking.cache,
+    run = run_query(plan.visits_iter(), _loader(store, asking), _backend(asking, store), question, cache=asking.cache,
                     concurrency=asking.concurrency, stop_on_found=stop_on_found, on_result=asking.on_result)
     return run, plan
 
@@ -210,7 +350,7 @@ def query_path(
             r = shortest_path(g, source, target)
             plan = PathPlan([r], [check_path(g, r)[-1].distance_m])
         visits = route_visits(g, plan.routes) if len(plan.routes) > 1 else check_path(g, plan.routes[0])
-    run = run_query(visits, _loader(store, asking), _backend(asking), question, cache=asking.cache,
+    run = run_query(visits, _loader(store, asking), _backend(asking, store), question, cache=asking.cache,
                     concurrency=asking.concurrency, stop_on_found=stop_on_found, on_result=asking.on_result)
     return run, plan
 
@@ -261,6 +401,30 @@ class PrepareResult:
 
 
 _job_stores: dict[str, Store] = {}  # per worker process: the store, loaded once
+
+
+def _payload_worker_init(root: str) -> None:
+    """A payload worker's start: it exits with its parent (however the parent ends: a killed query
+    must not leave workers behind), then the payload code is imported and the store loaded."""
+    import multiprocessing
+
+    parent = multiprocessing.parent_process()
+    if parent is not None:
+        threading.Thread(target=_exit_with, args=(parent.sentinel,), name="datagraph-parent-watch", daemon=True).start()
+    from . import analyst, render  # noqa: F401 - imported now, not in the first job
+    from .store import load_store
+
+    try:
+        _job_stores[root] = load_store(root)
+    except Exception:  # noqa: BLE001 - the job reports it (and the query's thread makes the node)
+        pass
+
+
+def _exit_with(sentinel: int) -> None:
+    from multiprocessing.connection import wait
+
+    wait([sentinel])  # ready once the parent process has ended
+    os._exit(0)
 
 
 def _payload_job(root: str, node_id: int, image_size: int) -> tuple[int, str | None, bytes | None, str | None]:

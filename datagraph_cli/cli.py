@@ -306,14 +306,18 @@ NoCacheOpt = Annotated[bool, typer.Option("--no-cache", help="bypass the store's
 JsonOpt = Annotated[bool, typer.Option("--json", help="one JSON object per node, as soon as it is answered")]
 ViewsOpt = Annotated[Optional[Path], typer.Option("--save-views", help="keep the images of each node (as the LMM sees them) in this folder")]
 StopOpt = Annotated[bool, typer.Option("--stop-on-found", help="stop at the first node whose answer satisfies the question")]
+WorkersOpt = Annotated[Optional[int], typer.Option("--payload-workers", help="processes that make LMM payloads beside the query's threads while the store's are not cached (default: CPU cores - 1, none at --concurrency 1; 0: none)")]
 
 
-def _asking(store, lmm, lmm_url, model, concurrency, timeout, retries, image_size, no_cache, save_views):
+def _asking(store, lmm, lmm_url, model, concurrency, timeout, retries, image_size, no_cache, save_views,
+            payload_workers=None):
     from .ask import Asking, open_cache
     from .lmm import make_backend, resolve_backend_settings
 
     if concurrency < 1:
         raise InputError(f"--concurrency must be at least 1, got {concurrency}")
+    if payload_workers is not None and payload_workers < 0:
+        raise InputError(f"--payload-workers must be 0 or more, got {payload_workers}")
     settings = resolve_backend_settings(lmm, lmm_url, model)
     opts = {"timeout": timeout, "max_retries": retries, "image_size": image_size} if settings.name == "openai" else {}
     backend = make_backend(settings.name, url=settings.url, model=settings.model, api_key=settings.api_key, **opts)
@@ -327,7 +331,7 @@ def _asking(store, lmm, lmm_url, model, concurrency, timeout, retries, image_siz
     if callable(getattr(backend, "close", None)):
         atexit.register(backend.close)
     return Asking(backend=backend, cache=cache, concurrency=concurrency, save_views=save_views,
-                  image_size=image_size)
+                  image_size=image_size, payload_workers=payload_workers)
 
 
 class _Printer:
@@ -410,7 +414,7 @@ def query_near_cmd(
     as_json: JsonOpt = False,
     lmm: LmmOpt = None, lmm_url: UrlOpt = None, model: ModelOpt = None,
     concurrency: ConcOpt = 4, timeout: TimeoutOpt = 120.0, retries: RetryOpt = 4, image_size: ImgOpt = 512,
-    no_cache: NoCacheOpt = False, save_views: ViewsOpt = None,
+    no_cache: NoCacheOpt = False, save_views: ViewsOpt = None, payload_workers: WorkersOpt = None,
 ) -> None:
     """Algorithm 1: ask QUESTION of every node outward from a start node, nearest first.
 
@@ -422,7 +426,8 @@ def query_near_cmd(
     try:
         st = load_store(store)
         xyz = _parse_floats(near, "--near", (2, 3)) if near is not None else None
-        asking = _asking(st, lmm, lmm_url, model, concurrency, timeout, retries, image_size, no_cache, save_views)
+        asking = _asking(st, lmm, lmm_url, model, concurrency, timeout, retries, image_size, no_cache, save_views,
+                         payload_workers)
         run, plan = query_near(st, question, asking, node=node, near=xyz, order=order, max_nodes=max_nodes,
                                max_hops=max_hops, radius=radius, stop_on_found=stop_on_found)
     except DatagraphError as exc:
@@ -448,7 +453,7 @@ def query_path_cmd(
     as_json: JsonOpt = False,
     lmm: LmmOpt = None, lmm_url: UrlOpt = None, model: ModelOpt = None,
     concurrency: ConcOpt = 4, timeout: TimeoutOpt = 120.0, retries: RetryOpt = 4, image_size: ImgOpt = 512,
-    no_cache: NoCacheOpt = False, save_views: ViewsOpt = None,
+    no_cache: NoCacheOpt = False, save_views: ViewsOpt = None, payload_workers: WorkersOpt = None,
 ) -> None:
     """Algorithm 2: ask QUESTION of every node along a route, in order; compare K routes with --routes.
 
@@ -465,7 +470,8 @@ def query_path_cmd(
                 ids = [int(v) for v in path.split(",") if v.strip()]
             except ValueError:
                 raise InputError(f"--path {path!r} is not a comma-separated list of node ids, e.g. --path 3,4,9") from None
-        asking = _asking(st, lmm, lmm_url, model, concurrency, timeout, retries, image_size, no_cache, save_views)
+        asking = _asking(st, lmm, lmm_url, model, concurrency, timeout, retries, image_size, no_cache, save_views,
+                         payload_workers)
         run, plan = query_path(st, question, asking, path=ids, source=source, target=target, routes=routes,
                                stop_on_found=stop_on_found)
     except DatagraphError as exc:

@@ -147,3 +147,66 @@ def test_query_near_asks_the_start_before_the_graph_search(built, monkeypatch):
     assert [r.node for r in results] == [v.node for v in plan.visits] and results[0].node == 3
     assert plan.start == 3 and run.stats.total == len(plan.visits) == plan.reachable
     assert results[0].position == tuple(float(c) for c in store.nodes[3].position)
+
+
+def test_payload_workers_send_the_bytes_the_threads_make(store_copy):
+    """On a cold store, worker processes make payloads beside the query's threads: the same bytes
+    (cached under the same key, sent to the model) as the thread would make."""
+    from datagraph_cli import ask
+    from datagraph_cli.ask import Asking, query_near
+    from datagraph_cli.lmm import OpenAIBackend
+
+    store = load_store(store_copy)
+    with Server() as srv:
+        backend = OpenAIBackend(url=srv.url, model="m", image_size=SIZE)
+        asking = Asking(backend=backend, cache=open_cache(store), concurrency=4, payload_workers=1)
+        workers = ask._backend(asking, store)  # the query below uses this one (one per store)
+        workers.start(wait=120)
+        try:
+            run, plan = query_near(store, "is there a table?", asking, node=0)
+            results = list(run)
+            sent = {int(q["node"]): q["images"] for q in srv.requests}
+        finally:
+            asking.close()
+            backend.close()
+    assert [r.node for r in results] == [v.node for v in plan.visits] and all(r.error is None for r in results)
+    assert workers.made >= 1  # the first miss after start went to the free worker
+    for node in store.nodes:
+        want = make_payload(store.snapshot(node), SIZE)
+        assert _cached_payload(store, node).to_bytes() == want.to_bytes()
+        assert sent[node] == [png for *_, png in want.views]
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads process states from /proc")
+def test_payload_workers_end_with_their_parent(store_copy):
+    # A query killed outright (no atexit, no close) must not leave its workers behind.
+    import time
+
+    script = (
+        "import os, sys\n"
+        "from datagraph_cli import ask, load_store\n"
+        "from datagraph_cli.lmm import OpenAIBackend\n"
+        "store = load_store(sys.argv[1])\n"
+        "b = OpenAIBackend(url='http://127.0.0.1:9/v1', model='m', image_size=16)\n"
+        "a = ask.Asking(backend=b, cache=ask.open_cache(store), payload_workers=2)\n"
+        "w = ask._backend(a, store)\n"
+        "w.start(wait=120)\n"
+        "print(' '.join(str(p) for p in w._pool._processes), flush=True)\n"
+        "os._exit(0)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", script, str(store_copy)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    pids = [int(p) for p in r.stdout.split()]
+    assert pids
+
+    def alive(pid: int) -> bool:
+        try:
+            state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
+        except (FileNotFoundError, IndexError):
+            return False
+        return state not in ("Z", "X")  # a zombie has exited
+
+    deadline = time.monotonic() + 20
+    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(alive(p) for p in pids)
