@@ -427,7 +427,6 @@ def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> t
         if len(near) == 0:
             acc[best] = 0
             continue
-        was_wall = on_wall.copy()
         s = -cells[near, 0] * sin[t] + cells[near, 1] * cos[t]
         order = np.argsort(s)
         s, near = s[order], near[order]
@@ -439,7 +438,7 @@ def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> t
         g_first = np.flatnonzero(first_s - np.append(-np.inf, last_s[:-1]) > 1.2)  # first run of each group
         g_last = np.append(g_first[1:], len(starts)) - 1
         long_cells = np.where(last_s - first_s >= 0.6, ends - starts, 0)  # runs that can be wall pieces
-        found = False
+        taken: list[np.ndarray] = []  # cells put on a wall now (all of them free before)
         for g0, g1 in zip(g_first, g_last):
             span = last_s[g1] - first_s[g0]
             if span < min_length:
@@ -456,13 +455,12 @@ def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> t
                 for gs, gi in pieces:
                     if len(gs) * CELL / max(gs[-1] - gs[0], CELL) >= 0.5:
                         on_wall[gi] = True
-                        found = True
+                        taken.append(gi)
                         rho = _median(cells[gi, 0] * cos[t] + cells[gi, 1] * sin[t])
                         lines.append((float(cos[t]), float(sin[t]), rho, float(gs[0]), float(gs[-1])))
                         meta.append((t, len(runs) > 1, gi))
-        if found:
-            taken = on_wall & ~was_wall
-            acc -= np.bincount(flat_all[taken].ravel(), minlength=T * nr)
+        if taken:
+            acc -= np.bincount(flat_all[np.concatenate(taken)].ravel(), minlength=T * nr)
         else:
             acc[best] = 0  # no wall on this line: do not try it again
     if not lines:

@@ -116,16 +116,21 @@ class _SavingViews:
 
 def _backend(asking: Asking, store: Store) -> Any:
     _share_payload_cache(asking)
-    backend = asking.backend
-    count = _payload_worker_count(asking)
-    if count > 0 and callable(getattr(backend, "_payload_key", None)) and getattr(backend, "payload_cache", None) is not None:
-        key = str(store.root)
-        if key not in asking._workers:
-            asking._workers[key] = _PayloadWorkers(backend, key, count)
-        backend = asking._workers[key]
-    if asking.save_views is not None and _prepares(backend):
-        return _SavingViews(backend, _views_folder(asking))
-    return backend
+    _share_payload_workers(asking, store)
+    if asking.save_views is not None and _prepares(asking.backend):
+        return _SavingViews(asking.backend, _views_folder(asking))
+    return asking.backend
+
+
+def _share_payload_workers(asking: Asking, store: Store) -> None:
+    """Let a backend that caches payloads (OpenAIBackend) have its misses made by worker processes."""
+    backend, count = asking.backend, _payload_worker_count(asking)
+    if count == 0 or not hasattr(backend, "payload_maker") or getattr(backend, "payload_cache", None) is None:
+        return
+    root = str(store.root)
+    if root not in asking._workers:
+        asking._workers[root] = _PayloadWorkers(root, count, int(backend.image_size))
+    backend.payload_maker = asking._workers[root].make
 
 
 def _payload_worker_count(asking: Asking) -> int:
@@ -137,7 +142,8 @@ def _payload_worker_count(asking: Asking) -> int:
 
 
 class _PayloadWorkers:
-    """Payloads from worker processes beside the query's own prepare threads, on a cold store.
+    """Payloads from worker processes beside the query's own prepare threads, on a cold store
+    (``make`` is the backend's ``payload_maker``: OpenAIBackend.prepare asks it on a cache miss).
 
     Payloads (analyst summary, renders, PNG) are small numpy calls under the GIL: the query's prepare
     threads make ~12 a second on any number of cores, fewer than a high --concurrency asks for, and
@@ -151,46 +157,35 @@ class _PayloadWorkers:
     the thread, which raises its errors.
     """
 
-    def __init__(self, backend: Any, root: str, count: int) -> None:
-        self._backend, self._root, self._count = backend, root, count
+    def __init__(self, root: str, count: int, image_size: int) -> None:
+        self._root, self._count, self._image_size = root, count, image_size
         self._lock = threading.Lock()
         self._pool: Any = None
         self._ready: Any = None  # a future done once a worker has started
         self._busy = 0
-        self._misses = 0  # payloads not in the cache before the workers started
+        self._misses = 0  # payloads asked for before the workers started
         self._broken = False
         self.made = 0  # payloads the workers made
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._backend, name)
-
-    def prepare(self, snapshot: NodeSnapshot) -> Any:
-        from .lmm import Prepared
-
-        backend = self._backend
-        key = backend._payload_key(snapshot)
-        if key is not None:
-            blob = backend.payload_cache.get_payload(key)
-            prepared = Prepared.from_bytes(blob) if blob is not None else None
-            if prepared is not None:
-                return prepared
-            job = self._submit(snapshot.node_id)
-            if job is not None:
-                made_key = blob = None
-                try:
-                    _node, made_key, blob, _error = job.result()  # an error: made_key None
-                except Exception:  # noqa: BLE001 - a broken pool or a worker's failure: the thread makes it
-                    self._broken = True
-                finally:
-                    with self._lock:
-                        self._busy -= 1
-                prepared = Prepared.from_bytes(blob) if made_key == key and blob is not None else None
-                if prepared is not None:
-                    backend.payload_cache.put_payload(key, blob)
-                    with self._lock:
-                        self.made += 1
-                    return prepared
-        return backend.prepare(snapshot)
+    def make(self, snapshot: NodeSnapshot, key: str) -> bytes | None:
+        """The node's payload bytes from a free worker, or None: make it in the calling thread
+        (no worker up or free yet, a worker failed, or its key is not the caller's)."""
+        job = self._submit(snapshot.node_id)
+        if job is None:
+            return None
+        try:
+            _node, made_key, blob, _error = job.result()  # an error: made_key None
+        except Exception:  # noqa: BLE001 - a broken pool or a worker's failure: the thread makes it
+            self._broken = True
+            return None
+        finally:
+            with self._lock:
+                self._busy -= 1
+        if made_key != key:
+            return None
+        with self._lock:
+            self.made += 1
+        return blob
 
     def _submit(self, node_id: int) -> Any:
         """A worker's future for this node, or None: make it in this thread."""
@@ -209,7 +204,7 @@ class _PayloadWorkers:
                 return None
             self._busy += 1
         try:
-            return self._pool.submit(_payload_job, self._root, node_id, int(self._backend.image_size))
+            return self._pool.submit(_payload_job, self._root, node_id, self._image_size)
         except Exception:  # noqa: BLE001 - the pool is shut down or broken
             with self._lock:
                 self._busy -= 1
@@ -412,12 +407,20 @@ def _payload_worker_init(root: str) -> None:
     if parent is not None:
         threading.Thread(target=_exit_with, args=(parent.sentinel,), name="datagraph-parent-watch", daemon=True).start()
     from . import analyst, render  # noqa: F401 - imported now, not in the first job
-    from .store import load_store
 
     try:
-        _job_stores[root] = load_store(root)
+        _job_store(root)
     except Exception:  # noqa: BLE001 - the job reports it (and the query's thread makes the node)
         pass
+
+
+def _job_store(root: str) -> Store:
+    """This worker process's store, loaded once."""
+    from .store import load_store
+
+    if root not in _job_stores:
+        _job_stores[root] = load_store(root)
+    return _job_stores[root]
 
 
 def _exit_with(sentinel: int) -> None:
@@ -432,13 +435,9 @@ def _payload_job(root: str, node_id: int, image_size: int) -> tuple[int, str | N
     from .errors import DatagraphError
     from .lmm import make_payload, payload_key
     from .blas import single_thread as _blas_single_thread
-    from .store import load_store
 
     try:
-        if root not in _job_stores:
-            _job_stores[root] = load_store(root)
-        store = _job_stores[root]
-        snap = store.snapshot(node_id)
+        snap = _job_store(root).snapshot(node_id)
         with _blas_single_thread():
             prepared = make_payload(snap, image_size)
     except DatagraphError as exc:

@@ -388,6 +388,9 @@ class OpenAIBackend:
         )
         self._closed = threading.Event()
         self.payload_cache: Any = None  # optional: get_payload(key) / put_payload(key, bytes)
+        # optional, with payload_cache: (snapshot, key) -> the payload's bytes made elsewhere (ask's
+        # worker processes), or None: make it here
+        self.payload_maker: Callable[[NodeSnapshot, str], bytes | None] | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
 
@@ -414,16 +417,21 @@ class OpenAIBackend:
         The query engine calls this ahead of the model calls (see ``query``). With ``payload_cache``
         set (an ``AnswerCache``; ``ask`` sets the store's) and the default describe/render, the result
         is kept per node content, image size and version, so later questions skip the work
-        (``datagraph prepare`` fills it for a whole store ahead of time).
+        (``datagraph prepare`` fills it for a whole store ahead of time). A miss is made by
+        ``payload_maker`` when it is set and delivers, else here.
         """
         key = self._payload_key(snapshot)
-        if key is not None:
-            blob = self.payload_cache.get_payload(key)
+        if key is None:
+            return make_payload(snapshot, self.image_size, self._describe, self._render)
+        blob = self.payload_cache.get_payload(key)
+        prepared = Prepared.from_bytes(blob) if blob is not None else None
+        if prepared is None and self.payload_maker is not None:
+            blob = self.payload_maker(snapshot, key)
             prepared = Prepared.from_bytes(blob) if blob is not None else None
             if prepared is not None:
-                return prepared
-        prepared = make_payload(snapshot, self.image_size, self._describe, self._render)
-        if key is not None:
+                self.payload_cache.put_payload(key, blob)
+        if prepared is None:
+            prepared = make_payload(snapshot, self.image_size, self._describe, self._render)
             self.payload_cache.put_payload(key, prepared.to_bytes())
         return prepared
 

@@ -299,12 +299,16 @@ def _extent(p: np.ndarray) -> np.ndarray | None:
     return np.percentile(p[:, :2], [0.5, 99.5], axis=0) if len(p) else None
 
 
-def _height_order(h: np.ndarray) -> np.ndarray:
-    """Drawing order of height-coloured splats, so that the highest point on a pixel wins: the floor
-    first, then by colour. (Sorting by the colour's LUT row rather than the height draws the same picture,
-    since the row never decreases with height, and is a radix sort on small ints, ~15x faster.)"""
-    key = np.where(h < FLOOR_BAND, -1, _lut_index(h)).astype(np.int16)
-    return np.argsort(key, kind="stable")
+def _colour_rows(h: np.ndarray) -> np.ndarray:
+    """Per point the row of ``LUT`` it is drawn in, -1 for the floor (``FLOOR_GREY``)."""
+    return np.where(h < FLOOR_BAND, -1, _lut_index(h)).astype(np.int16)
+
+
+def _row_colours(rows: np.ndarray) -> np.ndarray:
+    """(N,3) uint8 colours of ``_colour_rows``."""
+    colours = LUT[np.maximum(rows, 0)]
+    colours[rows < 0] = FLOOR_GREY
+    return colours
 
 
 def _top_view(p, h, extent, position, yaw, size) -> Image.Image:
@@ -322,11 +326,12 @@ def _top_view(p, h, extent, position, yaw, size) -> Image.Image:
     px = ((p[:, 0] - centre[0]) * ppm + size / 2).astype(np.int64)
     py = (size / 2 - (p[:, 1] - centre[1]) * ppm).astype(np.int64)
     radius = max(0, min(3, int(round(0.05 * ppm / 2))))
-    order = _height_order(h)
-    ho = h[order]
-    colours = height_colours(ho)
-    colours[ho < FLOOR_BAND] = FLOOR_GREY
-    _splat(img, px[order], py[order], colours, radius)
+    # The highest point on a pixel wins: the floor first, then by colour row. (Sorting by the row
+    # rather than the height draws the same picture, since the row never decreases with height, and
+    # is a radix sort on small ints, ~15x faster.)
+    rows = _colour_rows(h)
+    order = np.argsort(rows, kind="stable")
+    _splat(img, px[order], py[order], _row_colours(rows[order]), radius)
     out = Image.fromarray(img)
     out.info["transform"] = {"centre": [float(centre[0]), float(centre[1])], "px_per_m": float(ppm)}
     draw = ImageDraw.Draw(out)
@@ -381,8 +386,7 @@ def _oblique_view(p, h, extent, position, yaw, floor, size, fov_deg: float = 60.
         u = (f * c[:, 0] / c[:, 2] + size / 2).astype(np.int64)
         v = (f * c[:, 1] / c[:, 2] + size / 2).astype(np.int64)
         d = c[:, 2]
-        col = height_colours(hh).astype(np.float64)
-        col[hh < FLOOR_BAND] = FLOOR_GREY
+        col = _row_colours(_colour_rows(hh)).astype(np.float64)
         shade = 1.0 - 0.55 * (d - d.min()) / max(float(d.max() - d.min()), 1e-6)  # depth shading
         col = (col * shade[:, None]).astype(np.uint8)
         rad = np.clip(np.round(0.05 * f / d / 2), 0, 3).astype(np.int64)

@@ -160,7 +160,8 @@ def test_payload_workers_send_the_bytes_the_threads_make(store_copy):
     with Server() as srv:
         backend = OpenAIBackend(url=srv.url, model="m", image_size=SIZE)
         asking = Asking(backend=backend, cache=open_cache(store), concurrency=4, payload_workers=1)
-        workers = ask._backend(asking, store)  # the query below uses this one (one per store)
+        ask._backend(asking, store)  # the query below uses the same workers (one set per store)
+        workers = asking._workers[str(store.root)]
         workers.start(wait=120)
         try:
             run, plan = query_near(store, "is there a table?", asking, node=0)
@@ -189,7 +190,8 @@ def test_payload_workers_end_with_their_parent(store_copy):
         "store = load_store(sys.argv[1])\n"
         "b = OpenAIBackend(url='http://127.0.0.1:9/v1', model='m', image_size=16)\n"
         "a = ask.Asking(backend=b, cache=ask.open_cache(store), payload_workers=2)\n"
-        "w = ask._backend(a, store)\n"
+        "ask._backend(a, store)\n"
+        "w = a._workers[str(store.root)]\n"
         "w.start(wait=120)\n"
         "print(' '.join(str(p) for p in w._pool._processes), flush=True)\n"
         "os._exit(0)\n"
