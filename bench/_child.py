@@ -14,13 +14,12 @@ import time
 def bare(log: str) -> dict:
     from kiss_icp.kiss_icp import KissICP
 
-    from datagraph_cli import logs
     from datagraph_cli.logs import open_log
     from datagraph_cli.odometry import OdometryConfig
 
-    # The baseline reads in line: file reads and chunk decompression on the loop's own thread, as a
-    # plain decode-and-register loop does. (The build reads ahead on a thread: logs._McapLog.prefetch.)
-    logs._McapLog.prefetch = False
+    # The baseline reads in line (LogReader.read_ahead stays off): file reads and chunk decompression on
+    # the loop's own thread, as a plain decode-and-register loop does. (The build reads ahead on a
+    # thread when its scans are dense: pipeline.build_datagraph.)
 
     t0 = time.perf_counter()
     kiss = KissICP(config=OdometryConfig().kiss_config())

@@ -183,10 +183,10 @@ def prefetch(source: Iterator[Any], depth: int) -> Iterator[Any]:
 class _McapLog:
     """Record-by-record MCAP reading (mcap's record parsers, our loop: exact offsets, cut files)."""
 
-    # Read and decompress chunks on a thread, two chunks ahead: zstd and file reads drop the GIL, so
-    # this runs beside KISS-ICP. Measured on a 179 MB VLP-16-density log, 6 paired runs: decode 0.78 ->
-    # 0.36 s, whole build 0.45 s faster on average (bench/bench_build.py). False: all on the caller's thread.
-    prefetch = True
+    # True: read and decompress chunks on a thread, two chunks ahead, from the next chunk on (it may be
+    # switched on mid-read: LogReader.read_ahead). zstd and file reads drop the GIL, so this runs beside
+    # the caller; whether that pays depends on what the caller does meanwhile (pipeline.build_datagraph).
+    read_ahead = False
 
     def __init__(self, path: Path) -> None:
         from mcap_ros1.decoder import DecoderFactory as Ros1Factory
@@ -217,16 +217,21 @@ class _McapLog:
     def _records(self) -> Iterator[tuple[int, bytes]]:
         """(opcode, body) of every data-section record in file order, chunks opened."""
         units = self._units()
-        if self.prefetch:
-            units = prefetch(units, depth=2)
+        ahead = None  # units through the reader thread, once read_ahead is on
         try:
-            for opcode, body in units:
+            while True:
+                if ahead is None and self.read_ahead:
+                    ahead = prefetch(units, depth=2)
+                unit = next(units if ahead is None else ahead, None)
+                if unit is None:
+                    return
+                opcode, body = unit
                 if opcode == _CHUNK:
                     yield from _parse_records(body)
                 else:
                     yield opcode, body
         finally:
-            units.close()
+            (units if ahead is None else ahead).close()
 
     def _units(self) -> Iterator[tuple[int, bytes]]:
         """The data section read in file order: (_CHUNK, a chunk's content), (-1, an error message) or
@@ -602,6 +607,18 @@ class LogReader:
         if not self.truncated:
             return ""
         return getattr(self._backend, "_cut_what", None) or f"log cut short: {self.truncated_at}"
+
+    @property
+    def read_ahead(self) -> bool:
+        """Whether the file is read and decompressed on a thread ahead of decoding (MCAP only).
+
+        Off by default; it may be switched on during ``scans()`` and applies from the next chunk on."""
+        return bool(getattr(self._backend, "read_ahead", False))
+
+    @read_ahead.setter
+    def read_ahead(self, on: bool) -> None:
+        if hasattr(self._backend, "read_ahead"):
+            self._backend.read_ahead = bool(on)
 
     def topics(self) -> list[TopicInfo]:
         return self._backend.topics()

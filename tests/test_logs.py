@@ -94,33 +94,61 @@ def test_scans_stream_lazily(tmp_path):
 
 
 @pytest.mark.parametrize("chunk_size", [1 << 20, 1 << 12])
-def test_mcap_prefetch_reads_what_the_inline_reader_reads(tmp_path, monkeypatch, chunk_size):
-    """Chunks are read and decompressed on a thread ahead of decoding: same scans, same truncation, and
-    no thread left behind when the reader stops early or the file is cut."""
+def test_mcap_read_ahead_reads_what_the_inline_reader_reads(tmp_path, monkeypatch, chunk_size):
+    """Chunks read and decompressed on a thread ahead of decoding, from the start or switched on after
+    the first scan: same scans, same truncation, and no thread left behind when the reader stops early
+    or the file is cut."""
     import threading
 
     from datagraph_cli import logs
+
+    started: list[int] = []  # scans decoded when the reader thread was started
+    decoded = [0]
+
+    def spy(source, depth):
+        started.append(decoded[0])
+        return prefetch(source, depth)
+
+    prefetch = logs.prefetch
+    monkeypatch.setattr(logs, "prefetch", spy)
+
+    def read(path, mode: str) -> tuple[list, list[int], object]:
+        started.clear()
+        decoded[0] = 0
+        got = []
+        with open_log(path) as log:
+            log.read_ahead = mode == "start"
+            for scan in log.scans(TOPIC):
+                got.append(scan)
+                decoded[0] += 1
+                if mode == "switch":
+                    log.read_ahead = True
+            assert log.read_ahead == (mode != "off")
+            return got, list(started), log.truncated_at
 
     scans = random_scans(6, 2000)
     path = write_ros2_mcap(tmp_path / "a.mcap", TOPIC, scans, extra_topics=True, chunk_size=chunk_size)
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.7)])
     results = {}
-    for mode in (True, False):
-        monkeypatch.setattr(logs._McapLog, "prefetch", mode)
-        with open_log(path) as log:
-            full = list(log.scans(TOPIC))
-        with open_log(cut) as log:
-            part = list(log.scans(TOPIC))
-            results[mode] = (len(full), len(part), log.truncated_at)
+    # Switched on at the first scan, it starts with the next chunk: 4 KB chunks hold one scan each, a
+    # 1 MB chunk all six.
+    switched = 1 if chunk_size < 1 << 20 else 6
+    for mode, when in (("off", []), ("start", [0]), ("switch", [switched])):
+        full, full_started, _ = read(path, mode)
+        assert full_started == when
+        part, _, truncated_at = read(cut, mode)
+        results[mode] = (len(full), len(part), truncated_at)
         assert_scans_equal(full, scans, "ouster")
         assert_scans_equal(part, scans[: len(part)], "ouster")
         with open_log(path) as log:
+            log.read_ahead = mode != "off"
             it = log.scans(TOPIC)
             next(it)
-            it.close()  # stops early: the prefetch thread ends with it
+            it.close()  # stops early: the reader thread ends with it
         assert not [t for t in threading.enumerate() if t.name == "datagraph-prefetch"]
-    assert results[True] == results[False] and results[True][0] == 6 and 1 <= results[True][1] < 6
+    assert results["off"] == results["start"] == results["switch"]
+    assert results["off"][0] == 6 and 1 <= results["off"][1] < 6
 
 
 def test_prefetch_raises_the_source_error_in_order():

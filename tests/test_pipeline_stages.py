@@ -67,3 +67,30 @@ def test_threaded_runs_in_order_and_raises_at_join():
         stage.join()
     stage.close()
     assert seen2 == [0, 1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("columns, dense", [(150, False), (900, True)])
+def test_build_reads_ahead_on_a_thread_only_for_dense_scans(tmp_path, monkeypatch, columns, dense):
+    """The reader thread pays where the build deskews in numpy (it leaves a core spare), and only
+    contends with KISS-ICP's TBB pool on sparse scans: it starts at the first dense scan, else never."""
+    from datagraph_cli import logs
+    from datagraph_cli.odometry import NUMPY_DESKEW_FROM
+    from datagraph_cli.pipeline import build_datagraph
+    from datagraph_cli.simulate import simulate_log
+
+    started: list[int] = []
+    prefetch = logs.prefetch
+
+    def spy(source, depth):
+        started.append(depth)
+        return prefetch(source, depth)
+
+    monkeypatch.setattr(logs, "prefetch", spy)
+    log = tmp_path / "s.mcap"
+    simulate_log(log, rooms=6, seed=3, columns=columns, max_scans=12)
+    with logs.open_log(log) as reader:
+        points = len(next(reader.scans()).points)
+    assert (points >= NUMPY_DESKEW_FROM) == dense
+    res = build_datagraph(log, tmp_path / "s.datagraph")
+    assert res.scans_registered == 12
+    assert started == ([2] if dense else [])
