@@ -120,11 +120,11 @@ def build_datagraph(
                         break
                     read += 1
                     if not ahead and len(scan.points) >= NUMPY_DESKEW_FROM:
-                        # Dense scans are deskewed in numpy on this thread, which leaves a core for a
-                        # reader thread's decompression (VLP-16 density: build 10.29 instead of 10.47 s,
-                        # median of 4 paired rounds). Sparse ones are deskewed by KISS-ICP's TBB pool on
-                        # both cores, where that thread only contends: the sample log builds in 3.66
-                        # instead of 3.76 s without it (8 paired rounds). So: from the first dense scan on.
+                        # Dense scans: decompression worth a thread, and a core for it while this one
+                        # deskews in numpy (VLP-16 density: build 10.29 instead of 10.47 s, median of 4
+                        # paired rounds). Sparse ones are deskewed by KISS-ICP's TBB pool on both cores,
+                        # where that thread only contends: the sample log builds in 3.66 instead of 3.76 s
+                        # without it (8 paired rounds). So: from the first dense scan on.
                         reader.read_ahead = ahead = True
                     # A scan stamped far ahead of its neighbours (a clock glitch): skip it, or every
                     # later scan would look out of time order.
