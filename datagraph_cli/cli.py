@@ -13,9 +13,14 @@ import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
-import typer
+# numpy's BLAS is held to one thread while any build or query runs (blas.single_thread), so start it
+# that way: OpenBLAS otherwise starts a thread per core when numpy is imported, ~50 ms of CPU on the
+# other core before the first answer (and in every payload worker). A user's own setting is kept.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from .errors import DatagraphError, InputError
+import typer  # noqa: E402
+
+from .errors import DatagraphError, InputError  # noqa: E402
 
 # httpx imports its own command line (click, pygments and rich: ~50 ms, paid before the first LMM
 # request) unless that import fails, when it installs a stub. This process never runs httpx's CLI.

@@ -28,4 +28,9 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >&2
 .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]" >&2
+# An editable install leaves the package's own modules to be compiled on import (pip byte-compiles only
+# what it copies into site-packages), and where PYTHONDONTWRITEBYTECODE is set nothing keeps the result:
+# every `datagraph` start then compiled ~50 ms of source before its first answer. Compile them here, as
+# pip does for a normal install (a module edited later is recompiled on import, never run stale).
+.venv/bin/python -m compileall -q datagraph_cli >&2
 echo "setup: ready (.venv/bin/datagraph)" >&2
