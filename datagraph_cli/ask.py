@@ -511,8 +511,10 @@ def prepare_store(
         for n in todo:
             take(_payload_job(root, n, image_size))
     else:
-        # spawn, not fork: the parent may run threads (progress display); each worker loads the store once.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        # spawn, not fork: the parent may run threads (progress display). The query's payload workers'
+        # start: each loads the store once, and exits with this process if it is killed.
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_payload_worker_init, initargs=(root,)) as pool:
             futures = [pool.submit(_payload_job, root, n, image_size) for n in todo]
             try:
                 for fut in as_completed(futures):

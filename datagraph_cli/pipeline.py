@@ -101,7 +101,6 @@ def build_datagraph(
             stamps: list[int] = []
             poses: list[np.ndarray] = []
             read = 0
-            ahead = False  # the reader reads ahead on a thread (see below)
             # read scan -> register -> assign to place: three stages, in order; with ``overlap`` the
             # first and last run on their own threads beside registration (KISS-ICP's binding keeps the
             # GIL while it registers, so they only gain where cores are spare).
@@ -119,13 +118,13 @@ def build_datagraph(
                     if scan is None:
                         break
                     read += 1
-                    if not ahead and len(scan.points) >= NUMPY_DESKEW_FROM:
+                    if not reader.read_ahead and len(scan.points) >= NUMPY_DESKEW_FROM:
                         # Dense scans: decompression worth a thread, and a core for it while this one
                         # deskews in numpy (VLP-16 density: build 10.29 instead of 10.47 s, median of 4
                         # paired rounds). Sparse ones are deskewed by KISS-ICP's TBB pool on both cores,
                         # where that thread only contends: the sample log builds in 3.66 instead of 3.76 s
                         # without it (8 paired rounds). So: from the first dense scan on.
-                        reader.read_ahead = ahead = True
+                        reader.read_ahead = True
                     # A scan stamped far ahead of its neighbours (a clock glitch): skip it, or every
                     # later scan would look out of time order.
                     reg = None if spike else odom.register(scan)

@@ -178,11 +178,44 @@ def test_payload_workers_send_the_bytes_the_threads_make(store_copy):
         assert sent[node] == [png for *_, png in want.views]
 
 
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
+    except (FileNotFoundError, IndexError):
+        return False
+    return state not in ("Z", "X")  # a zombie has exited
+
+
+def _all_end(pids: list[int], within: float = 20.0) -> bool:
+    import time
+
+    deadline = time.monotonic() + within
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return not any(_alive(p) for p in pids)
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads process states from /proc")
+def test_prepare_workers_end_with_their_parent(store_copy):
+    # `datagraph prepare` killed outright, mid-store: its worker processes go with it.
+    script = (
+        "import multiprocessing, os, sys\n"
+        "from datagraph_cli import ask, load_store\n"
+        "def progress(done, total):\n"
+        "    print(' '.join(str(p.pid) for p in multiprocessing.active_children()), flush=True)\n"
+        "    os._exit(0)\n"
+        "ask.prepare_store(load_store(sys.argv[1]), image_size=16, workers=2, on_progress=progress)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", script, str(store_copy)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    pids = [int(p) for p in r.stdout.split()]
+    assert len(pids) == 2
+    assert _all_end(pids)
+
+
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads process states from /proc")
 def test_payload_workers_end_with_their_parent(store_copy):
     # A query killed outright (no atexit, no close) must not leave its workers behind.
-    import time
-
     script = (
         "import os, sys\n"
         "from datagraph_cli import ask, load_store\n"
@@ -200,15 +233,4 @@ def test_payload_workers_end_with_their_parent(store_copy):
     assert r.returncode == 0, r.stderr
     pids = [int(p) for p in r.stdout.split()]
     assert pids
-
-    def alive(pid: int) -> bool:
-        try:
-            state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
-        except (FileNotFoundError, IndexError):
-            return False
-        return state not in ("Z", "X")  # a zombie has exited
-
-    deadline = time.monotonic() + 20
-    while any(alive(p) for p in pids) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not any(alive(p) for p in pids)
+    assert _all_end(pids)
