@@ -14,8 +14,8 @@ import time
 def bare(log: str) -> dict:
     from kiss_icp.kiss_icp import KissICP
 
-    from datagraph_cli.logs import open_log
-    from datagraph_cli.odometry import OdometryConfig
+    from datagraph_cli.build.odometry import OdometryConfig
+    from datagraph_cli.io.logs import open_log
 
     # The baseline reads in line (LogReader.read_ahead stays off): file reads and chunk decompression on
     # the loop's own thread, as a plain decode-and-register loop does. (The build reads ahead on a
@@ -41,12 +41,16 @@ def bare(log: str) -> dict:
 
 
 def build(log: str, out: str, overlap: bool) -> dict:
-    from datagraph_cli.pipeline import BuildConfig, build_datagraph
+    from datagraph_cli.build.pipeline import BuildConfig, build_datagraph
 
     t0 = time.perf_counter()
     res = build_datagraph(log, out, BuildConfig(overlap=overlap), force=True)
-    return {"work_s": time.perf_counter() - t0, "scans": res.scans_registered, "nodes": res.nodes,
-            "timings": res.timings}
+    return {
+        "work_s": time.perf_counter() - t0,
+        "scans": res.scans_registered,
+        "nodes": res.nodes,
+        "timings": res.timings,
+    }
 
 
 if __name__ == "__main__":

@@ -30,7 +30,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=5, help="rounds (each runs every variant once)")
     ap.add_argument("--rooms", type=int, default=8, help="simulated building size")
-    ap.add_argument("--columns", type=int, default=150, help="lidar firings per revolution (150: the sample log; 900: VLP-16-like density)")
+    ap.add_argument(
+        "--columns",
+        type=int,
+        default=150,
+        help="lidar firings per revolution (150: the sample log; 900: VLP-16-like density)",
+    )
     ap.add_argument("--rate", type=float, default=5.0, help="lidar revolutions per second")
     args = ap.parse_args()
     sim = {"rooms": args.rooms, "seed": 7}
@@ -49,7 +54,7 @@ def main() -> int:
         }
         order = list(cmds)
         for r in range(args.runs):
-            for name in order[r % 3:] + order[:r % 3]:
+            for name in order[r % 3 :] + order[: r % 3]:
                 m = run_measured(cmds[name])
                 m["json"] = json.loads(m["stdout"].strip().splitlines()[-1])
                 runs[name].append(m)
@@ -65,27 +70,43 @@ def main() -> int:
     bare_fast = min(runs["bare"], key=lambda m: m["wall_s"])["json"]
     in_ratio = split["total"] / bare_fast["work_s"]
 
-    print(f"\nbench_build: {log.name}: {info['scans']} scans, {info['path_length_m']:.0f} m, "
-          f"{info['bytes'] / 1e6:.1f} MB; {args.runs} interleaved rounds; {machine()}\n")
-    ok = table([
-        ("bare loop (decode + register_frame), best", f"{best['bare']:.2f} s", "baseline", None),
-        ("datagraph build (CLI), best", f"{best['build']:.2f} s", "", None),
-        ("build / bare, best-of-N", f"{ratio:.3f}", f"<= {TARGET}", ratio <= TARGET),
-        ("build / bare, median of rounds", f"{med_ratio:.3f}", f"<= {TARGET} (info)", None),
-        ("build / bare, in-process work only", f"{in_ratio:.3f}", "(info)", None),
-        ("split of fastest CLI build: decode", f"{split['decode']:.2f} s", "", None),
-        ("  register (KISS-ICP)", f"{split['register']:.2f} s", "", None),
-        ("  segment", f"{split['segment']:.2f} s", "", None),
-        ("  write (graph.json, trajectories)", f"{split['write']:.2f} s", "", None),
-        ("  total (in process)", f"{split['total']:.2f} s", "", None),
-        ("build with reader+segment threads, best", f"{best['threads']:.2f} s", "(info)", None),
-        ("threads / bare, best-of-N (median)", f"{ratio_thr:.3f} ({med_thr:.3f})", "(info: < 1 = below bare)", None),
-        ("  its split: decode / register / segment / wait",
-         f"{thr['decode']:.2f} / {thr['register']:.2f} / {thr['segment']:.2f} / {thr['wait']:.2f} s",
-         "(thread wall times)", None),
-        ("bare split: decode / register", f"{bare_fast['timings']['decode']:.2f} / "
-                                          f"{bare_fast['timings']['register']:.2f} s", "", None),
-    ])
+    print(
+        f"\nbench_build: {log.name}: {info['scans']} scans, {info['path_length_m']:.0f} m, "
+        f"{info['bytes'] / 1e6:.1f} MB; {args.runs} interleaved rounds; {machine()}\n"
+    )
+    ok = table(
+        [
+            ("bare loop (decode + register_frame), best", f"{best['bare']:.2f} s", "baseline", None),
+            ("datagraph build (CLI), best", f"{best['build']:.2f} s", "", None),
+            ("build / bare, best-of-N", f"{ratio:.3f}", f"<= {TARGET}", ratio <= TARGET),
+            ("build / bare, median of rounds", f"{med_ratio:.3f}", f"<= {TARGET} (info)", None),
+            ("build / bare, in-process work only", f"{in_ratio:.3f}", "(info)", None),
+            ("split of fastest CLI build: decode", f"{split['decode']:.2f} s", "", None),
+            ("  register (KISS-ICP)", f"{split['register']:.2f} s", "", None),
+            ("  segment", f"{split['segment']:.2f} s", "", None),
+            ("  write (graph.json, trajectories)", f"{split['write']:.2f} s", "", None),
+            ("  total (in process)", f"{split['total']:.2f} s", "", None),
+            ("build with reader+segment threads, best", f"{best['threads']:.2f} s", "(info)", None),
+            (
+                "threads / bare, best-of-N (median)",
+                f"{ratio_thr:.3f} ({med_thr:.3f})",
+                "(info: < 1 = below bare)",
+                None,
+            ),
+            (
+                "  its split: decode / register / segment / wait",
+                f"{thr['decode']:.2f} / {thr['register']:.2f} / {thr['segment']:.2f} / {thr['wait']:.2f} s",
+                "(thread wall times)",
+                None,
+            ),
+            (
+                "bare split: decode / register",
+                f"{bare_fast['timings']['decode']:.2f} / {bare_fast['timings']['register']:.2f} s",
+                "",
+                None,
+            ),
+        ]
+    )
     return 0 if ok else 1
 
 

@@ -26,18 +26,23 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=2)
     ap.add_argument("--rooms", type=int, default=8)
     args = ap.parse_args()
-    logs = {"1x": cached_log("mem", rooms=args.rooms, seed=7, laps=1),
-            "4x": cached_log("mem", rooms=args.rooms, seed=7, laps=4)}
+    logs = {
+        "1x": cached_log("mem", rooms=args.rooms, seed=7, laps=1),
+        "4x": cached_log("mem", rooms=args.rooms, seed=7, laps=4),
+    }
     res: dict[str, list[dict]] = {k: [] for k in logs}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.runs):
-            for name in (("1x", "4x") if r % 2 == 0 else ("4x", "1x")):
+            for name in ("1x", "4x") if r % 2 == 0 else ("4x", "1x"):
                 out = str(Path(tmp) / f"{name}.datagraph")
                 m = run_measured([DATAGRAPH, "build", str(logs[name]), "-o", out, "--force", "-q", "--json"])
                 m["json"] = json.loads(m["stdout"].strip().splitlines()[-1])
                 res[name].append(m)
-                print(f"round {r + 1}/{args.runs} {name}: {m['rss_mib']:.0f} MiB, {m['wall_s']:.1f} s",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"round {r + 1}/{args.runs} {name}: {m['rss_mib']:.0f} MiB, {m['wall_s']:.1f} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
     peak = {k: min(m["rss_mib"] for m in v) for k, v in res.items()}
     info = {k: log_summary(p) for k, p in logs.items()}
     ratio = peak["4x"] / peak["1x"]
@@ -45,8 +50,14 @@ def main() -> int:
     rows = []
     for k in logs:
         j = res[k][0]["json"]
-        rows.append((f"{k} log: {info[k]['scans']} scans, {info[k]['path_length_m']:.0f} m, {j['nodes']} nodes",
-                     f"{peak[k]:.0f} MiB", "peak RSS", None))
+        rows.append(
+            (
+                f"{k} log: {info[k]['scans']} scans, {info[k]['path_length_m']:.0f} m, {j['nodes']} nodes",
+                f"{peak[k]:.0f} MiB",
+                "peak RSS",
+                None,
+            )
+        )
     rows.append(("length 4x / 1x (scans)", f"{info['4x']['scans'] / info['1x']['scans']:.2f}", ">= 4 (info)", None))
     rows.append(("peak RSS 4x / 1x", f"{ratio:.3f}", f"<= {TARGET}", ratio <= TARGET))
     ok = table(rows)

@@ -43,7 +43,7 @@ from query_server import DelayedServer  # noqa: E402
 
 REPO = HERE.parent
 CACHE = HERE / ".cache"
-CLI = [sys.executable, "-m", "datagraph_cli.cli"]
+CLI = [sys.executable, "-m", "datagraph_cli"]
 Q1 = "is there a gas cylinder?"
 Q2 = "is there a person lying on the floor?"
 IMAGE_SIZE = 512
@@ -54,8 +54,8 @@ RUN_TIMEOUT = 600.0
 
 def make_store(rooms: int, seed: int) -> Path:
     """The cached store for this building, simulated and built on first use."""
-    from datagraph_cli.pipeline import build_datagraph
-    from datagraph_cli.simulate import simulate_log
+    from datagraph_cli.build.pipeline import build_datagraph
+    from datagraph_cli.sim.simulate import simulate_log
 
     store = CACHE / f"query_r{rooms}_s{seed}.datagraph"
     if (store / "graph.json").is_file():
@@ -78,8 +78,25 @@ def clear_cache(store: Path) -> None:
 def run_cli(store: Path, srv: DelayedServer, question: str, conc: int, timeout: float = RUN_TIMEOUT) -> dict:
     """One `query-near --json` in a subprocess: total time, time to the first line, calls, results."""
     srv.reset()
-    cmd = [*CLI, "query-near", str(store), question, "--node", "0", "--lmm", "openai", "--lmm-url", srv.url,
-           "--model", "bench-model", "--concurrency", str(conc), "--lmm-image-size", str(IMAGE_SIZE), "--json"]
+    cmd = [
+        *CLI,
+        "query-near",
+        str(store),
+        question,
+        "--node",
+        "0",
+        "--lmm",
+        "openai",
+        "--lmm-url",
+        srv.url,
+        "--model",
+        "bench-model",
+        "--concurrency",
+        str(conc),
+        "--lmm-image-size",
+        str(IMAGE_SIZE),
+        "--json",
+    ]
     env = {k: v for k, v in os.environ.items() if not k.startswith("DATAGRAPH_")}
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
@@ -104,8 +121,15 @@ def run_cli(store: Path, srv: DelayedServer, question: str, conc: int, timeout: 
         raise SystemExit(f"query-near failed (exit {proc.returncode}): {stderr.strip()[-500:]}")
     with srv.lock:
         received = list(srv.received)
-    return {"total": total, "first": first, "calls": len(received), "rows": rows, "received": received,
-            "arrivals": sorted(r.t - t0 for r in received), "stderr": stderr.strip().splitlines()[-1:]}
+    return {
+        "total": total,
+        "first": first,
+        "calls": len(received),
+        "rows": rows,
+        "received": received,
+        "arrivals": sorted(r.t - t0 for r in received),
+        "stderr": stderr.strip().splitlines()[-1:],
+    }
 
 
 class Table:
@@ -139,32 +163,57 @@ def payload_rows(table: Table, run: dict) -> None:
     tokens = [d["estimated_input_tokens"] for d in det]
     img_tokens = [d["estimated_image_tokens"] for d in det]
     png = [sum(i["png_bytes"] for i in d["images"]) for d in det]
-    table.add("payload: request body per node, mean (max) B",
-              f"{statistics.mean(bodies):,.0f} ({max(bodies):,})", f"<= {BYTES_BUDGET:,}", max(bodies) <= BYTES_BUDGET)
+    table.add(
+        "payload: request body per node, mean (max) B",
+        f"{statistics.mean(bodies):,.0f} ({max(bodies):,})",
+        f"<= {BYTES_BUDGET:,}",
+        max(bodies) <= BYTES_BUDGET,
+    )
     table.add("payload: images per node", f"{min(imgs)}-{max(imgs)}", "2", min(imgs) == max(imgs) == 2)
-    table.add("payload: PNG bytes per node, mean (base64 in body)",
-              f"{statistics.mean(png):,.0f} ({statistics.mean(b64):,.0f})", "info", None)
+    table.add(
+        "payload: PNG bytes per node, mean (base64 in body)",
+        f"{statistics.mean(png):,.0f} ({statistics.mean(b64):,.0f})",
+        "info",
+        None,
+    )
     table.add("payload: text chars per node (system + user), mean", f"{statistics.mean(chars):,.0f}", "info", None)
-    table.add("payload: est. image tokens per node", f"{max(img_tokens)}", f"2 x 255 at {IMAGE_SIZE} px",
-              max(img_tokens) <= 2 * 255)
-    table.add("payload: est. input tokens per node, mean (max)", f"{statistics.mean(tokens):.0f} ({max(tokens)})",
-              f"<= {TOKEN_BUDGET}", max(tokens) <= TOKEN_BUDGET)
-    table.add("payload: JSON details payload_bytes = server body", "yes" if sorted(d["payload_bytes"] for d in det)
-              == sorted(bodies) else "no", "equal", sorted(d["payload_bytes"] for d in det) == sorted(bodies))
+    table.add(
+        "payload: est. image tokens per node",
+        f"{max(img_tokens)}",
+        f"2 x 255 at {IMAGE_SIZE} px",
+        max(img_tokens) <= 2 * 255,
+    )
+    table.add(
+        "payload: est. input tokens per node, mean (max)",
+        f"{statistics.mean(tokens):.0f} ({max(tokens)})",
+        f"<= {TOKEN_BUDGET}",
+        max(tokens) <= TOKEN_BUDGET,
+    )
+    table.add(
+        "payload: JSON details payload_bytes = server body",
+        "yes" if sorted(d["payload_bytes"] for d in det) == sorted(bodies) else "no",
+        "equal",
+        sorted(d["payload_bytes"] for d in det) == sorted(bodies),
+    )
 
 
 def run_prepare(store: Path) -> dict:
     """`datagraph prepare STORE --json` in a subprocess: its wall time and summary."""
     t0 = time.monotonic()
-    proc = subprocess.run([*CLI, "prepare", str(store), "--lmm-image-size", str(IMAGE_SIZE), "--json", "-q"],
-                          capture_output=True, text=True, cwd=REPO, timeout=RUN_TIMEOUT)
+    proc = subprocess.run(
+        [*CLI, "prepare", str(store), "--lmm-image-size", str(IMAGE_SIZE), "--json", "-q"],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=RUN_TIMEOUT,
+    )
     if proc.returncode != 0:
         raise SystemExit(f"datagraph prepare failed (exit {proc.returncode}): {proc.stderr.strip()[-500:]}")
     return {"total": time.monotonic() - t0, **json.loads(proc.stdout)}
 
 
 def bench(store: Path, latencies: list[float], concs: list[int], table: Table) -> None:
-    from datagraph_cli.store import load_store
+    from datagraph_cli.graph.store import load_store
 
     n = len(load_store(store).nodes)
     print(f"store {store.relative_to(REPO)}: {n} nodes; {os.cpu_count()} CPU cores", file=sys.stderr, flush=True)
@@ -179,37 +228,65 @@ def bench(store: Path, latencies: list[float], concs: list[int], table: Table) -
                 #    rendered during the run (CPU-bound on 2 cores at high C; reported, not checked).
                 clear_cache(store)
                 r = run_cli(store, srv, Q1, c, timeout=max(60.0, 10 * budget))
-                print(f"{tag} unprepared: {r['total']:.2f} s, first {r['first']:.2f} s, {r['calls']} calls",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"{tag} unprepared: {r['total']:.2f} s, first {r['first']:.2f} s, {r['calls']} calls",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 for what, got, ref in (("total s", r["total"], budget), ("first answer s", r["first"], first_budget)):
                     over = got > ref
                     table.info_over += over
-                    table.add(f"{tag} unprepared store, first question: {what}", got,
-                              f"(info; {ref:.2f}{': over' if over else ''})", None)
+                    table.add(
+                        f"{tag} unprepared store, first question: {what}",
+                        got,
+                        f"(info; {ref:.2f}{': over' if over else ''})",
+                        None,
+                    )
                 if not payload_done:
                     payload_rows(table, r)
                     payload_done = True
                 # 2. `datagraph prepare` once after the build, then the questions.
                 clear_cache(store)
                 p = run_prepare(store)
-                print(f"{tag} prepare: {p['total']:.2f} s, {p['prepared']} payloads, {p['workers']} workers",
-                      file=sys.stderr, flush=True)
-                table.add(f"{tag} datagraph prepare: s ({p['prepared']} nodes, {p['workers']} workers)", p["total"],
-                          "(info)", p["prepared"] == n and p["failed"] == 0)
+                print(
+                    f"{tag} prepare: {p['total']:.2f} s, {p['prepared']} payloads, {p['workers']} workers",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                table.add(
+                    f"{tag} datagraph prepare: s ({p['prepared']} nodes, {p['workers']} workers)",
+                    p["total"],
+                    "(info)",
+                    p["prepared"] == n and p["failed"] == 0,
+                )
                 for label, q in (("first question", Q1), ("new question", Q2)):
                     r = run_cli(store, srv, q, c, timeout=max(60.0, 10 * budget))
-                    print(f"{tag} {label}: {r['total']:.2f} s, first {r['first']:.2f} s, {r['calls']} calls; "
-                          f"{' '.join(r['stderr'])}", file=sys.stderr, flush=True)
+                    print(
+                        f"{tag} {label}: {r['total']:.2f} s, first {r['first']:.2f} s, {r['calls']} calls; "
+                        f"{' '.join(r['stderr'])}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     table.add(f"{tag} {label}: total s (N={n})", r["total"], f"<= {budget:.2f}", r["total"] <= budget)
-                    table.add(f"{tag} {label}: first answer s", r["first"], f"<= {first_budget:.2f}",
-                              r["first"] <= first_budget)
+                    table.add(
+                        f"{tag} {label}: first answer s",
+                        r["first"],
+                        f"<= {first_budget:.2f}",
+                        r["first"] <= first_budget,
+                    )
                     table.add(f"{tag} {label}: calls", r["calls"], f"= {n}", r["calls"] == n, "{}")
                 r = run_cli(store, srv, Q2, c)
                 hits = sum(1 for row in r["rows"] if row.get("cached"))
-                print(f"{tag} repeat: {r['total']:.2f} s, {r['calls']} calls, {hits} cached", file=sys.stderr, flush=True)
+                print(
+                    f"{tag} repeat: {r['total']:.2f} s, {r['calls']} calls, {hits} cached", file=sys.stderr, flush=True
+                )
                 table.add(f"{tag} repeat: total s", r["total"], "<= 1.00", r["total"] <= 1.0)
-                table.add(f"{tag} repeat: calls (cache hits)", f"{r['calls']} ({hits})", f"0 ({n})",
-                          r["calls"] == 0 and hits == n)
+                table.add(
+                    f"{tag} repeat: calls (cache hits)",
+                    f"{r['calls']} ({hits})",
+                    f"0 ({n})",
+                    r["calls"] == 0 and hits == n,
+                )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -236,8 +313,11 @@ def main(argv: list[str] | None = None) -> int:
     print()
     table.print()
     print(f"\n{table.missed} target(s) missed" if table.missed else "\nall targets met", end="")
-    print(f" ({table.info_over} unprepared-store figure(s) over their reference, reported as info)"
-          if table.info_over else "")
+    print(
+        f" ({table.info_over} unprepared-store figure(s) over their reference, reported as info)"
+        if table.info_over
+        else ""
+    )
     return 1 if table.missed else 0
 
 

@@ -39,19 +39,35 @@ def main() -> int:
     t = summary["timings_s"]
     check = not args.quick
     print(f"\nbench_scale: {log.name}: {info['bytes'] / 1e6:.0f} MB log; {machine()}\n")
-    ok = table([
-        ("rooms", f"{rooms}", ">= 100", rooms >= 100 if check else None),
-        ("driven (ground truth)", f"{info['path_length_m']:.0f} m", ">= 1000 m", info["path_length_m"] >= 1000 if check else None),
-        ("driven (odometry)", f"{summary['path_length_m']:.0f} m", "(info)", None),
-        ("scans registered / read", f"{summary['scans_registered']}/{summary['scans_read']}", "all", summary['scans_registered'] == summary['scans_read']),
-        ("build wall time", f"{m['wall_s']:.0f} s", "builds", True),
-        ("scans/s", f"{summary['scans_read'] / m['wall_s']:.1f}", "(info)", None),
-        ("split decode / register / segment / write",
-         f"{t['decode']:.0f} / {t['register']:.0f} / {t['segment']:.0f} / {t['write']:.0f} s", "(info)", None),
-        ("nodes / edges", f"{summary['nodes']} / {summary['edges']}", "(info)", None),
-        ("store size", f"{store_mb:.0f} MB", "(info)", None),
-        ("peak RSS", f"{m['rss_mib']:.0f} MiB", "(info; 24 GiB machine)", None),
-    ])
+    ok = table(
+        [
+            ("rooms", f"{rooms}", ">= 100", rooms >= 100 if check else None),
+            (
+                "driven (ground truth)",
+                f"{info['path_length_m']:.0f} m",
+                ">= 1000 m",
+                info["path_length_m"] >= 1000 if check else None,
+            ),
+            ("driven (odometry)", f"{summary['path_length_m']:.0f} m", "(info)", None),
+            (
+                "scans registered / read",
+                f"{summary['scans_registered']}/{summary['scans_read']}",
+                "all",
+                summary["scans_registered"] == summary["scans_read"],
+            ),
+            ("build wall time", f"{m['wall_s']:.0f} s", "builds", True),
+            ("scans/s", f"{summary['scans_read'] / m['wall_s']:.1f}", "(info)", None),
+            (
+                "split decode / register / segment / write",
+                f"{t['decode']:.0f} / {t['register']:.0f} / {t['segment']:.0f} / {t['write']:.0f} s",
+                "(info)",
+                None,
+            ),
+            ("nodes / edges", f"{summary['nodes']} / {summary['edges']}", "(info)", None),
+            ("store size", f"{store_mb:.0f} MB", "(info)", None),
+            ("peak RSS", f"{m['rss_mib']:.0f} MiB", "(info; 24 GiB machine)", None),
+        ]
+    )
     return 0 if ok else 1
 
 

@@ -31,7 +31,7 @@ _RSS_WRAPPER = (
 
 def cached_log(name: str, **sim) -> Path:
     """A simulated log under bench/.cache/, generated once with ``simulate_log(**sim)``."""
-    from datagraph_cli.simulate import simulate_log
+    from datagraph_cli.sim.simulate import simulate_log
 
     key = "_".join(f"{k}{v}" for k, v in sorted(sim.items()))
     path = CACHE / f"{name}_{key}.mcap"
@@ -44,8 +44,12 @@ def cached_log(name: str, **sim) -> Path:
         for suffix in ("_gt.tum", "_scene.json"):
             tmp.with_name(tmp.stem + suffix).replace(path.with_name(path.stem + suffix))
         tmp.replace(path)
-        print(f"  {res.scans} scans, {res.path_length_m:.0f} m, {res.bytes / 1e6:.0f} MB in "
-              f"{time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
+        print(
+            f"  {res.scans} scans, {res.path_length_m:.0f} m, {res.bytes / 1e6:.0f} MB in "
+            f"{time.perf_counter() - t:.0f} s",
+            file=sys.stderr,
+            flush=True,
+        )
     return path
 
 
@@ -73,8 +77,9 @@ def machine() -> str:
     except Exception:  # noqa: BLE001
         kiss = "?"
     blas = os.environ.get("OPENBLAS_CORETYPE")
-    return (f"{os.cpu_count()} cores, python {platform.python_version()}, kiss-icp {kiss}, numpy {numpy.__version__}"
-            + (f", OPENBLAS_CORETYPE={blas}" if blas else ""))
+    return f"{os.cpu_count()} cores, python {platform.python_version()}, kiss-icp {kiss}, numpy {numpy.__version__}" + (
+        f", OPENBLAS_CORETYPE={blas}" if blas else ""
+    )
 
 
 def table(rows: list[tuple[str, str, str, bool | None]]) -> bool:

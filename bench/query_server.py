@@ -133,9 +133,19 @@ class _Handler(BaseHTTPRequestHandler):
             srv.received.append(Received(arrived, length, images, b64, chars, node))
         srv.stop.wait(max(0.0, srv.delay - (time.monotonic() - arrived)))  # the model "thinking"
         reply = {"answer": f"nothing like that in node {node}", "found": False}
-        self._send(200, {
-            "id": "bench", "object": "chat.completion", "model": body.get("model", ""),
-            "choices": [{"index": 0, "message": {"role": "assistant", "content": json.dumps(reply)},
-                         "finish_reason": "stop"}],
-            "usage": {"prompt_tokens": 0, "completion_tokens": 12, "total_tokens": 12},
-        })
+        self._send(
+            200,
+            {
+                "id": "bench",
+                "object": "chat.completion",
+                "model": body.get("model", ""),
+                "choices": [
+                    {
+                        "index": 0,
+                        "message": {"role": "assistant", "content": json.dumps(reply)},
+                        "finish_reason": "stop",
+                    }
+                ],
+                "usage": {"prompt_tokens": 0, "completion_tokens": 12, "total_tokens": 12},
+            },
+        )

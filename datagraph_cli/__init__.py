@@ -12,15 +12,15 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "build_datagraph": ".pipeline",
-    "BuildConfig": ".pipeline",
-    "BuildResult": ".pipeline",
-    "load_store": ".store",
-    "Store": ".store",
-    "open_log": ".logs",
-    "OdometryConfig": ".odometry",
-    "SegmentConfig": ".segment",
-    "simulate_log": ".simulate",
+    "build_datagraph": ".build.pipeline",
+    "BuildConfig": ".build.pipeline",
+    "BuildResult": ".build.pipeline",
+    "load_store": ".graph.store",
+    "Store": ".graph.store",
+    "open_log": ".io.logs",
+    "OdometryConfig": ".build.odometry",
+    "SegmentConfig": ".build.places",
+    "simulate_log": ".sim.simulate",
     "DatagraphError": ".errors",
 }
 

@@ -16,9 +16,10 @@ N must divide), ``log_offset_ns`` (log time = stamp + offset, so header stamp an
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -26,13 +27,42 @@ POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 
 # name, offset, numpy code, PointField datatype
 LAYOUTS: dict[str, tuple[int, list[tuple[str, int, str, int]]]] = {
-    "ouster": (48, [("x", 0, "f4", 7), ("y", 4, "f4", 7), ("z", 8, "f4", 7), ("intensity", 16, "f4", 7),
-                    ("t", 20, "u4", 6), ("reflectivity", 24, "u2", 4), ("ring", 26, "u1", 2),
-                    ("noise", 28, "u2", 4), ("range", 32, "u4", 6)]),
-    "velodyne": (22, [("x", 0, "f4", 7), ("y", 4, "f4", 7), ("z", 8, "f4", 7), ("intensity", 12, "f4", 7),
-                      ("ring", 16, "u2", 4), ("time", 18, "f4", 7)]),
-    "hesai": (32, [("x", 0, "f4", 7), ("y", 4, "f4", 7), ("z", 8, "f4", 7), ("intensity", 12, "f4", 7),
-                   ("timestamp", 16, "f8", 8), ("ring", 24, "u2", 4)]),
+    "ouster": (
+        48,
+        [
+            ("x", 0, "f4", 7),
+            ("y", 4, "f4", 7),
+            ("z", 8, "f4", 7),
+            ("intensity", 16, "f4", 7),
+            ("t", 20, "u4", 6),
+            ("reflectivity", 24, "u2", 4),
+            ("ring", 26, "u1", 2),
+            ("noise", 28, "u2", 4),
+            ("range", 32, "u4", 6),
+        ],
+    ),
+    "velodyne": (
+        22,
+        [
+            ("x", 0, "f4", 7),
+            ("y", 4, "f4", 7),
+            ("z", 8, "f4", 7),
+            ("intensity", 12, "f4", 7),
+            ("ring", 16, "u2", 4),
+            ("time", 18, "f4", 7),
+        ],
+    ),
+    "hesai": (
+        32,
+        [
+            ("x", 0, "f4", 7),
+            ("y", 4, "f4", 7),
+            ("z", 8, "f4", 7),
+            ("intensity", 12, "f4", 7),
+            ("timestamp", 16, "f8", 8),
+            ("ring", 24, "u2", 4),
+        ],
+    ),
     "plain": (16, [("x", 0, "f4", 7), ("y", 4, "f4", 7), ("z", 8, "f4", 7)]),
 }
 TIME_NAMES = ("t", "time", "timestamp")
@@ -63,8 +93,15 @@ def _unpack(scan: Any) -> tuple[int, np.ndarray, np.ndarray | None]:
     return int(stamp), np.asarray(pts, dtype=np.float64), None if times is None else np.asarray(times, float)
 
 
-def make_cloud(scan: Any, layout: str = "ouster", *, big_endian: bool = False, row_pad: int = 0,
-               height: int = 1, frame_id: str = "lidar") -> Cloud:
+def make_cloud(
+    scan: Any,
+    layout: str = "ouster",
+    *,
+    big_endian: bool = False,
+    row_pad: int = 0,
+    height: int = 1,
+    frame_id: str = "lidar",
+) -> Cloud:
     """Lay a scan out as PointCloud2 bytes. Without times the layout's time field is left out."""
     stamp, pts, times = _unpack(scan)
     step, layout_fields = LAYOUTS[layout]
@@ -75,13 +112,19 @@ def make_cloud(scan: Any, layout: str = "ouster", *, big_endian: bool = False, r
     width = n // height
     row_step = width * step + row_pad
     order = ">" if big_endian else "<"
-    dtype = np.dtype({"names": [f[0] for f in fields], "formats": [order + f[2] for f in fields],
-                      "offsets": [f[1] for f in fields], "itemsize": step})
+    dtype = np.dtype(
+        {
+            "names": [f[0] for f in fields],
+            "formats": [order + f[2] for f in fields],
+            "offsets": [f[1] for f in fields],
+            "itemsize": step,
+        }
+    )
     rec = np.zeros(n, dtype=dtype)
     for i, axis in enumerate("xyz"):
         rec[axis] = pts[:, i]
     rng = np.random.default_rng(n)
-    for name, _, code, _ in fields:
+    for name, _, _code, _ in fields:
         if name in ("x", "y", "z"):
             continue
         if name == "t":
@@ -97,8 +140,9 @@ def make_cloud(scan: Any, layout: str = "ouster", *, big_endian: bool = False, r
     for r in range(height):
         buf[r * row_step : r * row_step + width * step] = raw[r * width * step : (r + 1) * width * step]
         buf[r * row_step + width * step : (r + 1) * row_step] = b"\xab" * row_pad  # garbage padding
-    return Cloud(stamp, height, width, [(f[0], f[1], f[3], 1) for f in fields], big_endian, step,
-                 row_step, bytes(buf), frame_id)
+    return Cloud(
+        stamp, height, width, [(f[0], f[1], f[3], 1) for f in fields], big_endian, step, row_step, bytes(buf), frame_id
+    )
 
 
 def expected(scan: Any, layout: str = "ouster") -> tuple[np.ndarray, np.ndarray]:
@@ -152,13 +196,23 @@ def _typestore(ros1: bool) -> Any:
 def _rosbags_msg(ts: Any, c: Cloud, ros1: bool) -> Any:
     T = ts.types
     stamp = T["builtin_interfaces/msg/Time"](sec=c.stamp_ns // 10**9, nanosec=c.stamp_ns % 10**9)
-    hdr = (T["std_msgs/msg/Header"](seq=0, stamp=stamp, frame_id=c.frame_id) if ros1
-           else T["std_msgs/msg/Header"](stamp=stamp, frame_id=c.frame_id))
+    hdr = (
+        T["std_msgs/msg/Header"](seq=0, stamp=stamp, frame_id=c.frame_id)
+        if ros1
+        else T["std_msgs/msg/Header"](stamp=stamp, frame_id=c.frame_id)
+    )
     PF = T["sensor_msgs/msg/PointField"]
-    return T[POINTCLOUD2](header=hdr, height=c.height, width=c.width,
-                          fields=[PF(name=n, offset=o, datatype=d, count=k) for n, o, d, k in c.fields],
-                          is_bigendian=c.is_bigendian, point_step=c.point_step, row_step=c.row_step,
-                          data=np.frombuffer(c.data, dtype=np.uint8), is_dense=False)
+    return T[POINTCLOUD2](
+        header=hdr,
+        height=c.height,
+        width=c.width,
+        fields=[PF(name=n, offset=o, datatype=d, count=k) for n, o, d, k in c.fields],
+        is_bigendian=c.is_bigendian,
+        point_step=c.point_step,
+        row_step=c.row_step,
+        data=np.frombuffer(c.data, dtype=np.uint8),
+        is_dense=False,
+    )
 
 
 def write_ros2_mcap(path: str | Path, topic: str, scans: Iterable[Any], **opts: Any) -> Path:
@@ -176,12 +230,20 @@ def write_ros2_mcap(path: str | Path, topic: str, scans: Iterable[Any], **opts: 
                 w.write_message(name, string, {"data": item}, log_time=log_time)
                 continue
             c = item
-            msg = {"header": {"stamp": {"sec": c.stamp_ns // 10**9, "nanosec": c.stamp_ns % 10**9},
-                              "frame_id": c.frame_id},
-                   "height": c.height, "width": c.width,
-                   "fields": [{"name": n, "offset": o, "datatype": d, "count": k} for n, o, d, k in c.fields],
-                   "is_bigendian": c.is_bigendian, "point_step": c.point_step, "row_step": c.row_step,
-                   "data": c.data, "is_dense": False}
+            msg = {
+                "header": {
+                    "stamp": {"sec": c.stamp_ns // 10**9, "nanosec": c.stamp_ns % 10**9},
+                    "frame_id": c.frame_id,
+                },
+                "height": c.height,
+                "width": c.width,
+                "fields": [{"name": n, "offset": o, "datatype": d, "count": k} for n, o, d, k in c.fields],
+                "is_bigendian": c.is_bigendian,
+                "point_step": c.point_step,
+                "row_step": c.row_step,
+                "data": c.data,
+                "is_dense": False,
+            }
             w.write_message(name, pc2, msg, log_time=log_time)
         w.finish()
     return path
@@ -239,8 +301,9 @@ def write_ros1_bag(path: str | Path, topic: str, scans: Iterable[Any], **opts: A
     return path
 
 
-def write_ros2_bag(folder: str | Path, topic: str, scans: Iterable[Any], *, storage: str = "sqlite3",
-                   **opts: Any) -> Path:
+def write_ros2_bag(
+    folder: str | Path, topic: str, scans: Iterable[Any], *, storage: str = "sqlite3", **opts: Any
+) -> Path:
     """A ROS 2 bag folder (metadata.yaml + sqlite3 or mcap storage) by rosbags.rosbag2.Writer."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
@@ -267,8 +330,15 @@ WRITERS = {
 }
 
 
-def random_scans(n_scans: int = 3, n_points: int = 1000, *, seed: int = 0, stamp0_ns: int = 1_700_000_000_123_456_789,
-                 period_s: float = 0.1, invalid: bool = True) -> list[tuple[int, np.ndarray, np.ndarray]]:
+def random_scans(
+    n_scans: int = 3,
+    n_points: int = 1000,
+    *,
+    seed: int = 0,
+    stamp0_ns: int = 1_700_000_000_123_456_789,
+    period_s: float = 0.1,
+    invalid: bool = True,
+) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """Scans with points in a 20 m box, times 0..period, and (``invalid``) NaN and (0,0,0) no-returns."""
     rng = np.random.default_rng(seed)
     out = []

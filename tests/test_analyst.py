@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-from datagraph_cli.analyst import (
+from datagraph_cli.backends.builtin import (
     VOCABULARY,
     BuiltinBackend,
     Measurements,
@@ -111,7 +111,7 @@ def lidar_cloud(prims, path, beams=16, fov=15.0, seed=0, n_outliers=15, max_rang
     """Points seen by a spinning ``beams``-line lidar (+-``fov`` deg) from poses along ``path`` (z=0)."""
     rng = np.random.default_rng(seed)
     out = []
-    for k, (px, py) in enumerate(path):
+    for _k, (px, py) in enumerate(path):
         origin = np.array([px, py, 0.0])
         az = np.deg2rad(np.arange(0, 360, 0.4) + rng.uniform(0, 0.4))
         el = np.deg2rad(np.linspace(-fov, fov, beams) + rng.normal(0, 0.3))
@@ -258,7 +258,9 @@ def test_empty_room_has_no_objects(sampler):
     if sampler == "surface":
         p = surface_cloud(prims, seed=3)
     else:
-        p = lidar_cloud(prims, PATH, beams=16 if sampler == "lidar16" else 32, fov=15 if sampler == "lidar16" else 22.5, seed=3)
+        p = lidar_cloud(
+            prims, PATH, beams=16 if sampler == "lidar16" else 32, fov=15 if sampler == "lidar16" else 22.5, seed=3
+        )
     m = measure(p, position=(0, 0, 0))
     assert m.objects == [], [o.model_dump() for o in m.objects]
     assert m.floor_z == pytest.approx(FLOOR, abs=0.05)
@@ -373,7 +375,9 @@ def test_summary_is_short_and_factual(furnished_surface):
 
 def test_backend_answers_deterministically():
     p = surface_cloud(furnished_room(), seed=9)
-    snap = NodeSnapshot(node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc")
+    snap = NodeSnapshot(
+        node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
+    )
     b = BuiltinBackend()
     assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "1")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
@@ -400,7 +404,9 @@ def test_too_few_points_is_undecided():
 def test_person_lying_in_a_corridor_seen_by_16_beams(sensor_height):
     F = -sensor_height
     prims = [
-        box(-5, -0.9, F - 0.1, 5, 0.9, F), box(-5, -1.0, F, 5, -0.9, F + 2.6), box(-5, 0.9, F, 5, 1.0, F + 2.6),
+        box(-5, -0.9, F - 0.1, 5, 0.9, F),
+        box(-5, -1.0, F, 5, -0.9, F + 2.6),
+        box(-5, 0.9, F, 5, 1.0, F + 2.6),
         box(-5, -0.9, F + 2.6, 5, 0.9, F + 2.7),
         box(0.5, 0.3, F, 2.25, 0.75, F + 0.3),  # a body along the corridor, beside the wall
     ]
@@ -416,8 +422,11 @@ def test_person_lying_in_a_corridor_seen_by_16_beams(sensor_height):
     assert found is True and "person-sized" in text
 
 
-@pytest.mark.xfail(strict=True, reason="known limit: cylinders 3 cm from a wall fall inside the fixed 0.22 m "
-                   "wall band and are absorbed as wall; a per-wall thickness estimate is needed")
+@pytest.mark.xfail(
+    strict=True,
+    reason="known limit: cylinders 3 cm from a wall fall inside the fixed 0.22 m "
+    "wall band and are absorbed as wall; a per-wall thickness estimate is needed",
+)
 def test_row_of_gas_cylinders_is_counted_as_columns():
     prims = room() + [cylinder(-2.85, 0.3 * k, 0.12, FLOOR, FLOOR + 1.4) for k in range(3)]
     prims.append(cylinder(1.0, 1.5, 0.12, FLOOR, FLOOR + 1.4))
@@ -457,8 +466,12 @@ def test_real_kitti_scan_measures_the_road(shared_real):
 def test_objects_through_a_door_belong_to_the_other_room():
     """Two rooms joined by a 0.9 m door: the node in the empty one does not count the other's body."""
     a = room(sx=5.0, sy=4.0, door=(0.0, 0.9))  # door in the +y wall (y = 2)
-    b = [box(-2.5, 2.1, FLOOR - 0.1, 2.5, 6.1, FLOOR), box(-2.6, 2.1, FLOOR, -2.5, 6.1, FLOOR + ROOM_H),
-         box(2.5, 2.1, FLOOR, 2.6, 6.1, FLOOR + ROOM_H), box(-2.5, 6.1, FLOOR, 2.5, 6.2, FLOOR + ROOM_H)]
+    b = [
+        box(-2.5, 2.1, FLOOR - 0.1, 2.5, 6.1, FLOOR),
+        box(-2.6, 2.1, FLOOR, -2.5, 6.1, FLOOR + ROOM_H),
+        box(2.5, 2.1, FLOOR, 2.6, 6.1, FLOOR + ROOM_H),
+        box(-2.5, 6.1, FLOOR, 2.5, 6.2, FLOOR + ROOM_H),
+    ]
     body = box(-0.9, 4.3, FLOOR, 0.85, 4.8, FLOOR + 0.3)
     prims = a + b + [body]
     p = lidar_cloud(prims, [(-0.4 + 0.2 * i, 0.8) for i in range(5)] + [(0.0, 1.6)], beams=32, fov=22.5, seed=5)
@@ -492,7 +505,7 @@ def _brute_sq_distance(mask: np.ndarray, r: int) -> np.ndarray:
 def test_sq_distance_is_the_exact_squared_distance_within_reach(shape, density, r):
     # Exact where the nearest cell is within r cells along both axes (the envelope's reach), +inf
     # where no cell is; the r = 110 case takes the wide-integer path (2 r^2 + r^2 beyond int16).
-    from datagraph_cli.analyst import _sq_distance
+    from datagraph_cli.backends.builtin import _sq_distance
 
     rng = np.random.default_rng(r)
     mask = rng.random(shape) < density
@@ -505,7 +518,7 @@ def test_sq_distance_is_the_exact_squared_distance_within_reach(shape, density, 
 
 
 def test_column_distance_tall_grid_takes_the_wide_integers():
-    from datagraph_cli.analyst import _column_distance
+    from datagraph_cli.backends.builtin import _column_distance
 
     mask = np.zeros((17_000, 3), dtype=bool)  # 2 h + cap beyond int16
     mask[[5, 16_990], 0] = True
@@ -517,7 +530,7 @@ def test_column_distance_tall_grid_takes_the_wide_integers():
 
 @pytest.mark.parametrize("n", [1, 2, 3, 10, 11, 1000])
 def test_median_and_cov_equal_numpy_bit_for_bit(n):
-    from datagraph_cli.analyst import _cov, _median
+    from datagraph_cli.backends.builtin import _cov, _median
 
     rng = np.random.default_rng(n)
     x = rng.normal(size=n) * 3.7
@@ -528,7 +541,7 @@ def test_median_and_cov_equal_numpy_bit_for_bit(n):
 
 
 def test_distinct_cells_counts_unique_rows():
-    from datagraph_cli.analyst import _distinct_cells
+    from datagraph_cli.backends.builtin import _distinct_cells
 
     rng = np.random.default_rng(5)
     for n in (0, 1, 7, 500):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from datagraph_cli import build_datagraph, load_store
-from datagraph_cli.analyst import measure
+from datagraph_cli.backends.builtin import measure
 
 SAMPLE_LOG = Path(__file__).parent.parent / "sample_logs" / "building.mcap"
 SCENE = json.loads(SAMPLE_LOG.with_name("building_scene.json").read_text())
@@ -57,8 +57,13 @@ def test_gas_cylinders_are_standing_columns(nodes):
     room = next(r for r in SCENE["rooms"] if r["gas_cylinders"])
     n = next(n for n, (pos, _) in nodes.items() if _inside(pos, room))
     cyl = [np.array(o["center"][:2]) for o in SCENE["objects"] if o["label"] == "gas_cylinder"]
-    hits = [o for o in nodes[n][1] if o.shape == "vertical cylinder-like" and 1.2 <= o.height <= 1.7
-            and min(np.hypot(*(np.array(o.centre[:2]) - c)) for c in cyl) < 0.4]
+    hits = [
+        o
+        for o in nodes[n][1]
+        if o.shape == "vertical cylinder-like"
+        and 1.2 <= o.height <= 1.7
+        and min(np.hypot(*(np.array(o.centre[:2]) - c)) for c in cyl) < 0.4
+    ]
     assert len(hits) >= 2, [o.model_dump() for o in nodes[n][1]]
 
 
@@ -71,6 +76,7 @@ def test_precision_of_in_area_objects(nodes):
             d = np.hypot(*(C - np.array(o.centre[:2])).T)
             ok = d.min() < 0.5 or any(
                 np.all(np.abs(np.array(o.centre[:2]) - C[j]) <= np.abs(lab["size"][:2]) / 2 + 0.15)
-                for j, lab in enumerate(labels))
+                for j, lab in enumerate(labels)
+            )
             tp, fp = tp + ok, fp + (not ok)
     assert tp + fp > 0 and tp / (tp + fp) >= PRECISION_BOUND, (tp, fp)

@@ -9,13 +9,13 @@ import sys
 import networkx as nx
 import numpy as np
 import pytest
+from logwriters import write_ros1_bag, write_ros2_mcap
 
 from datagraph_cli import BuildConfig, OdometryConfig, build_datagraph, load_store
 from datagraph_cli.errors import StoreError
-from datagraph_cli.trajectory import read_tum
-from logwriters import write_ros1_bag, write_ros2_mcap
+from datagraph_cli.io.trajectory import read_tum
 
-CLI = [sys.executable, "-m", "datagraph_cli.cli"]
+CLI = [sys.executable, "-m", "datagraph_cli"]
 
 
 @pytest.fixture(scope="module")
@@ -73,9 +73,26 @@ def test_build_refuses_existing_store_and_force_replaces(tmp_path, kitti_scans):
     r = subprocess.run([*CLI, "build", str(log), "-o", str(out), "-q"], capture_output=True, text=True)
     assert r.returncode == 2 and "--force" in r.stderr and "Traceback" not in r.stderr
     assert (out / "graph.json").read_bytes() == before
-    r = subprocess.run([*CLI, "build", str(log), "-o", str(out), "-q", "--force", "--json",
-                        "--voxel-size", "1.0", "--max-range", "100", "--min-range", "2"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            *CLI,
+            "build",
+            str(log),
+            "-o",
+            str(out),
+            "-q",
+            "--force",
+            "--json",
+            "--voxel-size",
+            "1.0",
+            "--max-range",
+            "100",
+            "--min-range",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     assert summary["scans_registered"] == 4 and summary["store"] == str(out)
@@ -85,8 +102,12 @@ def test_build_refuses_existing_store_and_force_replaces(tmp_path, kitti_scans):
 
 
 def test_missing_log_is_one_line_error_and_no_store(tmp_path):
-    r = subprocess.run([*CLI, "build", str(tmp_path / "nope.mcap"), "-o", str(tmp_path / "x")],
-                       capture_output=True, text=True, cwd=tmp_path)
+    r = subprocess.run(
+        [*CLI, "build", str(tmp_path / "nope.mcap"), "-o", str(tmp_path / "x")],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert r.returncode == 2
     assert r.stderr.strip().startswith("error:") and "nope.mcap" in r.stderr and "Traceback" not in r.stderr
     assert list(tmp_path.iterdir()) == []

@@ -10,7 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from datagraph_cli.cache import AnswerCache, cache_key, normalise_question
+from datagraph_cli.ask.cache import AnswerCache, cache_key, normalise_question
 from datagraph_cli.errors import StoreError
 from datagraph_cli.types import Answer
 
@@ -32,7 +32,12 @@ def test_miss_then_hit(cache):
     assert cache.get(k) is None
     cache.put(k, ans(payload_bytes=1234, usage={"total_tokens": 700}))
     got = cache.get(k)
-    assert (got.answer, got.found, got.backend, got.model) == ("a door on the left wall", True, "openai", "qwen2.5vl:7b")
+    assert (got.answer, got.found, got.backend, got.model) == (
+        "a door on the left wall",
+        True,
+        "openai",
+        "qwen2.5vl:7b",
+    )
     assert got.details["payload_bytes"] == 1234 and got.details["usage"] == {"total_tokens": 700}
     assert got.details["cached"] is True
     for found in (False, None):

@@ -9,14 +9,17 @@ import sys
 
 import pytest
 
-PROBE = ("import datagraph_cli.cli, json, numpy, threadpoolctl; "
-         "print(json.dumps([i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas']))")
+PROBE = (
+    "import datagraph_cli.cli.app, json, numpy, threadpoolctl; "
+    "print(json.dumps([i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas']))"
+)
 
 
 def _blas_threads(**env: str) -> list[int]:
     base = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
-    out = subprocess.run([sys.executable, "-c", PROBE], env={**base, **env}, capture_output=True, text=True,
-                         check=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE], env={**base, **env}, capture_output=True, text=True, check=True, timeout=60
+    )
     return json.loads(out.stdout)
 
 

@@ -24,9 +24,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from datagraph_cli import lmm
+from datagraph_cli.backends import openai as lmm
+from datagraph_cli.backends.openai import (
+    OpenAIBackend,
+    image_tokens,
+    make_backend,
+    parse_reply,
+    resolve_backend_settings,
+)
 from datagraph_cli.errors import InputError, LMMError
-from datagraph_cli.lmm import OpenAIBackend, image_tokens, make_backend, parse_reply, resolve_backend_settings
 from datagraph_cli.types import NodeSnapshot
 
 FAKE_KEY = "sk-test-DISTINCTIVE-9f3b2c7e1a"
@@ -94,9 +100,11 @@ def _fallback_render(points, position, orientation, size=512):
 
 
 # The real describe/render (the backend's defaults) when the analyst's modules exist; stand-ins otherwise.
-REAL_ANALYST = _have("analyst", "measure", "summary_text")
-REAL_RENDER = _have("render", "render_node_views")
-VIEW_KW = ({} if REAL_ANALYST else {"describe": _fallback_describe}) | ({} if REAL_RENDER else {"render": _fallback_render})
+REAL_ANALYST = _have("backends.builtin", "measure", "summary_text")
+REAL_RENDER = _have("render.views", "render_node_views")
+VIEW_KW = ({} if REAL_ANALYST else {"describe": _fallback_describe}) | (
+    {} if REAL_RENDER else {"render": _fallback_render}
+)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -187,7 +195,9 @@ class Handler(BaseHTTPRequestHandler):
         raw = self.rfile.read(n)
         action = srv.next_action()
         with srv.lock:
-            srv.requests.append({"auth": self.headers.get("Authorization"), "raw": raw, "action": action, "path": self.path})
+            srv.requests.append(
+                {"auth": self.headers.get("Authorization"), "raw": raw, "action": action, "path": self.path}
+            )
             srv.in_flight += 1
             srv.max_in_flight = max(srv.max_in_flight, srv.in_flight)
         try:
@@ -313,8 +323,8 @@ def test_url_already_ending_in_chat_completions(server):
 
 def test_the_analysts_summary_is_sent(server):
     if not REAL_ANALYST:
-        pytest.skip("datagraph_cli.analyst not written yet")
-    from datagraph_cli import analyst
+        pytest.skip("datagraph_cli.backends.builtin not written yet")
+    from datagraph_cli.backends import builtin as analyst
 
     with backend(server) as b:
         b.answer(snapshot(), "Where is the table?")
@@ -326,7 +336,7 @@ def test_the_analysts_summary_is_sent(server):
 
 def test_real_renderer_is_the_default(server):
     if not REAL_RENDER:
-        pytest.skip("datagraph_cli.render not written yet")
+        pytest.skip("datagraph_cli.render.views not written yet")
     with OpenAIBackend(server.base, "m", image_size=SIZE) as b:
         ans = b.answer(snapshot(), "Where is the table?")
     assert ans.found is True  # every default view arrived as a valid PNG of SIZE with points drawn
@@ -539,7 +549,9 @@ def test_dns_failure(monkeypatch):
 
     monkeypatch.setattr(socket, "getaddrinfo", fake)
     with OpenAIBackend("http://lmm.nowhere.invalid:8000/v1", "m", image_size=SIZE, **VIEW_KW) as b:
-        with pytest.raises(LMMError, match=r"cannot resolve LMM host 'lmm.nowhere.invalid' \(lmm.nowhere.invalid:8000\)"):
+        with pytest.raises(
+            LMMError, match=r"cannot resolve LMM host 'lmm.nowhere.invalid' \(lmm.nowhere.invalid:8000\)"
+        ):
             b.answer(snapshot(), "door?")
 
 
@@ -608,9 +620,9 @@ def test_make_backend_registry(server):
 
 def test_make_backend_builtin():
     try:
-        from datagraph_cli.analyst import BuiltinBackend
+        from datagraph_cli.backends.builtin import BuiltinBackend
     except ImportError:
-        pytest.skip("datagraph_cli.analyst.BuiltinBackend not written yet")
+        pytest.skip("datagraph_cli.backends.builtin.BuiltinBackend not written yet")
     b = make_backend("builtin", url="http://example.invalid/v1", model="llava", api_key=FAKE_KEY, timeout=3)
     assert isinstance(b, BuiltinBackend) and b.name == "builtin"
     assert b.model != "llava"  # an LMM model name does not rename the analyst
@@ -633,7 +645,10 @@ def test_resolve_settings():
     assert r(None, None, None, env={"DATAGRAPH_LMM": "builtin", "DATAGRAPH_LMM_URL": "http://h/v1"}).name == "builtin"
     # OPENAI_API_KEY is the fallback key for the configured endpoint; DATAGRAPH_API_KEY wins
     assert r(None, "http://h:1/v1", "m", env={"OPENAI_API_KEY": FAKE_KEY}).api_key == FAKE_KEY
-    assert r(None, "http://h:1/v1", "m", env={"OPENAI_API_KEY": "other", "DATAGRAPH_API_KEY": FAKE_KEY}).api_key == FAKE_KEY
+    assert (
+        r(None, "http://h:1/v1", "m", env={"OPENAI_API_KEY": "other", "DATAGRAPH_API_KEY": FAKE_KEY}).api_key
+        == FAKE_KEY
+    )
     assert r(None, "https://api.openai.com/v1", "gpt-4o-mini", env={"OPENAI_API_KEY": FAKE_KEY}).api_key == FAKE_KEY
     with pytest.raises(InputError, match="--lmm-url or set DATAGRAPH_LMM_URL"):
         r("openai", None, "m", env={})

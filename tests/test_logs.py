@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 from logwriters import WRITERS, expected, random_scans, write_ros1_bag, write_ros2_mcap
 
 from datagraph_cli.errors import LogError
-from datagraph_cli.logs import log_fingerprint, open_log
+from datagraph_cli.io.logs import log_fingerprint, open_log
 
 TOPIC = "/lidar/points"
 FORMATS = sorted(WRITERS)
@@ -61,7 +60,9 @@ def test_topic_selection_errors(tmp_path, fmt):
     scans = random_scans(2, 50)
     path = WRITERS[fmt](tmp_path, TOPIC, scans, extra_topics=True, second_topic="/velo", second_scans=scans[:1])
     with open_log(path) as log:
-        with pytest.raises(LogError, match=r"2 PointCloud2 topics: /lidar/points \(2 msgs\), /velo \(1 msgs\); pass --topic"):
+        with pytest.raises(
+            LogError, match=r"2 PointCloud2 topics: /lidar/points \(2 msgs\), /velo \(1 msgs\); pass --topic"
+        ):
             log.select_topic(None)
         with pytest.raises(LogError, match=r"no topic /nope in .*PointCloud2 topics: /lidar/points"):
             log.select_topic("/nope")
@@ -80,7 +81,13 @@ def test_no_pointcloud_topic_lists_the_topics(tmp_path):
         s = w.register_msgdef("std_msgs/msg/String", "string data")
         w.write_message("/chatter", s, {"data": "hi"}, log_time=1)
         w.finish()
-    with open_log(path) as log, pytest.raises(LogError, match=r"no sensor_msgs/PointCloud2 topic in strings.mcap; its topics: /chatter \(std_msgs/msg/String\)"):
+    with (
+        open_log(path) as log,
+        pytest.raises(
+            LogError,
+            match=r"no sensor_msgs/PointCloud2 topic in strings.mcap; its topics: /chatter \(std_msgs/msg/String\)",
+        ),
+    ):
         log.select_topic(None)
 
 
@@ -100,7 +107,7 @@ def test_mcap_read_ahead_reads_what_the_inline_reader_reads(tmp_path, monkeypatc
     or the file is cut."""
     import threading
 
-    from datagraph_cli import logs
+    from datagraph_cli.io import logs
 
     started: list[int] = []  # scans decoded when the reader thread was started
     decoded = [0]
@@ -152,7 +159,7 @@ def test_mcap_read_ahead_reads_what_the_inline_reader_reads(tmp_path, monkeypatc
 
 
 def test_prefetch_raises_the_source_error_in_order():
-    from datagraph_cli.logs import prefetch
+    from datagraph_cli.io.logs import prefetch
 
     def source():
         yield 1
@@ -225,7 +232,9 @@ def test_mcap_cut_in_summary_keeps_all_messages(tmp_path):
         assert len(list(log.scans())) == 3 and log.truncated
 
 
-@pytest.mark.parametrize("opts", [{}, {"chunk_threshold": 4096}, {"compression": "lz4"}, {"compression": "bz2", "chunk_threshold": 4096}])
+@pytest.mark.parametrize(
+    "opts", [{}, {"chunk_threshold": 4096}, {"compression": "lz4"}, {"compression": "bz2", "chunk_threshold": 4096}]
+)
 def test_truncated_ros1_bag_yields_complete_messages(tmp_path, opts):
     scans = random_scans(6, 600)
     data = write_ros1_bag(tmp_path / "a.bag", TOPIC, scans, extra_topics=True, **opts).read_bytes()
@@ -317,7 +326,9 @@ def test_real_ouster_ros1_mcap(shared_real):
 def test_real_kitti_bins_round_trip(shared_real, tmp_path, fmt):
     bins = sorted((shared_real / "kitti00" / "velodyne").glob("*.bin"))[:2]
     clouds = [np.fromfile(b, dtype=np.float32).reshape(-1, 4) for b in bins]
-    scans = [(1_317_000_000_000_000_000 + k * 100_000_000, c[:, :3].astype(np.float64), None) for k, c in enumerate(clouds)]
+    scans = [
+        (1_317_000_000_000_000_000 + k * 100_000_000, c[:, :3].astype(np.float64), None) for k, c in enumerate(clouds)
+    ]
     path = WRITERS[fmt](tmp_path, "/velodyne_points", scans, layout="plain")
     with open_log(path) as log:
         got = list(log.scans())

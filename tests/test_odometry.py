@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from kiss_icp.pybind import kiss_icp_pybind
 
-from datagraph_cli.logs import open_log
-from datagraph_cli.odometry import NUMPY_DESKEW_FROM, Odometry, OdometryConfig, deskew, se3_log
+from datagraph_cli.build.odometry import NUMPY_DESKEW_FROM, Odometry, OdometryConfig, deskew, se3_log
+from datagraph_cli.io.logs import open_log
 from datagraph_cli.types import Scan
 
 SAMPLE = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
@@ -118,8 +118,9 @@ def test_kiss_settings_are_kiss_icps_own_config():
     """The provenance's KISS-ICP settings (written without importing its config) are its KISSConfig."""
     from kiss_icp.config import load_config
 
-    ours = OdometryConfig(voxel_size=0.5, max_range=20.0, min_range=1.0, deskew=False,
-                          max_points_per_voxel=10, max_threads=1)
+    ours = OdometryConfig(
+        voxel_size=0.5, max_range=20.0, min_range=1.0, deskew=False, max_points_per_voxel=10, max_threads=1
+    )
     ref = load_config(None)
     ref.data.max_range, ref.data.min_range, ref.data.deskew = 20.0, 1.0, False
     ref.mapping.voxel_size, ref.mapping.max_points_per_voxel = 0.5, 10

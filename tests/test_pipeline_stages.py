@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from datagraph_cli.pipeline import _InOrder
+from datagraph_cli.build.pipeline import _InOrder
 
 
 def test_inline_batches_run_in_order_at_the_count_or_the_size_limit():
@@ -36,6 +36,7 @@ def _fail_on(bad: int, seen: list[int]):
         if i == bad:
             raise ValueError(f"bad {i}")
         seen.append(i)
+
     return fn
 
 
@@ -73,10 +74,10 @@ def test_threaded_runs_in_order_and_raises_at_join():
 def test_build_reads_ahead_on_a_thread_only_for_dense_scans(tmp_path, monkeypatch, columns, dense):
     """The reader thread pays where the build deskews in numpy (it leaves a core spare), and only
     contends with KISS-ICP's TBB pool on sparse scans: it starts at the first dense scan, else never."""
-    from datagraph_cli import logs
-    from datagraph_cli.odometry import NUMPY_DESKEW_FROM
-    from datagraph_cli.pipeline import build_datagraph
-    from datagraph_cli.simulate import simulate_log
+    from datagraph_cli.build.odometry import NUMPY_DESKEW_FROM
+    from datagraph_cli.build.pipeline import build_datagraph
+    from datagraph_cli.io import logs
+    from datagraph_cli.sim.simulate import simulate_log
 
     started: list[int] = []
     prefetch = logs.prefetch

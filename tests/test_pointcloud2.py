@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from datagraph_cli.errors import LogError
-from datagraph_cli.pointcloud2 import PointCloud2Error, decode_pointcloud2
+from datagraph_cli.io.pointcloud2 import PointCloud2Error, decode_pointcloud2
 
 STAMP = 1_700_000_000_250_000_000
 STRUCT = {1: "b", 2: "B", 3: "h", 4: "H", 5: "i", 6: "I", 7: "f", 8: "d"}
@@ -22,11 +22,21 @@ SIZE = {k: struct.calcsize(v) for k, v in STRUCT.items()}
 
 def msg(fields, data, *, height=1, width=None, point_step, row_step=None, big=False, stamp_ns=STAMP, ros1=False):
     width = width if width is not None else len(data) // point_step // height
-    stamp = NS(secs=stamp_ns // 10**9, nsecs=stamp_ns % 10**9) if ros1 else NS(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
-    return NS(header=NS(stamp=stamp, frame_id="f"), height=height, width=width,
-              fields=[NS(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields],
-              is_bigendian=big, point_step=point_step, row_step=row_step if row_step is not None else width * point_step,
-              data=data)
+    stamp = (
+        NS(secs=stamp_ns // 10**9, nsecs=stamp_ns % 10**9)
+        if ros1
+        else NS(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9)
+    )
+    return NS(
+        header=NS(stamp=stamp, frame_id="f"),
+        height=height,
+        width=width,
+        fields=[NS(name=n, offset=o, datatype=d, count=c) for n, o, d, c in fields],
+        is_bigendian=big,
+        point_step=point_step,
+        row_step=row_step if row_step is not None else width * point_step,
+        data=data,
+    )
 
 
 def reference_decode(m, stamp_ns):
@@ -46,7 +56,11 @@ def reference_decode(m, stamp_ns):
             if tname:
                 v = get(tname)
                 if f[tname].datatype <= 6:  # integer: nanoseconds
-                    ts.append((v - stamp_ns) * 1e-9 if abs(v * 1e-9) > 1 and abs(v * 1e-9 - stamp_ns * 1e-9) < abs(v * 1e-9) / 2 else v * 1e-9)
+                    ts.append(
+                        (v - stamp_ns) * 1e-9
+                        if abs(v * 1e-9) > 1 and abs(v * 1e-9 - stamp_ns * 1e-9) < abs(v * 1e-9) / 2
+                        else v * 1e-9
+                    )
                 else:
                     ts.append(v - stamp_ns * 1e-9 if abs(v) > 1 and abs(v - stamp_ns * 1e-9) < abs(v) / 2 else v)
     t = np.array(ts, dtype=float)
@@ -107,8 +121,12 @@ def clouds(draw):
 @given(clouds(), st.sampled_from(["bytes", "bytearray", "memoryview", "numpy"]))
 def test_matches_reference_decode(m, kind):
     want_p, want_t = reference_decode(m, STAMP)
-    wrap = {"bytes": bytes, "bytearray": bytearray, "memoryview": memoryview,
-            "numpy": lambda b: np.frombuffer(b, dtype=np.uint8)}[kind]
+    wrap = {
+        "bytes": bytes,
+        "bytearray": bytearray,
+        "memoryview": memoryview,
+        "numpy": lambda b: np.frombuffer(b, dtype=np.uint8),
+    }[kind]
     m.data = wrap(m.data)
     p, t = decode_pointcloud2(m, STAMP)
     assert p.dtype == np.float64 and p.shape == want_p.shape
@@ -124,8 +142,17 @@ def f32_cloud(points, times=None, tname="t", ttype=6, **kw):
     step = 16
     if times is not None:
         fields.append((tname, 12, ttype, 1))
-    rec = np.zeros(len(points), dtype=np.dtype({"names": ["x", "y", "z", "t"], "formats": ["<f4"] * 3 + [{6: "<u4", 7: "<f4"}[ttype]],
-                                              "offsets": [0, 4, 8, 12], "itemsize": step}))
+    rec = np.zeros(
+        len(points),
+        dtype=np.dtype(
+            {
+                "names": ["x", "y", "z", "t"],
+                "formats": ["<f4"] * 3 + [{6: "<u4", 7: "<f4"}[ttype]],
+                "offsets": [0, 4, 8, 12],
+                "itemsize": step,
+            }
+        ),
+    )
     pts = np.asarray(points, float)
     for i, a in enumerate("xyz"):
         rec[a] = pts[:, i]
@@ -150,7 +177,9 @@ def test_header_stamp_ros1_and_ros2_attrs():
 def test_absolute_float_seconds_made_relative():
     rel = np.array([0.0, 0.05, 0.1])
     m = msg([("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("timestamp", 16, 8, 1)], b"", point_step=24, width=3)
-    rec = np.zeros(3, dtype=np.dtype({"names": ["x", "timestamp"], "formats": ["<f4", "<f8"], "offsets": [0, 16], "itemsize": 24}))
+    rec = np.zeros(
+        3, dtype=np.dtype({"names": ["x", "timestamp"], "formats": ["<f4", "<f8"], "offsets": [0, 16], "itemsize": 24})
+    )
     rec["x"] = 1
     rec["timestamp"] = STAMP * 1e-9 + rel
     m.data = rec.tobytes()
@@ -159,7 +188,9 @@ def test_absolute_float_seconds_made_relative():
 
 
 def test_relative_times_near_zero_stamp_stay_relative():
-    _, t = decode_pointcloud2(f32_cloud([[1, 1, 1], [2, 2, 2]], [0.01, 0.09], tname="time", ttype=7, stamp_ns=50_000_000))
+    _, t = decode_pointcloud2(
+        f32_cloud([[1, 1, 1], [2, 2, 2]], [0.01, 0.09], tname="time", ttype=7, stamp_ns=50_000_000)
+    )
     np.testing.assert_allclose(t, [0.01, 0.09], rtol=1e-6)
 
 
@@ -174,7 +205,12 @@ def test_unusable_times_are_empty():
 
 def test_first_time_field_in_priority_order_wins():
     fields = [("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("offset_time", 12, 6, 1), ("time", 16, 7, 1)]
-    rec = np.zeros(2, dtype=np.dtype({"names": ["x", "o", "time"], "formats": ["<f4", "<u4", "<f4"], "offsets": [0, 12, 16], "itemsize": 20}))
+    rec = np.zeros(
+        2,
+        dtype=np.dtype(
+            {"names": ["x", "o", "time"], "formats": ["<f4", "<u4", "<f4"], "offsets": [0, 12, 16], "itemsize": 20}
+        ),
+    )
     rec["x"] = 1
     rec["o"] = [1000, 2000]
     rec["time"] = [0.5, 0.25]
@@ -187,8 +223,14 @@ def test_organised_cloud_with_row_padding():
     pts = np.arange(1, h * w * 3 + 1, dtype=float).reshape(h * w, 3)
     base = f32_cloud(pts, np.arange(h * w))
     rows = [base.data[r * w * 16 : (r + 1) * w * 16] + b"\xff" * 7 for r in range(h)]
-    m = msg([(f.name, f.offset, f.datatype, f.count) for f in base.fields], b"".join(rows),
-            height=h, width=w, point_step=16, row_step=w * 16 + 7)
+    m = msg(
+        [(f.name, f.offset, f.datatype, f.count) for f in base.fields],
+        b"".join(rows),
+        height=h,
+        width=w,
+        point_step=16,
+        row_step=w * 16 + 7,
+    )
     p, t = decode_pointcloud2(m)
     np.testing.assert_array_equal(p, pts)
     np.testing.assert_allclose(t, np.arange(h * w) * 1e-9)
@@ -200,7 +242,10 @@ def test_organised_cloud_with_row_padding():
         (lambda m: setattr(m, "data", m.data[:-1]), "shorter than declared"),
         (lambda m: setattr(m, "fields", m.fields[1:]), "no x field"),
         (lambda m: setattr(m, "point_step", 8), "does not fit in point_step 8"),
-        (lambda m: setattr(m, "fields", m.fields + [NS(name="time", offset=12, datatype=9, count=1)]), "unknown datatype 9"),
+        (
+            lambda m: setattr(m, "fields", m.fields + [NS(name="time", offset=12, datatype=9, count=1)]),
+            "unknown datatype 9",
+        ),
     ],
 )
 def test_malformed_messages_raise_pointcloud2error(mutate, words):

@@ -12,13 +12,13 @@ from pathlib import Path
 import pytest
 
 from datagraph_cli import build_datagraph, load_store
-from datagraph_cli.ask import open_cache, prepare_store
-from datagraph_cli.lmm import Prepared, make_payload, payload_key
+from datagraph_cli.ask.queries import open_cache, prepare_store
+from datagraph_cli.backends.openai import Prepared, make_payload, payload_key
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "robustness"))
 from lmm_server import Server  # noqa: E402
 
-CLI = [sys.executable, "-m", "datagraph_cli.cli"]
+CLI = [sys.executable, "-m", "datagraph_cli"]
 SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
 SIZE = 128  # small views: the same code path, less CPU
 
@@ -82,8 +82,22 @@ def test_the_query_sends_the_prepared_bytes(store_copy):
     cache.put_payload(key, marked.to_bytes())
     cache.close()
     with Server() as srv:
-        r = _run("query-path", store_copy, "is there a table?", "--path", "0,1", "--lmm", "openai", "--lmm-url", srv.url,
-                 "--model", "m", "--lmm-image-size", SIZE, "--json")
+        r = _run(
+            "query-path",
+            store_copy,
+            "is there a table?",
+            "--path",
+            "0,1",
+            "--lmm",
+            "openai",
+            "--lmm-url",
+            srv.url,
+            "--model",
+            "m",
+            "--lmm-image-size",
+            SIZE,
+            "--json",
+        )
         assert r.returncode == 0, r.stderr
         sent = {q["node"]: q["images"] for q in srv.requests}
     assert sent["1"] == [png for *_, png in marked.views]
@@ -105,9 +119,11 @@ def test_an_unreadable_node_fails_alone(store_copy):
 
 
 def test_bad_arguments_are_one_line_errors(store_copy, tmp_path):
-    for args, needle in [((store_copy, "--workers", 0), "--workers"),
-                         ((store_copy, "--lmm-image-size", 8), "image size"),
-                         ((tmp_path / "nope",), "no store")]:
+    for args, needle in [
+        ((store_copy, "--workers", 0), "--workers"),
+        ((store_copy, "--lmm-image-size", 8), "image size"),
+        ((tmp_path / "nope",), "no store"),
+    ]:
         r = _run("prepare", *args)
         assert r.returncode != 0 and r.stdout == ""
         assert len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
@@ -118,8 +134,8 @@ def test_query_near_asks_the_start_before_the_graph_search(built, monkeypatch):
     """The start node is visit 0 whatever the plan: its call is under way before plan_near runs."""
     import threading
 
-    from datagraph_cli import ask
-    from datagraph_cli.ask import Asking
+    from datagraph_cli.ask import queries as ask
+    from datagraph_cli.ask.queries import Asking
     from datagraph_cli.types import Answer
 
     started = threading.Event()
@@ -152,9 +168,9 @@ def test_query_near_asks_the_start_before_the_graph_search(built, monkeypatch):
 def test_payload_workers_send_the_bytes_the_threads_make(store_copy):
     """On a cold store, worker processes make payloads beside the query's threads: the same bytes
     (cached under the same key, sent to the model) as the thread would make."""
-    from datagraph_cli import ask
-    from datagraph_cli.ask import Asking, query_near
-    from datagraph_cli.lmm import OpenAIBackend
+    from datagraph_cli.ask import queries as ask
+    from datagraph_cli.ask.queries import Asking, query_near
+    from datagraph_cli.backends.openai import OpenAIBackend
 
     store = load_store(store_copy)
     with Server() as srv:
@@ -200,7 +216,8 @@ def test_prepare_workers_end_with_their_parent(store_copy):
     # `datagraph prepare` killed outright, mid-store: its worker processes go with it.
     script = (
         "import multiprocessing, os, sys\n"
-        "from datagraph_cli import ask, load_store\n"
+        "from datagraph_cli import load_store\n"
+        "from datagraph_cli.ask import queries as ask\n"
         "def progress(done, total):\n"
         "    print(' '.join(str(p.pid) for p in multiprocessing.active_children()), flush=True)\n"
         "    os._exit(0)\n"
@@ -218,8 +235,9 @@ def test_payload_workers_end_with_their_parent(store_copy):
     # A query killed outright (no atexit, no close) must not leave its workers behind.
     script = (
         "import os, sys\n"
-        "from datagraph_cli import ask, load_store\n"
-        "from datagraph_cli.lmm import OpenAIBackend\n"
+        "from datagraph_cli import load_store\n"
+        "from datagraph_cli.ask import queries as ask\n"
+        "from datagraph_cli.backends.openai import OpenAIBackend\n"
         "store = load_store(sys.argv[1])\n"
         "b = OpenAIBackend(url='http://127.0.0.1:9/v1', model='m', image_size=16)\n"
         "a = ask.Asking(backend=b, cache=ask.open_cache(store), payload_workers=2)\n"

@@ -13,9 +13,9 @@ import time
 import numpy as np
 import pytest
 
+from datagraph_cli.ask.engine import QueryResult, run_query
 from datagraph_cli.errors import InputError, LMMError, StoreError
-from datagraph_cli.query import QueryResult, run_query
-from datagraph_cli.traverse import Visit
+from datagraph_cli.graph.traverse import Visit
 from datagraph_cli.types import Answer, NodeSnapshot
 
 WAIT = 10.0  # seconds; only reached when something is broken
@@ -328,13 +328,29 @@ def test_close_early_cancels_the_rest():
 
 def test_to_json_near_and_path():
     near = QueryResult(
-        node=4, hop=2, distance_m=6.00004, position=(1.0, 2.0, 0.5), answer="yes", found=True,
-        backend="fake", model="m", details={"width": np.float32(1.5), "arr": np.arange(2)},
+        node=4,
+        hop=2,
+        distance_m=6.00004,
+        position=(1.0, 2.0, 0.5),
+        answer="yes",
+        found=True,
+        backend="fake",
+        model="m",
+        details={"width": np.float32(1.5), "arr": np.arange(2)},
     )
     j = near.to_json()
-    assert {k: j[k] for k in ("node", "hop", "distance_m", "position", "answer", "found", "backend", "model", "cached")} == {
-        "node": 4, "hop": 2, "distance_m": 6.0, "position": [1.0, 2.0, 0.5], "answer": "yes",
-        "found": True, "backend": "fake", "model": "m", "cached": False,
+    assert {
+        k: j[k] for k in ("node", "hop", "distance_m", "position", "answer", "found", "backend", "model", "cached")
+    } == {
+        "node": 4,
+        "hop": 2,
+        "distance_m": 6.0,
+        "position": [1.0, 2.0, 0.5],
+        "answer": "yes",
+        "found": True,
+        "backend": "fake",
+        "model": "m",
+        "cached": False,
     }
     assert "step" not in j and "error" not in j
     assert j["details"] == {"width": 1.5, "arr": [0, 1]}
@@ -417,7 +433,7 @@ def test_no_call_starts_after_stop_even_if_the_snapshot_was_loading():
 
 
 def test_real_answer_cache_without_a_key_method(tmp_path):
-    from datagraph_cli.cache import AnswerCache
+    from datagraph_cli.ask.cache import AnswerCache
 
     with AnswerCache(tmp_path / "answers.sqlite") as cache:
         first = FakeBackend()

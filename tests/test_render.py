@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from datagraph_cli.render import (
+from datagraph_cli.render.views import (
     ANSWER_COLOURS,
     EDGE_COLOUR,
     FLOOR_GREY,
@@ -42,11 +42,13 @@ def column(rng, cx, cy, half, z0, z1, step=0.05):
 def scene():
     """A 6 x 6 m room with a ceiling at 2.6 m and a 1.0 m high column at (2, 0)."""
     rng = np.random.default_rng(0)
-    return np.concatenate([
-        plane(rng, -3, 3, -3, 3, FLOOR),
-        plane(rng, -3, 3, -3, 3, FLOOR + 2.6),
-        column(rng, 2.0, 0.0, 0.2, FLOOR, FLOOR + 1.0),
-    ])
+    return np.concatenate(
+        [
+            plane(rng, -3, 3, -3, 3, FLOOR),
+            plane(rng, -3, 3, -3, 3, FLOOR + 2.6),
+            column(rng, 2.0, 0.0, 0.2, FLOOR, FLOOR + 1.0),
+        ]
+    )
 
 
 def pixel(img, xy):
@@ -105,7 +107,7 @@ def test_png_bytes_round_trip(scene):
 def test_splat_paints_squares_in_order(per_point):
     # The splats are drawn by dilating a canvas of point centres: the same picture as painting each
     # point's (2r+1)^2 square in order, the later point winning, squares clipped at the border.
-    from datagraph_cli.render import _splat
+    from datagraph_cli.render.views import _splat
 
     rng = np.random.default_rng(11)
     n, H, W = 400, 37, 53
@@ -149,8 +151,12 @@ def small_graph(n=6, spacing=3.0):
     nodes = []
     for i in range(n):
         x = i * spacing
-        pts = np.concatenate([plane(rng, x - 1.5, x + 1.5, -1.0, 1.0, FLOOR, 0.1),
-                              column(rng, x + 0.8, 0.7, 0.1, FLOOR, FLOOR + 0.6, 0.1)])
+        pts = np.concatenate(
+            [
+                plane(rng, x - 1.5, x + 1.5, -1.0, 1.0, FLOOR, 0.1),
+                column(rng, x + 0.8, 0.7, 0.1, FLOOR, FLOOR + 0.6, 0.1),
+            ]
+        )
         nodes.append({"id": i, "position": [x, 0.0, 0.0], "points": pts})
     edges = [(i, i + 1, "traversed") for i in range(n - 1)] + [(0, 2, "proximity")]
     traj = np.c_[np.linspace(0, (n - 1) * spacing, 50), np.zeros(50), np.zeros(50)]
@@ -190,8 +196,10 @@ def _edge_fraction(arr, T, a, b):
 
 def test_map_edges_solid_and_dashed():
     rng = np.random.default_rng(2)
-    nodes = [{"id": i, "position": p, "points": plane(rng, -1, 7, -1, 5, FLOOR, 0.2)[:0]}
-             for i, p in enumerate([[0, 0, 0], [6, 0, 0], [0, 4, 0], [6, 4, 0]])]
+    nodes = [
+        {"id": i, "position": p, "points": plane(rng, -1, 7, -1, 5, FLOOR, 0.2)[:0]}
+        for i, p in enumerate([[0, 0, 0], [6, 0, 0], [0, 4, 0], [6, 4, 0]])
+    ]
     edges = [(0, 1, "traversed"), (2, 3, "proximity")]
     img, T = render_map(nodes, edges, np.zeros((0, 3)), size=600)
     arr = np.asarray(img)
@@ -208,8 +216,14 @@ def test_map_route_is_highlighted():
 
 def test_map_of_many_nodes_keeps_markers_small():
     rng = np.random.default_rng(3)
-    nodes = [{"id": i, "position": [3.0 * (i % 20), 3.0 * (i // 20), 0.0], "points": plane(rng, 0, 1, 0, 1, FLOOR, 0.25)
-              + [3.0 * (i % 20), 3.0 * (i // 20), 0]} for i in range(200)]
+    nodes = [
+        {
+            "id": i,
+            "position": [3.0 * (i % 20), 3.0 * (i // 20), 0.0],
+            "points": plane(rng, 0, 1, 0, 1, FLOOR, 0.25) + [3.0 * (i % 20), 3.0 * (i // 20), 0],
+        }
+        for i in range(200)
+    ]
     img, T = render_map(nodes, [], np.zeros((0, 3)), answers={57: "found"}, size=1600)
     arr = np.asarray(img)
     u, v = T.world_to_pixel(nodes[57]["position"][:2])

@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from datagraph_cli import build_datagraph, load_store
-from datagraph_cli.trajectory import ate_rmse, interpolate_poses, read_tum
+from datagraph_cli.io.trajectory import ate_rmse, interpolate_poses, read_tum
 
-CLI = [sys.executable, "-m", "datagraph_cli.cli"]
+CLI = [sys.executable, "-m", "datagraph_cli"]
 SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
 GT = SAMPLE_LOG.with_name("building_gt.tum")
 SCENE = SAMPLE_LOG.with_name("building_scene.json")
@@ -116,8 +116,16 @@ def test_person_lying_in_corridor_found_at_its_node_from_far_away(built, scene):
     start = 0
     hops = nx.shortest_path_length(store.graph, start, target)
     assert hops >= 3, "the start must be several hops from the person"
-    r = _run("query-near", store.root, "is there a person lying on the floor?", "--node", start,
-             "--stop-on-found", "--json", "--no-cache")
+    r = _run(
+        "query-near",
+        store.root,
+        "is there a person lying on the floor?",
+        "--node",
+        start,
+        "--stop-on-found",
+        "--json",
+        "--no-cache",
+    )
     assert r.returncode == 0, r.stderr
     rows = [json.loads(line) for line in r.stdout.splitlines()]
     assert [row["hop"] for row in rows] == sorted(row["hop"] for row in rows)
@@ -129,7 +137,11 @@ def test_person_lying_in_corridor_found_at_its_node_from_far_away(built, scene):
 
 def _node_inside(store, room):
     lo, hi = np.array(room["min"][:2]), np.array(room["max"][:2])
-    inside = [n for n, rec in store.nodes.items() if ((np.array(rec.position[:2]) > lo) & (np.array(rec.position[:2]) < hi)).all()]
+    inside = [
+        n
+        for n, rec in store.nodes.items()
+        if ((np.array(rec.position[:2]) > lo) & (np.array(rec.position[:2]) < hi)).all()
+    ]
     assert inside, f"no node inside room {room['name']}"
     return inside[0]
 
@@ -160,7 +172,7 @@ def test_gas_cylinder_room_shows_standing_cylinders(built, scene):
 def test_render_map_colours_the_found_node_and_node_views(built, tmp_path):
     from PIL import Image
 
-    from datagraph_cli.render import ANSWER_COLOURS, render_store_map
+    from datagraph_cli.render.views import ANSWER_COLOURS, render_store_map
 
     _, store = built
     answers = tmp_path / "a.jsonl"
@@ -185,8 +197,19 @@ def test_save_views_keeps_what_the_model_saw(built, tmp_path):
 
     _, store = built
     views = tmp_path / "views"
-    r = _run("query-path", store.root, "how high is the ceiling?", "--path", "0,1", "--save-views", views,
-             "--lmm-image-size", 256, "--no-cache", "--json")
+    r = _run(
+        "query-path",
+        store.root,
+        "how high is the ceiling?",
+        "--path",
+        "0,1",
+        "--save-views",
+        views,
+        "--lmm-image-size",
+        256,
+        "--no-cache",
+        "--json",
+    )
     assert r.returncode == 0, r.stderr
     files = sorted(p.name for p in views.iterdir())
     assert files == ["node00000_oblique.png", "node00000_top.png", "node00001_oblique.png", "node00001_top.png"]
@@ -195,7 +218,7 @@ def test_save_views_keeps_what_the_model_saw(built, tmp_path):
 
 
 def test_query_order_on_the_built_store_is_networkx_bfs(built):
-    from datagraph_cli.traverse import plan_near
+    from datagraph_cli.graph.traverse import plan_near
 
     _, store = built
     g = store.graph
@@ -212,7 +235,9 @@ def test_topics_lists_the_sample_log(tmp_path):
     r = _run("topics", SAMPLE_LOG, "--json")
     assert r.returncode == 0
     rows = [json.loads(line) for line in r.stdout.splitlines()]
-    assert rows == [{"topic": "/velodyne_points", "type": "sensor_msgs/msg/PointCloud2", "count": 371, "encoding": "cdr"}]
+    assert rows == [
+        {"topic": "/velodyne_points", "type": "sensor_msgs/msg/PointCloud2", "count": 371, "encoding": "cdr"}
+    ]
 
 
 def test_nodes_keep_rooms_apart_by_ground_truth(built, scene):
@@ -232,8 +257,11 @@ def test_nodes_keep_rooms_apart_by_ground_truth(built, scene):
 
     own = set()
     for nid, rec in store.nodes.items():
-        where = [room_of(gt_xy[i]) for t0, t1 in rec.visits
-                 for i in np.flatnonzero((stamps >= t0 - 1e-6) & (stamps <= t1 + 1e-6))]
+        where = [
+            room_of(gt_xy[i])
+            for t0, t1 in rec.visits
+            for i in np.flatnonzero((stamps >= t0 - 1e-6) & (stamps <= t1 + 1e-6))
+        ]
         assert len(where) == rec.scans
         rooms = {r for r in where if r is not None}
         assert len(rooms) <= 1, f"node {nid} has scans in rooms {sorted(rooms)}"
@@ -255,8 +283,9 @@ def test_overlapped_build_writes_the_same_store(built, tmp_path):
     other = load_store(out)
     assert (res2.nodes, res2.edges, res2.scans_registered) == (result.nodes, result.edges, result.scans_registered)
     a, b = (json.loads((s.root / "graph.json").read_text()) for s in (store, other))
-    assert [(e["source"], e["target"], e["kind"]) for e in a["edges"]] == \
-           [(e["source"], e["target"], e["kind"]) for e in b["edges"]]
+    assert [(e["source"], e["target"], e["kind"]) for e in a["edges"]] == [
+        (e["source"], e["target"], e["kind"]) for e in b["edges"]
+    ]
     for na, nb in zip(a["nodes"], b["nodes"]):
         assert na["scans"] == nb["scans"] and na["visits"] == nb["visits"]
         assert np.allclose(na["position"], nb["position"], atol=1e-3)

@@ -11,7 +11,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.reader import read_ros2_messages
 
-from datagraph_cli.simulate import (
+from datagraph_cli.io.trajectory import ate_rmse, interpolate_poses, read_tum
+from datagraph_cli.sim.simulate import (
     FRAME_ID,
     TOPIC,
     Scene,
@@ -22,14 +23,18 @@ from datagraph_cli.simulate import (
     plan_route,
     simulate_log,
 )
-from datagraph_cli.trajectory import ate_rmse, interpolate_poses, read_tum
 
 SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
 SAMPLE_GT = SAMPLE_LOG.with_name("building_gt.tum")
 SAMPLE_SCENE = SAMPLE_LOG.with_name("building_scene.json")
 VELODYNE_FIELDS = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4), ("time", 18, 7)]
 CLOUD = np.dtype(
-    {"names": ["x", "y", "z", "intensity", "ring", "time"], "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"], "offsets": [0, 4, 8, 12, 16, 18], "itemsize": 22}
+    {
+        "names": ["x", "y", "z", "intensity", "ring", "time"],
+        "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
+        "offsets": [0, 4, 8, 12, 16, 18],
+        "itemsize": 22,
+    }
 )
 
 
@@ -164,7 +169,9 @@ def test_sample_log_layout(sample):
     prev = None
     for stamp, pts, times, cloud, msg, log_time in sample:
         assert msg.header.frame_id == FRAME_ID
-        assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [(n, o, d, 1) for n, o, d in VELODYNE_FIELDS]
+        assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [
+            (n, o, d, 1) for n, o, d in VELODYNE_FIELDS
+        ]
         assert msg.height == 1 and msg.is_dense and not msg.is_bigendian
         assert msg.point_step == 22 and msg.row_step == 22 * msg.width == len(msg.data)
         assert msg.width > 1500
@@ -206,7 +213,9 @@ def test_sample_scene_objects_are_where_the_points_are(sample):
     assert doc["ceiling_z"]["world"] - doc["floor_z"]["world"] == pytest.approx(2.8)
 
     _, gt = read_tum(SAMPLE_GT)
-    cloud = np.concatenate([_register(pts, times, gt[k], gt[k + 1]) for k, (_, pts, times, *_) in enumerate(sample[:-1]) if k % 2 == 0])
+    cloud = np.concatenate(
+        [_register(pts, times, gt[k], gt[k + 1]) for k, (_, pts, times, *_) in enumerate(sample[:-1]) if k % 2 == 0]
+    )
     T_wf = np.array(doc["frames"]["T_world_first_scan"])
     world = cloud @ T_wf[:3, :3].T + T_wf[:3, 3]  # points in the building frame
 
@@ -230,7 +239,9 @@ def test_sample_scene_objects_are_where_the_points_are(sample):
     c, sz = np.array(leaf["world_center"]), np.array(leaf["world_size"])
     stray = mask(lo, hi) & ~mask(c - sz / 2 - 0.1, c + sz / 2 + 0.1)
     assert int(stray.sum()) == 0
-    assert inside(np.array(room["world_min"]) - [0, 0, 0.1], np.array(room["world_max"]) + [0, 0, 0.1]) > 1000  # but walls seen
+    assert (
+        inside(np.array(room["world_min"]) - [0, 0, 0.1], np.array(room["world_max"]) + [0, 0, 0.1]) > 1000
+    )  # but walls seen
 
 
 # ------------------------------------------------------------------------------------------------

@@ -9,18 +9,30 @@ import networkx as nx
 import numpy as np
 import pytest
 
+from datagraph_cli.build.places import FreeSpaceMap, fit_budget, voxel_downsample
 from datagraph_cli.errors import StoreError
-from datagraph_cli.ply import parse_ply, read_ply, write_ply
-from datagraph_cli.segment import FreeSpaceMap, fit_budget, voxel_downsample
-from datagraph_cli.store import FORMAT_VERSION, StoreWriter, load_store
+from datagraph_cli.graph.store import FORMAT_VERSION, StoreWriter, load_store
+from datagraph_cli.io.ply import parse_ply, read_ply, write_ply
 
 
 def _graph(ply="nodes/0.ply", **over):
-    node = {"id": 0, "position": [0, 0, 0], "orientation": [0, 0, 0, 1], "time_range": [0, 1],
-            "scans": 1, "points": 3, "ply": ply}
+    node = {
+        "id": 0,
+        "position": [0, 0, 0],
+        "orientation": [0, 0, 0, 1],
+        "time_range": [0, 1],
+        "scans": 1,
+        "points": 3,
+        "ply": ply,
+    }
     node.update(over)
-    return {"directed": False, "multigraph": False, "graph": {"format_version": FORMAT_VERSION},
-            "nodes": [node], "edges": []}
+    return {
+        "directed": False,
+        "multigraph": False,
+        "graph": {"format_version": FORMAT_VERSION},
+        "nodes": [node],
+        "edges": [],
+    }
 
 
 def _make_store(tmp_path, graph=None, points=None):

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from datagraph_cli.errors import InputError
-from datagraph_cli.trajectory import (
+from datagraph_cli.io.trajectory import (
     align_umeyama,
     ate_rmse,
     interpolate_poses,

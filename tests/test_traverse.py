@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from datagraph_cli.errors import InputError, StoreError
-from datagraph_cli.traverse import (
+from datagraph_cli.graph.traverse import (
     Visit,
     check_node,
     check_path,
@@ -325,7 +325,13 @@ def test_route_visits_tag_each_route():
     G = two_route_graph()
     visits = route_visits(G, k_routes(G, 0, 5, 2))
     assert [(v.route, v.step, v.node) for v in visits] == [
-        (0, 0, 0), (0, 1, 1), (0, 2, 2), (0, 3, 5),
-        (1, 0, 0), (1, 1, 3), (1, 2, 4), (1, 3, 5),
+        (0, 0, 0),
+        (0, 1, 1),
+        (0, 2, 2),
+        (0, 3, 5),
+        (1, 0, 0),
+        (1, 1, 3),
+        (1, 2, 4),
+        (1, 3, 5),
     ]
     assert visits[-1].distance_m == 12.0

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-
-from robust_helpers import BUILD_OPTS, CLI, HERE, TOPIC, assert_error, clean_env, drive, hall_scan, leftovers, run_cli, write_ros2_mcap  # noqa: F401
+from robust_helpers import (
+    BUILD_OPTS,
+    TOPIC,
+    drive,
+    run_cli,
+    write_ros2_mcap,
+)  # noqa: F401
 
 
 @pytest.fixture(scope="session")

@@ -30,7 +30,7 @@ class Server(ThreadingHTTPServer):
     def url(self) -> str:
         return f"http://127.0.0.1:{self.server_address[1]}/v1"
 
-    def __enter__(self) -> "Server":
+    def __enter__(self) -> Server:
         self._thread.start()
         return self
 
@@ -71,9 +71,13 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _ok(self, node: str) -> None:
         reply = {"answer": f"no table here (node {node})", "found": False}
-        data = {"id": "x", "object": "chat.completion",
-                "choices": [{"index": 0, "message": {"role": "assistant", "content": json.dumps(reply)},
-                             "finish_reason": "stop"}]}
+        data = {
+            "id": "x",
+            "object": "chat.completion",
+            "choices": [
+                {"index": 0, "message": {"role": "assistant", "content": json.dumps(reply)}, "finish_reason": "stop"}
+            ],
+        }
         self._send(200, json.dumps(data).encode())
 
     def do_POST(self) -> None:
@@ -93,8 +97,15 @@ class _Handler(BaseHTTPRequestHandler):
         except (ValueError, KeyError, IndexError, TypeError):
             pass
         with srv.lock:
-            srv.requests.append({"auth": self.headers.get("Authorization"), "path": self.path,
-                                 "action": action, "node": node, "images": images})
+            srv.requests.append(
+                {
+                    "auth": self.headers.get("Authorization"),
+                    "path": self.path,
+                    "action": action,
+                    "node": node,
+                    "images": images,
+                }
+            )
         if action == "ok":
             self._ok(node)
         elif action == "die":  # the server process dies mid-request: no reply, nothing listening

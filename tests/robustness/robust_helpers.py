@@ -9,20 +9,18 @@ Logs are written with the real mcap / rosbags writers (tests/logwriters.py).
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))  # logwriters
 
-from logwriters import write_ros2_mcap  # noqa: E402
+from logwriters import write_ros2_mcap  # noqa: E402,F401 - re-exported to the robustness tests
 
-CLI = [sys.executable, "-m", "datagraph_cli.cli"]
+CLI = [sys.executable, "-m", "datagraph_cli"]
 TOPIC = "/lidar/points"
 STAMP0 = 1_700_000_000_000_000_000
 PERIOD_S = 0.1
@@ -60,8 +58,9 @@ def _cast(origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     return best
 
 
-def hall_scan(x: float, y: float = 0.0, yaw: float = 0.0, *, seed: int = 0, columns: int = 360,
-              beams: int = 16) -> tuple[np.ndarray, np.ndarray]:
+def hall_scan(
+    x: float, y: float = 0.0, yaw: float = 0.0, *, seed: int = 0, columns: int = 360, beams: int = 16
+) -> tuple[np.ndarray, np.ndarray]:
     """One scan from sensor position (x, y, 0) with heading yaw: points in the sensor frame, times 0..0.1 s."""
     rng = np.random.default_rng(seed)
     phase = rng.uniform(0, 2 * np.pi / columns)
@@ -90,18 +89,28 @@ def drive(n: int = 40, step: float = 0.4, seed: int = 0) -> list[tuple[int, np.n
     return out
 
 
-def run_cli(*args, env: dict | None = None, timeout: float = 120, cwd: Path | None = None,
-            width: int | None = None) -> subprocess.CompletedProcess:
+def run_cli(
+    *args, env: dict | None = None, timeout: float = 120, cwd: Path | None = None, width: int | None = None
+) -> subprocess.CompletedProcess:
     """The real CLI in a subprocess, with no LMM settings leaking in from the environment."""
-    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=timeout,
-                          env=clean_env(env, width=width), cwd=cwd)
+    return subprocess.run(
+        [*CLI, *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=clean_env(env, width=width),
+        cwd=cwd,
+    )
 
 
 def clean_env(extra: dict | None = None, *, width: int | None = None) -> dict:
     """The environment without LMM settings or proxies. ``width`` sets COLUMNS; None leaves rich at
     its non-terminal default of 80 columns, so every test also checks that messages are not wrapped."""
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("DATAGRAPH_", "OPENAI_")) and k.upper() not in ("HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith(("DATAGRAPH_", "OPENAI_")) and k.upper() not in ("HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY")
+    }
     env.pop("COLUMNS", None)
     if width is not None:
         env["COLUMNS"] = str(width)
@@ -125,5 +134,3 @@ def assert_error(proc: subprocess.CompletedProcess, code: int, *words: str) -> s
 def leftovers(folder: Path) -> list[str]:
     """Temporary build folders (``.NAME.tmp-PID``, ``.NAME.old-PID``) left in ``folder``."""
     return sorted(p.name for p in folder.iterdir() if ".tmp-" in p.name or ".old-" in p.name)
-
-

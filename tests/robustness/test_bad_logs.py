@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
-
 from robust_helpers import assert_error, leftovers, run_cli
 
 EXPECTED = "expected a ROS 2/ROS 1 .mcap"

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import json
 
+import logwriters
 import numpy as np
 import pytest
-
-import logwriters
-from robust_helpers import BUILD_OPTS, TOPIC, assert_error, drive, leftovers, run_cli
 from logwriters import write_ros2_mcap
+from robust_helpers import BUILD_OPTS, TOPIC, assert_error, drive, leftovers, run_cli
 
 N = 30
 

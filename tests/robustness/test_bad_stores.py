@@ -8,11 +8,10 @@ from __future__ import annotations
 import json
 import os
 
-import pytest
-
 from robust_helpers import assert_error, run_cli
-from datagraph_cli.ply import write_ply
-from datagraph_cli.store import MAX_GRAPH_BYTES
+
+from datagraph_cli.graph.store import MAX_GRAPH_BYTES
+from datagraph_cli.io.ply import write_ply
 
 Q = "is there a table?"
 

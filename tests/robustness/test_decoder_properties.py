@@ -15,7 +15,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from datagraph_cli.pointcloud2 import PointCloud2Error, decode_pointcloud2
+from datagraph_cli.io.pointcloud2 import PointCloud2Error, decode_pointcloud2
 
 U32 = st.one_of(st.integers(0, 64), st.integers(0, 2**32 - 1))
 NAMES = st.sampled_from(["x", "y", "z", "t", "time", "timestamp", "intensity", ""])
@@ -23,16 +23,37 @@ NAMES = st.sampled_from(["x", "y", "z", "t", "time", "timestamp", "intensity", "
 
 @st.composite
 def hostile(draw):
-    fields = draw(st.lists(st.builds(lambda n, o, d, c: NS(name=n, offset=o, datatype=d, count=c),
-                                     NAMES, U32, st.integers(0, 255), U32), max_size=7))
+    fields = draw(
+        st.lists(
+            st.builds(
+                lambda n, o, d, c: NS(name=n, offset=o, datatype=d, count=c), NAMES, U32, st.integers(0, 255), U32
+            ),
+            max_size=7,
+        )
+    )
     if draw(st.booleans()):  # usually give it x/y/z so the decoder gets past the first check
-        fields += [NS(name=a, offset=draw(st.integers(0, 40)), datatype=draw(st.sampled_from([1, 2, 3, 4, 5, 6, 7, 8, 9])),
-                      count=draw(st.integers(0, 3))) for a in "xyz"]
+        fields += [
+            NS(
+                name=a,
+                offset=draw(st.integers(0, 40)),
+                datatype=draw(st.sampled_from([1, 2, 3, 4, 5, 6, 7, 8, 9])),
+                count=draw(st.integers(0, 3)),
+            )
+            for a in "xyz"
+        ]
     height, width = draw(U32), draw(U32)
     data = draw(st.binary(max_size=600))
-    return NS(header=NS(stamp=NS(sec=1_700_000_000, nanosec=0), frame_id="f"), height=height, width=width,
-              fields=fields, is_bigendian=draw(st.booleans()), point_step=draw(U32), row_step=draw(U32),
-              data=data, is_dense=False)
+    return NS(
+        header=NS(stamp=NS(sec=1_700_000_000, nanosec=0), frame_id="f"),
+        height=height,
+        width=width,
+        fields=fields,
+        is_bigendian=draw(st.booleans()),
+        point_step=draw(U32),
+        row_step=draw(U32),
+        data=data,
+        is_dense=False,
+    )
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])

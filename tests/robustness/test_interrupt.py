@@ -7,9 +7,8 @@ import subprocess
 import time
 
 import pytest
-
-from robust_helpers import BUILD_OPTS, CLI, TOPIC, clean_env, drive
 from logwriters import write_ros2_mcap
+from robust_helpers import BUILD_OPTS, CLI, TOPIC, clean_env, drive
 
 
 @pytest.fixture(scope="module")
@@ -31,9 +30,15 @@ def _wait_for(pred, proc, limit_s=60.0):
 def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
     out = tmp_path / "long.datagraph"
     opts = [o for o in BUILD_OPTS if o != "-q"]
-    proc = subprocess.Popen([*CLI, "build", str(long_log), "-o", str(out), *opts],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env())
+    proc = subprocess.Popen(
+        [*CLI, "build", str(long_log), "-o", str(out), *opts],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=clean_env(),
+    )
     try:
+
         def mid_way():  # the temporary folder exists and the first node cloud is written
             tmps = [p for p in tmp_path.iterdir() if p.name.startswith(".long.datagraph.tmp-")]
             return bool(tmps) and any((tmps[0] / "nodes").glob("*.ply"))

@@ -9,19 +9,38 @@ from __future__ import annotations
 import json
 import socket
 
-import pytest
-
-from robust_helpers import assert_error, run_cli
 from lmm_server import FAKE_KEY, Server, closed_port
+from robust_helpers import assert_error, run_cli
 
 Q = "is there a table?"
 ENV = {"DATAGRAPH_API_KEY": FAKE_KEY}
 
 
 def _ask(store, url, *extra, timeout="2", retries="1"):
-    return run_cli("query-near", store, Q, "--node", "0", "--json", "--lmm", "openai", "--lmm-url", url,
-                   "--model", "m", "--lmm-timeout", timeout, "--lmm-retries", retries, "--concurrency", "1",
-                   "--lmm-image-size", "64", *extra, env=ENV)
+    return run_cli(
+        "query-near",
+        store,
+        Q,
+        "--node",
+        "0",
+        "--json",
+        "--lmm",
+        "openai",
+        "--lmm-url",
+        url,
+        "--model",
+        "m",
+        "--lmm-timeout",
+        timeout,
+        "--lmm-retries",
+        retries,
+        "--concurrency",
+        "1",
+        "--lmm-image-size",
+        "64",
+        *extra,
+        env=ENV,
+    )
 
 
 def _rows(proc):
@@ -99,8 +118,9 @@ def test_dns_failure(small_copy):
 
 
 def test_timeout(small_copy):
-    _fault_then_heal(small_copy, ["slow"], "did not answer within 0.5 s", "--lmm-timeout",
-                     timeout="0.5", requests=3, heal=True)
+    _fault_then_heal(
+        small_copy, ["slow"], "did not answer within 0.5 s", "--lmm-timeout", timeout="0.5", requests=3, heal=True
+    )
 
 
 def test_http_401(small_copy):
@@ -108,13 +128,13 @@ def test_http_401(small_copy):
 
 
 def test_http_429_retried_then_given_up(small_copy):
-    _fault_then_heal(small_copy, ["429"] * 3, "still failing after 3 attempts", "429", "rate",
-                     retries="2", requests=2 + 3, heal=True)
+    _fault_then_heal(
+        small_copy, ["429"] * 3, "still failing after 3 attempts", "429", "rate", retries="2", requests=2 + 3, heal=True
+    )
 
 
 def test_http_503_retried_then_given_up(small_copy):
-    _fault_then_heal(small_copy, ["503"] * 2, "still failing after 2 attempts", "503",
-                     retries="1", requests=2 + 2)
+    _fault_then_heal(small_copy, ["503"] * 2, "still failing after 2 attempts", "503", retries="1", requests=2 + 2)
 
 
 def test_http_500_once_is_retried_and_succeeds(small_copy):
@@ -129,8 +149,9 @@ def test_http_500_once_is_retried_and_succeeds(small_copy):
 
 
 def test_connection_reset_retried_then_given_up(small_copy):
-    _fault_then_heal(small_copy, ["reset"] * 2, "still failing after 2 attempts", "connection broken",
-                     retries="1", requests=2 + 2)
+    _fault_then_heal(
+        small_copy, ["reset"] * 2, "still failing after 2 attempts", "connection broken", retries="1", requests=2 + 2
+    )
 
 
 def test_reply_not_json(small_copy):
@@ -144,9 +165,27 @@ def test_reply_without_choices(small_copy):
 def test_query_path_keeps_answers_before_the_fault(small_copy):
     with Server() as srv:
         srv.script = ["ok", "401"]
-        proc = run_cli("query-path", small_copy, Q, "--path", "0,1,2", "--json", "--lmm", "openai",
-                       "--lmm-url", srv.url, "--model", "m", "--lmm-retries", "0", "--concurrency", "1",
-                       "--lmm-image-size", "64", env=ENV)
+        proc = run_cli(
+            "query-path",
+            small_copy,
+            Q,
+            "--path",
+            "0,1,2",
+            "--json",
+            "--lmm",
+            "openai",
+            "--lmm-url",
+            srv.url,
+            "--model",
+            "m",
+            "--lmm-retries",
+            "0",
+            "--concurrency",
+            "1",
+            "--lmm-image-size",
+            "64",
+            env=ENV,
+        )
     assert_error(proc, 3, "HTTP 401")
     rows = _rows(proc)
     assert [r["node"] for r in rows if "node" in r] == [0]
@@ -161,8 +200,15 @@ def test_query_path_keeps_answers_before_the_fault(small_copy):
 def test_no_lmm_settings_means_no_request_even_with_openai_env(small_copy):
     """OPENAI_BASE_URL / OPENAI_API_KEY (the openai SDK's variables) must not turn a query remote."""
     with Server() as srv:
-        proc = run_cli("query-near", small_copy, Q, "--node", "0", "--json",
-                       env={"OPENAI_BASE_URL": srv.url, "OPENAI_API_KEY": FAKE_KEY, "DATAGRAPH_MODEL": "m"})
+        proc = run_cli(
+            "query-near",
+            small_copy,
+            Q,
+            "--node",
+            "0",
+            "--json",
+            env={"OPENAI_BASE_URL": srv.url, "OPENAI_API_KEY": FAKE_KEY, "DATAGRAPH_MODEL": "m"},
+        )
         got = list(srv.requests)
     assert proc.returncode == 0, proc.stderr
     assert got == []
@@ -174,7 +220,7 @@ def test_no_lmm_settings_means_no_request_even_with_openai_env(small_copy):
 def test_builtin_backend_opens_no_network_socket(small_copy, monkeypatch):
     from typer.testing import CliRunner
 
-    from datagraph_cli.cli import app
+    from datagraph_cli.cli.app import app
 
     attempts = []
     real_connect = socket.socket.connect

@@ -6,9 +6,9 @@ into several lines: scripts grep for ``error:`` / ``warning:`` lines.
 
 from __future__ import annotations
 
-from robust_helpers import BUILD_OPTS, TOPIC, assert_error, run_cli
 from lmm_server import closed_port
 from logwriters import write_ros2_mcap
+from robust_helpers import BUILD_OPTS, TOPIC, assert_error, run_cli
 
 
 def test_long_error_line_is_not_wrapped(tmp_path):
@@ -29,8 +29,23 @@ def test_build_warning_is_one_line(tmp_path, hall_scans):
 
 
 def test_lmm_error_is_one_line(small_copy):
-    proc = run_cli("query-near", small_copy, "q?", "--node", "0", "--json", "--lmm", "openai", "--lmm-url",
-                   f"http://127.0.0.1:{closed_port()}/v1", "--model", "m", "--concurrency", "1", width=None)
+    proc = run_cli(
+        "query-near",
+        small_copy,
+        "q?",
+        "--node",
+        "0",
+        "--json",
+        "--lmm",
+        "openai",
+        "--lmm-url",
+        f"http://127.0.0.1:{closed_port()}/v1",
+        "--model",
+        "m",
+        "--concurrency",
+        "1",
+        width=None,
+    )
     assert proc.returncode == 3
     lines = proc.stderr.strip().splitlines()
     assert lines[0].startswith("error:") and "connection refused" in lines[0]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 import re
 
-from robust_helpers import BUILD_OPTS, TOPIC, assert_error, leftovers, run_cli
 from logwriters import write_ros1_bag, write_ros2_mcap
+from robust_helpers import BUILD_OPTS, TOPIC, assert_error, leftovers, run_cli
 
 
 def _cut(src, dst, fraction):

@@ -32,8 +32,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from .errors import StoreError
-from .types import Answer
+from datagraph_cli.errors import StoreError
+from datagraph_cli.types import Answer
 
 log = logging.getLogger(__name__)
 
@@ -98,11 +98,15 @@ class AnswerCache:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         if self.path.is_dir():
-            raise StoreError(f"answer cache path {self.path} is a directory: pass a file path (e.g. {self.path}/answers.sqlite)")
+            raise StoreError(
+                f"answer cache path {self.path} is a directory: pass a file path (e.g. {self.path}/answers.sqlite)"
+            )
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise StoreError(f"cannot create the cache folder {self.path.parent} ({exc.strerror}): pick a writable path") from None
+            raise StoreError(
+                f"cannot create the cache folder {self.path.parent} ({exc.strerror}): pick a writable path"
+            ) from None
         self._lock = threading.Lock()
         self._conn = self._open()
 
@@ -140,12 +144,16 @@ class AnswerCache:
             raise
         except sqlite3.OperationalError as exc:
             if "readonly" in str(exc) or "unable to open" in str(exc):
-                raise StoreError(f"cannot open the answer cache {self.path} ({exc}): pick a writable --cache path") from None
+                raise StoreError(
+                    f"cannot open the answer cache {self.path} ({exc}): pick a writable --cache path"
+                ) from None
             corrupt = exc
         except sqlite3.DatabaseError as exc:  # "file is not a database", "database disk image is malformed"
             corrupt = exc
         aside = self.path.with_name(f"{self.path.name}.corrupt-{int(time.time())}")
-        log.warning("answer cache %s is unreadable (%s); moved it to %s and starting a new one", self.path, corrupt, aside)
+        log.warning(
+            "answer cache %s is unreadable (%s); moved it to %s and starting a new one", self.path, corrupt, aside
+        )
         try:
             self.path.replace(aside)
             for suffix in ("-wal", "-shm"):
@@ -159,7 +167,9 @@ class AnswerCache:
         try:
             return self._connect()
         except sqlite3.DatabaseError as exc:
-            raise StoreError(f"cannot create a new answer cache at {self.path} ({exc}): pick another --cache path") from None
+            raise StoreError(
+                f"cannot create a new answer cache at {self.path} ({exc}): pick another --cache path"
+            ) from None
 
     def close(self) -> None:
         with self._lock:
@@ -248,12 +258,10 @@ class AnswerCache:
     def stats(self) -> dict[str, Any]:
         """Entries, file size, entries per backend/model, oldest and newest creation times (unix s)."""
         n, oldest, newest = self._run("SELECT count(*), min(created), max(created) FROM answers", (), "one")
-        per = self._run("SELECT backend, model, count(*) FROM answers GROUP BY backend, model ORDER BY 3 DESC", (), "all")
-        size = sum(
-            p.stat().st_size
-            for p in (self.path, self.path.with_name(self.path.name + "-wal"))
-            if p.exists()
+        per = self._run(
+            "SELECT backend, model, count(*) FROM answers GROUP BY backend, model ORDER BY 3 DESC", (), "all"
         )
+        size = sum(p.stat().st_size for p in (self.path, self.path.with_name(self.path.name + "-wal")) if p.exists())
         return {
             "path": str(self.path),
             "entries": n,

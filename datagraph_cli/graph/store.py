@@ -27,9 +27,9 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from .errors import StoreError
-from .ply import parse_ply
-from .types import NodeSnapshot
+from datagraph_cli.errors import StoreError
+from datagraph_cli.io.ply import parse_ply
+from datagraph_cli.types import NodeSnapshot
 
 FORMAT_VERSION = 1
 GRAPH_FILE = "graph.json"
@@ -139,7 +139,7 @@ class Store:
     def node_path(self, node_id: int) -> Path:
         """The node's PLY path, refused when it resolves (e.g. through a symlink) outside the store."""
         rec = self.nodes[node_id]
-        path = (self.root / rec.ply)
+        path = self.root / rec.ply
         real, root = path.resolve(), self.root.resolve()
         if root != real and root not in real.parents:
             raise StoreError(f"node {node_id}: ply path {rec.ply!r} resolves outside the store ({real}); refused")
@@ -154,7 +154,9 @@ class Store:
                 raise StoreError(f"node {node_id}: {path.name} is {size} bytes, over the {MAX_PLY_BYTES} limit")
             data = path.read_bytes()
         except FileNotFoundError:
-            raise StoreError(f"node {node_id}: its cloud {self.nodes[node_id].ply} is missing; rebuild the store") from None
+            raise StoreError(
+                f"node {node_id}: its cloud {self.nodes[node_id].ply} is missing; rebuild the store"
+            ) from None
         except OSError as exc:
             raise StoreError(f"node {node_id}: cannot read {self.nodes[node_id].ply}: {exc.strerror or exc}") from None
         return parse_ply(data, f"node {node_id} ({self.nodes[node_id].ply})"), hashlib.sha256(data).hexdigest()
@@ -168,15 +170,21 @@ class Store:
             orientation=np.array(rec.orientation),
             points=points,
             content_hash=digest,
-            extra={"neighbours": sorted(self.neighbours[node_id]), "scans": rec.scans,
-                   "nearby_nodes": self.nearby_nodes(node_id)},
+            extra={
+                "neighbours": sorted(self.neighbours[node_id]),
+                "scans": rec.scans,
+                "nearby_nodes": self.nearby_nodes(node_id),
+            },
         )
 
     def nearby_nodes(self, node_id: int, radius: float = 12.0) -> dict[int, list[float]]:
         """Other nodes within ``radius`` m (horizontal) of this one: their snapshots overlap this one's."""
         here = np.array(self.nodes[node_id].position[:2])
-        return {nid: list(rec.position) for nid, rec in self.nodes.items()
-                if nid != node_id and float(np.linalg.norm(np.array(rec.position[:2]) - here)) <= radius}
+        return {
+            nid: list(rec.position)
+            for nid, rec in self.nodes.items()
+            if nid != node_id and float(np.linalg.norm(np.array(rec.position[:2]) - here)) <= radius
+        }
 
     def check_node(self, node_id: int) -> None:
         if node_id not in self.nodes:
@@ -218,7 +226,9 @@ def load_store(path: str | os.PathLike) -> Store:
         raise StoreError(f"{root} is a file, not a store folder; build one with: datagraph build LOG -o STORE")
     gfile = root / GRAPH_FILE
     if not gfile.is_file():
-        raise StoreError(f"{root} is not a datagraph store: {GRAPH_FILE} is missing; build one with: datagraph build LOG -o {root}")
+        raise StoreError(
+            f"{root} is not a datagraph store: {GRAPH_FILE} is missing; build one with: datagraph build LOG -o {root}"
+        )
     size = gfile.stat().st_size
     if size > MAX_GRAPH_BYTES:
         raise StoreError(f"{gfile} is {size} bytes, over the {MAX_GRAPH_BYTES} byte limit; refused")
@@ -232,14 +242,18 @@ def load_store(path: str | os.PathLike) -> Store:
         raise StoreError(f"{gfile} is not a datagraph (top level is not an object); rebuild the store")
     version = (raw.get("graph") or {}).get("format_version") if isinstance(raw.get("graph"), dict) else None
     if isinstance(version, int) and version > FORMAT_VERSION:
-        raise StoreError(f"{root} was written in store format {version}, newer than this datagraph reads "
-                         f"({FORMAT_VERSION}); upgrade datagraph")
+        raise StoreError(
+            f"{root} was written in store format {version}, newer than this datagraph reads "
+            f"({FORMAT_VERSION}); upgrade datagraph"
+        )
     try:
         data = GraphFile.model_validate(raw)
     except ValidationError as exc:
         err = exc.errors()[0]
         where = ".".join(str(x) for x in err["loc"])
-        raise StoreError(f"{gfile} fails the store schema at {where}: {err['msg']} ({exc.error_count()} problem(s)); rebuild the store") from None
+        raise StoreError(
+            f"{gfile} fails the store schema at {where}: {err['msg']} ({exc.error_count()} problem(s)); rebuild the store"
+        ) from None
     ids = [n.id for n in data.nodes]
     if len(set(ids)) != len(ids):
         raise StoreError(f"{gfile} lists a node id twice; the store is corrupt, rebuild it")
@@ -258,7 +272,9 @@ class StoreWriter:
         if self.target.exists() and not force:
             raise StoreError(f"{self.target} already exists; pass --force to replace it or -o to choose another folder")
         if self.target.exists() and not (self.target / GRAPH_FILE).exists() and any(self.target.iterdir()):
-            raise StoreError(f"{self.target} exists and is not a datagraph store; refusing to replace it, choose another -o")
+            raise StoreError(
+                f"{self.target} exists and is not a datagraph store; refusing to replace it, choose another -o"
+            )
         self.target.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = self.target.parent / f".{self.target.name}.tmp-{os.getpid()}"
         if self.tmp.exists():
@@ -287,7 +303,7 @@ class StoreWriter:
     def abort(self) -> None:
         shutil.rmtree(self.tmp, ignore_errors=True)
 
-    def __enter__(self) -> "StoreWriter":
+    def __enter__(self) -> StoreWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:

@@ -12,12 +12,25 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import StoreError
+from datagraph_cli.errors import StoreError
 
 _TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 _MAX_HEADER = 64 * 1024
 
@@ -77,6 +90,8 @@ def parse_ply(data: bytes, name: str = "<bytes>") -> np.ndarray:
         raise StoreError(f"PLY file {name} has no x/y/z vertex properties")
     body = end + len(b"end_header\n")
     if len(data) - body < count * dtype.itemsize:
-        raise StoreError(f"PLY file {name} is truncated ({len(data) - body} of {count * dtype.itemsize} bytes); rebuild the store")
+        raise StoreError(
+            f"PLY file {name} is truncated ({len(data) - body} of {count * dtype.itemsize} bytes); rebuild the store"
+        )
     verts = np.frombuffer(data, dtype=dtype, count=count, offset=body)
     return np.column_stack([verts["x"], verts["y"], verts["z"]]).astype(np.float64)

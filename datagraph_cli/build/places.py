@@ -24,32 +24,56 @@ import numpy as np
 from kiss_icp.pybind import kiss_icp_pybind
 from pydantic import BaseModel, Field
 
-from .ply import read_ply, write_ply
+from datagraph_cli.io.ply import read_ply, write_ply
 
 
 class SegmentConfig(BaseModel):
     """How the trajectory is cut into places."""
 
-    node_spacing: float = Field(3.0, gt=0, description="a new node when the robot is farther than this (m) from every node it can see")
-    snapshot_radius: float = Field(5.0, gt=0, description="a node keeps points within this horizontal distance (m) of the robot while it was there")
+    node_spacing: float = Field(
+        3.0, gt=0, description="a new node when the robot is farther than this (m) from every node it can see"
+    )
+    snapshot_radius: float = Field(
+        5.0, gt=0, description="a node keeps points within this horizontal distance (m) of the robot while it was there"
+    )
     node_voxel: float = Field(0.05, gt=0, description="voxel size (m) of the node snapshot")
-    max_points_per_node: int = Field(40000, ge=1000, description="point budget of one node's PLY (coarser voxels when exceeded)")
-    proximity_radius: float | None = Field(None, description="max length (m) of a proximity edge; default 1.5 x node_spacing")
-    robot_radius: float = Field(0.25, gt=0, description="half the robot's width (m): proximity edges need this much clearance")
-    robot_height: float = Field(1.2, gt=0, description="obstacles are points from 0.15 m above the floor up to this height (m)")
+    max_points_per_node: int = Field(
+        40000, ge=1000, description="point budget of one node's PLY (coarser voxels when exceeded)"
+    )
+    proximity_radius: float | None = Field(
+        None, description="max length (m) of a proximity edge; default 1.5 x node_spacing"
+    )
+    robot_radius: float = Field(
+        0.25, gt=0, description="half the robot's width (m): proximity edges need this much clearance"
+    )
+    robot_height: float = Field(
+        1.2, gt=0, description="obstacles are points from 0.15 m above the floor up to this height (m)"
+    )
     grid_cell: float = Field(0.1, gt=0, description="cell size (m) of the 2D free-space map")
-    keyframe_distance: float = Field(0.2, ge=0, description="a scan adds points once the robot moved this far (m) since the last one that did")
+    keyframe_distance: float = Field(
+        0.2, ge=0, description="a scan adds points once the robot moved this far (m) since the last one that did"
+    )
     keyframe_angle: float = Field(8.0, ge=0, description="... or turned this much (degrees)")
-    saturated_keyframe_factor: float = Field(2.5, ge=1, description="keyframe spacing factor in a place that already "
-                                             "holds 4x its point budget (dense lidars: the budget coarsens it anyway)")
+    saturated_keyframe_factor: float = Field(
+        2.5,
+        ge=1,
+        description="keyframe spacing factor in a place that already "
+        "holds 4x its point budget (dense lidars: the budget coarsens it anyway)",
+    )
     # Measured on the 200-room log against its ground truth (scan positions in the scene's rooms):
     # every 0.5 m instead of every keyframe keeps a third fewer obstacle cells (a cell counts once two
     # updates saw it), yet no node gains scans deep inside two rooms (6 door-facing pairs either way),
     # no proximity edge joins two rooms, 42 instead of 39 of the 44 visited rooms get a node of their
     # own and the corridor breaks into 211 instead of 300 nodes (stray cells block fewer sight lines).
-    map_keyframe_distance: float = Field(0.5, ge=0, description="a keyframe also updates the free-space map once the "
-                                         "robot moved this far (m) since the last update (0: every keyframe)")
-    map_keyframe_angle: float = Field(30.0, ge=0, description="... or turned this much (degrees; matters for a lidar that does not see all around)")
+    map_keyframe_distance: float = Field(
+        0.5,
+        ge=0,
+        description="a keyframe also updates the free-space map once the "
+        "robot moved this far (m) since the last update (0: every keyframe)",
+    )
+    map_keyframe_angle: float = Field(
+        30.0, ge=0, description="... or turned this much (degrees; matters for a lidar that does not see all around)"
+    )
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -163,8 +187,9 @@ class FreeSpaceMap:
         ix, iy = math.floor(float(xy[0]) / self.cell), math.floor(float(xy[1]) / self.cell)
         self.floor.add(self._key(ix, iy))
 
-    def segment_clear(self, a: np.ndarray, b: np.ndarray, radius: float, need_floor: float = 0.0,
-                      skip_ends: float = 0.0) -> bool:
+    def segment_clear(
+        self, a: np.ndarray, b: np.ndarray, radius: float, need_floor: float = 0.0, skip_ends: float = 0.0
+    ) -> bool:
         """True when a disc of ``radius`` can slide from a to b without touching an obstacle cell and at
         least ``need_floor`` of the way lies over observed floor. ``skip_ends`` metres at either end are
         not checked (robot positions: known free, but maybe a few cm from a door jamb)."""
@@ -187,8 +212,12 @@ class FreeSpaceMap:
             return True
         samples = a + (b - a) * np.linspace(f0, 1.0 - f0, n)[:, None]
         r = int(math.ceil(radius / self.cell))
-        offs = [(dx, dy) for dx in range(-r, r + 1) for dy in range(-r, r + 1)
-                if (dx * dx + dy * dy) * self.cell**2 <= radius**2]
+        offs = [
+            (dx, dy)
+            for dx in range(-r, r + 1)
+            for dy in range(-r, r + 1)
+            if (dx * dx + dy * dy) * self.cell**2 <= radius**2
+        ]
         centre = np.floor(samples / self.cell).astype(np.int64)
         for dx, dy in offs:
             keys = self._key(centre[:, 0] + dx, centre[:, 1] + dy)
@@ -316,8 +345,9 @@ class Segmenter:
         d2 = (world[:, 0] - pos[0]) ** 2 + (world[:, 1] - pos[1]) ** 2
         world = np.compress(d2 <= reach * reach, world, axis=0)  # the rows world[mask] picks, 3-5x faster
         # The free-space map: every 0.5 m by default (see SegmentConfig.map_keyframe_distance).
-        update_map = entered or self._moved(self._last_map, pose, self.config.map_keyframe_distance,
-                                            self.config.map_keyframe_angle)
+        update_map = entered or self._moved(
+            self._last_map, pose, self.config.map_keyframe_distance, self.config.map_keyframe_angle
+        )
         if len(world) > self.THIN_AT:
             # A dense scan is thinned to the node voxel at once: the cloud keeps these same points (one
             # per voxel, the first seen), held and flushed at a third of the size, and the map's 10 cm
@@ -328,8 +358,9 @@ class Segmenter:
             self.map.add_scan(world, pos)
         # What the robot saw around itself while in this place (a room walked through is covered whole).
         if self.config.snapshot_radius < reach:
-            world = np.compress(np.hypot(world[:, 0] - pos[0], world[:, 1] - pos[1]) <= self.config.snapshot_radius,
-                                world, axis=0)
+            world = np.compress(
+                np.hypot(world[:, 0] - pos[0], world[:, 1] - pos[1]) <= self.config.snapshot_radius, world, axis=0
+            )
         place.chunks.append(world)
         place.pending += len(world)
         if place.pending > 8 * self.config.max_points_per_node:  # a long stay: thin what is held
@@ -363,7 +394,7 @@ class Segmenter:
             edges.append((u, v, float(np.linalg.norm(final[u] - final[v])), "traversed"))
         reach = self.config.proximity_radius or 1.5 * self.config.node_spacing
         for u in range(len(self.places)):
-            d = np.linalg.norm(final[u + 1:] - final[u], axis=1)
+            d = np.linalg.norm(final[u + 1 :] - final[u], axis=1)
             for j in np.nonzero(d <= reach)[0]:
                 v = u + 1 + int(j)
                 if (u, v) in self.traversed:

@@ -14,15 +14,15 @@ validates, and turns bad ids into one-line InputErrors.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from itertools import islice
-from typing import Iterable, Literal, Sequence
+from typing import Literal
 
-from .errors import InputError, StoreError
-from .types import Visit
+import networkx as nx
 
-# networkx is imported inside the functions that search: importing it costs ~0.1 s, and a near query
-# asks its start node before the search has run (see ask.query_near).
+from datagraph_cli.errors import InputError, StoreError
+from datagraph_cli.types import Visit
 
 WEIGHT = "distance_m"
 # Travel distances are sums of floats; two that agree to a micrometre count as a tie.
@@ -103,7 +103,9 @@ def check_node(G: nx.Graph, node: object) -> int:
             raise InputError(f"node id {node!r} is not an integer; give a node id such as 0")
         node = as_int
     if G.number_of_nodes() == 0:
-        raise InputError(f"node {node} does not exist: the graph has no nodes; rebuild the store from a log with more data")
+        raise InputError(
+            f"node {node} does not exist: the graph has no nodes; rebuild the store from a log with more data"
+        )
     if node not in G:
         near = ", ".join(map(str, _nearest_ids(G, node)))
         raise InputError(
@@ -126,16 +128,13 @@ def _weight(u: int, v: int, data: dict) -> float:
     try:
         w = float(data[WEIGHT])
     except (KeyError, TypeError, ValueError):
-        raise StoreError(
-            f"edge {u}-{v} has no valid {WEIGHT}; rebuild the store (datagraph build)"
-        ) from None
+        raise StoreError(f"edge {u}-{v} has no valid {WEIGHT}; rebuild the store (datagraph build)") from None
     if not math.isfinite(w) or w < 0:
         raise StoreError(f"edge {u}-{v} has {WEIGHT}={w}; rebuild the store (datagraph build)")
     return w
 
 
 def _component_summary(G: nx.Graph, node: int) -> str:
-    import networkx as nx
 
     comp = nx.node_connected_component(G, node)
     return f"{node} is in a part of {len(comp)} node{'s' if len(comp) != 1 else ''} ({format_ids(comp, 4)})"
@@ -172,7 +171,6 @@ def plan_near(
     (shortest, along edges) is at most this many metres; max_nodes: keep the first N after ordering.
     The start itself is always visit 0 (hop 0, distance 0).
     """
-    import networkx as nx
 
     start = check_node(G, start)
     check_near_options(order, max_nodes, max_hops, radius)
@@ -187,8 +185,7 @@ def plan_near(
     keep = [
         v
         for v in hops
-        if (max_hops is None or hops[v] <= max_hops)
-        and (radius is None or dist[v] <= radius + 10.0**-_TIE_DECIMALS)
+        if (max_hops is None or hops[v] <= max_hops) and (radius is None or dist[v] <= radius + 10.0**-_TIE_DECIMALS)
     ]
     keep.sort(key=key)
     if max_nodes is not None:
@@ -219,7 +216,6 @@ def near_order(
 
 def unreachable_nodes(G: nx.Graph, start: object) -> list[int]:
     """Nodes in other connected components than ``start`` (near_order never visits them)."""
-    import networkx as nx
 
     start = check_node(G, start)
     comp = nx.node_connected_component(G, start)
@@ -263,9 +259,7 @@ def check_path(G: nx.Graph, ids: Sequence[object], *, route: int | None = None) 
     total = 0.0
     for i, (a, b) in enumerate(zip(nodes, nodes[1:]), start=1):
         if a == b:
-            raise InputError(
-                f"the path repeats node {a} at steps {i - 1} and {i}; list each place once per stay"
-            )
+            raise InputError(f"the path repeats node {a} at steps {i - 1} and {i}; list each place once per stay")
         if not G.has_edge(a, b):
             nbrs = format_ids(G.neighbors(a))
             raise InputError(
@@ -278,7 +272,6 @@ def check_path(G: nx.Graph, ids: Sequence[object], *, route: int | None = None) 
 
 
 def _check_connected(G: nx.Graph, a: int, b: int) -> None:
-    import networkx as nx
 
     if not nx.has_path(G, a, b):
         raise InputError(
@@ -291,7 +284,6 @@ def shortest_path(G: nx.Graph, a: object, b: object) -> list[int]:
     """The shortest route from a to b by ``distance_m`` (node ids, ends included)."""
     a, b = check_node(G, a), check_node(G, b)
     _check_connected(G, a, b)
-    import networkx as nx
 
     return nx.dijkstra_path(G, a, b, weight=_weight)
 
@@ -310,7 +302,6 @@ def k_routes(G: nx.Graph, a: object, b: object, k: int) -> RouteList:
     if k < 1:
         raise InputError(f"the number of routes must be at least 1, got {k}")
     _check_connected(G, a, b)
-    import networkx as nx
 
     routes = RouteList(islice(nx.shortest_simple_paths(G, a, b, weight=_weight), k))
     routes.requested = k

@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import LogError
-from .pointcloud2 import decode_pointcloud2, header_stamp_ns
-from .types import Scan
+from datagraph_cli.errors import LogError
+from datagraph_cli.io.pointcloud2 import decode_pointcloud2, header_stamp_ns
+from datagraph_cli.types import Scan
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 EXPECTED = "expected a ROS 2/ROS 1 .mcap, a ROS 1 .bag or a ROS 2 bag folder"
@@ -120,8 +120,14 @@ def _chunk_content(body: bytes, partial: bool) -> bytes:
         from mcap.stream_reader import get_chunk_data_stream
 
         (usize,) = struct.unpack_from("<Q", body, 16)
-        chunk = Chunk(compression=compression, data=data, message_end_time=0, message_start_time=0,
-                      uncompressed_crc=0, uncompressed_size=usize)
+        chunk = Chunk(
+            compression=compression,
+            data=data,
+            message_end_time=0,
+            message_start_time=0,
+            uncompressed_crc=0,
+            uncompressed_size=usize,
+        )
         stream, size = get_chunk_data_stream(chunk)
         return stream.read(size)
     return _decompress_prefix(compression, data)
@@ -321,8 +327,12 @@ class _McapLog:
             return None
         counts = summary.statistics.channel_message_counts
         return _merge_topics(
-            (c.topic, summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else "",
-             counts.get(c.id, 0), c.message_encoding)
+            (
+                c.topic,
+                summary.schemas[c.schema_id].name if c.schema_id in summary.schemas else "",
+                counts.get(c.id, 0),
+                c.message_encoding,
+            )
             for c in summary.channels.values()
         )
 
@@ -357,7 +367,9 @@ class _McapLog:
                     break
             else:
                 enc = schema.encoding if schema else "none"
-                raise LogError(f"no decoder for message encoding {channel.message_encoding!r} (schema encoding {enc!r})")
+                raise LogError(
+                    f"no decoder for message encoding {channel.message_encoding!r} (schema encoding {enc!r})"
+                )
             self._decoders[channel.id] = dec
         return dec
 
@@ -371,8 +383,9 @@ def _merge_topics(rows: Any) -> list[TopicInfo]:
     for name, msgtype, count, encoding in rows:
         msgtype = normalize_msgtype(msgtype)
         old = merged.get(name)
-        merged[name] = TopicInfo(name, old.msgtype if old else msgtype, (old.count if old else 0) + count,
-                                 old.encoding if old else encoding)
+        merged[name] = TopicInfo(
+            name, old.msgtype if old else msgtype, (old.count if old else 0) + count, old.encoding if old else encoding
+        )
     return sorted(merged.values(), key=lambda t: t.name)
 
 

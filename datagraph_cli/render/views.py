@@ -14,9 +14,9 @@ import io
 import json
 import struct
 import zlib
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Iterable, Sequence
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
@@ -482,7 +482,9 @@ def render_map(
     """Top-down map of the datagraph; ``size`` px on the long side. Returns (image, MapTransform)."""
     answers = answers or {}
     routes = routes or []
-    traj = np.asarray(trajectory, float).reshape(-1, 3) if trajectory is not None and len(trajectory) else np.zeros((0, 3))
+    traj = (
+        np.asarray(trajectory, float).reshape(-1, 3) if trajectory is not None and len(trajectory) else np.zeros((0, 3))
+    )
     pos = {n["id"]: np.asarray(n["position"], float).ravel()[:3] for n in nodes}
 
     # Subsample every node's points to the budget; heights relative to each node's own floor.
@@ -584,8 +586,14 @@ def render_map(
     for nid in pos:
         if label_all or nid == start or answers.get(nid) == "found" or nid in route_ends:
             cx, cy = T.world_to_pixel(pos[nid][:2])
-            draw.text((cx + r + 1, cy + r - 2), str(nid), fill=(0, 0, 0), font=font, stroke_width=2,
-                      stroke_fill=(255, 255, 255))
+            draw.text(
+                (cx + r + 1, cy + r - 2),
+                str(nid),
+                fill=(0, 0, 0),
+                font=font,
+                stroke_width=2,
+                stroke_fill=(255, 255, 255),
+            )
 
     # Scale bar, north arrow, legend (in the strip below the plot).
     small = _font(13)
@@ -609,7 +617,7 @@ def read_answers(path) -> tuple[dict[int, str], int | None, list[list[int]]]:
     """Read the ``--json`` output of query-near / query-path: each node's status
     (found / not_found / unknown / error), the start node (hop 0 of a near query) and the routes
     (path lines grouped by route, in step order)."""
-    from .errors import InputError
+    from datagraph_cli.errors import InputError
 
     status: dict[int, str] = {}
     start = None
@@ -617,7 +625,9 @@ def read_answers(path) -> tuple[dict[int, str], int | None, list[list[int]]]:
     try:
         lines = open(path, encoding="utf-8").read().splitlines()
     except OSError as exc:
-        raise InputError(f"cannot read answers file {path}: {exc.strerror or exc}; pass the --json output of a query") from None
+        raise InputError(
+            f"cannot read answers file {path}: {exc.strerror or exc}; pass the --json output of a query"
+        ) from None
     for i, line in enumerate(lines, 1):
         if not line.strip():
             continue
@@ -648,7 +658,7 @@ def read_answers(path) -> tuple[dict[int, str], int | None, list[list[int]]]:
 
 def render_store_map(store, *, answers=None, size: int = 1600) -> tuple[Image.Image, MapTransform]:
     """The top-down map of a whole store, optionally coloured by a query's answers file."""
-    from .trajectory import read_tum
+    from datagraph_cli.io.trajectory import read_tum
 
     nodes = []
     for nid, rec in store.nodes.items():

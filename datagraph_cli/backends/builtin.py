@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, Field
 
-from .types import Answer, NodeSnapshot
+from datagraph_cli.types import Answer, NodeSnapshot
 
 CELL = 0.05  # m, object / clearance grid
 COLUMN_CELL = 0.10  # m, grid for telling wall-like columns from open floor
@@ -443,9 +443,9 @@ def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> t
             span = last_s[g1] - first_s[g0]
             if span < min_length:
                 continue
-            if g1 > g0 and long_cells[g0:g1 + 1].sum() * CELL < 0.5 * min_length:
+            if g1 > g0 and long_cells[g0 : g1 + 1].sum() * CELL < 0.5 * min_length:
                 continue  # too few cells in runs long enough to count: no wall, whatever their heights
-            runs = [(s[a:b], near[a:b]) for a, b in zip(starts[g0:g1 + 1], ends[g0:g1 + 1])]
+            runs = [(s[a:b], near[a:b]) for a, b in zip(starts[g0 : g1 + 1], ends[g0 : g1 + 1])]
             if len(runs) > 1:
                 pieces = [(gs, gi) for gs, gi in runs if gs[-1] - gs[0] >= 0.6 and _median(heights[gi]) >= 0.8]
             else:
@@ -483,7 +483,7 @@ def _hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> t
     return on_wall, keep, float(dom)
 
 
-def _door_leaf(o: "ObjectInfo", touches: bool, wall_dir: float | None) -> bool:
+def _door_leaf(o: ObjectInfo, touches: bool, wall_dir: float | None) -> bool:
     """A thin panel >= 0.5 m long and >= 0.9 m high standing out from a wall at right angles (an open
     door leaf, a wall stub): structure."""
     if not touches or wall_dir is None or o.width > PANEL_WIDTH or o.length < 0.5 or o.height < 0.9:
@@ -537,7 +537,7 @@ def _split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = 
     nb = int(b.max()) + 1
     hist = np.bincount(b, minlength=nb)
     med = np.median(hist[hist > 0])
-    ds, dt, db = s, t, b
+    _ds, dt, db = s, t, b
     if context is not None and len(context):
         cxy = context[:, :2] - mu
         cs, ct = cxy @ v[:, 1], cxy @ v[:, 0]
@@ -557,7 +557,8 @@ def _split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = 
     if nb >= 5:
         peak = np.lib.stride_tricks.sliding_window_view(np.where(ok, rec, -np.inf), 5).max(axis=1)
         back = np.lib.stride_tricks.sliding_window_view(
-            np.concatenate([np.full(6, np.inf), np.where(ok, rec, np.inf), np.full(6, np.inf)]), 6).min(axis=1)
+            np.concatenate([np.full(6, np.inf), np.where(ok, rec, np.inf), np.full(6, np.inf)]), 6
+        ).min(axis=1)
         k = np.arange(2, nb - 2)
         cut[k] = ok[k] & (rec[k] >= 0.08) & (rec[k] >= peak[k - 2]) & (back[k] < 0.03) & (back[k + 7] < 0.03)
     # See-through gaps: (almost) none of the object's own points, and what is seen there (a wall) lies
@@ -850,9 +851,12 @@ def measure(
 
     q = np.percentile(p[:, :2], [0.5, 99.5], axis=0)
     m.extent = Extent(
-        xmin=round(float(q[0, 0]), 2), xmax=round(float(q[1, 0]), 2),
-        ymin=round(float(q[0, 1]), 2), ymax=round(float(q[1, 1]), 2),
-        size_x=round(float(q[1, 0] - q[0, 0]), 2), size_y=round(float(q[1, 1] - q[0, 1]), 2),
+        xmin=round(float(q[0, 0]), 2),
+        xmax=round(float(q[1, 0]), 2),
+        ymin=round(float(q[0, 1]), 2),
+        ymax=round(float(q[1, 1]), 2),
+        size_x=round(float(q[1, 0] - q[0, 0]), 2),
+        size_y=round(float(q[1, 1] - q[0, 1]), 2),
     )
 
     # Horizontal surfaces: floor = lowest wide level, ceiling = highest wide level well above it.
@@ -937,6 +941,7 @@ def measure(
         if touches and (obj.height >= 1.9 or (obj.width <= THIN and (obj.n_points < 60 or obj.height >= 1.8))):
             structure |= comp_mask  # a remnant of the wall beside it (door jamb, sparse wall bit)
             continue
+
         def split(idx: np.ndarray, o: ObjectInfo) -> list[np.ndarray] | None:
             if o.height < 0.8 or o.length < 0.45:
                 return None
@@ -1041,7 +1046,9 @@ def summary_text(m: Measurements) -> str:
         parts.append(f"{beyond} more seen beyond walls or door openings, or nearer another place.")
     if m.clearance_m is not None:
         verdict = "passable" if m.passable else "too narrow"
-        parts.append(f"Narrowest gap on the way through: {m.clearance_m:.2f} m ({verdict} for a {m.robot_width_m:.2f} m robot).")
+        parts.append(
+            f"Narrowest gap on the way through: {m.clearance_m:.2f} m ({verdict} for a {m.robot_width_m:.2f} m robot)."
+        )
     text = " ".join(parts)
     return text if len(text) <= 800 else text[:797] + "..."
 
@@ -1054,27 +1061,43 @@ _UNITS = {"mm": 0.001, "cm": 0.01}
 
 # (pattern, description): matched in this order, case-insensitive; the README prints this table.
 VOCABULARY: list[tuple[str, str]] = [
-    (r"\b(colou?rs?|red|green|blue|yellow|orange|white|black|text|signs?|labels?|read|writ\w*|materials?|"
-     r"made of|temperature|hot|cold|smell\w*|sounds?|brand|open|closed|damaged?|leak\w*|fire|smoke|lights?)\b",
-     "not answerable from geometry (colour, text, material, state): found=None and the measurements"),
-    (r"\b(person|persons|people|human|body|bodies|casualt\w*|victims?|someone|somebody|injured|man|woman)\b",
-     "person-sized objects: lying (length 1.3-2.2 m, width 0.25-0.9 m, height 0.12-0.65 m) or standing "
-     "(height 1.5-2.05 m, footprint 0.3-0.85 x >= 0.2 m, free-standing); 'lying'/'floor' or 'standing' narrows it"),
-    (r"\bceilings?\b",
-     "ceiling height above the floor; 'ceiling lower/higher than X m' compares (found=None if no ceiling seen)"),
-    (r"(taller|higher|bigger|larger|wider|longer|shorter|lower|smaller|narrower|over|above|under|below|"
-     r"more than|less than|exceed\w*)\s+(than\s+)?" + _NUM,
-     "objects compared by size: taller/higher (height), wider/longer (footprint length), "
-     "bigger/larger (largest dimension); shorter/lower/smaller/narrower for the reverse"),
-    (r"\bpassable|\bpass\b|get through|drive through|go through|traversable|blocked|block|obstruct|clearance|"
-     r"gap|narrow|fit through|wide enough",
-     "narrowest gap on the widest path through the area and whether a robot of the configured width passes"),
-    (r"\b(cylinder|column|pole|pillar|post|pipe|tank|bottle|barrel|box|boxes|crate|cube)s?\b",
-     "objects of that SHAPE (vertical cylinder-like, box-like); identity (gas cylinder vs pipe) is not verifiable"),
-    (r"\b(obstacles?|objects?|things?|items?|clutter|debris|anything|something|stuff|how many|count|furniture)\b",
-     "objects standing on the floor (not walls): whether there are any and how many, with sizes"),
-    (r"\b(rooms?|floor area|area|space|size|how big|how large|dimensions?|extent|floor)\b",
-     "size of the area seen (x/y extent), floor area seen and free, ceiling height"),
+    (
+        r"\b(colou?rs?|red|green|blue|yellow|orange|white|black|text|signs?|labels?|read|writ\w*|materials?|"
+        r"made of|temperature|hot|cold|smell\w*|sounds?|brand|open|closed|damaged?|leak\w*|fire|smoke|lights?)\b",
+        "not answerable from geometry (colour, text, material, state): found=None and the measurements",
+    ),
+    (
+        r"\b(person|persons|people|human|body|bodies|casualt\w*|victims?|someone|somebody|injured|man|woman)\b",
+        "person-sized objects: lying (length 1.3-2.2 m, width 0.25-0.9 m, height 0.12-0.65 m) or standing "
+        "(height 1.5-2.05 m, footprint 0.3-0.85 x >= 0.2 m, free-standing); 'lying'/'floor' or 'standing' narrows it",
+    ),
+    (
+        r"\bceilings?\b",
+        "ceiling height above the floor; 'ceiling lower/higher than X m' compares (found=None if no ceiling seen)",
+    ),
+    (
+        r"(taller|higher|bigger|larger|wider|longer|shorter|lower|smaller|narrower|over|above|under|below|"
+        r"more than|less than|exceed\w*)\s+(than\s+)?" + _NUM,
+        "objects compared by size: taller/higher (height), wider/longer (footprint length), "
+        "bigger/larger (largest dimension); shorter/lower/smaller/narrower for the reverse",
+    ),
+    (
+        r"\bpassable|\bpass\b|get through|drive through|go through|traversable|blocked|block|obstruct|clearance|"
+        r"gap|narrow|fit through|wide enough",
+        "narrowest gap on the widest path through the area and whether a robot of the configured width passes",
+    ),
+    (
+        r"\b(cylinder|column|pole|pillar|post|pipe|tank|bottle|barrel|box|boxes|crate|cube)s?\b",
+        "objects of that SHAPE (vertical cylinder-like, box-like); identity (gas cylinder vs pipe) is not verifiable",
+    ),
+    (
+        r"\b(obstacles?|objects?|things?|items?|clutter|debris|anything|something|stuff|how many|count|furniture)\b",
+        "objects standing on the floor (not walls): whether there are any and how many, with sizes",
+    ),
+    (
+        r"\b(rooms?|floor area|area|space|size|how big|how large|dimensions?|extent|floor)\b",
+        "size of the area seen (x/y extent), floor area seen and free, ceiling height",
+    ),
 ]
 
 CANNOT_ANSWER = (
@@ -1105,9 +1128,20 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
     if m.floor_z is None:
         return f"Cannot measure this node: {summary}", None, {"topic": "unmeasurable"}
     hit = next((i for i, rx in enumerate(_COMPILED) if rx.search(q)), None)
-    topic = [
-        "unanswerable", "person", "ceiling", "size", "clearance", "shape", "objects", "room",
-    ][hit] if hit is not None else None
+    topic = (
+        [
+            "unanswerable",
+            "person",
+            "ceiling",
+            "size",
+            "clearance",
+            "shape",
+            "objects",
+            "room",
+        ][hit]
+        if hit is not None
+        else None
+    )
 
     if topic in (None, "unanswerable"):
         why = "that is not measurable from geometry" if topic else "the question is outside its vocabulary"
@@ -1121,20 +1155,36 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
     beyond = [o for o in m.objects if not o.in_node_area]
     if topic == "person":
         ql = q.lower()
-        want = "lying" if re.search(r"lying|lie|floor|ground|down|fallen", ql) else (
-            "standing" if re.search(r"standing|stand|upright", ql) else None)
+        want = (
+            "lying"
+            if re.search(r"lying|lie|floor|ground|down|fallen", ql)
+            else ("standing" if re.search(r"standing|stand|upright", ql) else None)
+        )
         hits = [o for o in objs if o.person_sized and (want is None or o.posture == want)]
         ids = [o.id for o in hits]
         if hits:
-            text = f"{len(hits)} person-sized object(s): " + "; ".join(_obj_line(o) for o in hits) + \
-                ". Geometry only: it has the size and posture of a person, identity is not verifiable."
+            text = (
+                f"{len(hits)} person-sized object(s): "
+                + "; ".join(_obj_line(o) for o in hits)
+                + ". Geometry only: it has the size and posture of a person, identity is not verifiable."
+            )
         else:
             text = f"No person-sized object{' ' + want if want else ''} measured among {len(objs)} object(s) here."
         far = [o for o in beyond if o.person_sized and (want is None or o.posture == want)]
         if far:
-            text += " Seen nearby but counted elsewhere: " + "; ".join(
-                _obj_line(o) + (f" (nearer node {o.nearer_node})" if o.nearer_node is not None else " (beyond a wall or door opening)")
-                for o in far) + "."
+            text += (
+                " Seen nearby but counted elsewhere: "
+                + "; ".join(
+                    _obj_line(o)
+                    + (
+                        f" (nearer node {o.nearer_node})"
+                        if o.nearer_node is not None
+                        else " (beyond a wall or door opening)"
+                    )
+                    for o in far
+                )
+                + "."
+            )
         return text, bool(hits), {"topic": topic, "posture": want, "object_ids": ids, "beyond_ids": [o.id for o in far]}
 
     if topic == "ceiling":
@@ -1151,7 +1201,11 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
                 bool(res),
                 {"topic": topic, "room_height": m.room_height, "limit_m": limit},
             )
-        return f"The ceiling is {m.room_height:.2f} m above the floor.", True, {"topic": topic, "room_height": m.room_height}
+        return (
+            f"The ceiling is {m.room_height:.2f} m above the floor.",
+            True,
+            {"topic": topic, "room_height": m.room_height},
+        )
 
     if topic == "size":
         mt = _COMPILED[3].search(q)
@@ -1171,16 +1225,26 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         hits = [o for o in objs if (value(o) < limit if smaller else value(o) > limit)]
         rel = "smaller" if smaller else "larger"
         if hits:
-            text = f"{len(hits)} object(s) with {dim} {rel} than {limit:.2f} m: " + "; ".join(_obj_line(o) for o in hits) + "."
+            text = (
+                f"{len(hits)} object(s) with {dim} {rel} than {limit:.2f} m: "
+                + "; ".join(_obj_line(o) for o in hits)
+                + "."
+            )
         else:
             text = f"No object with {dim} {rel} than {limit:.2f} m among {len(objs)} object(s)."
-        return text, bool(hits), {"topic": topic, "dimension": dim, "limit_m": limit, "object_ids": [o.id for o in hits]}
+        return (
+            text,
+            bool(hits),
+            {"topic": topic, "dimension": dim, "limit_m": limit, "object_ids": [o.id for o in hits]},
+        )
 
     if topic == "clearance":
         if m.clearance_m is None:
             return "Too little floor was seen to measure a clearance here. " + summary, None, {"topic": topic}
         asks_blocked = bool(re.search(r"block|obstruct", q, re.I))
-        asks_gap = bool(re.search(r"gap|narrow|clearance", q, re.I)) and not re.search(r"pass|fit|through|enough", q, re.I)
+        asks_gap = bool(re.search(r"gap|narrow|clearance", q, re.I)) and not re.search(
+            r"pass|fit|through|enough", q, re.I
+        )
         at = f" at ({m.clearance_at[0]:.1f}, {m.clearance_at[1]:.1f})" if m.clearance_at else ""
         text = (
             f"The narrowest gap on the widest path through the area is {m.clearance_m:.2f} m{at}; a robot "
@@ -1198,23 +1262,36 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
             hits = [o for o in objs if o.shape == "vertical cylinder-like"]
             kind = "vertical cylinder-like"
         if hits:
-            text = f"{len(hits)} {kind} object(s): " + "; ".join(_obj_line(o) for o in hits) + \
-                ". Shape only: what the objects are (e.g. gas cylinder or pipe) is not verifiable from geometry."
+            text = (
+                f"{len(hits)} {kind} object(s): "
+                + "; ".join(_obj_line(o) for o in hits)
+                + ". Shape only: what the objects are (e.g. gas cylinder or pipe) is not verifiable from geometry."
+            )
         else:
             text = f"No {kind} object measured among {len(objs)} object(s)."
         return text, bool(hits), {"topic": topic, "shape": kind, "object_ids": [o.id for o in hits]}
 
     if topic == "objects":
         if objs:
-            text = f"{len(objs)} object(s) on the floor: " + "; ".join(_obj_line(o) for o in objs[:8]) + (
-                f" (+{len(objs) - 8} more)." if len(objs) > 8 else ".")
+            text = (
+                f"{len(objs)} object(s) on the floor: "
+                + "; ".join(_obj_line(o) for o in objs[:8])
+                + (f" (+{len(objs) - 8} more)." if len(objs) > 8 else ".")
+            )
         else:
             text = "No objects on the floor here (walls excluded)."
         if beyond:
             text += f" {len(beyond)} more seen beyond walls or door openings (not counted)."
-        return text, bool(objs), {
-            "topic": topic, "count": len(objs), "object_ids": [o.id for o in objs], "beyond_ids": [o.id for o in beyond],
-        }
+        return (
+            text,
+            bool(objs),
+            {
+                "topic": topic,
+                "count": len(objs),
+                "object_ids": [o.id for o in objs],
+                "beyond_ids": [o.id for o in beyond],
+            },
+        )
 
     # room
     e = m.extent
@@ -1247,8 +1324,13 @@ class BuiltinBackend:
         key = snapshot.content_hash
         if key and key in self._cache:
             return self._cache[key]
-        m = measure(snapshot.points, snapshot.position, robot_width=self.robot_width, robot_height=self.robot_height,
-                    other_nodes=snapshot.extra.get("nearby_nodes"))
+        m = measure(
+            snapshot.points,
+            snapshot.position,
+            robot_width=self.robot_width,
+            robot_height=self.robot_height,
+            other_nodes=snapshot.extra.get("nearby_nodes"),
+        )
         if key:
             if len(self._cache) > 256:
                 self._cache.clear()

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from datagraph_cli.errors import InputError
 
 _NS_PER_S = 1_000_000_000
 

@@ -21,7 +21,7 @@ from math import atan2, factorial, sin, sqrt
 import numpy as np
 from pydantic import BaseModel, Field
 
-from .types import Scan
+from datagraph_cli.types import Scan
 
 # Fewer points than this cannot be registered meaningfully (and a near-empty voxel map breaks ICP).
 MIN_POINTS = 100
@@ -142,8 +142,7 @@ class Odometry:
         self.stats.registered += 1
         # KISS-ICP deskews to the end of the scan (the latest point), and last_pose is the pose then.
         pose_ns = scan.stamp_ns + (int(round(usable[1] * 1e9)) if usable is not None else 0)
-        return Registered(stamp_ns=pose_ns, pose=self._kiss.last_pose.copy(), points=frame,
-                          deskewed=usable is not None)
+        return Registered(stamp_ns=pose_ns, pose=self._kiss.last_pose.copy(), points=frame, deskewed=usable is not None)
 
 
 def _skew(w: np.ndarray) -> np.ndarray:
@@ -235,12 +234,17 @@ class _KissCore:
         self._kiss = kiss
         self.voxel = config.voxel_size
         self.preprocessor = kiss._Preprocessor(config.max_range, config.min_range, config.deskew, config.max_threads)
-        self.local_map = kiss._VoxelHashMap(voxel_size=config.voxel_size, max_distance=config.max_range,
-                                            max_points_per_voxel=config.max_points_per_voxel)
+        self.local_map = kiss._VoxelHashMap(
+            voxel_size=config.voxel_size,
+            max_distance=config.max_range,
+            max_points_per_voxel=config.max_points_per_voxel,
+        )
         self.registration = kiss._Registration(max_num_threads=config.max_threads, **_KISS_REGISTRATION)
-        self.threshold = kiss._AdaptiveThreshold(initial_threshold=_KISS_THRESHOLD["initial_threshold"],
-                                                 min_motion_th=_KISS_THRESHOLD["min_motion_th"],
-                                                 max_range=config.max_range)
+        self.threshold = kiss._AdaptiveThreshold(
+            initial_threshold=_KISS_THRESHOLD["initial_threshold"],
+            min_motion_th=_KISS_THRESHOLD["min_motion_th"],
+            max_range=config.max_range,
+        )
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)
 
@@ -248,15 +252,20 @@ class _KissCore:
         """Register an (N,3) float64 scan (deskewed with ``times`` unless None); returns the deskewed
         scan cropped to the range limits, in the sensor frame at the new ``last_pose``."""
         kiss = self._kiss
-        frame = self.preprocessor._preprocess(kiss._Vector3dVector(points),
-                                              _NO_TIMES if times is None else times, self.last_delta)
+        frame = self.preprocessor._preprocess(
+            kiss._Vector3dVector(points), _NO_TIMES if times is None else times, self.last_delta
+        )
         fine = kiss._voxel_down_sample(frame, self.voxel * 0.5)  # what the map keeps
         source = kiss._voxel_down_sample(fine, self.voxel * 1.5)  # what ICP aligns
         sigma = self.threshold._compute_threshold()
         initial_guess = self.last_pose @ self.last_delta
         new_pose = self.registration._align_points_to_map(
-            points=source, voxel_map=self.local_map, initial_guess=initial_guess,
-            max_correspondance_distance=3 * sigma, kernel=sigma)
+            points=source,
+            voxel_map=self.local_map,
+            initial_guess=initial_guess,
+            max_correspondance_distance=3 * sigma,
+            kernel=sigma,
+        )
         self.threshold._update_model_deviation(model_deviation=np.linalg.inv(initial_guess) @ new_pose)
         self.local_map._update(fine, new_pose)
         self.last_delta = np.linalg.inv(self.last_pose) @ new_pose

@@ -4,7 +4,7 @@ Glue only: traversal order comes from ``traverse``, asking from ``query`` (concu
 stop), answers from an ``lmm`` backend, caching from ``cache``. The CLI prints what these return::
 
     from datagraph_cli import load_store
-    from datagraph_cli.ask import query_near
+    from datagraph_cli.ask.queries import query_near
     store = load_store("building.datagraph")
     run, plan = query_near(store, "is there a person lying on the floor?", node=0, stop_on_found=True)
     for result in run:
@@ -15,17 +15,27 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
-from .cache import AnswerCache
-from .errors import InputError
-from .query import QueryResult, QueryRun, run_query
-from .store import Store
-from .traverse import (NearPlan, check_near_options, check_node, check_path, k_routes, nearest_node, plan_near,
-                       route_visits, shortest_path)
-from .types import NodeSnapshot, Visit
+from datagraph_cli.ask.cache import AnswerCache
+from datagraph_cli.ask.engine import QueryResult, QueryRun, run_query
+from datagraph_cli.errors import InputError
+from datagraph_cli.graph.store import Store
+from datagraph_cli.graph.traverse import (
+    NearPlan,
+    check_near_options,
+    check_node,
+    check_path,
+    k_routes,
+    nearest_node,
+    plan_near,
+    route_visits,
+    shortest_path,
+)
+from datagraph_cli.types import NodeSnapshot, Visit
 
 CACHE_FILE = "cache.sqlite"
 
@@ -78,7 +88,7 @@ def _loader(store: Store, asking: Asking) -> Callable[[int], NodeSnapshot]:
     folder = _views_folder(asking)
 
     def load(node_id: int) -> NodeSnapshot:
-        from .render import render_node_views
+        from datagraph_cli.render.views import render_node_views
 
         snap = store.snapshot(node_id)
         for name, img in render_node_views(snap.points, snap.position, snap.orientation, size=asking.image_size):
@@ -225,8 +235,12 @@ class _PayloadWorkers:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        self._pool = ProcessPoolExecutor(max_workers=self._count, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_payload_worker_init, initargs=(self._root,))
+        self._pool = ProcessPoolExecutor(
+            max_workers=self._count,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_payload_worker_init,
+            initargs=(self._root,),
+        )
         self._ready = self._pool.submit(int, 0)  # done once a worker is up (its initializer has run)
         atexit.register(self.close)  # the CLI leaves through os._exit: workers must not outlive it
 
@@ -244,8 +258,12 @@ class _PayloadWorkers:
 
 def _share_payload_cache(asking: Asking) -> None:
     """Let a backend that prepares payloads (OpenAIBackend) keep them in the store's cache file."""
-    if asking.cache is not None and hasattr(asking.backend, "payload_cache") and asking.backend.payload_cache is None \
-            and hasattr(asking.cache, "get_payload"):
+    if (
+        asking.cache is not None
+        and hasattr(asking.backend, "payload_cache")
+        and asking.backend.payload_cache is None
+        and hasattr(asking.cache, "get_payload")
+    ):
         asking.backend.payload_cache = asking.cache
 
 
@@ -311,8 +329,16 @@ def query_near(
     check_near_options(order, max_nodes, max_hops, radius)
     start = start_node(store, node, near)
     plan = LazyNearPlan(store, start, order=order, max_nodes=max_nodes, max_hops=max_hops, radius=radius)
-    run = run_query(plan.visits_iter(), _loader(store, asking), _backend(asking, store), question, cache=asking.cache,
-                    concurrency=asking.concurrency, stop_on_found=stop_on_found, on_result=asking.on_result)
+    run = run_query(
+        plan.visits_iter(),
+        _loader(store, asking),
+        _backend(asking, store),
+        question,
+        cache=asking.cache,
+        concurrency=asking.concurrency,
+        stop_on_found=stop_on_found,
+        on_result=asking.on_result,
+    )
     return run, plan
 
 
@@ -345,8 +371,16 @@ def query_path(
             r = shortest_path(g, source, target)
             plan = PathPlan([r], [check_path(g, r)[-1].distance_m])
         visits = route_visits(g, plan.routes) if len(plan.routes) > 1 else check_path(g, plan.routes[0])
-    run = run_query(visits, _loader(store, asking), _backend(asking, store), question, cache=asking.cache,
-                    concurrency=asking.concurrency, stop_on_found=stop_on_found, on_result=asking.on_result)
+    run = run_query(
+        visits,
+        _loader(store, asking),
+        _backend(asking, store),
+        question,
+        cache=asking.cache,
+        concurrency=asking.concurrency,
+        stop_on_found=stop_on_found,
+        on_result=asking.on_result,
+    )
     return run, plan
 
 
@@ -363,8 +397,16 @@ def route_verdicts(plan: PathPlan, results: list[QueryResult]) -> list[dict[str,
             verdict = "not found"
         else:
             verdict = "unknown"
-        out.append({"route": i, "nodes": route, "length_m": round(length, 2), "asked": asked,
-                    "found_at": yes, "verdict": verdict})
+        out.append(
+            {
+                "route": i,
+                "nodes": route,
+                "length_m": round(length, 2),
+                "asked": asked,
+                "found_at": yes,
+                "verdict": verdict,
+            }
+        )
     return out
 
 
@@ -390,9 +432,16 @@ class PrepareResult:
     elapsed_s: float
 
     def to_json(self) -> dict[str, Any]:
-        return {"nodes": self.nodes, "prepared": self.prepared, "cached": self.cached,
-                "failed": len(self.failed), "failures": {str(k): v for k, v in sorted(self.failed.items())},
-                "payload_bytes": self.bytes, "workers": self.workers, "elapsed_s": round(self.elapsed_s, 3)}
+        return {
+            "nodes": self.nodes,
+            "prepared": self.prepared,
+            "cached": self.cached,
+            "failed": len(self.failed),
+            "failures": {str(k): v for k, v in sorted(self.failed.items())},
+            "payload_bytes": self.bytes,
+            "workers": self.workers,
+            "elapsed_s": round(self.elapsed_s, 3),
+        }
 
 
 _job_stores: dict[str, Store] = {}  # per worker process: the store, loaded once
@@ -406,7 +455,7 @@ def _payload_worker_init(root: str) -> None:
     parent = multiprocessing.parent_process()
     if parent is not None:
         threading.Thread(target=_exit_with, args=(parent.sentinel,), name="datagraph-parent-watch", daemon=True).start()
-    from . import analyst, render  # noqa: F401 - imported now, not in the first job
+    from datagraph_cli.render import views as render  # noqa: F401 - imported now, not in the first job
 
     try:
         _job_store(root)
@@ -416,7 +465,7 @@ def _payload_worker_init(root: str) -> None:
 
 def _job_store(root: str) -> Store:
     """This worker process's store, loaded once."""
-    from .store import load_store
+    from datagraph_cli.graph.store import load_store
 
     if root not in _job_stores:
         _job_stores[root] = load_store(root)
@@ -432,9 +481,9 @@ def _exit_with(sentinel: int) -> None:
 
 def _payload_job(root: str, node_id: int, image_size: int) -> tuple[int, str | None, bytes | None, str | None]:
     """One node's payload in a worker process: (node, cache key, payload bytes, error)."""
-    from .errors import DatagraphError
-    from .lmm import make_payload, payload_key
-    from .blas import single_thread as _blas_single_thread
+    from datagraph_cli.backends.openai import make_payload, payload_key
+    from datagraph_cli.blas import single_thread as _blas_single_thread
+    from datagraph_cli.errors import DatagraphError
 
     try:
         snap = _job_store(root).snapshot(node_id)
@@ -466,9 +515,9 @@ def prepare_store(
     import time
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from .errors import StoreError
-    from .lmm import check_image_size, payload_key
-    from .store import sha256_file
+    from datagraph_cli.backends.openai import check_image_size, payload_key
+    from datagraph_cli.errors import StoreError
+    from datagraph_cli.graph.store import sha256_file
 
     image_size = check_image_size(image_size)
     if cache is None:
@@ -483,7 +532,9 @@ def prepare_store(
             path = store.node_path(n)
             digest = sha256_file(path)  # the snapshot's content hash, without parsing the PLY
         except (OSError, StoreError) as exc:
-            failed[n] = str(exc) if isinstance(exc, StoreError) else f"node {n}: cannot read {path.name}: {exc.strerror or exc}"
+            failed[n] = (
+                str(exc) if isinstance(exc, StoreError) else f"node {n}: cannot read {path.name}: {exc.strerror or exc}"
+            )
             continue
         if cache.get_payload(payload_key(digest, image_size)) is not None:
             cached += 1
@@ -513,8 +564,12 @@ def prepare_store(
     else:
         # spawn, not fork: the parent may run threads (progress display). The query's payload workers'
         # start: each loads the store once, and exits with this process if it is killed.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=_payload_worker_init, initargs=(root,)) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_payload_worker_init,
+            initargs=(root,),
+        ) as pool:
             futures = [pool.submit(_payload_job, root, n, image_size) for n in todo]
             try:
                 for fut in as_completed(futures):
@@ -522,5 +577,12 @@ def prepare_store(
             except BaseException:
                 pool.shutdown(wait=False, cancel_futures=True)
                 raise
-    return PrepareResult(nodes=len(ids), prepared=made, cached=cached, failed=failed, bytes=size,
-                         workers=workers, elapsed_s=time.monotonic() - t0)
+    return PrepareResult(
+        nodes=len(ids),
+        prepared=made,
+        cached=cached,
+        failed=failed,
+        bytes=size,
+        workers=workers,
+        elapsed_s=time.monotonic() - t0,
+    )

@@ -2,7 +2,7 @@
 
 A backend turns ``(NodeSnapshot, question)`` into an ``Answer``. Two are registered:
 
-* ``builtin`` - ``datagraph_cli.analyst.BuiltinBackend``: answers from measured geometry, offline.
+* ``builtin`` - ``datagraph_cli.backends.builtin.BuiltinBackend``: answers from measured geometry, offline.
 * ``openai``  - :class:`OpenAIBackend`: any OpenAI-compatible ``/chat/completions`` endpoint
   (Ollama, vLLM, llama.cpp server, LM Studio, a cloud API). Per node it sends a system prompt,
   the question, a text summary of the node's measured geometry and PNG renders of its point cloud.
@@ -38,8 +38,8 @@ from typing import Any, Protocol, runtime_checkable
 import httpx
 import numpy as np
 
-from .errors import InputError, LMMError
-from .types import Answer, NodeSnapshot
+from datagraph_cli.errors import InputError, LMMError
+from datagraph_cli.types import Answer, NodeSnapshot
 
 log = logging.getLogger(__name__)
 
@@ -228,19 +228,21 @@ def _is_loopback(host: str) -> bool:
 
 
 def _default_describe(points: np.ndarray, position: np.ndarray) -> str:
-    from . import analyst  # imported lazily: lmm.py must import without the analyst's dependencies
+    from datagraph_cli.backends import (
+        builtin as analyst,
+    )  # imported lazily: lmm.py must import without the analyst's dependencies
 
     return analyst.summary_text(analyst.measure(points, position))
 
 
 def _default_render(points, position, orientation, size=512):
-    from . import render
+    from datagraph_cli.render import views as render
 
     return render.render_node_views(points, position, orientation, size=size)
 
 
 def _png(image: Any) -> bytes:
-    from . import render
+    from datagraph_cli.render import views as render
 
     return render.png_bytes(image)  # unfiltered, zlib level 3: see there
 
@@ -280,7 +282,7 @@ class Prepared:
             head = json.loads(head_raw)
             views, at = [], 0
             for name, w, h, n in head["views"]:
-                png = rest[at:at + int(n)]
+                png = rest[at : at + int(n)]
                 if len(png) != int(n) or not png.startswith(b"\x89PNG"):
                     return None
                 views.append((str(name), int(w), int(h), png))
@@ -303,14 +305,15 @@ def payload_key(content_hash: str, image_size: int, prompt_version: str = PROMPT
     """Cache key of a node's prepared payload (default describe and render): its content, the image
     size, the prompt and datagraph versions. The endpoint and model do not enter: the same payload
     serves every model."""
-    from . import __version__
+    from datagraph_cli import __version__
 
     parts = ["payload", content_hash, int(image_size), prompt_version, __version__]
     return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
 
 
-def make_payload(snapshot: NodeSnapshot, image_size: int, describe: DescribeFn | None = None,
-                 render: RenderFn | None = None) -> Prepared:
+def make_payload(
+    snapshot: NodeSnapshot, image_size: int, describe: DescribeFn | None = None, render: RenderFn | None = None
+) -> Prepared:
     """A node's question-independent payload: the geometry summary and the PNG views (CPU only)."""
     describe, render = describe or _default_describe, render or _default_render
     points = np.asarray(snapshot.points, dtype=np.float64).reshape(-1, 3)
@@ -477,8 +480,13 @@ class OpenAIBackend:
 
     # -- the call --------------------------------------------------------------------------------
 
-    def answer(self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None,
-               on_sent: Callable[[], None] | None = None) -> Answer:
+    def answer(
+        self,
+        snapshot: NodeSnapshot,
+        question: str,
+        prepared: Prepared | None = None,
+        on_sent: Callable[[], None] | None = None,
+    ) -> Answer:
         """Ask about one node; ``prepared`` (from ``prepare``) skips the summary and rendering.
         ``on_sent()`` is called once the request body has gone out (then the reply is awaited)."""
         messages, facts = self.build_messages(snapshot, question, prepared)
@@ -530,6 +538,7 @@ class OpenAIBackend:
         last = ""
         extensions = None
         if on_sent is not None:
+
             def trace(event: str, _info: Mapping[str, Any]) -> None:  # httpcore's trace extension
                 if event.endswith("send_request_body.complete"):
                     on_sent()
@@ -538,8 +547,7 @@ class OpenAIBackend:
         for attempt in range(1, attempts_allowed + 1):
             retry_after: float | None = None
             try:
-                response = self._client.post(self.url, content=payload, headers=self._headers(),
-                                             extensions=extensions)
+                response = self._client.post(self.url, content=payload, headers=self._headers(), extensions=extensions)
             except httpx.TimeoutException as exc:
                 raise self._timeout_error(exc) from None
             except httpx.ConnectError as exc:
@@ -609,9 +617,16 @@ class OpenAIBackend:
 
     def _connect_error(self, exc: httpx.ConnectError) -> LMMError:
         detail = str(exc).lower()
-        if "name or service not known" in detail or "nodename nor servname" in detail or "getaddrinfo" in detail \
-                or "temporary failure in name resolution" in detail or "no address associated" in detail:
-            return LMMError(f"cannot resolve LMM host {self.url.host!r} ({self._where}): check the host name in --lmm-url")
+        if (
+            "name or service not known" in detail
+            or "nodename nor servname" in detail
+            or "getaddrinfo" in detail
+            or "temporary failure in name resolution" in detail
+            or "no address associated" in detail
+        ):
+            return LMMError(
+                f"cannot resolve LMM host {self.url.host!r} ({self._where}): check the host name in --lmm-url"
+            )
         if "refused" in detail:
             return LMMError(f"connection refused by LMM server {self._where}: is the server running? check --lmm-url")
         return LMMError(
@@ -637,7 +652,9 @@ class OpenAIBackend:
                 f"check --lmm-url (usually ends in /v1) and the model name (--model; e.g. `ollama list`)"
             )
         if code == 413:
-            return LMMError(f"LMM server {where} rejected the request as too large (HTTP 413){msg}: lower --lmm-image-size")
+            return LMMError(
+                f"LMM server {where} rejected the request as too large (HTTP 413){msg}: lower --lmm-image-size"
+            )
         return LMMError(
             f"LMM server {where} rejected the request (HTTP {code}){msg}: check that model {self.model!r} "
             f"accepts images and the server speaks the OpenAI chat-completions API"
@@ -672,7 +689,7 @@ class OpenAIBackend:
 def _builtin(*, url: str | None = None, model: str | None = None, api_key: str | None = None, **opts: Any) -> Backend:
     import inspect
 
-    from .analyst import BuiltinBackend  # colleague's module, imported lazily
+    from datagraph_cli.backends.builtin import BuiltinBackend  # colleague's module, imported lazily
 
     # The builtin backend is offline: url, api_key and the LMM model name (often set in the
     # environment for the openai backend) are ignored, as are openai-only options.
@@ -739,7 +756,9 @@ def resolve_backend_settings(
     model = (model or "").strip() or _env(env, "DATAGRAPH_MODEL")
     name = ((lmm or "").strip() or _env(env, "DATAGRAPH_LMM") or ("openai" if url else "builtin")).lower()
     if name not in BACKENDS:
-        raise InputError(f"unknown LMM backend {name!r}: choose one of {', '.join(sorted(BACKENDS))} (--lmm or DATAGRAPH_LMM)")
+        raise InputError(
+            f"unknown LMM backend {name!r}: choose one of {', '.join(sorted(BACKENDS))} (--lmm or DATAGRAPH_LMM)"
+        )
     if name == "builtin":
         return BackendSettings("builtin", None, None, None)  # DATAGRAPH_MODEL names an LMM, not the analyst
     if not url:

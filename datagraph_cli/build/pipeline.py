@@ -7,21 +7,22 @@ import queue
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, Field
 
-from . import __version__
-from .blas import single_thread as single_thread_blas
-from .logs import log_fingerprint, open_log, prefetch
-from .odometry import NUMPY_DESKEW_FROM, Odometry, OdometryConfig
-from .segment import Segmenter, SegmentConfig
-from .store import FORMAT_VERSION, StoreWriter
-from .trajectory import rotation_to_quaternion, write_kitti, write_tum
+from datagraph_cli import __version__
+from datagraph_cli.blas import single_thread as single_thread_blas
+from datagraph_cli.build.odometry import NUMPY_DESKEW_FROM, Odometry, OdometryConfig
+from datagraph_cli.build.places import SegmentConfig, Segmenter
+from datagraph_cli.graph.store import FORMAT_VERSION, StoreWriter
+from datagraph_cli.io.logs import log_fingerprint, open_log, prefetch
+from datagraph_cli.io.trajectory import rotation_to_quaternion, write_kitti, write_tum
 
 FRAMES = {
     "odometry_frame": "the sensor frame of the first registered scan (x forward, y left, z up for a level lidar)",
@@ -30,7 +31,7 @@ FRAMES = {
     "node_anchor_position": "sensor position of the scan that opened the node (the reference for joining it)",
     "ply": "points in the odometry frame, metres",
     "trajectory_stamps": "time of the latest point of each scan (KISS-ICP deskews to the scan's end); "
-                         "the header stamp when the scan has no per-point time",
+    "the header stamp when the scan has no per-point time",
 }
 
 
@@ -42,9 +43,12 @@ class BuildConfig(BaseModel):
     segment: SegmentConfig = Field(default_factory=SegmentConfig)
     # Off by default: on a 2-core machine KISS-ICP's TBB threads keep both cores busy and the helpers'
     # Python work contends for the GIL, so overlapping measured slower (bench/bench_build.py).
-    overlap: bool = Field(False, description="read+decode ahead and segment on two helper threads beside "
-                                             "registration (for machines with cores to spare); False: on the caller's "
-                                             "thread, segmenting in batches")
+    overlap: bool = Field(
+        False,
+        description="read+decode ahead and segment on two helper threads beside "
+        "registration (for machines with cores to spare); False: on the caller's "
+        "thread, segmenting in batches",
+    )
 
 
 @dataclass
@@ -149,10 +153,12 @@ def build_datagraph(
             if not config.overlap:  # inline: the stage times were counted as waits too
                 timings["wait"] -= scans.busy + places.busy
             if not poses:
-                from .errors import LogError
+                from datagraph_cli.errors import LogError
 
-                raise LogError(f"no scan of {topic} in {log} could be registered ({read} read, "
-                               f"{odom.stats.skipped_too_few_points} with too few points); is this the lidar topic?")
+                raise LogError(
+                    f"no scan of {topic} in {log} could be registered ({read} read, "
+                    f"{odom.stats.skipped_too_few_points} with too few points); is this the lidar topic?"
+                )
             t3 = time.perf_counter()
             edges = seg.finish()
             pose_arr = np.stack(poses)
@@ -165,22 +171,34 @@ def build_datagraph(
                 warn(f"{reader.truncation}: built from the {read} complete scans before the cut")
             if rstats["decode_failures"]:
                 first = reader.stats.failures[0]
-                warn(f"{rstats['decode_failures']} message(s) on {topic} failed to decode and were skipped "
-                     f"(first: message {first.index}: {first.reason})")
+                warn(
+                    f"{rstats['decode_failures']} message(s) on {topic} failed to decode and were skipped "
+                    f"(first: message {first.index}: {first.reason})"
+                )
             if rstats["empty_scans"]:
                 warn(f"{rstats['empty_scans']} scan(s) on {topic} had no valid point and were skipped")
             skipped = odom.stats.skipped_too_few_points + odom.stats.skipped_out_of_order
             if skipped:
-                warn(f"{skipped} scan(s) skipped: {odom.stats.skipped_too_few_points} with too few points, "
-                     f"{odom.stats.skipped_out_of_order} out of time order")
-            graph = _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated,
-                                fingerprint.result())
+                warn(
+                    f"{skipped} scan(s) skipped: {odom.stats.skipped_too_few_points} with too few points, "
+                    f"{odom.stats.skipped_out_of_order} out of time order"
+                )
+            graph = _graph_json(
+                log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated, fingerprint.result()
+            )
             timings["write"] = time.perf_counter() - t3
             writer.commit(graph)
     timings["total"] = time.perf_counter() - t_start
-    return BuildResult(store=out, nodes=len(seg.places), edges=len(edges), scans_read=read,
-                       scans_registered=len(poses), path_length_m=path_length, truncated=truncated,
-                       timings=timings)
+    return BuildResult(
+        store=out,
+        nodes=len(seg.places),
+        edges=len(edges),
+        scans_read=read,
+        scans_registered=len(poses),
+        path_length_m=path_length,
+        truncated=truncated,
+        timings=timings,
+    )
 
 
 _END = object()
@@ -363,8 +381,7 @@ def _reader_stats(reader: Any) -> dict[str, Any]:
     }
 
 
-def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated,
-                log_sha256) -> dict:
+def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated, log_sha256) -> dict:
     import hashlib
 
     nodes = []
@@ -372,24 +389,26 @@ def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom,
         ply = seg.ply_name(p.id)
         data = (seg.nodes_dir.parent / ply).read_bytes()
         visits = [[t0 / 1e9, t1 / 1e9] for t0, t1 in p.visits]
-        nodes.append({
-            "id": p.id,
-            "position": [round(float(v), 4) for v in p.final_pose[:3, 3]],
-            "orientation": [round(v, 6) for v in rotation_to_quaternion(p.final_pose[:3, :3])],
-            "anchor_position": [round(float(v), 4) for v in p.position],
-            "time_range": [min(v[0] for v in visits), max(v[1] for v in visits)],
-            "visits": visits,
-            "scans": p.scans,
-            "points": p.points,
-            "voxel_size": round(p.voxel, 4),
-            "ply": ply,
-            "content_hash": hashlib.sha256(data).hexdigest(),
-        })
+        nodes.append(
+            {
+                "id": p.id,
+                "position": [round(float(v), 4) for v in p.final_pose[:3, 3]],
+                "orientation": [round(v, 6) for v in rotation_to_quaternion(p.final_pose[:3, :3])],
+                "anchor_position": [round(float(v), 4) for v in p.position],
+                "time_range": [min(v[0] for v in visits), max(v[1] for v in visits)],
+                "visits": visits,
+                "scans": p.scans,
+                "points": p.points,
+                "voxel_size": round(p.voxel, 4),
+                "ply": ply,
+                "content_hash": hashlib.sha256(data).hexdigest(),
+            }
+        )
     t0, t1 = stamps[0] / 1e9, stamps[-1] / 1e9
     provenance = {
         "format_version": FORMAT_VERSION,
         "datagraph_version": __version__,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "log": {"path": str(log.resolve()), "name": log.name, "sha256": log_sha256},
         "topic": topic,
         "truncated": truncated,

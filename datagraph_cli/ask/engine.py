@@ -30,15 +30,16 @@ import os
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Iterator, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-from .blas import single_thread as _blas_single_thread
-from .errors import InputError, StoreError
-from .types import Answer, NodeSnapshot, Visit
+from datagraph_cli.blas import single_thread as _blas_single_thread
+from datagraph_cli.errors import InputError, StoreError
+from datagraph_cli.types import Answer, NodeSnapshot, Visit
 
 
 class Cache(Protocol):
@@ -230,7 +231,7 @@ class QueryRun:
         """The cache's own ``key`` method when it has one, else ``cache.cache_key`` (AnswerCache)."""
         make = getattr(self.cache, "key", None)
         if make is None:
-            from .cache import cache_key as make
+            from datagraph_cli.ask.cache import cache_key as make
         return make(content_hash, question, name, model, version)
 
     def _may_start(self, pos: int) -> bool:

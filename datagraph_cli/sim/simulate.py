@@ -31,8 +31,8 @@ import numpy as np
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from .errors import InputError
-from .trajectory import write_tum
+from datagraph_cli.errors import InputError
+from datagraph_cli.io.trajectory import write_tum
 
 TOPIC = "/velodyne_points"
 FRAME_ID = "velodyne"
@@ -130,7 +130,9 @@ class _Plan:
     visited: set[int]
     person_x: float
     doors: dict[int, float] = field(default_factory=dict)
-    loops: dict[int, tuple[float, float, float]] = field(default_factory=dict)  # room -> (x, y, _) of the turn-round point
+    loops: dict[int, tuple[float, float, float]] = field(
+        default_factory=dict
+    )  # room -> (x, y, _) of the turn-round point
 
 
 def _plan_building(rooms: int, rng: np.random.Generator) -> _Plan:
@@ -206,7 +208,9 @@ def _furnish(scene: Scene, plan: _Plan, room: int, rng: np.random.Generator) -> 
 
     n_items = int(rng.integers(4, 8))
     for _ in range(n_items):
-        kind = rng.choice(["table", "desk", "shelf", "cabinet", "chair", "bin", "crate"], p=[0.18, 0.14, 0.2, 0.16, 0.16, 0.08, 0.08])
+        kind = rng.choice(
+            ["table", "desk", "shelf", "cabinet", "chair", "bin", "crate"], p=[0.18, 0.14, 0.2, 0.16, 0.16, 0.08, 0.08]
+        )
         if kind in ("table", "desk"):
             w, d = rng.uniform(1.2, 1.8), rng.uniform(0.7, 0.9)
             fp = place(w, d, against_wall=rng.random() < 0.6)
@@ -277,7 +281,9 @@ def _furnish(scene: Scene, plan: _Plan, room: int, rng: np.random.Generator) -> 
     # fixtures: a ceiling light and a radiator under the back wall
     lx = rng.uniform(x0 + 1.0, x1 - 2.2)
     ly = (yn + yf) / 2 + rng.uniform(-0.8, 0.8)
-    _add_box_label(scene, "light_fixture", (lx, ly - 0.15, CEILING_Z - 0.08), (lx + 1.2, ly + 0.15, CEILING_Z), room, 150)
+    _add_box_label(
+        scene, "light_fixture", (lx, ly - 0.15, CEILING_Z - 0.08), (lx + 1.2, ly + 0.15, CEILING_Z), room, 150
+    )
     rx = rng.uniform(x0 + 0.2, x1 - 1.4)
     ry = yf - side * 0.12
     rlo, rhi = (rx, min(ry, yf), 0.15), (rx + 1.2, max(ry, yf), 0.75)
@@ -322,11 +328,15 @@ def build_scene(rooms: int, rng: np.random.Generator) -> tuple[Scene, _Plan]:
         scene.box((door - DOOR_W / 2, fy0, 0), (door - DOOR_W / 2 + 0.06, fy1, DOOR_H + 0.06), 90)
         scene.box((door + DOOR_W / 2 - 0.06, fy0, 0), (door + DOOR_W / 2, fy1, DOOR_H + 0.06), 90)
         scene.box((door - DOOR_W / 2 - 0.05, fy0, DOOR_H - 0.02), (door + DOOR_W / 2 + 0.05, fy1, DOOR_H + 0.1), 90)
-        scene.label("door_frame", (door - DOOR_W / 2 - 0.05, fy0, 0), (door + DOOR_W / 2 + 0.05, fy1, DOOR_H + 0.1), None)
+        scene.label(
+            "door_frame", (door - DOOR_W / 2 - 0.05, fy0, 0), (door + DOOR_W / 2 + 0.05, fy1, DOOR_H + 0.1), None
+        )
         hinge_left = rng.random() < 0.5
         lx = door - DOOR_W / 2 + 0.06 if hinge_left else door + DOOR_W / 2 - 0.1
         scene.box((lx, yn, 0.01), (lx + 0.04, yn + side * 0.86, DOOR_H - 0.05), 85)
-        scene.label("door", (lx, min(yn, yn + side * 0.86), 0.01), (lx + 0.04, max(yn, yn + side * 0.86), DOOR_H - 0.05), room)
+        scene.label(
+            "door", (lx, min(yn, yn + side * 0.86), 0.01), (lx + 0.04, max(yn, yn + side * 0.86), DOOR_H - 0.05), room
+        )
         # partition walls on both sides and the back wall
         scene.box((x0 - WALL, yn, 0), (x0, yf, CEILING_Z), I_WALL)
         scene.box((x1, yn, 0), (x1 + WALL, yf, CEILING_Z), I_WALL)
@@ -366,7 +376,9 @@ def build_scene(rooms: int, rng: np.random.Generator) -> tuple[Scene, _Plan]:
         if bay == n_bays - 1:
             scene.box((length, -CORRIDOR_HALF - WALL, 0), (length + WALL, CORRIDOR_HALF + WALL, CEILING_Z), I_WALL)
             for s in (1, -1):
-                scene.box((length - END_MARGIN, s * CORRIDOR_HALF, 0), (length, s * (CORRIDOR_HALF + WALL), CEILING_Z), I_WALL)
+                scene.box(
+                    (length - END_MARGIN, s * CORRIDOR_HALF, 0), (length, s * (CORRIDOR_HALF + WALL), CEILING_Z), I_WALL
+                )
             # a fire-hose cabinet and a notice board on the end wall
             _add_box_label(scene, "wall_cabinet", (length - 0.18, -0.9, 0.9), (length, -0.2, 1.6), None, 130)
             continue
@@ -427,7 +439,9 @@ def build_scene(rooms: int, rng: np.random.Generator) -> tuple[Scene, _Plan]:
 # ----------------------------------------------------------------------------------------------
 
 
-def _room_visit(plan: _Plan, room: int, heading_east: bool, leave_east: bool | None = None) -> list[tuple[float, float]]:
+def _room_visit(
+    plan: _Plan, room: int, heading_east: bool, leave_east: bool | None = None
+) -> list[tuple[float, float]]:
     """Turn into the room, drive 2 m in, turn round on the spot, drive out and carry on along the corridor."""
     side, _, _, yn, _ = _room_geometry(room, plan.n_side)
     door = plan.doors[room]
@@ -561,7 +575,9 @@ class SensorMotion:
         self.mount_roll = math.radians(rng.uniform(-0.3, 0.3))
         self.freqs = rng.uniform(1.5, 7.0, size=(3, 4))  # pitch, roll, z: 4 sinusoids each
         self.phases = rng.uniform(0, 2 * np.pi, size=(3, 4))
-        self.amps = np.array([math.radians(0.25), math.radians(0.2), 0.004])[:, None] * rng.uniform(0.3, 1.0, size=(3, 4)) / 2
+        self.amps = (
+            np.array([math.radians(0.25), math.radians(0.2), 0.004])[:, None] * rng.uniform(0.3, 1.0, size=(3, 4)) / 2
+        )
         self.v_max, self.w_max = v_max, w_max
 
     def at(self, t: np.ndarray):
@@ -570,8 +586,13 @@ class SensorMotion:
         x = np.interp(t, d.t, d.x)
         y = np.interp(t, d.t, d.y)
         yaw = np.interp(t, d.t, d.yaw)
-        level = np.clip(np.abs(np.interp(t, d.t, d.v)) / self.v_max + 0.5 * np.abs(np.interp(t, d.t, d.w)) / self.w_max, 0, 1)
-        osc = (self.amps[:, :, None] * np.sin(2 * np.pi * self.freqs[:, :, None] * t[None, None, :] + self.phases[:, :, None])).sum(axis=1)
+        level = np.clip(
+            np.abs(np.interp(t, d.t, d.v)) / self.v_max + 0.5 * np.abs(np.interp(t, d.t, d.w)) / self.w_max, 0, 1
+        )
+        osc = (
+            self.amps[:, :, None]
+            * np.sin(2 * np.pi * self.freqs[:, :, None] * t[None, None, :] + self.phases[:, :, None])
+        ).sum(axis=1)
         pitch = self.mount_pitch + level * osc[0]
         roll = self.mount_roll + level * osc[1]
         z = self.height + level * osc[2]
@@ -718,7 +739,12 @@ class Lidar:
 
 _FIELDS = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4), ("time", 18, 7)]
 _CLOUD_DTYPE = np.dtype(
-    {"names": ["x", "y", "z", "intensity", "ring", "time"], "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"], "offsets": [0, 4, 8, 12, 16, 18], "itemsize": POINT_STEP}
+    {
+        "names": ["x", "y", "z", "intensity", "ring", "time"],
+        "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],
+        "offsets": [0, 4, 8, 12, 16, 18],
+        "itemsize": POINT_STEP,
+    }
 )
 
 POINTCLOUD2_MSGDEF = """\
@@ -760,7 +786,10 @@ uint32 count
 def pointcloud2_message(stamp_ns: int, frame_id: str, cloud: np.ndarray) -> dict:
     """A dense, height-1 ``sensor_msgs/msg/PointCloud2`` (as a dict for the ROS 2 encoder) in the Velodyne layout."""
     return {
-        "header": {"stamp": {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000}, "frame_id": frame_id},
+        "header": {
+            "stamp": {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000},
+            "frame_id": frame_id,
+        },
         "height": 1,
         "width": len(cloud),
         "fields": [{"name": n, "offset": o, "datatype": d, "count": 1} for n, o, d in _FIELDS],
@@ -914,16 +943,31 @@ def simulate_log(
     def local_bounds(lo, hi) -> dict:
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         local = corners @ T_first_w[:3, :3].T + T_first_w[:3, 3]
-        return {"min": [round(float(v), 4) for v in local.min(axis=0)], "max": [round(float(v), 4) for v in local.max(axis=0)]}
+        return {
+            "min": [round(float(v), 4) for v in local.min(axis=0)],
+            "max": [round(float(v), 4) for v in local.max(axis=0)],
+        }
 
     rooms_out = [room | local_bounds(room["world_min"], room["world_max"]) for room in scene.rooms]
     corridor_lo = [0.0, -CORRIDOR_HALF, 0.0]
     corridor_hi = [2 * END_MARGIN + plan.n_side * ROOM_W, CORRIDOR_HALF, CEILING_Z]
-    result = SimulationResult(out, gt_path, scene_path, n_scans, n_points, n_scans / rate_hz, path_length, out.stat().st_size, rooms, 0.0)
+    result = SimulationResult(
+        out, gt_path, scene_path, n_scans, n_points, n_scans / rate_hz, path_length, out.stat().st_size, rooms, 0.0
+    )
     result.seconds = round(time.perf_counter() - started, 2)
     doc = {
-        "generator": "datagraph_cli.simulate",
-        "parameters": {"rooms": rooms, "seed": seed, "laps": laps, "rate_hz": rate_hz, "columns": columns, "max_range": max_range, "speed": speed, "sensor_height": sensor_height, "max_scans": max_scans},
+        "generator": "datagraph_cli.sim.simulate",
+        "parameters": {
+            "rooms": rooms,
+            "seed": seed,
+            "laps": laps,
+            "rate_hz": rate_hz,
+            "columns": columns,
+            "max_range": max_range,
+            "speed": speed,
+            "sensor_height": sensor_height,
+            "max_scans": max_scans,
+        },
         "frames": {
             "note": "'center'/'min'/'max' are in the first scan's sensor frame (= KISS-ICP's odometry frame); 'world_*' in the building frame (x along the corridor, z up, floor z=0); sizes are world-axis extents, 'yaw' rotates them into the first-scan frame",
             "T_world_first_scan": np.round(T_w_first, 9).tolist(),
@@ -931,18 +975,29 @@ def simulate_log(
         "floor_z": {"world": 0.0, "first_scan": round(float(-T_w_first[2, 3]), 4)},
         "ceiling_z": {"world": CEILING_Z, "first_scan": round(float(CEILING_Z - T_w_first[2, 3]), 4)},
         "sensor_height": sensor_height,
-        "lidar": asdict(lidar) | {"model": "VLP-16-like", "rings": 16, "vertical_fov_deg": [-15, 15], "topic": TOPIC, "frame_id": FRAME_ID},
+        "lidar": asdict(lidar)
+        | {"model": "VLP-16-like", "rings": 16, "vertical_fov_deg": [-15, 15], "topic": TOPIC, "frame_id": FRAME_ID},
         "corridor": {"world_min": corridor_lo, "world_max": corridor_hi} | local_bounds(corridor_lo, corridor_hi),
         "rooms": rooms_out,
         "objects": objects,
-        "summary": {"log": out.name, "scans": n_scans, "points": n_points, "duration_s": result.duration_s, "path_length_m": round(path_length, 3), "bytes": result.bytes},
+        "summary": {
+            "log": out.name,
+            "scans": n_scans,
+            "points": n_points,
+            "duration_s": result.duration_s,
+            "path_length_m": round(path_length, 3),
+            "bytes": result.bytes,
+        },
     }
     scene_path.write_text(json.dumps(doc, indent=1) + "\n")
     return result
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m datagraph_cli.simulate", description="Simulate a lidar drive through a building into a ROS 2 MCAP.")
+    ap = argparse.ArgumentParser(
+        prog="python -m datagraph_cli.sim.simulate",
+        description="Simulate a lidar drive through a building into a ROS 2 MCAP.",
+    )
     ap.add_argument("out", help="output .mcap path; <stem>_gt.tum and <stem>_scene.json are written beside it")
     ap.add_argument("--rooms", type=int, default=8, help="number of rooms (both sides of the corridor), >= 6")
     ap.add_argument("--seed", type=int, default=7)
@@ -959,7 +1014,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{k}/{n} scans", file=sys.stderr, flush=True)
 
     try:
-        res = simulate_log(args.out, rooms=args.rooms, seed=args.seed, laps=args.laps, rate_hz=args.rate, columns=args.columns, max_range=args.max_range, speed=args.speed, max_scans=args.max_scans, progress=progress)
+        res = simulate_log(
+            args.out,
+            rooms=args.rooms,
+            seed=args.seed,
+            laps=args.laps,
+            rate_hz=args.rate,
+            columns=args.columns,
+            max_range=args.max_range,
+            speed=args.speed,
+            max_scans=args.max_scans,
+            progress=progress,
+        )
     except InputError as err:
         print(f"error: {err}", file=sys.stderr)
         return err.exit_code

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import LogError
+from datagraph_cli.errors import LogError
 
 # sensor_msgs/PointField datatype constants -> numpy type code (byte order added later).
 POINTFIELD_TYPES: dict[int, str] = {
@@ -64,7 +64,9 @@ def _field_dtype(fields: dict[str, Any], names: list[str], point_step: int, orde
         f = fields[name]
         code = POINTFIELD_TYPES.get(int(f.datatype))
         if code is None:
-            raise PointCloud2Error(f"PointCloud2 field {name!r} has unknown datatype {f.datatype}; expected 1-8 (INT8..FLOAT64)")
+            raise PointCloud2Error(
+                f"PointCloud2 field {name!r} has unknown datatype {f.datatype}; expected 1-8 (INT8..FLOAT64)"
+            )
         fmt = np.dtype(order + code)
         size = fmt.itemsize * max(int(f.count), 1)
         if int(f.offset) < 0 or int(f.offset) + size > point_step:
@@ -118,7 +120,9 @@ def decode_pointcloud2(msg: Any, stamp_ns: int | None = None) -> tuple[np.ndarra
     fields = {f.name: f for f in msg.fields}
     missing = [n for n in ("x", "y", "z") if n not in fields]
     if missing:
-        raise PointCloud2Error(f"PointCloud2 has no {'/'.join(missing)} field (fields: {', '.join(fields) or 'none'}); expected x, y, z")
+        raise PointCloud2Error(
+            f"PointCloud2 has no {'/'.join(missing)} field (fields: {', '.join(fields) or 'none'}); expected x, y, z"
+        )
     n = height * width
     if n == 0:
         return np.empty((0, 3), dtype=np.float64), _EMPTY
@@ -127,7 +131,9 @@ def decode_pointcloud2(msg: Any, stamp_ns: int | None = None) -> tuple[np.ndarra
     if height == 1 and row_step < width * point_step:
         row_step = width * point_step  # some writers leave row_step 0 for unorganised clouds
     if row_step < width * point_step:
-        raise PointCloud2Error(f"PointCloud2 row_step {row_step} is smaller than width*point_step = {width * point_step}")
+        raise PointCloud2Error(
+            f"PointCloud2 row_step {row_step} is smaller than width*point_step = {width * point_step}"
+        )
     time_name = next((t for t in TIME_FIELDS if t in fields), None)
     names = ["x", "y", "z"] + ([time_name] if time_name else [])
     dtype = _field_dtype(fields, names, point_step, ">" if msg.is_bigendian else "<")

@@ -1,0 +1,1 @@
+"""Pictures: the views of a node that an LMM sees, and the map of a store."""

@@ -1,0 +1,1 @@
+"""The building simulator behind the sample log, the tests and the benchmarks."""
