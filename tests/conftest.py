@@ -1,15 +1,52 @@
+"""Fixtures shared by the whole suite.
+
+The sample store is built once per session with real KISS-ICP from the bundled sample log and is
+read-only: a test that changes a store copies it first (``sample_store_copy``).
+"""
+
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-SHARED_REAL = ROOT.parent / "shared" / "data" / "real"
+SAMPLE_LOG = ROOT / "sample_logs" / "building.mcap"
+# The real recordings (an Ouster OS1 ROS 1-profile MCAP and KITTI HDL-64E frames) live beside the
+# project in the workplace; DATAGRAPH_REAL_DATA points anywhere else.
+SHARED_REAL = Path(os.environ.get("DATAGRAPH_REAL_DATA", ROOT.parent / "shared" / "data" / "real"))
 
 
 @pytest.fixture(scope="session")
 def shared_real() -> Path:
     if not SHARED_REAL.is_dir():
-        pytest.skip(f"real sensor recordings not found at {SHARED_REAL}")
+        pytest.skip(
+            f"real sensor recordings not found at {SHARED_REAL}: set DATAGRAPH_REAL_DATA to the folder "
+            "holding kitti00/ and ouster_os1_ros1mcap/ (see tests/README.md)"
+        )
     return SHARED_REAL
+
+
+@pytest.fixture(scope="session")
+def sample_build(tmp_path_factory):
+    """(BuildResult, store path) of the sample log, built once for the session. Do not modify the store."""
+    from datagraph_cli import build_datagraph
+
+    out = tmp_path_factory.mktemp("sample") / "building.datagraph"
+    return build_datagraph(SAMPLE_LOG, out), out
+
+
+@pytest.fixture(scope="session")
+def sample_store(sample_build) -> Path:
+    """The sample store's path (read-only)."""
+    return sample_build[1]
+
+
+@pytest.fixture
+def sample_store_copy(sample_store, tmp_path) -> Path:
+    """A private copy of the sample store, without its answer cache."""
+    dst = tmp_path / "building.datagraph"
+    shutil.copytree(sample_store, dst, ignore=shutil.ignore_patterns("cache.sqlite*"))
+    return dst
