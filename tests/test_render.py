@@ -8,17 +8,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from datagraph_cli.render.views import (
-    ANSWER_COLOURS,
-    EDGE_COLOUR,
-    FLOOR_GREY,
-    MARKER_FILL,
-    height_colours,
-    png_bytes,
-    render_map,
-    render_node_views,
-    top_view_pixel,
-)
+from datagraph_cli.render.map import render_map
+from datagraph_cli.render.png import png_bytes
+from datagraph_cli.render.style import ANSWER_COLOURS, EDGE_COLOUR, FLOOR_GREY, MARKER_FILL, height_colours, splat
+from datagraph_cli.render.views import render_node_views, top_view_pixel
 
 FLOOR = -0.5
 
@@ -107,15 +100,13 @@ def test_png_bytes_round_trip(scene):
 def test_splat_paints_squares_in_order(per_point):
     # The splats are drawn by dilating a canvas of point centres: the same picture as painting each
     # point's (2r+1)^2 square in order, the later point winning, squares clipped at the border.
-    from datagraph_cli.render.views import _splat
-
     rng = np.random.default_rng(11)
     n, H, W = 400, 37, 53
     px, py = rng.integers(-5, W + 5, n), rng.integers(-5, H + 5, n)
     radius = rng.integers(0, 4, n) if per_point else 2
     colours = rng.integers(0, 256, (n, 3), dtype=np.uint8)
     got = np.full((H, W, 3), 255, dtype=np.uint8)
-    _splat(got, px, py, colours, radius)
+    splat(got, px, py, colours, radius)
     want = np.full((H, W, 3), 255, dtype=np.uint8)
     for k in range(n):
         r = int(radius[k]) if per_point else radius

@@ -172,7 +172,9 @@ def test_gas_cylinder_room_shows_standing_cylinders(built, scene):
 def test_render_map_colours_the_found_node_and_node_views(built, tmp_path):
     from PIL import Image
 
-    from datagraph_cli.render.views import ANSWER_COLOURS, render_store_map
+    from datagraph_cli.ask.answers import read_answers
+    from datagraph_cli.render.map import render_store_map
+    from datagraph_cli.render.style import ANSWER_COLOURS
 
     _, store = built
     answers = tmp_path / "a.jsonl"
@@ -182,7 +184,7 @@ def test_render_map_colours_the_found_node_and_node_views(built, tmp_path):
     found = [row["node"] for row in rows if row["found"] is True]
     not_found = [row["node"] for row in rows if row["found"] is False]
     assert found and not_found
-    img, T = render_store_map(store, answers=answers)
+    img, T = render_store_map(store, answers=read_answers(answers))
     for node, colour in [(found[0], "found"), (not_found[0], "not_found")]:
         px, py = T.world_to_pixel(store.nodes[node].position[:2])
         assert img.getpixel((int(round(px)), int(round(py))))[:3] == ANSWER_COLOURS[colour]

@@ -242,9 +242,9 @@ def _default_render(points, position, orientation, size=512):
 
 
 def _png(image: Any) -> bytes:
-    from datagraph_cli.render import views as render
+    from datagraph_cli.render.png import png_bytes
 
-    return render.png_bytes(image)  # unfiltered, zlib level 3: see there
+    return png_bytes(image)  # unfiltered, zlib level 3: see there
 
 
 def _parse_retry_after(value: str | None) -> float | None:

@@ -736,8 +736,9 @@ def render(
 
     Example: [bold]datagraph query-near building.datagraph "person lying?" --node 0 --json > answers.jsonl && datagraph render building.datagraph -o map.png --answers answers.jsonl[/bold]
     """
+    from datagraph_cli.ask.answers import read_answers
     from datagraph_cli.graph.store import load_store
-    from datagraph_cli.render.views import render_node_sheet, render_store_map
+    from datagraph_cli.render.map import render_node_sheet, render_store_map
 
     try:
         st = load_store(store)
@@ -747,7 +748,7 @@ def render(
             st.check_node(node)
             img = render_node_sheet(st, node, size=size or 512)
         else:
-            img, _ = render_store_map(st, answers=answers, size=size or 1600)
+            img, _ = render_store_map(st, answers=read_answers(answers) if answers else None, size=size or 1600)
         if output.suffix.lower() != ".png":
             raise InputError(f"-o {output}: the picture is written as PNG; name it something.png")
         output.parent.mkdir(parents=True, exist_ok=True)

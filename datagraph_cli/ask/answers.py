@@ -1,0 +1,79 @@
+"""Reading an answers file: the ``--json`` output of query-near / query-path (JSON lines), which
+``datagraph render --answers`` draws on the map.
+
+Rules:
+
+* a node row (one with ``node``) is ``error`` when it carries an error, else found / not_found by its
+  ``found`` (``unknown`` when that is null or missing);
+* a node asked more than once (on several routes) keeps its most telling status:
+  found > error > not_found > unknown, so a node found on one route is drawn found;
+* the start is the node at hop 0 of a near query, else the first node of the first route;
+* routes are the path rows (those with ``step``) grouped by ``route`` (missing: 0), in step order;
+* other lines (``route_summary``) and blank lines are skipped; a line that is not JSON, or a node row
+  whose ids are not integers, is an ``InputError``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import NamedTuple
+
+from datagraph_cli.errors import InputError
+
+RANK = {"found": 3, "error": 2, "not_found": 1, "unknown": 0}
+"""How telling a status is: a node asked more than once keeps its highest."""
+
+
+class Answers(NamedTuple):
+    """What an answers file says, as the map draws it."""
+
+    status: dict[int, str]  # node -> found / not_found / unknown / error
+    start: int | None
+    routes: list[list[int]]
+
+
+def read_answers(path: str | Path) -> Answers:
+    """Read the ``--json`` output of query-near / query-path (see the module's rules)."""
+    status: dict[int, str] = {}
+    start = None
+    steps: dict[int, list[tuple[int, int]]] = {}
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else "not UTF-8 text"
+        raise InputError(
+            f"cannot read answers file {path}: {reason}; give the JSON-lines answers of query-near/query-path"
+        ) from None
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:
+            raise InputError(
+                f"{path} line {i} is not JSON; give the JSON-lines answers of query-near/query-path"
+            ) from None
+        if not isinstance(row, dict) or "node" not in row:
+            continue  # route summaries and other records
+        try:
+            node = int(row["node"])
+            step = int(row["step"]) if "step" in row else None
+            route = int(row.get("route") or 0)
+        except (TypeError, ValueError):
+            raise InputError(
+                f"{path} line {i} is not a query answer: its node, step and route must be integers"
+            ) from None
+        found = row.get("found")
+        s = "error" if row.get("error") else "found" if found is True else "not_found" if found is False else "unknown"
+        if RANK[s] >= RANK[status.get(node, "unknown")]:
+            status[node] = s
+        if step is None:
+            if row.get("hop") == 0:
+                start = node
+        else:
+            steps.setdefault(route, []).append((step, node))
+    routes = [[n for _, n in sorted(v)] for _, v in sorted(steps.items())]
+    if routes and start is None:
+        start = routes[0][0]
+    return Answers(status, start, routes)
