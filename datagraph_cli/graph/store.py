@@ -10,8 +10,14 @@ Layout::
       cache.sqlite      answers of earlier queries (created by the first query)
 
 Writing is atomic: everything goes into a temporary folder beside the target, renamed at the end.
-Reading validates ``graph.json`` against a schema before use and refuses node paths that would
-reach outside the store.
+Only an empty folder or a folder that loads as a datagraph store is ever replaced; temporary folders
+left by builds that died are swept at the next build of the same target.
+
+Reading validates ``graph.json`` against a schema before use (finite numbers, typed provenance) and
+refuses any graph.json or node cloud that is not a regular file inside the store: a symlink out of
+the store or a FIFO is an error, never followed or read. A loaded store remembers the identity of its
+folder; reading a node after the folder was replaced (a ``build --force`` during a query) raises
+``StoreChangedError`` instead of mixing the old graph with the new clouds.
 """
 
 from __future__ import annotations
@@ -19,13 +25,16 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
+import stat
 import threading
+import uuid
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, StrictInt, ValidationError, field_validator
 
 from datagraph_cli.errors import StoreError
 from datagraph_cli.io.ply import parse_ply
@@ -36,8 +45,12 @@ GRAPH_FILE = "graph.json"
 MAX_GRAPH_BYTES = 64 * 1024 * 1024
 MAX_PLY_BYTES = 256 * 1024 * 1024
 
-Vec3 = tuple[float, float, float]
-Quat = tuple[float, float, float, float]
+Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+Quat = tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat]
+
+
+class StoreChangedError(StoreError):
+    """The store folder was replaced (rebuilt) after it was loaded: its graph and clouds no longer match."""
 
 
 class NodeRecord(BaseModel):
@@ -46,12 +59,12 @@ class NodeRecord(BaseModel):
     id: int = Field(ge=0)
     position: Vec3
     orientation: Quat
-    time_range: tuple[float, float]
+    time_range: tuple[FiniteFloat, FiniteFloat]
     scans: int = Field(ge=0)
     points: int = Field(ge=0)
     ply: str = Field(max_length=4096)
     content_hash: str = ""
-    visits: list[tuple[float, float]] = []
+    visits: list[tuple[FiniteFloat, FiniteFloat]] = []
 
     @field_validator("ply")
     @classmethod
@@ -69,8 +82,35 @@ class EdgeRecord(BaseModel):
 
     source: int
     target: int
-    distance_m: float = Field(ge=0)
+    distance_m: FiniteFloat = Field(ge=0)
     kind: Literal["traversed", "proximity"]
+
+
+class LogRecord(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    path: str | None = None
+    name: str | None = None
+    sha256: str | None = None
+
+
+class Provenance(BaseModel):
+    """The graph attributes of graph.json: how the store was built. The fields that datagraph reads
+    are typed; anything else a newer version writes is kept as it is."""
+
+    model_config = ConfigDict(extra="allow")
+
+    format_version: StrictInt | None = None
+    datagraph_version: str | None = None
+    store_id: str | None = None
+    created: str | None = None
+    log: LogRecord = LogRecord()
+    topic: str | None = None
+    truncated: bool = False
+    scans: dict[str, Any] = {}
+    time_span: tuple[FiniteFloat, FiniteFloat] | None = None
+    duration_s: FiniteFloat | None = None
+    path_length_m: FiniteFloat | None = None
 
 
 class GraphFile(BaseModel):
@@ -78,7 +118,7 @@ class GraphFile(BaseModel):
 
     directed: bool = False
     multigraph: bool = False
-    graph: dict[str, Any]
+    graph: Provenance
     nodes: list[NodeRecord]
     edges: list[EdgeRecord]
 
@@ -108,7 +148,8 @@ class Store:
     def __init__(self, root: Path, data: GraphFile) -> None:
         self.root = root
         self.data = data
-        self.meta: dict[str, Any] = data.graph
+        self.meta: dict[str, Any] = data.graph.model_dump()
+        self._identity = _folder_identity(root)
         self.nodes: dict[int, NodeRecord] = {n.id: n for n in data.nodes}
         self.neighbours: dict[int, list[int]] = {n: [] for n in self.nodes}
         for e in data.edges:
@@ -127,7 +168,7 @@ class Store:
                 if self._graph is None:
                     import networkx as nx
 
-                    g = nx.Graph(**self.data.graph)
+                    g = nx.Graph(**self.meta)
                     for n in self.data.nodes:
                         g.add_node(n.id, **n.model_dump())
                     for e in self.data.edges:
@@ -136,6 +177,23 @@ class Store:
         return self._graph
 
     # -- nodes ---------------------------------------------------------------------------------
+    @property
+    def store_id(self) -> str | None:
+        """The id the build gave this store (None for stores written before ids were recorded)."""
+        return self.data.graph.store_id
+
+    def check_unchanged(self) -> None:
+        """Raise StoreChangedError when the store folder was replaced since it was loaded."""
+        try:
+            now = _folder_identity(self.root)
+        except StoreError:
+            now = None
+        if now != self._identity:
+            raise StoreChangedError(
+                f"{self.root} was replaced while it was being read (rebuilt?); its graph and node clouds no "
+                "longer match: load the store again"
+            )
+
     def node_path(self, node_id: int) -> Path:
         """The node's PLY path, refused when it resolves (e.g. through a symlink) outside the store."""
         rec = self.nodes[node_id]
@@ -147,8 +205,11 @@ class Store:
 
     def load_points(self, node_id: int) -> tuple[np.ndarray, str]:
         """The node's points (N,3) and the sha256 of its PLY bytes."""
+        self.check_unchanged()
         path = self.node_path(node_id)
         try:
+            if not stat.S_ISREG(path.stat().st_mode):
+                raise StoreError(f"node {node_id}: {self.nodes[node_id].ply} is not a regular file; refused")
             size = path.stat().st_size
             if size > MAX_PLY_BYTES:
                 raise StoreError(f"node {node_id}: {path.name} is {size} bytes, over the {MAX_PLY_BYTES} limit")
@@ -159,7 +220,9 @@ class Store:
             ) from None
         except OSError as exc:
             raise StoreError(f"node {node_id}: cannot read {self.nodes[node_id].ply}: {exc.strerror or exc}") from None
-        return parse_ply(data, f"node {node_id} ({self.nodes[node_id].ply})"), hashlib.sha256(data).hexdigest()
+        points = parse_ply(data, f"node {node_id} ({self.nodes[node_id].ply})")
+        self.check_unchanged()  # the folder may have been swapped while the file was read
+        return points, hashlib.sha256(data).hexdigest()
 
     def snapshot(self, node_id: int) -> NodeSnapshot:
         rec = self.nodes[node_id]
@@ -214,7 +277,26 @@ class Store:
             "truncated": m.get("truncated", False),
             "format_version": m.get("format_version"),
             "datagraph_version": m.get("datagraph_version"),
+            "store_id": m.get("store_id"),
         }
+
+
+def _folder_identity(root: Path) -> tuple[int, int]:
+    """(device, inode) of the store folder: an atomic replace gives the path a new inode."""
+    try:
+        st = os.stat(root)
+    except OSError as exc:
+        raise StoreError(f"cannot read the store folder {root}: {exc.strerror or exc}") from None
+    return st.st_dev, st.st_ino
+
+
+def _regular_file_inside(root: Path, path: Path, what: str) -> None:
+    """Refuse ``path`` unless it is a regular file whose real location is inside ``root``."""
+    real, top = path.resolve(), root.resolve()
+    if top not in real.parents:
+        raise StoreError(f"{path}: {what} resolves outside the store ({real}); refused")
+    if not stat.S_ISREG(os.stat(real).st_mode):
+        raise StoreError(f"{path}: {what} is not a regular file; refused")
 
 
 def load_store(path: str | os.PathLike) -> Store:
@@ -225,10 +307,11 @@ def load_store(path: str | os.PathLike) -> Store:
     if not root.is_dir():
         raise StoreError(f"{root} is a file, not a store folder; build one with: datagraph build LOG -o STORE")
     gfile = root / GRAPH_FILE
-    if not gfile.is_file():
+    if not gfile.exists():
         raise StoreError(
             f"{root} is not a datagraph store: {GRAPH_FILE} is missing; build one with: datagraph build LOG -o {root}"
         )
+    _regular_file_inside(root, gfile, GRAPH_FILE)
     size = gfile.stat().st_size
     if size > MAX_GRAPH_BYTES:
         raise StoreError(f"{gfile} is {size} bytes, over the {MAX_GRAPH_BYTES} byte limit; refused")
@@ -241,6 +324,8 @@ def load_store(path: str | os.PathLike) -> Store:
     if not isinstance(raw, dict):
         raise StoreError(f"{gfile} is not a datagraph (top level is not an object); rebuild the store")
     version = (raw.get("graph") or {}).get("format_version") if isinstance(raw.get("graph"), dict) else None
+    if version is not None and (not isinstance(version, int) or isinstance(version, bool)):
+        raise StoreError(f"{gfile}: format_version is {version!r}, not an integer; the store is corrupt, rebuild it")
     if isinstance(version, int) and version > FORMAT_VERSION:
         raise StoreError(
             f"{root} was written in store format {version}, newer than this datagraph reads "
@@ -252,7 +337,8 @@ def load_store(path: str | os.PathLike) -> Store:
         err = exc.errors()[0]
         where = ".".join(str(x) for x in err["loc"])
         raise StoreError(
-            f"{gfile} fails the store schema at {where}: {err['msg']} ({exc.error_count()} problem(s)); rebuild the store"
+            f"{gfile} fails the store schema at {where}: {err['msg']} ({exc.error_count()} problem(s)); "
+            "rebuild the store"
         ) from None
     ids = [n.id for n in data.nodes]
     if len(set(ids)) != len(ids):
@@ -265,17 +351,17 @@ def load_store(path: str | os.PathLike) -> Store:
 
 
 class StoreWriter:
-    """Builds a store in a temporary folder beside ``target`` and renames it into place on commit."""
+    """Builds a store in a temporary folder beside ``target`` and renames it into place on commit.
+
+    The target may be absent, an empty folder, or (with ``force``) a folder that loads as a datagraph
+    store; anything else is refused before anything is written. A symlinked target is written where
+    the link points, and the link is kept.
+    """
 
     def __init__(self, target: str | os.PathLike, force: bool = False) -> None:
-        self.target = Path(target)
-        if self.target.exists() and not force:
-            raise StoreError(f"{self.target} already exists; pass --force to replace it or -o to choose another folder")
-        if self.target.exists() and not (self.target / GRAPH_FILE).exists() and any(self.target.iterdir()):
-            raise StoreError(
-                f"{self.target} exists and is not a datagraph store; refusing to replace it, choose another -o"
-            )
+        self.target = _writable_target(Path(target), force)
         self.target.parent.mkdir(parents=True, exist_ok=True)
+        sweep_dead_builds(self.target)
         self.tmp = self.target.parent / f".{self.target.name}.tmp-{os.getpid()}"
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
@@ -286,9 +372,10 @@ class StoreWriter:
         return self.tmp / "nodes"
 
     def commit(self, graph_data: dict[str, Any]) -> Path:
+        graph_data["graph"].setdefault("store_id", uuid.uuid4().hex)
         GraphFile.model_validate(graph_data)  # never write what we would refuse to read
         with open(self.tmp / GRAPH_FILE, "w") as f:
-            json.dump(graph_data, f, indent=1)
+            json.dump(graph_data, f, indent=1, allow_nan=False)
             f.flush()
             os.fsync(f.fileno())
         old = None
@@ -309,6 +396,67 @@ class StoreWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if self.tmp.exists():
             self.abort()
+
+
+def _writable_target(target: Path, force: bool) -> Path:
+    """The folder a build may write to, or a StoreError saying what is in the way."""
+    if target.is_symlink():
+        target = target.resolve()
+    if not target.exists():
+        return target
+    if not target.is_dir():
+        raise StoreError(f"{target} is a file, not a store folder; choose another -o")
+    entries = sorted(p.name for p in target.iterdir())
+    if not entries:
+        return target
+    if GRAPH_FILE not in entries:
+        shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+        raise StoreError(
+            f"{target} is not a datagraph store (it holds {len(entries)} other entries: {shown}); "
+            "refusing to replace it, choose another -o"
+        )
+    try:
+        load_store(target)
+    except StoreError as exc:
+        raise StoreError(
+            f"{target} holds a {GRAPH_FILE} that does not load as a datagraph store ({exc}); refusing to "
+            "replace it: remove it yourself or choose another -o"
+        ) from None
+    if not force:
+        raise StoreError(f"{target} already holds a datagraph store; pass --force to replace it or choose another -o")
+    return target
+
+
+_LEFTOVER = re.compile(r"\.(?P<name>.+)\.(?:tmp|old)-(?P<pid>\d+)$")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def sweep_dead_builds(target: Path) -> list[Path]:
+    """Remove the temporary folders (``.NAME.tmp-PID``, ``.NAME.old-PID``) that builds of ``target``
+    left when they died: their process is gone. Returns what was removed."""
+    removed: list[Path] = []
+    parent = target.parent
+    if not parent.is_dir():
+        return removed
+    for p in parent.iterdir():
+        m = _LEFTOVER.match(p.name)
+        if not m or m["name"] != target.name or int(m["pid"]) == os.getpid() or _alive(int(m["pid"])):
+            continue
+        if p.is_symlink() or not p.is_dir():
+            p.unlink(missing_ok=True)
+        else:
+            shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
 
 
 def sha256_file(path: Path) -> str:

@@ -128,8 +128,8 @@ def test_query_skips_node_whose_ply_is_truncated(store_copy):
 def test_query_skips_node_whose_ply_cannot_be_read(store_copy):
     p = store_copy / "nodes" / "4.ply"
     p.unlink()
-    p.mkdir()  # a folder where the file should be: reading fails (root ignores chmod)
-    _check_skipped(_near(store_copy), store_copy, 4, "cannot read")
+    p.mkdir()  # a folder where the file should be: refused, not read
+    _check_skipped(_near(store_copy), store_copy, 4, "node 4: nodes/4.ply is not a regular file; refused")
 
 
 def test_query_path_skips_unreadable_node_and_keeps_going(store_copy):
