@@ -13,14 +13,8 @@ import json
 import numpy as np
 import pytest
 
-from datagraph_cli.backends.builtin import (
-    VOCABULARY,
-    BuiltinBackend,
-    Measurements,
-    answer_question,
-    measure,
-    summary_text,
-)
+from datagraph_cli.backends.builtin import VOCABULARY, BuiltinBackend, answer_question
+from datagraph_cli.geometry.measure import Measurements, measure, summary_text
 from datagraph_cli.types import Answer, NodeSnapshot
 
 FLOOR = -0.5
@@ -505,7 +499,7 @@ def _brute_sq_distance(mask: np.ndarray, r: int) -> np.ndarray:
 def test_sq_distance_is_the_exact_squared_distance_within_reach(shape, density, r):
     # Exact where the nearest cell is within r cells along both axes (the envelope's reach), +inf
     # where no cell is; the r = 110 case takes the wide-integer path (2 r^2 + r^2 beyond int16).
-    from datagraph_cli.backends.builtin import _sq_distance
+    from datagraph_cli.geometry.grid import sq_distance as _sq_distance
 
     rng = np.random.default_rng(r)
     mask = rng.random(shape) < density
@@ -518,7 +512,7 @@ def test_sq_distance_is_the_exact_squared_distance_within_reach(shape, density, 
 
 
 def test_column_distance_tall_grid_takes_the_wide_integers():
-    from datagraph_cli.backends.builtin import _column_distance
+    from datagraph_cli.geometry.grid import column_distance as _column_distance
 
     mask = np.zeros((17_000, 3), dtype=bool)  # 2 h + cap beyond int16
     mask[[5, 16_990], 0] = True
@@ -530,7 +524,8 @@ def test_column_distance_tall_grid_takes_the_wide_integers():
 
 @pytest.mark.parametrize("n", [1, 2, 3, 10, 11, 1000])
 def test_median_and_cov_equal_numpy_bit_for_bit(n):
-    from datagraph_cli.backends.builtin import _cov, _median
+    from datagraph_cli.geometry.grid import cov as _cov
+    from datagraph_cli.geometry.grid import median as _median
 
     rng = np.random.default_rng(n)
     x = rng.normal(size=n) * 3.7
@@ -541,7 +536,7 @@ def test_median_and_cov_equal_numpy_bit_for_bit(n):
 
 
 def test_distinct_cells_counts_unique_rows():
-    from datagraph_cli.backends.builtin import _distinct_cells
+    from datagraph_cli.geometry.grid import distinct_cells as _distinct_cells
 
     rng = np.random.default_rng(5)
     for n in (0, 1, 7, 500):

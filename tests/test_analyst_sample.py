@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from datagraph_cli import build_datagraph, load_store
-from datagraph_cli.backends.builtin import measure
+from datagraph_cli.geometry.measure import measure
 
 SAMPLE_LOG = Path(__file__).parent.parent / "sample_logs" / "building.mcap"
 SCENE = json.loads(SAMPLE_LOG.with_name("building_scene.json").read_text())

@@ -100,7 +100,7 @@ def _fallback_render(points, position, orientation, size=512):
 
 
 # The real describe/render (the backend's defaults) when the analyst's modules exist; stand-ins otherwise.
-REAL_ANALYST = _have("backends.builtin", "measure", "summary_text")
+REAL_ANALYST = _have("geometry.measure", "measure", "summary_text")
 REAL_RENDER = _have("render.views", "render_node_views")
 VIEW_KW = ({} if REAL_ANALYST else {"describe": _fallback_describe}) | (
     {} if REAL_RENDER else {"render": _fallback_render}
@@ -323,8 +323,8 @@ def test_url_already_ending_in_chat_completions(server):
 
 def test_the_analysts_summary_is_sent(server):
     if not REAL_ANALYST:
-        pytest.skip("datagraph_cli.backends.builtin not written yet")
-    from datagraph_cli.backends import builtin as analyst
+        pytest.skip("datagraph_cli.geometry.measure not written yet")
+    from datagraph_cli.geometry import measure as analyst
 
     with backend(server) as b:
         b.answer(snapshot(), "Where is the table?")

@@ -228,11 +228,10 @@ def _is_loopback(host: str) -> bool:
 
 
 def _default_describe(points: np.ndarray, position: np.ndarray) -> str:
-    from datagraph_cli.backends import (
-        builtin as analyst,
-    )  # imported lazily: lmm.py must import without the analyst's dependencies
+    # Imported lazily: this module must import without the geometry layer's dependencies.
+    from datagraph_cli.geometry.measure import measure, summary_text
 
-    return analyst.summary_text(analyst.measure(points, position))
+    return summary_text(measure(points, position))
 
 
 def _default_render(points, position, orientation, size=512):

@@ -1,0 +1,1 @@
+"""The geometry layer: what a node's point cloud shows, in numbers."""

@@ -1,0 +1,483 @@
+"""Measuring a node's cloud: what a point cloud can show, in numbers.
+
+``measure`` never guesses semantics. It measures what a point cloud can show - floor and ceiling
+heights, the extent of the area, free floor, objects standing on the floor (size, posture, shape), and
+the narrowest gap a robot's path through the area offers. ``summary_text`` says it in a few sentences:
+the text the builtin analyst answers beside and the text an LMM reads with the node's views.
+
+The steps of ``measure``:
+  1. Drop non-finite points and isolated outliers.
+  2. Find horizontal surfaces: z-histogram peaks of points outside wall-like columns; the lowest wide
+     one is the floor (a plane is fitted to it), the highest wide one >= 1.6 m above it the ceiling.
+  3. Grid the points in a height band above the floor (5 cm cells); remove structure: cells whose
+     column reaches wall height, long straight lines (Hough), thin fragments beside them.
+  4. Label the remaining cells into objects and measure each (footprint, height, posture, shape);
+     split rows of touching columns; mark objects outside the node's own room/corridor (beyond walls,
+     through door openings) as ``in_node_area=False``: answers count only the node's own.
+  5. Clearance: the widest path across the observed floor along its main axis (largest disc that
+     travels from one end to the other without touching an obstacle point); passable if >= robot width.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from datagraph_cli.geometry.clearance import clearance
+from datagraph_cli.geometry.grid import (
+    CELL,
+    N8,
+    close,
+    dilate,
+    disk_dilate,
+    distinct_cells,
+    erode,
+    fill_holes,
+    label,
+    shift,
+)
+from datagraph_cli.geometry.objects import ObjectInfo, measure_object, split_columns
+from datagraph_cli.geometry.walls import hough_walls, near_lines
+
+__all__ = ["Extent", "Measurements", "ObjectInfo", "measure", "summary_text"]
+
+COLUMN_CELL = 0.10  # m, grid for telling wall-like columns from open floor
+BAND_BOTTOM = 0.08  # m above the floor: lower points are floor (noise, tilt)
+WALL_HEIGHT = 2.1  # m above the floor: a column reaching this high is structure, not an object
+WALL_MIN_LENGTH = 2.4  # m: straight runs at least this long are walls (a lying person is <= 2.1 m)
+THIN = 0.25  # m: thin sparse footprints beside structure are wall remnants (as is anything >= 1.9 m high there)
+PANEL_WIDTH = 0.3  # m: thin, >= 0.9 m long and >= 1 m high footprints are wall segments
+# (a box taller than the sensor shows only its facing side: a thin footprint alone is no wall)
+WALL_BAND = 0.22  # m either side of a fitted wall line: wall (thickened by noise and drift)
+WALL_EXTEND = 0.4  # m: wall lines are prolonged this far past their ends (corners, jambs)
+BOUNDARY = 0.3  # m: components with most cells this close to never-observed space are walls
+BOUNDARY_WIDTH = 0.35  # m: ... if they are this thin (what hides the space behind a box is the box)
+MIN_CEILING_ABOVE_FLOOR = 1.6  # m
+AREA_CUT = 0.55  # m: openings narrower than 2 x this (doors) separate the node's area from the next
+
+# --------------------------------------------------------------------------------------------------
+# Measurement model
+
+
+class Extent(BaseModel):
+    xmin: float
+    xmax: float
+    ymin: float
+    ymax: float
+    size_x: float
+    size_y: float
+
+
+class Measurements(BaseModel):
+    """What ``measure`` found; ``model_dump()`` gives plain JSON. Heights in metres, odometry frame."""
+
+    n_points: int
+    position: list[float] | None = None
+    floor_z: float | None = None  # floor height (at the node position, else at the cloud centre)
+    floor_tilt_deg: float | None = None
+    ceiling_z: float | None = None  # None: no ceiling seen
+    room_height: float | None = None
+    extent: Extent | None = None
+    floor_area_seen_m2: float = 0.0  # cells where floor points were measured (ring gaps <= 0.4 m filled)
+    free_floor_area_m2: float = 0.0  # of those, cells with nothing standing above them
+    objects: list[ObjectInfo] = Field(default_factory=list)
+    structure_cells_m2: float = 0.0  # footprint classified as walls / structure
+    clearance_m: float | None = None  # narrowest gap on the widest path across the area (see module doc)
+    clearance_at: list[float] | None = None  # [x, y] of that bottleneck
+    clearance_axis_deg: float | None = None  # direction the path crosses the area, degrees from +x
+    passable: bool | None = None
+    robot_width_m: float = 0.6
+    notes: list[str] = Field(default_factory=list)
+
+
+def _remove_outliers(p: np.ndarray, voxel: float = 0.15, min_neighbours: int = 3) -> np.ndarray:
+    """Drop points with fewer than ``min_neighbours`` points in their 3x3x3 voxel neighbourhood."""
+    if len(p) == 0:
+        return p
+    v = np.floor(p / voxel).astype(np.int64)
+    v -= v.min(axis=0) - 1
+    dims = v.max(axis=0) + 2  # a free voxel layer on every side
+    key = (v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]
+    if int(np.prod(dims)) <= 16_000_000:  # a node snapshot: a dense grid, box-summed axis by axis
+        grid = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(int(d) for d in dims))
+        for axis in range(3):  # each voxel plus its neighbours along the axis (the free layers stay 0)
+            total = grid.copy()
+            lo, hi = [slice(None)] * 3, [slice(None)] * 3
+            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+            total[tuple(hi)] += grid[tuple(lo)]
+            total[tuple(lo)] += grid[tuple(hi)]
+            grid = total
+        return p[grid.ravel()[key] >= min_neighbours]
+    uniq, counts = np.unique(key, return_counts=True)  # a huge extent: sparse look-ups
+    total = np.zeros(len(p), dtype=np.int64)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                k = key + (dx * dims[1] + dy) * dims[2] + dz
+                i = np.searchsorted(uniq, k)
+                i = np.clip(i, 0, len(uniq) - 1)
+                total += np.where(uniq[i] == k, counts[i], 0)
+    return p[total >= min_neighbours]
+
+
+# --------------------------------------------------------------------------------------------------
+# Step 2: horizontal surfaces
+
+
+def _open_columns(p: np.ndarray) -> np.ndarray:
+    """True for points in 10 cm columns that are NOT wall-like (walls have points at many levels)."""
+    c = np.floor(p[:, :2] / COLUMN_CELL).astype(np.int64)
+    c -= c.min(axis=0)
+    cid = c[:, 0] * (c[:, 1].max() + 1) + c[:, 1]
+    lev = np.floor(p[:, 2] / 0.1).astype(np.int64)
+    ncell = int(cid.max()) + 1
+    lmin = np.full(ncell, np.iinfo(np.int64).max)
+    lmax = np.full(ncell, np.iinfo(np.int64).min)
+    np.minimum.at(lmin, cid, lev)
+    np.maximum.at(lmax, cid, lev)
+    pairs = np.unique(cid * 100000 + (lev - lev.min()))
+    pc, pl = pairs // 100000, pairs % 100000 + lev.min()
+    inner = (pl >= lmin[pc] + 2) & (pl <= lmax[pc] - 2)
+    levels = np.bincount(pc[inner], minlength=ncell)
+    return levels[cid] < 3
+
+
+def _horizontal_levels(p: np.ndarray) -> list[tuple[float, int]]:
+    """Heights of wide horizontal surfaces (z, support), lowest first."""
+    z = p[:, 2]
+    lo, hi = np.floor(z.min() / 0.03) * 0.03, z.max() + 0.03
+    hist, edges = np.histogram(z, bins=np.arange(lo, hi + 0.03, 0.03))
+    if len(hist) < 3:
+        return [(float(np.median(z)), len(z))]
+    sm = np.convolve(hist, [1, 2, 1], mode="same") / 4.0
+    thr = max(15.0, 0.02 * len(z))
+    out: list[tuple[float, int]] = []
+    for i in range(len(sm)):
+        if sm[i] < thr or sm[i] < sm[max(i - 1, 0)] or sm[i] < sm[min(i + 1, len(sm) - 1)]:
+            continue
+        z0 = 0.5 * (edges[i] + edges[i + 1])
+        slab = p[np.abs(z - z0) <= 0.05]
+        if len(slab) < thr:
+            continue
+        q = np.percentile(slab[:, :2], [10, 90], axis=0)
+        cells = distinct_cells(np.floor(slab[:, :2] / 0.2).astype(np.int64))
+        if (q[1] - q[0]).min() < 0.4 or cells < 10:
+            continue
+        zm = float(np.median(slab[:, 2]))
+        if out and abs(out[-1][0] - zm) < 0.06:  # plateau of one surface
+            if len(slab) > out[-1][1]:
+                out[-1] = (zm, len(slab))
+            continue
+        out.append((zm, len(slab)))
+    return out
+
+
+def _fit_floor(p: np.ndarray, z0: float) -> np.ndarray:
+    """Plane z = a x + b y + c through the floor points near ``z0``; flat if the fit is implausible."""
+    sel = p[np.abs(p[:, 2] - z0) <= 0.06]
+    coef = np.array([0.0, 0.0, z0])
+    if len(sel) < 30:
+        return coef
+    for _ in range(3):
+        A = np.c_[sel[:, 0], sel[:, 1], np.ones(len(sel))]
+        c, *_ = np.linalg.lstsq(A, sel[:, 2], rcond=None)
+        r = sel[:, 2] - A @ c
+        keep = np.abs(r) <= max(0.02, 2.5 * np.std(r))
+        if keep.sum() < 30:
+            break
+        sel = sel[keep]
+        coef = c
+    if np.degrees(np.arctan(np.hypot(coef[0], coef[1]))) > 4.0:
+        return np.array([0.0, 0.0, float(np.median(sel[:, 2]))])
+    return coef
+
+
+# --------------------------------------------------------------------------------------------------
+# Steps 3-4: door leaves are structure; the node's own room or corridor
+
+
+def _door_leaf(o: ObjectInfo, touches: bool, wall_dir: float | None) -> bool:
+    """A thin panel >= 0.5 m long and >= 0.9 m high standing out from a wall at right angles (an open
+    door leaf, a wall stub): structure."""
+    if not touches or wall_dir is None or o.width > PANEL_WIDTH or o.length < 0.5 or o.height < 0.9:
+        return False
+    dev = abs((o.yaw_deg - wall_dir + 45) % 90 - 45)  # yaw vs the wall normals (mod 90)
+    return dev <= 15
+
+
+def _node_area(known: np.ndarray, structure: np.ndarray, origin: np.ndarray, position) -> np.ndarray | None:
+    """The room/corridor part the node stands in: the observed area minus walls, cut at openings
+    narrower than ~1.1 m (doors) by an erosion of 0.55 m, the part holding the node position grown back."""
+    if position is None:
+        return None
+    region = known & ~dilate(structure, 1)
+    core = erode(region, AREA_CUT / CELL)
+    if not core.any():
+        return None
+    lab = label(core)
+    px, py = np.floor((np.asarray(position[:2]) - origin) / CELL).astype(int)
+    cy, cx = np.nonzero(core)
+    d2 = (cx - px) ** 2 + (cy - py) ** 2
+    k = int(np.argmin(d2))
+    if d2[k] * CELL * CELL > 1.0:
+        return None  # the node is not on the observed floor
+    return disk_dilate(lab == lab[cy[k], cx[k]], (AREA_CUT + 0.1) / CELL) & region
+
+
+def _split_with_other_nodes(objects, area: np.ndarray, origin: np.ndarray, pos, other_nodes) -> None:
+    """Hand objects nearer another place of the same open space to that place (duplicate detections)."""
+    H, W = area.shape
+    rivals = []
+    for nid, xyz in other_nodes.items():
+        cx, cy = np.floor((np.asarray(xyz[:2], dtype=float) - origin) / CELL).astype(int)
+        if 0 <= cx < W and 0 <= cy < H and area[cy, cx]:
+            rivals.append((int(nid), np.asarray(xyz[:2], dtype=float)))
+    if not rivals:
+        return
+    own = np.asarray(pos[:2], dtype=float)
+    for o in objects:
+        if not o.in_node_area:
+            continue
+        c = np.asarray(o.centre[:2], dtype=float)
+        d_own = float(np.linalg.norm(c - own))
+        best = min(rivals, key=lambda r: float(np.linalg.norm(c - r[1])))
+        if float(np.linalg.norm(c - best[1])) < d_own:
+            o.in_node_area = False
+            o.nearer_node = best[0]
+
+
+# --------------------------------------------------------------------------------------------------
+# measure
+
+
+def measure(
+    points: np.ndarray,
+    position: np.ndarray | None = None,
+    *,
+    robot_width: float = 0.6,
+    robot_height: float = 1.2,
+    other_nodes: dict[int, Any] | None = None,
+) -> Measurements:
+    """Measure a node's cloud ((N,3) odometry frame, z up). Deterministic; ~50 ms for 25k points (one core).
+
+    ``other_nodes`` ({id: position}) are the datagraph's other places nearby. Snapshots overlap, so an
+    object near the boundary of two places in the same open space (a corridor) is seen by both; it is
+    counted only by the place it is nearest to (a Voronoi split), the other reports it as
+    ``nearer_node``. Places beyond walls (not in this node's area) do not compete.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[np.isfinite(p).all(axis=1)]
+    pos = None if position is None else [float(v) for v in np.asarray(position, dtype=float).ravel()[:3]]
+    m = Measurements(n_points=int(len(p)), position=pos, robot_width_m=robot_width)
+    if len(p) < 50:
+        m.notes.append("too few points to measure")
+        return m
+    p = _remove_outliers(p)
+    if len(p) < 50:
+        m.notes.append("too few points to measure after outlier removal")
+        return m
+
+    q = np.percentile(p[:, :2], [0.5, 99.5], axis=0)
+    m.extent = Extent(
+        xmin=round(float(q[0, 0]), 2),
+        xmax=round(float(q[1, 0]), 2),
+        ymin=round(float(q[0, 1]), 2),
+        ymax=round(float(q[1, 1]), 2),
+        size_x=round(float(q[1, 0] - q[0, 0]), 2),
+        size_y=round(float(q[1, 1] - q[0, 1]), 2),
+    )
+
+    # Horizontal surfaces: floor = lowest wide level, ceiling = highest wide level well above it.
+    open_pts = p[_open_columns(p)]
+    levels = _horizontal_levels(open_pts if len(open_pts) >= 100 else p)
+    if not levels:
+        m.notes.append("no horizontal floor surface found")
+        return m
+    coef = _fit_floor(open_pts if len(open_pts) >= 100 else p, levels[0][0])
+
+    def floor_z_at(xy: np.ndarray) -> np.ndarray:
+        return xy[:, 0] * coef[0] + xy[:, 1] * coef[1] + coef[2]
+
+    ref = np.array([pos[:2]]) if pos else p[:, :2].mean(axis=0, keepdims=True)
+    floor_z = float(floor_z_at(ref)[0])
+    m.floor_z = round(floor_z, 3)
+    m.floor_tilt_deg = round(float(np.degrees(np.arctan(np.hypot(coef[0], coef[1])))), 2)
+    h = p[:, 2] - floor_z_at(p[:, :2])
+    for zc, _n in reversed(levels[1:]):
+        hc = zc - floor_z
+        if hc < MIN_CEILING_ABOVE_FLOOR:
+            break
+        if np.mean(h > hc + 0.15) <= 0.02:  # nothing substantial above a ceiling
+            m.ceiling_z = round(float(zc), 3)
+            m.room_height = round(float(hc), 3)
+            break
+    ceil_h = m.room_height
+
+    # Grid (5 cm) of the area.
+    origin = p[:, :2].min(axis=0) - 2 * CELL
+    ij = np.floor((p[:, :2] - origin) / CELL).astype(np.int64)
+    W, H = int(ij[:, 0].max()) + 3, int(ij[:, 1].max()) + 3
+
+    def grid(sel: np.ndarray) -> np.ndarray:
+        g = np.zeros((H, W), dtype=bool)
+        g[ij[sel, 1], ij[sel, 0]] = True
+        return g
+
+    floor_seen = grid(np.abs(h) <= 0.05)
+    wall_h = WALL_HEIGHT if ceil_h is None else min(WALL_HEIGHT, ceil_h - 0.3)
+    top_band = 2.5 if ceil_h is None else ceil_h - 0.15
+    band = (h >= BAND_BOTTOM) & (h <= top_band)
+    occupied = grid(band)
+    colmax = np.full((H, W), -np.inf)
+    np.maximum.at(colmax, (ij[band, 1], ij[band, 0]), h[band])
+    tall = occupied & (colmax >= wall_h)
+
+    # Structure: tall columns, long straight runs, thin fragments beside them.
+    cy, cx = np.nonzero(occupied)
+    centres = np.c_[cx, cy] * CELL
+    structure = tall.copy()
+    on_line, lines, wall_dir = hough_walls(centres, colmax[cy, cx], WALL_MIN_LENGTH)
+    structure[cy[on_line], cx[on_line]] = True
+    # Walls are seen 10-20 cm thick (range noise, drift between visits) and broken at corners and
+    # door jambs: everything within WALL_BAND of a wall line (extended WALL_EXTEND past its ends,
+    # through corners) is wall too.
+    band_cells = near_lines(centres, lines, WALL_BAND, WALL_EXTEND)
+    structure[cy[band_cells], cx[band_cells]] = True
+    candidates = occupied & ~structure
+    lab = label(dilate(candidates, 2)) if candidates.any() else np.full((H, W), -1)  # gaps <= 0.2 m
+    lab = np.where(candidates, lab, -1)
+    near_structure = dilate(structure, 2)
+    # Never-observed space: beyond the walls. Cells next to it are the boundary of the observed area.
+    known = fill_holes(close(floor_seen | occupied, 0.6))
+    near_unknown = disk_dilate(~known, BOUNDARY / CELL)
+
+    pt_lab = np.where(band, lab[ij[:, 1], ij[:, 0]], -1)
+    ctx_pool = np.flatnonzero(band & (h >= 0.3))  # what a row of columns is split against (split below)
+    ctx_x, ctx_y = p[ctx_pool, 0], p[ctx_pool, 1]
+    objects: list[ObjectInfo] = []
+    cell_counts = np.bincount(lab[lab >= 0])
+    point_counts = np.bincount(pt_lab[pt_lab >= 0], minlength=len(cell_counts))
+    for comp in np.flatnonzero(cell_counts):
+        if point_counts[comp] < 12 or cell_counts[comp] < 3:
+            continue
+        sel = pt_lab == comp
+        obj = measure_object(0, p[sel], h[sel], floor_z_at)
+        if obj.height < 0.12:
+            continue  # floor bump, cable, noise
+        comp_mask = lab == comp
+        touches = bool((comp_mask & near_structure).any())
+        if touches and (obj.height >= 1.9 or (obj.width <= THIN and (obj.n_points < 60 or obj.height >= 1.8))):
+            structure |= comp_mask  # a remnant of the wall beside it (door jamb, sparse wall bit)
+            continue
+
+        def split(idx: np.ndarray, o: ObjectInfo) -> list[np.ndarray] | None:
+            if o.height < 0.8 or o.length < 0.45:
+                return None
+            # Context: band points >= 0.3 m high within 0.6 m of the object's box, not its own.
+            (x0, y0), (x1, y1) = p[idx, :2].min(axis=0) - 0.6, p[idx, :2].max(axis=0) + 0.6
+            ctx = ctx_pool[(ctx_x >= x0) & (ctx_x <= x1) & (ctx_y >= y0) & (ctx_y <= y1)]
+            ctx = ctx[~np.isin(ctx, idx)]
+            return split_columns(p[idx], h[idx], p[ctx])
+
+        boundary = near_unknown[comp_mask].mean() >= 0.5 and obj.height >= 1.0 and obj.width <= BOUNDARY_WIDTH
+        if boundary or _door_leaf(obj, touches, wall_dir):
+            structure |= comp_mask  # the outer boundary of what was observed (walls), or a door leaf
+            continue
+        parts = split(np.flatnonzero(sel), obj)
+        if parts is not None:  # a row of columns standing close together (cylinders, posts)
+            todo, depth = [np.flatnonzero(sel)[k] for k in parts], 0
+            while todo and depth < 4:  # parts may be rows themselves (the first cut was across them)
+                nxt: list[np.ndarray] = []
+                for idx in todo:
+                    part = measure_object(0, p[idx], h[idx], floor_z_at)
+                    sub = split(idx, part)
+                    if sub is not None and depth < 3:
+                        nxt.extend(idx[k] for k in sub)
+                        continue
+                    part.person_sized = part.person_sized and not (touches and part.posture == "standing")
+                    objects.append(part)
+                todo, depth = nxt, depth + 1
+            continue
+        if obj.width <= PANEL_WIDTH and obj.length >= 0.9 and obj.height >= 1.0:
+            structure |= comp_mask  # a wall segment too short for the line finder (between doors)
+            continue
+        if obj.posture == "standing" and touches:
+            obj.person_sized = False  # door jambs, pilasters, pipes and panels on walls look the same
+        objects.append(obj)
+    objects.sort(key=lambda o: (round(o.centre[0], 1), round(o.centre[1], 1)))
+    area = _node_area(known, structure, origin, pos)
+    for i, o in enumerate(objects):
+        o.id = i
+        if area is not None:
+            cx_, cy_ = np.floor((np.asarray(o.centre[:2]) - origin) / CELL).astype(int)
+            y0, y1, x0, x1 = max(cy_ - 2, 0), cy_ + 3, max(cx_ - 2, 0), cx_ + 3
+            o.in_node_area = bool(area[y0:y1, x0:x1].any())
+    if area is not None and other_nodes:
+        _split_with_other_nodes(objects, area, origin, pos, other_nodes)
+    m.objects = objects
+    m.structure_cells_m2 = round(float(structure.sum()) * CELL * CELL, 2)
+
+    # Floor area and clearance (obstacles: anything up to robot height).
+    filled = close(floor_seen, 0.2)  # lidar ring gaps up to 0.4 m
+    # Obstacles for the robot: cells with points up to robot height; lone points (stray returns) skipped.
+    low = (h >= BAND_BOTTOM) & (h <= robot_height)
+    counts = np.zeros((H, W), dtype=np.int64)
+    np.add.at(counts, (ij[low, 1], ij[low, 0]), 1)
+    obstacle = counts > 0
+    neighbours = sum(shift(obstacle, dy, dx, False).astype(np.int64) for dy, dx in N8)
+    obstacle &= (counts >= 2) | (neighbours >= 1)
+    m.floor_area_seen_m2 = round(float(filled.sum()) * CELL * CELL, 2)
+    m.free_floor_area_m2 = round(float((filled & ~dilate(obstacle, 1)).sum()) * CELL * CELL, 2)
+    gap, where, axis_deg = clearance(floor_seen, obstacle, origin + CELL / 2, pos)
+    m.clearance_m, m.clearance_at, m.clearance_axis_deg = gap, where, axis_deg
+    if gap is not None:
+        m.passable = bool(gap >= robot_width)
+    else:
+        m.notes.append("too little floor seen to measure a clearance")
+    if ceil_h is None:
+        m.notes.append("no ceiling seen")
+    return m
+
+
+# --------------------------------------------------------------------------------------------------
+# Text
+
+
+def _f(v: float | None, unit: str = "m") -> str:
+    return "?" if v is None else f"{v:.2f} {unit}"
+
+
+def summary_text(m: Measurements) -> str:
+    """A short factual text of the measurements (also the text part real LMMs receive)."""
+    if m.floor_z is None:
+        return f"Point cloud of {m.n_points} points; {'; '.join(m.notes) or 'nothing measurable'}."
+    parts = [f"Measured from {m.n_points} lidar points (heights above the floor)."]
+    if m.extent:
+        parts.append(f"Area seen: {m.extent.size_x:.1f} x {m.extent.size_y:.1f} m.")
+    if m.room_height is not None:
+        parts.append(f"Ceiling {m.room_height:.2f} m above the floor.")
+    else:
+        parts.append("No ceiling seen.")
+    parts.append(f"Floor seen {m.floor_area_seen_m2:.1f} m2, free of objects {m.free_floor_area_m2:.1f} m2.")
+    here = [o for o in m.objects if o.in_node_area]
+    beyond = len(m.objects) - len(here)
+    if here:
+        desc = []
+        for o in sorted(here, key=lambda o: -o.n_points)[:5]:
+            tag = ", person-sized" if o.person_sized else ""
+            desc.append(f"{o.shape} {o.length:.2f}x{o.width:.2f} m, {o.height:.2f} m high ({o.posture}{tag})")
+        more = f" (+{len(here) - 5} more)" if len(here) > 5 else ""
+        parts.append(f"{len(here)} object(s) on the floor here: " + "; ".join(desc) + more + ".")
+    else:
+        parts.append("No objects on the floor here.")
+    if beyond:
+        parts.append(f"{beyond} more seen beyond walls or door openings, or nearer another place.")
+    if m.clearance_m is not None:
+        verdict = "passable" if m.passable else "too narrow"
+        parts.append(
+            f"Narrowest gap on the way through: {m.clearance_m:.2f} m ({verdict} for a {m.robot_width_m:.2f} m robot)."
+        )
+    text = " ".join(parts)
+    return text if len(text) <= 800 else text[:797] + "..."

@@ -1,0 +1,188 @@
+"""One object standing on the floor: its footprint, height, posture and shape, measured from its
+points, and whether it has a person's size; rows of touching columns split into their columns."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel
+
+from datagraph_cli.geometry.grid import CELL, cov
+
+# Person-sized footprints (slightly wider than a body's, partial lidar views shrink them).
+PERSON_LYING = {"length": (1.3, 2.2), "width": (0.25, 0.9), "height": (0.12, 0.65)}
+# Standing: free-standing (not touching a wall) and >= 0.2 m deep: a 1.4 m gas cylinder, a door jamb,
+# an open door leaf or a pipe are not one.
+PERSON_STANDING = {"height": (1.5, 2.05), "length": (0.3, 0.85), "width": (0.2, 0.85)}
+
+
+class ObjectInfo(BaseModel):
+    """One object standing on the floor, as measured (lidar sees only its sensor-facing side)."""
+
+    id: int
+    centre: list[float]  # [x, y, z] m, odometry frame; z = mid-height
+    length: float  # m, longer footprint side
+    width: float  # m, shorter footprint side
+    height: float  # m above the floor (top of the object)
+    yaw_deg: float  # direction of the long side, degrees from +x
+    posture: str  # "lying" (long and low), "standing" (tall and narrow) or "block"
+    shape: str  # plain-words shape, e.g. "vertical cylinder-like", "low box-like", "box-like"
+    person_sized: bool
+    n_points: int
+    in_node_area: bool = True  # False: seen beyond a wall or through a door opening (another room)
+    nearer_node: int | None = None  # in the same open space but nearer this other place: counted there
+
+
+def _bin_medians(bins: np.ndarray, values: np.ndarray, nb: int, min_count: int) -> np.ndarray:
+    """Per bin 0..nb-1 the median of its ``values`` (np.median's value exactly: the middle one, or the
+    mean of the two middle ones), NaN for bins with fewer than ``min_count``. One sort, no loop."""
+    out = np.full(nb, np.nan)
+    counts = np.bincount(bins, minlength=nb)
+    ks = np.flatnonzero(counts >= min_count)
+    if len(ks) == 0:
+        return out
+    v = values[np.lexsort((values, bins))]
+    starts = np.cumsum(counts) - counts
+    n, s = counts[ks], starts[ks]
+    out[ks] = (v[s + (n - 1) // 2] + v[s + n // 2]) / 2
+    return out
+
+
+def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = None) -> list[np.ndarray] | None:
+    """Split a tall object along its long side into >= 2 similar columns (a row of cylinders), else None.
+
+    Cuts where the surface facing the sensor recedes by >= 8 cm between two bulges (the gap between
+    round columns; ``context`` (M,2): other points around the object, e.g. the wall seen through the
+    gaps, count for the surface) or where >= 5 cm along the side holds (almost) no points.
+    """
+    mu = pts[:, :2].mean(axis=0)
+    xy = pts[:, :2] - mu
+    _, v = np.linalg.eigh(cov(xy.T))
+    s, t = xy @ v[:, 1], xy @ v[:, 0]
+    binw = 0.025
+    b = np.floor((s - s.min()) / binw).astype(np.int64)
+    nb = int(b.max()) + 1
+    hist = np.bincount(b, minlength=nb)
+    med = np.median(hist[hist > 0])
+    _ds, dt, db = s, t, b
+    if context is not None and len(context):
+        cxy = context[:, :2] - mu
+        cs, ct = cxy @ v[:, 1], cxy @ v[:, 0]
+        ok_c = (cs >= s.min()) & (cs < s.min() + nb * binw) & (ct >= t.min() - 0.6) & (ct <= t.max() + 0.6)
+        cb = np.floor((cs[ok_c] - s.min()) / binw).astype(np.int64)
+        dt, db = np.r_[t, ct[ok_c]], np.r_[b, cb]
+    depth = _bin_medians(db, dt, nb, min_count=3)
+    ok = np.isfinite(depth)
+    if ok.sum() < 6:
+        return None
+    front = 1.0 if np.median(t) > 0.5 * (t.min() + t.max()) else -1.0  # arcs bulge towards the sensor
+    rec = np.where(ok, np.nanmax(front * depth) - front * depth, np.nan)  # recession from the front
+    # Cut at bin k (2 <= k < nb - 2) where the recession peaks (the largest within 2 bins) and the
+    # surface comes back to the front (< 3 cm) within 6 bins on either side. Bins without a depth
+    # take no part (NaN: -inf in the peak test, +inf in the return test).
+    cut = np.zeros(nb, dtype=bool)
+    if nb >= 5:
+        peak = np.lib.stride_tricks.sliding_window_view(np.where(ok, rec, -np.inf), 5).max(axis=1)
+        back = np.lib.stride_tricks.sliding_window_view(
+            np.concatenate([np.full(6, np.inf), np.where(ok, rec, np.inf), np.full(6, np.inf)]), 6
+        ).min(axis=1)
+        ks = np.arange(2, nb - 2)
+        cut[ks] = ok[ks] & (rec[ks] >= 0.08) & (rec[ks] >= peak[ks - 2]) & (back[ks] < 0.03) & (back[ks + 7] < 0.03)
+    # See-through gaps: (almost) none of the object's own points, and what is seen there (a wall) lies
+    # >= 15 cm behind the surface on both sides: separate objects standing side by side.
+    own_depth = _bin_medians(b, t, nb, min_count=3)
+    see_through = np.zeros(nb, dtype=bool)
+    tall_row = float(np.sort(h)[-min(3, len(h))]) >= 1.2  # columns, not chairs (see between their legs)
+    for k in range(2, nb - 2 if tall_row else 2):
+        if hist[k] > max(2.0, 0.2 * med) or not ok[k]:
+            continue
+        left, right = own_depth[max(0, k - 4) : k], own_depth[k + 1 : k + 5]
+        if not (np.isfinite(left).any() and np.isfinite(right).any()):
+            continue
+        behind_l = front * (np.nanmedian(left) - depth[k])
+        behind_r = front * (np.nanmedian(right) - depth[k])
+        if behind_l >= 0.15 and behind_r >= 0.15:
+            see_through[k] = True
+    cut |= see_through
+    sparse = hist <= max(1.0, 0.1 * med)
+    for k in range(1, nb - 2):
+        if sparse[k] and sparse[k + 1]:
+            cut[k] = True
+    if not cut.any():
+        return None
+    seg = np.cumsum(cut)  # segment index per bin; cut bins belong to no segment
+    top = float(np.sort(h)[-min(3, len(h))])
+    parts = []
+    for g in np.unique(seg[~cut]):
+        bins = np.flatnonzero((seg == g) & ~cut)
+        idx = np.flatnonzero((b >= bins[0]) & (b <= bins[-1]))  # a segment's bins are consecutive
+        if len(idx) < 10 or len(bins) * binw < 0.08:
+            continue
+        if np.sort(h[idx])[-min(3, len(idx))] < 0.6 * top and not see_through.any():
+            return None  # parts of different heights: one object (a chair, a desk with a monitor)
+        parts.append(idx)
+    return parts if len(parts) >= 2 else None
+
+
+def describe(length: float, width: float, height: float) -> tuple[str, str, bool]:
+    if height >= 1.5 * length:
+        posture = "standing"
+    elif length >= 2.0 * height:
+        posture = "lying"
+    else:
+        posture = "block"
+    if posture == "standing" and length <= 0.6:
+        shape = "vertical cylinder-like" if width >= 0.35 * length else "thin vertical panel-like"
+    elif posture == "lying":
+        shape = "low elongated box-like" if length >= 2.0 * width else "low flat box-like"
+    elif posture == "standing":
+        shape = "tall box-like"
+    else:
+        shape = "box-like"
+
+    def within(rng, v):
+        return rng[0] <= v <= rng[1]
+
+    person = (
+        posture == "lying"
+        and within(PERSON_LYING["length"], length)
+        and within(PERSON_LYING["width"], width)
+        and within(PERSON_LYING["height"], height)
+    ) or (
+        posture == "standing"
+        and within(PERSON_STANDING["height"], height)
+        and within(PERSON_STANDING["length"], length)
+        and within(PERSON_STANDING["width"], width)
+    )
+    return posture, shape, bool(person)
+
+
+def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> ObjectInfo:
+    xy = pts[:, :2]
+    mu = xy.mean(axis=0)
+    c = cov((xy - mu).T) if len(xy) > 2 else np.eye(2)
+    w, v = np.linalg.eigh(c)
+    major = v[:, 1]
+    rot = np.array([[major[0], -major[1]], [major[1], major[0]]])  # columns: major axis, its normal
+    uv = (xy - mu) @ rot
+    lo, hi = np.percentile(uv, [1, 99], axis=0)  # robust to a few stray points
+    length, width = float(hi[0] - lo[0] + CELL), float(hi[1] - lo[1] + CELL)
+    if width > length:
+        length, width = width, length
+    top = float(np.sort(h)[-min(3, len(h))])  # third-highest: robust to stray points
+    mid_uv = 0.5 * (lo + hi)
+    cxy = mu + rot @ mid_uv
+    posture, shape, person = describe(length, width, top)
+    yaw = float(np.degrees(np.arctan2(major[1], major[0])) % 180.0)
+    cz = float(floor_z_at(cxy[None, :])[0] + top / 2)
+    return ObjectInfo(
+        id=oid,
+        centre=[round(float(cxy[0]), 3), round(float(cxy[1]), 3), round(cz, 3)],
+        length=round(length, 3),
+        width=round(width, 3),
+        height=round(top, 3),
+        yaw_deg=round(yaw, 1),
+        posture=posture,
+        shape=shape,
+        person_sized=person,
+        n_points=int(len(pts)),
+    )

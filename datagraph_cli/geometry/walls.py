@@ -1,0 +1,117 @@
+"""Walls in the floor plan: straight runs of occupied cells found by a Hough transform."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from datagraph_cli.geometry.grid import CELL, median
+
+
+def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tuple[np.ndarray, list, float | None]:
+    """Boolean per cell (centres (K,2) m, column heights (K,)): on a wall line; the wall pieces found,
+    each (cos, sin, rho, s_lo, s_hi): points with x cos + y sin = rho, s = -x sin + y cos; and the
+    walls' main direction (normal angle mod 90, degrees; None without walls).
+
+    A wall line is a straight run >= ``min_length`` (gaps <= 0.25 m), or pieces >= 0.6 m on one line
+    whose columns stand >= 0.8 m high (median), with door-sized gaps (<= 1.2 m) between them."""
+    on_wall = np.zeros(len(cells), dtype=bool)
+    lines: list[tuple[float, float, float, float, float]] = []
+    if len(cells) < min_length / CELL * 0.5:
+        return on_wall, lines, None
+    thetas = np.deg2rad(np.arange(0, 180, 1.0))
+    cos, sin = np.cos(thetas), np.sin(thetas)
+    rbin = 0.05
+    min_votes = int(min_length / CELL * 0.5)
+    # Accumulator over (angle, rho) computed once; cells taken by a wall are subtracted from it.
+    T = len(thetas)
+    proj = np.multiply(cells[:, :1], cos)  # (x cos + y sin) / rbin, in place: (K, 180) float64 is big
+    np.add(proj, cells[:, 1:] * sin, out=proj)
+    np.divide(proj, rbin, out=proj)
+    ri_all = np.rint(proj, out=proj).astype(np.int32)
+    del proj
+    off = int(ri_all.min())
+    nr = int(ri_all.max()) - off + 1
+    ri_all -= np.int32(off)
+    ri_all += (np.arange(T) * nr).astype(np.int32)
+    flat_all = ri_all  # (K, T) accumulator bins of each cell
+    acc = np.bincount(flat_all.ravel(), minlength=T * nr)
+    meta: list[tuple[int, bool, np.ndarray]] = []  # per piece: angle index, pieces across gaps?, cells
+    for _ in range(60):
+        free = ~on_wall
+        if free.sum() < min_votes:
+            break
+        best = int(np.argmax(acc))
+        t, r = divmod(best, nr)
+        if acc[best] < min_votes:
+            break
+        r += off
+        r0 = r * rbin
+        d = cells[:, 0] * cos[t] + cells[:, 1] * sin[t] - r0
+        near = np.flatnonzero(free & (np.abs(d) <= 0.08))
+        if len(near) == 0:
+            acc[best] = 0
+            continue
+        s = -cells[near, 0] * sin[t] + cells[near, 1] * cos[t]
+        order = np.argsort(s)
+        s, near = s[order], near[order]
+        # Runs: gaps <= 0.25 m. A wall continues across door gaps (<= 1.2 m): the runs of a group
+        # count together, and only a group spanning min_length can hold a wall.
+        starts = np.flatnonzero(np.diff(s, prepend=-np.inf) > 0.25)  # the first cell of each run
+        ends = np.append(starts[1:], len(s))
+        first_s, last_s = s[starts], s[ends - 1]
+        g_first = np.flatnonzero(first_s - np.append(-np.inf, last_s[:-1]) > 1.2)  # first run of each group
+        g_last = np.append(g_first[1:], len(starts)) - 1
+        long_cells = np.where(last_s - first_s >= 0.6, ends - starts, 0)  # runs that can be wall pieces
+        taken: list[np.ndarray] = []  # cells put on a wall now (all of them free before)
+        for g0, g1 in zip(g_first, g_last):
+            span = last_s[g1] - first_s[g0]
+            if span < min_length:
+                continue
+            if g1 > g0 and long_cells[g0 : g1 + 1].sum() * CELL < 0.5 * min_length:
+                continue  # too few cells in runs long enough to count: no wall, whatever their heights
+            runs = [(s[a:b], near[a:b]) for a, b in zip(starts[g0 : g1 + 1], ends[g0 : g1 + 1])]
+            if len(runs) > 1:
+                pieces = [(gs, gi) for gs, gi in runs if gs[-1] - gs[0] >= 0.6 and median(heights[gi]) >= 0.8]
+            else:
+                pieces = runs
+            covered = sum(len(gs) for gs, _ in pieces) * CELL
+            if pieces and covered >= 0.5 * min_length:
+                for gs, gi in pieces:
+                    if len(gs) * CELL / max(gs[-1] - gs[0], CELL) >= 0.5:
+                        on_wall[gi] = True
+                        taken.append(gi)
+                        rho = median(cells[gi, 0] * cos[t] + cells[gi, 1] * sin[t])
+                        lines.append((float(cos[t]), float(sin[t]), rho, float(gs[0]), float(gs[-1])))
+                        meta.append((t, len(runs) > 1, gi))
+        if taken:
+            acc -= np.bincount(flat_all[np.concatenate(taken)].ravel(), minlength=T * nr)
+        else:
+            acc[best] = 0  # no wall on this line: do not try it again
+    if not lines:
+        return on_wall, lines, None
+    # Walls of a building run along two perpendicular directions. Pieces joined across gaps on a line
+    # off those directions are rows of objects (cylinders, chairs) lined up by chance, not a wall.
+    lengths = np.array([ln[4] - ln[3] for ln in lines])
+    ang = np.array([mt[0] for mt in meta]) % 90
+    votes = np.bincount(ang, weights=lengths, minlength=90)
+    votes = votes + np.roll(votes, 1) + np.roll(votes, -1)
+    dom = int(np.argmax(votes))
+    keep = []
+    for k, (t, grouped, gi) in enumerate(meta):
+        dev = abs((t - dom + 45) % 90 - 45)
+        # off-axis lines: joined pieces, or a shallow diagonal through thick walls and a corner
+        if dev > 4 and (grouped or dev < 20):
+            on_wall[gi] = False
+        else:
+            keep.append(lines[k])
+    return on_wall, keep, float(dom)
+
+
+def near_lines(xy: np.ndarray, lines: list, tol: float, extend: float) -> np.ndarray:
+    """Boolean per cell centre (K,2): within ``tol`` of a wall piece (``hough_walls``) prolonged by ``extend``."""
+    out = np.zeros(len(xy), dtype=bool)
+    for c, s_, rho, lo, hi in lines:
+        d = np.abs(xy[:, 0] * c + xy[:, 1] * s_ - rho)
+        sv = -xy[:, 0] * s_ + xy[:, 1] * c
+        out |= (d <= tol) & (sv >= lo - extend) & (sv <= hi + extend)
+    return out
