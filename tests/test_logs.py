@@ -101,35 +101,34 @@ def test_scans_stream_lazily(tmp_path):
 
 
 @pytest.mark.parametrize("chunk_size", [1 << 20, 1 << 12])
-def test_mcap_read_ahead_reads_what_the_inline_reader_reads(tmp_path, monkeypatch, chunk_size):
+def test_mcap_read_ahead_reads_what_the_inline_reader_reads(tmp_path, chunk_size):
     """Chunks read and decompressed on a thread ahead of decoding, from the start or switched on after
     the first scan: same scans, same truncation, and no thread left behind when the reader stops early
     or the file is cut."""
     import threading
 
-    from datagraph_cli.io import logs
+    from datagraph_cli.build.stages import prefetch
 
     started: list[int] = []  # scans decoded when the reader thread was started
     decoded = [0]
 
     def spy(source, depth):
         started.append(decoded[0])
-        return prefetch(source, depth)
-
-    prefetch = logs.prefetch
-    monkeypatch.setattr(logs, "prefetch", spy)
+        assert depth >= 1
+        return prefetch(source, depth, name="test-read-ahead")
 
     def read(path, mode: str) -> tuple[list, list[int], object]:
         started.clear()
         decoded[0] = 0
         got = []
         with open_log(path) as log:
-            log.read_ahead = mode == "start"
+            if mode == "start":
+                log.read_ahead_with(spy)
             for scan in log.scans(TOPIC):
                 got.append(scan)
                 decoded[0] += 1
-                if mode == "switch":
-                    log.read_ahead = True
+                if mode == "switch" and not log.read_ahead:
+                    log.read_ahead_with(spy)
             assert log.read_ahead == (mode != "off")
             return got, list(started), log.truncated_at
 
@@ -149,47 +148,56 @@ def test_mcap_read_ahead_reads_what_the_inline_reader_reads(tmp_path, monkeypatc
         assert_scans_equal(full, scans, "ouster")
         assert_scans_equal(part, scans[: len(part)], "ouster")
         with open_log(path) as log:
-            log.read_ahead = mode != "off"
+            if mode != "off":
+                log.read_ahead_with(spy)
             it = log.scans(TOPIC)
             next(it)
             it.close()  # stops early: the reader thread ends with it
-        assert not [t for t in threading.enumerate() if t.name == "datagraph-prefetch"]
+        assert not [t for t in threading.enumerate() if t.name == "test-read-ahead"]
     assert results["off"] == results["start"] == results["switch"]
     assert results["off"][0] == 6 and 1 <= results["off"][1] < 6
 
 
-def test_prefetch_raises_the_source_error_in_order():
-    from datagraph_cli.io.logs import prefetch
+@pytest.mark.parametrize("fmt", ["ros1_bag", "ros2_bag_sqlite3"])
+def test_read_ahead_is_ignored_where_reading_has_no_work_for_a_thread(tmp_path, fmt):
+    """Only MCAP files decompress in a pass of their own: the other forms read as before."""
+    scans = random_scans(3, 200)
+    path = WRITERS[fmt](tmp_path, TOPIC, scans)
 
-    def source():
-        yield 1
-        yield 2
-        raise ValueError("bad chunk")
+    def refuse(source, depth):
+        raise AssertionError("no read-ahead thread for this form")
 
-    it = prefetch(source(), depth=2)
-    assert next(it) == 1 and next(it) == 2
-    with pytest.raises(ValueError, match="bad chunk"):
-        next(it)
-
-
-def test_bad_message_is_recorded_and_skipped(tmp_path):
-    scans = random_scans(3, 50)
-    path = write_ros1_bag(tmp_path / "a.bag", TOPIC, scans)
     with open_log(path) as log:
-        real = log._backend._reader.deserialize
-        calls = iter(range(10))
+        log.read_ahead_with(refuse)
+        assert not log.read_ahead
+        assert_scans_equal(list(log.scans(TOPIC)), scans, "ouster")
 
-        def flaky(raw, typ):
-            msg = real(raw, typ)
-            if next(calls) == 1:
-                msg.data = msg.data[:10]  # shorter than declared
-            return msg
 
-        log._backend._reader.deserialize = flaky
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_bad_message_is_recorded_and_skipped(tmp_path, monkeypatch, fmt):
+    import logwriters
+
+    scans = random_scans(3, 50)
+    real = logwriters.make_cloud
+
+    def short_second(scan, *a, **kw):
+        c = real(scan, *a, **kw)
+        if c.stamp_ns == scans[1][0]:
+            c.data = c.data[:10]  # shorter than its width * point_step declare
+        return c
+
+    monkeypatch.setattr(logwriters, "make_cloud", short_second)
+    path = WRITERS[fmt](tmp_path, TOPIC, scans)
+    with open_log(path) as log:
         got = list(log.scans())
     assert [g.index for g in got] == [0, 2]
-    assert log.stats.messages_read == 3 and log.stats.skipped == 1
-    assert log.stats.failures[0].index == 1 and "shorter than declared" in log.stats.failures[0].reason
+    assert log.stats.messages_read == 3 and log.stats.skipped == 1 and log.stats.empty == []
+    (failure,) = log.stats.failures
+    assert failure.index == 1
+    assert failure.reason == (
+        "PointCloud2Error: PointCloud2 data is 10 bytes, shorter than declared 1x50 points "
+        "(point_step 48, row_step 2400) = 2400 bytes"
+    )
 
 
 def test_empty_cloud_is_skipped_and_counted(tmp_path):
@@ -217,7 +225,8 @@ def test_truncated_mcap_yields_complete_messages(tmp_path, writer, chunk_size):
         with open_log(cut) as log:
             got = list(log.scans(TOPIC))
             assert log.truncated and isinstance(log.truncated_at, int) and 8 <= log.truncated_at < len(data) * frac
-            assert "file ends inside" in log.truncation
+            assert log.truncation.startswith("file ends inside a record")
+            assert log.truncation.endswith(f" starting at byte {log.truncated_at}")
         assert_scans_equal(got, scans[: len(got)], "ouster")
         counts.append(len(got))
     assert counts == sorted(counts) and counts[-1] >= 4 and counts[0] >= 1
@@ -255,7 +264,10 @@ def test_ros1_bag_cut_inside_index_keeps_all_messages(tmp_path):
     cut.write_bytes(data[:-20])
     with open_log(cut) as log:
         got = list(log.scans())
-        assert log.truncated and "index" in str(log.truncated_at)
+        assert log.truncated
+        # the index starts inside the file but its end is gone: rosbags refuses it, the chunks are read in order
+        assert str(log.truncated_at).startswith("bag index unreadable (")
+        assert log.truncation == f"log cut short: {log.truncated_at}"
     assert_scans_equal(got, scans, "ouster")
 
 

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import os
-import queue
-import sys
-import threading
+import hashlib
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -20,13 +17,17 @@ from datagraph_cli import __version__
 from datagraph_cli.blas import single_thread as single_thread_blas
 from datagraph_cli.build.odometry import NUMPY_DESKEW_FROM, Odometry, OdometryConfig
 from datagraph_cli.build.places import SegmentConfig, Segmenter
+from datagraph_cli.build.stages import Background, InOrder, ReadAhead, prefetch
+from datagraph_cli.errors import LogError
 from datagraph_cli.graph.store import FORMAT_VERSION, StoreWriter
-from datagraph_cli.io.logs import log_fingerprint, open_log, prefetch
+from datagraph_cli.io.logs import LogReader, log_fingerprint, open_log
 from datagraph_cli.io.trajectory import rotation_to_quaternion, write_kitti, write_tum
+from datagraph_cli.types import Scan
 
 FRAMES = {
     "odometry_frame": "the sensor frame of the first registered scan (x forward, y left, z up for a level lidar)",
-    "node_position": "sensor position of the member scan nearest the centre of the node's scans, odometry frame, metres",
+    "node_position": "sensor position of the member scan nearest the centre of the node's scans, "
+    "odometry frame, metres",
     "node_orientation": "quaternion qx qy qz qw of that scan, odometry frame",
     "node_anchor_position": "sensor position of the scan that opened the node (the reference for joining it)",
     "ply": "points in the odometry frame, metres",
@@ -38,13 +39,14 @@ FRAMES = {
 class BuildConfig(BaseModel):
     """Everything ``datagraph build`` can be told; the CLI only fills this in."""
 
-    topic: str | None = Field(None, description="PointCloud2 topic; default: the only one in the log")
+    topic: str | None = Field(default=None, description="PointCloud2 topic; default: the only one in the log")
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     segment: SegmentConfig = Field(default_factory=SegmentConfig)
-    # Off by default: on a 2-core machine KISS-ICP's TBB threads keep both cores busy and the helpers'
-    # Python work contends for the GIL, so overlapping measured slower (bench/bench_build.py).
+    # Off by default: KISS-ICP's TBB threads keep every core of a small machine busy and the helper
+    # threads' Python work contends for the GIL, so overlapping pays only where cores are spare
+    # (bench/bench_build.py measures both ways).
     overlap: bool = Field(
-        False,
+        default=False,
         description="read+decode ahead and segment on two helper threads beside "
         "registration (for machines with cores to spare); False: on the caller's "
         "thread, segmenting in batches",
@@ -94,8 +96,8 @@ def build_datagraph(
     t_start = time.perf_counter()
     with open_log(log) as reader:
         # The log's sha256 (provenance) on a lowest-priority thread: it runs when KISS-ICP leaves a core
-        # idle instead of adding ~0.13 s per 180 MB to the build (hashlib and reads drop the GIL).
-        fingerprint = _Background(log_fingerprint, log, nice=19)
+        # idle instead of adding its reads to the build's own (hashlib and file reads release the GIL).
+        fingerprint = Background(log_fingerprint, log, nice=19, name="datagraph-fingerprint")
         topic = reader.select_topic(config.topic)
         total = reader.scan_count(topic)
         # BLAS on one thread: KISS-ICP's TBB pool has the cores, and with overlap two threads call BLAS.
@@ -108,11 +110,13 @@ def build_datagraph(
             # read scan -> register -> assign to place: three stages, in order; with ``overlap`` the
             # first and last run on their own threads beside registration (KISS-ICP's binding keeps the
             # GIL while it registers, so they only gain where cores are spare).
-            scans = _ReadAhead(_flag_time_spikes(reader.scans(topic)), depth=4 if config.overlap else 0)
+            scans = ReadAhead(_flag_time_spikes(reader.scans(topic)), depth=4 if config.overlap else 0)
             # Inline, scans are segmented in batches (up to 64 scans or 1M points, 24 MB): KISS-ICP then
             # registers scans back to back with its caches and TBB threads warm, and segmentation runs
-            # with its own data warm: 0.10 instead of 0.17 s of segmenting on the sample-density log.
-            places = _InOrder(seg.add, depth=8 if config.overlap else 0, batch=64, batch_size=1_000_000)
+            # with its own data warm.
+            places = InOrder(
+                seg.add, depth=8 if config.overlap else 0, batch=64, batch_size=1_000_000, name="datagraph-segment"
+            )
             try:
                 while True:
                     t0 = time.perf_counter()
@@ -123,12 +127,11 @@ def build_datagraph(
                         break
                     read += 1
                     if not reader.read_ahead and len(scan.points) >= NUMPY_DESKEW_FROM:
-                        # Dense scans: decompression worth a thread, and a core for it while this one
-                        # deskews in numpy (VLP-16 density: build 10.29 instead of 10.47 s, median of 4
-                        # paired rounds). Sparse ones are deskewed by KISS-ICP's TBB pool on both cores,
-                        # where that thread only contends: the sample log builds in 3.66 instead of 3.76 s
-                        # without it (8 paired rounds). So: from the first dense scan on.
-                        reader.read_ahead = True
+                        # Dense scans: their chunks' decompression is worth a thread, and there is a
+                        # core for it while this one deskews in numpy. Sparse scans are deskewed by
+                        # KISS-ICP's TBB pool on every core, where that thread would only contend.
+                        # So: read ahead from the first dense scan on.
+                        reader.read_ahead_with(prefetch)
                     # A scan stamped far ahead of its neighbours (a clock glitch): skip it, or every
                     # later scan would look out of time order.
                     reg = None if spike else odom.register(scan)
@@ -153,8 +156,6 @@ def build_datagraph(
             if not config.overlap:  # inline: the stage times were counted as waits too
                 timings["wait"] -= scans.busy + places.busy
             if not poses:
-                from datagraph_cli.errors import LogError
-
                 raise LogError(
                     f"no scan of {topic} in {log} could be registered ({read} read, "
                     f"{odom.stats.skipped_too_few_points} with too few points); is this the lidar topic?"
@@ -201,175 +202,24 @@ def build_datagraph(
     )
 
 
-_END = object()
-
-
-class _Background:
-    """``fn(*args)`` on a daemon thread (a failed or interrupted build does not wait for it);
-    ``result()`` waits for it and returns its value or raises its error. ``nice``: the thread's own
-    scheduling niceness where the OS has per-thread niceness (Linux)."""
-
-    def __init__(self, fn: Callable[..., Any], *args: Any, nice: int = 0) -> None:
-        self._out: tuple[bool, Any] = (False, None)
-        self._nice = nice
-        self._thread = threading.Thread(target=self._run, args=(fn, args), name="datagraph-bg", daemon=True)
-        self._thread.start()
-
-    def _run(self, fn: Callable[..., Any], args: tuple) -> None:
-        if self._nice and sys.platform.startswith("linux"):
-            try:  # Linux: PRIO_PROCESS with a thread id sets that thread alone
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self._nice)
-            except OSError:
-                pass
-        try:
-            self._out = (True, fn(*args))
-        except BaseException as err:  # noqa: BLE001 - raised by result(), on the caller's thread
-            self._out = (False, err)
-
-    def result(self) -> Any:
-        self._thread.join()
-        ok, value = self._out
-        if not ok:
-            raise value
-        return value
-
-
-class _ReadAhead:
-    """Iterate ``source``, up to ``depth`` items ahead on a thread (``logs.prefetch``; depth 0: inline).
-
-    An exception from ``source`` is raised here at the item where it happened. ``close()`` stops the
-    thread and closes ``source`` (so its files close); call it in a ``finally``. ``busy``: seconds
-    spent inside ``source``.
-    """
-
-    def __init__(self, source: Iterator[Any], depth: int) -> None:
-        self.busy = 0.0
-        self._it = prefetch(self._timed(source), depth) if depth > 0 else self._timed(source)
-
-    def _timed(self, source: Iterator[Any]) -> Iterator[Any]:
-        try:
-            while True:
-                t = time.perf_counter()
-                try:
-                    item = next(source)
-                except StopIteration:
-                    return
-                finally:
-                    self.busy += time.perf_counter() - t
-                yield item
-        finally:
-            source.close()
-
-    def __iter__(self) -> _ReadAhead:
-        return self
-
-    def __next__(self) -> Any:
-        return next(self._it)
-
-    def close(self) -> None:
-        self._it.close()
-
-
-class _InOrder:
-    """Call ``fn(*args)`` in submission order: on one thread with up to ``depth`` calls queued, or with
-    ``depth`` 0 on the caller's thread, in batches of up to ``batch`` calls or ``batch_size`` units
-    (each ``submit`` says its ``size``); ``join`` runs what is left.
-
-    The first exception ``fn`` raises is re-raised by the ``submit`` or ``join`` that ran it (threaded:
-    the next one); later calls are then dropped. ``busy``: seconds spent inside ``fn``.
-    """
-
-    def __init__(self, fn: Callable[..., Any], depth: int, batch: int = 1, batch_size: float = float("inf")) -> None:
-        self._fn = fn
-        self.busy = 0.0
-        self._error: BaseException | None = None
-        self._thread: threading.Thread | None = None
-        self._batch, self._batch_size = max(1, batch), batch_size
-        self._pending: list[tuple] = []
-        self._pending_size = 0.0
-        if depth > 0:
-            self._q: queue.Queue = queue.Queue(maxsize=depth)
-            self._stop = threading.Event()
-            self._thread = threading.Thread(target=self._run, name="datagraph-segment", daemon=True)
-            self._thread.start()
-
-    def _call(self, args: tuple) -> None:
-        t = time.perf_counter()
-        try:
-            self._fn(*args)
-        finally:
-            self.busy += time.perf_counter() - t
-
-    def _run(self) -> None:
-        while True:
-            args = self._q.get()
-            if args is _END or self._stop.is_set():
-                return
-            if self._error is None:
-                try:
-                    self._call(args)
-                except BaseException as err:  # noqa: BLE001 - re-raised on the caller's thread
-                    self._error = err
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            err, self._error = self._error, None
-            raise err
-
-    def submit(self, *args: Any, size: float = 0.0) -> None:
-        if self._thread is None:
-            self._pending.append(args)
-            self._pending_size += size
-            if len(self._pending) >= self._batch or self._pending_size >= self._batch_size:
-                self._run_pending()
-            return
-        self._raise()
-        self._q.put(args)
-
-    def _run_pending(self) -> None:
-        pending, self._pending, self._pending_size = self._pending, [], 0.0
-        for args in pending:
-            self._call(args)
-
-    def join(self) -> None:
-        """Wait for (or run) every submitted call; raise the first error."""
-        if self._thread is None:
-            self._run_pending()
-        else:
-            self._q.put(_END)
-            self._thread.join()
-            self._raise()
-
-    def close(self) -> None:
-        """Stop without finishing the queue (after an error or an interrupt); idempotent."""
-        if self._thread is None or not self._thread.is_alive():
-            return
-        self._stop.set()
-        while self._thread.is_alive():
-            try:
-                self._q.put(_END, timeout=0.05)
-            except queue.Full:
-                pass
-        self._thread.join()
-
-
-def _flag_time_spikes(scans: Iterator[Any]) -> Iterator[tuple[Any, bool]]:
+def _flag_time_spikes(scans: Iterator[Scan]) -> Iterator[tuple[Scan, bool]]:
     """(scan, is_spike) with one scan of lookahead. A spike is a scan stamped later than the scan after
     it while that next scan is still in order with the scans before: dropping the spike restores the
     order. (A scan stamped too EARLY is caught by ``Odometry.register``'s out-of-order check.)"""
     last: int | None = None  # stamp of the last scan passed on as good
     pending = next(scans, None)
+    if pending is None:
+        return
     for nxt in scans:
         spike = pending.stamp_ns > nxt.stamp_ns and (last is None or nxt.stamp_ns > last)
         if not spike:
             last = pending.stamp_ns if last is None else max(last, pending.stamp_ns)
         yield pending, spike
         pending = nxt
-    if pending is not None:
-        yield pending, False
+    yield pending, False
 
 
-def _reader_stats(reader: Any) -> dict[str, Any]:
+def _reader_stats(reader: LogReader) -> dict[str, Any]:
     """The log reader's counts, JSON-ready: messages read, scans, decode failures (first few), empty."""
     st = reader.stats
     return {
@@ -382,8 +232,6 @@ def _reader_stats(reader: Any) -> dict[str, Any]:
 
 
 def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated, log_sha256) -> dict:
-    import hashlib
-
     nodes = []
     for p in seg.places:
         ply = seg.ply_name(p.id)
