@@ -8,7 +8,7 @@ counts every scan it had to skip or register without deskewing.
 
 Deskewing is KISS-ICP's own constant-velocity model: for dense scans computed here in numpy
 (``deskew``, the same points as KISS-ICP's preprocessor to ~1e-15 m), for sparse ones by that
-preprocessor, whichever measured faster inside a build (``NUMPY_DESKEW_FROM``). The range crop is
+preprocessor, whichever is faster inside a build (``NUMPY_DESKEW_FROM``). The range crop is
 the preprocessor's, and the scan then stays in KISS-ICP's C++ point type through the voxel grids, the
 ICP and the map update (``_KissCore``).
 """
@@ -26,25 +26,29 @@ from datagraph_cli.types import Scan
 # Fewer points than this cannot be registered meaningfully (and a near-empty voxel map breaks ICP).
 MIN_POINTS = 100
 # Scans with at least this many points are deskewed in numpy, sparser ones by KISS-ICP's preprocessor
-# (TBB). Whole builds, order rotated: at 14,400 points a scan (VLP-16 density) the numpy deskew won 3
-# of 4 rounds, as the single-threaded deskew leaves the reader thread a core for its chunk
-# decompression; at 2,400 (the sample log) KISS-ICP's won 6 of 6. The crossover lies between.
+# (TBB, every core). The single-threaded numpy deskew leaves the reader thread a core for its chunk
+# decompression, which pays on dense scans (VLP-16 density, 14,400 points a scan); on sparse ones
+# (the sample log, 2,400) KISS-ICP's parallel deskew builds faster. The threshold lies between the
+# two (whole builds compared in bench/RESULTS.md).
 NUMPY_DESKEW_FROM = 6000
 
 
 class OdometryConfig(BaseModel):
     """KISS-ICP settings. Defaults suit an indoor ground robot with a 16-64 beam lidar."""
 
-    voxel_size: float = Field(0.3, gt=0, description="KISS-ICP map voxel size (m); cost grows ~1/voxel^2")
-    max_range: float = Field(30.0, gt=0, description="points farther than this (m) are ignored")
-    min_range: float = Field(0.4, ge=0, description="points nearer than this (m) are ignored (robot body)")
-    deskew: bool = Field(True, description="motion-compensate scans with their per-point times")
-    max_points_per_voxel: int = Field(20, gt=0)
-    max_threads: int = Field(0, ge=0, description="0 = all cores (process-wide: the first instance's value counts)")
+    voxel_size: float = Field(default=0.3, gt=0, description="KISS-ICP map voxel size (m); cost grows ~1/voxel^2")
+    max_range: float = Field(default=30.0, gt=0, description="points farther than this (m) are ignored")
+    min_range: float = Field(default=0.4, ge=0, description="points nearer than this (m) are ignored (robot body)")
+    deskew: bool = Field(default=True, description="motion-compensate scans with their per-point times")
+    max_points_per_voxel: int = Field(default=20, gt=0)
+    max_threads: int = Field(
+        default=0, ge=0, description="0 = all cores (process-wide: the first instance's value counts)"
+    )
 
     def kiss_settings(self) -> dict:
         """KISS-ICP's whole configuration, as its ``KISSConfig.model_dump()`` gives it (the store's
-        provenance), without importing its config module (pydantic-settings: ~55 ms a build)."""
+        provenance), without importing its config module (it imports pydantic-settings, which a build
+        does not otherwise need)."""
         return {
             "data": {"max_range": self.max_range, "min_range": self.min_range, "deskew": self.deskew},
             "registration": {**_KISS_REGISTRATION, "max_num_threads": self.max_threads},
@@ -222,9 +226,9 @@ class _KissCore:
     """``kiss_icp.kiss_icp.KissICP.register_frame``, step for step, on KISS-ICP's own C++ core.
 
     Its Python wrapper copies each scan between numpy and C++ six times (preprocess in and out, two
-    voxel grids, ICP, map update) and imports its pydantic-settings config (~55 ms a build). Here the
-    scan is copied in once and stays C++ from the preprocessor (deskew unless ``times`` is None, range
-    crop) through the voxel grids, the ICP and the map update; the cropped frame comes back as a view.
+    voxel grids, ICP, map update) and imports its pydantic-settings config. Here the scan is copied in
+    once and stays C++ from the preprocessor (deskew unless ``times`` is None, range crop) through the
+    voxel grids, the ICP and the map update; the cropped frame comes back as a view.
     The same calls in the same order, so the same poses (tests/test_odometry.py compares with KissICP).
     """
 

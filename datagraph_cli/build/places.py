@@ -31,56 +31,62 @@ class SegmentConfig(BaseModel):
     """How the trajectory is cut into places."""
 
     node_spacing: float = Field(
-        3.0, gt=0, description="a new node when the robot is farther than this (m) from every node it can see"
+        default=3.0, gt=0, description="a new node when the robot is farther than this (m) from every node it can see"
     )
     snapshot_radius: float = Field(
-        5.0, gt=0, description="a node keeps points within this horizontal distance (m) of the robot while it was there"
+        default=5.0,
+        gt=0,
+        description="a node keeps points within this horizontal distance (m) of the robot while it was there",
     )
-    node_voxel: float = Field(0.05, gt=0, description="voxel size (m) of the node snapshot")
+    node_voxel: float = Field(default=0.05, gt=0, description="voxel size (m) of the node snapshot")
     max_points_per_node: int = Field(
-        40000, ge=1000, description="point budget of one node's PLY (coarser voxels when exceeded)"
+        default=40000, ge=1000, description="point budget of one node's PLY (coarser voxels when exceeded)"
     )
     proximity_radius: float | None = Field(
-        None, description="max length (m) of a proximity edge; default 1.5 x node_spacing"
+        default=None, description="max length (m) of a proximity edge; default 1.5 x node_spacing"
     )
     robot_radius: float = Field(
-        0.25, gt=0, description="half the robot's width (m): proximity edges need this much clearance"
+        default=0.25, gt=0, description="half the robot's width (m): proximity edges need this much clearance"
     )
     robot_height: float = Field(
-        1.2, gt=0, description="obstacles are points from 0.15 m above the floor up to this height (m)"
+        default=1.2, gt=0, description="obstacles are points from 0.15 m above the floor up to this height (m)"
     )
-    grid_cell: float = Field(0.1, gt=0, description="cell size (m) of the 2D free-space map")
+    grid_cell: float = Field(default=0.1, gt=0, description="cell size (m) of the 2D free-space map")
     keyframe_distance: float = Field(
-        0.2, ge=0, description="a scan adds points once the robot moved this far (m) since the last one that did"
+        default=0.2,
+        ge=0,
+        description="a scan adds points once the robot moved this far (m) since the last one that did",
     )
-    keyframe_angle: float = Field(8.0, ge=0, description="... or turned this much (degrees)")
+    keyframe_angle: float = Field(default=8.0, ge=0, description="... or turned this much (degrees)")
     saturated_keyframe_factor: float = Field(
-        2.5,
+        default=2.5,
         ge=1,
         description="keyframe spacing factor in a place that already "
         "holds 4x its point budget (dense lidars: the budget coarsens it anyway)",
     )
-    # Measured on the 200-room log against its ground truth (scan positions in the scene's rooms):
-    # every 0.5 m instead of every keyframe keeps a third fewer obstacle cells (a cell counts once two
-    # updates saw it), yet no node gains scans deep inside two rooms (6 door-facing pairs either way),
-    # no proximity edge joins two rooms, 42 instead of 39 of the 44 visited rooms get a node of their
-    # own and the corridor breaks into 211 instead of 300 nodes (stray cells block fewer sight lines).
+    # The map is updated less often than the node clouds: fewer updates confirm fewer stray obstacle
+    # cells (a cell counts once two updates saw it), and stray cells block sight lines, splitting rooms
+    # and corridors into extra nodes. Walls are still seen often enough that no more nodes reach deep
+    # into two rooms and no proximity edge joins two rooms (checked against the 200-room log's ground
+    # truth; the figures are in bench/RESULTS.md).
     map_keyframe_distance: float = Field(
-        0.5,
+        default=0.5,
         ge=0,
         description="a keyframe also updates the free-space map once the "
         "robot moved this far (m) since the last update (0: every keyframe)",
     )
     map_keyframe_angle: float = Field(
-        30.0, ge=0, description="... or turned this much (degrees; matters for a lidar that does not see all around)"
+        default=30.0,
+        ge=0,
+        description="... or turned this much (degrees; matters for a lidar that does not see all around)",
     )
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """One point per occupied voxel (the first one seen): cheap, deterministic, keeps real samples.
 
-    KISS-ICP's C++ hash grid (the one it downsamples scans with): one pass, no sort, about 3x faster
-    than a numpy ``unique`` on this hot path. The order of the result is the grid's, fixed for an input.
+    KISS-ICP's C++ hash grid (the one it downsamples scans with): one pass, no sort, so cheaper than
+    a numpy ``unique`` on this hot path. The order of the result is the grid's, fixed for an input.
     """
     if len(points) == 0:
         return points
@@ -114,8 +120,8 @@ class FreeSpaceMap:
 
     # A cell's key, one int per cell (|ix|, |iy| < 2**31): ix in the high 32 bits and, in the low 32,
     # iy plus ix times an odd constant. A set puts an int in the slot its low bits pick (an int hashes
-    # to itself), so with iy alone there every cell of a map row started in the same slot: set
-    # updates and lookups, most of the map's cost, ran 2.5-4x slower.
+    # to itself), so with iy alone there every cell of a map row would start in the same slot and set
+    # updates and lookups, most of the map's cost, would collide.
     KEY_MIX = 0x9E3779B1
 
     @staticmethod
@@ -183,7 +189,7 @@ class FreeSpaceMap:
         return keys[keep].tolist()
 
     def mark_traversed(self, xy: np.ndarray) -> None:
-        """The robot stood here: floor (plain Python for one point: numpy's per-call cost is 10x the work)."""
+        """The robot stood here: floor (plain Python for one point: numpy's per-call cost outweighs the work)."""
         ix, iy = math.floor(float(xy[0]) / self.cell), math.floor(float(xy[1]) / self.cell)
         self.floor.add(self._key(ix, iy))
 
@@ -321,7 +327,7 @@ class Segmenter:
         entered = place is not prev
         if entered:
             if prev is not None:
-                self.traversed[tuple(sorted((prev.id, place.id)))] = 1
+                self.traversed[(min(prev.id, place.id), max(prev.id, place.id))] = 1
             # Keep the last few places in memory (the robot often flips between two at a boundary);
             # flush the one left longest ago to its PLY.
             if place in self._recent:
@@ -337,13 +343,13 @@ class Segmenter:
         if not (entered or self._is_keyframe(pose, place)):
             return place.id
         self._last_key = pose.copy()
-        world = np.dot(sensor_points, pose[:3, :3].T)  # np.dot: 2x faster than @ on (N,3)x(3,3)
-        for k in range(3):  # + pos by column: adding a (3,) to each row runs numpy's loop per row, 3x slower
+        world = np.dot(sensor_points, pose[:3, :3].T)  # np.dot: cheaper than @ on (N,3)x(3,3)
+        for k in range(3):  # + pos by column: adding a (3,) to each row runs numpy's inner loop per row
             world[:, k] += pos[k]
         # Only what lies near the robot counts (snapshot and map).
         reach = max(self.config.snapshot_radius, self.map.OBSERVE_RANGE)
         d2 = (world[:, 0] - pos[0]) ** 2 + (world[:, 1] - pos[1]) ** 2
-        world = np.compress(d2 <= reach * reach, world, axis=0)  # the rows world[mask] picks, 3-5x faster
+        world = np.compress(d2 <= reach * reach, world, axis=0)  # the rows world[mask] picks, cheaper
         # The free-space map: every 0.5 m by default (see SegmentConfig.map_keyframe_distance).
         update_map = entered or self._moved(
             self._last_map, pose, self.config.map_keyframe_distance, self.config.map_keyframe_angle
@@ -385,10 +391,12 @@ class Segmenter:
     def finish(self) -> list[tuple[int, int, float, str]]:
         """Flush every place, settle each on its representative pose, and return the edges as
         (u, v, distance_m, kind)."""
+        positions = []
         for place in self.places:
             self._flush(place)
             place.final_pose = place.medoid_pose()
-        final = np.array([p.final_pose[:3, 3] for p in self.places])
+            positions.append(place.final_pose[:3, 3])
+        final = np.array(positions)
         edges = []
         for u, v in sorted(self.traversed):
             edges.append((u, v, float(np.linalg.norm(final[u] - final[v])), "traversed"))

@@ -44,7 +44,7 @@ def write_ply(path: str | os.PathLike, points: np.ndarray) -> int:
     ).encode("ascii")
     with open(path, "wb") as f:
         f.write(header)
-        f.write(pts.data)  # the array's own buffer: tobytes() would copy it first (~2x the write's cost)
+        f.write(pts.data)  # the array's own buffer: tobytes() would copy it first
     return len(header) + pts.nbytes
 
 

@@ -148,19 +148,19 @@ def decode_pointcloud2(msg: Any, stamp_ns: int | None = None) -> tuple[np.ndarra
     # One strided view: rows row_step bytes apart, points point_step bytes apart.
     cloud = np.ndarray((height, width), dtype=dtype, buffer=buf, strides=(row_step, point_step))
 
-    points = np.empty((height, width, 3), dtype=np.float64)
+    grid = np.empty((height, width, 3), dtype=np.float64)
     for i, axis in enumerate("xyz"):
         col = cloud[axis]
-        points[:, :, i] = col if col.ndim == 2 else col[..., 0]
-    points = points.reshape(n, 3)
+        grid[:, :, i] = col if col.ndim == 2 else col[..., 0]
+    points = grid.reshape(n, 3)
     raw_t = None
     if time_name:
         raw_t = cloud[time_name]
         raw_t = (raw_t if raw_t.ndim == 2 else raw_t[..., 0]).reshape(n)
 
     # Drop NaN/inf and exact (0,0,0) no-returns, with their times.
-    # (|x|+|y|+|z| is NaN/inf for any NaN/inf coordinate and 0 only at the origin; 6x faster than
-    # isfinite().all(axis=1) & any(axis=1).)
+    # (|x|+|y|+|z| is NaN/inf for any NaN/inf coordinate and 0 only at the origin: one pass over
+    # the points, where isfinite().all(axis=1) & any(axis=1) make several.)
     norm1 = np.abs(points[:, 0])
     norm1 += np.abs(points[:, 1])
     norm1 += np.abs(points[:, 2])
