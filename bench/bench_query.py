@@ -1,9 +1,10 @@
 """Benchmark of `datagraph query-near` against a delayed OpenAI-compatible server (GitHub issue #5).
 
 Generates its own input with the repo's simulator (a ``--rooms``-room building, cached under
-``bench/.cache/query_*``), starts a chat-completions server on 127.0.0.1 (port 0, in a thread) that
-answers every request after a fixed delay L, and runs the real CLI in a subprocess, so each figure
-includes process start, store load, the analyst summary and the renders of every node.
+``bench/.cache/query_*``), starts the tests' fake chat-completions server (``tests/fake_lmm.py``, in
+its own process, on 127.0.0.1) answering every request after a fixed delay L, and runs the real CLI in
+a subprocess, so each figure includes process start, store load, the analyst summary and the renders
+of every node.
 
 For each (L, C) it runs:
   unprepared      the first question on a store with an empty cache: every node is measured and
@@ -34,14 +35,13 @@ import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from query_server import DelayedServer  # noqa: E402
-
 REPO = HERE.parent
+FAKE_LMM = REPO / "tests" / "fake_lmm.py"
 CACHE = HERE / ".cache"
 CLI = [sys.executable, "-m", "datagraph_cli"]
 Q1 = "is there a gas cylinder?"
@@ -50,6 +50,45 @@ IMAGE_SIZE = 512
 TOKEN_BUDGET = 1000  # estimated input tokens per node at 512 px: 2 x 255 image + system prompt + text
 BYTES_BUDGET = 300_000  # request body per node (two base64 PNGs + text)
 RUN_TIMEOUT = 600.0
+
+
+class FakeServer:
+    """``tests/fake_lmm.py --delay L`` in its own process; it logs one JSON line per request it got
+    (arrival time, body bytes, images, image URL and text characters, node)."""
+
+    def __init__(self, delay: float) -> None:
+        self.delay = delay
+        self._dir = tempfile.TemporaryDirectory(prefix="bench-query-")
+        self.log = Path(self._dir.name) / "requests.jsonl"
+        self.url = ""
+        self._proc: subprocess.Popen[str] | None = None
+
+    def __enter__(self) -> FakeServer:
+        cmd = [sys.executable, str(FAKE_LMM), "--delay", str(self.delay), "--log", str(self.log)]
+        self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        assert self._proc.stdout is not None
+        self.url = self._proc.stdout.readline().strip()
+        if not self.url.startswith("http://127.0.0.1:"):
+            self._proc.kill()
+            raise SystemExit(f"the fake LMM server did not start (got {self.url!r})")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._proc is not None:
+            self._proc.terminate()
+            self._proc.wait(timeout=10)
+        self._dir.cleanup()
+
+    def mark(self) -> int:
+        """Where the log ends now: ``received(mark)`` reads the requests after it."""
+        return self.log.stat().st_size if self.log.exists() else 0
+
+    def received(self, mark: int = 0) -> list[dict]:
+        if not self.log.exists():
+            return []
+        with self.log.open("rb") as f:
+            f.seek(mark)
+            return [json.loads(line) for line in f.read().splitlines() if line.strip()]
 
 
 def make_store(rooms: int, seed: int) -> Path:
@@ -75,9 +114,9 @@ def clear_cache(store: Path) -> None:
         p.unlink()
 
 
-def run_cli(store: Path, srv: DelayedServer, question: str, conc: int, timeout: float = RUN_TIMEOUT) -> dict:
+def run_cli(store: Path, srv: FakeServer, question: str, conc: int, timeout: float = RUN_TIMEOUT) -> dict:
     """One `query-near --json` in a subprocess: total time, time to the first line, calls, results."""
-    srv.reset()
+    mark = srv.mark()
     cmd = [
         *CLI,
         "query-near",
@@ -119,15 +158,14 @@ def run_cli(store: Path, srv: DelayedServer, question: str, conc: int, timeout: 
     total = time.monotonic() - t0
     if proc.returncode != 0:
         raise SystemExit(f"query-near failed (exit {proc.returncode}): {stderr.strip()[-500:]}")
-    with srv.lock:
-        received = list(srv.received)
+    received = srv.received(mark)
     return {
         "total": total,
         "first": first,
         "calls": len(received),
         "rows": rows,
         "received": received,
-        "arrivals": sorted(r.t - t0 for r in received),
+        "arrivals": sorted(r["t"] - t0 for r in received),
         "stderr": stderr.strip().splitlines()[-1:],
     }
 
@@ -155,10 +193,10 @@ class Table:
 
 def payload_rows(table: Table, run: dict) -> None:
     """Per-node payload from the server's received bodies and from the JSON details."""
-    bodies = [r.bytes for r in run["received"]]
-    imgs = [r.images for r in run["received"]]
-    b64 = [r.image_b64_bytes for r in run["received"]]
-    chars = [r.text_chars for r in run["received"]]
+    bodies = [r["bytes"] for r in run["received"]]
+    imgs = [r["images"] for r in run["received"]]
+    b64 = [r["image_url_chars"] for r in run["received"]]
+    chars = [r["text_chars"] for r in run["received"]]
     det = [r["details"] for r in run["rows"] if r.get("details") and not r.get("cached")]
     tokens = [d["estimated_input_tokens"] for d in det]
     img_tokens = [d["estimated_image_tokens"] for d in det]
@@ -219,7 +257,7 @@ def bench(store: Path, latencies: list[float], concs: list[int], table: Table) -
     print(f"store {store.relative_to(REPO)}: {n} nodes; {os.cpu_count()} CPU cores", file=sys.stderr, flush=True)
     payload_done = False
     for lat in latencies:
-        with DelayedServer(lat) as srv:
+        with FakeServer(lat) as srv:
             for c in concs:
                 budget = 1.1 * math.ceil(n / c) * lat
                 first_budget = lat + 0.5

@@ -1,6 +1,6 @@
 """LMM faults end to end: one clear line, answers before the fault printed and cached, exit 3, key kept secret.
 
-The CLI runs against a scripted server on 127.0.0.1 (lmm_server.py) with --concurrency 1 so the
+The CLI runs against a scripted server on 127.0.0.1 (tests/fake_lmm.py) with --concurrency 1 so the
 order of requests is the traversal order 0, 1, 2, 3 of the small hall store (4 nodes).
 """
 
@@ -9,8 +9,10 @@ from __future__ import annotations
 import json
 import socket
 
-from lmm_server import FAKE_KEY, Server, closed_port
+from fake_lmm import FAKE_KEY, FakeLMM, closed_port
 from robust_helpers import assert_error, run_cli
+
+from datagraph_cli.ask.cache import AnswerCache
 
 Q = "is there a table?"
 ENV = {"DATAGRAPH_API_KEY": FAKE_KEY}
@@ -60,17 +62,15 @@ def _assert_no_key_anywhere(store, *procs):
 
 
 def _cached_answers(store) -> int:
-    import sqlite3
-
-    with sqlite3.connect(store / "cache.sqlite") as db:
-        return db.execute("SELECT count(*) FROM answers").fetchone()[0]
+    with AnswerCache(store / "cache.sqlite") as cache:
+        return len(cache)
 
 
 def _fault_then_heal(store, script, *words, answered=2, timeout="2", retries="1", requests=None, heal=False):
     """Run with ``script`` (``answered`` 'ok's first) and check the failure; the answers before it must
     be cached: counted in the cache file, or (``heal``) by re-running against a healthy server and
     counting its requests."""
-    with Server() as srv:
+    with FakeLMM() as srv:
         srv.script = ["ok"] * answered + list(script)
         proc = _ask(store, srv.url, timeout=timeout, retries=retries)
         first = list(srv.requests)
@@ -81,12 +81,12 @@ def _fault_then_heal(store, script, *words, answered=2, timeout="2", retries="1"
     assert all(r["found"] is False and r["backend"] == "openai" and not r["cached"] for r in rows)
     if requests is not None:
         assert len(first) == requests, first
-    assert all(r["auth"] == f"Bearer {FAKE_KEY}" for r in first)  # sent only where configured
+    assert all(r.auth == f"Bearer {FAKE_KEY}" for r in first)  # sent only where configured
     if not heal:
         assert _cached_answers(store) == answered
         _assert_no_key_anywhere(store, proc)
         return proc
-    with Server() as healthy:
+    with FakeLMM() as healthy:
         again = _ask(store, healthy.url)
         calls = list(healthy.requests)
     assert again.returncode == 0, again.stderr
@@ -94,7 +94,7 @@ def _fault_then_heal(store, script, *words, answered=2, timeout="2", retries="1"
     assert len(rows2) == _nodes(store)
     assert [r["cached"] for r in rows2[:answered]] == [True] * answered
     assert len(calls) == _nodes(store) - answered, "answers from before the fault must come from the cache"
-    assert {int(c["node"]) for c in calls}.isdisjoint(range(answered))
+    assert {c.node for c in calls}.isdisjoint(range(answered))
     _assert_no_key_anywhere(store, proc, again)
     return proc
 
@@ -138,7 +138,7 @@ def test_http_503_retried_then_given_up(small_copy):
 
 
 def test_http_500_once_is_retried_and_succeeds(small_copy):
-    with Server() as srv:
+    with FakeLMM() as srv:
         srv.script = ["ok", "500", "ok"]
         proc = _ask(small_copy, srv.url, retries="1")
         n = len(srv.requests)
@@ -163,7 +163,7 @@ def test_reply_without_choices(small_copy):
 
 
 def test_query_path_keeps_answers_before_the_fault(small_copy):
-    with Server() as srv:
+    with FakeLMM() as srv:
         srv.script = ["ok", "401"]
         proc = run_cli(
             "query-path",
@@ -199,7 +199,7 @@ def test_query_path_keeps_answers_before_the_fault(small_copy):
 
 def test_no_lmm_settings_means_no_request_even_with_openai_env(small_copy):
     """OPENAI_BASE_URL / OPENAI_API_KEY (the openai SDK's variables) must not turn a query remote."""
-    with Server() as srv:
+    with FakeLMM() as srv:
         proc = run_cli(
             "query-near",
             small_copy,
@@ -249,9 +249,9 @@ def test_builtin_backend_opens_no_network_socket(small_copy, monkeypatch):
 
 def test_save_views_keeps_exactly_the_images_sent(small_copy, tmp_path):
     views = tmp_path / "views"
-    with Server() as srv:
+    with FakeLMM() as srv:
         r = _ask(small_copy, srv.url, "--save-views", str(views), "--no-cache")
     assert r.returncode == 0, r.stderr
-    sent = {img for req in srv.requests for img in req["images"]}
+    sent = {img for req in srv.requests for img in req.images}
     saved = {p.read_bytes() for p in views.glob("*.png")}
     assert len(saved) == 2 * _nodes(small_copy) and saved == sent

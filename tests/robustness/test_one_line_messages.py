@@ -6,7 +6,7 @@ into several lines: scripts grep for ``error:`` / ``warning:`` lines.
 
 from __future__ import annotations
 
-from lmm_server import closed_port
+from fake_lmm import closed_port
 from logwriters import write_ros2_mcap
 from robust_helpers import BUILD_OPTS, TOPIC, assert_error, run_cli
 

@@ -1,0 +1,297 @@
+"""A fake OpenAI-compatible chat-completions server on 127.0.0.1: the one the tests and the benchmark use.
+
+A real ``http.server`` (HTTP/1.1, keep-alive, as real servers are) that records every request and
+answers it by script::
+
+    with FakeLMM() as srv:                      # in a thread of this process
+        srv.script = ["500", "ok"]              # the next requests' actions; then "ok" for ever
+        backend = OpenAIBackend(srv.url, "m")
+        ...
+        srv.requests[0].images                  # the PNG bytes the request carried
+
+or as a process (the benchmark): ``python tests/fake_lmm.py --delay 1.0 --log requests.jsonl``
+prints its URL on the first line of stdout and serves until killed; each request is appended to the
+log as one JSON line (``Request.summary()``).
+
+Actions: ``ok`` (after ``delay`` seconds, ``content`` or ``{"answer": "nothing like that in node N",
+"found": false}``), ``500`` / ``502`` / ``503``, ``500-echo`` (a 500 quoting the bearer token it was
+sent), ``429`` (Retry-After: 0), ``429-long`` (Retry-After: 100), ``401`` (echoes the token, as
+OpenAI does), ``404`` (model not found), ``reset`` (the connection closed without a reply), ``die``
+(the server stops listening mid-request), ``slow`` (no reply for 4 s), ``notjson``, ``nochoices``,
+``text`` (plain prose), ``fenced`` (JSON inside a code fence), ``cutoff`` (a reply cut off at
+max_tokens while thinking). Every wait is bounded and ends when the server stops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import re
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+FAKE_KEY = "sk-test-DISTINCTIVE-9f3b2c7e1a"  # a key the tests send and then look for everywhere
+MAX_BODY = 64 * 1024 * 1024
+_NODE = re.compile(r"Area: node (\d+)")
+
+
+@dataclass
+class Request:
+    """One request as the server saw it."""
+
+    t: float  # time.monotonic() when the body had been read
+    path: str
+    auth: str | None  # the Authorization header
+    action: str
+    body: bytes
+    data: Any = None  # the body parsed as JSON (None when it is not)
+    text: str = ""  # the user message's text parts
+    images: list[bytes] = field(default_factory=list)  # the PNG bytes of the image_url parts
+    image_url_chars: int = 0  # characters of the data: URLs
+    text_chars: int = 0  # characters of every text part and string content (system prompt included)
+
+    @property
+    def node(self) -> int | None:
+        """The node asked about ("Area: node N" in the user text)."""
+        m = _NODE.search(self.text)
+        return int(m.group(1)) if m else None
+
+    @property
+    def question(self) -> str:
+        """The question ("Question: ..." in the user text)."""
+        return self.text.split("Question:", 1)[1].split("\n", 1)[0].strip() if "Question:" in self.text else ""
+
+    def summary(self) -> dict[str, Any]:
+        """What the benchmark logs: sizes and counts, not the bytes."""
+        return {
+            "t": self.t,
+            "bytes": len(self.body),
+            "images": len(self.images),
+            "image_url_chars": self.image_url_chars,
+            "text_chars": self.text_chars,
+            "node": self.node,
+        }
+
+
+def _read(req: Request) -> None:
+    """Fill in what the body says: the user text, the images, the sizes."""
+    try:
+        req.data = json.loads(req.body)
+    except ValueError:
+        return
+    messages = req.data.get("messages") if isinstance(req.data, dict) else None
+    for msg in messages if isinstance(messages, list) else []:
+        content = msg.get("content") if isinstance(msg, dict) else None
+        if isinstance(content, str):
+            req.text_chars += len(content)
+            continue
+        for part in content if isinstance(content, list) else []:
+            if not isinstance(part, dict):
+                continue
+            if part.get("type") == "text":
+                text = str(part.get("text", ""))
+                req.text_chars += len(text)
+                if msg.get("role") == "user":
+                    req.text = f"{req.text}\n{text}" if req.text else text
+            elif part.get("type") == "image_url":
+                url = str((part.get("image_url") or {}).get("url", ""))
+                req.image_url_chars += len(url)
+                try:
+                    req.images.append(base64.b64decode(url.split(",", 1)[1], validate=True))
+                except (IndexError, ValueError):
+                    req.images.append(b"")
+
+
+class FakeLMM(ThreadingHTTPServer):
+    """The server. ``script``: actions for the next requests, in order (then "ok"); ``delay``: seconds
+    before an "ok" reply; ``content``: the reply text of "ok" (default: a JSON answer, found false);
+    ``requests``: every request, in arrival order; ``max_in_flight``: most requests handled at once."""
+
+    daemon_threads = True
+    request_queue_size = 64
+
+    def __init__(self, *, delay: float = 0.0, content: str | None = None, log: Path | None = None) -> None:
+        super().__init__(("127.0.0.1", 0), _Handler)
+        self.delay = float(delay)
+        self.content = content
+        self.script: list[str] = []
+        self.requests: list[Request] = []
+        self.lock = threading.Lock()
+        self.in_flight = 0
+        self.max_in_flight = 0
+        self.stop = threading.Event()
+        self._log = open(log, "a", encoding="utf-8") if log is not None else None  # closed in close()
+        self._thread = threading.Thread(target=self.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+
+    @property
+    def url(self) -> str:
+        """The base URL, as a user gives it (``--lmm-url``)."""
+        return f"http://127.0.0.1:{self.server_address[1]}/v1"
+
+    def __enter__(self) -> FakeLMM:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.stop.set()
+        if self._thread.is_alive():
+            self.shutdown()
+            self._thread.join(timeout=5)
+        self.server_close()
+        if self._log is not None:
+            self._log.close()
+
+    def take(self, req: Request) -> str:
+        """The next action, recording ``req`` under it."""
+        with self.lock:
+            req.action = self.script.pop(0) if self.script else "ok"
+            self.requests.append(req)
+            self.in_flight += 1
+            self.max_in_flight = max(self.max_in_flight, self.in_flight)
+            if self._log is not None:
+                self._log.write(json.dumps(req.summary()) + "\n")
+                self._log.flush()
+        return req.action
+
+    def done(self) -> None:
+        with self.lock:
+            self.in_flight -= 1
+
+    def go_down(self) -> None:
+        """Stop listening now: the next connection is refused."""
+        self.socket.close()
+        threading.Thread(target=self.shutdown, daemon=True).start()
+
+
+def completion(content: str, finish: str = "stop", usage: bool = True) -> dict[str, Any]:
+    """A chat-completions reply carrying ``content``."""
+    data: dict[str, Any] = {
+        "id": "fake",
+        "object": "chat.completion",
+        "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": finish}],
+    }
+    if usage:
+        data["usage"] = {"prompt_tokens": 700, "completion_tokens": 30, "total_tokens": 730}
+    return data
+
+
+class _Handler(BaseHTTPRequestHandler):
+    protocol_version = "HTTP/1.1"  # keep-alive, as a real server (httpx reuses connections)
+    disable_nagle_algorithm = True  # as real servers: the reply is not held for the client's delayed ACK
+    timeout = 30  # per socket operation: a stuck client cannot hold a handler thread for ever
+    server: FakeLMM
+
+    def log_message(self, *args: object) -> None:  # keep test output quiet
+        pass
+
+    def _send(self, code: int, body: bytes, ctype: str = "application/json", headers: tuple = ()) -> None:
+        try:
+            self.send_response(code)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            for k, v in headers:
+                self.send_header(k, v)
+            self.end_headers()
+            self.wfile.write(body)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+
+    def _json(self, code: int, data: Any, headers: tuple = ()) -> None:
+        self._send(code, json.dumps(data).encode(), headers=headers)
+
+    def do_POST(self) -> None:
+        srv = self.server
+        length = int(self.headers.get("Content-Length", "0") or 0)
+        if not 0 <= length <= MAX_BODY:
+            self.close_connection = True
+            self._json(400, {"error": {"message": "bad request"}})
+            return
+        body = self.rfile.read(length)
+        req = Request(time.monotonic(), self.path, self.headers.get("Authorization"), "", body)
+        _read(req)
+        action = srv.take(req)
+        try:
+            if self.path.rstrip("/") != "/v1/chat/completions":
+                self._json(404, {"error": {"message": "no such route"}})
+            else:
+                self._act(action, req)
+        finally:
+            srv.done()
+
+    def _act(self, action: str, req: Request) -> None:
+        srv = self.server
+        token = (req.auth or "").removeprefix("Bearer ")
+        if action == "ok":
+            srv.stop.wait(max(0.0, srv.delay - (time.monotonic() - req.t)))  # the model "thinking"
+            reply = {"answer": f"nothing like that in node {req.node}", "found": False}
+            self._json(200, completion(srv.content if srv.content is not None else json.dumps(reply)))
+        elif action in ("500", "502", "503"):
+            self._json(int(action), {"error": {"message": "upstream overloaded"}})
+        elif action == "500-echo":
+            self._json(500, {"error": {"message": f"upstream rejected {token}"}})
+        elif action == "429":
+            self._json(429, {"error": {"message": "slow down"}}, headers=(("Retry-After", "0"),))
+        elif action == "429-long":
+            self._json(429, {"error": {"message": "slow down"}}, headers=(("Retry-After", "100"),))
+        elif action == "401":
+            self._json(401, {"error": {"message": f"Incorrect API key provided: {token}"}})
+        elif action == "404":
+            self._json(404, {"error": {"message": 'model "nope" not found, try pulling it first'}})
+        elif action == "reset":
+            self.close_connection = True  # no reply at all
+        elif action == "die":
+            srv.go_down()
+            self.close_connection = True
+        elif action == "slow":
+            srv.stop.wait(4.0)
+            self._json(200, completion('{"answer": "late", "found": null}'))
+        elif action == "notjson":
+            self._send(200, b"<html><body>proxy login required</body></html>", ctype="text/html")
+        elif action == "nochoices":
+            self._json(200, {"object": "chat.completion", "choices": []})
+        elif action == "text":
+            self._json(200, completion("I think there is a table near the right wall.", usage=False))
+        elif action == "fenced":
+            fenced = '{"answer": "a table, about 1 m long", "found": true}'
+            self._json(200, completion(f"Here you go:\n```json\n{fenced}\n```"))
+        elif action == "cutoff":
+            self._json(200, completion("<think>First I look at the top view, the walls are", finish="length"))
+        else:
+            self._json(500, {"error": {"message": f"unknown action {action!r}"}})
+
+
+def closed_port() -> int:
+    """A port on 127.0.0.1 that nothing listens on."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="A fake chat-completions server on 127.0.0.1 (prints its URL).")
+    ap.add_argument("--delay", type=float, default=0.0, help="seconds before each reply (the model's latency)")
+    ap.add_argument("--log", type=Path, help="append one JSON line per request to this file")
+    args = ap.parse_args(argv)
+    with FakeLMM(delay=args.delay, log=args.log) as srv:
+        print(srv.url, flush=True)
+        try:
+            srv._thread.join()
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
