@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,17 +14,10 @@ from mcap.reader import make_reader
 from mcap_ros2.reader import read_ros2_messages
 
 from datagraph_cli.io.trajectory import ate_rmse, interpolate_poses, read_tum
-from datagraph_cli.sim.simulate import (
-    FRAME_ID,
-    TOPIC,
-    Scene,
-    build_scene,
-    cast_rays,
-    drive_path,
-    main,
-    plan_route,
-    simulate_log,
-)
+from datagraph_cli.sim.building import Scene, build_scene
+from datagraph_cli.sim.drive import drive_path, plan_route
+from datagraph_cli.sim.lidar import FRAME_ID, TOPIC, cast_rays
+from datagraph_cli.sim.simulate import simulate_log
 
 SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
 SAMPLE_GT = SAMPLE_LOG.with_name("building_gt.tum")
@@ -93,13 +88,40 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
     assert a.scene_path.read_text() == b.scene_path.read_text()
 
 
-def test_cli_writes_the_three_files(tmp_path, capsys):
-    out = tmp_path / "x.mcap"
-    assert main([str(out), "--rooms", "6", "--columns", "40", "--max-scans", "5", "--seed", "1"]) == 0
-    summary = json.loads(capsys.readouterr().out)
-    assert summary["scans"] == 5
-    assert out.is_file() and (tmp_path / "x_gt.tum").is_file() and (tmp_path / "x_scene.json").is_file()
-    assert main([str(out), "--rooms", "2"]) == 2  # one-line error, exit code of InputError
+CLI = [sys.executable, "-m", "datagraph_cli", "simulate"]
+
+
+def test_cli_writes_the_log_the_library_writes(tmp_path):
+    """``datagraph simulate`` takes every simulate_log setting and writes the same three files."""
+    opts = {"rooms": 7, "seed": 1, "laps": 2, "columns": 40, "rate": 10.0, "max_range": 50.0, "speed": 0.8}
+    out = tmp_path / "cli" / "x.mcap"
+    args = [f"--{k.replace('_', '-')}={v}" for k, v in opts.items()]
+    proc = subprocess.run([*CLI, str(out), *args, "--max-scans", "5"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["scans"] == 5 and summary["rooms"] == 7 and summary["log_path"] == str(out)
+    lib = dict(opts, rate_hz=opts.pop("rate"))
+    ref = simulate_log(tmp_path / "lib" / "x.mcap", max_scans=5, **lib)
+    for name in ("x.mcap", "x_gt.tum", "x_scene.json"):
+        assert (out.parent / name).read_bytes() == (ref.log_path.parent / name).read_bytes(), name
+    params = json.loads((out.parent / "x_scene.json").read_text())["parameters"]
+    assert params == {**lib, "sensor_height": 0.6, "max_scans": 5}
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--rooms", "2"], "rooms=2 is too few: the building needs at least 6 rooms (3 per side)"),
+        (["--speed", "0"], "speed=0.0: use a top speed above 0 m/s"),
+        (["--max-range", "0.2"], "max_range=0.2: use more than the lidar's minimum range (0.3 m)"),
+        (["--rate", "40"], "rate_hz=40.0 is out of range: use 1-20 Hz (Velodyne spins at 5-20 Hz)"),
+    ],
+)
+def test_cli_refuses_a_setting_out_of_range_in_one_line(tmp_path, args, message):
+    proc = subprocess.run([*CLI, str(tmp_path / "x.mcap"), *args], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"error: {message}" and proc.stdout == ""
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize("rooms,laps", [(6, 2), (8, 1), (30, 1)])

@@ -337,15 +337,28 @@ def simulate(
         int, typer.Option(help="lidar firings per revolution (150: the sample; ~900: VLP-16 density)")
     ] = 150,
     rate: Annotated[float, typer.Option(help="lidar revolutions per second")] = 5.0,
+    max_range: Annotated[float, typer.Option(help="lidar range (m): farther surfaces give no return")] = 100.0,
+    speed: Annotated[float, typer.Option(help="the robot's top speed (m/s)")] = 1.0,
+    max_scans: Annotated[int | None, typer.Option(help="stop after this many scans (default: the whole route)")] = None,
 ) -> None:
     """Write a simulated building scan (ROS 2 MCAP, 16-beam lidar) for demos and benchmarks.
 
-    Example: [bold]datagraph simulate big.mcap --rooms 100[/bold]
+    Example: [bold]datagraph simulate big.mcap --rooms 100 --laps 2[/bold]
     """
     from datagraph_cli.sim.simulate import simulate_log
 
     try:
-        res = simulate_log(output, rooms=rooms, seed=seed, laps=laps, columns=columns, rate_hz=rate)
+        res = simulate_log(
+            output,
+            rooms=rooms,
+            seed=seed,
+            laps=laps,
+            columns=columns,
+            rate_hz=rate,
+            max_range=max_range,
+            speed=speed,
+            max_scans=max_scans,
+        )
     except DatagraphError as exc:
         raise _fail(exc) from None
     _emit_json({k: (str(v) if isinstance(v, Path) else v) for k, v in vars(res).items()})
