@@ -178,12 +178,18 @@ def test_damaged_pages_are_detected(tmp_path):
     assert list(tmp_path.glob("answers.sqlite.corrupt-*"))
 
 
-def test_unreadable_entry_is_a_miss(cache):
-    k = cache.key(*BASE)
-    cache.put(k, ans())
-    cache._run("UPDATE answers SET answer_json = ? WHERE key = ?", ('{"answer": 1', k))
-    assert cache.get(k) is None
-    assert len(cache) == 0
+def test_unreadable_entry_is_a_miss_and_is_dropped(tmp_path, caplog):
+    path = tmp_path / "answers.sqlite"
+    k, other = cache_key(*BASE), cache_key("b" * 64, *BASE[1:])
+    with AnswerCache(path) as c:
+        c.put(k, ans())
+        c.put(other, ans(text="a window"))
+    with sqlite3.connect(path) as con:  # another program damages one row
+        con.execute("UPDATE answers SET answer_json = ? WHERE key = ?", ('{"answer": 1', k))
+    with AnswerCache(path) as c:
+        assert c.get(k) is None
+        assert "dropping an unreadable entry" in caplog.text
+        assert len(c) == 1 and c.get(other).answer == "a window"  # the others are kept
 
 
 def test_newer_schema_is_refused(tmp_path):
@@ -208,35 +214,53 @@ def test_closed_cache_raises_store_error(tmp_path):
         c.get("k")
 
 
-def test_answer_json_is_plain(cache):
-    k = cache.key(*BASE)
-    cache.put(k, ans(latency_s=1.5))
-    blob = cache._run("SELECT answer_json FROM answers WHERE key = ?", (k,), "one")[0]
+def test_answer_json_is_plain(tmp_path):
+    path = tmp_path / "answers.sqlite"
+    k = cache_key(*BASE)
+    with AnswerCache(path) as c:
+        c.put(k, ans(latency_s=1.5))
+        c.put(k, c.get(k))  # an answer read back (details["cached"] set) and stored again
+    with sqlite3.connect(path) as con:
+        blob, backend, model = con.execute(
+            "SELECT answer_json, backend, model FROM answers WHERE key = ?", (k,)
+        ).fetchone()
     data = json.loads(blob)
-    assert set(data) == {"answer", "found", "backend", "model", "details"}
-    assert "cached" not in data["details"]
+    assert data == {
+        "answer": "a door on the left wall",
+        "found": True,
+        "backend": "openai",
+        "model": "qwen2.5vl:7b",
+        "details": {"latency_s": 1.5},
+    }
+    assert (backend, model) == ("openai", "qwen2.5vl:7b")
+
+
+def test_payloads_are_kept_beside_the_answers_and_cleared_with_them(tmp_path):
+    path = tmp_path / "answers.sqlite"
+    with AnswerCache(path) as c:
+        assert c.get_payload("p") is None
+        c.put_payload("p", b"\x00payload bytes\xff")
+        c.put(cache_key(*BASE), ans())
+    with AnswerCache(path) as c:
+        assert c.get_payload("p") == b"\x00payload bytes\xff"
+        assert len(c) == 1  # payloads are not answers
+        assert c.clear() == 1
+        assert c.get_payload("p") is None
 
 
 def test_backend_answers_round_trip_without_the_key(tmp_path):
     """An OpenAIBackend answer (real HTTP, see test_lmm_openai) stored and read back, key-free."""
-    from test_lmm_openai import FAKE_KEY, LMMServer, backend, snapshot
+    from fake_lmm import FAKE_KEY, FakeLMM
+    from test_lmm_openai import backend, snapshot
 
-    srv = LMMServer()
-    t = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
-    t.start()
-    try:
-        with backend(srv, api_key=FAKE_KEY) as b, AnswerCache(tmp_path / "a.sqlite") as c:
-            snap = snapshot()
-            k = c.key(snap.content_hash, "Is there a table?", b.name, b.model, b.prompt_version)
-            first = b.answer(snap, "Is there a table?")
-            c.put(k, first)
-            again = c.get(k)
-            assert (again.answer, again.found) == (first.answer, first.found)
-            assert again.details["payload_bytes"] == first.details["payload_bytes"]
-    finally:
-        srv.stop.set()
-        srv.shutdown()
-        srv.server_close()
-        t.join(timeout=5)
+    with FakeLMM() as srv, backend(srv, api_key=FAKE_KEY) as b, AnswerCache(tmp_path / "a.sqlite") as c:
+        snap = snapshot()
+        k = c.key(snap.content_hash, "Is there a table?", b.name, b.model, b.prompt_version)
+        first = b.answer(snap, "Is there a table?")
+        c.put(k, first)
+        again = c.get(k)
+        assert (again.answer, again.found) == (first.answer, first.found)
+        assert again.details["payload_bytes"] == first.details["payload_bytes"]
+        assert srv.requests[0].auth == f"Bearer {FAKE_KEY}"
     for f in tmp_path.iterdir():
         assert FAKE_KEY.encode() not in f.read_bytes()

@@ -1,25 +1,28 @@
-"""`datagraph prepare`: every node's payload rendered ahead of time into the store's cache, and the
-queries that follow send exactly those bytes (real build of the sample log, real HTTP server)."""
+"""Payloads ahead of time (`datagraph prepare`) and beside a query (worker processes): every node's
+payload in the store's cache, and the queries that follow send exactly those bytes (real build of
+the sample log, real HTTP server)."""
 
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
+from fake_lmm import FakeLMM
 
-from datagraph_cli import build_datagraph, load_store
-from datagraph_cli.ask.queries import open_cache, prepare_store
-from datagraph_cli.backends.openai import Prepared, make_payload, payload_key
+from datagraph_cli import load_store
+from datagraph_cli.ask.cache import open_cache
+from datagraph_cli.ask.prepare import prepare_store
+from datagraph_cli.ask.queries import Asking, query_near
+from datagraph_cli.backends.openai import PROMPT_VERSION, OpenAIBackend
+from datagraph_cli.backends.payload import Prepared, make_payload, payload_key
 
-sys.path.insert(0, str(Path(__file__).resolve().parent / "robustness"))
-from lmm_server import Server  # noqa: E402
+pytestmark = pytest.mark.slow  # the sample store's build, and whole processes
 
 CLI = [sys.executable, "-m", "datagraph_cli"]
-SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
 SIZE = 128  # small views: the same code path, less CPU
 
 
@@ -29,23 +32,15 @@ def _run(*args, env=None):
     return r
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    out = tmp_path_factory.mktemp("prep") / "building.datagraph"
-    build_datagraph(SAMPLE_LOG, out)
-    return out
-
-
 @pytest.fixture
-def store_copy(built, tmp_path):
-    dst = tmp_path / "s.datagraph"
-    shutil.copytree(built, dst, ignore=shutil.ignore_patterns("cache.sqlite*"))
-    return dst
+def store_copy(sample_store_copy):
+    return sample_store_copy
 
 
 def _cached_payload(store, node: int) -> Prepared | None:
     snap = store.snapshot(node)
-    blob = open_cache(store).get_payload(payload_key(snap.content_hash, SIZE))
+    with open_cache(store) as cache:
+        blob = cache.get_payload(payload_key(snap.content_hash, SIZE, PROMPT_VERSION))
     return None if blob is None else Prepared.from_bytes(blob)
 
 
@@ -75,13 +70,13 @@ def test_the_query_sends_the_prepared_bytes(store_copy):
     # Spoil the prepared PNG of node 1 (still a valid PNG header): if the query re-rendered, the
     # server would get the real bytes; it must get these.
     snap = store.snapshot(1)
-    key = payload_key(snap.content_hash, SIZE)
+    key = payload_key(snap.content_hash, SIZE, PROMPT_VERSION)
     cache = open_cache(store)
     p = Prepared.from_bytes(cache.get_payload(key))
     marked = Prepared(p.summary, [(name, w, h, png + b"prepared-marker") for name, w, h, png in p.views])
     cache.put_payload(key, marked.to_bytes())
     cache.close()
-    with Server() as srv:
+    with FakeLMM() as srv:
         r = _run(
             "query-path",
             store_copy,
@@ -99,11 +94,11 @@ def test_the_query_sends_the_prepared_bytes(store_copy):
             "--json",
         )
         assert r.returncode == 0, r.stderr
-        sent = {q["node"]: q["images"] for q in srv.requests}
-    assert sent["1"] == [png for *_, png in marked.views]
-    # the CLI leaves through os._exit: it still closed the cache (WAL checkpointed into the file)
+        sent = {q.node: q.images for q in srv.requests}
+    assert sent[1] == [png for *_, png in marked.views]
+    # the CLI closed the cache on its way out (WAL checkpointed into the file)
     assert not (store_copy / "cache.sqlite-wal").exists()
-    assert sent["0"] == [png for *_, png in _cached_payload(store, 0).views]
+    assert sent[0] == [png for *_, png in _cached_payload(store, 0).views]
 
 
 def test_an_unreadable_node_fails_alone(store_copy):
@@ -130,68 +125,54 @@ def test_bad_arguments_are_one_line_errors(store_copy, tmp_path):
     assert not (store_copy / "cache.sqlite").exists()  # refused before anything was written
 
 
-def test_query_near_asks_the_start_before_the_graph_search(built, monkeypatch):
-    """The start node is visit 0 whatever the plan: its call is under way before plan_near runs."""
-    import threading
+def test_query_near_plans_the_whole_near_order_before_it_asks(sample_store):
+    from datagraph_cli.backends.builtin import BuiltinBackend
+    from datagraph_cli.graph.traverse import plan_near
 
-    from datagraph_cli.ask import queries as ask
-    from datagraph_cli.ask.queries import Asking
-    from datagraph_cli.types import Answer
-
-    started = threading.Event()
-
-    class Backend:
-        name, model, prompt_version = "probe", "p", "1"
-
-        def answer(self, snapshot, question):
-            if snapshot.node_id == 3:
-                started.set()
-            return Answer("no", False, self.name, self.model)
-
-    real_plan = ask.plan_near
-    seen = []
-
-    def plan_near(*a, **k):
-        seen.append(started.wait(10.0))  # blocks the search until the start node is being asked
-        return real_plan(*a, **k)
-
-    monkeypatch.setattr(ask, "plan_near", plan_near)
-    store = load_store(built)
-    run, plan = ask.query_near(store, "anything?", Asking(backend=Backend(), concurrency=2), node=3)
+    store = load_store(sample_store)
+    run, plan = query_near(store, "is there a table?", Asking(backend=BuiltinBackend(), concurrency=2), node=3)
+    assert plan.visits == plan_near(store.graph, 3).visits  # complete before the first answer
+    assert run.stats.total == len(plan.visits) == plan.reachable
     results = list(run)
-    assert seen == [True]
     assert [r.node for r in results] == [v.node for v in plan.visits] and results[0].node == 3
-    assert plan.start == 3 and run.stats.total == len(plan.visits) == plan.reachable
     assert results[0].position == tuple(float(c) for c in store.nodes[3].position)
 
 
 def test_payload_workers_send_the_bytes_the_threads_make(store_copy):
     """On a cold store, worker processes make payloads beside the query's threads: the same bytes
     (cached under the same key, sent to the model) as the thread would make."""
-    from datagraph_cli.ask import queries as ask
-    from datagraph_cli.ask.queries import Asking, query_near
-    from datagraph_cli.backends.openai import OpenAIBackend
-
     store = load_store(store_copy)
-    with Server() as srv:
-        backend = OpenAIBackend(url=srv.url, model="m", image_size=SIZE)
+    with FakeLMM() as srv, OpenAIBackend(url=srv.url, model="m", image_size=SIZE) as backend:
         asking = Asking(backend=backend, cache=open_cache(store), concurrency=4, payload_workers=1)
-        ask._backend(asking, store)  # the query below uses the same workers (one set per store)
-        workers = asking._workers[str(store.root)]
-        workers.start(wait=120)
         try:
+            workers = asking.start_payload_workers(store, wait=120)  # up before the query's first miss
             run, plan = query_near(store, "is there a table?", asking, node=0)
             results = list(run)
-            sent = {int(q["node"]): q["images"] for q in srv.requests}
+            sent = {q.node: q.images for q in srv.requests}
         finally:
             asking.close()
-            backend.close()
+            asking.cache.close()
     assert [r.node for r in results] == [v.node for v in plan.visits] and all(r.error is None for r in results)
-    assert workers.made >= 1  # the first miss after start went to the free worker
+    assert workers is not None and workers.made >= 1  # the first miss went to the free worker
     for node in store.nodes:
         want = make_payload(store.snapshot(node), SIZE)
         assert _cached_payload(store, node).to_bytes() == want.to_bytes()
         assert sent[node] == [png for *_, png in want.views]
+
+
+def test_no_payload_workers_without_a_cache_or_for_the_builtin_backend(sample_store, tmp_path):
+    from datagraph_cli.ask.cache import AnswerCache
+    from datagraph_cli.backends.builtin import BuiltinBackend
+
+    store = load_store(sample_store)
+    with (
+        OpenAIBackend(url="http://127.0.0.1:9/v1", model="m", image_size=SIZE) as backend,
+        AnswerCache(tmp_path / "c.sqlite") as cache,
+    ):
+        assert Asking(backend=backend, cache=None, payload_workers=2).start_payload_workers(store) is None
+        assert Asking(backend=backend, cache=cache, payload_workers=0).start_payload_workers(store) is None
+        assert Asking(backend=backend, cache=cache, concurrency=1).start_payload_workers(store) is None
+        assert Asking(backend=BuiltinBackend(), cache=cache, payload_workers=2).start_payload_workers(store) is None
 
 
 def _alive(pid: int) -> bool:
@@ -203,8 +184,6 @@ def _alive(pid: int) -> bool:
 
 
 def _all_end(pids: list[int], within: float = 20.0) -> bool:
-    import time
-
     deadline = time.monotonic() + within
     while any(_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -217,11 +196,11 @@ def test_prepare_workers_end_with_their_parent(store_copy):
     script = (
         "import multiprocessing, os, sys\n"
         "from datagraph_cli import load_store\n"
-        "from datagraph_cli.ask import queries as ask\n"
+        "from datagraph_cli.ask.prepare import prepare_store\n"
         "def progress(done, total):\n"
         "    print(' '.join(str(p.pid) for p in multiprocessing.active_children()), flush=True)\n"
         "    os._exit(0)\n"
-        "ask.prepare_store(load_store(sys.argv[1]), image_size=16, workers=2, on_progress=progress)\n"
+        "prepare_store(load_store(sys.argv[1]), image_size=16, workers=2, on_progress=progress)\n"
     )
     r = subprocess.run([sys.executable, "-c", script, str(store_copy)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
@@ -234,17 +213,15 @@ def test_prepare_workers_end_with_their_parent(store_copy):
 def test_payload_workers_end_with_their_parent(store_copy):
     # A query killed outright (no atexit, no close) must not leave its workers behind.
     script = (
-        "import os, sys\n"
+        "import multiprocessing, os, sys\n"
         "from datagraph_cli import load_store\n"
-        "from datagraph_cli.ask import queries as ask\n"
+        "from datagraph_cli.ask.queries import Asking, open_cache\n"
         "from datagraph_cli.backends.openai import OpenAIBackend\n"
         "store = load_store(sys.argv[1])\n"
         "b = OpenAIBackend(url='http://127.0.0.1:9/v1', model='m', image_size=16)\n"
-        "a = ask.Asking(backend=b, cache=ask.open_cache(store), payload_workers=2)\n"
-        "ask._backend(a, store)\n"
-        "w = a._workers[str(store.root)]\n"
-        "w.start(wait=120)\n"
-        "print(' '.join(str(p) for p in w._pool._processes), flush=True)\n"
+        "a = Asking(backend=b, cache=open_cache(store), payload_workers=2)\n"
+        "a.start_payload_workers(store, wait=120)\n"
+        "print(' '.join(str(p.pid) for p in multiprocessing.active_children()), flush=True)\n"
         "os._exit(0)\n"
     )
     r = subprocess.run([sys.executable, "-c", script, str(store_copy)], capture_output=True, text=True, timeout=300)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from datagraph_cli.ask.engine import QueryResult, run_query
+from datagraph_cli.backends.base import Prepared, PreparingBackend
 from datagraph_cli.errors import InputError, LMMError, StoreError
 from datagraph_cli.graph.traverse import Visit
 from datagraph_cli.types import Answer, NodeSnapshot
@@ -432,7 +433,7 @@ def test_no_call_starts_after_stop_even_if_the_snapshot_was_loading():
     settled(run, backend)
 
 
-def test_real_answer_cache_without_a_key_method(tmp_path):
+def test_real_answer_cache(tmp_path):
     from datagraph_cli.ask.cache import AnswerCache
 
     with AnswerCache(tmp_path / "answers.sqlite") as cache:
@@ -462,62 +463,72 @@ def test_visits_drawn_lazily_count_in_stats_even_after_an_early_stop():
     assert drawn == list(range(6))
 
 
-def test_a_lazy_visit_source_is_drawn_on_only_once_the_first_call_began():
-    backend = FakeBackend()
-    at_second_draw = []
+class PreparingFake(FakeBackend):
+    """A PreparingBackend: its payload names the node and the thread that made it."""
 
-    def lazy():
-        vs = visits([7, 1, 2, 3])
-        yield vs[0]
-        # the rest of a plan costs CPU here: by now node 7's call has begun, and the engine knew it
-        # (not a timeout running out)
-        at_second_draw.append((backend.started[7].is_set(), run._first_going.is_set()))
-        yield from vs[1:]
+    image_size = 64
 
-    run = run_query(lazy(), Loader(), backend, "q?", concurrency=4)
-    assert [r.node for r in run] == [7, 1, 2, 3]
-    assert at_second_draw == [(True, True)]
+    def __init__(self, fail_prepare=(), **kw):
+        super().__init__(**kw)
+        self.fail_prepare = set(fail_prepare)
+        self.prepared_in: dict[int, str] = {}
+        self.got: dict[int, object] = {}
 
+    def payload_key(self, snapshot):
+        return f"payload-{snapshot.content_hash}"
 
-def test_a_lazy_source_is_not_held_back_when_the_first_node_is_cached():
-    cache = DictCache()
-    list(run_query(visits([5]), Loader(), FakeBackend(), "q?", cache=cache))
-    backend = FakeBackend()
-    flags = []
+    def prepare(self, snapshot):
+        if snapshot.node_id in self.fail_prepare:
+            raise LMMError(f"the renderer returned no views for node {snapshot.node_id}")
+        with self.lock:
+            self.prepared_in[snapshot.node_id] = threading.current_thread().name
+        return Prepared(f"payload of {snapshot.node_id}", [("top", 1, 1, b"\x89PNG")])
 
-    def lazy():
-        vs = visits([5, 6])
-        yield vs[0]
-        flags.append(run._first_going.is_set())  # set by the cache hit: no call to wait for
-        yield vs[1]
-
-    run = run_query(lazy(), Loader(), backend, "q?", cache=cache, concurrency=2)
-    assert [(r.node, r.cached) for r in run] == [(5, True), (6, False)]
-    assert flags == [True] and backend.calls == [6]
+    def answer(self, snapshot, question, prepared=None):
+        with self.lock:
+            self.got[snapshot.node_id] = prepared
+        return super().answer(snapshot, question)
 
 
-def test_a_lazy_source_waits_for_the_first_request_to_be_sent_when_the_backend_tells():
-    """A backend whose ``answer`` takes ``on_sent`` (the openai one) signals once its request body is
-    out; the rest of the plan is drawn only then, not merely once the call began."""
-    events = []
+def test_a_preparing_backend_gets_each_payload_made_on_the_prepare_threads():
+    backend = PreparingFake()
+    assert isinstance(backend, PreparingBackend)
+    run = run_query(visits(range(8)), Loader(), backend, "q", concurrency=3, prepare_workers=2)
+    assert [r.node for r in run] == list(range(8))
+    assert {n: p.summary for n, p in backend.got.items()} == {n: f"payload of {n}" for n in range(8)}
+    assert set(backend.prepared_in.values()) <= {"datagraph-prepare_0", "datagraph-prepare_1"}
+    assert all(t.startswith("datagraph-query") for t in backend.threads)  # the calls only wait on the model
 
-    class SendingBackend(FakeBackend):
-        def answer(self, snapshot, question, on_sent=None):
-            if on_sent is not None:
-                events.append("encoding")
-                time.sleep(0.15)  # building and sending the body
-                events.append("sent")
-                on_sent()
-            return super().answer(snapshot, question)
 
-    backend = SendingBackend()
+def test_payloads_given_to_the_run_replace_the_backends_own():
+    backend = PreparingFake()
+    made = []
 
-    def lazy():
-        vs = visits([4, 1, 2])
-        yield vs[0]
-        events.append("drawn")
-        yield from vs[1:]
+    def payloads(snapshot):
+        made.append(snapshot.node_id)
+        return Prepared(f"cached payload of {snapshot.node_id}", [("top", 1, 1, b"\x89PNG")])
 
-    run = run_query(lazy(), Loader(), backend, "q?", concurrency=3)
-    assert [r.node for r in run] == [4, 1, 2]
-    assert events == ["encoding", "sent", "drawn"]  # only the first call is told to signal
+    results = list(run_query(visits(range(4)), Loader(), backend, "q", payloads=payloads))
+    assert [r.node for r in results] == list(range(4)) and sorted(made) == list(range(4))
+    assert backend.prepared_in == {}  # the backend's prepare was never called
+    assert backend.got[2].summary == "cached payload of 2"
+
+
+def test_a_backend_that_does_not_prepare_is_asked_without_a_payload():
+    backend = FakeBackend()  # answer(snapshot, question) only: a payload argument would be a TypeError
+    assert not isinstance(backend, PreparingBackend)
+    made = []
+    results = list(run_query(visits(range(3)), Loader(), backend, "q", payloads=made.append))
+    assert [r.found for r in results] == [False] * 3 and sorted(backend.calls) == [0, 1, 2]
+    assert made == []  # payloads are for a preparing backend only
+
+
+def test_a_failed_payload_stops_the_run_after_the_results_before_it():
+    backend = PreparingFake(fail_prepare={3})
+    run = run_query(visits(range(10)), Loader(), backend, "q", concurrency=1)
+    got = []
+    with pytest.raises(LMMError, match="no views for node 3"):
+        for r in run:
+            got.append(r.node)
+    assert got == [0, 1, 2] and run.stats.stopped == "error"
+    assert 3 not in backend.calls

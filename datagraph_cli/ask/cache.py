@@ -1,5 +1,7 @@
 """Answer cache: one sqlite file mapping (node content, question, backend, model, prompt) -> Answer.
 
+A store's cache is ``STORE/cache.sqlite`` (``open_cache``); any other path works too.
+
 The key is the sha256 of the node's ``content_hash``, the normalised question (stripped, runs of
 whitespace collapsed to one space; case kept), the backend name, the model and the backend's
 ``prompt_version``. Changing any of them is a miss, so a re-run after editing a node, switching
@@ -30,14 +32,18 @@ import threading
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from datagraph_cli.errors import StoreError
 from datagraph_cli.types import Answer
 
+if TYPE_CHECKING:
+    from datagraph_cli.graph.store import Store
+
 log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
+CACHE_FILE = "cache.sqlite"  # a store's cache, in the store's folder
 
 # details keys never written to disk (compared lower-cased, at any depth).
 SECRET_KEYS = frozenset(
@@ -54,7 +60,7 @@ CREATE TABLE IF NOT EXISTS answers (
 )
 """
 
-# Prepared request payloads (lmm.Prepared: summary text + PNG views), keyed by node content, image
+# Prepared request payloads (backends.payload.Prepared: summary text + PNG views), keyed by node content, image
 # size and version. Question-independent: a new question on the same store skips the rendering.
 _PAYLOADS = """
 CREATE TABLE IF NOT EXISTS payloads (
@@ -138,6 +144,7 @@ class AnswerCache:
         return conn
 
     def _open(self) -> sqlite3.Connection:
+        corrupt: sqlite3.DatabaseError
         try:
             return self._connect()
         except StoreError:
@@ -270,3 +277,8 @@ class AnswerCache:
             "oldest": oldest,
             "newest": newest,
         }
+
+
+def open_cache(store: Store, enabled: bool = True) -> AnswerCache | None:
+    """The store's answer cache (``STORE/cache.sqlite``), or None when disabled."""
+    return AnswerCache(store.root / CACHE_FILE) if enabled else None

@@ -14,14 +14,16 @@ results come out strictly in traversal order, each as soon as it and every node 
   finish, but their results are dropped (they are counted in ``stats.discarded``).
 * The same node visited twice (a path that comes back) is asked once; the repeat reuses the answer.
 
-Backends with a ``prepare(snapshot)`` method (``lmm.OpenAIBackend``: analyst summary, renders, PNG
-encoding) get a two-stage pipeline that keeps this CPU work off the critical path: a small pool of
-``prepare_workers`` threads (default: min(concurrency, CPU cores)) loads, looks up and prepares nodes
-in traversal order up to ``lookahead`` nodes ahead, while ``concurrency`` threads only wait on the
-model (``answer(snapshot, question, prepared=...)``). The first node is prepared first, the next
-node's payload is ready when a call slot frees up, and C threads never fight over the GIL and the
-cores with CPU work. During a run numpy's BLAS is held to one thread (threadpoolctl): several
-threads each starting a BLAS thread pool on a small machine made the preparation 2x slower.
+A ``PreparingBackend`` (``backends.base``; the openai backend: geometry summary, renders, PNG
+encoding) gets a two-stage pipeline that keeps this CPU work off the critical path: a small pool of
+``prepare_workers`` threads (default: min(concurrency, CPU cores)) loads, looks up and makes each
+node's payload in traversal order up to ``lookahead`` nodes ahead, while ``concurrency`` threads only
+wait on the model (``answer(snapshot, question, prepared)``). The first node is prepared first, the
+next node's payload is ready when a call slot frees up, and C threads never fight over the GIL and
+the cores with CPU work. The payload comes from ``payloads(snapshot)`` when the caller gives one (the
+ask half's cache and worker processes), else from ``backend.prepare``. During a run numpy's BLAS is
+held to one thread (threadpoolctl): several threads each starting its own BLAS thread pool on a
+small machine slow the preparation down.
 """
 
 from __future__ import annotations
@@ -30,13 +32,14 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
+from datagraph_cli.backends.base import Backend, Prepared, PreparingBackend
 from datagraph_cli.blas import single_thread as _blas_single_thread
 from datagraph_cli.errors import InputError, StoreError
 from datagraph_cli.types import Answer, NodeSnapshot, Visit
@@ -45,10 +48,11 @@ from datagraph_cli.types import Answer, NodeSnapshot, Visit
 class Cache(Protocol):
     """What run_query needs from a cache (``cache.AnswerCache``). Calls are serialised under a lock.
 
-    A ``key(content_hash, question, backend, model, prompt_version)`` method is optional: without
-    one, ``cache.cache_key`` makes the key.
+    ``key(content_hash, question, backend, model, prompt_version)`` makes the key that ``get`` and
+    ``put`` take (``cache.cache_key`` for the AnswerCache).
     """
 
+    def key(self, content_hash: str, question: str, backend: str, model: str, prompt_version: str) -> Any: ...
     def get(self, key: Any) -> Answer | None: ...
     def put(self, key: Any, answer: Answer) -> None: ...
 
@@ -150,7 +154,17 @@ class _Outcome:
 
 
 _SKIPPED = _Outcome(None, False, "skipped: the run had already stopped", 0.0)
-_FIRST_WAIT_S = 2.0  # bound on holding a lazy visit source back for the first request
+
+
+@dataclass(slots=True)
+class _Ready:
+    """What the prepare stage hands the call stage for one node."""
+
+    t0: float
+    snap: NodeSnapshot | None = None
+    key: Any = None
+    done: _Outcome | None = None  # decided without a call (cache hit, unreadable node, skipped)
+    prepared: Prepared | None = None
 
 
 class QueryRun:
@@ -164,7 +178,7 @@ class QueryRun:
         self,
         visits: Iterable[Visit],
         load_snapshot: Callable[[int], NodeSnapshot],
-        backend: Any,
+        backend: Backend,
         question: str,
         *,
         cache: Cache | None = None,
@@ -173,14 +187,14 @@ class QueryRun:
         on_result: Callable[[QueryResult], None] | None = None,
         lookahead: int | None = None,
         prepare_workers: int | None = None,
+        payloads: Callable[[NodeSnapshot], Prepared] | None = None,
     ) -> None:
         if concurrency < 1:
             raise InputError(f"concurrency must be at least 1, got {concurrency}")
         lookahead = 2 * concurrency if lookahead is None else lookahead
         if lookahead < concurrency:
             raise InputError(f"lookahead must be at least the concurrency ({concurrency}), got {lookahead}")
-        # A list is counted now; another iterable is drawn from as the run goes (ask.query_near's
-        # visits: the start node first, the rest once the graph search has run).
+        # A list is counted now; another iterable is drawn from as the run goes.
         self._visits = visits
         self.load_snapshot = load_snapshot
         self.backend = backend
@@ -190,8 +204,9 @@ class QueryRun:
         self.lookahead = lookahead
         self.stop_on_found = stop_on_found
         self.on_result = on_result
-        self._prepare = getattr(backend, "prepare", None) if callable(getattr(backend, "prepare", None)) else None
-        self._tells_sent = _takes(getattr(backend, "answer", None), "on_sent")
+        # A preparing backend's payloads come from ``payloads`` when given, else from its ``prepare``.
+        self._preparing = backend if isinstance(backend, PreparingBackend) else None
+        self._payloads = None if self._preparing is None else payloads or self._preparing.prepare
         cores = os.cpu_count() or 1
         self.prepare_workers = max(1, prepare_workers or min(concurrency, cores))
         self.stats = QueryStats(total=len(visits) if isinstance(visits, (list, tuple)) else 0)
@@ -200,11 +215,6 @@ class QueryRun:
         self._ended = False  # set when iteration ends: workers start nothing new
         self._fail_pos = float("inf")  # traversal position of the first failed backend call
         self._started: set[int] = set()  # nodes a worker began working on
-        # Set once the first visit's request is sent (a backend whose ``answer`` takes ``on_sent``),
-        # else when its model call begins, or when its outcome is settled (a done callback on its
-        # future): a lazy visit source (the rest of a near plan, a graph search) is drawn from only
-        # then, so that its CPU work does not hold the first request back.
-        self._first_going = threading.Event()
         self._gen = self._run()
 
     # -- iterator protocol ------------------------------------------------------------------
@@ -227,13 +237,6 @@ class QueryRun:
 
     # -- the work for one node (runs in a worker thread) ----------------------------------------
 
-    def _key(self, content_hash: str, question: str, name: str, model: str, version: str) -> Any:
-        """The cache's own ``key`` method when it has one, else ``cache.cache_key`` (AnswerCache)."""
-        make = getattr(self.cache, "key", None)
-        if make is None:
-            from datagraph_cli.ask.cache import cache_key as make
-        return make(content_hash, question, name, model, version)
-
     def _may_start(self, pos: int) -> bool:
         """False once the run has ended, or when a node earlier than ``pos`` already failed."""
         return not self._ended and pos <= self._fail_pos
@@ -252,10 +255,8 @@ class QueryRun:
         key = None
         if self.cache is not None and snap.content_hash:
             # No content hash, no key: an unhashed snapshot could change under the same id.
-            name = str(getattr(self.backend, "name", ""))
-            model = str(getattr(self.backend, "model", ""))
-            version = str(getattr(self.backend, "prompt_version", ""))
-            key = self._key(snap.content_hash, self.question, name, model, version)
+            b = self.backend
+            key = self.cache.key(snap.content_hash, self.question, b.name, b.model, b.prompt_version)
             with self._cache_lock:
                 hit = self.cache.get(key)
             if hit is not None:
@@ -264,58 +265,60 @@ class QueryRun:
                 return snap, key, _Outcome(hit, True, None, time.monotonic() - t0)
         return snap, key, None
 
-    def _call(self, pos: int, snap: NodeSnapshot, key: Any, t0: float, prepared: Any = None) -> _Outcome:
+    def _call(self, pos: int, snap: NodeSnapshot, key: Any, t0: float, prepared: Prepared | None = None) -> _Outcome:
         with self._lock:
             # Checked again: the run may have stopped while the snapshot was loading.
             if not self._may_start(pos):
                 return _SKIPPED
             self.stats.calls += 1
-        extra: dict[str, Any] = {}
-        if pos == 0:
-            if self._tells_sent:  # the first request is on the wire: then the rest of the plan is drawn
-                extra["on_sent"] = self._first_going.set
-            else:
-                self._first_going.set()
-        if self._prepare is not None:
-            extra["prepared"] = prepared
         try:
-            answer = self.backend.answer(snap, self.question, **extra)
+            if self._preparing is not None:
+                answer = self._preparing.answer(snap, self.question, prepared)
+            else:
+                answer = self.backend.answer(snap, self.question)
         except BaseException:
             with self._lock:
                 self._fail_pos = min(self._fail_pos, pos)
             raise
-        if key is not None:
+        if self.cache is not None and key is not None:
             with self._cache_lock:
                 self.cache.put(key, answer)
         return _Outcome(answer, False, None, time.monotonic() - t0)
 
     def _ask(self, pos: int, node: int) -> _Outcome:
-        """One stage: load, look up, ask (backends without ``prepare``)."""
-        t0 = time.monotonic()
-        snap, key, done = self._lookup(pos, node)
-        return done if done is not None else self._call(pos, snap, key, t0)
-
-    def _stage_prepare(self, pos: int, node: int) -> tuple[Any, ...]:
-        """Stage 1 (prepare pool): load, look up and, on a miss, prepare the payload."""
+        """One stage: load, look up, ask (backends that do not prepare)."""
         t0 = time.monotonic()
         snap, key, done = self._lookup(pos, node)
         if done is not None:
-            return t0, None, None, done, None
+            return done
+        assert snap is not None  # no outcome yet: the snapshot was loaded
+        return self._call(pos, snap, key, t0)
+
+    def _stage_prepare(self, pos: int, node: int, payloads: Callable[[NodeSnapshot], Prepared]) -> _Ready:
+        """Stage 1 (prepare pool): load, look up and, on a miss, make the payload."""
+        t0 = time.monotonic()
+        snap, key, done = self._lookup(pos, node)
+        if done is not None:
+            return _Ready(t0, done=done)
+        assert snap is not None  # no outcome yet: the snapshot was loaded
         with self._lock:
             if not self._may_start(pos):
-                return t0, None, None, _SKIPPED, None
+                return _Ready(t0, done=_SKIPPED)
         try:
-            prepared = self._prepare(snap)
+            prepared = payloads(snap)
         except BaseException:
             with self._lock:
                 self._fail_pos = min(self._fail_pos, pos)
             raise
-        return t0, snap, key, None, prepared
+        return _Ready(t0, snap, key, None, prepared)
 
-    def _stage_call(self, pos: int, first: Future) -> _Outcome:
-        """Stage 2 (call pool): wait for the node's preparation, then ask."""
-        t0, snap, key, done, prepared = first.result()
-        return done if done is not None else self._call(pos, snap, key, t0, prepared)
+    def _stage_call(self, pos: int, first: Future[_Ready]) -> _Outcome:
+        """Stage 2 (call pool): wait for the node's payload, then ask."""
+        ready = first.result()
+        if ready.done is not None:
+            return ready.done
+        assert ready.snap is not None
+        return self._call(pos, ready.snap, ready.key, ready.t0, ready.prepared)
 
     # -- the ordered loop (runs in the caller's thread) ---------------------------------------
 
@@ -328,8 +331,8 @@ class QueryRun:
             position=visit.position,
             answer=a.answer if a else "",
             found=a.found if a else None,
-            backend=a.backend if a else str(getattr(self.backend, "name", "")),
-            model=a.model if a else str(getattr(self.backend, "model", "")),
+            backend=a.backend if a else self.backend.name,
+            model=a.model if a else self.backend.model,
             cached=out.cached,
             error=out.error,
             elapsed_s=0.0 if repeat else out.elapsed_s,
@@ -339,17 +342,18 @@ class QueryRun:
             repeat=repeat,
         )
 
-    def _run(self) -> Iterator[QueryResult]:
+    def _run(self) -> Generator[QueryResult, None, None]:
         t0 = time.monotonic()
         stats = self.stats
         pool = ThreadPoolExecutor(max_workers=self.concurrency, thread_name_prefix="datagraph-query")
         prep_pool = None
-        if self._prepare is not None:
+        payloads = self._payloads
+        if payloads is not None:
             prep_pool = ThreadPoolExecutor(max_workers=self.prepare_workers, thread_name_prefix="datagraph-prepare")
         blas = _blas_single_thread()
         blas.__enter__()
-        by_node: dict[int, Future] = {}  # one future per node for the whole run
-        window: deque[tuple[Visit, Future, bool]] = deque()
+        by_node: dict[int, Future[_Outcome]] = {}  # one future per node for the whole run
+        window: deque[tuple[Visit, Future[_Outcome], bool]] = deque()
         upcoming = iter(self._visits)
         counted = isinstance(self._visits, (list, tuple))
         reported: set[int] = set()  # nodes whose outcome was yielded at least once
@@ -359,21 +363,18 @@ class QueryRun:
         def fill() -> None:
             nonlocal pos
             while len(window) < self.lookahead and self._fail_pos == float("inf"):
-                if pos == 1 and not counted:
-                    self._first_going.wait(_FIRST_WAIT_S)
                 visit = next(upcoming, None)
                 if visit is None:
                     return
                 fut = by_node.get(visit.node)
                 repeat = fut is not None
                 if fut is None:
-                    if prep_pool is None:
+                    if prep_pool is None or payloads is None:
                         fut = pool.submit(self._ask, pos, visit.node)
                     else:
-                        fut = pool.submit(self._stage_call, pos, prep_pool.submit(self._stage_prepare, pos, visit.node))
+                        first = prep_pool.submit(self._stage_prepare, pos, visit.node, payloads)
+                        fut = pool.submit(self._stage_call, pos, first)
                     by_node[visit.node] = fut
-                    if pos == 0:  # settled without a call (cache hit, error, skip): nothing to wait for
-                        fut.add_done_callback(lambda _f: self._first_going.set())
                 window.append((visit, fut, repeat))
                 pos += 1
 
@@ -420,29 +421,19 @@ class QueryRun:
             stats.elapsed_s = time.monotonic() - t0
 
 
-def _takes(fn: Any, name: str) -> bool:
-    """True when callable ``fn`` names keyword argument ``name`` (a bare ``**kwargs`` does not count:
-    it may swallow the argument unused)."""
-    import inspect
-
-    try:
-        return name in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-
-
 def run_query(
     visits: Iterable[Visit],
     load_snapshot: Callable[[int], NodeSnapshot],
-    backend: Any,
+    backend: Backend,
     question: str,
     **options: Any,
 ) -> QueryRun:
     """Ask ``question`` of each visited node; iterate the returned QueryRun for results in order.
 
     ``options`` are QueryRun's: cache, concurrency (4), stop_on_found, on_result, lookahead,
-    prepare_workers. ``load_snapshot(node_id) -> NodeSnapshot`` runs in the worker threads; ``backend.answer(snapshot,
-    question) -> Answer`` too. ``on_result`` is called with each result just before it is yielded.
+    prepare_workers, payloads. ``load_snapshot(node_id) -> NodeSnapshot`` runs in the worker threads;
+    ``backend.answer(snapshot, question) -> Answer`` too. ``on_result`` is called with each result
+    just before it is yielded.
     After iteration, ``run.stats`` (QueryStats) has the counts. See the module docstring for the
     error and stop-on-found rules.
     """

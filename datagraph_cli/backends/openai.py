@@ -1,18 +1,16 @@
-"""LMM backends: put one question to a model about one node (place) of the datagraph.
+"""The OpenAI-compatible backend: one node's question as one ``/chat/completions`` request.
 
-A backend turns ``(NodeSnapshot, question)`` into an ``Answer``. Two are registered:
+``OpenAIBackend`` talks to any OpenAI-compatible endpoint (Ollama, vLLM, llama.cpp server, LM Studio,
+a cloud API). Per node it sends a system prompt, the question, and the node's payload
+(``backends.payload``: a text summary of its measured geometry and PNG views of its point cloud),
+and reads the reply (``parse_reply``: a JSON object, fenced or embedded JSON, or plain text).
 
-* ``builtin`` - ``datagraph_cli.backends.builtin.BuiltinBackend``: answers from measured geometry, offline.
-* ``openai``  - :class:`OpenAIBackend`: any OpenAI-compatible ``/chat/completions`` endpoint
-  (Ollama, vLLM, llama.cpp server, LM Studio, a cloud API). Per node it sends a system prompt,
-  the question, a text summary of the node's measured geometry and PNG renders of its point cloud.
+Thread-safe: the backend keeps only immutable settings and one shared ``httpx.Client`` (documented
+by httpx as safe to share between threads); the query engine calls it from several threads at once.
 
-Nothing leaves the machine unless the user configured an endpoint (``--lmm-url`` or
-``DATAGRAPH_LMM_URL``); see :func:`resolve_backend_settings`.
-
-Backends are called from a thread pool (``--concurrency N``) and must be thread-safe.
-``OpenAIBackend`` keeps only immutable settings and one shared ``httpx.Client`` (documented by
-httpx as safe to share between threads).
+Retries: HTTP 429/5xx and broken connections are retried with exponential backoff (equal jitter) or
+the server's Retry-After, both capped; refused connections, DNS failures and timeouts are not (they
+are configuration problems). Every failure is one ``LMMError`` line naming the server and the fix.
 
 The API key is sent as ``Authorization: Bearer`` and is never printed, logged, put in error
 messages, reprs or ``Answer.details`` (so it never reaches the answer cache either).
@@ -22,22 +20,28 @@ from __future__ import annotations
 
 import base64
 import email.utils
-import hashlib
 import json
 import logging
-import math
-import os
 import random
 import re
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from collections.abc import Mapping
+from typing import Any
 
 import httpx
 import numpy as np
 
+from datagraph_cli.backends.payload import (
+    DescribeFn,
+    Prepared,
+    RenderFn,
+    check_image_size,
+    image_tokens,
+    make_payload,
+    payload_key,
+    text_tokens,
+)
 from datagraph_cli.errors import InputError, LMMError
 from datagraph_cli.types import Answer, NodeSnapshot
 
@@ -58,53 +62,11 @@ SYSTEM_PROMPT = (
     "area, false if it is clearly absent, null if you cannot tell."
 )
 
-DescribeFn = Callable[[np.ndarray, np.ndarray], str]  # (points, position) -> summary text
-RenderFn = Callable[..., Sequence[tuple[str, Any]]]
-
 RETRY_STATUS = frozenset({429, 500, 502, 503, 504, 507, 529})
 # Transport errors that mean "the connection broke mid-request" (reset, closed without reply): retried.
 # ConnectError (refused, DNS) and timeouts are not: they are configuration problems, and retrying a
 # 120 s timeout four times would stall a query for ten minutes.
 RETRY_TRANSPORT = (httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError, httpx.PoolTimeout)
-
-
-@runtime_checkable
-class Backend(Protocol):
-    """What the query engine needs from a backend. ``answer`` is called from several threads at once."""
-
-    name: str
-    model: str
-    prompt_version: str
-
-    def answer(self, snapshot: NodeSnapshot, question: str) -> Answer: ...
-
-
-# --------------------------------------------------------------------------------------------------
-# Token estimate
-
-
-def image_tokens(width: int, height: int) -> int:
-    """Estimated input tokens of one image, by OpenAI's published rule for high-detail images.
-
-    Scale down to fit 2048 x 2048, then down so the shortest side is at most 768 px, then count
-    512 px tiles: ``85 + 170 * tiles``. A 512 x 512 image is 1 tile -> 255 tokens; 1024 x 1024 ->
-    768 x 768 -> 4 tiles -> 765. Other models (LLaVA, Qwen-VL, Gemma) count differently; this is
-    an order-of-magnitude estimate for budgeting, not a bill.
-    """
-    w, h = float(width), float(height)
-    if max(w, h) > 2048:
-        s = 2048 / max(w, h)
-        w, h = w * s, h * s
-    if min(w, h) > 768:
-        s = 768 / min(w, h)
-        w, h = w * s, h * s
-    tiles = math.ceil(w / 512) * math.ceil(h / 512)
-    return 85 + 170 * tiles
-
-
-def text_tokens(text: str) -> int:
-    """Estimated tokens of text: characters / 4 (the usual rule of thumb for English)."""
-    return math.ceil(len(text) / 4)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -224,26 +186,17 @@ def _is_loopback(host: str) -> bool:
 
 
 # --------------------------------------------------------------------------------------------------
-# The OpenAI-compatible backend
+# Retries
 
 
-def _default_describe(points: np.ndarray, position: np.ndarray) -> str:
-    # Imported lazily: this module must import without the geometry layer's dependencies.
-    from datagraph_cli.geometry.measure import measure, summary_text
-
-    return summary_text(measure(points, position))
-
-
-def _default_render(points, position, orientation, size=512):
-    from datagraph_cli.render import views as render
-
-    return render.render_node_views(points, position, orientation, size=size)
-
-
-def _png(image: Any) -> bytes:
-    from datagraph_cli.render.png import png_bytes
-
-    return png_bytes(image)  # unfiltered, zlib level 3: see there
+def backoff_delay(attempt: int, retry_after: float | None, base: float, cap: float) -> float:
+    """Seconds to wait after failed attempt ``attempt`` (1, 2, ...): the server's Retry-After when it
+    sent one, else ``base * 2**(attempt - 1)`` with equal jitter (half fixed, half random); both
+    capped at ``cap``."""
+    if retry_after is not None:
+        return min(cap, retry_after)
+    step = min(cap, base * 2 ** (attempt - 1))
+    return step / 2 + random.uniform(0, step / 2)
 
 
 def _parse_retry_after(value: str | None) -> float | None:
@@ -262,65 +215,8 @@ def _parse_retry_after(value: str | None) -> float | None:
     return max(0.0, when.timestamp() - time.time())
 
 
-@dataclass(frozen=True)
-class Prepared:
-    """The question-independent part of one node's request: the geometry summary and the PNG views."""
-
-    summary: str
-    views: list[tuple[str, int, int, bytes]]  # (name, width, height, PNG bytes)
-
-    def to_bytes(self) -> bytes:
-        head = {"summary": self.summary, "views": [[n, w, h, len(png)] for n, w, h, png in self.views]}
-        return json.dumps(head).encode() + b"\n" + b"".join(png for *_, png in self.views)
-
-    @classmethod
-    def from_bytes(cls, blob: bytes) -> Prepared | None:
-        """None when the blob is not one (a damaged cache entry is just recomputed)."""
-        try:
-            head_raw, _, rest = bytes(blob).partition(b"\n")
-            head = json.loads(head_raw)
-            views, at = [], 0
-            for name, w, h, n in head["views"]:
-                png = rest[at : at + int(n)]
-                if len(png) != int(n) or not png.startswith(b"\x89PNG"):
-                    return None
-                views.append((str(name), int(w), int(h), png))
-                at += int(n)
-            if at != len(rest) or not views:
-                return None
-            return cls(str(head["summary"]), views)
-        except (ValueError, KeyError, TypeError):
-            return None
-
-
-def check_image_size(size: int) -> int:
-    """The view size in px as an int, or InputError when outside 16..4096."""
-    if not 16 <= int(size) <= 4096:
-        raise InputError(f"image size must be 16..4096 px, got {size}: fix --lmm-image-size")
-    return int(size)
-
-
-def payload_key(content_hash: str, image_size: int, prompt_version: str = PROMPT_VERSION) -> str:
-    """Cache key of a node's prepared payload (default describe and render): its content, the image
-    size, the prompt and datagraph versions. The endpoint and model do not enter: the same payload
-    serves every model."""
-    from datagraph_cli import __version__
-
-    parts = ["payload", content_hash, int(image_size), prompt_version, __version__]
-    return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
-
-
-def make_payload(
-    snapshot: NodeSnapshot, image_size: int, describe: DescribeFn | None = None, render: RenderFn | None = None
-) -> Prepared:
-    """A node's question-independent payload: the geometry summary and the PNG views (CPU only)."""
-    describe, render = describe or _default_describe, render or _default_render
-    points = np.asarray(snapshot.points, dtype=np.float64).reshape(-1, 3)
-    summary = describe(points, snapshot.position).strip()
-    views = list(render(points, snapshot.position, snapshot.orientation, size=int(image_size)))
-    if not views:
-        raise LMMError(f"the renderer returned no views for node {snapshot.node_id}: nothing to show the model")
-    return Prepared(summary, [(name, *image.size, _png(image)) for name, image in views])
+# --------------------------------------------------------------------------------------------------
+# The backend
 
 
 class OpenAIBackend:
@@ -331,11 +227,14 @@ class OpenAIBackend:
     (optional: local servers need none); ``timeout`` seconds per HTTP attempt; ``max_retries``
     extra attempts after the first on HTTP 429/5xx and broken connections, waiting
     ``backoff_base * 2**k`` seconds (k = 0, 1, ...; equal jitter: half fixed, half random), or the
-    server's Retry-After, both capped at ``backoff_max``; ``image_size`` px of each rendered view;
-    ``describe(points, position) -> str`` and ``render(points, position, orientation, size=) ->
-    [(name, PIL image)]`` default to ``analyst.summary_text(analyst.measure(points, position))`` and
-    ``render.render_node_views``. ``max_tokens`` bounds the reply (None: the server's default).
-    ``transport`` is an optional ``httpx.BaseTransport`` (tests, custom TLS).
+    server's Retry-After, both capped at ``backoff_max`` (``backoff_delay``); ``image_size`` px of
+    each rendered view; ``describe`` and ``render`` make the payload (``payload.make_payload``;
+    default: the geometry summary and ``render.views``). ``max_tokens`` bounds the reply (None: the
+    server's default). ``transport`` is an optional ``httpx.BaseTransport`` (tests, custom TLS).
+
+    It is a ``PreparingBackend`` (``backends.base``): the query engine makes each node's payload
+    with ``prepare`` ahead of the call and passes it to ``answer``; ``payload_key`` says under which
+    key the ask half may cache it.
     """
 
     name = "openai"
@@ -373,14 +272,13 @@ class OpenAIBackend:
         self.max_tokens = max_tokens
         self.backoff_base = float(backoff_base)
         self.backoff_max = float(backoff_max)
-        self._describe = describe or _default_describe
-        self._render = render or _default_render
+        self._describe = describe  # None: the default (the payload is then cacheable)
+        self._render = render
         self._api_key = api_key or None
         self._where = _host_port(self.url)
         # Env proxies (HTTP_PROXY) are honoured for remote endpoints only: a local server's traffic,
         # key included, must not detour through a proxy.
-        # A plain-http endpoint never uses TLS (and redirects are not followed): skip loading the CA
-        # bundle, ~20-40 ms of every query's start.
+        # A plain-http endpoint never uses TLS (and redirects are not followed): no CA bundle to load.
         self._client = httpx.Client(
             timeout=httpx.Timeout(self.timeout),
             transport=transport,
@@ -389,10 +287,6 @@ class OpenAIBackend:
             verify=self.url.scheme != "http",
         )
         self._closed = threading.Event()
-        self.payload_cache: Any = None  # optional: get_payload(key) / put_payload(key, bytes)
-        # optional, with payload_cache: (snapshot, key) -> the payload's bytes made elsewhere (ask's
-        # worker processes), or None: make it here
-        self.payload_maker: Callable[[NodeSnapshot, str], bytes | None] | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
 
@@ -414,39 +308,19 @@ class OpenAIBackend:
     # -- request building ------------------------------------------------------------------------
 
     def prepare(self, snapshot: NodeSnapshot) -> Prepared:
-        """The question-independent part of a node's request: summary text and PNG views (CPU work).
+        """The question-independent part of a node's request: summary text and PNG views (CPU work)."""
+        return make_payload(snapshot, self.image_size, self._describe, self._render)
 
-        The query engine calls this ahead of the model calls (see ``query``). With ``payload_cache``
-        set (an ``AnswerCache``; ``ask`` sets the store's) and the default describe/render, the result
-        is kept per node content, image size and version, so later questions skip the work
-        (``datagraph prepare`` fills it for a whole store ahead of time). A miss is made by
-        ``payload_maker`` when it is set and delivers, else here.
-        """
-        key = self._payload_key(snapshot)
-        if key is None:
-            return make_payload(snapshot, self.image_size, self._describe, self._render)
-        blob = self.payload_cache.get_payload(key)
-        prepared = Prepared.from_bytes(blob) if blob is not None else None
-        if prepared is None and self.payload_maker is not None:
-            blob = self.payload_maker(snapshot, key)
-            prepared = Prepared.from_bytes(blob) if blob is not None else None
-            if prepared is not None:
-                self.payload_cache.put_payload(key, blob)
-        if prepared is None:
-            prepared = make_payload(snapshot, self.image_size, self._describe, self._render)
-            self.payload_cache.put_payload(key, prepared.to_bytes())
-        return prepared
-
-    def _payload_key(self, snapshot: NodeSnapshot) -> str | None:
-        if self.payload_cache is None or not snapshot.content_hash:
+    def payload_key(self, snapshot: NodeSnapshot) -> str | None:
+        """The cache key of this node's payload, or None: no content hash, or custom describe or
+        render functions (nothing says their output depends only on the node's content)."""
+        if not snapshot.content_hash or self._describe is not None or self._render is not None:
             return None
-        if self._describe is not _default_describe or self._render is not _default_render:
-            return None  # custom functions: nothing says their output depends only on the content
         return payload_key(snapshot.content_hash, self.image_size, self.prompt_version)
 
     def build_messages(
         self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None
-    ) -> tuple[list[dict], dict[str, Any]]:
+    ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
         """The chat messages for one node, and facts about them (images, sizes, token estimate)."""
         if prepared is None:
             prepared = self.prepare(snapshot)
@@ -460,7 +334,7 @@ class OpenAIBackend:
             f"Measured geometry of this area:\n{summary}\n\n"
             f"Images, in order: {names}."
         )
-        parts: list[dict] = [{"type": "text", "text": text}]
+        parts: list[dict[str, Any]] = [{"type": "text", "text": text}]
         images = []
         img_tokens = 0
         for name, w, h, png in prepared.views:
@@ -468,7 +342,10 @@ class OpenAIBackend:
             images.append({"view": name, "width": w, "height": h, "png_bytes": len(png)})
             url = "data:image/png;base64," + base64.b64encode(png).decode("ascii")
             parts.append({"type": "image_url", "image_url": {"url": url}})
-        messages = [{"role": "system", "content": SYSTEM_PROMPT}, {"role": "user", "content": parts}]
+        messages: list[dict[str, Any]] = [
+            {"role": "system", "content": SYSTEM_PROMPT},
+            {"role": "user", "content": parts},
+        ]
         facts = {
             "images": images,
             "estimated_input_tokens": text_tokens(SYSTEM_PROMPT) + text_tokens(text) + img_tokens,
@@ -479,15 +356,8 @@ class OpenAIBackend:
 
     # -- the call --------------------------------------------------------------------------------
 
-    def answer(
-        self,
-        snapshot: NodeSnapshot,
-        question: str,
-        prepared: Prepared | None = None,
-        on_sent: Callable[[], None] | None = None,
-    ) -> Answer:
-        """Ask about one node; ``prepared`` (from ``prepare``) skips the summary and rendering.
-        ``on_sent()`` is called once the request body has gone out (then the reply is awaited)."""
+    def answer(self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None) -> Answer:
+        """Ask about one node; ``prepared`` (from ``prepare``, or the cache) skips making the payload."""
         messages, facts = self.build_messages(snapshot, question, prepared)
         body: dict[str, Any] = {
             "model": self.model,
@@ -499,7 +369,7 @@ class OpenAIBackend:
             body["max_tokens"] = int(self.max_tokens)
         payload = json.dumps(body, ensure_ascii=False).encode("utf-8")
         start = time.monotonic()
-        response, attempts = self._post(payload, on_sent)
+        response, attempts = self._post(payload)
         latency = time.monotonic() - start
         data = self._decode(response)
         choice = data["choices"][0] if isinstance(data["choices"][0], Mapping) else {}
@@ -531,22 +401,14 @@ class OpenAIBackend:
             headers["Authorization"] = f"Bearer {self._api_key}"
         return headers
 
-    def _post(self, payload: bytes, on_sent: Callable[[], None] | None = None) -> tuple[httpx.Response, int]:
+    def _post(self, payload: bytes) -> tuple[httpx.Response, int]:
         """POST with retries. Returns (2xx response, attempts) or raises LMMError."""
         attempts_allowed = self.max_retries + 1
         last = ""
-        extensions = None
-        if on_sent is not None:
-
-            def trace(event: str, _info: Mapping[str, Any]) -> None:  # httpcore's trace extension
-                if event.endswith("send_request_body.complete"):
-                    on_sent()
-
-            extensions = {"trace": trace}
         for attempt in range(1, attempts_allowed + 1):
             retry_after: float | None = None
             try:
-                response = self._client.post(self.url, content=payload, headers=self._headers(), extensions=extensions)
+                response = self._client.post(self.url, content=payload, headers=self._headers())
             except httpx.TimeoutException as exc:
                 raise self._timeout_error(exc) from None
             except httpx.ConnectError as exc:
@@ -554,9 +416,8 @@ class OpenAIBackend:
             except RETRY_TRANSPORT as exc:
                 last = f"connection broken ({type(exc).__name__}: {self._scrub(str(exc)) or 'no detail'})"
             except httpx.HTTPError as exc:
-                raise LMMError(
-                    f"request to LMM server {self._where} failed ({type(exc).__name__}: {self._scrub(str(exc))}): check --lmm-url"
-                ) from None
+                what = f"{type(exc).__name__}: {self._scrub(str(exc))}"
+                raise LMMError(f"request to LMM server {self._where} failed ({what}): check --lmm-url") from None
             else:
                 if response.is_success:
                     return response, attempt
@@ -567,7 +428,7 @@ class OpenAIBackend:
                 response.close()
             if attempt == attempts_allowed:
                 break
-            delay = self._delay(attempt, retry_after)
+            delay = backoff_delay(attempt, retry_after, self.backoff_base, self.backoff_max)
             log.info("LMM %s: %s; retry %d/%d in %.2f s", self._where, last, attempt, self.max_retries, delay)
             time.sleep(delay)
         hint = (
@@ -576,12 +437,6 @@ class OpenAIBackend:
             else "the server is failing or overloaded: check its log, lower --concurrency"
         )
         raise LMMError(f"LMM server {self._where} still failing after {attempts_allowed} attempts ({last}): {hint}")
-
-    def _delay(self, attempt: int, retry_after: float | None) -> float:
-        if retry_after is not None:
-            return min(self.backoff_max, retry_after)
-        step = min(self.backoff_max, self.backoff_base * 2 ** (attempt - 1))
-        return step / 2 + random.uniform(0, step / 2)
 
     # -- errors ----------------------------------------------------------------------------------
 
@@ -679,95 +534,3 @@ class OpenAIBackend:
                 f"OpenAI-compatible chat-completions endpoint and --model right?"
             )
         return data
-
-
-# --------------------------------------------------------------------------------------------------
-# Registry and settings
-
-
-def _builtin(*, url: str | None = None, model: str | None = None, api_key: str | None = None, **opts: Any) -> Backend:
-    import inspect
-
-    from datagraph_cli.backends.builtin import BuiltinBackend  # colleague's module, imported lazily
-
-    # The builtin backend is offline: url, api_key and the LMM model name (often set in the
-    # environment for the openai backend) are ignored, as are openai-only options.
-    params = inspect.signature(BuiltinBackend).parameters
-    takes_all = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-    return BuiltinBackend(**{k: v for k, v in opts.items() if k != "model" and (takes_all or k in params)})
-
-
-def _openai(*, url: str | None = None, model: str | None = None, api_key: str | None = None, **opts: Any) -> Backend:
-    if not url:
-        raise InputError(
-            "the openai backend needs an endpoint: pass --lmm-url or set DATAGRAPH_LMM_URL "
-            "(e.g. http://127.0.0.1:11434/v1 for Ollama)"
-        )
-    return OpenAIBackend(url, model or "", api_key=api_key, **opts)
-
-
-BACKENDS: dict[str, Callable[..., Backend]] = {"builtin": _builtin, "openai": _openai}
-
-
-def make_backend(
-    name: str, *, url: str | None = None, model: str | None = None, api_key: str | None = None, **opts: Any
-) -> Backend:
-    """Build a backend by registry name ("builtin" or "openai"); opts go to its constructor."""
-    key = (name or "").strip().lower()
-    factory = BACKENDS.get(key)
-    if factory is None:
-        raise InputError(f"unknown LMM backend {name!r}: choose one of {', '.join(sorted(BACKENDS))} (--lmm)")
-    return factory(url=url, model=model, api_key=api_key, **opts)
-
-
-@dataclass(frozen=True)
-class BackendSettings:
-    """Resolved backend choice. ``api_key`` is hidden from repr."""
-
-    name: str
-    url: str | None
-    model: str | None
-    api_key: str | None = None
-
-    def __repr__(self) -> str:
-        key = "set" if self.api_key else "none"
-        return f"BackendSettings(name={self.name!r}, url={self.url!r}, model={self.model!r}, api_key={key})"
-
-    __str__ = __repr__
-
-
-def _env(env: Mapping[str, str], name: str) -> str | None:
-    value = env.get(name, "")
-    return value.strip() or None
-
-
-def resolve_backend_settings(
-    lmm: str | None, url: str | None, model: str | None, env: Mapping[str, str] = os.environ
-) -> BackendSettings:
-    """Apply the environment to the CLI's --lmm / --lmm-url / --model (options win over env vars).
-
-    DATAGRAPH_LMM picks the backend, DATAGRAPH_LMM_URL the endpoint, DATAGRAPH_MODEL the model,
-    DATAGRAPH_API_KEY the key. The default backend is ``builtin`` unless an endpoint URL is
-    configured, in which case it is ``openai``. OPENAI_API_KEY is the fallback key, as in the openai
-    SDK; either key is sent only to the endpoint the user configured.
-    """
-    url = (url or "").strip() or _env(env, "DATAGRAPH_LMM_URL")
-    model = (model or "").strip() or _env(env, "DATAGRAPH_MODEL")
-    name = ((lmm or "").strip() or _env(env, "DATAGRAPH_LMM") or ("openai" if url else "builtin")).lower()
-    if name not in BACKENDS:
-        raise InputError(
-            f"unknown LMM backend {name!r}: choose one of {', '.join(sorted(BACKENDS))} (--lmm or DATAGRAPH_LMM)"
-        )
-    if name == "builtin":
-        return BackendSettings("builtin", None, None, None)  # DATAGRAPH_MODEL names an LMM, not the analyst
-    if not url:
-        raise InputError(
-            "--lmm openai needs an endpoint: pass --lmm-url or set DATAGRAPH_LMM_URL "
-            "(e.g. http://127.0.0.1:11434/v1 for Ollama)"
-        )
-    chat_completions_url(url)  # validates early, with a clear message
-    if not model:
-        raise InputError("the openai backend needs a model: pass --model or set DATAGRAPH_MODEL (e.g. qwen2.5vl:7b)")
-    # The key goes only to the endpoint the user configured (never anywhere by default).
-    key = _env(env, "DATAGRAPH_API_KEY") or _env(env, "OPENAI_API_KEY")
-    return BackendSettings("openai", url, model, key)

@@ -405,7 +405,7 @@ def _asking(
     store, lmm, lmm_url, model, concurrency, timeout, retries, image_size, no_cache, save_views, payload_workers=None
 ):
     from datagraph_cli.ask.queries import Asking, open_cache
-    from datagraph_cli.backends.openai import make_backend, resolve_backend_settings
+    from datagraph_cli.backends.registry import make_backend, resolve_backend_settings
 
     if concurrency < 1:
         raise InputError(f"--concurrency must be at least 1, got {concurrency}")
@@ -673,7 +673,7 @@ def prepare(
 
     Example: [bold]datagraph build mission.mcap && datagraph prepare mission.datagraph[/bold]
     """
-    from datagraph_cli.ask.queries import prepare_store
+    from datagraph_cli.ask.prepare import prepare_store
     from datagraph_cli.graph.store import load_store
 
     if workers is not None and workers < 1:

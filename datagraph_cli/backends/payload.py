@@ -1,0 +1,135 @@
+"""A node's LMM payload: the question-independent part of the openai backend's request.
+
+The payload (``Prepared``) is the node's geometry summary (``geometry.measure``'s ``summary_text``)
+and PNG views of its point cloud (``render.views``: top-down and oblique). Making it is CPU work
+only, so it is made ahead of the model call, kept in the store's cache (``payloads`` table, under
+``payload_key``) and shared by every question and every model.
+
+Also here: the token estimates reported with each answer (``image_tokens``, ``text_tokens``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from datagraph_cli.errors import InputError, LMMError
+from datagraph_cli.types import NodeSnapshot
+
+DescribeFn = Callable[[np.ndarray, np.ndarray], str]  # (points, position) -> summary text
+RenderFn = Callable[..., Sequence[tuple[str, Any]]]  # (points, position, orientation, size=) -> [(name, PIL image)]
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """The question-independent part of one node's request: the geometry summary and the PNG views."""
+
+    summary: str
+    views: list[tuple[str, int, int, bytes]]  # (name, width, height, PNG bytes)
+
+    def to_bytes(self) -> bytes:
+        """One blob: a JSON head line (summary, view names and sizes), then the PNGs back to back."""
+        head = {"summary": self.summary, "views": [[n, w, h, len(png)] for n, w, h, png in self.views]}
+        return json.dumps(head).encode() + b"\n" + b"".join(png for *_, png in self.views)
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> Prepared | None:
+        """None when the blob is not one (a damaged cache entry is just recomputed)."""
+        try:
+            head_raw, _, rest = bytes(blob).partition(b"\n")
+            head = json.loads(head_raw)
+            views, at = [], 0
+            for name, w, h, n in head["views"]:
+                png = rest[at : at + int(n)]
+                if len(png) != int(n) or not png.startswith(b"\x89PNG"):
+                    return None
+                views.append((str(name), int(w), int(h), png))
+                at += int(n)
+            if at != len(rest) or not views:
+                return None
+            return cls(str(head["summary"]), views)
+        except (ValueError, KeyError, TypeError):
+            return None
+
+
+def check_image_size(size: int) -> int:
+    """The view size in px as an int, or InputError when outside 16..4096."""
+    if not 16 <= int(size) <= 4096:
+        raise InputError(f"image size must be 16..4096 px, got {size}: fix --lmm-image-size")
+    return int(size)
+
+
+def payload_key(content_hash: str, image_size: int, prompt_version: str) -> str:
+    """Cache key of a node's payload made by the default describe and render: its content, the image
+    size, the prompt and datagraph versions. The endpoint and model do not enter: the same payload
+    serves every model."""
+    from datagraph_cli import __version__
+
+    parts = ["payload", content_hash, int(image_size), prompt_version, __version__]
+    return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
+
+
+def _default_describe(points: np.ndarray, position: np.ndarray) -> str:
+    # Imported when first used: the geometry layer is not needed until a payload is made.
+    from datagraph_cli.geometry.measure import measure, summary_text
+
+    return summary_text(measure(points, position))
+
+
+def _default_render(points: np.ndarray, position: np.ndarray, orientation: np.ndarray, size: int = 512) -> Any:
+    from datagraph_cli.render.views import render_node_views
+
+    return render_node_views(points, position, orientation, size=size)
+
+
+def _png(image: Any) -> bytes:
+    from datagraph_cli.render.png import png_bytes
+
+    return png_bytes(image)
+
+
+def make_payload(
+    snapshot: NodeSnapshot, image_size: int, describe: DescribeFn | None = None, render: RenderFn | None = None
+) -> Prepared:
+    """A node's payload: the geometry summary and the PNG views (CPU only).
+
+    ``describe(points, position) -> str`` and ``render(points, position, orientation, size=) ->
+    [(name, PIL image)]`` default to ``geometry.measure.summary_text(measure(points, position))``
+    and ``render.views.render_node_views``."""
+    describe, render = describe or _default_describe, render or _default_render
+    points = np.asarray(snapshot.points, dtype=np.float64).reshape(-1, 3)
+    summary = describe(points, snapshot.position).strip()
+    views = list(render(points, snapshot.position, snapshot.orientation, size=int(image_size)))
+    if not views:
+        raise LMMError(f"the renderer returned no views for node {snapshot.node_id}: nothing to show the model")
+    return Prepared(summary, [(name, *image.size, _png(image)) for name, image in views])
+
+
+def image_tokens(width: int, height: int) -> int:
+    """Estimated input tokens of one image, by OpenAI's published rule for high-detail images.
+
+    Scale down to fit 2048 x 2048, then down so the shortest side is at most 768 px, then count
+    512 px tiles: ``85 + 170 * tiles``. A 512 x 512 image is 1 tile -> 255 tokens; 1024 x 1024 ->
+    768 x 768 -> 4 tiles -> 765. Other models (LLaVA, Qwen-VL, Gemma) count differently; this is
+    an order-of-magnitude estimate for budgeting, not a bill.
+    """
+    w, h = float(width), float(height)
+    if max(w, h) > 2048:
+        s = 2048 / max(w, h)
+        w, h = w * s, h * s
+    if min(w, h) > 768:
+        s = 768 / min(w, h)
+        w, h = w * s, h * s
+    tiles = math.ceil(w / 512) * math.ceil(h / 512)
+    return 85 + 170 * tiles
+
+
+def text_tokens(text: str) -> int:
+    """Estimated tokens of text: characters / 4 (the usual rule of thumb for English)."""
+    return math.ceil(len(text) / 4)
