@@ -536,7 +536,7 @@ def test_median_and_cov_equal_numpy_bit_for_bit(n):
 
 
 def test_distinct_cells_counts_unique_rows():
-    from datagraph_cli.geometry.grid import distinct_cells as _distinct_cells
+    from datagraph_cli.geometry.floor import _distinct_cells
 
     rng = np.random.default_rng(5)
     for n in (0, 1, 7, 500):

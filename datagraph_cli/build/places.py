@@ -24,6 +24,8 @@ import numpy as np
 from kiss_icp.pybind import kiss_icp_pybind
 from pydantic import BaseModel, Field
 
+from datagraph_cli.geometry.cloud import remove_outliers
+from datagraph_cli.geometry.floor import FLOOR_BAND, estimate_floor
 from datagraph_cli.io.ply import read_ply, write_ply
 
 
@@ -141,16 +143,15 @@ class FreeSpaceMap:
         return self._height
 
     def _estimate_floor(self, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray) -> None:
-        """From the points' offsets from the sensor: the floor is the densest horizontal layer below
-        the sensor near the robot."""
+        """From the points' offsets from the sensor: the floor (``geometry.floor``, the analyst's) of
+        the points below the sensor near the robot, its height under the sensor."""
         horiz = np.hypot(dx, dy)
-        below = dz[(horiz > 0.5) & (horiz < 4.0) & (dz < -0.15)]
-        if len(below) < 50:
+        below = (horiz > 0.5) & (horiz < 4.0) & (dz < -0.15)
+        if np.count_nonzero(below) < 50:
             return
-        hist, edges = np.histogram(below, bins=np.arange(below.min(), below.max() + 0.04, 0.02))
-        if len(hist) and hist.max() >= 0.05 * len(below):
-            k = int(np.argmax(hist))
-            self._sensor_heights.append(-(edges[k] + edges[k + 1]) / 2)
+        floor = estimate_floor(remove_outliers(np.c_[dx[below], dy[below], dz[below]]), at=(0.0, 0.0))
+        if floor is not None:
+            self._sensor_heights.append(-floor.z)
 
     def add_scan(self, world_points: np.ndarray, sensor_pos: np.ndarray) -> None:
         x, y = world_points[:, 0], world_points[:, 1]
@@ -168,7 +169,7 @@ class FreeSpaceMap:
         else:
             above_floor = rel_z + h
             obstacle = near & (above_floor > 0.2) & (above_floor < self.robot_height)
-            self.floor.update(self._cells(x, y, near & (np.abs(above_floor) < 0.08)))
+            self.floor.update(self._cells(x, y, near & (np.abs(above_floor) < FLOOR_BAND)))
         cells = self._cells(x, y, obstacle)
         self.occupied.update(self._seen_once.intersection(cells))
         self._seen_once.update(cells)

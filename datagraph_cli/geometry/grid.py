@@ -171,16 +171,6 @@ def disk_dilate(mask: np.ndarray, radius_cells: float) -> np.ndarray:
     return out
 
 
-def distinct_cells(ij: np.ndarray) -> int:
-    """The number of distinct rows of an (N,2) int array: ``len(np.unique(ij, axis=0))`` through one
-    int key per row (unique on rows sorts structured items, ~5x slower)."""
-    if len(ij) == 0:
-        return 0
-    lo = ij.min(axis=0)
-    span = int(ij[:, 1].max() - lo[1]) + 1
-    return len(np.unique((ij[:, 0] - lo[0]) * span + (ij[:, 1] - lo[1])))
-
-
 def erode(mask: np.ndarray, radius_cells: float) -> np.ndarray:
     return ~disk_dilate(~mask, radius_cells)
 

@@ -6,9 +6,9 @@ the narrowest gap a robot's path through the area offers. ``summary_text`` says 
 the text the builtin analyst answers beside and the text an LMM reads with the node's views.
 
 The steps of ``measure``:
-  1. Drop non-finite points and isolated outliers.
-  2. Find horizontal surfaces: z-histogram peaks of points outside wall-like columns; the lowest wide
-     one is the floor (a plane is fitted to it), the highest wide one >= 1.6 m above it the ceiling.
+  1. Drop non-finite points and isolated outliers (``geometry.cloud``).
+  2. The floor plane and the ceiling (``geometry.floor``: the lowest wide horizontal surface, and the
+     highest one >= 1.6 m above it with nothing above); heights are measured from that plane.
   3. Grid the points in a height band above the floor (5 cm cells); remove structure: cells whose
      column reaches wall height, long straight lines (Hough), thin fragments beside them.
   4. Label the remaining cells into objects and measure each (footprint, height, posture, shape);
@@ -26,13 +26,14 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from datagraph_cli.geometry.clearance import clearance
+from datagraph_cli.geometry.cloud import finite_points, remove_outliers
+from datagraph_cli.geometry.floor import FLOOR_BAND, estimate_floor
 from datagraph_cli.geometry.grid import (
     CELL,
     N8,
     close,
     dilate,
     disk_dilate,
-    distinct_cells,
     erode,
     fill_holes,
     label,
@@ -43,8 +44,6 @@ from datagraph_cli.geometry.walls import hough_walls, near_lines
 
 __all__ = ["Extent", "Measurements", "ObjectInfo", "measure", "summary_text"]
 
-COLUMN_CELL = 0.10  # m, grid for telling wall-like columns from open floor
-BAND_BOTTOM = 0.08  # m above the floor: lower points are floor (noise, tilt)
 WALL_HEIGHT = 2.1  # m above the floor: a column reaching this high is structure, not an object
 WALL_MIN_LENGTH = 2.4  # m: straight runs at least this long are walls (a lying person is <= 2.1 m)
 THIN = 0.25  # m: thin sparse footprints beside structure are wall remnants (as is anything >= 1.9 m high there)
@@ -54,8 +53,9 @@ WALL_BAND = 0.22  # m either side of a fitted wall line: wall (thickened by nois
 WALL_EXTEND = 0.4  # m: wall lines are prolonged this far past their ends (corners, jambs)
 BOUNDARY = 0.3  # m: components with most cells this close to never-observed space are walls
 BOUNDARY_WIDTH = 0.35  # m: ... if they are this thin (what hides the space behind a box is the box)
-MIN_CEILING_ABOVE_FLOOR = 1.6  # m
 AREA_CUT = 0.55  # m: openings narrower than 2 x this (doors) separate the node's area from the next
+FLOOR_SEEN = 0.05  # m either side of the floor plane: a cell holding such a point is observed floor
+# (tighter than FLOOR_BAND: low clutter beside the floor is not floor the robot has seen)
 
 # --------------------------------------------------------------------------------------------------
 # Measurement model
@@ -90,108 +90,6 @@ class Measurements(BaseModel):
     passable: bool | None = None
     robot_width_m: float = 0.6
     notes: list[str] = Field(default_factory=list)
-
-
-def _remove_outliers(p: np.ndarray, voxel: float = 0.15, min_neighbours: int = 3) -> np.ndarray:
-    """Drop points with fewer than ``min_neighbours`` points in their 3x3x3 voxel neighbourhood."""
-    if len(p) == 0:
-        return p
-    v = np.floor(p / voxel).astype(np.int64)
-    v -= v.min(axis=0) - 1
-    dims = v.max(axis=0) + 2  # a free voxel layer on every side
-    key = (v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]
-    if int(np.prod(dims)) <= 16_000_000:  # a node snapshot: a dense grid, box-summed axis by axis
-        grid = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(int(d) for d in dims))
-        for axis in range(3):  # each voxel plus its neighbours along the axis (the free layers stay 0)
-            total = grid.copy()
-            lo, hi = [slice(None)] * 3, [slice(None)] * 3
-            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
-            total[tuple(hi)] += grid[tuple(lo)]
-            total[tuple(lo)] += grid[tuple(hi)]
-            grid = total
-        return p[grid.ravel()[key] >= min_neighbours]
-    uniq, counts = np.unique(key, return_counts=True)  # a huge extent: sparse look-ups
-    total = np.zeros(len(p), dtype=np.int64)
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            for dz in (-1, 0, 1):
-                k = key + (dx * dims[1] + dy) * dims[2] + dz
-                i = np.searchsorted(uniq, k)
-                i = np.clip(i, 0, len(uniq) - 1)
-                total += np.where(uniq[i] == k, counts[i], 0)
-    return p[total >= min_neighbours]
-
-
-# --------------------------------------------------------------------------------------------------
-# Step 2: horizontal surfaces
-
-
-def _open_columns(p: np.ndarray) -> np.ndarray:
-    """True for points in 10 cm columns that are NOT wall-like (walls have points at many levels)."""
-    c = np.floor(p[:, :2] / COLUMN_CELL).astype(np.int64)
-    c -= c.min(axis=0)
-    cid = c[:, 0] * (c[:, 1].max() + 1) + c[:, 1]
-    lev = np.floor(p[:, 2] / 0.1).astype(np.int64)
-    ncell = int(cid.max()) + 1
-    lmin = np.full(ncell, np.iinfo(np.int64).max)
-    lmax = np.full(ncell, np.iinfo(np.int64).min)
-    np.minimum.at(lmin, cid, lev)
-    np.maximum.at(lmax, cid, lev)
-    pairs = np.unique(cid * 100000 + (lev - lev.min()))
-    pc, pl = pairs // 100000, pairs % 100000 + lev.min()
-    inner = (pl >= lmin[pc] + 2) & (pl <= lmax[pc] - 2)
-    levels = np.bincount(pc[inner], minlength=ncell)
-    return levels[cid] < 3
-
-
-def _horizontal_levels(p: np.ndarray) -> list[tuple[float, int]]:
-    """Heights of wide horizontal surfaces (z, support), lowest first."""
-    z = p[:, 2]
-    lo, hi = np.floor(z.min() / 0.03) * 0.03, z.max() + 0.03
-    hist, edges = np.histogram(z, bins=np.arange(lo, hi + 0.03, 0.03))
-    if len(hist) < 3:
-        return [(float(np.median(z)), len(z))]
-    sm = np.convolve(hist, [1, 2, 1], mode="same") / 4.0
-    thr = max(15.0, 0.02 * len(z))
-    out: list[tuple[float, int]] = []
-    for i in range(len(sm)):
-        if sm[i] < thr or sm[i] < sm[max(i - 1, 0)] or sm[i] < sm[min(i + 1, len(sm) - 1)]:
-            continue
-        z0 = 0.5 * (edges[i] + edges[i + 1])
-        slab = p[np.abs(z - z0) <= 0.05]
-        if len(slab) < thr:
-            continue
-        q = np.percentile(slab[:, :2], [10, 90], axis=0)
-        cells = distinct_cells(np.floor(slab[:, :2] / 0.2).astype(np.int64))
-        if (q[1] - q[0]).min() < 0.4 or cells < 10:
-            continue
-        zm = float(np.median(slab[:, 2]))
-        if out and abs(out[-1][0] - zm) < 0.06:  # plateau of one surface
-            if len(slab) > out[-1][1]:
-                out[-1] = (zm, len(slab))
-            continue
-        out.append((zm, len(slab)))
-    return out
-
-
-def _fit_floor(p: np.ndarray, z0: float) -> np.ndarray:
-    """Plane z = a x + b y + c through the floor points near ``z0``; flat if the fit is implausible."""
-    sel = p[np.abs(p[:, 2] - z0) <= 0.06]
-    coef = np.array([0.0, 0.0, z0])
-    if len(sel) < 30:
-        return coef
-    for _ in range(3):
-        A = np.c_[sel[:, 0], sel[:, 1], np.ones(len(sel))]
-        c, *_ = np.linalg.lstsq(A, sel[:, 2], rcond=None)
-        r = sel[:, 2] - A @ c
-        keep = np.abs(r) <= max(0.02, 2.5 * np.std(r))
-        if keep.sum() < 30:
-            break
-        sel = sel[keep]
-        coef = c
-    if np.degrees(np.arctan(np.hypot(coef[0], coef[1]))) > 4.0:
-        return np.array([0.0, 0.0, float(np.median(sel[:, 2]))])
-    return coef
 
 
 # --------------------------------------------------------------------------------------------------
@@ -267,14 +165,13 @@ def measure(
     counted only by the place it is nearest to (a Voronoi split), the other reports it as
     ``nearer_node``. Places beyond walls (not in this node's area) do not compete.
     """
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    p = p[np.isfinite(p).all(axis=1)]
+    p = finite_points(points)
     pos = None if position is None else [float(v) for v in np.asarray(position, dtype=float).ravel()[:3]]
     m = Measurements(n_points=int(len(p)), position=pos, robot_width_m=robot_width)
     if len(p) < 50:
         m.notes.append("too few points to measure")
         return m
-    p = _remove_outliers(p)
+    p = remove_outliers(p)
     if len(p) < 50:
         m.notes.append("too few points to measure after outlier removal")
         return m
@@ -289,30 +186,18 @@ def measure(
         size_y=round(float(q[1, 1] - q[0, 1]), 2),
     )
 
-    # Horizontal surfaces: floor = lowest wide level, ceiling = highest wide level well above it.
-    open_pts = p[_open_columns(p)]
-    levels = _horizontal_levels(open_pts if len(open_pts) >= 100 else p)
-    if not levels:
+    # Horizontal surfaces: the floor plane and the ceiling (geometry.floor).
+    floor = estimate_floor(p, pos)
+    if floor is None:
         m.notes.append("no horizontal floor surface found")
         return m
-    coef = _fit_floor(open_pts if len(open_pts) >= 100 else p, levels[0][0])
-
-    def floor_z_at(xy: np.ndarray) -> np.ndarray:
-        return xy[:, 0] * coef[0] + xy[:, 1] * coef[1] + coef[2]
-
-    ref = np.array([pos[:2]]) if pos else p[:, :2].mean(axis=0, keepdims=True)
-    floor_z = float(floor_z_at(ref)[0])
-    m.floor_z = round(floor_z, 3)
-    m.floor_tilt_deg = round(float(np.degrees(np.arctan(np.hypot(coef[0], coef[1])))), 2)
-    h = p[:, 2] - floor_z_at(p[:, :2])
-    for zc, _n in reversed(levels[1:]):
-        hc = zc - floor_z
-        if hc < MIN_CEILING_ABOVE_FLOOR:
-            break
-        if np.mean(h > hc + 0.15) <= 0.02:  # nothing substantial above a ceiling
-            m.ceiling_z = round(float(zc), 3)
-            m.room_height = round(float(hc), 3)
-            break
+    floor_z_at = floor.z_at
+    m.floor_z = round(floor.z, 3)
+    m.floor_tilt_deg = round(floor.tilt_deg, 2)
+    if floor.ceiling_z is not None and floor.room_height is not None:
+        m.ceiling_z = round(floor.ceiling_z, 3)
+        m.room_height = round(floor.room_height, 3)
+    h = floor.heights_above(p)
     ceil_h = m.room_height
 
     # Grid (5 cm) of the area.
@@ -325,10 +210,10 @@ def measure(
         g[ij[sel, 1], ij[sel, 0]] = True
         return g
 
-    floor_seen = grid(np.abs(h) <= 0.05)
+    floor_seen = grid(np.abs(h) <= FLOOR_SEEN)
     wall_h = WALL_HEIGHT if ceil_h is None else min(WALL_HEIGHT, ceil_h - 0.3)
     top_band = 2.5 if ceil_h is None else ceil_h - 0.15
-    band = (h >= BAND_BOTTOM) & (h <= top_band)
+    band = (h >= FLOOR_BAND) & (h <= top_band)
     occupied = grid(band)
     colmax = np.full((H, W), -np.inf)
     np.maximum.at(colmax, (ij[band, 1], ij[band, 0]), h[band])
@@ -422,7 +307,7 @@ def measure(
     # Floor area and clearance (obstacles: anything up to robot height).
     filled = close(floor_seen, 0.2)  # lidar ring gaps up to 0.4 m
     # Obstacles for the robot: cells with points up to robot height; lone points (stray returns) skipped.
-    low = (h >= BAND_BOTTOM) & (h <= robot_height)
+    low = (h >= FLOOR_BAND) & (h <= robot_height)
     counts = np.zeros((H, W), dtype=np.int64)
     np.add.at(counts, (ij[low, 1], ij[low, 0]), 1)
     obstacle = counts > 0

@@ -12,11 +12,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 from PIL import Image, ImageDraw
 
+from datagraph_cli.geometry.floor import FLOOR_BAND
 from datagraph_cli.render.style import (
     ANSWER_COLOURS,
     BACKGROUND,
     EDGE_COLOUR,
-    FLOOR_BAND,
     FLOOR_GREY,
     MARKER_FILL,
     MARKER_OUTLINE,
@@ -96,7 +96,7 @@ def render_map(
         if pts is None or len(pts) == 0:
             continue
         pts = np.asarray(pts, float)[::step]
-        h, floor, ceiling = heights_above_floor(pts)
+        h, floor, ceiling = heights_above_floor(pts, pos[n["id"]])
         cut = (ceiling - floor - 0.2) if ceiling is not None else 2.3
         keep = h <= cut
         xy_parts.append(pts[keep, :2])

@@ -1,8 +1,9 @@
 """The look every picture shares: colours, the height colour scale, fonts and the drawing helpers.
 
 Heights are drawn against one scale (``LUT``: blue at the floor to red at ``H_MAX`` m above it); points
-within ``FLOOR_BAND`` of the floor are faded grey. Splats are square and the later point wins where they
-overlap, so a caller orders its points to choose what shows (the highest, the nearest).
+within ``geometry.floor.FLOOR_BAND`` of the floor (the analyst's floor) are faded grey. Splats are
+square and the later point wins where they overlap, so a caller orders its points to choose what
+shows (the highest, the nearest).
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ ANSWER_COLOURS = {
 }
 ROUTE_COLOURS = [(255, 0, 200), (0, 200, 230), (255, 120, 0), (120, 80, 255)]
 H_MAX = 2.0  # m above the floor at the top of the colour scale
-FLOOR_BAND = 0.08  # m: points lower than this above the floor are drawn as faded floor
 
 
 def load_font(size: int) -> ImageFont.ImageFont:

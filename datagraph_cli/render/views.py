@@ -13,8 +13,8 @@ from collections.abc import Sequence
 import numpy as np
 from PIL import Image, ImageDraw
 
+from datagraph_cli.geometry.floor import FLOOR_BAND, floor_or_lowest
 from datagraph_cli.render.style import (
-    FLOOR_BAND,
     FLOOR_GREY,
     LUT,
     background,
@@ -28,55 +28,12 @@ from datagraph_cli.render.style import (
 )
 
 
-def estimate_floor_ceiling(z: np.ndarray) -> tuple[float, float | None]:
-    """Cheap floor/ceiling from z: lowest and highest dense 3 cm levels (ceiling >= 1.6 m above floor)."""
-    if len(z) == 0:
-        return 0.0, None
-    lo = float(z.min())
-    hist, edges = np.histogram(z, bins=np.arange(lo, float(z.max()) + 0.06, 0.03))
-    thr = max(10.0, 0.03 * len(z))
-    dense = np.flatnonzero(hist >= thr)
-    if len(dense) == 0:
-        return float(np.percentile(z, 2)), None
-    i = dense[0]
-    j = i + int(np.argmax(hist[i : i + 4]))  # the peak just above the first dense bin
-    z0 = 0.5 * (edges[j] + edges[j + 1])
-    floor = float(np.median(z[np.abs(z - z0) <= 0.05]))
-    ceiling = None
-    top = dense[dense >= 0]
-    k = top[-1]
-    zc = 0.5 * (edges[k] + edges[k + 1])
-    if zc - floor >= 1.6 and np.mean(z > zc + 0.15) < 0.02:
-        ceiling = float(np.median(z[np.abs(z - zc) <= 0.05]))
-    return floor, ceiling
-
-
-def heights_above_floor(p: np.ndarray) -> tuple[np.ndarray, float, float | None]:
-    """Heights of (N,3) points above the floor, with the floor fitted as a plane (odometry frames
-    tilt a little, and drift: over a 10 m snapshot the floor's z may change by several cm).
-    Returns (heights, floor z at the centre, ceiling z at the centre or None)."""
-    floor, ceiling = estimate_floor_ceiling(p[:, 2])
-    if len(p) < 100:
-        return p[:, 2] - floor, floor, ceiling
-    c = p[:, :2].mean(axis=0)
-    xy, z = p[:, :2] - c, p[:, 2].copy()  # computed once: the fit below reads them four times
-    coef = np.array([0.0, 0.0, floor])
-    band = 0.12
-    for _ in range(3):
-        plane = xy @ coef[:2] + coef[2]
-        sel = np.flatnonzero(np.abs(z - plane) < band)
-        if len(sel) < 50:
-            break
-        A = np.column_stack([xy[sel], np.ones(len(sel))])
-        coef, *_ = np.linalg.lstsq(A, z[sel], rcond=None)
-        if np.hypot(coef[0], coef[1]) > 0.1:  # > ~6 deg: not a floor, keep the level estimate
-            coef = np.array([0.0, 0.0, floor])
-            break
-        band = 0.06
-    h = z - (xy @ coef[:2] + coef[2])
-    if ceiling is not None:
-        ceiling = float(coef[2] + (ceiling - floor))
-    return h, float(coef[2]), ceiling
+def heights_above_floor(p: np.ndarray, at=None) -> tuple[np.ndarray, float, float | None]:
+    """Heights of (N,3) points above their floor (``geometry.floor``: the floor the analyst's summary
+    measures), with the floor's z and the ceiling's z (None if none seen) at ``at`` (default: the centre)."""
+    floor = floor_or_lowest(p, at)
+    ceiling = None if floor.room_height is None else floor.z + floor.room_height
+    return floor.heights_above(p), floor.z, ceiling
 
 
 def _yaw(orientation) -> float:
@@ -84,12 +41,12 @@ def _yaw(orientation) -> float:
     return float(np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz)))
 
 
-def _prepare(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+def _prepare(points: np.ndarray, position) -> tuple[np.ndarray, np.ndarray, float]:
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     finite = np.isfinite(p).all(axis=1)
     if not finite.all():  # usually they all are: spare the copy
         p = p[finite]
-    h, floor, ceiling = heights_above_floor(p)
+    h, floor, ceiling = heights_above_floor(p, position)
     cut = (ceiling - floor - 0.2) if ceiling is not None else 2.3
     keep = h <= cut
     return p[keep], h[keep], floor
@@ -224,7 +181,7 @@ def render_node_views(points, position, orientation, size: int = 512) -> list[tu
     ~20 ms for 40k points at 512 px (one core). The top view's world-to-pixel mapping is kept in
     ``img.info["transform"]`` (see ``top_view_pixel``).
     """
-    p, h, floor = _prepare(points)
+    p, h, floor = _prepare(points, position)
     yaw = _yaw(orientation)
     extent = _extent(p)
     return [
