@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import networkx as nx
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -16,7 +17,6 @@ from datagraph_cli.graph.traverse import (
     check_path,
     format_ids,
     k_routes,
-    near_order,
     nearest_node,
     plan_near,
     route_length,
@@ -55,13 +55,24 @@ def ids(visits: list[Visit]) -> list[int]:
     return [v.node for v in visits]
 
 
-# --- near_order ---------------------------------------------------------------------------------
+def near(G: nx.Graph, start: int, **options) -> list[Visit]:
+    return plan_near(G, start, **options).visits
+
+
+def raised(call, *args, **kwargs) -> InputError:
+    """The InputError that ``call`` raises."""
+    with pytest.raises(InputError) as err:
+        call(*args, **kwargs)
+    return err.value
+
+
+# --- plan_near -----------------------------------------------------------------------------------
 
 
 def test_grid_hops_order_matches_networkx_levels():
     G = grid(5, 4)
     start = 7
-    visits = near_order(G, start)
+    visits = near(G, start)
     hops = nx.single_source_shortest_path_length(G, start)
     dist = nx.single_source_dijkstra_path_length(G, start, weight="distance_m")
     assert sorted(ids(visits)) == sorted(G.nodes)
@@ -75,38 +86,38 @@ def test_grid_hops_order_matches_networkx_levels():
 
 def test_chain_from_middle_breaks_equal_ties_by_id():
     G = graph([(i, i + 1, 3.0) for i in range(6)])
-    assert ids(near_order(G, 3)) == [3, 2, 4, 1, 5, 0, 6]
-    assert ids(near_order(G, 0)) == list(range(7))
-    assert [v.distance_m for v in near_order(G, 0)] == [3.0 * i for i in range(7)]
+    assert ids(near(G, 3)) == [3, 2, 4, 1, 5, 0, 6]
+    assert ids(near(G, 0)) == list(range(7))
+    assert [v.distance_m for v in near(G, 0)] == [3.0 * i for i in range(7)]
 
 
 def test_within_a_level_nearer_by_travel_distance_comes_first():
     # all three are one hop away; 5 is nearest, 3 and 4 tie on distance -> id order
     G = graph([(0, 3, 2.0), (0, 4, 2.0), (0, 5, 1.0)])
-    assert ids(near_order(G, 0)) == [0, 5, 3, 4]
+    assert ids(near(G, 0)) == [0, 5, 3, 4]
 
 
 def test_hop_level_distance_is_travel_distance_not_edge_length():
     # node 1 is one hop away over a 10 m edge, but only 2 m away via node 2
     G = graph([(0, 1, 10.0), (0, 2, 1.0), (2, 1, 1.0)])
-    visits = near_order(G, 0)
+    visits = near(G, 0)
     assert ids(visits) == [0, 2, 1]
     assert visits[2].hop == 1 and visits[2].distance_m == pytest.approx(2.0)
 
 
 def test_metric_order_differs_from_hops():
     G = graph([(0, 1, 0.5), (1, 2, 0.5), (0, 3, 5.0)])
-    assert ids(near_order(G, 0, order="hops")) == [0, 1, 3, 2]
-    assert ids(near_order(G, 0, order="metric")) == [0, 1, 2, 3]
+    assert ids(near(G, 0, order="hops")) == [0, 1, 3, 2]
+    assert ids(near(G, 0, order="metric")) == [0, 1, 2, 3]
 
 
 def test_metric_ties_by_hops_then_id_even_with_float_rounding():
     # 0.7 + 0.1 == 0.7999999999999999 < 0.8: a tie to a micrometre, so fewer hops wins
     G = graph([(0, 1, 0.7), (1, 9, 0.1), (0, 8, 0.8)])
-    assert ids(near_order(G, 0, order="metric")) == [0, 1, 8, 9]
+    assert ids(near(G, 0, order="metric")) == [0, 1, 8, 9]
     # exact tie in distance and hops -> id order
     G = graph([(0, 7, 1.0), (0, 6, 1.0)])
-    assert ids(near_order(G, 0, order="metric")) == [0, 6, 7]
+    assert ids(near(G, 0, order="metric")) == [0, 6, 7]
 
 
 def test_metric_order_matches_dijkstra():
@@ -114,7 +125,7 @@ def test_metric_order_matches_dijkstra():
     for i, (u, v) in enumerate(sorted(G.edges)):
         G.edges[u, v]["distance_m"] = 1.0 + (i * 7 % 5) * 0.5
     dist = nx.single_source_dijkstra_path_length(G, 4, weight="distance_m")
-    visits = near_order(G, 4, order="metric")
+    visits = near(G, 4, order="metric")
     got = [v.distance_m for v in visits]
     assert got == sorted(got)
     assert {v.node: v.distance_m for v in visits} == pytest.approx(dist)
@@ -139,12 +150,12 @@ def test_start_without_edges_yields_itself():
 
 def test_max_nodes_max_hops_and_radius():
     G = graph([(i, i + 1, 3.0) for i in range(9)])
-    assert ids(near_order(G, 0, max_nodes=4)) == [0, 1, 2, 3]
-    assert ids(near_order(G, 5, max_hops=1)) == [5, 4, 6]
-    assert ids(near_order(G, 5, max_hops=0)) == [5]
+    assert ids(near(G, 0, max_nodes=4)) == [0, 1, 2, 3]
+    assert ids(near(G, 5, max_hops=1)) == [5, 4, 6]
+    assert ids(near(G, 5, max_hops=0)) == [5]
     # radius is travel distance, inclusive: 6 m reaches two hops
-    assert ids(near_order(G, 5, radius=6.0)) == [5, 4, 6, 3, 7]
-    assert ids(near_order(G, 5, radius=5.99)) == [5, 4, 6]
+    assert ids(near(G, 5, radius=6.0)) == [5, 4, 6, 3, 7]
+    assert ids(near(G, 5, radius=5.99)) == [5, 4, 6]
     plan = plan_near(G, 5, radius=6.0, max_nodes=2)
     assert ids(plan.visits) == [5, 4] and plan.limited == 8
 
@@ -152,24 +163,34 @@ def test_max_nodes_max_hops_and_radius():
 def test_radius_is_along_edges_not_straight_line():
     # node 2 sits 1 m from the start in a straight line but 20 m away along the edges
     G = graph([(0, 1, 10.0), (1, 2, 10.0)], positions={0: (0, 0, 0), 1: (5, 5, 0), 2: (1, 0, 0)})
-    assert ids(near_order(G, 0, radius=15.0)) == [0, 1]
+    assert ids(near(G, 0, radius=15.0)) == [0, 1]
 
 
-def test_bad_options_raise_input_error():
-    G = graph([(0, 1, 1.0)])
-    for kwargs in ({"order": "bfs"}, {"max_nodes": 0}, {"max_hops": -1}, {"radius": -1.0}, {"radius": math.nan}):
-        with pytest.raises(InputError):
-            near_order(G, 0, **kwargs)
+@pytest.mark.parametrize(
+    "options, param, message",
+    [
+        ({"order": "bfs"}, "order", "`order` 'bfs' is not known; use 'hops' or 'metric'"),
+        ({"max_nodes": 0}, "max_nodes", "`max_nodes` must be at least 1, got 0"),
+        ({"max_hops": -1}, "max_hops", "`max_hops` must be 0 or more, got -1"),
+        ({"radius": -1.0}, "radius", "`radius` must be a finite number of metres >= 0, got -1.0"),
+        ({"radius": math.nan}, "radius", "`radius` must be a finite number of metres >= 0, got nan"),
+    ],
+)
+def test_bad_options_name_the_parameter(options, param, message):
+    err = raised(plan_near, graph([(0, 1, 1.0)]), 0, **options)
+    assert (str(err), err.param) == (message, param)
 
 
 def test_invalid_edge_distance_is_a_store_error():
     G = graph([(0, 1, 1.0), (1, 2, 1.0)])
     del G.edges[1, 2]["distance_m"]
-    with pytest.raises(StoreError, match="edge 1-2"):
-        near_order(G, 0)
+    with pytest.raises(StoreError) as err:
+        near(G, 0)
+    assert str(err.value) == "edge 1-2 has no valid distance_m; rebuild the store (datagraph build)"
     G.edges[1, 2]["distance_m"] = -3.0
-    with pytest.raises(StoreError, match="distance_m=-3.0"):
+    with pytest.raises(StoreError) as err:
         shortest_path(G, 0, 2)
+    assert str(err.value) == "edge 1-2 has distance_m=-3.0; rebuild the store (datagraph build)"
 
 
 @settings(max_examples=60, deadline=None)
@@ -220,17 +241,18 @@ def test_format_ids():
 def test_check_node_unknown_id_names_existing_ids_and_nearest():
     G = nx.Graph()
     G.add_nodes_from([*range(0, 13), 15, *range(20, 31)])
-    with pytest.raises(InputError) as err:
-        check_node(G, 17)
-    msg = str(err.value)
-    assert "node 17" in msg and "0-12, 15, 20-30" in msg
-    assert "nearest ids: 15, 20, 21" in msg
-    assert "\n" not in msg
-    assert check_node(G, 15) == 15 and check_node(G, "20") == 20
-    with pytest.raises(InputError, match="not an integer"):
-        check_node(G, "abc")
-    with pytest.raises(InputError, match="not an integer"):
-        check_node(G, 2.5)
+    err = raised(check_node, G, 17, param="source")
+    assert (
+        str(err) == "node 17 does not exist; the graph has 25 nodes with ids 0-12, 15, 20-30 (nearest ids: 15, 20, 21)"
+    )
+    assert err.param == "source"
+    assert check_node(G, 15) == 15 and check_node(G, " 20 ") == 20 and check_node(G, 3.0) == 3
+    assert check_node(G, np.int64(4)) == 4 and type(check_node(G, np.int64(4))) is int
+    for bad in ("abc", 2.5, True, None, math.inf):
+        err = raised(check_node, G, bad)
+        assert str(err) == f"node id {bad!r} is not an integer; give a node id such as 0" and err.param == "node"
+    err = raised(check_node, nx.Graph(), 0)
+    assert str(err) == "node 0 does not exist: the graph has no nodes; rebuild the store from a log with more data"
 
 
 def test_nearest_node_xy_and_xyz():
@@ -240,10 +262,12 @@ def test_nearest_node_xy_and_xyz():
     assert node == 2 and d == pytest.approx(0.5)
     G2 = graph([(4, 3, 1.0)], positions={4: (1, 0, 0), 3: (-1, 0, 0)})
     assert nearest_node(G2, (0.0, 0.0)) == (3, 1.0)  # tie -> lower id
-    with pytest.raises(InputError):
-        nearest_node(G, (1.0,))
-    with pytest.raises(InputError):
-        nearest_node(nx.Graph(), (0.0, 0.0))
+    err = raised(nearest_node, G, (1.0,))
+    assert str(err) == "a position needs 2 or 3 finite coordinates (x,y[,z]), got [1.0]" and err.param == "near"
+    err = raised(nearest_node, G, (1.0, math.nan))
+    assert str(err) == "a position needs 2 or 3 finite coordinates (x,y[,z]), got [1.0, nan]"
+    err = raised(nearest_node, nx.Graph(), (0.0, 0.0))
+    assert str(err) == "the graph has no nodes with a position; rebuild the store (datagraph build)"
 
 
 # --- paths ------------------------------------------------------------------------------------------
@@ -261,16 +285,20 @@ def test_check_path_with_revisit_accumulates_distance():
 
 def test_check_path_errors_name_the_pair_and_neighbours():
     G = graph([(0, 1, 1.0), (1, 2, 1.0), (1, 5, 1.0), (2, 3, 1.0)])
-    with pytest.raises(InputError) as err:
-        check_path(G, [0, 1, 3])
-    msg = str(err.value)
-    assert "nodes 1 and 3" in msg and "steps 1-2" in msg and "neighbours of 1: 0, 2, 5" in msg
-    with pytest.raises(InputError, match="repeats node 1"):
-        check_path(G, [0, 1, 1, 2])
-    with pytest.raises(InputError, match="empty"):
-        check_path(G, [])
-    with pytest.raises(InputError, match="node 9 does not exist"):
-        check_path(G, [0, 1, 9])
+    err = raised(check_path, G, [0, 1, 3])
+    assert str(err) == (
+        "nodes 1 and 3 (steps 1-2) are not neighbours; neighbours of 1: 0, 2, 5; "
+        "fix the path or give only its ends to route between them"
+    )
+    assert err.param == "path"
+    err = raised(check_path, G, [0, 1, 1, 2])
+    assert str(err) == "the path repeats node 1 at steps 1 and 2; list each place once per stay"
+    assert err.param == "path"
+    err = raised(check_path, G, [])
+    assert (str(err), err.param) == ("the path is empty; give at least one node id", "path")
+    err = raised(check_path, G, [0, 1, 9])
+    assert str(err) == "node 9 does not exist; the graph has 5 nodes with ids 0-3, 5 (nearest ids: 5, 3, 2)"
+    assert err.param == "path"
 
 
 def test_shortest_path_by_distance():
@@ -282,13 +310,17 @@ def test_shortest_path_by_distance():
 
 def test_shortest_path_across_components_names_both_parts():
     G = graph([(0, 1, 1.0), (1, 2, 1.0), (7, 8, 1.0)])
-    with pytest.raises(InputError) as err:
-        shortest_path(G, 0, 8)
-    msg = str(err.value)
-    assert "0 and 8" in msg
-    assert "0 is in a part of 3 nodes (0-2)" in msg and "8 is in a part of 2 nodes (7-8)" in msg
-    with pytest.raises(InputError, match="different parts"):
-        k_routes(G, 8, 2, 3)
+    err = raised(shortest_path, G, 0, 8)
+    assert str(err) == (
+        "no route joins nodes 0 and 8: they are in different parts of the graph "
+        "(0 is in a part of 3 nodes (0-2); 8 is in a part of 2 nodes (7-8)); pick ends in the same part"
+    )
+    err = raised(k_routes, G, 8, 2, 3)
+    assert str(err) == (
+        "no route joins nodes 8 and 2: they are in different parts of the graph "
+        "(8 is in a part of 2 nodes (7-8); 2 is in a part of 3 nodes (0-2)); pick ends in the same part"
+    )
+    assert raised(shortest_path, G, 0, 99).param == "target" and raised(k_routes, G, 99, 0, 2).param == "source"
 
 
 def two_route_graph() -> nx.Graph:
@@ -307,8 +339,8 @@ def test_k_routes_two_known_routes():
     two = k_routes(G, 0, 5, 2)
     assert not two.exhausted
     assert route_length(G, [0, 3, 4, 5]) == 12.0
-    with pytest.raises(InputError):
-        k_routes(G, 0, 5, 0)
+    err = raised(k_routes, G, 0, 5, 0)
+    assert (str(err), err.param) == ("the number of routes must be at least 1, got 0", "routes")
 
 
 def test_k_routes_on_grid_match_networkx_and_are_distinct():

@@ -2,9 +2,9 @@
 
 The graph is an undirected ``nx.Graph`` with int node keys, node attribute ``position`` [x, y, z]
 and edge attribute ``distance_m``. All searches are networkx's; this module only orders, limits and
-validates, and turns bad ids into one-line InputErrors.
+validates, and turns bad ids into one-line InputErrors (``param``: the query parameter at fault).
 
-* ``near_order``  (Algorithm 1): every node reachable from the start, nearest first. ``order="hops"``
+* ``plan_near``  (Algorithm 1): every node reachable from the start, nearest first. ``order="hops"``
   sorts by hop count (BFS level), then travel distance, then id; ``order="metric"`` sorts by travel
   distance (Dijkstra on ``distance_m``), then hops, then id. Travel distance is always the shortest
   distance along edges, never the straight line.
@@ -14,6 +14,8 @@ validates, and turns bad ids into one-line InputErrors.
 from __future__ import annotations
 
 import math
+import numbers
+import operator
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from itertools import islice
@@ -85,34 +87,42 @@ def _nearest_ids(G: nx.Graph, node: int, n: int = 3) -> list[int]:
     return sorted(G.nodes, key=lambda v: (abs(v - node), v))[:n]
 
 
-def check_node(G: nx.Graph, node: object) -> int:
-    """Return ``node`` as an int id of G, or raise InputError naming the ids that exist."""
-    if isinstance(node, bool):
-        raise InputError(f"node id {node!r} is not an integer; give a node id such as 0")
+def _as_id(node: object) -> int | None:
+    """``node`` as an int id (ints, numpy integers, integral floats, digit strings), None if it is none."""
     if isinstance(node, str):
         try:
-            node = int(node.strip())
+            return int(node.strip())
         except ValueError:
-            raise InputError(f"node id {node!r} is not an integer; give a node id such as 0") from None
-    if not isinstance(node, int):
-        try:
-            as_int = int(node)  # numpy integers
-        except (TypeError, ValueError):
-            raise InputError(f"node id {node!r} is not an integer; give a node id such as 0") from None
-        if as_int != node:
-            raise InputError(f"node id {node!r} is not an integer; give a node id such as 0")
-        node = as_int
+            return None
+    if isinstance(node, bool):
+        return None
+    if isinstance(node, numbers.Integral):
+        return operator.index(node)
+    if isinstance(node, numbers.Real) and float(node).is_integer():
+        return int(float(node))
+    return None
+
+
+def check_node(G: nx.Graph, node: object, *, param: str = "node") -> int:
+    """Return ``node`` as an int id of G, or raise InputError naming the ids that exist.
+
+    ``param``: the parameter the id came from (``node``, ``source``, ``target``, ``path``)."""
+    nid = _as_id(node)
+    if nid is None:
+        raise InputError(f"node id {node!r} is not an integer; give a node id such as 0", param=param)
     if G.number_of_nodes() == 0:
         raise InputError(
-            f"node {node} does not exist: the graph has no nodes; rebuild the store from a log with more data"
+            f"node {nid} does not exist: the graph has no nodes; rebuild the store from a log with more data",
+            param=param,
         )
-    if node not in G:
-        near = ", ".join(map(str, _nearest_ids(G, node)))
+    if nid not in G:
+        near = ", ".join(map(str, _nearest_ids(G, nid)))
         raise InputError(
-            f"node {node} does not exist; the graph has {G.number_of_nodes()} nodes "
-            f"with ids {format_ids(G.nodes)} (nearest ids: {near})"
+            f"node {nid} does not exist; the graph has {G.number_of_nodes()} nodes "
+            f"with ids {format_ids(G.nodes)} (nearest ids: {near})",
+            param=param,
         )
-    return node
+    return nid
 
 
 def _position(G: nx.Graph, node: int) -> tuple[float, float, float] | None:
@@ -147,13 +157,13 @@ def _component_summary(G: nx.Graph, node: int) -> str:
 def check_near_options(order: str, max_nodes: int | None, max_hops: int | None, radius: float | None) -> None:
     """InputError for an unknown order or a limit out of range (``plan_near``'s options)."""
     if order not in ("hops", "metric"):
-        raise InputError(f"order {order!r} is not known; use 'hops' or 'metric'")
+        raise InputError(f"`order` {order!r} is not known; use 'hops' or 'metric'", param="order")
     if max_nodes is not None and max_nodes < 1:
-        raise InputError(f"max_nodes must be at least 1, got {max_nodes}")
+        raise InputError(f"`max_nodes` must be at least 1, got {max_nodes}", param="max_nodes")
     if max_hops is not None and max_hops < 0:
-        raise InputError(f"max_hops must be 0 or more, got {max_hops}")
+        raise InputError(f"`max_hops` must be 0 or more, got {max_hops}", param="max_hops")
     if radius is not None and not (radius >= 0 and math.isfinite(radius)):
-        raise InputError(f"radius must be a finite number of metres >= 0, got {radius}")
+        raise InputError(f"`radius` must be a finite number of metres >= 0, got {radius}", param="radius")
 
 
 def plan_near(
@@ -201,19 +211,6 @@ def plan_near(
     )
 
 
-def near_order(
-    G: nx.Graph,
-    start: object,
-    *,
-    order: Literal["hops", "metric"] = "hops",
-    max_nodes: int | None = None,
-    max_hops: int | None = None,
-    radius: float | None = None,
-) -> list[Visit]:
-    """The visits of ``plan_near`` (see there); use ``plan_near`` to also learn what was left out."""
-    return plan_near(G, start, order=order, max_nodes=max_nodes, max_hops=max_hops, radius=radius).visits
-
-
 def unreachable_nodes(G: nx.Graph, start: object) -> list[int]:
     """Nodes in other connected components than ``start`` (near_order never visits them)."""
 
@@ -229,7 +226,7 @@ def nearest_node(G: nx.Graph, xyz: Sequence[float]) -> tuple[int, float]:
     """
     coords = [float(c) for c in xyz]
     if len(coords) not in (2, 3) or not all(math.isfinite(c) for c in coords):
-        raise InputError(f"a position needs 2 or 3 finite coordinates (x,y[,z]), got {list(xyz)}")
+        raise InputError(f"a position needs 2 or 3 finite coordinates (x,y[,z]), got {list(xyz)}", param="near")
     best: tuple[float, int] | None = None
     for v in G.nodes:
         pos = _position(G, v)
@@ -252,19 +249,22 @@ def check_path(G: nx.Graph, ids: Sequence[object], *, route: int | None = None) 
 
     Nodes may repeat (a path may come back through a place). distance_m is cumulative along the path.
     """
-    nodes = [check_node(G, v) for v in ids]
+    nodes = [check_node(G, v, param="path") for v in ids]
     if not nodes:
-        raise InputError("the path is empty; give at least one node id")
+        raise InputError("the path is empty; give at least one node id", param="path")
     visits = [Visit(nodes[0], 0, 0.0, _position(G, nodes[0]), step=0, route=route)]
     total = 0.0
     for i, (a, b) in enumerate(zip(nodes, nodes[1:]), start=1):
         if a == b:
-            raise InputError(f"the path repeats node {a} at steps {i - 1} and {i}; list each place once per stay")
+            raise InputError(
+                f"the path repeats node {a} at steps {i - 1} and {i}; list each place once per stay", param="path"
+            )
         if not G.has_edge(a, b):
             nbrs = format_ids(G.neighbors(a))
             raise InputError(
                 f"nodes {a} and {b} (steps {i - 1}-{i}) are not neighbours; neighbours of {a}: {nbrs}; "
-                f"fix the path or give only its ends to route between them"
+                f"fix the path or give only its ends to route between them",
+                param="path",
             )
         total += _weight(a, b, G.edges[a, b])
         visits.append(Visit(b, i, total, _position(G, b), step=i, route=route))
@@ -280,12 +280,11 @@ def _check_connected(G: nx.Graph, a: int, b: int) -> None:
         )
 
 
-def shortest_path(G: nx.Graph, a: object, b: object) -> list[int]:
-    """The shortest route from a to b by ``distance_m`` (node ids, ends included)."""
-    a, b = check_node(G, a), check_node(G, b)
+def shortest_path(G: nx.Graph, source: object, target: object) -> list[int]:
+    """The shortest route from source to target by ``distance_m`` (node ids, ends included)."""
+    a, b = check_node(G, source, param="source"), check_node(G, target, param="target")
     _check_connected(G, a, b)
-
-    return nx.dijkstra_path(G, a, b, weight=_weight)
+    return list(nx.dijkstra_path(G, a, b, weight=_weight))
 
 
 def route_length(G: nx.Graph, path: Sequence[int]) -> float:
@@ -293,14 +292,14 @@ def route_length(G: nx.Graph, path: Sequence[int]) -> float:
     return float(sum(_weight(u, v, G.edges[u, v]) for u, v in zip(path, path[1:])))
 
 
-def k_routes(G: nx.Graph, a: object, b: object, k: int) -> RouteList:
-    """The K shortest distinct simple routes from a to b by ``distance_m``, shortest first.
+def k_routes(G: nx.Graph, source: object, target: object, k: int) -> RouteList:
+    """The K shortest distinct simple routes from source to target by ``distance_m``, shortest first.
 
     When fewer than K exist all of them are returned and ``.exhausted`` is True.
     """
-    a, b = check_node(G, a), check_node(G, b)
+    a, b = check_node(G, source, param="source"), check_node(G, target, param="target")
     if k < 1:
-        raise InputError(f"the number of routes must be at least 1, got {k}")
+        raise InputError(f"the number of routes must be at least 1, got {k}", param="routes")
     _check_connected(G, a, b)
 
     routes = RouteList(islice(nx.shortest_simple_paths(G, a, b, weight=_weight), k))
