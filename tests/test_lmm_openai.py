@@ -229,13 +229,16 @@ def test_persistent_500_gives_up_after_max_retries(server):
     port = server.server_address[1]
     assert str(err.value) == (
         f"LMM server 127.0.0.1:{port} still failing after 3 attempts (HTTP 500: upstream overloaded): "
-        "the server is failing or overloaded: check its log, lower --concurrency"
+        "the server is failing or overloaded: check its log, lower `concurrency`"
     )
 
 
 def test_persistent_429_says_rate_limited(server):
     server.script = ["429"] * 10
-    with backend(server, max_retries=1) as b, pytest.raises(LMMError, match="rate-limiting: lower --concurrency"):
+    with (
+        backend(server, max_retries=1) as b,
+        pytest.raises(LMMError, match="rate-limiting: lower `concurrency` or wait"),
+    ):
         b.answer(snapshot(), "door?")
     assert len(server.requests) == 2
 
@@ -259,8 +262,8 @@ def test_timeout_is_clear_and_not_retried(server):
         b.answer(snapshot(), "door?")
     port = server.server_address[1]
     assert str(err.value) == (
-        f"LMM server 127.0.0.1:{port} did not answer within 0.3 s: raise --lmm-timeout, "
-        "lower --lmm-image-size or --concurrency, or use a smaller model"
+        f"LMM server 127.0.0.1:{port} did not answer within 0.3 s: raise `timeout`, "
+        "lower `image_size` or `concurrency`, or use a smaller model"
     )
     assert len(server.requests) == 1
 
@@ -312,15 +315,15 @@ def test_404_points_at_url_and_model(server):
     port = server.server_address[1]
     assert str(err.value) == (
         f"LMM server 127.0.0.1:{port} answered HTTP 404 for /v1/chat/completions with model 'nope' - "
-        'model "nope" not found, try pulling it first: check --lmm-url (usually ends in /v1) and the '
-        "model name (--model; e.g. `ollama list`)"
+        'model "nope" not found, try pulling it first: check the endpoint (`url`, usually ending in /v1) '
+        "and the `model` name (e.g. in `ollama list`)"
     )
     assert len(server.requests) == 1
 
 
 def test_wrong_path_gives_404_message(server):
     with OpenAIBackend(server.url.replace("/v1", "/api"), "m", image_size=SIZE) as b:
-        with pytest.raises(LMMError, match=r"404 for /api/chat/completions.*--lmm-url"):
+        with pytest.raises(LMMError, match=r"404 for /api/chat/completions.*check the endpoint \(`url`"):
             b.answer(snapshot(), "door?")
 
 
@@ -332,7 +335,10 @@ def test_reply_not_json(server):
 
 def test_reply_without_choices(server):
     server.script = ["nochoices"]
-    with backend(server) as b, pytest.raises(LMMError, match="has no choices: is --lmm-url an OpenAI-compatible"):
+    with (
+        backend(server) as b,
+        pytest.raises(LMMError, match=r"has no choices: is the endpoint \(`url`\) an OpenAI-compatible"),
+    ):
         b.answer(snapshot(), "door?")
 
 
@@ -343,7 +349,7 @@ def test_connection_refused_on_closed_port(caplog):
         with pytest.raises(LMMError) as err:
             b.answer(snapshot(), "door?")
     assert str(err.value) == (
-        f"connection refused by LMM server 127.0.0.1:{port}: is the server running? check --lmm-url"
+        f"connection refused by LMM server 127.0.0.1:{port}: is the server running? check the endpoint (`url`)"
     )
     assert retry_waits(caplog) == []  # refused is not retried
 
@@ -428,12 +434,15 @@ def test_make_backend_registry(server):
     assert isinstance(b, OpenAIBackend) and b.image_size == SIZE
     assert FAKE_KEY not in repr(b)
     b.close()
-    with pytest.raises(InputError, match="unknown LMM backend 'gpt'.*builtin, openai"):
+    with pytest.raises(InputError, match="unknown LMM backend 'gpt': choose one of builtin, openai") as err:
         make_backend("gpt")
-    with pytest.raises(InputError, match="--lmm-url"):
+    assert err.value.param == "backend"
+    with pytest.raises(InputError, match="needs an endpoint: give `url` or set DATAGRAPH_LMM_URL") as err:
         make_backend("openai", model="m")
-    with pytest.raises(InputError, match="--model"):
+    assert err.value.param == "url"
+    with pytest.raises(InputError, match="needs a `model` name") as err:
         make_backend("openai", url=server.url)
+    assert err.value.param == "model"
 
 
 def test_make_backend_builtin_ignores_the_lmm_settings():
@@ -466,20 +475,32 @@ def test_resolve_settings():
         == FAKE_KEY
     )
     assert r(None, "https://api.openai.com/v1", "gpt-4o-mini", env={"OPENAI_API_KEY": FAKE_KEY}).api_key == FAKE_KEY
-    with pytest.raises(InputError, match="--lmm-url or set DATAGRAPH_LMM_URL"):
+    with pytest.raises(InputError, match="give `url` or set DATAGRAPH_LMM_URL") as err:
         r("openai", None, "m", env={})
-    with pytest.raises(InputError, match="--model or set DATAGRAPH_MODEL"):
+    assert err.value.param == "url"
+    with pytest.raises(InputError, match="give `model` or set DATAGRAPH_MODEL") as err:
         r(None, "http://h:1/v1", None, env={})
-    with pytest.raises(InputError, match="unknown LMM backend 'claude'"):
+    assert err.value.param == "model"
+    with pytest.raises(InputError, match=r"unknown LMM backend 'claude' \(given or DATAGRAPH_LMM\)") as err:
         r("claude", None, None, env={})
-    with pytest.raises(InputError, match="no scheme"):
+    assert err.value.param == "backend"
+    with pytest.raises(InputError, match="LMM URL 'localhost:11434' has no scheme: use e.g. http://localhost:11434/v1"):
         r(None, "localhost:11434", "m", env={})
 
 
-def test_constructor_validation():
-    with pytest.raises(InputError, match="--model"):
-        OpenAIBackend("http://127.0.0.1:1/v1", "")
-    with pytest.raises(InputError, match="--lmm-timeout"):
-        OpenAIBackend("http://127.0.0.1:1/v1", "m", timeout=0)
-    with pytest.raises(InputError, match="http:// or https://"):
-        OpenAIBackend("ftp://127.0.0.1:1/v1", "m")
+@pytest.mark.parametrize(
+    ("args", "kw", "message", "param"),
+    [
+        (("http://127.0.0.1:1/v1", ""), {}, "the openai backend needs a `model` name", "model"),
+        (("http://127.0.0.1:1/v1", "m"), {"timeout": 0}, "`timeout` must be > 0 seconds, got 0", "timeout"),
+        (("http://127.0.0.1:1/v1", "m"), {"max_retries": -1}, "`max_retries` must be >= 0, got -1", "max_retries"),
+        (("http://127.0.0.1:1/v1", "m"), {"image_size": 8}, "`image_size` must be 16..4096 px, got 8", "image_size"),
+        (("http://127.0.0.1:1/v1", "m"), {"image_size": 4097}, "`image_size` must be 16..4096 px", "image_size"),
+        (("ftp://127.0.0.1:1/v1", "m"), {}, "the LMM URL must be http:// or https:// with a host", "url"),
+    ],
+)
+def test_constructor_validation_in_library_words(args, kw, message, param):
+    with pytest.raises(InputError) as err:
+        OpenAIBackend(*args, **kw)
+    assert str(err.value).startswith(message) and err.value.param == param
+    assert "--" not in str(err.value)  # the CLI puts its option names in

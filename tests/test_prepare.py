@@ -116,7 +116,7 @@ def test_an_unreadable_node_fails_alone(store_copy):
 def test_bad_arguments_are_one_line_errors(store_copy, tmp_path):
     for args, needle in [
         ((store_copy, "--workers", 0), "--workers"),
-        ((store_copy, "--lmm-image-size", 8), "image size"),
+        ((store_copy, "--lmm-image-size", 8), "error: --lmm-image-size must be 16..4096 px, got 8"),
         ((tmp_path / "nope",), "no store"),
     ]:
         r = _run("prepare", *args)

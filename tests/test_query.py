@@ -367,9 +367,13 @@ def test_path_results_carry_step_and_route():
     assert [(r.step, r.route) for r in results] == [(0, 1), (1, 1)]
 
 
-def test_bad_concurrency():
-    with pytest.raises(InputError):
+def test_bad_concurrency_and_lookahead_are_named():
+    with pytest.raises(InputError, match="^`concurrency` must be at least 1, got 0$") as err:
         run_query(visits([0]), Loader(), FakeBackend(), "q", concurrency=0)
+    assert err.value.param == "concurrency"
+    with pytest.raises(InputError, match=r"^`lookahead` must be at least the concurrency \(4\), got 3$") as err:
+        run_query(visits([0]), Loader(), FakeBackend(), "q", concurrency=4, lookahead=3)
+    assert err.value.param == "lookahead"
 
 
 def test_empty_visits():
@@ -532,3 +536,24 @@ def test_a_failed_payload_stops_the_run_after_the_results_before_it():
             got.append(r.node)
     assert got == [0, 1, 2] and run.stats.stopped == "error"
     assert 3 not in backend.calls
+
+
+@pytest.mark.slow  # the sample store's build
+def test_query_arguments_are_refused_in_library_words(sample_store):
+    from datagraph_cli import load_store
+    from datagraph_cli.ask.queries import Asking, query_near, query_path
+
+    store = load_store(sample_store)
+    asking = Asking(backend=FakeBackend())
+    cases = [
+        (lambda: query_path(store, "q?", asking, path=[0, 1], source=0), "`path` lists the route itself", "path"),
+        (lambda: query_path(store, "q?", asking, source=0), "give the route as `path`", None),
+        (lambda: query_near(store, "q?", asking), "give exactly one of `node` (an id) or `near`", None),
+        (lambda: query_near(store, "q?", asking, node=0, near=[0.0, 0.0]), "give exactly one of `node`", None),
+        (lambda: query_near(store, "  ", asking, node=0), "the question is empty", None),
+    ]
+    for call, message, param in cases:
+        with pytest.raises(InputError) as err:
+            call()
+        assert str(err.value).startswith(message) and err.value.param == param
+        assert "--" not in str(err.value)

@@ -127,7 +127,7 @@ class AnswerCache:
             if version > SCHEMA_VERSION:
                 raise StoreError(
                     f"answer cache {self.path} was written by a newer datagraph (schema {version} > "
-                    f"{SCHEMA_VERSION}): upgrade datagraph or use another --cache path"
+                    f"{SCHEMA_VERSION}): upgrade datagraph or use another cache file"
                 )
             conn.execute(_SCHEMA)
             conn.execute(_PAYLOADS)
@@ -152,7 +152,7 @@ class AnswerCache:
         except sqlite3.OperationalError as exc:
             if "readonly" in str(exc) or "unable to open" in str(exc):
                 raise StoreError(
-                    f"cannot open the answer cache {self.path} ({exc}): pick a writable --cache path"
+                    f"cannot open the answer cache {self.path} ({exc}): pick a writable place for the cache"
                 ) from None
             corrupt = exc
         except sqlite3.DatabaseError as exc:  # "file is not a database", "database disk image is malformed"
@@ -175,7 +175,7 @@ class AnswerCache:
             return self._connect()
         except sqlite3.DatabaseError as exc:
             raise StoreError(
-                f"cannot create a new answer cache at {self.path} ({exc}): pick another --cache path"
+                f"cannot create a new answer cache at {self.path} ({exc}): pick another cache file"
             ) from None
 
     def close(self) -> None:
@@ -209,7 +209,7 @@ class AnswerCache:
                 raise StoreError(f"answer cache {self.path} is closed: open a new AnswerCache") from None
             except sqlite3.DatabaseError as exc:
                 raise StoreError(
-                    f"answer cache {self.path} failed ({exc}): delete the file or run `datagraph cache clear`"
+                    f"answer cache {self.path} failed ({exc}): delete the file or clear the cache"
                 ) from None
 
     def get(self, key: str) -> Answer | None:

@@ -190,10 +190,12 @@ class QueryRun:
         payloads: Callable[[NodeSnapshot], Prepared] | None = None,
     ) -> None:
         if concurrency < 1:
-            raise InputError(f"concurrency must be at least 1, got {concurrency}")
+            raise InputError(f"`concurrency` must be at least 1, got {concurrency}", param="concurrency")
         lookahead = 2 * concurrency if lookahead is None else lookahead
         if lookahead < concurrency:
-            raise InputError(f"lookahead must be at least the concurrency ({concurrency}), got {lookahead}")
+            raise InputError(
+                f"`lookahead` must be at least the concurrency ({concurrency}), got {lookahead}", param="lookahead"
+            )
         # A list is counted now; another iterable is drawn from as the run goes.
         self._visits = visits
         self.load_snapshot = load_snapshot

@@ -153,7 +153,7 @@ def _run(store: Store, question: str, asking: Asking, visits: Sequence[Visit], s
 def start_node(store: Store, node: int | None, near: Sequence[float] | None) -> int:
     """--node ID, or the node nearest to --near X,Y[,Z]; exactly one must be given."""
     if (node is None) == (near is None):
-        raise InputError("give exactly one of --node ID or --near X,Y[,Z] as the starting place")
+        raise InputError("give exactly one of `node` (an id) or `near` (x, y[, z]) as the starting place")
     if near is None:
         return check_node(store.graph, node)  # the error names the ids that exist
     return nearest_node(store.graph, near)[0]
@@ -196,12 +196,14 @@ def query_path(
     g = store.graph
     if path is not None:
         if source is not None or target is not None or routes != 1:
-            raise InputError("--path lists the route itself: do not combine it with --from/--to/--routes")
+            raise InputError(
+                "`path` lists the route itself: do not combine it with `source`, `target` or `routes`", param="path"
+            )
         visits = check_path(g, path)
         plan = PathPlan([list(path)], [visits[-1].distance_m])
     else:
         if source is None or target is None:
-            raise InputError("give the route as --path 3,4,9 or as --from A --to B")
+            raise InputError("give the route as `path` (node ids, e.g. 3, 4, 9) or as `source` and `target`")
         if routes > 1:
             found = k_routes(g, source, target, routes)
             plan = PathPlan([list(r) for r in found], list(found.lengths_m), routes, found.exhausted)

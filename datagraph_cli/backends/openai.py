@@ -157,13 +157,13 @@ def chat_completions_url(url: str) -> httpx.URL:
     raw = url.strip()
     if "://" not in raw:
         shown = raw.rsplit("@", 1)[-1]  # never echo user:password@
-        raise InputError(f"LMM URL {shown!r} has no scheme: use e.g. http://{shown}/v1 (--lmm-url)")
+        raise InputError(f"LMM URL {shown!r} has no scheme: use e.g. http://{shown}/v1", param="url")
     try:
         parsed = httpx.URL(raw)
     except httpx.InvalidURL:
-        raise InputError("LMM URL is not a valid URL: fix --lmm-url or DATAGRAPH_LMM_URL") from None
+        raise InputError("the LMM URL is not a valid URL", param="url") from None
     if parsed.scheme not in ("http", "https") or not parsed.host:
-        raise InputError(f"LMM URL must be http:// or https:// with a host, got {_display(parsed)}: fix --lmm-url")
+        raise InputError(f"the LMM URL must be http:// or https:// with a host, got {_display(parsed)}", param="url")
     path = parsed.path.rstrip("/")
     if not path.endswith("/chat/completions"):
         path = (path or "/v1") + "/chat/completions"
@@ -257,11 +257,11 @@ class OpenAIBackend:
         transport: httpx.BaseTransport | None = None,
     ) -> None:
         if not model or not str(model).strip():
-            raise InputError("the openai backend needs a model name: pass --model or set DATAGRAPH_MODEL")
+            raise InputError("the openai backend needs a `model` name (or DATAGRAPH_MODEL set)", param="model")
         if timeout <= 0:
-            raise InputError(f"LMM timeout must be > 0 seconds, got {timeout}: fix --lmm-timeout")
+            raise InputError(f"`timeout` must be > 0 seconds, got {timeout}", param="timeout")
         if max_retries < 0:
-            raise InputError(f"max retries must be >= 0, got {max_retries}")
+            raise InputError(f"`max_retries` must be >= 0, got {max_retries}", param="max_retries")
         self.url = chat_completions_url(url)
         self.model = str(model).strip()
         self.prompt_version = PROMPT_VERSION
@@ -417,7 +417,9 @@ class OpenAIBackend:
                 last = f"connection broken ({type(exc).__name__}: {self._scrub(str(exc)) or 'no detail'})"
             except httpx.HTTPError as exc:
                 what = f"{type(exc).__name__}: {self._scrub(str(exc))}"
-                raise LMMError(f"request to LMM server {self._where} failed ({what}): check --lmm-url") from None
+                raise LMMError(
+                    f"request to LMM server {self._where} failed ({what}): check the endpoint (`url`)"
+                ) from None
             else:
                 if response.is_success:
                     return response, attempt
@@ -432,9 +434,9 @@ class OpenAIBackend:
             log.info("LMM %s: %s; retry %d/%d in %.2f s", self._where, last, attempt, self.max_retries, delay)
             time.sleep(delay)
         hint = (
-            "the server is rate-limiting: lower --concurrency or wait"
+            "the server is rate-limiting: lower `concurrency` or wait"
             if last.startswith("HTTP 429")
-            else "the server is failing or overloaded: check its log, lower --concurrency"
+            else "the server is failing or overloaded: check its log, lower `concurrency`"
         )
         raise LMMError(f"LMM server {self._where} still failing after {attempts_allowed} attempts ({last}): {hint}")
 
@@ -463,10 +465,10 @@ class OpenAIBackend:
     def _timeout_error(self, exc: httpx.TimeoutException) -> LMMError:
         if isinstance(exc, httpx.ConnectTimeout):
             what = f"could not connect to LMM server {self._where} within {self.timeout:g} s"
-            return LMMError(f"{what}: is the host reachable? check --lmm-url")
+            return LMMError(f"{what}: is the host reachable? check the endpoint (`url`)")
         return LMMError(
-            f"LMM server {self._where} did not answer within {self.timeout:g} s: raise --lmm-timeout, "
-            f"lower --lmm-image-size or --concurrency, or use a smaller model"
+            f"LMM server {self._where} did not answer within {self.timeout:g} s: raise `timeout`, "
+            f"lower `image_size` or `concurrency`, or use a smaller model"
         )
 
     def _connect_error(self, exc: httpx.ConnectError) -> LMMError:
@@ -479,13 +481,16 @@ class OpenAIBackend:
             or "no address associated" in detail
         ):
             return LMMError(
-                f"cannot resolve LMM host {self.url.host!r} ({self._where}): check the host name in --lmm-url"
+                f"cannot resolve LMM host {self.url.host!r} ({self._where}): check the host name of the endpoint "
+                f"(`url`)"
             )
         if "refused" in detail:
-            return LMMError(f"connection refused by LMM server {self._where}: is the server running? check --lmm-url")
+            return LMMError(
+                f"connection refused by LMM server {self._where}: is the server running? check the endpoint (`url`)"
+            )
         return LMMError(
             f"cannot connect to LMM server {self._where} ({self._scrub(str(exc)) or type(exc).__name__}): "
-            f"is the server running? check --lmm-url"
+            f"is the server running? check the endpoint (`url`)"
         )
 
     def _status_error(self, response: httpx.Response) -> LMMError:
@@ -503,12 +508,10 @@ class OpenAIBackend:
         if code == 404:
             return LMMError(
                 f"LMM server {where} answered HTTP 404 for {self.url.path} with model {self.model!r}{msg}: "
-                f"check --lmm-url (usually ends in /v1) and the model name (--model; e.g. `ollama list`)"
+                f"check the endpoint (`url`, usually ending in /v1) and the `model` name (e.g. in `ollama list`)"
             )
         if code == 413:
-            return LMMError(
-                f"LMM server {where} rejected the request as too large (HTTP 413){msg}: lower --lmm-image-size"
-            )
+            return LMMError(f"LMM server {where} rejected the request as too large (HTTP 413){msg}: lower `image_size`")
         return LMMError(
             f"LMM server {where} rejected the request (HTTP {code}){msg}: check that model {self.model!r} "
             f"accepts images and the server speaks the OpenAI chat-completions API"
@@ -520,7 +523,7 @@ class OpenAIBackend:
         except ValueError:
             snippet = self._scrub(response.text[:80]) or "empty body"
             raise LMMError(
-                f"reply from LMM server {self._where} is not JSON ({snippet!r}): is --lmm-url an "
+                f"reply from LMM server {self._where} is not JSON ({snippet!r}): is the endpoint (`url`) an "
                 f"OpenAI-compatible endpoint (e.g. http://127.0.0.1:11434/v1)?"
             ) from None
         choices = data.get("choices") if isinstance(data, dict) else None
@@ -530,7 +533,7 @@ class OpenAIBackend:
                 err = data["error"]
                 extra = " - " + self._scrub(err.get("message", err) if isinstance(err, dict) else err)
             raise LMMError(
-                f"reply from LMM server {self._where} has no choices{extra}: is --lmm-url an "
-                f"OpenAI-compatible chat-completions endpoint and --model right?"
+                f"reply from LMM server {self._where} has no choices{extra}: is the endpoint (`url`) an "
+                f"OpenAI-compatible chat-completions endpoint and the `model` right?"
             )
         return data

@@ -61,7 +61,7 @@ class Prepared:
 def check_image_size(size: int) -> int:
     """The view size in px as an int, or InputError when outside 16..4096."""
     if not 16 <= int(size) <= 4096:
-        raise InputError(f"image size must be 16..4096 px, got {size}: fix --lmm-image-size")
+        raise InputError(f"`image_size` must be 16..4096 px, got {size}", param="image_size")
     return int(size)
 
 

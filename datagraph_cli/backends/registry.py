@@ -39,8 +39,9 @@ def _openai(*, url: str | None = None, model: str | None = None, api_key: str | 
 
     if not url:
         raise InputError(
-            "the openai backend needs an endpoint: pass --lmm-url or set DATAGRAPH_LMM_URL "
-            "(e.g. http://127.0.0.1:11434/v1 for Ollama)"
+            "the openai backend needs an endpoint: give `url` or set DATAGRAPH_LMM_URL "
+            "(e.g. http://127.0.0.1:11434/v1 for Ollama)",
+            param="url",
         )
     return OpenAIBackend(url, model or "", api_key=api_key, **opts)
 
@@ -55,7 +56,7 @@ def make_backend(
     key = (name or "").strip().lower()
     factory = BACKENDS.get(key)
     if factory is None:
-        raise InputError(f"unknown LMM backend {name!r}: choose one of {', '.join(sorted(BACKENDS))} (--lmm)")
+        raise InputError(f"unknown LMM backend {name!r}: choose one of {', '.join(sorted(BACKENDS))}", param="backend")
     return factory(url=url, model=model, api_key=api_key, **opts)
 
 
@@ -95,20 +96,24 @@ def resolve_backend_settings(
     name = ((lmm or "").strip() or _env(env, "DATAGRAPH_LMM") or ("openai" if url else "builtin")).lower()
     if name not in BACKENDS:
         raise InputError(
-            f"unknown LMM backend {name!r}: choose one of {', '.join(sorted(BACKENDS))} (--lmm or DATAGRAPH_LMM)"
+            f"unknown LMM backend {name!r} (given or DATAGRAPH_LMM): choose one of {', '.join(sorted(BACKENDS))}",
+            param="backend",
         )
     if name == "builtin":
         return BackendSettings("builtin", None, None, None)  # DATAGRAPH_MODEL names an LMM, not the analyst
     if not url:
         raise InputError(
-            "--lmm openai needs an endpoint: pass --lmm-url or set DATAGRAPH_LMM_URL "
-            "(e.g. http://127.0.0.1:11434/v1 for Ollama)"
+            "the openai backend needs an endpoint: give `url` or set DATAGRAPH_LMM_URL "
+            "(e.g. http://127.0.0.1:11434/v1 for Ollama)",
+            param="url",
         )
     from datagraph_cli.backends.openai import chat_completions_url
 
     chat_completions_url(url)  # validates early, with a clear message
     if not model:
-        raise InputError("the openai backend needs a model: pass --model or set DATAGRAPH_MODEL (e.g. qwen2.5vl:7b)")
+        raise InputError(
+            "the openai backend needs a model: give `model` or set DATAGRAPH_MODEL (e.g. qwen2.5vl:7b)", param="model"
+        )
     # The key goes only to the endpoint the user configured (never anywhere by default).
     key = _env(env, "DATAGRAPH_API_KEY") or _env(env, "OPENAI_API_KEY")
     return BackendSettings("openai", url, model, key)
