@@ -7,6 +7,7 @@ scene description (object positions in the odometry frame) sit beside it.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -31,10 +32,12 @@ ATE_BOUND_M = 0.15
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sample") / "building.datagraph"
-    result = build_datagraph(SAMPLE_LOG, out)
-    return result, load_store(out)
+def built(sample_build, tmp_path_factory):
+    """(BuildResult, Store) of the session's sample build, on a copy: the queries here write its cache."""
+    result, path = sample_build
+    copy = tmp_path_factory.mktemp("sample") / "building.datagraph"
+    shutil.copytree(path, copy, ignore=shutil.ignore_patterns("cache.sqlite*"))
+    return result, load_store(copy)
 
 
 @pytest.fixture(scope="module")
@@ -192,6 +195,36 @@ def test_render_map_colours_the_found_node_and_node_views(built, tmp_path):
     assert Image.open(tmp_path / "map.png").size == img.size
     assert _run("render", store.root, "--node", 0, "-o", tmp_path / "n.png").returncode == 0
     assert Image.open(tmp_path / "n.png").size == (1024, 512)
+
+
+def test_render_draws_the_most_telling_answer_of_each_node(built, tmp_path):
+    # A node not found on one route and found on another is drawn found; a node whose answer failed is
+    # drawn as an error; the rest keep the plain marker.
+    from PIL import Image
+
+    from datagraph_cli.ask.answers import read_answers
+    from datagraph_cli.render.map import render_store_map
+    from datagraph_cli.render.style import ANSWER_COLOURS, MARKER_FILL
+
+    _, store = built
+    rows = [
+        {"node": 0, "route": 0, "step": 0, "hop": 0, "found": True, "error": None},
+        {"node": 1, "route": 0, "step": 1, "hop": 1, "found": False, "error": None},
+        {"node": 0, "route": 1, "step": 0, "hop": 0, "found": False, "error": None},
+        {"node": 2, "route": 1, "step": 1, "hop": 1, "found": None, "error": "LMM server timed out"},
+        {"route_summary": {"route": 0, "verdict": "not found"}},
+    ]
+    answers = tmp_path / "answers.jsonl"
+    answers.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    r = _run("render", store.root, "-o", tmp_path / "map.png", "--answers", answers)
+    assert r.returncode == 0, r.stderr
+    drawn = Image.open(tmp_path / "map.png").convert("RGB")
+    img, T = render_store_map(store, answers=read_answers(answers))
+    assert drawn.tobytes() == img.tobytes()
+    want = {0: ANSWER_COLOURS["found"], 1: ANSWER_COLOURS["not_found"], 2: ANSWER_COLOURS["error"], 3: MARKER_FILL}
+    for node, colour in want.items():
+        px, py = T.world_to_pixel(store.nodes[node].position[:2])
+        assert drawn.getpixel((int(round(px)), int(round(py)))) == colour, node
 
 
 def test_save_views_keeps_what_the_model_saw(built, tmp_path):

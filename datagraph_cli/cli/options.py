@@ -1,0 +1,207 @@
+"""The command line's options: those both queries share, defined once, and the option of each library
+parameter (how a library error is told in the CLI's words).
+
+``AskOptions`` holds the options query-near and query-path share (output, backend, cache, views);
+``ask_options`` gives a command all of them after its own and calls it with one ``ask`` argument.
+``FLAGS`` maps a library parameter (``max_nodes``, ``OdometryConfig.voxel_size``) to its option.
+"""
+
+import contextlib
+import functools
+import inspect
+import re
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar, get_type_hints
+
+import typer
+
+from datagraph_cli.errors import DatagraphError, InputError
+
+if TYPE_CHECKING:
+    from datagraph_cli.ask.queries import Asking
+    from datagraph_cli.graph.store import Store
+
+FLAGS = {
+    # query_near / query_path
+    "node": "--node",
+    "near": "--near",
+    "order": "--order",
+    "max_nodes": "--max-nodes",
+    "max_hops": "--max-hops",
+    "radius": "--radius",
+    "stop_on_found": "--stop-on-found",
+    "path": "--path",
+    "source": "--from",
+    "target": "--to",
+    "routes": "--routes",
+    # backends and Asking
+    "backend": "--lmm",
+    "url": "--lmm-url",
+    "model": "--model",
+    "timeout": "--lmm-timeout",
+    "max_retries": "--lmm-retries",
+    "image_size": "--lmm-image-size",
+    "concurrency": "--concurrency",
+    "save_views": "--save-views",
+    "payload_workers": "--payload-workers",
+    # prepare_store
+    "workers": "--workers",
+    # BuildConfig, OdometryConfig, SegmentConfig, build_datagraph
+    "topic": "--topic",
+    "voxel_size": "--voxel-size",
+    "max_range": "--max-range",
+    "min_range": "--min-range",
+    "deskew": "--no-deskew",
+    "node_spacing": "--node-spacing",
+    "snapshot_radius": "--snapshot-radius",
+    "max_points_per_node": "--max-points-per-node",
+    "output": "-o",
+    "force": "--force",
+    # render
+    "size": "--size",
+    "answers": "--answers",
+}
+"""Library parameter -> the option that sets it."""
+
+_NAMED = re.compile(r"`(\w+)`")
+
+
+def in_cli_words(exc: DatagraphError) -> str:
+    """The error's message with each `parameter` it names as the option that sets it, and the option at
+    fault in front when the message does not name it (``--path: nodes 3 and 9 ... are not neighbours``)."""
+    message = str(exc)
+    param = exc.param
+    if param in FLAGS and f"`{param}`" not in message:
+        message = f"`{param}`: {message}"
+    return _NAMED.sub(lambda m: FLAGS.get(m.group(1), m.group(0)), message)
+
+
+def validation_message(exc: Exception) -> str:
+    """The first problem of a pydantic ValidationError (a config model's field), naming its option."""
+    errors = getattr(exc, "errors", None)
+    if not callable(errors):
+        return str(exc).splitlines()[0]
+    e = errors()[0]
+    loc = [str(x) for x in e["loc"]]
+    where = FLAGS.get(loc[-1], ".".join(loc)) if loc else "value"
+    return f"{where}: {e['msg']}"
+
+
+# ---------------------------------------------------------------------------------------------
+# Arguments and the options both queries share
+
+StoreArg = Annotated[Path, typer.Argument(help="store folder written by `datagraph build`")]
+QuestionArg = Annotated[str, typer.Argument(help="the question put to every node, e.g. 'any gas cylinder?'")]
+
+StopOpt = Annotated[
+    bool, typer.Option("--stop-on-found", help="stop at the first node whose answer satisfies the question")
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="one JSON object per node, as soon as it is answered")]
+LmmOpt = Annotated[
+    str | None, typer.Option("--lmm", help="backend: builtin (offline, default) or openai (env DATAGRAPH_LMM)")
+]
+UrlOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--lmm-url", help="OpenAI-compatible endpoint, e.g. http://127.0.0.1:11434/v1 (env DATAGRAPH_LMM_URL)"
+    ),
+]
+ModelOpt = Annotated[str | None, typer.Option("--model", help="model name at the endpoint (env DATAGRAPH_MODEL)")]
+ConcOpt = Annotated[int, typer.Option("--concurrency", help="parallel LMM requests (output keeps traversal order)")]
+TimeoutOpt = Annotated[float, typer.Option("--lmm-timeout", help="seconds per HTTP attempt")]
+RetryOpt = Annotated[int, typer.Option("--lmm-retries", help="retries on 429/5xx/connection reset, with backoff")]
+ImgOpt = Annotated[int, typer.Option("--lmm-image-size", help="pixel size of each rendered view sent to the LMM")]
+NoCacheOpt = Annotated[bool, typer.Option("--no-cache", help="bypass the store's answer cache")]
+ViewsOpt = Annotated[
+    Path | None,
+    typer.Option("--save-views", help="keep the images of each node (as the LMM sees them) in this folder"),
+]
+WorkersOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--payload-workers",
+        help="processes that make LMM payloads beside the query's threads while the store's are not cached "
+        "(default: CPU cores - 1, none at --concurrency 1; 0: none)",
+    ),
+]
+
+
+@dataclass(frozen=True)
+class AskOptions:
+    """The options query-near and query-path share: how answers are printed and who answers them."""
+
+    stop_on_found: StopOpt = False
+    as_json: JsonOpt = False
+    lmm: LmmOpt = None
+    lmm_url: UrlOpt = None
+    model: ModelOpt = None
+    concurrency: ConcOpt = 4
+    timeout: TimeoutOpt = 120.0
+    retries: RetryOpt = 4
+    image_size: ImgOpt = 512
+    no_cache: NoCacheOpt = False
+    save_views: ViewsOpt = None
+    payload_workers: WorkersOpt = None
+
+    @contextlib.contextmanager
+    def asking(self, store: "Store") -> Iterator["Asking"]:
+        """The library's ``Asking`` for these options; its cache, backend and workers closed on exit."""
+        from datagraph_cli.ask.cache import open_cache
+        from datagraph_cli.ask.queries import Asking
+        from datagraph_cli.backends.registry import make_backend, resolve_backend_settings
+
+        if self.concurrency < 1:
+            raise InputError(f"`concurrency` must be at least 1, got {self.concurrency}", param="concurrency")
+        if self.payload_workers is not None and self.payload_workers < 0:
+            raise InputError(
+                f"`payload_workers` must be 0 or more, got {self.payload_workers}", param="payload_workers"
+            )
+        settings = resolve_backend_settings(self.lmm, self.lmm_url, self.model)
+        opts: dict[str, Any] = {}
+        if settings.name == "openai":
+            opts = {"timeout": self.timeout, "max_retries": self.retries, "image_size": self.image_size}
+        with contextlib.ExitStack() as stack:
+            backend = make_backend(
+                settings.name, url=settings.url, model=settings.model, api_key=settings.api_key, **opts
+            )
+            close = getattr(backend, "close", None)
+            if callable(close):
+                stack.callback(close)
+            cache = open_cache(store, not self.no_cache)
+            if cache is not None:
+                stack.callback(cache.close)  # checkpoints the WAL: no -wal file left beside the store
+            asking = Asking(
+                backend=backend,
+                cache=cache,
+                concurrency=self.concurrency,
+                save_views=self.save_views,
+                image_size=self.image_size,
+                payload_workers=self.payload_workers,
+            )
+            stack.callback(asking.close)
+            yield asking
+
+
+_Command = TypeVar("_Command", bound=Callable[..., Any])
+
+
+def ask_options(command: _Command) -> _Command:
+    """Give a typer command the ``AskOptions`` (after its own options, in the order declared there) and
+    call it with them gathered into its ``ask`` parameter."""
+    names = [f.name for f in fields(AskOptions)]
+    hints = get_type_hints(AskOptions, include_extras=True)
+    own = [p for name, p in inspect.signature(command).parameters.items() if name != "ask"]
+    shared = [
+        inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=f.default, annotation=hints[f.name])
+        for f in fields(AskOptions)
+    ]
+
+    @functools.wraps(command)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        ask = AskOptions(**{name: kwargs.pop(name) for name in names})
+        return command(*args, ask=ask, **kwargs)
+
+    run.__signature__ = inspect.Signature(own + shared)  # type: ignore[attr-defined]
+    return run  # type: ignore[return-value]

@@ -1,0 +1,122 @@
+"""The answers-file reader behind `datagraph render --answers`: each node's status, the start, the routes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from datagraph_cli.ask.answers import Answers, read_answers
+from datagraph_cli.errors import InputError
+
+
+def write(tmp_path, *rows, raw: str = ""):
+    path = tmp_path / "answers.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows) + raw, encoding="utf-8")
+    return path
+
+
+def near_row(node, hop, found, error=None):
+    return {"node": node, "hop": hop, "distance_m": 3.0 * hop, "found": found, "answer": "...", "error": error}
+
+
+def path_row(node, route, step, found, error=None):
+    return {"node": node, "route": route, "step": step, "hop": step, "found": found, "answer": "...", "error": error}
+
+
+def test_near_answers_give_each_status_and_the_start(tmp_path):
+    path = write(tmp_path, near_row(4, 0, False), near_row(5, 1, True), near_row(3, 1, None), near_row(6, 2, False))
+    assert read_answers(path) == Answers({4: "not_found", 5: "found", 3: "unknown", 6: "not_found"}, 4, [])
+
+
+def test_a_row_with_an_error_is_an_error_whatever_its_found(tmp_path):
+    path = write(tmp_path, near_row(0, 0, None, error="timeout"), near_row(1, 1, True, error="bad reply"))
+    assert read_answers(path).status == {0: "error", 1: "error"}
+
+
+@pytest.mark.parametrize(
+    "first, second, kept",
+    [
+        # A node asked on two routes keeps its most telling status, in either order:
+        # found > error > not_found > unknown.
+        ((True, None), (False, None), "found"),
+        ((False, None), (True, None), "found"),
+        ((None, "timeout"), (True, None), "found"),
+        ((True, None), (None, "timeout"), "found"),
+        ((False, None), (None, "timeout"), "error"),
+        ((None, "timeout"), (False, None), "error"),
+        ((None, None), (False, None), "not_found"),
+        ((False, None), (None, None), "not_found"),
+        ((None, None), (None, "timeout"), "error"),
+    ],
+)
+def test_a_node_on_two_routes_keeps_its_most_telling_status(tmp_path, first, second, kept):
+    path = write(
+        tmp_path,
+        path_row(0, 0, 0, False),
+        path_row(7, 0, 1, first[0], error=first[1]),
+        path_row(0, 1, 0, False),
+        path_row(7, 1, 1, second[0], error=second[1]),
+    )
+    assert read_answers(path).status == {0: "not_found", 7: kept}
+
+
+def test_routes_are_grouped_by_route_in_step_order_and_start_at_the_first(tmp_path):
+    # Rows of two routes interleaved and out of step order; a row without "route" is route 0. Path rows
+    # have a hop too, but the start is a near query's hop 0 only.
+    rows = [path_row(9, 1, 2, True), {k: v for k, v in path_row(1, 0, 0, False).items() if k != "route"}]
+    rows += [path_row(5, 0, 1, False), path_row(2, 1, 0, False), path_row(6, 1, 1, False)]
+    summaries = [{"route_summary": {"route": r, "verdict": "found"}} for r in (0, 1)]
+    answers = read_answers(write(tmp_path, *rows, *summaries))
+    assert answers.routes == [[1, 5], [2, 6, 9]]
+    assert answers.start == 1  # no hop-0 near row: the first route's first node
+    assert answers.status == {1: "not_found", 2: "not_found", 5: "not_found", 6: "not_found", 9: "found"}
+
+
+def test_route_summaries_blank_lines_and_other_records_are_skipped(tmp_path):
+    path = write(
+        tmp_path,
+        {"route_summary": {"route": 0, "nodes": [0, 1], "verdict": "not found"}},
+        near_row(0, 0, False),
+        ["a", "list"],
+        {"something": "else"},
+        raw="\n   \n",
+    )
+    assert read_answers(path) == Answers({0: "not_found"}, 0, [])
+
+
+def test_an_empty_file_has_no_answers(tmp_path):
+    assert read_answers(write(tmp_path)) == Answers({}, None, [])
+
+
+def test_a_line_that_is_not_json_names_the_file_and_line(tmp_path):
+    path = write(tmp_path, near_row(0, 0, True), raw="node 1: found\n")
+    with pytest.raises(InputError) as err:
+        read_answers(path)
+    assert str(err.value) == f"{path} line 2 is not JSON; give the JSON-lines answers of query-near/query-path"
+
+
+@pytest.mark.parametrize(
+    "row", [{"node": "seven", "found": True}, {"node": 1, "step": None}, {"node": 1, "step": 0, "route": "a"}]
+)
+def test_a_node_row_with_ids_that_are_not_integers(tmp_path, row):
+    path = write(tmp_path, near_row(0, 0, True), row)
+    with pytest.raises(InputError) as err:
+        read_answers(path)
+    assert str(err.value) == f"{path} line 2 is not a query answer: its node, step and route must be integers"
+
+
+def test_a_missing_or_binary_file(tmp_path):
+    with pytest.raises(InputError) as err:
+        read_answers(tmp_path / "none.jsonl")
+    assert str(err.value) == (
+        f"cannot read answers file {tmp_path / 'none.jsonl'}: No such file or directory; "
+        "give the JSON-lines answers of query-near/query-path"
+    )
+    binary = tmp_path / "map.png"
+    binary.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(InputError) as err:
+        read_answers(binary)
+    assert str(err.value) == (
+        f"cannot read answers file {binary}: not UTF-8 text; give the JSON-lines answers of query-near/query-path"
+    )
