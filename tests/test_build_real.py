@@ -71,7 +71,10 @@ def test_build_refuses_existing_store_and_force_replaces(tmp_path, kitti_scans):
     build_datagraph(log, out, _kitti_config())
     before = (out / "graph.json").read_bytes()
     r = subprocess.run([*CLI, "build", str(log), "-o", str(out), "-q"], capture_output=True, text=True)
-    assert r.returncode == 2 and "--force" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2
+    assert r.stderr.strip() == (
+        f"error: {out} already holds a datagraph store; pass --force to replace it or choose another -o"
+    )
     assert (out / "graph.json").read_bytes() == before
     r = subprocess.run(
         [
@@ -109,7 +112,10 @@ def test_missing_log_is_one_line_error_and_no_store(tmp_path):
         cwd=tmp_path,
     )
     assert r.returncode == 2
-    assert r.stderr.strip().startswith("error:") and "nope.mcap" in r.stderr and "Traceback" not in r.stderr
+    assert r.stderr.strip() == (
+        f"error: no such file or folder: {tmp_path / 'nope.mcap'} — "
+        "expected a ROS 2/ROS 1 .mcap, a ROS 1 .bag or a ROS 2 bag folder"
+    )
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(StoreError):
         load_store(tmp_path / "x")

@@ -285,22 +285,29 @@ GUIDE = "expected a ROS 2/ROS 1 .mcap, a ROS 1 .bag or a ROS 2 bag folder"
 
 
 @pytest.mark.parametrize(
-    "make, words",
+    "make, what",
     [
         (lambda d: d / "missing.mcap", "no such file or folder"),
-        (lambda d: (d / "empty").mkdir() or d / "empty", "not a ROS 2 bag folder"),
-        (lambda d: (d / "x.mcap").write_text("hello, world\n") and d / "x.mcap", r"not an MCAP file \(bad magic\)"),
-        (lambda d: (d / "x.bag").write_text("hello, world\n") and d / "x.bag", r"not a ROS 1 bag \(bad magic\)"),
+        (lambda d: (d / "empty").mkdir() or d / "empty", "not a ROS 2 bag folder (no metadata.yaml)"),
+        (lambda d: (d / "x.mcap").write_text("hello, world\n") and d / "x.mcap", "not an MCAP file (bad magic)"),
+        (lambda d: (d / "x.bag").write_text("hello, world\n") and d / "x.bag", "not a ROS 1 bag (bad magic)"),
         (lambda d: (d / "e.mcap").write_bytes(b"") or d / "e.mcap", "empty file"),
         (lambda d: (d / "x.txt").write_text("hello") and d / "x.txt", "unknown log format"),
+        (
+            lambda d: (d / "x.bag").write_bytes(b"#ROSBAG V1.2\n" + bytes(64)) and d / "x.bag",
+            "unsupported ROS 1 bag version 1.2 (only 2.0)",
+        ),
+        (
+            lambda d: (d / "x.db3").write_bytes(b"SQLite format 3\0" + bytes(64)) and d / "x.db3",
+            "a ROS 2 storage file; pass its bag folder (with metadata.yaml)",
+        ),
     ],
 )
-def test_bad_input_one_line_error(tmp_path, make, words):
+def test_bad_input_one_line_error(tmp_path, make, what):
     path = make(tmp_path)
-    with pytest.raises(LogError, match=words) as err:
+    with pytest.raises(LogError) as err:
         open_log(path)
-    msg = str(err.value)
-    assert "\n" not in msg and str(path) in msg and GUIDE in msg
+    assert str(err.value) == f"{what}: {path} — {GUIDE}"
 
 
 def test_fingerprint_file_and_folder(tmp_path):

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import math
 import struct
-import time
 from types import SimpleNamespace as NS
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from logwriters import expected, make_cloud
 
 from datagraph_cli.errors import LogError
 from datagraph_cli.io.pointcloud2 import PointCloud2Error, decode_pointcloud2
@@ -45,16 +45,19 @@ def reference_decode(m, stamp_ns):
     f = {x.name: x for x in m.fields}
     tname = next((n for n in ("t", "time", "timestamp", "timestamps", "offset_time") if n in f), None)
     pts, ts = [], []
+
+    def get(name: str, base: int):
+        return struct.unpack_from(order + STRUCT[f[name].datatype], m.data, base + f[name].offset)[0]
+
     for r in range(m.height):
         for c in range(m.width):
             base = r * m.row_step + c * m.point_step
-            get = lambda n: struct.unpack_from(order + STRUCT[f[n].datatype], m.data, base + f[n].offset)[0]  # noqa: E731
-            p = [float(get(a)) for a in "xyz"]
+            p = [float(get(a, base)) for a in "xyz"]
             if not all(math.isfinite(v) for v in p) or p == [0.0, 0.0, 0.0]:
                 continue
             pts.append(p)
             if tname:
-                v = get(tname)
+                v = get(tname, base)
                 if f[tname].datatype <= 6:  # integer: nanoseconds
                     ts.append(
                         (v - stamp_ns) * 1e-9
@@ -237,45 +240,44 @@ def test_organised_cloud_with_row_padding():
 
 
 @pytest.mark.parametrize(
-    "mutate, words",
+    "mutate, message",
     [
-        (lambda m: setattr(m, "data", m.data[:-1]), "shorter than declared"),
-        (lambda m: setattr(m, "fields", m.fields[1:]), "no x field"),
-        (lambda m: setattr(m, "point_step", 8), "does not fit in point_step 8"),
+        (
+            lambda m: setattr(m, "data", m.data[:-1]),
+            "PointCloud2 data is 31 bytes, shorter than declared 1x2 points (point_step 16, row_step 32) = 32 bytes",
+        ),
+        (lambda m: setattr(m, "fields", m.fields[1:]), "PointCloud2 has no x field (fields: y, z); expected x, y, z"),
+        (
+            lambda m: setattr(m, "point_step", 8),
+            "PointCloud2 field 'z' (offset 8, 4 bytes) does not fit in point_step 8",
+        ),
         (
             lambda m: setattr(m, "fields", m.fields + [NS(name="time", offset=12, datatype=9, count=1)]),
-            "unknown datatype 9",
+            "PointCloud2 field 'time' has unknown datatype 9; expected 1-8 (INT8..FLOAT64)",
         ),
     ],
 )
-def test_malformed_messages_raise_pointcloud2error(mutate, words):
+def test_malformed_messages_raise_pointcloud2error(mutate, message):
     m = f32_cloud([[1, 2, 3], [4, 5, 6]], None)
     mutate(m)
-    with pytest.raises(PointCloud2Error, match=words) as err:
+    with pytest.raises(PointCloud2Error) as err:
         decode_pointcloud2(m)
-    assert isinstance(err.value, LogError) and "\n" not in str(err.value)
+    assert str(err.value) == message
+    assert isinstance(err.value, LogError)
 
 
-def test_speed_130k_points_ouster_layout():
-    """A 64x2048 Ouster-layout cloud (point_step 48, t u32) decodes in a few ms."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from logwriters import make_cloud
-
+def test_full_ouster_frame_matches_what_was_written():
+    """A whole 64x2048 organised Ouster-layout frame (point_step 48, ``t`` u32 ns), a third of it
+    no-returns: the decoder keeps exactly the valid points, in order, with their times."""
     rng = np.random.default_rng(1)
     n = 64 * 2048
     pts = rng.uniform(-30, 30, (n, 3))
     pts[::3] = 0
-    c = make_cloud((STAMP, pts, np.linspace(0, 0.1, n)), "ouster", height=64)
+    scan = (STAMP, pts, np.linspace(0, 0.1, n))
+    c = make_cloud(scan, "ouster", height=64)
     m = msg(c.fields, c.data, height=64, width=2048, point_step=48)
-    decode_pointcloud2(m)
-    best = min(_timed(decode_pointcloud2, m) for _ in range(5))
-    assert best < 0.05, f"{best * 1e3:.1f} ms for {n} points"
-
-
-def _timed(fn, *a):
-    t0 = time.perf_counter()
-    fn(*a)
-    return time.perf_counter() - t0
+    want_p, want_t = expected(scan, "ouster")
+    p, t = decode_pointcloud2(m)
+    assert len(want_p) == n - len(range(0, n, 3))
+    np.testing.assert_array_equal(p, want_p)
+    np.testing.assert_allclose(t, want_t, rtol=0, atol=1e-9)

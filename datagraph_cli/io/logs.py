@@ -163,8 +163,9 @@ def open_log(path: str | Path) -> LogReader:
         return LogReader(path, McapLog(path))
     if head.startswith(ROSBAG_MAGIC):
         return LogReader(path, open_ros1_bag(path))
-    if head.startswith(b"#ROSBAG"):
-        raise bad_log(path, f"unsupported ROS 1 bag version {head[8:12].decode(errors='replace')} (only 2.0)")
+    if head.startswith(b"#ROSBAG V"):
+        version = head[len(b"#ROSBAG V") :].split(b"\n")[0].decode(errors="replace")
+        raise bad_log(path, f"unsupported ROS 1 bag version {version} (only 2.0)")
     if head.startswith(b"SQLite format 3"):
         raise bad_log(path, "a ROS 2 storage file; pass its bag folder (with metadata.yaml)")
     kinds = {".mcap": "not an MCAP file (bad magic)", ".bag": "not a ROS 1 bag (bad magic)"}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import logwriters
 import numpy as np
@@ -36,6 +37,10 @@ def _refused(tmp_path, log, *words, extra=()):
     return line
 
 
+def _warnings(proc) -> list[str]:
+    return [ln for ln in proc.stderr.splitlines() if ln.startswith("warning:")]
+
+
 def _string_only_log(path):
     from mcap_ros2.writer import Writer
 
@@ -53,12 +58,16 @@ def _string_only_log(path):
 
 def test_no_pointcloud2_topic(tmp_path):
     log = _string_only_log(tmp_path / "status.mcap")
-    _refused(tmp_path, log, "no sensor_msgs/PointCloud2 topic", "/status", "std_msgs/msg/String")
+    line = _refused(tmp_path, log)
+    assert line == "error: no sensor_msgs/PointCloud2 topic in status.mcap; its topics: /status (std_msgs/msg/String)"
 
 
 def test_several_pointcloud2_topics_and_no_topic_option(tmp_path, scans):
     log = write_ros2_mcap(tmp_path / "two.mcap", TOPIC, scans[:5], second_topic="/rear/points", second_scans=scans[:3])
-    _refused(tmp_path, log, "2 PointCloud2 topics", TOPIC, "/rear/points", "--topic")
+    line = _refused(tmp_path, log)
+    assert line == (
+        f"error: two.mcap has 2 PointCloud2 topics: {TOPIC} (5 msgs), /rear/points (3 msgs); pass --topic to pick one"
+    )
 
 
 def test_several_pointcloud2_topics_pick_one_with_topic(tmp_path, scans):
@@ -69,12 +78,17 @@ def test_several_pointcloud2_topics_pick_one_with_topic(tmp_path, scans):
 
 def test_topic_that_does_not_exist(tmp_path, scans):
     log = write_ros2_mcap(tmp_path / "one.mcap", TOPIC, scans[:5], extra_topics=True)
-    _refused(tmp_path, log, "no topic /velodyne_points", TOPIC, extra=("--topic", "/velodyne_points"))
+    line = _refused(tmp_path, log, extra=("--topic", "/velodyne_points"))
+    assert line == f"error: no topic /velodyne_points in one.mcap; PointCloud2 topics: {TOPIC} (5 msgs)"
 
 
 def test_topic_that_is_not_pointcloud2(tmp_path, scans):
     log = write_ros2_mcap(tmp_path / "one.mcap", TOPIC, scans[:5], extra_topics=True)
-    _refused(tmp_path, log, "/status is std_msgs/msg/String, not PointCloud2", TOPIC, extra=("--topic", "/status"))
+    line = _refused(tmp_path, log, extra=("--topic", "/status"))
+    assert line == (
+        "error: topic /status is std_msgs/msg/String, not PointCloud2 in one.mcap; "
+        f"PointCloud2 topics: {TOPIC} (5 msgs)"
+    )
 
 
 # ------------------------------------------------------------------------------ bad messages
@@ -96,10 +110,14 @@ def test_messages_with_corrupted_data_length_are_skipped_and_counted(tmp_path, s
     reader = graph["scans"]["reader"]
     assert reader["decode_failures"] == 2
     assert [e["index"] for e in reader["decode_failure_examples"]] == [7, 19]
-    assert "shorter than declared" in reader["decode_failure_examples"][0]["reason"]
+    reason = reader["decode_failure_examples"][0]["reason"]
+    assert re.fullmatch(
+        r"PointCloud2Error: PointCloud2 data is \d+ bytes, shorter than declared 1x\d+ points .*", reason
+    )
     assert summary["scans_read"] == N - 2 and summary["scans_registered"] == N - 2
-    warn = [ln for ln in proc.stderr.splitlines() if "failed to decode" in ln]
-    assert warn and "2 message(s)" in warn[0] and "message 7" in warn[0]
+    assert _warnings(proc) == [
+        f"warning: 2 message(s) on {TOPIC} failed to decode and were skipped (first: message 7: {reason})"
+    ]
 
 
 def test_empty_scans_are_skipped_and_counted(tmp_path, scans):
@@ -108,7 +126,7 @@ def test_empty_scans_are_skipped_and_counted(tmp_path, scans):
     proc, summary, graph = _build(tmp_path, log)
     assert graph["scans"]["reader"]["empty_scans"] == 3
     assert summary["scans_registered"] == N - 3
-    assert "3 scan(s)" in proc.stderr and "no valid point" in proc.stderr
+    assert _warnings(proc) == [f"warning: 3 scan(s) on {TOPIC} had no valid point and were skipped"]
 
 
 def test_all_nan_scans_are_skipped_and_counted(tmp_path, scans):
@@ -125,13 +143,17 @@ def test_scans_with_too_few_points_are_skipped_and_counted(tmp_path, scans):
     proc, summary, graph = _build(tmp_path, log)
     assert graph["scans"]["skipped_too_few_points"] == 2
     assert summary["scans_registered"] == N - 2
-    assert "2 with too few points" in proc.stderr
+    assert _warnings(proc) == ["warning: 2 scan(s) skipped: 2 with too few points, 0 out of time order"]
 
 
 def test_log_where_no_scan_can_be_registered_is_an_error_without_store(tmp_path, scans):
     tiny = [(s, p[:20], t[:20]) for s, p, t in scans[:5]]
     log = write_ros2_mcap(tmp_path / "tiny.mcap", TOPIC, tiny)
-    _refused(tmp_path, log, "could be registered", "5 read")
+    line = _refused(tmp_path, log)
+    assert line == (
+        f"error: no scan of {TOPIC} in {log} could be registered (5 read, 5 with too few points); "
+        "is this the lidar topic?"
+    )
     assert leftovers(tmp_path) == []
 
 
@@ -186,7 +208,7 @@ def test_scan_far_in_the_past_is_skipped_and_counted(tmp_path, scans, monkeypatc
     proc, summary, graph = _build(tmp_path, log)
     assert graph["scans"]["skipped_out_of_order"] == 1
     assert summary["scans_registered"] == N - 1
-    assert "out of time order" in proc.stderr
+    assert _warnings(proc) == ["warning: 1 scan(s) skipped: 0 with too few points, 1 out of time order"]
 
 
 def test_scan_far_in_the_future_does_not_discard_the_rest(tmp_path, scans, monkeypatch):
@@ -197,4 +219,4 @@ def test_scan_far_in_the_future_does_not_discard_the_rest(tmp_path, scans, monke
     assert graph["scans"]["skipped_out_of_order"] == 1
     assert summary["scans_registered"] == N - 1
     assert graph["time_span"][1] - graph["time_span"][0] < 60
-    assert "out of time order" in proc.stderr
+    assert _warnings(proc) == ["warning: 1 scan(s) skipped: 0 with too few points, 1 out of time order"]
