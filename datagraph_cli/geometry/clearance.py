@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from datagraph_cli.geometry.grid import CELL, close, cov, fill_holes, label, sq_distance
+from datagraph_cli.geometry.grid import CELL, close, fill_holes, label, sq_distance
 
 
 def clearance(
@@ -35,7 +35,7 @@ def clearance(
     iy, ix = np.nonzero(area)
     xy = np.c_[ix, iy].astype(float) * CELL
     mu = xy.mean(axis=0)
-    _, v = np.linalg.eigh(cov((xy - mu).T))
+    _, v = np.linalg.eigh(np.cov((xy - mu).T))
     axis = v[:, 1]
     s_grid = np.full(region.shape, np.nan)
     s_grid[iy, ix] = (xy - mu) @ axis

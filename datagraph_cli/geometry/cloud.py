@@ -8,9 +8,11 @@ would count a stray return like a real point, so they run on the cleaned cloud.
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
 OUTLIER_VOXEL = 0.15  # m: a point's neighbourhood is its voxel of this size and the 26 around it
 MIN_NEIGHBOURS = 3  # points in that neighbourhood (the point itself included) for a point to stay
+_BOX = np.ones(3, dtype=np.int32)
 
 
 def finite_points(points: np.ndarray) -> np.ndarray:
@@ -29,14 +31,9 @@ def remove_outliers(p: np.ndarray, voxel: float = OUTLIER_VOXEL, min_neighbours:
     dims = v.max(axis=0) + 2  # a free voxel layer on every side
     key = (v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]
     if int(np.prod(dims)) <= 16_000_000:  # a node snapshot: a dense grid, box-summed axis by axis
-        grid = np.bincount(key, minlength=int(np.prod(dims))).reshape(tuple(int(d) for d in dims))
+        grid = np.bincount(key, minlength=int(np.prod(dims))).astype(np.int32).reshape(tuple(int(d) for d in dims))
         for axis in range(3):  # each voxel plus its neighbours along the axis (the free layers stay 0)
-            total = grid.copy()
-            lo, hi = [slice(None)] * 3, [slice(None)] * 3
-            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
-            total[tuple(hi)] += grid[tuple(lo)]
-            total[tuple(lo)] += grid[tuple(hi)]
-            grid = total
+            grid = ndimage.correlate1d(grid, _BOX, axis=axis, mode="constant")
         return p[grid.ravel()[key] >= min_neighbours]
     uniq, counts = np.unique(key, return_counts=True)  # a huge extent: sparse look-ups
     total = np.zeros(len(p), dtype=np.int64)

@@ -1,107 +1,48 @@
 """Boolean grids of the floor plan (5 cm cells): morphology, connected components, distances.
 
-Cells are indexed [row, column] = [y, x]. Neighbourhoods are 8-connected (diagonals touch) unless a
-disc radius is given; disc radii are in cells, centre to centre.
+Cells are indexed [row, column] = [y, x]. Neighbourhoods are 8-connected (diagonals touch); disc radii
+are in cells, centre to centre. Cells beyond the grid's border are never True: a dilation grows only
+from cells inside it, an erosion only from the False cells inside it.
+
+Labelling, hole filling and the 8-neighbour operations are ``scipy.ndimage``'s. The disc operations
+(``disk_dilate``, ``erode``, ``close``, ``sq_distance``) are written here: ``measure`` runs about ten
+of them per node, and scipy's ways to the same result (``distance_transform_edt``, or
+``binary_dilation`` with a disc structure, slower still) would be the largest single cost of
+``measure``, ahead of the wall finder. They are separable: per column the distance to the nearest True
+cell, then per row a few shifted minimums or ORs; tests/test_geometry_grid.py holds them to scipy's.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
 CELL = 0.05  # m: the cell of the object and clearance grids (the node voxel: one point per cell at most)
 
-
-def shift(a: np.ndarray, dy: int, dx: int, fill) -> np.ndarray:
-    out = np.full_like(a, fill)
-    h, w = a.shape
-    ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
-    xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
-    out[yd, xd] = a[ys, xs]
-    return out
-
-
-N8 = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
-
-
-def median(x: np.ndarray) -> float:
-    """``np.median`` of a 1-D float array, the same value (the middle one, or the mean of the two
-    middle ones) without its overhead: called thousands of times on small arrays."""
-    n = len(x)
-    k = n // 2
-    if n % 2:
-        return float(np.partition(x, k)[k])
-    part = np.partition(x, (k - 1, k))
-    return float((part[k - 1] + part[k]) / 2)
-
-
-def cov(m: np.ndarray) -> np.ndarray:
-    """``np.cov(m)`` of a (2, n) array, n >= 2, the same value (the same operations in the same order)
-    without its argument handling: called for every object and object part."""
-    x = np.array(m, dtype=np.float64)
-    x -= x.mean(axis=1)[:, None]
-    c = np.dot(x, x.T.conj())
-    c *= np.true_divide(1, x.shape[1] - 1)
-    return c
+EIGHT = np.ones((3, 3), dtype=bool)  # a cell and its 8 neighbours
+_RING = np.array([[1, 1, 1], [1, 0, 1], [1, 1, 1]], dtype=np.uint8)  # its 8 neighbours only
 
 
 def dilate(mask: np.ndarray, steps: int = 1) -> np.ndarray:
-    out = mask.copy()
-    for _ in range(steps):
-        grown = out.copy()
-        for dy, dx in N8:
-            grown |= shift(out, dy, dx, False)
-        out = grown
-    return out
-
-
-def _roots(n: int, ea: np.ndarray, eb: np.ndarray) -> np.ndarray:
-    """Union-find over ``n`` items joined by edges (ea[i], eb[i]), vectorised (hook + pointer jumping):
-    each item's root, the smallest item of its set."""
-    parent = np.arange(n)
-    while len(ea):
-        ra, rb = parent[ea], parent[eb]
-        diff = ra != rb
-        if not diff.any():
-            break
-        ea, eb, ra, rb = ea[diff], eb[diff], ra[diff], rb[diff]
-        lo, hi = np.minimum(ra, rb), np.maximum(ra, rb)
-        np.minimum.at(parent, hi, lo)  # hook the larger root under the smaller
-        while True:  # pointer jumping until every item points at a root
-            nxt = parent[parent]
-            if np.array_equal(nxt, parent):
-                break
-            parent = nxt
-    return parent
+    """Every cell within ``steps`` 8-neighbour steps of a True cell: the (2 steps + 1)^2 square around it."""
+    return ndimage.maximum_filter(mask, size=2 * steps + 1, mode="constant", cval=False)
 
 
 def label(mask: np.ndarray) -> np.ndarray:
     """8-connected component labels 0..K-1 (-1 outside ``mask``), numbered in raster order of each
-    component's first cell. Works on horizontal runs (a few per row instead of every cell): runs on
-    neighbouring rows that touch (diagonals included) are joined by union-find."""
-    h, w = mask.shape
-    out = np.full((h, w), -1, dtype=np.int64)
-    if h == 0 or w == 0 or not mask.any():
-        return out
-    pad = np.zeros((h, w + 2), dtype=np.int8)
-    pad[:, 1:-1] = mask
-    # Runs in raster order, [start, end) on their row: +1 / -1 steps of the padded row, which
-    # alternate along each row (the padding closes every run), so one nonzero pass finds both.
-    row, step = np.nonzero(np.diff(pad, axis=1))
-    row, start, end = row[0::2], step[0::2], step[1::2]
-    stride = w + 2
-    key_start, key_end = row * stride + start, row * stride + end
-    # Runs of row r + 1 touching run a of row r: start <= end_a and end >= start_a (8-connected).
-    first = np.searchsorted(key_end, (row + 1) * stride + start, side="left")
-    last = np.searchsorted(key_start, (row + 1) * stride + end, side="right")
-    count = np.maximum(last - first, 0)
-    ea = np.repeat(np.arange(len(row)), count)
-    eb = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count) + np.repeat(first, count)
-    roots = _roots(len(row), ea, eb)
-    _, run_label = np.unique(roots, return_inverse=True)
-    length = end - start
-    cells = np.repeat(row * w + start - np.cumsum(length) + length, length) + np.arange(int(length.sum()))
-    out.reshape(-1)[cells] = np.repeat(run_label.ravel(), length)
-    return out
+    component's first cell."""
+    lab, _ = ndimage.label(mask, EIGHT)
+    return lab.astype(np.int64) - 1
+
+
+def neighbour_count(mask: np.ndarray) -> np.ndarray:
+    """Per cell, how many of its 8 neighbours are True."""
+    return ndimage.correlate(mask.astype(np.uint8), _RING, mode="constant")
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` plus every region of ~mask (8-connected) that does not touch the grid border."""
+    return ndimage.binary_fill_holes(mask, EIGHT)
 
 
 def column_distance(mask: np.ndarray, cap: int) -> np.ndarray:
@@ -172,16 +113,10 @@ def disk_dilate(mask: np.ndarray, radius_cells: float) -> np.ndarray:
 
 
 def erode(mask: np.ndarray, radius_cells: float) -> np.ndarray:
+    """The cells of ``mask`` farther than ``radius_cells`` from every False cell of the grid."""
     return ~disk_dilate(~mask, radius_cells)
 
 
 def close(mask: np.ndarray, radius: float) -> np.ndarray:
     """Morphological closing by a disc of ``radius`` m: fills gaps up to 2 * radius, keeps the outline."""
     return erode(disk_dilate(mask, radius / CELL), radius / CELL) | mask
-
-
-def fill_holes(mask: np.ndarray) -> np.ndarray:
-    """``mask`` plus every region of ~mask that does not touch the grid border."""
-    lab = label(~mask)
-    border = np.unique(np.r_[lab[0], lab[-1], lab[:, 0], lab[:, -1]])
-    return mask | ((lab >= 0) & ~np.isin(lab, border))

@@ -30,14 +30,13 @@ from datagraph_cli.geometry.cloud import finite_points, remove_outliers
 from datagraph_cli.geometry.floor import FLOOR_BAND, estimate_floor
 from datagraph_cli.geometry.grid import (
     CELL,
-    N8,
     close,
     dilate,
     disk_dilate,
     erode,
     fill_holes,
     label,
-    shift,
+    neighbour_count,
 )
 from datagraph_cli.geometry.objects import ObjectInfo, measure_object, split_columns
 from datagraph_cli.geometry.walls import hough_walls, near_lines
@@ -311,8 +310,7 @@ def measure(
     counts = np.zeros((H, W), dtype=np.int64)
     np.add.at(counts, (ij[low, 1], ij[low, 0]), 1)
     obstacle = counts > 0
-    neighbours = sum(shift(obstacle, dy, dx, False).astype(np.int64) for dy, dx in N8)
-    obstacle &= (counts >= 2) | (neighbours >= 1)
+    obstacle &= (counts >= 2) | (neighbour_count(obstacle) >= 1)
     m.floor_area_seen_m2 = round(float(filled.sum()) * CELL * CELL, 2)
     m.free_floor_area_m2 = round(float((filled & ~dilate(obstacle, 1)).sum()) * CELL * CELL, 2)
     gap, where, axis_deg = clearance(floor_seen, obstacle, origin + CELL / 2, pos)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel
 
-from datagraph_cli.geometry.grid import CELL, cov
+from datagraph_cli.geometry.grid import CELL
 
 # Person-sized footprints (slightly wider than a body's, partial lidar views shrink them).
 PERSON_LYING = {"length": (1.3, 2.2), "width": (0.25, 0.9), "height": (0.12, 0.65)}
@@ -56,7 +56,7 @@ def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = N
     """
     mu = pts[:, :2].mean(axis=0)
     xy = pts[:, :2] - mu
-    _, v = np.linalg.eigh(cov(xy.T))
+    _, v = np.linalg.eigh(np.cov(xy.T))
     s, t = xy @ v[:, 1], xy @ v[:, 0]
     binw = 0.025
     b = np.floor((s - s.min()) / binw).astype(np.int64)
@@ -159,7 +159,7 @@ def describe(length: float, width: float, height: float) -> tuple[str, str, bool
 def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> ObjectInfo:
     xy = pts[:, :2]
     mu = xy.mean(axis=0)
-    c = cov((xy - mu).T) if len(xy) > 2 else np.eye(2)
+    c = np.cov((xy - mu).T) if len(xy) > 2 else np.eye(2)
     w, v = np.linalg.eigh(c)
     major = v[:, 1]
     rot = np.array([[major[0], -major[1]], [major[1], major[0]]])  # columns: major axis, its normal

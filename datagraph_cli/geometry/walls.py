@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from datagraph_cli.geometry.grid import CELL, median
+from datagraph_cli.geometry.grid import CELL
 
 
 def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tuple[np.ndarray, list, float | None]:
@@ -71,7 +71,7 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
                 continue  # too few cells in runs long enough to count: no wall, whatever their heights
             runs = [(s[a:b], near[a:b]) for a, b in zip(starts[g0 : g1 + 1], ends[g0 : g1 + 1])]
             if len(runs) > 1:
-                pieces = [(gs, gi) for gs, gi in runs if gs[-1] - gs[0] >= 0.6 and median(heights[gi]) >= 0.8]
+                pieces = [(gs, gi) for gs, gi in runs if gs[-1] - gs[0] >= 0.6 and np.median(heights[gi]) >= 0.8]
             else:
                 pieces = runs
             covered = sum(len(gs) for gs, _ in pieces) * CELL
@@ -80,7 +80,7 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
                     if len(gs) * CELL / max(gs[-1] - gs[0], CELL) >= 0.5:
                         on_wall[gi] = True
                         taken.append(gi)
-                        rho = median(cells[gi, 0] * cos[t] + cells[gi, 1] * sin[t])
+                        rho = float(np.median(cells[gi, 0] * cos[t] + cells[gi, 1] * sin[t]))
                         lines.append((float(cos[t]), float(sin[t]), rho, float(gs[0]), float(gs[-1])))
                         meta.append((t, len(runs) > 1, gi))
         if taken:
