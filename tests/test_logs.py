@@ -61,7 +61,8 @@ def test_topic_selection_errors(tmp_path, fmt):
     path = WRITERS[fmt](tmp_path, TOPIC, scans, extra_topics=True, second_topic="/velo", second_scans=scans[:1])
     with open_log(path) as log:
         with pytest.raises(
-            LogError, match=r"2 PointCloud2 topics: /lidar/points \(2 msgs\), /velo \(1 msgs\); pass --topic"
+            LogError,
+            match=r"2 PointCloud2 topics: /lidar/points \(2 msgs\), /velo \(1 msgs\); pass `topic` to pick one$",
         ):
             log.select_topic(None)
         with pytest.raises(LogError, match=r"no topic /nope in .*PointCloud2 topics: /lidar/points"):

@@ -157,8 +157,12 @@ def test_store_writer_is_atomic(tmp_path):
         write_ply(w.nodes_dir / "0.ply", np.eye(3))
         w.commit(_graph())
     assert load_store(target).nodes[0].points == 3
-    with pytest.raises(StoreError, match="--force"):
+    with pytest.raises(StoreError) as err:
         StoreWriter(target)
+    assert str(err.value) == (
+        f"{target} already holds a datagraph store; pass `force` to replace it or choose another `output`"
+    )
+    assert err.value.param == "force"
     with StoreWriter(target, force=True) as w:
         write_ply(w.nodes_dir / "0.ply", np.ones((5, 3)))
         w.commit(_graph(points=5))

@@ -405,7 +405,7 @@ def _writable_target(target: Path, force: bool) -> Path:
     if not target.exists():
         return target
     if not target.is_dir():
-        raise StoreError(f"{target} is a file, not a store folder; choose another -o")
+        raise StoreError(f"{target} is a file, not a store folder; choose another `output`", param="output")
     entries = sorted(p.name for p in target.iterdir())
     if not entries:
         return target
@@ -413,17 +413,20 @@ def _writable_target(target: Path, force: bool) -> Path:
         shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
         raise StoreError(
             f"{target} is not a datagraph store (it holds {len(entries)} other entries: {shown}); "
-            "refusing to replace it, choose another -o"
+            "refusing to replace it, choose another `output`"
         )
     try:
         load_store(target)
     except StoreError as exc:
         raise StoreError(
             f"{target} holds a {GRAPH_FILE} that does not load as a datagraph store ({exc}); refusing to "
-            "replace it: remove it yourself or choose another -o"
+            "replace it: remove it yourself or choose another `output`"
         ) from None
     if not force:
-        raise StoreError(f"{target} already holds a datagraph store; pass --force to replace it or choose another -o")
+        raise StoreError(
+            f"{target} already holds a datagraph store; pass `force` to replace it or choose another `output`",
+            param="force",
+        )
     return target
 
 

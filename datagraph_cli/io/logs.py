@@ -106,7 +106,9 @@ class LogReader:
         if not clouds:
             alltopics = ", ".join(f"{t.name} ({t.msgtype})" for t in self.topics()) or "none"
             raise LogError(f"no sensor_msgs/PointCloud2 topic in {self.path.name}; its topics: {alltopics}")
-        raise LogError(f"{self.path.name} has {len(clouds)} PointCloud2 topics: {listing}; pass --topic to pick one")
+        raise LogError(
+            f"{self.path.name} has {len(clouds)} PointCloud2 topics: {listing}; pass `topic` to pick one", param="topic"
+        )
 
     def scan_count(self, topic: str) -> int | None:
         return next((t.count for t in self.topics() if t.name == topic), None)
