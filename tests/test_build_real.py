@@ -43,7 +43,7 @@ def test_build_kitti_frames(tmp_path, kitti_scans, writer):
         write_ros1_bag(log, "/velodyne_points", kitti_scans, layout="plain")
     res = build_datagraph(log, tmp_path / "k.datagraph", _kitti_config())
     assert res.scans_registered == 11
-    # The notes measured 7.57 m for raw KISS-ICP on these frames (ground truth 8.58 m).
+    # Raw KISS-ICP makes 7.57 m of these frames (ground truth 8.58 m): the build must not lose or add motion.
     assert 7.0 < res.path_length_m < 8.8
     store = load_store(res.store)
     assert store.graph.number_of_nodes() == res.nodes >= 2

@@ -13,6 +13,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.reader import read_ros2_messages
 
+from datagraph_cli.errors import InputError
 from datagraph_cli.io.trajectory import ate_rmse, interpolate_poses, read_tum
 from datagraph_cli.sim.building import Scene, build_scene
 from datagraph_cli.sim.drive import drive_path, plan_route
@@ -111,16 +112,30 @@ def test_cli_writes_the_log_the_library_writes(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["--rooms", "2"], "rooms=2 is too few: the building needs at least 6 rooms (3 per side)"),
-        (["--speed", "0"], "speed=0.0: use a top speed above 0 m/s"),
-        (["--max-range", "0.2"], "max_range=0.2: use more than the lidar's minimum range (0.3 m)"),
-        (["--rate", "40"], "rate_hz=40.0 is out of range: use 1-20 Hz (Velodyne spins at 5-20 Hz)"),
+        (["--rooms", "2"], "--rooms must be at least 6 (3 per side of the corridor), got 2"),
+        (["--laps", "0"], "--laps must be at least 1, got 0"),
+        (["--speed", "0"], "--speed must be above 0 m/s, got 0.0"),
+        (["--max-range", "0.2"], "--max-range must be more than the lidar's minimum range (0.3 m), got 0.2"),
+        (["--rate", "40"], "--rate must be 1-20 Hz (a Velodyne spins at 5-20 Hz), got 40.0"),
+        (["--columns", "10"], "--columns must be 30-4000 firings per revolution, got 10"),
     ],
 )
 def test_cli_refuses_a_setting_out_of_range_in_one_line(tmp_path, args, message):
-    proc = subprocess.run([*CLI, str(tmp_path / "x.mcap"), *args], capture_output=True, text=True)
+    proc = subprocess.run([*CLI, str(tmp_path / "new" / "x.mcap"), *args], capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip() == f"error: {message}" and proc.stdout == ""
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_library_errors_name_the_parameter(tmp_path):
+    with pytest.raises(InputError) as err:
+        simulate_log(tmp_path / "x.mcap", rate_hz=0.5)
+    assert str(err.value) == "`rate_hz` must be 1-20 Hz (a Velodyne spins at 5-20 Hz), got 0.5"
+    assert err.value.param == "rate_hz"
+    with pytest.raises(InputError) as err:
+        simulate_log(tmp_path / "x.mcap", rooms=5)
+    assert str(err.value) == "`rooms` must be at least 6 (3 per side of the corridor), got 5"
+    assert err.value.param == "rooms"
     assert list(tmp_path.iterdir()) == []
 
 
@@ -250,7 +265,7 @@ def test_sample_scene_objects_are_where_the_points_are(sample):
     for obj in objects:
         if obj["label"] in ("person_lying", "gas_cylinder"):
             c, s = np.array(obj["world_center"]), np.array(obj["world_size"])
-            assert inside(c - s / 2 - 0.05, c + s / 2 + 0.05) > 200, obj  # measured 708-2908
+            assert inside(c - s / 2 - 0.05, c + s / 2 + 0.05) > 200, obj  # a few hundred hits at least
             # the first-scan-frame centre is the world centre moved into that frame
             assert np.allclose(np.linalg.inv(T_wf) @ [*c, 1.0], [*obj["center"], 1.0], atol=1e-3)
     room = empty[0]
@@ -269,12 +284,11 @@ def test_sample_scene_objects_are_where_the_points_are(sample):
 # ------------------------------------------------------------------------------------------------
 # KISS-ICP on the sample log
 
-# Measured on the committed sample (371 scans, 45.6 m) with these settings (voxel 0.3 m, max_range
-# 30 m, min_range 0.4 m; poses compared at the end of each sweep, the instant KISS-ICP reports):
-# ATE 0.062 m with deskew, 0.133 m without. Seeds 1-3 of the same generator: 0.060-0.073 m and
-# 0.107-0.134 m; voxel 0.4 / 0.5 m: 0.063 / 0.083 m with deskew. The bounds leave ~2x head room for
-# platform differences and still catch a lost track (ATE > 1 m) or a scan locked onto the beam
-# pattern (path far too short).
+# ATE bounds with these settings (voxel 0.3 m, max_range 30 m, min_range 0.4 m; poses compared at
+# the end of each sweep, the instant KISS-ICP reports): about twice what KISS-ICP reaches on this
+# log and on other seeds of the generator, so platform differences pass, while a lost track
+# (ATE > 1 m) or a scan locked onto the beam pattern (path far too short) fails. Deskewing halves
+# the error, hence the tighter bound with it.
 ATE_BOUND = {True: 0.2, False: 0.3}
 
 

@@ -62,6 +62,13 @@ FLAGS = {
     # render
     "size": "--size",
     "answers": "--answers",
+    # simulate_log (max_range as above)
+    "rooms": "--rooms",
+    "laps": "--laps",
+    "columns": "--columns",
+    "rate_hz": "--rate",
+    "speed": "--speed",
+    "max_scans": "--max-scans",
 }
 """Library parameter -> the option that sets it."""
 

@@ -111,7 +111,7 @@ class Plan:
 
 def _plan_building(rooms: int, rng: np.random.Generator) -> Plan:
     if rooms < 6:
-        raise InputError(f"rooms={rooms} is too few: the building needs at least 6 rooms (3 per side)")
+        raise InputError(f"`rooms` must be at least 6 (3 per side of the corridor), got {rooms}", param="rooms")
     n_side = (rooms + 1) // 2
     # north room 1 holds the gas cylinders, south room 2 is empty (plus ~1 in 8 others); the person lies
     # in the corridor by the south wall just past the empty room.

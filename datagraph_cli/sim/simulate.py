@@ -74,22 +74,25 @@ def simulate_log(
     many scans (default: the whole route). InputError for a value out of range.
     """
     if not 1.0 <= rate_hz <= 20.0:
-        raise InputError(f"rate_hz={rate_hz} is out of range: use 1-20 Hz (Velodyne spins at 5-20 Hz)")
+        raise InputError(f"`rate_hz` must be 1-20 Hz (a Velodyne spins at 5-20 Hz), got {rate_hz}", param="rate_hz")
     if not 30 <= columns <= 4000:
-        raise InputError(f"columns={columns} is out of range: use 30-4000 firings per revolution")
+        raise InputError(f"`columns` must be 30-4000 firings per revolution, got {columns}", param="columns")
     if laps < 1:
-        raise InputError(f"laps={laps}: use 1 or more")
+        raise InputError(f"`laps` must be at least 1, got {laps}", param="laps")
     if not speed > 0:
-        raise InputError(f"speed={speed}: use a top speed above 0 m/s")
+        raise InputError(f"`speed` must be above 0 m/s, got {speed}", param="speed")
     if not max_range > Lidar.min_range:
-        raise InputError(f"max_range={max_range}: use more than the lidar's minimum range ({Lidar.min_range} m)")
+        raise InputError(
+            f"`max_range` must be more than the lidar's minimum range ({Lidar.min_range} m), got {max_range}",
+            param="max_range",
+        )
     started = time.perf_counter()
     out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
     gt_path = out.with_name(out.stem + "_gt.tum")
     scene_path = out.with_name(out.stem + "_scene.json")
     rng = np.random.default_rng(seed)
-    scene, plan = build_scene(rooms, np.random.default_rng([seed, 1]))
+    scene, plan = build_scene(rooms, np.random.default_rng([seed, 1]))  # refuses too few rooms
+    out.parent.mkdir(parents=True, exist_ok=True)
     w_max = 0.6
     drive = drive_path(plan_route(plan, laps), v_max=speed, w_max=w_max)
     motion = SensorMotion(drive, sensor_height, np.random.default_rng([seed, 2]), speed, w_max)
