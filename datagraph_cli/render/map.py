@@ -50,7 +50,7 @@ class MapTransform:
     width: int
     height: int
 
-    def world_to_pixel(self, xy: Sequence[float]) -> tuple[float, float]:
+    def world_to_pixel(self, xy: Sequence[float] | np.ndarray) -> tuple[float, float]:
         x, y = float(xy[0]), float(xy[1])
         return ((x - self.x0) * self.scale + self.margin, self.height - ((y - self.y0) * self.scale + self.margin))
 
@@ -128,10 +128,10 @@ def render_map(
         ok = (px >= 0) & (px < W) & (py >= 0) & (py < H)
         px, py, h = px[ok], py[ok], hh[ok]
         radius = int(np.clip(round(0.05 * scale / 2), 0, 2))
-        floor = h < FLOOR_BAND
-        grey = np.broadcast_to(np.array(FLOOR_GREY, np.uint8), (int(floor.sum()), 3))
-        splat(img, px[floor], py[floor], grey, radius)
-        order = np.flatnonzero(~floor)[np.argsort(h[~floor], kind="stable")]  # the highest point wins
+        on_floor = h < FLOOR_BAND
+        grey = np.broadcast_to(np.array(FLOOR_GREY, np.uint8), (int(on_floor.sum()), 3))
+        splat(img, px[on_floor], py[on_floor], grey, radius)
+        order = np.flatnonzero(~on_floor)[np.argsort(h[~on_floor], kind="stable")]  # the highest point wins
         splat(img, px[order], py[order], height_colours(h[order]), radius)
 
     out = Image.new("RGB", (W, H + FOOT), BACKGROUND)
@@ -174,7 +174,7 @@ def render_map(
     answered = set(answers)
     for nid in sorted(pos, key=lambda i: (i in answered, str(i))):
         cx, cy = T.world_to_pixel(pos[nid][:2])
-        fill = ANSWER_COLOURS.get(answers.get(nid), MARKER_FILL)
+        fill = ANSWER_COLOURS.get(answers.get(nid, ""), MARKER_FILL)
         rr = r + 1 if nid in answered else r
         draw.ellipse([cx - rr, cy - rr, cx + rr, cy + rr], fill=fill, outline=MARKER_OUTLINE, width=lw)
     if start is not None and start in pos:

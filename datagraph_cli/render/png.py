@@ -34,6 +34,6 @@ def png_bytes(img: Image.Image) -> bytes:
     return (
         b"\x89PNG\r\n\x1a\n"
         + _png_chunk(b"IHDR", header)
-        + _png_chunk(b"IDAT", zlib.compress(rows, 3))
+        + _png_chunk(b"IDAT", zlib.compress(rows.data, 3))
         + _png_chunk(b"IEND", b"")
     )

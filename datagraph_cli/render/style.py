@@ -29,7 +29,7 @@ ROUTE_COLOURS = [(255, 0, 200), (0, 200, 230), (255, 120, 0), (120, 80, 255)]
 H_MAX = 2.0  # m above the floor at the top of the colour scale
 
 
-def load_font(size: int) -> ImageFont.ImageFont:
+def load_font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
     try:
         return ImageFont.load_default(size=size)
     except TypeError:  # Pillow without FreeType
@@ -104,7 +104,8 @@ def _title_box(text: str, font_size: int) -> tuple[Image.Image, tuple[int, int]]
     """A title's white box with its text, and where it goes. It covers whatever is under it (the text
     lies inside its bounding box), so it is drawn once per text: its glyphs are most of a view's text."""
     font = load_font(font_size)
-    x0, y0, x1, y1 = ImageDraw.Draw(Image.new("RGB", (1, 1))).textbbox((6, 4), text, font=font)
+    bbox = ImageDraw.Draw(Image.new("RGB", (1, 1))).textbbox((6, 4), text, font=font)
+    x0, y0, x1, y1 = (int(v) for v in bbox)
     x0, y0, x1, y1 = x0 - 3, y0 - 2, x1 + 3, y1 + 2
     box = Image.new("RGB", (x1 - x0 + 1, y1 - y0 + 1), (255, 255, 255))
     ImageDraw.Draw(box).text((6 - x0, 4 - y0), text, fill=(0, 0, 0), font=font)
@@ -145,7 +146,7 @@ def _splat_owners(height: int, width: int, px: np.ndarray, py: np.ndarray, radiu
     n = len(px)
     radius = np.broadcast_to(np.asarray(radius, dtype=np.int64), (n,))
     rank = np.arange(1, n + 1, dtype=np.min_scalar_type(n))  # the smallest type: dilation is memory-bound
-    acc = None
+    acc: np.ndarray | None = None
     for r in range(int(radius.max()) if n else 0, -1, -1):
         if acc is not None:
             acc = _dilate(acc)  # the squares drawn so far grow by one, onto this radius' canvas
@@ -158,6 +159,7 @@ def _splat_owners(height: int, width: int, px: np.ndarray, py: np.ndarray, radiu
         layer = np.zeros((h, w), dtype=rank.dtype)
         np.maximum.at(layer.reshape(-1), y[ok] * w + x[ok], rank[sel[ok]])
         acc = layer if acc is None else np.maximum(acc, layer, out=acc)
+    assert acc is not None  # the loop always draws radius 0
     return acc
 
 
