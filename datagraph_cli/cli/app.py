@@ -117,6 +117,8 @@ def build(
             on_warning=warning,
         )
     except KeyboardInterrupt:
+        if progress:
+            progress.close()  # before the note: the bar's last line is drawn on stop
         note("interrupted: the partial store was removed, nothing written")
         raise typer.Exit(130) from None
     finally:

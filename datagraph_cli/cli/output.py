@@ -106,7 +106,9 @@ class ProgressBar:
         self._p.update(self._task, completed=done, rate=rate)
 
     def close(self) -> None:
-        self._p.stop()
+        """Stop the bar (its last state stays on stderr unless transient); again: nothing."""
+        if self._p.live.is_started:  # stopping prints a line break on a non-terminal, each time
+            self._p.stop()
 
 
 class AnswerPrinter:

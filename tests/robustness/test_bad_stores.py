@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 from robust_helpers import assert_error, run_cli
 
@@ -14,6 +15,7 @@ from datagraph_cli.graph.store import MAX_GRAPH_BYTES
 from datagraph_cli.io.ply import write_ply
 
 Q = "is there a table?"
+MISSING_2 = "node 2: its cloud nodes/2.ply is missing; rebuild the store"
 
 
 def _graph(store):
@@ -94,7 +96,7 @@ def test_duplicate_node_id(store_copy):
 # -------------------------------------------------------------------- unreadable node clouds
 
 
-def _check_skipped(proc, store, bad, *words):
+def _check_skipped(proc, store, bad, error: str | re.Pattern):
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     rows = _lines(proc)
@@ -102,8 +104,10 @@ def _check_skipped(proc, store, bad, *words):
     assert len(rows) == n, "every node is reported, the bad one included"
     bad_rows = [r for r in rows if r["node"] == bad]
     assert len(bad_rows) == 1 and bad_rows[0]["found"] is None and bad_rows[0]["error"]
-    for w in words:
-        assert w in bad_rows[0]["error"], bad_rows[0]["error"]
+    if isinstance(error, re.Pattern):
+        assert error.fullmatch(bad_rows[0]["error"]), bad_rows[0]["error"]
+    else:
+        assert bad_rows[0]["error"] == error
     good = [r for r in rows if r["node"] != bad]
     assert all("error" not in r and r["answer"] for r in good)
     assert "1 node errors" in proc.stderr
@@ -111,18 +115,28 @@ def _check_skipped(proc, store, bad, *words):
 
 def test_query_skips_node_whose_ply_is_missing(store_copy):
     (store_copy / "nodes" / "2.ply").unlink()
-    _check_skipped(_near(store_copy), store_copy, 2, "node 2", "missing")
+    _check_skipped(_near(store_copy), store_copy, 2, MISSING_2)
 
 
 def test_query_skips_node_whose_ply_is_garbage(store_copy):
     (store_copy / "nodes" / "3.ply").write_bytes(b"\x00garbage" * 100)
-    _check_skipped(_near(store_copy), store_copy, 3, "not a PLY")
+    _check_skipped(
+        _near(store_copy),
+        store_copy,
+        3,
+        "not a PLY file: node 3 (nodes/3.ply) (no 'ply' magic or end_header); rebuild the store",
+    )
 
 
 def test_query_skips_node_whose_ply_is_truncated(store_copy):
     p = store_copy / "nodes" / "1.ply"
     p.write_bytes(p.read_bytes()[:500])
-    _check_skipped(_near(store_copy), store_copy, 1, "truncated")
+    _check_skipped(
+        _near(store_copy),
+        store_copy,
+        1,
+        re.compile(r"PLY file node 1 \(nodes/1\.ply\) is truncated \(\d+ of \d+ bytes\); rebuild the store"),
+    )
 
 
 def test_query_skips_node_whose_ply_cannot_be_read(store_copy):
@@ -138,7 +152,7 @@ def test_query_path_skips_unreadable_node_and_keeps_going(store_copy):
     assert proc.returncode == 0, proc.stderr
     rows = [r for r in _lines(proc) if "node" in r]
     assert [r["node"] for r in rows] == [0, 1, 2, 3]
-    assert rows[2]["found"] is None and "missing" in rows[2]["error"]
+    assert rows[2]["found"] is None and rows[2]["error"] == MISSING_2
     assert all("error" not in r for r in rows if r["node"] != 2)
 
 
@@ -169,7 +183,9 @@ def test_ply_symlink_outside_the_store_is_refused(store_copy, tmp_path):
     link.unlink()
     link.symlink_to(secret)
     proc = _near(store_copy)
-    _check_skipped(proc, store_copy, 2, "resolves outside the store", "refused")
+    _check_skipped(
+        proc, store_copy, 2, f"node 2: ply path 'nodes/2.ply' resolves outside the store ({secret}); refused"
+    )
 
 
 def test_nodes_folder_symlinked_outside_is_refused(store_copy, tmp_path):
@@ -179,19 +195,26 @@ def test_nodes_folder_symlinked_outside_is_refused(store_copy, tmp_path):
     proc = _near(store_copy)
     assert proc.returncode == 0, proc.stderr
     rows = _lines(proc)
-    assert rows and all(r["found"] is None and "outside the store" in r["error"] for r in rows)
+    assert rows and all(r["found"] is None for r in rows)
+    ids = [r["node"] for r in rows]
+    assert [r["error"] for r in rows] == [
+        f"node {i}: ply path 'nodes/{i}.ply' resolves outside the store ({elsewhere}/{i}.ply); refused" for i in ids
+    ]
 
 
 def test_huge_graph_json_is_refused_unread(store_copy):
     with open(store_copy / "graph.json", "r+b") as f:
         f.truncate(MAX_GRAPH_BYTES + 1)  # sparse: large on paper, instant to make
-    assert_error(run_cli("info", store_copy), 2, "over the", "limit")
+    line = assert_error(run_cli("info", store_copy), 2)
+    size = f"{MAX_GRAPH_BYTES + 1} bytes, over the {MAX_GRAPH_BYTES} byte limit"
+    assert line == f"error: {store_copy / 'graph.json'} is {size}; refused"
 
 
 def test_deeply_nested_graph_json_is_refused(store_copy):
     depth = 200_000
     (store_copy / "graph.json").write_text("[" * depth + "]" * depth)
-    assert_error(run_cli("info", store_copy), 2, "graph.json")
+    line = assert_error(run_cli("info", store_copy), 2)
+    assert line == f"error: {store_copy / 'graph.json'} is nested too deeply to be a datagraph; refused"
 
 
 def test_deeply_nested_attribute_inside_a_valid_graph_is_refused(store_copy):
@@ -214,19 +237,25 @@ def test_ply_path_with_nul_byte_is_refused(store_copy):
 
 def test_unknown_node_id_names_the_ids_that_exist(hall_store):
     proc = run_cli("query-near", hall_store, Q, "--node", "99", "--json")
-    assert_error(proc, 2, "99", "0-5")
+    line = assert_error(proc, 2)
+    assert line == "error: --node: node 99 does not exist; the graph has 6 nodes with ids 0-5 (nearest ids: 5, 4, 3)"
     assert proc.stdout == ""
 
 
 def test_path_with_a_non_edge_names_the_pair(hall_store):
     proc = run_cli("query-path", hall_store, Q, "--path", "0,1,3", "--json")
-    assert_error(proc, 2, "1", "3")
+    line = assert_error(proc, 2)
+    assert line == (
+        "error: --path: nodes 1 and 3 (steps 1-2) are not neighbours; neighbours of 1: 0, 2; "
+        "fix the path or give only its ends to route between them"
+    )
     assert proc.stdout == ""
 
 
 def test_path_with_unknown_node_names_the_ids(hall_store):
     proc = run_cli("query-path", hall_store, Q, "--path", "0,1,42", "--json")
-    assert_error(proc, 2, "42", "0-5")
+    line = assert_error(proc, 2)
+    assert line == "error: --path: node 42 does not exist; the graph has 6 nodes with ids 0-5 (nearest ids: 5, 4, 3)"
 
 
 def test_from_to_in_different_components(store_copy):
@@ -234,8 +263,11 @@ def test_from_to_in_different_components(store_copy):
     g["edges"] = [e for e in g["edges"] if {e["source"], e["target"]} != {2, 3}]
     _put_graph(store_copy, g)
     proc = run_cli("query-path", store_copy, Q, "--from", "0", "--to", "5", "--json")
-    line = assert_error(proc, 2, "0", "5")
-    assert "connect" in line or "component" in line or "no route" in line, line
+    line = assert_error(proc, 2)
+    assert line == (
+        "error: no route joins nodes 0 and 5: they are in different parts of the graph "
+        "(0 is in a part of 3 nodes (0-2); 5 is in a part of 3 nodes (3-5)); pick ends in the same part"
+    )
     assert proc.stdout == ""
 
 

@@ -51,8 +51,9 @@ def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
             proc.kill()
             proc.wait()
     assert proc.returncode == 130, stderr
-    assert "Traceback" not in stderr
-    assert "interrupted" in stderr
+    *progress, last = stderr.splitlines()
+    assert last == "interrupted: the partial store was removed, nothing written"
+    assert all(line.startswith("registering ") for line in progress), stderr  # the progress bar, if drawn
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == [], "the .tmp- folder must be removed"
     assert stdout == ""
