@@ -2,13 +2,14 @@
 
     .venv/bin/python bench/bench_build.py [--runs 5] [--rooms 8] [--columns 150] [--rate 5]
     .venv/bin/python bench/bench_build.py --runs 5 --rooms 6 --columns 900 --rate 10   # VLP-16-like density
-    .venv/bin/python bench/bench_build.py --runs 3 --rooms 6 --columns 4000 --rate 10  # 32-beam density (~64k points a scan)
+    .venv/bin/python bench/bench_build.py --runs 3 --rooms 6 --columns 4000 --rate 10  # 32-beam density
 
 Runs, interleaved round by round in fresh processes (order rotated each round): the bare loop
-(bench/_child.py bare; it reads the log in line, no helper thread), the CLI ``datagraph build -q --json`` (default: no helper threads), and the
-library build with the reader + segment threads (``BuildConfig(overlap=True)``). Wall times are whole processes (interpreter start, imports,
-work); the table gives best-of-N and the median per-round ratio, and the CLI's own split. Exits 1
-when the best-of-N ratio misses 1.05.
+(bench/_child.py bare; it reads the log in line, no helper thread), the CLI ``datagraph build -q --json``
+(default: no helper threads), and the library build with the reader + segment threads
+(``BuildConfig(overlap=True)``). Wall times are whole processes (interpreter start, imports, work); the
+table gives best-of-N and the median per-round ratio, and the CLI's own split. Exits 1 when the
+best-of-N ratio misses 1.05.
 """
 
 from __future__ import annotations

@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
-# Set up datagraph in ./.venv: the one system library Open3D needs, then the package and its tests' tools.
+# Set up datagraph in ./.venv. With --test, also the test tools (pytest, ruff, mypy, Open3D) and the
+# one system library Open3D's wheel loads.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
+EXTRA=""
+[ "${1:-}" = "--test" ] && EXTRA="[test]"
+SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
 
-# Open3D imports only where libusb-1.0 is installed (Debian/Ubuntu: libusb-1.0-0).
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+# Open3D (a test dependency) imports only where libusb-1.0 is installed (Debian/Ubuntu: libusb-1.0-0).
+if [ -n "$EXTRA" ] && ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   echo "setup: installing libusb-1.0-0 (needed by Open3D)" >&2
-  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq >&2
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libusb-1.0-0 >&2
 fi
@@ -18,7 +21,6 @@ if [ ! -x .venv/bin/python ]; then
     # Debian/Ubuntu's system Python keeps venv (ensurepip) in a package of its own.
     rm -rf .venv
     echo "setup: installing python3-venv" >&2
-    SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
     $SUDO apt-get update -qq >&2
     ver=$("$PY" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
     DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "python${ver}-venv" >&2 \
@@ -27,10 +29,5 @@ if [ ! -x .venv/bin/python ]; then
   fi
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >&2
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]" >&2
-# An editable install leaves the package's own modules to be compiled on import (pip byte-compiles only
-# what it copies into site-packages), and where PYTHONDONTWRITEBYTECODE is set nothing keeps the result:
-# every `datagraph` start then compiled ~50 ms of source before its first answer. Compile them here, as
-# pip does for a normal install (a module edited later is recompiled on import, never run stale).
-.venv/bin/python -m compileall -q datagraph_cli >&2
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".$EXTRA" >&2
 echo "setup: ready (.venv/bin/datagraph)" >&2
