@@ -102,7 +102,7 @@ def make_store(rooms: int, seed: int) -> Path:
     log = CACHE / f"query_r{rooms}_s{seed}.mcap"
     t = time.monotonic()
     print(f"simulating a {rooms}-room building -> {log} ...", file=sys.stderr, flush=True)
-    simulate_log(log, rooms=rooms, seed=seed)
+    simulate_log(log, rooms=rooms, seed=seed, force=True)  # the store is missing: make its log again
     print(f"building {store} ...", file=sys.stderr, flush=True)
     build_datagraph(log, store, force=True)
     print(f"store ready in {time.monotonic() - t:.0f} s", file=sys.stderr, flush=True)

@@ -40,7 +40,7 @@ def cached_log(name: str, **sim) -> Path:
         t = time.perf_counter()
         print(f"generating {path.name} ({sim}) ...", file=sys.stderr, flush=True)
         tmp = path.with_name("tmp_" + path.name)
-        res = simulate_log(tmp, **sim)
+        res = simulate_log(tmp, **sim, force=True)  # a leftover of an interrupted run
         for suffix in ("_gt.tum", "_scene.json"):
             tmp.with_name(tmp.stem + suffix).replace(path.with_name(path.stem + suffix))
         tmp.replace(path)

@@ -139,6 +139,38 @@ def test_library_errors_name_the_parameter(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_cli_refuses_to_overwrite_a_log_without_force(tmp_path):
+    """An existing file is left byte-identical (and nothing is written beside it) unless --force."""
+    out = tmp_path / "mission.mcap"
+    precious = b"\x89MCAP0\r\n a real recording, not to be lost"
+    out.write_bytes(precious)
+    proc = subprocess.run([*CLI, str(out), "--rooms", "6", "--max-scans", "3"], capture_output=True, text=True)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip() == f"error: {out} already exists; pass --force to replace it or choose another file name"
+    assert proc.stdout == ""
+    assert out.read_bytes() == precious
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mission.mcap"]
+    proc = subprocess.run(
+        [*CLI, str(out), "--rooms", "6", "--max-scans", "3", "--force"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    ref = simulate_log(tmp_path / "ref" / "mission.mcap", rooms=6, max_scans=3)
+    assert out.read_bytes() == ref.log_path.read_bytes()
+
+
+def test_library_refuses_existing_files_without_force(tmp_path):
+    out = tmp_path / "x.mcap"
+    gt = tmp_path / "x_gt.tum"
+    gt.write_text("0 0 0 0 0 0 0 1\n")  # the ground truth of an earlier run counts too
+    with pytest.raises(InputError) as err:
+        simulate_log(out, rooms=6, max_scans=2)
+    assert str(err.value) == f"{gt} already exists; pass `force` to replace it or choose another file name"
+    assert err.value.param == "force"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x_gt.tum"]
+    res = simulate_log(out, rooms=6, max_scans=2, force=True)
+    assert res.scans == 2 and gt.read_text() != "0 0 0 0 0 0 0 1\n"
+
+
 @pytest.mark.parametrize("rooms,laps", [(6, 2), (8, 1), (30, 1)])
 def test_the_robot_never_drives_into_anything(rooms, laps):
     scene, plan = build_scene(rooms, np.random.default_rng([7, 1]))

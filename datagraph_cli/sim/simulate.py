@@ -65,13 +65,17 @@ def simulate_log(
     sensor_height: float = 0.6,
     max_scans: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    *,
+    force: bool = False,
 ) -> SimulationResult:
     """Simulate a drive through a ``rooms``-room building; write the MCAP, ``<stem>_gt.tum`` and
     ``<stem>_scene.json``. ``progress(scans_done, scans_total)`` is called after every scan.
 
     ``laps``: times round the route (revisits); ``rate_hz``: lidar revolutions per second;
     ``columns``: firings per revolution; ``speed``: top speed (m/s); ``max_scans``: stop after this
-    many scans (default: the whole route). InputError for a value out of range.
+    many scans (default: the whole route); ``force``: replace files that already exist (without it
+    an existing log, ground truth or scene file is refused and left untouched, as a build refuses an
+    existing store). InputError for a value out of range.
     """
     if not 1.0 <= rate_hz <= 20.0:
         raise InputError(f"`rate_hz` must be 1-20 Hz (a Velodyne spins at 5-20 Hz), got {rate_hz}", param="rate_hz")
@@ -90,6 +94,13 @@ def simulate_log(
     out = Path(out_path)
     gt_path = out.with_name(out.stem + "_gt.tum")
     scene_path = out.with_name(out.stem + "_scene.json")
+    for path in (out, gt_path, scene_path):
+        if path.is_dir():
+            raise InputError(f"{path} is a folder; choose another log file name", param="out_path")
+        if not force and (path.exists() or path.is_symlink()):
+            raise InputError(
+                f"{path} already exists; pass `force` to replace it or choose another file name", param="force"
+            )
     rng = np.random.default_rng(seed)
     scene, plan = build_scene(rooms, np.random.default_rng([seed, 1]))  # refuses too few rooms
     out.parent.mkdir(parents=True, exist_ok=True)
