@@ -33,6 +33,9 @@ _TYPES = {
     "float64": "f8",
 }
 _MAX_HEADER = 64 * 1024
+# A node's points lie within a lidar's range of its trajectory: a coordinate beyond this (or NaN/inf) is
+# no position the build wrote, and squaring it (distances, voxel keys) would overflow the geometry.
+MAX_COORDINATE_M = 1e6
 
 
 def write_ply(path: str | os.PathLike, points: np.ndarray) -> int:
@@ -58,12 +61,15 @@ def read_ply(path: str | os.PathLike) -> np.ndarray:
 
 
 def parse_ply(data: bytes, name: str = "<bytes>") -> np.ndarray:
-    """Parse binary PLY bytes into (N,3) float64 vertices; StoreError when malformed or unsupported."""
+    """Parse binary PLY bytes into (N,3) float64 vertices; StoreError when malformed or unsupported,
+    when a vertex property is declared twice, or when a coordinate is NaN, inf or farther than
+    ``MAX_COORDINATE_M`` from the origin (a node's error, not the query's end)."""
     end = data.find(b"end_header\n", 0, _MAX_HEADER)
     if not data.startswith(b"ply\n") or end < 0:
         raise StoreError(f"not a PLY file: {name} (no 'ply' magic or end_header); rebuild the store")
     try:
-        fmt, count, props, in_vertex = None, None, [], False
+        props: list[tuple[str, str]] = []  # vertex property name, numpy type code
+        fmt, count, in_vertex = None, None, False
         for line in data[:end].decode("ascii", "replace").splitlines()[1:]:
             words = line.split()
             if not words:
@@ -79,6 +85,8 @@ def parse_ply(data: bytes, name: str = "<bytes>") -> np.ndarray:
             elif words[0] == "property" and in_vertex:
                 if words[1] == "list" or words[1] not in _TYPES:
                     raise StoreError(f"unsupported PLY vertex property in {name}: {line.strip()}")
+                if any(words[2] == prop for prop, _ in props):
+                    raise StoreError(f"PLY file {name} declares vertex property {words[2]!r} twice; rebuild the store")
                 props.append((words[2], _TYPES[words[1]]))
     except (ValueError, IndexError):
         raise StoreError(f"malformed PLY header in {name}; rebuild the store") from None
@@ -94,4 +102,12 @@ def parse_ply(data: bytes, name: str = "<bytes>") -> np.ndarray:
             f"PLY file {name} is truncated ({len(data) - body} of {count * dtype.itemsize} bytes); rebuild the store"
         )
     verts = np.frombuffer(data, dtype=dtype, count=count, offset=body)
-    return np.column_stack([verts["x"], verts["y"], verts["z"]]).astype(np.float64)
+    points = np.column_stack([verts["x"], verts["y"], verts["z"]]).astype(np.float64)
+    bad = ~(np.abs(points) <= MAX_COORDINATE_M)  # NaN compares False: caught here too
+    if bad.any():
+        row, col = (int(i) for i in np.argwhere(bad)[0])
+        raise StoreError(
+            f"PLY file {name}: vertex {row} has coordinate {points[row, col]:g}, not a finite position within "
+            f"{MAX_COORDINATE_M:g} m of the origin; rebuild the store"
+        )
+    return points
