@@ -1,53 +1,18 @@
-"""The geometric analyst on synthetic rooms: uniformly sampled surfaces and ray-cast 16/32-beam lidar.
-
-Scenes are built here from boxes and vertical cylinders (floor at z=-0.5, i.e. one sensor height below
-the first scan's frame). ``lidar_cloud`` casts a spinning multi-beam sensor's rays from a few poses along
-a short path (ring patterns, occlusion, partial views of objects), adds range noise and outliers, and
-voxel-downsamples to 5 cm like the build step.
-"""
+"""The geometric analyst on synthetic rooms (``scenes``: uniformly sampled surfaces and ray-cast
+16/32-beam lidar): floor and ceiling, objects, clearance, the question vocabulary."""
 
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
+from scenes import FLOOR, PATH, ROOM_H, box, cylinder, lidar_cloud, room, surface_cloud, voxelize
 
 from datagraph_cli.backends.builtin import VOCABULARY, BuiltinBackend, answer_question
 from datagraph_cli.geometry.measure import Measurements, measure, summary_text
 from datagraph_cli.types import Answer, NodeSnapshot
-
-FLOOR = -0.5
-ROOM_H = 2.6
-
-
-# --------------------------------------------------------------------------------------------------
-# Scene building
-
-
-def box(x0, y0, z0, x1, y1, z1):
-    return ("box", np.array([x0, y0, z0], float), np.array([x1, y1, z1], float))
-
-
-def cylinder(cx, cy, r, z0, z1):
-    return ("cyl", np.array([cx, cy], float), r, z0, z1)
-
-
-def room(sx=6.0, sy=5.0, height=ROOM_H, door=(1.0, 0.9), t=0.1):
-    """Floor, ceiling and four walls around the origin; a door gap (centre x, width) in the +y wall."""
-    x0, x1, y0, y1 = -sx / 2, sx / 2, -sy / 2, sy / 2
-    z0, z1 = FLOOR, FLOOR + height
-    dc, dw = door
-    return [
-        box(x0, y0, z0 - t, x1, y1, z0),  # floor
-        box(x0, y0, z1, x1, y1, z1 + t),  # ceiling
-        box(x0 - t, y0, z0, x0, y1, z1),
-        box(x1, y0, z0, x1 + t, y1, z1),
-        box(x0, y0 - t, z0, x1, y0, z1),
-        box(x0, y1, z0, dc - dw / 2, y1 + t, z1),
-        box(dc + dw / 2, y1, z0, x1, y1 + t, z1),
-    ]
-
 
 PERSON = box(0.6, -1.6, FLOOR, 2.35, -1.15, FLOOR + 0.30)  # lying, 1.75 x 0.45 x 0.30, centre (1.475, -1.375)
 CYLINDER = cylinder(-2.0, 1.6, 0.125, FLOOR, FLOOR + 1.4)
@@ -59,103 +24,6 @@ TABLE = [
 
 def furnished_room():
     return room() + [PERSON, CYLINDER] + TABLE
-
-
-def voxelize(p, voxel=0.05):
-    keys = np.floor(p / voxel).astype(np.int64)
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
-    inv = inv.ravel()
-    sums = np.zeros((inv.max() + 1, 3))
-    np.add.at(sums, inv, p)
-    return sums / np.bincount(inv)[:, None]
-
-
-def _ray_hits(origin, dirs, prims):
-    t_best = np.full(len(dirs), np.inf)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for prim in prims:
-            if prim[0] == "box":
-                lo, hi = prim[1], prim[2]
-                t1 = (lo - origin) / dirs
-                t2 = (hi - origin) / dirs
-                tmin = np.nanmax(np.minimum(t1, t2), axis=1)
-                tmax = np.nanmin(np.maximum(t1, t2), axis=1)
-                ok = (tmax >= tmin) & (tmin > 1e-6)
-                t_best = np.where(ok & (tmin < t_best), tmin, t_best)
-            else:
-                _, c, r, z0, z1 = prim
-                o = origin[:2] - c
-                d = dirs[:, :2]
-                a = (d**2).sum(1)
-                b = 2 * (d @ o)
-                cc = o @ o - r * r
-                disc = b * b - 4 * a * cc
-                t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
-                z = origin[2] + t * dirs[:, 2]
-                ok = (disc >= 0) & (t > 1e-6) & (z >= z0) & (z <= z1)
-                t_best = np.where(ok & (t < t_best), t, t_best)
-                tc = (z1 - origin[2]) / dirs[:, 2]  # top cap
-                pc = origin[:2] + tc[:, None] * d - c
-                okc = (tc > 1e-6) & ((pc**2).sum(1) <= r * r)
-                t_best = np.where(okc & (tc < t_best), tc, t_best)
-    return t_best
-
-
-def lidar_cloud(prims, path, beams=16, fov=15.0, seed=0, n_outliers=15, max_range=8.0):
-    """Points seen by a spinning ``beams``-line lidar (+-``fov`` deg) from poses along ``path`` (z=0)."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for _k, (px, py) in enumerate(path):
-        origin = np.array([px, py, 0.0])
-        az = np.deg2rad(np.arange(0, 360, 0.4) + rng.uniform(0, 0.4))
-        el = np.deg2rad(np.linspace(-fov, fov, beams) + rng.normal(0, 0.3))
-        A, E = np.meshgrid(az, el)
-        dirs = np.c_[(np.cos(E) * np.cos(A)).ravel(), (np.cos(E) * np.sin(A)).ravel(), np.sin(E).ravel()]
-        t = _ray_hits(origin, dirs, prims)
-        ok = t < max_range
-        t = t[ok] + rng.normal(0, 0.01, ok.sum())
-        out.append(origin + dirs[ok] * t[:, None])
-    p = np.concatenate(out)
-    lo, hi = p.min(0), p.max(0)
-    p = np.concatenate([p, rng.uniform(lo, hi, (n_outliers, 3))])
-    return voxelize(p)
-
-
-def surface_cloud(prims, density=600, seed=0, n_outliers=15):
-    """Uniformly sampled visible surfaces (box tops/sides, cylinder sides/top) with 1 cm noise."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for prim in prims:
-        if prim[0] == "box":
-            lo, hi = prim[1], prim[2]
-            ext = hi - lo
-            structure = ext[2] >= 2.0 or ext[:2].max() >= 3.0  # walls, floor, ceiling: inner faces only
-            for axis in range(3):
-                for side in (0, 1):
-                    if axis == 2 and side == 0 and lo[2] <= FLOOR + 1e-6:
-                        continue  # bottom face on the floor is hidden
-                    face = hi[axis] if side else lo[axis]
-                    inward = (side == 0) == (face > 0)  # the face's normal points towards the origin
-                    if structure and not inward:
-                        continue
-                    u, v = [a for a in range(3) if a != axis]
-                    n = int(density * ext[u] * ext[v]) + 1
-                    s = rng.uniform(0, 1, (n, 3)) * ext + lo
-                    s[:, axis] = hi[axis] if side else lo[axis]
-                    out.append(s)
-        else:
-            _, c, r, z0, z1 = prim
-            n = int(density * 2 * np.pi * r * (z1 - z0)) + 1
-            a = rng.uniform(0, 2 * np.pi, n)
-            out.append(np.c_[c[0] + r * np.cos(a), c[1] + r * np.sin(a), rng.uniform(z0, z1, n)])
-    p = np.concatenate(out)
-    p += rng.normal(0, 0.01, p.shape)
-    lo, hi = p.min(0), p.max(0)
-    p = np.concatenate([p, rng.uniform(lo, hi, (n_outliers, 3))])
-    return voxelize(p)
-
-
-PATH = [(-1.5 + 0.5 * i, 0.0) for i in range(7)]
 
 
 @pytest.fixture(scope="module")
@@ -350,9 +218,62 @@ def test_vocabulary(question, found_full, found_empty, furnished_surface):
             assert "only answer geometric questions" in text
 
 
+@pytest.fixture(scope="module")
+def one_cylinder() -> Measurements:
+    return measure(lidar_cloud(room() + [CYLINDER], PATH, beams=32, fov=45.0, seed=2), position=(0, 0, 0))
+
+
+# Limits around what was measured (h: the cylinder's height, w: its footprint length, c: the ceiling's
+# height); comparisons are strict, in m, cm or mm, with a decimal point or comma.
+@pytest.mark.parametrize(
+    "template, found",
+    [
+        ("Is there anything taller than {h_lo:.2f} m?", True),
+        ("Is there anything taller than {h:.3f} m?", False),
+        ("Is there anything taller than {h_hi:.2f} m?", False),
+        ("anything higher than {h_lo_cm:.0f} cm", True),
+        ("anything higher than {h_hi_mm:.0f} mm", False),
+        ("anything over {h_lo_comma} m", True),
+        ("anything shorter than {h_hi:.2f} m", True),
+        ("anything shorter than {h:.3f} m", False),
+        ("anything shorter than {h_lo:.2f} m", False),
+        ("anything longer than {w_lo:.2f} m", True),  # length: the footprint, not the height
+        ("anything longer than {w_hi:.2f} m", False),
+        ("anything bigger than {h_lo:.2f} m", True),  # the largest dimension
+        ("anything bigger than {h_hi:.2f} m", False),
+        ("Is the ceiling lower than {c_hi:.2f} m?", True),
+        ("Is the ceiling lower than {c:.3f} m?", False),
+        ("Is the ceiling lower than {c_lo:.2f} m?", False),
+        ("Is the ceiling higher than {c_lo:.2f} m?", True),
+        ("Is the ceiling higher than {c_hi:.2f} m?", False),
+    ],
+)
+def test_size_and_ceiling_comparisons_at_their_limits(template, found, one_cylinder):
+    m = one_cylinder
+    (o,) = m.objects
+    assert o.height == pytest.approx(1.4, abs=0.05) and m.room_height is not None
+    h, w, c = o.height, o.length, m.room_height
+    question = template.format(
+        h=h,
+        h_lo=h - 0.05,
+        h_hi=h + 0.05,
+        h_lo_cm=(h - 0.05) * 100,
+        h_hi_mm=(h + 0.05) * 1000,
+        h_lo_comma=f"{h - 0.05:.2f}".replace(".", ","),
+        w_lo=w - 0.05,
+        w_hi=w + 0.05,
+        c=c,
+        c_lo=c - 0.05,
+        c_hi=c + 0.05,
+    )
+    text, got, details = answer_question(question, m)
+    assert got is found, (question, text)
+    assert details["topic"] == ("ceiling" if "ceiling" in question else "size")
+
+
 def test_count_answer_names_the_number(furnished_surface):
     text, found, details = answer_question("count objects", furnished_surface)
-    assert found is True and details["count"] == 3 and "3 object" in text
+    assert found is True and details["count"] == 3 and text.startswith("3 object(s) on the floor: object 0 at (")
 
 
 def test_vocabulary_table_is_printable():
@@ -364,7 +285,8 @@ def test_vocabulary_table_is_printable():
 def test_summary_is_short_and_factual(furnished_surface):
     s = summary_text(furnished_surface)
     assert len(s) <= 800
-    assert "2.6" in s and "person-sized" in s and "3 object" in s
+    assert re.search(r"Ceiling 2\.(59|60|61) m above the floor\.", s), s
+    assert "3 object(s) on the floor here: " in s and "m high (lying, person-sized)" in s
 
 
 def test_backend_answers_deterministically():

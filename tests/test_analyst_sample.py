@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagraph_cli import build_datagraph, load_store
+from datagraph_cli import load_store
 from datagraph_cli.geometry.measure import measure
+
+pytestmark = pytest.mark.slow  # the sample store's build
 
 SAMPLE_LOG = Path(__file__).parent.parent / "sample_logs" / "building.mcap"
 SCENE = json.loads(SAMPLE_LOG.with_name("building_scene.json").read_text())
@@ -19,10 +21,8 @@ PRECISION_BOUND = 0.8
 
 
 @pytest.fixture(scope="module")
-def nodes(tmp_path_factory):
-    out = tmp_path_factory.mktemp("an") / "building.datagraph"
-    build_datagraph(SAMPLE_LOG, out)
-    store = load_store(out)
+def nodes(sample_store):
+    store = load_store(sample_store)
     res = {}
     for nid, rec in store.nodes.items():
         pts, _ = store.load_points(nid)

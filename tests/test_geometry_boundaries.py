@@ -1,0 +1,261 @@
+"""Every classification threshold of ``geometry.measure`` with a near miss on both sides, on clouds a
+32-beam lidar would see (``scenes.lidar_cloud``: ray-cast, noisy, voxelised like the build).
+
+Lidar sees an object's sensor-facing side, so a measured footprint comes out a few centimetres larger
+than the box (one grid cell, the voxel spread); each case names the box and, where it is close, what
+is measured. The object stands in ``room()``: a 6 x 5 m room with a 2.6 m ceiling, robot path along
+y = 0. Answers are checked as a user sees them, through ``answer_question``.
+"""
+
+from __future__ import annotations
+
+import pytest
+from scenes import FLOOR, PATH, ROOM_H, box, cylinder, lidar_cloud, obox, room
+
+from datagraph_cli.backends.builtin import answer_question
+from datagraph_cli.geometry.measure import Measurements, measure
+
+WALL = -3.0  # the room's -x wall (inner face)
+
+
+def measured(*objects, **options) -> Measurements:
+    return measure(lidar_cloud(room() + list(objects), PATH, beams=32, fov=45.0, seed=4), position=(0, 0, 0), **options)
+
+
+def on_floor(length, width, height, at=(1.4, -1.35)):
+    """A box ``length`` x ``width`` x ``height`` standing free on the floor (long side along x)."""
+    return obox(at[0], at[1], length, width, FLOOR, FLOOR + height)
+
+
+def upright(length, width, height):
+    return on_floor(length, width, height, at=(1.2, 1.1))
+
+
+def against_wall(depth, width, height, gap=0.0):
+    """A box on the floor ``gap`` m from the -x wall, ``depth`` m out from it."""
+    return box(WALL + gap, 1.0, FLOOR, WALL + gap + depth, 1.0 + width, FLOOR + height)
+
+
+def only(m: Measurements):
+    assert len(m.objects) == 1, [o.model_dump() for o in m.objects]
+    return m.objects[0]
+
+
+# --------------------------------------------------------------------------------------------------
+# Person-sized: lying 1.3-2.2 x 0.25-0.9 x 0.12-0.65 m; standing 1.5-2.05 m high, 0.3-0.85 x >= 0.2 m
+
+
+LYING = "Is there a person lying on the floor?"
+
+
+@pytest.mark.parametrize(
+    "dims, person",
+    [
+        ((1.75, 0.45, 0.30), True),  # a body
+        ((1.8, 0.6, 0.7), False),  # a crate: above the height bound
+        ((1.8, 0.6, 0.6), True),
+        ((1.8, 0.6, 0.2), True),
+        ((1.15, 0.45, 0.3), False),  # too short: measured 1.23 m
+        ((1.4, 0.45, 0.3), True),
+        ((2.1, 0.45, 0.3), True),  # measured 2.14 m
+        ((2.3, 0.45, 0.3), False),  # too long
+        ((1.9, 0.12, 0.3), False),  # too narrow (a beam): measured 0.18 m
+        ((1.9, 0.3, 0.3), True),
+        ((1.9, 0.75, 0.3), True),  # measured 0.81 m
+        ((1.9, 0.95, 0.3), False),  # too wide: measured 1.01 m
+    ],
+)
+def test_person_lying_bounds(dims, person):
+    m = measured(on_floor(*dims))
+    o = only(m)
+    assert o.posture == "lying" and o.person_sized is person
+    assert answer_question(LYING, m)[1] is person
+
+
+def test_what_is_lower_than_an_object_is_floor():
+    # 10 cm (a mat, a doorstep) is below the objects' 12 cm minimum; the same footprint 20 cm high is a body.
+    m = measured(on_floor(1.8, 0.6, 0.10))
+    assert m.objects == []
+    assert answer_question(LYING, m)[1] is False
+
+
+STANDING = "Is someone standing here?"
+
+
+@pytest.mark.parametrize(
+    "dims, person",
+    [
+        ((0.45, 0.3, 1.75), True),
+        ((0.45, 0.3, 1.4), False),  # a gas cylinder's height: too low
+        ((0.45, 0.3, 1.6), True),
+        ((0.45, 0.3, 2.0), True),
+        ((0.45, 0.3, 2.09), False),  # too tall: measured 2.08 m (and below the 2.1 m of wall-high columns)
+        ((0.65, 0.4, 1.75), True),  # measured 0.77 m long
+        ((0.85, 0.4, 1.75), False),  # footprint too long: measured 0.95 m
+        ((0.15, 0.15, 1.75), False),  # footprint too short (a pole): measured 0.24 m
+        ((0.3, 0.25, 1.75), True),  # measured 0.42 x 0.35 m
+        ((0.5, 0.12, 1.75), False),  # too thin (a board): measured 0.17 m
+        ((0.5, 0.3, 1.75), True),
+    ],
+)
+def test_person_standing_bounds(dims, person):
+    m = measured(upright(*dims))
+    o = only(m)
+    assert o.posture == "standing" and o.person_sized is person
+    assert answer_question(STANDING, m)[1] is person
+
+
+def test_a_standing_person_sized_box_against_a_wall_is_not_a_person():
+    # Door jambs, pilasters and pipes on walls have a person's size; free-standing, the box is one.
+    o = only(measured(against_wall(0.7, 0.45, 1.75)))
+    assert o.posture == "standing" and not o.person_sized
+    assert only(measured(upright(0.6, 0.45, 1.75))).person_sized
+
+
+# --------------------------------------------------------------------------------------------------
+# Posture (standing: height >= 1.5 x length; lying: length >= 2 x height) and shape words
+
+
+@pytest.mark.parametrize(
+    "prim, posture",
+    [
+        (upright(0.5, 0.3, 0.75), "block"),  # height 1.2 x its measured length (0.6 m)
+        (upright(0.5, 0.3, 1.05), "standing"),  # 1.7 x
+        (on_floor(1.2, 0.5, 0.55), "lying"),  # measured length 2.4 x the height
+        (on_floor(1.2, 0.5, 0.7), "block"),  # 1.9 x
+    ],
+)
+def test_posture_bounds(prim, posture):
+    assert only(measured(prim)).posture == posture
+
+
+CYLINDERS = "Are there gas cylinders here?"
+
+
+@pytest.mark.parametrize(
+    "prim, shape",
+    [
+        (cylinder(1.2, 1.1, 0.125, FLOOR, FLOOR + 1.4), "vertical cylinder-like"),  # a 1.4 m gas cylinder
+        (cylinder(1.2, 1.1, 0.25, FLOOR, FLOOR + 1.4), "vertical cylinder-like"),  # measured 0.55 m across
+        (cylinder(1.2, 1.1, 0.35, FLOOR, FLOOR + 1.4), "tall box-like"),  # wider than 0.6 m: a tank, a column
+        (upright(0.5, 0.2, 1.4), "vertical cylinder-like"),  # measured 0.25 deep: >= 0.35 x its length
+        (upright(0.5, 0.12, 1.4), "thin vertical panel-like"),  # measured 0.17 deep
+        (on_floor(1.9, 0.75, 0.3), "low elongated box-like"),  # at least twice as long as wide
+        (on_floor(1.9, 0.95, 0.3), "low flat box-like"),
+    ],
+)
+def test_shape_bounds(prim, shape):
+    m = measured(prim)
+    o = only(m)
+    assert o.shape == shape
+    assert answer_question(CYLINDERS, m)[1] is (shape == "vertical cylinder-like")
+    assert answer_question("Are there boxes or crates?", m)[1] is ("box" in shape)
+
+
+# --------------------------------------------------------------------------------------------------
+# Structure: what is wall, not an object
+
+
+@pytest.mark.parametrize(
+    "prim, is_object",
+    [
+        (on_floor(1.2, 0.15, 1.3, at=(0.8, 1.3)), False),  # a 0.15 m panel: a wall segment between doors
+        (on_floor(1.2, 0.4, 1.3, at=(0.8, 1.3)), True),  # thicker than 0.3 m: a cabinet
+        (on_floor(0.8, 0.15, 1.3, at=(0.8, 1.3)), True),  # shorter than 0.9 m (a screen): measured 0.86 m
+        (on_floor(0.95, 0.15, 1.3, at=(0.8, 1.3)), False),  # measured 1.0 m
+        (on_floor(1.2, 0.15, 0.8, at=(0.8, 1.3)), True),  # lower than 1 m: a bench back
+        (on_floor(1.2, 0.15, 1.15, at=(0.8, 1.3)), False),
+    ],
+)
+def test_thin_panels_are_wall_segments(prim, is_object):
+    m = measured(prim)
+    assert len(m.objects) == int(is_object), [o.model_dump() for o in m.objects]
+    assert answer_question("Are there any obstacles?", m)[1] is is_object
+
+
+@pytest.mark.parametrize(
+    "prim, is_object",
+    [
+        (against_wall(0.5, 0.5, 1.95), False),  # 1.9 m or higher beside a wall: part of it
+        (against_wall(0.5, 0.5, 1.8), True),
+        (against_wall(0.15, 0.35, 1.85, gap=0.22), False),  # a thin fragment 1.8 m or higher beside it
+        (against_wall(0.15, 0.35, 1.7, gap=0.22), True),
+        (against_wall(0.4, 0.35, 1.85, gap=0.22), True),  # thicker than 0.25 m
+    ],
+)
+def test_remnants_beside_walls_are_wall(prim, is_object):
+    assert len(measured(prim).objects) == int(is_object)
+
+
+@pytest.mark.parametrize(
+    "prim, is_object",
+    [
+        (against_wall(0.8, 0.05, 1.2), False),  # an open door leaf, at right angles to its wall
+        (against_wall(0.8, 0.05, 0.8), True),  # lower than 0.9 m: a low partition
+        (against_wall(0.4, 0.05, 1.2), True),  # shorter than 0.5 m out of the wall
+        (obox(WALL + 0.3, 1.3, 0.8, 0.05, FLOOR, FLOOR + 1.2, 45.0), True),  # at 45 degrees: not a leaf
+    ],
+)
+def test_door_leaves_are_wall(prim, is_object):
+    assert bool(measured(prim).objects) is is_object
+
+
+@pytest.mark.parametrize(
+    "prim, is_object",
+    [
+        (upright(0.6, 0.6, 2.2), False),  # a column reaching 2.1 m (and 0.3 m short of the ceiling): structure
+        (upright(0.6, 0.6, 2.0), True),
+        (on_floor(2.6, 0.4, 0.45, at=(0.0, -1.4)), False),  # a straight run of 2.4 m or more: a wall
+        (on_floor(2.2, 0.4, 0.45, at=(0.0, -1.4)), True),  # a bench (a lying person is at most 2.2 m)
+    ],
+)
+def test_wall_high_columns_and_long_runs_are_structure(prim, is_object):
+    assert bool(measured(prim).objects) is is_object
+
+
+# --------------------------------------------------------------------------------------------------
+# Clearance: obstacles are points FLOOR_BAND (0.08 m) to robot_height above the floor; passable if the
+# gap is at least the robot's width
+
+
+def corridor_cloud(*extra):
+    width = 1.8
+    prims = [
+        box(-5, -width / 2, FLOOR - 0.1, 5, width / 2, FLOOR),
+        box(-5, -width / 2, FLOOR + ROOM_H, 5, width / 2, FLOOR + ROOM_H + 0.1),
+        box(-5, -width / 2 - 0.1, FLOOR, 5, -width / 2, FLOOR + ROOM_H),
+        box(-5, width / 2, FLOOR, 5, width / 2 + 0.1, FLOOR + ROOM_H),
+        *extra,
+    ]
+    return lidar_cloud(prims, [(-2.0 + 0.5 * i, 0.0) for i in range(6)], beams=32, fov=22.5, seed=7)
+
+
+def across(z0, z1):
+    """A bar across the whole corridor, z0 to z1 m above the floor, 0.1-0.3 m deep."""
+    return box(0.8, -0.9, FLOOR + z0, 0.8 + (0.3 if z0 == 0 else 0.1), 0.9, FLOOR + z1)
+
+
+@pytest.mark.parametrize(
+    "extra, robot_height, passable",
+    [
+        ((), 1.2, True),
+        ((across(0.0, 0.04),), 1.2, True),  # a 4 cm cable cover: floor
+        ((across(0.0, 0.15),), 1.2, False),  # a 15 cm beam: an obstacle
+        ((across(1.0, 1.1),), 1.2, False),  # a bar at 1 m blocks a 1.2 m robot ...
+        ((across(1.3, 1.4),), 1.2, True),  # ... one at 1.3 m does not
+        ((across(1.3, 1.4),), 1.5, False),  # ... unless the robot is taller
+    ],
+)
+def test_what_blocks_the_way_lies_between_the_floor_band_and_the_robot_height(extra, robot_height, passable):
+    m = measure(corridor_cloud(*extra), position=(0, 0, 0), robot_height=robot_height)
+    assert m.passable is passable
+    assert answer_question("Is the corridor blocked?", m)[1] is (not passable)
+    assert answer_question("Can the robot get through?", m)[1] is passable
+
+
+def test_a_robot_exactly_as_wide_as_the_gap_passes():
+    p = corridor_cloud(box(0.8, -0.9, FLOOR, 1.3, 0.0, FLOOR + 0.8))  # a crate half across
+    gap = measure(p).clearance_m
+    assert gap == pytest.approx(0.9, abs=0.15)
+    assert measure(p, robot_width=gap).passable is True
+    assert measure(p, robot_width=gap + 0.05).passable is False
