@@ -144,7 +144,7 @@ def _open_columns(p: np.ndarray) -> np.ndarray:
 
 def _distinct_cells(ij: np.ndarray) -> int:
     """The number of distinct rows of an (N,2) int array: ``len(np.unique(ij, axis=0))`` through one
-    int key per row (unique on rows sorts structured items, ~5x slower)."""
+    int key per row (``unique`` on rows sorts structured items instead of ints)."""
     if len(ij) == 0:
         return 0
     lo = ij.min(axis=0)

@@ -157,7 +157,7 @@ def measure(
     robot_height: float = 1.2,
     other_nodes: dict[int, Any] | None = None,
 ) -> Measurements:
-    """Measure a node's cloud ((N,3) odometry frame, z up). Deterministic; ~50 ms for 25k points (one core).
+    """Measure a node's cloud ((N,3) odometry frame, z up). Deterministic: the same points give the same numbers.
 
     ``other_nodes`` ({id: position}) are the datagraph's other places nearby. Snapshots overlap, so an
     object near the boundary of two places in the same open space (a corridor) is seen by both; it is
