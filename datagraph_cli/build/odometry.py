@@ -19,12 +19,16 @@ from dataclasses import dataclass, field
 from math import atan2, factorial, sin, sqrt
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from datagraph_cli.types import Scan
 
 # Fewer points than this cannot be registered meaningfully (and a near-empty voxel map breaks ICP).
 MIN_POINTS = 100
+# A sweep lasts a second or less, so per-point times more than this from the header stamp are no sweep
+# times (a garbage or mislabelled field): the scan is registered without deskew, and its pose time, the
+# stamp plus the latest point time in integer nanoseconds, stays far inside int64.
+MAX_POINT_TIME_S = 60.0
 # Scans with at least this many points are deskewed in numpy, sparser ones by KISS-ICP's preprocessor
 # (TBB, every core). The single-threaded numpy deskew leaves the reader thread a core for its chunk
 # decompression, which pays on dense scans (VLP-16 density, 14,400 points a scan); on sparse ones
@@ -35,6 +39,8 @@ NUMPY_DESKEW_FROM = 6000
 
 class OdometryConfig(BaseModel):
     """KISS-ICP settings. Defaults suit an indoor ground robot with a 16-64 beam lidar."""
+
+    model_config = ConfigDict(allow_inf_nan=False)  # inf and nan are never a distance or a count
 
     voxel_size: float = Field(default=0.3, gt=0, description="KISS-ICP map voxel size (m); cost grows ~1/voxel^2")
     max_range: float = Field(default=30.0, gt=0, description="points farther than this (m) are ignored")
@@ -81,6 +87,7 @@ class OdometryStats:
     no_deskew_equal_times: int = 0
     no_deskew_time_count_mismatch: int = 0
     no_deskew_no_times: int = 0
+    no_deskew_absurd_times: int = 0  # a per-point time beyond MAX_POINT_TIME_S from the stamp
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -119,6 +126,9 @@ class Odometry:
         tmin, tmax = float(np.min(times)), float(np.max(times))
         if not np.isfinite(tmin) or not np.isfinite(tmax) or tmax - tmin < 1e-6:
             self.stats.no_deskew_equal_times += 1
+            return None
+        if max(-tmin, tmax) > MAX_POINT_TIME_S:
+            self.stats.no_deskew_absurd_times += 1
             return None
         return times, tmax
 

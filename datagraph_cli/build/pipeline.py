@@ -15,7 +15,7 @@ from pydantic import BaseModel, Field
 
 from datagraph_cli import __version__
 from datagraph_cli.blas import single_thread as single_thread_blas
-from datagraph_cli.build.odometry import NUMPY_DESKEW_FROM, Odometry, OdometryConfig
+from datagraph_cli.build.odometry import MAX_POINT_TIME_S, NUMPY_DESKEW_FROM, Odometry, OdometryConfig
 from datagraph_cli.build.places import SegmentConfig, Segmenter
 from datagraph_cli.build.stages import Background, InOrder, ReadAhead, prefetch
 from datagraph_cli.errors import LogError
@@ -178,6 +178,11 @@ def build_datagraph(
                 )
             if rstats["empty_scans"]:
                 warn(f"{rstats['empty_scans']} scan(s) on {topic} had no valid point and were skipped")
+            if odom.stats.no_deskew_absurd_times:
+                warn(
+                    f"{odom.stats.no_deskew_absurd_times} scan(s) on {topic} have per-point times more than "
+                    f"{MAX_POINT_TIME_S:g} s from their stamp and were registered without deskew"
+                )
             skipped = odom.stats.skipped_too_few_points + odom.stats.skipped_out_of_order
             if skipped:
                 warn(

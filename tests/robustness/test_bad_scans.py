@@ -190,6 +190,32 @@ def test_time_field_partially_nan(tmp_path, scans):
     assert st["no_deskew_no_times"] + st["no_deskew_time_count_mismatch"] + st["no_deskew_equal_times"] == N
 
 
+@pytest.mark.slow  # a KISS-ICP build
+@pytest.mark.parametrize("layout, absurd", [("velodyne", 3e38), ("hesai", -3e38), ("hesai", 1e300)])
+def test_absurd_per_point_times_are_no_usable_times(tmp_path, scans, layout, absurd):
+    """Finite per-point times of +-3e38 s (or 1e300 in a float64 field) in two scans: those two are
+    registered without deskew and counted, never an int64 overflow of the pose stamps."""
+    odd = []
+    for i, (s, p, t) in enumerate(scans):
+        if i in (4, 17):
+            t = t.copy()
+            t[::9] = absurd
+        odd.append((s, p, t))
+    log = write_ros2_mcap(tmp_path / "absurd.mcap", TOPIC, odd, layout=layout)
+    proc, summary, graph = _build(tmp_path, log)
+    assert summary["scans_registered"] == N
+    assert graph["scans"]["no_deskew_absurd_times"] == 2
+    assert graph["scans"]["no_deskew_no_times"] == graph["scans"]["no_deskew_equal_times"] == 0
+    assert _warnings(proc) == [
+        f"warning: 2 scan(s) on {TOPIC} have per-point times more than 60 s from their stamp and were "
+        "registered without deskew"
+    ]
+    t0, t1 = graph["time_span"]
+    assert 0 < t1 - t0 < N * 0.1 + 1  # the pose stamps are the scans' own times
+    stamps = [float(line.split()[0]) for line in (tmp_path / "s.datagraph" / "trajectory.tum").read_text().splitlines()]
+    assert len(stamps) == N and stamps == sorted(stamps)
+
+
 def _restamp(monkeypatch, index, shift_ns):
     """Shift the header stamp of message ``index`` only; log times stay in order (a clock glitch)."""
     real = logwriters._plan
