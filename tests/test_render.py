@@ -10,7 +10,17 @@ from PIL import Image
 
 from datagraph_cli.render.map import render_map
 from datagraph_cli.render.png import png_bytes
-from datagraph_cli.render.style import ANSWER_COLOURS, EDGE_COLOUR, FLOOR_GREY, MARKER_FILL, height_colours, splat
+from datagraph_cli.render.style import (
+    ANSWER_COLOURS,
+    EDGE_COLOUR,
+    FLOOR_GREY,
+    LUT,
+    MARKER_FILL,
+    ROUTE_COLOURS,
+    TRAJECTORY,
+    height_colours,
+    splat,
+)
 from datagraph_cli.render.views import render_node_views, top_view_pixel
 
 FLOOR = -0.5
@@ -222,3 +232,95 @@ def test_map_of_many_nodes_keeps_markers_small():
     # Markers shrink with density: 1.5 m beside a node (half the spacing) is not covered by a marker.
     u, v = T.world_to_pixel((3.0 * 5 + 1.5, 3.0 * 5))
     assert tuple(arr[int(round(v)), int(round(u))]) not in {MARKER_FILL, *ANSWER_COLOURS.values()}
+
+
+# The key under the map: its pixels are those below the plot (T.height).
+
+
+def key_region(img, T):
+    return np.asarray(img)[T.height + 1 :]
+
+
+def has_colour(region, colour):
+    return bool((region == np.array(colour, np.uint8)).all(axis=-1).any())
+
+
+def runs(mask_row):
+    """(start, length) of each run of True in a 1-D mask."""
+    padded = np.r_[False, mask_row, False].astype(np.int8)
+    d = np.diff(padded)
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    return list(zip(starts, ends - starts))
+
+
+def test_map_key_has_the_height_colour_bar_of_the_points():
+    nodes, edges, traj = small_graph()
+    img, T = render_map(nodes, edges, traj, size=800)
+    key = key_region(img, T)
+    assert has_colour(key, FLOOR_GREY)  # the floor's swatch
+    # One row of the key runs through the whole colour scale, low to high, left to right: the same
+    # colours the points get for their heights.
+    index = {tuple(c): k for k, c in enumerate(LUT)}
+    best: list[int] = []
+    for row in key:
+        hits = [index[tuple(p)] for p in row if tuple(p) in index]
+        if len(hits) > len(best):
+            best = hits
+    assert len(best) >= 100
+    assert best == sorted(best)
+    assert best[0] <= 0.05 * len(LUT) and best[-1] >= 0.95 * len(LUT)
+
+
+def test_map_key_shows_both_edge_styles_and_the_trajectory():
+    nodes, edges, traj = small_graph()
+    img, T = render_map(nodes, edges, traj, size=800)
+    key = key_region(img, T)
+    assert has_colour(key, TRAJECTORY)
+    edge = (key == np.array(EDGE_COLOUR, np.uint8)).all(axis=-1)
+    row_runs = [runs(row) for row in edge]
+    assert any(len(r) == 1 and r[0][1] >= 25 for r in row_runs)  # traversed: one solid stroke
+    assert any(len(r) >= 3 and all(n <= 8 for _, n in r) for r in row_runs)  # proximity: dashes
+
+
+def test_map_key_names_every_answer_colour_only_with_answers():
+    nodes, edges, traj = small_graph()
+    img, T = render_map(nodes, edges, traj, answers={3: "found", 4: "not_found"}, start=0, size=800)
+    key = key_region(img, T)
+    for colour in [*ANSWER_COLOURS.values(), MARKER_FILL]:
+        assert has_colour(key, colour), colour
+    img, T = render_map(nodes, edges, traj, size=800)
+    key = key_region(img, T)
+    assert has_colour(key, MARKER_FILL)
+    assert not any(has_colour(key, c) for c in ANSWER_COLOURS.values())
+
+
+@pytest.mark.parametrize("n_routes", [0, 1, 3])
+def test_map_key_has_one_entry_per_route_colour(n_routes):
+    nodes, edges, traj = small_graph()
+    routes = [[0, 1, 2, 3], [0, 2, 3], [0, 2, 3, 4, 5]][:n_routes]
+    img, T = render_map(nodes, edges, traj, routes=routes, answers={2: "found"} if routes else None, size=800)
+    key = key_region(img, T)
+    for k, colour in enumerate(ROUTE_COLOURS):
+        assert has_colour(key, colour) == (k < n_routes), k
+    # Route k's entry is the k-th row of the routes block: each colour on its own row, in order.
+    rows = [np.flatnonzero((key == np.array(c, np.uint8)).all(axis=-1).any(axis=1)) for c in ROUTE_COLOURS[:n_routes]]
+    for upper, lower in zip(rows, rows[1:]):
+        assert upper.max() < lower.min()
+
+
+def test_map_key_text_grows_with_the_map():
+    nodes, edges, traj = small_graph()
+    small, Ts = render_map(nodes, edges, traj, answers={3: "found"}, start=0, size=800)
+    big, Tb = render_map(nodes, edges, traj, answers={3: "found"}, start=0, size=1600)
+    assert big.height - Tb.height >= 1.6 * (small.height - Ts.height)
+
+
+@pytest.mark.parametrize("along", ["x", "y"])
+def test_map_and_key_fit_the_size(along):
+    nodes, edges, traj = small_graph()
+    if along == "y":  # a tall map: the key takes its height from the plot's
+        nodes = [{**n, "position": n["position"][::-1], "points": n["points"][:, [1, 0, 2]]} for n in nodes]
+        traj = traj[:, [1, 0, 2]]
+    img, T = render_map(nodes, edges, traj, answers={3: "found"}, start=0, routes=[[0, 1, 2]], size=900)
+    assert max(img.size) == 900
+    assert img.height > T.height  # the key is below the plot

@@ -1,18 +1,31 @@
 """The top-down map of a store: every node's points (subsampled), the trajectory, edges, node markers
-coloured by a query's answers, the start node and highlighted routes. ``MapTransform`` maps world x/y
-to the map's pixels. ``render_node_sheet`` puts one node's views side by side, as the LMM gets them.
+coloured by a query's answers, the start node and highlighted routes, with the key below (``legend``:
+scale, height colours, line styles, answer colours, which colour is which route). ``MapTransform``
+maps world x/y to the map's pixels. ``render_node_sheet`` puts one node's views side by side, as the
+LMM gets them.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from PIL import Image, ImageDraw
 
 from datagraph_cli.geometry.floor import FLOOR_BAND
+from datagraph_cli.render.legend import (
+    colour_bar_block,
+    disc_symbol,
+    item_block,
+    key_font_size,
+    lay_out,
+    line_symbol,
+    ring_symbol,
+    row_height,
+    scale_block,
+)
 from datagraph_cli.render.style import (
     ANSWER_COLOURS,
     BACKGROUND,
@@ -21,11 +34,12 @@ from datagraph_cli.render.style import (
     MARKER_FILL,
     MARKER_OUTLINE,
     ROUTE_COLOURS,
+    TEXT,
     TRAJECTORY,
+    dashed_line,
     height_colours,
     load_font,
     north_arrow,
-    scale_bar,
     splat,
 )
 from datagraph_cli.render.views import heights_above_floor, render_node_views
@@ -34,13 +48,15 @@ if TYPE_CHECKING:
     from datagraph_cli.ask.answers import Answers
     from datagraph_cli.graph.store import Store
 
+ANSWER_LABELS = {"found": "found", "not_found": "not found", "unknown": "unknown", "error": "error"}
+
 
 @dataclass(frozen=True, slots=True)
 class MapTransform:
     """World (odometry x, y in m) to map pixels.
 
     px = (x - x0) * scale + margin, py = height - ((y - y0) * scale + margin); ``height`` is the plot's
-    height (the image has a 30 px legend strip below it). North (+y) is up.
+    height (the key is below it). North (+y) is up.
     """
 
     x0: float
@@ -55,17 +71,71 @@ class MapTransform:
         return ((x - self.x0) * self.scale + self.margin, self.height - ((y - self.y0) * self.scale + self.margin))
 
 
-def _dashed(draw: ImageDraw.ImageDraw, a, b, fill, width: int, dash: float = 6.0) -> None:
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    L = float(np.linalg.norm(b - a))
-    if L < 1e-6:
-        return
-    n = max(1, int(L // (2 * dash)))
-    for k in range(n + 1):
-        s, e = 2 * k * dash / L, min((2 * k + 1) * dash / L, 1.0)
-        if s >= 1.0:
-            break
-        draw.line([*(a + (b - a) * s), *(a + (b - a) * e)], fill=fill, width=width)
+def _marker_size(node_xy: np.ndarray, scale: float) -> tuple[int, bool, int]:
+    """(marker radius, label every node, line width): markers shrink where nodes are dense."""
+    if len(node_xy) > 1:
+        d = np.sqrt(((node_xy[:, None, :] - node_xy[None, :, :]) ** 2).sum(-1))
+        np.fill_diagonal(d, np.inf)
+        spacing_px = float(np.median(d.min(axis=1))) * scale
+    else:
+        spacing_px = 60.0
+    r = int(np.clip(spacing_px / 3.0, 3, 11))
+    return r, spacing_px >= 22, 1 if r <= 4 else 2
+
+
+def _route_widths(n: int, r: int) -> list[int]:
+    """Line widths of ``n`` routes, the first widest: a later route drawn over an earlier one leaves
+    the earlier one's colour showing on both sides where they share edges."""
+    return [max(3, r) + 6 * (n - 1 - k) for k in range(n)]
+
+
+def _route_label(k: int, route: Sequence, answers: dict) -> str:
+    """``route K: its nodes, its verdict`` (as the routes table: found where a node said yes, not
+    found when every node said no, else unknown)."""
+    ids = [str(i) for i in route]
+    nodes = "-".join(ids) if len(ids) <= 8 else f"{'-'.join(ids[:3])}-...-{'-'.join(ids[-2:])} ({len(ids)} nodes)"
+    found = list(dict.fromkeys(str(i) for i in route if answers.get(i) == "found"))
+    if found:
+        verdict = "found at " + ", ".join(found)
+    elif route and all(answers.get(i) == "not_found" for i in route):
+        verdict = "not found"
+    else:
+        verdict = "unknown"
+    return f"route {k}: {nodes}, {verdict}"
+
+
+def _key_blocks(
+    *, scale: float, plot_width: int, r: int, lw: int, answers: dict, start: Any, routes: Sequence, font: Any, fs: int
+) -> list[Image.Image]:
+    """The key's blocks: the scale, the height colours, the lines, the nodes and (with routes) the routes,
+    each symbol drawn as the map draws it."""
+    rm = max(4, min(r + 1, fs // 2))  # a marker in the key: as on the map, not smaller than the text
+    lines = [
+        (line_symbol(TRAJECTORY, max(1, lw)), "trajectory"),
+        (line_symbol(EDGE_COLOUR, lw + 1), "edge, traversed"),
+        (line_symbol(EDGE_COLOUR, lw, dashed=True), "edge, proximity"),
+    ]
+    if answers:
+        nodes = [(disc_symbol(c, rm, MARKER_OUTLINE, lw), ANSWER_LABELS[k]) for k, c in ANSWER_COLOURS.items()]
+        nodes.append((disc_symbol(MARKER_FILL, rm, MARKER_OUTLINE, lw), "not asked"))
+    else:
+        nodes = [(disc_symbol(MARKER_FILL, rm, MARKER_OUTLINE, lw), "node")]
+    if start is not None:
+        nodes.append((ring_symbol(min(rm + 5, row_height(fs) // 2 - 1), 3), "start"))
+    blocks = [
+        scale_block(scale, plot_width, font, fs),
+        colour_bar_block(font, fs),
+        item_block("lines", lines, font, fs),
+        item_block("answers" if answers else "nodes", nodes, font, fs),
+    ]
+    if routes:
+        widths = _route_widths(len(routes), r)
+        items = [
+            (line_symbol(ROUTE_COLOURS[k % len(ROUTE_COLOURS)], min(widths[k], fs)), _route_label(k, rt, answers))
+            for k, rt in enumerate(routes)
+        ]
+        blocks.append(item_block("routes" if len(routes) > 1 else "route", items, font, fs))
+    return blocks
 
 
 def render_map(
@@ -79,13 +149,16 @@ def render_map(
     size: int = 1600,
     max_points: int = 1_500_000,
 ) -> tuple[Image.Image, MapTransform]:
-    """Top-down map of the datagraph; ``size`` px on the long side. Returns (image, MapTransform)."""
+    """Top-down map of the datagraph with its key below, ``size`` px on the long side. Returns (image,
+    MapTransform of the plot, which is the image's top left)."""
     answers = answers or {}
     routes = routes or []
     traj = (
         np.asarray(trajectory, float).reshape(-1, 3) if trajectory is not None and len(trajectory) else np.zeros((0, 3))
     )
     pos = {n["id"]: np.asarray(n["position"], float).ravel()[:3] for n in nodes}
+    if start not in pos:
+        start = None
 
     # Subsample every node's points to the budget; heights relative to each node's own floor.
     total = sum(len(n.get("points", ())) for n in nodes)
@@ -113,12 +186,25 @@ def render_map(
         lo, hi = np.minimum(lo, node_xy.min(0)), np.maximum(hi, node_xy.max(0))
     span = np.maximum(hi - lo, 1.0)
     margin = 40.0
-    scale = (size - 2 * margin) / float(span.max())
-    W = int(round(span[0] * scale + 2 * margin))
-    H = int(round(span[1] * scale + 2 * margin))
-    W, H = max(W, 200), max(H, 200)
+
+    # The plot and its key below share the long side. The key's height depends on the plot's width
+    # (its blocks wrap to the next row where the plot is narrow), so fit again until it settles.
+    fs = key_font_size(size)
+    key_font = load_font(fs)
+    foot = 0
+    for _ in range(4):
+        scale = min((size - 2 * margin) / float(span[0]), (size - foot - 2 * margin) / float(span[1]))
+        W = max(int(round(span[0] * scale + 2 * margin)), 200)
+        H = max(int(round(span[1] * scale + 2 * margin)), 200)
+        r, label_all, lw = _marker_size(node_xy, scale)
+        blocks = _key_blocks(
+            scale=scale, plot_width=W, r=r, lw=lw, answers=answers, start=start, routes=routes, font=key_font, fs=fs
+        )
+        key_w, key_h, at = lay_out(blocks, W, fs)
+        if key_h <= foot:
+            break
+        foot = key_h
     T = MapTransform(x0=float(lo[0]), y0=float(lo[1]), scale=float(scale), margin=margin, width=W, height=H)
-    FOOT = 30  # strip below the plot: scale bar and legend
 
     # Points: floor faded, others by height (the highest point per pixel wins).
     img = np.full((H, W, 3), BACKGROUND, dtype=np.uint8)
@@ -134,22 +220,11 @@ def render_map(
         order = np.flatnonzero(~on_floor)[np.argsort(h[~on_floor], kind="stable")]  # the highest point wins
         splat(img, px[order], py[order], height_colours(h[order]), radius)
 
-    out = Image.new("RGB", (W, H + FOOT), BACKGROUND)
+    out = Image.new("RGB", (max(W, key_w), H + foot), BACKGROUND)
     out.paste(Image.fromarray(img), (0, 0))
     draw = ImageDraw.Draw(out)
-    draw.line([0, H, W, H], fill=(160, 160, 160))
-
-    # Marker size and labels scale with node density.
-    if len(node_xy) > 1:
-        d = np.sqrt(((node_xy[:, None, :] - node_xy[None, :, :]) ** 2).sum(-1))
-        np.fill_diagonal(d, np.inf)
-        spacing_px = float(np.median(d.min(axis=1))) * scale
-    else:
-        spacing_px = 60.0
-    r = int(np.clip(spacing_px / 3.0, 3, 11))
-    label_all = spacing_px >= 22
-    font = load_font(int(np.clip(r * 1.6, 9, 16)))
-    lw = 1 if r <= 4 else 2
+    draw.line([0, H, out.width, H], fill=(160, 160, 160))
+    font = load_font(int(np.clip(r * 1.6, 10, max(16, fs))))
 
     # Trajectory, edges, routes.
     if len(traj) > 1:
@@ -162,13 +237,13 @@ def render_map(
             continue
         a, b = T.world_to_pixel(pos[u][:2]), T.world_to_pixel(pos[v][:2])
         if kind == "proximity":
-            _dashed(draw, a, b, EDGE_COLOUR, lw)
+            dashed_line(draw, a, b, EDGE_COLOUR, lw)
         else:
             draw.line([*a, *b], fill=EDGE_COLOUR, width=lw + 1)
-    for k, route in enumerate(routes):
+    for k, (route, width) in enumerate(zip(routes, _route_widths(len(routes), r))):
         pts = [T.world_to_pixel(pos[i][:2]) for i in route if i in pos]
         if len(pts) > 1:
-            draw.line(pts, fill=ROUTE_COLOURS[k % len(ROUTE_COLOURS)], width=max(3, r))
+            draw.line(pts, fill=ROUTE_COLOURS[k % len(ROUTE_COLOURS)], width=width, joint="curve")
 
     # Node markers (answered ones drawn last so they stay on top), start ring, labels.
     answered = set(answers)
@@ -177,11 +252,11 @@ def render_map(
         fill = ANSWER_COLOURS.get(answers.get(nid, ""), MARKER_FILL)
         rr = r + 1 if nid in answered else r
         draw.ellipse([cx - rr, cy - rr, cx + rr, cy + rr], fill=fill, outline=MARKER_OUTLINE, width=lw)
-    if start is not None and start in pos:
+    if start is not None:
         cx, cy = T.world_to_pixel(pos[start][:2])
         R0 = r + 5
         draw.ellipse([cx - R0, cy - R0, cx + R0, cy + R0], outline=(0, 0, 0), width=3)
-        draw.text((cx + R0 + 2, cy - R0 - 12), "start", fill=(0, 0, 0), font=font)
+        draw.text((cx + R0 + 2, cy - R0 - 12), "start", fill=TEXT, font=font)
     route_ends = {i for rt in routes for i in (list(rt[:1]) + list(rt[-1:]))}
     for nid in pos:
         if label_all or nid == start or answers.get(nid) == "found" or nid in route_ends:
@@ -189,23 +264,16 @@ def render_map(
             draw.text(
                 (cx + r + 1, cy + r - 2),
                 str(nid),
-                fill=(0, 0, 0),
+                fill=TEXT,
                 font=font,
                 stroke_width=2,
                 stroke_fill=(255, 255, 255),
             )
 
-    # Scale bar, north arrow, legend (in the strip below the plot).
-    small = load_font(13)
-    scale_bar(draw, scale, W, H + FOOT, small)
-    north_arrow(draw, W, small, y=6)
-    if answers:
-        items = [("no answer", MARKER_FILL)] + [(k.replace("_", " "), c) for k, c in ANSWER_COLOURS.items()]
-        x = W - 10 - 95 * len(items)
-        for k, (label, c) in enumerate(items):
-            xx, yy = x + 95 * k, H + 9
-            draw.ellipse([xx, yy, xx + 11, yy + 11], fill=c, outline=MARKER_OUTLINE)
-            draw.text((xx + 15, yy - 1), label, fill=(0, 0, 0), font=small)
+    # The north arrow in the plot, the key below it.
+    north_arrow(draw, W, key_font, y=6)
+    for block, (x, y) in zip(blocks, at):
+        out.paste(block, (x, H + y))
     return out, T
 
 

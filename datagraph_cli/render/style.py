@@ -19,6 +19,7 @@ TRAJECTORY = (30, 60, 200)
 EDGE_COLOUR = (90, 90, 90)
 MARKER_FILL = (185, 205, 235)  # a node without an answer
 MARKER_OUTLINE = (0, 0, 0)
+TEXT = (0, 0, 0)
 ANSWER_COLOURS = {
     "found": (230, 20, 20),
     "not_found": (20, 170, 60),
@@ -59,7 +60,8 @@ def height_colours(h: np.ndarray) -> np.ndarray:
     return LUT[lut_index(h)]
 
 
-def _nice_length(span_m: float) -> float:
+def nice_length(span_m: float) -> float:
+    """A round length (0.5, 1, 2, 5, 10 ... m) near a fifth of ``span_m``: a scale bar's."""
     target = span_m / 5
     for v in (0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500):
         if v >= target * 0.7:
@@ -68,7 +70,7 @@ def _nice_length(span_m: float) -> float:
 
 
 def scale_bar(draw: ImageDraw.ImageDraw, px_per_m: float, width: int, height: int, font) -> None:
-    length_m = _nice_length(width / px_per_m)
+    length_m = nice_length(width / px_per_m)
     L = int(round(length_m * px_per_m))
     x0, y0 = 10, height - 14
     draw.rectangle([x0 - 3, y0 - 16, x0 + L + 3 + 40, y0 + 6], fill=(255, 255, 255))
@@ -82,6 +84,20 @@ def north_arrow(draw: ImageDraw.ImageDraw, width: int, font, x: int | None = Non
     x = width - 22 if x is None else x
     draw.polygon([(x, y), (x - 7, y + 18), (x, y + 13), (x + 7, y + 18)], fill=(0, 0, 0))
     draw.text((x - 4, y + 19), "N", fill=(0, 0, 0), font=font)
+
+
+def dashed_line(draw: ImageDraw.ImageDraw, a, b, fill, width: int, dash: float = 6.0) -> None:
+    """A line from ``a`` to ``b`` (pixels) in dashes ``dash`` px long, ``dash`` px apart."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    L = float(np.linalg.norm(b - a))
+    if L < 1e-6:
+        return
+    n = max(1, int(L // (2 * dash)))
+    for k in range(n + 1):
+        s, e = 2 * k * dash / L, min((2 * k + 1) * dash / L, 1.0)
+        if s >= 1.0:
+            break
+        draw.line([*(a + (b - a) * s), *(a + (b - a) * e)], fill=fill, width=width)
 
 
 @lru_cache(maxsize=8)
