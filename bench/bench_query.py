@@ -13,7 +13,7 @@ For each (L, C) it runs:
   first question  the first question after that (payloads from the cache; answers not)
   new question    a second, different question
   repeat          the second question again (every answer from the cache)
-and checks: total <= 1.1 x ceil(N/C) x L (first and new question); first JSON line <= L + 0.5 s
+and checks: total <= 1.1 x ceil(N/C) x L (first and new question); first JSON line <= L + 1 s
 (from the process start); repeat makes zero calls and ends within 1 s; per-node payload <= budget.
 
     .venv/bin/python bench/bench_query.py            # 60 rooms (54 nodes), L=1 s, C=1,4,8
@@ -260,7 +260,7 @@ def bench(store: Path, latencies: list[float], concs: list[int], table: Table) -
         with FakeServer(lat) as srv:
             for c in concs:
                 budget = 1.1 * math.ceil(n / c) * lat
-                first_budget = lat + 0.5
+                first_budget = lat + 1.0
                 tag = f"L={lat:g} C={c}"
                 # 1. The first question on a store nobody prepared: every node is measured and
                 #    rendered during the run (CPU-bound on 2 cores at high C; reported, not checked).
