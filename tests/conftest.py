@@ -50,3 +50,27 @@ def sample_store_copy(sample_store, tmp_path) -> Path:
     dst = tmp_path / "building.datagraph"
     shutil.copytree(sample_store, dst, ignore=shutil.ignore_patterns("cache.sqlite*"))
     return dst
+
+
+# The fast subset (`pytest -m "not slow"`) leaves out what builds a store with KISS-ICP or drives
+# many whole CLI processes: every test that takes one of these fixtures, and the modules below,
+# which build stores of their own.
+SLOW_FIXTURES = frozenset(
+    {"sample_build", "sample_store", "sample_store_copy", "hall_store", "small_store", "store_copy", "small_copy"}
+)
+SLOW_MODULES = frozenset(
+    {
+        "test_build_real.py",
+        "test_bad_scans.py",
+        "test_hostile_stores.py",
+        "test_interrupt.py",
+        "test_places_revisit.py",
+        "test_sample_log.py",
+    }
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if SLOW_FIXTURES.intersection(getattr(item, "fixturenames", ())) or item.path.name in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
