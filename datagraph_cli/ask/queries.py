@@ -137,6 +137,8 @@ def _payloads(store: Store, asking: Asking) -> Callable[[NodeSnapshot], Prepared
 
 
 def _run(store: Store, question: str, asking: Asking, visits: Sequence[Visit], stop_on_found: bool) -> QueryRun:
+    if asking.cache is not None:
+        asking.cache.check()  # a file that is not an answer cache: said before anything is asked
     return run_query(
         visits,
         _loader(store, asking),
@@ -243,3 +245,16 @@ def route_verdicts(plan: PathPlan, results: list[QueryResult]) -> list[dict[str,
 def _check_question(question: str) -> None:
     if not question or not question.strip():
         raise InputError("the question is empty; ask something, e.g. 'is there a person lying on the floor?'")
+    try:
+        question.encode("utf-8")
+    except UnicodeEncodeError:
+        # Bytes that are not UTF-8 (a shell's $'\xff', arriving as surrogate escapes) or a lone
+        # surrogate: no model, cache key or terminal can take them. Shown with the bytes escaped.
+        try:
+            raw = question.encode("utf-8", "surrogateescape")  # the bytes the shell passed
+        except UnicodeEncodeError:
+            raw = question.encode("utf-8", "backslashreplace")
+        raise InputError(
+            f"the question {repr(raw)[1:]} is not valid UTF-8 text: type it again in a UTF-8 terminal",
+            param="question",
+        ) from None

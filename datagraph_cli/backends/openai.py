@@ -12,8 +12,18 @@ Retries: HTTP 429/5xx and broken connections are retried with exponential backof
 the server's Retry-After, both capped; refused connections, DNS failures and timeouts are not (they
 are configuration problems). Every failure is one ``LMMError`` line naming the server and the fix.
 
+Bounds on a reply, whatever the server sends: the body is read as a stream and given up past
+``MAX_REPLY_BYTES`` decompressed (an error body is cut at ``MAX_ERROR_BYTES``); the answer text kept is
+at most ``MAX_ANSWER_CHARS`` characters (cut, ending in ``ANSWER_CUT``); ``timeout`` bounds each read
+and each attempt's whole body (a server that sends a byte now and then is cut off at the deadline).
+A reply that cannot be used (not JSON, nested past the parser's depth, no choices) is an LMMError;
+text is never refused for its characters (lone surrogates become U+FFFD), nor a reply for its
+``usage`` (only finite numbers are kept).
+
 The API key is sent as ``Authorization: Bearer`` and is never printed, logged, put in error
-messages, reprs or ``Answer.details`` (so it never reaches the answer cache either).
+messages, reprs or ``Answer.details`` (so it never reaches the answer cache either). A server that
+echoes it (or the URL's ``user:password``, which httpx sends as Basic auth) in its answer or its
+errors gets each secret replaced by ``***`` before the answer is returned or the error raised.
 """
 
 from __future__ import annotations
@@ -22,6 +32,7 @@ import base64
 import email.utils
 import json
 import logging
+import math
 import random
 import re
 import threading
@@ -68,12 +79,24 @@ RETRY_STATUS = frozenset({429, 500, 502, 503, 504, 507, 529})
 # 120 s timeout four times would stall a query for ten minutes.
 RETRY_TRANSPORT = (httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError, httpx.PoolTimeout)
 
+MAX_REPLY_BYTES = 4 * 1024 * 1024  # a reply body, decompressed: a chat completion is a few KB
+MAX_ERROR_BYTES = 64 * 1024  # an error body: only its message is quoted
+MAX_ANSWER_CHARS = 16 * 1024  # the answer text kept (printed and cached)
+MAX_PARSED_CHARS = 64 * 1024  # the reply text searched for a JSON object
+ANSWER_CUT = " [... answer cut at 16 KB]"
+
 
 # --------------------------------------------------------------------------------------------------
 # Reply parsing
 
 _THINK = re.compile(r"<think>.*?(?:</think>|\Z)", re.DOTALL | re.IGNORECASE)  # closed or cut off
 _FENCE = re.compile(r"```(?:json|JSON)?\s*(.*?)```", re.DOTALL)
+_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
+def _text(value: str) -> str:
+    """``value`` with lone surrogates (JSON escapes such as "\\ud800") replaced: encodable as UTF-8."""
+    return _SURROGATE.sub("\ufffd", value)
 
 
 def _as_found(value: Any) -> bool | None:
@@ -94,7 +117,7 @@ def _first_object(text: str) -> dict | None:
     for m in re.finditer(r"\{", text):
         try:
             obj, _ = decoder.raw_decode(text, m.start())
-        except ValueError:
+        except (ValueError, RecursionError):  # RecursionError: nested past the parser's depth
             continue
         if isinstance(obj, dict) and "answer" in obj:
             return obj
@@ -106,19 +129,20 @@ def parse_reply(content: str) -> tuple[str, bool | None, str]:
 
     Accepts a bare JSON object, one inside ```json fences, or one with prose around it. Anything
     else is kept verbatim as the answer with found None. ``<think>`` blocks (reasoning models) are
-    dropped first. Never raises.
+    dropped first. An object embedded in prose is looked for in the first ``MAX_PARSED_CHARS`` only
+    (each "{" is a parse attempt). Never raises.
     """
-    text = _THINK.sub("", content).strip()
+    text = _text(_THINK.sub("", str(content))).strip()
     candidates: list[tuple[str, str]] = [("json", text)]
     candidates += [("fenced", m.group(1).strip()) for m in _FENCE.finditer(text)]
     for how, chunk in candidates:
         try:
             obj = json.loads(chunk)
-        except ValueError:
+        except (ValueError, RecursionError):
             continue
         if isinstance(obj, dict) and "answer" in obj:
             return _answer_text(obj.get("answer")), _as_found(obj.get("found")), how
-    obj = _first_object(text)
+    obj = _first_object(text[:MAX_PARSED_CHARS])
     if obj is not None:
         return _answer_text(obj.get("answer")), _as_found(obj.get("found")), "embedded"
     return text, None, "text"
@@ -126,10 +150,13 @@ def parse_reply(content: str) -> tuple[str, bool | None, str]:
 
 def _answer_text(value: Any) -> str:
     if isinstance(value, str):
-        return value.strip()
+        return _text(value).strip()
     if value is None:
         return ""
-    return json.dumps(value, ensure_ascii=False)
+    try:
+        return _text(json.dumps(value, ensure_ascii=False))
+    except (ValueError, RecursionError):
+        return "(the model's answer was not text)"
 
 
 def _message_text(message: Any) -> str:
@@ -140,8 +167,15 @@ def _message_text(message: Any) -> str:
     if isinstance(content, str):
         return content
     if isinstance(content, list):
-        return "".join(p.get("text", "") for p in content if isinstance(p, Mapping))
+        return "".join(p["text"] for p in content if isinstance(p, Mapping) and isinstance(p.get("text"), str))
     return ""
+
+
+def _cut(text: str) -> str:
+    """At most ``MAX_ANSWER_CHARS`` characters, marked when cut."""
+    if len(text) <= MAX_ANSWER_CHARS:
+        return text
+    return text[: MAX_ANSWER_CHARS - len(ANSWER_CUT)] + ANSWER_CUT
 
 
 # --------------------------------------------------------------------------------------------------
@@ -179,6 +213,17 @@ def _host_port(url: httpx.URL) -> str:
 def _display(url: httpx.URL) -> str:
     """The URL without user:password, for messages."""
     return str(url.copy_with(username=None, password=None)) if url.userinfo else str(url)
+
+
+def _secrets(api_key: str | None, url: httpx.URL) -> list[str]:
+    """What must never be printed or cached: the key, the URL's user:password and password, and the
+    Basic-auth form httpx sends them in; longest first, so a secret inside another goes with it."""
+    found = [api_key or ""]
+    if url.userinfo:
+        pair = f"{url.username}:{url.password}"
+        found += [url.userinfo.decode("ascii", "replace"), pair, base64.b64encode(pair.encode()).decode(), url.password]
+    # Very short passwords are left: replacing every "ab" in an answer would garble it.
+    return sorted({s for s in found if len(s) >= 4}, key=len, reverse=True)
 
 
 def _is_loopback(host: str) -> bool:
@@ -276,6 +321,7 @@ class OpenAIBackend:
         self._render = render
         self._api_key = api_key or None
         self._where = _host_port(self.url)
+        self._secrets = _secrets(self._api_key, self.url)
         # Env proxies (HTTP_PROXY) are honoured for remote endpoints only: a local server's traffic,
         # key included, must not detour through a proxy.
         # A plain-http endpoint never uses TLS (and redirects are not followed): no CA bundle to load.
@@ -369,13 +415,14 @@ class OpenAIBackend:
             body["max_tokens"] = int(self.max_tokens)
         payload = json.dumps(body, ensure_ascii=False).encode("utf-8")
         start = time.monotonic()
-        response, attempts = self._post(payload)
+        body_bytes, attempts = self._post(payload)
         latency = time.monotonic() - start
-        data = self._decode(response)
+        data = self._decode(body_bytes)
         choice = data["choices"][0] if isinstance(data["choices"][0], Mapping) else {}
         content = _message_text(choice.get("message"))
         text, found, how = parse_reply(content)
         finish = choice.get("finish_reason")
+        finish = self._scrub(finish)[:40] if isinstance(finish, str) else None
         if not text:
             cut = finish == "length"
             text = "(the reply was cut off at max_tokens)" if cut else "(the model returned an empty reply)"
@@ -392,8 +439,12 @@ class OpenAIBackend:
             details["finish_reason"] = finish
         usage = data.get("usage")
         if isinstance(usage, Mapping):
-            details["usage"] = {k: v for k, v in usage.items() if isinstance(v, (int, float))}
-        return Answer(answer=text, found=found, backend=self.name, model=self.model, details=details)
+            details["usage"] = {
+                self._scrub(k)[:40]: v
+                for k, v in list(usage.items())[:20]
+                if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            }
+        return Answer(answer=_cut(self._hide(text)), found=found, backend=self.name, model=self.model, details=details)
 
     def _headers(self) -> dict[str, str]:
         headers = {"Content-Type": "application/json", "Accept": "application/json"}
@@ -401,14 +452,14 @@ class OpenAIBackend:
             headers["Authorization"] = f"Bearer {self._api_key}"
         return headers
 
-    def _post(self, payload: bytes) -> tuple[httpx.Response, int]:
-        """POST with retries. Returns (2xx response, attempts) or raises LMMError."""
+    def _post(self, payload: bytes) -> tuple[bytes, int]:
+        """POST with retries. Returns (a 2xx reply's body, attempts) or raises LMMError."""
         attempts_allowed = self.max_retries + 1
         last = ""
         for attempt in range(1, attempts_allowed + 1):
             retry_after: float | None = None
             try:
-                response = self._client.post(self.url, content=payload, headers=self._headers())
+                code, headers, body = self._attempt(payload)
             except httpx.TimeoutException as exc:
                 raise self._timeout_error(exc) from None
             except httpx.ConnectError as exc:
@@ -421,13 +472,12 @@ class OpenAIBackend:
                     f"request to LMM server {self._where} failed ({what}): check the endpoint (`url`)"
                 ) from None
             else:
-                if response.is_success:
-                    return response, attempt
-                if response.status_code not in RETRY_STATUS:
-                    raise self._status_error(response)
-                last = f"HTTP {response.status_code}{self._server_message(response, prefix=': ')}"
-                retry_after = _parse_retry_after(response.headers.get("Retry-After"))
-                response.close()
+                if 200 <= code < 300:
+                    return body, attempt
+                if code not in RETRY_STATUS:
+                    raise self._status_error(code, body)
+                last = f"HTTP {code}{self._server_message(body, prefix=': ')}"
+                retry_after = _parse_retry_after(headers.get("Retry-After"))
             if attempt == attempts_allowed:
                 break
             delay = backoff_delay(attempt, retry_after, self.backoff_base, self.backoff_max)
@@ -440,25 +490,56 @@ class OpenAIBackend:
         )
         raise LMMError(f"LMM server {self._where} still failing after {attempts_allowed} attempts ({last}): {hint}")
 
+    def _attempt(self, payload: bytes) -> tuple[int, httpx.Headers, bytes]:
+        """One POST: (status, headers, body). The body is streamed and bounded: a success's past
+        MAX_REPLY_BYTES is an LMMError, an error's is cut at MAX_ERROR_BYTES; past ``timeout``
+        seconds from the start the attempt is given up (ReadTimeout), however slowly bytes arrive."""
+        deadline = time.monotonic() + self.timeout
+        with self._client.stream("POST", self.url, content=payload, headers=self._headers()) as response:
+            ok = response.is_success
+            limit = MAX_REPLY_BYTES if ok else MAX_ERROR_BYTES
+            chunks: list[bytes] = []
+            size = 0
+            for chunk in response.iter_bytes():
+                if size + len(chunk) > limit:
+                    if ok:
+                        raise LMMError(
+                            f"reply from LMM server {self._where} is larger than {limit // (1024 * 1024)} MB: is "
+                            f"the endpoint (`url`) an OpenAI-compatible chat-completions endpoint?"
+                        )
+                    chunks.append(chunk[: limit - size])
+                    break
+                chunks.append(chunk)
+                size += len(chunk)
+                if time.monotonic() > deadline:
+                    raise httpx.ReadTimeout("the attempt's deadline passed while the body was arriving")
+            return response.status_code, response.headers, b"".join(chunks)
+
     # -- errors ----------------------------------------------------------------------------------
 
-    def _scrub(self, text: str) -> str:
-        """One line, bounded, without the API key."""
-        text = " ".join(str(text).split())
-        if self._api_key:
-            text = text.replace(self._api_key, "***")
-        return text[:200]
+    def _hide(self, text: str) -> str:
+        """``text`` with every secret (the key, the URL's credentials) replaced by ``***``."""
+        for secret in self._secrets:
+            text = text.replace(secret, "***")
+        return text
 
-    def _server_message(self, response: httpx.Response, prefix: str = "") -> str:
+    def _scrub(self, text: Any) -> str:
+        """One line, bounded, encodable, without the secrets."""
+        try:
+            text = str(text)
+        except RecursionError:  # a server's error object nested past the parser's depth
+            text = "(an unreadable error object)"
+        return self._hide(_text(" ".join(text[:4096].split())))[:200]
+
+    def _server_message(self, body: bytes, prefix: str = "") -> str:
         """The server's own error message (OpenAI {"error": {"message"}} or Ollama {"error": str})."""
         try:
-            response.read()
-            data = response.json()
+            data = json.loads(body)
             err = data.get("error", data) if isinstance(data, dict) else data
             msg = err.get("message") if isinstance(err, dict) else err
             msg = msg if isinstance(msg, str) else json.dumps(msg)
-        except (ValueError, AttributeError, httpx.HTTPError):
-            msg = response.text if response.is_stream_consumed else ""
+        except (ValueError, RecursionError):
+            msg = body.decode("utf-8", "replace")
         msg = self._scrub(msg or "")
         return f"{prefix}{msg}" if msg else ""
 
@@ -493,8 +574,7 @@ class OpenAIBackend:
             f"is the server running? check the endpoint (`url`)"
         )
 
-    def _status_error(self, response: httpx.Response) -> LMMError:
-        code = response.status_code
+    def _status_error(self, code: int, body: bytes) -> LMMError:
         where = self._where
         if code in (401, 403):
             # The server's text is left out on purpose: OpenAI echoes part of a rejected key.
@@ -504,7 +584,7 @@ class OpenAIBackend:
                 else "no API key was sent: set DATAGRAPH_API_KEY"
             )
             return LMMError(f"LMM server {where} refused the request (HTTP {code}): {fix}")
-        msg = self._server_message(response, prefix=" - ")
+        msg = self._server_message(body, prefix=" - ")
         if code == 404:
             return LMMError(
                 f"LMM server {where} answered HTTP 404 for {self.url.path} with model {self.model!r}{msg}: "
@@ -517,11 +597,16 @@ class OpenAIBackend:
             f"accepts images and the server speaks the OpenAI chat-completions API"
         )
 
-    def _decode(self, response: httpx.Response) -> dict:
+    def _decode(self, body: bytes) -> dict:
         try:
-            data = response.json()
+            data = json.loads(body)
+        except RecursionError:
+            raise LMMError(
+                f"reply from LMM server {self._where} is JSON nested too deeply to read: is the endpoint (`url`) an "
+                f"OpenAI-compatible endpoint (e.g. http://127.0.0.1:11434/v1)?"
+            ) from None
         except ValueError:
-            snippet = self._scrub(response.text[:80]) or "empty body"
+            snippet = self._scrub(body[:80].decode("utf-8", "replace")) or "empty body"
             raise LMMError(
                 f"reply from LMM server {self._where} is not JSON ({snippet!r}): is the endpoint (`url`) an "
                 f"OpenAI-compatible endpoint (e.g. http://127.0.0.1:11434/v1)?"
