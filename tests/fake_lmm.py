@@ -19,19 +19,29 @@ sent), ``429`` (Retry-After: 0), ``429-long`` (Retry-After: 100), ``401`` (echoe
 OpenAI does), ``404`` (model not found), ``reset`` (the connection closed without a reply), ``die``
 (the server stops listening mid-request), ``slow`` (no reply for 4 s), ``notjson``, ``nochoices``,
 ``text`` (plain prose), ``fenced`` (JSON inside a code fence), ``cutoff`` (a reply cut off at
-max_tokens while thinking). Every wait is bounded and ends when the server stops.
+max_tokens while thinking).
+
+Hostile replies: ``echo-headers`` (the answer quotes every request header, Authorization included),
+``drip`` (a good reply sent one byte every ``drip_s`` seconds), ``gzip-bomb`` (a gzip body that
+inflates to ``bomb_bytes`` of zeros), ``big-body`` (a 5 MB reply), ``huge-answer`` (a 1 MB answer
+text), ``nan-usage`` (NaN token counts), ``surrogate`` / ``surrogate-text`` (an escaped lone
+surrogate in a JSON answer / in prose), ``nested-body`` / ``nested-content`` / ``nested-error`` (JSON
+nested 100000 deep as the body, inside the answer text, or as a 400's error message). An "ok" reply
+waits for ``gate`` when one is set. Every wait is bounded and ends when the server stops.
 """
 
 from __future__ import annotations
 
 import argparse
 import base64
+import functools
 import json
 import re
 import socket
 import sys
 import threading
 import time
+import zlib
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -127,6 +137,10 @@ class FakeLMM(ThreadingHTTPServer):
         self.in_flight = 0
         self.max_in_flight = 0
         self.stop = threading.Event()
+        self.gate: threading.Event | None = None  # when set: "ok" replies wait for it to open
+        self.drip_s = 0.25  # seconds between the bytes of a "drip" reply
+        self.dripped = 0  # bytes of "drip" replies actually sent
+        self.bomb_bytes = 512 * 1024 * 1024  # what a "gzip-bomb" body inflates to
         self._log = open(log, "a", encoding="utf-8") if log is not None else None  # closed in close()
         self._thread = threading.Thread(target=self.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
 
@@ -171,6 +185,19 @@ class FakeLMM(ThreadingHTTPServer):
         """Stop listening now: the next connection is refused."""
         self.socket.close()
         threading.Thread(target=self.shutdown, daemon=True).start()
+
+
+@functools.lru_cache(maxsize=2)
+def gzip_bomb(size: int) -> bytes:
+    """A gzip stream of ``size`` zero bytes (about size / 1000 bytes long)."""
+    z = zlib.compressobj(9, zlib.DEFLATED, 31)
+    block = bytes(1024 * 1024)
+    out = [z.compress(block) for _ in range(size // len(block))]
+    return b"".join(out) + z.compress(bytes(size % len(block))) + z.flush()
+
+
+def _nested(depth: int) -> str:
+    return "[" * depth + "]" * depth
 
 
 def completion(content: str, finish: str = "stop", usage: bool = True) -> dict[str, Any]:
@@ -233,6 +260,9 @@ class _Handler(BaseHTTPRequestHandler):
         token = (req.auth or "").removeprefix("Bearer ")
         if action == "ok":
             srv.stop.wait(max(0.0, srv.delay - (time.monotonic() - req.t)))  # the model "thinking"
+            if srv.gate is not None:  # held until the test opens it (or the server stops)
+                while not srv.gate.wait(0.05) and not srv.stop.is_set():
+                    pass
             reply = {"answer": f"nothing like that in node {req.node}", "found": False}
             self._json(200, completion(srv.content if srv.content is not None else json.dumps(reply)))
         elif action in ("500", "502", "503"):
@@ -266,8 +296,52 @@ class _Handler(BaseHTTPRequestHandler):
             self._json(200, completion(f"Here you go:\n```json\n{fenced}\n```"))
         elif action == "cutoff":
             self._json(200, completion("<think>First I look at the top view, the walls are", finish="length"))
+        elif action == "echo-headers":
+            seen = "; ".join(f"{k}: {v}" for k, v in self.headers.items())
+            self._json(200, completion(json.dumps({"answer": f"you sent {seen}", "found": None})))
+        elif action == "drip":
+            self._drip(json.dumps(completion('{"answer": "slowly", "found": false}')).encode())
+        elif action == "gzip-bomb":
+            self._send(200, gzip_bomb(srv.bomb_bytes), headers=(("Content-Encoding", "gzip"),))
+        elif action == "big-body":
+            self._json(200, completion(json.dumps({"answer": "x" * (5 * 1024 * 1024), "found": True})))
+        elif action == "huge-answer":
+            self._json(200, completion(json.dumps({"answer": "y" * (1024 * 1024), "found": True})))
+        elif action == "nan-usage":
+            data = completion('{"answer": "a table", "found": true}')
+            data["usage"] = {"prompt_tokens": float("nan"), "completion_tokens": float("inf"), "total_tokens": 3}
+            self._json(200, data)
+        elif action == "surrogate":
+            self._json(200, completion('{"answer": "odd \\ud800 text", "found": true}'))
+        elif action == "surrogate-text":
+            self._json(200, completion("plain \ud800 prose"))
+        elif action == "nested-body":
+            self._send(200, _nested(100_000).encode())
+        elif action == "nested-content":
+            self._json(200, completion('{"answer": ' + _nested(100_000) + ', "found": true}'))
+        elif action == "nested-error":
+            self._send(400, ('{"error": {"message": ' + _nested(100_000) + "}}").encode())
         else:
             self._json(500, {"error": {"message": f"unknown action {action!r}"}})
+
+    def _drip(self, body: bytes) -> None:
+        """Headers now, then the body one byte every ``drip_s`` seconds (until the client hangs up)."""
+        srv = self.server
+        try:
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.flush()
+            for i in range(len(body)):
+                if srv.stop.wait(srv.drip_s):
+                    return
+                self.wfile.write(body[i : i + 1])
+                self.wfile.flush()
+                with srv.lock:
+                    srv.dripped += 1
+        except (BrokenPipeError, ConnectionResetError):
+            self.close_connection = True
 
 
 def closed_port() -> int:
