@@ -557,3 +557,39 @@ def test_query_arguments_are_refused_in_library_words(sample_store):
             call()
         assert str(err.value).startswith(message) and err.value.param == param
         assert "--" not in str(err.value)
+
+
+def test_a_store_replaced_under_the_run_stops_it_after_the_results_before():
+    from datagraph_cli.graph.store import StoreChangedError
+
+    class Replaced(Loader):
+        def __call__(self, node):
+            if node >= 3:
+                raise StoreChangedError("STORE was replaced while it was being read")
+            return super().__call__(node)
+
+    backend = FakeBackend()
+    run = run_query(visits(range(8)), Replaced(), backend, "q", concurrency=2)
+    got = []
+    with pytest.raises(StoreChangedError, match="replaced.*at node 3.*run the query again"):
+        for r in run:
+            got.append(r)
+    assert [r.node for r in got] == [0, 1, 2] and all(r.error is None for r in got)
+    assert run.stats.stopped == "error"
+
+
+def test_a_cache_that_cannot_store_an_answer_stops_the_run_after_yielding_it():
+    class FullCache(DictCache):
+        def put(self, key, answer):
+            if key[0] == "sha-2":
+                raise StoreError("answer cache X: database or disk is full (an I/O error)")
+            super().put(key, answer)
+
+    backend = FakeBackend()
+    run = run_query(visits(range(6)), Loader(), backend, "q", cache=FullCache(), concurrency=1)
+    got = []
+    with pytest.raises(StoreError, match="disk is full"):
+        for r in run:
+            got.append(r.node)
+    assert got == [0, 1, 2]  # node 2's answer was received: it is yielded before the error
+    assert 5 not in backend.calls

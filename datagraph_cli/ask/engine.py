@@ -7,8 +7,14 @@ results come out strictly in traversal order, each as soon as it and every node 
 
 * An unreadable node (``load_snapshot`` raises StoreError) gives a result with ``error`` set and
   ``found=None``; the traversal goes on.
-* A backend failure (LMMError) stops the run: the results before the failing node are yielded
-  first, then the LMMError is raised; nothing new is submitted and pending work is cancelled.
+* A store replaced under the run (``load_snapshot`` raises ``StoreChangedError``: the graph being
+  walked no longer matches the clouds on disk) stops the run: the results before that node are
+  yielded, then a StoreChangedError saying to run the query again is raised.
+* A backend failure (LMMError), and any other failure of a worker (a cache that cannot be read),
+  stops the run: the results before the failing node are yielded first, then the error is raised;
+  nothing new is submitted and pending work is cancelled.
+* A cache that cannot store an answer (disk full, I/O error: StoreError from ``put``) stops the run
+  too, but after the answer in hand is yielded: an answer received is never dropped.
 * ``stop_on_found``: the run ends after the first result (in traversal order) with ``found`` True.
   Nothing new is submitted, pending work is cancelled; calls already running for later nodes may
   finish, but their results are dropped (they are counted in ``stats.discarded``).
@@ -42,6 +48,7 @@ import numpy as np
 from datagraph_cli.backends.base import Backend, Prepared, PreparingBackend
 from datagraph_cli.blas import single_thread as _blas_single_thread
 from datagraph_cli.errors import InputError, StoreError
+from datagraph_cli.graph.store import StoreChangedError
 from datagraph_cli.types import Answer, NodeSnapshot, Visit
 
 
@@ -151,6 +158,7 @@ class _Outcome:
     cached: bool
     error: str | None
     elapsed_s: float
+    fatal: BaseException | None = None  # raised once this node's result is yielded (the cache failed)
 
 
 _SKIPPED = _Outcome(None, False, "skipped: the run had already stopped", 0.0)
@@ -252,6 +260,13 @@ class QueryRun:
             self._started.add(node)
         try:
             snap = self.load_snapshot(node)
+        except StoreChangedError:
+            # Not a node error: every later node would be read from a different build.
+            self._fail(pos)
+            raise StoreChangedError(
+                f"the store was replaced (rebuilt?) while the query was reading it, at node {node}: the "
+                "answers before it are kept; run the query again on the new store"
+            ) from None
         except StoreError as exc:
             return None, None, _Outcome(None, False, str(exc), time.monotonic() - t0)
         key = None
@@ -259,8 +274,12 @@ class QueryRun:
             # No content hash, no key: an unhashed snapshot could change under the same id.
             b = self.backend
             key = self.cache.key(snap.content_hash, self.question, b.name, b.model, b.prompt_version)
-            with self._cache_lock:
-                hit = self.cache.get(key)
+            try:
+                with self._cache_lock:
+                    hit = self.cache.get(key)
+            except BaseException:
+                self._fail(pos)
+                raise
             if hit is not None:
                 with self._lock:
                     self.stats.cache_hits += 1
@@ -279,13 +298,22 @@ class QueryRun:
             else:
                 answer = self.backend.answer(snap, self.question)
         except BaseException:
-            with self._lock:
-                self._fail_pos = min(self._fail_pos, pos)
+            self._fail(pos)
             raise
+        fatal = None
         if self.cache is not None and key is not None:
-            with self._cache_lock:
-                self.cache.put(key, answer)
-        return _Outcome(answer, False, None, time.monotonic() - t0)
+            try:
+                with self._cache_lock:
+                    self.cache.put(key, answer)
+            except StoreError as exc:  # the answer is yielded, then the run stops with the cache's error
+                self._fail(pos)
+                fatal = exc
+        return _Outcome(answer, False, None, time.monotonic() - t0, fatal)
+
+    def _fail(self, pos: int) -> None:
+        """Record that the node at ``pos`` failed: no node after it starts."""
+        with self._lock:
+            self._fail_pos = min(self._fail_pos, pos)
 
     def _ask(self, pos: int, node: int) -> _Outcome:
         """One stage: load, look up, ask (backends that do not prepare)."""
@@ -309,8 +337,7 @@ class QueryRun:
         try:
             prepared = payloads(snap)
         except BaseException:
-            with self._lock:
-                self._fail_pos = min(self._fail_pos, pos)
+            self._fail(pos)
             raise
         return _Ready(t0, snap, key, None, prepared)
 
@@ -394,6 +421,8 @@ class QueryRun:
                 if self.on_result is not None:
                     self.on_result(result)
                 yield result
+                if out.fatal is not None and not repeat:
+                    raise out.fatal
                 if self.stop_on_found and result.found is True:
                     stats.stopped = "found"
                     break
