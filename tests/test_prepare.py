@@ -229,3 +229,75 @@ def test_payload_workers_end_with_their_parent(store_copy):
     pids = [int(p) for p in r.stdout.split()]
     assert pids
     assert _all_end(pids)
+
+
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _prepare_with_workers(store_copy):
+    """`datagraph prepare` with 2 workers in its own process group, once its workers are busy:
+    (the process, its children's pids)."""
+    proc = subprocess.Popen(
+        [*CLI, "prepare", str(store_copy), "--workers", "2", "--lmm-image-size", "1024", "-q"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 120
+    while len(_children(proc.pid)) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(2.0)  # the workers have loaded the store and are making payloads (no timing is asserted)
+    return proc, _children(proc.pid)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
+def test_prepare_ends_on_ctrl_c_with_its_workers(store_copy):
+    import os
+    import signal
+
+    proc, kids = _prepare_with_workers(store_copy)
+    assert len(kids) >= 2
+    os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
+    try:
+        _out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail("datagraph prepare did not exit after Ctrl-C")
+    assert proc.returncode == 130, err
+    assert err.splitlines()[-1] == "interrupted: the payloads prepared so far stay in the cache"
+    assert _all_end(kids)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
+def test_prepare_ends_when_a_worker_dies(store_copy):
+    import os
+    import signal
+
+    proc, kids = _prepare_with_workers(store_copy)
+    workers = [k for k in kids if "resource_tracker" not in Path(f"/proc/{k}/cmdline").read_text()]
+    assert workers
+    os.kill(workers[0], signal.SIGKILL)  # a worker killed (out of memory, say)
+    try:
+        _out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail("datagraph prepare did not exit after a worker died")
+    assert proc.returncode == 1, err
+    assert "Traceback" not in err and "internal error" not in err, err
+    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "a payload worker process died" in errors[0] and "--workers" in errors[0]
+    assert _all_end(kids)

@@ -11,7 +11,10 @@ table) under the backend's ``payload_key``:
   cached, and with ``--save-views`` its PNGs are written out (exactly the bytes sent).
 
 Worker processes are started with ``spawn`` (safe beside threads), load the store once, and exit
-with their parent however it ends: a killed query or prepare leaves no process behind.
+with their parent however it ends: a killed query or prepare leaves no process behind. When the
+parent stops early (Ctrl-C, an error, a worker that died) it kills its workers at once rather than
+waiting for their jobs: nothing they make is written but by the parent, so nothing is half-written.
+Workers ignore SIGINT once started: a Ctrl-C at the terminal reaches the parent, which stops them.
 """
 
 from __future__ import annotations
@@ -19,10 +22,12 @@ from __future__ import annotations
 import atexit
 import multiprocessing
 import os
+import signal
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,6 +51,7 @@ _job_stores: dict[str, Store] = {}  # per worker process: the store, loaded once
 def _payload_worker_init(root: str) -> None:
     """A payload worker's start: it exits with its parent (however the parent ends: a killed query
     must not leave workers behind), then the payload code is imported and the store loaded."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops its workers
     parent = multiprocessing.parent_process()
     if parent is not None:
         threading.Thread(target=_exit_with, args=(parent.sentinel,), name="datagraph-parent-watch", daemon=True).start()
@@ -80,6 +86,16 @@ def _payload_job(root: str, node_id: int, image_size: int, prompt_version: str) 
     except DatagraphError as exc:
         return node_id, None, None, str(exc)
     return node_id, payload_key(snap.content_hash, image_size, prompt_version), prepared.to_bytes(), None
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool now: pending jobs cancelled, worker processes killed (their jobs dropped) and reaped."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # shutdown forgets them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.kill()  # ProcessPoolExecutor has no public terminate before Python 3.14
+    for proc in procs:
+        proc.join(timeout=5)
 
 
 def _spawn_pool(root: str, count: int) -> ProcessPoolExecutor:
@@ -193,12 +209,8 @@ class PayloadWorkers:
         """Stop the workers now (a payload being made is dropped; nothing is half-written)."""
         with self._lock:
             pool, self._pool, self._broken = self._pool, None, True
-        if pool is None:
-            return
-        procs = list((getattr(pool, "_processes", None) or {}).values())  # shutdown forgets them
-        pool.shutdown(wait=False, cancel_futures=True)
-        for proc in procs:
-            proc.kill()  # ProcessPoolExecutor has no public terminate before Python 3.14
+        if pool is not None:
+            _stop_pool(pool)
 
 
 class StorePayloads:
@@ -333,15 +345,23 @@ def prepare_store(
             take(_payload_job(root, n, image_size, PROMPT_VERSION))
     else:
         # The query's payload workers' start: each loads the store once, and exits with this process
-        # if it is killed.
-        with _spawn_pool(root, workers) as pool:
+        # if it is killed. However the loop ends early, the workers are stopped before this returns:
+        # a pool left to the interpreter's exit handler waits on them.
+        pool = _spawn_pool(root, workers)
+        try:
             futures = [pool.submit(_payload_job, root, n, image_size, PROMPT_VERSION) for n in todo]
-            try:
-                for fut in as_completed(futures):
-                    take(fut.result())
-            except BaseException:
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
+            for fut in as_completed(futures):
+                take(fut.result())
+        except BrokenProcessPool:
+            _stop_pool(pool)
+            raise DatagraphError(
+                f"a payload worker process died ({made} node payload(s) were prepared and are cached): run "
+                "`datagraph prepare` again, with fewer `workers` if memory is short"
+            ) from None
+        except BaseException:
+            _stop_pool(pool)
+            raise
+        pool.shutdown(wait=True)
     return PrepareResult(
         nodes=len(ids),
         prepared=made,
