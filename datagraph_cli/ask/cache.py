@@ -431,5 +431,10 @@ class AnswerCache:
 
 
 def open_cache(store: Store, enabled: bool = True) -> AnswerCache | None:
-    """The store's answer cache (``STORE/cache.sqlite``), or None when disabled."""
-    return AnswerCache(store.root / CACHE_FILE) if enabled else None
+    """The store's answer cache (``STORE/cache.sqlite``), or None when disabled. The cache and the files
+    sqlite and its lock keep beside it must be regular files of the store, never links out of it."""
+    if not enabled:
+        return None
+    for suffix in ("", "-wal", "-shm", "-journal", ".lock"):
+        store.own_file(CACHE_FILE + suffix)
+    return AnswerCache(store.root / CACHE_FILE)

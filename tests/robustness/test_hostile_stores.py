@@ -184,3 +184,39 @@ def test_a_store_rebuilt_after_loading_is_noticed(tmp_path):
     with pytest.raises(StoreChangedError, match="was replaced while it was being read"):
         store.snapshot(0)
     assert load_store(target).snapshot(0).points.shape == (5, 3)
+
+
+# ------------------------------------------------------------------ the answer cache stays in the store
+
+
+@pytest.mark.parametrize("name", ["cache.sqlite", "cache.sqlite-wal", "cache.sqlite.lock"])
+def test_a_cache_file_linked_out_of_the_store_is_refused_and_not_touched(store_copy, tmp_path, name):
+    import sqlite3
+
+    theirs = tmp_path / "theirs.sqlite"
+    con = sqlite3.connect(theirs)
+    con.execute("CREATE TABLE notes (x)")
+    con.commit()
+    con.close()
+    before = theirs.read_bytes()
+    (store_copy / name).symlink_to(theirs)
+    proc = run_cli("query-near", store_copy, "is there a table?", "--node", "0", "--json")
+    assert_error(proc, 2, f"{name} is not a regular file of the store", "refused", "--no-cache")
+    assert theirs.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["copy.datagraph", "theirs.sqlite"]
+
+
+def test_a_dangling_cache_link_creates_nothing_anywhere(store_copy, tmp_path):
+    target = tmp_path / "elsewhere" / "x.sqlite"
+    target.parent.mkdir()
+    (store_copy / "cache.sqlite").symlink_to(target)
+    proc = run_cli("query-near", store_copy, "is there a table?", "--node", "0", "--json")
+    assert_error(proc, 2, "cache.sqlite is not a regular file of the store")
+    assert not target.exists() and list(target.parent.iterdir()) == []
+
+
+def test_no_cache_still_answers_beside_a_hostile_cache_link(store_copy, tmp_path):
+    (store_copy / "cache.sqlite").symlink_to(tmp_path / "nowhere.sqlite")
+    proc = run_cli("query-near", store_copy, "is there a table?", "--node", "0", "--json", "--no-cache")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip()
