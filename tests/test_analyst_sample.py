@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from datagraph_cli import load_store
+from datagraph_cli.geometry.clearance import MIN_OBSERVED
 from datagraph_cli.geometry.measure import measure
 
 pytestmark = pytest.mark.slow  # the sample store's build
@@ -80,3 +81,16 @@ def test_precision_of_in_area_objects(nodes):
             )
             tp, fp = tp + ok, fp + (not ok)
     assert tp + fp > 0 and tp / (tp + fp) >= PRECISION_BOUND, (tp, fp)
+
+
+def test_every_node_measures_its_clearance(sample_store):
+    """Rooms and corridors are seen around the robot (the far side of walls hidden, not unseen): no
+    node's clearance is unknown, and the corridor's nodes offer the robot a way through."""
+    store = load_store(sample_store)
+    for nid, rec in store.nodes.items():
+        pts, _ = store.load_points(nid)
+        m = measure(pts, rec.position, other_nodes=store.nearby_nodes(nid))
+        assert m.observed_near is not None and m.observed_near >= MIN_OBSERVED, (nid, m.observed_near)
+        assert m.clearance_unknown is None and m.clearance_m is not None, (nid, m.notes)
+        if nid in (1, 3, 4, 6):  # along the corridor
+            assert m.passable is True, (nid, m.clearance_m)

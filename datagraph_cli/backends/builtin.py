@@ -82,6 +82,16 @@ def _obj_line(o: ObjectInfo) -> str:
     )
 
 
+def _listing(hits: list[ObjectInfo], what: str, after: str, none: str, most: int | None = None) -> str:
+    """'N <what>: <one line per object> (+K more)<after>' for the hits (the first ``most`` of them
+    listed), else ``none``."""
+    if not hits:
+        return none
+    shown = hits if most is None else hits[:most]
+    more = f" (+{len(hits) - len(shown)} more)" if len(shown) < len(hits) else ""
+    return f"{len(hits)} {what}: " + "; ".join(_obj_line(o) for o in shown) + more + after
+
+
 def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, dict[str, Any]]:
     """Answer ``question`` from the measurements: (text, found, details). See ``VOCABULARY``."""
     q = question.strip()
@@ -123,14 +133,12 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         )
         hits = [o for o in objs if o.person_sized and (want is None or o.posture == want)]
         ids = [o.id for o in hits]
-        if hits:
-            text = (
-                f"{len(hits)} person-sized object(s): "
-                + "; ".join(_obj_line(o) for o in hits)
-                + ". Geometry only: it has the size and posture of a person, identity is not verifiable."
-            )
-        else:
-            text = f"No person-sized object{' ' + want if want else ''} measured among {len(objs)} object(s) here."
+        text = _listing(
+            hits,
+            "person-sized object(s)",
+            ". Geometry only: it has the size and posture of a person, identity is not verifiable.",
+            f"No person-sized object{' ' + want if want else ''} measured among {len(objs)} object(s) here.",
+        )
         far = [o for o in beyond if o.person_sized and (want is None or o.posture == want)]
         if far:
             text += (
@@ -186,14 +194,12 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
 
         hits = [o for o in objs if (value(o) < limit if smaller else value(o) > limit)]
         rel = "smaller" if smaller else "larger"
-        if hits:
-            text = (
-                f"{len(hits)} object(s) with {dim} {rel} than {limit:.2f} m: "
-                + "; ".join(_obj_line(o) for o in hits)
-                + "."
-            )
-        else:
-            text = f"No object with {dim} {rel} than {limit:.2f} m among {len(objs)} object(s)."
+        text = _listing(
+            hits,
+            f"object(s) with {dim} {rel} than {limit:.2f} m",
+            ".",
+            f"No object with {dim} {rel} than {limit:.2f} m among {len(objs)} object(s).",
+        )
         return (
             text,
             bool(hits),
@@ -202,7 +208,8 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
 
     if topic == "clearance":
         if m.clearance_m is None:
-            return "Too little floor was seen to measure a clearance here. " + summary, None, {"topic": topic}
+            why = m.clearance_unknown or "too little floor was seen to measure a gap"
+            return f"Clearance unknown: {why}.", None, {"topic": topic, "clearance_m": None, "passable": None}
         asks_blocked = bool(re.search(r"block|obstruct", q, re.I))
         asks_gap = bool(re.search(r"gap|narrow|clearance", q, re.I)) and not re.search(
             r"pass|fit|through|enough", q, re.I
@@ -223,27 +230,18 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         else:
             hits = [o for o in objs if o.shape == "vertical cylinder-like"]
             kind = "vertical cylinder-like"
-        if hits:
-            text = (
-                f"{len(hits)} {kind} object(s): "
-                + "; ".join(_obj_line(o) for o in hits)
-                + ". Shape only: what the objects are (e.g. gas cylinder or pipe) is not verifiable from geometry."
-            )
-        else:
-            text = f"No {kind} object measured among {len(objs)} object(s)."
+        text = _listing(
+            hits,
+            f"{kind} object(s)",
+            ". Shape only: what the objects are (e.g. gas cylinder or pipe) is not verifiable from geometry.",
+            f"No {kind} object measured among {len(objs)} object(s).",
+        )
         return text, bool(hits), {"topic": topic, "shape": kind, "object_ids": [o.id for o in hits]}
 
     if topic == "objects":
-        if objs:
-            text = (
-                f"{len(objs)} object(s) on the floor: "
-                + "; ".join(_obj_line(o) for o in objs[:8])
-                + (f" (+{len(objs) - 8} more)." if len(objs) > 8 else ".")
-            )
-        else:
-            text = "No objects on the floor here (walls excluded)."
+        text = _listing(objs, "object(s) on the floor", ".", "No objects on the floor here (walls excluded).", most=8)
         if beyond:
-            text += f" {len(beyond)} more seen beyond walls or door openings (not counted)."
+            text += f" {len(beyond)} more seen beyond walls or door openings, or nearer another place (not counted)."
         return (
             text,
             bool(objs),
@@ -275,7 +273,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "1"
+    prompt_version = "2"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model

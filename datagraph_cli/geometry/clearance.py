@@ -1,10 +1,49 @@
-"""Clearance: the gap that the widest path across a node's observed floor offers a robot."""
+"""Clearance: the gap that the widest path across a node's observed floor offers a robot.
+
+A gap is measured only where the floor around the robot was seen (``observed_fraction``): unobserved
+floor is neither free nor blocked, and the widest path's ends along an area that is mostly unobserved
+(the blind circle of a roof-mounted sensor, sparse far rings on an open road) are cut by what was not
+seen, not by obstacles. There the clearance is unknown, not 0.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
 from datagraph_cli.geometry.grid import CELL, close, fill_holes, label, sq_distance
+
+VIEW_RADIUS = 3.0  # m around the node position: the robot's surroundings a gap is measured in
+MIN_OBSERVED = 0.5  # of that disc observed (or hidden behind what was), else the clearance is unknown
+# (the sample's rooms and corridors: >= 0.79; a car's lidar on a road: <= 0.06, its blind circle is
+# ~3.7 m wide; an Ouster in a yard: 0.13)
+RING_GAP = 0.6  # m: lidar ring gaps up to twice this are closed: floor seen between two rings
+
+
+def observed_fraction(
+    floor_seen: np.ndarray, obstacle: np.ndarray, origin: np.ndarray, position, radius: float = VIEW_RADIUS
+) -> float:
+    """Share of the disc of ``radius`` around ``position`` that was observed: floor or obstacle cells
+    (ring gaps up to 1.2 m closed) or cells hidden from the position behind an obstacle cell (the far side
+    of walls and objects is unseen, but what hides it was seen). Unobserved holes, even enclosed ones
+    such as a blind circle, do not count. ``origin``: the (x, y) of cell (0, 0)'s centre.
+
+    Measured along rays from the position (one per cell of arc at the rim, half-cell steps), each sample
+    weighted by its radius so that the share is one of area."""
+    seen = close(floor_seen | obstacle, RING_GAP)
+    n_a = int(np.ceil(2 * np.pi * radius / CELL))
+    n_r = int(np.ceil(radius / (CELL / 2)))
+    a = np.linspace(0.0, 2 * np.pi, n_a, endpoint=False)
+    r = (np.arange(n_r) + 0.5) * (radius / n_r)
+    ix = np.floor((position[0] + np.cos(a)[:, None] * r - origin[0]) / CELL + 0.5).astype(np.int64)
+    iy = np.floor((position[1] + np.sin(a)[:, None] * r - origin[1]) / CELL + 0.5).astype(np.int64)
+    H, W = seen.shape
+    inside = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+    ix, iy = np.clip(ix, 0, W - 1), np.clip(iy, 0, H - 1)
+    blocked = obstacle[iy, ix] & inside
+    hidden = np.zeros_like(blocked)
+    hidden[:, 1:] = np.logical_or.accumulate(blocked, axis=1)[:, :-1]  # beyond the first obstacle on the ray
+    covered = (seen[iy, ix] & inside) | hidden
+    return float((covered * r).sum() / (n_a * r.sum()))
 
 
 def clearance(
@@ -19,7 +58,7 @@ def clearance(
     1.5 r + 0.3 m of the 3rd / 97th percentile of the axis coordinate). The clearance is 2 r + one cell
     for the largest passing r (5 cm steps, capped at 4 m); the robot passes if it is >= its width.
     """
-    known = fill_holes(close(floor_seen | obstacle, 0.6))
+    known = fill_holes(close(floor_seen | obstacle, RING_GAP))
     if (known & ~obstacle).sum() < 50:
         return None, None, None
     lab0 = label(known)

@@ -16,6 +16,9 @@ The steps of ``measure``:
      through door openings) as ``in_node_area=False``: answers count only the node's own.
   5. Clearance: the widest path across the observed floor along its main axis (largest disc that
      travels from one end to the other without touching an obstacle point); passable if >= robot width.
+     Unknown (``clearance_unknown`` says why) where the floor plane is unreliable (more than 5 % of the
+     points lie over 10 cm below it), where less than half the area within 3 m of the node position
+     was observed (``geometry.clearance.observed_fraction``), or where too little floor was seen.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, Field
 
-from datagraph_cli.geometry.clearance import clearance
+from datagraph_cli.geometry.clearance import MIN_OBSERVED, VIEW_RADIUS, clearance, observed_fraction
 from datagraph_cli.geometry.cloud import finite_points, remove_outliers
 from datagraph_cli.geometry.floor import FLOOR_BAND, estimate_floor
 from datagraph_cli.geometry.grid import (
@@ -53,6 +56,9 @@ WALL_EXTEND = 0.4  # m: wall lines are prolonged this far past their ends (corne
 BOUNDARY = 0.3  # m: components with most cells this close to never-observed space are walls
 BOUNDARY_WIDTH = 0.35  # m: ... if they are this thin (what hides the space behind a box is the box)
 AREA_CUT = 0.55  # m: openings narrower than 2 x this (doors) separate the node's area from the next
+BELOW_FLOOR = 0.10  # m under the floor plane: a point this low says the plane is no floor ...
+MAX_BELOW_FLOOR = 0.05  # ... when more than this share of the points are there (the sample: none; a
+# sloping yard whose plane is a raised surface: 14 %): gaps measured from that plane mean nothing
 FLOOR_SEEN = 0.05  # m either side of the floor plane: a cell holding such a point is observed floor
 # (tighter than FLOOR_BAND: low clutter beside the floor is not floor the robot has seen)
 
@@ -86,6 +92,8 @@ class Measurements(BaseModel):
     clearance_m: float | None = None  # narrowest gap on the widest path across the area (see module doc)
     clearance_at: list[float] | None = None  # [x, y] of that bottleneck
     clearance_axis_deg: float | None = None  # direction the path crosses the area, degrees from +x
+    observed_near: float | None = None  # share of the area within 3 m of the position observed (None: no position)
+    clearance_unknown: str | None = None  # why clearance_m is None (the floor around the robot not seen ...)
     passable: bool | None = None
     robot_width_m: float = 0.6
     notes: list[str] = Field(default_factory=list)
@@ -123,13 +131,16 @@ def _node_area(known: np.ndarray, structure: np.ndarray, origin: np.ndarray, pos
     return disk_dilate(lab == lab[cy[k], cx[k]], (AREA_CUT + 0.1) / CELL) & region
 
 
-def _split_with_other_nodes(objects, area: np.ndarray, origin: np.ndarray, pos, other_nodes) -> None:
-    """Hand objects nearer another place of the same open space to that place (duplicate detections)."""
-    H, W = area.shape
+def _split_with_other_nodes(objects, area: np.ndarray | None, origin: np.ndarray, pos, other_nodes) -> None:
+    """Hand objects nearer another place of the same open space to that place (duplicate detections).
+
+    The places that compete are those standing in the node's own area; without an area (no room or
+    corridor cut out: outdoors, or the node's floor unseen) every nearby place does, a plain Voronoi
+    split, so that an object between two places is counted by exactly one."""
     rivals = []
     for nid, xyz in other_nodes.items():
         cx, cy = np.floor((np.asarray(xyz[:2], dtype=float) - origin) / CELL).astype(int)
-        if 0 <= cx < W and 0 <= cy < H and area[cy, cx]:
+        if area is None or (0 <= cx < area.shape[1] and 0 <= cy < area.shape[0] and area[cy, cx]):
             rivals.append((int(nid), np.asarray(xyz[:2], dtype=float)))
     if not rivals:
         return
@@ -162,7 +173,8 @@ def measure(
     ``other_nodes`` ({id: position}) are the datagraph's other places nearby. Snapshots overlap, so an
     object near the boundary of two places in the same open space (a corridor) is seen by both; it is
     counted only by the place it is nearest to (a Voronoi split), the other reports it as
-    ``nearer_node``. Places beyond walls (not in this node's area) do not compete.
+    ``nearer_node``. Places beyond walls (not in this node's area) do not compete; where no area is cut
+    out (outdoors, no walls or doors), every place in ``other_nodes`` does.
     """
     p = finite_points(points)
     pos = None if position is None else [float(v) for v in np.asarray(position, dtype=float).ravel()[:3]]
@@ -298,7 +310,7 @@ def measure(
             cx_, cy_ = np.floor((np.asarray(o.centre[:2]) - origin) / CELL).astype(int)
             y0, y1, x0, x1 = max(cy_ - 2, 0), cy_ + 3, max(cx_ - 2, 0), cx_ + 3
             o.in_node_area = bool(area[y0:y1, x0:x1].any())
-    if area is not None and other_nodes:
+    if pos is not None and other_nodes:
         _split_with_other_nodes(objects, area, origin, pos, other_nodes)
     m.objects = objects
     m.structure_cells_m2 = round(float(structure.sum()) * CELL * CELL, 2)
@@ -313,12 +325,28 @@ def measure(
     obstacle &= (counts >= 2) | (neighbour_count(obstacle) >= 1)
     m.floor_area_seen_m2 = round(float(filled.sum()) * CELL * CELL, 2)
     m.free_floor_area_m2 = round(float((filled & ~dilate(obstacle, 1)).sum()) * CELL * CELL, 2)
-    gap, where, axis_deg = clearance(floor_seen, obstacle, origin + CELL / 2, pos)
-    m.clearance_m, m.clearance_at, m.clearance_axis_deg = gap, where, axis_deg
-    if gap is not None:
-        m.passable = bool(gap >= robot_width)
+    if pos is not None:
+        m.observed_near = round(observed_fraction(floor_seen, obstacle, origin + CELL / 2, pos), 3)
+    below = float(np.mean(h < -BELOW_FLOOR))
+    if below > MAX_BELOW_FLOOR:
+        m.clearance_unknown = (
+            f"the floor estimate is unreliable ({100 * below:.0f}% of the points lie more than "
+            f"{100 * BELOW_FLOOR:.0f} cm below it)"
+        )
+    elif m.observed_near is not None and m.observed_near < MIN_OBSERVED:
+        m.clearance_unknown = (
+            "the floor around the robot is not seen well enough to measure a gap "
+            f"({100 * m.observed_near:.0f}% of the area within {VIEW_RADIUS:g} m observed)"
+        )
     else:
-        m.notes.append("too little floor seen to measure a clearance")
+        gap, where, axis_deg = clearance(floor_seen, obstacle, origin + CELL / 2, pos)
+        m.clearance_m, m.clearance_at, m.clearance_axis_deg = gap, where, axis_deg
+        if gap is not None:
+            m.passable = bool(gap >= robot_width)
+        else:
+            m.clearance_unknown = "too little floor was seen to measure a gap"
+    if m.clearance_unknown is not None:
+        m.notes.append(f"clearance unknown: {m.clearance_unknown}")
     if ceil_h is None:
         m.notes.append("no ceiling seen")
     return m
@@ -362,5 +390,7 @@ def summary_text(m: Measurements) -> str:
         parts.append(
             f"Narrowest gap on the way through: {m.clearance_m:.2f} m ({verdict} for a {m.robot_width_m:.2f} m robot)."
         )
+    elif m.clearance_unknown is not None:
+        parts.append(f"Clearance unknown: {m.clearance_unknown}.")
     text = " ".join(parts)
     return text if len(text) <= 800 else text[:797] + "..."

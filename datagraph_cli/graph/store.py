@@ -194,6 +194,18 @@ class Store:
                 "longer match: load the store again"
             )
 
+    def own_file(self, name: str) -> Path:
+        """``STORE/name`` for a file that datagraph keeps in the store (the answer cache and its
+        companions), refused when anything but a regular file stands there: a symlink (it would be
+        followed out of the store), a FIFO or a folder."""
+        path = self.root / name
+        if path.is_symlink() or (path.exists() and not path.is_file()):
+            raise StoreError(
+                f"{path} is not a regular file of the store (a link, a FIFO or a folder); refused: remove it, "
+                "or ask with --no-cache"
+            )
+        return path
+
     def node_path(self, node_id: int) -> Path:
         """The node's PLY path, refused when it resolves (e.g. through a symlink) outside the store."""
         rec = self.nodes[node_id]
