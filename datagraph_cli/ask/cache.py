@@ -413,6 +413,10 @@ class AnswerCache:
     def __len__(self) -> int:
         return self._run("SELECT count(*) FROM answers", (), "one")[0]
 
+    def payload_count(self) -> int:
+        """How many prepared payloads the cache holds (``clear`` removes them with the answers)."""
+        return self._run("SELECT count(*) FROM payloads", (), "one")[0]
+
     def stats(self) -> dict[str, Any]:
         """Entries, file size, entries per backend/model, oldest and newest creation times (unix s)."""
         n, oldest, newest = self._run("SELECT count(*), min(created), max(created) FROM answers", (), "one")
