@@ -182,6 +182,11 @@ def query_near(
     return _run(store, question, asking, plan.visits, stop_on_found), plan
 
 
+MAX_ROUTES = 20
+"""Most routes a path query compares: finding K routes on a dense graph grows fast with K, and each
+route asks every node along it."""
+
+
 def query_path(
     store: Store,
     question: str,
@@ -206,6 +211,8 @@ def query_path(
     else:
         if source is None or target is None:
             raise InputError("give the route as `path` (node ids, e.g. 3, 4, 9) or as `source` and `target`")
+        if routes > MAX_ROUTES:
+            raise InputError(f"`routes` is at most {MAX_ROUTES}, got {routes}", param="routes")
         if routes > 1:
             found = k_routes(g, source, target, routes)
             plan = PathPlan([list(r) for r in found], list(found.lengths_m), routes, found.exhausted)

@@ -303,6 +303,8 @@ class OpenAIBackend:
     ) -> None:
         if not model or not str(model).strip():
             raise InputError("the openai backend needs a `model` name (or DATAGRAPH_MODEL set)", param="model")
+        if not math.isfinite(timeout):  # nan slips through a comparison; inf overflows the deadline
+            raise InputError(f"`timeout` must be a finite number of seconds, got {timeout}", param="timeout")
         if timeout <= 0:
             raise InputError(f"`timeout` must be > 0 seconds, got {timeout}", param="timeout")
         if max_retries < 0:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 from kiss_icp.pybind import kiss_icp_pybind
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from datagraph_cli.geometry.cloud import remove_outliers
 from datagraph_cli.geometry.floor import FLOOR_BAND, estimate_floor
@@ -31,6 +31,8 @@ from datagraph_cli.io.ply import read_ply, write_ply
 
 class SegmentConfig(BaseModel):
     """How the trajectory is cut into places."""
+
+    model_config = ConfigDict(allow_inf_nan=False)  # inf and nan are never a distance or a count
 
     node_spacing: float = Field(
         default=3.0, gt=0, description="a new node when the robot is farther than this (m) from every node it can see"

@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import re
+import shlex
 import shutil
 import stat
 import threading
@@ -315,13 +316,17 @@ def load_store(path: str | os.PathLike) -> Store:
     """Load and validate a store folder. Raises StoreError with a one-line reason."""
     root = Path(path)
     if not root.exists():
-        raise StoreError(f"no store at {root}; build one with: datagraph build LOG -o {root}")
+        raise StoreError(f"no store at {root}; build one with: datagraph build LOG -o {shlex.quote(str(root))}")
     if not root.is_dir():
         raise StoreError(f"{root} is a file, not a store folder; build one with: datagraph build LOG -o STORE")
     gfile = root / GRAPH_FILE
     if not gfile.exists():
+        # A build writes into an empty folder, never into one holding other files.
+        into = (
+            shlex.quote(str(root)) if not any(root.iterdir()) else "NEW.datagraph (a new folder: this one holds files)"
+        )
         raise StoreError(
-            f"{root} is not a datagraph store: {GRAPH_FILE} is missing; build one with: datagraph build LOG -o {root}"
+            f"{root} is not a datagraph store: {GRAPH_FILE} is missing; build one with: datagraph build LOG -o {into}"
         )
     _regular_file_inside(root, gfile, GRAPH_FILE)
     size = gfile.stat().st_size

@@ -154,6 +154,13 @@ def open_log(path: str | Path) -> LogReader:
         mcaps = sorted(path.glob("*.mcap"))
         if len(mcaps) == 1:  # a ROS 2 recording that died before writing metadata.yaml
             return LogReader(mcaps[0], McapLog(mcaps[0]))
+        logs = sorted(p.name for p in path.iterdir() if p.suffix in (".mcap", ".bag") and p.is_file())
+        if len(logs) > 1:  # which one is meant is not for datagraph to guess
+            shown = ", ".join(logs[:10]) + (f" and {len(logs) - 10} more" if len(logs) > 10 else "")
+            raise LogError(
+                f"{path} is not a ROS 2 bag folder (no metadata.yaml) and holds {len(logs)} logs: "
+                f"{shown}; give one of them"
+            )
         raise bad_log(path, "not a ROS 2 bag folder (no metadata.yaml)")
     if path.name == "metadata.yaml":
         return open_log(path.parent)
