@@ -304,13 +304,17 @@ def write_ros1_bag(path: str | Path, topic: str, scans: Iterable[Any], **opts: A
 def write_ros2_bag(
     folder: str | Path, topic: str, scans: Iterable[Any], *, storage: str = "sqlite3", **opts: Any
 ) -> Path:
-    """A ROS 2 bag folder (metadata.yaml + sqlite3 or mcap storage) by rosbags.rosbag2.Writer."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
+    """A ROS 2 bag folder (metadata.yaml + sqlite3 or mcap storage) by rosbags.rosbag2.Writer
+    (``compression="message"``: each message zstd-compressed, as metadata.yaml then says)."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
     ts = _typestore(False)
     folder = Path(folder)
     plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
-    with Writer(folder, version=9, storage_plugin=plugin) as w:
+    writer = Writer(folder, version=9, storage_plugin=plugin)
+    if opts.get("compression") == "message":
+        writer.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+    with writer as w:
         conns: dict[str, Any] = {}
         for log_time, name, item in _plan(topic, scans, opts):
             msgtype = "std_msgs/msg/String" if isinstance(item, str) else POINTCLOUD2

@@ -73,20 +73,52 @@ def test_routes_are_grouped_by_route_in_step_order_and_start_at_the_first(tmp_pa
     assert answers.status == {1: "not_found", 2: "not_found", 5: "not_found", 6: "not_found", 9: "found"}
 
 
-def test_route_summaries_blank_lines_and_other_records_are_skipped(tmp_path):
+def test_route_summaries_and_blank_lines_are_skipped(tmp_path):
     path = write(
         tmp_path,
         {"route_summary": {"route": 0, "nodes": [0, 1], "verdict": "not found"}},
         near_row(0, 0, False),
-        ["a", "list"],
-        {"something": "else"},
         raw="\n   \n",
     )
     assert read_answers(path) == Answers({0: "not_found"}, 0, [])
 
 
-def test_an_empty_file_has_no_answers(tmp_path):
-    assert read_answers(write(tmp_path)) == Answers({}, None, [])
+@pytest.mark.parametrize("line", ["7", '["a", "list"]', '{"something": "else"}', '"node"', "null"])
+def test_a_line_that_is_not_an_answer_is_refused(tmp_path, line):
+    # A file of bare numbers (or any JSON that is not a node row or a route summary) is not answers.
+    path = write(tmp_path, near_row(0, 0, True), raw=line + "\n")
+    with pytest.raises(InputError) as err:
+        read_answers(path)
+    assert str(err.value) == (
+        f"{path} line 2 is not a query answer (a JSON object with a node); give the JSON-lines answers of "
+        "query-near/query-path"
+    )
+
+
+def test_a_file_without_answers_is_refused(tmp_path):
+    for path in (write(tmp_path), write(tmp_path, {"route_summary": {"route": 0}}, raw="\n")):
+        with pytest.raises(InputError) as err:
+            read_answers(path)
+        assert str(err.value) == (
+            f"{path} holds no answers; give the JSON-lines answers of query-near/query-path (--json)"
+        )
+
+
+def test_answers_of_another_store_are_refused(tmp_path):
+    ours, theirs = "a" * 32, "b" * 32
+    rows = [{**near_row(0, 0, True), "store_id": ours}, {**near_row(1, 1, False), "store_id": theirs}]
+    path = write(tmp_path, *rows)
+    with pytest.raises(InputError) as err:
+        read_answers(path, store_id=ours)
+    assert err.value.param == "answers"
+    assert str(err.value) == (
+        f"{path} line 2 is an answer about store {theirs}, not this store ({ours}): draw it on the store it "
+        "was asked of"
+    )
+    # The store's own answers, and lines without an id (asked of a store built before ids), are drawn.
+    same = write(tmp_path, rows[0], near_row(1, 1, False))
+    assert read_answers(same, store_id=ours) == Answers({0: "found", 1: "not_found"}, 0, [])
+    assert read_answers(path).status == {0: "found", 1: "not_found"}  # no store given: not checked
 
 
 def test_a_line_that_is_not_json_names_the_file_and_line(tmp_path):

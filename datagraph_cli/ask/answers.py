@@ -9,8 +9,11 @@ Rules:
   found > error > not_found > unknown, so a node found on one route is drawn found;
 * the start is the node at hop 0 of a near query, else the first node of the first route;
 * routes are the path rows (those with ``step``) grouped by ``route`` (missing: 0), in step order;
-* other lines (``route_summary``) and blank lines are skipped; a line that is not JSON, or a node row
-  whose ids are not integers, is an ``InputError``.
+* route summaries (``route_summary``) and blank lines are skipped; any other line (not JSON, not an
+  object, an object that is neither a node row nor a route summary, a node row whose ids are not
+  integers) is an ``InputError`` naming the file and line, and so is a file without a node row;
+* a line's ``store_id`` (the store it was asked of) must be the given store's: answers of another
+  store are refused (lines without one, from stores built before ids were recorded, are taken).
 """
 
 from __future__ import annotations
@@ -33,8 +36,9 @@ class Answers(NamedTuple):
     routes: list[list[int]]
 
 
-def read_answers(path: str | Path) -> Answers:
-    """Read the ``--json`` output of query-near / query-path (see the module's rules)."""
+def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
+    """Read the ``--json`` output of query-near / query-path (see the module's rules); ``store_id``: the
+    store the answers are drawn on (None: not checked)."""
     status: dict[int, str] = {}
     start = None
     steps: dict[int, list[tuple[int, int]]] = {}
@@ -54,8 +58,20 @@ def read_answers(path: str | Path) -> Answers:
             raise InputError(
                 f"{path} line {i} is not JSON; give the JSON-lines answers of query-near/query-path"
             ) from None
-        if not isinstance(row, dict) or "node" not in row:
-            continue  # route summaries and other records
+        if not isinstance(row, dict) or ("node" not in row and "route_summary" not in row):
+            raise InputError(
+                f"{path} line {i} is not a query answer (a JSON object with a node); give the JSON-lines "
+                "answers of query-near/query-path"
+            )
+        theirs = row.get("store_id")
+        if store_id is not None and theirs is not None and theirs != store_id:
+            raise InputError(
+                f"{path} line {i} is an answer about store {theirs}, not this store ({store_id}): draw it on "
+                "the store it was asked of",
+                param="answers",
+            )
+        if "node" not in row:
+            continue  # a route summary
         try:
             node = int(row["node"])
             step = int(row["step"]) if "step" in row else None
@@ -73,6 +89,8 @@ def read_answers(path: str | Path) -> Answers:
                 start = node
         else:
             steps.setdefault(route, []).append((step, node))
+    if not status:
+        raise InputError(f"{path} holds no answers; give the JSON-lines answers of query-near/query-path (--json)")
     routes = [[n for _, n in sorted(v)] for _, v in sorted(steps.items())]
     if routes and start is None:
         start = routes[0][0]

@@ -156,6 +156,19 @@ def build_datagraph(
             if not config.overlap:  # inline: the stage times were counted as waits too
                 timings["wait"] -= scans.busy + places.busy
             if not poses:
+                if not read and (reader.skipped_chunks or reader.truncated):
+                    damage = (
+                        f"{len(reader.skipped_chunks)} unreadable chunk(s) skipped (first: {reader.skipped_chunks[0]})"
+                        if reader.skipped_chunks
+                        else reader.truncation
+                    )
+                    raise LogError(f"no scan of {topic} in {log} could be read: {damage}; the log is damaged")
+                if not read and reader.stats.failures:
+                    first = reader.stats.failures[0]
+                    raise LogError(
+                        f"no scan of {topic} in {log} could be decoded: {len(reader.stats.failures)} message(s) "
+                        f"failed (first: message {first.index}: {first.reason})"
+                    )
                 raise LogError(
                     f"no scan of {topic} in {log} could be registered ({read} read, "
                     f"{odom.stats.skipped_too_few_points} with too few points); is this the lidar topic?"
@@ -170,6 +183,12 @@ def build_datagraph(
             truncated = reader.truncated
             if truncated:
                 warn(f"{reader.truncation}: built from the {read} complete scans before the cut")
+            if rstats["skipped_chunks"]:
+                warn(
+                    f"{rstats['skipped_chunks']} unreadable chunk(s) of {log.name} were skipped with the scans in "
+                    f"them ({'; '.join(rstats['skipped_chunk_examples'])}"
+                    f"{'; ...' if rstats['skipped_chunks'] > len(rstats['skipped_chunk_examples']) else ''})"
+                )
             if rstats["decode_failures"]:
                 first = reader.stats.failures[0]
                 warn(
@@ -233,6 +252,8 @@ def _reader_stats(reader: LogReader) -> dict[str, Any]:
         "decode_failures": len(st.failures),
         "decode_failure_examples": [{"index": f.index, "reason": f.reason} for f in st.failures[:5]],
         "empty_scans": len(st.empty),
+        "skipped_chunks": len(reader.skipped_chunks),
+        "skipped_chunk_examples": reader.skipped_chunks[:5],
     }
 
 

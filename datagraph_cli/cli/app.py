@@ -7,25 +7,41 @@ the library's DatagraphError through and ``main`` prints it in the CLI's option 
 
 # No `from __future__ import annotations` here: typer reads the options from real annotation objects.
 
+import contextlib
+import errno
 import os
+import shlex
+import signal
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any, Literal, cast
 
 import typer
 
-from datagraph_cli.cli.options import AskOptions, QuestionArg, StoreArg, ask_options, validation_message
+from datagraph_cli.cli.options import (
+    AskOptions,
+    Command,
+    Group,
+    QuestionArg,
+    StoreArg,
+    ask_options,
+    file_in_the_way,
+    validation_message,
+)
 from datagraph_cli.cli.output import (
     AnswerPrinter,
     ProgressBar,
+    data,
     emit_json,
     error,
     note,
-    out,
+    printable,
     table,
+    tsv,
     warning,
 )
-from datagraph_cli.errors import DatagraphError, InputError, LMMError
+from datagraph_cli.errors import DatagraphError, InputError, LMMError, StoreError
 
 app = typer.Typer(
     name="datagraph",
@@ -36,15 +52,72 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    cls=Group,
 )
 cache_app = typer.Typer(
     help="Manage the answer cache of a store.\n\nExample: [bold]datagraph cache clear building.datagraph[/bold]",
     no_args_is_help=True,
     rich_markup_mode="rich",
+    cls=Group,
 )
 app.add_typer(cache_app, name="cache")
 
+
+def _version(value: bool) -> None:
+    if value:
+        from datagraph_cli import __version__
+
+        data(f"datagraph {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="print the version and exit")
+    ] = False,
+) -> None:
+    pass
+
+
 LogArg = Annotated[Path, typer.Argument(help="ROS 2 .mcap, ROS 1 .mcap, ROS 1 .bag, or ROS 2 bag folder")]
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C is: the work in progress is cleaned up on the way out (exit 143)."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """While inside: SIGTERM raises Terminated in the main thread, so cleanup runs as for Ctrl-C."""
+
+    def raise_terminated(signum: int, frame: Any) -> None:
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupted_code(exc: KeyboardInterrupt) -> int:
+    """The shell's exit code for the signal: 143 for SIGTERM, 130 for Ctrl-C (SIGINT)."""
+    return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
+
+
+def _write_error(exc: OSError, target: object, flag: str) -> InputError:
+    """An OSError while writing ``target`` (a full disk, a read-only or unwritable folder, a file in the
+    way) as one line naming the target, the reason and the option to change."""
+    if exc.errno == errno.ENOSPC:
+        return InputError(f"cannot write {target}: no space left on the device; free space or choose another {flag}")
+    blocker = file_in_the_way(Path(str(target)))
+    if isinstance(exc, (FileExistsError, NotADirectoryError)) and blocker is not None:
+        reason = f"{blocker} is a file, not a folder"
+    else:
+        named = exc.filename and str(exc.filename) != str(target)
+        reason = f"{exc.filename}: {exc.strerror or exc}" if named else str(exc.strerror or exc)
+    return InputError(f"cannot write {target}: {reason}; choose another {flag}")
 
 
 def _parse_floats(text: str, name: str, n: tuple[int, ...]) -> list[float]:
@@ -60,7 +133,7 @@ def _parse_floats(text: str, name: str, n: tuple[int, ...]) -> list[float]:
 # ---------------------------------------------------------------------------------------------
 # build / topics / info / simulate
 # ---------------------------------------------------------------------------------------------
-@app.command()
+@app.command(cls=Command)
 def build(
     log: LogArg,
     output: Annotated[
@@ -108,19 +181,23 @@ def build(
         raise InputError(f"bad build option: {validation_message(exc)}") from None
     progress = None if quiet else ProgressBar()
     try:
-        result = build_datagraph(
-            log,
-            output,
-            config,
-            force=force,
-            on_progress=progress.update if progress else None,
-            on_warning=warning,
-        )
-    except KeyboardInterrupt:
+        with _sigterm_as_interrupt():
+            result = build_datagraph(
+                log,
+                output,
+                config,
+                force=force,
+                on_progress=progress.update if progress else None,
+                on_warning=warning,
+            )
+    except KeyboardInterrupt as exc:
         if progress:
             progress.close()  # before the note: the bar's last line is drawn on stop
         note("interrupted: the partial store was removed, nothing written")
-        raise typer.Exit(130) from None
+        raise typer.Exit(_interrupted_code(exc)) from None
+    except OSError as exc:
+        # The log is read through LogError; an OSError left is the store's folder that cannot be written.
+        raise _write_error(exc, output or "the store", "-o") from None
     finally:
         if progress:
             progress.close()
@@ -137,15 +214,14 @@ def build(
     if as_json:
         emit_json(summary)
     else:
-        out.print(
+        data(
             f"built {result.store}: {result.nodes} nodes, {result.edges} edges from "
             f"{result.scans_registered}/{result.scans_read} scans, path {result.path_length_m:.1f} m "
-            f"in {result.timings['total']:.1f} s",
-            markup=False,
+            f"in {result.timings['total']:.1f} s"
         )
 
 
-@app.command()
+@app.command(cls=Command)
 def topics(
     log: LogArg,
     as_json: Annotated[bool, typer.Option("--json", help="one JSON object per topic")] = False,
@@ -168,7 +244,7 @@ def topics(
     table("topic", "type", "count", "encoding", rows=rows, title=str(log))
 
 
-@app.command()
+@app.command(cls=Command)
 def info(
     store: StoreArg,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
@@ -209,7 +285,7 @@ def info(
     table("field", "value", rows=[list(r) for r in rows], title=str(store), show_header=False)
 
 
-@app.command()
+@app.command(cls=Command)
 def simulate(
     output: Annotated[Path, typer.Argument(help="the .mcap log to write (ground truth and scene JSON beside it)")],
     rooms: Annotated[int, typer.Option(help="rooms off the corridor (at least 6)")] = 8,
@@ -226,7 +302,7 @@ def simulate(
 ) -> None:
     """Write a simulated building scan (ROS 2 MCAP, 16-beam lidar) for demos and benchmarks.
 
-    Example: [bold]datagraph simulate big.mcap --rooms 100 --laps 2[/bold]
+    Example: [bold]datagraph simulate sim.mcap --rooms 6 --max-scans 50[/bold]
     """
     from datagraph_cli.sim.simulate import simulate_log
 
@@ -248,6 +324,28 @@ def simulate(
 # ---------------------------------------------------------------------------------------------
 # query-near / query-path
 # ---------------------------------------------------------------------------------------------
+def _load_asked_store(command: str, store: Path, question: str) -> Any:
+    """The store a query asks; a question that names the store while the store argument does not
+    exist is the two arguments swapped, and said so."""
+    from datagraph_cli.graph.store import GRAPH_FILE, load_store
+
+    if not store.exists() and (Path(question) / GRAPH_FILE).is_file():
+        raise InputError(
+            f"no store at {store}, but the question {question} is a store: the arguments are swapped; "
+            f"the store comes first: datagraph {command} {shlex.quote(question)} {shlex.quote(str(store))} ..."
+        )
+    return load_store(store)
+
+
+def _node_spacing(store: Any) -> float | None:
+    """The --node-spacing the store was built with (its provenance), or None when it does not say."""
+    seg = store.meta.get("segmentation")
+    spacing = seg.get("node_spacing") if isinstance(seg, dict) else None
+    if isinstance(spacing, (int, float)) and not isinstance(spacing, bool) and 0 < spacing < float("inf"):
+        return float(spacing)
+    return None
+
+
 def _print_answers(run: Any, printer: AnswerPrinter, what: str) -> int:
     """Drain a QueryRun through the printer, then the run's summary on stderr; the exit code.
 
@@ -278,7 +376,7 @@ def _print_answers(run: Any, printer: AnswerPrinter, what: str) -> int:
     return code
 
 
-@app.command("query-near")
+@app.command("query-near", cls=Command)
 @ask_options
 def query_near_cmd(
     store: StoreArg,
@@ -301,9 +399,9 @@ def query_near_cmd(
     Example: [bold]datagraph query-near building.datagraph "is there a person lying on the floor?" --node 0 --stop-on-found --json[/bold]
     """  # noqa: E501 - the example is one command line
     from datagraph_cli.ask.queries import query_near
-    from datagraph_cli.graph.store import load_store
+    from datagraph_cli.graph.traverse import nearest_node
 
-    st = load_store(store)
+    st = _load_asked_store("query-near", store, question)
     xyz = _parse_floats(near, "--near", (2, 3)) if near is not None else None
     with ask.asking(st) as asking:
         run, plan = query_near(
@@ -318,8 +416,25 @@ def query_near_cmd(
             radius=radius,
             stop_on_found=ask.stop_on_found,
         )
-        printer = AnswerPrinter(ask.as_json, f"{question}  (from node {plan.start})", path_mode=False)
-        code = _print_answers(run, printer, "query-near")
+        start: dict[str, Any] = {"node": plan.start}
+        what = f"query-near from node {plan.start}"
+        if xyz is not None:
+            start["distance_m"] = round(nearest_node(st.graph, xyz)[1], 3)
+            what += f" ({start['distance_m']:.1f} m from --near {near})"
+            spacing = _node_spacing(st)
+            if spacing is not None and start["distance_m"] > 2 * spacing:
+                warning(
+                    f"the nearest node to --near {near} is node {plan.start}, {start['distance_m']:.1f} m away "
+                    f"(nodes are about {spacing:g} m apart): the point is outside the mapped area; check its "
+                    "coordinates (odometry frame, m; `datagraph info` gives the node extent)"
+                )
+        printer = AnswerPrinter(
+            ask.as_json,
+            f"{question}  (from node {plan.start})",
+            path_mode=False,
+            extra={"store_id": st.store_id, "start": start},
+        )
+        code = _print_answers(run, printer, what)
         # After the run: the plan's counts wait for the graph search, which the first call does not.
         if plan.unreachable:
             note(f"note: {plan.unreachable} node(s) are not connected to node {plan.start} and are not asked")
@@ -327,7 +442,7 @@ def query_near_cmd(
         raise typer.Exit(code)
 
 
-@app.command("query-path")
+@app.command("query-path", cls=Command)
 @ask_options
 def query_path_cmd(
     store: StoreArg,
@@ -341,19 +456,22 @@ def query_path_cmd(
     ] = None,
     target: Annotated[int | None, typer.Option("--to", help="route end node")] = None,
     routes: Annotated[
-        int, typer.Option("--routes", help="answer along the K shortest distinct routes, with a verdict per route")
-    ] = 1,
+        int | None,
+        typer.Option(
+            "--routes",
+            help="answer along the K shortest distinct routes (K <= 20), then one route_summary (verdict) per route",
+        ),
+    ] = None,
     *,
     ask: AskOptions,
 ) -> None:
     """Algorithm 2: ask QUESTION of every node along a route, in order; compare K routes with --routes.
 
-    Example: [bold]datagraph query-path building.datagraph "is the way blocked?" --from 0 --to 12 --routes 2[/bold]
+    Example: [bold]datagraph query-path building.datagraph "is the way blocked?" --from 0 --to 7 --routes 2[/bold]
     """
     from datagraph_cli.ask.queries import query_path, route_verdicts
-    from datagraph_cli.graph.store import load_store
 
-    st = load_store(store)
+    st = _load_asked_store("query-path", store, question)
     ids = None
     if path is not None:
         try:
@@ -362,17 +480,37 @@ def query_path_cmd(
             raise InputError(f"--path {path!r} is not a comma-separated list of node ids, e.g. --path 3,4,9") from None
     with ask.asking(st) as asking:
         run, plan = query_path(
-            st, question, asking, path=ids, source=source, target=target, routes=routes, stop_on_found=ask.stop_on_found
+            st,
+            question,
+            asking,
+            path=ids,
+            source=source,
+            target=target,
+            routes=1 if routes is None else routes,
+            stop_on_found=ask.stop_on_found,
         )
         if plan.exhausted:
             note(f"note: only {len(plan.routes)} distinct route(s) exist, fewer than the {plan.requested} asked for")
-        printer = AnswerPrinter(ask.as_json, question, path_mode=True)
+        printer = AnswerPrinter(ask.as_json, question, path_mode=True, extra={"store_id": st.store_id})
         code = _print_answers(run, printer, "query-path")
-    verdicts = route_verdicts(plan, printer.rows)
+    # One route_summary per route exactly when --routes is given (whatever K, also after --stop-on-found
+    # or a failure: routes not asked to the end are "unknown"), as JSON lines, TSV lines or a table.
+    verdicts = route_verdicts(plan, printer.rows) if routes is not None else []
     if ask.as_json:
         for v in verdicts:
-            emit_json({"route_summary": v})
-    elif len(verdicts) > 1 or sys.stdout.isatty():
+            emit_json({"route_summary": v, "store_id": st.store_id})
+    elif verdicts and not sys.stdout.isatty():
+        for v in verdicts:
+            tsv(
+                "route_summary",
+                v["route"],
+                f"{v['length_m']:.1f}",
+                ",".join(map(str, v["nodes"])),
+                v["asked"],
+                ",".join(map(str, v["found_at"])) or "-",
+                v["verdict"],
+            )
+    elif verdicts:
         rows = [
             [
                 str(v["route"]),
@@ -392,7 +530,7 @@ def query_path_cmd(
 # ---------------------------------------------------------------------------------------------
 # prepare / cache / render
 # ---------------------------------------------------------------------------------------------
-@app.command()
+@app.command(cls=Command)
 def prepare(
     store: StoreArg,
     image_size: Annotated[
@@ -409,8 +547,8 @@ def prepare(
 
     Question- and model-independent; nodes already prepared are skipped; nothing is sent anywhere.
 
-    Example: [bold]datagraph build mission.mcap && datagraph prepare mission.datagraph[/bold]
-    """
+    Example: [bold]datagraph build sample_logs/building.mcap -o building.datagraph && datagraph prepare building.datagraph[/bold]
+    """  # noqa: E501 - the example is one command line
     from datagraph_cli.ask.prepare import prepare_store
     from datagraph_cli.graph.store import load_store
 
@@ -446,9 +584,9 @@ def prepare(
         raise typer.Exit(1)
 
 
-@cache_app.command("clear")
+@cache_app.command("clear", cls=Command)
 def cache_clear(store: StoreArg) -> None:
-    """Remove every cached answer of a store.
+    """Remove every cached answer and prepared payload of a store (and say how many of each).
 
     Example: [bold]datagraph cache clear building.datagraph[/bold]
     """
@@ -458,11 +596,15 @@ def cache_clear(store: StoreArg) -> None:
     cache = open_cache(load_store(store))
     assert cache is not None  # open_cache returns None only when the cache is disabled
     with cache:
+        try:
+            payloads = cache.payload_count()
+        except StoreError:
+            payloads = 0  # not a datagraph cache: clear moves it aside, nothing of ours was in it
         removed = cache.clear()
-    note(f"removed {removed} cached answer(s)")
+    note(f"removed {removed} cached answer(s) and {payloads} prepared payload(s)")
 
 
-@app.command()
+@app.command(cls=Command)
 def render(
     store: StoreArg,
     output: Annotated[Path, typer.Option("-o", "--output", help="PNG file to write")],
@@ -477,7 +619,8 @@ def render(
         int | None, typer.Option("--node", help="render this node's views exactly as the LMM receives them")
     ] = None,
     size: Annotated[
-        int | None, typer.Option("--size", help="pixels: long side of the map (1600) or each node view (512)")
+        int | None,
+        typer.Option("--size", help="pixels: long side of the map (1600; 256..8192) or each node view (512; 16..4096)"),
     ] = None,
 ) -> None:
     """Draw the datagraph as a top-down map (points, trajectory, nodes, edges, answers), or one node's views.
@@ -488,6 +631,13 @@ def render(
     from datagraph_cli.graph.store import load_store
     from datagraph_cli.render.map import render_node_sheet, render_store_map
 
+    if output.suffix.lower() != ".png":
+        raise InputError(f"-o {output}: the picture is written as PNG; name it something.png")
+    if output.is_dir():
+        raise InputError(f"-o {output} is a folder; give the PNG file to write, e.g. -o {output / 'map.png'}")
+    lo, hi, what = (16, 4096, "a node view") if node is not None else (256, 8192, "the map")
+    if size is not None and not lo <= size <= hi:
+        raise InputError(f"--size must be {lo}..{hi} px for {what}, got {size}")
     st = load_store(store)
     if node is not None:
         if answers is not None:
@@ -495,11 +645,15 @@ def render(
         st.check_node(node)
         img = render_node_sheet(st, node, size=size or 512)
     else:
-        img, _ = render_store_map(st, answers=read_answers(answers) if answers else None, size=size or 1600)
-    if output.suffix.lower() != ".png":
-        raise InputError(f"-o {output}: the picture is written as PNG; name it something.png")
-    output.parent.mkdir(parents=True, exist_ok=True)
-    img.save(output)
+        drawn = read_answers(answers, store_id=st.store_id) if answers else None
+        img, _ = render_store_map(st, answers=drawn, size=size or 1600)
+    try:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        img.save(output)
+    except OSError as exc:
+        if output.is_file():
+            output.unlink()  # no half-written picture left behind
+        raise _write_error(exc, output, "-o") from None
     note(f"wrote {output} ({img.width}x{img.height})")
 
 
@@ -515,7 +669,11 @@ def main() -> None:
     except Exception as exc:
         if os.environ.get("DATAGRAPH_DEBUG"):
             raise
-        note(f"internal error: {type(exc).__name__}: {exc} (set DATAGRAPH_DEBUG=1 for the traceback)")
+        line = f"internal error: {type(exc).__name__}: {exc} (set DATAGRAPH_DEBUG=1 for the traceback)"
+        try:
+            note(line)
+        except Exception:  # the fallback of the fallback: plain text, whatever the message holds
+            sys.stderr.write(printable(line).encode("ascii", "backslashreplace").decode("ascii") + "\n")
         sys.exit(1)
 
 

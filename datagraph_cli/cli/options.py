@@ -4,6 +4,8 @@ parameter (how a library error is told in the CLI's words).
 ``AskOptions`` holds the options query-near and query-path share (output, backend, cache, views);
 ``ask_options`` gives a command all of them after its own and calls it with one ``ask`` argument.
 ``FLAGS`` maps a library parameter (``max_nodes``, ``OdometryConfig.voxel_size``) to its option.
+``Command`` and ``Group`` are the typer classes of every command: a flag shows no value placeholder
+in ``--help`` (``--json``, not ``--json <bool>``: it takes none).
 """
 
 import contextlib
@@ -16,6 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, TypeVar, get_type_hints
 
 import typer
+import typer.core
 
 from datagraph_cli.errors import DatagraphError, InputError
 
@@ -71,6 +74,28 @@ FLAGS = {
     "max_scans": "--max-scans",
 }
 """Library parameter -> the option that sets it."""
+
+
+def _bare_flags(params: list[Any]) -> list[Any]:
+    for p in params:
+        if getattr(p, "is_flag", False) and p.metavar is None:
+            p.metavar = ""  # typer shows a flag's type (<bool>) as if it took a value
+    return params
+
+
+class Command(typer.core.TyperCommand):
+    """A command whose flags show no value placeholder in ``--help``."""
+
+    def get_params(self, ctx: Any) -> list[Any]:
+        return _bare_flags(super().get_params(ctx))
+
+
+class Group(typer.core.TyperGroup):
+    """A command group whose flags (``--version``, ``--help``) show no value placeholder in ``--help``."""
+
+    def get_params(self, ctx: Any) -> list[Any]:
+        return _bare_flags(super().get_params(ctx))
+
 
 _NAMED = re.compile(r"`(\w+)`")
 
@@ -165,6 +190,8 @@ class AskOptions:
             raise InputError(
                 f"`payload_workers` must be 0 or more, got {self.payload_workers}", param="payload_workers"
             )
+        if self.save_views is not None:
+            _views_folder(self.save_views)
         settings = resolve_backend_settings(self.lmm, self.lmm_url, self.model)
         opts: dict[str, Any] = {}
         if settings.name == "openai":
@@ -189,6 +216,27 @@ class AskOptions:
             )
             stack.callback(asking.close)
             yield asking
+
+
+def file_in_the_way(path: Path) -> Path | None:
+    """The file that stops ``path`` from being a folder: ``path`` itself or one of its parents."""
+    return next((p for p in [path, *path.parents] if p.exists() and not p.is_dir()), None)
+
+
+def _views_folder(path: Path) -> None:
+    """Make the ``save_views`` folder before anything is asked: a file in the way, or a folder that
+    cannot be made, is said at once rather than after the first answer."""
+    blocker = file_in_the_way(path)
+    if blocker is not None:
+        raise InputError(
+            f"`save_views` {path}: {blocker} is a file, not a folder; give a new or existing folder", param="save_views"
+        )
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(
+            f"cannot make the `save_views` folder {path}: {exc.strerror or exc}", param="save_views"
+        ) from None
 
 
 _Command = TypeVar("_Command", bound=Callable[..., Any])

@@ -4,9 +4,18 @@ Data goes to stdout: a table when stdout is a terminal, else tab-separated or JS
 one per answer as soon as it is in. Progress, notes, warnings and errors go to stderr. An error is one
 line ``error: <message>`` (never wrapped, whatever the width: scripts grep for it) with the library's
 parameter names replaced by the options that set them (``options.in_cli_words``).
+
+Text that did not come from the program (paths, topics, answers, server replies, graph.json fields) is
+never parsed as rich markup, and reaches a terminal or a TSV field only through ``printable``: control
+characters (ESC, BEL, C1, DEL), bidirectional overrides and zero-width characters are shown as ``\\x1b``
+/ ``\\u202e`` escapes, and tabs, carriage returns and line breaks become spaces, so untrusted text can
+neither drive the terminal nor break a line or a column. ``--json`` keeps the exact text, JSON-escaped.
+
+When stdout is not a terminal it carries data lines only (TSV or JSON); tables are drawn on terminals.
 """
 
 import json
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -23,6 +32,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 from rich.table import Table
+from rich.text import Text
 
 from datagraph_cli.cli.options import in_cli_words
 from datagraph_cli.errors import DatagraphError
@@ -32,9 +42,32 @@ err = Console(stderr=True, highlight=False, soft_wrap=True, emoji=False)
 out = Console(highlight=False, soft_wrap=True, emoji=False)
 
 
+# C0 and C1 controls, DEL, zero-width and bidirectional formatting characters: what can move the
+# cursor, retitle the window, open a hyperlink or reorder what a reader sees.
+_UNSAFE = re.compile(r"[\x00-\x1f\x7f-\x9f\u200b-\u200f\u2028-\u202e\u2060-\u206f\ufeff]")
+_SPACES = {"\t": " ", "\n": " ", "\r": " "}
+
+
+def _shown(m: re.Match[str]) -> str:
+    c = m.group(0)
+    if c in _SPACES:
+        return _SPACES[c]
+    return f"\\x{ord(c):02x}" if ord(c) < 0x100 else f"\\u{ord(c):04x}"
+
+
+def printable(text: object) -> str:
+    """``text`` made safe for one terminal line or one TSV field (see the module's rules)."""
+    return _UNSAFE.sub(_shown, str(text))
+
+
+def cell(text: object, style: str = "") -> Text:
+    """A table cell (or title) of untrusted text: printable, never read as markup."""
+    return Text(printable(text), style=style)
+
+
 def error(exc: DatagraphError, suffix: str = "") -> None:
     """The one-line ``error: ...`` of a library error, in the CLI's option names."""
-    err.print(f"[red]error:[/red] {escape(in_cli_words(exc) + suffix)}")
+    err.print(f"[red]error:[/red] {escape(printable(in_cli_words(exc) + suffix))}")
 
 
 def fail(exc: DatagraphError) -> typer.Exit:
@@ -44,12 +77,24 @@ def fail(exc: DatagraphError) -> typer.Exit:
 
 
 def warning(message: str) -> None:
-    err.print(f"[yellow]warning:[/yellow] {escape(message)}")
+    err.print(f"[yellow]warning:[/yellow] {escape(printable(message))}")
 
 
 def note(message: str) -> None:
     """A plain line on stderr (progress notes, summaries)."""
-    err.print(escape(message))
+    err.print(printable(message), markup=False)
+
+
+def data(line: str) -> None:
+    """One line of data on stdout (a summary of a command), printable, flushed."""
+    sys.stdout.write(printable(line) + "\n")
+    sys.stdout.flush()
+
+
+def tsv(*fields: object) -> None:
+    """One tab-separated line on stdout, each field printable (no tab or line break inside), flushed."""
+    sys.stdout.write("\t".join(printable(f) for f in fields) + "\n")
+    sys.stdout.flush()
 
 
 def json_default(o: Any) -> Any:
@@ -72,10 +117,14 @@ def emit_json(obj: Any) -> None:
 
 
 def table(*columns: str, rows: list[list[str]], title: str, show_header: bool = True) -> None:
-    """A rich table on stdout."""
-    t = Table(*columns, title=title, show_header=show_header)
+    """A rich table on stdout when it is a terminal, else its rows as tab-separated lines (data only)."""
+    if not sys.stdout.isatty():
+        for row in rows:
+            tsv(*row)
+        return
+    t = Table(*columns, title=cell(title), show_header=show_header)
     for row in rows:
-        t.add_row(*row)
+        t.add_row(*(cell(c) for c in row))
     out.print(t)
 
 
@@ -114,29 +163,31 @@ class ProgressBar:
 class AnswerPrinter:
     """Prints query results as they arrive: JSON lines, a live table on a terminal, or tab-separated lines.
 
-    ``path_mode``: the rows of a path query (route and step) rather than a near query (hop).
+    ``path_mode``: the rows of a path query (route and step) rather than a near query (hop); ``extra``:
+    fields every JSON line of the run carries besides the result's (``store_id``, ``start``).
     """
 
-    def __init__(self, as_json: bool, title: str, path_mode: bool) -> None:
+    def __init__(self, as_json: bool, title: str, path_mode: bool, extra: dict[str, Any] | None = None) -> None:
         self.as_json = as_json
         self.path_mode = path_mode
+        self.extra = extra or {}
         self.rows: list[Any] = []
         self.live: Any = None
         if not as_json and sys.stdout.isatty():
             from rich.live import Live
 
             cols = ["route", "step"] if path_mode else ["hop"]
-            self.table = Table(*cols, "node", "dist m", "found", "answer", title=title, expand=True)
+            self.table = Table(*cols, "node", "dist m", "found", "answer", title=cell(title), expand=True)
             self.live = Live(self.table, console=out, refresh_per_second=8)
             self.live.start()
 
     def __call__(self, r: Any) -> None:
         self.rows.append(r)
         if self.as_json:
-            emit_json(r.to_json())
+            emit_json({**r.to_json(), **self.extra})
             return
         found = {True: "yes", False: "no", None: "?"}[r.found]
-        text = (f"[{r.error}] " if r.error else "") + r.answer.replace("\n", " ")
+        text = (f"[{r.error}] " if r.error else "") + r.answer
         where = [str(r.route if r.route is not None else 0), str(r.step)] if self.path_mode else [str(r.hop)]
         if self.live is not None:
             style = {"yes": "bold green", "no": "", "?": "yellow"}[found]
@@ -145,12 +196,11 @@ class AnswerPrinter:
                 str(r.node),
                 f"{r.distance_m:.1f}",
                 found,
-                escape(text + (" (cached)" if r.cached else "")),
+                cell(text + (" (cached)" if r.cached else "")),
                 style="red" if r.error else style,
             )
         else:
-            sys.stdout.write("\t".join([*where, str(r.node), f"{r.distance_m:.1f}", found, text]) + "\n")
-            sys.stdout.flush()
+            tsv(*where, r.node, f"{r.distance_m:.1f}", found, text)
 
     def close(self) -> None:
         if self.live is not None:

@@ -6,7 +6,7 @@ turns its messages into ``Scan``s and is the only thing above that sees it.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Generator, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +40,9 @@ class LogBackend:
     truncated: bool = False
     truncated_at: int | str | None = None  # the byte offset of the cut, or why the log counts as cut
     cut_what: str = ""  # where the log ends, when a pass found a cut (one line)
+    # One line per unreadable part the last pass skipped and went on after (a chunk that fails to
+    # decompress or its checksum), e.g. "chunk at byte 1234: ZstdError: ...". Its messages are lost.
+    skipped_chunks: Sequence[str] = ()
 
     @property
     def truncation(self) -> str:

@@ -73,6 +73,12 @@ class LogReader:
         return self._backend.truncation
 
     @property
+    def skipped_chunks(self) -> list[str]:
+        """One line per unreadable part of the log (a chunk that fails to decompress or its checksum)
+        the last ``scans()`` pass skipped and read on after; the messages in them are lost."""
+        return list(self._backend.skipped_chunks)
+
+    @property
     def read_ahead(self) -> bool:
         """Whether the file is read ahead of decoding on another thread (``read_ahead_with``)."""
         return self._backend.reads_ahead

@@ -2,7 +2,9 @@
 
 mcap's record parsers and decoders, our own loop over the data section: it knows each record's
 offset and stops cleanly where a file was cut (no summary, cut mid-chunk), after yielding every
-complete message before the cut, those of the cut chunk included.
+complete message before the cut, those of the cut chunk included. A complete chunk that fails to
+decompress or its CRC is skipped and noted (``skipped_chunks``); reading goes on after it, with the
+summary's channels for messages whose definitions were in it.
 
 Reading ahead (``read_ahead_with``): chunks are read and decompressed two ahead on the thread the
 caller's ``prefetch`` runs, from the next chunk on. zstd and file reads release the GIL, so this
@@ -24,7 +26,11 @@ MAGIC = b"\x89MCAP0\r\n"
 READ_AHEAD_CHUNKS = 2  # chunks decompressed ahead of the decoding: one being decoded, one ready
 
 _CHUNK = -2  # a unit of McapLog._units: a chunk's decompressed content
-_ERROR = -1  # a unit of McapLog._units: an error message for a chunk that could not be read
+
+
+def _one_line(err: Exception) -> str:
+    """``Type: message`` on one line (decompressors' messages may hold newlines)."""
+    return f"{type(err).__name__}: {' '.join(str(err).split())}"
 
 
 def _parse_records(buf: bytes) -> Iterator[tuple[int, bytes]]:
@@ -54,6 +60,9 @@ def _decompress_prefix(compression: str, data: bytes) -> bytes:
 
 
 def _chunk_content(body: bytes, partial: bool) -> bytes:
+    """A chunk's records. A complete chunk is checked against its uncompressed CRC when the writer
+    recorded one (a flipped byte can decompress without error into other bytes); a cut one gives
+    what can be recovered."""
     # Chunk: start u64, end u64, uncompressed_size u64, crc u32, compression str, records u64-prefixed.
     (clen,) = struct.unpack_from("<I", body, 28)
     compression = body[32 : 32 + clen].decode()
@@ -63,16 +72,16 @@ def _chunk_content(body: bytes, partial: bool) -> bytes:
         from mcap.records import Chunk
         from mcap.stream_reader import get_chunk_data_stream
 
-        (usize,) = struct.unpack_from("<Q", body, 16)
+        usize, crc = struct.unpack_from("<QI", body, 16)
         chunk = Chunk(
             compression=compression,
             data=data,
             message_end_time=0,
             message_start_time=0,
-            uncompressed_crc=0,
+            uncompressed_crc=crc,
             uncompressed_size=usize,
         )
-        stream, size = get_chunk_data_stream(chunk)
+        stream, size = get_chunk_data_stream(chunk, validate_crc=True)
         return stream.read(size)
     return _decompress_prefix(compression, data)
 
@@ -88,6 +97,7 @@ class McapLog(LogBackend):
         self._factories = [Ros2Factory(), Ros1Factory()]
         self._decoders: dict[int, Any] = {}
         self._topics: list[TopicInfo] | None = None
+        self._summary_read: tuple[Any] | None = None  # (summary or None) once read
         self._prefetch: Prefetch | None = None
         size = path.stat().st_size
         with path.open("rb") as f:
@@ -133,11 +143,11 @@ class McapLog(LogBackend):
             (units if ahead is None else ahead).close()
 
     def _units(self) -> Generator[tuple[int, bytes], None, None]:
-        """The data section read in file order: (_CHUNK, a chunk's content), (_ERROR, a message) or
-        (opcode, body) of a record outside chunks. Reads and decompresses only (no per-message work),
-        so it can run ahead on its own thread."""
-        from mcap.exceptions import McapError
-
+        """The data section read in file order: (_CHUNK, a chunk's content) or (opcode, body) of a
+        record outside chunks; a chunk that cannot be read is skipped and noted in ``skipped_chunks``.
+        Reads and decompresses only (no per-message work), so it can run ahead on its own thread."""
+        skipped: list[str] = []
+        self.skipped_chunks = skipped  # this pass's: a pass over the whole file finds them all again
         with self.path.open("rb", buffering=1 << 20) as f:
             f.seek(8)
             offset = 8
@@ -161,8 +171,8 @@ class McapLog(LogBackend):
                 if opcode == 0x06:  # Chunk
                     try:
                         content = _chunk_content(body, partial=False)
-                    except (McapError, ValueError, struct.error, OSError) as err:
-                        yield _ERROR, f"unreadable chunk at byte {offset}: {err}".encode()
+                    except Exception as err:  # noqa: BLE001 - any decompressor's error: skip the chunk
+                        skipped.append(f"chunk at byte {offset}: {_one_line(err)}")
                     else:
                         yield _CHUNK, content
                 elif opcode in (0x0F, 0x02):  # DataEnd / Footer: the summary section follows
@@ -177,27 +187,31 @@ class McapLog(LogBackend):
         self.cut_what = f"file ends inside {what} starting at byte {offset}"
 
     def _messages(self, topic: str | None) -> Iterator[tuple[Any, Any, bytes | str]]:
-        """(channel, schema, message data) in file order; (None, None, reason) for an unreadable chunk."""
+        """(channel, schema, message data) in file order; (None, None, reason) for a damaged record."""
         from mcap.data_stream import ReadDataStream
         from mcap.records import Channel, Message, Schema
 
-        schemas: dict[int, Any] = {}
-        channels: dict[int, Any] = {}
+        # The summary repeats the channels and schemas: messages after a skipped first chunk (which
+        # held their definitions) still decode.
+        summary = self._summary()
+        schemas: dict[int, Any] = dict(summary.schemas) if summary is not None else {}
+        channels: dict[int, Any] = dict(summary.channels) if summary is not None else {}
         for opcode, body in self._records():
-            if opcode == 0x05:
-                (cid,) = struct.unpack_from("<H", body, 0)
-                channel = channels.get(cid)
-                if channel is not None and (topic is None or channel.topic == topic):
-                    msg = Message.read(ReadDataStream(io.BytesIO(body)), len(body))
-                    yield channel, schemas.get(channel.schema_id), msg.data
-            elif opcode == 0x04:
-                ch = Channel.read(ReadDataStream(io.BytesIO(body)))
-                channels[ch.id] = ch
-            elif opcode == 0x03:
-                sc = Schema.read(ReadDataStream(io.BytesIO(body)))
-                schemas[sc.id] = sc
-            elif opcode == _ERROR:
-                yield None, None, body.decode()
+            try:
+                if opcode == 0x05:
+                    (cid,) = struct.unpack_from("<H", body, 0)
+                    channel = channels.get(cid)
+                    if channel is not None and (topic is None or channel.topic == topic):
+                        msg = Message.read(ReadDataStream(io.BytesIO(body)), len(body))
+                        yield channel, schemas.get(channel.schema_id), msg.data
+                elif opcode == 0x04:
+                    ch = Channel.read(ReadDataStream(io.BytesIO(body)))
+                    channels[ch.id] = ch
+                elif opcode == 0x03:
+                    sc = Schema.read(ReadDataStream(io.BytesIO(body)))
+                    schemas[sc.id] = sc
+            except Exception as err:  # noqa: BLE001 - a damaged record (no CRC caught it): skip it
+                yield None, None, f"unreadable record (opcode 0x{opcode:02x}): {_one_line(err)}"
 
     # LogBackend ----------------------------------------------------------------------------
     def topics(self) -> list[TopicInfo]:
@@ -207,15 +221,22 @@ class McapLog(LogBackend):
                 self._topics = self._topics_by_scanning()
         return self._topics
 
-    def _topics_from_summary(self) -> list[TopicInfo] | None:
-        from mcap.exceptions import McapError
-        from mcap.reader import SeekingReader
-
-        try:
-            with self.path.open("rb") as f:
-                summary = SeekingReader(f).get_summary()
-        except (McapError, struct.error, ValueError):
+    def _summary(self) -> Any:
+        """The summary section (channels, schemas, statistics) of a complete file, or None."""
+        if not self._complete:
             return None
+        if self._summary_read is None:
+            from mcap.reader import SeekingReader
+
+            try:
+                with self.path.open("rb") as f:
+                    self._summary_read = (SeekingReader(f).get_summary(),)
+            except Exception:  # noqa: BLE001 - a damaged summary: read without it
+                self._summary_read = (None,)
+        return self._summary_read[0]
+
+    def _topics_from_summary(self) -> list[TopicInfo] | None:
+        summary = self._summary()
         if summary is None or summary.statistics is None:
             return None
         counts = summary.statistics.channel_message_counts

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import bz2
 import io
+import itertools
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,7 +28,9 @@ class _Truncated(Exception):
 
 
 def open_ros1_bag(path: Path) -> LogBackend:
-    """Indexed bags through rosbags; unindexed or cut ones through the sequential reader."""
+    """Indexed bags through rosbags; unindexed or cut ones through the sequential reader. When rosbags
+    fails inside an indexed bag (a chunk that does not decompress), the sequential reader goes on from
+    the message after the last one read, skipping the chunks it cannot read."""
     size = path.stat().st_size
     seq = Ros1SequentialLog(path)
     if seq.index_pos == 0:
@@ -36,7 +39,7 @@ def open_ros1_bag(path: Path) -> LogBackend:
         return Ros1SequentialLog(path, f"file is {size} bytes but its index starts at byte {seq.index_pos}")
     if path.suffix == ".bag":  # AnyReader tells ROS 1 from ROS 2 by this suffix
         try:
-            return AnyReaderLog(path, open_anyreader(path))
+            return AnyReaderLog(path, open_anyreader(path), resume=seq)
         except Exception as err:  # noqa: BLE001 - a damaged index: read the chunks in order instead
             return Ros1SequentialLog(path, f"bag index unreadable ({err})")
     return seq
@@ -57,6 +60,7 @@ class Ros1SequentialLog(LogBackend):
         self._typestore = get_typestore(Stores.EMPTY)
         self._known: set[str] = set()
         self._topics: list[TopicInfo] | None = None
+        self.skipped_chunks: list[str] = []
         with path.open("rb") as f:
             if f.read(len(MAGIC)) != MAGIC:
                 raise bad_log(path, "not a ROS 1 bag v2.0 (bad magic)")
@@ -67,9 +71,12 @@ class Ros1SequentialLog(LogBackend):
         self.index_pos: int = struct.unpack("<Q", header.get("index_pos", b"\0" * 8))[0]
 
     def _records(self) -> Iterator[tuple[dict[str, bytes], bytes]]:
-        """Top-level records, chunks opened, up to the index section or the cut."""
+        """Top-level records, chunks opened, up to the index section or the cut. A chunk that does not
+        decompress, or whose records do not parse, is skipped (from its damaged record on) and noted
+        in ``skipped_chunks``."""
         from rosbags.rosbag1.reader import decompressors
 
+        self.skipped_chunks = skipped = []  # this pass's
         with self.path.open("rb", buffering=1 << 20) as f:
             f.seek(len(MAGIC))
             _bag_record(f)  # bag header
@@ -93,43 +100,76 @@ class Ros1SequentialLog(LogBackend):
                             pass
                     return
                 if header.get("op") == b"\x05":
-                    comp = header.get("compression", b"none").decode()
+                    comp = header.get("compression", b"none").decode(errors="replace")
                     decompress = decompressors.get(comp)
                     if decompress is None:
                         raise LogError(f"ROS 1 bag chunk compression {comp!r} is not supported: {self.path}")
-                    yield from _bag_inner(decompress(data))
+                    try:
+                        content = decompress(data)
+                    except Exception as err:  # noqa: BLE001 - any decompressor's error: skip the chunk
+                        skipped.append(f"chunk at byte {offset}: {_one_line(err)}")
+                        continue
+                    try:
+                        yield from _bag_inner(content)
+                    except _Damaged as err:
+                        skipped.append(f"chunk at byte {offset}: {err}")
                 else:
                     yield header, data
 
-    def _iter(self, topic: str | None) -> Iterator[tuple[str, str, bytes]]:
+    def _iter(self, topic: str | None) -> Iterator[tuple[str, str, int, bytes]]:
+        """(topic, msgtype, time ns, data) of the messages in file order."""
         conns: dict[int, tuple[str, str]] = {}
-        for header, data in self._records():
+        # The index section repeats the connection records: messages after a skipped chunk that held
+        # their connection's definition still decode.
+        for header, data in itertools.chain(self._index_connections(), self._records()):
             op = header.get("op")
-            if op == b"\x07":
-                conn = struct.unpack("<I", header["conn"])[0]
-                fields = _bag_fields(data)
-                msgtype = normalize_msgtype(fields["type"].decode())
-                conns[conn] = (header["topic"].decode(), msgtype)
-                if msgtype not in self._known:
-                    from rosbags.typesys import get_types_from_msg
+            try:
+                if op == b"\x07":
+                    conn = struct.unpack("<I", header["conn"])[0]
+                    fields = _bag_fields(data)
+                    msgtype = normalize_msgtype(fields["type"].decode())
+                    conns[conn] = (header["topic"].decode(), msgtype)
+                    if msgtype not in self._known:
+                        from rosbags.typesys import get_types_from_msg
 
-                    self._typestore.register(get_types_from_msg(fields["message_definition"].decode(), msgtype))
-                    self._known.add(msgtype)
-            elif op == b"\x02":
-                conn = struct.unpack("<I", header["conn"])[0]
-                if conn in conns and (topic is None or conns[conn][0] == topic):
-                    yield conns[conn][0], conns[conn][1], data
+                        self._typestore.register(get_types_from_msg(fields["message_definition"].decode(), msgtype))
+                        self._known.add(msgtype)
+                elif op == b"\x02":
+                    conn = struct.unpack("<I", header["conn"])[0]
+                    if conn in conns and (topic is None or conns[conn][0] == topic):
+                        secs, nsecs = struct.unpack("<II", header["time"])
+                        yield conns[conn][0], conns[conn][1], secs * 1_000_000_000 + nsecs, data
+            except Exception as err:  # noqa: BLE001 - a damaged record (bags have no checksum): skip it
+                self.skipped_chunks.append(f"unreadable record (op {op!r}): {_one_line(err)}")
+
+    def _index_connections(self) -> list[tuple[dict[str, bytes], bytes]]:
+        """The connection records of the index section (none when the bag has no index)."""
+        if not self.index_pos:
+            return []
+        out: list[tuple[dict[str, bytes], bytes]] = []
+        with self.path.open("rb") as f:
+            f.seek(self.index_pos)
+            while True:
+                try:
+                    header, data = _bag_record(f)
+                except Exception:  # noqa: BLE001 - the end of the file, or a damaged index: what was read
+                    return out
+                if header.get("op") == b"\x07":
+                    out.append((header, data))
 
     def topics(self) -> list[TopicInfo]:
         if self._topics is None:
             counts: dict[tuple[str, str], int] = {}
-            for name, msgtype, _ in self._iter(None):
+            for name, msgtype, _, _ in self._iter(None):
                 counts[(name, msgtype)] = counts.get((name, msgtype), 0) + 1
             self._topics = merge_topics((n, t, c, "ros1") for (n, t), c in counts.items())
         return self._topics
 
-    def messages(self, topic: str) -> Iterator[Any]:
-        for _, msgtype, data in self._iter(topic):
+    def messages(self, topic: str, after_ns: int | None = None) -> Iterator[Any]:
+        """Decoded messages on ``topic`` in file order (only those logged after ``after_ns``, if given)."""
+        for _, msgtype, time_ns, data in self._iter(topic):
+            if after_ns is not None and time_ns <= after_ns:
+                continue
             try:
                 yield self._typestore.deserialize_ros1(data, msgtype)
             except Exception as err:  # noqa: BLE001 - recorded by the reader, not fatal
@@ -143,14 +183,31 @@ def _read_exact(f: Any, n: int) -> bytes:
     return data
 
 
+class _Damaged(Exception):
+    """A chunk's content does not parse as records (one line: where and why)."""
+
+
+def _one_line(err: Exception) -> str:
+    """``Type: message`` on one line (decompressors' messages may hold newlines)."""
+    return f"{type(err).__name__}: {' '.join(str(err).split())}"
+
+
 def _bag_inner(content: bytes) -> Iterator[tuple[dict[str, bytes], bytes]]:
-    """The complete records inside a chunk's content."""
+    """The complete records inside a chunk's content; _Damaged after the last good one when a record
+    does not parse (a cut at the end of the content is the chunk's end, not damage)."""
     inner = io.BytesIO(content)
+    count = 0
     while True:
         try:
-            yield _bag_record(inner)
-        except _Truncated:
-            return
+            record = _bag_record(inner)
+        except _Truncated as cut:
+            if cut.args[0] == 0:
+                return  # the end of the content
+            raise _Damaged(f"its content ends inside record {count}") from None
+        except Exception as err:  # noqa: BLE001 - garbage lengths or names
+            raise _Damaged(f"record {count} does not parse ({_one_line(err)})") from None
+        count += 1
+        yield record
 
 
 def _bag_fields(buf: bytes) -> dict[str, bytes]:

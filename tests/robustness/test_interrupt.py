@@ -57,3 +57,33 @@ def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == [], "the .tmp- folder must be removed"
     assert stdout == ""
+
+
+def test_sigterm_mid_build_is_handled_as_ctrl_c(tmp_path, long_log):
+    # `kill PID` (a job scheduler, a timeout, systemd): the partial store is removed as for Ctrl-C and
+    # the exit code is the shell's for SIGTERM, 143.
+    out = tmp_path / "long.datagraph"
+    proc = subprocess.Popen(
+        [*CLI, "build", str(long_log), "-o", str(out), *BUILD_OPTS],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=clean_env(),
+    )
+    try:
+
+        def mid_way():
+            tmps = [p for p in tmp_path.iterdir() if p.name.startswith(".long.datagraph.tmp-")]
+            return bool(tmps) and any((tmps[0] / "nodes").glob("*.ply"))
+
+        assert _wait_for(mid_way, proc), "the build ended before it was mid-way; use a longer log"
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 143, stderr
+    assert stderr == "interrupted: the partial store was removed, nothing written\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [], "no store and no .tmp- folder may be left"
+    assert stdout == ""

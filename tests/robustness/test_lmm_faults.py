@@ -189,8 +189,7 @@ def test_query_path_keeps_answers_before_the_fault(small_copy):
     assert_error(proc, 3, "HTTP 401")
     rows = _rows(proc)
     assert [r["node"] for r in rows if "node" in r] == [0]
-    summary = [r["route_summary"] for r in rows if "route_summary" in r]
-    assert summary and summary[0]["verdict"] == "unknown"
+    assert not [r for r in rows if "route_summary" in r]  # route summaries come with --routes only
     _assert_no_key_anywhere(small_copy, proc)
 
 

@@ -61,6 +61,7 @@ def test_lmm_error_is_one_line(small_copy):
         "(--lmm-url) (0 answer(s) printed before the failure are kept and cached)"
     )
     assert re.fullmatch(
-        r"query-near: 0/\d+ nodes asked, 0 found, 1 LMM calls, 0 cache hits, 0 node errors, stopped: error, [\d.]+ s",
+        r"query-near from node 0: 0/\d+ nodes asked, 0 found, 1 LMM calls, 0 cache hits, 0 node errors, "
+        r"stopped: error, [\d.]+ s",
         summary,
     ), summary
