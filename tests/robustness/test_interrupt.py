@@ -59,6 +59,7 @@ def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
     assert stdout == ""
 
 
+@pytest.mark.slow  # a KISS-ICP build of the long log
 def test_sigterm_mid_build_is_handled_as_ctrl_c(tmp_path, long_log):
     # `kill PID` (a job scheduler, a timeout, systemd): the partial store is removed as for Ctrl-C and
     # the exit code is the shell's for SIGTERM, 143.
