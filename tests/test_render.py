@@ -318,9 +318,15 @@ def test_map_key_text_grows_with_the_map():
 @pytest.mark.parametrize("along", ["x", "y"])
 def test_map_and_key_fit_the_size(along):
     nodes, edges, traj = small_graph()
-    if along == "y":  # a tall map: the key takes its height from the plot's
+    if along == "y":  # a tall map
         nodes = [{**n, "position": n["position"][::-1], "points": n["points"][:, [1, 0, 2]]} for n in nodes]
         traj = traj[:, [1, 0, 2]]
     img, T = render_map(nodes, edges, traj, answers={3: "found"}, start=0, routes=[[0, 1, 2]], size=900)
     assert max(img.size) == 900
-    assert img.height > T.height  # the key is below the plot
+    arr = np.asarray(img)
+    # The key goes below a wide map and beside a tall one, whole: every colour it shows is there.
+    key = arr[T.height + 1 :] if along == "x" else arr[:, T.width + 1 :]
+    assert (img.height > T.height) if along == "x" else (img.width > T.width)
+    for colour in [*ANSWER_COLOURS.values(), FLOOR_GREY, TRAJECTORY, EDGE_COLOUR, ROUTE_COLOURS[0]]:
+        assert has_colour(key, colour), colour
+    assert len({tuple(c) for c in key.reshape(-1, 3)} & {tuple(c) for c in LUT}) >= 100  # the colour bar

@@ -56,7 +56,8 @@ class MapTransform:
     """World (odometry x, y in m) to map pixels.
 
     px = (x - x0) * scale + margin, py = height - ((y - y0) * scale + margin); ``height`` is the plot's
-    height (the key is below it). North (+y) is up.
+    height (the key is below it or, for a tall plot, beside it: the plot is the image's top left).
+    North (+y) is up.
     """
 
     x0: float
@@ -149,7 +150,7 @@ def render_map(
     size: int = 1600,
     max_points: int = 1_500_000,
 ) -> tuple[Image.Image, MapTransform]:
-    """Top-down map of the datagraph with its key below, ``size`` px on the long side. Returns (image,
+    """Top-down map of the datagraph with its key, ``size`` px on the long side. Returns (image,
     MapTransform of the plot, which is the image's top left)."""
     answers = answers or {}
     routes = routes or []
@@ -187,23 +188,28 @@ def render_map(
     span = np.maximum(hi - lo, 1.0)
     margin = 40.0
 
-    # The plot and its key below share the long side. The key's height depends on the plot's width
-    # (its blocks wrap to the next row where the plot is narrow), so fit again until it settles.
+    # The plot and its key share the long side: the key goes below a wide plot and beside a tall one.
+    # Below, its height depends on the plot's width (its blocks wrap to the next row where the plot is
+    # narrow), so fit again until it settles.
     fs = key_font_size(size)
     key_font = load_font(fs)
-    foot = 0
+    beside = bool(span[1] > span[0])
+    room = 0  # what the key takes of the long side
     for _ in range(4):
-        scale = min((size - 2 * margin) / float(span[0]), (size - foot - 2 * margin) / float(span[1]))
+        scale = min(
+            (size - (room if beside else 0) - 2 * margin) / float(span[0]),
+            (size - (0 if beside else room) - 2 * margin) / float(span[1]),
+        )
         W = max(int(round(span[0] * scale + 2 * margin)), 200)
         H = max(int(round(span[1] * scale + 2 * margin)), 200)
         r, label_all, lw = _marker_size(node_xy, scale)
         blocks = _key_blocks(
             scale=scale, plot_width=W, r=r, lw=lw, answers=answers, start=start, routes=routes, font=key_font, fs=fs
         )
-        key_w, key_h, at = lay_out(blocks, W, fs)
-        if key_h <= foot:
+        key_w, key_h, at = lay_out(blocks, 0 if beside else W, fs)  # beside: one column
+        if (key_w if beside else key_h) <= room:
             break
-        foot = key_h
+        room = key_w if beside else key_h
     T = MapTransform(x0=float(lo[0]), y0=float(lo[1]), scale=float(scale), margin=margin, width=W, height=H)
 
     # Points: floor faded, others by height (the highest point per pixel wins).
@@ -220,10 +226,15 @@ def render_map(
         order = np.flatnonzero(~on_floor)[np.argsort(h[~on_floor], kind="stable")]  # the highest point wins
         splat(img, px[order], py[order], height_colours(h[order]), radius)
 
-    out = Image.new("RGB", (max(W, key_w), H + foot), BACKGROUND)
+    if beside:
+        out = Image.new("RGB", (W + room, max(H, key_h)), BACKGROUND)
+        key_at = (W, 0)
+    else:
+        out = Image.new("RGB", (max(W, key_w), H + room), BACKGROUND)
+        key_at = (0, H)
     out.paste(Image.fromarray(img), (0, 0))
     draw = ImageDraw.Draw(out)
-    draw.line([0, H, out.width, H], fill=(160, 160, 160))
+    draw.line([*key_at, W, H] if beside else [0, H, out.width, H], fill=(160, 160, 160))
     font = load_font(int(np.clip(r * 1.6, 10, max(16, fs))))
 
     # Trajectory, edges, routes.
@@ -270,10 +281,10 @@ def render_map(
                 stroke_fill=(255, 255, 255),
             )
 
-    # The north arrow in the plot, the key below it.
+    # The north arrow in the plot, the key below or beside it.
     north_arrow(draw, W, key_font, y=6)
     for block, (x, y) in zip(blocks, at):
-        out.paste(block, (x, H + y))
+        out.paste(block, (key_at[0] + x, key_at[1] + y))
     return out, T
 
 
