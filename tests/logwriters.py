@@ -7,7 +7,12 @@ A scan to write is ``(stamp_ns, points (N,3), times (N,) seconds relative to the
                noise u16, range u32, point_step 48;
 * ``velodyne`` x,y,z,intensity f32, ring u16 @16, ``time`` f32 s @18, point_step 22 (unaligned);
 * ``hesai``    x,y,z,intensity f32, ``timestamp`` f64 ABSOLUTE seconds @16, ring u16 @24, point_step 32;
+* ``split``    x,y,z,intensity f32, ``time_sec`` u32 + ``time_nsec`` u32 ABSOLUTE time @16/@20, ring u16
+               @24, point_step 32 (a time split across two fields, as some drivers write it);
 * ``plain``    x,y,z f32, point_step 16, no time field.
+
+``time_names`` renames the layout's time field(s), in order (``("t_sec", "t_nsec")`` for ``split``,
+``("foo_time",)`` for ``velodyne``: a time field no rule reads), filled the same way.
 
 Options: ``big_endian``, ``row_pad`` (bytes of padding after each row), ``height`` (organised cloud,
 N must divide), ``log_offset_ns`` (log time = stamp + offset, so header stamp and log time differ),
@@ -63,9 +68,21 @@ LAYOUTS: dict[str, tuple[int, list[tuple[str, int, str, int]]]] = {
             ("ring", 24, "u2", 4),
         ],
     ),
+    "split": (
+        32,
+        [
+            ("x", 0, "f4", 7),
+            ("y", 4, "f4", 7),
+            ("z", 8, "f4", 7),
+            ("intensity", 12, "f4", 7),
+            ("time_sec", 16, "u4", 6),
+            ("time_nsec", 20, "u4", 6),
+            ("ring", 24, "u2", 4),
+        ],
+    ),
     "plain": (16, [("x", 0, "f4", 7), ("y", 4, "f4", 7), ("z", 8, "f4", 7)]),
 }
-TIME_NAMES = ("t", "time", "timestamp")
+TIME_NAMES = ("t", "time", "timestamp", "time_sec", "time_nsec")
 
 
 @dataclass
@@ -101,11 +118,14 @@ def make_cloud(
     row_pad: int = 0,
     height: int = 1,
     frame_id: str = "lidar",
+    time_names: tuple[str, ...] | None = None,
 ) -> Cloud:
     """Lay a scan out as PointCloud2 bytes. Without times the layout's time field is left out."""
     stamp, pts, times = _unpack(scan)
     step, layout_fields = LAYOUTS[layout]
     fields = [f for f in layout_fields if times is not None or f[0] not in TIME_NAMES]
+    own = [f[0] for f in fields if f[0] in TIME_NAMES]
+    names = dict(zip(own, time_names or own))  # the layout's time field -> the name written
     n = len(pts)
     if n % height:
         raise ValueError(f"{n} points do not fill {height} rows")
@@ -133,6 +153,9 @@ def make_cloud(
             rec[name] = times
         elif name == "timestamp":
             rec[name] = stamp * 1e-9 + times
+        elif name in ("time_sec", "time_nsec"):
+            total = stamp + np.round(times * 1e9).astype(np.int64)
+            rec[name] = total // 10**9 if name == "time_sec" else total % 10**9
         else:
             rec[name] = rng.integers(0, 200, n)
     buf = bytearray(height * row_step)
@@ -140,9 +163,8 @@ def make_cloud(
     for r in range(height):
         buf[r * row_step : r * row_step + width * step] = raw[r * width * step : (r + 1) * width * step]
         buf[r * row_step + width * step : (r + 1) * row_step] = b"\xab" * row_pad  # garbage padding
-    return Cloud(
-        stamp, height, width, [(f[0], f[1], f[3], 1) for f in fields], big_endian, step, row_step, bytes(buf), frame_id
-    )
+    written = [(names.get(f[0], f[0]), f[1], f[3], 1) for f in fields]
+    return Cloud(stamp, height, width, written, big_endian, step, row_step, bytes(buf), frame_id)
 
 
 def expected(scan: Any, layout: str = "ouster") -> tuple[np.ndarray, np.ndarray]:
@@ -153,7 +175,7 @@ def expected(scan: Any, layout: str = "ouster") -> tuple[np.ndarray, np.ndarray]
     valid = np.isfinite(p32).all(axis=1) & (p32 != 0).any(axis=1)
     if times is None or layout == "plain":
         return p32[valid], np.empty(0)
-    if layout == "ouster":
+    if layout in ("ouster", "split"):  # integer nanoseconds (split: absolute, made relative exactly)
         t = np.round(times * 1e9).astype(np.uint32).astype(np.float64) * 1e-9
     elif layout == "velodyne":
         t = times.astype(np.float32).astype(np.float64)
@@ -171,7 +193,7 @@ def expected(scan: Any, layout: str = "ouster") -> tuple[np.ndarray, np.ndarray]
 def _plan(topic: str, scans: Iterable[Any], opts: dict[str, Any]) -> list[tuple[int, str, Any]]:
     """(log_time, topic, Cloud | str) in log-time order, with the optional extra and second topics."""
     offset = opts.get("log_offset_ns", 50_000_000)
-    cloud_opts = {k: opts[k] for k in ("big_endian", "row_pad", "height", "frame_id") if k in opts}
+    cloud_opts = {k: opts[k] for k in ("big_endian", "row_pad", "height", "frame_id", "time_names") if k in opts}
     layout = opts.get("layout", "ouster")
     out: list[tuple[int, str, Any]] = []
     for i, s in enumerate(scans):

@@ -189,6 +189,13 @@ def build_datagraph(
                     f"them ({'; '.join(rstats['skipped_chunk_examples'])}"
                     f"{'; ...' if rstats['skipped_chunks'] > len(rstats['skipped_chunk_examples']) else ''})"
                 )
+            unread = reader.stats.unread_time_fields
+            if unread and config.odometry.deskew:
+                warn(
+                    f"scans on {topic} have field(s) that look like per-point times but are not read: "
+                    f"{', '.join(unread)}; those scans are not deskewed (datagraph reads "
+                    "t/time/timestamp/timestamps/offset_time, or seconds + nanoseconds such as time_sec + time_nsec)"
+                )
             if rstats["decode_failures"]:
                 first = reader.stats.failures[0]
                 warn(
@@ -209,7 +216,19 @@ def build_datagraph(
                     f"{odom.stats.skipped_out_of_order} out of time order"
                 )
             graph = _graph_json(
-                log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated, fingerprint.result()
+                log,
+                topic,
+                config,
+                seg,
+                edges,
+                stamps,
+                path_length,
+                read,
+                odom,
+                rstats,
+                truncated,
+                fingerprint.result(),
+                list(unread),
             )
             timings["write"] = time.perf_counter() - t3
             writer.commit(graph)
@@ -257,7 +276,9 @@ def _reader_stats(reader: LogReader) -> dict[str, Any]:
     }
 
 
-def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated, log_sha256) -> dict:
+def _graph_json(
+    log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated, log_sha256, unread_time_fields
+) -> dict:
     nodes = []
     for p in seg.places:
         ply = seg.ply_name(p.id)
@@ -289,7 +310,7 @@ def _graph_json(log, topic, config, seg, edges, stamps, path_length, read, odom,
         "kiss_icp": config.odometry.kiss_settings(),
         "segmentation": config.segment.model_dump(),
         "sensor_height_m": seg.map.sensor_height(),
-        "scans": {"read": read, **odom.stats.as_dict(), "reader": rstats},
+        "scans": {"read": read, **odom.stats.as_dict(), "unread_time_fields": unread_time_fields, "reader": rstats},
         "time_span": [t0, t1],
         "duration_s": t1 - t0,
         "path_length_m": round(path_length, 3),

@@ -23,7 +23,7 @@ from datagraph_cli.io.anyreader import AnyReaderLog
 from datagraph_cli.io.backend import EXPECTED, POINTCLOUD2, LogBackend, Prefetch, TopicInfo, bad_log
 from datagraph_cli.io.mcap import MAGIC as MCAP_MAGIC
 from datagraph_cli.io.mcap import McapLog
-from datagraph_cli.io.pointcloud2 import decode_pointcloud2, header_stamp_ns
+from datagraph_cli.io.pointcloud2 import decode_pointcloud2, header_stamp_ns, unread_time_fields
 from datagraph_cli.io.ros1 import MAGIC as ROSBAG_MAGIC
 from datagraph_cli.io.ros1 import open_ros1_bag
 from datagraph_cli.types import Scan
@@ -45,6 +45,8 @@ class ReadStats:
     scans: int = 0
     failures: list[DecodeFailure] = field(default_factory=list)
     empty: list[int] = field(default_factory=list)  # indices of clouds with no valid point
+    # Fields that look like a per-point time in clouds whose time no rule reads (first seen first).
+    unread_time_fields: list[str] = field(default_factory=list)
 
     @property
     def skipped(self) -> int:
@@ -123,11 +125,17 @@ class LogReader:
         """Scans on ``topic`` in log order, streaming. Bad messages are recorded in ``stats`` and skipped."""
         topic = self.select_topic(topic)
         self.stats = stats = ReadStats()
+        layouts: set[tuple[str, ...]] = set()  # field lists seen, checked once each for unread times
         for index, msg in enumerate(self._backend.messages(topic)):
             stats.messages_read += 1
             try:
                 if isinstance(msg, Exception):
                     raise msg
+                names = tuple(str(f.name) for f in msg.fields)
+                if names not in layouts:
+                    layouts.add(names)
+                    unread = unread_time_fields(list(names))
+                    stats.unread_time_fields += [n for n in unread if n not in stats.unread_time_fields]
                 stamp_ns = header_stamp_ns(msg)
                 points, times = decode_pointcloud2(msg, stamp_ns)
             except Exception as err:  # noqa: BLE001 - one bad message must not end the log

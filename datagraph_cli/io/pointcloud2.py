@@ -27,6 +27,15 @@ POINTFIELD_TYPES: dict[int, str] = {
 
 # Per-point time fields, first match wins. Integer types are nanoseconds, float types seconds.
 TIME_FIELDS = ("t", "time", "timestamp", "timestamps", "offset_time")
+# A time split across two fields, as some drivers write it: (seconds, nanoseconds), read as seconds +
+# 1e-9 * nanoseconds (in integer nanoseconds when both are integers, exact), after every single field.
+SPLIT_TIME_FIELDS = (
+    ("time_sec", "time_nsec"),
+    ("t_sec", "t_nsec"),
+    ("timestamp_sec", "timestamp_nsec"),
+    ("sec", "nsec"),
+    ("sec", "nanosec"),
+)
 
 # A per-point offset from the header stamp never exceeds this (a spinning lidar turns at >= 1 Hz);
 # larger values close to the stamp are absolute times.
@@ -101,6 +110,30 @@ def _relative_seconds(raw: np.ndarray, stamp_ns: int | None) -> np.ndarray:
     return times
 
 
+def time_fields(names: list[str]) -> tuple[str, ...]:
+    """The field(s) the per-point time is read from: one of ``TIME_FIELDS``, else a pair of
+    ``SPLIT_TIME_FIELDS`` (seconds, nanoseconds), else none."""
+    single = next((t for t in TIME_FIELDS if t in names), None)
+    if single is not None:
+        return (single,)
+    return next(((s, ns) for s, ns in SPLIT_TIME_FIELDS if s in names and ns in names), ())
+
+
+def looks_like_time(name: str) -> bool:
+    """A field name a driver would give a per-point time: it contains "time" or "stamp", or is
+    "t", "ts" or "offset" (any case)."""
+    low = name.lower()
+    return "time" in low or "stamp" in low or low in ("t", "ts", "offset")
+
+
+def unread_time_fields(names: list[str]) -> list[str]:
+    """The fields of a cloud that look like a per-point time while no rule reads one (then the scan is
+    not deskewed although it may carry times: worth saying)."""
+    if time_fields(names):
+        return []
+    return [n for n in names if looks_like_time(n)]
+
+
 def _looks_absolute(probe_s: float, stamp_s: float) -> bool:
     return abs(probe_s) > _MAX_RELATIVE_S and abs(probe_s - stamp_s) < 0.5 * abs(probe_s)
 
@@ -110,8 +143,9 @@ def decode_pointcloud2(msg: Any, stamp_ns: int | None = None) -> tuple[np.ndarra
 
     ``stamp_ns`` defaults to the message's header stamp. Points with a NaN/inf coordinate or at
     exactly (0,0,0) (no-returns) are dropped together with their times. ``times`` is empty when the
-    cloud has no time field (``t``, ``time``, ``timestamp``, ``timestamps``, ``offset_time``) or it
-    is unusable (non-finite, or the same value for every point).
+    cloud has no time field (``t``, ``time``, ``timestamp``, ``timestamps``, ``offset_time``, or a
+    seconds + nanoseconds pair such as ``time_sec`` + ``time_nsec``: ``time_fields``) or it is
+    unusable (non-finite, or the same value for every point).
     """
     if stamp_ns is None:
         stamp_ns = header_stamp_ns(msg)
@@ -126,7 +160,7 @@ def decode_pointcloud2(msg: Any, stamp_ns: int | None = None) -> tuple[np.ndarra
     n = height * width
     if n == 0:
         return np.empty((0, 3), dtype=np.float64), _EMPTY
-    if point_step <= 0:
+    if not 0 < point_step < 2**31:  # numpy's record size is a C int
         raise PointCloud2Error(f"PointCloud2 point_step is {point_step}; expected the size of one point in bytes")
     if height == 1 and row_step < width * point_step:
         row_step = width * point_step  # some writers leave row_step 0 for unorganised clouds
@@ -134,8 +168,8 @@ def decode_pointcloud2(msg: Any, stamp_ns: int | None = None) -> tuple[np.ndarra
         raise PointCloud2Error(
             f"PointCloud2 row_step {row_step} is smaller than width*point_step = {width * point_step}"
         )
-    time_name = next((t for t in TIME_FIELDS if t in fields), None)
-    names = ["x", "y", "z"] + ([time_name] if time_name else [])
+    time_names = time_fields(list(fields))
+    names = ["x", "y", "z", *time_names]
     dtype = _field_dtype(fields, names, point_step, ">" if msg.is_bigendian else "<")
 
     buf = _as_bytes(msg.data)
@@ -154,9 +188,16 @@ def decode_pointcloud2(msg: Any, stamp_ns: int | None = None) -> tuple[np.ndarra
         grid[:, :, i] = col if col.ndim == 2 else col[..., 0]
     points = grid.reshape(n, 3)
     raw_t = None
-    if time_name:
-        raw_t = cloud[time_name]
-        raw_t = (raw_t if raw_t.ndim == 2 else raw_t[..., 0]).reshape(n)
+    if time_names:
+        cols = [cloud[name] for name in time_names]
+        cols = [(c if c.ndim == 2 else c[..., 0]).reshape(n) for c in cols]
+        raw_t = cols[0]
+        if len(cols) == 2:  # seconds + nanoseconds
+            secs, nsecs = cols
+            if secs.dtype.kind in "iu" and nsecs.dtype.kind in "iu":
+                raw_t = secs.astype(np.int64) * np.int64(1_000_000_000) + nsecs.astype(np.int64)  # ns, exact
+            else:
+                raw_t = secs.astype(np.float64) + nsecs.astype(np.float64) * 1e-9
 
     # Drop NaN/inf and exact (0,0,0) no-returns, with their times.
     # (|x|+|y|+|z| is NaN/inf for any NaN/inf coordinate and 0 only at the origin: one pass over

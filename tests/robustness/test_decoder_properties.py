@@ -12,6 +12,7 @@ from __future__ import annotations
 from types import SimpleNamespace as NS
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -68,3 +69,22 @@ def test_hostile_metadata_gives_a_result_or_pointcloud2error(m):
     assert len(points) <= len(m.data) or len(points) == 0
     assert np.isfinite(points).all()
     assert times.size in (0, len(points))
+
+
+def test_point_step_beyond_a_c_int_is_a_pointcloud2error():
+    """A point_step numpy cannot make a record of (2**31 bytes and more), found by the property above."""
+    xyz = [NS(name=a, offset=0, datatype=1, count=0) for a in "xyz"]
+    m = NS(
+        header=NS(stamp=NS(sec=1_700_000_000, nanosec=0), frame_id="f"),
+        height=1,
+        width=1,
+        fields=xyz,
+        is_bigendian=False,
+        point_step=2**31,
+        row_step=0,
+        data=b"",
+        is_dense=False,
+    )
+    with pytest.raises(PointCloud2Error) as err:
+        decode_pointcloud2(m)
+    assert str(err.value) == "PointCloud2 point_step is 2147483648; expected the size of one point in bytes"
