@@ -249,7 +249,8 @@ def _prepare_with_workers(store_copy):
     """`datagraph prepare` with 2 workers in its own process group, once its workers are busy:
     (the process, its children's pids)."""
     proc = subprocess.Popen(
-        [*CLI, "prepare", str(store_copy), "--workers", "2", "--lmm-image-size", "1024", "-q"],
+        # The largest views, so that the store's payloads keep both workers busy for seconds.
+        [*CLI, "prepare", str(store_copy), "--workers", "2", "--lmm-image-size", "4096", "-q"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -258,7 +259,7 @@ def _prepare_with_workers(store_copy):
     deadline = time.monotonic() + 120
     while len(_children(proc.pid)) < 2 and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(2.0)  # the workers have loaded the store and are making payloads (no timing is asserted)
+    time.sleep(0.5)  # the workers have loaded the store and are making payloads (no timing is asserted)
     return proc, _children(proc.pid)
 
 
