@@ -53,19 +53,23 @@ def sample_store_copy(sample_store, tmp_path) -> Path:
 
 
 # The fast subset (`pytest -m "not slow"`) leaves out what builds a store with KISS-ICP or drives
-# many whole CLI processes: every test that takes one of these fixtures, and the modules below,
-# which build stores of their own.
+# many whole CLI builds: every test that takes one of these fixtures, the modules below (they build
+# logs and stores of their own through the CLI), and tests marked slow where they stand.
 SLOW_FIXTURES = frozenset(
     {"sample_build", "sample_store", "sample_store_copy", "hall_store", "small_store", "store_copy", "small_copy"}
 )
 SLOW_MODULES = frozenset(
     {
         "test_build_real.py",
+        "test_bad_logs.py",
         "test_bad_scans.py",
+        "test_corrupt_chunks.py",
         "test_hostile_stores.py",
         "test_interrupt.py",
+        "test_option_ranges.py",
         "test_places_revisit.py",
         "test_sample_log.py",
+        "test_truncated.py",
     }
 )
 

@@ -95,6 +95,7 @@ def _register_both(ours: Odometry, theirs, scan: Scan) -> np.ndarray:
     return frame
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("deskewed, max_range", [(True, 30.0), (True, 6.0), (False, 6.0)])
 def test_odometry_matches_kiss_icp_with_its_own_deskew(deskewed, max_range):
     """Registering through Odometry (KISS-ICP's C++ core driven directly) gives KissICP's trajectory
@@ -129,6 +130,7 @@ def test_kiss_settings_are_kiss_icps_own_config():
     assert ours.kiss_config().model_dump() == ref.model_dump()
 
 
+@pytest.mark.slow
 def test_odometry_matches_kiss_icp_on_real_hdl64_frames(shared_real):
     """Real KITTI HDL-64E frames (120k points, 80 m range; deskewed in numpy): the same poses and
     frames as KissICP with its own deskew."""

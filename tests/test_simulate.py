@@ -324,6 +324,7 @@ def test_sample_scene_objects_are_where_the_points_are(sample):
 ATE_BOUND = {True: 0.2, False: 0.3}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("deskew", [True, False], ids=["deskew", "no-deskew"])
 def test_kiss_icp_tracks_the_sample_log(sample, deskew):
     from kiss_icp.config import load_config
