@@ -86,3 +86,21 @@ def test_distinct_cells_counts_unique_rows():
     for n in (0, 1, 7, 500):
         ij = rng.integers(-40, 40, size=(n, 2))
         assert _distinct_cells(ij) == len(np.unique(ij, axis=0))
+
+
+def test_the_outlier_box_sum_is_scipys_correlation():
+    from datagraph_cli.geometry.cloud import _box3
+
+    grid = np.random.default_rng(3).integers(0, 5, (7, 8, 9)).astype(np.int32)
+    for axis in range(3):
+        want = ndimage.correlate1d(grid, np.ones(3, dtype=np.int32), axis=axis, mode="constant")
+        assert np.array_equal(_box3(grid, axis), want)
+
+
+def test_the_build_half_does_not_load_scipy():
+    import subprocess
+    import sys
+
+    code = "import sys, datagraph_cli.build.pipeline; print('scipy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"

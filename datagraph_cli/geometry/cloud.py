@@ -8,11 +8,9 @@ would count a stray return like a real point, so they run on the cleaned cloud.
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 
 OUTLIER_VOXEL = 0.15  # m: a point's neighbourhood is its voxel of this size and the 26 around it
 MIN_NEIGHBOURS = 3  # points in that neighbourhood (the point itself included) for a point to stay
-_BOX = np.ones(3, dtype=np.int32)
 
 
 def finite_points(points: np.ndarray) -> np.ndarray:
@@ -32,8 +30,8 @@ def remove_outliers(p: np.ndarray, voxel: float = OUTLIER_VOXEL, min_neighbours:
     key = (v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]
     if int(np.prod(dims)) <= 16_000_000:  # a node snapshot: a dense grid, box-summed axis by axis
         grid = np.bincount(key, minlength=int(np.prod(dims))).astype(np.int32).reshape(tuple(int(d) for d in dims))
-        for axis in range(3):  # each voxel plus its neighbours along the axis (the free layers stay 0)
-            grid = ndimage.correlate1d(grid, _BOX, axis=axis, mode="constant")
+        for axis in range(3):  # each voxel plus its two neighbours along the axis
+            grid = _box3(grid, axis)
         return p[grid.ravel()[key] >= min_neighbours]
     uniq, counts = np.unique(key, return_counts=True)  # a huge extent: sparse look-ups
     total = np.zeros(len(p), dtype=np.int64)
@@ -45,3 +43,18 @@ def remove_outliers(p: np.ndarray, voxel: float = OUTLIER_VOXEL, min_neighbours:
                 i = np.clip(i, 0, len(uniq) - 1)
                 total += np.where(uniq[i] == k, counts[i], 0)
     return p[total >= min_neighbours]
+
+
+def _box3(grid: np.ndarray, axis: int) -> np.ndarray:
+    """Each cell plus its two neighbours along ``axis``, cells beyond the border counting 0.
+
+    Plain numpy rather than scipy.ndimage.correlate1d: the build's segmenter cleans clouds with this
+    module, and importing scipy.ndimage would be a large share of a short build's start.
+    """
+    out = grid.copy()
+    lo = [slice(None)] * grid.ndim
+    hi = [slice(None)] * grid.ndim
+    lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+    out[tuple(lo)] += grid[tuple(hi)]
+    out[tuple(hi)] += grid[tuple(lo)]
+    return out
