@@ -30,4 +30,8 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >&2
 .venv/bin/python -m pip install -q --disable-pip-version-check -e ".$EXTRA" >&2
+# pip byte-compiles what it copies into site-packages, but an editable install leaves the package's own
+# modules to be compiled at import, and where PYTHONDONTWRITEBYTECODE is set nothing keeps the result:
+# every start would compile them again. Compile them once here, as a normal install does.
+.venv/bin/python -m compileall -q datagraph_cli >&2
 echo "setup: ready (.venv/bin/datagraph)" >&2
