@@ -330,3 +330,23 @@ def test_map_and_key_fit_the_size(along):
     for colour in [*ANSWER_COLOURS.values(), FLOOR_GREY, TRAJECTORY, EDGE_COLOUR, ROUTE_COLOURS[0]]:
         assert has_colour(key, colour), colour
     assert len({tuple(c) for c in key.reshape(-1, 3)} & {tuple(c) for c in LUT}) >= 100  # the colour bar
+
+
+def test_map_draws_each_place_from_its_nearest_node():
+    # Node 0 saw a 1 m box at x = 4 from afar; node 1, at x = 4, sees only floor there (its own view of
+    # the place). The place is drawn as node 1 sees it: floor grey, not the far node's box.
+    rng = np.random.default_rng(5)
+    far_view = np.concatenate(
+        [plane(rng, -1.5, 1.5, -1.0, 1.0, FLOOR, 0.1), column(rng, 4.0, 0.0, 0.3, FLOOR, FLOOR + 1.0, 0.05)]
+    )
+    near_view = plane(rng, 2.5, 5.5, -1.0, 1.0, FLOOR, 0.1)
+    nodes = [
+        {"id": 0, "position": [0.0, 0.0, 0.0], "points": far_view},
+        {"id": 1, "position": [4.0, 0.0, 0.0], "points": near_view},
+    ]
+    img, T = render_map(nodes, [(0, 1, "traversed")], np.zeros((0, 3)), size=800)
+    arr = np.asarray(img)
+    (u0, v0), (u1, v1) = T.world_to_pixel((3.75, 0.35)), T.world_to_pixel((4.25, 0.25))
+    strip = arr[int(v0) : int(v1) + 1, int(u0) : int(u1) + 1].reshape(-1, 3)  # along the box's north side
+    drawn = {tuple(c) for c in strip} - {FLOOR_GREY, (255, 255, 255)}
+    assert (strip == FLOOR_GREY).all(axis=1).any() and not drawn, drawn

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from PIL import Image, ImageDraw
+from scipy.spatial import cKDTree
 
 from datagraph_cli.geometry.floor import FLOOR_BAND
 from datagraph_cli.render.legend import (
@@ -161,18 +162,24 @@ def render_map(
     if start not in pos:
         start = None
 
-    # Subsample every node's points to the budget; heights relative to each node's own floor.
+    # Subsample every node's points to the budget; heights relative to each node's own floor. Snapshots
+    # overlap, and a node's floor fits its own surroundings, not a room two nodes away: each place is
+    # drawn from the node nearest to it (in the horizontal plane), as the analyst gives objects to the
+    # node that owns their place.
     total = sum(len(n.get("points", ())) for n in nodes)
     step = max(1, int(np.ceil(total / max_points)))
+    ids = list(pos)
+    owners = cKDTree(np.array([pos[i][:2] for i in ids]).reshape(-1, 2)) if ids else None
     xy_parts, h_parts = [], []
     for n in nodes:
         pts = n.get("points")
-        if pts is None or len(pts) == 0:
+        if pts is None or len(pts) == 0 or owners is None:
             continue
         pts = np.asarray(pts, float)[::step]
         h, floor, ceiling = heights_above_floor(pts, pos[n["id"]])
         cut = (ceiling - floor - 0.2) if ceiling is not None else 2.3
-        keep = h <= cut
+        _, nearest = owners.query(pts[:, :2])
+        keep = (h <= cut) & (nearest == ids.index(n["id"]))
         xy_parts.append(pts[keep, :2])
         h_parts.append(h[keep])
     xy = np.concatenate(xy_parts) if xy_parts else np.zeros((0, 2))
