@@ -356,10 +356,6 @@ def measure(
 # Text
 
 
-def _f(v: float | None, unit: str = "m") -> str:
-    return "?" if v is None else f"{v:.2f} {unit}"
-
-
 def summary_text(m: Measurements) -> str:
     """A short factual text of the measurements (also the text part real LMMs receive)."""
     if m.floor_z is None:

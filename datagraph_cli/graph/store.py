@@ -221,9 +221,10 @@ class Store:
         self.check_unchanged()
         path = self.node_path(node_id)
         try:
-            if not stat.S_ISREG(path.stat().st_mode):
+            st = path.stat()
+            if not stat.S_ISREG(st.st_mode):
                 raise StoreError(f"node {node_id}: {self.nodes[node_id].ply} is not a regular file; refused")
-            size = path.stat().st_size
+            size = st.st_size
             if size > MAX_PLY_BYTES:
                 raise StoreError(f"node {node_id}: {path.name} is {size} bytes, over the {MAX_PLY_BYTES} limit")
             data = path.read_bytes()

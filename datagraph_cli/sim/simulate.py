@@ -44,10 +44,6 @@ class SimulationResult:
     rooms: int
     seconds: float  # wall-clock generation time
 
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
-
 
 def _transform(T: np.ndarray, p) -> list[float]:
     return [round(float(v), 4) for v in (T[:3, :3] @ np.asarray(p, float) + T[:3, 3])]
