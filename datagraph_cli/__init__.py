@@ -29,6 +29,7 @@ _EXPORTS = {
     "BuildResult": "datagraph_cli.build.pipeline",
     "OdometryConfig": "datagraph_cli.build.odometry",
     "SegmentConfig": "datagraph_cli.build.places",
+    "LoopClosureConfig": "datagraph_cli.build.loop_closure",
     "open_log": "datagraph_cli.io.logs",
     # the store
     "load_store": "datagraph_cli.graph.store",
@@ -53,6 +54,7 @@ __all__ = [
     "BuildResult",
     "OdometryConfig",
     "SegmentConfig",
+    "LoopClosureConfig",
     "open_log",
     "load_store",
     "Store",
@@ -72,6 +74,7 @@ if TYPE_CHECKING:
     from datagraph_cli.ask.prepare import prepare_store
     from datagraph_cli.ask.queries import Asking, query_near, query_path
     from datagraph_cli.backends.registry import make_backend
+    from datagraph_cli.build.loop_closure import LoopClosureConfig
     from datagraph_cli.build.odometry import OdometryConfig
     from datagraph_cli.build.pipeline import BuildConfig, BuildResult, build_datagraph
     from datagraph_cli.build.places import SegmentConfig

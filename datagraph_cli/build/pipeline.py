@@ -1,4 +1,9 @@
-"""The build pipeline: read scan -> register (KISS-ICP) -> assign to a place -> flush places -> store."""
+"""The build pipeline: read scan -> register (KISS-ICP) -> assign to a place -> flush places -> store.
+
+With loop closure (the default) the places are cut from the optimised trajectory: pass 1 reads,
+registers, feeds the loop closer and spools the keyframes; then the pose graph is solved, every pose
+corrected, and the spooled keyframes are replayed into the segmenter at their corrected poses.
+"""
 
 from __future__ import annotations
 
@@ -15,8 +20,10 @@ from pydantic import BaseModel, Field
 
 from datagraph_cli import __version__
 from datagraph_cli.blas import single_thread as single_thread_blas
+from datagraph_cli.build.loop_closure import LoopCloser, LoopClosureConfig
 from datagraph_cli.build.odometry import MAX_POINT_TIME_S, NUMPY_DESKEW_FROM, Odometry, OdometryConfig
 from datagraph_cli.build.places import SegmentConfig, Segmenter
+from datagraph_cli.build.spool import KeyframeSpool
 from datagraph_cli.build.stages import Background, InOrder, ReadAhead, prefetch
 from datagraph_cli.errors import LogError
 from datagraph_cli.graph.store import FORMAT_VERSION, StoreWriter
@@ -33,6 +40,8 @@ FRAMES = {
     "ply": "points in the odometry frame, metres",
     "trajectory_stamps": "time of the latest point of each scan (KISS-ICP deskews to the scan's end); "
     "the header stamp when the scan has no per-point time",
+    "trajectories": "trajectory.tum/.kitti: the poses the nodes use (after loop closure when it is on); "
+    "trajectory_odometry.tum: KISS-ICP's poses as registered",
 }
 
 
@@ -42,6 +51,7 @@ class BuildConfig(BaseModel):
     topic: str | None = Field(default=None, description="PointCloud2 topic; default: the only one in the log")
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     segment: SegmentConfig = Field(default_factory=SegmentConfig)
+    loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
     # Off by default: KISS-ICP's TBB threads keep every core of a small machine busy and the helper
     # threads' Python work contends for the GIL, so overlapping pays only where cores are spare
     # (bench/bench_build.py measures both ways).
@@ -62,6 +72,7 @@ class BuildResult:
     scans_registered: int
     path_length_m: float
     truncated: bool
+    loop_closures: int | None = None  # closures accepted; None: loop closure was off
     timings: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
@@ -92,7 +103,7 @@ def build_datagraph(
     log = Path(log)
     out = Path(out) if out is not None else default_store_path(log)
     warn = on_warning or (lambda _msg: None)
-    timings = {"decode": 0.0, "register": 0.0, "segment": 0.0, "write": 0.0, "wait": 0.0}
+    timings = {"decode": 0.0, "register": 0.0, "segment": 0.0, "loop_closure": 0.0, "write": 0.0, "wait": 0.0}
     t_start = time.perf_counter()
     with open_log(log) as reader:
         # The log's sha256 (provenance) on a lowest-priority thread: it runs when KISS-ICP leaves a core
@@ -104,6 +115,18 @@ def build_datagraph(
         with StoreWriter(out, force=force) as writer, single_thread_blas():
             odom = Odometry(config.odometry)
             seg = Segmenter(config.segment, writer.nodes_dir)
+            closer, spool = None, None
+            if config.loop_closure.enabled:
+                sc = config.segment
+                closer = LoopCloser(config.loop_closure, config.odometry.max_threads)
+                spool = KeyframeSpool(
+                    writer.tmp / "keyframes.spool",
+                    distance=sc.keyframe_distance / 2,
+                    angle_deg=sc.keyframe_angle / 2,
+                    reach=max(sc.snapshot_radius, seg.map.OBSERVE_RANGE) + 1.0,
+                    voxel=sc.node_voxel,
+                    thin_at=seg.THIN_AT,
+                )
             stamps: list[int] = []
             poses: list[np.ndarray] = []
             read = 0
@@ -140,15 +163,27 @@ def build_datagraph(
                     t2 = time.perf_counter()
                     timings["register"] += t2 - t1
                     if reg is not None:
-                        places.submit(reg.stamp_ns, reg.pose, reg.points, size=len(reg.points))
+                        if closer is not None and spool is not None:  # places wait for the final poses
+                            closer.add(reg.stamp_ns, reg.pose, reg.points)
+                            spool.add(len(poses), reg.pose, reg.points)
+                        else:
+                            places.submit(reg.stamp_ns, reg.pose, reg.points, size=len(reg.points))
                         stamps.append(reg.stamp_ns)
                         poses.append(reg.pose)
-                    timings["wait"] += time.perf_counter() - t2
+                    t3 = time.perf_counter()
+                    if closer is not None:
+                        timings["loop_closure"] += t3 - t2
+                    else:
+                        timings["wait"] += t3 - t2
                     if on_progress:
                         on_progress(read, total)
                 t2 = time.perf_counter()
                 places.join()
                 timings["wait"] += time.perf_counter() - t2
+            except BaseException:
+                if spool is not None:
+                    spool.close()
+                raise
             finally:
                 scans.close()
                 places.close()
@@ -156,6 +191,8 @@ def build_datagraph(
             if not config.overlap:  # inline: the stage times were counted as waits too
                 timings["wait"] -= scans.busy + places.busy
             if not poses:
+                if spool is not None:
+                    spool.close()
                 if not read and (reader.skipped_chunks or reader.truncated):
                     damage = (
                         f"{len(reader.skipped_chunks)} unreadable chunk(s) skipped (first: {reader.skipped_chunks[0]})"
@@ -173,11 +210,23 @@ def build_datagraph(
                     f"no scan of {topic} in {log} could be registered ({read} read, "
                     f"{odom.stats.skipped_too_few_points} with too few points); is this the lidar topic?"
                 )
+            stamp_arr, odometry_poses = np.array(stamps, dtype=np.int64), np.stack(poses)
+            pose_arr = odometry_poses
+            if closer is not None and spool is not None:
+                t3 = time.perf_counter()
+                closer.finish()
+                pose_arr = closer.corrected(stamp_arr, odometry_poses)
+                timings["loop_closure"] += time.perf_counter() - t3
+                t3 = time.perf_counter()
+                # The places, from the final poses: each kept keyframe at its corrected pose.
+                for stamp, pose, points in zip(stamps, pose_arr, spool.replay(len(poses))):
+                    seg.add(stamp, pose, points)
+                timings["segment"] += time.perf_counter() - t3
             t3 = time.perf_counter()
             edges = seg.finish()
-            pose_arr = np.stack(poses)
-            write_tum(writer.tmp / "trajectory.tum", np.array(stamps, dtype=np.int64), pose_arr)
+            write_tum(writer.tmp / "trajectory.tum", stamp_arr, pose_arr)
             write_kitti(writer.tmp / "trajectory.kitti", pose_arr)
+            write_tum(writer.tmp / "trajectory_odometry.tum", stamp_arr, odometry_poses)
             path_length = float(np.linalg.norm(np.diff(pose_arr[:, :3, 3], axis=0), axis=1).sum())
             rstats = _reader_stats(reader)
             truncated = reader.truncated
@@ -229,6 +278,7 @@ def build_datagraph(
                 truncated,
                 fingerprint.result(),
                 list(unread),
+                closer.provenance() if closer is not None else {"enabled": False},
             )
             timings["write"] = time.perf_counter() - t3
             writer.commit(graph)
@@ -241,6 +291,7 @@ def build_datagraph(
         scans_registered=len(poses),
         path_length_m=path_length,
         truncated=truncated,
+        loop_closures=graph["graph"]["loop_closure"].get("accepted"),
         timings=timings,
     )
 
@@ -277,7 +328,20 @@ def _reader_stats(reader: LogReader) -> dict[str, Any]:
 
 
 def _graph_json(
-    log, topic, config, seg, edges, stamps, path_length, read, odom, rstats, truncated, log_sha256, unread_time_fields
+    log,
+    topic,
+    config,
+    seg,
+    edges,
+    stamps,
+    path_length,
+    read,
+    odom,
+    rstats,
+    truncated,
+    log_sha256,
+    unread_time_fields,
+    loop_closure,
 ) -> dict:
     nodes = []
     for p in seg.places:
@@ -309,6 +373,7 @@ def _graph_json(
         "truncated": truncated,
         "kiss_icp": config.odometry.kiss_settings(),
         "segmentation": config.segment.model_dump(),
+        "loop_closure": loop_closure,
         "sensor_height_m": seg.map.sensor_height(),
         "scans": {"read": read, **odom.stats.as_dict(), "unread_time_fields": unread_time_fields, "reader": rstats},
         "time_span": [t0, t1],

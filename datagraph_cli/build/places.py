@@ -280,6 +280,7 @@ class Segmenter:
         self._recent: list[Place] = []
         self._last_key: np.ndarray | None = None  # pose of the last keyframe
         self._last_map: np.ndarray | None = None  # pose of the last free-space map update
+        self._key_due = False  # a place was entered on a scan without points: the next one is a keyframe
 
     def ply_name(self, place_id: int) -> str:
         return f"nodes/{place_id}.ply"
@@ -317,8 +318,11 @@ class Segmenter:
         f = self.config.saturated_keyframe_factor if place.saturated or place.pending > 4 * budget else 1.0
         return self._moved(self._last_key, pose, f * self.config.keyframe_distance, f * self.config.keyframe_angle)
 
-    def add(self, stamp_ns: int, pose: np.ndarray, sensor_points: np.ndarray) -> int:
-        """Add one registered scan (points in the sensor frame at ``pose``); returns its node id."""
+    def add(self, stamp_ns: int, pose: np.ndarray, sensor_points: np.ndarray | None) -> int:
+        """Add one registered scan (points in the sensor frame at ``pose``); returns its node id.
+
+        ``sensor_points`` None: the scan's points were not kept (a replay of spooled keyframes): it
+        joins a place, and the next scan with points is a keyframe if this one would have had to be."""
         pos = pose[:3, 3]
         self.map.mark_traversed(pos[:2])
         place = self._choose_place(pos)
@@ -343,6 +347,10 @@ class Segmenter:
         place.visits[-1][1] = stamp_ns
         place.scans += 1
         place.poses.append(pose.copy())
+        if sensor_points is None:
+            self._key_due |= entered
+            return place.id
+        entered, self._key_due = entered or self._key_due, False
         if not (entered or self._is_keyframe(pose, place)):
             return place.id
         self._last_key = pose.copy()

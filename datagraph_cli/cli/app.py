@@ -153,16 +153,25 @@ def build(
         float, typer.Option(help="a node keeps points within this horizontal radius of the robot while there, m")
     ] = 5.0,
     max_points_per_node: Annotated[int, typer.Option(help="point budget of one node's PLY (LMM context size)")] = 40000,
+    no_loop_closure: Annotated[
+        bool,
+        typer.Option("--no-loop-closure", help="no loop closure: places cut from KISS-ICP's poses as registered"),
+    ] = False,
+    local_map_length: Annotated[
+        float, typer.Option(help="loop closure compares local maps of this much path, m (buildings: 5-10)")
+    ] = 10.0,
     force: Annotated[bool, typer.Option("--force", help="replace an existing store")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:
-    """Run KISS-ICP over a lidar log and cut the trajectory into a datagraph store.
+    """Run KISS-ICP over a lidar log, close loops (map-closures + gtsam), and cut the optimised
+    trajectory into a datagraph store.
 
     Example: [bold]datagraph build sample_logs/building.mcap -o building.datagraph[/bold]
     """
     from pydantic import ValidationError
 
+    from datagraph_cli.build.loop_closure import LoopClosureConfig
     from datagraph_cli.build.odometry import OdometryConfig
     from datagraph_cli.build.pipeline import BuildConfig, build_datagraph
     from datagraph_cli.build.places import SegmentConfig
@@ -176,6 +185,7 @@ def build(
             segment=SegmentConfig(
                 node_spacing=node_spacing, snapshot_radius=snapshot_radius, max_points_per_node=max_points_per_node
             ),
+            loop_closure=LoopClosureConfig(enabled=not no_loop_closure, local_map_length=local_map_length),
         )
     except ValidationError as exc:
         raise InputError(f"bad build option: {validation_message(exc)}") from None
@@ -209,6 +219,7 @@ def build(
         "scans_registered": result.scans_registered,
         "path_length_m": round(result.path_length_m, 2),
         "truncated": result.truncated,
+        "loop_closures": result.loop_closures,
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
     }
     if as_json:
@@ -216,8 +227,9 @@ def build(
     else:
         data(
             f"built {result.store}: {result.nodes} nodes, {result.edges} edges from "
-            f"{result.scans_registered}/{result.scans_read} scans, path {result.path_length_m:.1f} m "
-            f"in {result.timings['total']:.1f} s"
+            f"{result.scans_registered}/{result.scans_read} scans, path {result.path_length_m:.1f} m"
+            + (f", {result.loop_closures} loop closures" if result.loop_closures is not None else "")
+            + f" in {result.timings['total']:.1f} s"
         )
 
 

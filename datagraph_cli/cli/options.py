@@ -60,6 +60,8 @@ FLAGS = {
     "node_spacing": "--node-spacing",
     "snapshot_radius": "--snapshot-radius",
     "max_points_per_node": "--max-points-per-node",
+    "enabled": "--no-loop-closure",
+    "local_map_length": "--local-map-length",
     "output": "-o",
     "force": "--force",
     # render

@@ -180,13 +180,13 @@ def decode_pointcloud2(msg: Any, stamp_ns: int | None = None) -> tuple[np.ndarra
             f"(point_step {point_step}, row_step {row_step}) = {needed} bytes"
         )
     # One strided view: rows row_step bytes apart, points point_step bytes apart.
-    cloud = np.ndarray((height, width), dtype=dtype, buffer=buf, strides=(row_step, point_step))
+    cloud: np.ndarray = np.ndarray((height, width), dtype=dtype, buffer=buf, strides=(row_step, point_step))
 
     grid = np.empty((height, width, 3), dtype=np.float64)
     for i, axis in enumerate("xyz"):
         col = cloud[axis]
         grid[:, :, i] = col if col.ndim == 2 else col[..., 0]
-    points = grid.reshape(n, 3)
+    points: np.ndarray = grid.reshape(n, 3)
     raw_t = None
     if time_names:
         cols = [cloud[name] for name in time_names]

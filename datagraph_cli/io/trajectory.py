@@ -59,14 +59,8 @@ def rotation_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
 
 def quaternion_to_rotation(q) -> np.ndarray:
     """Quaternion ``(qx, qy, qz, qw)`` (normalised here) to a 3x3 rotation matrix."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    q = np.asarray(q, dtype=np.float64)
+    return _quaternions_to_rotations((q / np.linalg.norm(q))[None])[0]
 
 
 def _as_poses(poses) -> np.ndarray:
@@ -138,29 +132,40 @@ def interpolate_poses(stamps_ns, poses, query_ns) -> np.ndarray:
     if np.any(np.diff(stamps) <= 0):
         raise InputError("trajectory stamps must be strictly increasing")
     query = np.asarray(query_ns, dtype=np.int64).reshape(-1)
+    # Whole arrays: the bracketing pair of every query, its fraction (0 or 1 outside: clamped), then
+    # slerp between the pair's quaternions on the shorter arc.
+    if len(stamps) == 1:
+        return np.repeat(poses[:1], len(query), axis=0)
+    i = np.clip(np.searchsorted(stamps, query, side="right") - 1, 0, len(stamps) - 2)
+    a = np.clip((query - stamps[i]).astype(np.float64) / (stamps[i + 1] - stamps[i]).astype(np.float64), 0.0, 1.0)
+    quats = np.array([rotation_to_quaternion(T[:3, :3]) for T in poses])
+    q0, q1 = quats[i], quats[i + 1]
+    dot = np.einsum("ij,ij->i", q0, q1)
+    q1 = np.where(dot[:, None] < 0.0, -q1, q1)
+    theta = np.arccos(np.minimum(1.0, np.abs(dot)))
+    small = theta < 1e-9
+    sin = np.where(small, 1.0, np.sin(theta))
+    w0 = np.where(small, 1.0 - a, np.sin((1.0 - a) * theta) / sin)
+    w1 = np.where(small, a, np.sin(a * theta) / sin)
+    qa = w0[:, None] * q0 + w1[:, None] * q1
+    qa /= np.linalg.norm(qa, axis=1, keepdims=True)
     out = np.tile(np.eye(4), (len(query), 1, 1))
-    for k, q in enumerate(query):
-        i = int(np.clip(np.searchsorted(stamps, q, side="right") - 1, 0, max(0, len(stamps) - 2)))
-        if len(stamps) == 1 or q <= stamps[0]:
-            out[k] = poses[0] if q <= stamps[0] else poses[-1]
-            continue
-        if q >= stamps[-1]:
-            out[k] = poses[-1]
-            continue
-        a = float(q - stamps[i]) / float(stamps[i + 1] - stamps[i])
-        q0 = np.array(rotation_to_quaternion(poses[i][:3, :3]))
-        q1 = np.array(rotation_to_quaternion(poses[i + 1][:3, :3]))
-        if np.dot(q0, q1) < 0.0:
-            q1 = -q1
-        dot = min(1.0, float(np.dot(q0, q1)))
-        theta = np.arccos(dot)
-        if theta < 1e-9:
-            qa = q0
-        else:
-            qa = (np.sin((1 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
-        out[k][:3, :3] = quaternion_to_rotation(qa)
-        out[k][:3, 3] = (1 - a) * poses[i][:3, 3] + a * poses[i + 1][:3, 3]
+    out[:, :3, :3] = _quaternions_to_rotations(qa)
+    out[:, :3, 3] = (1.0 - a)[:, None] * poses[i, :3, 3] + a[:, None] * poses[i + 1, :3, 3]
     return out
+
+
+def _quaternions_to_rotations(q: np.ndarray) -> np.ndarray:
+    """(N, 4) unit quaternions (qx, qy, qz, qw) to (N, 3, 3) rotation matrices."""
+    x, y, z, w = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=1,
+    )
 
 
 def align_umeyama(src_xyz, dst_xyz, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:

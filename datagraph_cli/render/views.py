@@ -42,7 +42,7 @@ def _yaw(orientation) -> float:
 
 
 def _prepare(points: np.ndarray, position) -> tuple[np.ndarray, np.ndarray, float]:
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p: np.ndarray = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     finite = np.isfinite(p).all(axis=1)
     if not finite.all():  # usually they all are: spare the copy
         p = p[finite]

@@ -71,10 +71,10 @@ class Scene:
         self.objects.append(SceneObject(label, tuple(np.round((lo + hi) / 2, 4)), tuple(np.round(hi - lo, 4)), room))
 
     def freeze(self) -> None:
-        self.bmin = np.array(self._bmin, dtype=np.float64).reshape(-1, 3)
-        self.bmax = np.array(self._bmax, dtype=np.float64).reshape(-1, 3)
+        self.bmin: np.ndarray = np.array(self._bmin, dtype=np.float64).reshape(-1, 3)
+        self.bmax: np.ndarray = np.array(self._bmax, dtype=np.float64).reshape(-1, 3)
         self.bint = np.array(self._bint, dtype=np.int32)
-        btile = np.array(self._btile, dtype=np.int64)
+        btile: np.ndarray = np.array(self._btile, dtype=np.int64)
         order = np.argsort(btile, kind="stable")
         self.bmin, self.bmax, self.bint, btile = self.bmin[order], self.bmax[order], self.bint[order], btile[order]
         n_tiles = int(btile.max()) + 1 if len(btile) else 0

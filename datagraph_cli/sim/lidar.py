@@ -40,8 +40,8 @@ def cast_rays(scene: Scene, origins: np.ndarray, dirs: np.ndarray, max_range: fl
     n = len(origins)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / np.where(dirs == 0.0, 1e-12, dirs)
-    best = np.full(n, np.inf)
-    inten = np.zeros(n, dtype=np.int32)
+    best: np.ndarray = np.full(n, np.inf)
+    inten: np.ndarray = np.zeros(n, dtype=np.int32)
     # floor and ceiling planes
     dz = dirs[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):

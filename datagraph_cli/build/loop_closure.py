@@ -1,0 +1,341 @@
+"""Loop closure and pose-graph optimisation over the odometry: KISS-SLAM's design on maintained libraries,
+tuned for buildings.
+
+The odometry is cut into *local maps* every ``local_map_length`` metres of path (the scan that ends one
+map anchors the next). When a map closes, map-closures (PRBonn) compares its ground-aligned density
+image with every earlier map's (ORB features, a Hamming tree, 2D RANSAC) and proposes the ``top_k`` best
+matches. A candidate becomes a closure only when
+
+1. it agrees with the current graph (the *drift gate*): the closure may move the older map by at most
+   ``gate_m`` + ``gate_fraction`` x the path between the two maps, and turn it by ``gate_deg`` +
+   ``gate_deg_per_m`` x that path; a building's rooms look alike, and one false closure bends the whole
+   map, while drift stays within a fraction of the path driven;
+2. KISS-ICP's own registration, started from the RANSAC pose, aligns the two maps and they then share
+   more than ``overlap_threshold`` of their voxels (KISS-SLAM's test).
+
+The gate is checked first (on the RANSAC pose, with slack, and again after ICP) because it costs nothing
+and ICP is the expensive step. Each accepted closure adds an edge to a pose graph of the map anchors
+(odometry edges between consecutive anchors, identity information as in KISS-SLAM), solved with gtsam's
+Levenberg-Marquardt. At the end every scan pose is corrected by its anchors' corrections, interpolated in
+time between consecutive anchors (``corrected``).
+
+Upstream defaults are for cars (100 m local maps, 0.5 m density pixels); indoors ORB finds no feature in
+a density image that coarse (its patch is 31 px), so pixels are 0.1 m. map-closures never compares a map
+with its three predecessors, so closures come from real revisits, not from the last few metres. Its
+RANSAC is seeded from ``std::random_device``: the same log can give slightly different closures.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from importlib.metadata import version
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from datagraph_cli.io.trajectory import interpolate_poses
+
+
+class LoopClosureConfig(BaseModel):
+    """How loop closures are found and accepted. Defaults suit buildings (rooms and corridors)."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+
+    enabled: bool = Field(default=True, description="look for loop closures and optimise the trajectory")
+    local_map_length: float = Field(default=10.0, gt=0, description="a local map spans this much path (m)")
+    local_map_voxel: float = Field(default=0.1, gt=0, description="voxel (m) of the local maps' points")
+    density_map_resolution: float = Field(default=0.1, gt=0, description="pixel (m) of map-closures' density image")
+    density_threshold: float = Field(default=0.05, ge=0, le=1, description="density image cells below this are 0")
+    hamming_distance_threshold: int = Field(default=50, ge=1, description="ORB descriptor match distance")
+    inliers_threshold: int = Field(default=5, ge=2, description="RANSAC inliers a candidate needs")
+    top_k: int = Field(default=3, ge=1, description="candidates asked of map-closures per local map")
+    max_verified: int = Field(default=2, ge=1, description="gate-passing candidates verified by ICP per local map")
+    ground_voxel: float = Field(default=0.5, gt=0, description="voxel (m) of the means/normals for ground alignment")
+    icp_voxel: float = Field(default=0.4, gt=0, description="voxel (m) of the verification ICP's source points")
+    icp_distance: float = Field(default=0.6, gt=0, description="correspondence distance (m) of the ICP")
+    overlap_voxel: float = Field(default=0.2, gt=0, description="voxel (m) of the overlap test")
+    overlap_threshold: float = Field(default=0.4, gt=0, le=1, description="shared voxels a closure needs")
+    gate_m: float = Field(default=1.0, ge=0, description="drift gate: metres a closure may move a map, plus ...")
+    gate_fraction: float = Field(default=0.05, ge=0, description="... this fraction of the path between the maps")
+    gate_deg: float = Field(default=5.0, ge=0, description="drift gate: degrees a closure may turn a map, plus ...")
+    gate_deg_per_m: float = Field(default=0.2, ge=0, description="... this many per metre of path between them")
+
+
+# The gate is first checked on the RANSAC pose, which lies within about 0.2 m / 2 deg of the ICP result.
+_RANSAC_SLACK_M, _RANSAC_SLACK_DEG = 0.5, 3.0
+_ICP_ITERATIONS = 10  # the RANSAC pose is close (about 0.2 m): ICP converges in a few steps
+
+
+def rotation_deg(T: np.ndarray) -> float:
+    """The rotation angle of a pose, degrees."""
+    c = (float(np.trace(T[:3, :3])) - 1.0) / 2.0
+    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One int64 per voxel (21 bits an axis: |coordinate| < 2**20 voxels)."""
+    k = np.floor(points / voxel).astype(np.int64) + (1 << 20)
+    return np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2])
+
+
+@dataclass
+class LocalMap:
+    id: int
+    anchor: np.ndarray  # odometry pose of the scan that opened it
+    anchor_stamp: int
+    path_at_anchor: float  # path length (m) from the start to the anchor
+    t1: int = 0  # stamp of its last scan
+    points: np.ndarray | None = None  # float32, anchor frame, kept for verification (local_map_voxel)
+
+
+@dataclass
+class Closure:
+    """One candidate and what became of it. ``correction_m``/``_deg``: how far the closure moves the
+    older map against the graph at the time (what drift it corrects)."""
+
+    ref: int
+    query: int
+    inliers: int
+    correction_m: float
+    correction_deg: float
+    overlap: float | None
+    accepted: bool
+    reason: str  # "accepted", "drift gate", "overlap"
+    pose: np.ndarray = field(repr=False)
+
+
+class LoopCloser:
+    """Collects local maps from the registered scans, closes loops, and corrects the trajectory."""
+
+    def __init__(self, config: LoopClosureConfig, max_threads: int = 0) -> None:
+        import gtsam
+        from kiss_icp.pybind import kiss_icp_pybind
+        from map_closures.config import MapClosuresConfig
+        from map_closures.map_closures import MapClosures
+        from map_closures.voxel_map import VoxelMap
+
+        self.config = config
+        self._gtsam = gtsam
+        self._kiss = kiss_icp_pybind
+        self._VoxelMap = VoxelMap
+        self._detector = MapClosures(
+            MapClosuresConfig(
+                density_map_resolution=config.density_map_resolution,
+                density_threshold=config.density_threshold,
+                hamming_distance_threshold=config.hamming_distance_threshold,
+            )
+        )
+        self._voxels = VoxelMap(config.local_map_voxel, 1e4)
+        self._registration = kiss_icp_pybind._Registration(_ICP_ITERATIONS, 1e-4, max_threads)
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._noise = gtsam.noiseModel.Unit.Create(6)  # identity information, as KISS-SLAM
+        self.maps: list[LocalMap] = []
+        self.estimates: list[np.ndarray] = []  # optimised anchor poses, one per map
+        self.candidates: list[Closure] = []
+        self.path = 0.0
+        self._last_pos: np.ndarray | None = None
+        self.busy = {"integrate": 0.0, "detect": 0.0, "verify": 0.0, "optimise": 0.0}  # seconds
+
+    # -- per scan
+    def add(self, stamp_ns: int, pose: np.ndarray, points: np.ndarray) -> None:
+        """One registered scan: its odometry pose and deskewed points in the sensor frame."""
+        pos = pose[:3, 3]
+        if self._last_pos is not None:
+            self.path += float(np.linalg.norm(pos - self._last_pos))
+        self._last_pos = pos.copy()
+        if not self.maps:
+            self._open(stamp_ns, pose)
+        current = self.maps[-1]
+        current.t1 = stamp_ns
+        t = time.perf_counter()
+        self._voxels.integrate_frame(points, _inv(current.anchor) @ pose)
+        self.busy["integrate"] += time.perf_counter() - t
+        if self.path - current.path_at_anchor >= self.config.local_map_length:
+            self._close(current)
+            self._open(stamp_ns, pose)  # this scan ends one map and anchors the next
+            self._voxels.integrate_frame(points, np.eye(4))
+
+    def _open(self, stamp_ns: int, pose: np.ndarray) -> None:
+        g = self._gtsam
+        i = len(self.maps)
+        self.maps.append(LocalMap(i, pose.copy(), stamp_ns, self.path, stamp_ns))
+        if i == 0:
+            estimate = pose.copy()
+            self._graph.add(g.PriorFactorPose3(0, g.Pose3(estimate), g.noiseModel.Constrained.All(6)))
+        else:
+            step = _inv(self.maps[i - 1].anchor) @ pose
+            estimate = self.estimates[i - 1] @ step
+            self._graph.add(g.BetweenFactorPose3(i - 1, i, g.Pose3(step), self._noise))
+        self._values.insert(i, g.Pose3(estimate))
+        self.estimates.append(estimate)
+
+    # -- per local map
+    def _close(self, lm: LocalMap) -> None:
+        kiss = self._kiss
+        points = self._voxels.point_cloud()
+        self._voxels.clear()
+        # Kept for verification: one point per voxel (the map holds up to 20), float32.
+        lm.points = np.asarray(
+            kiss._voxel_down_sample(kiss._Vector3dVector(points), self.config.local_map_voxel), np.float32
+        )
+        if len(points) < 10:
+            return
+        # Ground alignment from coarse voxels: map-closures' own estimate runs on voxels of the density
+        # pixel and needs 10 points in one, which 0.1 m voxels rarely hold: it would quietly give up.
+        t = time.perf_counter()
+        coarse = self._VoxelMap(self.config.ground_voxel, 1e4)
+        coarse.add_points(points)
+        means, normals = coarse.per_voxel_mean_and_normal()
+        if len(means) >= 3:
+            found = self._detector.get_top_k_closures(lm.id, points, self.config.top_k, means, normals)
+        else:
+            found = self._detector.get_top_k_closures(lm.id, points, self.config.top_k)
+        self.busy["detect"] += time.perf_counter() - t
+        candidates = sorted(
+            (c for c in found if c.number_of_inliers >= self.config.inliers_threshold),
+            key=lambda c: -c.number_of_inliers,
+        )
+        target = None
+        accepted: list[Closure] = []
+        verified = 0
+        for c in candidates:
+            ref = int(c.source_id)
+            T0 = np.asarray(c.pose, dtype=np.float64)
+            if not self._within_gate(ref, lm.id, T0, _RANSAC_SLACK_M, _RANSAC_SLACK_DEG):
+                dm, dd = self._against_graph(ref, lm.id, T0)
+                self.candidates.append(
+                    Closure(ref, lm.id, int(c.number_of_inliers), dm, dd, None, False, "drift gate", T0)
+                )
+                continue
+            if verified >= self.config.max_verified:
+                break
+            verified += 1
+            if target is None:  # one target map per query, shared by its candidates
+                target = kiss._VoxelHashMap(
+                    voxel_size=2 * self.config.icp_voxel, max_distance=1e4, max_points_per_voxel=10
+                )
+                target._add_points(kiss._Vector3dVector(points))
+                target_keys = _voxel_keys(points, self.config.overlap_voxel)
+            t = time.perf_counter()
+            T, overlap = self._verify(self.maps[ref], T0, target, target_keys)
+            self.busy["verify"] += time.perf_counter() - t
+            dm, dd = self._against_graph(ref, lm.id, T)
+            gate_ok = self._within_gate(ref, lm.id, T)
+            ok = gate_ok and overlap > self.config.overlap_threshold
+            reason = "accepted" if ok else ("drift gate" if not gate_ok else "overlap")
+            closure = Closure(ref, lm.id, int(c.number_of_inliers), dm, dd, round(overlap, 3), ok, reason, T)
+            self.candidates.append(closure)
+            if ok:
+                accepted.append(closure)
+        if accepted:
+            g = self._gtsam
+            for closure in accepted:  # gtsam's factor measures X_query^-1 X_ref: the closure pose
+                self._graph.add(g.BetweenFactorPose3(closure.query, closure.ref, g.Pose3(closure.pose), self._noise))
+            self._optimise()
+
+    def _verify(self, ref: LocalMap, T0: np.ndarray, target: Any, target_keys: np.ndarray) -> tuple[np.ndarray, float]:
+        """KISS-ICP's registration of the older map onto the query map from the RANSAC pose, then the
+        share of voxels they have in common (of the smaller map)."""
+        kiss = self._kiss
+        assert ref.points is not None
+        src = ref.points.astype(np.float64)
+        source = kiss._voxel_down_sample(kiss._Vector3dVector(src), self.config.icp_voxel)
+        dist = self.config.icp_distance
+        T = self._registration._align_points_to_map(
+            points=source, voxel_map=target, initial_guess=T0, max_correspondance_distance=dist, kernel=dist / 3
+        )
+        keys = _voxel_keys(src @ T[:3, :3].T + T[:3, 3], self.config.overlap_voxel)
+        shared = np.intersect1d(keys, target_keys, assume_unique=True).size
+        return T, shared / max(1, min(keys.size, target_keys.size))
+
+    def _against_graph(self, ref: int, query: int, T: np.ndarray) -> tuple[float, float]:
+        """How far (m, deg) closure pose ``T`` (older map into the query map) is from the graph's."""
+        predicted = _inv(self.estimates[query]) @ self.estimates[ref]
+        D = _inv(predicted) @ T
+        return round(float(np.linalg.norm(D[:3, 3])), 4), round(rotation_deg(D), 3)
+
+    def _within_gate(self, ref: int, query: int, T: np.ndarray, slack_m: float = 0.0, slack_deg: float = 0.0) -> bool:
+        c = self.config
+        between = self.maps[query].path_at_anchor - self.maps[ref].path_at_anchor
+        dm, dd = self._against_graph(ref, query, T)
+        return (
+            dm <= c.gate_m + c.gate_fraction * between + slack_m
+            and dd <= c.gate_deg + c.gate_deg_per_m * between + slack_deg
+        )
+
+    def _optimise(self) -> None:
+        t = time.perf_counter()
+        g = self._gtsam
+        result = g.LevenbergMarquardtOptimizer(self._graph, self._values, g.LevenbergMarquardtParams()).optimize()
+        self._values = result
+        self.estimates = [result.atPose3(i).matrix() for i in range(len(self.maps))]
+        self.busy["optimise"] += time.perf_counter() - t
+
+    # -- the end
+    def finish(self) -> None:
+        """Close the last local map (it is compared like the others)."""
+        if self.maps and self.maps[-1].points is None:
+            self._close(self.maps[-1])
+
+    def corrections(self) -> np.ndarray:
+        """Per map, the correction of its anchor: optimised pose x odometry pose^-1 (4x4 each)."""
+        return np.stack([X @ _inv(m.anchor) for X, m in zip(self.estimates, self.maps)])
+
+    def corrected(self, stamps_ns: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """Every scan's odometry pose corrected: its anchors' corrections interpolated in time (linear
+        in translation, slerp in rotation), so the trajectory stays continuous across map boundaries."""
+        if not self.maps:
+            return poses.copy()
+        C = self.corrections()
+        anchors = np.array([m.anchor_stamp for m in self.maps], dtype=np.int64)
+        return np.einsum("nij,njk->nik", interpolate_poses(anchors, C, stamps_ns), poses)
+
+    def provenance(self) -> dict[str, Any]:
+        """What the store records: settings, libraries, local maps, every candidate and the corrections."""
+        C = self.corrections() if self.maps else np.zeros((0, 4, 4))
+        shifts = [float(np.linalg.norm(c[:3, 3])) for c in C]
+        turns = [rotation_deg(c) for c in C]
+
+        def span(m: LocalMap) -> list[float]:
+            return [m.anchor_stamp / 1e9, m.t1 / 1e9]
+
+        return {
+            "enabled": True,
+            "libraries": {"map_closures": version("map-closures"), "gtsam": version("gtsam")},
+            "settings": self.config.model_dump(exclude={"enabled"}),
+            "local_maps": len(self.maps),
+            "candidates": len(self.candidates),
+            "closures": [
+                {
+                    "times": [
+                        round((self.maps[c.ref].anchor_stamp + self.maps[c.ref].t1) / 2e9, 3),
+                        round((self.maps[c.query].anchor_stamp + self.maps[c.query].t1) / 2e9, 3),
+                    ],
+                    "spans": [span(self.maps[c.ref]), span(self.maps[c.query])],
+                    "maps": [c.ref, c.query],
+                    "correction_m": c.correction_m,
+                    "correction_deg": c.correction_deg,
+                    "inliers": c.inliers,
+                    "overlap": c.overlap,
+                    "accepted": c.accepted,
+                    "reason": c.reason,
+                }
+                for c in self.candidates
+            ],
+            "accepted": sum(c.accepted for c in self.candidates),
+            "final_correction_m": round(shifts[-1], 4) if shifts else 0.0,
+            "final_correction_deg": round(turns[-1], 3) if turns else 0.0,
+            "largest_correction_m": round(max(shifts), 4) if shifts else 0.0,
+            "largest_correction_deg": round(max(turns), 3) if turns else 0.0,
+        }

@@ -1,0 +1,75 @@
+"""The keyframe spool: the scans places may need, kept on disk until the trajectory is final.
+
+With loop closure the places are cut from the optimised trajectory, which exists only once the whole
+log is registered. Rather than holding the scans (memory would grow with the mission) or decoding and
+deskewing the log a second time, the build writes each scan that can become a keyframe to one file in
+the store's temporary folder and replays it after the optimisation.
+
+Only what the segmenter can use is written: a scan once the robot moved ``distance`` or turned
+``angle`` since the last one kept (half the keyframe spacing, so every keyframe of the corrected
+trajectory has a kept scan within half a spacing), its points within ``reach`` (horizontal, sensor
+frame) of the sensor, thinned to ``voxel`` when dense, as float32. The file is deleted with the
+temporary folder, before the store is committed.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from datagraph_cli.build.places import voxel_downsample
+
+
+class KeyframeSpool:
+    def __init__(self, path: Path, distance: float, angle_deg: float, reach: float, voxel: float, thin_at: int) -> None:
+        self.path = path
+        self._file = open(path, "wb")  # closed by close() or at the end of replay()
+        self.distance, self.angle, self.reach, self.voxel, self.thin_at = distance, angle_deg, reach, voxel, thin_at
+        self._index: dict[int, tuple[int, int]] = {}  # scan index -> (offset, points)
+        self._last: np.ndarray | None = None
+        self.bytes = 0
+
+    def _due(self, pose: np.ndarray) -> bool:
+        last = self._last
+        if last is None:
+            return True
+        d = pose[:3, 3] - last[:3, 3]
+        if math.sqrt(float(d @ d)) >= self.distance:
+            return True
+        cos = (float(np.einsum("ij,ij->", last[:3, :3], pose[:3, :3])) - 1.0) / 2.0
+        return math.degrees(math.acos(min(1.0, max(-1.0, cos)))) >= self.angle
+
+    def add(self, index: int, pose: np.ndarray, points: np.ndarray) -> None:
+        """Scan ``index`` (registered order) at its odometry pose; kept when it can be a keyframe."""
+        if not self._due(pose):
+            return
+        self._last = pose
+        near = np.compress(points[:, 0] ** 2 + points[:, 1] ** 2 <= self.reach * self.reach, points, axis=0)
+        if len(near) > self.thin_at:
+            near = voxel_downsample(near, self.voxel)
+        data = np.ascontiguousarray(near, dtype=np.float32).tobytes()
+        self._index[index] = (self.bytes, len(near))
+        self._file.write(data)
+        self.bytes += len(data)
+
+    def replay(self, count: int):
+        """For every scan index below ``count``: its kept points (float64, sensor frame) or None."""
+        self._file.close()
+        mm = np.memmap(self.path, dtype=np.float32, mode="r") if self.bytes else None
+        try:
+            for index in range(count):
+                kept = self._index.get(index)
+                if kept is None or mm is None:
+                    yield None
+                    continue
+                offset, n = kept
+                yield np.asarray(mm[offset // 4 : offset // 4 + 3 * n], dtype=np.float64).reshape(n, 3)
+        finally:
+            del mm
+            self.close()
+
+    def close(self) -> None:
+        self._file.close()
+        self.path.unlink(missing_ok=True)
