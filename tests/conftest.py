@@ -56,7 +56,16 @@ def sample_store_copy(sample_store, tmp_path) -> Path:
 # many whole CLI builds: every test that takes one of these fixtures, the modules below (they build
 # logs and stores of their own through the CLI), and tests marked slow where they stand.
 SLOW_FIXTURES = frozenset(
-    {"sample_build", "sample_store", "sample_store_copy", "hall_store", "small_store", "store_copy", "small_copy"}
+    {
+        "sample_build",
+        "sample_store",
+        "sample_store_copy",
+        "hall_store",
+        "small_store",
+        "store_copy",
+        "small_copy",
+        "four_laps",
+    }
 )
 SLOW_MODULES = frozenset(
     {

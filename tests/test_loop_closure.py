@@ -1,0 +1,142 @@
+"""Loop closure in the build, on the simulator's building driven four times (real KISS-ICP, real
+map-closures, real gtsam), and the rules of the loop closer on their own.
+
+map-closures' RANSAC is seeded from std::random_device, so the closures of one log can differ a little
+from run to run: the assertions have margins, never exact counts.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagraph_cli import BuildConfig, build_datagraph, simulate_log
+from datagraph_cli.build.loop_closure import LoopCloser, LoopClosureConfig
+from datagraph_cli.io.trajectory import ate_rmse, interpolate_poses, read_tum
+
+SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
+
+
+def _ate(store, name, gt_path) -> float:
+    stamps, poses = read_tum(store / name)
+    gs, gp = read_tum(gt_path)
+    return ate_rmse(poses, interpolate_poses(gs, gp, stamps))
+
+
+@pytest.fixture(scope="session")
+def four_laps(tmp_path_factory):
+    """(simulation, BuildResult, store) of the default building driven four times, loop closure on."""
+    root = tmp_path_factory.mktemp("laps4")
+    sim = simulate_log(root / "laps4.mcap", laps=4)
+    out = root / "laps4.datagraph"
+    return sim, build_datagraph(sim.log_path, out), out
+
+
+def test_four_laps_close_loops_and_the_optimised_trajectory_is_far_nearer_the_truth(four_laps):
+    sim, result, store = four_laps
+    odometry = _ate(store, "trajectory_odometry.tum", sim.gt_path)
+    optimised = _ate(store, "trajectory.tum", sim.gt_path)
+    assert odometry > 1.0  # the raw odometry drifts on this log (KISS-ICP glitches in the turns)
+    assert optimised < 0.4 and optimised < odometry / 3
+    assert result.loop_closures is not None and result.loop_closures >= 8
+    meta = json.loads((store / "graph.json").read_text())["graph"]
+    lc = meta["loop_closure"]
+    assert lc["enabled"] is True and lc["accepted"] == result.loop_closures
+    assert lc["settings"] == LoopClosureConfig().model_dump(exclude={"enabled"})
+    assert set(lc["libraries"]) == {"map_closures", "gtsam"}
+    t0, t1 = meta["time_span"]
+    accepted = [c for c in lc["closures"] if c["accepted"]]
+    assert len(accepted) == lc["accepted"]
+    for c in lc["closures"]:
+        older, newer = c["times"]
+        assert t0 <= older < newer <= t1
+        assert c["correction_m"] >= 0 and c["correction_deg"] >= 0
+        assert c["reason"] in {"accepted", "drift gate", "overlap"}
+    for c in accepted:
+        assert c["overlap"] > lc["settings"]["overlap_threshold"]
+    # the correction of the last local map undoes most of the drift the odometry accumulated
+    assert lc["final_correction_m"] > 1.0 and lc["largest_correction_m"] >= lc["final_correction_m"]
+
+
+def test_both_trajectories_are_written_and_the_nodes_sit_on_the_optimised_one(four_laps):
+    _, _, store = four_laps
+    s_opt, p_opt = read_tum(store / "trajectory.tum")
+    s_odo, p_odo = read_tum(store / "trajectory_odometry.tum")
+    assert np.array_equal(s_opt, s_odo)
+    kitti = np.loadtxt(store / "trajectory.kitti").reshape(-1, 3, 4)
+    assert np.allclose(kitti, p_opt[:, :3, :4], atol=1e-6)
+    assert np.abs(p_opt[:, :3, 3] - p_odo[:, :3, 3]).max() > 1.0  # the two really differ
+    graph = json.loads((store / "graph.json").read_text())
+    for node in graph["nodes"]:
+        # every node's position is one of its member scans' optimised poses
+        d = np.linalg.norm(p_opt[:, :3, 3] - np.array(node["position"]), axis=1).min()
+        assert d < 1e-3
+
+
+@pytest.mark.slow
+def test_no_loop_closure_builds_from_the_raw_odometry(tmp_path):
+    config = BuildConfig()
+    config.loop_closure.enabled = False
+    result = build_datagraph(SAMPLE_LOG, tmp_path / "s.datagraph", config)
+    store = tmp_path / "s.datagraph"
+    assert result.loop_closures is None
+    assert (store / "trajectory.tum").read_text() == (store / "trajectory_odometry.tum").read_text()
+    meta = json.loads((store / "graph.json").read_text())["graph"]
+    assert meta["loop_closure"] == {"enabled": False}
+    assert not any(p.name.endswith(".spool") for p in store.rglob("*"))
+
+
+# -- the loop closer's rules, without a log -------------------------------------------------------
+def _straight_maps(closer: LoopCloser, n: int, step: float) -> None:
+    """Open ``n`` local maps along x, ``step`` metres of path apart (no points: only the graph)."""
+    for i in range(n):
+        pose = np.eye(4)
+        pose[0, 3] = i * step
+        closer.path = i * step
+        closer._open(i * 1_000_000_000, pose)
+
+
+def _yaw(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return T
+
+
+def test_the_drift_gate_grows_with_the_path_between_the_maps():
+    closer = LoopCloser(LoopClosureConfig())  # gate: 1 m + 5% of the path, 5 deg + 0.2 deg/m
+    _straight_maps(closer, 6, 10.0)
+    # what the graph predicts for map 0 seen from map 5 (50 m of path apart): 3.5 m and 15 deg of slack
+    predicted = np.linalg.inv(closer.estimates[5]) @ closer.estimates[0]
+    shifted = predicted.copy()
+    shifted[1, 3] += 3.4
+    assert closer._within_gate(0, 5, shifted)
+    shifted[1, 3] += 0.2
+    assert not closer._within_gate(0, 5, shifted)
+    assert closer._within_gate(0, 5, predicted @ _yaw(14.5))
+    assert not closer._within_gate(0, 5, predicted @ _yaw(15.5))
+    # between maps 10 m apart (1.5 m of slack) a much smaller offset is outside
+    near = np.linalg.inv(closer.estimates[4]) @ closer.estimates[3]
+    near[1, 3] += 1.6
+    assert not closer._within_gate(3, 4, near)
+
+
+def test_corrections_are_interpolated_in_time_between_the_anchors():
+    closer = LoopCloser(LoopClosureConfig())
+    _straight_maps(closer, 2, 10.0)
+    # pretend the optimiser moved the second anchor 1 m sideways and turned it 10 degrees
+    moved = closer.estimates[1] @ _yaw(10.0)
+    moved[1, 3] += 1.0
+    closer.estimates[1] = moved
+    stamps = np.array([0, 250_000_000, 500_000_000, 1_000_000_000, 2_000_000_000], dtype=np.int64)
+    poses = np.stack([np.eye(4)] * len(stamps))
+    out = closer.corrected(stamps, poses)
+    C1 = closer.corrections()[1]
+    assert np.allclose(out[0], np.eye(4))  # the first anchor is fixed
+    assert np.allclose(out[3], C1) and np.allclose(out[4], C1)  # at and after the last anchor
+    assert np.allclose(out[2][:3, 3], 0.5 * C1[:3, 3])  # halfway in time: half the shift
+    half = np.degrees(np.arctan2(out[2][1, 0], out[2][0, 0]))
+    assert abs(half - 5.0) < 1e-6  # ... and half the turn
