@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from datagraph_cli import BuildConfig, build_datagraph, simulate_log
+from datagraph_cli.build.health import OdometryHealth
 from datagraph_cli.build.loop_closure import LoopCloser, LoopClosureConfig
 from datagraph_cli.io.trajectory import ate_rmse, interpolate_poses, read_tum
 
@@ -32,7 +33,10 @@ def four_laps(tmp_path_factory):
     root = tmp_path_factory.mktemp("laps4")
     sim = simulate_log(root / "laps4.mcap", laps=4)
     out = root / "laps4.datagraph"
-    return sim, build_datagraph(sim.log_path, out), out
+    warnings: list[str] = []
+    result = build_datagraph(sim.log_path, out, on_warning=warnings.append)
+    result.warnings = warnings
+    return sim, result, out
 
 
 def test_four_laps_close_loops_and_the_optimised_trajectory_is_far_nearer_the_truth(four_laps):
@@ -87,6 +91,76 @@ def test_no_loop_closure_builds_from_the_raw_odometry(tmp_path):
     meta = json.loads((store / "graph.json").read_text())["graph"]
     assert meta["loop_closure"] == {"enabled": False}
     assert not any(p.name.endswith(".spool") for p in store.rglob("*"))
+
+
+def test_the_odometry_glitches_are_reported_as_degraded_spans_and_reach_the_answers(four_laps):
+    from datagraph_cli import Asking, load_store, query_near
+    from datagraph_cli.backends.builtin import BuiltinBackend
+
+    sim, result, store = four_laps
+    meta = json.loads((store / "graph.json").read_text())
+    health = meta["graph"]["odometry_health"]
+    assert health["degraded"] is True and health["spans"]
+    # the largest correction is the loop closer's, the drift it took out
+    assert health["largest_correction_m"] == pytest.approx(
+        meta["graph"]["loop_closure"]["largest_correction_m"], abs=1e-3
+    )
+    # KISS-ICP turns this log's heading by 6-9 degrees in single scans at these times (seconds from the
+    # start, found against the ground truth); loop closure puts a degraded span over at least one
+    glitches = [187.8, 263.2]
+    spans = [s["from_start_s"] for s in health["spans"]]
+    assert any(a - 1 <= g <= b + 1 for g in glitches for a, b in spans)
+    # the warning names each span
+    warned = [w for w in result.warnings if w.startswith("odometry degraded from")]
+    assert len(warned) == len(spans)
+    for (a, b), w in zip(spans, warned):
+        assert f"from {a:.1f} s to {b:.1f} s" in w
+    # a node is degraded exactly when one of its visits overlaps a span
+    for node in meta["nodes"]:
+        overlap = any(
+            v0 <= s1 and s0 <= v1 for v0, v1 in node["visits"] for s0, s1 in (s["time"] for s in health["spans"])
+        )
+        assert node["degraded"] == overlap
+    degraded = {n["id"] for n in meta["nodes"] if n["degraded"]}
+    assert degraded and len(degraded) < len(meta["nodes"])
+    # ... and every answer from such a node says so in its details, the others do not
+    loaded = load_store(store)
+    assert set(loaded.info()["odometry_health"]["degraded_nodes"]) == degraded
+    asking = Asking(backend=BuiltinBackend(), cache=None, concurrency=2)
+    run, _ = query_near(loaded, "is there a person lying on the floor?", asking, node=0)
+    answered = {r.node: r.details.get("degraded", False) for r in run}
+    asking.close()
+    assert answered == {n["id"]: n["degraded"] for n in meta["nodes"]}
+
+
+def test_the_sample_log_has_no_degraded_span(sample_store):
+    meta = json.loads((sample_store / "graph.json").read_text())["graph"]
+    assert meta["odometry_health"]["degraded"] is False and meta["odometry_health"]["spans"] == []
+    assert meta["loop_closure"]["enabled"] is True
+
+
+def test_health_merges_jumps_and_corrections_into_spans():
+    s = 1_000_000_000
+    health = OdometryHealth()
+    small, jump = np.eye(4), np.eye(4)
+    small[0, 3] = 0.1
+    jump[0, 3] = 0.8  # 0.8 m off the motion model in one scan
+    for k in range(100):
+        health.scan(k * s // 10, jump if k == 50 else small)
+    assert [(sp.t0, sp.t1) for sp in health.spans()] == [(4 * s, 6 * s)]
+    # a local map whose optimised extent turned 8 degrees more than the odometry measured
+    turned = np.eye(4)
+    turned[:2, :2] = [[np.cos(0.14), -np.sin(0.14)], [np.sin(0.14), np.cos(0.14)]]
+    anchors = [np.eye(4), np.eye(4), np.eye(4)]
+    for i, a in enumerate(anchors):
+        a[0, 3] = 10.0 * i
+    optimised = [anchors[0], anchors[1], anchors[1] @ turned @ np.linalg.inv(anchors[1]) @ anchors[2]]
+    health.local_maps([0, 5 * s, 9 * s], anchors, optimised)
+    spans = health.spans()
+    assert [(sp.t0, sp.t1) for sp in spans] == [(4 * s, 9 * s)]  # the jump and the map's span, merged
+    assert spans[0].correction_deg == pytest.approx(np.degrees(0.14), abs=1e-6)
+    assert len(spans[0].reasons) == 2
+    assert OdometryHealth.overlaps(spans, [[0, 4 * s]]) and not OdometryHealth.overlaps(spans, [[0, 3 * s]])
 
 
 # -- the loop closer's rules, without a log -------------------------------------------------------

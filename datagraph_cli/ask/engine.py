@@ -38,7 +38,7 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Generator, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -196,6 +196,7 @@ class QueryRun:
         lookahead: int | None = None,
         prepare_workers: int | None = None,
         payloads: Callable[[NodeSnapshot], Prepared] | None = None,
+        node_details: Mapping[int, Mapping[str, Any]] | None = None,
     ) -> None:
         if concurrency < 1:
             raise InputError(f"`concurrency` must be at least 1, got {concurrency}", param="concurrency")
@@ -214,6 +215,7 @@ class QueryRun:
         self.lookahead = lookahead
         self.stop_on_found = stop_on_found
         self.on_result = on_result
+        self.node_details = node_details or {}  # per node, added to its result's details (e.g. degraded)
         # A preparing backend's payloads come from ``payloads`` when given, else from its ``prepare``.
         self._preparing = backend if isinstance(backend, PreparingBackend) else None
         self._payloads = None if self._preparing is None else payloads or self._preparing.prepare
@@ -365,7 +367,7 @@ class QueryRun:
             cached=out.cached,
             error=out.error,
             elapsed_s=0.0 if repeat else out.elapsed_s,
-            details=dict(a.details) if a else {},
+            details={**(a.details if a else {}), **self.node_details.get(visit.node, {})},
             step=visit.step,
             route=visit.route,
             repeat=repeat,
@@ -462,7 +464,8 @@ def run_query(
     """Ask ``question`` of each visited node; iterate the returned QueryRun for results in order.
 
     ``options`` are QueryRun's: cache, concurrency (4), stop_on_found, on_result, lookahead,
-    prepare_workers, payloads. ``load_snapshot(node_id) -> NodeSnapshot`` runs in the worker threads;
+    prepare_workers, payloads, node_details (per node id, keys added to its results' details).
+    ``load_snapshot(node_id) -> NodeSnapshot`` runs in the worker threads;
     ``backend.answer(snapshot, question) -> Answer`` too. ``on_result`` is called with each result
     just before it is yielded.
     After iteration, ``run.stats`` (QueryStats) has the counts. See the module docstring for the

@@ -149,6 +149,7 @@ def _run(store: Store, question: str, asking: Asking, visits: Sequence[Visit], s
         stop_on_found=stop_on_found,
         on_result=asking.on_result,
         payloads=_payloads(store, asking),
+        node_details={n: {"degraded": True} for n in store.degraded_nodes()},
     )
 
 

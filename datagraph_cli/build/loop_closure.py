@@ -27,7 +27,6 @@ RANSAC is seeded from ``std::random_device``: the same log can give slightly dif
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from importlib.metadata import version
@@ -36,7 +35,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from datagraph_cli.io.trajectory import interpolate_poses
+from datagraph_cli.io.trajectory import interpolate_poses, rotation_angle_deg
 
 
 class LoopClosureConfig(BaseModel):
@@ -67,12 +66,6 @@ class LoopClosureConfig(BaseModel):
 # The gate is first checked on the RANSAC pose, which lies within about 0.2 m / 2 deg of the ICP result.
 _RANSAC_SLACK_M, _RANSAC_SLACK_DEG = 0.5, 3.0
 _ICP_ITERATIONS = 10  # the RANSAC pose is close (about 0.2 m): ICP converges in a few steps
-
-
-def rotation_deg(T: np.ndarray) -> float:
-    """The rotation angle of a pose, degrees."""
-    c = (float(np.trace(T[:3, :3])) - 1.0) / 2.0
-    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -263,7 +256,7 @@ class LoopCloser:
         """How far (m, deg) closure pose ``T`` (older map into the query map) is from the graph's."""
         predicted = _inv(self.estimates[query]) @ self.estimates[ref]
         D = _inv(predicted) @ T
-        return round(float(np.linalg.norm(D[:3, 3])), 4), round(rotation_deg(D), 3)
+        return round(float(np.linalg.norm(D[:3, 3])), 4), round(rotation_angle_deg(D), 3)
 
     def _within_gate(self, ref: int, query: int, T: np.ndarray, slack_m: float = 0.0, slack_deg: float = 0.0) -> bool:
         c = self.config
@@ -305,7 +298,7 @@ class LoopCloser:
         """What the store records: settings, libraries, local maps, every candidate and the corrections."""
         C = self.corrections() if self.maps else np.zeros((0, 4, 4))
         shifts = [float(np.linalg.norm(c[:3, 3])) for c in C]
-        turns = [rotation_deg(c) for c in C]
+        turns = [rotation_angle_deg(c) for c in C]
 
         def span(m: LocalMap) -> list[float]:
             return [m.anchor_stamp / 1e9, m.t1 / 1e9]

@@ -102,6 +102,7 @@ class Registered:
     pose: np.ndarray
     points: np.ndarray
     deskewed: bool
+    deviation: np.ndarray | None = None  # 4x4: constant-velocity prediction^-1 x ICP result
 
 
 @dataclass
@@ -156,7 +157,13 @@ class Odometry:
         self.stats.registered += 1
         # KISS-ICP deskews to the end of the scan (the latest point), and last_pose is the pose then.
         pose_ns = scan.stamp_ns + (int(round(usable[1] * 1e9)) if usable is not None else 0)
-        return Registered(stamp_ns=pose_ns, pose=self._kiss.last_pose.copy(), points=frame, deskewed=usable is not None)
+        return Registered(
+            stamp_ns=pose_ns,
+            pose=self._kiss.last_pose.copy(),
+            points=frame,
+            deskewed=usable is not None,
+            deviation=self._kiss.last_deviation,
+        )
 
 
 def _skew(w: np.ndarray) -> np.ndarray:
@@ -261,6 +268,7 @@ class _KissCore:
         )
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)
+        self.last_deviation = np.eye(4)
 
     def register_frame(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         """Register an (N,3) float64 scan (deskewed with ``times`` unless None); returns the deskewed
@@ -280,7 +288,8 @@ class _KissCore:
             max_correspondance_distance=3 * sigma,
             kernel=sigma,
         )
-        self.threshold._update_model_deviation(model_deviation=np.linalg.inv(initial_guess) @ new_pose)
+        self.last_deviation = np.linalg.inv(initial_guess) @ new_pose
+        self.threshold._update_model_deviation(model_deviation=self.last_deviation)
         self.local_map._update(fine, new_pose)
         self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
         self.last_pose = new_pose

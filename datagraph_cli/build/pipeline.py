@@ -20,6 +20,7 @@ from pydantic import BaseModel, Field
 
 from datagraph_cli import __version__
 from datagraph_cli.blas import single_thread as single_thread_blas
+from datagraph_cli.build.health import OdometryHealth, Span
 from datagraph_cli.build.loop_closure import LoopCloser, LoopClosureConfig
 from datagraph_cli.build.odometry import MAX_POINT_TIME_S, NUMPY_DESKEW_FROM, Odometry, OdometryConfig
 from datagraph_cli.build.places import SegmentConfig, Segmenter
@@ -115,6 +116,7 @@ def build_datagraph(
         with StoreWriter(out, force=force) as writer, single_thread_blas():
             odom = Odometry(config.odometry)
             seg = Segmenter(config.segment, writer.nodes_dir)
+            health = OdometryHealth()
             closer, spool = None, None
             if config.loop_closure.enabled:
                 sc = config.segment
@@ -163,6 +165,8 @@ def build_datagraph(
                     t2 = time.perf_counter()
                     timings["register"] += t2 - t1
                     if reg is not None:
+                        if reg.deviation is not None:
+                            health.scan(reg.stamp_ns, reg.deviation)
                         if closer is not None and spool is not None:  # places wait for the final poses
                             closer.add(reg.stamp_ns, reg.pose, reg.points)
                             spool.add(len(poses), reg.pose, reg.points)
@@ -216,6 +220,9 @@ def build_datagraph(
                 t3 = time.perf_counter()
                 closer.finish()
                 pose_arr = closer.corrected(stamp_arr, odometry_poses)
+                health.local_maps(
+                    [m.anchor_stamp for m in closer.maps], [m.anchor for m in closer.maps], closer.estimates
+                )
                 timings["loop_closure"] += time.perf_counter() - t3
                 t3 = time.perf_counter()
                 # The places, from the final poses: each kept keyframe at its corrected pose.
@@ -264,6 +271,13 @@ def build_datagraph(
                     f"{skipped} scan(s) skipped: {odom.stats.skipped_too_few_points} with too few points, "
                     f"{odom.stats.skipped_out_of_order} out of time order"
                 )
+            spans = health.spans()
+            for s in spans:
+                warn(
+                    f"odometry degraded from {(s.t0 - stamps[0]) / 1e9:.1f} s to {(s.t1 - stamps[0]) / 1e9:.1f} s "
+                    f"into the log ({'; '.join(s.reasons)}): nodes built from those scans are marked degraded"
+                )
+            lc_record = closer.provenance() if closer is not None else {"enabled": False}
             graph = _graph_json(
                 log,
                 topic,
@@ -278,7 +292,11 @@ def build_datagraph(
                 truncated,
                 fingerprint.result(),
                 list(unread),
-                closer.provenance() if closer is not None else {"enabled": False},
+                lc_record,
+                spans,
+                health.provenance(
+                    stamps[0], lc_record.get("largest_correction_m", 0.0), lc_record.get("largest_correction_deg", 0.0)
+                ),
             )
             timings["write"] = time.perf_counter() - t3
             writer.commit(graph)
@@ -342,6 +360,8 @@ def _graph_json(
     log_sha256,
     unread_time_fields,
     loop_closure,
+    degraded_spans: list[Span],
+    odometry_health: dict,
 ) -> dict:
     nodes = []
     for p in seg.places:
@@ -361,6 +381,7 @@ def _graph_json(
                 "voxel_size": round(p.voxel, 4),
                 "ply": ply,
                 "content_hash": hashlib.sha256(data).hexdigest(),
+                "degraded": OdometryHealth.overlaps(degraded_spans, p.visits),
             }
         )
     t0, t1 = stamps[0] / 1e9, stamps[-1] / 1e9
@@ -374,6 +395,7 @@ def _graph_json(
         "kiss_icp": config.odometry.kiss_settings(),
         "segmentation": config.segment.model_dump(),
         "loop_closure": loop_closure,
+        "odometry_health": odometry_health,
         "sensor_height_m": seg.map.sensor_height(),
         "scans": {"read": read, **odom.stats.as_dict(), "unread_time_fields": unread_time_fields, "reader": rstats},
         "time_span": [t0, t1],

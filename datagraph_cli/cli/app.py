@@ -292,9 +292,33 @@ def info(
         ("topic", str(summary.get("topic"))),
         ("points", f"{summary['points']} in node snapshots"),
         ("truncated", "yes: built from the complete messages before the cut" if summary.get("truncated") else "no"),
+        ("loop closure", _loop_closure_line(summary.get("loop_closure"))),
+        ("odometry", _health_line(summary.get("odometry_health"))),
         ("format", f"store format {summary.get('format_version')}, datagraph {summary.get('datagraph_version')}"),
     ]
     table("field", "value", rows=[list(r) for r in rows], title=str(store), show_header=False)
+
+
+def _loop_closure_line(lc: dict | None) -> str:
+    if lc is None:
+        return "not recorded (store built before loop closure)"
+    if not lc.get("enabled"):
+        return "off"
+    return (
+        f"{lc.get('accepted', 0)} closures of {lc.get('candidates', 0)} candidates between "
+        f"{lc.get('local_maps', 0)} local maps; largest correction {lc.get('largest_correction_m', 0):.2f} m / "
+        f"{lc.get('largest_correction_deg', 0):.1f} deg"
+    )
+
+
+def _health_line(health: dict | None) -> str:
+    if health is None:
+        return "not recorded (store built before odometry health)"
+    if not health.get("degraded"):
+        return "no degraded span found"
+    spans = ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in health.get("spans", []))
+    nodes = health.get("degraded_nodes") or []
+    return f"DEGRADED at {spans} into the log; {len(nodes)} node(s) marked degraded ({', '.join(map(str, nodes))})"
 
 
 @app.command(cls=Command)

@@ -66,6 +66,7 @@ class NodeRecord(BaseModel):
     ply: str = Field(max_length=4096)
     content_hash: str = ""
     visits: list[tuple[FiniteFloat, FiniteFloat]] = []
+    degraded: bool = False  # built (in part) from scans where the odometry was degraded
 
     @field_validator("ply")
     @classmethod
@@ -112,6 +113,8 @@ class Provenance(BaseModel):
     time_span: tuple[FiniteFloat, FiniteFloat] | None = None
     duration_s: FiniteFloat | None = None
     path_length_m: FiniteFloat | None = None
+    loop_closure: dict[str, Any] = {}
+    odometry_health: dict[str, Any] = {}
 
 
 class GraphFile(BaseModel):
@@ -292,7 +295,34 @@ class Store:
             "format_version": m.get("format_version"),
             "datagraph_version": m.get("datagraph_version"),
             "store_id": m.get("store_id"),
+            "loop_closure": _loop_closure_summary(m.get("loop_closure") or {}),
+            "odometry_health": _health_summary(m.get("odometry_health") or {}, self.degraded_nodes()),
         }
+
+    def degraded_nodes(self) -> list[int]:
+        """Ids of the nodes built (in part) from scans where the odometry was degraded."""
+        return [n.id for n in self.data.nodes if n.degraded]
+
+
+def _loop_closure_summary(lc: dict[str, Any]) -> dict[str, Any] | None:
+    """What ``info`` shows of the loop closure record; None for stores built before it existed."""
+    if not lc:
+        return None
+    keys = ("enabled", "local_maps", "candidates", "accepted", "largest_correction_m", "largest_correction_deg")
+    return {k: lc[k] for k in keys if k in lc}
+
+
+def _health_summary(health: dict[str, Any], degraded_nodes: list[int]) -> dict[str, Any] | None:
+    """What ``info`` shows of the odometry health record; None for stores built before it existed."""
+    if not health:
+        return None
+    return {
+        "degraded": bool(health.get("degraded")),
+        "spans": [s.get("from_start_s") for s in health.get("spans", [])],
+        "largest_correction_m": health.get("largest_correction_m"),
+        "largest_correction_deg": health.get("largest_correction_deg"),
+        "degraded_nodes": degraded_nodes,
+    }
 
 
 def _folder_identity(root: Path) -> tuple[int, int]:

@@ -63,6 +63,12 @@ def quaternion_to_rotation(q) -> np.ndarray:
     return _quaternions_to_rotations((q / np.linalg.norm(q))[None])[0]
 
 
+def rotation_angle_deg(T: np.ndarray) -> float:
+    """The angle (degrees) of a rotation or pose's rotation."""
+    c = (float(np.trace(np.asarray(T)[:3, :3])) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(min(1.0, max(-1.0, c)))))
+
+
 def _as_poses(poses) -> np.ndarray:
     arr = np.asarray(poses, dtype=np.float64)
     if arr.ndim != 3 or arr.shape[1:] != (4, 4):

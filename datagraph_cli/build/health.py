@@ -1,0 +1,121 @@
+"""Odometry health: where the registered trajectory cannot be trusted, said in time spans.
+
+Two kinds of evidence, both from the build itself:
+
+* **registration jumps**: a scan whose ICP result lies far from KISS-ICP's constant-velocity
+  prediction (the model deviation its adaptive threshold is fed) by more than ``JUMP_M`` or
+  ``JUMP_DEG``: a robot does not change its motion that much in one sweep, the registration slipped;
+* **loop-closure corrections**: a local map whose optimised extent (anchor to next anchor) differs
+  from what the odometry measured by more than ``CORRECTION_M`` or ``CORRECTION_DEG``. Over a 10 m
+  map sound odometry drifts centimetres and a degree or two; a larger correction means the odometry
+  failed inside that map (a wrong turn, a slide along a featureless corridor), even though the
+  optimisation has pulled the map back.
+
+Stretches without closures carry no correction evidence: there the report can only say what the
+registration showed. Spans are merged where they touch, and a node is degraded when any of its
+visits overlaps a span.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from datagraph_cli.io.trajectory import rotation_angle_deg
+
+JUMP_M, JUMP_DEG = 0.5, 10.0  # one scan's departure from the constant-velocity prediction
+CORRECTION_M, CORRECTION_DEG = 0.5, 5.0  # one local map's correction by loop closure
+_JUMP_MARGIN_NS = 1_000_000_000  # a jump taints the second around it
+
+
+@dataclass
+class Span:
+    t0: int  # ns
+    t1: int
+    reasons: list[str] = field(default_factory=list)
+    correction_m: float = 0.0
+    correction_deg: float = 0.0
+
+
+class OdometryHealth:
+    """Collects the evidence during a build and reports the degraded spans."""
+
+    def __init__(self) -> None:
+        self._spans: list[Span] = []
+        self.largest_jump_m = 0.0
+        self.largest_jump_deg = 0.0
+
+    def scan(self, stamp_ns: int, deviation: np.ndarray) -> None:
+        """One registered scan and its model deviation (4x4: prediction^-1 x ICP result)."""
+        dm, dd = float(np.linalg.norm(deviation[:3, 3])), rotation_angle_deg(deviation)
+        self.largest_jump_m, self.largest_jump_deg = max(self.largest_jump_m, dm), max(self.largest_jump_deg, dd)
+        if dm > JUMP_M or dd > JUMP_DEG:
+            self._spans.append(
+                Span(
+                    stamp_ns - _JUMP_MARGIN_NS,
+                    stamp_ns + _JUMP_MARGIN_NS,
+                    [f"registration jumped {dm:.2f} m / {dd:.1f} deg from the motion model"],
+                )
+            )
+
+    def local_maps(self, stamps: list[int], odometry: list[np.ndarray], optimised: list[np.ndarray]) -> None:
+        """The loop closer's anchors: their stamps, odometry poses and optimised poses."""
+        for i in range(len(stamps) - 1):
+            measured = np.linalg.inv(odometry[i]) @ odometry[i + 1]
+            solved = np.linalg.inv(optimised[i]) @ optimised[i + 1]
+            D = np.linalg.inv(measured) @ solved
+            dm, dd = float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D)
+            if dm > CORRECTION_M or dd > CORRECTION_DEG:
+                self._spans.append(
+                    Span(stamps[i], stamps[i + 1], [f"loop closure corrected {dm:.2f} m / {dd:.1f} deg"], dm, dd)
+                )
+
+    def spans(self) -> list[Span]:
+        """The degraded spans, in time order, merged where they overlap."""
+        merged: list[Span] = []
+        for s in sorted(self._spans, key=lambda s: s.t0):
+            if merged and s.t0 <= merged[-1].t1:
+                m = merged[-1]
+                m.t1 = max(m.t1, s.t1)
+                m.reasons += s.reasons
+                m.correction_m, m.correction_deg = (
+                    max(m.correction_m, s.correction_m),
+                    max(m.correction_deg, s.correction_deg),
+                )
+            else:
+                merged.append(Span(s.t0, s.t1, list(s.reasons), s.correction_m, s.correction_deg))
+        return merged
+
+    @staticmethod
+    def overlaps(spans: list[Span], visits: list[list[int]]) -> bool:
+        """True when any visit [t0, t1] (ns) overlaps any span."""
+        return any(v0 <= s.t1 and s.t0 <= v1 for v0, v1 in visits for s in spans)
+
+    def provenance(self, start_ns: int, largest_m: float, largest_deg: float) -> dict[str, Any]:
+        """``odometry_health`` in the store: spans in log seconds and seconds from the first scan."""
+        spans = self.spans()
+        return {
+            "degraded": bool(spans),
+            "spans": [
+                {
+                    "time": [s.t0 / 1e9, s.t1 / 1e9],
+                    "from_start_s": [round((s.t0 - start_ns) / 1e9, 1), round((s.t1 - start_ns) / 1e9, 1)],
+                    "reasons": s.reasons,
+                    "correction_m": round(s.correction_m, 3),
+                    "correction_deg": round(s.correction_deg, 2),
+                }
+                for s in spans
+            ],
+            "largest_correction_m": round(largest_m, 3),
+            "largest_correction_deg": round(largest_deg, 2),
+            "largest_registration_jump_m": round(self.largest_jump_m, 3),
+            "largest_registration_jump_deg": round(self.largest_jump_deg, 2),
+            "thresholds": {
+                "registration_jump_m": JUMP_M,
+                "registration_jump_deg": JUMP_DEG,
+                "local_map_correction_m": CORRECTION_M,
+                "local_map_correction_deg": CORRECTION_DEG,
+            },
+        }
