@@ -133,6 +133,79 @@ def test_the_odometry_glitches_are_reported_as_degraded_spans_and_reach_the_answ
     assert answered == {n["id"]: n["degraded"] for n in meta["nodes"]}
 
 
+def _region(scene: dict, p) -> str:
+    """The room (or corridor) of the simulated building a position lies in (first-scan frame)."""
+    for r in scene["rooms"]:
+        if r["min"][0] <= p[0] <= r["max"][0] and r["min"][1] <= p[1] <= r["max"][1]:
+            return r["name"]
+    c = scene["corridor"]
+    return "corridor" if c["min"][0] <= p[0] <= c["max"][0] and c["min"][1] <= p[1] <= c["max"][1] else "outside"
+
+
+def test_four_laps_give_the_places_of_one_lap(four_laps, sample_store):
+    # the sample log is this building driven once, by the same simulator and seed
+    sim, result, store = four_laps
+    scene = json.loads(sim.scene_path.read_text())
+    graph = json.loads((store / "graph.json").read_text())
+    one_lap = json.loads((sample_store / "graph.json").read_text())
+    spacing = graph["graph"]["segmentation"]["node_spacing"]
+    assert len(graph["nodes"]) <= 1.3 * len(one_lap["nodes"])
+    pos = {n["id"]: np.array(n["position"][:2]) for n in graph["nodes"]}
+    where = {i: _region(scene, p) for i, p in pos.items()}
+    # no two nodes closer than 0.4 x the spacing unless a wall stands between (another room)
+    for a in pos:
+        for b in pos:
+            if a < b and where[a] == where[b]:
+                assert np.linalg.norm(pos[a] - pos[b]) >= 0.4 * spacing, (a, b, where[a])
+    # every room the robot entered has a node of its own
+    entered = {r["name"] for r in scene["rooms"] if r["visited"]}
+    assert entered and entered <= set(where.values())
+    # ... and the lying person is still found at exactly one node
+    from datagraph_cli import Asking, load_store, query_near
+    from datagraph_cli.backends.builtin import BuiltinBackend
+
+    asking = Asking(backend=BuiltinBackend(), cache=None, concurrency=2)
+    run, _ = query_near(load_store(store), "is there a person lying on the floor?", asking, node=0)
+    found = [r.node for r in run if r.found]
+    asking.close()
+    assert len(found) == 1
+
+
+def test_a_scan_sees_a_place_over_an_obstacle_lower_than_the_sensor(tmp_path):
+    from datagraph_cli.build.places import FreeSpaceMap
+
+    m = FreeSpaceMap(0.1, robot_height=1.2)
+    m._height = 0.6  # the sensor 0.6 m above the floor (z = 0 at the sensor)
+    rng = np.random.default_rng(0)
+    low = np.c_[rng.uniform(1.0, 1.2, 400), rng.uniform(-0.2, 0.2, 400), rng.uniform(-0.5, -0.3, 400)]  # 0.1-0.3 m
+    wall = np.c_[rng.uniform(3.0, 3.1, 400), rng.uniform(-0.2, 0.2, 400), rng.uniform(-0.5, 0.8, 400)]
+    for _ in range(2):  # a cell counts once two map updates saw it
+        m.add_scan(np.vstack([low, wall]), np.zeros(3))
+    a, b, c = np.array([0.0, 0.0]), np.array([2.0, 0.0]), np.array([4.0, 0.0])
+    assert m.segment_clear(a, b, radius=0.0)  # the low box blocks no sight line ...
+    assert not m.segment_clear(a, b, radius=0.25)  # ... but it blocks the robot
+    assert not m.segment_clear(b, c, radius=0.0)  # a wall blocks both
+
+
+def test_a_near_place_is_joined_past_a_jamb_but_not_through_a_wall(tmp_path):
+    from datagraph_cli.build.places import FreeSpaceMap, SegmentConfig, Segmenter
+
+    seg = Segmenter(SegmentConfig(), tmp_path)  # node_spacing 3 m: "near" is within 1.2 m
+    seg.add(0, np.eye(4), None)  # a place anchored at the origin
+    here = np.array([0.8, 0.0, 0.0])
+
+    def cell(x, y):
+        return FreeSpaceMap._key(int(np.floor(x / 0.1)), int(np.floor(y / 0.1)))
+
+    seg.map.blocking = {cell(0.4, 0.0)}  # one cell on the sight line: a door jamb's corner
+    assert seg._choose_place(here) is seg.places[0]
+    seg.map.blocking = {cell(0.4, y) for y in np.arange(-1.0, 1.0, 0.1)}  # a wall across
+    assert seg._choose_place(here) is None
+    far = np.array([2.0, 0.0, 0.0])  # beyond 0.4 x spacing the sight line alone decides
+    seg.map.blocking = {cell(1.0, 0.0)}
+    assert seg._choose_place(far) is None
+
+
 def test_the_sample_log_has_no_degraded_span(sample_store):
     meta = json.loads((sample_store / "graph.json").read_text())["graph"]
     assert meta["odometry_health"]["degraded"] is False and meta["odometry_health"]["spans"] == []

@@ -88,6 +88,13 @@ class OdometryHealth:
                 merged.append(Span(s.t0, s.t1, list(s.reasons), s.correction_m, s.correction_deg))
         return merged
 
+    def inside(self, stamps_ns: np.ndarray) -> np.ndarray:
+        """For each stamp, True when it falls in a degraded span."""
+        out = np.zeros(len(stamps_ns), dtype=bool)
+        for s in self.spans():
+            out |= (stamps_ns >= s.t0) & (stamps_ns <= s.t1)
+        return out
+
     @staticmethod
     def overlaps(spans: list[Span], visits: list[list[int]]) -> bool:
         """True when any visit [t0, t1] (ns) overlaps any span."""

@@ -111,14 +111,12 @@ class LoopCloser:
     """Collects local maps from the registered scans, closes loops, and corrects the trajectory."""
 
     def __init__(self, config: LoopClosureConfig, max_threads: int = 0) -> None:
-        import gtsam
         from kiss_icp.pybind import kiss_icp_pybind
         from map_closures.config import MapClosuresConfig
         from map_closures.map_closures import MapClosures
         from map_closures.voxel_map import VoxelMap
 
         self.config = config
-        self._gtsam = gtsam
         self._kiss = kiss_icp_pybind
         self._VoxelMap = VoxelMap
         self._detector = MapClosures(
@@ -130,9 +128,9 @@ class LoopCloser:
         )
         self._voxels = VoxelMap(config.local_map_voxel, 1e4)
         self._registration = kiss_icp_pybind._Registration(_ICP_ITERATIONS, 1e-4, max_threads)
-        self._graph = gtsam.NonlinearFactorGraph()
-        self._values = gtsam.Values()
-        self._noise = gtsam.noiseModel.Unit.Create(6)  # identity information, as KISS-SLAM
+        # The pose graph's edges (i, j, X_i^-1 X_j): odometry between consecutive anchors, then closures.
+        # gtsam is imported and the graph made only when a closure is accepted: most short logs have none.
+        self._edges: list[tuple[int, int, np.ndarray]] = []
         self.maps: list[LocalMap] = []
         self.estimates: list[np.ndarray] = []  # optimised anchor poses, one per map
         self.candidates: list[Closure] = []
@@ -160,17 +158,14 @@ class LoopCloser:
             self._voxels.integrate_frame(points, np.eye(4))
 
     def _open(self, stamp_ns: int, pose: np.ndarray) -> None:
-        g = self._gtsam
         i = len(self.maps)
         self.maps.append(LocalMap(i, pose.copy(), stamp_ns, self.path, stamp_ns))
         if i == 0:
             estimate = pose.copy()
-            self._graph.add(g.PriorFactorPose3(0, g.Pose3(estimate), g.noiseModel.Constrained.All(6)))
         else:
             step = _inv(self.maps[i - 1].anchor) @ pose
             estimate = self.estimates[i - 1] @ step
-            self._graph.add(g.BetweenFactorPose3(i - 1, i, g.Pose3(step), self._noise))
-        self._values.insert(i, g.Pose3(estimate))
+            self._edges.append((i - 1, i, step))
         self.estimates.append(estimate)
 
     # -- per local map
@@ -232,9 +227,8 @@ class LoopCloser:
             if ok:
                 accepted.append(closure)
         if accepted:
-            g = self._gtsam
-            for closure in accepted:  # gtsam's factor measures X_query^-1 X_ref: the closure pose
-                self._graph.add(g.BetweenFactorPose3(closure.query, closure.ref, g.Pose3(closure.pose), self._noise))
+            for closure in accepted:  # the closure pose is X_query^-1 X_ref
+                self._edges.append((closure.query, closure.ref, closure.pose))
             self._optimise()
 
     def _verify(self, ref: LocalMap, T0: np.ndarray, target: Any, target_keys: np.ndarray) -> tuple[np.ndarray, float]:
@@ -269,9 +263,16 @@ class LoopCloser:
 
     def _optimise(self) -> None:
         t = time.perf_counter()
-        g = self._gtsam
-        result = g.LevenbergMarquardtOptimizer(self._graph, self._values, g.LevenbergMarquardtParams()).optimize()
-        self._values = result
+        import gtsam as g
+
+        graph, values = g.NonlinearFactorGraph(), g.Values()
+        graph.add(g.PriorFactorPose3(0, g.Pose3(self.estimates[0]), g.noiseModel.Constrained.All(6)))
+        noise = g.noiseModel.Unit.Create(6)  # identity information, as KISS-SLAM
+        for i, j, T in self._edges:  # gtsam's factor measures X_i^-1 X_j
+            graph.add(g.BetweenFactorPose3(i, j, g.Pose3(T), noise))
+        for i, X in enumerate(self.estimates):
+            values.insert(i, g.Pose3(X))
+        result = g.LevenbergMarquardtOptimizer(graph, values, g.LevenbergMarquardtParams()).optimize()
         self.estimates = [result.atPose3(i).matrix() for i in range(len(self.maps))]
         self.busy["optimise"] += time.perf_counter() - t
 

@@ -225,9 +225,11 @@ def build_datagraph(
                 )
                 timings["loop_closure"] += time.perf_counter() - t3
                 t3 = time.perf_counter()
-                # The places, from the final poses: each kept keyframe at its corrected pose.
-                for stamp, pose, points in zip(stamps, pose_arr, spool.replay(len(poses))):
-                    seg.add(stamp, pose, points)
+                # The places, from the final poses: each kept keyframe at its corrected pose; the
+                # free-space map only from scans outside the degraded spans.
+                trusted = ~health.inside(stamp_arr)
+                for stamp, pose, points, ok in zip(stamps, pose_arr, spool.replay(len(poses)), trusted):
+                    seg.add(stamp, pose, points, map_trusted=bool(ok))
                 timings["segment"] += time.perf_counter() - t3
             t3 = time.perf_counter()
             edges = seg.finish()

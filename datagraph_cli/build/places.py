@@ -111,11 +111,17 @@ class FreeSpaceMap:
     """A 2D map of what the robot saw: obstacle cells (points at robot height) and observed floor cells."""
 
     OBSERVE_RANGE = 5.0  # m: cells are marked from points this close to the sensor
+    SIGHT_MARGIN = 0.05  # m: an obstacle blocks sight from this far below the sensor's height up ...
+    SIGHT_BAND = 0.3  # m: ... to this far above it (or the robot's height, if higher)
 
     def __init__(self, cell: float, robot_height: float) -> None:
         self.cell = cell
         self.robot_height = robot_height
         self.occupied: set[int] = set()
+        # Cells whose obstacle reaches the sensor's height: these block a sight line. The lidar sees
+        # over anything lower (a person lying on the floor, a low box), so those do not split a place.
+        self.blocking: set[int] = set()
+        self._blocking_once: set[int] = set()
         self.floor: set[int] = set()
         self._seen_once: set[int] = set()
         self._height: float | None = None
@@ -175,6 +181,13 @@ class FreeSpaceMap:
         cells = self._cells(x, y, obstacle)
         self.occupied.update(self._seen_once.intersection(cells))
         self._seen_once.update(cells)
+        if h is None:
+            tall = cells
+        else:
+            top = max(self.robot_height, h + self.SIGHT_BAND)
+            tall = self._cells(x, y, near & (above_floor > h - self.SIGHT_MARGIN) & (above_floor < top))
+        self.blocking.update(self._blocking_once.intersection(tall))
+        self._blocking_once.update(tall)
 
     def _cells(self, x: np.ndarray, y: np.ndarray, mask: np.ndarray) -> list[int]:
         """The distinct cell keys of the points ``mask`` picks. A wall's beams stack many points in
@@ -201,7 +214,10 @@ class FreeSpaceMap:
     ) -> bool:
         """True when a disc of ``radius`` can slide from a to b without touching an obstacle cell and at
         least ``need_floor`` of the way lies over observed floor. ``skip_ends`` metres at either end are
-        not checked (robot positions: known free, but maybe a few cm from a door jamb)."""
+        not checked (robot positions: known free, but maybe a few cm from a door jamb).
+
+        ``radius`` 0 (and no floor asked) is a *sight line*: only obstacles that reach the sensor's
+        height block it (``blocking``), as they block the lidar."""
         a, b = np.asarray(a[:2], float), np.asarray(b[:2], float)
         ab = b - a
         length = math.sqrt(ab.dot(ab))  # what np.linalg.norm(ab) computes, without its argument handling
@@ -212,7 +228,7 @@ class FreeSpaceMap:
         if radius <= 0 and need_floor <= 0:  # a sight line, asked for every scan: plain Python is faster
             (ax, ay), (abx, aby), c = a.tolist(), ab.tolist(), self.cell
             step = (1.0 - 2 * f0) / (n - 1)
-            occupied, mix, floor = self.occupied, self.KEY_MIX, math.floor
+            occupied, mix, floor = self.blocking, self.KEY_MIX, math.floor
             for i in range(n):
                 f = f0 + i * step
                 ix, iy = floor((ax + abx * f) / c), floor((ay + aby * f) / c)
@@ -267,6 +283,8 @@ class Segmenter:
     """Assigns registered scans to places, accumulates their clouds, and derives the edges."""
 
     KEEP_IN_MEMORY = 3  # places whose clouds stay in memory before the oldest is flushed
+    # Two places this near (x node_spacing) are one unless a wall stands between them.
+    NEAR_FRACTION = 0.4
     THIN_AT = 4096  # a keyframe with more points near the robot is voxel-thinned as it is added
 
     def __init__(self, config: SegmentConfig, nodes_dir: Path) -> None:
@@ -295,7 +313,22 @@ class Segmenter:
             # Near enough to be the same place, unless a wall stands between (a room behind the corridor).
             if self.map.segment_clear(self._positions[i], pos, radius=0.0, skip_ends=0.25):
                 return self.places[i]
+            # Very near, a blocked sight line may be a door jamb or one stray cell rather than a wall: a
+            # wall also blocks the lines beside it, a robot's radius to either side.
+            if d[i] <= self.NEAR_FRACTION * self.config.node_spacing and self._sight_beside(self._positions[i], pos):
+                return self.places[i]
         return None
+
+    def _sight_beside(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """True when a sight line parallel to a-b, offset by the robot's radius to either side, is clear."""
+        ab = b[:2] - a[:2]
+        n = float(np.hypot(ab[0], ab[1]))
+        if n < 1e-9:
+            return True
+        side = np.array([-ab[1], ab[0]]) / n * self.config.robot_radius
+        return any(
+            self.map.segment_clear(a[:2] + k * side, b[:2] + k * side, radius=0.0, skip_ends=0.25) for k in (-1.0, 1.0)
+        )
 
     @staticmethod
     def _moved(last: np.ndarray | None, pose: np.ndarray, distance: float, angle_deg: float) -> bool:
@@ -318,11 +351,14 @@ class Segmenter:
         f = self.config.saturated_keyframe_factor if place.saturated or place.pending > 4 * budget else 1.0
         return self._moved(self._last_key, pose, f * self.config.keyframe_distance, f * self.config.keyframe_angle)
 
-    def add(self, stamp_ns: int, pose: np.ndarray, sensor_points: np.ndarray | None) -> int:
+    def add(self, stamp_ns: int, pose: np.ndarray, sensor_points: np.ndarray | None, map_trusted: bool = True) -> int:
         """Add one registered scan (points in the sensor frame at ``pose``); returns its node id.
 
         ``sensor_points`` None: the scan's points were not kept (a replay of spooled keyframes): it
-        joins a place, and the next scan with points is a keyframe if this one would have had to be."""
+        joins a place, and the next scan with points is a keyframe if this one would have had to be.
+        ``map_trusted`` False: the scan's pose is known to be unreliable (a degraded stretch of
+        odometry): its points go into the place's cloud but not into the free-space map, where a
+        misplaced wall would cut sight lines across a corridor."""
         pos = pose[:3, 3]
         self.map.mark_traversed(pos[:2])
         place = self._choose_place(pos)
@@ -370,7 +406,7 @@ class Segmenter:
             # per voxel, the first seen), held and flushed at a third of the size, and the map's 10 cm
             # cells see the same occupancy from fewer points.
             world = voxel_downsample(world, self.config.node_voxel)
-        if update_map:
+        if update_map and map_trusted:
             self._last_map = pose.copy()
             self.map.add_scan(world, pos)
         # What the robot saw around itself while in this place (a room walked through is covered whole).
