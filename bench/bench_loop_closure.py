@@ -1,0 +1,215 @@
+"""Loop closure over a whole mission: one lap against four laps of the same simulated building.
+
+    .venv/bin/python bench/bench_loop_closure.py [--runs 2] [--rooms 8] [--laps 4]
+
+Per log (the building driven once, and ``--laps`` times), interleaved round by round in fresh
+processes: the bare loop (bench/_child.py bare: decode + ``KissICP.register_frame``), ``datagraph
+build`` (loop closure on, the default) and ``datagraph build --no-loop-closure``. For each build: the
+ATE of ``trajectory.tum`` against the simulator's ground truth, nodes, the closest pair of nodes in the
+same room or corridor (ground truth: no wall between them), visited rooms without a node, the loop
+closures, peak RSS. Wall times are whole processes, best of N. Exits 1 when a target is missed:
+
+- ATE with loop closure, N laps <= 1.5 x the 1-lap ATE with loop closure;
+- nodes, N laps <= 1.3 x the 1-lap count;
+- no two nodes of one room or corridor closer than 0.4 x ``--node-spacing``;
+- every room the robot entered has a node;
+- build with loop closure / bare loop <= 1.15 on the N-lap log;
+- peak RSS with loop closure, N laps <= 1.2 x 1 lap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import BENCH, DATAGRAPH, PY, cached_log, log_summary, machine, run_measured, table  # noqa: E402
+
+ATE_FACTOR, NODE_FACTOR, PAIR_FRACTION, TIME_TARGET, RSS_TARGET = 1.5, 1.3, 0.4, 1.15, 1.2
+
+
+def _region(scene: dict, p) -> str:
+    for r in scene["rooms"]:
+        if r["min"][0] <= p[0] <= r["max"][0] and r["min"][1] <= p[1] <= r["max"][1]:
+            return r["name"]
+    c = scene["corridor"]
+    return "corridor" if c["min"][0] <= p[0] <= c["max"][0] and c["min"][1] <= p[1] <= c["max"][1] else "outside"
+
+
+def _evaluate(store: Path, log: Path) -> dict:
+    """ATE, nodes, the closest same-region pair and rooms without a node, against ground truth."""
+    from datagraph_cli.io.trajectory import ate_rmse, interpolate_poses, read_tum
+
+    gs, gp = read_tum(log.with_name(log.stem + "_gt.tum"))
+    out = {}
+    for name in ("trajectory.tum", "trajectory_odometry.tum"):
+        s, p = read_tum(store / name)
+        out[name] = ate_rmse(p, interpolate_poses(gs, gp, s))
+    scene = json.loads(log.with_name(log.stem + "_scene.json").read_text())
+    graph = json.loads((store / "graph.json").read_text())
+    pos = {n["id"]: np.array(n["position"][:2]) for n in graph["nodes"]}
+    where = {i: _region(scene, p) for i, p in pos.items()}
+    same = [float(np.linalg.norm(pos[a] - pos[b])) for a, b in itertools.combinations(pos, 2) if where[a] == where[b]]
+    entered = {r["name"] for r in scene["rooms"] if r["visited"]}
+    lc = graph["graph"].get("loop_closure", {})
+    return {
+        "ate": out["trajectory.tum"],
+        "ate_odometry": out["trajectory_odometry.tum"],
+        "nodes": len(pos),
+        "closest_same_region": min(same) if same else float("inf"),
+        "spacing": graph["graph"]["segmentation"]["node_spacing"],
+        "rooms_without_node": sorted(entered - set(where.values())),
+        "closures": lc.get("accepted"),
+        "degraded_spans": len(graph["graph"].get("odometry_health", {}).get("spans", [])),
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=2, help="rounds (each runs every variant on every log once)")
+    ap.add_argument("--rooms", type=int, default=8, help="simulated building size")
+    ap.add_argument("--laps", type=int, default=4, help="laps of the long log")
+    args = ap.parse_args()
+    logs = {
+        1: cached_log("lc", rooms=args.rooms, seed=7, laps=1),
+        args.laps: cached_log("lc", rooms=args.rooms, seed=7, laps=args.laps),
+    }
+    child = str(BENCH / "_child.py")
+    runs: dict[tuple[int, str], list[dict]] = {}
+    evals: dict[tuple[int, str], dict] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.runs):
+            for laps, log in logs.items():
+                out = Path(tmp) / f"l{laps}.datagraph"
+                cmds = {
+                    "bare": [PY, child, "bare", str(log), str(out)],
+                    "lc": [DATAGRAPH, "build", str(log), "-o", str(out), "--force", "-q", "--json"],
+                    "nolc": [
+                        DATAGRAPH,
+                        "build",
+                        str(log),
+                        "-o",
+                        str(out),
+                        "--force",
+                        "-q",
+                        "--json",
+                        "--no-loop-closure",
+                    ],
+                }
+                order = list(cmds)
+                for name in order[r % 3 :] + order[: r % 3]:
+                    m = run_measured(cmds[name])
+                    runs.setdefault((laps, name), []).append(m)
+                    if name != "bare":
+                        evals.setdefault((laps, name), _evaluate(out, log))  # the first round's store
+                    print(
+                        f"round {r + 1}/{args.runs} {laps} lap(s) {name:<5} {m['wall_s']:6.2f} s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+
+    best = {k: min(m["wall_s"] for m in v) for k, v in runs.items()}
+    rss = {k: min(m["rss_mib"] for m in v) for k, v in runs.items()}
+    n = args.laps
+    one, many = evals[(1, "lc")], evals[(n, "lc")]
+    one0, many0 = evals[(1, "nolc")], evals[(n, "nolc")]
+    pair_min = PAIR_FRACTION * many["spacing"]
+    t_ratio = {k: best[(k, "lc")] / best[(k, "bare")] for k in logs}
+    t_ratio0 = {k: best[(k, "nolc")] / best[(k, "bare")] for k in logs}
+    rss_ratio = rss[(n, "lc")] / rss[(1, "lc")]
+    print(f"\nbench_loop_closure: {args.rooms} rooms; {args.runs} interleaved rounds; {machine()}")
+    for laps, log in logs.items():
+        info = log_summary(log)
+        print(f"  {laps} lap(s): {log.name}: {info['scans']} scans, {info['path_length_m']:.0f} m of ground truth")
+    print()
+    ok = table(
+        [
+            (
+                f"ATE, loop closure: 1 lap | {n} laps",
+                f"{one['ate']:.3f} | {many['ate']:.3f} m",
+                f"{n} laps <= {ATE_FACTOR} x 1 lap = {ATE_FACTOR * one['ate']:.3f}",
+                many["ate"] <= ATE_FACTOR * one["ate"],
+            ),
+            (f"ATE, --no-loop-closure: 1 lap | {n} laps", f"{one0['ate']:.3f} | {many0['ate']:.3f} m", "(info)", None),
+            (
+                f"nodes, loop closure: 1 lap | {n} laps",
+                f"{one['nodes']} | {many['nodes']}",
+                f"{n} laps <= {NODE_FACTOR} x 1 lap",
+                many["nodes"] <= NODE_FACTOR * one["nodes"],
+            ),
+            (f"nodes, --no-loop-closure: 1 lap | {n} laps", f"{one0['nodes']} | {many0['nodes']}", "(info)", None),
+            (
+                f"closest pair in one room, loop closure: 1 | {n}",
+                f"{one['closest_same_region']:.2f} | {many['closest_same_region']:.2f} m",
+                f">= {PAIR_FRACTION} x spacing = {pair_min:.2f}",
+                min(one["closest_same_region"], many["closest_same_region"]) >= pair_min,
+            ),
+            (
+                f"closest pair in one room, no LC: 1 | {n}",
+                f"{one0['closest_same_region']:.2f} | {many0['closest_same_region']:.2f} m",
+                "(info)",
+                None,
+            ),
+            (
+                "rooms entered without a node (loop closure)",
+                f"{len(one['rooms_without_node'])} | {len(many['rooms_without_node'])}",
+                "0",
+                not one["rooms_without_node"] and not many["rooms_without_node"],
+            ),
+            ("loop closures accepted: 1 lap | N laps", f"{one['closures']} | {many['closures']}", "(info)", None),
+            (
+                "degraded spans reported: 1 lap | N laps",
+                f"{one['degraded_spans']} | {many['degraded_spans']}",
+                "(info)",
+                None,
+            ),
+            (
+                "bare loop, best: 1 lap | N laps",
+                f"{best[(1, 'bare')]:.2f} | {best[(n, 'bare')]:.2f} s",
+                "baseline",
+                None,
+            ),
+            (
+                "build (loop closure), best: 1 lap | N laps",
+                f"{best[(1, 'lc')]:.2f} | {best[(n, 'lc')]:.2f} s",
+                "",
+                None,
+            ),
+            (
+                "build / bare, loop closure: 1 lap | N laps",
+                f"{t_ratio[1]:.3f} | {t_ratio[n]:.3f}",
+                f"{n} laps <= {TIME_TARGET}",
+                t_ratio[n] <= TIME_TARGET,
+            ),
+            (
+                "build / bare, --no-loop-closure: 1 lap | N laps",
+                f"{t_ratio0[1]:.3f} | {t_ratio0[n]:.3f}",
+                "(info)",
+                None,
+            ),
+            (
+                "peak RSS, loop closure: 1 lap | N laps",
+                f"{rss[(1, 'lc')]:.0f} | {rss[(n, 'lc')]:.0f} MiB",
+                f"N / 1 <= {RSS_TARGET}",
+                rss_ratio <= RSS_TARGET,
+            ),
+            ("  N laps / 1 lap", f"{rss_ratio:.3f}", "", None),
+            (
+                "peak RSS, --no-loop-closure: 1 lap | N laps",
+                f"{rss[(1, 'nolc')]:.0f} | {rss[(n, 'nolc')]:.0f} MiB",
+                "(info)",
+                None,
+            ),
+        ]
+    )
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
