@@ -1,7 +1,8 @@
 """One benchmark run in a fresh process: ``_child.py MODE LOG OUT``; prints one JSON line.
 
 MODE ``bare``: the baseline, only decode the scans and call ``KissICP.register_frame``.
-MODE ``build-threads`` / ``build-serial``: ``build_datagraph`` with / without the helper threads.
+MODE ``build-threads`` / ``build-serial``: ``build_datagraph`` with / without the helper threads;
+``-nolc`` after either: without loop closure.
 """
 
 from __future__ import annotations
@@ -40,11 +41,13 @@ def bare(log: str) -> dict:
     return {"work_s": time.perf_counter() - t0, "scans": n, "timings": {"decode": decode, "register": register}}
 
 
-def build(log: str, out: str, overlap: bool) -> dict:
+def build(log: str, out: str, overlap: bool, loop_closure: bool = True) -> dict:
     from datagraph_cli.build.pipeline import BuildConfig, build_datagraph
 
     t0 = time.perf_counter()
-    res = build_datagraph(log, out, BuildConfig(overlap=overlap), force=True)
+    config = BuildConfig(overlap=overlap)
+    config.loop_closure.enabled = loop_closure
+    res = build_datagraph(log, out, config, force=True)
     return {
         "work_s": time.perf_counter() - t0,
         "scans": res.scans_registered,
@@ -55,6 +58,10 @@ def build(log: str, out: str, overlap: bool) -> dict:
 
 if __name__ == "__main__":
     mode, log, out = sys.argv[1:4]
-    result = bare(log) if mode == "bare" else build(log, out, overlap=mode == "build-threads")
+    result = (
+        bare(log)
+        if mode == "bare"
+        else build(log, out, overlap=mode.startswith("build-threads"), loop_closure=not mode.endswith("-nolc"))
+    )
     result["cpu_s"] = time.process_time()
     print(json.dumps(result))

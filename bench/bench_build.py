@@ -38,6 +38,12 @@ def main() -> int:
         help="lidar firings per revolution (150: the sample log; 900: VLP-16-like density)",
     )
     ap.add_argument("--rate", type=float, default=5.0, help="lidar revolutions per second")
+    ap.add_argument(
+        "--no-loop-closure",
+        action="store_true",
+        help="build without loop closure (the single-pass build the 1.05 target was set for; "
+        "bench_loop_closure.py holds the build with loop closure to 1.15)",
+    )
     args = ap.parse_args()
     sim = {"rooms": args.rooms, "seed": 7}
     if args.columns != 150 or args.rate != 5.0:  # the default keeps the cached name of the sample-density log
@@ -50,8 +56,9 @@ def main() -> int:
         out = str(Path(tmp) / "b.datagraph")
         cmds = {
             "bare": [PY, child, "bare", str(log), out],
-            "build": [DATAGRAPH, "build", str(log), "-o", out, "--force", "-q", "--json"],
-            "threads": [PY, child, "build-threads", str(log), out],
+            "build": [DATAGRAPH, "build", str(log), "-o", out, "--force", "-q", "--json"]
+            + (["--no-loop-closure"] if args.no_loop_closure else []),
+            "threads": [PY, child, "build-threads-nolc" if args.no_loop_closure else "build-threads", str(log), out],
         }
         order = list(cmds)
         for r in range(args.runs):
