@@ -55,19 +55,22 @@ class KeyframeSpool:
         self.bytes += len(data)
 
     def replay(self, count: int):
-        """For every scan index below ``count``: its kept points (float64, sensor frame) or None."""
+        """For every scan index below ``count``: its kept points (float64, sensor frame) or None.
+
+        Read record by record in file order (not memory-mapped: mapped pages would count as the
+        build's own memory and grow with the log)."""
         self._file.close()
-        mm = np.memmap(self.path, dtype=np.float32, mode="r") if self.bytes else None
         try:
-            for index in range(count):
-                kept = self._index.get(index)
-                if kept is None or mm is None:
-                    yield None
-                    continue
-                offset, n = kept
-                yield np.asarray(mm[offset // 4 : offset // 4 + 3 * n], dtype=np.float64).reshape(n, 3)
+            with open(self.path, "rb") as f:
+                for index in range(count):
+                    kept = self._index.get(index)
+                    if kept is None:
+                        yield None
+                        continue
+                    offset, n = kept
+                    f.seek(offset)
+                    yield np.fromfile(f, dtype=np.float32, count=3 * n).astype(np.float64).reshape(n, 3)
         finally:
-            del mm
             self.close()
 
     def close(self) -> None:
