@@ -287,3 +287,32 @@ def test_corrections_are_interpolated_in_time_between_the_anchors():
     assert np.allclose(out[2][:3, 3], 0.5 * C1[:3, 3])  # halfway in time: half the shift
     half = np.degrees(np.arctan2(out[2][1, 0], out[2][0, 0]))
     assert abs(half - 5.0) < 1e-6  # ... and half the turn
+
+
+def test_a_bad_local_map_length_is_refused_naming_the_option(tmp_path):
+    from test_cli_errors import error_line
+
+    assert error_line("build", tmp_path / "none.mcap", "--local-map-length", "0") == (
+        "error: bad build option: --local-map-length: Input should be greater than 0"
+    )
+
+
+def test_the_spool_keeps_scans_that_moved_and_replays_them_in_order(tmp_path):
+    from datagraph_cli.build.spool import KeyframeSpool
+
+    spool = KeyframeSpool(tmp_path / "k.spool", distance=0.1, angle_deg=4.0, reach=6.0, voxel=0.05, thin_at=4096)
+    rng = np.random.default_rng(1)
+    clouds = []
+    for k in range(6):
+        pose = np.eye(4)
+        pose[0, 3] = 0.06 * k  # every other scan has moved 0.1 m since the last kept one
+        cloud = rng.uniform(-8, 8, (500, 3))
+        clouds.append(cloud)
+        spool.add(k, pose, cloud)
+    out = list(spool.replay(6))
+    kept = [k for k, pts in enumerate(out) if pts is not None]
+    assert kept == [0, 2, 4]
+    for k in kept:
+        near = clouds[k][clouds[k][:, 0] ** 2 + clouds[k][:, 1] ** 2 <= 36.0]
+        assert np.allclose(out[k], near, atol=1e-5)  # float32 on disk, within reach only
+    assert not (tmp_path / "k.spool").exists()  # deleted after the replay
