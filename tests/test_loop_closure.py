@@ -1,0 +1,318 @@
+"""Loop closure in the build, on the simulator's building driven four times (real KISS-ICP, real
+map-closures, real gtsam), and the rules of the loop closer on their own.
+
+map-closures' RANSAC is seeded from std::random_device, so the closures of one log can differ a little
+from run to run: the assertions have margins, never exact counts.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagraph_cli import BuildConfig, build_datagraph, simulate_log
+from datagraph_cli.build.health import OdometryHealth
+from datagraph_cli.build.loop_closure import LoopCloser, LoopClosureConfig
+from datagraph_cli.io.trajectory import ate_rmse, interpolate_poses, read_tum
+
+SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
+
+
+def _ate(store, name, gt_path) -> float:
+    stamps, poses = read_tum(store / name)
+    gs, gp = read_tum(gt_path)
+    return ate_rmse(poses, interpolate_poses(gs, gp, stamps))
+
+
+@pytest.fixture(scope="session")
+def four_laps(tmp_path_factory):
+    """(simulation, BuildResult, store) of the default building driven four times, loop closure on."""
+    root = tmp_path_factory.mktemp("laps4")
+    sim = simulate_log(root / "laps4.mcap", laps=4)
+    out = root / "laps4.datagraph"
+    warnings: list[str] = []
+    result = build_datagraph(sim.log_path, out, on_warning=warnings.append)
+    result.warnings = warnings
+    return sim, result, out
+
+
+def test_four_laps_close_loops_and_the_optimised_trajectory_is_far_nearer_the_truth(four_laps):
+    sim, result, store = four_laps
+    odometry = _ate(store, "trajectory_odometry.tum", sim.gt_path)
+    optimised = _ate(store, "trajectory.tum", sim.gt_path)
+    assert odometry > 1.0  # the raw odometry drifts on this log (KISS-ICP glitches in the turns)
+    assert optimised < 0.4 and optimised < odometry / 3
+    assert result.loop_closures is not None and result.loop_closures >= 8
+    meta = json.loads((store / "graph.json").read_text())["graph"]
+    lc = meta["loop_closure"]
+    assert lc["enabled"] is True and lc["accepted"] == result.loop_closures
+    assert lc["settings"] == LoopClosureConfig().model_dump(exclude={"enabled"})
+    assert set(lc["libraries"]) == {"map_closures", "gtsam"}
+    t0, t1 = meta["time_span"]
+    accepted = [c for c in lc["closures"] if c["accepted"]]
+    assert len(accepted) == lc["accepted"]
+    for c in lc["closures"]:
+        older, newer = c["times"]
+        assert t0 <= older < newer <= t1
+        assert c["correction_m"] >= 0 and c["correction_deg"] >= 0
+        assert c["reason"] in {"accepted", "drift gate", "overlap"}
+    for c in accepted:
+        assert c["overlap"] > lc["settings"]["overlap_threshold"]
+    # the correction of the last local map undoes most of the drift the odometry accumulated
+    assert lc["final_correction_m"] > 1.0 and lc["largest_correction_m"] >= lc["final_correction_m"]
+
+
+def test_both_trajectories_are_written_and_the_nodes_sit_on_the_optimised_one(four_laps):
+    _, _, store = four_laps
+    s_opt, p_opt = read_tum(store / "trajectory.tum")
+    s_odo, p_odo = read_tum(store / "trajectory_odometry.tum")
+    assert np.array_equal(s_opt, s_odo)
+    kitti = np.loadtxt(store / "trajectory.kitti").reshape(-1, 3, 4)
+    assert np.allclose(kitti, p_opt[:, :3, :4], atol=1e-6)
+    assert np.abs(p_opt[:, :3, 3] - p_odo[:, :3, 3]).max() > 1.0  # the two really differ
+    graph = json.loads((store / "graph.json").read_text())
+    for node in graph["nodes"]:
+        # every node's position is one of its member scans' optimised poses
+        d = np.linalg.norm(p_opt[:, :3, 3] - np.array(node["position"]), axis=1).min()
+        assert d < 1e-3
+
+
+@pytest.mark.slow
+def test_no_loop_closure_builds_from_the_raw_odometry(tmp_path):
+    config = BuildConfig()
+    config.loop_closure.enabled = False
+    result = build_datagraph(SAMPLE_LOG, tmp_path / "s.datagraph", config)
+    store = tmp_path / "s.datagraph"
+    assert result.loop_closures is None
+    assert (store / "trajectory.tum").read_text() == (store / "trajectory_odometry.tum").read_text()
+    meta = json.loads((store / "graph.json").read_text())["graph"]
+    assert meta["loop_closure"] == {"enabled": False}
+    assert not any(p.name.endswith(".spool") for p in store.rglob("*"))
+
+
+def test_the_odometry_glitches_are_reported_as_degraded_spans_and_reach_the_answers(four_laps):
+    from datagraph_cli import Asking, load_store, query_near
+    from datagraph_cli.backends.builtin import BuiltinBackend
+
+    sim, result, store = four_laps
+    meta = json.loads((store / "graph.json").read_text())
+    health = meta["graph"]["odometry_health"]
+    assert health["degraded"] is True and health["spans"]
+    # the largest correction is the loop closer's, the drift it took out
+    assert health["largest_correction_m"] == pytest.approx(
+        meta["graph"]["loop_closure"]["largest_correction_m"], abs=1e-3
+    )
+    # KISS-ICP turns this log's heading by 6-9 degrees in single scans at these times (seconds from the
+    # start, found against the ground truth); loop closure puts a degraded span over at least one
+    glitches = [187.8, 263.2]
+    spans = [s["from_start_s"] for s in health["spans"]]
+    assert any(a - 1 <= g <= b + 1 for g in glitches for a, b in spans)
+    # the warning names each span
+    warned = [w for w in result.warnings if w.startswith("odometry degraded from")]
+    assert len(warned) == len(spans)
+    for (a, b), w in zip(spans, warned):
+        assert f"from {a:.1f} s to {b:.1f} s" in w
+    # a node is degraded exactly when one of its visits overlaps a span
+    for node in meta["nodes"]:
+        overlap = any(
+            v0 <= s1 and s0 <= v1 for v0, v1 in node["visits"] for s0, s1 in (s["time"] for s in health["spans"])
+        )
+        assert node["degraded"] == overlap
+    degraded = {n["id"] for n in meta["nodes"] if n["degraded"]}
+    assert degraded and len(degraded) < len(meta["nodes"])
+    # ... and every answer from such a node says so in its details, the others do not
+    loaded = load_store(store)
+    assert set(loaded.info()["odometry_health"]["degraded_nodes"]) == degraded
+    asking = Asking(backend=BuiltinBackend(), cache=None, concurrency=2)
+    run, _ = query_near(loaded, "is there a person lying on the floor?", asking, node=0)
+    answered = {r.node: r.details.get("degraded", False) for r in run}
+    asking.close()
+    assert answered == {n["id"]: n["degraded"] for n in meta["nodes"]}
+
+
+def _region(scene: dict, p) -> str:
+    """The room (or corridor) of the simulated building a position lies in (first-scan frame)."""
+    for r in scene["rooms"]:
+        if r["min"][0] <= p[0] <= r["max"][0] and r["min"][1] <= p[1] <= r["max"][1]:
+            return r["name"]
+    c = scene["corridor"]
+    return "corridor" if c["min"][0] <= p[0] <= c["max"][0] and c["min"][1] <= p[1] <= c["max"][1] else "outside"
+
+
+def test_four_laps_give_the_places_of_one_lap(four_laps, sample_store):
+    # the sample log is this building driven once, by the same simulator and seed
+    sim, result, store = four_laps
+    scene = json.loads(sim.scene_path.read_text())
+    graph = json.loads((store / "graph.json").read_text())
+    one_lap = json.loads((sample_store / "graph.json").read_text())
+    spacing = graph["graph"]["segmentation"]["node_spacing"]
+    assert len(graph["nodes"]) <= 1.3 * len(one_lap["nodes"])
+    pos = {n["id"]: np.array(n["position"][:2]) for n in graph["nodes"]}
+    where = {i: _region(scene, p) for i, p in pos.items()}
+    # no two nodes closer than 0.4 x the spacing unless a wall stands between (another room)
+    for a in pos:
+        for b in pos:
+            if a < b and where[a] == where[b]:
+                assert np.linalg.norm(pos[a] - pos[b]) >= 0.4 * spacing, (a, b, where[a])
+    # every room the robot entered has a node of its own
+    entered = {r["name"] for r in scene["rooms"] if r["visited"]}
+    assert entered and entered <= set(where.values())
+    # ... and the lying person is still found at exactly one node
+    from datagraph_cli import Asking, load_store, query_near
+    from datagraph_cli.backends.builtin import BuiltinBackend
+
+    asking = Asking(backend=BuiltinBackend(), cache=None, concurrency=2)
+    run, _ = query_near(load_store(store), "is there a person lying on the floor?", asking, node=0)
+    found = [r.node for r in run if r.found]
+    asking.close()
+    assert len(found) == 1
+
+
+def test_a_scan_sees_a_place_over_an_obstacle_lower_than_the_sensor(tmp_path):
+    from datagraph_cli.build.places import FreeSpaceMap
+
+    m = FreeSpaceMap(0.1, robot_height=1.2)
+    m._height = 0.6  # the sensor 0.6 m above the floor (z = 0 at the sensor)
+    rng = np.random.default_rng(0)
+    low = np.c_[rng.uniform(1.0, 1.2, 400), rng.uniform(-0.2, 0.2, 400), rng.uniform(-0.5, -0.3, 400)]  # 0.1-0.3 m
+    wall = np.c_[rng.uniform(3.0, 3.1, 400), rng.uniform(-0.2, 0.2, 400), rng.uniform(-0.5, 0.8, 400)]
+    for _ in range(2):  # a cell counts once two map updates saw it
+        m.add_scan(np.vstack([low, wall]), np.zeros(3))
+    a, b, c = np.array([0.0, 0.0]), np.array([2.0, 0.0]), np.array([4.0, 0.0])
+    assert m.segment_clear(a, b, radius=0.0)  # the low box blocks no sight line ...
+    assert not m.segment_clear(a, b, radius=0.25)  # ... but it blocks the robot
+    assert not m.segment_clear(b, c, radius=0.0)  # a wall blocks both
+
+
+def test_a_near_place_is_joined_past_a_jamb_but_not_through_a_wall(tmp_path):
+    from datagraph_cli.build.places import FreeSpaceMap, SegmentConfig, Segmenter
+
+    seg = Segmenter(SegmentConfig(), tmp_path)  # node_spacing 3 m: "near" is within 1.2 m
+    seg.add(0, np.eye(4), None)  # a place anchored at the origin
+    here = np.array([0.8, 0.0, 0.0])
+
+    def cell(x, y):
+        return FreeSpaceMap._key(int(np.floor(x / 0.1)), int(np.floor(y / 0.1)))
+
+    seg.map.blocking = {cell(0.4, 0.0)}  # one cell on the sight line: a door jamb's corner
+    assert seg._choose_place(here) is seg.places[0]
+    seg.map.blocking = {cell(0.4, y) for y in np.arange(-1.0, 1.0, 0.1)}  # a wall across
+    assert seg._choose_place(here) is None
+    far = np.array([2.0, 0.0, 0.0])  # beyond 0.4 x spacing the sight line alone decides
+    seg.map.blocking = {cell(1.0, 0.0)}
+    assert seg._choose_place(far) is None
+
+
+def test_the_sample_log_has_no_degraded_span(sample_store):
+    meta = json.loads((sample_store / "graph.json").read_text())["graph"]
+    assert meta["odometry_health"]["degraded"] is False and meta["odometry_health"]["spans"] == []
+    assert meta["loop_closure"]["enabled"] is True
+
+
+def test_health_merges_jumps_and_corrections_into_spans():
+    s = 1_000_000_000
+    health = OdometryHealth()
+    small, jump = np.eye(4), np.eye(4)
+    small[0, 3] = 0.1
+    jump[0, 3] = 0.8  # 0.8 m off the motion model in one scan
+    for k in range(100):
+        health.scan(k * s // 10, jump if k == 50 else small)
+    assert [(sp.t0, sp.t1) for sp in health.spans()] == [(4 * s, 6 * s)]
+    # a local map whose optimised extent turned 8 degrees more than the odometry measured
+    turned = np.eye(4)
+    turned[:2, :2] = [[np.cos(0.14), -np.sin(0.14)], [np.sin(0.14), np.cos(0.14)]]
+    anchors = [np.eye(4), np.eye(4), np.eye(4)]
+    for i, a in enumerate(anchors):
+        a[0, 3] = 10.0 * i
+    optimised = [anchors[0], anchors[1], anchors[1] @ turned @ np.linalg.inv(anchors[1]) @ anchors[2]]
+    health.local_maps([0, 5 * s, 9 * s], anchors, optimised)
+    spans = health.spans()
+    assert [(sp.t0, sp.t1) for sp in spans] == [(4 * s, 9 * s)]  # the jump and the map's span, merged
+    assert spans[0].correction_deg == pytest.approx(np.degrees(0.14), abs=1e-6)
+    assert len(spans[0].reasons) == 2
+    assert OdometryHealth.overlaps(spans, [[0, 4 * s]]) and not OdometryHealth.overlaps(spans, [[0, 3 * s]])
+
+
+# -- the loop closer's rules, without a log -------------------------------------------------------
+def _straight_maps(closer: LoopCloser, n: int, step: float) -> None:
+    """Open ``n`` local maps along x, ``step`` metres of path apart (no points: only the graph)."""
+    for i in range(n):
+        pose = np.eye(4)
+        pose[0, 3] = i * step
+        closer.path = i * step
+        closer._open(i * 1_000_000_000, pose)
+
+
+def _yaw(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    return T
+
+
+def test_the_drift_gate_grows_with_the_path_between_the_maps():
+    closer = LoopCloser(LoopClosureConfig())  # gate: 1 m + 5% of the path, 5 deg + 0.2 deg/m
+    _straight_maps(closer, 6, 10.0)
+    # what the graph predicts for map 0 seen from map 5 (50 m of path apart): 3.5 m and 15 deg of slack
+    predicted = np.linalg.inv(closer.estimates[5]) @ closer.estimates[0]
+    shifted = predicted.copy()
+    shifted[1, 3] += 3.4
+    assert closer._within_gate(0, 5, shifted)
+    shifted[1, 3] += 0.2
+    assert not closer._within_gate(0, 5, shifted)
+    assert closer._within_gate(0, 5, predicted @ _yaw(14.5))
+    assert not closer._within_gate(0, 5, predicted @ _yaw(15.5))
+    # between maps 10 m apart (1.5 m of slack) a much smaller offset is outside
+    near = np.linalg.inv(closer.estimates[4]) @ closer.estimates[3]
+    near[1, 3] += 1.6
+    assert not closer._within_gate(3, 4, near)
+
+
+def test_corrections_are_interpolated_in_time_between_the_anchors():
+    closer = LoopCloser(LoopClosureConfig())
+    _straight_maps(closer, 2, 10.0)
+    # pretend the optimiser moved the second anchor 1 m sideways and turned it 10 degrees
+    moved = closer.estimates[1] @ _yaw(10.0)
+    moved[1, 3] += 1.0
+    closer.estimates[1] = moved
+    stamps = np.array([0, 250_000_000, 500_000_000, 1_000_000_000, 2_000_000_000], dtype=np.int64)
+    poses = np.stack([np.eye(4)] * len(stamps))
+    out = closer.corrected(stamps, poses)
+    C1 = closer.corrections()[1]
+    assert np.allclose(out[0], np.eye(4))  # the first anchor is fixed
+    assert np.allclose(out[3], C1) and np.allclose(out[4], C1)  # at and after the last anchor
+    assert np.allclose(out[2][:3, 3], 0.5 * C1[:3, 3])  # halfway in time: half the shift
+    half = np.degrees(np.arctan2(out[2][1, 0], out[2][0, 0]))
+    assert abs(half - 5.0) < 1e-6  # ... and half the turn
+
+
+def test_a_bad_local_map_length_is_refused_naming_the_option(tmp_path):
+    from test_cli_errors import error_line
+
+    assert error_line("build", tmp_path / "none.mcap", "--local-map-length", "0") == (
+        "error: bad build option: --local-map-length: Input should be greater than 0"
+    )
+
+
+def test_the_spool_keeps_scans_that_moved_and_replays_them_in_order(tmp_path):
+    from datagraph_cli.build.spool import KeyframeSpool
+
+    spool = KeyframeSpool(tmp_path / "k.spool", distance=0.1, angle_deg=4.0, reach=6.0, voxel=0.05, thin_at=4096)
+    rng = np.random.default_rng(1)
+    clouds = []
+    for k in range(6):
+        pose = np.eye(4)
+        pose[0, 3] = 0.06 * k  # every other scan has moved 0.1 m since the last kept one
+        cloud = rng.uniform(-8, 8, (500, 3))
+        clouds.append(cloud)
+        spool.add(k, pose, cloud)
+    out = list(spool.replay(6))
+    kept = [k for k, pts in enumerate(out) if pts is not None]
+    assert kept == [0, 2, 4]
+    for k in kept:
+        near = clouds[k][clouds[k][:, 0] ** 2 + clouds[k][:, 1] ** 2 <= 36.0]
+        assert np.allclose(out[k], near, atol=1e-5)  # float32 on disk, within reach only
+    assert not (tmp_path / "k.spool").exists()  # deleted after the replay
