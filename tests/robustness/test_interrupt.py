@@ -27,6 +27,16 @@ def _wait_for(pred, proc, limit_s=60.0):
     return False
 
 
+def _mid_way(folder):
+    """The temporary store exists and holds data: a node cloud, or (with loop closure, which cuts the
+    places after the whole log is registered) the keyframe spool."""
+    tmps = [p for p in folder.iterdir() if p.name.startswith(".long.datagraph.tmp-")]
+    if not tmps:
+        return False
+    spool = tmps[0] / "keyframes.spool"
+    return any((tmps[0] / "nodes").glob("*.ply")) or (spool.exists() and spool.stat().st_size > 0)
+
+
 def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
     out = tmp_path / "long.datagraph"
     opts = [o for o in BUILD_OPTS if o != "-q"]
@@ -39,9 +49,8 @@ def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
     )
     try:
 
-        def mid_way():  # the temporary folder exists and the first node cloud is written
-            tmps = [p for p in tmp_path.iterdir() if p.name.startswith(".long.datagraph.tmp-")]
-            return bool(tmps) and any((tmps[0] / "nodes").glob("*.ply"))
+        def mid_way():
+            return _mid_way(tmp_path)
 
         assert _wait_for(mid_way, proc), "the build ended before it was mid-way; use a longer log"
         proc.send_signal(signal.SIGINT)
@@ -74,8 +83,7 @@ def test_sigterm_mid_build_is_handled_as_ctrl_c(tmp_path, long_log):
     try:
 
         def mid_way():
-            tmps = [p for p in tmp_path.iterdir() if p.name.startswith(".long.datagraph.tmp-")]
-            return bool(tmps) and any((tmps[0] / "nodes").glob("*.ply"))
+            return _mid_way(tmp_path)
 
         assert _wait_for(mid_way, proc), "the build ended before it was mid-way; use a longer log"
         proc.send_signal(signal.SIGTERM)
