@@ -316,3 +316,18 @@ def test_the_spool_keeps_scans_that_moved_and_replays_them_in_order(tmp_path):
         near = clouds[k][clouds[k][:, 0] ** 2 + clouds[k][:, 1] ** 2 <= 36.0]
         assert np.allclose(out[k], near, atol=1e-5)  # float32 on disk, within reach only
     assert not (tmp_path / "k.spool").exists()  # deleted after the replay
+
+
+def test_a_large_correction_after_dropped_scans_is_no_jump():
+    s = 100_000_000  # 10 Hz
+    health = OdometryHealth()
+    step = np.eye(4)
+    gap = np.eye(4)
+    gap[0, 3] = 0.8  # three periods' motion where the model expected one
+    stamps = [k * s for k in range(30)] + [32 * s]  # two scans dropped before the last
+    for t in stamps[:-1]:
+        health.scan(t, step)
+    health.scan(stamps[-1], gap)
+    assert health.spans() == []
+    health.scan(33 * s, gap)  # the same correction one period later is a jump
+    assert len(health.spans()) == 1

@@ -4,7 +4,9 @@ Two kinds of evidence, both from the build itself:
 
 * **registration jumps**: a scan whose ICP result lies far from KISS-ICP's constant-velocity
   prediction (the model deviation its adaptive threshold is fed) by more than ``JUMP_M`` or
-  ``JUMP_DEG``: a robot does not change its motion that much in one sweep, the registration slipped;
+  ``JUMP_DEG``: a robot does not change its motion that much in one sweep, the registration slipped.
+  Not after a gap in the scans (more than 1.5 x the usual period: dropped messages): the prediction
+  assumed one period, so a large correction is expected there;
 * **loop-closure corrections**: a local map whose optimised extent (anchor to next anchor) differs
   from what the odometry measured by more than ``CORRECTION_M`` or ``CORRECTION_DEG``. Over a 10 m
   map sound odometry drifts centimetres and a degree or two; a larger correction means the odometry
@@ -18,6 +20,8 @@ visits overlaps a span.
 
 from __future__ import annotations
 
+import statistics
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,9 +50,18 @@ class OdometryHealth:
         self._spans: list[Span] = []
         self.largest_jump_m = 0.0
         self.largest_jump_deg = 0.0
+        self._last_stamp: int | None = None
+        self._periods: deque[int] = deque(maxlen=21)  # the latest scan-to-scan intervals, ns
 
     def scan(self, stamp_ns: int, deviation: np.ndarray) -> None:
         """One registered scan and its model deviation (4x4: prediction^-1 x ICP result)."""
+        last, self._last_stamp = self._last_stamp, stamp_ns
+        if last is not None:
+            gap = stamp_ns - last
+            usual = statistics.median(self._periods) if self._periods else gap
+            self._periods.append(gap)
+            if gap > 1.5 * usual:
+                return
         dm, dd = float(np.linalg.norm(deviation[:3, 3])), rotation_angle_deg(deviation)
         self.largest_jump_m, self.largest_jump_deg = max(self.largest_jump_m, dm), max(self.largest_jump_deg, dd)
         if dm > JUMP_M or dd > JUMP_DEG:
