@@ -111,6 +111,9 @@ class LoopCloser:
     """Collects local maps from the registered scans, closes loops, and corrects the trajectory."""
 
     def __init__(self, config: LoopClosureConfig, max_threads: int = 0) -> None:
+        # Imported with the loop closer, not at the first accepted closure, so that a build's memory
+        # does not depend on whether a closure was found.
+        import gtsam
         from kiss_icp.pybind import kiss_icp_pybind
         from map_closures.config import MapClosuresConfig
         from map_closures.map_closures import MapClosures
@@ -118,6 +121,7 @@ class LoopCloser:
 
         self.config = config
         self._kiss = kiss_icp_pybind
+        self._gtsam = gtsam
         self._VoxelMap = VoxelMap
         self._detector = MapClosures(
             MapClosuresConfig(
@@ -129,7 +133,7 @@ class LoopCloser:
         self._voxels = VoxelMap(config.local_map_voxel, 1e4)
         self._registration = kiss_icp_pybind._Registration(_ICP_ITERATIONS, 1e-4, max_threads)
         # The pose graph's edges (i, j, X_i^-1 X_j): odometry between consecutive anchors, then closures.
-        # gtsam is imported and the graph made only when a closure is accepted: most short logs have none.
+        # The graph is optimised only when a closure is accepted: most short logs have none.
         self._edges: list[tuple[int, int, np.ndarray]] = []
         self.maps: list[LocalMap] = []
         self.estimates: list[np.ndarray] = []  # optimised anchor poses, one per map
@@ -263,8 +267,7 @@ class LoopCloser:
 
     def _optimise(self) -> None:
         t = time.perf_counter()
-        import gtsam as g
-
+        g = self._gtsam
         graph, values = g.NonlinearFactorGraph(), g.Values()
         graph.add(g.PriorFactorPose3(0, g.Pose3(self.estimates[0]), g.noiseModel.Constrained.All(6)))
         noise = g.noiseModel.Unit.Create(6)  # identity information, as KISS-SLAM
