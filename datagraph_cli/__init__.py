@@ -37,6 +37,8 @@ _EXPORTS = {
     "Asking": "datagraph_cli.ask.queries",
     "query_near": "datagraph_cli.ask.queries",
     "query_path": "datagraph_cli.ask.queries",
+    "query_all": "datagraph_cli.ask.queries",
+    "AllResult": "datagraph_cli.ask.queries",
     "prepare_store": "datagraph_cli.ask.prepare",
     "open_cache": "datagraph_cli.ask.cache",
     "make_backend": "datagraph_cli.backends.registry",
@@ -59,6 +61,8 @@ __all__ = [
     "Asking",
     "query_near",
     "query_path",
+    "query_all",
+    "AllResult",
     "prepare_store",
     "open_cache",
     "make_backend",
@@ -70,7 +74,7 @@ __all__ = [
 if TYPE_CHECKING:
     from datagraph_cli.ask.cache import open_cache
     from datagraph_cli.ask.prepare import prepare_store
-    from datagraph_cli.ask.queries import Asking, query_near, query_path
+    from datagraph_cli.ask.queries import AllResult, Asking, query_all, query_near, query_path
     from datagraph_cli.backends.registry import make_backend
     from datagraph_cli.build.odometry import OdometryConfig
     from datagraph_cli.build.pipeline import BuildConfig, BuildResult, build_datagraph

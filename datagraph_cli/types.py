@@ -1,7 +1,10 @@
-"""Plain data passed between the modules: a scan read from a log, a node snapshot, an answer, a visit."""
+"""Plain data passed between the modules: a scan read from a log, a node snapshot, an answer and the
+things it found (detections), a visit."""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -39,30 +42,98 @@ class NodeSnapshot:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+MAX_LABEL_CHARS = 80  # a detection's label: a few words
+MAX_EVIDENCE_CHARS = 300  # a detection's evidence: a short sentence
+
+
+@dataclass(slots=True)
+class Detection:
+    """One thing an answer found, where a program can use it: merge it with another node's, count it,
+    draw it.
+
+    label:      what it is, in a few words ("gas cylinder", "person-sized object, lying");
+    position:   [x, y, z] metres, odometry frame (the store's frame); z is the object's mid-height;
+    size:       [length, width, height] metres (footprint's long side, short side, height), or None;
+    confidence: 0-1, or None when the backend gives none;
+    evidence:   a short text saying why.
+    """
+
+    label: str
+    position: list[float]
+    size: list[float] | None = None
+    confidence: float | None = None
+    evidence: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "label": self.label,
+            "position": [round(float(c), 3) for c in self.position],
+            "size": None if self.size is None else [round(float(c), 3) for c in self.size],
+            "confidence": None if self.confidence is None else round(float(self.confidence), 3),
+            "evidence": self.evidence,
+        }
+
+    @classmethod
+    def from_json(cls, data: Any) -> Detection | None:
+        """A detection from its ``to_json`` form (a cache entry, an answers file), or None when it is
+        not one: a label, three finite coordinates, three positive finite sizes or null, a confidence
+        in 0-1 or null."""
+        if not isinstance(data, Mapping):
+            return None
+        label, evidence = data.get("label"), data.get("evidence", "")
+        position, size, confidence = _floats(data.get("position"), 3), data.get("size"), data.get("confidence")
+        if not isinstance(label, str) or not label.strip() or position is None or not isinstance(evidence, str):
+            return None
+        if size is not None:
+            size = _floats(size, 3)
+            if size is None or min(size) <= 0:
+                return None
+        if confidence is not None:
+            c = _floats([confidence], 1)
+            if c is None or not 0.0 <= c[0] <= 1.0:
+                return None
+            confidence = c[0]
+        return cls(label.strip()[:MAX_LABEL_CHARS], position, size, confidence, evidence[:MAX_EVIDENCE_CHARS])
+
+
+def _floats(value: Any, n: int) -> list[float] | None:
+    """``value`` as ``n`` finite floats, or None (booleans and text are not numbers)."""
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        return None
+    if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+        return None
+    out = [float(v) for v in value]
+    return out if all(math.isfinite(v) for v in out) else None
+
+
 @dataclass(slots=True)
 class Answer:
-    """A backend's answer for one node. ``found`` is True/False, or None when undecided."""
+    """A backend's answer for one node. ``found`` is True/False, or None when undecided; ``detections``:
+    what it found, with positions (empty when it found nothing, or cannot say where)."""
 
     answer: str
     found: bool | None
     backend: str
     model: str
     details: dict[str, Any] = field(default_factory=dict)
+    detections: list[Detection] = field(default_factory=list)
 
 
 @dataclass(slots=True)
 class Visit:
     """One node to ask, where it sits in the traversal (made by ``traverse``).
 
-    hop:        edges from the start (near) or the step index along the path (path).
+    hop:        edges from the start (near) or the step index along the path (path); None for the
+                visits of a query over every node (``query_all``), which has no start.
     distance_m: near: shortest travel distance along edges from the start;
-                path: cumulative distance along the given path up to this node.
+                path: cumulative distance along the given path up to this node;
+                all: the straight distance from the ``near`` point (0 without one).
     step/route: set on path visits only (step = 0-based position on the path, route = 0-based
                 route index when several routes are compared, else None).
     """
 
     node: int
-    hop: int
+    hop: int | None
     distance_m: float
     position: tuple[float, float, float] | None
     step: int | None = None

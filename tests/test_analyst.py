@@ -295,7 +295,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "2")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "3")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -303,6 +303,24 @@ def test_backend_answers_deterministically():
     assert a1.answer == a2.answer and a1.details == a2.details
     assert a1.details["measurements"]["objects"]
     json.dumps(a1.details)
+    # What it found, with positions: the lying person-sized object it counted, as measured.
+    (d,) = a1.detections
+    (o,) = [o for o in a1.details["measurements"]["objects"] if o["id"] in a1.details["object_ids"]]
+    assert d.label == "person-sized object, lying" and d.position == o["centre"] and d.confidence is None
+    assert d.size == [o["length"], o["width"], o["height"]] and a1.detections == a2.detections
+    assert BuiltinBackend().answer(snap, "What colour is the door?").detections == []
+
+
+@pytest.mark.parametrize(
+    "question, heights",
+    [("Are there gas cylinders?", [1.4]), ("any cylinders?", [0.9, 1.4]), ("any oxygen bottles?", [1.4])],
+)
+def test_gas_cylinders_are_cylinders_of_a_gas_cylinder_height(question, heights):
+    prims = room() + [cylinder(1.0, 1.5, 0.12, FLOOR, FLOOR + 1.4), cylinder(-1.5, 1.0, 0.15, FLOOR, FLOOR + 0.9)]
+    m = measure(lidar_cloud(prims, PATH, beams=32, fov=22.5, seed=5), position=(0, 0, 0))
+    text, found, details = answer_question(question, m)
+    hits = [o for o in m.objects if o.id in details["object_ids"]]
+    assert sorted(round(o.height, 1) for o in hits) == heights, text
 
 
 def test_too_few_points_is_undecided():

@@ -12,7 +12,7 @@ import pytest
 
 from datagraph_cli.ask.cache import AnswerCache, cache_key, normalise_question
 from datagraph_cli.errors import StoreError
-from datagraph_cli.types import Answer
+from datagraph_cli.types import Answer, Detection
 
 BASE = ("a" * 64, "Is there a door?", "openai", "qwen2.5vl:7b", "openai-1")
 
@@ -231,8 +231,25 @@ def test_answer_json_is_plain(tmp_path):
         "backend": "openai",
         "model": "qwen2.5vl:7b",
         "details": {"latency_s": 1.5},
+        "detections": [],
     }
     assert (backend, model) == ("openai", "qwen2.5vl:7b")
+
+
+def test_detections_come_back_from_the_cache_and_a_bad_one_drops_the_entry(tmp_path):
+    path = tmp_path / "answers.sqlite"
+    k = cache_key(*BASE)
+    seen = Detection("gas cylinder", [4.87, 5.62, 0.19], [0.33, 0.23, 1.48], 0.9, "object 0")
+    with AnswerCache(path) as c:
+        c.put(k, Answer("two", True, "openai", "m", {}, [seen, Detection("person", [1.0, 2.0, 0.1])]))
+        back = c.get(k)
+        assert back is not None and back.detections == [seen, Detection("person", [1.0, 2.0, 0.1])]
+    with sqlite3.connect(path) as con:  # an entry written by hand with a detection that has no position
+        blob = json.loads(con.execute("SELECT answer_json FROM answers").fetchone()[0])
+        blob["detections"][0]["position"] = [1.0, "x", 2.0]
+        con.execute("UPDATE answers SET answer_json = ?", (json.dumps(blob),))
+    with AnswerCache(path) as c:
+        assert c.get(k) is None and len(c) == 0
 
 
 def test_payloads_are_kept_beside_the_answers_and_cleared_with_them(tmp_path):

@@ -56,7 +56,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from datagraph_cli.errors import StoreError
-from datagraph_cli.types import Answer
+from datagraph_cli.types import Answer, Detection
 
 if TYPE_CHECKING:
     from datagraph_cli.graph.store import Store
@@ -356,12 +356,16 @@ class AnswerCache:
             found = data["found"]
             if found not in (True, False, None):
                 raise ValueError("found")
+            detections = [Detection.from_json(d) for d in data.get("detections") or []]
+            if any(d is None for d in detections):
+                raise ValueError("detections")
             answer = Answer(
                 answer=str(data["answer"]),
                 found=found,
                 backend=str(data["backend"]),
                 model=str(data["model"]),
                 details=dict(data.get("details") or {}),
+                detections=[d for d in detections if d is not None],
             )
         except (ValueError, KeyError, TypeError, RecursionError):  # RecursionError: absurdly nested JSON
             log.warning("answer cache %s: dropping an unreadable entry", self.path)

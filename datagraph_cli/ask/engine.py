@@ -49,7 +49,7 @@ from datagraph_cli.backends.base import Backend, Prepared, PreparingBackend
 from datagraph_cli.blas import single_thread as _blas_single_thread
 from datagraph_cli.errors import InputError, StoreError
 from datagraph_cli.graph.store import StoreChangedError
-from datagraph_cli.types import Answer, NodeSnapshot, Visit
+from datagraph_cli.types import Answer, Detection, NodeSnapshot, Visit
 
 
 class Cache(Protocol):
@@ -69,7 +69,7 @@ class QueryResult:
     """The answer for one visited node (or the error that kept it from being asked)."""
 
     node: int
-    hop: int
+    hop: int | None
     distance_m: float
     position: tuple[float, float, float] | None
     answer: str
@@ -83,14 +83,16 @@ class QueryResult:
     step: int | None = None
     route: int | None = None
     repeat: bool = False  # the node was already asked earlier in this run; same answer reused
+    detections: list[Detection] = field(default_factory=list)  # what the answer found, with positions
 
     def to_json(self) -> dict[str, Any]:
-        """The JSON-lines object: ``hop`` for near queries, ``step`` and ``route`` for paths."""
+        """The JSON-lines object: ``hop`` for near queries, ``step`` and ``route`` for paths, neither
+        for a query over every node; ``detections`` always (a list, empty when nothing was found)."""
         out: dict[str, Any] = {"node": self.node}
         if self.step is not None:
             out["step"] = self.step
             out["route"] = self.route
-        else:
+        elif self.hop is not None:
             out["hop"] = self.hop
         out["distance_m"] = round(self.distance_m, 3)
         out["position"] = None if self.position is None else [round(float(c), 3) for c in self.position]
@@ -101,6 +103,7 @@ class QueryResult:
             model=self.model,
             cached=self.cached,
             elapsed_s=round(self.elapsed_s, 3),
+            detections=[d.to_json() for d in self.detections],
         )
         if self.repeat:
             out["repeat"] = True
@@ -369,6 +372,7 @@ class QueryRun:
             step=visit.step,
             route=visit.route,
             repeat=repeat,
+            detections=list(a.detections) if a else [],
         )
 
     def _run(self) -> Generator[QueryResult, None, None]:

@@ -1,4 +1,5 @@
-"""The query API: the paper's Algorithm 1 (query-near) and Algorithm 2 (query-path) over a store.
+"""The query API: the paper's Algorithm 1 (query-near) and Algorithm 2 (query-path) over a store, and
+``query_all``: one question to every node (or a selection), the answers aggregated (``ask.aggregate``).
 
 ``query_near`` plans the visits outward from a start node (``graph.traverse.plan_near``) and
 ``query_path`` along a path or the K shortest routes between two nodes; both hand the visits to the
@@ -23,8 +24,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from datagraph_cli.ask.aggregate import MERGE_RADIUS, Aggregate, aggregate_answers, check_merge_radius, check_mode
 from datagraph_cli.ask.cache import AnswerCache, open_cache
-from datagraph_cli.ask.engine import QueryResult, QueryRun, run_query
+from datagraph_cli.ask.engine import QueryResult, QueryRun, QueryStats, run_query
 from datagraph_cli.ask.prepare import PayloadWorkers, StorePayloads, default_payload_workers
 from datagraph_cli.backends.base import Backend, Prepared, PreparingBackend
 from datagraph_cli.errors import InputError
@@ -36,6 +38,7 @@ from datagraph_cli.graph.traverse import (
     check_path,
     k_routes,
     nearest_node,
+    plan_all,
     plan_near,
     route_visits,
     shortest_path,
@@ -43,9 +46,11 @@ from datagraph_cli.graph.traverse import (
 from datagraph_cli.types import NodeSnapshot, Visit
 
 __all__ = [
+    "AllResult",
     "Asking",
     "PathPlan",
     "open_cache",
+    "query_all",
     "query_near",
     "query_path",
     "route_verdicts",
@@ -221,6 +226,55 @@ def query_path(
             plan = PathPlan([r], [check_path(g, r)[-1].distance_m])
         visits = route_visits(g, plan.routes) if len(plan.routes) > 1 else check_path(g, plan.routes[0])
     return _run(store, question, asking, visits, stop_on_found), plan
+
+
+@dataclass
+class AllResult:
+    """What ``query_all`` returns: every node's answer in the order asked (``answers``, each with its
+    ``detections``), the aggregate over them (``aggregate``), the run's counts (``stats``) and the
+    visits planned (``visits``)."""
+
+    answers: list[QueryResult]
+    aggregate: Aggregate
+    stats: QueryStats
+    visits: list[Visit]
+
+
+def query_all(
+    store: Store,
+    question: str,
+    asking: Asking,
+    *,
+    nodes: Sequence[int] | None = None,
+    near: Sequence[float] | None = None,
+    radius: float | None = None,
+    aggregate: Literal["count", "list", "any"] | None = None,
+    merge_radius: float = MERGE_RADIUS,
+    on_answer: Callable[[QueryResult], None] | None = None,
+    stop_on_found: bool = False,
+) -> AllResult:
+    """Ask every node (or ``nodes``, or those within ``radius`` m of ``near``: ``traverse.plan_all``)
+    and aggregate the answers (``ask.aggregate``): ``aggregate`` "count", "list" or "any" (None: count
+    when the question asks how many, else list); "any", like ``stop_on_found``, stops at the first
+    node whose answer is yes. ``on_answer(result)`` is called with each node's answer as it comes, in
+    order. A backend failure raises its LMMError after the answers before it were passed to
+    ``on_answer`` (and cached); ``aggregate_answers`` sums up those."""
+    _check_question(question)
+    mode = check_mode(aggregate, question)
+    merge_radius = check_merge_radius(merge_radius)
+    visits = plan_all(store.graph, nodes=nodes, near=near, radius=radius)
+    run = _run(store, question, asking, visits, stop_on_found or mode == "any")
+    answers: list[QueryResult] = []
+    with run:
+        for result in run:
+            answers.append(result)
+            if on_answer is not None:
+                on_answer(result)
+    s = run.stats
+    agg = aggregate_answers(
+        question, mode, answers, nodes_total=s.total, calls=s.calls, cached=s.cache_hits, merge_radius=merge_radius
+    )
+    return AllResult(answers, agg, s, visits)
 
 
 def route_verdicts(plan: PathPlan, results: list[QueryResult]) -> list[dict[str, Any]]:

@@ -12,7 +12,7 @@ import re
 from typing import Any
 
 from datagraph_cli.geometry.measure import Measurements, ObjectInfo, measure, summary_text
-from datagraph_cli.types import Answer, NodeSnapshot
+from datagraph_cli.types import Answer, Detection, NodeSnapshot
 
 # --------------------------------------------------------------------------------------------------
 # Question vocabulary
@@ -49,7 +49,8 @@ VOCABULARY: list[tuple[str, str]] = [
     ),
     (
         r"\b(cylinder|column|pole|pillar|post|pipe|tank|bottle|barrel|box|boxes|crate|cube)s?\b",
-        "objects of that SHAPE (vertical cylinder-like, box-like); identity (gas cylinder vs pipe) is not verifiable",
+        "objects of that SHAPE (vertical cylinder-like, box-like); 'gas' (or oxygen, propane, acetylene, welding) "
+        "narrows cylinders to a gas cylinder's height (1.0-2.0 m); identity (gas cylinder vs pipe) is not verifiable",
     ),
     (
         r"\b(obstacles?|objects?|things?|items?|clutter|debris|anything|something|stuff|how many|count|furniture)\b",
@@ -68,6 +69,9 @@ CANNOT_ANSWER = (
 )
 
 _COMPILED = [re.compile(p, re.IGNORECASE) for p, _ in VOCABULARY]
+
+GAS_CYLINDER_HEIGHT = (1.0, 2.0)  # m: an industrial gas cylinder stands 1.0-2.0 m (a chair, a bin: lower)
+_GAS = re.compile(r"\b(gas|oxygen|propane|acetylene|welding)\b", re.IGNORECASE)
 
 
 def _metres(value: str, unit: str) -> float:
@@ -230,6 +234,10 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         else:
             hits = [o for o in objs if o.shape == "vertical cylinder-like"]
             kind = "vertical cylinder-like"
+            if _GAS.search(ql):
+                lo, hi = GAS_CYLINDER_HEIGHT
+                hits = [o for o in hits if lo <= o.height <= hi]
+                kind = f"vertical cylinder-like, {lo:.1f}-{hi:.1f} m high (a gas cylinder's size)"
         text = _listing(
             hits,
             f"{kind} object(s)",
@@ -265,6 +273,30 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
 
 
 # --------------------------------------------------------------------------------------------------
+# Detections
+
+_FINDS = ("person", "size", "shape", "objects")  # the topics whose answer is a set of measured objects
+
+
+def detections(details: dict[str, Any], m: Measurements) -> list[Detection]:
+    """The measured objects an answer counted (``details["object_ids"]`` of the topics that count
+    objects), as detections: the analyst's own words for what each is (its shape, or person-sized and
+    its posture), its measured centre and size. The analyst gives no confidence (None): it measures."""
+    if details.get("topic") not in _FINDS:
+        return []
+    by_id = {o.id: o for o in m.objects}
+    out = []
+    for oid in details.get("object_ids") or []:
+        o = by_id.get(oid)
+        if o is None:
+            continue
+        label = f"person-sized object, {o.posture}" if details["topic"] == "person" else f"{o.shape} object"
+        evidence = f"measured: {o.shape}, {o.length:.2f} x {o.width:.2f} m footprint, {o.height:.2f} m high"
+        out.append(Detection(label, list(o.centre), [o.length, o.width, o.height], None, evidence))
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
 # Backend
 
 
@@ -273,7 +305,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "2"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "3"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model
@@ -307,4 +339,5 @@ class BuiltinBackend:
             backend=self.name,
             model=self.model,
             details={**details, "measurements": m.model_dump()},
+            detections=detections(details, m),
         )

@@ -9,6 +9,9 @@ validates, and turns bad ids into one-line InputErrors (``param``: the query par
   distance (Dijkstra on ``distance_m``), then hops, then id. Travel distance is always the shortest
   distance along edges, never the straight line.
 * ``check_path`` / ``shortest_path`` / ``k_routes`` (Algorithm 2): the nodes along a route in order.
+* ``plan_all`` (query-all): every node, or the nodes given, or those within a straight-line radius of
+  a point; by id, or with a point by distance from it (then id). Connected or not: a question about
+  the building is put to every place in it.
 """
 
 from __future__ import annotations
@@ -315,3 +318,44 @@ def route_visits(G: nx.Graph, routes: Sequence[Sequence[int]]) -> list[Visit]:
     for i, r in enumerate(routes):
         out.extend(check_path(G, r, route=i))
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# query-all: every node, or a selection
+
+
+def plan_all(
+    G: nx.Graph,
+    *,
+    nodes: Sequence[object] | None = None,
+    near: Sequence[float] | None = None,
+    radius: float | None = None,
+) -> list[Visit]:
+    """The visits of a query over many nodes: ``nodes`` (ids; every node when None, each once, in the
+    order given), with ``near`` (x, y[, z]) ordered by straight-line distance from that point (then
+    id) and, with ``radius``, only those within ``radius`` metres of it. ``hop`` is None (there is no
+    start); ``distance_m`` is the distance from ``near`` (0 without it)."""
+    if radius is not None:
+        if near is None:
+            raise InputError("`radius` is a distance from a point: give `near` (x, y[, z]) with it", param="radius")
+        if not (math.isfinite(radius) and radius > 0):
+            raise InputError(f"`radius` must be a distance above 0 m, got {radius}", param="radius")
+    if nodes is None:
+        ids = sorted(G.nodes)
+    else:
+        ids = list(dict.fromkeys(check_node(G, v, param="nodes") for v in nodes))
+        if not ids:
+            raise InputError("`nodes` is empty: give node ids, e.g. 1, 2, 5", param="nodes")
+    dist = {v: 0.0 for v in ids}
+    if near is not None:
+        coords = [float(c) for c in near]
+        if len(coords) not in (2, 3) or not all(math.isfinite(c) for c in coords):
+            raise InputError(f"a position needs 2 or 3 finite coordinates (x,y[,z]), got {list(near)}", param="near")
+        far = math.inf
+        for v in ids:
+            pos = _position(G, v)
+            dist[v] = math.dist(coords, pos[: len(coords)]) if pos is not None else far
+        ids.sort(key=lambda v: (dist[v], v))
+        if radius is not None:
+            ids = [v for v in ids if dist[v] <= radius]
+    return [Visit(v, None, dist[v], _position(G, v)) for v in ids]

@@ -1,0 +1,213 @@
+"""One question's answers over many nodes, summed up: every node's detections merged into objects in
+the odometry frame, so a thing seen from two neighbouring places is counted once.
+
+Rules (``query-all``, ``query_all``):
+
+* **Modes.** ``count`` (how many objects), ``list`` (every object with its position), ``any``
+  (found anywhere: the query stops at the first node whose answer is yes). ``default_mode`` picks
+  ``count`` when the question asks how many / count / number of, else ``list``.
+* **What counts.** The detections of the answers that say yes (``found`` true). A node whose answer is
+  undecided (``found`` null), that could not be asked (an error), or that says yes without saying
+  where (no detections) cannot be counted: it is listed in ``unknown_nodes``, and the count is then a
+  lower bound ("at least N"), as it is when some nodes were not asked (an early stop).
+* **Merging.** Detections of one label (compared without case, spacing and plural s) are one object
+  when their footprints overlap (both sizes known: discs of the mean of length and width across), or,
+  where a size is missing, when their centres are within ``merge_radius`` (0.75 m) of each other, in
+  the horizontal plane. Two detections of one node are never one object (a node lists what it sees
+  once). Each detection joins the nearest object it matches; the objects are seeded by the most
+  telling detections first (sized before unsized, then by confidence, then the larger footprint: the
+  most complete view), and an object keeps its first detection's position and size, the highest
+  confidence of its detections and every node that saw it.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from datagraph_cli.errors import InputError
+from datagraph_cli.types import Detection
+
+AggregateMode = Literal["count", "list", "any"]
+MODES: tuple[str, ...] = ("count", "list", "any")
+MERGE_RADIUS = 0.75  # m: two unsized detections of one label nearer than this are one object
+_COUNTING = re.compile(r"\b(how many|count|counts|counting|number of)\b", re.IGNORECASE)
+
+
+def default_mode(question: str) -> AggregateMode:
+    """``count`` when the question asks how many / count / number of, else ``list``."""
+    return "count" if _COUNTING.search(question) else "list"
+
+
+def check_mode(mode: str | None, question: str) -> AggregateMode:
+    """``mode`` checked (None: ``default_mode``)."""
+    if mode is None:
+        return default_mode(question)
+    if mode not in MODES:
+        raise InputError(f"`aggregate` must be one of {', '.join(MODES)}, got {mode!r}", param="aggregate")
+    return mode  # type: ignore[return-value]  # one of MODES
+
+
+def check_merge_radius(merge_radius: float) -> float:
+    if not (isinstance(merge_radius, (int, float)) and math.isfinite(merge_radius) and merge_radius >= 0):
+        raise InputError(f"`merge_radius` must be a distance of 0 m or more, got {merge_radius}", param="merge_radius")
+    return float(merge_radius)
+
+
+def label_key(label: str) -> str:
+    """A label as merging compares it: lower case, single spaces, words without a plural s."""
+    words = label.lower().split()
+    return " ".join(w[:-1] if len(w) > 3 and w.endswith("s") and not w.endswith("ss") else w for w in words)
+
+
+@dataclass
+class MergedObject:
+    """One object of the building: the detections of several nodes merged (see the module's rules)."""
+
+    label: str
+    position: list[float]
+    size: list[float] | None
+    nodes: list[int]
+    confidence: float | None
+    detections: list[tuple[int, Detection]] = field(default_factory=list, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "label": self.label,
+            "position": [round(float(c), 3) for c in self.position],
+            "size": None if self.size is None else [round(float(c), 3) for c in self.size],
+            "nodes": self.nodes,
+            "confidence": None if self.confidence is None else round(float(self.confidence), 3),
+        }
+
+
+def _radius(d: Detection) -> float:
+    assert d.size is not None
+    return (abs(d.size[0]) + abs(d.size[1])) / 4.0
+
+
+def _same(a: Detection, b: Detection, merge_radius: float) -> tuple[bool, float]:
+    """Whether ``a`` and ``b`` (one label) are one object, and their horizontal distance."""
+    dist = math.hypot(a.position[0] - b.position[0], a.position[1] - b.position[1])
+    if a.size is not None and b.size is not None:
+        return dist < _radius(a) + _radius(b), dist
+    return dist <= merge_radius, dist
+
+
+def merge_detections(found: Iterable[tuple[int, Detection]], merge_radius: float = MERGE_RADIUS) -> list[MergedObject]:
+    """(node, detection) pairs merged into objects (see the module's rules), in the order of their
+    first detection by node id."""
+    merge_radius = check_merge_radius(merge_radius)
+    items = list(found)
+
+    def rank(i: int) -> tuple:
+        node, d = items[i]
+        area = 0.0 if d.size is None else abs(d.size[0] * d.size[1])
+        return (d.size is None, -(d.confidence if d.confidence is not None else 0.0), -area, node, i)
+
+    objects: list[MergedObject] = []
+    keys: list[str] = []
+    for i in sorted(range(len(items)), key=rank):
+        node, d = items[i]
+        key = label_key(d.label)
+        best, best_dist = None, math.inf
+        for k, obj in enumerate(objects):
+            if keys[k] != key or node in obj.nodes:
+                continue
+            same, dist = _same(d, obj.detections[0][1], merge_radius)
+            if same and dist < best_dist:
+                best, best_dist = k, dist
+        if best is None:
+            objects.append(MergedObject(d.label, list(d.position), d.size, [node], d.confidence, [(node, d)]))
+            keys.append(key)
+            continue
+        obj = objects[best]
+        obj.detections.append((node, d))
+        obj.nodes = sorted({*obj.nodes, node})
+        if d.confidence is not None and (obj.confidence is None or d.confidence > obj.confidence):
+            obj.confidence = d.confidence
+    objects.sort(key=lambda o: (min(n for n, _ in o.detections), o.position[0], o.position[1]))
+    return objects
+
+
+@dataclass
+class Aggregate:
+    """The building-wide answer of one question (``to_dict``: the ``aggregate`` JSON object)."""
+
+    question: str
+    mode: AggregateMode
+    objects: list[MergedObject]
+    nodes_asked: int
+    nodes_total: int
+    unknown_nodes: list[int]
+    calls: int
+    cached: int
+
+    @property
+    def count(self) -> int:
+        return len(self.objects)
+
+    @property
+    def at_least(self) -> bool:
+        """The count is a lower bound: some node could not be counted, or was not asked."""
+        return bool(self.unknown_nodes) or self.nodes_asked < self.nodes_total
+
+    @property
+    def count_text(self) -> str:
+        """``3``, or ``at least 3`` when the count is a lower bound."""
+        return f"at least {self.count}" if self.at_least else str(self.count)
+
+    @property
+    def found(self) -> bool | None:
+        """Found anywhere: True with an object or a yes; False when every node was asked and none
+        found it and none was unknown; else None."""
+        if self.objects:
+            return True
+        return None if self.at_least else False
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "question": self.question,
+            "mode": self.mode,
+            "count": self.count,
+            "objects": [o.to_dict() for o in self.objects],
+            "nodes_asked": self.nodes_asked,
+            "nodes_total": self.nodes_total,
+            "unknown_nodes": self.unknown_nodes,
+            "calls": self.calls,
+            "cached": self.cached,
+        }
+
+
+def aggregate_answers(
+    question: str,
+    mode: AggregateMode,
+    answers: Sequence[Any],
+    *,
+    nodes_total: int,
+    calls: int,
+    cached: int,
+    merge_radius: float = MERGE_RADIUS,
+) -> Aggregate:
+    """The aggregate of per-node results (``QueryResult``: ``node``, ``found``, ``error``,
+    ``detections``; a node asked twice counts once), by the module's rules."""
+    seen: dict[int, Any] = {}
+    for r in answers:
+        seen.setdefault(r.node, r)
+    unknown = sorted(
+        n for n, r in seen.items() if r.error is not None or r.found is None or (r.found is True and not r.detections)
+    )
+    found = [(n, d) for n, r in seen.items() if r.error is None and r.found is True for d in r.detections]
+    return Aggregate(
+        question=question,
+        mode=mode,
+        objects=merge_detections(found, merge_radius),
+        nodes_asked=len(seen),
+        nodes_total=nodes_total,
+        unknown_nodes=unknown,
+        calls=calls,
+        cached=cached,
+    )
