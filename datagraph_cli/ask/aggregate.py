@@ -26,10 +26,12 @@ import math
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from datagraph_cli.errors import InputError
-from datagraph_cli.types import Detection
+
+if TYPE_CHECKING:  # the CLI reads MERGE_RADIUS at start, before numpy (which types imports) is needed
+    from datagraph_cli.types import Detection
 
 AggregateMode = Literal["count", "list", "any"]
 MODES: tuple[str, ...] = ("count", "list", "any")

@@ -46,11 +46,14 @@ from datagraph_cli.graph.traverse import (
 from datagraph_cli.types import NodeSnapshot, Visit
 
 __all__ = [
+    "AllPlan",
     "AllResult",
     "Asking",
+    "all_aggregate",
     "PathPlan",
     "open_cache",
     "query_all",
+    "query_all_run",
     "query_near",
     "query_path",
     "route_verdicts",
@@ -229,15 +232,59 @@ def query_path(
 
 
 @dataclass
+class AllPlan:
+    """What a query over many nodes asks (``traverse.plan_all``) and how it sums up."""
+
+    visits: list[Visit]
+    mode: Literal["count", "list", "any"]
+    merge_radius: float
+
+
+@dataclass
 class AllResult:
     """What ``query_all`` returns: every node's answer in the order asked (``answers``, each with its
     ``detections``), the aggregate over them (``aggregate``), the run's counts (``stats``) and the
-    visits planned (``visits``)."""
+    plan (``plan``)."""
 
     answers: list[QueryResult]
     aggregate: Aggregate
     stats: QueryStats
-    visits: list[Visit]
+    plan: AllPlan
+
+
+def query_all_run(
+    store: Store,
+    question: str,
+    asking: Asking,
+    *,
+    nodes: Sequence[int] | None = None,
+    near: Sequence[float] | None = None,
+    radius: float | None = None,
+    aggregate: Literal["count", "list", "any"] | None = None,
+    merge_radius: float = MERGE_RADIUS,
+    stop_on_found: bool = False,
+) -> tuple[QueryRun, AllPlan]:
+    """``query_all`` as a run to iterate (as ``query_near`` returns one) and its plan; sum the results
+    up with ``all_aggregate``. The CLI prints each answer as it comes this way."""
+    _check_question(question)
+    mode = check_mode(aggregate, question)
+    plan = AllPlan(plan_all(store.graph, nodes=nodes, near=near, radius=radius), mode, check_merge_radius(merge_radius))
+    return _run(store, question, asking, plan.visits, stop_on_found or mode == "any"), plan
+
+
+def all_aggregate(question: str, plan: AllPlan, run: QueryRun, answers: Sequence[QueryResult]) -> Aggregate:
+    """The aggregate of a ``query_all_run``'s answers (those it gave: all of them, or those before an
+    early stop or a failure)."""
+    s = run.stats
+    return aggregate_answers(
+        question,
+        plan.mode,
+        answers,
+        nodes_total=s.total,
+        calls=s.calls,
+        cached=s.cache_hits,
+        merge_radius=plan.merge_radius,
+    )
 
 
 def query_all(
@@ -256,25 +303,28 @@ def query_all(
     """Ask every node (or ``nodes``, or those within ``radius`` m of ``near``: ``traverse.plan_all``)
     and aggregate the answers (``ask.aggregate``): ``aggregate`` "count", "list" or "any" (None: count
     when the question asks how many, else list); "any", like ``stop_on_found``, stops at the first
-    node whose answer is yes. ``on_answer(result)`` is called with each node's answer as it comes, in
-    order. A backend failure raises its LMMError after the answers before it were passed to
-    ``on_answer`` (and cached); ``aggregate_answers`` sums up those."""
-    _check_question(question)
-    mode = check_mode(aggregate, question)
-    merge_radius = check_merge_radius(merge_radius)
-    visits = plan_all(store.graph, nodes=nodes, near=near, radius=radius)
-    run = _run(store, question, asking, visits, stop_on_found or mode == "any")
+    node whose answer is yes. ``merge_radius``: metres within which two detections of one label
+    without sizes are one object. ``on_answer(result)`` is called with each node's answer as it
+    comes, in order. A backend failure raises its LMMError once the answers before it were passed to
+    ``on_answer`` (they are cached: a re-run asks only the rest)."""
+    run, plan = query_all_run(
+        store,
+        question,
+        asking,
+        nodes=nodes,
+        near=near,
+        radius=radius,
+        aggregate=aggregate,
+        merge_radius=merge_radius,
+        stop_on_found=stop_on_found,
+    )
     answers: list[QueryResult] = []
     with run:
         for result in run:
             answers.append(result)
             if on_answer is not None:
                 on_answer(result)
-    s = run.stats
-    agg = aggregate_answers(
-        question, mode, answers, nodes_total=s.total, calls=s.calls, cached=s.cache_hits, merge_radius=merge_radius
-    )
-    return AllResult(answers, agg, s, visits)
+    return AllResult(answers, all_aggregate(question, plan, run, answers), run.stats, plan)
 
 
 def route_verdicts(plan: PathPlan, results: list[QueryResult]) -> list[dict[str, Any]]:

@@ -54,24 +54,27 @@ from datagraph_cli.backends.payload import (
     text_tokens,
 )
 from datagraph_cli.errors import InputError, LMMError
-from datagraph_cli.types import Answer, NodeSnapshot
+from datagraph_cli.types import MAX_EVIDENCE_CHARS, MAX_LABEL_CHARS, Answer, Detection, NodeSnapshot
 
 log = logging.getLogger(__name__)
 
 # Bump whenever SYSTEM_PROMPT, the user message layout or the images sent change: it is part of the
 # answer-cache key, so a bump invalidates answers given to the old prompt.
-PROMPT_VERSION = "openai-1"
+PROMPT_VERSION = "openai-2"
 
 SYSTEM_PROMPT = (
     "You are reviewing a robot's lidar map after a mission. You see ONE area (one place) of the map: "
-    "a short text summary of its measured geometry and rendered images of its 3D point cloud "
-    "(points coloured by height; a top-down view and an oblique view). "
-    "Answer the user's question only from what this area shows; do not guess about other areas. "
-    "If the area does not show enough to decide, say so and use null. "
-    'Reply with one JSON object and nothing else: {"answer": "<one or two sentences>", '
-    '"found": true | false | null} where found is true if the thing asked about is present in this '
-    "area, false if it is clearly absent, null if you cannot tell."
+    "a summary of its measured geometry and objects, and images of its 3D point cloud (coloured by "
+    "height; a top-down view and an oblique view). Answer only from what this area shows; if it does "
+    'not show enough to decide, say so and use null. Reply with one JSON object only: {"answer": '
+    '"<one or two sentences>", "found": true | false | null, "detections": [...]}; found: the thing asked '
+    "about is here (true), clearly absent (false), or you cannot tell (null); detections: each thing "
+    'found, once: {"label": "<what>", "object": <listed id>} or, if not listed, {"label": "<what>", '
+    '"pixel": [u, v]} in the top view; add "confidence" (0-1) and a short "evidence".'
 )
+
+MAX_DETECTIONS = 50  # detections read from one reply
+SNAPSHOT_MARGIN_M = 0.5  # a pixel detection farther than this from every point of the node is outside it
 
 RETRY_STATUS = frozenset({429, 500, 502, 503, 504, 507, 529})
 # Transport errors that mean "the connection broke mid-request" (reset, closed without reply): retried.
@@ -132,6 +135,12 @@ def parse_reply(content: str) -> tuple[str, bool | None, str]:
     dropped first. An object embedded in prose is looked for in the first ``MAX_PARSED_CHARS`` only
     (each "{" is a parse attempt). Never raises.
     """
+    answer, found, how, _ = parse_reply_object(content)
+    return answer, found, how
+
+
+def parse_reply_object(content: str) -> tuple[str, bool | None, str, dict | None]:
+    """``parse_reply`` and the JSON object the answer was read from (None for plain text)."""
     text = _text(_THINK.sub("", str(content))).strip()
     candidates: list[tuple[str, str]] = [("json", text)]
     candidates += [("fenced", m.group(1).strip()) for m in _FENCE.finditer(text)]
@@ -141,11 +150,86 @@ def parse_reply(content: str) -> tuple[str, bool | None, str]:
         except (ValueError, RecursionError):
             continue
         if isinstance(obj, dict) and "answer" in obj:
-            return _answer_text(obj.get("answer")), _as_found(obj.get("found")), how
+            return _answer_text(obj.get("answer")), _as_found(obj.get("found")), how, obj
     obj = _first_object(text[:MAX_PARSED_CHARS])
     if obj is not None:
-        return _answer_text(obj.get("answer")), _as_found(obj.get("found")), "embedded"
-    return text, None, "text"
+        return _answer_text(obj.get("answer")), _as_found(obj.get("found")), "embedded", obj
+    return text, None, "text", None
+
+
+def _number(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return None
+    return float(value)
+
+
+def _numbers(value: Any, n: int) -> list[float] | None:
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        return None
+    out = [_number(v) for v in value]
+    return None if any(v is None for v in out) else [v for v in out if v is not None]
+
+
+def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tuple[list[Detection], list[str]]:
+    """A reply's ``detections`` checked and placed in the odometry frame: (detections, why each
+    dropped one was dropped).
+
+    ``{"object": id}`` takes the listed object's measured centre and size; ``{"pixel": [u, v]}`` is a
+    pixel of the top view, turned into x, y by its transform, dropped when it lies outside the image
+    or farther than ``SNAPSHOT_MARGIN_M`` from every point of the node (outside its snapshot); its z
+    is the floor's (plus half its ``size`` [l, w, h] when given). A detection needs a ``label``;
+    ``confidence`` outside 0-1 is dropped to None; ``evidence`` is cut to a short text."""
+    if not isinstance(raw, list):
+        return [], [] if raw is None else ["detections is not a list"]
+    objects = {o["id"]: o for o in prepared.objects if isinstance(o, dict) and "id" in o}
+    points = np.asarray(snapshot.points, dtype=float).reshape(-1, 3)
+    floor = prepared.floor_z if prepared.floor_z is not None else float(np.asarray(snapshot.position).ravel()[2])
+    found: list[Detection] = []
+    dropped: list[str] = []
+    for item in raw[:MAX_DETECTIONS]:
+        label = item.get("label") if isinstance(item, Mapping) else None
+        if not isinstance(label, str) or not _text(label).strip():
+            dropped.append("a detection without a label")
+            continue
+        label = _text(label).strip()[:MAX_LABEL_CHARS]
+        size = _numbers(item.get("size"), 3)
+        size = size if size is not None and min(size) > 0 else None
+        oid = item.get("object")
+        if oid is not None and not isinstance(oid, bool) and isinstance(oid, (int, float)) and oid in objects:
+            o = objects[oid]
+            position, size = [float(c) for c in o["centre"]], [float(c) for c in o["size"]]
+        elif oid is not None:
+            dropped.append(f"{label}: object {str(oid)[:20]} is not in the node's object list")
+            continue
+        else:
+            uv = _numbers(item.get("pixel"), 2)
+            top = prepared.top
+            if uv is None or not top:
+                dropped.append(f"{label}: neither a listed object nor a top-view pixel")
+                continue
+            if not (0 <= uv[0] < top["width"] and 0 <= uv[1] < top["height"]):
+                dropped.append(f"{label}: pixel {uv[0]:g}, {uv[1]:g} is outside the top view")
+                continue
+            s = float(top["px_per_m"])
+            x = top["centre"][0] + (uv[0] - top["width"] / 2) / s
+            y = top["centre"][1] + (top["height"] / 2 - uv[1]) / s
+            near = len(points) and float(np.min(np.hypot(points[:, 0] - x, points[:, 1] - y))) <= SNAPSHOT_MARGIN_M
+            if not near:
+                dropped.append(f"{label}: pixel {uv[0]:g}, {uv[1]:g} is at ({x:.1f}, {y:.1f}), outside the node")
+                continue
+            position = [x, y, floor + (size[2] / 2 if size else 0.0)]
+        conf = _number(item.get("confidence"))
+        evidence = item.get("evidence")
+        found.append(
+            Detection(
+                label,
+                position,
+                size,
+                conf if conf is not None and 0.0 <= conf <= 1.0 else None,
+                _text(evidence).strip()[:MAX_EVIDENCE_CHARS] if isinstance(evidence, str) else "",
+            )
+        )
+    return found, dropped
 
 
 def _answer_text(value: Any) -> str:
@@ -375,11 +459,12 @@ class OpenAIBackend:
         summary = prepared.summary
         pos = np.asarray(snapshot.position, dtype=float).reshape(-1)[:3]
         names = ", ".join(view[0] for view in prepared.views)
+        listed = "".join(f"{part}\n" for part in (prepared.object_lines(), prepared.top_line()) if part)
         text = (
             f"Question: {question.strip()}\n\n"
             f"Area: node {snapshot.node_id}, centre "
             f"({pos[0]:.2f}, {pos[1]:.2f}, {pos[2]:.2f}) m in the map frame (z up).\n"
-            f"Measured geometry of this area:\n{summary}\n\n"
+            f"Measured geometry of this area:\n{summary}\n{listed}\n"
             f"Images, in order: {names}."
         )
         parts: list[dict[str, Any]] = [{"type": "text", "text": text}]
@@ -406,6 +491,8 @@ class OpenAIBackend:
 
     def answer(self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None) -> Answer:
         """Ask about one node; ``prepared`` (from ``prepare``, or the cache) skips making the payload."""
+        if prepared is None:
+            prepared = self.prepare(snapshot)
         messages, facts = self.build_messages(snapshot, question, prepared)
         body: dict[str, Any] = {
             "model": self.model,
@@ -422,7 +509,8 @@ class OpenAIBackend:
         data = self._decode(body_bytes)
         choice = data["choices"][0] if isinstance(data["choices"][0], Mapping) else {}
         content = _message_text(choice.get("message"))
-        text, found, how = parse_reply(content)
+        text, found, how, obj = parse_reply_object(content)
+        seen, dropped = read_detections(obj.get("detections") if obj else None, snapshot, prepared)
         finish = choice.get("finish_reason")
         finish = self._scrub(finish)[:40] if isinstance(finish, str) else None
         if not text:
@@ -437,6 +525,8 @@ class OpenAIBackend:
             "latency_s": round(latency, 3),
             "parsed": how,
         }
+        if dropped:
+            details["detections_dropped"] = [self._scrub(why) for why in dropped[:MAX_DETECTIONS]]
         if finish:
             details["finish_reason"] = finish
         usage = data.get("usage")
@@ -446,7 +536,16 @@ class OpenAIBackend:
                 for k, v in list(usage.items())[:20]
                 if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
             }
-        return Answer(answer=_cut(self._hide(text)), found=found, backend=self.name, model=self.model, details=details)
+        for d in seen:
+            d.label, d.evidence = self._hide(d.label), self._hide(d.evidence)
+        return Answer(
+            answer=_cut(self._hide(text)),
+            found=found,
+            backend=self.name,
+            model=self.model,
+            details=details,
+            detections=seen,
+        )
 
     def _headers(self) -> dict[str, str]:
         headers = {"Content-Type": "application/json", "Accept": "application/json"}

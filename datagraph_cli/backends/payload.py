@@ -1,9 +1,11 @@
 """A node's LMM payload: the question-independent part of the openai backend's request.
 
-The payload (``Prepared``) is the node's geometry summary (``geometry.measure``'s ``summary_text``)
-and PNG views of its point cloud (``render.views``: top-down and oblique). Making it is CPU work
-only, so it is made ahead of the model call, kept in the store's cache (``payloads`` table, under
-``payload_key``) and shared by every question and every model.
+The payload (``Prepared``) is the node's geometry summary (``geometry.measure``'s ``summary_text``),
+the list of its measured objects (ids, centres, sizes: what a model can point at by id), PNG views of
+its point cloud (``render.views``: top-down and oblique) and the top view's pixel-to-metre transform
+(what a model can point at by pixel). Making it is CPU work only, so it is made ahead of the model
+call, kept in the store's cache (``payloads`` table, under ``payload_key``) and shared by every
+question and every model.
 
 Also here: the token estimates reported with each answer (``image_tokens``, ``text_tokens``).
 """
@@ -14,7 +16,7 @@ import hashlib
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -26,16 +28,36 @@ DescribeFn = Callable[[np.ndarray, np.ndarray], str]  # (points, position) -> su
 RenderFn = Callable[..., Sequence[tuple[str, Any]]]  # (points, position, orientation, size=) -> [(name, PIL image)]
 
 
+MAX_LISTED_OBJECTS = 10  # objects listed to the model: the node's own, nearest first (a bounded prompt)
+
+
 @dataclass(frozen=True)
 class Prepared:
-    """The question-independent part of one node's request: the geometry summary and the PNG views."""
+    """The question-independent part of one node's request: the geometry summary, the PNG views, and
+    what detections are checked against.
+
+    ``objects``: the measured objects listed to the model, each ``{"id", "centre": [x, y, z],
+    "size": [length, width, height], "shape"}`` (odometry frame, m): the node's own (as the builtin
+    analyst counts them: not beyond a wall or door opening, not nearer another place). ``top``: the top view's transform
+    ``{"centre": [x, y], "px_per_m", "width", "height"}`` (``render.views.top_view_pixel``), or None.
+    ``floor_z``: the floor's height at the node, or None."""
 
     summary: str
     views: list[tuple[str, int, int, bytes]]  # (name, width, height, PNG bytes)
+    objects: list[dict[str, Any]] = field(default_factory=list)
+    top: dict[str, Any] | None = None
+    floor_z: float | None = None
 
     def to_bytes(self) -> bytes:
-        """One blob: a JSON head line (summary, view names and sizes), then the PNGs back to back."""
-        head = {"summary": self.summary, "views": [[n, w, h, len(png)] for n, w, h, png in self.views]}
+        """One blob: a JSON head line (summary, objects, transform, view names and sizes), then the
+        PNGs back to back."""
+        head = {
+            "summary": self.summary,
+            "views": [[n, w, h, len(png)] for n, w, h, png in self.views],
+            "objects": self.objects,
+            "top": self.top,
+            "floor_z": self.floor_z,
+        }
         return json.dumps(head).encode() + b"\n" + b"".join(png for *_, png in self.views)
 
     @classmethod
@@ -53,9 +75,33 @@ class Prepared:
                 at += int(n)
             if at != len(rest) or not views:
                 return None
-            return cls(str(head["summary"]), views)
+            objects, top, floor_z = head.get("objects") or [], head.get("top"), head.get("floor_z")
+            if not isinstance(objects, list) or not (top is None or isinstance(top, dict)):
+                return None
+            return cls(str(head["summary"]), views, objects, top, None if floor_z is None else float(floor_z))
         except (ValueError, KeyError, TypeError):
             return None
+
+    def object_lines(self) -> str:
+        """The object list as the model reads it, one line per object (empty without objects)."""
+        if not self.objects:
+            return ""
+        rows = [
+            f"{o['id']}: ({o['centre'][0]:.2f}, {o['centre'][1]:.2f}) "
+            f"{o['size'][0]:.2f}x{o['size'][1]:.2f}x{o['size'][2]:.2f} {o['shape']}"
+            for o in self.objects
+        ]
+        head = "Objects here (id: (x, y) length x width x height m, shape):"
+        return head + "\n" + "\n".join(rows)
+
+    def top_line(self) -> str:
+        """How a top-view pixel maps to metres, as the model reads it (empty without the transform)."""
+        t = self.top
+        if not t:
+            return ""
+        s, (cx, cy) = float(t["px_per_m"]), t["centre"]
+        x0, y0 = cx - t["width"] / 2 / s, cy + t["height"] / 2 / s
+        return f"Top view pixel (u, v) from its top left: x = {x0:.2f} + u / {s:.2f}, y = {y0:.2f} - v / {s:.2f} m."
 
 
 def check_image_size(size: int) -> int:
@@ -75,11 +121,21 @@ def payload_key(content_hash: str, image_size: int, prompt_version: str) -> str:
     return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
 
 
-def _default_describe(points: np.ndarray, position: np.ndarray) -> str:
+def _measured(points: np.ndarray, position: np.ndarray) -> tuple[str, list[dict[str, Any]], float | None]:
+    """The default description: the summary text, the objects to list (the node's own, at most
+    ``MAX_LISTED_OBJECTS``, nearest the node first) and the floor's height."""
     # Imported when first used: the geometry layer is not needed until a payload is made.
     from datagraph_cli.geometry.measure import measure, summary_text
 
-    return summary_text(measure(points, position))
+    m = measure(points, position)
+    at = np.asarray(position, float).ravel()[:2]
+    own = [o for o in m.objects if o.in_node_area and o.nearer_node is None]
+    own.sort(key=lambda o: float(np.hypot(o.centre[0] - at[0], o.centre[1] - at[1])))
+    objects = [
+        {"id": o.id, "centre": o.centre, "size": [o.length, o.width, o.height], "shape": o.shape}
+        for o in own[:MAX_LISTED_OBJECTS]
+    ]
+    return summary_text(m), objects, m.floor_z
 
 
 def _default_render(points: np.ndarray, position: np.ndarray, orientation: np.ndarray, size: int = 512) -> Any:
@@ -97,18 +153,35 @@ def _png(image: Any) -> bytes:
 def make_payload(
     snapshot: NodeSnapshot, image_size: int, describe: DescribeFn | None = None, render: RenderFn | None = None
 ) -> Prepared:
-    """A node's payload: the geometry summary and the PNG views (CPU only).
+    """A node's payload: the geometry summary, the objects, the PNG views and the top view's
+    transform (CPU only).
 
     ``describe(points, position) -> str`` and ``render(points, position, orientation, size=) ->
     [(name, PIL image)]`` default to ``geometry.measure.summary_text(measure(points, position))``
-    and ``render.views.render_node_views``."""
-    describe, render = describe or _default_describe, render or _default_render
+    (with the measured objects listed) and ``render.views.render_node_views``; a custom ``describe``
+    lists no objects. The transform is the ``top`` view's ``info["transform"]`` when it has one."""
+    render = render or _default_render
     points = np.asarray(snapshot.points, dtype=np.float64).reshape(-1, 3)
-    summary = describe(points, snapshot.position).strip()
+    objects: list[dict[str, Any]] = []
+    floor_z = None
+    if describe is None:
+        summary, objects, floor_z = _measured(points, snapshot.position)
+    else:
+        summary = describe(points, snapshot.position)
     views = list(render(points, snapshot.position, snapshot.orientation, size=int(image_size)))
     if not views:
         raise LMMError(f"the renderer returned no views for node {snapshot.node_id}: nothing to show the model")
-    return Prepared(summary, [(name, *image.size, _png(image)) for name, image in views])
+    top = None
+    for name, image in views:
+        t = getattr(image, "info", {}).get("transform")
+        if name == "top" and isinstance(t, dict):
+            top = {
+                "centre": list(t["centre"]),
+                "px_per_m": float(t["px_per_m"]),
+                "width": image.width,
+                "height": image.height,
+            }
+    return Prepared(summary.strip(), [(name, *image.size, _png(image)) for name, image in views], objects, top, floor_z)
 
 
 def image_tokens(width: int, height: int) -> int:

@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal, cast
 
 import typer
 
+from datagraph_cli.ask.aggregate import MERGE_RADIUS
 from datagraph_cli.cli.options import (
     AskOptions,
     Command,
@@ -36,6 +37,7 @@ from datagraph_cli.cli.output import (
     emit_json,
     error,
     note,
+    print_aggregate,
     printable,
     table,
     tsv,
@@ -118,6 +120,13 @@ def _write_error(exc: OSError, target: object, flag: str) -> InputError:
         named = exc.filename and str(exc.filename) != str(target)
         reason = f"{exc.filename}: {exc.strerror or exc}" if named else str(exc.strerror or exc)
     return InputError(f"cannot write {target}: {reason}; choose another {flag}")
+
+
+def _parse_ids(text: str, name: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(f"{name} {text!r} is not a comma-separated list of node ids, e.g. {name} 3,4,9") from None
 
 
 def _parse_floats(text: str, name: str, n: tuple[int, ...]) -> list[float]:
@@ -322,7 +331,7 @@ def simulate(
 
 
 # ---------------------------------------------------------------------------------------------
-# query-near / query-path
+# query-near / query-path / query-all
 # ---------------------------------------------------------------------------------------------
 def _load_asked_store(command: str, store: Path, question: str) -> Any:
     """The store a query asks; a question that names the store while the store argument does not
@@ -472,12 +481,7 @@ def query_path_cmd(
     from datagraph_cli.ask.queries import query_path, route_verdicts
 
     st = _load_asked_store("query-path", store, question)
-    ids = None
-    if path is not None:
-        try:
-            ids = [int(v) for v in path.split(",") if v.strip()]
-        except ValueError:
-            raise InputError(f"--path {path!r} is not a comma-separated list of node ids, e.g. --path 3,4,9") from None
+    ids = _parse_ids(path, "--path") if path is not None else None
     with ask.asking(st) as asking:
         run, plan = query_path(
             st,
@@ -523,6 +527,65 @@ def query_path_cmd(
             for v in verdicts
         ]
         table("route", "length m", "nodes", "asked", "found at", "verdict", rows=rows, title="routes")
+    if code:
+        raise typer.Exit(code)
+
+
+@app.command("query-all", cls=Command)
+@ask_options
+def query_all_cmd(
+    store: StoreArg,
+    question: QuestionArg,
+    nodes: Annotated[str | None, typer.Option("--nodes", help="ask only these node ids, e.g. 1,2,5")] = None,
+    near: Annotated[
+        str | None, typer.Option("--near", help="with --radius: the nodes around X,Y[,Z] (odometry frame, m)")
+    ] = None,
+    radius: Annotated[
+        float | None, typer.Option("--radius", help="ask only nodes within this straight distance of --near, m")
+    ] = None,
+    aggregate: Annotated[
+        str | None,
+        typer.Option(
+            "--aggregate",
+            help="count (default for how many / count / number of), list (every object with its position) "
+            "or any (found anywhere: stop at the first yes)",
+        ),
+    ] = None,
+    merge_radius: Annotated[
+        float,
+        typer.Option("--merge-radius", help="detections of one label without sizes nearer than this are one object, m"),
+    ] = MERGE_RADIUS,
+    *,
+    ask: AskOptions,
+) -> None:
+    """Ask QUESTION of every node (or --nodes, or those within --radius of --near), then one aggregate:
+    every detection merged in the odometry frame, so a thing seen from two places is counted once.
+
+    Example: [bold]datagraph query-all building.datagraph "how many gas cylinders?"[/bold]
+    """
+    from datagraph_cli.ask.queries import all_aggregate, query_all_run
+
+    st = _load_asked_store("query-all", store, question)
+    ids = _parse_ids(nodes, "--nodes") if nodes is not None else None
+    xyz = _parse_floats(near, "--near", (2, 3)) if near is not None else None
+    with ask.asking(st) as asking:
+        run, plan = query_all_run(
+            st,
+            question,
+            asking,
+            nodes=ids,
+            near=xyz,
+            radius=radius,
+            aggregate=cast(Literal["count", "list", "any"] | None, aggregate),  # query_all_run checks it
+            merge_radius=merge_radius,
+            stop_on_found=ask.stop_on_found,
+        )
+        if not plan.visits:
+            warning(f"no node lies within --radius {radius:g} m of --near {near}: nothing is asked")
+        extra = {"store_id": st.store_id}
+        printer = AnswerPrinter(ask.as_json, question, path_mode=False, extra=extra, all_mode=True)
+        code = _print_answers(run, printer, f"query-all ({plan.mode})")
+        print_aggregate(all_aggregate(question, plan, run, printer.rows), ask.as_json, extra)
     if code:
         raise typer.Exit(code)
 

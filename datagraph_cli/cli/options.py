@@ -39,6 +39,10 @@ FLAGS = {
     "source": "--from",
     "target": "--to",
     "routes": "--routes",
+    # query_all
+    "nodes": "--nodes",
+    "aggregate": "--aggregate",
+    "merge_radius": "--merge-radius",
     # backends and Asking
     "backend": "--lmm",
     "url": "--lmm-url",
@@ -162,7 +166,8 @@ WorkersOpt = Annotated[
 
 @dataclass(frozen=True)
 class AskOptions:
-    """The options query-near and query-path share: how answers are printed and who answers them."""
+    """The options the queries (query-near, query-path, query-all) share: how answers are printed and who
+    answers them."""
 
     stop_on_found: StopOpt = False
     as_json: JsonOpt = False

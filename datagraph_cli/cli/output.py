@@ -163,21 +163,35 @@ class ProgressBar:
 class AnswerPrinter:
     """Prints query results as they arrive: JSON lines, a live table on a terminal, or tab-separated lines.
 
-    ``path_mode``: the rows of a path query (route and step) rather than a near query (hop); ``extra``:
-    fields every JSON line of the run carries besides the result's (``store_id``, ``start``).
+    ``path_mode``: the rows of a path query (route and step) rather than a near query (hop);
+    ``all_mode``: the rows of a query over many nodes (node, found, how many things it found: no hop,
+    no route); ``extra``: fields every JSON line of the run carries besides the result's
+    (``store_id``, ``start``).
     """
 
-    def __init__(self, as_json: bool, title: str, path_mode: bool, extra: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        as_json: bool,
+        title: str,
+        path_mode: bool,
+        extra: dict[str, Any] | None = None,
+        *,
+        all_mode: bool = False,
+    ) -> None:
         self.as_json = as_json
         self.path_mode = path_mode
+        self.all_mode = all_mode
         self.extra = extra or {}
         self.rows: list[Any] = []
         self.live: Any = None
         if not as_json and sys.stdout.isatty():
             from rich.live import Live
 
-            cols = ["route", "step"] if path_mode else ["hop"]
-            self.table = Table(*cols, "node", "dist m", "found", "answer", title=cell(title), expand=True)
+            if all_mode:
+                cols = ["node", "found", "detections", "answer"]
+            else:
+                cols = [*(["route", "step"] if path_mode else ["hop"]), "node", "dist m", "found", "answer"]
+            self.table = Table(*cols, title=cell(title), expand=True)
             self.live = Live(self.table, console=out, refresh_per_second=8)
             self.live.start()
 
@@ -188,21 +202,49 @@ class AnswerPrinter:
             return
         found = {True: "yes", False: "no", None: "?"}[r.found]
         text = (f"[{r.error}] " if r.error else "") + r.answer
-        where = [str(r.route if r.route is not None else 0), str(r.step)] if self.path_mode else [str(r.hop)]
+        if self.all_mode:
+            fields = [str(r.node), found, str(len(r.detections))]
+        else:
+            where = [str(r.route if r.route is not None else 0), str(r.step)] if self.path_mode else [str(r.hop)]
+            fields = [*where, str(r.node), f"{r.distance_m:.1f}", found]
         if self.live is not None:
             style = {"yes": "bold green", "no": "", "?": "yellow"}[found]
             self.table.add_row(
-                *where,
-                str(r.node),
-                f"{r.distance_m:.1f}",
-                found,
-                cell(text + (" (cached)" if r.cached else "")),
-                style="red" if r.error else style,
+                *fields, cell(text + (" (cached)" if r.cached else "")), style="red" if r.error else style
             )
         else:
-            tsv(*where, r.node, f"{r.distance_m:.1f}", found, text)
+            tsv(*fields, text)
 
     def close(self) -> None:
         if self.live is not None:
             self.live.stop()
             self.live = None
+
+
+def object_texts(objects: list[dict[str, Any]]) -> list[str]:
+    """An aggregate's objects, one text each: ``label (x, y) nodes 1,2``."""
+    return [
+        f"{o['label']} ({o['position'][0]:.1f}, {o['position'][1]:.1f}) nodes {','.join(map(str, o['nodes']))}"
+        for o in objects
+    ]
+
+
+def print_aggregate(agg: Any, as_json: bool, extra: dict[str, Any]) -> None:
+    """The aggregate of a query over many nodes (``ask.aggregate.Aggregate``) after its answers: a JSON
+    line ``{"aggregate": {...}, **extra}``, a table row on a terminal, else one TSV line ``aggregate mode
+    count objects asked/total unknown_nodes calls cached``."""
+    d = agg.to_dict()
+    if as_json:
+        emit_json({"aggregate": d, **extra, "count_text": agg.count_text})
+        return
+    objects = object_texts(d["objects"])
+    asked = f"{d['nodes_asked']}/{d['nodes_total']}"
+    rest = [",".join(map(str, d["unknown_nodes"])) or "-", str(d["calls"]), str(d["cached"])]
+    if not sys.stdout.isatty():
+        tsv("aggregate", d["mode"], agg.count_text, "; ".join(objects) or "-", asked, *rest)
+        return
+    columns = ("mode", "count", "objects", "nodes asked", "unknown nodes", "calls", "cached")
+    t = Table(*columns, title=cell(f"aggregate: {d['question']}"))
+    one_per_line = Text("\n").join(cell(o) for o in objects) if objects else cell("-")
+    t.add_row(cell(d["mode"]), cell(agg.count_text), one_per_line, cell(asked), *(cell(c) for c in rest))
+    out.print(t)
