@@ -21,6 +21,14 @@ OpenAI does), ``404`` (model not found), ``reset`` (the connection closed withou
 ``text`` (plain prose), ``fenced`` (JSON inside a code fence), ``cutoff`` (a reply cut off at
 max_tokens while thinking).
 
+Answers with detections: ``by_node`` maps a node id to the "ok" reply text for that node; ``targets``
+(``[(label, x, y)]``, odometry frame) makes every "ok" reply point at the targets this node's top
+view shows (points drawn at its pixel), as a model would: by the id of a listed object within ``match_m`` of the target
+(``point_by = "id"``, the default) or by its top-view pixel (``point_by = "pixel"``), read from the
+object list and the pixel transform the request carries; ``unknown_nodes`` answer found null;
+``outside`` maps a node to extra ``(label, x, y)`` it reports by pixel wherever they are (outside its
+view, too).
+
 Hostile replies: ``echo-headers`` (the answer quotes every request header, Authorization included),
 ``drip`` (a good reply sent one byte every ``drip_s`` seconds), ``gzip-bomb`` (a gzip body that
 inflates to ``bomb_bytes`` of zeros), ``big-body`` (a 5 MB reply), ``huge-answer`` (a 1 MB answer
@@ -35,7 +43,9 @@ from __future__ import annotations
 import argparse
 import base64
 import functools
+import io
 import json
+import math
 import re
 import socket
 import sys
@@ -50,6 +60,8 @@ from typing import Any
 FAKE_KEY = "sk-test-DISTINCTIVE-9f3b2c7e1a"  # a key the tests send and then look for everywhere
 MAX_BODY = 64 * 1024 * 1024
 _NODE = re.compile(r"Area: node (\d+)")
+_OBJECT = re.compile(r"^(\d+): \((-?[\d.]+), (-?[\d.]+)\)", re.MULTILINE)
+_TOP = re.compile(r"x = (-?[\d.]+) \+ u / ([\d.]+), y = (-?[\d.]+) - v / ([\d.]+) m")
 
 
 @dataclass
@@ -77,6 +89,35 @@ class Request:
     def question(self) -> str:
         """The question ("Question: ..." in the user text)."""
         return self.text.split("Question:", 1)[1].split("\n", 1)[0].strip() if "Question:" in self.text else ""
+
+    @property
+    def objects(self) -> dict[int, tuple[float, float]]:
+        """The listed objects' centres ("N: (x, y) ..." lines of the user text), by id."""
+        return {int(m.group(1)): (float(m.group(2)), float(m.group(3))) for m in _OBJECT.finditer(self.text)}
+
+    def pixel(self, x: float, y: float) -> tuple[float, float] | None:
+        """The top-view pixel of (x, y) by the transform the user text states, or None."""
+        m = _TOP.search(self.text)
+        if m is None:
+            return None
+        x0, s, y0 = float(m.group(1)), float(m.group(2)), float(m.group(3))
+        return (x - x0) * s, (y0 - y) * s
+
+    def shows(self, u: float, v: float, radius: int = 4) -> bool:
+        """Whether the first image (the top view) has points drawn within ``radius`` px of (u, v):
+        anything but the background there, as a model would see something."""
+        from PIL import Image
+
+        from datagraph_cli.render.style import BACKGROUND
+
+        if not self.images:
+            return False
+        img = Image.open(io.BytesIO(self.images[0])).convert("RGB")
+        x, y = int(u), int(v)
+        if not (0 <= x < img.width and 0 <= y < img.height):
+            return False
+        box = img.crop((max(0, x - radius), max(0, y - radius), x + radius + 1, y + radius + 1))
+        return any(c != tuple(BACKGROUND) for _, c in box.getcolors(box.width * box.height) or [])
 
     def summary(self) -> dict[str, Any]:
         """What the benchmark logs: sizes and counts, not the bytes."""
@@ -141,6 +182,12 @@ class FakeLMM(ThreadingHTTPServer):
         self.drip_s = 0.25  # seconds between the bytes of a "drip" reply
         self.dripped = 0  # bytes of "drip" replies actually sent
         self.bomb_bytes = 512 * 1024 * 1024  # what a "gzip-bomb" body inflates to
+        self.by_node: dict[int, str] = {}  # node -> the "ok" reply text for it
+        self.targets: list[tuple[str, float, float]] = []  # what "ok" replies point at, where seen
+        self.point_by = "id"  # "id": a listed object near the target (else its pixel); "pixel": always
+        self.match_m = 0.3  # a listed object this near a target is the target
+        self.unknown_nodes: set[int] = set()  # with targets: these nodes answer found null
+        self.outside: dict[int, list[tuple[str, float, float]]] = {}  # node -> reported by pixel, anywhere
         self._log = open(log, "a", encoding="utf-8") if log is not None else None  # closed in close()
         self._thread = threading.Thread(target=self.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
 
@@ -264,7 +311,12 @@ class _Handler(BaseHTTPRequestHandler):
                 while not srv.gate.wait(0.05) and not srv.stop.is_set():
                     pass
             reply = {"answer": f"nothing like that in node {req.node}", "found": False}
-            self._json(200, completion(srv.content if srv.content is not None else json.dumps(reply)))
+            content = srv.content if srv.content is not None else json.dumps(reply)
+            if req.node in srv.by_node:
+                content = srv.by_node[req.node]
+            elif srv.targets or srv.outside:
+                content = json.dumps(_pointing(srv, req))
+            self._json(200, completion(content))
         elif action in ("500", "502", "503"):
             self._json(int(action), {"error": {"message": "upstream overloaded"}})
         elif action == "500-echo":
@@ -342,6 +394,27 @@ class _Handler(BaseHTTPRequestHandler):
                     srv.dripped += 1
         except (BrokenPipeError, ConnectionResetError):
             self.close_connection = True
+
+
+def _pointing(srv: FakeLMM, req: Request) -> dict[str, Any]:
+    """A reply pointing at the targets the request's top view shows (see the module's docstring)."""
+    if req.node in srv.unknown_nodes:
+        return {"answer": "the view is too sparse to tell", "found": None, "detections": []}
+    listed = req.objects
+    found = []
+    for label, x, y in srv.targets:
+        near = [(math.dist(c, (x, y)), i) for i, c in listed.items() if math.dist(c, (x, y)) <= srv.match_m]
+        uv = req.pixel(x, y)
+        if srv.point_by == "id" and near:
+            found.append({"label": label, "object": min(near)[1], "confidence": 0.9, "evidence": "listed"})
+        elif uv is not None and req.shows(*uv):
+            found.append({"label": label, "pixel": [round(uv[0], 1), round(uv[1], 1)], "confidence": 0.7})
+    for label, x, y in srv.outside.get(req.node or -1, []):
+        uv = req.pixel(x, y)
+        if uv is not None:
+            found.append({"label": label, "pixel": [round(uv[0], 1), round(uv[1], 1)], "confidence": 0.5})
+    what = ", ".join(sorted({d["label"] for d in found})) or "nothing asked about"
+    return {"answer": f"{len(found)} seen in node {req.node}: {what}", "found": bool(found), "detections": found}
 
 
 def closed_port() -> int:

@@ -7,7 +7,8 @@ import subprocess
 import sys
 
 CLI = [sys.executable, "-m", "datagraph_cli"]
-COMMANDS = ["build", "topics", "info", "simulate", "query-near", "query-path", "query-all", "prepare", "cache", "render"]
+COMMANDS = ["build", "topics", "info", "simulate", "query-near", "query-path", "query-all", "prepare", "cache"]
+COMMANDS += ["render"]
 QUESTION = "is there a person lying on the floor?"
 
 
