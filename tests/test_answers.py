@@ -152,3 +152,28 @@ def test_a_missing_or_binary_file(tmp_path):
     assert str(err.value) == (
         f"cannot read answers file {binary}: not UTF-8 text; give the JSON-lines answers of query-near/query-path"
     )
+
+
+def found_row(node, hop, *detections):
+    return {**near_row(node, hop, True), "detections": [{"label": "gas cylinder", "position": d} for d in detections]}
+
+
+def test_the_things_found_are_the_yes_rows_detections_merged(tmp_path):
+    # Nodes 1 and 2 see the same cylinder (0.2 m apart: one object); a no-row's detection is not drawn;
+    # a detection without a position is left out.
+    bad = {"label": "gas cylinder", "position": [1.0, "x", 0.0]}
+    no = {**near_row(3, 2, False), "detections": [{"label": "gas cylinder", "position": [9.0, 9.0, 0.0]}]}
+    path = write(tmp_path, found_row(1, 0, [5.0, 5.6, 0.2]), found_row(2, 1, [5.2, 5.6, 0.2]), no)
+    (obj,) = read_answers(path).found
+    assert (obj.label, obj.x, obj.y, obj.nodes) == ("gas cylinder", 5.0, 5.6, (1, 2))
+    path = write(tmp_path, {**found_row(1, 0, [5.0, 5.6, 0.2]), "detections": [bad]})
+    assert read_answers(path).found == ()
+
+
+def test_an_aggregate_line_gives_the_things_found_as_merged(tmp_path):
+    # query-all's last line: its objects are drawn as they are (no hop: no start).
+    obj = {"label": "person", "position": [11.7, -1.0, -0.3], "size": None, "nodes": [3, 6], "confidence": None}
+    rows = [{"node": 6, "found": True, "answer": "..."}, {"aggregate": {"count": 1, "objects": [obj]}}]
+    answers = read_answers(write(tmp_path, *rows))
+    assert answers.status == {6: "found"} and answers.start is None
+    assert [(f.label, f.x, f.y, f.nodes) for f in answers.found] == [("person", 11.7, -1.0, (3, 6))]

@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from datagraph_cli.ask.answers import Found
 from datagraph_cli.render.map import render_map
 from datagraph_cli.render.png import png_bytes
 from datagraph_cli.render.style import (
     ANSWER_COLOURS,
+    DETECTION_COLOUR,
     EDGE_COLOUR,
     FLOOR_GREY,
     LUT,
@@ -350,3 +352,16 @@ def test_map_draws_each_place_from_its_nearest_node():
     strip = arr[int(v0) : int(v1) + 1, int(u0) : int(u1) + 1].reshape(-1, 3)  # along the box's north side
     drawn = {tuple(c) for c in strip} - {FLOOR_GREY, (255, 255, 255)}
     assert (strip == FLOOR_GREY).all(axis=1).any() and not drawn, drawn
+
+
+def test_map_draws_each_thing_found_as_a_marker():
+    nodes, edges, traj = small_graph()
+    found = [Found("gas cylinder", 6.0 + 0.35 * k, 0.5, (2,)) for k in range(3)] + [Found("person", 12.0, -0.5, (4,))]
+    img, T = render_map(nodes, edges, traj, answers={2: "found"}, found=found, size=800)
+    arr = np.asarray(img)
+    for f in found:
+        u, v = T.world_to_pixel((f.x, f.y))
+        assert tuple(arr[int(round(v)), int(round(u))]) == DETECTION_COLOUR, f
+    plain, _ = render_map(nodes, edges, traj, answers={2: "found"}, size=800)
+    u, v = T.world_to_pixel((12.0, -0.5))
+    assert tuple(np.asarray(plain)[int(round(v)), int(round(u))]) != DETECTION_COLOUR

@@ -1,5 +1,5 @@
-"""Reading an answers file: the ``--json`` output of query-near / query-path (JSON lines), which
-``datagraph render --answers`` draws on the map.
+"""Reading an answers file: the ``--json`` output of query-near / query-path / query-all (JSON lines),
+which ``datagraph render --answers`` draws on the map.
 
 Rules:
 
@@ -9,9 +9,13 @@ Rules:
   found > error > not_found > unknown, so a node found on one route is drawn found;
 * the start is the node at hop 0 of a near query, else the first node of the first route;
 * routes are the path rows (those with ``step``) grouped by ``route`` (missing: 0), in step order;
+* the things found: the objects of the file's ``aggregate`` line (query-all: already merged), else
+  the detections of the node rows that say yes, merged as query-all merges them (``ask.aggregate``);
+  a detection that is not one (no label, no three finite coordinates) is left out;
 * route summaries (``route_summary``) and blank lines are skipped; any other line (not JSON, not an
-  object, an object that is neither a node row nor a route summary, a node row whose ids are not
-  integers) is an ``InputError`` naming the file and line, and so is a file without a node row;
+  object, an object that is neither a node row, a route summary nor an aggregate, a node row whose
+  ids are not integers) is an ``InputError`` naming the file and line, and so is a file without a
+  node row;
 * a line's ``store_id`` (the store it was asked of) must be the given store's: answers of another
   store are refused (lines without one, from stores built before ids were recorded, are taken).
 """
@@ -22,10 +26,21 @@ import json
 from pathlib import Path
 from typing import NamedTuple
 
+from datagraph_cli.ask.aggregate import merge_detections
 from datagraph_cli.errors import InputError
+from datagraph_cli.types import Detection
 
 RANK = {"found": 3, "error": 2, "not_found": 1, "unknown": 0}
 """How telling a status is: a node asked more than once keeps its highest."""
+
+
+class Found(NamedTuple):
+    """One thing the answers found, where the map draws it."""
+
+    label: str
+    x: float
+    y: float
+    nodes: tuple[int, ...]
 
 
 class Answers(NamedTuple):
@@ -34,6 +49,7 @@ class Answers(NamedTuple):
     status: dict[int, str]  # node -> found / not_found / unknown / error
     start: int | None
     routes: list[list[int]]
+    found: tuple[Found, ...] = ()  # the things found (merged), with their positions
 
 
 def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
@@ -42,6 +58,8 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
     status: dict[int, str] = {}
     start = None
     steps: dict[int, list[tuple[int, int]]] = {}
+    detections: list[tuple[int, Detection]] = []
+    merged: list[Found] | None = None  # the aggregate line's objects
     try:
         lines = Path(path).read_text(encoding="utf-8").splitlines()
     except (OSError, UnicodeDecodeError) as exc:
@@ -58,7 +76,7 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
             raise InputError(
                 f"{path} line {i} is not JSON; give the JSON-lines answers of query-near/query-path"
             ) from None
-        if not isinstance(row, dict) or ("node" not in row and "route_summary" not in row):
+        if not isinstance(row, dict) or not ({"node", "route_summary", "aggregate"} & row.keys()):
             raise InputError(
                 f"{path} line {i} is not a query answer (a JSON object with a node); give the JSON-lines "
                 "answers of query-near/query-path"
@@ -71,7 +89,9 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
                 param="answers",
             )
         if "node" not in row:
-            continue  # a route summary
+            if isinstance(row.get("aggregate"), dict):
+                merged = _aggregate_objects(row["aggregate"])
+            continue  # a route summary, or the aggregate
         try:
             node = int(row["node"])
             step = int(row["step"]) if "step" in row else None
@@ -82,6 +102,8 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
             ) from None
         found = row.get("found")
         s = "error" if row.get("error") else "found" if found is True else "not_found" if found is False else "unknown"
+        if s == "found" and isinstance(row.get("detections"), list) and node not in {n for n, _ in detections}:
+            detections += [(node, d) for d in map(Detection.from_json, row["detections"]) if d is not None]
         if RANK[s] >= RANK[status.get(node, "unknown")]:
             status[node] = s
         if step is None:
@@ -94,4 +116,19 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
     routes = [[n for _, n in sorted(v)] for _, v in sorted(steps.items())]
     if routes and start is None:
         start = routes[0][0]
-    return Answers(status, start, routes)
+    if merged is None:
+        objects = merge_detections(detections)  # a node asked twice: its detections once
+        merged = [Found(o.label, o.position[0], o.position[1], tuple(o.nodes)) for o in objects]
+    return Answers(status, start, routes, tuple(merged))
+
+
+def _aggregate_objects(agg: dict) -> list[Found]:
+    """The objects of an ``aggregate`` line that have a label and a position."""
+    out = []
+    for o in agg.get("objects") or []:
+        d = Detection.from_json({**o, "size": None, "confidence": None}) if isinstance(o, dict) else None
+        nodes = o.get("nodes") if isinstance(o, dict) else None
+        if d is not None:
+            ids = tuple(n for n in nodes if isinstance(n, int)) if isinstance(nodes, list) else ()
+            out.append(Found(d.label, d.position[0], d.position[1], ids))
+    return out

@@ -72,6 +72,19 @@ def disc_symbol(fill: tuple[int, int, int], radius: int, outline: tuple[int, int
     return draw
 
 
+def diamond(d: ImageDraw.ImageDraw, cx: float, cy: float, radius: int, fill: tuple[int, int, int]) -> None:
+    """A filled diamond with a white rim: the marker of a thing found, on the map and in its key."""
+    pts = [(cx, cy - radius), (cx + radius, cy), (cx, cy + radius), (cx - radius, cy)]
+    d.polygon(pts, fill=fill, outline=(255, 255, 255), width=max(1, radius // 4))
+
+
+def diamond_symbol(fill: tuple[int, int, int], radius: int) -> Symbol:
+    def draw(d: ImageDraw.ImageDraw, box: Box) -> None:
+        diamond(d, (box[0] + box[2]) // 2, (box[1] + box[3]) // 2, radius, fill)
+
+    return draw
+
+
 def ring_symbol(radius: int, width: int) -> Symbol:
     def draw(d: ImageDraw.ImageDraw, box: Box) -> None:
         cx, cy = (box[0] + box[2]) // 2, (box[1] + box[3]) // 2

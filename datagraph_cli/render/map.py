@@ -7,6 +7,7 @@ LMM gets them.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -18,6 +19,8 @@ from scipy.spatial import cKDTree
 from datagraph_cli.geometry.floor import FLOOR_BAND
 from datagraph_cli.render.legend import (
     colour_bar_block,
+    diamond,
+    diamond_symbol,
     disc_symbol,
     item_block,
     key_font_size,
@@ -30,6 +33,7 @@ from datagraph_cli.render.legend import (
 from datagraph_cli.render.style import (
     ANSWER_COLOURS,
     BACKGROUND,
+    DETECTION_COLOUR,
     EDGE_COLOUR,
     FLOOR_GREY,
     MARKER_FILL,
@@ -107,7 +111,17 @@ def _route_label(k: int, route: Sequence, answers: dict) -> str:
 
 
 def _key_blocks(
-    *, scale: float, plot_width: int, r: int, lw: int, answers: dict, start: Any, routes: Sequence, font: Any, fs: int
+    *,
+    scale: float,
+    plot_width: int,
+    r: int,
+    lw: int,
+    answers: dict,
+    start: Any,
+    routes: Sequence,
+    found: Sequence,
+    font: Any,
+    fs: int,
 ) -> list[Image.Image]:
     """The key's blocks: the scale, the height colours, the lines, the nodes and (with routes) the routes,
     each symbol drawn as the map draws it."""
@@ -124,6 +138,8 @@ def _key_blocks(
         nodes = [(disc_symbol(MARKER_FILL, rm, MARKER_OUTLINE, lw), "node")]
     if start is not None:
         nodes.append((ring_symbol(min(rm + 5, row_height(fs) // 2 - 1), 3), "start"))
+    if found:
+        nodes.append((diamond_symbol(DETECTION_COLOUR, rm), f"found here ({len(found)}, merged)"))
     blocks = [
         scale_block(scale, plot_width, font, fs),
         colour_bar_block(font, fs),
@@ -148,13 +164,16 @@ def render_map(
     answers: dict | None = None,
     start=None,
     routes: Sequence[Sequence] | None = None,
+    found: Sequence[Any] | None = None,
     size: int = 1600,
     max_points: int = 1_500_000,
 ) -> tuple[Image.Image, MapTransform]:
-    """Top-down map of the datagraph with its key, ``size`` px on the long side. Returns (image,
-    MapTransform of the plot, which is the image's top left)."""
+    """Top-down map of the datagraph with its key, ``size`` px on the long side; ``found``: things the
+    answers found (``label``, ``x``, ``y``: ``ask.answers.Found``), drawn as labelled markers. Returns
+    (image, MapTransform of the plot, which is the image's top left)."""
     answers = answers or {}
     routes = routes or []
+    found = found or []
     traj = (
         np.asarray(trajectory, float).reshape(-1, 3) if trajectory is not None and len(trajectory) else np.zeros((0, 3))
     )
@@ -211,7 +230,16 @@ def render_map(
         H = max(int(round(span[1] * scale + 2 * margin)), 200)
         r, label_all, lw = _marker_size(node_xy, scale)
         blocks = _key_blocks(
-            scale=scale, plot_width=W, r=r, lw=lw, answers=answers, start=start, routes=routes, font=key_font, fs=fs
+            scale=scale,
+            plot_width=W,
+            r=r,
+            lw=lw,
+            answers=answers,
+            start=start,
+            routes=routes,
+            found=found,
+            font=key_font,
+            fs=fs,
         )
         key_w, key_h, at = lay_out(blocks, 0 if beside else W, fs)  # beside: one column
         if (key_w if beside else key_h) <= room:
@@ -288,6 +316,23 @@ def render_map(
                 stroke_fill=(255, 255, 255),
             )
 
+    # What the answers found: a marker at each (merged) object; one label for the markers of one label
+    # that stand close together on the map ("3 x gas cylinder"), so a row of them stays readable.
+    rd = max(4, r - 1)
+    labels: list[list[Any]] = []  # [label, x, y, count]
+    for f in found:
+        fx, fy = T.world_to_pixel((f.x, f.y))
+        diamond(draw, fx, fy, rd, DETECTION_COLOUR)
+        near = next((g for g in labels if g[0] == f.label and math.dist(g[1:3], (fx, fy)) <= 6 * rd), None)
+        if near is None:
+            labels.append([f.label, fx, fy, 1])
+        else:
+            near[3] += 1
+    for label, fx, fy, count in labels:
+        text = label if len(label) <= 32 else label[:31] + "…"
+        text = f"{count} x {text}" if count > 1 else text
+        draw.text((fx + rd + 2, fy + rd), text, fill=TEXT, font=font, stroke_width=2, stroke_fill=(255, 255, 255))
+
     # The north arrow in the plot, the key below or beside it.
     north_arrow(draw, W, key_font, y=6)
     for block, (x, y) in zip(blocks, at):
@@ -320,6 +365,7 @@ def render_store_map(
         answers=answers.status or None,
         start=answers.start,
         routes=answers.routes or None,
+        found=answers.found or None,
         size=size,
     )
 

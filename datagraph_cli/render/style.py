@@ -26,6 +26,7 @@ ANSWER_COLOURS = {
     "unknown": (245, 170, 0),
     "error": (150, 40, 200),
 }
+DETECTION_COLOUR = (0, 0, 0)  # a thing the answers found: a black diamond, unlike any node, height or route colour
 ROUTE_COLOURS = [(255, 0, 200), (0, 200, 230), (255, 120, 0), (120, 80, 255)]
 H_MAX = 2.0  # m above the floor at the top of the colour scale
 
