@@ -249,6 +249,12 @@ def test_query_all_options_are_refused_in_cli_words(sample_store_copy):
     assert r.returncode == 2 and "--aggregate must be one of count, list, any" in r.stderr
     r = run("query-all", sample_store_copy, "how many?", "--nodes", "1,x")
     assert r.returncode == 2 and "--nodes '1,x' is not a comma-separated list" in r.stderr
+    r = run("query-all", sample_store_copy, "how many?", "--merge-radius", "nan")
+    assert r.stderr == "error: --merge-radius must be a distance of 0 m or more, got nan\n"
+    r = run("query-all", sample_store_copy, "how many?", "--near", "5,5", "--radius", "inf")
+    assert r.stderr == "error: --radius must be a distance above 0 m, got inf\n"
+    r = run("query-all", sample_store_copy, "how many?", "--nodes", "1,99")
+    assert r.returncode == 2 and r.stderr.startswith("error: --nodes: node 99 does not exist")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -257,18 +257,17 @@ def query_all_run(
     question: str,
     asking: Asking,
     *,
-    nodes: Sequence[int] | None = None,
-    near: Sequence[float] | None = None,
-    radius: float | None = None,
     aggregate: Literal["count", "list", "any"] | None = None,
     merge_radius: float = MERGE_RADIUS,
     stop_on_found: bool = False,
+    **select: Any,
 ) -> tuple[QueryRun, AllPlan]:
     """``query_all`` as a run to iterate (as ``query_near`` returns one) and its plan; sum the results
-    up with ``all_aggregate``. The CLI prints each answer as it comes this way."""
+    up with ``all_aggregate``. ``select``: which nodes, as ``traverse.plan_all`` takes them (``nodes``,
+    ``near``, ``radius``). The CLI prints each answer as it comes this way."""
     _check_question(question)
     mode = check_mode(aggregate, question)
-    plan = AllPlan(plan_all(store.graph, nodes=nodes, near=near, radius=radius), mode, check_merge_radius(merge_radius))
+    plan = AllPlan(plan_all(store.graph, **select), mode, check_merge_radius(merge_radius))
     return _run(store, question, asking, plan.visits, stop_on_found or mode == "any"), plan
 
 
@@ -307,16 +306,9 @@ def query_all(
     without sizes are one object. ``on_answer(result)`` is called with each node's answer as it
     comes, in order. A backend failure raises its LMMError once the answers before it were passed to
     ``on_answer`` (they are cached: a re-run asks only the rest)."""
+    select = {"nodes": nodes, "near": near, "radius": radius}
     run, plan = query_all_run(
-        store,
-        question,
-        asking,
-        nodes=nodes,
-        near=near,
-        radius=radius,
-        aggregate=aggregate,
-        merge_radius=merge_radius,
-        stop_on_found=stop_on_found,
+        store, question, asking, aggregate=aggregate, merge_radius=merge_radius, stop_on_found=stop_on_found, **select
     )
     answers: list[QueryResult] = []
     with run:

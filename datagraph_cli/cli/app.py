@@ -24,6 +24,7 @@ from datagraph_cli.cli.options import (
     AskOptions,
     Command,
     Group,
+    NearOpt,
     QuestionArg,
     StoreArg,
     ask_options,
@@ -391,9 +392,7 @@ def query_near_cmd(
     store: StoreArg,
     question: QuestionArg,
     node: Annotated[int | None, typer.Option("--node", help="start node id (the agent's place)")] = None,
-    near: Annotated[
-        str | None, typer.Option("--near", help="start at the node nearest to X,Y[,Z] (odometry frame, m)")
-    ] = None,
+    near: NearOpt = None,
     order: Annotated[
         str, typer.Option("--order", help="hops: breadth-first (ties by distance); metric: travel distance along edges")
     ] = "hops",
@@ -537,9 +536,7 @@ def query_all_cmd(
     store: StoreArg,
     question: QuestionArg,
     nodes: Annotated[str | None, typer.Option("--nodes", help="ask only these node ids, e.g. 1,2,5")] = None,
-    near: Annotated[
-        str | None, typer.Option("--near", help="with --radius: the nodes around X,Y[,Z] (odometry frame, m)")
-    ] = None,
+    near: NearOpt = None,
     radius: Annotated[
         float | None, typer.Option("--radius", help="ask only nodes within this straight distance of --near, m")
     ] = None,
@@ -568,17 +565,11 @@ def query_all_cmd(
     st = _load_asked_store("query-all", store, question)
     ids = _parse_ids(nodes, "--nodes") if nodes is not None else None
     xyz = _parse_floats(near, "--near", (2, 3)) if near is not None else None
+    mode = cast(Literal["count", "list", "any"] | None, aggregate)  # query_all_run checks it
     with ask.asking(st) as asking:
+        select: dict[str, Any] = {"nodes": ids, "near": xyz, "radius": radius}
         run, plan = query_all_run(
-            st,
-            question,
-            asking,
-            nodes=ids,
-            near=xyz,
-            radius=radius,
-            aggregate=cast(Literal["count", "list", "any"] | None, aggregate),  # query_all_run checks it
-            merge_radius=merge_radius,
-            stop_on_found=ask.stop_on_found,
+            st, question, asking, aggregate=mode, merge_radius=merge_radius, stop_on_found=ask.stop_on_found, **select
         )
         if not plan.visits:
             warning(f"no node lies within --radius {radius:g} m of --near {near}: nothing is asked")

@@ -131,6 +131,14 @@ def validation_message(exc: Exception) -> str:
 StoreArg = Annotated[Path, typer.Argument(help="store folder written by `datagraph build`")]
 QuestionArg = Annotated[str, typer.Argument(help="the question put to every node, e.g. 'any gas cylinder?'")]
 
+NearOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--near",
+        help="a point X,Y[,Z] (odometry frame, m): query-near starts at the node nearest it; query-all asks the "
+        "nodes by distance from it",
+    ),
+]
 StopOpt = Annotated[
     bool, typer.Option("--stop-on-found", help="stop at the first node whose answer satisfies the question")
 ]

@@ -1,0 +1,178 @@
+"""Counting over a building: query-all's count error and duplicates against the simulator's truth.
+
+    .venv/bin/python bench/bench_count.py                    # 20 and 100 rooms
+    .venv/bin/python bench/bench_count.py --rooms 20         # one building
+    .venv/bin/python bench/bench_count.py --layout mixed     # objects where places meet (a simulator
+                                                             # with `--layout`; the offices one has none)
+
+For each building (simulated and built once, cached in bench/.cache/) and each question ("how many gas
+cylinders?", "how many people lying on the floor?"), query-all is run with two backends:
+
+* ``builtin``: the geometric analyst, which reports only the objects its node owns;
+* ``fake-lmm``: the tests' fake chat-completions server (tests/fake_lmm.py) pointing, from every node
+  whose top view shows it, at each true object by its listed id or its pixel, as a model that sees
+  its neighbours' objects too: the stress test of the merge.
+
+Printed beside the truth: the detections before merging, the merged count, the count error, the
+duplicates (merged objects beyond the first near one true object), the objects near no true object,
+the true objects missed, and the median position error. Positions are compared in the ground truth's
+frame: the store's trajectory is aligned to the simulator's (rotation and translation, least squares
+over the scan stamps) and a merged object is near a true one within ``--match`` metres.
+
+Targets (exit 1 when missed): count error 0 and no duplicates, for both backends.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from common import DATAGRAPH, cached_log, log_summary, machine, table  # noqa: E402
+from fake_lmm import FakeLMM  # noqa: E402
+
+QUESTIONS = {"how many gas cylinders?": "gas_cylinder", "how many people lying on the floor?": "person_lying"}
+
+
+def _store(log: Path) -> tuple[Path, float | None]:
+    """The log's store under bench/.cache/, built once (and the build's seconds when built now)."""
+    store = log.with_suffix(".datagraph")
+    if (store / "graph.json").is_file():
+        return store, None
+    t = time.perf_counter()
+    subprocess.run([DATAGRAPH, "build", str(log), "-o", str(store), "-q", "--force"], check=True)
+    return store, time.perf_counter() - t
+
+
+def _tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps in s, positions) of a TUM file."""
+    rows = np.array([[float(v) for v in ln.split()[:4]] for ln in path.read_text().splitlines() if ln.strip()])
+    return rows[:, 0], rows[:, 1:4]
+
+
+def alignment(store: Path, gt: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, t, rms): the rotation and translation taking the store's odometry frame to the ground
+    truth's (Kabsch/Umeyama without scale) over the estimated poses, each paired with the ground-truth
+    pose nearest in time (the store stamps a pose at its scan's last point, the truth at the header
+    stamp), and the residual."""
+    te, a = _tum(store / "trajectory.tum")
+    tg, g = _tum(gt)
+    k = np.clip(np.searchsorted(tg, te), 1, len(tg) - 1)
+    k -= (te - tg[k - 1]) < (tg[k] - te)
+    b = g[k]
+    ma, mb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((b - mb).T @ (a - ma))
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    r = u @ d @ vt
+    t = mb - r @ ma
+    rms = float(np.sqrt(np.mean(np.sum((a @ r.T + t - b) ** 2, axis=1))))
+    return r, t, rms
+
+
+def score(objects: list, truth: list[np.ndarray], r: np.ndarray, t: np.ndarray, match: float) -> dict:
+    """Duplicates, objects near no truth, truths missed and position errors (in the ground truth's
+    frame, horizontal): each merged object is taken by its nearest true object within ``match``;
+    a true object taken more than once has duplicates."""
+    taken: dict[int, list[float]] = {}
+    stray = 0
+    for o in objects:
+        p = r @ np.asarray(o.position, float) + t
+        d = [float(np.hypot(*(p[:2] - q[:2]))) for q in truth]
+        k = int(np.argmin(d)) if d else -1
+        if k < 0 or d[k] > match:
+            stray += 1
+        else:
+            taken.setdefault(k, []).append(d[k])
+    errors = [min(v) for v in taken.values()]
+    return {
+        "duplicates": sum(len(v) - 1 for v in taken.values()),
+        "stray": stray,
+        "missed": len(truth) - len(taken),
+        "median_error_m": statistics.median(errors) if errors else None,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rooms", type=int, nargs="+", default=[20, 100])
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--layout", default=None, help="the simulator's --layout, where it has one")
+    ap.add_argument("--match", type=float, default=0.5, help="metres within which an object is a true one")
+    ap.add_argument("--backends", nargs="+", default=["builtin", "fake-lmm"], choices=["builtin", "fake-lmm"])
+    args = ap.parse_args()
+
+    from datagraph_cli import Asking, load_store, make_backend, query_all
+    from datagraph_cli.sim.simulate import simulate_log
+
+    sim: dict = {}
+    if args.layout is not None:
+        if "layout" not in inspect.signature(simulate_log).parameters:
+            print("this simulator has no layouts: run without --layout", file=sys.stderr)
+            return 2
+        sim["layout"] = args.layout
+    rows, ok = [], True
+    print(f"\nbench_count: {machine()}\n")
+    for rooms in args.rooms:
+        log = cached_log("count", rooms=rooms, seed=args.seed, **sim)
+        store_path, built_s = _store(log)
+        store = load_store(store_path)
+        scene = json.loads(log.with_name(log.stem + "_scene.json").read_text())
+        r, t, rms = alignment(store_path, log.with_name(log.stem + "_gt.tum"))
+        info = log_summary(log)
+        print(
+            f"{rooms} rooms: {len(store.nodes)} nodes, {info['path_length_m']:.0f} m driven, "
+            f"trajectory aligned to the ground truth with {rms:.2f} m rms"
+            + (f", built in {built_s:.0f} s" if built_s else " (store cached)"),
+            flush=True,
+        )
+        for question, label in QUESTIONS.items():
+            truth = [np.asarray(o["center"], float) for o in scene["objects"] if o["label"] == label]
+            for name in args.backends:
+                t0 = time.perf_counter()
+                if name == "builtin":
+                    res = query_all(store, question, Asking(make_backend("builtin"), concurrency=2))
+                else:
+                    with FakeLMM() as srv:
+                        # The truth in the odometry frame: where a model would see it in the views.
+                        inv = [r.T @ (q - t) for q in truth]
+                        srv.targets = [(label.replace("_", " "), float(q[0]), float(q[1])) for q in inv]
+                        backend = make_backend("openai", url=srv.url, model="fake", max_retries=0)
+                        try:
+                            res = query_all(store, question, Asking(backend, concurrency=4))
+                        finally:
+                            backend.close()
+                secs = time.perf_counter() - t0
+                agg = res.aggregate
+                raw = sum(len(a.detections) for a in res.answers if a.found is True)
+                s = score(agg.objects, truth, r, t, args.match)
+                err = agg.count - len(truth)
+                good = err == 0 and s["duplicates"] == 0
+                ok &= good
+                med = "-" if s["median_error_m"] is None else f"{s['median_error_m']:.2f}"
+                rows.append(
+                    (
+                        f"{rooms} rooms, {label}, {name}",
+                        f"truth {len(truth)}  raw {raw}  merged {agg.count_text}  error {err:+d}  "
+                        f"dup {s['duplicates']}  stray {s['stray']}  missed {s['missed']}  pos {med} m  "
+                        f"unknown {len(agg.unknown_nodes)}  {secs:.0f} s",
+                        "error 0, dup 0",
+                        good,
+                    )
+                )
+                print("  " + rows[-1][0] + ": " + rows[-1][1], flush=True)
+    print()
+    table(rows)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
