@@ -504,3 +504,57 @@ def test_constructor_validation_in_library_words(args, kw, message, param):
         OpenAIBackend(*args, **kw)
     assert str(err.value).startswith(message) and err.value.param == param
     assert "--" not in str(err.value)  # the CLI puts its option names in
+
+
+# --------------------------------------------------------------------------------------------------
+# Detections: by listed object id, by top-view pixel; checked against the node
+
+
+def _pixel(prepared: Prepared, x: float, y: float) -> list[float]:
+    t = prepared.top
+    assert t is not None
+    return [
+        (x - t["centre"][0]) * t["px_per_m"] + t["width"] / 2,
+        t["height"] / 2 - (y - t["centre"][1]) * t["px_per_m"],
+    ]
+
+
+def test_detections_are_placed_by_object_id_and_by_pixel_and_the_rest_dropped(server):
+    b = backend(server)
+    snap = snapshot()
+    prepared = b.prepare(snap)
+    (table,) = prepared.objects  # the table top, the node's one object
+    detections = [
+        {"label": "table", "object": table["id"], "confidence": 0.8, "evidence": "a flat top at 0.75 m"},
+        {"label": "chair", "pixel": _pixel(prepared, -1.0, 0.5), "size": [0.5, 0.5, 0.9], "confidence": 7},
+        {"label": "ghost", "object": 99},  # not listed
+        {"label": "ghost", "pixel": [-5, 3]},  # outside the image
+        {"label": "ghost", "pixel": _pixel(prepared, 2.45, 1.95)},  # in the image, 0.64 m from any point
+        {"object": table["id"]},  # no label
+        {"label": "ghost"},  # neither
+    ]
+    server.content = json.dumps({"answer": "a table and a chair", "found": True, "detections": detections})
+    with b:
+        a = b.answer(snap, "what furniture is here?", prepared)
+    assert [d.label for d in a.detections] == ["table", "chair"]
+    t, c = a.detections
+    assert (t.position, t.size, t.confidence, t.evidence) == (
+        table["centre"],
+        table["size"],
+        0.8,
+        "a flat top at 0.75 m",
+    )
+    assert c.position == pytest.approx([-1.0, 0.5, -1.0 + 0.45], abs=0.06) and c.size == [0.5, 0.5, 0.9]
+    assert c.confidence is None  # 7 is no confidence
+    dropped = a.details["detections_dropped"]
+    assert len(dropped) == 5 and "object 99 is not in the node's object list" in dropped[0]
+    assert "outside the top view" in dropped[1] and "outside the node" in dropped[2]
+    # The model was shown the list it points into and the pixel transform.
+    text = server.requests[0].text
+    assert f"{table['id']}: (1.01, 0.00) 1.02x0.63x0.76 box-like" in text and "Top view pixel (u, v)" in text
+
+
+def test_a_plain_reply_has_no_detections(server):
+    with backend(server) as b:
+        a = b.answer(snapshot(), "any table?")
+    assert a.found is False and a.detections == [] and "detections_dropped" not in a.details
