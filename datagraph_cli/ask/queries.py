@@ -24,7 +24,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from datagraph_cli.ask.aggregate import MERGE_RADIUS, Aggregate, aggregate_answers, check_merge_radius, check_mode
+from datagraph_cli.ask.aggregate import (
+    MERGE_RADIUS,
+    Aggregate,
+    AggregateMode,
+    aggregate_answers,
+    check_merge_radius,
+    check_mode,
+)
 from datagraph_cli.ask.cache import AnswerCache, open_cache
 from datagraph_cli.ask.engine import QueryResult, QueryRun, QueryStats, run_query
 from datagraph_cli.ask.prepare import PayloadWorkers, StorePayloads, default_payload_workers
@@ -236,7 +243,7 @@ class AllPlan:
     """What a query over many nodes asks (``traverse.plan_all``) and how it sums up."""
 
     visits: list[Visit]
-    mode: Literal["count", "list", "any"]
+    mode: AggregateMode
     merge_radius: float
 
 
@@ -257,7 +264,7 @@ def query_all_run(
     question: str,
     asking: Asking,
     *,
-    aggregate: Literal["count", "list", "any"] | None = None,
+    aggregate: AggregateMode | None = None,
     merge_radius: float = MERGE_RADIUS,
     stop_on_found: bool = False,
     **select: Any,
@@ -294,7 +301,7 @@ def query_all(
     nodes: Sequence[int] | None = None,
     near: Sequence[float] | None = None,
     radius: float | None = None,
-    aggregate: Literal["count", "list", "any"] | None = None,
+    aggregate: AggregateMode | None = None,
     merge_radius: float = MERGE_RADIUS,
     on_answer: Callable[[QueryResult], None] | None = None,
     stop_on_found: bool = False,
