@@ -136,8 +136,12 @@ def test_the_geometry_summary_is_sent(server):
     with backend(server) as b:
         b.answer(snapshot(), "Where is the table?")
     snap = snapshot()
-    summary = summary_text(measure(snap.points, snap.position)).strip()
+    m = measure(snap.points, snap.position)
+    # The objects are listed with their ids after it: the summary counts them without describing them.
+    summary = summary_text(m, describe_objects=False).strip()
     assert summary and summary in server.requests[0].text
+    assert "1 object(s) on the floor here (the nearest listed below)." in summary
+    assert summary_text(m) not in server.requests[0].text
 
 
 def test_a_prepared_payload_is_sent_as_it_is(server):

@@ -28,7 +28,7 @@ DescribeFn = Callable[[np.ndarray, np.ndarray], str]  # (points, position) -> su
 RenderFn = Callable[..., Sequence[tuple[str, Any]]]  # (points, position, orientation, size=) -> [(name, PIL image)]
 
 
-MAX_LISTED_OBJECTS = 10  # objects listed to the model: the node's own, nearest first (a bounded prompt)
+MAX_LISTED_OBJECTS = 8  # objects listed to the model: the node's own, nearest first (a bounded prompt)
 
 
 @dataclass(frozen=True)
@@ -123,7 +123,8 @@ def payload_key(content_hash: str, image_size: int, prompt_version: str) -> str:
 
 def _measured(points: np.ndarray, position: np.ndarray) -> tuple[str, list[dict[str, Any]], float | None]:
     """The default description: the summary text, the objects to list (the node's own, at most
-    ``MAX_LISTED_OBJECTS``, nearest the node first) and the floor's height."""
+    ``MAX_LISTED_OBJECTS``, nearest the node first; the summary then counts them without describing
+    them again) and the floor's height."""
     # Imported when first used: the geometry layer is not needed until a payload is made.
     from datagraph_cli.geometry.measure import measure, summary_text
 
@@ -135,7 +136,7 @@ def _measured(points: np.ndarray, position: np.ndarray) -> tuple[str, list[dict[
         {"id": o.id, "centre": o.centre, "size": [o.length, o.width, o.height], "shape": o.shape}
         for o in own[:MAX_LISTED_OBJECTS]
     ]
-    return summary_text(m), objects, m.floor_z
+    return summary_text(m, describe_objects=not objects), objects, m.floor_z
 
 
 def _default_render(points: np.ndarray, position: np.ndarray, orientation: np.ndarray, size: int = 512) -> Any:

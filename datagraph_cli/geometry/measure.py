@@ -356,8 +356,9 @@ def measure(
 # Text
 
 
-def summary_text(m: Measurements) -> str:
-    """A short factual text of the measurements (also the text part real LMMs receive)."""
+def summary_text(m: Measurements, describe_objects: bool = True) -> str:
+    """A short factual text of the measurements (also the text part real LMMs receive).
+    ``describe_objects=False``: the objects here are counted, not described (a caller lists them)."""
     if m.floor_z is None:
         return f"Point cloud of {m.n_points} points; {'; '.join(m.notes) or 'nothing measurable'}."
     parts = [f"Measured from {m.n_points} lidar points (heights above the floor)."]
@@ -370,7 +371,9 @@ def summary_text(m: Measurements) -> str:
     parts.append(f"Floor seen {m.floor_area_seen_m2:.1f} m2, free of objects {m.free_floor_area_m2:.1f} m2.")
     here = [o for o in m.objects if o.in_node_area]
     beyond = len(m.objects) - len(here)
-    if here:
+    if here and not describe_objects:
+        parts.append(f"{len(here)} object(s) on the floor here (the nearest listed below).")
+    elif here:
         desc = []
         for o in sorted(here, key=lambda o: -o.n_points)[:5]:
             tag = ", person-sized" if o.person_sized else ""
