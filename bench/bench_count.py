@@ -101,6 +101,22 @@ def score(objects: list, truth: list[np.ndarray], r: np.ndarray, t: np.ndarray, 
     }
 
 
+def payload_figures(store) -> str:
+    """The openai requests of every node (with the object list): estimated input tokens and body size."""
+    from datagraph_cli.backends.openai import OpenAIBackend
+
+    tokens, sizes = [], []
+    with OpenAIBackend("http://127.0.0.1:9/v1", "m") as backend:
+        for n in sorted(store.nodes):
+            messages, facts = backend.build_messages(store.snapshot(n), "how many gas cylinders?")
+            tokens.append(facts["estimated_input_tokens"])
+            sizes.append(len(json.dumps({"messages": messages}).encode()))
+    return (
+        f"requests: est. input tokens mean {statistics.mean(tokens):.0f}, max {max(tokens)} (target <= 1000); "
+        f"body mean {statistics.mean(sizes) / 1e3:.0f} KB, max {max(sizes) / 1e3:.0f} KB (target <= 300 KB)"
+    )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rooms", type=int, nargs="+", default=[20, 100])
@@ -134,6 +150,7 @@ def main() -> int:
             + (f", built in {built_s:.0f} s" if built_s else " (store cached)"),
             flush=True,
         )
+        print("  " + payload_figures(store), flush=True)
         for question, label in QUESTIONS.items():
             truth = [np.asarray(o["center"], float) for o in scene["objects"] if o["label"] == label]
             for name in args.backends:
