@@ -311,16 +311,17 @@ def test_backend_answers_deterministically():
     assert BuiltinBackend().answer(snap, "What colour is the door?").detections == []
 
 
-@pytest.mark.parametrize(
-    "question, heights",
-    [("Are there gas cylinders?", [1.4]), ("any cylinders?", [0.9, 1.4]), ("any oxygen bottles?", [1.4])],
-)
-def test_gas_cylinders_are_cylinders_of_a_gas_cylinder_height(question, heights):
+def test_gas_cylinders_are_cylinders_of_a_gas_cylinder_height():
     prims = room() + [cylinder(1.0, 1.5, 0.12, FLOOR, FLOOR + 1.4), cylinder(-1.5, 1.0, 0.15, FLOOR, FLOOR + 0.9)]
     m = measure(lidar_cloud(prims, PATH, beams=32, fov=22.5, seed=5), position=(0, 0, 0))
-    text, found, details = answer_question(question, m)
-    hits = [o for o in m.objects if o.id in details["object_ids"]]
-    assert sorted(round(o.height, 1) for o in hits) == heights, text
+    for question, heights in [
+        ("Are there gas cylinders?", [1.4]),
+        ("any cylinders?", [0.9, 1.4]),
+        ("any oxygen bottles?", [1.4]),
+    ]:
+        text, found, details = answer_question(question, m)
+        hits = [o for o in m.objects if o.id in details["object_ids"]]
+        assert sorted(round(o.height, 1) for o in hits) == heights, (question, text)
 
 
 def test_too_few_points_is_undecided():
