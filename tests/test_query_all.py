@@ -309,3 +309,20 @@ def test_a_plain_answer_reply_stays_valid_without_detections(sample_store_copy):
     assert all(r.found is True and r.detections == [] for r in res.answers)
     assert (res.aggregate.count, res.aggregate.count_text) == (0, "at least 0")
     assert res.aggregate.unknown_nodes == list(range(8))
+
+
+def test_after_a_backend_failure_the_aggregate_sums_up_the_answers_printed(sample_store_copy):
+    # Nodes 0 and 1 answer, node 2's request is refused (404): exit 3, and the aggregate says what the
+    # two answers support: nothing found yet, at least 0, 2 of 8 asked.
+    with FakeLMM() as srv:
+        srv.script = ["ok", "ok", "404"]
+        r = run(
+            "query-all", sample_store_copy, "how many gas cylinders?", "--json", "--lmm", "openai",
+            "--lmm-url", srv.url, "--model", "m", "--concurrency", "1", "--no-cache",
+        )  # fmt: skip
+    assert r.returncode == 3, r.stderr
+    *answers, last = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [a["node"] for a in answers] == [0, 1]
+    agg = last["aggregate"]
+    assert (agg["nodes_asked"], agg["nodes_total"], agg["count"], last["count_text"]) == (2, 8, 0, "at least 0")
+    assert "error: LMM server" in r.stderr and "2 answer(s) printed before the failure" in r.stderr
