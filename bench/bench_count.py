@@ -4,6 +4,8 @@
     .venv/bin/python bench/bench_count.py --rooms 20         # one building
     .venv/bin/python bench/bench_count.py --layout mixed     # objects where places meet (a simulator
                                                              # with `--layout`; the offices one has none)
+    .venv/bin/python bench/bench_count.py --log a.mcap       # a simulated log of your own (its
+                                                             # _gt.tum and _scene.json beside it)
 
 For each building (simulated and built once, cached in bench/.cache/) and each question ("how many gas
 cylinders?", "how many people lying on the floor?"), query-all is run with two backends:
@@ -122,6 +124,7 @@ def main() -> int:
     ap.add_argument("--rooms", type=int, nargs="+", default=[20, 100])
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--layout", default=None, help="the simulator's --layout, where it has one")
+    ap.add_argument("--log", type=Path, nargs="+", help="simulated logs to use instead of --rooms (built once)")
     ap.add_argument("--match", type=float, default=0.5, help="metres within which an object is a true one")
     ap.add_argument("--backends", nargs="+", default=["builtin", "fake-lmm"], choices=["builtin", "fake-lmm"])
     args = ap.parse_args()
@@ -137,8 +140,9 @@ def main() -> int:
         sim["layout"] = args.layout
     rows, ok = [], True
     print(f"\nbench_count: {machine()}\n")
-    for rooms in args.rooms:
-        log = cached_log("count", rooms=rooms, seed=args.seed, **sim)
+    logs = args.log or [cached_log("count", rooms=rooms, seed=args.seed, **sim) for rooms in args.rooms]
+    for log in logs:
+        rooms = json.loads(log.with_name(log.stem + "_scene.json").read_text())["parameters"]["rooms"]
         store_path, built_s = _store(log)
         store = load_store(store_path)
         scene = json.loads(log.with_name(log.stem + "_scene.json").read_text())
