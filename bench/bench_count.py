@@ -18,8 +18,9 @@ cylinders?", "how many people lying on the floor?"), query-all is run with two b
 Printed beside the truth: the detections before merging, the merged count, the count error, the
 duplicates (merged objects beyond the first near one true object), the objects near no true object,
 the true objects missed, and the median position error. Positions are compared in the ground truth's
-frame: the store's trajectory is aligned to the simulator's (rotation and translation, least squares
-over the scan stamps) and a merged object is near a true one within ``--match`` metres.
+frame: the store's trajectory near each point is aligned to the simulator's (rotation and translation,
+least squares over the poses within 6 m; odometry drifts over a building) and a merged object is near
+a true one within ``--match`` metres.
 
 Targets (exit 1 when missed): count error 0 and no duplicates, for both backends.
 """
@@ -61,33 +62,59 @@ def _tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return rows[:, 0], rows[:, 1:4]
 
 
-def alignment(store: Path, gt: Path) -> tuple[np.ndarray, np.ndarray, float]:
-    """(R, t, rms): the rotation and translation taking the store's odometry frame to the ground
-    truth's (Kabsch/Umeyama without scale) over the estimated poses, each paired with the ground-truth
-    pose nearest in time (the store stamps a pose at its scan's last point, the truth at the header
-    stamp), and the residual."""
-    te, a = _tum(store / "trajectory.tum")
-    tg, g = _tum(gt)
-    k = np.clip(np.searchsorted(tg, te), 1, len(tg) - 1)
-    k -= (te - tg[k - 1]) < (tg[k] - te)
-    b = g[k]
+LOCAL_M = 6.0  # m: the trajectory within this of a point aligns it (odometry drifts over a building)
+
+
+def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation and translation taking points ``a`` onto ``b`` (least squares, no scale)."""
     ma, mb = a.mean(0), b.mean(0)
     u, _, vt = np.linalg.svd((b - mb).T @ (a - ma))
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-    r = u @ d @ vt
-    t = mb - r @ ma
-    rms = float(np.sqrt(np.mean(np.sum((a @ r.T + t - b) ** 2, axis=1))))
-    return r, t, rms
+    r = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    return r, mb - r @ ma
 
 
-def score(objects: list, truth: list[np.ndarray], r: np.ndarray, t: np.ndarray, match: float) -> dict:
+class Frames:
+    """The store's odometry frame and the ground truth's, related by the trajectories: each estimated
+    pose paired with the ground-truth pose nearest in time (the store stamps a pose at its scan's
+    last point, the truth at the header stamp). A point is carried across by the alignment of the
+    trajectory within ``LOCAL_M`` of it, so the odometry's drift over a long building does not count
+    as a position error; ``rms`` is the residual of one alignment of the whole trajectory."""
+
+    def __init__(self, store: Path, gt: Path) -> None:
+        te, self.est = _tum(store / "trajectory.tum")
+        tg, g = _tum(gt)
+        k = np.clip(np.searchsorted(tg, te), 1, len(tg) - 1)
+        k -= (te - tg[k - 1]) < (tg[k] - te)
+        self.gt = g[k]
+        r, t = _kabsch(self.est, self.gt)
+        self.rms = float(np.sqrt(np.mean(np.sum((self.est @ r.T + t - self.gt) ** 2, axis=1))))
+
+    def _local(self, near: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = np.hypot(*(near[:, :2] - p[:2]).T)
+        idx = np.flatnonzero(d <= LOCAL_M)
+        if len(idx) < 20:
+            idx = np.argsort(d)[:20]
+        return _kabsch(self.est[idx], self.gt[idx])
+
+    def to_truth(self, p) -> np.ndarray:
+        p = np.asarray(p, float)
+        r, t = self._local(self.est, p)
+        return r @ p + t
+
+    def to_odometry(self, q) -> np.ndarray:
+        q = np.asarray(q, float)
+        r, t = self._local(self.gt, q)
+        return r.T @ (q - t)
+
+
+def score(objects: list, truth: list[np.ndarray], frames: Frames, match: float) -> dict:
     """Duplicates, objects near no truth, truths missed and position errors (in the ground truth's
     frame, horizontal): each merged object is taken by its nearest true object within ``match``;
     a true object taken more than once has duplicates."""
     taken: dict[int, list[float]] = {}
     stray = 0
     for o in objects:
-        p = r @ np.asarray(o.position, float) + t
+        p = frames.to_truth(o.position)
         d = [float(np.hypot(*(p[:2] - q[:2]))) for q in truth]
         k = int(np.argmin(d)) if d else -1
         if k < 0 or d[k] > match:
@@ -146,11 +173,11 @@ def main() -> int:
         store_path, built_s = _store(log)
         store = load_store(store_path)
         scene = json.loads(log.with_name(log.stem + "_scene.json").read_text())
-        r, t, rms = alignment(store_path, log.with_name(log.stem + "_gt.tum"))
+        frames = Frames(store_path, log.with_name(log.stem + "_gt.tum"))
         info = log_summary(log)
         print(
             f"{rooms} rooms: {len(store.nodes)} nodes, {info['path_length_m']:.0f} m driven, "
-            f"trajectory aligned to the ground truth with {rms:.2f} m rms"
+            f"trajectory aligned to the ground truth with {frames.rms:.2f} m rms (positions: aligned locally)"
             + (f", built in {built_s:.0f} s" if built_s else " (store cached)"),
             flush=True,
         )
@@ -164,7 +191,7 @@ def main() -> int:
                 else:
                     with FakeLMM() as srv:
                         # The truth in the odometry frame: where a model would see it in the views.
-                        inv = [r.T @ (q - t) for q in truth]
+                        inv = [frames.to_odometry(q) for q in truth]
                         srv.targets = [(label.replace("_", " "), float(q[0]), float(q[1])) for q in inv]
                         backend = make_backend("openai", url=srv.url, model="fake", max_retries=0)
                         try:
@@ -174,7 +201,7 @@ def main() -> int:
                 secs = time.perf_counter() - t0
                 agg = res.aggregate
                 raw = sum(len(a.detections) for a in res.answers if a.found is True)
-                s = score(agg.objects, truth, r, t, args.match)
+                s = score(agg.objects, truth, frames, args.match)
                 err = agg.count - len(truth)
                 good = err == 0 and s["duplicates"] == 0
                 ok &= good
