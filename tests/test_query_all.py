@@ -88,6 +88,15 @@ def test_without_sizes_the_merge_radius_decides_and_one_node_never_merges_with_i
     assert sorted((o.position[0], o.nodes) for o in objects) == [(0, [1, 2]), (0.32, [1, 2])]
 
 
+def test_a_row_seen_in_overlapping_parts_by_pixel_stays_a_row():
+    # Node 1 sees cylinders 0 and 1, node 2 cylinders 1 and 2, no sizes: node 2's cylinder 2 is
+    # nearest node 1's cylinder 1 (which has node 2's already), so it is a third object, not the
+    # first one 0.64 m away.
+    row = [(1, cyl(0.0, 0)), (1, cyl(0.32, 0)), (2, cyl(0.33, 0)), (2, cyl(0.64, 0))]
+    objects = merge_detections(row)
+    assert [(o.position[0], o.nodes) for o in objects] == [(0.0, [1]), (0.32, [1, 2]), (0.64, [2])]
+
+
 def test_labels_merge_without_case_spacing_or_plural_and_differ_otherwise():
     assert label_key("Gas  Cylinders") == label_key("gas cylinder") != label_key("person")
     people = merge_detections([(1, Detection("Person", [1, 1, 0])), (2, Detection("persons", [1.2, 1, 0]))])

@@ -14,7 +14,9 @@ Rules (``query-all``, ``query_all``):
   when their footprints overlap (both sizes known: discs of the mean of length and width across), or,
   where a size is missing, when their centres are within ``merge_radius`` (0.75 m) of each other, in
   the horizontal plane. Two detections of one node are never one object (a node lists what it sees
-  once). Each detection joins the nearest object it matches; the objects are seeded by the most
+  once). Each detection joins the nearest object of its label when they match and that object has
+  none of its node's yet, else it is a new object (not a farther match: in a row of cylinders that
+  is the next one); the objects are seeded by the most
   telling detections first (sized before unsized, then by confidence, then the larger footprint: the
   most complete view), and an object keeps its first detection's position and size, the highest
   confidence of its detections and every node that saw it.
@@ -115,14 +117,17 @@ def merge_detections(found: Iterable[tuple[int, Detection]], merge_radius: float
     for i in sorted(range(len(items)), key=rank):
         node, d = items[i]
         key = label_key(d.label)
-        best, best_dist = None, math.inf
+        # The nearest object of its label, and whether it joins it: a detection whose nearest object
+        # already has its node's is another object, even when a farther one would match (in a row of
+        # cylinders 0.3 m apart, that farther one is the next cylinder).
+        best, best_dist, joins = None, math.inf, False
         for k, obj in enumerate(objects):
-            if keys[k] != key or node in obj.nodes:
+            if keys[k] != key:
                 continue
             same, dist = _same(d, obj.detections[0][1], merge_radius)
-            if same and dist < best_dist:
-                best, best_dist = k, dist
-        if best is None:
+            if dist < best_dist:
+                best, best_dist, joins = k, dist, same and node not in obj.nodes
+        if best is None or not joins:
             objects.append(MergedObject(d.label, list(d.position), d.size, [node], d.confidence, [(node, d)]))
             keys.append(key)
             continue
