@@ -109,23 +109,26 @@ class Frames:
 
 def score(objects: list, truth: list[np.ndarray], frames: Frames, match: float) -> dict:
     """Duplicates, objects near no truth, truths missed and position errors (in the ground truth's
-    frame, horizontal): each merged object is taken by its nearest true object within ``match``;
-    a true object taken more than once has duplicates."""
-    taken: dict[int, list[float]] = {}
-    stray = 0
-    for o in objects:
-        p = frames.to_truth(o.position)
-        d = [float(np.hypot(*(p[:2] - q[:2]))) for q in truth]
-        k = int(np.argmin(d)) if d else -1
-        if k < 0 or d[k] > match:
-            stray += 1
-        else:
-            taken.setdefault(k, []).append(d[k])
-    errors = [min(v) for v in taken.values()]
+    frame, horizontal). Merged objects and true ones are paired one to one, nearest overall
+    (``linear_sum_assignment``), within ``match``; an object left unpaired within ``match`` of a true
+    one is a duplicate, farther from all of them a stray."""
+    from scipy.optimize import linear_sum_assignment
+
+    if not objects or not truth:
+        return {"duplicates": 0, "stray": len(objects), "missed": len(truth), "median_error_m": None}
+    pos = np.array([frames.to_truth(o.position)[:2] for o in objects])
+    ref = np.array([q[:2] for q in truth])
+    d = np.hypot(*(pos[:, None, :] - ref[None, :, :]).transpose(2, 0, 1))
+    rows, cols = linear_sum_assignment(np.where(d <= match, d, 1e6))
+    pairs = [(i, j) for i, j in zip(rows, cols) if d[i, j] <= match]
+    paired = {i for i, _ in pairs}
+    left = [i for i in range(len(objects)) if i not in paired]
+    near = [i for i in left if d[i].min() <= match]
+    errors = [float(d[i, j]) for i, j in pairs]
     return {
-        "duplicates": sum(len(v) - 1 for v in taken.values()),
-        "stray": stray,
-        "missed": len(truth) - len(taken),
+        "duplicates": len(near),
+        "stray": len(left) - len(near),
+        "missed": len(truth) - len(pairs),
         "median_error_m": statistics.median(errors) if errors else None,
     }
 

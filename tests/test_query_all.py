@@ -97,6 +97,14 @@ def test_a_row_seen_in_overlapping_parts_by_pixel_stays_a_row():
     assert [(o.position[0], o.nodes) for o in objects] == [(0.0, [1]), (0.32, [1, 2]), (0.64, [2])]
 
 
+def test_a_nodes_detections_are_matched_together_whatever_their_order():
+    # Node 24 saw only the cylinder at 0.36; node 25 lists the one at 0 first: it must not take the
+    # object at 0.36 (its own 0.36 is nearer it), so it starts the object at 0.
+    seen = [(24, cyl(0.36, 0)), (25, cyl(0.0, 0)), (25, cyl(0.36, 0)), (26, cyl(0.0, 0)), (26, cyl(0.36, 0))]
+    objects = merge_detections(seen)
+    assert sorted((o.position[0], o.nodes) for o in objects) == [(0.0, [25, 26]), (0.36, [24, 25, 26])]
+
+
 def test_labels_merge_without_case_spacing_or_plural_and_differ_otherwise():
     assert label_key("Gas  Cylinders") == label_key("gas cylinder") != label_key("person")
     people = merge_detections([(1, Detection("Person", [1, 1, 0])), (2, Detection("persons", [1.2, 1, 0]))])

@@ -13,13 +13,13 @@ Rules (``query-all``, ``query_all``):
 * **Merging.** Detections of one label (compared without case, spacing and plural s) are one object
   when their footprints overlap (both sizes known: discs of the mean of length and width across), or,
   where a size is missing, when their centres are within ``merge_radius`` (0.75 m) of each other, in
-  the horizontal plane. Two detections of one node are never one object (a node lists what it sees
-  once). Each detection joins the nearest object of its label when they match and that object has
-  none of its node's yet, else it is a new object (not a farther match: in a row of cylinders that
-  is the next one); the objects are seeded by the most
-  telling detections first (sized before unsized, then by confidence, then the larger footprint: the
-  most complete view), and an object keeps its first detection's position and size, the highest
-  confidence of its detections and every node that saw it.
+  the horizontal plane. Nodes are taken in the order of their most telling detection (sized before
+  unsized, then by confidence, then the larger footprint: the most complete view), and a node's
+  detections are matched at once: each to the nearest object of its label when they match (not a
+  farther one: in a row of cylinders that is the next cylinder), the nearer detection winning when
+  two want one object; the others are new objects. So two detections of one node are never one
+  object (a node lists what it sees once). An object keeps its first detection's position and size,
+  the highest confidence of its detections and every node that saw it.
 """
 
 from __future__ import annotations
@@ -101,41 +101,45 @@ def _same(a: Detection, b: Detection, merge_radius: float) -> tuple[bool, float]
     return dist <= merge_radius, dist
 
 
+def _rank(d: Detection) -> tuple:
+    """How telling a detection is, most first: sized, then confident, then the larger footprint."""
+    area = 0.0 if d.size is None else abs(d.size[0] * d.size[1])
+    return (d.size is None, -(d.confidence if d.confidence is not None else 0.0), -area)
+
+
 def merge_detections(found: Iterable[tuple[int, Detection]], merge_radius: float = MERGE_RADIUS) -> list[MergedObject]:
     """(node, detection) pairs merged into objects (see the module's rules), in the order of their
     first detection by node id."""
     merge_radius = check_merge_radius(merge_radius)
-    items = list(found)
-
-    def rank(i: int) -> tuple:
-        node, d = items[i]
-        area = 0.0 if d.size is None else abs(d.size[0] * d.size[1])
-        return (d.size is None, -(d.confidence if d.confidence is not None else 0.0), -area, node, i)
-
+    by_node: dict[int, list[Detection]] = {}
+    for node, d in found:
+        by_node.setdefault(node, []).append(d)
     objects: list[MergedObject] = []
     keys: list[str] = []
-    for i in sorted(range(len(items)), key=rank):
-        node, d = items[i]
-        key = label_key(d.label)
-        # The nearest object of its label, and whether it joins it: a detection whose nearest object
-        # already has its node's is another object, even when a farther one would match (in a row of
-        # cylinders 0.3 m apart, that farther one is the next cylinder).
-        best, best_dist, joins = None, math.inf, False
-        for k, obj in enumerate(objects):
-            if keys[k] != key:
+    # Nodes in the order of their most telling detection; one node's detections are matched at once.
+    for node in sorted(by_node, key=lambda n: (min(_rank(d) for d in by_node[n]), n)):
+        dets = sorted(by_node[node], key=_rank)
+        wants: dict[int, tuple[float, int]] = {}  # object -> (distance, detection) of its nearest claimant
+        for i, d in enumerate(dets):
+            key = label_key(d.label)
+            # Its nearest object of its label, when they match: not a farther one (in a row of
+            # cylinders 0.3 m apart, that is the next cylinder).
+            near = [(_same(d, o.detections[0][1], merge_radius), k) for k, o in enumerate(objects) if keys[k] == key]
+            if near:
+                (same, dist), k = min(near, key=lambda t: t[0][1])
+                if same and (k not in wants or dist < wants[k][0]):
+                    wants[k] = (dist, i)
+        joined = {i: k for k, (_, i) in wants.items()}
+        for i, d in enumerate(dets):
+            if i not in joined:
+                objects.append(MergedObject(d.label, list(d.position), d.size, [node], d.confidence, [(node, d)]))
+                keys.append(label_key(d.label))
                 continue
-            same, dist = _same(d, obj.detections[0][1], merge_radius)
-            if dist < best_dist:
-                best, best_dist, joins = k, dist, same and node not in obj.nodes
-        if best is None or not joins:
-            objects.append(MergedObject(d.label, list(d.position), d.size, [node], d.confidence, [(node, d)]))
-            keys.append(key)
-            continue
-        obj = objects[best]
-        obj.detections.append((node, d))
-        obj.nodes = sorted({*obj.nodes, node})
-        if d.confidence is not None and (obj.confidence is None or d.confidence > obj.confidence):
-            obj.confidence = d.confidence
+            obj = objects[joined[i]]
+            obj.detections.append((node, d))
+            obj.nodes = sorted({*obj.nodes, node})
+            if d.confidence is not None and (obj.confidence is None or d.confidence > obj.confidence):
+                obj.confidence = d.confidence
     objects.sort(key=lambda o: (min(n for n, _ in o.detections), o.position[0], o.position[1]))
     return objects
 
