@@ -81,23 +81,23 @@ class Detection:
         if not isinstance(data, Mapping):
             return None
         label, evidence = data.get("label"), data.get("evidence", "")
-        position, size, confidence = _floats(data.get("position"), 3), data.get("size"), data.get("confidence")
+        position, size, confidence = finite_floats(data.get("position"), 3), data.get("size"), data.get("confidence")
         if not isinstance(label, str) or not label.strip() or position is None or not isinstance(evidence, str):
             return None
         if size is not None:
-            size = _floats(size, 3)
+            size = finite_floats(size, 3)
             if size is None or min(size) <= 0:
                 return None
         if confidence is not None:
-            c = _floats([confidence], 1)
+            c = finite_floats([confidence], 1)
             if c is None or not 0.0 <= c[0] <= 1.0:
                 return None
             confidence = c[0]
         return cls(label.strip()[:MAX_LABEL_CHARS], position, size, confidence, evidence[:MAX_EVIDENCE_CHARS])
 
 
-def _floats(value: Any, n: int) -> list[float] | None:
-    """``value`` as ``n`` finite floats, or None (booleans and text are not numbers)."""
+def finite_floats(value: Any, n: int) -> list[float] | None:
+    """``value`` (a list or tuple) as ``n`` finite floats, or None (booleans and text are not numbers)."""
     if not isinstance(value, (list, tuple)) or len(value) != n:
         return None
     if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):

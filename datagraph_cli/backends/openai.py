@@ -54,7 +54,7 @@ from datagraph_cli.backends.payload import (
     text_tokens,
 )
 from datagraph_cli.errors import InputError, LMMError
-from datagraph_cli.types import MAX_EVIDENCE_CHARS, MAX_LABEL_CHARS, Answer, Detection, NodeSnapshot
+from datagraph_cli.types import MAX_EVIDENCE_CHARS, MAX_LABEL_CHARS, Answer, Detection, NodeSnapshot, finite_floats
 
 log = logging.getLogger(__name__)
 
@@ -157,19 +157,6 @@ def parse_reply_object(content: str) -> tuple[str, bool | None, str, dict | None
     return text, None, "text", None
 
 
-def _number(value: Any) -> float | None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        return None
-    return float(value)
-
-
-def _numbers(value: Any, n: int) -> list[float] | None:
-    if not isinstance(value, (list, tuple)) or len(value) != n:
-        return None
-    out = [_number(v) for v in value]
-    return None if any(v is None for v in out) else [v for v in out if v is not None]
-
-
 def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tuple[list[Detection], list[str]]:
     """A reply's ``detections`` checked and placed in the odometry frame: (detections, why each
     dropped one was dropped).
@@ -192,7 +179,7 @@ def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tup
             dropped.append("a detection without a label")
             continue
         label = _text(label).strip()[:MAX_LABEL_CHARS]
-        size = _numbers(item.get("size"), 3)
+        size = finite_floats(item.get("size"), 3)
         size = size if size is not None and min(size) > 0 else None
         oid = item.get("object")
         if oid is not None and not isinstance(oid, bool) and isinstance(oid, (int, float)) and oid in objects:
@@ -202,7 +189,7 @@ def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tup
             dropped.append(f"{label}: object {str(oid)[:20]} is not in the node's object list")
             continue
         else:
-            uv = _numbers(item.get("pixel"), 2)
+            uv = finite_floats(item.get("pixel"), 2)
             top = prepared.top
             if uv is None or not top:
                 dropped.append(f"{label}: neither a listed object nor a top-view pixel")
@@ -218,7 +205,8 @@ def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tup
                 dropped.append(f"{label}: pixel {uv[0]:g}, {uv[1]:g} is at ({x:.1f}, {y:.1f}), outside the node")
                 continue
             position = [x, y, floor + (size[2] / 2 if size else 0.0)]
-        conf = _number(item.get("confidence"))
+        confidence = finite_floats([item.get("confidence")], 1)
+        conf = confidence[0] if confidence is not None else None
         evidence = item.get("evidence")
         found.append(
             Detection(
