@@ -535,11 +535,6 @@ def query_path_cmd(
 def query_all_cmd(
     store: StoreArg,
     question: QuestionArg,
-    nodes: Annotated[str | None, typer.Option("--nodes", help="ask only these node ids, e.g. 1,2,5")] = None,
-    near: NearOpt = None,
-    radius: Annotated[
-        float | None, typer.Option("--radius", help="ask only nodes within this straight distance of --near, m")
-    ] = None,
     aggregate: Annotated[
         str | None,
         typer.Option(
@@ -547,6 +542,11 @@ def query_all_cmd(
             help="count (default for how many / count / number of), list (every object with its position) "
             "or any (found anywhere: stop at the first yes)",
         ),
+    ] = None,
+    nodes: Annotated[str | None, typer.Option("--nodes", help="ask only these node ids, e.g. 1,2,5")] = None,
+    near: NearOpt = None,
+    radius: Annotated[
+        float | None, typer.Option("--radius", help="ask only nodes within this straight distance of --near, m")
     ] = None,
     merge_radius: Annotated[
         float,
