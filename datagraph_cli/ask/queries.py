@@ -1,4 +1,5 @@
-"""The query API: the paper's Algorithm 1 (query-near) and Algorithm 2 (query-path) over a store.
+"""The query API: the paper's Algorithm 1 (query-near) and Algorithm 2 (query-path) over a store, and
+``query_all``: one question to every node (or a selection), the answers aggregated (``ask.aggregate``).
 
 ``query_near`` plans the visits outward from a start node (``graph.traverse.plan_near``) and
 ``query_path`` along a path or the K shortest routes between two nodes; both hand the visits to the
@@ -23,8 +24,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from datagraph_cli.ask.aggregate import (
+    MERGE_RADIUS,
+    Aggregate,
+    AggregateMode,
+    aggregate_answers,
+    check_merge_radius,
+    check_mode,
+)
 from datagraph_cli.ask.cache import AnswerCache, open_cache
-from datagraph_cli.ask.engine import QueryResult, QueryRun, run_query
+from datagraph_cli.ask.engine import QueryResult, QueryRun, QueryStats, run_query
 from datagraph_cli.ask.prepare import PayloadWorkers, StorePayloads, default_payload_workers
 from datagraph_cli.backends.base import Backend, Prepared, PreparingBackend
 from datagraph_cli.errors import InputError
@@ -36,6 +45,7 @@ from datagraph_cli.graph.traverse import (
     check_path,
     k_routes,
     nearest_node,
+    plan_all,
     plan_near,
     route_visits,
     shortest_path,
@@ -43,9 +53,14 @@ from datagraph_cli.graph.traverse import (
 from datagraph_cli.types import NodeSnapshot, Visit
 
 __all__ = [
+    "AllPlan",
+    "AllResult",
     "Asking",
+    "all_aggregate",
     "PathPlan",
     "open_cache",
+    "query_all",
+    "query_all_run",
     "query_near",
     "query_path",
     "route_verdicts",
@@ -222,6 +237,94 @@ def query_path(
             plan = PathPlan([r], [check_path(g, r)[-1].distance_m])
         visits = route_visits(g, plan.routes) if len(plan.routes) > 1 else check_path(g, plan.routes[0])
     return _run(store, question, asking, visits, stop_on_found), plan
+
+
+@dataclass
+class AllPlan:
+    """What a query over many nodes asks (``traverse.plan_all``) and how it sums up."""
+
+    visits: list[Visit]
+    mode: AggregateMode
+    merge_radius: float
+
+
+@dataclass
+class AllResult:
+    """What ``query_all`` returns: every node's answer in the order asked (``answers``, each with its
+    ``detections``), the aggregate over them (``aggregate``), the run's counts (``stats``) and the
+    plan (``plan``)."""
+
+    answers: list[QueryResult]
+    aggregate: Aggregate
+    stats: QueryStats
+    plan: AllPlan
+
+
+def query_all_run(
+    store: Store,
+    question: str,
+    asking: Asking,
+    *,
+    aggregate: AggregateMode | None = None,
+    merge_radius: float = MERGE_RADIUS,
+    stop_on_found: bool = False,
+    **select: Any,
+) -> tuple[QueryRun, AllPlan]:
+    """``query_all`` as a run to iterate (as ``query_near`` returns one) and its plan; sum the results
+    up with ``all_aggregate``. ``select``: which nodes, as ``traverse.plan_all`` takes them (``nodes``,
+    ``near``, ``radius``). The CLI prints each answer as it comes this way."""
+    _check_question(question)
+    mode = check_mode(aggregate, question)
+    plan = AllPlan(plan_all(store.graph, **select), mode, check_merge_radius(merge_radius))
+    return _run(store, question, asking, plan.visits, stop_on_found or mode == "any"), plan
+
+
+def all_aggregate(question: str, plan: AllPlan, run: QueryRun, answers: Sequence[QueryResult]) -> Aggregate:
+    """The aggregate of a ``query_all_run``'s answers (those it gave: all of them, or those before an
+    early stop or a failure)."""
+    s = run.stats
+    return aggregate_answers(
+        question,
+        plan.mode,
+        answers,
+        nodes_total=s.total,
+        calls=s.calls,
+        cached=s.cache_hits,
+        merge_radius=plan.merge_radius,
+    )
+
+
+def query_all(
+    store: Store,
+    question: str,
+    asking: Asking,
+    *,
+    nodes: Sequence[int] | None = None,
+    near: Sequence[float] | None = None,
+    radius: float | None = None,
+    aggregate: AggregateMode | None = None,
+    merge_radius: float = MERGE_RADIUS,
+    on_answer: Callable[[QueryResult], None] | None = None,
+    stop_on_found: bool = False,
+) -> AllResult:
+    """Ask every node (or ``nodes``, or those within ``radius`` m of ``near``: ``traverse.plan_all``)
+    and aggregate the answers (``ask.aggregate``): ``aggregate`` "count", "list" or "any" (None: count
+    when the question asks how many, else list); "any", like ``stop_on_found``, stops at the first
+    node whose answer is yes. ``merge_radius``: metres within which two detections of one label
+    without sizes are one object. ``on_answer(result)`` is called with each node's answer as it
+    comes, in order. A backend failure raises its LMMError once the answers before it were passed to
+    ``on_answer`` (they are cached: a re-run asks only the rest)."""
+    select = {"nodes": nodes, "near": near, "radius": radius}
+    run, plan = query_all_run(
+        store, question, asking, aggregate=aggregate, merge_radius=merge_radius, stop_on_found=stop_on_found, **select
+    )
+    answers: list[QueryResult] = []
+    with run:
+        for result in run:
+            answers.append(result)
+            if on_answer is not None:
+                on_answer(result)
+    return AllResult(answers, all_aggregate(question, plan, run, answers), run.stats, plan)
 
 
 def route_verdicts(plan: PathPlan, results: list[QueryResult]) -> list[dict[str, Any]]:

@@ -39,6 +39,10 @@ FLAGS = {
     "source": "--from",
     "target": "--to",
     "routes": "--routes",
+    # query_all
+    "nodes": "--nodes",
+    "aggregate": "--aggregate",
+    "merge_radius": "--merge-radius",
     # backends and Asking
     "backend": "--lmm",
     "url": "--lmm-url",
@@ -129,6 +133,14 @@ def validation_message(exc: Exception) -> str:
 StoreArg = Annotated[Path, typer.Argument(help="store folder written by `datagraph build`")]
 QuestionArg = Annotated[str, typer.Argument(help="the question put to every node, e.g. 'any gas cylinder?'")]
 
+NearOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--near",
+        help="a point X,Y[,Z] (odometry frame, m): query-near starts at the node nearest it; query-all asks the "
+        "nodes by distance from it",
+    ),
+]
 StopOpt = Annotated[
     bool, typer.Option("--stop-on-found", help="stop at the first node whose answer satisfies the question")
 ]
@@ -164,7 +176,8 @@ WorkersOpt = Annotated[
 
 @dataclass(frozen=True)
 class AskOptions:
-    """The options query-near and query-path share: how answers are printed and who answers them."""
+    """The options the queries (query-near, query-path, query-all) share: how answers are printed and who
+    answers them."""
 
     stop_on_found: StopOpt = False
     as_json: JsonOpt = False
