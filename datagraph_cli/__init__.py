@@ -41,6 +41,11 @@ _EXPORTS = {
     "open_cache": "datagraph_cli.ask.cache",
     "make_backend": "datagraph_cli.backends.registry",
     "render_store_map": "datagraph_cli.render.map",
+    # eval
+    "evaluate": "datagraph_cli.eval.run",
+    "EvalReport": "datagraph_cli.eval.run",
+    "load_truth": "datagraph_cli.eval.truth",
+    "load_questions": "datagraph_cli.eval.questions",
     # the simulator, errors
     "simulate_log": "datagraph_cli.sim.simulate",
     "DatagraphError": "datagraph_cli.errors",
@@ -63,6 +68,10 @@ __all__ = [
     "open_cache",
     "make_backend",
     "render_store_map",
+    "evaluate",
+    "EvalReport",
+    "load_truth",
+    "load_questions",
     "simulate_log",
     "DatagraphError",
 ]
@@ -76,6 +85,9 @@ if TYPE_CHECKING:
     from datagraph_cli.build.pipeline import BuildConfig, BuildResult, build_datagraph
     from datagraph_cli.build.places import SegmentConfig
     from datagraph_cli.errors import DatagraphError
+    from datagraph_cli.eval.questions import load_questions
+    from datagraph_cli.eval.run import EvalReport, evaluate
+    from datagraph_cli.eval.truth import load_truth
     from datagraph_cli.graph.store import Store, load_store
     from datagraph_cli.io.logs import open_log
     from datagraph_cli.render.map import render_store_map

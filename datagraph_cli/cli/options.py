@@ -51,6 +51,10 @@ FLAGS = {
     "payload_workers": "--payload-workers",
     # prepare_store
     "workers": "--workers",
+    # evaluate, load_truth
+    "scene": "--scene",
+    "gt": "--gt",
+    "questions": "--questions",
     # BuildConfig, OdometryConfig, SegmentConfig, build_datagraph
     "topic": "--topic",
     "voxel_size": "--voxel-size",

@@ -1,0 +1,342 @@
+"""``evaluate``: put a question set to a store with a backend and score every answer against the truth.
+
+For each question, in the set's order:
+
+1. ``near``: the stop-on-found query from its start (first, so that its calls are those a cold run
+   makes; the answers it gets are cached and reused below);
+2. every node is asked (query-near from the lowest id of each connected component, no early stop):
+   found, node by node, against ownership;
+3. ``path``: the route (or the K shortest routes ``from`` -> ``to``; by default from the lowest id to
+   the node farthest from it) and the verdict per route;
+4. ``count``: the building-wide count with query-all, scored against the objects the datagraph covers.
+
+Everything is asked through the library's queries with the caller's ``Asking`` (backend, cache,
+concurrency), so eval measures exactly what ``query-near`` / ``query-path`` / ``query-all`` answer.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import networkx as nx
+
+from datagraph_cli.ask.engine import QueryResult, QueryRun
+from datagraph_cli.ask.queries import Asking, query_near, query_path, route_verdicts
+from datagraph_cli.eval.questions import Question, check_against, default_questions
+from datagraph_cli.eval.score import (
+    CountScore,
+    NearScore,
+    NodeScore,
+    PathScore,
+    score_count,
+    score_near,
+    score_nodes,
+    score_path,
+)
+from datagraph_cli.eval.truth import Truth, load_truth
+from datagraph_cli.graph.store import Store
+from datagraph_cli.graph.traverse import plan_near
+
+UNKNOWN_TEXT = 160  # characters of an unknown answer quoted as the reason in a shortfall
+
+
+@dataclass
+class Cost:
+    calls: int = 0
+    cache_hits: int = 0
+    estimated_tokens: int = 0
+    seconds: float = 0.0
+
+    def add_run(self, run: QueryRun, results: list[QueryResult]) -> None:
+        self.calls += run.stats.calls
+        self.cache_hits += run.stats.cache_hits
+        for r in results:
+            tokens = r.details.get("estimated_input_tokens") if not r.cached else None
+            if isinstance(tokens, (int, float)) and not isinstance(tokens, bool):
+                self.estimated_tokens += int(tokens)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "calls": self.calls,
+            "cache_hits": self.cache_hits,
+            "estimated_tokens": self.estimated_tokens,
+            "seconds": round(self.seconds, 3),
+        }
+
+
+@dataclass
+class QuestionResult:
+    """One question's scores, its cost, and the nodes where it went wrong."""
+
+    question: Question
+    node: NodeScore
+    near: NearScore | None = None
+    path: PathScore | None = None
+    count: CountScore | None = None
+    count_note: str | None = None  # why there is no count score
+    cost: Cost = field(default_factory=Cost)
+    false_positive_nodes: list[int] = field(default_factory=list)
+    missed_nodes: list[int] = field(default_factory=list)
+    unknown_example: str | None = None
+    false_positive_example: str | None = None  # the first yes at a node that owns none, as answered
+
+    def to_dict(self) -> dict[str, Any]:
+        q = self.question
+        return {
+            "id": q.id,
+            "topic": q.topic,
+            "kind": q.kind,
+            "wording": q.wording,
+            "labels": q.labels,
+            "node": self.node.to_dict(),
+            "false_positive_nodes": self.false_positive_nodes,
+            "missed_nodes": self.missed_nodes,
+            "near": None if self.near is None else self.near.to_dict(),
+            "path": None if self.path is None else self.path.to_dict(),
+            "count": None if self.count is None else self.count.to_dict(),
+            "count_note": self.count_note,
+            "cost": self.cost.to_dict(),
+        }
+
+
+@dataclass
+class EvalReport:
+    """Everything eval measured; ``to_dict`` is the ``--json`` object."""
+
+    store: Store
+    truth: Truth
+    backend: str
+    model: str
+    questions: list[QuestionResult]
+    cost: Cost
+
+    def topics(self) -> list[dict[str, Any]]:
+        """The questions summed up per topic (its wordings together)."""
+        out: dict[str, dict[str, Any]] = {}
+        for r in self.questions:
+            t = out.setdefault(
+                r.question.topic or "",
+                {"topic": r.question.topic, "labels": r.question.labels, "questions": [], "rows": []},
+            )
+            t["questions"].append(r.question.id)
+            t["rows"].append(r)
+        return [{k: v for k, v in t.items() if k != "rows"} | _summary(t["rows"]) for t in out.values()]
+
+    def overall(self) -> dict[str, Any]:
+        return _summary(self.questions)
+
+    def shortfalls(self, target: float = 0.9) -> list[dict[str, Any]]:
+        """The questions whose F1, hit or verdicts fell short, each with what went wrong."""
+        out = []
+        for r in self.questions:
+            why = []
+            f1, precision = r.node.f1, r.node.precision
+            if (f1 is not None and f1 < target) or (precision is not None and precision < target):
+                if r.missed_nodes:
+                    why.append(f"missed at node(s) {_ids(r.missed_nodes)} that own one")
+                if r.false_positive_nodes:
+                    said = f", e.g. {r.false_positive_example!r}" if r.false_positive_example else ""
+                    why.append(f"said yes at node(s) {_ids(r.false_positive_nodes)} that own none{said}")
+            if r.node.unknown and r.unknown_example:
+                why.append(f"{r.node.unknown} unknown answer(s), e.g. {r.unknown_example!r}")
+            if r.near is not None and r.near.hit is False:
+                where = f"node {r.near.stopped_at}" if r.near.stopped_at is not None else "no node"
+                why.append(f"stop-on-found stopped at {where}, the nearest owner is node {r.near.nearest_node}")
+            if r.path is not None and r.path.accuracy is not None and r.path.accuracy < 1.0:
+                wrong = [x for x in r.path.routes if x["verdict"] != x["truth"]]
+                why.append("; ".join(f"route {x['route']}: {x['verdict']} (truth {x['truth']})" for x in wrong))
+            if r.count is not None and (r.count.relative_error or 0) > 0.1:
+                why.append(f"counted {r.count.counted} of {r.count.true_count}")
+            if r.count is not None and r.count.duplicates:
+                why.append(f"{r.count.duplicates} duplicate detection(s)")
+            if why:
+                out.append({"id": r.question.id, "f1": None if f1 is None else round(f1, 4), "why": why})
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        t = self.truth
+        return {
+            "store": str(self.store.root),
+            "store_id": self.store.store_id,
+            "scene": str(t.scene_path),
+            "gt": str(t.gt_path),
+            "alignment": {"residual_m": round(t.residual_m, 4), "pairs": t.pairs, "log_checked": t.log_checked},
+            "backend": self.backend,
+            "model": self.model,
+            "nodes": len(self.store.nodes),
+            "overall": self.overall(),
+            "topics": self.topics(),
+            "questions": [r.to_dict() for r in self.questions],
+            "shortfalls": self.shortfalls(),
+            "cost": self.cost.to_dict(),
+            "warnings": list(t.warnings),
+        }
+
+
+def _ids(ids: list[int], most: int = 8) -> str:
+    shown = ", ".join(map(str, ids[:most]))
+    return shown + (f" (+{len(ids) - most} more)" if len(ids) > most else "")
+
+
+def _mean(values: list[float]) -> float | None:
+    return round(sum(values) / len(values), 4) if values else None
+
+
+def _summary(rows: list[QuestionResult]) -> dict[str, Any]:
+    """Node scores summed over the rows (micro average), near hit rate, path accuracy, count errors."""
+    node = sum((r.node for r in rows), NodeScore())
+    near = [r.near for r in rows if r.near is not None]
+    with_target = [n for n in near if n.hit is not None]
+    routes = [x for r in rows if r.path is not None for x in r.path.routes]
+    counts = [r.count for r in rows if r.count is not None]
+    return {
+        "node": node.to_dict(),
+        "near": {
+            "runs": len(near),
+            "hits": sum(1 for n in with_target if n.hit),
+            "hit_rate": _mean([1.0 if n.hit else 0.0 for n in with_target]),
+            "false_alarms": sum(1 for n in near if n.false_alarm),
+            "asked_fraction": _mean([n.asked / n.nodes_total for n in near if n.nodes_total]),
+            "travel_ratio": _mean(
+                [n.travel_m / n.nearest_m for n in near if n.hit and n.travel_m is not None and n.nearest_m]
+            ),
+        },
+        "path": {
+            "routes": len(routes),
+            "correct": sum(1 for x in routes if x["verdict"] == x["truth"]),
+            "accuracy": _mean([1.0 if x["verdict"] == x["truth"] else 0.0 for x in routes]),
+        },
+        "count": {
+            "questions": len(counts),
+            "relative_error": _mean([c.relative_error for c in counts if c.relative_error is not None]),
+            "duplicates": sum(c.duplicates for c in counts),
+            "position_error_m": _mean([c.position_error_m for c in counts if c.position_error_m is not None]),
+        },
+    }
+
+
+def _drain(run: QueryRun) -> list[QueryResult]:
+    with run:
+        return list(run)
+
+
+def _first_node(store: Store) -> int:
+    return min(store.nodes)
+
+
+def _components(store: Store) -> list[int]:
+    """The lowest node id of every connected component, in id order."""
+    return sorted(min(c) for c in nx.connected_components(store.graph))
+
+
+def _farthest(store: Store, start: int) -> int:
+    plan = plan_near(store.graph, start, order="metric")
+    return max(plan.visits, key=lambda v: (v.distance_m, -v.node)).node
+
+
+def _count_with_query_all(
+    store: Store, q: Question, asking: Asking, truth: Truth, cost: Cost
+) -> tuple[CountScore | None, str | None]:
+    """The count score from query-all, or why there is none (a datagraph without query-all)."""
+    import datagraph_cli
+
+    query_all = getattr(datagraph_cli, "query_all", None) if "query_all" in datagraph_cli.__all__ else None
+    if query_all is None:
+        return None, "query-all is not in this datagraph: no building-wide count"
+    result = query_all(store, q.wording, asking, aggregate="count")
+    agg = result.aggregate.to_dict()
+    cost.calls += int(agg.get("calls") or 0)
+    cost.cache_hits += int(agg.get("cached") or 0)
+    return score_count(agg, truth, q.labels), None
+
+
+def evaluate(
+    store: Store,
+    asking: Asking,
+    questions: list[Question] | None = None,
+    *,
+    scene: Any = None,
+    gt: Any = None,
+    truth: Truth | None = None,
+    on_question: Callable[[QuestionResult], None] | None = None,
+) -> EvalReport:
+    """Ask every question of the set (default: ``default_questions`` of the scene's labels) and score
+    it against the store's ground truth (``scene``/``gt`` files, see ``eval.truth.load_truth``).
+
+    Bad input (no scene, another log's scene, a label the scene lacks, an unknown node) raises
+    InputError before anything is asked; a backend failure raises LMMError."""
+    truth = truth if truth is not None else load_truth(store, scene, gt)
+    qs = questions if questions is not None else default_questions(truth.labels)
+    if not qs:
+        from datagraph_cli.errors import InputError
+
+        raise InputError(
+            "the scene has none of the labels the default question set asks about: give `questions`",
+            param="questions",
+        )
+    check_against(qs, truth.labels, store.nodes)
+    total = Cost()
+    out = []
+    started = time.perf_counter()
+    for q in qs:
+        t0 = time.perf_counter()
+        cost = Cost()
+        near = path = None
+        if q.kind == "near":
+            start = q.start if q.start is not None else _first_node(store)
+            run, plan = query_near(store, q.wording, asking, node=start, stop_on_found=True)
+            results = _drain(run)
+            cost.add_run(run, results)
+            yes = results[-1] if results and results[-1].found is True else None
+            near = score_near(
+                start,
+                None if yes is None else (yes.node, yes.distance_m),
+                {v.node: v.distance_m for v in plan.visits},
+                asked=len(results),
+                nodes_total=len(store.nodes),
+                calls=run.stats.calls,
+                truth=truth,
+                labels=q.labels,
+            )
+        answers: dict[int, bool | None] = {}
+        texts: dict[int, str] = {}
+        first_unknown = None
+        for root in _components(store):
+            run, _ = query_near(store, q.wording, asking, node=root)
+            results = _drain(run)
+            cost.add_run(run, results)
+            for r in results:
+                answers[r.node] = r.found
+                texts[r.node] = r.error or r.answer
+                if r.found is None and first_unknown is None:
+                    first_unknown = texts[r.node][:UNKNOWN_TEXT]
+        node = score_nodes(sorted(answers.items()), truth, q.labels)
+        fp = sorted(n for n, f in answers.items() if f is True and truth.node_truth(n, q.labels) is False)
+        missed = sorted(n for n, f in answers.items() if f is not True and truth.node_truth(n, q.labels) is True)
+        if q.kind == "path":
+            if q.route is not None:
+                run, pplan = query_path(store, q.wording, asking, path=q.route)
+            else:
+                source = q.source if q.source is not None else _first_node(store)
+                target = q.target if q.target is not None else _farthest(store, source)
+                run, pplan = query_path(store, q.wording, asking, source=source, target=target, routes=q.routes)
+            results = _drain(run)
+            cost.add_run(run, results)
+            path = score_path(route_verdicts(pplan, results), truth, q.labels)
+        count = note = None
+        if q.kind == "count":
+            count, note = _count_with_query_all(store, q, asking, truth, cost)
+        cost.seconds = time.perf_counter() - t0
+        fp_text = texts[fp[0]][:UNKNOWN_TEXT] if fp else None
+        row = QuestionResult(q, node, near, path, count, note, cost, fp, missed, first_unknown, fp_text)
+        for f in ("calls", "cache_hits", "estimated_tokens"):
+            setattr(total, f, getattr(total, f) + getattr(cost, f))
+        out.append(row)
+        if on_question is not None:
+            on_question(row)
+    total.seconds = time.perf_counter() - started
+    backend = asking.backend
+    return EvalReport(store, truth, backend.name, backend.model, out, total)

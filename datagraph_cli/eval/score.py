@@ -1,0 +1,303 @@
+"""The metrics of eval: pure functions of the answers and the ground truth (``eval.truth``).
+
+* **found, node by node** (``NodeScore``): against ownership. A yes at a node that owns such an object
+  is a true positive, at a node that owns none a false positive; a no or an unknown at an owner is a
+  miss. Nodes whose truth is None (they only see an object nobody owns) are left out. ``unknown`` is
+  the share of answers with ``found`` null.
+* **near with stop-on-found** (``NearScore``): a hit when the node the query stopped at owns such an
+  object or lies within ``HIT_RADIUS_M`` of one; the nodes asked against the whole graph; the travel
+  distance to where it stopped against the travel distance to the nearest owner.
+* **path** (``PathScore``): a route's verdict is right when it says found exactly where a node on the
+  route owns such an object; unknown is never right.
+* **count** (``CountScore``, from a query-all aggregate): the absolute and relative count error
+  against the objects the datagraph covers (owned by a node), the duplicates (merged detections
+  matched to an object already matched), and the position error of the matched detections.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from datagraph_cli.eval.truth import Truth
+
+HIT_RADIUS_M = 2.0
+MATCH_RADIUS_M = 1.0
+"""A merged detection further than this (horizontally) from every object of its label matches none."""
+
+
+def _ratio(a: float, b: float) -> float | None:
+    return a / b if b else None
+
+
+@dataclass
+class NodeScore:
+    """found against ownership, summed over the nodes asked."""
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    tn: int = 0
+    unknown: int = 0  # answers with found null (among every node asked, excused ones included)
+    excused: int = 0  # nodes whose truth is None
+    asked: int = 0
+
+    @property
+    def precision(self) -> float | None:
+        return _ratio(self.tp, self.tp + self.fp)
+
+    @property
+    def recall(self) -> float | None:
+        return _ratio(self.tp, self.tp + self.fn)
+
+    @property
+    def f1(self) -> float | None:
+        p, r = self.precision, self.recall
+        if p is None or r is None:
+            return None
+        return 2 * p * r / (p + r) if p + r else 0.0
+
+    @property
+    def unknown_rate(self) -> float | None:
+        return _ratio(self.unknown, self.asked)
+
+    def __add__(self, other: NodeScore) -> NodeScore:
+        return NodeScore(*(getattr(self, f) + getattr(other, f) for f in _NODE_FIELDS))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f: getattr(self, f) for f in _NODE_FIELDS} | {
+            "precision": _round(self.precision),
+            "recall": _round(self.recall),
+            "f1": _round(self.f1),
+            "unknown_rate": _round(self.unknown_rate),
+        }
+
+
+_NODE_FIELDS = ("tp", "fp", "fn", "tn", "unknown", "excused", "asked")
+
+
+def _round(v: float | None, nd: int = 4) -> float | None:
+    return None if v is None else round(float(v), nd)
+
+
+def score_nodes(answers: Iterable[tuple[int, bool | None]], truth: Truth, labels: Sequence[str]) -> NodeScore:
+    """(node, found) pairs, each node once, scored against ownership of ``labels``."""
+    s = NodeScore()
+    for node, found in answers:
+        s.asked += 1
+        if found is None:
+            s.unknown += 1
+        want = truth.node_truth(node, labels)
+        if want is None:
+            s.excused += 1
+        elif want:
+            if found is True:
+                s.tp += 1
+            else:
+                s.fn += 1
+        elif found is True:
+            s.fp += 1
+        else:
+            s.tn += 1  # a no, or an unknown where there is nothing: not a false alarm
+    return s
+
+
+@dataclass
+class NearScore:
+    """One stop-on-found run from ``start``."""
+
+    start: int
+    stopped_at: int | None  # the node that said yes (None: no node did)
+    hit: bool | None  # None: there is nothing to find and the query found nothing (a correct no)
+    asked: int
+    nodes_total: int
+    calls: int
+    travel_m: float | None  # travel distance to where it stopped
+    nearest_node: int | None  # the nearest owner, by travel distance
+    nearest_m: float | None
+
+    @property
+    def false_alarm(self) -> bool:
+        return self.nearest_node is None and self.stopped_at is not None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "start": self.start,
+            "stopped_at": self.stopped_at,
+            "hit": self.hit,
+            "false_alarm": self.false_alarm,
+            "asked": self.asked,
+            "nodes_total": self.nodes_total,
+            "asked_fraction": _round(_ratio(self.asked, self.nodes_total)),
+            "calls": self.calls,
+            "travel_m": _round(self.travel_m, 3),
+            "nearest_node": self.nearest_node,
+            "nearest_m": _round(self.nearest_m, 3),
+            "travel_ratio": _round(
+                None if self.travel_m is None or self.nearest_m is None else _ratio(self.travel_m, self.nearest_m), 3
+            ),
+        }
+
+
+def score_near(
+    start: int,
+    stopped: tuple[int, float] | None,
+    distances: dict[int, float],
+    asked: int,
+    nodes_total: int,
+    calls: int,
+    truth: Truth,
+    labels: Sequence[str],
+) -> NearScore:
+    """``stopped``: (node, travel m) of the yes the run stopped at; ``distances``: travel distance from
+    the start of every node the run could reach."""
+    owners = [n for n in truth.owners(labels) if n in distances]
+    nearest = min(owners, key=lambda n: (distances[n], n)) if owners else None
+    hit: bool | None
+    if stopped is None:
+        hit = False if nearest is not None else None
+    else:
+        node = stopped[0]
+        close = any(truth.distance_to(node, o) <= HIT_RADIUS_M for o in truth.matching(labels))
+        hit = node in truth.owners(labels) or close
+    return NearScore(
+        start=start,
+        stopped_at=None if stopped is None else stopped[0],
+        hit=hit,
+        asked=asked,
+        nodes_total=nodes_total,
+        calls=calls,
+        travel_m=None if stopped is None else stopped[1],
+        nearest_node=nearest,
+        nearest_m=None if nearest is None else distances[nearest],
+    )
+
+
+@dataclass
+class PathScore:
+    """Verdicts along routes: (route, verdict, the true verdict) each."""
+
+    routes: list[dict[str, Any]]
+
+    @property
+    def correct(self) -> int:
+        return sum(1 for r in self.routes if r["verdict"] == r["truth"])
+
+    @property
+    def accuracy(self) -> float | None:
+        return _ratio(self.correct, len(self.routes))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"routes": self.routes, "correct": self.correct, "accuracy": _round(self.accuracy)}
+
+
+def score_path(verdicts: list[dict[str, Any]], truth: Truth, labels: Sequence[str]) -> PathScore:
+    """``verdicts``: ``ask.queries.route_verdicts`` output; each route's truth: found when a node on it
+    owns such an object."""
+    owners = truth.owners(labels)
+    rows = []
+    for v in verdicts:
+        on_route = sorted(set(v["nodes"]) & owners)
+        rows.append(
+            {
+                "route": v["route"],
+                "nodes": v["nodes"],
+                "verdict": v["verdict"],
+                "truth": "found" if on_route else "not found",
+                "found_at": v["found_at"],
+                "owners_on_route": on_route,
+            }
+        )
+    return PathScore(rows)
+
+
+@dataclass
+class CountScore:
+    """A building-wide count (a query-all aggregate) against the objects the datagraph covers."""
+
+    counted: int
+    true_count: int  # objects of the labels owned by a node
+    in_scene: int  # every object of the labels, also where no node stands
+    at_least: bool  # some node answered unknown: the count is a lower bound
+    matched: int  # true objects matched by a merged detection
+    duplicates: int  # merged detections matched to an object already matched
+    unmatched: int  # merged detections near no object of their label
+    position_error_m: float | None  # mean horizontal distance of the first match of each object
+    calls: int | None = None
+    cached: int | None = None
+
+    @property
+    def count_error(self) -> int:
+        return abs(self.counted - self.true_count)
+
+    @property
+    def relative_error(self) -> float | None:
+        return _ratio(self.count_error, self.true_count)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "counted": self.counted,
+            "true_count": self.true_count,
+            "in_scene": self.in_scene,
+            "at_least": self.at_least,
+            "count_error": self.count_error,
+            "relative_error": _round(self.relative_error),
+            "matched": self.matched,
+            "duplicates": self.duplicates,
+            "duplicates_per_object": _round(_ratio(self.duplicates, self.matched)),
+            "unmatched": self.unmatched,
+            "position_error_m": _round(self.position_error_m, 3),
+            "calls": self.calls,
+            "cached": self.cached,
+        }
+
+
+def score_count(aggregate: dict[str, Any], truth: Truth, labels: Sequence[str]) -> CountScore:
+    """Score a query-all aggregate (``{"count", "objects": [{"label", "position", ...}], "unknown_nodes",
+    ...}``, positions in the odometry frame). Detections are matched to true objects nearest first
+    (horizontal distance within ``MATCH_RADIUS_M``); a second detection of a matched object is a
+    duplicate. The detection's label is not trusted to be a scene label (a model names things its own
+    way): every detection the aggregate returns for the question is matched against the question's
+    objects."""
+    objs = truth.matching(labels)
+    owned = [o for o in objs if truth.owner[o.index] is not None]
+    dets = [d for d in aggregate.get("objects") or [] if isinstance(d, dict) and d.get("position") is not None]
+    pos = np.array([truth.to_truth_frame(np.asarray(d["position"], dtype=float)[:3]) for d in dets]).reshape(-1, 3)
+    centres = np.array([o.center for o in objs], dtype=float).reshape(-1, 3)
+    pairs = []
+    for i in range(len(pos)):
+        for j in range(len(centres)):
+            d = float(np.hypot(*(pos[i, :2] - centres[j, :2])))
+            if d <= MATCH_RADIUS_M:
+                pairs.append((d, i, j))
+    pairs.sort()
+    first: dict[int, float] = {}
+    det_used: set[int] = set()
+    for d, i, j in pairs:  # one object per detection, nearest first; the first detection of an object is its match
+        if i in det_used or j in first:
+            continue
+        det_used.add(i)
+        first[j] = d
+    duplicates = 0
+    for _, i, j in pairs:  # a detection left over that lies on an object already matched is a duplicate
+        if i not in det_used and j in first:
+            det_used.add(i)
+            duplicates += 1
+    unmatched = len(pos) - len(det_used)
+    count = aggregate.get("count")
+    counted = int(count) if isinstance(count, (int, float)) and not isinstance(count, bool) else len(dets)
+    return CountScore(
+        counted=counted,
+        true_count=len(owned),
+        in_scene=len(objs),
+        at_least=bool(aggregate.get("unknown_nodes")),
+        matched=len(first),
+        duplicates=duplicates,
+        unmatched=unmatched,
+        position_error_m=float(np.mean(list(first.values()))) if first else None,
+        calls=aggregate.get("calls"),
+        cached=aggregate.get("cached"),
+    )
