@@ -3,7 +3,8 @@
 ``simulate_log("out.mcap", rooms=8, seed=7)`` writes a ROS 2 MCAP with ``sensor_msgs/msg/PointCloud2``
 scans on ``/velodyne_points`` (the Velodyne driver's layout), and beside it ``<stem>_gt.tum`` (the
 ground-truth sensor pose at every scan's header stamp, in the first scan's sensor frame) and
-``<stem>_scene.json`` (every labelled object and room, in that frame and in the world frame).
+``<stem>_scene.json`` (every labelled object and room, in that frame and in the world frame, and the
+log's sha256, so that ``datagraph eval`` refuses the scene for a store built from another log).
 ``datagraph simulate`` is its command line.
 
 The pieces: ``sim/building.py`` (the scene), ``sim/drive.py`` (route, drive, sensor motion),
@@ -23,6 +24,7 @@ from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from datagraph_cli.errors import InputError
+from datagraph_cli.io.logs import log_fingerprint
 from datagraph_cli.io.trajectory import write_tum
 from datagraph_cli.sim.building import CEILING_Z, CORRIDOR_HALF, END_MARGIN, ROOM_W, build_scene
 from datagraph_cli.sim.drive import SensorMotion, drive_path, plan_route, pose_matrix
@@ -194,6 +196,8 @@ def simulate_log(
         "corridor": {"world_min": corridor_lo, "world_max": corridor_hi} | local_bounds(corridor_lo, corridor_hi),
         "rooms": rooms_out,
         "objects": objects,
+        "log_sha256": log_fingerprint(out),  # eval refuses this scene for a store built from another log
+        "gt": gt_path.name,
         "summary": {
             "log": out.name,
             "scans": n_scans,
