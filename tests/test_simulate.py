@@ -106,7 +106,7 @@ def test_cli_writes_the_log_the_library_writes(tmp_path):
     for name in ("x.mcap", "x_gt.tum", "x_scene.json"):
         assert (out.parent / name).read_bytes() == (ref.log_path.parent / name).read_bytes(), name
     params = json.loads((out.parent / "x_scene.json").read_text())["parameters"]
-    assert params == {**lib, "sensor_height": 0.6, "max_scans": 5}
+    assert params == {**lib, "sensor_height": 0.6, "max_scans": 5, "layout": "offices"}
 
 
 @pytest.mark.parametrize(

@@ -307,6 +307,14 @@ def simulate(
     max_range: Annotated[float, typer.Option(help="lidar range (m): farther surfaces give no return")] = 100.0,
     speed: Annotated[float, typer.Option(help="the robot's top speed (m/s)")] = 1.0,
     max_scans: Annotated[int | None, typer.Option(help="stop after this many scans (default: the whole route)")] = None,
+    layout: Annotated[
+        str,
+        typer.Option(
+            "--layout",
+            help="offices (every room an office: the sample log) or mixed (wards, storage, halls, junctions: "
+            "the eval testbed)",
+        ),
+    ] = "offices",
     force: Annotated[bool, typer.Option("--force", help="replace existing output files")] = False,
 ) -> None:
     """Write a simulated building scan (ROS 2 MCAP, 16-beam lidar) for demos and benchmarks.
@@ -326,6 +334,7 @@ def simulate(
         speed=speed,
         max_scans=max_scans,
         force=force,
+        layout=layout,
     )
     emit_json({k: (str(v) if isinstance(v, Path) else v) for k, v in vars(res).items()})
 

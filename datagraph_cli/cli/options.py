@@ -76,6 +76,7 @@ FLAGS = {
     "rate_hz": "--rate",
     "speed": "--speed",
     "max_scans": "--max-scans",
+    "layout": "--layout",
 }
 """Library parameter -> the option that sets it."""
 

@@ -7,8 +7,9 @@ A question set is a list of questions (or ``{"questions": [...]}``), each::
       kind: near                   # near | path | count | node
       start: 0                     # near: the start node (default: the lowest id)
       route: [0, 1, 3]             # path: the route itself, or
-      from: 0                      #       from/to: the K shortest routes (routes: K, default 1)
-      to: 7
+      from: 0                      #       from/to: the K shortest routes (K = routes, default 1);
+      to: 7                        #       neither: from the lowest id to up to 8 dead ends
+      routes: 1
       topic: person lying          # optional: questions of one topic are summed up together
       id: person-1                 # optional: a name for the row (default: topic-number)
 

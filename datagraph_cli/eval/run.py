@@ -232,9 +232,20 @@ def _components(store: Store) -> list[int]:
     return sorted(min(c) for c in nx.connected_components(store.graph))
 
 
-def _farthest(store: Store, start: int) -> int:
+DEFAULT_ROUTES = 8
+"""Routes a path question without one asks along: from the first node to this many dead ends."""
+
+
+def _default_targets(store: Store, start: int) -> list[int]:
+    """The dead ends (nodes of one edge) reachable from ``start``, at most ``DEFAULT_ROUTES`` spread
+    over them in id order; a graph without dead ends: the node farthest from ``start``."""
     plan = plan_near(store.graph, start, order="metric")
-    return max(plan.visits, key=lambda v: (v.distance_m, -v.node)).node
+    reach = {v.node for v in plan.visits} - {start}
+    ends = sorted(n for n in reach if store.graph.degree(n) == 1)
+    if not ends:
+        return [max(plan.visits, key=lambda v: (v.distance_m, -v.node)).node] if reach else []
+    step = max(1, -(-len(ends) // DEFAULT_ROUTES))
+    return ends[::step][:DEFAULT_ROUTES]
 
 
 def _count_with_query_all(
@@ -317,15 +328,21 @@ def evaluate(
         fp = sorted(n for n, f in answers.items() if f is True and truth.node_truth(n, q.labels) is False)
         missed = sorted(n for n, f in answers.items() if f is not True and truth.node_truth(n, q.labels) is True)
         if q.kind == "path":
+            verdicts: list[dict[str, Any]] = []
             if q.route is not None:
-                run, pplan = query_path(store, q.wording, asking, path=q.route)
+                asks: list[dict[str, Any]] = [{"path": q.route}]
+            elif q.source is not None and q.target is not None:
+                asks = [{"source": q.source, "target": q.target, "routes": q.routes}]
             else:
                 source = q.source if q.source is not None else _first_node(store)
-                target = q.target if q.target is not None else _farthest(store, source)
-                run, pplan = query_path(store, q.wording, asking, source=source, target=target, routes=q.routes)
-            results = _drain(run)
-            cost.add_run(run, results)
-            path = score_path(route_verdicts(pplan, results), truth, q.labels)
+                asks = [{"source": source, "target": t} for t in _default_targets(store, source)]
+            for how in asks:
+                run, pplan = query_path(store, q.wording, asking, **how)
+                results = _drain(run)
+                cost.add_run(run, results)
+                for v in route_verdicts(pplan, results):
+                    verdicts.append(v | {"route": len(verdicts)})
+            path = score_path(verdicts, truth, q.labels)
         count = note = None
         if q.kind == "count":
             count, note = _count_with_query_all(store, q, asking, truth, cost)

@@ -12,8 +12,8 @@ rooms and the corridor as boxes, every labelled object with its box) and a groun
    the scene is not this log's (or the odometry failed): refused. Node positions are taken into the
    ground-truth frame with that transform.
 3. **Spaces.** Each node stands in one space: the room whose box holds its position, else the
-   corridor, else the nearest box (a node in a doorway). Each object's space is the scene's ``room``
-   (null: the corridor).
+   corridor, else the nearest box (a node in a doorway). Each object's space is its ``room``'s (null:
+   the corridor). A room's space is its ``space`` when it has one (a hall's two halves share one).
 4. **Ownership.** An object is owned by the nearest node (horizontally) standing in its space, the
    rule the builtin analyst counts by: one object, one node. An object in a space no node stands in
    (a room seen only through its door) is owned by none: a node that reports it is neither right nor
@@ -55,6 +55,7 @@ class _Room(_Box):
     index: int
     name: str = ""
     kind: str = "office"
+    space: int | None = None  # the open space it is part of (a hall's halves share one); None: its own
 
 
 class _Object(BaseModel):
@@ -173,17 +174,25 @@ def _log_sha256(store: Store) -> str | None:
 
 
 def _space_of(xy: np.ndarray, scene: SceneFile) -> int | None:
-    """The room whose box holds the point, else the corridor, else the nearest box."""
+    """The space of the room whose box holds the point, else the corridor (None), else the nearest box's."""
     boxes: list[tuple[int | None, _Box]] = [(r.index, r) for r in scene.rooms] + [(None, scene.corridor)]
     best, best_d = None, float("inf")
     for key, b in boxes:
         gap = np.maximum(np.maximum(np.asarray(b.min[:2]) - xy, xy - np.asarray(b.max[:2])), 0.0)
         d = float(np.hypot(*gap))
         if d == 0.0 and key is not None:
-            return key
+            return _space(scene, key)
         if d < best_d - 1e-9 or (d == best_d and key is None):
             best, best_d = key, d
-    return best
+    return _space(scene, best)
+
+
+def _space(scene: SceneFile, room: int | None) -> int | None:
+    """A room's open space: its ``space`` (a hall's two halves are one), else its own index."""
+    if room is None:
+        return None
+    rec = next((r for r in scene.rooms if r.index == room), None)
+    return room if rec is None or rec.space is None else rec.space
 
 
 def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str | Path | None = None) -> Truth:
@@ -256,7 +265,8 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
     ]
     owner: dict[int, int | None] = {}
     for o in objects:
-        here = [n for n, s in node_space.items() if s == o.room]
+        space = _space(scene, o.room)
+        here = [n for n, s in node_space.items() if s == space]
         c = np.asarray(o.center[:2])
         owner[o.index] = min(here, key=lambda n: (float(np.hypot(*(node_xyz[n][:2] - c))), n)) if here else None
     seg = store.meta.get("segmentation")

@@ -65,13 +65,16 @@ def simulate_log(
     progress: Callable[[int, int], None] | None = None,
     *,
     force: bool = False,
+    layout: str = "offices",
 ) -> SimulationResult:
     """Simulate a drive through a ``rooms``-room building; write the MCAP, ``<stem>_gt.tum`` and
     ``<stem>_scene.json``. ``progress(scans_done, scans_total)`` is called after every scan.
 
     ``laps``: times round the route (revisits); ``rate_hz``: lidar revolutions per second;
     ``columns``: firings per revolution; ``speed``: top speed (m/s); ``max_scans``: stop after this
-    many scans (default: the whole route); ``force``: replace files that already exist (without it
+    many scans (default: the whole route); ``layout``: ``offices`` (every room an office, the sample
+    log's building) or ``mixed`` (the eval testbed: wards, storage, halls, junctions, objects in
+    doorways and where places meet; see ``sim.building``); ``force``: replace files that already exist (without it
     an existing log, ground truth or scene file is refused and left untouched, as a build refuses an
     existing store). InputError for a value out of range.
     """
@@ -100,7 +103,7 @@ def simulate_log(
                 f"{path} already exists; pass `force` to replace it or choose another file name", param="force"
             )
     rng = np.random.default_rng(seed)
-    scene, plan = build_scene(rooms, np.random.default_rng([seed, 1]))  # refuses too few rooms
+    scene, plan = build_scene(rooms, np.random.default_rng([seed, 1]), layout)  # refuses too few rooms, bad layouts
     out.parent.mkdir(parents=True, exist_ok=True)
     w_max = 0.6
     drive = drive_path(plan_route(plan, laps), v_max=speed, w_max=w_max)
@@ -181,6 +184,7 @@ def simulate_log(
             "speed": speed,
             "sensor_height": sensor_height,
             "max_scans": max_scans,
+            "layout": layout,
         },
         "frames": {
             "note": "'center'/'min'/'max' are in the first scan's sensor frame (= KISS-ICP's odometry frame); "
