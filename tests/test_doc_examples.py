@@ -9,9 +9,10 @@ Where examples come from:
 * the ``Example: [bold]...[/bold]`` of every command's help, as typer shows it.
 
 Each runs with bash in a fresh folder holding what the docs assume the reader has: the sample log at
-``sample_logs/building.mcap`` (a copy: one example regenerates it in place) and, unless the example
-builds it, ``building.datagraph``, a copy of the session's sample store. Paths under /tmp/ are put in
-that folder; an ``--lmm-url`` is the URL of the fake chat-completions server (tests/fake_lmm.py).
+``sample_logs/building.mcap`` with its scene and ground truth (copies: one example regenerates them in
+place) and, unless the example builds it, ``building.datagraph``, a copy of the session's sample store.
+Paths under /tmp/ are put in that folder; an ``--lmm-url`` is the URL of the fake chat-completions
+server (tests/fake_lmm.py).
 """
 
 from __future__ import annotations
@@ -179,7 +180,8 @@ def test_example_runs(snippet, sample_store, cli_bin, lmm_server, tmp_path):
         pytest.skip("; ".join(f"{c}: {SKIPPED[c]}" for c in snippet.commands))
     work = tmp_path / "work"
     (work / "sample_logs").mkdir(parents=True)
-    shutil.copy(SAMPLE_LOG, work / "sample_logs" / SAMPLE_LOG.name)
+    for name in (SAMPLE_LOG.name, "building_scene.json", "building_gt.tum"):  # the log and its ground truth
+        shutil.copy(SAMPLE_LOG.with_name(name), work / "sample_logs" / name)
     if not any(re.search(r"\bdatagraph build\b", c) for c in commands):
         shutil.copytree(sample_store, work / "building.datagraph", ignore=shutil.ignore_patterns("cache.sqlite*"))
     env = {k: v for k, v in os.environ.items() if not k.startswith(("DATAGRAPH_", "OPENAI_"))}
