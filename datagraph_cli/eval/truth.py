@@ -220,8 +220,13 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
     log_checked = bool(scene.log_sha256 and store_sha)
 
     if gt_path is None:
+        # beside the scene under the simulator's naming, else the name the scene recorded (files renamed
+        # together keep the first; a scene renamed alone, the second)
         stem = scene_path.name.removesuffix("_scene.json") if scene_path.name.endswith("_scene.json") else None
-        gt_path = scene_path.with_name(scene.gt or f"{stem or scene_path.stem}_gt.tum")
+        candidates = [scene_path.with_name(f"{stem or scene_path.stem}_gt.tum")]
+        if scene.gt:
+            candidates.append(scene_path.with_name(Path(scene.gt).name))
+        gt_path = next((c for c in candidates if c.is_file()), candidates[0])
     gt_path = Path(gt_path)
     if not gt_path.is_file():
         raise InputError(
