@@ -76,7 +76,9 @@ def test_always_yes_scores_its_known_precision_and_the_oracle_scores_one():
     assert (oracle.precision, oracle.recall, oracle.f1) == (1.0, 1.0, 1.0)
     assert oracle.excused == 1 and oracle.unknown_rate == pytest.approx(1 / 3)
     missed = score_nodes([(0, False), (1, False), (2, None)], t, ["barrel"])
-    assert missed.recall == 0.0 and missed.precision is None and missed.f1 is None
+    assert missed.recall == 0.0 and missed.precision is None and missed.f1 == 0.0
+    nothing = score_nodes([(0, False), (1, False), (2, False)], t, ["unicorn"])
+    assert nothing.f1 is None and nothing.tn == 3  # nothing to find, nothing said: no score
 
 
 def test_near_hit_nearest_owner_and_false_alarm():
@@ -239,6 +241,25 @@ def test_the_ground_truth_scores_one_and_always_yes_its_known_precision(sample_s
     # the route 0, 1, 3 owns no crate: "found" is wrong
     assert rows["crate-1"]["path"]["routes"][0]["truth"] == "not found" and rows["crate-1"]["path"]["accuracy"] == 0.0
     assert {s["id"] for s in yes["shortfalls"]} >= {"person_lying-1", "gas_cylinder-1"}
+
+
+def test_counts_from_query_all_on_the_sample(sample_store):
+    import datagraph_cli
+
+    if "query_all" not in datagraph_cli.__all__:
+        pytest.skip("query-all (issue 18) is not in this datagraph yet: counts are scored once it is")
+    store = load_store(sample_store)
+    qs = parse_questions(
+        [
+            {"wording": "how many gas cylinders are there?", "labels": ["gas_cylinder"], "kind": "count"},
+            {"wording": "how many people are lying on the floor?", "labels": ["person_lying"], "kind": "count"},
+        ]
+    )
+    rows = evaluate(store, Asking(datagraph_cli.make_backend("builtin")), qs, scene=SAMPLE_SCENE).to_dict()["questions"]
+    cylinders, person = rows[0]["count"], rows[1]["count"]
+    assert (cylinders["counted"], cylinders["true_count"], cylinders["duplicates"]) == (3, 3, 0)
+    assert cylinders["matched"] == 3 and cylinders["position_error_m"] < 0.5
+    assert (person["counted"], person["true_count"], person["duplicates"], person["matched"]) == (1, 1, 0, 1)
 
 
 def _run(*args, **kw):

@@ -82,6 +82,7 @@ class QuestionResult:
     missed_nodes: list[int] = field(default_factory=list)
     unknown_example: str | None = None
     false_positive_example: str | None = None  # the first yes at a node that owns none, as answered
+    missed_example: str | None = None  # the answer of the first owner that did not say yes
 
     def to_dict(self) -> dict[str, Any]:
         q = self.question
@@ -136,7 +137,8 @@ class EvalReport:
             f1, precision = r.node.f1, r.node.precision
             if (f1 is not None and f1 < target) or (precision is not None and precision < target):
                 if r.missed_nodes:
-                    why.append(f"missed at node(s) {_ids(r.missed_nodes)} that own one")
+                    said = f" (node {r.missed_nodes[0]}: {r.missed_example!r})" if r.missed_example else ""
+                    why.append(f"missed at node(s) {_ids(r.missed_nodes)} that own one{said}")
                 if r.false_positive_nodes:
                     said = f", e.g. {r.false_positive_example!r}" if r.false_positive_example else ""
                     why.append(f"said yes at node(s) {_ids(r.false_positive_nodes)} that own none{said}")
@@ -348,7 +350,8 @@ def evaluate(
             count, note = _count_with_query_all(store, q, asking, truth, cost)
         cost.seconds = time.perf_counter() - t0
         fp_text = texts[fp[0]][:UNKNOWN_TEXT] if fp else None
-        row = QuestionResult(q, node, near, path, count, note, cost, fp, missed, first_unknown, fp_text)
+        missed_text = texts[missed[0]][:UNKNOWN_TEXT] if missed else None
+        row = QuestionResult(q, node, near, path, count, note, cost, fp, missed, first_unknown, fp_text, missed_text)
         for f in ("calls", "cache_hits", "estimated_tokens"):
             setattr(total, f, getattr(total, f) + getattr(cost, f))
         out.append(row)

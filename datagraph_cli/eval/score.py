@@ -55,10 +55,9 @@ class NodeScore:
 
     @property
     def f1(self) -> float | None:
-        p, r = self.precision, self.recall
-        if p is None or r is None:
-            return None
-        return 2 * p * r / (p + r) if p + r else 0.0
+        """2 TP / (2 TP + FP + FN): 0 when something was to be found or was said and none of it
+        matched; None only when nothing was to be found and nothing was said."""
+        return _ratio(2 * self.tp, 2 * self.tp + self.fp + self.fn)
 
     @property
     def unknown_rate(self) -> float | None:
