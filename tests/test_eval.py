@@ -312,6 +312,7 @@ def test_bad_inputs_exit_2_with_one_line(sample_store, other_scene, tmp_path):
         (["--scene", other_scene], "belongs to another log"),
         (["--scene", SAMPLE_SCENE, "--questions", bad_label], "'unicorn', which the scene does not have"),
         (["--scene", SAMPLE_SCENE, "--questions", tmp_path / "missing.yaml"], "no question set"),
+        (["--json", "--markdown"], "--json and --markdown do not combine"),
     ]
     for args, message in cases:
         proc = _run(sample_store, *args)
