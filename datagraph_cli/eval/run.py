@@ -4,11 +4,12 @@ For each question, in the set's order:
 
 1. ``near``: the stop-on-found query from its start (first, so that its calls are those a cold run
    makes; the answers it gets are cached and reused below);
-2. every node is asked (query-near from the lowest id of each connected component, no early stop):
-   found, node by node, against ownership;
-3. ``path``: the route (or the K shortest routes ``from`` -> ``to``; by default from the lowest id to
-   the node farthest from it) and the verdict per route;
-4. ``count``: the building-wide count with query-all, scored against the objects the datagraph covers.
+2. every node is asked: ``count`` questions through query-all (its answers are also the node-level
+   ones, and its aggregate is the count, scored against the objects the datagraph covers), the others
+   by query-near from the lowest id of each connected component, no early stop; found is scored node
+   by node against ownership;
+3. ``path``: the route, or the K shortest routes ``from`` -> ``to``, or (neither given) the routes
+   from the lowest id to up to ``DEFAULT_ROUTES`` dead ends; the verdict per route.
 
 Everything is asked through the library's queries with the caller's ``Asking`` (backend, cache,
 concurrency), so eval measures exactly what ``query-near`` / ``query-path`` / ``query-all`` answer.
@@ -23,8 +24,9 @@ from typing import Any
 
 import networkx as nx
 
-from datagraph_cli.ask.engine import QueryResult, QueryRun
+from datagraph_cli.ask.engine import QueryResult, QueryRun, QueryStats
 from datagraph_cli.ask.queries import Asking, query_near, query_path, route_verdicts
+from datagraph_cli.errors import InputError
 from datagraph_cli.eval.questions import Question, check_against, default_questions
 from datagraph_cli.eval.score import (
     CountScore,
@@ -50,9 +52,10 @@ class Cost:
     estimated_tokens: int = 0
     seconds: float = 0.0
 
-    def add_run(self, run: QueryRun, results: list[QueryResult]) -> None:
-        self.calls += run.stats.calls
-        self.cache_hits += run.stats.cache_hits
+    def add(self, stats: QueryStats, results: list[QueryResult]) -> None:
+        """A run's calls and cache hits, and the estimated tokens of the answers it did not have cached."""
+        self.calls += stats.calls
+        self.cache_hits += stats.cache_hits
         for r in results:
             tokens = r.details.get("estimated_input_tokens") if not r.cached else None
             if isinstance(tokens, (int, float)) and not isinstance(tokens, bool):
@@ -250,20 +253,86 @@ def _default_targets(store: Store, start: int) -> list[int]:
     return ends[::step][:DEFAULT_ROUTES]
 
 
-def _count_with_query_all(
-    store: Store, q: Question, asking: Asking, truth: Truth, cost: Cost
-) -> tuple[CountScore | None, str | None]:
-    """The count score from query-all, or why there is none (a datagraph without query-all)."""
+def _query_all() -> Callable[..., Any] | None:
+    """The library's query_all (issue 18), or None in a datagraph without it."""
     import datagraph_cli
 
-    query_all = getattr(datagraph_cli, "query_all", None) if "query_all" in datagraph_cli.__all__ else None
-    if query_all is None:
-        return None, "query-all is not in this datagraph: no building-wide count"
+    return getattr(datagraph_cli, "query_all", None) if "query_all" in datagraph_cli.__all__ else None
+
+
+def _ask_near(store: Store, q: Question, asking: Asking, truth: Truth, cost: Cost) -> NearScore:
+    """The stop-on-found run from the question's start, scored."""
+    start = q.start if q.start is not None else _first_node(store)
+    run, plan = query_near(store, q.wording, asking, node=start, stop_on_found=True)
+    results = _drain(run)
+    cost.add(run.stats, results)
+    yes = results[-1] if results and results[-1].found is True else None
+    return score_near(
+        start,
+        None if yes is None else (yes.node, yes.distance_m),
+        {v.node: v.distance_m for v in plan.visits},
+        asked=len(results),
+        nodes_total=len(store.nodes),
+        calls=run.stats.calls,
+        truth=truth,
+        labels=q.labels,
+    )
+
+
+def _ask_every_node(store: Store, q: Question, asking: Asking, cost: Cost) -> list[QueryResult]:
+    """Every node's answer: query-near from the lowest id of each component, no early stop."""
+    out = []
+    for root in _components(store):
+        run, _ = query_near(store, q.wording, asking, node=root)
+        results = _drain(run)
+        cost.add(run.stats, results)
+        out += results
+    return out
+
+
+def _ask_count(
+    store: Store, q: Question, asking: Asking, truth: Truth, cost: Cost, query_all: Callable[..., Any]
+) -> tuple[list[QueryResult], CountScore]:
+    """query-all over every node: its answers (the node-level ones too) and the count, scored."""
     result = query_all(store, q.wording, asking, aggregate="count")
-    agg = result.aggregate.to_dict()
-    cost.calls += int(agg.get("calls") or 0)
-    cost.cache_hits += int(agg.get("cached") or 0)
-    return score_count(agg, truth, q.labels), None
+    cost.add(result.stats, result.answers)
+    return result.answers, score_count(result.aggregate.to_dict(), truth, q.labels)
+
+
+def _ask_path(store: Store, q: Question, asking: Asking, truth: Truth, cost: Cost) -> PathScore:
+    """The question's route, or its K routes from -> to, or routes to the dead ends; verdicts scored."""
+    if q.route is not None:
+        asks: list[dict[str, Any]] = [{"path": q.route}]
+    elif q.source is not None and q.target is not None:
+        asks = [{"source": q.source, "target": q.target, "routes": q.routes}]
+    else:
+        source = q.source if q.source is not None else _first_node(store)
+        asks = [{"source": source, "target": t} for t in _default_targets(store, source)]
+    verdicts: list[dict[str, Any]] = []
+    for how in asks:
+        run, plan = query_path(store, q.wording, asking, **how)
+        results = _drain(run)
+        cost.add(run.stats, results)
+        verdicts += [v | {"route": len(verdicts) + k} for k, v in enumerate(route_verdicts(plan, results))]
+    return score_path(verdicts, truth, q.labels)
+
+
+def _score_answers(results: list[QueryResult], truth: Truth, q: Question) -> dict[str, Any]:
+    """The node-level score of every node's answer, the nodes where it went wrong, and an example
+    answer of each kind of mistake (the backend's own words)."""
+    answers = {r.node: r.found for r in results}
+    texts = {r.node: (r.error or r.answer)[:UNKNOWN_TEXT] for r in results}
+    fp = sorted(n for n, f in answers.items() if f is True and truth.node_truth(n, q.labels) is False)
+    missed = sorted(n for n, f in answers.items() if f is not True and truth.node_truth(n, q.labels) is True)
+    unknown = sorted(n for n, f in answers.items() if f is None)
+    return {
+        "node": score_nodes(sorted(answers.items()), truth, q.labels),
+        "false_positive_nodes": fp,
+        "missed_nodes": missed,
+        "unknown_example": texts[unknown[0]] if unknown else None,
+        "false_positive_example": texts[fp[0]] if fp else None,
+        "missed_example": texts[missed[0]] if missed else None,
+    }
 
 
 def evaluate(
@@ -284,79 +353,35 @@ def evaluate(
     truth = truth if truth is not None else load_truth(store, scene, gt)
     qs = questions if questions is not None else default_questions(truth.labels)
     if not qs:
-        from datagraph_cli.errors import InputError
-
         raise InputError(
             "the scene has none of the labels the default question set asks about: give `questions`",
             param="questions",
         )
     check_against(qs, truth.labels, store.nodes)
+    query_all = _query_all()
     total = Cost()
     out = []
     started = time.perf_counter()
     for q in qs:
         t0 = time.perf_counter()
         cost = Cost()
-        near = path = None
-        if q.kind == "near":
-            start = q.start if q.start is not None else _first_node(store)
-            run, plan = query_near(store, q.wording, asking, node=start, stop_on_found=True)
-            results = _drain(run)
-            cost.add_run(run, results)
-            yes = results[-1] if results and results[-1].found is True else None
-            near = score_near(
-                start,
-                None if yes is None else (yes.node, yes.distance_m),
-                {v.node: v.distance_m for v in plan.visits},
-                asked=len(results),
-                nodes_total=len(store.nodes),
-                calls=run.stats.calls,
-                truth=truth,
-                labels=q.labels,
-            )
-        answers: dict[int, bool | None] = {}
-        texts: dict[int, str] = {}
-        first_unknown = None
-        for root in _components(store):
-            run, _ = query_near(store, q.wording, asking, node=root)
-            results = _drain(run)
-            cost.add_run(run, results)
-            for r in results:
-                answers[r.node] = r.found
-                texts[r.node] = r.error or r.answer
-                if r.found is None and first_unknown is None:
-                    first_unknown = texts[r.node][:UNKNOWN_TEXT]
-        node = score_nodes(sorted(answers.items()), truth, q.labels)
-        fp = sorted(n for n, f in answers.items() if f is True and truth.node_truth(n, q.labels) is False)
-        missed = sorted(n for n, f in answers.items() if f is not True and truth.node_truth(n, q.labels) is True)
-        if q.kind == "path":
-            verdicts: list[dict[str, Any]] = []
-            if q.route is not None:
-                asks: list[dict[str, Any]] = [{"path": q.route}]
-            elif q.source is not None and q.target is not None:
-                asks = [{"source": q.source, "target": q.target, "routes": q.routes}]
-            else:
-                source = q.source if q.source is not None else _first_node(store)
-                asks = [{"source": source, "target": t} for t in _default_targets(store, source)]
-            for how in asks:
-                run, pplan = query_path(store, q.wording, asking, **how)
-                results = _drain(run)
-                cost.add_run(run, results)
-                for v in route_verdicts(pplan, results):
-                    verdicts.append(v | {"route": len(verdicts)})
-            path = score_path(verdicts, truth, q.labels)
-        count = note = None
-        if q.kind == "count":
-            count, note = _count_with_query_all(store, q, asking, truth, cost)
+        near = _ask_near(store, q, asking, truth, cost) if q.kind == "near" else None
+        count, note = None, None
+        if q.kind == "count" and query_all is not None:
+            results, count = _ask_count(store, q, asking, truth, cost, query_all)
+        else:
+            results = _ask_every_node(store, q, asking, cost)
+            if q.kind == "count":
+                note = "query-all is not in this datagraph: no building-wide count"
+        path = _ask_path(store, q, asking, truth, cost) if q.kind == "path" else None
         cost.seconds = time.perf_counter() - t0
-        fp_text = texts[fp[0]][:UNKNOWN_TEXT] if fp else None
-        missed_text = texts[missed[0]][:UNKNOWN_TEXT] if missed else None
-        row = QuestionResult(q, node, near, path, count, note, cost, fp, missed, first_unknown, fp_text, missed_text)
-        for f in ("calls", "cache_hits", "estimated_tokens"):
-            setattr(total, f, getattr(total, f) + getattr(cost, f))
+        scored = _score_answers(results, truth, q)
+        row = QuestionResult(q, near=near, path=path, count=count, count_note=note, cost=cost, **scored)
+        total.calls += cost.calls
+        total.cache_hits += cost.cache_hits
+        total.estimated_tokens += cost.estimated_tokens
         out.append(row)
         if on_question is not None:
             on_question(row)
     total.seconds = time.perf_counter() - started
-    backend = asking.backend
-    return EvalReport(store, truth, backend.name, backend.model, out, total)
+    return EvalReport(store, truth, asking.backend.name, asking.backend.model, out, total)
