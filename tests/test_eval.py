@@ -288,6 +288,21 @@ def test_cli_json_against_an_always_yes_server_over_http(sample_store_copy, tmp_
     assert doc["cost"]["estimated_tokens"] > 0
 
 
+def test_a_models_words_reach_the_report_as_one_printable_line(sample_store_copy, tmp_path):
+    qs = tmp_path / "q.yaml"
+    qs.write_text("- wording: is there a person lying on the floor?\n  labels: [person_lying]\n")
+    hostile = json.dumps({"answer": "no\x1b[2J one | two\nthree\u202e", "found": False})
+    with FakeLMM(content=hostile) as srv:
+        proc = _run(
+            sample_store_copy, "--scene", SAMPLE_SCENE, "--questions", qs, "--markdown",
+            "--lmm-url", srv.url, "--model", "m", "--payload-workers", "0",
+        )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    (line,) = [x for x in proc.stdout.splitlines() if "missed at node(s) 6" in x]  # node 6 owns the person
+    assert "\x1b" not in proc.stdout and "\u202e" not in proc.stdout
+    assert "no\\x1b[2J one | two three\\u202e" in line
+
+
 def test_markdown_report(sample_store_copy):
     proc = _run(sample_store_copy, "--scene", SAMPLE_SCENE, "--markdown")
     assert proc.returncode == 0, proc.stderr

@@ -321,7 +321,7 @@ def _score_answers(results: list[QueryResult], truth: Truth, q: Question) -> dic
     """The node-level score of every node's answer, the nodes where it went wrong, and an example
     answer of each kind of mistake (the backend's own words)."""
     answers = {r.node: r.found for r in results}
-    texts = {r.node: (r.error or r.answer)[:UNKNOWN_TEXT] for r in results}
+    texts = {r.node: " ".join((r.error or r.answer).split())[:UNKNOWN_TEXT] for r in results}  # one line each
     fp = sorted(n for n, f in answers.items() if f is True and truth.node_truth(n, q.labels) is False)
     missed = sorted(n for n, f in answers.items() if f is not True and truth.node_truth(n, q.labels) is True)
     unknown = sorted(n for n, f in answers.items() if f is None)
