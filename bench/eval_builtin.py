@@ -9,7 +9,8 @@ process, and evaluated in a fresh process with the default question set (an empt
 every answer is the analyst's). Prints, per building, the figures of the issue's targets beside them
 and every topic's scores, then the questions that fell short and why; the whole eval report is kept
 as bench/.cache/eval_<rooms>.json. Exits 1 when a target is missed. The same table, filled in with
-``--lmm-url/--model`` on the eval line, is the comparison a user makes with their own model.
+``--lmm-url URL --model M`` (passed to the eval line), is the comparison a user makes with their own
+model.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def _f(v: float | None, nd: int = 2) -> str:
     return "-" if v is None else f"{v:.{nd}f}"
 
 
-def bench_one(rooms: int, seed: int) -> tuple[bool, dict]:
+def bench_one(rooms: int, seed: int, backend: list[str]) -> tuple[bool, dict]:
     t0 = time.perf_counter()
     log = cached_log("eval", rooms=rooms, seed=seed, layout="mixed")
     sim_s = time.perf_counter() - t0
@@ -42,7 +43,7 @@ def bench_one(rooms: int, seed: int) -> tuple[bool, dict]:
         store = Path(tmp) / "eval.datagraph"
         built = run_measured([DATAGRAPH, "build", str(log), "-o", str(store), "-q", "--json"])
         summary = json.loads(built["stdout"].strip().splitlines()[-1])
-        ev = run_measured([DATAGRAPH, "eval", str(store), "--json"])
+        ev = run_measured([DATAGRAPH, "eval", str(store), "--json", *backend])
     report = json.loads(ev["stdout"].strip().splitlines()[-1])
     (CACHE / f"eval_{rooms}.json").write_text(json.dumps(report, indent=1) + "\n")
 
@@ -102,10 +103,13 @@ def main() -> int:
     ap.add_argument("--rooms", type=int, nargs="+", default=[8, 30, 100])
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="the 8-room building only")
+    ap.add_argument("--lmm-url", help="evaluate a model at this OpenAI-compatible endpoint instead of the analyst")
+    ap.add_argument("--model", help="the model's name at --lmm-url")
     args = ap.parse_args()
+    backend = ["--lmm-url", args.lmm_url, "--model", args.model or ""] if args.lmm_url else []
     sizes = [8] if args.quick else args.rooms
     print(f"eval_builtin: mixed buildings of {', '.join(map(str, sizes))} rooms; {machine()}")
-    results = [bench_one(rooms, args.seed)[0] for rooms in sizes]
+    results = [bench_one(rooms, args.seed, backend)[0] for rooms in sizes]
     return 0 if all(results) else 1
 
 
