@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fake_lmm import FakeLMM
+from fake_lmm import FakeLMM, closed_port
 
 from datagraph_cli import load_store
 from datagraph_cli.ask.queries import Asking
@@ -334,6 +334,14 @@ def test_bad_inputs_exit_2_with_one_line(sample_store, other_scene, tmp_path):
         assert proc.returncode == 2, (args, proc.stderr)
         assert proc.stdout == "" and len(proc.stderr.splitlines()) == 1, proc.stderr
         assert proc.stderr.startswith("error: ") and message in proc.stderr, proc.stderr
+
+
+def test_a_backend_that_fails_is_exit_3_in_one_line(sample_store_copy):
+    url = f"http://127.0.0.1:{closed_port()}/v1"
+    proc = _run(sample_store_copy, "--lmm-url", url, "--model", "m", "--lmm-retries", "0", "--payload-workers", "0")
+    assert proc.returncode == 3 and proc.stdout == "", proc.stderr
+    (line,) = [x for x in proc.stderr.splitlines() if x.startswith("error: ")]
+    assert "Traceback" not in proc.stderr and "127.0.0.1" in line
 
 
 def test_a_ground_truth_that_is_not_this_logs_trajectory_is_refused(sample_store, tmp_path):
