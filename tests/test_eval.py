@@ -25,7 +25,7 @@ from datagraph_cli.eval.questions import Question, check_against, default_questi
 from datagraph_cli.eval.run import evaluate
 from datagraph_cli.eval.score import score_count, score_near, score_nodes
 from datagraph_cli.eval.truth import Truth, TruthObject, load_truth
-from datagraph_cli.io.trajectory import read_tum, write_tum
+from datagraph_cli.io.trajectory import interpolate_poses, read_tum, write_tum
 from datagraph_cli.types import Answer, NodeSnapshot
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -342,6 +342,24 @@ def test_a_backend_that_fails_is_exit_3_in_one_line(sample_store_copy):
     assert proc.returncode == 3 and proc.stdout == "", proc.stderr
     (line,) = [x for x in proc.stderr.splitlines() if x.startswith("error: ")]
     assert "Traceback" not in proc.stderr and "127.0.0.1" in line
+
+
+def test_a_node_is_where_the_ground_truth_was_at_its_own_scan_whatever_the_drift(sample_store, tmp_path):
+    store = load_store(sample_store)
+    stamps, poses = read_tum(SAMPLE_SCENE.with_name("building_gt.tum"))
+    drifted = poses.copy()
+    drifted[:, 1, 3] += 0.05 * drifted[:, 0, 3]  # a truth that bends away from the odometry, 5 cm per metre
+    (tmp_path / "x_scene.json").write_text(SAMPLE_SCENE.read_text())
+    write_tum(tmp_path / "x_gt.tum", stamps, drifted)
+    truth = load_truth(store, tmp_path / "x_scene.json")
+    assert truth.residual_m > 0.1  # no rigid motion takes the odometry onto it
+    est_stamps, est_poses = read_tum(store.root / "trajectory.tum")
+    for node, rec in store.nodes.items():
+        k = int(np.argmin(np.linalg.norm(est_poses[:, :3, 3] - np.asarray(rec.position), axis=1)))
+        expected = interpolate_poses(stamps, drifted, est_stamps[k : k + 1])[0, :3, 3]
+        assert np.allclose(truth.node_xyz[node], expected, atol=1e-3), node  # graph.json keeps 0.1 mm
+        # a point of the node's cloud at the node's own position lands there too
+        assert np.allclose(truth.to_truth_frame(rec.position, node), expected, atol=1e-3)
 
 
 def test_a_ground_truth_that_is_not_this_logs_trajectory_is_refused(sample_store, tmp_path):

@@ -254,9 +254,17 @@ class CountScore:
         }
 
 
+def _first_node(detection: dict[str, Any]) -> int | None:
+    """The first node that saw a merged detection (its position is in that node's cloud)."""
+    nodes = detection.get("nodes")
+    first = nodes[0] if isinstance(nodes, list) and nodes else None
+    return first if isinstance(first, int) and not isinstance(first, bool) else None
+
+
 def score_count(aggregate: dict[str, Any], truth: Truth, labels: Sequence[str]) -> CountScore:
     """Score a query-all aggregate (``{"count", "objects": [{"label", "position", ...}], "unknown_nodes",
-    ...}``, positions in the odometry frame). Detections are matched to true objects nearest first
+    ...}``, positions in the odometry frame, taken into the truth through the local transform of the
+    first node that saw each). Detections are matched to true objects nearest first
     (horizontal distance within ``MATCH_RADIUS_M``); a second detection of a matched object is a
     duplicate. The detection's label is not trusted to be a scene label (a model names things its own
     way): every detection the aggregate returns for the question is matched against the question's
@@ -264,7 +272,9 @@ def score_count(aggregate: dict[str, Any], truth: Truth, labels: Sequence[str]) 
     objs = truth.matching(labels)
     owned = [o for o in objs if truth.owner[o.index] is not None]
     dets = [d for d in aggregate.get("objects") or [] if isinstance(d, dict) and d.get("position") is not None]
-    pos = np.array([truth.to_truth_frame(np.asarray(d["position"], dtype=float)[:3]) for d in dets]).reshape(-1, 3)
+    pos = np.array(
+        [truth.to_truth_frame(np.asarray(d["position"], dtype=float)[:3], _first_node(d)) for d in dets]
+    ).reshape(-1, 3)
     centres = np.array([o.center for o in objs], dtype=float).reshape(-1, 3)
     pairs = []
     for i in range(len(pos)):

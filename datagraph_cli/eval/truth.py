@@ -9,8 +9,12 @@ rooms and the corridor as boxes, every labelled object with its box) and a groun
 2. **Alignment.** The store's trajectory (KISS-ICP, stamped at the end of each sweep) is paired with
    the ground truth interpolated to the same stamps and aligned to it by Umeyama (rotation and
    translation). A residual above ``max(MAX_RESIDUAL_M, MAX_RESIDUAL_FRACTION * path length)`` means
-   the scene is not this log's (or the odometry failed): refused. Node positions are taken into the
-   ground-truth frame with that transform.
+   the scene is not this log's (or the odometry failed): refused.
+   **Where each node is.** A node's pose is that of one of its scans, so its true position is the
+   ground truth at that scan's stamp: drift does not move a node in the truth. Each node also gets
+   its local transform (its ground-truth pose times the inverse of its odometry pose), which takes a
+   point of its cloud (a detection) into the ground-truth frame without the drift accumulated before
+   it; the global Umeyama transform serves a node whose scan is not found in the trajectory.
 3. **Spaces.** Each node stands in one space: the room whose box holds its position, else the
    corridor, else the nearest box (a node in a doorway). Each object's space is its ``room``'s (null:
    the corridor). A room's space is its ``space`` when it has one (a hall's two halves share one).
@@ -98,13 +102,14 @@ class Truth:
     node_xyz: dict[int, np.ndarray]  # ground-truth frame
     node_space: dict[int, int | None]  # room index, None: the corridor
     owner: dict[int, int | None]  # object index -> node id (None: no node stands in its space)
-    rotation: np.ndarray  # odometry -> ground truth: x_gt = R @ x_odom + t
+    rotation: np.ndarray  # odometry -> ground truth, whole trajectory: x_gt = R @ x_odom + t
     translation: np.ndarray
     residual_m: float  # RMSE of the aligned trajectory
     pairs: int
     log_checked: bool  # the scene's log hash matched the store's (False: the scene records none)
     snapshot_radius: float = DEFAULT_SNAPSHOT_RADIUS
     warnings: list[str] = field(default_factory=list)
+    local: dict[int, np.ndarray] = field(default_factory=dict)  # node -> 4x4 odometry -> ground truth near it
 
     @property
     def labels(self) -> set[str]:
@@ -128,9 +133,13 @@ class Truth:
                 return None
         return False
 
-    def to_truth_frame(self, xyz: Any) -> np.ndarray:
-        """A point (or (N,3) points) in the odometry frame, in the ground-truth frame."""
+    def to_truth_frame(self, xyz: Any, node: int | None = None) -> np.ndarray:
+        """A point (or (N,3) points) in the odometry frame, in the ground-truth frame: through the
+        local transform of ``node`` (the node that saw it) when it has one, else the global one."""
         p = np.asarray(xyz, dtype=np.float64)
+        T = self.local.get(node) if node is not None else None
+        if T is not None:
+            return p @ T[:3, :3].T + T[:3, 3]
         return p @ self.rotation.T + self.translation
 
     def distance_to(self, node: int, obj: TruthObject) -> float:
@@ -259,10 +268,16 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
     if residual > WARN_RESIDUAL_M:
         warnings.append(
             f"the store's trajectory is {residual:.2f} m (RMSE) from the ground truth after alignment: "
-            "objects near a node boundary may be given to the wrong node"
+            "the odometry drifted, so clouds of places visited twice may be smeared (each node is scored "
+            "where the ground truth had it)"
         )
 
-    node_xyz = {nid: np.asarray(rec.position, dtype=np.float64) @ R.T + t for nid, rec in store.nodes.items()}
+    local = _local_transforms(store, est_stamps, est_poses, gt_stamps, gt_poses)
+    node_xyz = {}
+    for nid, rec in store.nodes.items():
+        T = local.get(nid)
+        p = np.asarray(rec.position, dtype=np.float64)
+        node_xyz[nid] = p @ T[:3, :3].T + T[:3, 3] if T is not None else p @ R.T + t
     node_space = {nid: _space_of(xyz[:2], scene) for nid, xyz in node_xyz.items()}
     objects = [
         TruthObject(i, o.label, o.room, tuple(map(float, o.center)), tuple(map(float, o.size)))  # type: ignore[arg-type]
@@ -290,4 +305,19 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
         log_checked=log_checked,
         snapshot_radius=float(radius) if isinstance(radius, (int, float)) and radius > 0 else DEFAULT_SNAPSHOT_RADIUS,
         warnings=warnings,
+        local=local,
     )
+
+
+def _local_transforms(store: Store, est_stamps, est_poses, gt_stamps, gt_poses) -> dict[int, np.ndarray]:
+    """node -> the 4x4 transform from the odometry frame to the ground truth at the node's own scan
+    (the trajectory pose its position is, within a millimetre), for the nodes whose scan is found."""
+    xyz = est_poses[:, :3, 3]
+    out = {}
+    for nid, rec in store.nodes.items():
+        d = np.linalg.norm(xyz - np.asarray(rec.position, dtype=np.float64), axis=1)
+        k = int(np.argmin(d))
+        if d[k] <= 1e-3 and gt_stamps[0] <= est_stamps[k] <= gt_stamps[-1]:
+            T_gt = interpolate_poses(gt_stamps, gt_poses, est_stamps[k : k + 1])[0]
+            out[nid] = T_gt @ np.linalg.inv(est_poses[k])
+    return out
