@@ -231,15 +231,15 @@ def _barrel(scene: Scene, cx: float, cy: float, room: int | None) -> None:
     scene.label("barrel", (cx - 0.29, cy - 0.29, 0.0), (cx + 0.29, cy + 0.29, 0.88), room)
 
 
-def _person_lying(scene: Scene, x0: float, y: float, room: int | None, along_y: bool = False) -> None:
-    """A person lying on the floor from ``x0`` (feet) towards +x, centred on ``y``; ``along_y``: from
-    (``y``, ``x0``) swapped, towards +y."""
+def _person_lying(scene: Scene, start: float, across: float, room: int | None, along_y: bool = False) -> None:
+    """A person lying on the floor, feet at ``start`` along x, head towards +x, centred on y =
+    ``across`` (``along_y``: feet at y = ``start``, head towards +y, centred on x = ``across``)."""
     parts = [((0.0, -0.18, 0.0), (0.85, 0.18, 0.2), 30), ((0.85, -0.25, 0.0), (1.5, 0.25, 0.3), 30)]
     parts.append(((1.53, -0.1, 0.0), (1.75, 0.1, 0.21), 25))  # legs, torso with arms, head
 
     def at(p):
-        u, v, z = p
-        return (y + v, x0 + u, z) if along_y else (x0 + u, y + v, z)
+        u, v, z = p  # along the body, across it, up
+        return (across + v, start + u, z) if along_y else (start + u, across + v, z)
 
     for lo, hi, inten in parts:
         scene.box(at(lo), at(hi), inten)
