@@ -546,90 +546,6 @@ def query_path_cmd(
 
 
 # ---------------------------------------------------------------------------------------------
-# eval
-# ---------------------------------------------------------------------------------------------
-@app.command("eval", cls=Command)
-def eval_cmd(
-    store: StoreArg,
-    scene: Annotated[
-        Path | None,
-        typer.Option("--scene", help="the simulator's scene file (default: <log>_scene.json beside the store's log)"),
-    ] = None,
-    gt: Annotated[
-        Path | None, typer.Option("--gt", help="the ground-truth trajectory (default: <log>_gt.tum beside the scene)")
-    ] = None,
-    questions: Annotated[
-        Path | None,
-        typer.Option("--questions", help="question set, YAML or JSON (default: made from the scene's labels)"),
-    ] = None,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="one JSON object: every metric and the per-question rows")
-    ] = False,
-    markdown: Annotated[bool, typer.Option("--markdown", help="a Markdown report to paste")] = False,
-    lmm: LmmOpt = None,
-    lmm_url: UrlOpt = None,
-    model: ModelOpt = None,
-    concurrency: ConcOpt = 4,
-    timeout: TimeoutOpt = 120.0,
-    retries: RetryOpt = 4,
-    image_size: ImgOpt = 512,
-    no_cache: NoCacheOpt = False,
-    payload_workers: WorkersOpt = None,
-) -> None:
-    """Measure how well a datagraph answers: put a question set to every node and score the answers
-    against the simulator's ground truth (found node by node, stop-on-found hits, route verdicts, counts).
-
-    Example: [bold]datagraph eval building.datagraph --scene sample_logs/building_scene.json[/bold]
-    """
-    from datagraph_cli.eval.questions import load_questions
-    from datagraph_cli.eval.report import COLUMNS, rows
-    from datagraph_cli.eval.report import markdown as as_markdown
-    from datagraph_cli.eval.run import evaluate
-    from datagraph_cli.eval.truth import load_truth
-    from datagraph_cli.graph.store import load_store
-
-    if as_json and markdown:
-        raise InputError("--json and --markdown do not combine: choose one output")
-    st = load_store(store)
-    truth = load_truth(st, scene, gt)  # bad input is said before anything is asked
-    for w in truth.warnings:
-        warning(w)
-    qs = load_questions(questions) if questions is not None else None
-    ask = AskOptions(
-        lmm=lmm,
-        lmm_url=lmm_url,
-        model=model,
-        concurrency=concurrency,
-        timeout=timeout,
-        retries=retries,
-        image_size=image_size,
-        no_cache=no_cache,
-        payload_workers=payload_workers,
-    )
-
-    def progress(row: Any) -> None:
-        f1 = row.node.f1
-        note(
-            f"{row.question.id}: F1 {'-' if f1 is None else f'{f1:.2f}'}, {row.cost.calls} LMM calls, "
-            f"{row.cost.cache_hits} cache hits, {row.cost.seconds:.1f} s"
-        )
-
-    with ask.asking(st) as asking:
-        report = evaluate(st, asking, qs, truth=truth, on_question=progress)
-    if as_json:
-        emit_json(report.to_dict())
-    elif markdown:
-        for line in as_markdown(report).splitlines():
-            data(line)
-    else:
-        table(*COLUMNS, rows=rows(report), title=f"eval: {store} ({report.backend})")
-        for s in report.shortfalls():
-            note(f"short: {s['id']}: " + "; ".join(s["why"]))
-    c = report.cost
-    note(f"eval: {len(report.questions)} questions, {c.calls} LMM calls, {c.cache_hits} cache hits, {c.seconds:.1f} s")
-
-
-# ---------------------------------------------------------------------------------------------
 # prepare / cache / render
 # ---------------------------------------------------------------------------------------------
 @app.command(cls=Command)
@@ -757,6 +673,90 @@ def render(
             output.unlink()  # no half-written picture left behind
         raise _write_error(exc, output, "-o") from None
     note(f"wrote {output} ({img.width}x{img.height})")
+
+
+# ---------------------------------------------------------------------------------------------
+# eval
+# ---------------------------------------------------------------------------------------------
+@app.command("eval", cls=Command)
+def eval_cmd(
+    store: StoreArg,
+    scene: Annotated[
+        Path | None,
+        typer.Option("--scene", help="the simulator's scene file (default: <log>_scene.json beside the store's log)"),
+    ] = None,
+    gt: Annotated[
+        Path | None, typer.Option("--gt", help="the ground-truth trajectory (default: <log>_gt.tum beside the scene)")
+    ] = None,
+    questions: Annotated[
+        Path | None,
+        typer.Option("--questions", help="question set, YAML or JSON (default: made from the scene's labels)"),
+    ] = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="one JSON object: every metric and the per-question rows")
+    ] = False,
+    markdown: Annotated[bool, typer.Option("--markdown", help="a Markdown report to paste")] = False,
+    lmm: LmmOpt = None,
+    lmm_url: UrlOpt = None,
+    model: ModelOpt = None,
+    concurrency: ConcOpt = 4,
+    timeout: TimeoutOpt = 120.0,
+    retries: RetryOpt = 4,
+    image_size: ImgOpt = 512,
+    no_cache: NoCacheOpt = False,
+    payload_workers: WorkersOpt = None,
+) -> None:
+    """Measure how well a datagraph answers: put a question set to every node and score the answers
+    against the simulator's ground truth (found node by node, stop-on-found hits, route verdicts, counts).
+
+    Example: [bold]datagraph eval building.datagraph --scene sample_logs/building_scene.json[/bold]
+    """
+    from datagraph_cli.eval.questions import load_questions
+    from datagraph_cli.eval.report import COLUMNS, rows
+    from datagraph_cli.eval.report import markdown as as_markdown
+    from datagraph_cli.eval.run import evaluate
+    from datagraph_cli.eval.truth import load_truth
+    from datagraph_cli.graph.store import load_store
+
+    if as_json and markdown:
+        raise InputError("--json and --markdown do not combine: choose one output")
+    st = load_store(store)
+    truth = load_truth(st, scene, gt)  # bad input is said before anything is asked
+    for w in truth.warnings:
+        warning(w)
+    qs = load_questions(questions) if questions is not None else None
+    ask = AskOptions(
+        lmm=lmm,
+        lmm_url=lmm_url,
+        model=model,
+        concurrency=concurrency,
+        timeout=timeout,
+        retries=retries,
+        image_size=image_size,
+        no_cache=no_cache,
+        payload_workers=payload_workers,
+    )
+
+    def progress(row: Any) -> None:
+        f1 = row.node.f1
+        note(
+            f"{row.question.id}: F1 {'-' if f1 is None else f'{f1:.2f}'}, {row.cost.calls} LMM calls, "
+            f"{row.cost.cache_hits} cache hits, {row.cost.seconds:.1f} s"
+        )
+
+    with ask.asking(st) as asking:
+        report = evaluate(st, asking, qs, truth=truth, on_question=progress)
+    if as_json:
+        emit_json(report.to_dict())
+    elif markdown:
+        for line in as_markdown(report).splitlines():
+            data(line)
+    else:
+        table(*COLUMNS, rows=rows(report), title=f"eval: {store} ({report.backend})")
+        for s in report.shortfalls():
+            note(f"short: {s['id']}: " + "; ".join(s["why"]))
+    c = report.cost
+    note(f"eval: {len(report.questions)} questions, {c.calls} LMM calls, {c.cache_hits} cache hits, {c.seconds:.1f} s")
 
 
 def main() -> None:
