@@ -208,6 +208,7 @@ SAMPLE_QUESTIONS = [
     {"wording": "any gas cylinders?", "labels": ["gas_cylinder"], "kind": "node"},
     {"wording": "is a person lying on the way?", "labels": ["person_lying"], "kind": "path", "from": 0, "to": 7},
     {"wording": "any crate here?", "labels": ["crate"], "kind": "path", "route": [0, 1, 3]},
+    {"wording": "anyone lying on the way?", "labels": ["person_lying"], "kind": "path"},  # to the dead ends
 ]
 
 
@@ -227,6 +228,8 @@ def test_the_ground_truth_scores_one_and_always_yes_its_known_precision(sample_s
     node = oracle["overall"]["node"]
     assert (node["precision"], node["recall"], node["f1"]) == (1.0, 1.0, 1.0)
     assert oracle["overall"]["near"]["hit_rate"] == 1.0 and oracle["overall"]["path"]["accuracy"] == 1.0
+    ends = oracle["questions"][4]["path"]["routes"]  # the sample's dead ends: rooms S2 (node 5) and N3 (node 7)
+    assert [(r["nodes"][0], r["nodes"][-1], r["truth"]) for r in ends] == [(0, 5, "not found"), (0, 7, "found")]
     near = oracle["questions"][0]["near"]
     assert near["stopped_at"] == 6 and near["nearest_node"] == 6 and near["travel_ratio"] == 1.0
     assert oracle["shortfalls"] == []
