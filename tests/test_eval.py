@@ -365,6 +365,25 @@ def test_a_node_is_where_the_ground_truth_was_at_its_own_scan_whatever_the_drift
         assert np.allclose(truth.to_truth_frame(rec.position, node), expected, atol=1e-3)
 
 
+def test_a_scene_file_that_is_not_one_is_refused_in_one_line(sample_store, tmp_path):
+    store = load_store(sample_store)
+    good = json.loads(SAMPLE_SCENE.read_text())
+    nan_centre = json.dumps(good).replace(json.dumps(good["objects"][0]["center"]), "[NaN, 0, 0]", 1)
+    no_rooms = json.dumps({k: v for k, v in good.items() if k != "rooms"})
+    cases = {
+        "not json {": "is not a simulator scene file",
+        "[1, 2]": "is not a simulator scene file",
+        no_rooms: "is not a simulator scene file (rooms: Field required)",
+        nan_centre: "is not a simulator scene file (objects.0.center.0:",
+    }
+    for text, message in cases.items():
+        scene = tmp_path / "x_scene.json"
+        scene.write_text(text)
+        with pytest.raises(InputError) as err:
+            load_truth(store, scene)
+        assert message in str(err.value) and "\n" not in str(err.value) and err.value.param == "scene"
+
+
 def test_a_ground_truth_that_is_not_this_logs_trajectory_is_refused(sample_store, tmp_path):
     stamps, poses = read_tum(SAMPLE_SCENE.with_name("building_gt.tum"))
     bent = poses.copy()

@@ -173,7 +173,8 @@ def _read_scene(path: Path) -> SceneFile:
         return SceneFile.model_validate(json.loads(text))
     except (json.JSONDecodeError, ValidationError) as exc:
         first = exc.errors()[0] if isinstance(exc, ValidationError) else None
-        where = (".".join(map(str, first["loc"])) + ": " + first["msg"]) if first else str(exc)
+        loc = ".".join(map(str, first["loc"])) if first else ""
+        where = ((loc + ": " if loc else "") + first["msg"]) if first else str(exc)
         raise InputError(f"{path} is not a simulator scene file ({where})", param="scene") from None
 
 
