@@ -205,6 +205,7 @@ def _summary(rows: list[QuestionResult]) -> dict[str, Any]:
             "hit_rate": _mean([1.0 if n.hit else 0.0 for n in with_target]),
             "false_alarms": sum(1 for n in near if n.false_alarm),
             "asked_fraction": _mean([n.asked / n.nodes_total for n in near if n.nodes_total]),
+            "calls_fraction": _mean([n.calls / n.nodes_total for n in near if n.nodes_total]),
             "travel_ratio": _mean(
                 [n.travel_m / n.nearest_m for n in near if n.hit and n.travel_m is not None and n.nearest_m]
             ),

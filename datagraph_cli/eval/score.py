@@ -132,6 +132,7 @@ class NearScore:
             "nodes_total": self.nodes_total,
             "asked_fraction": _round(_ratio(self.asked, self.nodes_total)),
             "calls": self.calls,
+            "calls_fraction": _round(_ratio(self.calls, self.nodes_total)),
             "travel_m": _round(self.travel_m, 3),
             "nearest_node": self.nearest_node,
             "nearest_m": _round(self.nearest_m, 3),
