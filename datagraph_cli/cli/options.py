@@ -55,6 +55,10 @@ FLAGS = {
     "payload_workers": "--payload-workers",
     # prepare_store
     "workers": "--workers",
+    # evaluate, load_truth
+    "scene": "--scene",
+    "gt": "--gt",
+    "questions": "--questions",
     # BuildConfig, OdometryConfig, SegmentConfig, build_datagraph
     "topic": "--topic",
     "voxel_size": "--voxel-size",
@@ -78,6 +82,7 @@ FLAGS = {
     "rate_hz": "--rate",
     "speed": "--speed",
     "max_scans": "--max-scans",
+    "layout": "--layout",
 }
 """Library parameter -> the option that sets it."""
 

@@ -3,7 +3,8 @@
 ``simulate_log("out.mcap", rooms=8, seed=7)`` writes a ROS 2 MCAP with ``sensor_msgs/msg/PointCloud2``
 scans on ``/velodyne_points`` (the Velodyne driver's layout), and beside it ``<stem>_gt.tum`` (the
 ground-truth sensor pose at every scan's header stamp, in the first scan's sensor frame) and
-``<stem>_scene.json`` (every labelled object and room, in that frame and in the world frame).
+``<stem>_scene.json`` (every labelled object and room, in that frame and in the world frame, and the
+log's sha256, so that ``datagraph eval`` refuses the scene for a store built from another log).
 ``datagraph simulate`` is its command line.
 
 The pieces: ``sim/building.py`` (the scene), ``sim/drive.py`` (route, drive, sensor motion),
@@ -23,6 +24,7 @@ from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from datagraph_cli.errors import InputError
+from datagraph_cli.io.logs import log_fingerprint
 from datagraph_cli.io.trajectory import write_tum
 from datagraph_cli.sim.building import CEILING_Z, CORRIDOR_HALF, END_MARGIN, ROOM_W, build_scene
 from datagraph_cli.sim.drive import SensorMotion, drive_path, plan_route, pose_matrix
@@ -63,13 +65,16 @@ def simulate_log(
     progress: Callable[[int, int], None] | None = None,
     *,
     force: bool = False,
+    layout: str = "offices",
 ) -> SimulationResult:
     """Simulate a drive through a ``rooms``-room building; write the MCAP, ``<stem>_gt.tum`` and
     ``<stem>_scene.json``. ``progress(scans_done, scans_total)`` is called after every scan.
 
     ``laps``: times round the route (revisits); ``rate_hz``: lidar revolutions per second;
     ``columns``: firings per revolution; ``speed``: top speed (m/s); ``max_scans``: stop after this
-    many scans (default: the whole route); ``force``: replace files that already exist (without it
+    many scans (default: the whole route); ``layout``: ``offices`` (every room an office, the sample
+    log's building) or ``mixed`` (the eval testbed: wards, storage, halls, junctions, objects in
+    doorways and where places meet; see ``sim.building``); ``force``: replace files that already exist (without it
     an existing log, ground truth or scene file is refused and left untouched, as a build refuses an
     existing store). InputError for a value out of range.
     """
@@ -98,7 +103,7 @@ def simulate_log(
                 f"{path} already exists; pass `force` to replace it or choose another file name", param="force"
             )
     rng = np.random.default_rng(seed)
-    scene, plan = build_scene(rooms, np.random.default_rng([seed, 1]))  # refuses too few rooms
+    scene, plan = build_scene(rooms, np.random.default_rng([seed, 1]), layout)  # refuses too few rooms, bad layouts
     out.parent.mkdir(parents=True, exist_ok=True)
     w_max = 0.6
     drive = drive_path(plan_route(plan, laps), v_max=speed, w_max=w_max)
@@ -179,6 +184,7 @@ def simulate_log(
             "speed": speed,
             "sensor_height": sensor_height,
             "max_scans": max_scans,
+            "layout": layout,
         },
         "frames": {
             "note": "'center'/'min'/'max' are in the first scan's sensor frame (= KISS-ICP's odometry frame); "
@@ -194,6 +200,8 @@ def simulate_log(
         "corridor": {"world_min": corridor_lo, "world_max": corridor_hi} | local_bounds(corridor_lo, corridor_hi),
         "rooms": rooms_out,
         "objects": objects,
+        "log_sha256": log_fingerprint(out),  # eval refuses this scene for a store built from another log
+        "gt": gt_path.name,
         "summary": {
             "log": out.name,
             "scans": n_scans,
