@@ -114,11 +114,6 @@ def main() -> int:
                         flush=True,
                     )
 
-    # gtsam is imported at the first accepted closure only: a one-off cost a log without closures
-    # (the 1-lap log) never pays. Measured in a fresh process, to read the RSS ratio by.
-    gtsam_mib = (
-        run_measured([PY, "-c", "import numpy, gtsam"])["rss_mib"] - run_measured([PY, "-c", "import numpy"])["rss_mib"]
-    )
     best = {k: min(m["wall_s"] for m in v) for k, v in runs.items()}
     rss = {k: min(m["rss_mib"] for m in v) for k, v in runs.items()}
     n = args.laps
@@ -205,12 +200,6 @@ def main() -> int:
                 rss_ratio <= RSS_TARGET,
             ),
             ("  N laps / 1 lap", f"{rss_ratio:.3f}", "", None),
-            (
-                "  the same without gtsam's one-off import (N laps only)",
-                f"{(rss[(n, 'lc')] - gtsam_mib) / rss[(1, 'lc')]:.3f} ({gtsam_mib:.0f} MiB)",
-                "(info)",
-                None,
-            ),
             (
                 "peak RSS, --no-loop-closure: 1 lap | N laps",
                 f"{rss[(1, 'nolc')]:.0f} | {rss[(n, 'nolc')]:.0f} MiB",
