@@ -9,7 +9,8 @@ Runs, interleaved round by round in fresh processes (order rotated each round): 
 (default: no helper threads), and the library build with the reader + segment threads
 (``BuildConfig(overlap=True)``). Wall times are whole processes (interpreter start, imports, work); the
 table gives best-of-N and the median per-round ratio, and the CLI's own split. Exits 1 when the
-best-of-N ratio misses 1.05.
+best-of-N ratio misses its target: 1.15 for the build with loop closure (issue 17), 1.05 for the
+single-pass build (``--no-loop-closure``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import BENCH, DATAGRAPH, PY, cached_log, log_summary, machine, run_measured, table  # noqa: E402
 
-TARGET = 1.05
+TARGET = 1.15  # the build with loop closure and its second pass over the keyframes
+TARGET_NO_LOOP_CLOSURE = 1.05  # the single-pass build
 
 
 def main() -> int:
@@ -45,6 +47,7 @@ def main() -> int:
         "bench_loop_closure.py holds the build with loop closure to 1.15)",
     )
     args = ap.parse_args()
+    target = TARGET_NO_LOOP_CLOSURE if args.no_loop_closure else TARGET
     sim = {"rooms": args.rooms, "seed": 7}
     if args.columns != 150 or args.rate != 5.0:  # the default keeps the cached name of the sample-density log
         sim.update(columns=args.columns, rate_hz=args.rate)
@@ -86,8 +89,8 @@ def main() -> int:
         [
             ("bare loop (decode + register_frame), best", f"{best['bare']:.2f} s", "baseline", None),
             ("datagraph build (CLI), best", f"{best['build']:.2f} s", "", None),
-            ("build / bare, best-of-N", f"{ratio:.3f}", f"<= {TARGET}", ratio <= TARGET),
-            ("build / bare, median of rounds", f"{med_ratio:.3f}", f"<= {TARGET} (info)", None),
+            ("build / bare, best-of-N", f"{ratio:.3f}", f"<= {target}", ratio <= target),
+            ("build / bare, median of rounds", f"{med_ratio:.3f}", f"<= {target} (info)", None),
             ("build / bare, in-process work only", f"{in_ratio:.3f}", "(info)", None),
             ("split of fastest CLI build: decode", f"{split['decode']:.2f} s", "", None),
             ("  register (KISS-ICP)", f"{split['register']:.2f} s", "", None),
