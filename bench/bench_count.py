@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from datagraph_cli.io.trajectory import align_umeyama, read_tum
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from common import DATAGRAPH, cached_log, log_summary, machine, table  # noqa: E402
@@ -56,21 +58,7 @@ def _store(log: Path) -> tuple[Path, float | None]:
     return store, time.perf_counter() - t
 
 
-def _tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(stamps in s, positions) of a TUM file."""
-    rows = np.array([[float(v) for v in ln.split()[:4]] for ln in path.read_text().splitlines() if ln.strip()])
-    return rows[:, 0], rows[:, 1:4]
-
-
 LOCAL_M = 6.0  # m: the trajectory within this of a point aligns it (odometry drifts over a building)
-
-
-def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The rotation and translation taking points ``a`` onto ``b`` (least squares, no scale)."""
-    ma, mb = a.mean(0), b.mean(0)
-    u, _, vt = np.linalg.svd((b - mb).T @ (a - ma))
-    r = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
-    return r, mb - r @ ma
 
 
 class Frames:
@@ -81,12 +69,13 @@ class Frames:
     as a position error; ``rms`` is the residual of one alignment of the whole trajectory."""
 
     def __init__(self, store: Path, gt: Path) -> None:
-        te, self.est = _tum(store / "trajectory.tum")
-        tg, g = _tum(gt)
+        te, est = read_tum(store / "trajectory.tum")
+        tg, g = read_tum(gt)
+        self.est = est[:, :3, 3]
         k = np.clip(np.searchsorted(tg, te), 1, len(tg) - 1)
         k -= (te - tg[k - 1]) < (tg[k] - te)
-        self.gt = g[k]
-        r, t = _kabsch(self.est, self.gt)
+        self.gt = g[k, :3, 3]
+        r, t, _ = align_umeyama(self.est, self.gt)
         self.rms = float(np.sqrt(np.mean(np.sum((self.est @ r.T + t - self.gt) ** 2, axis=1))))
 
     def _local(self, near: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -94,7 +83,8 @@ class Frames:
         idx = np.flatnonzero(d <= LOCAL_M)
         if len(idx) < 20:
             idx = np.argsort(d)[:20]
-        return _kabsch(self.est[idx], self.gt[idx])
+        r, t, _ = align_umeyama(self.est[idx], self.gt[idx])
+        return r, t
 
     def to_truth(self, p) -> np.ndarray:
         p = np.asarray(p, float)
