@@ -249,8 +249,6 @@ def test_the_ground_truth_scores_one_and_always_yes_its_known_precision(sample_s
 def test_counts_from_query_all_on_the_sample(sample_store):
     import datagraph_cli
 
-    if "query_all" not in datagraph_cli.__all__:
-        pytest.skip("query-all (issue 18) is not in this datagraph yet: counts are scored once it is")
     store = load_store(sample_store)
     qs = parse_questions(
         [

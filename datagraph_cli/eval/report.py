@@ -95,7 +95,6 @@ def markdown(report: EvalReport) -> str:
         lines += ["## Where it falls short", ""]
         lines += [f"- **{s['id']}**: " + "; ".join(s["why"]) for s in short]
         lines.append("")
-    notes = sorted({q["count_note"] for q in d["questions"] if q["count_note"]})
-    for w in d["warnings"] + notes:
+    for w in d["warnings"]:
         lines.append(f"> {w}")
     return "\n".join(lines).rstrip() + "\n"

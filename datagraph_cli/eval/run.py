@@ -25,7 +25,7 @@ from typing import Any
 import networkx as nx
 
 from datagraph_cli.ask.engine import QueryResult, QueryRun, QueryStats
-from datagraph_cli.ask.queries import Asking, query_near, query_path, route_verdicts
+from datagraph_cli.ask.queries import Asking, query_all, query_near, query_path, route_verdicts
 from datagraph_cli.errors import InputError
 from datagraph_cli.eval.questions import Question, check_against, default_questions
 from datagraph_cli.eval.score import (
@@ -79,7 +79,6 @@ class QuestionResult:
     near: NearScore | None = None
     path: PathScore | None = None
     count: CountScore | None = None
-    count_note: str | None = None  # why there is no count score
     cost: Cost = field(default_factory=Cost)
     false_positive_nodes: list[int] = field(default_factory=list)
     missed_nodes: list[int] = field(default_factory=list)
@@ -101,7 +100,6 @@ class QuestionResult:
             "near": None if self.near is None else self.near.to_dict(),
             "path": None if self.path is None else self.path.to_dict(),
             "count": None if self.count is None else self.count.to_dict(),
-            "count_note": self.count_note,
             "cost": self.cost.to_dict(),
         }
 
@@ -254,13 +252,6 @@ def _default_targets(store: Store, start: int) -> list[int]:
     return ends[::step][:DEFAULT_ROUTES]
 
 
-def _query_all() -> Callable[..., Any] | None:
-    """The library's query_all (issue 18), or None in a datagraph without it."""
-    import datagraph_cli
-
-    return getattr(datagraph_cli, "query_all", None) if "query_all" in datagraph_cli.__all__ else None
-
-
 def _ask_near(store: Store, q: Question, asking: Asking, truth: Truth, cost: Cost) -> NearScore:
     """The stop-on-found run from the question's start, scored."""
     start = q.start if q.start is not None else _first_node(store)
@@ -292,7 +283,7 @@ def _ask_every_node(store: Store, q: Question, asking: Asking, cost: Cost) -> li
 
 
 def _ask_count(
-    store: Store, q: Question, asking: Asking, truth: Truth, cost: Cost, query_all: Callable[..., Any]
+    store: Store, q: Question, asking: Asking, truth: Truth, cost: Cost
 ) -> tuple[list[QueryResult], CountScore]:
     """query-all over every node: its answers (the node-level ones too) and the count, scored."""
     result = query_all(store, q.wording, asking, aggregate="count")
@@ -359,7 +350,6 @@ def evaluate(
             param="questions",
         )
     check_against(qs, truth.labels, store.nodes)
-    query_all = _query_all()
     total = Cost()
     out = []
     started = time.perf_counter()
@@ -367,17 +357,15 @@ def evaluate(
         t0 = time.perf_counter()
         cost = Cost()
         near = _ask_near(store, q, asking, truth, cost) if q.kind == "near" else None
-        count, note = None, None
-        if q.kind == "count" and query_all is not None:
-            results, count = _ask_count(store, q, asking, truth, cost, query_all)
+        count = None
+        if q.kind == "count":
+            results, count = _ask_count(store, q, asking, truth, cost)
         else:
             results = _ask_every_node(store, q, asking, cost)
-            if q.kind == "count":
-                note = "query-all is not in this datagraph: no building-wide count"
         path = _ask_path(store, q, asking, truth, cost) if q.kind == "path" else None
         cost.seconds = time.perf_counter() - t0
         scored = _score_answers(results, truth, q)
-        row = QuestionResult(q, near=near, path=path, count=count, count_note=note, cost=cost, **scored)
+        row = QuestionResult(q, near=near, path=path, count=count, cost=cost, **scored)
         total.calls += cost.calls
         total.cache_hits += cost.cache_hits
         total.estimated_tokens += cost.estimated_tokens
