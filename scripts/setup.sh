@@ -28,8 +28,10 @@ if [ ! -x .venv/bin/python ]; then
     "$PY" -m venv .venv
   fi
 fi
-.venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip >&2
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".$EXTRA" >&2
+# Every distribution comes from requirements/lock.txt (pip constraints), pip itself included, so a fresh
+# machine installs exactly the versions CI was green with; scripts/lock.sh refreshes the lock.
+.venv/bin/python -m pip install -q --disable-pip-version-check -c requirements/lock.txt pip >&2
+.venv/bin/python -m pip install -q --disable-pip-version-check -c requirements/lock.txt -e ".$EXTRA" >&2
 # pip byte-compiles what it copies into site-packages, but an editable install leaves the package's own
 # modules to be compiled at import, and where PYTHONDONTWRITEBYTECODE is set nothing keeps the result:
 # every start would compile them again. Compile them once here, as a normal install does.

@@ -182,7 +182,8 @@ def make_payload(
                 "width": image.width,
                 "height": image.height,
             }
-    return Prepared(summary.strip(), [(name, *image.size, _png(image)) for name, image in views], objects, top, floor_z)
+    images = [(name, int(image.width), int(image.height), _png(image)) for name, image in views]
+    return Prepared(summary.strip(), images, objects, top, floor_z)
 
 
 def image_tokens(width: int, height: int) -> int:

@@ -293,7 +293,7 @@ class Segmenter:
         self.places: list[Place] = []
         self.traversed: dict[tuple[int, int], int] = {}
         self.map = FreeSpaceMap(config.grid_cell, config.robot_height)
-        self._positions = np.zeros((0, 3))
+        self._positions: np.ndarray = np.zeros((0, 3))
         self._current: Place | None = None
         self._recent: list[Place] = []
         self._last_key: np.ndarray | None = None  # pose of the last keyframe
