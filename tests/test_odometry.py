@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from kiss_icp.pybind import kiss_icp_pybind
+from kiss_icp.preprocess import Preprocessor
 
 from datagraph_cli.build.odometry import NUMPY_DESKEW_FROM, Odometry, OdometryConfig, deskew, se3_log
 from datagraph_cli.io.logs import open_log
@@ -38,8 +38,8 @@ def _motions():
 
 
 def _kiss_deskew(points, times, delta):
-    pre = kiss_icp_pybind._Preprocessor(1e12, 0.0, True, 1)  # no range crop: deskew only
-    return np.asarray(pre._preprocess(kiss_icp_pybind._Vector3dVector(points), times.ravel(), delta))
+    pre = Preprocessor(max_range=1e12, min_range=0.0, deskew=True, max_num_threads=1)  # no range crop: deskew only
+    return pre.preprocess(points, times, delta)
 
 
 @pytest.fixture(scope="module")

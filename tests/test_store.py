@@ -9,7 +9,8 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from datagraph_cli.build.places import FreeSpaceMap, fit_budget, voxel_downsample
+from datagraph_cli.build.kiss import voxel_downsample
+from datagraph_cli.build.places import FreeSpaceMap, fit_budget
 from datagraph_cli.errors import StoreError
 from datagraph_cli.graph.store import FORMAT_VERSION, StoreWriter, load_store
 from datagraph_cli.io.ply import parse_ply, read_ply, write_ply

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from datagraph_cli.build import kiss
 from datagraph_cli.io.trajectory import interpolate_poses, rotation_angle_deg
 
 
@@ -114,13 +115,11 @@ class LoopCloser:
         # Imported with the loop closer, not at the first accepted closure, so that a build's memory
         # does not depend on whether a closure was found.
         import gtsam
-        from kiss_icp.pybind import kiss_icp_pybind
         from map_closures.config import MapClosuresConfig
         from map_closures.map_closures import MapClosures
         from map_closures.voxel_map import VoxelMap
 
         self.config = config
-        self._kiss = kiss_icp_pybind
         self._gtsam = gtsam
         self._VoxelMap = VoxelMap
         self._detector = MapClosures(
@@ -131,7 +130,7 @@ class LoopCloser:
             )
         )
         self._voxels = VoxelMap(config.local_map_voxel, 1e4)
-        self._registration = kiss_icp_pybind._Registration(_ICP_ITERATIONS, 1e-4, max_threads)
+        self._registration = kiss.Aligner(_ICP_ITERATIONS, 1e-4, max_threads)
         # The pose graph's edges (i, j, X_i^-1 X_j): odometry between consecutive anchors, then closures.
         # The graph is optimised only when a closure is accepted: most short logs have none.
         self._edges: list[tuple[int, int, np.ndarray]] = []
@@ -174,13 +173,10 @@ class LoopCloser:
 
     # -- per local map
     def _close(self, lm: LocalMap) -> None:
-        kiss = self._kiss
         points = self._voxels.point_cloud()
         self._voxels.clear()
         # Kept for verification: one point per voxel (the map holds up to 20), float32.
-        lm.points = np.asarray(
-            kiss._voxel_down_sample(kiss._Vector3dVector(points), self.config.local_map_voxel), np.float32
-        )
+        lm.points = np.asarray(kiss.voxel_downsample(points, self.config.local_map_voxel), np.float32)
         if len(points) < 10:
             return
         # Ground alignment from coarse voxels: map-closures' own estimate runs on voxels of the density
@@ -214,10 +210,7 @@ class LoopCloser:
                 break
             verified += 1
             if target is None:  # one target map per query, shared by its candidates
-                target = kiss._VoxelHashMap(
-                    voxel_size=2 * self.config.icp_voxel, max_distance=1e4, max_points_per_voxel=10
-                )
-                target._add_points(kiss._Vector3dVector(points))
+                target = kiss.PointMap(points, voxel=2 * self.config.icp_voxel, max_points_per_voxel=10)
                 target_keys = _voxel_keys(points, self.config.overlap_voxel)
             t = time.perf_counter()
             T, overlap = self._verify(self.maps[ref], T0, target, target_keys)
@@ -235,17 +228,15 @@ class LoopCloser:
                 self._edges.append((closure.query, closure.ref, closure.pose))
             self._optimise()
 
-    def _verify(self, ref: LocalMap, T0: np.ndarray, target: Any, target_keys: np.ndarray) -> tuple[np.ndarray, float]:
+    def _verify(
+        self, ref: LocalMap, T0: np.ndarray, target: kiss.PointMap, target_keys: np.ndarray
+    ) -> tuple[np.ndarray, float]:
         """KISS-ICP's registration of the older map onto the query map from the RANSAC pose, then the
         share of voxels they have in common (of the smaller map)."""
-        kiss = self._kiss
         assert ref.points is not None
         src = ref.points.astype(np.float64)
-        source = kiss._voxel_down_sample(kiss._Vector3dVector(src), self.config.icp_voxel)
         dist = self.config.icp_distance
-        T = self._registration._align_points_to_map(
-            points=source, voxel_map=target, initial_guess=T0, max_correspondance_distance=dist, kernel=dist / 3
-        )
+        T = self._registration.align(src, self.config.icp_voxel, target, T0, max_distance=dist, kernel=dist / 3)
         keys = _voxel_keys(src @ T[:3, :3].T + T[:3, 3], self.config.overlap_voxel)
         shared = np.intersect1d(keys, target_keys, assume_unique=True).size
         return T, shared / max(1, min(keys.size, target_keys.size))

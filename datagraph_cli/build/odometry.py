@@ -1,5 +1,5 @@
-"""Lidar odometry: KISS-ICP's registration (its C++ core, driven as its ``KissICP`` class drives it),
-with the guards that core needs.
+"""Lidar odometry: KISS-ICP's registration (``kiss.KissCore``, its C++ core driven as its ``KissICP``
+class drives it), with the guards that core needs.
 
 KISS-ICP aborts the whole process (a C++ assertion) when every per-point timestamp of a scan is equal,
 raises IndexError when there are fewer timestamps than points and silently misaligns when there are
@@ -10,17 +10,19 @@ Deskewing is KISS-ICP's own constant-velocity model: for dense scans computed he
 (``deskew``, the same points as KISS-ICP's preprocessor to ~1e-15 m), for sparse ones by that
 preprocessor, whichever is faster inside a build (``NUMPY_DESKEW_FROM``). The range crop is
 the preprocessor's, and the scan then stays in KISS-ICP's C++ point type through the voxel grids, the
-ICP and the map update (``_KissCore``).
+ICP and the map update.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from math import atan2, factorial, sin, sqrt
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from datagraph_cli.build import kiss
 from datagraph_cli.types import Scan
 
 # Fewer points than this cannot be registered meaningfully (and a near-empty voxel map breaks ICP).
@@ -51,32 +53,21 @@ class OdometryConfig(BaseModel):
         default=0, ge=0, description="0 = all cores (process-wide: the first instance's value counts)"
     )
 
-    def kiss_settings(self) -> dict:
+    def kiss_settings(self) -> dict[str, dict[str, Any]]:
         """KISS-ICP's whole configuration, as its ``KISSConfig.model_dump()`` gives it (the store's
-        provenance), without importing its config module (it imports pydantic-settings, which a build
-        does not otherwise need)."""
-        return {
-            "data": {"max_range": self.max_range, "min_range": self.min_range, "deskew": self.deskew},
-            "registration": {**_KISS_REGISTRATION, "max_num_threads": self.max_threads},
-            "mapping": {"voxel_size": self.voxel_size, "max_points_per_voxel": self.max_points_per_voxel},
-            "adaptive_threshold": dict(_KISS_THRESHOLD),
-        }
+        provenance)."""
+        return kiss.settings(
+            voxel_size=self.voxel_size,
+            max_range=self.max_range,
+            min_range=self.min_range,
+            deskew=self.deskew,
+            max_points_per_voxel=self.max_points_per_voxel,
+            max_threads=self.max_threads,
+        )
 
-    def kiss_config(self):
+    def kiss_config(self) -> Any:
         """The same settings as KISS-ICP's own ``KISSConfig`` (for ``kiss_icp.kiss_icp.KissICP``)."""
-        from kiss_icp.config import load_config
-
-        cfg = load_config(None)
-        for section, values in self.kiss_settings().items():
-            for key, value in values.items():
-                setattr(getattr(cfg, section), key, value)
-        return cfg
-
-
-# KISS-ICP's defaults for the settings OdometryConfig does not expose (kiss_icp/config/config.py, 1.x);
-# tests/test_odometry.py checks them against the installed package.
-_KISS_REGISTRATION = {"max_num_iterations": 500, "convergence_criterion": 0.0001}
-_KISS_THRESHOLD = {"fixed_threshold": None, "initial_threshold": 2.0, "min_motion_th": 0.1}
+        return kiss.kiss_config(self.kiss_settings())
 
 
 @dataclass
@@ -110,7 +101,7 @@ class Odometry:
     config: OdometryConfig = field(default_factory=OdometryConfig)
 
     def __post_init__(self) -> None:
-        self._kiss = _KissCore(self.config)
+        self._kiss = kiss.KissCore(self.config.kiss_settings())
         self._last_stamp: int | None = None
         self.stats = OdometryStats()
 
@@ -237,63 +228,3 @@ def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray) -> np.ndarr
     out += np.multiply.outer(K @ v, B)
     out += np.multiply.outer(K2 @ v, C)
     return np.ascontiguousarray(out.T)
-
-
-class _KissCore:
-    """``kiss_icp.kiss_icp.KissICP.register_frame``, step for step, on KISS-ICP's own C++ core.
-
-    Its Python wrapper copies each scan between numpy and C++ six times (preprocess in and out, two
-    voxel grids, ICP, map update) and imports its pydantic-settings config. Here the scan is copied in
-    once and stays C++ from the preprocessor (deskew unless ``times`` is None, range crop) through the
-    voxel grids, the ICP and the map update; the cropped frame comes back as a view.
-    The same calls in the same order, so the same poses (tests/test_odometry.py compares with KissICP).
-    """
-
-    def __init__(self, config: OdometryConfig) -> None:
-        from kiss_icp.pybind import kiss_icp_pybind as kiss
-
-        self._kiss = kiss
-        self.voxel = config.voxel_size
-        self.preprocessor = kiss._Preprocessor(config.max_range, config.min_range, config.deskew, config.max_threads)
-        self.local_map = kiss._VoxelHashMap(
-            voxel_size=config.voxel_size,
-            max_distance=config.max_range,
-            max_points_per_voxel=config.max_points_per_voxel,
-        )
-        self.registration = kiss._Registration(max_num_threads=config.max_threads, **_KISS_REGISTRATION)
-        self.threshold = kiss._AdaptiveThreshold(
-            initial_threshold=_KISS_THRESHOLD["initial_threshold"],
-            min_motion_th=_KISS_THRESHOLD["min_motion_th"],
-            max_range=config.max_range,
-        )
-        self.last_pose = np.eye(4)
-        self.last_delta = np.eye(4)
-        self.last_deviation = np.eye(4)
-
-    def register_frame(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
-        """Register an (N,3) float64 scan (deskewed with ``times`` unless None); returns the deskewed
-        scan cropped to the range limits, in the sensor frame at the new ``last_pose``."""
-        kiss = self._kiss
-        frame = self.preprocessor._preprocess(
-            kiss._Vector3dVector(points), _NO_TIMES if times is None else times, self.last_delta
-        )
-        fine = kiss._voxel_down_sample(frame, self.voxel * 0.5)  # what the map keeps
-        source = kiss._voxel_down_sample(fine, self.voxel * 1.5)  # what ICP aligns
-        sigma = self.threshold._compute_threshold()
-        initial_guess = self.last_pose @ self.last_delta
-        new_pose = self.registration._align_points_to_map(
-            points=source,
-            voxel_map=self.local_map,
-            initial_guess=initial_guess,
-            max_correspondance_distance=3 * sigma,
-            kernel=sigma,
-        )
-        self.last_deviation = np.linalg.inv(initial_guess) @ new_pose
-        self.threshold._update_model_deviation(model_deviation=self.last_deviation)
-        self.local_map._update(fine, new_pose)
-        self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
-        self.last_pose = new_pose
-        return np.asarray(frame)
-
-
-_NO_TIMES = np.array([])

@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from kiss_icp.pybind import kiss_icp_pybind
 from pydantic import BaseModel, ConfigDict, Field
 
+from datagraph_cli.build.kiss import voxel_downsample
 from datagraph_cli.geometry.cloud import remove_outliers
 from datagraph_cli.geometry.floor import FLOOR_BAND, estimate_floor
 from datagraph_cli.io.ply import read_ply, write_ply
@@ -84,18 +84,6 @@ class SegmentConfig(BaseModel):
         ge=0,
         description="... or turned this much (degrees; matters for a lidar that does not see all around)",
     )
-
-
-def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """One point per occupied voxel (the first one seen): cheap, deterministic, keeps real samples.
-
-    KISS-ICP's C++ hash grid (the one it downsamples scans with): one pass, no sort, so cheaper than
-    a numpy ``unique`` on this hot path. The order of the result is the grid's, fixed for an input.
-    """
-    if len(points) == 0:
-        return points
-    pts = kiss_icp_pybind._Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
-    return np.asarray(kiss_icp_pybind._voxel_down_sample(pts, float(voxel)))
 
 
 def fit_budget(points: np.ndarray, voxel: float, budget: int) -> tuple[np.ndarray, float]:

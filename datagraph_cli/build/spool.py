@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datagraph_cli.build.places import voxel_downsample
+from datagraph_cli.build.kiss import voxel_downsample
 
 
 class KeyframeSpool:
