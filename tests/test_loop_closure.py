@@ -35,7 +35,7 @@ def four_laps(tmp_path_factory):
     out = root / "laps4.datagraph"
     warnings: list[str] = []
     result = build_datagraph(sim.log_path, out, on_warning=warnings.append)
-    result.warnings = warnings
+    assert result.warnings == warnings  # BuildResult.warnings: what on_warning was told, in order
     return sim, result, out
 
 
@@ -316,6 +316,17 @@ def test_the_spool_keeps_scans_that_moved_and_replays_them_in_order(tmp_path):
         near = clouds[k][clouds[k][:, 0] ** 2 + clouds[k][:, 1] ** 2 <= 36.0]
         assert np.allclose(out[k], near, atol=1e-5)  # float32 on disk, within reach only
     assert not (tmp_path / "k.spool").exists()  # deleted after the replay
+
+
+def test_the_spool_is_deleted_when_the_build_fails_before_the_replay(tmp_path):
+    from datagraph_cli.build.spool import KeyframeSpool
+
+    with pytest.raises(RuntimeError, match="registration failed"):
+        with KeyframeSpool(tmp_path / "k.spool", distance=0.1, angle_deg=4.0, reach=6.0, voxel=0.05, thin_at=4096) as s:
+            s.add(0, np.eye(4), np.ones((500, 3)))
+            assert (tmp_path / "k.spool").exists()
+            raise RuntimeError("registration failed")
+    assert not (tmp_path / "k.spool").exists()
 
 
 def test_a_large_correction_after_dropped_scans_is_no_jump():

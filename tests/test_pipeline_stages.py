@@ -255,3 +255,32 @@ def test_build_reads_ahead_on_a_thread_only_for_dense_scans(tmp_path, monkeypatc
     res = pipeline.build_datagraph(log, tmp_path / "s.datagraph")
     assert res.scans_registered == 12
     assert started == ([READ_AHEAD_CHUNKS] if dense else [])  # the MCAP reader's chunks, once
+
+
+def test_build_result_carries_every_warning_the_build_gave(tmp_path):
+    """``BuildResult.warnings``: what ``on_warning`` was told, in order (two scans with too few points
+    and the time field nobody reads)."""
+    from logwriters import write_ros2_mcap
+
+    from datagraph_cli.build.odometry import OdometryConfig
+    from datagraph_cli.build.pipeline import BuildConfig, build_datagraph
+    from datagraph_cli.io.logs import open_log
+    from datagraph_cli.sim.simulate import simulate_log
+
+    sim = simulate_log(tmp_path / "s.mcap", rooms=6, seed=3, max_scans=14)
+    with open_log(sim.log_path) as reader:
+        scans = [(s.stamp_ns, s.points, s.times) for s in reader.scans()]
+    scans = [
+        (t, p[:40], None if ts is None else ts[:40]) if i in (4, 5) else (t, p, ts)
+        for i, (t, p, ts) in enumerate(scans)
+    ]
+    log = write_ros2_mcap(tmp_path / "few.mcap", "/points", scans, layout="velodyne", time_names=("foo_time",))
+    told: list[str] = []
+    config = BuildConfig(odometry=OdometryConfig(voxel_size=0.5), loop_closure={"enabled": False})
+    result = build_datagraph(log, tmp_path / "few.datagraph", config, on_warning=told.append)
+    assert result.scans_registered == len(scans) - 2
+    assert [w.split(":")[0] for w in told] == [
+        "scans on /points have field(s) that look like per-point times but are not read",
+        "2 scan(s) skipped",
+    ]
+    assert result.warnings == told

@@ -75,6 +75,7 @@ def _build(tmp_path: Path, log: Path, name: str):
     warnings: list[str] = []
     config = BuildConfig(odometry=OdometryConfig(voxel_size=0.5, max_range=30.0), topic=TOPIC)
     result = build_datagraph(log, tmp_path / name, config, on_warning=warnings.append)
+    assert result.warnings == warnings
     graph = json.loads((result.store / "graph.json").read_text())["graph"]
     return (result.store / "trajectory.tum").read_text(), graph, warnings
 

@@ -1,12 +1,20 @@
-"""The build pipeline: read scan -> register (KISS-ICP) -> assign to a place -> flush places -> store.
+"""The build pipeline: four named stages, each with a typed result.
 
-With loop closure (the default) the places are cut from the optimised trajectory: pass 1 reads,
-registers, feeds the loop closer and spools the keyframes; then the pose graph is solved, every pose
-corrected, and the spooled keyframes are replayed into the segmenter at their corrected poses.
+1. ``read_and_register``: read the log's scans and register them with KISS-ICP -> ``Trajectory``;
+2. ``close_loops``: close loops (map-closures + gtsam) and correct every pose -> ``ClosedLoops``;
+3. ``segment``: cut the final trajectory into places and join them -> ``Places``;
+4. ``write_store``: the trajectories and graph.json (``graph_json``) -> the store.
+
+With loop closure (the default) the places are cut from the optimised trajectory: stage 1 feeds the
+loop closer and spools the keyframes; stage 2 solves the pose graph; stage 3 replays the spooled
+keyframes into the segmenter at their corrected poses. Without it, stage 1 hands each registered scan
+to the segmenter at once, stage 2 keeps the poses as registered and stage 3 only settles the places.
+What the build warns about is collected in a ``BuildReport`` (``BuildResult.warnings``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import time
 from collections.abc import Callable, Iterator
@@ -22,8 +30,15 @@ from datagraph_cli import __version__
 from datagraph_cli.blas import single_thread as single_thread_blas
 from datagraph_cli.build.health import OdometryHealth, Span
 from datagraph_cli.build.loop_closure import LoopCloser, LoopClosureConfig
-from datagraph_cli.build.odometry import MAX_POINT_TIME_S, NUMPY_DESKEW_FROM, Odometry, OdometryConfig
-from datagraph_cli.build.places import SegmentConfig, Segmenter
+from datagraph_cli.build.odometry import (
+    MAX_POINT_TIME_S,
+    NUMPY_DESKEW_FROM,
+    Odometry,
+    OdometryConfig,
+    OdometryStats,
+    Registered,
+)
+from datagraph_cli.build.places import Place, SegmentConfig, Segmenter
 from datagraph_cli.build.spool import KeyframeSpool
 from datagraph_cli.build.stages import Background, InOrder, ReadAhead, prefetch
 from datagraph_cli.errors import LogError
@@ -78,6 +93,87 @@ class BuildResult:
     warnings: list[str] = field(default_factory=list)
 
 
+@dataclass
+class BuildReport:
+    """The warnings of one build, in the order found; each is also passed to ``on_warning`` at once
+    (the CLI prints it while the build goes on)."""
+
+    on_warning: Callable[[str], None] | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    def warn(self, message: str) -> None:
+        self.warnings.append(message)
+        if self.on_warning is not None:
+            self.on_warning(message)
+
+
+@dataclass
+class Trajectory:
+    """Stage 1's result: each registered scan's pose time and KISS-ICP pose, as registered."""
+
+    stamps: list[int]  # ns: the time of each scan's latest point (``FRAMES["trajectory_stamps"]``)
+    poses: np.ndarray  # (N, 4, 4), odometry frame
+    scans_read: int
+
+    def stamp_array(self) -> np.ndarray:
+        return np.array(self.stamps, dtype=np.int64)
+
+
+@dataclass
+class ClosedLoops:
+    """Stage 2's result: the poses the places are cut from, and the store's ``loop_closure`` record."""
+
+    poses: np.ndarray  # (N, 4, 4): the odometry corrected by the pose graph (as registered when off)
+    record: dict[str, Any]
+
+    @property
+    def accepted(self) -> int | None:
+        """Loop closures accepted; None when loop closure was off."""
+        return self.record.get("accepted")
+
+    @property
+    def largest_correction(self) -> tuple[float, float]:
+        """(m, deg): the largest correction of a local map's anchor (0, 0 when off)."""
+        return self.record.get("largest_correction_m", 0.0), self.record.get("largest_correction_deg", 0.0)
+
+    @property
+    def path_length_m(self) -> float:
+        return float(np.linalg.norm(np.diff(self.poses[:, :3, 3], axis=0), axis=1).sum())
+
+
+Edge = tuple[int, int, float, str]  # (u, v, distance_m, kind)
+
+
+@dataclass
+class Places:
+    """Stage 3's result: the places (their PLY files written under ``root``) and the edges."""
+
+    places: list[Place]
+    plys: list[str]  # each place's PLY, relative to ``root``
+    edges: list[Edge]
+    sensor_height_m: float | None
+    root: Path
+
+
+@dataclass
+class BuildRecord:
+    """Everything graph.json records of one build: the log, the settings, and each stage's result."""
+
+    log: Path
+    log_sha256: str
+    topic: str
+    truncated: bool
+    config: BuildConfig
+    trajectory: Trajectory
+    closed: ClosedLoops
+    places: Places
+    odometry_stats: dict[str, int]
+    unread_time_fields: list[str]
+    reader_stats: dict[str, Any]
+    odometry_health: dict[str, Any]
+    degraded: list[Span]
+
+
 def default_store_path(log: str | Path) -> Path:
     """``<log stem>.datagraph`` in the working directory (a bag folder's name for a folder)."""
     p = Path(log)
@@ -96,15 +192,16 @@ def build_datagraph(
     """Build a datagraph store from a lidar log. Returns a summary; raises DatagraphError on bad input.
 
     ``on_progress(scans_done, scans_total_or_None)`` is called after every scan (on the caller's thread).
+    ``on_warning(message)`` for each warning as it is found (all of them: ``BuildResult.warnings``).
     ``timings``: seconds spent reading+decoding, registering, segmenting (each on its own thread with
-    ``overlap``, so they can add up to more than ``total``), writing the graph, and the caller's thread
-    waiting on the other two (``wait``).
+    ``overlap``, so they can add up to more than ``total``), closing loops, writing the graph, and the
+    caller's thread waiting on the other two (``wait``).
     """
     config = config or BuildConfig()
     log = Path(log)
     out = Path(out) if out is not None else default_store_path(log)
-    warn = on_warning or (lambda _msg: None)
-    timings = {"decode": 0.0, "register": 0.0, "segment": 0.0, "loop_closure": 0.0, "write": 0.0, "wait": 0.0}
+    report = BuildReport(on_warning)
+    timings = dict.fromkeys(("decode", "register", "segment", "loop_closure", "write", "wait"), 0.0)
     t_start = time.perf_counter()
     with open_log(log) as reader:
         # The log's sha256 (provenance) on a lowest-priority thread: it runs when KISS-ICP leaves a core
@@ -114,206 +211,290 @@ def build_datagraph(
         total = reader.scan_count(topic)
         # BLAS on one thread: KISS-ICP's TBB pool has the cores, and with overlap two threads call BLAS.
         with StoreWriter(out, force=force) as writer, single_thread_blas():
-            odom = Odometry(config.odometry)
             seg = Segmenter(config.segment, writer.nodes_dir)
-            health = OdometryHealth()
-            closer, spool = None, None
+            odom, health = Odometry(config.odometry), OdometryHealth()
+            scans = _Scans(reader, log, topic, total, config.overlap, on_progress)
             if config.loop_closure.enabled:
-                sc = config.segment
-                closer = LoopCloser(config.loop_closure, config.odometry.max_threads)
-                spool = KeyframeSpool(
-                    writer.tmp / "keyframes.spool",
-                    distance=sc.keyframe_distance / 2,
-                    angle_deg=sc.keyframe_angle / 2,
-                    reach=max(sc.snapshot_radius, seg.map.OBSERVE_RANGE) + 1.0,
-                    voxel=sc.node_voxel,
-                    thin_at=seg.THIN_AT,
-                )
-            stamps: list[int] = []
-            poses: list[np.ndarray] = []
-            read = 0
-            # read scan -> register -> assign to place: three stages, in order; with ``overlap`` the
-            # first and last run on their own threads beside registration (KISS-ICP's binding keeps the
-            # GIL while it registers, so they only gain where cores are spare).
-            scans = ReadAhead(_flag_time_spikes(reader.scans(topic)), depth=4 if config.overlap else 0)
-            # Inline, scans are segmented in batches (up to 64 scans or 1M points, 24 MB): KISS-ICP then
-            # registers scans back to back with its caches and TBB threads warm, and segmentation runs
-            # with its own data warm.
-            places = InOrder(
-                seg.add, depth=8 if config.overlap else 0, batch=64, batch_size=1_000_000, name="datagraph-segment"
+                trajectory, closed = _with_loop_closure(scans, config, odom, health, seg, writer.tmp, timings)
+            else:
+                trajectory = _without_loop_closure(scans, config, odom, health, seg, timings)
+                closed = ClosedLoops(trajectory.poses, {"enabled": False})
+            t_write = time.perf_counter()
+            record = BuildRecord(
+                log=log,
+                log_sha256=fingerprint.result(),
+                topic=topic,
+                truncated=reader.truncated,
+                config=config,
+                trajectory=trajectory,
+                closed=closed,
+                places=segment(seg),
+                odometry_stats=odom.stats.as_dict(),
+                unread_time_fields=list(reader.stats.unread_time_fields),
+                reader_stats=_reader_stats(reader),
+                odometry_health=health.provenance(trajectory.stamps[0], *closed.largest_correction),
+                degraded=health.spans(),
             )
-            try:
-                while True:
-                    t0 = time.perf_counter()
-                    scan, spike = next(scans, (None, False))
-                    t1 = time.perf_counter()
-                    timings["wait"] += t1 - t0
-                    if scan is None:
-                        break
-                    read += 1
-                    if not reader.read_ahead and len(scan.points) >= NUMPY_DESKEW_FROM:
-                        # Dense scans: their chunks' decompression is worth a thread, and there is a
-                        # core for it while this one deskews in numpy. Sparse scans are deskewed by
-                        # KISS-ICP's TBB pool on every core, where that thread would only contend.
-                        # So: read ahead from the first dense scan on.
-                        reader.read_ahead_with(prefetch)
-                    # A scan stamped far ahead of its neighbours (a clock glitch): skip it, or every
-                    # later scan would look out of time order.
-                    reg = None if spike else odom.register(scan)
-                    if spike:
-                        odom.stats.skipped_out_of_order += 1
-                    t2 = time.perf_counter()
-                    timings["register"] += t2 - t1
-                    if reg is not None:
-                        if reg.deviation is not None:
-                            health.scan(reg.stamp_ns, reg.deviation)
-                        if closer is not None and spool is not None:  # places wait for the final poses
-                            closer.add(reg.stamp_ns, reg.pose, reg.points)
-                            spool.add(len(poses), reg.pose, reg.points)
-                        else:
-                            places.submit(reg.stamp_ns, reg.pose, reg.points, size=len(reg.points))
-                        stamps.append(reg.stamp_ns)
-                        poses.append(reg.pose)
-                    t3 = time.perf_counter()
-                    if closer is not None:
-                        timings["loop_closure"] += t3 - t2
-                    else:
-                        timings["wait"] += t3 - t2
-                    if on_progress:
-                        on_progress(read, total)
-                t2 = time.perf_counter()
-                places.join()
-                timings["wait"] += time.perf_counter() - t2
-            except BaseException:
-                if spool is not None:
-                    spool.close()
-                raise
-            finally:
-                scans.close()
-                places.close()
-            timings["decode"], timings["segment"] = scans.busy, places.busy
-            if not config.overlap:  # inline: the stage times were counted as waits too
-                timings["wait"] -= scans.busy + places.busy
-            if not poses:
-                if spool is not None:
-                    spool.close()
-                if not read and (reader.skipped_chunks or reader.truncated):
-                    damage = (
-                        f"{len(reader.skipped_chunks)} unreadable chunk(s) skipped (first: {reader.skipped_chunks[0]})"
-                        if reader.skipped_chunks
-                        else reader.truncation
-                    )
-                    raise LogError(f"no scan of {topic} in {log} could be read: {damage}; the log is damaged")
-                if not read and reader.stats.failures:
-                    first = reader.stats.failures[0]
-                    raise LogError(
-                        f"no scan of {topic} in {log} could be decoded: {len(reader.stats.failures)} message(s) "
-                        f"failed (first: message {first.index}: {first.reason})"
-                    )
-                raise LogError(
-                    f"no scan of {topic} in {log} could be registered ({read} read, "
-                    f"{odom.stats.skipped_too_few_points} with too few points); is this the lidar topic?"
-                )
-            stamp_arr, odometry_poses = np.array(stamps, dtype=np.int64), np.stack(poses)
-            pose_arr = odometry_poses
-            if closer is not None and spool is not None:
-                t3 = time.perf_counter()
-                closer.finish()
-                pose_arr = closer.corrected(stamp_arr, odometry_poses)
-                health.local_maps(
-                    [m.anchor_stamp for m in closer.maps], [m.anchor for m in closer.maps], closer.estimates
-                )
-                timings["loop_closure"] += time.perf_counter() - t3
-                t3 = time.perf_counter()
-                # The places, from the final poses: each kept keyframe at its corrected pose; the
-                # free-space map only from scans outside the degraded spans.
-                trusted = ~health.inside(stamp_arr)
-                for stamp, pose, points, ok in zip(stamps, pose_arr, spool.replay(len(poses)), trusted):
-                    seg.add(stamp, pose, points, map_trusted=bool(ok))
-                timings["segment"] += time.perf_counter() - t3
-            t3 = time.perf_counter()
-            edges = seg.finish()
-            write_tum(writer.tmp / "trajectory.tum", stamp_arr, pose_arr)
-            write_kitti(writer.tmp / "trajectory.kitti", pose_arr)
-            write_tum(writer.tmp / "trajectory_odometry.tum", stamp_arr, odometry_poses)
-            path_length = float(np.linalg.norm(np.diff(pose_arr[:, :3, 3], axis=0), axis=1).sum())
-            rstats = _reader_stats(reader)
-            truncated = reader.truncated
-            if truncated:
-                warn(f"{reader.truncation}: built from the {read} complete scans before the cut")
-            if rstats["skipped_chunks"]:
-                warn(
-                    f"{rstats['skipped_chunks']} unreadable chunk(s) of {log.name} were skipped with the scans in "
-                    f"them ({'; '.join(rstats['skipped_chunk_examples'])}"
-                    f"{'; ...' if rstats['skipped_chunks'] > len(rstats['skipped_chunk_examples']) else ''})"
-                )
-            unread = reader.stats.unread_time_fields
-            if unread and config.odometry.deskew:
-                warn(
-                    f"scans on {topic} have field(s) that look like per-point times but are not read: "
-                    f"{', '.join(unread)}; those scans are not deskewed (datagraph reads "
-                    "t/time/timestamp/timestamps/offset_time, or seconds + nanoseconds such as time_sec + time_nsec)"
-                )
-            if rstats["decode_failures"]:
-                first = reader.stats.failures[0]
-                warn(
-                    f"{rstats['decode_failures']} message(s) on {topic} failed to decode and were skipped "
-                    f"(first: message {first.index}: {first.reason})"
-                )
-            if rstats["empty_scans"]:
-                warn(f"{rstats['empty_scans']} scan(s) on {topic} had no valid point and were skipped")
-            if odom.stats.no_deskew_absurd_times:
-                warn(
-                    f"{odom.stats.no_deskew_absurd_times} scan(s) on {topic} have per-point times more than "
-                    f"{MAX_POINT_TIME_S:g} s from their stamp and were registered without deskew"
-                )
-            skipped = odom.stats.skipped_too_few_points + odom.stats.skipped_out_of_order
-            if skipped:
-                warn(
-                    f"{skipped} scan(s) skipped: {odom.stats.skipped_too_few_points} with too few points, "
-                    f"{odom.stats.skipped_out_of_order} out of time order"
-                )
-            spans = health.spans()
-            for s in spans:
-                warn(
-                    f"odometry degraded from {(s.t0 - stamps[0]) / 1e9:.1f} s to {(s.t1 - stamps[0]) / 1e9:.1f} s "
-                    f"into the log ({'; '.join(s.reasons)}): nodes built from those scans are marked degraded"
-                )
-            lc_record = closer.provenance() if closer is not None else {"enabled": False}
-            graph = _graph_json(
-                log,
-                topic,
-                config,
-                seg,
-                edges,
-                stamps,
-                path_length,
-                read,
-                odom,
-                rstats,
-                truncated,
-                fingerprint.result(),
-                list(unread),
-                lc_record,
-                spans,
-                health.provenance(
-                    stamps[0], lc_record.get("largest_correction_m", 0.0), lc_record.get("largest_correction_deg", 0.0)
-                ),
-            )
-            timings["write"] = time.perf_counter() - t3
+            _warn(report, record, reader.truncation)
+            graph = write_store(writer.tmp, record)
+            timings["write"] = time.perf_counter() - t_write
             writer.commit(graph)
     timings["total"] = time.perf_counter() - t_start
     return BuildResult(
         store=out,
-        nodes=len(seg.places),
-        edges=len(edges),
-        scans_read=read,
-        scans_registered=len(poses),
-        path_length_m=path_length,
-        truncated=truncated,
-        loop_closures=graph["graph"]["loop_closure"].get("accepted"),
+        nodes=len(record.places.places),
+        edges=len(record.places.edges),
+        scans_read=trajectory.scans_read,
+        scans_registered=len(trajectory.stamps),
+        path_length_m=closed.path_length_m,
+        truncated=record.truncated,
+        loop_closures=closed.accepted,
         timings=timings,
+        warnings=report.warnings,
     )
+
+
+@contextlib.contextmanager
+def _timed(timings: dict[str, float], key: str) -> Iterator[None]:
+    t = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[key] += time.perf_counter() - t
+
+
+def _with_loop_closure(
+    scans: _Scans,
+    config: BuildConfig,
+    odom: Odometry,
+    health: OdometryHealth,
+    seg: Segmenter,
+    tmp: Path,
+    timings: dict[str, float],
+) -> tuple[Trajectory, ClosedLoops]:
+    """Stages 1-3 with loop closure: register while feeding the loop closer and the keyframe spool,
+    close the loops, then replay the keyframes into the places at their corrected poses."""
+    sc = config.segment
+    closer = LoopCloser(config.loop_closure, config.odometry.max_threads)
+    with KeyframeSpool(
+        tmp / "keyframes.spool",
+        distance=sc.keyframe_distance / 2,
+        angle_deg=sc.keyframe_angle / 2,
+        reach=max(sc.snapshot_radius, seg.map.OBSERVE_RANGE) + 1.0,
+        voxel=sc.node_voxel,
+        thin_at=seg.THIN_AT,
+    ) as spool:
+
+        def keep(index: int, reg: Registered) -> None:  # the places wait for the final poses
+            closer.add(reg.stamp_ns, reg.pose, reg.points)
+            spool.add(index, reg.pose, reg.points)
+
+        trajectory = read_and_register(scans, odom, health, keep, timings, then_timing="loop_closure")
+        with _timed(timings, "loop_closure"):
+            closed = close_loops(closer, trajectory, health)
+        with _timed(timings, "segment"):
+            # The free-space map only from scans outside the degraded spans.
+            trusted = ~health.inside(trajectory.stamp_array())
+            kept = spool.replay(len(trajectory.stamps))
+            for stamp, pose, points, ok in zip(trajectory.stamps, closed.poses, kept, trusted):
+                seg.add(stamp, pose, points, map_trusted=bool(ok))
+    return trajectory, closed
+
+
+def _without_loop_closure(
+    scans: _Scans,
+    config: BuildConfig,
+    odom: Odometry,
+    health: OdometryHealth,
+    seg: Segmenter,
+    timings: dict[str, float],
+) -> Trajectory:
+    """Stage 1 without loop closure, each registered scan segmented as it comes (stage 3's work, at
+    the poses as registered)."""
+    # Inline, scans are segmented in batches (up to 64 scans or 1M points, 24 MB): KISS-ICP then
+    # registers scans back to back with its caches and TBB threads warm, and segmentation runs with its
+    # own data warm. With ``overlap``, on a thread of its own beside registration.
+    places = InOrder(
+        seg.add, depth=8 if config.overlap else 0, batch=64, batch_size=1_000_000, name="datagraph-segment"
+    )
+    with contextlib.closing(places):
+
+        def submit(index: int, reg: Registered) -> None:
+            places.submit(reg.stamp_ns, reg.pose, reg.points, size=len(reg.points))
+
+        trajectory = read_and_register(scans, odom, health, submit, timings, then_timing="wait")
+        with _timed(timings, "wait"):
+            places.join()
+    timings["segment"] = places.busy
+    if not config.overlap:  # inline: the segmenting was counted as waiting too
+        timings["wait"] -= places.busy
+    return trajectory
+
+
+@dataclass
+class _Scans:
+    """Where stage 1 reads from and whom it tells."""
+
+    reader: LogReader
+    log: Path
+    topic: str
+    total: int | None
+    overlap: bool
+    on_progress: Callable[[int, int | None], None] | None
+
+
+def read_and_register(
+    scans: _Scans,
+    odom: Odometry,
+    health: OdometryHealth,
+    then: Callable[[int, Registered], None],
+    timings: dict[str, float],
+    *,
+    then_timing: str,
+) -> Trajectory:
+    """Stage 1: read every scan of the topic, register it, and pass each registered scan on with its
+    index (``then``, timed as ``timings[then_timing]``). Raises LogError when no scan was registered.
+
+    Three steps in order (read scan -> register -> ``then``); with ``overlap`` reading runs on its own
+    thread beside registration (KISS-ICP's binding keeps the GIL while it registers, so that gains only
+    where cores are spare)."""
+    reader = scans.reader
+    stamps: list[int] = []
+    poses: list[np.ndarray] = []
+    read = 0
+    source = ReadAhead(_flag_time_spikes(reader.scans(scans.topic)), depth=4 if scans.overlap else 0)
+    with contextlib.closing(source):
+        while True:
+            with _timed(timings, "wait"):
+                scan, spike = next(source, (None, False))
+            if scan is None:
+                break
+            read += 1
+            if not reader.read_ahead and len(scan.points) >= NUMPY_DESKEW_FROM:
+                # Dense scans: their chunks' decompression is worth a thread, and there is a core for it
+                # while this one deskews in numpy. Sparse scans are deskewed by KISS-ICP's TBB pool on
+                # every core, where that thread would only contend. So: read ahead from the first dense
+                # scan on.
+                reader.read_ahead_with(prefetch)
+            with _timed(timings, "register"):
+                # A scan stamped far ahead of its neighbours (a clock glitch): skip it, or every later
+                # scan would look out of time order.
+                reg = None if spike else odom.register(scan)
+                if spike:
+                    odom.stats.skipped_out_of_order += 1
+            with _timed(timings, then_timing):
+                if reg is not None:
+                    if reg.deviation is not None:
+                        health.scan(reg.stamp_ns, reg.deviation)
+                    then(len(poses), reg)
+                    stamps.append(reg.stamp_ns)
+                    poses.append(reg.pose)
+            if scans.on_progress:
+                scans.on_progress(read, scans.total)
+    timings["decode"] = source.busy
+    if not scans.overlap:  # inline: the reading was counted as waiting too
+        timings["wait"] -= source.busy
+    if not poses:
+        raise _nothing_registered(scans, read, odom.stats)
+    return Trajectory(stamps, np.stack(poses), read)
+
+
+def _nothing_registered(scans: _Scans, read: int, stats: OdometryStats) -> LogError:
+    """Why no scan could be registered: a damaged log, scans that fail to decode, or scans that are no
+    lidar sweeps."""
+    reader, log, topic = scans.reader, scans.log, scans.topic
+    if not read and (reader.skipped_chunks or reader.truncated):
+        damage = (
+            f"{len(reader.skipped_chunks)} unreadable chunk(s) skipped (first: {reader.skipped_chunks[0]})"
+            if reader.skipped_chunks
+            else reader.truncation
+        )
+        return LogError(f"no scan of {topic} in {log} could be read: {damage}; the log is damaged")
+    if not read and reader.stats.failures:
+        first = reader.stats.failures[0]
+        return LogError(
+            f"no scan of {topic} in {log} could be decoded: {len(reader.stats.failures)} message(s) "
+            f"failed (first: message {first.index}: {first.reason})"
+        )
+    return LogError(
+        f"no scan of {topic} in {log} could be registered ({read} read, "
+        f"{stats.skipped_too_few_points} with too few points); is this the lidar topic?"
+    )
+
+
+def close_loops(closer: LoopCloser, trajectory: Trajectory, health: OdometryHealth) -> ClosedLoops:
+    """Stage 2: close the last local map, correct every pose by the optimised pose graph, and give the
+    local maps' corrections to the odometry health (a large one marks a degraded span)."""
+    closer.finish()
+    poses = closer.corrected(trajectory.stamp_array(), trajectory.poses)
+    health.local_maps([m.anchor_stamp for m in closer.maps], [m.anchor for m in closer.maps], closer.estimates)
+    return ClosedLoops(poses, closer.provenance())
+
+
+def segment(seg: Segmenter) -> Places:
+    """Stage 3's end: every place flushed to its PLY and settled on its representative pose, and the
+    edges between them."""
+    edges = seg.finish()
+    return Places(
+        places=seg.places,
+        plys=[seg.ply_name(p.id) for p in seg.places],
+        edges=edges,
+        sensor_height_m=seg.map.sensor_height(),
+        root=seg.nodes_dir.parent,
+    )
+
+
+def _warn(report: BuildReport, record: BuildRecord, truncation: str) -> None:
+    """What the user should know about the data the store was built from, as the store records it: a
+    cut or damaged log, scans that could not be used or deskewed, and where the odometry degraded."""
+    topic, rs, stats = record.topic, record.reader_stats, record.odometry_stats
+    if record.truncated:
+        report.warn(f"{truncation}: built from the {record.trajectory.scans_read} complete scans before the cut")
+    if rs["skipped_chunks"]:
+        report.warn(
+            f"{rs['skipped_chunks']} unreadable chunk(s) of {record.log.name} were skipped with the scans in "
+            f"them ({'; '.join(rs['skipped_chunk_examples'])}"
+            f"{'; ...' if rs['skipped_chunks'] > len(rs['skipped_chunk_examples']) else ''})"
+        )
+    if record.unread_time_fields and record.config.odometry.deskew:
+        report.warn(
+            f"scans on {topic} have field(s) that look like per-point times but are not read: "
+            f"{', '.join(record.unread_time_fields)}; those scans are not deskewed (datagraph reads "
+            "t/time/timestamp/timestamps/offset_time, or seconds + nanoseconds such as time_sec + time_nsec)"
+        )
+    if rs["decode_failures"]:
+        first = rs["decode_failure_examples"][0]
+        report.warn(
+            f"{rs['decode_failures']} message(s) on {topic} failed to decode and were skipped "
+            f"(first: message {first['index']}: {first['reason']})"
+        )
+    if rs["empty_scans"]:
+        report.warn(f"{rs['empty_scans']} scan(s) on {topic} had no valid point and were skipped")
+    if stats["no_deskew_absurd_times"]:
+        report.warn(
+            f"{stats['no_deskew_absurd_times']} scan(s) on {topic} have per-point times more than "
+            f"{MAX_POINT_TIME_S:g} s from their stamp and were registered without deskew"
+        )
+    too_few, out_of_order = stats["skipped_too_few_points"], stats["skipped_out_of_order"]
+    if too_few + out_of_order:
+        report.warn(
+            f"{too_few + out_of_order} scan(s) skipped: {too_few} with too few points, {out_of_order} out of time order"
+        )
+    start = record.trajectory.stamps[0]
+    for s in record.degraded:
+        report.warn(
+            f"odometry degraded from {(s.t0 - start) / 1e9:.1f} s to {(s.t1 - start) / 1e9:.1f} s "
+            f"into the log ({'; '.join(s.reasons)}): nodes built from those scans are marked degraded"
+        )
+
+
+def write_store(folder: Path, record: BuildRecord) -> dict[str, Any]:
+    """Stage 4: the trajectories into ``folder`` (the store being written); returns its graph.json."""
+    stamps = record.trajectory.stamp_array()
+    write_tum(folder / "trajectory.tum", stamps, record.closed.poses)
+    write_kitti(folder / "trajectory.kitti", record.closed.poses)
+    write_tum(folder / "trajectory_odometry.tum", stamps, record.trajectory.poses)
+    return graph_json(record)
 
 
 def _flag_time_spikes(scans: Iterator[Scan]) -> Iterator[tuple[Scan, bool]]:
@@ -347,29 +528,15 @@ def _reader_stats(reader: LogReader) -> dict[str, Any]:
     }
 
 
-def _graph_json(
-    log,
-    topic,
-    config,
-    seg,
-    edges,
-    stamps,
-    path_length,
-    read,
-    odom,
-    rstats,
-    truncated,
-    log_sha256,
-    unread_time_fields,
-    loop_closure,
-    degraded_spans: list[Span],
-    odometry_health: dict,
-) -> dict:
+def graph_json(record: BuildRecord) -> dict[str, Any]:
+    """graph.json of the build ``record`` describes (networkx's node-link layout, with the provenance in
+    ``graph``): the one place it is assembled."""
+    places, degraded = record.places, record.degraded
     nodes = []
-    for p in seg.places:
-        ply = seg.ply_name(p.id)
-        data = (seg.nodes_dir.parent / ply).read_bytes()
+    for p, ply in zip(places.places, places.plys):
+        data = (places.root / ply).read_bytes()
         visits = [[t0 / 1e9, t1 / 1e9] for t0, t1 in p.visits]
+        assert p.final_pose is not None  # settled by ``segment``
         nodes.append(
             {
                 "id": p.id,
@@ -383,26 +550,33 @@ def _graph_json(
                 "voxel_size": round(p.voxel, 4),
                 "ply": ply,
                 "content_hash": hashlib.sha256(data).hexdigest(),
-                "degraded": OdometryHealth.overlaps(degraded_spans, p.visits),
+                "degraded": OdometryHealth.overlaps(degraded, p.visits),
             }
         )
+    stamps = record.trajectory.stamps
     t0, t1 = stamps[0] / 1e9, stamps[-1] / 1e9
+    config, log = record.config, record.log
     provenance = {
         "format_version": FORMAT_VERSION,
         "datagraph_version": __version__,
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "log": {"path": str(log.resolve()), "name": log.name, "sha256": log_sha256},
-        "topic": topic,
-        "truncated": truncated,
+        "log": {"path": str(log.resolve()), "name": log.name, "sha256": record.log_sha256},
+        "topic": record.topic,
+        "truncated": record.truncated,
         "kiss_icp": config.odometry.kiss_settings(),
         "segmentation": config.segment.model_dump(),
-        "loop_closure": loop_closure,
-        "odometry_health": odometry_health,
-        "sensor_height_m": seg.map.sensor_height(),
-        "scans": {"read": read, **odom.stats.as_dict(), "unread_time_fields": unread_time_fields, "reader": rstats},
+        "loop_closure": record.closed.record,
+        "odometry_health": record.odometry_health,
+        "sensor_height_m": places.sensor_height_m,
+        "scans": {
+            "read": record.trajectory.scans_read,
+            **record.odometry_stats,
+            "unread_time_fields": record.unread_time_fields,
+            "reader": record.reader_stats,
+        },
         "time_span": [t0, t1],
         "duration_s": t1 - t0,
-        "path_length_m": round(path_length, 3),
+        "path_length_m": round(record.closed.path_length_m, 3),
         "frames": FRAMES,
     }
     return {
@@ -410,5 +584,5 @@ def _graph_json(
         "multigraph": False,
         "graph": provenance,
         "nodes": nodes,
-        "edges": [{"source": u, "target": v, "distance_m": round(d, 4), "kind": k} for u, v, d, k in edges],
+        "edges": [{"source": u, "target": v, "distance_m": round(d, 4), "kind": k} for u, v, d, k in places.edges],
     }

@@ -9,12 +9,14 @@ Only what the segmenter can use is written: a scan once the robot moved ``distan
 ``angle`` since the last one kept (half the keyframe spacing, so every keyframe of the corrected
 trajectory has a kept scan within half a spacing), its points within ``reach`` (horizontal, sensor
 frame) of the sensor, thinned to ``voxel`` when dense, as float32. The file is deleted with the
-temporary folder, before the store is committed.
+temporary folder, before the store is committed; ``with KeyframeSpool(...) as spool:`` deletes it on the
+way out, whether the build finished or failed.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +27,7 @@ from datagraph_cli.build.kiss import voxel_downsample
 class KeyframeSpool:
     def __init__(self, path: Path, distance: float, angle_deg: float, reach: float, voxel: float, thin_at: int) -> None:
         self.path = path
-        self._file = open(path, "wb")  # closed by close() or at the end of replay()
+        self._file = open(path, "wb")  # closed by close(): at the end of replay() or of the with block
         self.distance, self.angle, self.reach, self.voxel, self.thin_at = distance, angle_deg, reach, voxel, thin_at
         self._index: dict[int, tuple[int, int]] = {}  # scan index -> (offset, points)
         self._last: np.ndarray | None = None
@@ -54,7 +56,7 @@ class KeyframeSpool:
         self._file.write(data)
         self.bytes += len(data)
 
-    def replay(self, count: int):
+    def replay(self, count: int) -> Iterator[np.ndarray | None]:
         """For every scan index below ``count``: its kept points (float64, sensor frame) or None.
 
         Read record by record in file order (not memory-mapped: mapped pages would count as the
@@ -74,5 +76,12 @@ class KeyframeSpool:
             self.close()
 
     def close(self) -> None:
+        """Close and delete the file (idempotent)."""
         self._file.close()
         self.path.unlink(missing_ok=True)
+
+    def __enter__(self) -> KeyframeSpool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
