@@ -11,7 +11,7 @@ import pytest
 import typer
 from pydantic import ValidationError
 
-from datagraph_cli.build.odometry import OdometryConfig
+from datagraph_cli.build.pipeline import BuildConfig
 from datagraph_cli.cli.app import app
 from datagraph_cli.cli.options import FLAGS, in_cli_words, validation_message
 from datagraph_cli.errors import InputError, LMMError
@@ -60,8 +60,18 @@ def test_the_option_at_fault_goes_in_front_when_the_message_does_not_name_it():
 
 def test_a_config_validation_error_names_the_option_not_the_field():
     with pytest.raises(ValidationError) as err:
-        OdometryConfig(voxel_size=0)
+        BuildConfig.model_validate({"odometry": {"voxel_size": 0}})
     assert validation_message(err.value) == "--voxel-size: Input should be greater than 0"
+
+
+def test_config_keys_map_to_options_by_section_not_by_bare_field_name():
+    """``loop_closure.enabled`` is --no-loop-closure; a field of the same name elsewhere is not, and a
+    key no option sets is named as the config file spells it."""
+    assert FLAGS["loop_closure.enabled"] == "--no-loop-closure" and "enabled" not in FLAGS
+    assert FLAGS["odometry.voxel_size"] == "--voxel-size" and "voxel_size" not in FLAGS
+    with pytest.raises(ValidationError) as err:
+        BuildConfig.model_validate({"segment": {"grid_cell": 0}})
+    assert validation_message(err.value) == "segment.grid_cell: Input should be greater than 0"
 
 
 def test_build_option_out_of_range(tmp_path):

@@ -38,7 +38,6 @@ from datagraph_cli.cli.options import (
     WorkersOpt,
     ask_options,
     file_in_the_way,
-    validation_message,
 )
 from datagraph_cli.cli.output import (
     AnswerPrinter,
@@ -92,7 +91,9 @@ def _main(
     pass
 
 
-LogArg = Annotated[Path, typer.Argument(help="ROS 2 .mcap, ROS 1 .mcap, ROS 1 .bag, or ROS 2 bag folder")]
+LOG_HELP = "ROS 2 .mcap, ROS 1 .mcap, ROS 1 .bag, or ROS 2 bag folder"
+LogArg = Annotated[Path, typer.Argument(help=LOG_HELP)]
+BuildLogArg = Annotated[Path | None, typer.Argument(help=f"{LOG_HELP} (none with --print-config)", show_default=False)]
 
 
 class Terminated(KeyboardInterrupt):
@@ -154,10 +155,23 @@ def _parse_floats(text: str, name: str, n: tuple[int, ...]) -> list[float]:
 # ---------------------------------------------------------------------------------------------
 @app.command(cls=Command)
 def build(
-    log: LogArg,
+    ctx: typer.Context,
+    log: BuildLogArg = None,
     output: Annotated[
         Path | None, typer.Option("-o", "--output", help="store folder (default: <log stem>.datagraph here)")
     ] = None,
+    config_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            help="YAML file of the build's configuration (as --print-config prints it); options given beside "
+            "it override its values",
+        ),
+    ] = None,
+    print_config: Annotated[
+        bool,
+        typer.Option("--print-config", help="print the effective configuration as YAML (a --config file) and exit"),
+    ] = False,
     topic: Annotated[str | None, typer.Option(help="PointCloud2 topic (default: the only one in the log)")] = None,
     voxel_size: Annotated[float, typer.Option(help="KISS-ICP voxel size, m (indoor default; cost ~1/voxel^2)")] = 0.3,
     max_range: Annotated[float, typer.Option(help="ignore points farther than this, m")] = 30.0,
@@ -187,27 +201,23 @@ def build(
     trajectory into a datagraph store.
 
     Example: [bold]datagraph build sample_logs/building.mcap -o building.datagraph[/bold]
+
+    The configuration: [bold]datagraph build --print-config > build.yaml[/bold], edit it, then
+    [bold]datagraph build sample_logs/building.mcap --config build.yaml[/bold]
     """
-    from pydantic import ValidationError
+    from datagraph_cli.build.config_file import config_yaml
+    from datagraph_cli.build.pipeline import build_datagraph
+    from datagraph_cli.cli.options import build_config, given_build_options
 
-    from datagraph_cli.build.loop_closure import LoopClosureConfig
-    from datagraph_cli.build.odometry import OdometryConfig
-    from datagraph_cli.build.pipeline import BuildConfig, build_datagraph
-    from datagraph_cli.build.places import SegmentConfig
-
-    try:
-        config = BuildConfig(
-            topic=topic,
-            odometry=OdometryConfig(
-                voxel_size=voxel_size, max_range=max_range, min_range=min_range, deskew=not no_deskew
-            ),
-            segment=SegmentConfig(
-                node_spacing=node_spacing, snapshot_radius=snapshot_radius, max_points_per_node=max_points_per_node
-            ),
-            loop_closure=LoopClosureConfig(enabled=not no_loop_closure, local_map_length=local_map_length),
-        )
-    except ValidationError as exc:
-        raise InputError(f"bad build option: {validation_message(exc)}") from None
+    # Every option of the configuration is read from ctx (which says whether it was given): the
+    # parameters above are what typer shows in --help.
+    config = build_config(config_file, given_build_options(ctx))
+    if print_config:
+        for line in config_yaml(config).splitlines():
+            data(line)
+        return
+    if log is None:
+        raise InputError("no LOG to build; give one, e.g. datagraph build sample_logs/building.mcap")
     progress = None if quiet else ProgressBar()
     try:
         with _sigterm_as_interrupt():

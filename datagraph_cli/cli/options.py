@@ -3,7 +3,9 @@ parameter (how a library error is told in the CLI's words).
 
 ``AskOptions`` holds the options query-near and query-path share (output, backend, cache, views);
 ``ask_options`` gives a command all of them after its own and calls it with one ``ask`` argument.
-``FLAGS`` maps a library parameter (``max_nodes``, ``OdometryConfig.voxel_size``) to its option.
+``FLAGS`` maps a library parameter (``max_nodes``; a build configuration key by its section,
+``odometry.voxel_size``) to its option; ``build_config`` makes the build's configuration from
+``--config`` and the options given.
 ``Command`` and ``Group`` are the typer classes of every command: a flag shows no value placeholder
 in ``--help`` (``--json``, not ``--json <bool>``: it takes none).
 """
@@ -24,6 +26,7 @@ from datagraph_cli.errors import DatagraphError, InputError
 
 if TYPE_CHECKING:
     from datagraph_cli.ask.queries import Asking
+    from datagraph_cli.build.pipeline import BuildConfig
     from datagraph_cli.graph.store import Store
 
 FLAGS = {
@@ -59,17 +62,7 @@ FLAGS = {
     "scene": "--scene",
     "gt": "--gt",
     "questions": "--questions",
-    # BuildConfig, OdometryConfig, SegmentConfig, build_datagraph
-    "topic": "--topic",
-    "voxel_size": "--voxel-size",
-    "max_range": "--max-range",
-    "min_range": "--min-range",
-    "deskew": "--no-deskew",
-    "node_spacing": "--node-spacing",
-    "snapshot_radius": "--snapshot-radius",
-    "max_points_per_node": "--max-points-per-node",
-    "enabled": "--no-loop-closure",
-    "local_map_length": "--local-map-length",
+    # build_datagraph (BuildConfig's keys: BUILD_OPTIONS below)
     "output": "-o",
     "force": "--force",
     # render
@@ -85,6 +78,23 @@ FLAGS = {
     "layout": "--layout",
 }
 """Library parameter -> the option that sets it."""
+
+BUILD_OPTIONS = {
+    "topic": "topic",
+    "voxel_size": "odometry.voxel_size",
+    "max_range": "odometry.max_range",
+    "min_range": "odometry.min_range",
+    "no_deskew": "odometry.deskew",
+    "node_spacing": "segment.node_spacing",
+    "snapshot_radius": "segment.snapshot_radius",
+    "max_points_per_node": "segment.max_points_per_node",
+    "no_loop_closure": "loop_closure.enabled",
+    "local_map_length": "loop_closure.local_map_length",
+}
+"""``datagraph build``'s configuration options (by parameter name) -> the ``BuildConfig`` key each sets,
+``section.field`` as in a ``--config`` file; a ``no_`` option sets its key to false."""
+
+FLAGS.update({key: "--" + param.replace("_", "-") for param, key in BUILD_OPTIONS.items()})
 
 
 def _bare_flags(params: list[Any]) -> list[Any]:
@@ -122,14 +132,49 @@ def in_cli_words(exc: DatagraphError) -> str:
 
 
 def validation_message(exc: Exception) -> str:
-    """The first problem of a pydantic ValidationError (a config model's field), naming its option."""
+    """The first problem of a pydantic ValidationError (a config model's field), naming its option (or
+    its key, ``section.field``, when no option sets it)."""
     errors = getattr(exc, "errors", None)
     if not callable(errors):
         return str(exc).splitlines()[0]
     e = errors()[0]
-    loc = [str(x) for x in e["loc"]]
-    where = FLAGS.get(loc[-1], ".".join(loc)) if loc else "value"
+    key = ".".join(str(x) for x in e["loc"])
+    where = FLAGS.get(key, key) if key else "value"
     return f"{where}: {e['msg']}"
+
+
+def given_build_options(ctx: Any) -> dict[str, Any]:
+    """The build configuration's options given on the command line (``BUILD_OPTIONS``) as a nested
+    ``BuildConfig`` mapping; options left at their default are left out (a ``--config`` file's value
+    then holds)."""
+    from click.core import ParameterSource
+
+    out: dict[str, Any] = {}
+    for param, key in BUILD_OPTIONS.items():
+        if ctx.get_parameter_source(param) not in (ParameterSource.COMMANDLINE, ParameterSource.ENVIRONMENT):
+            continue
+        value = ctx.params[param]
+        *sections, name = key.split(".")
+        section = out
+        for s in sections:
+            section = section.setdefault(s, {})
+        section[name] = not value if param.startswith("no_") else value
+    return out
+
+
+def build_config(config_file: Path | None, options: dict[str, Any]) -> "BuildConfig":
+    """The build's configuration: the ``--config`` file's (if any), with the ``options`` given in its
+    place (``given_build_options``). A bad file names its key; a bad option, the option."""
+    from pydantic import ValidationError
+
+    from datagraph_cli.build.config_file import merged, read_config_file
+    from datagraph_cli.build.pipeline import BuildConfig
+
+    base = read_config_file(config_file) if config_file is not None else {}
+    try:
+        return BuildConfig.model_validate(merged(base, options))
+    except ValidationError as exc:  # the file alone was valid: an option is at fault
+        raise InputError(f"bad build option: {validation_message(exc)}") from None
 
 
 # ---------------------------------------------------------------------------------------------
