@@ -27,6 +27,7 @@ _EXPORTS = {
     "build_datagraph": "datagraph_cli.build.pipeline",
     "BuildConfig": "datagraph_cli.build.pipeline",
     "BuildResult": "datagraph_cli.build.pipeline",
+    "load_build_config": "datagraph_cli.build.config_file",
     "OdometryConfig": "datagraph_cli.build.odometry",
     "SegmentConfig": "datagraph_cli.build.places",
     "LoopClosureConfig": "datagraph_cli.build.loop_closure",
@@ -59,6 +60,7 @@ __all__ = [
     "build_datagraph",
     "BuildConfig",
     "BuildResult",
+    "load_build_config",
     "OdometryConfig",
     "SegmentConfig",
     "LoopClosureConfig",
@@ -87,6 +89,7 @@ if TYPE_CHECKING:
     from datagraph_cli.ask.prepare import prepare_store
     from datagraph_cli.ask.queries import AllResult, Asking, query_all, query_near, query_path
     from datagraph_cli.backends.registry import make_backend
+    from datagraph_cli.build.config_file import load_build_config
     from datagraph_cli.build.loop_closure import LoopClosureConfig
     from datagraph_cli.build.odometry import OdometryConfig
     from datagraph_cli.build.pipeline import BuildConfig, BuildResult, build_datagraph
