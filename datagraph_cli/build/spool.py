@@ -15,13 +15,13 @@ way out, whether the build finished or failed.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from datagraph_cli.build.kiss import voxel_downsample
+from datagraph_cli.build.places import Segmenter
 
 
 class KeyframeSpool:
@@ -33,19 +33,10 @@ class KeyframeSpool:
         self._last: np.ndarray | None = None
         self.bytes = 0
 
-    def _due(self, pose: np.ndarray) -> bool:
-        last = self._last
-        if last is None:
-            return True
-        d = pose[:3, 3] - last[:3, 3]
-        if math.sqrt(float(d @ d)) >= self.distance:
-            return True
-        cos = (float(np.einsum("ij,ij->", last[:3, :3], pose[:3, :3])) - 1.0) / 2.0
-        return math.degrees(math.acos(min(1.0, max(-1.0, cos)))) >= self.angle
-
     def add(self, index: int, pose: np.ndarray, points: np.ndarray) -> None:
         """Scan ``index`` (registered order) at its odometry pose; kept when it can be a keyframe."""
-        if not self._due(pose):
+        # The segmenter's own keyframe rule, at half its spacing (the module's docstring says why).
+        if not Segmenter._moved(self._last, pose, self.distance, self.angle):
             return
         self._last = pose
         near = np.compress(points[:, 0] ** 2 + points[:, 1] ** 2 <= self.reach * self.reach, points, axis=0)

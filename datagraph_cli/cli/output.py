@@ -20,7 +20,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import (
@@ -68,12 +67,6 @@ def cell(text: object, style: str = "") -> Text:
 def error(exc: DatagraphError, suffix: str = "") -> None:
     """The one-line ``error: ...`` of a library error, in the CLI's option names."""
     err.print(f"[red]error:[/red] {escape(printable(in_cli_words(exc) + suffix))}")
-
-
-def fail(exc: DatagraphError) -> typer.Exit:
-    """Print the error; the exit to raise (with the error's exit code)."""
-    error(exc)
-    return typer.Exit(exc.exit_code)
 
 
 def warning(message: str) -> None:
