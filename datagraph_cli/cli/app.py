@@ -153,6 +153,7 @@ def _parse_floats(text: str, name: str, n: tuple[int, ...]) -> list[float]:
 # ---------------------------------------------------------------------------------------------
 # build / topics / info / simulate
 # ---------------------------------------------------------------------------------------------
+# Long only by its options (one typer declaration each); the work is the library's.
 @app.command(cls=Command)
 def build(
     ctx: typer.Context,
