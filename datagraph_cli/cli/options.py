@@ -68,7 +68,8 @@ FLAGS = {
     # render
     "size": "--size",
     "answers": "--answers",
-    # simulate_log (max_range as above)
+    # simulate_log
+    "max_range": "--max-range",
     "rooms": "--rooms",
     "laps": "--laps",
     "columns": "--columns",
