@@ -849,6 +849,89 @@ def eval_cmd(
     note(f"eval: {len(report.questions)} questions, {c.calls} LMM calls, {c.cache_hits} cache hits, {c.seconds:.1f} s")
 
 
+# ---------------------------------------------------------------------------------------------
+# mcp
+# ---------------------------------------------------------------------------------------------
+@app.command("mcp", cls=Command)
+def mcp_cmd(
+    stores: Annotated[list[Path], typer.Argument(help="store folders to serve (each called by its folder name)")],
+    http: Annotated[
+        str | None,
+        typer.Option(
+            "--http",
+            help="serve the streamable HTTP transport at [HOST:]PORT (host 127.0.0.1 unless given) instead of "
+            "stdio; the endpoint is http://HOST:PORT/mcp",
+        ),
+    ] = None,
+    lmm: LmmOpt = None,
+    lmm_url: UrlOpt = None,
+    model: ModelOpt = None,
+    concurrency: ConcOpt = 4,
+    timeout: TimeoutOpt = 120.0,
+    retries: RetryOpt = 4,
+    image_size: ImgOpt = 512,
+    no_cache: NoCacheOpt = False,
+    payload_workers: WorkersOpt = None,
+) -> None:
+    """Serve stores to an LLM agent as MCP tools (places, routes, views, and the three queries) over stdio.
+
+    Answers come from the same backend and cache as the queries (--lmm, DATAGRAPH_LMM_URL, ...); with
+    the builtin analyst nothing leaves the machine. Logs go to stderr. Tools and a client set-up: docs/mcp.md.
+
+    Example: [bold]datagraph build sample_logs/building.mcap && datagraph mcp building.datagraph < /dev/null[/bold]
+    """
+    import logging
+
+    import anyio
+
+    from datagraph_cli.graph.store import load_store
+    from datagraph_cli.serve.mcp import serve_http, serve_stdio
+    from datagraph_cli.serve.tools import Served, Tools
+
+    host, port = _parse_http(http) if http is not None else (None, None)
+    ask = AskOptions(
+        lmm=lmm,
+        lmm_url=lmm_url,
+        model=model,
+        concurrency=concurrency,
+        timeout=timeout,
+        retries=retries,
+        image_size=image_size,
+        no_cache=no_cache,
+        payload_workers=payload_workers,
+    )
+    logging.basicConfig(stream=sys.stderr, level=logging.WARNING, format="datagraph mcp: %(levelname)s: %(message)s")
+    with contextlib.ExitStack() as stack:
+        served: list[Served] = []
+        for path in stores:
+            st = load_store(path)
+            name, n = path.resolve().name, 2
+            while name in {s.name for s in served}:
+                name, n = f"{path.resolve().name}-{n}", n + 1
+            served.append(Served(name, st, stack.enter_context(ask.asking(st))))
+        tools = Tools(served)
+        b = served[0].asking.backend
+        where = f"http://{host}:{port}/mcp" if host is not None else "stdio"
+        note(f"datagraph mcp: serving {', '.join(s.name for s in served)} on {where} ({b.name} backend {b.model})")
+        if host is not None and host not in ("127.0.0.1", "localhost", "::1"):
+            warning(f"--http {http}: the stores and their answers are served to every machine that reaches {host}")
+        try:
+            if host is not None and port is not None:
+                anyio.run(serve_http, tools, host, port)
+            else:
+                anyio.run(serve_stdio, tools)
+        except KeyboardInterrupt:
+            note("datagraph mcp: stopped")
+
+
+def _parse_http(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    host = host.strip("[]") or "127.0.0.1"
+    if not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(f"--http {text!r} is not [HOST:]PORT with a port 1..65535, e.g. --http 127.0.0.1:8765")
+    return host, int(port)
+
+
 def main() -> None:
     """Console-script entry point: an expected error is one line and its exit code, a bug one line and
     exit 1 (the traceback with DATAGRAPH_DEBUG=1). Typer itself exits 130 on Ctrl-C and quietly on a
