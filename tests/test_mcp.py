@@ -61,9 +61,8 @@ def serving(*stores: Path, **options: Any) -> Iterator[Tools]:
         served = []
         for i, path in enumerate(stores):
             st = load_store(path)
-            served.append(
-                Served(path.name if i == 0 else f"{path.name}-{i + 1}", st, stack.enter_context(ask.asking(st)))
-            )
+            name = path.name if i == 0 else f"{path.name}-{i + 1}"
+            served.append(Served(name, st, lambda st=st: stack.enter_context(ask.asking(st))))
         yield Tools(served)
 
 

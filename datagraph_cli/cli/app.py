@@ -9,6 +9,7 @@ the library's DatagraphError through and ``main`` prints it in the CLI's option 
 
 import contextlib
 import errno
+import functools
 import os
 import shlex
 import signal
@@ -900,6 +901,8 @@ def mcp_cmd(
         no_cache=no_cache,
         payload_workers=payload_workers,
     )
+    settings = ask.check()  # bad options and settings are said now; each store's backend and cache are made
+    # by the first call that asks it, so that the tool list waits only on the stores' graphs
     logging.basicConfig(stream=sys.stderr, level=logging.WARNING, format="datagraph mcp: %(levelname)s: %(message)s")
     with contextlib.ExitStack() as stack:
         served: list[Served] = []
@@ -908,11 +911,11 @@ def mcp_cmd(
             name, n = path.resolve().name, 2
             while name in {s.name for s in served}:
                 name, n = f"{path.resolve().name}-{n}", n + 1
-            served.append(Served(name, st, stack.enter_context(ask.asking(st))))
+            served.append(Served(name, st, functools.partial(stack.enter_context, ask.asking(st))))
         tools = Tools(served)
-        b = served[0].asking.backend
         where = f"http://{host}:{port}/mcp" if host is not None else "stdio"
-        note(f"datagraph mcp: serving {', '.join(s.name for s in served)} on {where} ({b.name} backend {b.model})")
+        backend = f"{settings.name} backend" + (f" {settings.model}" if settings.model else "")
+        note(f"datagraph mcp: serving {', '.join(s.name for s in served)} on {where} ({backend})")
         if host is not None and host not in ("127.0.0.1", "localhost", "::1"):
             warning(f"--http {http}: the stores and their answers are served to every machine that reaches {host}")
         try:

@@ -24,6 +24,7 @@ from datagraph_cli.errors import DatagraphError, InputError
 
 if TYPE_CHECKING:
     from datagraph_cli.ask.queries import Asking
+    from datagraph_cli.backends.registry import BackendSettings
     from datagraph_cli.graph.store import Store
 
 FLAGS = {
@@ -197,12 +198,10 @@ class AskOptions:
     save_views: ViewsOpt = None
     payload_workers: WorkersOpt = None
 
-    @contextlib.contextmanager
-    def asking(self, store: "Store") -> Iterator["Asking"]:
-        """The library's ``Asking`` for these options; its cache, backend and workers closed on exit."""
-        from datagraph_cli.ask.cache import open_cache
-        from datagraph_cli.ask.queries import Asking
-        from datagraph_cli.backends.registry import make_backend, resolve_backend_settings
+    def check(self) -> "BackendSettings":
+        """Check the options (InputError naming the one at fault) and resolve the backend settings
+        they and the environment give, without making the backend."""
+        from datagraph_cli.backends.registry import resolve_backend_settings
 
         if self.concurrency < 1:
             raise InputError(f"`concurrency` must be at least 1, got {self.concurrency}", param="concurrency")
@@ -212,7 +211,16 @@ class AskOptions:
             )
         if self.save_views is not None:
             _views_folder(self.save_views)
-        settings = resolve_backend_settings(self.lmm, self.lmm_url, self.model)
+        return resolve_backend_settings(self.lmm, self.lmm_url, self.model)
+
+    @contextlib.contextmanager
+    def asking(self, store: "Store") -> Iterator["Asking"]:
+        """The library's ``Asking`` for these options; its cache, backend and workers closed on exit."""
+        from datagraph_cli.ask.cache import open_cache
+        from datagraph_cli.ask.queries import Asking
+        from datagraph_cli.backends.registry import make_backend
+
+        settings = self.check()
         opts: dict[str, Any] = {}
         if settings.name == "openai":
             opts = {"timeout": self.timeout, "max_retries": self.retries, "image_size": self.image_size}

@@ -42,14 +42,19 @@ import uuid
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from datagraph_cli.ask.aggregate import MERGE_RADIUS
-from datagraph_cli.ask.queries import MAX_ROUTES, Asking
 from datagraph_cli.errors import DatagraphError
-from datagraph_cli.graph.store import Store
+
+if TYPE_CHECKING:
+    from datagraph_cli.ask.queries import Asking
+    from datagraph_cli.graph.store import Store
+
+# The query engine, the graph search (networkx) and the analyst (scipy) are imported by the first call
+# that needs them, and a store's Asking made then: the tool list waits on none of them.
 
 MAX_ANSWER_CHARS = 4000
 """Characters of one answer's text in a result (the rest is cut and ``answer_truncated`` set)."""
@@ -81,11 +86,12 @@ class Cancelled(Exception):
 
 @dataclass
 class Served:
-    """One store the tools serve: the name tools call it by, the store, how it is asked."""
+    """One store the tools serve: the name tools call it by, the store, and ``open_asking()``, which
+    makes the ``Asking`` it is asked with (called once, on the first call that needs it)."""
 
     name: str
     store: Store
-    asking: Asking
+    open_asking: Callable[[], Asking]
 
 
 @dataclass
@@ -169,7 +175,7 @@ class RouteArgs(_Args):
     from_position: Position | None = None
     to_node: NodeId | None = None
     to_position: Position | None = None
-    k: Annotated[int, Field(ge=1, le=MAX_ROUTES, description="the K shortest distinct routes")] = 1
+    k: Annotated[int, Field(ge=1, description="the K shortest distinct routes (at most 20)")] = 1
     limit: Limit = None
     cursor: Cursor = None
 
@@ -201,9 +207,9 @@ class AskPathArgs(_AskArgs):
     from_position: Position | None = None
     to_node: NodeId | None = None
     to_position: Position | None = None
-    k: Annotated[
-        int | None, Field(ge=1, le=MAX_ROUTES, description="compare the K shortest routes (a verdict each)")
-    ] = None
+    k: Annotated[int | None, Field(ge=1, description="compare the K shortest routes (at most 20), a verdict each")] = (
+        None
+    )
     cursor: Cursor = None
 
 
@@ -353,6 +359,8 @@ class Tools:
             raise ValueError("store names must be unique")
         self._pages = _Pages()
         self._analyst: Any = None
+        self._askings: dict[str, Asking] = {}
+        self._lock = threading.Lock()
         self.specs = {s.name: s for s in self._specs()}
 
     # -- the registry ----------------------------------------------------------------------------
@@ -476,6 +484,12 @@ class Tools:
             raise ToolFailure(f"no store {name!r} is served: give `store` as one of {', '.join(self.served)}")
         return s
 
+    def _asking(self, s: Served) -> Asking:
+        with self._lock:
+            if s.name not in self._askings:
+                self._askings[s.name] = s.open_asking()
+            return self._askings[s.name]
+
     @staticmethod
     def _node_id(store: Store, node: int) -> int:
         from datagraph_cli.graph.traverse import check_node
@@ -518,7 +532,8 @@ class Tools:
     def _stores(self, args: StoresArgs, cancel: threading.Event) -> ToolOutput:
         rows = []
         for s in self.served.values():
-            b = s.asking.backend
+            asking = self._asking(s)
+            b = asking.backend
             rows.append(
                 {
                     "name": s.name,
@@ -530,7 +545,7 @@ class Tools:
                     "degraded_nodes": len(s.store.degraded_nodes()),
                     "backend": b.name,
                     "model": b.model,
-                    "cache": s.asking.cache is not None,
+                    "cache": asking.cache is not None,
                 }
             )
         return ToolOutput({"stores": rows})
@@ -577,7 +592,7 @@ class Tools:
     def _measure(self, s: Served, nid: int) -> Any:
         from datagraph_cli.backends.builtin import BuiltinBackend
 
-        backend = s.asking.backend
+        backend = self._asking(s).backend
         if not isinstance(backend, BuiltinBackend):
             if self._analyst is None:
                 self._analyst = BuiltinBackend()
@@ -683,8 +698,11 @@ class Tools:
         return ToolOutput(data, [(n, p) for n, _, _, p in kept])
 
     def _route(self, args: RouteArgs, cancel: threading.Event) -> ToolOutput:
+        from datagraph_cli.ask.queries import MAX_ROUTES
         from datagraph_cli.graph.traverse import k_routes
 
+        if args.k > MAX_ROUTES:
+            raise ToolFailure(f"`k` is at most {MAX_ROUTES}, got {args.k}")
         s = self._served(args.store)
         a = self._endpoint(s.store, args.from_node, args.from_position, "from")
         b = self._endpoint(s.store, args.to_node, args.to_position, "to")
@@ -747,7 +765,7 @@ class Tools:
         run, plan = query_near(
             s.store,
             args.question,
-            s.asking,
+            self._asking(s),
             node=args.node,
             near=args.position,
             order=args.order,
@@ -778,7 +796,7 @@ class Tools:
         run, plan = query_path(
             s.store,
             args.question,
-            s.asking,
+            self._asking(s),
             path=args.path,
             source=source,
             target=target,
@@ -807,7 +825,7 @@ class Tools:
         run, plan = query_all_run(
             s.store,
             args.question,
-            s.asking,
+            self._asking(s),
             aggregate=args.aggregate,
             merge_radius=args.merge_radius,
             stop_on_found=args.stop_on_found,
