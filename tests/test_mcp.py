@@ -225,9 +225,24 @@ def test_ask_near_is_query_near_json_openai_fake_server(sample_store_copy):
         q = "any gas cylinders?"
         cli = cli_json("query-near", sample_store_copy, q, "--near", "5,1", *lmm)
         asked_by_cli = len(srv.requests)
+        told: list[tuple[float, float | None, str | None]] = []
+
+        async def progress(done: float, total: float | None, message: str | None) -> None:
+            told.append((done, total, message))
+
+        async def ask(tools: Tools) -> Any:
+            async with Client(make_server(tools), mode="legacy") as client:
+                return await client.call_tool(
+                    "ask_near", {"question": q, "position": [5, 1]}, progress_callback=progress
+                )
+
         with serving(sample_store_copy, lmm="openai", lmm_url=srv.url, model="m", no_cache=True) as tools:
-            (res,) = session(tools, [("ask_near", {"question": q, "position": [5, 1]})])
+            res = anyio.run(ask, tools)
         out = data(res)
+        n = len(out["results"])  # each answer was told as it came, in order
+        assert [t[:2] for t in told] == [(i, n) for i in range(1, n + 1)] and told[-1][
+            2
+        ] == f"{n} of {n} nodes answered"
         assert len(srv.requests) == 2 * asked_by_cli  # the MCP call asked the model itself, node by node
     same_answers(out["results"], cli)
     assert out["start"] == cli[0]["start"]

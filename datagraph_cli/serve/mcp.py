@@ -18,18 +18,20 @@ Logs go to stderr only: on stdio, stdout is the protocol.
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import logging
 import threading
 from typing import Any
 
 import anyio
+import anyio.from_thread
 import anyio.to_thread
 import mcp_types as types
 from mcp.server import Server, ServerRequestContext
 
 from datagraph_cli import __version__
-from datagraph_cli.serve.tools import Cancelled, ToolFailure, Tools
+from datagraph_cli.serve.tools import Call, Cancelled, ToolFailure, Tools
 
 log = logging.getLogger("datagraph.mcp")
 
@@ -70,14 +72,24 @@ def _error(message: str) -> types.CallToolResult:
     return types.CallToolResult(content=[types.TextContent(text=message)], is_error=True)
 
 
-async def call_tool(tools: Tools, name: str, arguments: dict[str, Any] | None) -> types.CallToolResult:
-    """Run one tool call on a worker thread; every failure a tool error. A cancelled call (the client
-    went away) asks the query to stop and waits, shielded, until it has (at most ``CANCEL_WAIT_S``)."""
+async def call_tool(
+    tools: Tools, name: str, arguments: dict[str, Any] | None, session: Any = None
+) -> types.CallToolResult:
+    """Run one tool call on a worker thread; every failure a tool error. A query's answers are told to
+    the client as progress (``session.report_progress``: when the client asked for it). A cancelled
+    call (the client went away) asks the query to stop and waits, shielded, until it has (at most
+    ``CANCEL_WAIT_S``)."""
     cancel, done = threading.Event(), threading.Event()
+
+    def progress(answered: int, total: int) -> None:
+        if session is None or cancel.is_set():
+            return
+        with contextlib.suppress(Exception):  # a progress note that cannot be sent is no failure of the call
+            anyio.from_thread.run(session.report_progress, answered, total, f"{answered} of {total} nodes answered")
 
     def work() -> Any:
         try:
-            return tools.call(name, arguments, cancel)
+            return tools.call(name, arguments, Call(cancel, progress))
         finally:
             done.set()
 
@@ -109,7 +121,7 @@ def make_server(tools: Tools) -> Server[Any]:
         return types.ListToolsResult(tools=listing)
 
     async def on_call_tool(ctx: ServerRequestContext[Any], params: types.CallToolRequestParams) -> types.CallToolResult:
-        return await call_tool(tools, params.name, params.arguments)
+        return await call_tool(tools, params.name, params.arguments, ctx.session)
 
     return Server(
         "datagraph",

@@ -28,8 +28,9 @@ Rules:
   in the cache, so asking again resumes.
 * **Untrusted text is data.** Answers, labels and evidence (from a model or the log) are JSON string
   values, never part of a message or a description.
-* **Cancellation.** ``call(..., cancel=event)``: a query checks the event after each answer and stops
-  (``QueryRun.close``: pending work cancelled, every answer already received cached whole).
+* **Cancellation, progress.** ``call(..., Call(cancel, progress))``: a query tells ``progress`` and
+  checks ``cancel`` after each answer, and stops when it is set (``QueryRun.close``: pending work
+  cancelled, every answer already received cached whole).
 """
 
 from __future__ import annotations
@@ -92,6 +93,15 @@ class Served:
     name: str
     store: Store
     open_asking: Callable[[], Asking]
+
+
+@dataclass
+class Call:
+    """One call's links to its caller: ``cancel`` (set when the caller gives up) and ``progress(done,
+    total)``, told after each answer of a query (from the call's thread)."""
+
+    cancel: threading.Event = field(default_factory=threading.Event)
+    progress: Callable[[int, int], None] | None = None
 
 
 @dataclass
@@ -344,7 +354,7 @@ class _Spec:
     name: str
     description: str
     args: type[_Args]
-    run: Callable[[Any, threading.Event], ToolOutput]
+    run: Callable[[Any, Call], ToolOutput]
     read_only: bool = True
 
 
@@ -453,9 +463,9 @@ class Tools:
                     prop["description"] = branch.pop("description")
         return schema
 
-    def call(self, name: str, arguments: dict[str, Any] | None, cancel: threading.Event | None = None) -> ToolOutput:
+    def call(self, name: str, arguments: dict[str, Any] | None, call: Call | None = None) -> ToolOutput:
         """Run a tool. Raises ToolFailure (one line) for anything the caller can change, Cancelled when
-        ``cancel`` was set during a query."""
+        ``call.cancel`` was set during a query."""
         spec = self.specs.get(name)
         if spec is None:
             raise ToolFailure(f"no tool {name!r}: the tools are {', '.join(self.specs)}")
@@ -469,7 +479,7 @@ class Tools:
         except ValidationError as exc:
             raise ToolFailure(validation_failure(exc, name)) from None
         try:
-            return spec.run(args, cancel or threading.Event())
+            return spec.run(args, call or Call())
         except DatagraphError as exc:
             raise ToolFailure(failure_message(exc)) from None
 
@@ -529,7 +539,7 @@ class Tools:
         return item
 
     # -- stores, info ----------------------------------------------------------------------------
-    def _stores(self, args: StoresArgs, cancel: threading.Event) -> ToolOutput:
+    def _stores(self, args: StoresArgs, call: Call) -> ToolOutput:
         rows = []
         for s in self.served.values():
             asking = self._asking(s)
@@ -550,12 +560,12 @@ class Tools:
             )
         return ToolOutput({"stores": rows})
 
-    def _info(self, args: InfoArgs, cancel: threading.Event) -> ToolOutput:
+    def _info(self, args: InfoArgs, call: Call) -> ToolOutput:
         s = self._served(args.store)
         return ToolOutput(jsonable({"name": s.name, **s.store.info()}))
 
     # -- places ----------------------------------------------------------------------------------
-    def _nodes_near(self, args: NodesNearArgs, cancel: threading.Event) -> ToolOutput:
+    def _nodes_near(self, args: NodesNearArgs, call: Call) -> ToolOutput:
         from datagraph_cli.graph.traverse import plan_all
 
         s = self._served(args.store)
@@ -570,7 +580,7 @@ class Tools:
         head = {"store": s.name, "centre": _r3(centre), "radius_m": args.radius}
         return ToolOutput(self._pages.first("nodes_near", "nodes", head, items, args.k, MAX_CHARS))
 
-    def _nodes_in_time(self, args: NodesInTimeArgs, cancel: threading.Event) -> ToolOutput:
+    def _nodes_in_time(self, args: NodesInTimeArgs, call: Call) -> ToolOutput:
         s = self._served(args.store)
         if not (math.isfinite(args.start_s) and math.isfinite(args.end_s)) or args.end_s < args.start_s:
             raise ToolFailure(f"`end_s` ({args.end_s}) must be a time at or after `start_s` ({args.start_s})")
@@ -599,7 +609,7 @@ class Tools:
             backend = self._analyst
         return backend.measure(s.store.snapshot(nid))
 
-    def _node(self, args: NodeArgs, cancel: threading.Event) -> ToolOutput:
+    def _node(self, args: NodeArgs, call: Call) -> ToolOutput:
         s = self._served(args.store)
         nid = self._node_id(s.store, args.node)
         rec = s.store.nodes[nid]
@@ -663,7 +673,7 @@ class Tools:
         }
         return ToolOutput(data)
 
-    def _node_views(self, args: NodeViewsArgs, cancel: threading.Event) -> ToolOutput:
+    def _node_views(self, args: NodeViewsArgs, call: Call) -> ToolOutput:
         from datagraph_cli.render.png import png_bytes
         from datagraph_cli.render.views import render_node_views
 
@@ -697,7 +707,7 @@ class Tools:
             data["note"] = f"{len(pngs) - len(kept)} view(s) left out to keep within max_bytes={args.max_bytes}"
         return ToolOutput(data, [(n, p) for n, _, _, p in kept])
 
-    def _route(self, args: RouteArgs, cancel: threading.Event) -> ToolOutput:
+    def _route(self, args: RouteArgs, call: Call) -> ToolOutput:
         from datagraph_cli.ask.queries import MAX_ROUTES
         from datagraph_cli.graph.traverse import k_routes
 
@@ -715,8 +725,9 @@ class Tools:
         return ToolOutput(self._pages.first("route", "routes", head, items, args.limit or LIMIT, MAX_CHARS))
 
     # -- asking ----------------------------------------------------------------------------------
-    def _drain(self, run: Any, cancel: threading.Event, max_nodes: int | None = None) -> list[Any]:
-        """The run's results in order; stops at ``max_nodes`` results, and when ``cancel`` is set."""
+    def _drain(self, run: Any, call: Call, max_nodes: int | None = None) -> list[Any]:
+        """The run's results in order, each told to ``call.progress``; stops at ``max_nodes`` results,
+        and when ``call.cancel`` is set."""
         from datagraph_cli.errors import LMMError
 
         results: list[Any] = []
@@ -724,8 +735,10 @@ class Tools:
             try:
                 for r in run:
                     results.append(r)
-                    if cancel.is_set():
+                    if call.cancel.is_set():
                         raise Cancelled()
+                    if call.progress is not None:
+                        call.progress(len(results), min(run.stats.total, max_nodes or run.stats.total))
                     if max_nodes is not None and len(results) >= max_nodes:
                         break
             except LMMError as exc:
@@ -757,7 +770,7 @@ class Tools:
         items = [self._result(r) for r in results]
         return self._pages.first(tool, "results", head, items, args.limit or LIMIT, args.max_chars or MAX_CHARS)
 
-    def _ask_near(self, args: AskNearArgs, cancel: threading.Event) -> ToolOutput:
+    def _ask_near(self, args: AskNearArgs, call: Call) -> ToolOutput:
         from datagraph_cli.ask.queries import query_near
         from datagraph_cli.graph.traverse import nearest_node
 
@@ -774,14 +787,14 @@ class Tools:
             radius=args.radius,
             stop_on_found=args.stop_on_found,
         )
-        results = self._drain(run, cancel)
+        results = self._drain(run, call)
         start: dict[str, Any] = {"node": plan.start}
         if args.position is not None:
             start["distance_m"] = round(nearest_node(s.store.graph, args.position)[1], 3)
         head = {"store": s.name, "store_id": s.store.store_id, "start": start, "unreachable": plan.unreachable}
         return ToolOutput(self._answers("ask_near", head, results, run, args))
 
-    def _ask_path(self, args: AskPathArgs, cancel: threading.Event) -> ToolOutput:
+    def _ask_path(self, args: AskPathArgs, call: Call) -> ToolOutput:
         from datagraph_cli.ask.queries import query_path, route_verdicts
 
         s = self._served(args.store)
@@ -803,14 +816,14 @@ class Tools:
             routes=args.k or 1,
             stop_on_found=args.stop_on_found,
         )
-        results = self._drain(run, cancel, args.max_nodes)
+        results = self._drain(run, call, args.max_nodes)
         head: dict[str, Any] = {"store": s.name, "store_id": s.store.store_id, **ends}
         head["routes"] = route_verdicts(plan, results)
         if plan.exhausted:
             head["routes_note"] = f"only {len(plan.routes)} distinct route(s) exist, fewer than the {plan.requested}"
         return ToolOutput(self._answers("ask_path", head, results, run, args))
 
-    def _ask_all(self, args: AskAllArgs, cancel: threading.Event) -> ToolOutput:
+    def _ask_all(self, args: AskAllArgs, call: Call) -> ToolOutput:
         from datagraph_cli.ask.queries import all_aggregate, query_all_run
         from datagraph_cli.graph.traverse import plan_all
 
@@ -833,7 +846,7 @@ class Tools:
             near=args.position,
             radius=args.radius,
         )
-        results = self._drain(run, cancel)
+        results = self._drain(run, call)
         agg = all_aggregate(args.question, plan, run, results)
         summary = jsonable(agg.to_dict())
         summary["count_text"] = agg.count_text
