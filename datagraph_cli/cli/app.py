@@ -920,9 +920,10 @@ def mcp_cmd(
             warning(f"--http {http}: the stores and their answers are served to every machine that reaches {host}")
         try:
             if host is not None and port is not None:
-                anyio.run(serve_http, tools, host, port)
+                anyio.run(serve_http, tools, host, port)  # uvicorn stops on SIGINT and SIGTERM itself
             else:
-                anyio.run(serve_stdio, tools)
+                with _sigterm_as_interrupt():  # the stores' caches are closed on the way out
+                    anyio.run(serve_stdio, tools)
         except KeyboardInterrupt:
             note("datagraph mcp: stopped")
 
