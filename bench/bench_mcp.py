@@ -12,7 +12,9 @@ cached under ``bench/.cache/``, the store built beside it once), or ``--store`` 
    (``query_near`` / ``query_all`` drained, each result's ``to_json``: what ``--json`` prints) and as
    an MCP ``tools/call`` through the SDK's client over its memory streams (JSON-RPC framing, the
    tool's thread, the page's JSON); builtin analyst, answers from the cache (the query's fastest case,
-   where the overhead weighs most) and with the cache off. Target: median(MCP - library) under 50 ms.
+   where the overhead weighs most) and with the cache off. Target: median(MCP - library) under 50 ms
+   of wall time; beside it the same of this process's CPU time (every thread), which a loaded machine
+   inflates less than the waits of the thread hand-offs.
 
     .venv/bin/python bench/bench_mcp.py                 # 30 rooms, 7 rounds
     .venv/bin/python bench/bench_mcp.py --store building.datagraph --rounds 5
@@ -82,7 +84,9 @@ def start_times(store: Path, rounds: int) -> dict[str, list[float]]:
     return out
 
 
-def call_overheads(store_path: Path, rounds: int, cached: bool) -> dict[str, tuple[list[float], list[float]]]:
+def call_overheads(store_path: Path, rounds: int, cached: bool) -> dict[str, dict[str, list[float]]]:
+    """Per tool, per round: wall and CPU seconds (this process, every thread) of the library call and
+    of the MCP call."""
     from mcp import Client
 
     from datagraph_cli.ask.queries import query_all, query_near
@@ -92,7 +96,9 @@ def call_overheads(store_path: Path, rounds: int, cached: bool) -> dict[str, tup
     from datagraph_cli.serve.tools import Served, Tools
 
     store = load_store(store_path)
-    out: dict[str, tuple[list[float], list[float]]] = {"ask_near": ([], []), "ask_all": ([], [])}
+    out: dict[str, dict[str, list[float]]] = {
+        name: {"lib": [], "via": [], "lib_cpu": [], "via_cpu": []} for name in ("ask_near", "ask_all")
+    }
     with AskOptions(no_cache=not cached).asking(store) as asking:
         tools = Tools([Served(store_path.name, store, lambda: asking)])
 
@@ -114,13 +120,15 @@ def call_overheads(store_path: Path, rounds: int, cached: bool) -> dict[str, tup
                     library(name)
                     assert not (await client.call_tool(name, args[name])).is_error
                 for _ in range(rounds):
-                    for name, (lib, via) in out.items():
-                        t = time.perf_counter()
+                    for name, f in out.items():
+                        t, c = time.perf_counter(), time.process_time()
                         library(name)
-                        lib.append(time.perf_counter() - t)
-                        t = time.perf_counter()
+                        f["lib"].append(time.perf_counter() - t)
+                        f["lib_cpu"].append(time.process_time() - c)
+                        t, c = time.perf_counter(), time.process_time()
                         result = await client.call_tool(name, args[name])
-                        via.append(time.perf_counter() - t)
+                        f["via"].append(time.perf_counter() - t)
+                        f["via_cpu"].append(time.process_time() - c)
                         assert not result.is_error, result.content[0].text
 
         anyio.run(session)
@@ -149,12 +157,15 @@ def main(argv: list[str] | None = None) -> int:
          None),
     ]  # fmt: skip
     for cached in (True, False):
-        for name, (lib, via) in call_overheads(store, a.rounds, cached).items():
-            extra = statistics.median([v - x for v, x in zip(via, lib)])
+        for name, f in call_overheads(store, a.rounds, cached).items():
+            extra = statistics.median([v - x for v, x in zip(f["via"], f["lib"])])
+            extra_cpu = statistics.median([v - x for v, x in zip(f["via_cpu"], f["lib_cpu"])])
             what = f"{name}, {'answers cached' if cached else 'answer cache off'}"
-            rows.append((f"{what}: library (median)", f"{statistics.median(lib) * 1000:.0f} ms", "", None))
-            rows.append((f"{what}: via MCP (median)", f"{statistics.median(via) * 1000:.0f} ms", "", None))
-            rows.append((f"{what}: MCP adds (median)", f"{extra * 1000:.1f} ms", "< 50 ms", extra < CALL_TARGET_S))
+            ms = {k: statistics.median(v) * 1000 for k, v in f.items()}
+            rows.append((f"{what}: library, wall (CPU)", f"{ms['lib']:.0f} ms ({ms['lib_cpu']:.0f})", "", None))
+            rows.append((f"{what}: via MCP, wall (CPU)", f"{ms['via']:.0f} ms ({ms['via_cpu']:.0f})", "", None))
+            rows.append((f"{what}: MCP adds, wall", f"{extra * 1000:.1f} ms", "< 50 ms", extra < CALL_TARGET_S))
+            rows.append((f"{what}: MCP adds, CPU", f"{extra_cpu * 1000:.1f} ms", "(info)", None))
     ok = table(rows)
     return 0 if ok else 1
 
