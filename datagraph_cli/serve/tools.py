@@ -74,7 +74,7 @@ KEPT_RESULTS = 64
 """Results whose further pages are kept for their cursors (the oldest forgotten first)."""
 
 # The library's parameter -> the tools' argument of that meaning (in error messages).
-ARG_NAMES = {"near": "position", "source": "from_node", "target": "to_node", "routes": "k", "path": "path"}
+ARG_NAMES = {"near": "position", "source": "from_node", "target": "to_node", "routes": "k"}
 
 
 class ToolFailure(Exception):
