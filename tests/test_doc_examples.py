@@ -42,6 +42,9 @@ FILE_ARG = re.compile(r"\.(datagraph|mcap|bag|png|jsonl)\b")
 PLACEHOLDER = re.compile(r"^[A-Z][A-Z0-9_]*(\.[a-z]+)?$")  # STORE, LOG, ID, OUT.mcap, NEW.datagraph
 SKIPPED = {
     "datagraph simulate /tmp/big.mcap --rooms 100 --laps 2": "a 1 km drive: minutes of CPU to write, as its doc says",
+    "datagraph simulate /tmp/ward.mcap --layout ward --rooms 13 --laps 3 --sensor os-32 --columns 512 --vibration 2 "
+    "--azimuth-jitter 0.05 --dropout 0.01": "3807 scans of 16384 beams: many minutes to write (the help's example "
+    "is the same testbed cut short)",
 }
 
 

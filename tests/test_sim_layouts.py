@@ -65,13 +65,13 @@ def test_a_mixed_building_has_every_kind_and_objects_where_places_meet():
 
 
 def test_a_bad_layout_is_refused_by_name(tmp_path):
-    with pytest.raises(InputError, match="`layout` must be one of offices, mixed, got 'round'") as err:
+    with pytest.raises(InputError, match="`layout` must be one of offices, mixed, ward, got 'round'") as err:
         build_scene(8, np.random.default_rng(1), layout="round")
     assert err.value.param == "layout"
     cmd = [sys.executable, "-m", "datagraph_cli", "simulate", str(tmp_path / "x.mcap"), "--layout", "round"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 2 and proc.stdout == "" and list(tmp_path.iterdir()) == []
-    assert proc.stderr == "error: --layout must be one of offices, mixed, got 'round'\n"
+    assert proc.stderr == "error: --layout must be one of offices, mixed, ward, got 'round'\n"
 
 
 def test_the_scene_names_its_log_its_ground_truth_and_the_room_kinds(tmp_path):

@@ -17,7 +17,8 @@ from datagraph_cli.errors import InputError
 from datagraph_cli.io.trajectory import ate_rmse, interpolate_poses, read_tum
 from datagraph_cli.sim.building import Scene, build_scene
 from datagraph_cli.sim.drive import drive_path, plan_route
-from datagraph_cli.sim.lidar import FRAME_ID, TOPIC, cast_rays
+from datagraph_cli.sim.lidar import FRAME_ID, TOPIC
+from datagraph_cli.sim.raycast import cast_rays
 from datagraph_cli.sim.simulate import simulate_log
 
 SAMPLE_LOG = Path(__file__).resolve().parent.parent / "sample_logs" / "building.mcap"
@@ -106,7 +107,41 @@ def test_cli_writes_the_log_the_library_writes(tmp_path):
     for name in ("x.mcap", "x_gt.tum", "x_scene.json"):
         assert (out.parent / name).read_bytes() == (ref.log_path.parent / name).read_bytes(), name
     params = json.loads((out.parent / "x_scene.json").read_text())["parameters"]
-    assert params == {**lib, "sensor_height": 0.6, "max_scans": 5, "layout": "offices"}
+    defaults = {"sensor": "vlp16", "designs": 0, "vibration_deg": 0.0, "azimuth_jitter_deg": 0.0, "dropout": 0.0}
+    assert params == {
+        **lib,
+        "sensor_height": 0.6,
+        "max_scans": 5,
+        "layout": "offices",
+        "range_noise": 0.015,
+        **defaults,
+    }
+
+
+def test_cli_takes_the_realistic_testbed_options(tmp_path):
+    """The sensor, vibration, jitter, noise, dropout, layout and look-alike rooms reach the library as given."""
+    opts = {
+        "rooms": 7,
+        "seed": 3,
+        "laps": 2,
+        "layout": "ward",
+        "designs": 2,
+        "sensor": "os-32",
+        "columns": 512,
+        "vibration": 2.0,
+        "azimuth_jitter": 0.05,
+        "range_noise": 0.03,
+        "dropout": 0.02,
+    }
+    out = tmp_path / "cli" / "x.mcap"
+    args = [f"--{k.replace('_', '-')}={v}" for k, v in opts.items()]
+    proc = subprocess.run([*CLI, str(out), *args, "--max-scans", "2", "-q"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr == ""  # -q: no progress bar
+    lib = dict(opts, vibration_deg=opts.pop("vibration"), azimuth_jitter_deg=opts.pop("azimuth_jitter"))
+    ref = simulate_log(tmp_path / "lib" / "x.mcap", max_scans=2, **lib)
+    for name in ("x.mcap", "x_gt.tum", "x_scene.json"):
+        assert (out.parent / name).read_bytes() == (ref.log_path.parent / name).read_bytes(), name
 
 
 @pytest.mark.parametrize(
@@ -116,8 +151,16 @@ def test_cli_writes_the_log_the_library_writes(tmp_path):
         (["--laps", "0"], "--laps must be at least 1, got 0"),
         (["--speed", "0"], "--speed must be above 0 m/s, got 0.0"),
         (["--max-range", "0.2"], "--max-range must be more than the lidar's minimum range (0.3 m), got 0.2"),
-        (["--rate", "40"], "--rate must be 1-20 Hz (a Velodyne spins at 5-20 Hz), got 40.0"),
+        (["--rate", "40"], "--rate must be 1-20 Hz (a spinning lidar turns at 5-20 Hz), got 40.0"),
         (["--columns", "10"], "--columns must be 30-4000 firings per revolution, got 10"),
+        (["--sensor", "hdl64"], "--sensor must be one of vlp16, os-32, os-64, os-128, got 'hdl64'"),
+        (
+            ["--sensor", "os-64", "--columns", "600"],
+            "--columns of an Ouster-like 64-beam sensor must be one of 512, 1024, 2048, got 600",
+        ),
+        (["--vibration", "-1"], "--vibration must be 0-10 degrees, got -1.0"),
+        (["--dropout", "1.5"], "--dropout must be 0-0.9, got 1.5"),
+        (["--designs", "-2"], "--designs must be 0 (every room its own) or more, got -2"),
     ],
 )
 def test_cli_refuses_a_setting_out_of_range_in_one_line(tmp_path, args, message):
@@ -130,7 +173,7 @@ def test_cli_refuses_a_setting_out_of_range_in_one_line(tmp_path, args, message)
 def test_library_errors_name_the_parameter(tmp_path):
     with pytest.raises(InputError) as err:
         simulate_log(tmp_path / "x.mcap", rate_hz=0.5)
-    assert str(err.value) == "`rate_hz` must be 1-20 Hz (a Velodyne spins at 5-20 Hz), got 0.5"
+    assert str(err.value) == "`rate_hz` must be 1-20 Hz (a spinning lidar turns at 5-20 Hz), got 0.5"
     assert err.value.param == "rate_hz"
     with pytest.raises(InputError) as err:
         simulate_log(tmp_path / "x.mcap", rooms=5)

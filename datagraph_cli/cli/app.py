@@ -345,43 +345,78 @@ def simulate(
     output: Annotated[Path, typer.Argument(help="the .mcap log to write (ground truth and scene JSON beside it)")],
     rooms: Annotated[int, typer.Option(help="rooms off the corridor (at least 6)")] = 8,
     seed: Annotated[int, typer.Option(help="random seed (same seed, same log)")] = 7,
-    laps: Annotated[int, typer.Option(help="times the drive is repeated (longer logs, same building)")] = 1,
-    columns: Annotated[
-        int, typer.Option(help="lidar firings per revolution (150: the sample; ~900: VLP-16 density)")
-    ] = 150,
-    rate: Annotated[float, typer.Option(help="lidar revolutions per second")] = 5.0,
-    max_range: Annotated[float, typer.Option(help="lidar range (m): farther surfaces give no return")] = 100.0,
-    speed: Annotated[float, typer.Option(help="the robot's top speed (m/s)")] = 1.0,
-    max_scans: Annotated[int | None, typer.Option(help="stop after this many scans (default: the whole route)")] = None,
+    laps: Annotated[int, typer.Option(help="times the drive is repeated (revisits: loop closure's test)")] = 1,
     layout: Annotated[
         str,
         typer.Option(
             "--layout",
-            help="offices (every room an office: the sample log) or mixed (wards, storage, halls, junctions: "
-            "the eval testbed)",
+            help="offices (every room an office: the sample log), mixed (wards, storage, halls, junctions: "
+            "the eval testbed) or ward (a hospital floor: every room a ward)",
         ),
     ] = "offices",
+    designs: Annotated[
+        int, typer.Option(help="rooms that look alike: each side's rooms take this many designs in turn (0: none)")
+    ] = 0,
+    sensor: Annotated[
+        str,
+        typer.Option(help="vlp16 (VLP-16-like, the sample) or os-32 / os-64 / os-128 (Ouster-like, 48-byte points)"),
+    ] = "vlp16",
+    columns: Annotated[
+        int | None,
+        typer.Option(help="firings per revolution (vlp16: 150 default, ~900 real density; Ouster-like: 512/1024/2048)"),
+    ] = None,
+    rate: Annotated[
+        float | None, typer.Option(help="revolutions per second (default: vlp16 5, Ouster-like 10)")
+    ] = None,
+    max_range: Annotated[float, typer.Option(help="lidar range (m): farther surfaces give no return")] = 100.0,
+    vibration: Annotated[
+        float, typer.Option(help="platform pitch/roll oscillation at 3-9 Hz, degrees (0: a smooth chassis)")
+    ] = 0.0,
+    azimuth_jitter: Annotated[float, typer.Option(help="each column's azimuth error, degrees (1 sigma)")] = 0.0,
+    range_noise: Annotated[
+        float | None, typer.Option(help="range noise, m (1 sigma; default: vlp16 0.015, Ouster-like 0.02)")
+    ] = None,
+    dropout: Annotated[float, typer.Option(help="share of returns lost (0-0.9)")] = 0.0,
+    speed: Annotated[float, typer.Option(help="the robot's top speed (m/s)")] = 1.0,
+    max_scans: Annotated[int | None, typer.Option(help="stop after this many scans (default: the whole route)")] = None,
     force: Annotated[bool, typer.Option("--force", help="replace existing output files")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:
-    """Write a simulated building scan (ROS 2 MCAP, 16-beam lidar) for demos and benchmarks.
+    """Write a simulated building scan (ROS 2 MCAP, a spinning lidar) with its ground truth, for demos,
+    eval and benchmarks; the summary as JSON on stdout, a progress bar on stderr.
 
     Example: [bold]datagraph simulate sim.mcap --rooms 6 --max-scans 50[/bold]
+
+    A hard testbed, cut short: [bold]datagraph simulate ward.mcap --layout ward --rooms 13 --laps 3 --sensor
+    os-32 --columns 512 --vibration 2 --azimuth-jitter 0.05 --max-scans 20[/bold]
     """
     from datagraph_cli.sim.simulate import simulate_log
 
-    res = simulate_log(
-        output,
-        rooms=rooms,
-        seed=seed,
-        laps=laps,
-        columns=columns,
-        rate_hz=rate,
-        max_range=max_range,
-        speed=speed,
-        max_scans=max_scans,
-        force=force,
-        layout=layout,
-    )
+    progress = None if quiet else ProgressBar("simulating")
+    try:
+        res = simulate_log(
+            output,
+            rooms=rooms,
+            seed=seed,
+            laps=laps,
+            columns=columns,
+            rate_hz=rate,
+            max_range=max_range,
+            speed=speed,
+            max_scans=max_scans,
+            progress=progress.update if progress else None,
+            force=force,
+            layout=layout,
+            sensor=sensor,
+            designs=designs,
+            vibration_deg=vibration,
+            azimuth_jitter_deg=azimuth_jitter,
+            range_noise=range_noise,
+            dropout=dropout,
+        )
+    finally:
+        if progress:
+            progress.close()
     emit_json({k: (str(v) if isinstance(v, Path) else v) for k, v in vars(res).items()})
 
 

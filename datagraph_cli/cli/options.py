@@ -83,6 +83,12 @@ FLAGS = {
     "speed": "--speed",
     "max_scans": "--max-scans",
     "layout": "--layout",
+    "sensor": "--sensor",
+    "designs": "--designs",
+    "vibration_deg": "--vibration",
+    "azimuth_jitter_deg": "--azimuth-jitter",
+    "range_noise": "--range-noise",
+    "dropout": "--dropout",
 }
 """Library parameter -> the option that sets it."""
 

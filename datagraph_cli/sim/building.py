@@ -4,17 +4,19 @@ Doorways have frames and open door leaves; rooms hold furniture (tables, desks, 
 cabinets, bins, crates) and fixtures (lights, pipes, radiators, panels, pilasters), so the corridor
 is not degenerate for ICP; a person lies on the corridor floor, gas cylinders stand in one room, and
 some rooms are empty. Every object is labelled (``Scene.objects``) for the ground truth. Boxes are
-grouped into tiles (one per room, one per corridor bay) so the ray caster (``sim/lidar.py``) can
-traverse them front to back.
+grouped into tiles (one per room, one per corridor bay), which orders them; the ray caster
+(``sim/raycast.py``) bins them into its own grid.
 
 Layouts (``build_scene(..., layout=)``): ``offices`` (the default, the sample log's building: every
-room an office) and ``mixed``, the eval testbed: rooms of several kinds off the corridor (``ROOM_KINDS``:
+room an office), ``mixed``, the eval testbed: rooms of several kinds off the corridor (``ROOM_KINDS``:
 offices, hospital wards with beds and people lying or standing, storage rooms with shelves, crates,
 barrels and gas cylinders, open halls of two rooms without the wall between them, and side corridors
 (junctions) whose far part may be blocked by debris), and objects where two places meet: in the door
 openings of rooms the robot does not enter, along the corridor wall at junctions, on the line where a
-hall's two halves join. The mixed layout draws from its own random stream, so ``offices`` buildings
-stay what they were.
+hall's two halves join; and ``ward``, a hospital floor: every room a ward. The mixed and ward layouts
+draw from their own random stream, so ``offices`` buildings stay what they were. ``designs`` makes
+rooms look alike (the same door and contents in every room of a design), as real floors do: what
+place recognition and loop closure must not be fooled by.
 
 World frame: x along the corridor, z up, floor at z = 0.
 """
@@ -41,7 +43,7 @@ JUNCTION_W = 2.4  # a side corridor is as wide as the main one
 
 PERSON_GAP = 0.4  # people stand this far from furniture: objects closer than a few cells are measured as one
 
-LAYOUTS = ("offices", "mixed")
+LAYOUTS = ("offices", "mixed", "ward")
 ROOM_KINDS = ("office", "ward", "storage", "hall", "junction")
 
 # intensities (Velodyne-style 0..255, integers)
@@ -152,22 +154,26 @@ def _plan_building(rooms: int, rng: np.random.Generator, layout: str = "offices"
     # bigger buildings: also every fourth room further east, on both sides
     visited |= {i for i in range(rooms) if i % n_side >= 6 and i % n_side % 4 == 2 and i not in empty}
     plan = Plan(n_side, cylinder_room, empty, visited, person_x)
-    if layout == "mixed":
-        _assign_kinds(plan, rooms, np.random.default_rng(int(rng.integers(2**63))))
+    if layout in ("mixed", "ward"):
+        cycle = _MIXED_CYCLE if layout == "mixed" else ["ward"]
+        _assign_kinds(plan, rooms, np.random.default_rng(int(rng.integers(2**63))), cycle)
     return plan
 
 
-def _assign_kinds(plan: Plan, rooms: int, rng: np.random.Generator) -> None:
-    """Room kinds for the mixed layout, and which of them the robot enters.
+_MIXED_CYCLE = ["ward", "junction", "storage", "hall", "office", "ward", "storage", "junction"]
+
+
+def _assign_kinds(plan: Plan, rooms: int, rng: np.random.Generator, cycle: list[str]) -> None:
+    """Room kinds for the mixed and ward layouts, and which of them the robot enters.
 
     The gas-cylinder room is a storage room; the empty rooms stay empty offices. The others take
-    kinds in a shuffled cycle (every kind in every building of 8 rooms or more); a hall takes two
+    kinds in a shuffled ``cycle`` (mixed: every kind in every building of 8 rooms or more; ward:
+    every one a ward); a hall takes two
     neighbouring rooms of one side. The robot enters every junction and every other ward, storage
     room and hall, so each kind is seen from inside and from the corridor only."""
     n_side = plan.n_side
     plan.kinds[plan.cylinder_room] = "storage"
     free = [i for i in range(rooms) if i != plan.cylinder_room and i not in plan.empty_rooms]
-    cycle = ["ward", "junction", "storage", "hall", "office", "ward", "storage", "junction"]
     order = list(rng.permutation(len(cycle)))
     k = 0
     for i in free:
@@ -615,21 +621,33 @@ def _in_doorway(scene: Scene, plan: Plan, room: int, rng: np.random.Generator) -
         _add_box_label(scene, "crate", (door - 0.25, y - 0.2, 0.0), (door + 0.25, y + 0.2, 0.45), None, 65)
 
 
-def build_scene(rooms: int, rng: np.random.Generator, layout: str = "offices") -> tuple[Scene, Plan]:
-    """The building (world frame: x along the corridor, z up, floor z = 0); ``layout`` in ``LAYOUTS``."""
+def build_scene(rooms: int, rng: np.random.Generator, layout: str = "offices", designs: int = 0) -> tuple[Scene, Plan]:
+    """The building (world frame: x along the corridor, z up, floor z = 0); ``layout`` in ``LAYOUTS``.
+
+    ``designs`` > 0: rooms that look alike, as on a hospital floor or in an office block: the rooms
+    of one side take ``designs`` designs in turn along the corridor, and rooms of one design draw
+    their door position and their contents from that design's own random stream (a room the robot
+    enters keeps clear of its path, so it may differ a little from its twins). 0: every room its own."""
+    if designs < 0:
+        raise InputError(f"`designs` must be 0 (every room its own) or more, got {designs}", param="designs")
     plan = _plan_building(rooms, rng, layout)
     n_side = plan.n_side
     length = 2 * END_MARGIN + n_side * ROOM_W
     scene = Scene()
+    design_seed = int(rng.integers(2**63)) if designs else 0
+    room_rng: dict[int, np.random.Generator] = {}
+    for room in range(rooms):
+        side_key = 0 if room < n_side else 1
+        room_rng[room] = np.random.default_rng([design_seed, side_key, room % n_side % designs]) if designs else rng
 
     # door positions (world x of the door centre); keep the person's stretch of wall free of doors,
     # and keep visited rooms' doors near the room centre so the robot's loop fits
     for room in range(rooms):
         _, x0, x1, _, _ = room_geometry(room, n_side)
         cx = (x0 + x1) / 2
-        span = 0.4 if room in plan.visited else 1.0
-        for _ in range(50):
-            dx = cx + rng.uniform(-span, span)
+        span = 0.4 if room in plan.visited or designs else 1.0
+        for attempt in range(50):
+            dx = cx + (room_rng[room] if attempt == 0 else rng).uniform(-span, span)
             if not (room >= n_side and abs(dx - plan.person_x) < 1.5):
                 break
         plan.doors[room] = dx
@@ -644,8 +662,9 @@ def build_scene(rooms: int, rng: np.random.Generator, layout: str = "offices") -
         door = plan.doors[room]
         kind = plan.kind(room)
         ywall0, ywall1 = side * CORRIDOR_HALF, yn  # the corridor wall on this side
+        own = room_rng[room]
         if kind == "junction":
-            _junction(scene, plan, room, rng)
+            _junction(scene, plan, room, own)
             continue
         # the corridor wall with its door gap and lintel
         scene.box((x0 - WALL / 2, ywall0, 0), (door - DOOR_W / 2, ywall1, CEILING_Z), I_WALL)
@@ -659,7 +678,7 @@ def build_scene(rooms: int, rng: np.random.Generator, layout: str = "offices") -
         scene.label(
             "door_frame", (door - DOOR_W / 2 - 0.05, fy0, 0), (door + DOOR_W / 2 + 0.05, fy1, DOOR_H + 0.1), None
         )
-        hinge_left = rng.random() < 0.5
+        hinge_left = own.random() < 0.5
         lx = door - DOOR_W / 2 + 0.06 if hinge_left else door + DOOR_W / 2 - 0.1
         scene.box((lx, yn, 0.01), (lx + 0.04, yn + side * 0.86, DOOR_H - 0.05), 85)
         scene.label(
@@ -674,13 +693,13 @@ def build_scene(rooms: int, rng: np.random.Generator, layout: str = "offices") -
         empty = room in plan.empty_rooms
         if not empty:
             if kind == "ward":
-                _ward(scene, plan, room, rng)
+                _ward(scene, plan, room, own)
             elif kind == "storage":
-                _storage(scene, plan, room, rng)
+                _storage(scene, plan, room, own)
             else:
-                _furnish(scene, plan, room, rng)
+                _furnish(scene, plan, room, own)
                 if kind == "hall" and plan.halls[room] < room:
-                    _hall_middle(scene, plan, room, rng)
+                    _hall_middle(scene, plan, room, own)
         if plan.kinds and room not in plan.visited and rng.random() < 0.35:
             _in_doorway(scene, plan, room, rng)
         _room_record(scene, plan, room)

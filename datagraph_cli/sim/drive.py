@@ -80,6 +80,9 @@ def _turn_ahead(path: np.ndarray, horizon: int) -> np.ndarray:
     return worst
 
 
+_SIXTY_DEG = math.radians(60)
+
+
 @dataclass
 class Drive:
     """The robot's planar motion sampled at ``1/dt`` Hz; the sensor pose at any time by interpolation."""
@@ -99,11 +102,12 @@ def drive_path(waypoints, v_max=1.0, w_max=0.6, a_max=0.6, alpha_max=1.2, lookah
     turns through doorways instead of cutting the corner; at a turn-round it turns on the spot.
     """
     path = _densify(waypoints)
-    turn = _turn_ahead(path, horizon=16)  # 0.8 m ahead
-    remaining = np.concatenate([np.cumsum(np.linalg.norm(np.diff(path[::-1], axis=0), axis=1))[::-1], [0.0]])
-    x, y = path[0]
-    d = path[min(len(path) - 1, 4)] - path[0]
-    yaw = math.atan2(d[1], d[0])
+    turn = _turn_ahead(path, horizon=16).tolist()  # 0.8 m ahead
+    remaining = np.concatenate([np.cumsum(np.linalg.norm(np.diff(path[::-1], axis=0), axis=1))[::-1], [0.0]]).tolist()
+    px, py = path[:, 0].tolist(), path[:, 1].tolist()  # plain floats: the loop below is scalar arithmetic
+    last = len(px) - 1
+    x, y = px[0], py[0]
+    yaw = math.atan2(py[min(last, 4)] - y, px[min(last, 4)] - x)
     v = w = 0.0
     idx = 0
     rows = []
@@ -113,19 +117,23 @@ def drive_path(waypoints, v_max=1.0, w_max=0.6, a_max=0.6, alpha_max=1.2, lookah
         rows.append((t, x, y, yaw, 0.0, 0.0))
         t += dt
     for _ in range(10_000_000):
-        window = path[idx : idx + 8]  # short window: never skip ahead across a turn-round
-        idx += int(np.argmin(np.hypot(window[:, 0] - x, window[:, 1] - y)))
-        to_end = math.hypot(path[-1][0] - x, path[-1][1] - y)
-        if idx >= len(path) - 2 and to_end < 0.05 and abs(v) < 0.02:
+        # the nearest path point in a short window ahead: never skip ahead across a turn-round
+        nearest = (px[idx] - x) ** 2 + (py[idx] - y) ** 2
+        for i in range(idx + 1, min(idx + 8, last + 1)):
+            d2 = (px[i] - x) ** 2 + (py[i] - y) ** 2
+            if d2 < nearest:
+                idx, nearest = i, d2
+        to_end = math.hypot(px[last] - x, py[last] - y)
+        if idx >= last - 1 and to_end < 0.05 and abs(v) < 0.02:
             break
         la = max(2, int(round((0.15 + (lookahead - 0.15) * abs(v) / v_max) / 0.05)))
-        target = path[min(len(path) - 1, idx + la)]
-        err = math.atan2(target[1] - y, target[0] - x) - yaw
+        k = min(last, idx + la)
+        err = math.atan2(py[k] - y, px[k] - x) - yaw
         err = (err + math.pi) % (2 * math.pi) - math.pi
         w_des = max(-w_max, min(w_max, 2.5 * err))
-        v_des = v_max * max(0.0, math.cos(err)) ** 3 if abs(err) < math.radians(60) else 0.0
+        v_des = v_max * max(0.0, math.cos(err)) ** 3 if abs(err) < _SIXTY_DEG else 0.0
         v_des = min(v_des, v_max * max(0.4, math.cos(min(turn[idx], math.pi / 2)) ** 2))
-        v_des = min(v_des, math.sqrt(max(0.0, 2 * a_max * 0.8 * (remaining[idx] + to_end * (idx >= len(path) - 2)))))
+        v_des = min(v_des, math.sqrt(max(0.0, 2 * a_max * 0.8 * (remaining[idx] + to_end * (idx >= last - 1)))))
         v += max(-a_max * dt, min(a_max * dt, v_des - v))
         w += max(-alpha_max * dt, min(alpha_max * dt, w_des - w))
         x += v * math.cos(yaw) * dt
@@ -141,9 +149,26 @@ def drive_path(waypoints, v_max=1.0, w_max=0.6, a_max=0.6, alpha_max=1.2, lookah
 
 
 class SensorMotion:
-    """Sensor pose (position, yaw, pitch, roll) at arbitrary times: the drive plus mount tilt and vibration."""
+    """Sensor pose (position, yaw, pitch, roll) at arbitrary times: the drive plus mount tilt, chassis
+    vibration and, when asked for, the platform's own vibration.
 
-    def __init__(self, drive: Drive, height: float, rng: np.random.Generator, v_max: float, w_max: float) -> None:
+    Chassis vibration is small (a quarter of a degree) and grows with speed. Platform vibration
+    (``vibration_deg`` > 0: a tracked or legged robot, a loose mast) is a pitch and roll oscillation of
+    that amplitude at several Hz (``VIBRATION_HZ``), a quarter of it at rest and all of it at speed;
+    it draws from its own random stream (``vibration_rng``), so a drive without it is unchanged."""
+
+    VIBRATION_HZ = (3.0, 9.0)
+
+    def __init__(
+        self,
+        drive: Drive,
+        height: float,
+        rng: np.random.Generator,
+        v_max: float,
+        w_max: float,
+        vibration_deg: float = 0.0,
+        vibration_rng: np.random.Generator | None = None,
+    ) -> None:
         self.drive = drive
         self.height = height
         self.mount_pitch = math.radians(rng.uniform(0.2, 0.5))
@@ -154,16 +179,28 @@ class SensorMotion:
             np.array([math.radians(0.25), math.radians(0.2), 0.004])[:, None] * rng.uniform(0.3, 1.0, size=(3, 4)) / 2
         )
         self.v_max, self.w_max = v_max, w_max
+        self.vibration: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        if vibration_deg > 0:
+            vr = vibration_rng if vibration_rng is not None else np.random.default_rng(0)
+            freqs = vr.uniform(*self.VIBRATION_HZ, size=(2, 3))  # pitch, roll: 3 sinusoids each
+            phases = vr.uniform(0, 2 * np.pi, size=(2, 3))
+            weights = vr.uniform(0.5, 1.0, size=(2, 3))
+            amps = math.radians(vibration_deg) * weights / weights.sum(axis=1, keepdims=True)  # peaks add to it
+            self.vibration = (freqs, phases, amps)
 
     def at(self, t: np.ndarray):
         d = self.drive
         t = np.asarray(t, dtype=np.float64)
-        x = np.interp(t, d.t, d.x)
-        y = np.interp(t, d.t, d.y)
-        yaw = np.interp(t, d.t, d.yaw)
-        level = np.clip(
-            np.abs(np.interp(t, d.t, d.v)) / self.v_max + 0.5 * np.abs(np.interp(t, d.t, d.w)) / self.w_max, 0, 1
-        )
+        # interpolate within the stretch of the drive the times fall in (the same values, much less searching)
+        a = max(0, int(np.searchsorted(d.t, t.min())) - 1) if len(t) else 0
+        b = int(np.searchsorted(d.t, t.max())) + 1 if len(t) else 0
+        dt = d.t[a:b]
+
+        def at(series: np.ndarray) -> np.ndarray:
+            return np.interp(t, dt, series[a:b])
+
+        x, y, yaw = at(d.x), at(d.y), at(d.yaw)
+        level = np.clip(np.abs(at(d.v)) / self.v_max + 0.5 * np.abs(at(d.w)) / self.w_max, 0, 1)
         osc = (
             self.amps[:, :, None]
             * np.sin(2 * np.pi * self.freqs[:, :, None] * t[None, None, :] + self.phases[:, :, None])
@@ -171,6 +208,11 @@ class SensorMotion:
         pitch = self.mount_pitch + level * osc[0]
         roll = self.mount_roll + level * osc[1]
         z = self.height + level * osc[2]
+        if self.vibration is not None:
+            freqs, phases, amps = self.vibration
+            shake = (amps[:, :, None] * np.sin(2 * np.pi * freqs[:, :, None] * t + phases[:, :, None])).sum(axis=1)
+            pitch = pitch + (0.25 + 0.75 * level) * shake[0]
+            roll = roll + (0.25 + 0.75 * level) * shake[1]
         return np.stack([x, y, z], axis=-1), yaw, pitch, roll
 
 

@@ -1,14 +1,20 @@
-"""A deterministic simulator of a ground robot with a 16-beam lidar driving through an office building.
+"""A deterministic simulator of a ground robot with a spinning lidar driving through a building.
 
 ``simulate_log("out.mcap", rooms=8, seed=7)`` writes a ROS 2 MCAP with ``sensor_msgs/msg/PointCloud2``
-scans on ``/velodyne_points`` (the Velodyne driver's layout), and beside it ``<stem>_gt.tum`` (the
+scans (a VLP-16-like sensor on ``/velodyne_points`` in the Velodyne driver's layout by default; an
+Ouster-like one with ``sensor="os-64"``: ``sim.lidar.SENSORS``), and beside it ``<stem>_gt.tum`` (the
 ground-truth sensor pose at every scan's header stamp, in the first scan's sensor frame) and
 ``<stem>_scene.json`` (every labelled object and room, in that frame and in the world frame, and the
 log's sha256, so that ``datagraph eval`` refuses the scene for a store built from another log).
 ``datagraph simulate`` is its command line.
 
-The pieces: ``sim/building.py`` (the scene), ``sim/drive.py`` (route, drive, sensor motion),
-``sim/lidar.py`` (ray casting, the lidar model, PointCloud2 messages).
+The pieces: ``sim/building.py`` (the scene), ``sim/drive.py`` (route, drive, sensor motion and
+vibration), ``sim/raycast.py`` (ray casting), ``sim/lidar.py`` (the sensor models, PointCloud2 messages).
+
+A realistic testbed is a matter of options: ``laps`` (revisits), ``designs`` (rooms that look alike),
+``sensor`` and ``columns`` (an Ouster-like 32/64/128-beam sensor), ``vibration_deg`` (platform pitch
+and roll oscillation), ``azimuth_jitter_deg``, ``range_noise`` and ``dropout``. The defaults make the
+sample log, byte for byte.
 """
 
 from __future__ import annotations
@@ -28,7 +34,8 @@ from datagraph_cli.io.logs import log_fingerprint
 from datagraph_cli.io.trajectory import write_tum
 from datagraph_cli.sim.building import CEILING_Z, CORRIDOR_HALF, END_MARGIN, ROOM_W, build_scene
 from datagraph_cli.sim.drive import SensorMotion, drive_path, plan_route, pose_matrix
-from datagraph_cli.sim.lidar import FRAME_ID, POINTCLOUD2_MSGDEF, TOPIC, Lidar, pointcloud2_message, scan_points
+from datagraph_cli.sim.lidar import POINTCLOUD2_MSGDEF, SENSORS, Lidar, pointcloud2_message, scan_points
+from datagraph_cli.sim.raycast import RayCaster
 
 START_NS = 1_700_000_000_000_000_000  # header stamp of the first scan (2023-11-14T22:13:20Z)
 
@@ -56,8 +63,8 @@ def simulate_log(
     rooms: int = 8,
     seed: int = 7,
     laps: int = 1,
-    rate_hz: float = 5.0,
-    columns: int = 150,
+    rate_hz: float | None = None,
+    columns: int | None = None,
     max_range: float = 100.0,
     speed: float = 1.0,
     sensor_height: float = 0.6,
@@ -66,20 +73,46 @@ def simulate_log(
     *,
     force: bool = False,
     layout: str = "offices",
+    sensor: str = "vlp16",
+    designs: int = 0,
+    vibration_deg: float = 0.0,
+    azimuth_jitter_deg: float = 0.0,
+    range_noise: float | None = None,
+    dropout: float = 0.0,
 ) -> SimulationResult:
     """Simulate a drive through a ``rooms``-room building; write the MCAP, ``<stem>_gt.tum`` and
     ``<stem>_scene.json``. ``progress(scans_done, scans_total)`` is called after every scan.
 
-    ``laps``: times round the route (revisits); ``rate_hz``: lidar revolutions per second;
-    ``columns``: firings per revolution; ``speed``: top speed (m/s); ``max_scans``: stop after this
-    many scans (default: the whole route); ``layout``: ``offices`` (every room an office, the sample
-    log's building) or ``mixed`` (the eval testbed: wards, storage, halls, junctions, objects in
-    doorways and where places meet; see ``sim.building``); ``force``: replace files that already exist (without it
-    an existing log, ground truth or scene file is refused and left untouched, as a build refuses an
-    existing store). InputError for a value out of range.
+    ``laps``: times round the route (revisits); ``rate_hz``: lidar revolutions per second (default:
+    the sensor's, 5 Hz for ``vlp16``, 10 Hz for an Ouster-like one); ``columns``: firings per
+    revolution (default: 150 for ``vlp16``, 1024 for Ouster-like; Ouster-like: 512, 1024 or 2048);
+    ``speed``: top speed (m/s); ``max_scans``: stop after this many scans (default: the whole
+    route); ``layout``: ``offices`` (every room an office, the sample log's building), ``mixed`` (the
+    eval testbed: wards, storage, halls, junctions, objects in doorways and where places meet; see
+    ``sim.building``) or ``ward`` (a hospital floor: every room a ward); ``sensor``: ``vlp16``,
+    ``os-32``, ``os-64`` or ``os-128``; ``designs``: rooms that look alike (each side's rooms take
+    this many designs in turn; 0: every room its own); ``vibration_deg``: the platform's pitch and
+    roll oscillation at 3-9 Hz (degrees, 0: none); ``azimuth_jitter_deg``: each column's azimuth
+    error (1 sigma); ``range_noise``: metres, 1 sigma (default: the sensor's, 0.015 m VLP-16-like,
+    0.02 m Ouster-like); ``dropout``: the share of returns lost; ``force``: replace files that
+    already exist (without it an existing log, ground truth or scene file is refused and left
+    untouched, as a build refuses an existing store). InputError for a value out of range.
     """
+    model = SENSORS.get(sensor)
+    if model is None:
+        raise InputError(f"`sensor` must be one of {', '.join(SENSORS)}, got {sensor!r}", param="sensor")
+    rate_hz = model.rate_hz if rate_hz is None else rate_hz
+    columns = model.columns if columns is None else columns
+    range_noise = model.range_noise if range_noise is None else range_noise
     if not 1.0 <= rate_hz <= 20.0:
-        raise InputError(f"`rate_hz` must be 1-20 Hz (a Velodyne spins at 5-20 Hz), got {rate_hz}", param="rate_hz")
+        raise InputError(
+            f"`rate_hz` must be 1-20 Hz (a spinning lidar turns at 5-20 Hz), got {rate_hz}", param="rate_hz"
+        )
+    if model.column_choices and columns not in model.column_choices:
+        choices = ", ".join(map(str, model.column_choices))
+        raise InputError(
+            f"`columns` of an {model.name} sensor must be one of {choices}, got {columns}", param="columns"
+        )
     if not 30 <= columns <= 4000:
         raise InputError(f"`columns` must be 30-4000 firings per revolution, got {columns}", param="columns")
     if laps < 1:
@@ -91,6 +124,14 @@ def simulate_log(
             f"`max_range` must be more than the lidar's minimum range ({Lidar.min_range} m), got {max_range}",
             param="max_range",
         )
+    for name, value, top, unit in (
+        ("vibration_deg", vibration_deg, 10.0, " degrees"),
+        ("azimuth_jitter_deg", azimuth_jitter_deg, 1.0, " degrees"),
+        ("range_noise", range_noise, 0.5, " m"),
+        ("dropout", dropout, 0.9, ""),
+    ):
+        if not 0.0 <= value <= top:
+            raise InputError(f"`{name}` must be 0-{top:g}{unit}, got {value}", param=name)
     started = time.perf_counter()
     out = Path(out_path)
     gt_path = out.with_name(out.stem + "_gt.tum")
@@ -103,12 +144,30 @@ def simulate_log(
                 f"{path} already exists; pass `force` to replace it or choose another file name", param="force"
             )
     rng = np.random.default_rng(seed)
-    scene, plan = build_scene(rooms, np.random.default_rng([seed, 1]), layout)  # refuses too few rooms, bad layouts
+    # refuses too few rooms, bad layouts
+    scene, plan = build_scene(rooms, np.random.default_rng([seed, 1]), layout, designs)
     out.parent.mkdir(parents=True, exist_ok=True)
     w_max = 0.6
     drive = drive_path(plan_route(plan, laps), v_max=speed, w_max=w_max)
-    motion = SensorMotion(drive, sensor_height, np.random.default_rng([seed, 2]), speed, w_max)
-    lidar = Lidar(rate_hz=rate_hz, columns=columns, max_range=max_range)
+    motion = SensorMotion(
+        drive,
+        sensor_height,
+        np.random.default_rng([seed, 2]),
+        speed,
+        w_max,
+        vibration_deg,
+        np.random.default_rng([seed, 3]),
+    )
+    lidar = Lidar(
+        rate_hz=rate_hz,
+        columns=columns,
+        max_range=max_range,
+        range_noise=range_noise,
+        azimuth_jitter_deg=azimuth_jitter_deg,
+        dropout=dropout,
+        model=sensor,
+    )
+    caster = RayCaster(scene)
     period_ns = int(round(1e9 / rate_hz))
     n_scans = int((drive.t[-1] - 1.0 / rate_hz) * rate_hz) + 1
     if max_scans is not None:
@@ -124,14 +183,15 @@ def simulate_log(
     with open(out, "wb") as fh:
         writer = Ros2Writer(fh, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
         schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", POINTCLOUD2_MSGDEF)
+        topic, frame_id = model.topic, model.frame_id
         for k in range(n_scans):
             t0 = k * period_ns / 1e9
             stamp = START_NS + k * period_ns
-            cloud = scan_points(scene, motion, lidar, t0, rng)
-            n_points += len(cloud)
+            cloud = scan_points(caster, motion, lidar, t0, rng)
+            n_points += int(np.count_nonzero(cloud["range"])) if "range" in (cloud.dtype.names or ()) else len(cloud)
             log_time = stamp + period_ns + int(rng.integers(8_000_000, 25_000_000))  # driver latency
-            msg = pointcloud2_message(stamp, FRAME_ID, cloud)
-            writer.write_message(TOPIC, schema, msg, log_time=log_time, publish_time=log_time, sequence=k)
+            msg = pointcloud2_message(stamp, frame_id, cloud)
+            writer.write_message(topic, schema, msg, log_time=log_time, publish_time=log_time, sequence=k)
             p, yw, pt, rl = motion.at(np.array([t0]))
             stamps.append(stamp)
             poses.append(T_first_w @ pose_matrix(p[0], yw[0], pt[0], rl[0]))
@@ -185,6 +245,12 @@ def simulate_log(
             "sensor_height": sensor_height,
             "max_scans": max_scans,
             "layout": layout,
+            "sensor": sensor,
+            "designs": designs,
+            "vibration_deg": vibration_deg,
+            "azimuth_jitter_deg": azimuth_jitter_deg,
+            "range_noise": range_noise,
+            "dropout": dropout,
         },
         "frames": {
             "note": "'center'/'min'/'max' are in the first scan's sensor frame (= KISS-ICP's odometry frame); "
@@ -196,7 +262,15 @@ def simulate_log(
         "ceiling_z": {"world": CEILING_Z, "first_scan": round(float(CEILING_Z - T_w_first[2, 3]), 4)},
         "sensor_height": sensor_height,
         "lidar": asdict(lidar)
-        | {"model": "VLP-16-like", "rings": 16, "vertical_fov_deg": [-15, 15], "topic": TOPIC, "frame_id": FRAME_ID},
+        | {
+            "sensor": sensor,
+            "model": model.name,
+            "rings": model.rings,
+            "vertical_fov_deg": [min(model.elevations_deg), max(model.elevations_deg)],
+            "point_step": lidar.point_step,
+            "topic": model.topic,
+            "frame_id": model.frame_id,
+        },
         "corridor": {"world_min": corridor_lo, "world_max": corridor_hi} | local_bounds(corridor_lo, corridor_hi),
         "rooms": rooms_out,
         "objects": objects,
