@@ -833,10 +833,13 @@ def eval_cmd(
 ) -> None:
     """Measure how well a datagraph answers: put a question set to every node and score the answers
     against the simulator's ground truth (found node by node, stop-on-found hits, route verdicts, counts).
+    Besides the mission backends, --lmm takes the reference backends oracle (perfect perception from the
+    scene), always-yes and always-no.
 
     Example: [bold]datagraph eval building.datagraph --scene sample_logs/building_scene.json[/bold]
     """
-    from datagraph_cli.eval.questions import load_questions
+    from datagraph_cli.eval.questions import default_questions, load_questions
+    from datagraph_cli.eval.reference import REFERENCE_BACKENDS, reference_backend
     from datagraph_cli.eval.report import COLUMNS, rows
     from datagraph_cli.eval.report import markdown as as_markdown
     from datagraph_cli.eval.run import evaluate
@@ -850,6 +853,12 @@ def eval_cmd(
     for w in truth.warnings:
         warning(w)
     qs = load_questions(questions) if questions is not None else None
+    reference = None
+    name = (lmm or "").strip().lower()
+    if name in REFERENCE_BACKENDS:  # eval only: they answer from the ground truth
+        if qs is None:
+            qs = default_questions(truth.seen_labels)
+        reference = reference_backend(name, truth, qs)
     ask = AskOptions(
         lmm=lmm,
         lmm_url=lmm_url,
@@ -869,7 +878,7 @@ def eval_cmd(
             f"{row.cost.cache_hits} cache hits, {row.cost.seconds:.1f} s"
         )
 
-    with ask.asking(st) as asking:
+    with ask.asking(st, backend=reference) as asking:
         report = evaluate(st, asking, qs, truth=truth, on_question=progress)
     if as_json:
         emit_json(report.to_dict())

@@ -204,8 +204,9 @@ class AskOptions:
     payload_workers: WorkersOpt = None
 
     @contextlib.contextmanager
-    def asking(self, store: "Store") -> Iterator["Asking"]:
-        """The library's ``Asking`` for these options; its cache, backend and workers closed on exit."""
+    def asking(self, store: "Store", backend: Any = None) -> Iterator["Asking"]:
+        """The library's ``Asking`` for these options; its cache, backend and workers closed on exit.
+        ``backend``: this one rather than the one the options name (eval's reference backends)."""
         from datagraph_cli.ask.cache import open_cache
         from datagraph_cli.ask.queries import Asking
         from datagraph_cli.backends.registry import make_backend, resolve_backend_settings
@@ -218,14 +219,15 @@ class AskOptions:
             )
         if self.save_views is not None:
             _views_folder(self.save_views)
-        settings = resolve_backend_settings(self.lmm, self.lmm_url, self.model)
-        opts: dict[str, Any] = {}
-        if settings.name == "openai":
-            opts = {"timeout": self.timeout, "max_retries": self.retries, "image_size": self.image_size}
         with contextlib.ExitStack() as stack:
-            backend = make_backend(
-                settings.name, url=settings.url, model=settings.model, api_key=settings.api_key, **opts
-            )
+            if backend is None:
+                settings = resolve_backend_settings(self.lmm, self.lmm_url, self.model)
+                opts: dict[str, Any] = {}
+                if settings.name == "openai":
+                    opts = {"timeout": self.timeout, "max_retries": self.retries, "image_size": self.image_size}
+                backend = make_backend(
+                    settings.name, url=settings.url, model=settings.model, api_key=settings.api_key, **opts
+                )
             close = getattr(backend, "close", None)
             if callable(close):
                 stack.callback(close)

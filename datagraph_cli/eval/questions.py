@@ -3,7 +3,7 @@
 A question set is a list of questions (or ``{"questions": [...]}``), each::
 
     - wording: "is there a person lying on the floor?"   # what is asked, word for word
-      labels: [person_lying]       # the scene labels it is about: a node's truth is whether it owns one
+      labels: [person_lying]       # the scene labels it is about: a node's truth is whether it sees one
       kind: near                   # near | path | count | node
       start: 0                     # near: the start node (default: the lowest id)
       route: [0, 1, 3]             # path: the route itself, or
@@ -13,7 +13,7 @@ A question set is a list of questions (or ``{"questions": [...]}``), each::
       topic: person lying          # optional: questions of one topic are summed up together
       id: person-1                 # optional: a name for the row (default: topic-number)
 
-Every question is scored node by node (found against ownership); ``near`` adds the stop-on-found
+Every question is scored node by node (found against what each node sees); ``near`` adds the stop-on-found
 run from ``start``, ``path`` the verdict per route, ``count`` the building-wide count (query-all).
 
 The default set asks what a responder asks about, for the labels the scene has, each in a few
@@ -75,17 +75,19 @@ TOPICS: list[tuple[str, list[str], Kind, list[str]]] = [
         "gas cylinders",
         ["gas_cylinder"],
         "count",
-        ["how many gas cylinders are there?", "are there any gas cylinders?"],
+        ["how many gas cylinders are there?", "count the gas cylinders"],
     ),
-    ("barrels", ["barrel"], "count", ["how many barrels are there?", "are there any barrels?"]),
-    ("crates", ["crate"], "count", ["how many crates are there?", "are there any crates?"]),
+    ("barrels", ["barrel"], "count", ["how many barrels are there?", "what is the number of barrels?"]),
+    ("crates", ["crate"], "count", ["how many crates are there?", "count the crates"]),
     ("blocked passage", ["blockage"], "path", ["is the way blocked?", "is the passage obstructed?"]),
 ]
-"""(topic, labels, kind, wordings) of the default set: the things a responder asks about."""
+"""(topic, labels, kind, wordings) of the default set: the things a responder asks about. A count
+question is worded as one (how many, count, number of: what query-all counts by)."""
 
 
 def default_questions(labels: Iterable[str]) -> list[Question]:
-    """The default set for a scene with these labels: every topic whose labels it has, every wording."""
+    """The default set for these labels (eval gives the labels some node sees: a question about a
+    thing the datagraph never saw measures nothing): every topic whose labels it has, every wording."""
     have = set(labels)
     out = []
     for topic, topic_labels, kind, wordings in TOPICS:

@@ -58,7 +58,7 @@ def rows(report: EvalReport) -> list[list[str]]:
                 _f(near["hit_rate"]),
                 _f(near["asked_fraction"]),
                 _f(path["accuracy"]),
-                _f(s["count"]["relative_error"]),
+                _f(s["count"]["count_error"]),
                 "",
             ]
         )
@@ -84,10 +84,11 @@ def markdown(report: EvalReport) -> str:
     lines += ["| " + " | ".join(cell.replace("|", "\\|") for cell in row) + " |" for row in rows(report)]
     lines += [
         "",
-        "precision/recall/F1: `found` node by node against which node owns a labelled object; unknown: share "
-        "of answers with `found` null; near hit: the stop-on-found node owns the object or lies within 2 m of it "
-        "(topic and overall rows: the hit rate); asked: nodes asked before it stopped (rows: the mean share); "
-        "path: routes whose verdict was right; count: counted / true (rows: mean relative error).",
+        "precision/recall/F1: `found` node by node against whether the node's snapshot shows a labelled "
+        "object; unknown: share of answers with `found` null; near hit: the stop-on-found node sees the object "
+        "(and a detection it gives lies within 1 m of it; topic and overall rows: the hit rate, over the runs "
+        "with something to find); asked: nodes asked before it stopped (rows: the mean share); path: routes "
+        "whose verdict was right; count: counted / true, each object seen once (rows: mean absolute error).",
         "",
     ]
     short = d["shortfalls"]

@@ -7,7 +7,7 @@ For each question, in the set's order:
 2. every node is asked: ``count`` questions through query-all (its answers are also the node-level
    ones, and its aggregate is the count, scored against the objects the datagraph covers), the others
    by query-near from the lowest id of each connected component, no early stop; found is scored node
-   by node against ownership;
+   by node against what each node sees;
 3. ``path``: the route, or the K shortest routes ``from`` -> ``to``, or (neither given) the routes
    from the lowest id to up to ``DEFAULT_ROUTES`` dead ends; the verdict per route.
 
@@ -83,8 +83,8 @@ class QuestionResult:
     false_positive_nodes: list[int] = field(default_factory=list)
     missed_nodes: list[int] = field(default_factory=list)
     unknown_example: str | None = None
-    false_positive_example: str | None = None  # the first yes at a node that owns none, as answered
-    missed_example: str | None = None  # the answer of the first owner that did not say yes
+    false_positive_example: str | None = None  # the first yes at a node that sees none, as answered
+    missed_example: str | None = None  # the answer of the first node that sees one and did not say yes
 
     def to_dict(self) -> dict[str, Any]:
         q = self.question
@@ -139,15 +139,17 @@ class EvalReport:
             if (f1 is not None and f1 < target) or (precision is not None and precision < target):
                 if r.missed_nodes:
                     said = f" (node {r.missed_nodes[0]}: {r.missed_example!r})" if r.missed_example else ""
-                    why.append(f"missed at node(s) {_ids(r.missed_nodes)} that own one{said}")
+                    why.append(f"missed at node(s) {_ids(r.missed_nodes)} that see one{said}")
                 if r.false_positive_nodes:
                     said = f", e.g. {r.false_positive_example!r}" if r.false_positive_example else ""
-                    why.append(f"said yes at node(s) {_ids(r.false_positive_nodes)} that own none{said}")
+                    why.append(f"said yes at node(s) {_ids(r.false_positive_nodes)} that see none{said}")
             if r.node.unknown and r.unknown_example:
                 why.append(f"{r.node.unknown} unknown answer(s), e.g. {r.unknown_example!r}")
             if r.near is not None and r.near.hit is False:
                 where = f"node {r.near.stopped_at}" if r.near.stopped_at is not None else "no node"
-                why.append(f"stop-on-found stopped at {where}, the nearest owner is node {r.near.nearest_node}")
+                why.append(
+                    f"stop-on-found stopped at {where}, the first node that sees one is node {r.near.nearest_node}"
+                )
             if r.path is not None and r.path.accuracy is not None and r.path.accuracy < 1.0:
                 wrong = [x for x in r.path.routes if x["verdict"] != x["truth"]]
                 why.append("; ".join(f"route {x['route']}: {x['verdict']} (truth {x['truth']})" for x in wrong))
@@ -215,6 +217,7 @@ def _summary(rows: list[QuestionResult]) -> dict[str, Any]:
         },
         "count": {
             "questions": len(counts),
+            "count_error": _mean([float(c.count_error) for c in counts]),
             "relative_error": _mean([c.relative_error for c in counts if c.relative_error is not None]),
             "duplicates": sum(c.duplicates for c in counts),
             "position_error_m": _mean([c.position_error_m for c in counts if c.position_error_m is not None]),
@@ -268,6 +271,7 @@ def _ask_near(store: Store, q: Question, asking: Asking, truth: Truth, cost: Cos
         calls=run.stats.calls,
         truth=truth,
         labels=q.labels,
+        detections=[] if yes is None else [d.position for d in yes.detections],
     )
 
 
@@ -337,16 +341,16 @@ def evaluate(
     truth: Truth | None = None,
     on_question: Callable[[QuestionResult], None] | None = None,
 ) -> EvalReport:
-    """Ask every question of the set (default: ``default_questions`` of the scene's labels) and score
-    it against the store's ground truth (``scene``/``gt`` files, see ``eval.truth.load_truth``).
+    """Ask every question of the set (default: ``default_questions`` of the labels some node sees) and
+    score it against the store's ground truth (``scene``/``gt`` files, see ``eval.truth.load_truth``).
 
     Bad input (no scene, another log's scene, a label the scene lacks, an unknown node) raises
     InputError before anything is asked; a backend failure raises LMMError."""
     truth = truth if truth is not None else load_truth(store, scene, gt)
-    qs = questions if questions is not None else default_questions(truth.labels)
+    qs = questions if questions is not None else default_questions(truth.seen_labels)
     if not qs:
         raise InputError(
-            "the scene has none of the labels the default question set asks about: give `questions`",
+            "no node sees any of the things the default question set asks about: give `questions`",
             param="questions",
         )
     check_against(qs, truth.labels, store.nodes)

@@ -1,17 +1,21 @@
 """The metrics of eval: pure functions of the answers and the ground truth (``eval.truth``).
 
-* **found, node by node** (``NodeScore``): against ownership. A yes at a node that owns such an object
-  is a true positive, at a node that owns none a false positive; a no or an unknown at an owner is a
-  miss. Nodes whose truth is None (they only see an object nobody owns) are left out. ``unknown`` is
-  the share of answers with ``found`` null.
-* **near with stop-on-found** (``NearScore``): a hit when the node the query stopped at owns such an
-  object or lies within ``HIT_RADIUS_M`` of one; the nodes asked against the whole graph; the travel
-  distance to where it stopped against the travel distance to the nearest owner.
+Answers are judged by what the node can see, as a model shown that node's snapshot is; ownership
+(one object, one node) serves counting only.
+
+* **found, node by node** (``NodeScore``): a yes at a node that sees such an object is a true
+  positive, a yes at a node that sees none a false positive; a no or an unknown where it sees one is
+  a miss. Nodes that only glimpse one (truth None) are left out. ``unknown`` is the share of answers
+  with ``found`` null.
+* **near with stop-on-found** (``NearScore``): a hit when the node the query stopped at sees such an
+  object and, when its answer gives detections, one of them lies within ``MATCH_RADIUS_M`` of it; the
+  nodes asked and the calls against the best possible (the first node in the query's order that sees
+  one: what a perfect model stops at), the travel distance to the stop against the travel to it.
 * **path** (``PathScore``): a route's verdict is right when it says found exactly where a node on the
-  route owns such an object; unknown is never right.
+  route sees such an object; unknown is never right.
 * **count** (``CountScore``, from a query-all aggregate): the absolute and relative count error
-  against the objects the datagraph covers (owned by a node), the duplicates (merged detections
-  matched to an object already matched), and the position error of the matched detections.
+  against the objects the datagraph covers (seen by a node, each once), the duplicates (merged
+  detections matched to an object already matched), and the position error of the matched detections.
 """
 
 from __future__ import annotations
@@ -24,7 +28,6 @@ import numpy as np
 
 from datagraph_cli.eval.truth import Truth
 
-HIT_RADIUS_M = 2.0
 MATCH_RADIUS_M = 1.0
 """A merged detection further than this (horizontally) from every object of its label matches none."""
 
@@ -35,14 +38,14 @@ def _ratio(a: float, b: float) -> float | None:
 
 @dataclass
 class NodeScore:
-    """found against ownership, summed over the nodes asked."""
+    """found against what each node sees, summed over the nodes asked."""
 
     tp: int = 0
     fp: int = 0
     fn: int = 0
     tn: int = 0
     unknown: int = 0  # answers with found null (among every node asked, excused ones included)
-    excused: int = 0  # nodes whose truth is None
+    excused: int = 0  # nodes whose truth is None (they only glimpse such an object)
     asked: int = 0
 
     @property
@@ -83,7 +86,7 @@ def _round(v: float | None, nd: int = 4) -> float | None:
 
 
 def score_nodes(answers: Iterable[tuple[int, bool | None]], truth: Truth, labels: Sequence[str]) -> NodeScore:
-    """(node, found) pairs, each node once, scored against ownership of ``labels``."""
+    """(node, found) pairs, each node once, scored against what each node sees of ``labels``."""
     s = NodeScore()
     for node, found in answers:
         s.asked += 1
@@ -115,8 +118,9 @@ class NearScore:
     nodes_total: int
     calls: int
     travel_m: float | None  # travel distance to where it stopped
-    nearest_node: int | None  # the nearest owner, by travel distance
-    nearest_m: float | None
+    nearest_node: int | None  # the first node in the query's order that sees such an object
+    nearest_m: float | None  # its travel distance
+    best_asked: int | None = None  # nodes a perfect model asks: up to and with the nearest node
 
     @property
     def false_alarm(self) -> bool:
@@ -133,6 +137,8 @@ class NearScore:
             "asked_fraction": _round(_ratio(self.asked, self.nodes_total)),
             "calls": self.calls,
             "calls_fraction": _round(_ratio(self.calls, self.nodes_total)),
+            "best_asked": self.best_asked,
+            "calls_ratio": _round(None if self.best_asked is None else _ratio(self.calls, self.best_asked), 3),
             "travel_m": _round(self.travel_m, 3),
             "nearest_node": self.nearest_node,
             "nearest_m": _round(self.nearest_m, 3),
@@ -151,18 +157,27 @@ def score_near(
     calls: int,
     truth: Truth,
     labels: Sequence[str],
+    detections: Sequence[Sequence[float]] = (),
 ) -> NearScore:
     """``stopped``: (node, travel m) of the yes the run stopped at; ``distances``: travel distance from
-    the start of every node the run could reach."""
-    owners = [n for n in truth.owners(labels) if n in distances]
-    nearest = min(owners, key=lambda n: (distances[n], n)) if owners else None
+    the start of every node the run could reach, in the order the query asks them; ``detections``:
+    the positions (odometry frame) the stopping answer gave, if any."""
+    order = list(distances)
+    seers = truth.seers(labels)
+    best = next((k for k, n in enumerate(order) if n in seers), None)
+    nearest = None if best is None else order[best]
     hit: bool | None
     if stopped is None:
         hit = False if nearest is not None else None
     else:
         node = stopped[0]
-        close = any(truth.distance_to(node, o) <= HIT_RADIUS_M for o in truth.matching(labels))
-        hit = node in truth.owners(labels) or close
+        seen = truth.seen_by(node, labels)
+        hit = bool(seen)
+        if seen and len(detections):
+            where = truth.to_truth_frame(np.asarray(detections, dtype=float)[:, :3], node)
+            centres = np.array([o.center for o in seen])
+            gaps = np.hypot(*(where[:, None, :2] - centres[None, :, :2]).transpose(2, 0, 1))
+            hit = bool((gaps <= MATCH_RADIUS_M).any())  # it said where: the responder must find it there
     return NearScore(
         start=start,
         stopped_at=None if stopped is None else stopped[0],
@@ -173,6 +188,7 @@ def score_near(
         travel_m=None if stopped is None else stopped[1],
         nearest_node=nearest,
         nearest_m=None if nearest is None else distances[nearest],
+        best_asked=None if best is None else best + 1,
     )
 
 
@@ -196,11 +212,11 @@ class PathScore:
 
 def score_path(verdicts: list[dict[str, Any]], truth: Truth, labels: Sequence[str]) -> PathScore:
     """``verdicts``: ``ask.queries.route_verdicts`` output; each route's truth: found when a node on it
-    owns such an object."""
-    owners = truth.owners(labels)
+    sees such an object."""
+    owners, seers = truth.owners(labels), truth.seers(labels)
     rows = []
     for v in verdicts:
-        on_route = sorted(set(v["nodes"]) & owners)
+        on_route = sorted(set(v["nodes"]) & seers)
         rows.append(
             {
                 "route": v["route"],
@@ -208,7 +224,8 @@ def score_path(verdicts: list[dict[str, Any]], truth: Truth, labels: Sequence[st
                 "verdict": v["verdict"],
                 "truth": "found" if on_route else "not found",
                 "found_at": v["found_at"],
-                "owners_on_route": on_route,
+                "seen_on_route": on_route,
+                "owners_on_route": sorted(set(v["nodes"]) & owners),
             }
         )
     return PathScore(rows)
@@ -219,8 +236,8 @@ class CountScore:
     """A building-wide count (a query-all aggregate) against the objects the datagraph covers."""
 
     counted: int
-    true_count: int  # objects of the labels owned by a node
-    in_scene: int  # every object of the labels, also where no node stands
+    true_count: int  # objects of the labels some node sees (each once)
+    in_scene: int  # every object of the labels, also those no node sees
     at_least: bool  # some node answered unknown: the count is a lower bound
     matched: int  # true objects matched by a merged detection
     duplicates: int  # merged detections matched to an object already matched
@@ -231,6 +248,7 @@ class CountScore:
 
     @property
     def count_error(self) -> int:
+        """How far the count is from the truth, either way (a count of 1 for 3 is off by 2, not -2)."""
         return abs(self.counted - self.true_count)
 
     @property

@@ -1,4 +1,4 @@
-"""The ground truth of a store: its scene file, the odometry frame aligned to it, and who owns what.
+"""The ground truth of a store: its scene file, the odometry frame aligned to it, what each node sees.
 
 The simulator (``datagraph simulate``) writes beside each log a scene file (``<stem>_scene.json``:
 rooms and the corridor as boxes, every labelled object with its box) and a ground-truth trajectory
@@ -15,13 +15,16 @@ rooms and the corridor as boxes, every labelled object with its box) and a groun
    its local transform (its ground-truth pose times the inverse of its odometry pose), which takes a
    point of its cloud (a detection) into the ground-truth frame without the drift accumulated before
    it; the global Umeyama transform serves a node whose scan is not found in the trajectory.
-3. **Spaces.** Each node stands in one space: the room whose box holds its position, else the
-   corridor, else the nearest box (a node in a doorway). Each object's space is its ``room``'s (null:
-   the corridor). A room's space is its ``space`` when it has one (a hall's two halves share one).
-4. **Ownership.** An object is owned by the nearest node (horizontally) standing in its space, the
-   rule the builtin analyst counts by: one object, one node. An object in a space no node stands in
-   (a room seen only through its door) is owned by none: a node that reports it is neither right nor
-   wrong (``node_truth`` gives None there), and counts leave it out.
+3. **What a node sees.** Each node's snapshot (its PLY), carried into the ground truth by its own
+   transform, is tested against every object's box (grown by ``BOX_MARGIN_M`` for the noise, its
+   bottom raised by as much so that the floor under it does not count): a node **sees** an object
+   when at least ``SEEN_POINTS`` of its points lie in the box, the evidence a model shown that
+   snapshot has; it **glimpses** one with fewer (neither a yes nor a no about it is wrong there).
+4. **Ownership, for counting only.** An object is owned by the nearest node (horizontally) that sees
+   it: one object, one node, so that a count counts each once. An object no node sees is owned by
+   none, and counts leave it out (``in_scene`` still counts it). Each node also stands in one space
+   (``node_space``: the room whose box holds it, else the corridor, else the nearest box), reported
+   beside the figures.
 """
 
 from __future__ import annotations
@@ -45,6 +48,12 @@ MAX_RESIDUAL_FRACTION = 0.03
 not the scene's log, or its odometry failed; either way node truth would be guesswork."""
 WARN_RESIDUAL_M = 0.5
 DEFAULT_SNAPSHOT_RADIUS = 5.0
+SEEN_POINTS = 20
+"""A node sees an object when this many of its snapshot's points lie in the object's box: enough for a
+model to tell what it is (a person at 5 m on a 16-beam sensor leaves a few dozen)."""
+BOX_MARGIN_M = 0.06
+"""An object's box is grown by this much each way (range noise, the drift within a node), and its
+bottom raised by as much: the floor it stands on is not the object."""
 
 Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
 
@@ -68,6 +77,7 @@ class _Object(BaseModel):
     room: int | None = None
     center: Vec3
     size: Vec3
+    yaw: FiniteFloat = 0.0  # rotates the world-axis size into the first-scan frame, about z
 
 
 class SceneFile(BaseModel):
@@ -90,18 +100,19 @@ class TruthObject:
     room: int | None
     center: tuple[float, float, float]
     size: tuple[float, float, float]
+    yaw: float = 0.0  # the box's rotation about z (its size is along its own axes)
 
 
 @dataclass
 class Truth:
-    """A store's ground truth: aligned node positions, their spaces, the objects and their owners."""
+    """A store's ground truth: aligned node positions, what each node sees, the objects and their owners."""
 
     scene_path: Path
     gt_path: Path
     objects: list[TruthObject]
     node_xyz: dict[int, np.ndarray]  # ground-truth frame
     node_space: dict[int, int | None]  # room index, None: the corridor
-    owner: dict[int, int | None]  # object index -> node id (None: no node stands in its space)
+    owner: dict[int, int | None]  # object index -> node id (None: no node sees it)
     rotation: np.ndarray  # odometry -> ground truth, whole trajectory: x_gt = R @ x_odom + t
     translation: np.ndarray
     residual_m: float  # RMSE of the aligned trajectory
@@ -110,27 +121,41 @@ class Truth:
     snapshot_radius: float = DEFAULT_SNAPSHOT_RADIUS
     warnings: list[str] = field(default_factory=list)
     local: dict[int, np.ndarray] = field(default_factory=dict)  # node -> 4x4 odometry -> ground truth near it
+    points_in: dict[int, dict[int, int]] = field(default_factory=dict)  # node -> object index -> points in its box
 
     @property
     def labels(self) -> set[str]:
         return {o.label for o in self.objects}
 
+    @property
+    def seen_labels(self) -> set[str]:
+        """The labels of the objects some node sees: what the datagraph can answer about."""
+        return {o.label for o in self.objects if self.owner.get(o.index) is not None}
+
     def matching(self, labels: Collection[str]) -> list[TruthObject]:
         return [o for o in self.objects if o.label in labels]
 
+    def seen_by(self, node: int, labels: Collection[str]) -> list[TruthObject]:
+        """The objects with one of the labels that the node sees (``SEEN_POINTS`` in their box)."""
+        counts = self.points_in.get(node, {})
+        return [o for o in self.matching(labels) if counts.get(o.index, 0) >= SEEN_POINTS]
+
+    def seers(self, labels: Collection[str]) -> set[int]:
+        """The nodes that see at least one object with one of the labels."""
+        return {n for n in self.node_xyz if self.seen_by(n, labels)}
+
     def owners(self, labels: Collection[str]) -> set[int]:
-        """The nodes that own at least one object with one of the labels."""
+        """The nodes that own at least one object with one of the labels (counting)."""
         return {n for o in self.matching(labels) if (n := self.owner[o.index]) is not None}
 
     def node_truth(self, node: int, labels: Collection[str]) -> bool | None:
-        """True: the node owns such an object; None: it owns none but one nobody owns lies within its
-        snapshot (it may see it; neither answer is wrong); False otherwise."""
-        if node in self.owners(labels):
+        """True: the node sees such an object; None: it only glimpses one (a few of its points lie in
+        the box: neither answer is wrong); False otherwise."""
+        if self.seen_by(node, labels):
             return True
-        here = self.node_xyz[node][:2]
-        for o in self.matching(labels):
-            if self.owner[o.index] is None and np.hypot(*(np.asarray(o.center[:2]) - here)) <= self.snapshot_radius:
-                return None
+        counts = self.points_in.get(node, {})
+        if any(counts.get(o.index, 0) > 0 for o in self.matching(labels)):
+            return None
         return False
 
     def to_truth_frame(self, xyz: Any, node: int | None = None) -> np.ndarray:
@@ -141,6 +166,14 @@ class Truth:
         if T is not None:
             return p @ T[:3, :3].T + T[:3, 3]
         return p @ self.rotation.T + self.translation
+
+    def to_odometry_frame(self, xyz: Any, node: int | None = None) -> np.ndarray:
+        """The inverse of ``to_truth_frame``: a ground-truth point as the node's cloud has it."""
+        p = np.asarray(xyz, dtype=np.float64)
+        T = self.local.get(node) if node is not None else None
+        if T is not None:
+            return (p - T[:3, 3]) @ T[:3, :3]
+        return (p - self.translation) @ self.rotation
 
     def distance_to(self, node: int, obj: TruthObject) -> float:
         """Horizontal distance from a node's (aligned) position to an object's box (0 inside it)."""
@@ -281,15 +314,22 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
         node_xyz[nid] = p @ T[:3, :3].T + T[:3, 3] if T is not None else p @ R.T + t
     node_space = {nid: _space_of(xyz[:2], scene) for nid, xyz in node_xyz.items()}
     objects = [
-        TruthObject(i, o.label, o.room, tuple(map(float, o.center)), tuple(map(float, o.size)))  # type: ignore[arg-type]
+        TruthObject(i, o.label, o.room, tuple(map(float, o.center)), tuple(map(float, o.size)), float(o.yaw))  # type: ignore[arg-type]
         for i, o in enumerate(scene.objects)
     ]
+    points_in = {}
+    for nid in store.nodes:
+        T = local.get(nid)
+        if T is None:
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, t
+        points, _ = store.load_points(nid)
+        points_in[nid] = points_in_boxes(points @ T[:3, :3].T + T[:3, 3], objects)
     owner: dict[int, int | None] = {}
     for o in objects:
-        space = _space(scene, o.room)
-        here = [n for n, s in node_space.items() if s == space]
+        seeing = [n for n, counts in points_in.items() if counts.get(o.index, 0) >= SEEN_POINTS]
         c = np.asarray(o.center[:2])
-        owner[o.index] = min(here, key=lambda n: (float(np.hypot(*(node_xyz[n][:2] - c))), n)) if here else None
+        owner[o.index] = min(seeing, key=lambda n: (float(np.hypot(*(node_xyz[n][:2] - c))), n)) if seeing else None
     seg = store.meta.get("segmentation")
     radius = seg.get("snapshot_radius") if isinstance(seg, dict) else None
     return Truth(
@@ -307,7 +347,33 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
         snapshot_radius=float(radius) if isinstance(radius, (int, float)) and radius > 0 else DEFAULT_SNAPSHOT_RADIUS,
         warnings=warnings,
         local=local,
+        points_in=points_in,
     )
+
+
+def points_in_boxes(points: np.ndarray, objects: list[TruthObject]) -> dict[int, int]:
+    """Object index -> how many of the points (ground-truth frame) lie in its box, grown by
+    ``BOX_MARGIN_M`` with its bottom raised as much; objects with none are left out."""
+    out: dict[int, int] = {}
+    if not len(points) or not objects:
+        return out
+    lo_xy, hi_xy = points[:, :2].min(axis=0), points[:, :2].max(axis=0)
+    centres = np.array([o.center[:2] for o in objects])
+    reach = np.array([np.hypot(o.size[0], o.size[1]) / 2 for o in objects]) + BOX_MARGIN_M
+    near = ((centres + reach[:, None] >= lo_xy) & (centres - reach[:, None] <= hi_xy)).all(axis=1)
+    for k in np.flatnonzero(near):  # only the objects within the cloud's extent can hold its points
+        o = objects[k]
+        c, half = np.asarray(o.center), np.asarray(o.size) / 2
+        d = points - c
+        if o.yaw:
+            cos, sin = np.cos(o.yaw), np.sin(o.yaw)  # into the box's own axes
+            d = np.column_stack([cos * d[:, 0] + sin * d[:, 1], -sin * d[:, 0] + cos * d[:, 1], d[:, 2]])
+        inside = (np.abs(d[:, 0]) <= half[0] + BOX_MARGIN_M) & (np.abs(d[:, 1]) <= half[1] + BOX_MARGIN_M)
+        inside &= (d[:, 2] >= -half[2] + BOX_MARGIN_M) & (d[:, 2] <= half[2] + BOX_MARGIN_M)
+        n = int(np.count_nonzero(inside))
+        if n:
+            out[o.index] = n
+    return out
 
 
 def _local_transforms(store: Store, est_stamps, est_poses, gt_stamps, gt_poses) -> dict[int, np.ndarray]:
