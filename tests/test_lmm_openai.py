@@ -24,7 +24,7 @@ from PIL import Image
 
 from datagraph_cli.backends.base import Backend, PreparingBackend
 from datagraph_cli.backends.openai import OpenAIBackend, backoff_delay, parse_reply
-from datagraph_cli.backends.payload import Prepared, image_tokens, make_payload
+from datagraph_cli.backends.payload import Prepared, image_tokens, make_payload, payload_key
 from datagraph_cli.backends.registry import make_backend, resolve_backend_settings
 from datagraph_cli.errors import InputError, LMMError
 from datagraph_cli.types import NodeSnapshot
@@ -170,6 +170,16 @@ def test_payload_key_follows_content_and_size_and_refuses_custom_functions():
     with OpenAIBackend(url, "m", image_size=SIZE, describe=lambda points, position: "custom") as custom:
         assert custom.payload_key(snapshot()) is None
         assert custom.prepare(snapshot()).summary == "custom"
+
+
+def test_the_payload_key_changes_with_the_prompt_version():
+    """A new prompt may describe the node differently: its payloads are not the old prompt's."""
+    url = "http://127.0.0.1:9/v1"
+    with OpenAIBackend(url, "m", image_size=SIZE) as b:
+        key = b.payload_key(snapshot())
+        b.prompt_version = b.prompt_version + "-next"
+        assert b.payload_key(snapshot()) != key
+    assert payload_key("h", SIZE, "1") != payload_key("h", SIZE, "2")
 
 
 @pytest.mark.parametrize(

@@ -236,6 +236,20 @@ def test_health_merges_jumps_and_corrections_into_spans():
     assert OdometryHealth.overlaps(spans, [[0, 4 * s]]) and not OdometryHealth.overlaps(spans, [[0, 3 * s]])
 
 
+def test_a_jump_on_a_slightly_late_scan_is_flagged_and_one_after_a_gap_is_not():
+    """Only a real gap (dropped scans, over 1.5 periods) excuses a large correction: a scan 30 % late
+    was predicted over nearly its period, and its jump is the registration's."""
+    ms = 1_000_000
+    jump = np.eye(4)
+    jump[0, 3] = 0.8
+    for late_ms, flagged in ((130, True), (140, True), (200, False)):
+        health = OdometryHealth()
+        stamps = [k * 100 * ms for k in range(20)] + [19 * 100 * ms + late_ms * ms]
+        for k, stamp in enumerate(stamps):
+            health.scan(stamp, jump if k == len(stamps) - 1 else np.eye(4))
+        assert bool(health.spans()) is flagged, late_ms
+
+
 # -- the loop closer's rules, without a log -------------------------------------------------------
 def _straight_maps(closer: LoopCloser, n: int, step: float) -> None:
     """Open ``n`` local maps along x, ``step`` metres of path apart (no points: only the graph)."""

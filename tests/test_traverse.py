@@ -160,6 +160,14 @@ def test_max_nodes_max_hops_and_radius():
     assert ids(plan.visits) == [5, 4] and plan.limited == 8
 
 
+def test_max_nodes_keeps_the_nearest_not_the_first_found():
+    """The cut comes after the nearest-first sort: node 2 (1 m away) is kept before node 1 (5 m),
+    though a breadth-first search meets 1 first."""
+    G = graph([(0, 1, 5.0), (0, 2, 1.0), (2, 3, 1.0)])
+    assert ids(near(G, 0, max_nodes=2)) == [0, 2]
+    assert ids(near(G, 0, order="metric", max_nodes=3)) == [0, 2, 3]
+
+
 def test_radius_is_along_edges_not_straight_line():
     # node 2 sits 1 m from the start in a straight line but 20 m away along the edges
     G = graph([(0, 1, 10.0), (1, 2, 10.0)], positions={0: (0, 0, 0), 1: (5, 5, 0), 2: (1, 0, 0)})
