@@ -103,6 +103,8 @@ def drive_path(waypoints, v_max=1.0, w_max=0.6, a_max=0.6, alpha_max=1.2, lookah
     """
     path = _densify(waypoints)
     turn = _turn_ahead(path, horizon=16).tolist()  # 0.8 m ahead
+    # the speed allowed at each path point by the turn ahead of it
+    turn_cap = [v_max * max(0.4, math.cos(min(a, math.pi / 2)) ** 2) for a in turn]
     remaining = np.concatenate([np.cumsum(np.linalg.norm(np.diff(path[::-1], axis=0), axis=1))[::-1], [0.0]]).tolist()
     px, py = path[:, 0].tolist(), path[:, 1].tolist()  # plain floats: the loop below is scalar arithmetic
     last = len(px) - 1
@@ -132,7 +134,7 @@ def drive_path(waypoints, v_max=1.0, w_max=0.6, a_max=0.6, alpha_max=1.2, lookah
         err = (err + math.pi) % (2 * math.pi) - math.pi
         w_des = max(-w_max, min(w_max, 2.5 * err))
         v_des = v_max * max(0.0, math.cos(err)) ** 3 if abs(err) < _SIXTY_DEG else 0.0
-        v_des = min(v_des, v_max * max(0.4, math.cos(min(turn[idx], math.pi / 2)) ** 2))
+        v_des = min(v_des, turn_cap[idx])
         v_des = min(v_des, math.sqrt(max(0.0, 2 * a_max * 0.8 * (remaining[idx] + to_end * (idx >= last - 1)))))
         v += max(-a_max * dt, min(a_max * dt, v_des - v))
         w += max(-alpha_max * dt, min(alpha_max * dt, w_des - w))
