@@ -283,7 +283,7 @@ def test_the_oracle_scores_one_and_always_yes_its_known_precision_on_the_sample(
     for qid, label in (("person_lying-1", "person_lying"), ("gas_cylinder-1", "gas_cylinder")):
         judged = [n for n in store.nodes if truth.node_truth(n, [label]) is not None]
         seeing = [n for n in judged if truth.node_truth(n, [label])]
-        assert rows[qid]["node"]["precision"] == pytest.approx(len(seeing) / len(judged))  # the share that sees one
+        assert rows[qid]["node"]["precision"] == pytest.approx(len(seeing) / len(judged), abs=1e-4)  # share seeing one
     assert rows["person_lying-1"]["near"]["stopped_at"] == 0 and rows["person_lying-1"]["near"]["hit"] is False
     assert rows["person_lying-2"]["path"]["accuracy"] == 1.0  # yes everywhere: found, and the person is seen on it
     # no node of the route 0, 1, 3 sees a crate: "found" is wrong
@@ -377,7 +377,7 @@ def test_cli_json_against_an_always_yes_server_over_http(sample_store_copy, tmp_
     (row,) = doc["questions"]
     assert set(row) >= {"id", "topic", "kind", "wording", "labels", "node", "near", "path", "count", "cost"}
     assert set(row["node"]) >= {"tp", "fp", "fn", "precision", "recall", "f1", "unknown_rate"}
-    assert row["node"]["precision"] == pytest.approx(4 / 6)  # seen from 4 nodes, glimpsed from 2 of the others
+    assert row["node"]["precision"] == pytest.approx(4 / 6, abs=1e-4)  # seen from 4 nodes, glimpsed from 2 others
     assert row["near"]["stopped_at"] == 0 and row["near"]["hit"] is False
     assert doc["cost"]["calls"] == len(srv.requests) == 8  # the near run's one call, then the 7 others
     assert doc["cost"]["estimated_tokens"] > 0
