@@ -78,6 +78,12 @@ FLAGS = {
     "speed": "--speed",
     "max_scans": "--max-scans",
     "layout": "--layout",
+    "sensor": "--sensor",
+    "designs": "--designs",
+    "vibration_deg": "--vibration",
+    "azimuth_jitter_deg": "--azimuth-jitter",
+    "range_noise": "--range-noise",
+    "dropout": "--dropout",
 }
 """Library parameter -> the option that sets it."""
 
@@ -249,6 +255,10 @@ class AskOptions:
         they and the environment give, without making the backend."""
         from datagraph_cli.backends.registry import resolve_backend_settings
 
+        self._check_values()
+        return resolve_backend_settings(self.lmm, self.lmm_url, self.model)
+
+    def _check_values(self) -> None:
         if self.concurrency < 1:
             raise InputError(f"`concurrency` must be at least 1, got {self.concurrency}", param="concurrency")
         if self.payload_workers is not None and self.payload_workers < 0:
@@ -257,23 +267,26 @@ class AskOptions:
             )
         if self.save_views is not None:
             _views_folder(self.save_views)
-        return resolve_backend_settings(self.lmm, self.lmm_url, self.model)
 
     @contextlib.contextmanager
-    def asking(self, store: "Store") -> Iterator["Asking"]:
-        """The library's ``Asking`` for these options; its cache, backend and workers closed on exit."""
+    def asking(self, store: "Store", backend: Any = None) -> Iterator["Asking"]:
+        """The library's ``Asking`` for these options; its cache, backend and workers closed on exit.
+        ``backend``: this one rather than the one the options name (eval's reference backends)."""
         from datagraph_cli.ask.cache import open_cache
         from datagraph_cli.ask.queries import Asking
         from datagraph_cli.backends.registry import make_backend
 
-        settings = self.check()
-        opts: dict[str, Any] = {}
-        if settings.name == "openai":
-            opts = {"timeout": self.timeout, "max_retries": self.retries, "image_size": self.image_size}
-        with contextlib.ExitStack() as stack:
+        if backend is None:
+            settings = self.check()
+            opts: dict[str, Any] = {}
+            if settings.name == "openai":
+                opts = {"timeout": self.timeout, "max_retries": self.retries, "image_size": self.image_size}
             backend = make_backend(
                 settings.name, url=settings.url, model=settings.model, api_key=settings.api_key, **opts
             )
+        else:
+            self._check_values()
+        with contextlib.ExitStack() as stack:
             close = getattr(backend, "close", None)
             if callable(close):
                 stack.callback(close)
