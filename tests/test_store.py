@@ -11,7 +11,8 @@ import pytest
 
 from datagraph_cli.build.places import FreeSpaceMap, fit_budget, voxel_downsample
 from datagraph_cli.errors import StoreError
-from datagraph_cli.graph.store import FORMAT_VERSION, StoreWriter, load_store
+from datagraph_cli.graph.store import FORMAT_VERSION, load_store
+from datagraph_cli.graph.writer import StoreWriter
 from datagraph_cli.io.ply import parse_ply, read_ply, write_ply
 
 

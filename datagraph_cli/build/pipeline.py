@@ -27,7 +27,8 @@ from datagraph_cli.build.places import SegmentConfig, Segmenter
 from datagraph_cli.build.spool import KeyframeSpool
 from datagraph_cli.build.stages import Background, InOrder, ReadAhead, prefetch
 from datagraph_cli.errors import LogError
-from datagraph_cli.graph.store import FORMAT_VERSION, StoreWriter
+from datagraph_cli.graph.store import FORMAT_VERSION
+from datagraph_cli.graph.writer import StoreWriter
 from datagraph_cli.io.logs import LogReader, log_fingerprint, open_log
 from datagraph_cli.io.trajectory import rotation_to_quaternion, write_kitti, write_tum
 from datagraph_cli.types import Scan

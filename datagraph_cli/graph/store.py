@@ -9,9 +9,8 @@ Layout::
       trajectory.kitti  the same poses, 12 values (row-major 3x4) a line
       cache.sqlite      answers of earlier queries (created by the first query)
 
-Writing is atomic: everything goes into a temporary folder beside the target, renamed at the end.
-Only an empty folder or a folder that loads as a datagraph store is ever replaced; temporary folders
-left by builds that died are swept at the next build of the same target.
+Writing (``graph.writer``) is atomic: everything goes into a temporary folder beside the target,
+renamed at the end, under a lock; only what a store consists of is ever replaced.
 
 Reading validates ``graph.json`` against a schema before use (finite numbers, typed provenance) and
 refuses any graph.json or node cloud that is not a regular file inside the store: a symlink out of
@@ -25,12 +24,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 import shlex
-import shutil
 import stat
 import threading
-import uuid
 from pathlib import Path
 from typing import Any, Literal
 
@@ -396,118 +392,6 @@ def load_store(path: str | os.PathLike) -> Store:
         if e.source not in known or e.target not in known:
             raise StoreError(f"{gfile}: edge {e.source}-{e.target} names a node that does not exist; rebuild the store")
     return Store(root, data)
-
-
-class StoreWriter:
-    """Builds a store in a temporary folder beside ``target`` and renames it into place on commit.
-
-    The target may be absent, an empty folder, or (with ``force``) a folder that loads as a datagraph
-    store; anything else is refused before anything is written. A symlinked target is written where
-    the link points, and the link is kept.
-    """
-
-    def __init__(self, target: str | os.PathLike, force: bool = False) -> None:
-        self.target = _writable_target(Path(target), force)
-        self.target.parent.mkdir(parents=True, exist_ok=True)
-        sweep_dead_builds(self.target)
-        self.tmp = self.target.parent / f".{self.target.name}.tmp-{os.getpid()}"
-        if self.tmp.exists():
-            shutil.rmtree(self.tmp)
-        (self.tmp / "nodes").mkdir(parents=True)
-
-    @property
-    def nodes_dir(self) -> Path:
-        return self.tmp / "nodes"
-
-    def commit(self, graph_data: dict[str, Any]) -> Path:
-        graph_data["graph"].setdefault("store_id", uuid.uuid4().hex)
-        GraphFile.model_validate(graph_data)  # never write what we would refuse to read
-        with open(self.tmp / GRAPH_FILE, "w") as f:
-            json.dump(graph_data, f, indent=1, allow_nan=False)
-            f.flush()
-            os.fsync(f.fileno())
-        old = None
-        if self.target.exists():
-            old = self.target.parent / f".{self.target.name}.old-{os.getpid()}"
-            os.replace(self.target, old)
-        os.replace(self.tmp, self.target)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-        return self.target
-
-    def abort(self) -> None:
-        shutil.rmtree(self.tmp, ignore_errors=True)
-
-    def __enter__(self) -> StoreWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if self.tmp.exists():
-            self.abort()
-
-
-def _writable_target(target: Path, force: bool) -> Path:
-    """The folder a build may write to, or a StoreError saying what is in the way."""
-    if target.is_symlink():
-        target = target.resolve()
-    if not target.exists():
-        return target
-    if not target.is_dir():
-        raise StoreError(f"{target} is a file, not a store folder; choose another `output`", param="output")
-    entries = sorted(p.name for p in target.iterdir())
-    if not entries:
-        return target
-    if GRAPH_FILE not in entries:
-        shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
-        raise StoreError(
-            f"{target} is not a datagraph store (it holds {len(entries)} other entries: {shown}); "
-            "refusing to replace it, choose another `output`"
-        )
-    try:
-        load_store(target)
-    except StoreError as exc:
-        raise StoreError(
-            f"{target} holds a {GRAPH_FILE} that does not load as a datagraph store ({exc}); refusing to "
-            "replace it: remove it yourself or choose another `output`"
-        ) from None
-    if not force:
-        raise StoreError(
-            f"{target} already holds a datagraph store; pass `force` to replace it or choose another `output`",
-            param="force",
-        )
-    return target
-
-
-_LEFTOVER = re.compile(r"\.(?P<name>.+)\.(?:tmp|old)-(?P<pid>\d+)$")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def sweep_dead_builds(target: Path) -> list[Path]:
-    """Remove the temporary folders (``.NAME.tmp-PID``, ``.NAME.old-PID``) that builds of ``target``
-    left when they died: their process is gone. Returns what was removed."""
-    removed: list[Path] = []
-    parent = target.parent
-    if not parent.is_dir():
-        return removed
-    for p in parent.iterdir():
-        m = _LEFTOVER.match(p.name)
-        if not m or m["name"] != target.name or int(m["pid"]) == os.getpid() or _alive(int(m["pid"])):
-            continue
-        if p.is_symlink() or not p.is_dir():
-            p.unlink(missing_ok=True)
-        else:
-            shutil.rmtree(p, ignore_errors=True)
-        removed.append(p)
-    return removed
 
 
 def sha256_file(path: Path) -> str:

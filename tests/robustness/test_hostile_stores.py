@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 from robust_helpers import BUILD_OPTS, assert_error, run_cli
 
-from datagraph_cli.graph.store import StoreChangedError, StoreWriter, load_store
+from datagraph_cli.graph.store import StoreChangedError, load_store
+from datagraph_cli.graph.writer import StoreWriter
 from datagraph_cli.io.ply import write_ply
 
 
