@@ -53,6 +53,11 @@ class StoreWriter:
         self.target = target.resolve() if target.is_symlink() else target
         self.force = force
         parent = self.target.parent
+        if parent.exists() and not parent.is_dir():
+            raise StoreError(
+                f"cannot write {self.target}: {parent} is a file, not a folder; choose another `output`",
+                param="output",
+            )
         if not parent.is_dir():
             raise StoreError(
                 f"cannot write {self.target}: the folder {parent} does not exist; create it or choose another `output`",

@@ -73,7 +73,7 @@ def test_build_into_a_folder_that_cannot_be_written(tmp_path, hall_log):
     proc = run_cli("build", hall_log, "-o", "/sys/s.datagraph", *BUILD_OPTS)
     line = assert_error(proc, 2)
     want = (
-        r"error: cannot write /sys/s\.datagraph: /sys/\.s\.datagraph\.tmp-\d+: Operation not permitted; "
+        r"error: cannot write /sys/s\.datagraph: /sys/\.s\.datagraph\.lock: Permission denied; "
         "choose another -o"
     )
     assert re.fullmatch(want, line), line
