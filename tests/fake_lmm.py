@@ -30,7 +30,8 @@ object list and the pixel transform the request carries; ``unknown_nodes`` answe
 view, too).
 
 Hostile replies: ``echo-headers`` (the answer quotes every request header, Authorization included),
-``drip`` (a good reply sent one byte every ``drip_s`` seconds), ``gzip-bomb`` (a gzip body that
+``drip`` (a good reply sent one byte every ``drip_s`` seconds), ``drip-headers`` (the status line,
+then one header line every ``drip_s`` seconds, 200 of them, then a good reply), ``gzip-bomb`` (a gzip body that
 inflates to ``bomb_bytes`` of zeros), ``big-body`` (a 5 MB reply), ``huge-answer`` (a 1 MB answer
 text), ``nan-usage`` (NaN token counts), ``surrogate`` / ``surrogate-text`` (an escaped lone
 surrogate in a JSON answer / in prose), ``nested-body`` / ``nested-content`` / ``nested-error`` (JSON
@@ -353,6 +354,8 @@ class _Handler(BaseHTTPRequestHandler):
             self._json(200, completion(json.dumps({"answer": f"you sent {seen}", "found": None})))
         elif action == "drip":
             self._drip(json.dumps(completion('{"answer": "slowly", "found": false}')).encode())
+        elif action == "drip-headers":
+            self._drip_headers(json.dumps(completion('{"answer": "eventually", "found": false}')).encode())
         elif action == "gzip-bomb":
             self._send(200, gzip_bomb(srv.bomb_bytes), headers=(("Content-Encoding", "gzip"),))
         elif action == "big-body":
@@ -394,6 +397,26 @@ class _Handler(BaseHTTPRequestHandler):
                     srv.dripped += 1
         except (BrokenPipeError, ConnectionResetError):
             self.close_connection = True
+
+    def _drip_headers(self, body: bytes, lines: int = 200) -> None:
+        """The status line now, then one header line every ``drip_s`` seconds, then the body."""
+        srv = self.server
+        try:
+            self.wfile.write(b"HTTP/1.1 200 OK\r\n")
+            self.wfile.flush()
+            for i in range(lines):
+                if srv.stop.wait(srv.drip_s):
+                    return
+                self.wfile.write(f"X-Filler-{i}: waiting\r\n".encode())
+                self.wfile.flush()
+                with srv.lock:
+                    srv.dripped += 1
+            self.wfile.write(f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n".encode())
+            self.wfile.write(body)
+            self.wfile.flush()
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        self.close_connection = True
 
 
 def _pointing(srv: FakeLMM, req: Request) -> dict[str, Any]:

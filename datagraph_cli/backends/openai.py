@@ -14,8 +14,9 @@ are configuration problems). Every failure is one ``LMMError`` line naming the s
 
 Bounds on a reply, whatever the server sends: the body is read as a stream and given up past
 ``MAX_REPLY_BYTES`` decompressed (an error body is cut at ``MAX_ERROR_BYTES``); the answer text kept is
-at most ``MAX_ANSWER_CHARS`` characters (cut, ending in ``ANSWER_CUT``); ``timeout`` bounds each read
-and each attempt's whole body (a server that sends a byte now and then is cut off at the deadline).
+at most ``MAX_ANSWER_CHARS`` characters (cut, ending in ``ANSWER_CUT``); ``timeout`` bounds each whole
+attempt, connect to last body byte (a server that sends a header line or a byte now and then is cut
+off at the deadline).
 A reply that cannot be used (not JSON, nested past the parser's depth, no choices) is an LMMError;
 text is never refused for its characters (lone surrogates become U+FFFD), nor a reply for its
 ``usage`` (only finite numbers are kept).
@@ -43,6 +44,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from datagraph_cli.backends.deadline import attempt_deadline, deadline_transport
 from datagraph_cli.backends.payload import (
     DescribeFn,
     Prepared,
@@ -298,6 +300,16 @@ def _secrets(api_key: str | None, url: httpx.URL) -> list[str]:
     return sorted({s for s in found if len(s) >= 4}, key=len, reverse=True)
 
 
+def _env_proxy(url: httpx.URL) -> str | None:
+    """The proxy the environment sets for ``url`` (HTTPS_PROXY, HTTP_PROXY, ALL_PROXY; NO_PROXY), or None."""
+    import urllib.request
+
+    if urllib.request.proxy_bypass(url.host):
+        return None
+    proxies = urllib.request.getproxies()
+    return proxies.get(url.scheme) or proxies.get("all")
+
+
 def _is_loopback(host: str) -> bool:
     return host in ("localhost", "::1") or host.startswith("127.")
 
@@ -399,12 +411,14 @@ class OpenAIBackend:
         # Env proxies (HTTP_PROXY) are honoured for remote endpoints only: a local server's traffic,
         # key included, must not detour through a proxy.
         # A plain-http endpoint never uses TLS (and redirects are not followed): no CA bundle to load.
+        # The transport keeps one deadline over each attempt, headers included (``deadline``).
+        remote = not _is_loopback(self.url.host)
+        if transport is None:
+            transport = deadline_transport(
+                verify=self.url.scheme != "http", trust_env=remote, proxy=_env_proxy(self.url) if remote else None
+            )
         self._client = httpx.Client(
-            timeout=httpx.Timeout(self.timeout),
-            transport=transport,
-            trust_env=not _is_loopback(self.url.host),
-            follow_redirects=False,
-            verify=self.url.scheme != "http",
+            timeout=httpx.Timeout(self.timeout), transport=transport, trust_env=False, follow_redirects=False
         )
         self._closed = threading.Event()
 
@@ -584,7 +598,10 @@ class OpenAIBackend:
         MAX_REPLY_BYTES is an LMMError, an error's is cut at MAX_ERROR_BYTES; past ``timeout``
         seconds from the start the attempt is given up (ReadTimeout), however slowly bytes arrive."""
         deadline = time.monotonic() + self.timeout
-        with self._client.stream("POST", self.url, content=payload, headers=self._headers()) as response:
+        with (
+            attempt_deadline(self.timeout),
+            self._client.stream("POST", self.url, content=payload, headers=self._headers()) as response,
+        ):
             ok = response.is_success
             limit = MAX_REPLY_BYTES if ok else MAX_ERROR_BYTES
             chunks: list[bytes] = []

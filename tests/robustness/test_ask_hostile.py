@@ -188,6 +188,16 @@ def test_the_timeout_bounds_an_attempt_not_each_read(small_copy):
     assert sent < body // 2, f"{sent} bytes were read from a drip: the attempt was not cut off"
 
 
+def test_the_timeout_bounds_an_attempt_whose_headers_arrive_slowly(small_copy):
+    """Status line, then one header line every 0.25 s for 50 s: --lmm-timeout 1 ends the attempt."""
+    with FakeLMM() as srv:
+        srv.script = ["drip-headers"]
+        proc = _ask(small_copy, srv.url, timeout="1")
+        sent = srv.dripped
+    assert_error(proc, 3, "did not answer within 1 s")
+    assert sent < 40, f"{sent} header lines were read: the attempt was not cut off at its deadline"
+
+
 def test_credentials_echoed_by_the_server_are_never_printed_or_cached(small_copy):
     with FakeLMM() as srv:
         srv.script = ["echo-headers"] * 2
