@@ -151,11 +151,13 @@ class Store:
         self.meta: dict[str, Any] = data.graph.model_dump()
         self._identity = _folder_identity(root)
         self.nodes: dict[int, NodeRecord] = {n.id: n for n in data.nodes}
-        self.neighbours: dict[int, list[int]] = {n: [] for n in self.nodes}
+        # Each node's neighbours once, in the order of the edges (dicts as ordered sets: linear in edges).
+        adjacent: dict[int, dict[int, None]] = {n: {} for n in self.nodes}
         for e in data.edges:
-            for a, b in ((e.source, e.target), (e.target, e.source)):
-                if b not in self.neighbours[a]:
-                    self.neighbours[a].append(b)
+            adjacent[e.source][e.target] = None
+            adjacent[e.target][e.source] = None
+        self.neighbours: dict[int, list[int]] = {n: list(adj) for n, adj in adjacent.items()}
+        self._near_index: Any = None  # (ids, KD-tree of horizontal positions), built on first use
         self._graph = None
         self._graph_lock = threading.Lock()
 
@@ -255,12 +257,15 @@ class Store:
 
     def nearby_nodes(self, node_id: int, radius: float = 12.0) -> dict[int, list[float]]:
         """Other nodes within ``radius`` m (horizontal) of this one: their snapshots overlap this one's."""
-        here = np.array(self.nodes[node_id].position[:2])
-        return {
-            nid: list(rec.position)
-            for nid, rec in self.nodes.items()
-            if nid != node_id and float(np.linalg.norm(np.array(rec.position[:2]) - here)) <= radius
-        }
+        if self._near_index is None:
+            from scipy.spatial import cKDTree
+
+            ids = list(self.nodes)
+            xy = np.array([self.nodes[i].position[:2] for i in ids], dtype=float).reshape(-1, 2)
+            self._near_index = (ids, cKDTree(xy))
+        ids, tree = self._near_index
+        found = sorted(tree.query_ball_point(self.nodes[node_id].position[:2], radius))
+        return {ids[k]: list(self.nodes[ids[k]].position) for k in found if ids[k] != node_id}
 
     def check_node(self, node_id: int) -> None:
         if node_id not in self.nodes:

@@ -80,13 +80,21 @@ class MapTransform:
 def _marker_size(node_xy: np.ndarray, scale: float) -> tuple[int, bool, int]:
     """(marker radius, label every node, line width): markers shrink where nodes are dense."""
     if len(node_xy) > 1:
-        d = np.sqrt(((node_xy[:, None, :] - node_xy[None, :, :]) ** 2).sum(-1))
-        np.fill_diagonal(d, np.inf)
-        spacing_px = float(np.median(d.min(axis=1))) * scale
+        nearest, _ = cKDTree(node_xy).query(node_xy, k=2)  # each node's nearest other node
+        spacing_px = float(np.median(nearest[:, 1])) * scale
     else:
         spacing_px = 60.0
     r = int(np.clip(spacing_px / 3.0, 3, 11))
     return r, spacing_px >= 22, 1 if r <= 4 else 2
+
+
+def _point_count(node: dict) -> int:
+    """How many points a node has: its ``count`` when its points are loaded on demand."""
+    pts = node.get("points")
+    if callable(pts):
+        count = node.get("count")
+        return int(count) if isinstance(count, int) and count > 0 else 1
+    return len(pts) if pts is not None else 0
 
 
 def _route_widths(n: int, r: int) -> list[int]:
@@ -184,21 +192,28 @@ def render_map(
     # Subsample every node's points to the budget; heights relative to each node's own floor. Snapshots
     # overlap, and a node's floor fits its own surroundings, not a room two nodes away: each place is
     # drawn from the node nearest to it (in the horizontal plane), as the analyst gives objects to the
-    # node that owns their place.
-    total = sum(len(n.get("points", ())) for n in nodes)
+    # node that owns their place. A node's ``points`` may be a function that loads them: clouds are
+    # then loaded one at a time and only their subsample kept (memory bounded by ``max_points``);
+    # ``count`` is then the number of points the node has (graph.json's), else len(points).
+    counts = [_point_count(n) for n in nodes]
+    total = sum(counts)
     step = max(1, int(np.ceil(total / max_points)))
     ids = list(pos)
+    index = {nid: k for k, nid in enumerate(ids)}
     owners = cKDTree(np.array([pos[i][:2] for i in ids]).reshape(-1, 2)) if ids else None
     xy_parts, h_parts = [], []
-    for n in nodes:
+    for n, count in zip(nodes, counts):
         pts = n.get("points")
+        if callable(pts):
+            pts = pts()
         if pts is None or len(pts) == 0 or owners is None:
             continue
-        pts = np.asarray(pts, float)[::step]
+        # A cloud larger than it was counted is thinned to its counted share of the budget.
+        pts = np.asarray(pts, float)[:: max(step, int(np.ceil(len(pts) * step / max(count, 1))))]
         h, floor, ceiling = heights_above_floor(pts, pos[n["id"]])
         cut = (ceiling - floor - 0.2) if ceiling is not None else 2.3
         _, nearest = owners.query(pts[:, :2])
-        keep = (h <= cut) & (nearest == ids.index(n["id"]))
+        keep = (h <= cut) & (nearest == index[n["id"]])
         xy_parts.append(pts[keep, :2])
         h_parts.append(h[keep])
     xy = np.concatenate(xy_parts) if xy_parts else np.zeros((0, 2))
@@ -346,13 +361,20 @@ def render_store_map(
     """The top-down map of a whole store, optionally coloured by a query's answers (``read_answers``)."""
     from datagraph_cli.io.trajectory import read_tum
 
-    nodes = []
-    for nid, rec in store.nodes.items():
-        try:
-            pts, _ = store.load_points(nid)
-        except Exception:  # an unreadable node is still drawn as a marker
-            pts = np.zeros((0, 3))
-        nodes.append({"id": nid, "position": rec.position, "points": pts})
+    def loader(nid: int):
+        def load() -> np.ndarray:
+            try:
+                return store.load_points(nid)[0]
+            except Exception:  # an unreadable node is still drawn as a marker
+                return np.zeros((0, 3))
+
+        return load
+
+    # Clouds are loaded one at a time as the map is drawn, never all at once.
+    nodes = [
+        {"id": nid, "position": rec.position, "points": loader(nid), "count": rec.points}
+        for nid, rec in store.nodes.items()
+    ]
     edges = [(e.source, e.target, e.kind) for e in store.data.edges]
     traj_file = store.root / "trajectory.tum"
     trajectory = read_tum(traj_file)[1][:, :3, 3] if traj_file.is_file() else None
