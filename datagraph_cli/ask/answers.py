@@ -22,10 +22,10 @@ Rules:
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import NamedTuple
 
+from datagraph_cli import jsonio
 from datagraph_cli.ask.aggregate import merge_detections
 from datagraph_cli.errors import InputError
 from datagraph_cli.types import Detection
@@ -71,10 +71,11 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
         if not line.strip():
             continue
         try:
-            row = json.loads(line)
-        except ValueError:
+            row = jsonio.loads(line)
+        except (ValueError, RecursionError) as exc:
+            why = f" ({exc})" if isinstance(exc, jsonio.NonFiniteNumber) else ""
             raise InputError(
-                f"{path} line {i} is not JSON; give the JSON-lines answers of query-near/query-path"
+                f"{path} line {i} is not JSON{why}; give the JSON-lines answers of query-near/query-path"
             ) from None
         if not isinstance(row, dict) or not ({"node", "route_summary", "aggregate"} & row.keys()):
             raise InputError(

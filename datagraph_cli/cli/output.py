@@ -14,7 +14,6 @@ neither drive the terminal nor break a line or a column. ``--json`` keeps the ex
 When stdout is not a terminal it carries data lines only (TSV or JSON); tables are drawn on terminals.
 """
 
-import json
 import re
 import sys
 from pathlib import Path
@@ -34,6 +33,7 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from datagraph_cli import jsonio
 from datagraph_cli.cli.options import in_cli_words
 from datagraph_cli.errors import DatagraphError
 
@@ -112,7 +112,7 @@ def json_default(o: Any) -> Any:
 
 def emit_json(obj: Any) -> None:
     """One JSON line on stdout, flushed (a reader of the pipe sees each answer as it comes)."""
-    sys.stdout.write(json.dumps(obj, default=json_default) + "\n")
+    sys.stdout.write(jsonio.dumps(obj, default=json_default) + "\n")
     sys.stdout.flush()
 
 

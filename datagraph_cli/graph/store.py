@@ -22,17 +22,17 @@ folder; reading a node after the folder was replaced (a ``build --force`` during
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import shlex
 import stat
 import threading
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, StrictInt, ValidationError, field_validator
 
+from datagraph_cli import jsonio
 from datagraph_cli.errors import StoreError
 from datagraph_cli.io.ply import parse_ply
 from datagraph_cli.types import NodeSnapshot
@@ -42,7 +42,11 @@ GRAPH_FILE = "graph.json"
 MAX_GRAPH_BYTES = 64 * 1024 * 1024
 MAX_PLY_BYTES = 256 * 1024 * 1024
 
-Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+# Odometry-frame coordinates and edge lengths: a mission spans kilometres, never 10,000 km; a bound
+# keeps extents, distances and their sums finite (and a render's pixels in range).
+MAX_COORD_M = 1e7
+Coord = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_COORD_M, le=MAX_COORD_M)]
+Vec3 = tuple[Coord, Coord, Coord]
 Quat = tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat]
 
 
@@ -80,7 +84,7 @@ class EdgeRecord(BaseModel):
 
     source: int
     target: int
-    distance_m: FiniteFloat = Field(ge=0)
+    distance_m: FiniteFloat = Field(ge=0, le=MAX_COORD_M)
     kind: Literal["traversed", "proximity"]
 
 
@@ -365,7 +369,7 @@ def load_store(path: str | os.PathLike) -> Store:
     if size > MAX_GRAPH_BYTES:
         raise StoreError(f"{gfile} is {size} bytes, over the {MAX_GRAPH_BYTES} byte limit; refused")
     try:
-        raw = json.loads(gfile.read_bytes())
+        raw = jsonio.loads(gfile.read_bytes())
     except RecursionError:
         raise StoreError(f"{gfile} is nested too deeply to be a datagraph; refused") from None
     except (ValueError, UnicodeDecodeError) as exc:

@@ -13,7 +13,6 @@ The pieces: ``sim/building.py`` (the scene), ``sim/drive.py`` (route, drive, sen
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -23,6 +22,7 @@ import numpy as np
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
+from datagraph_cli import jsonio
 from datagraph_cli.errors import InputError
 from datagraph_cli.io.logs import log_fingerprint
 from datagraph_cli.io.trajectory import write_tum
@@ -211,5 +211,5 @@ def simulate_log(
             "bytes": result.bytes,
         },
     }
-    scene_path.write_text(json.dumps(doc, indent=1) + "\n")
+    scene_path.write_text(jsonio.dumps(doc, indent=1) + "\n")
     return result

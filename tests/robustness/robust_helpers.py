@@ -8,6 +8,7 @@ Logs are written with the real mcap / rosbags writers (tests/logwriters.py).
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -134,3 +135,34 @@ def assert_error(proc: subprocess.CompletedProcess, code: int, *words: str) -> s
 def leftovers(folder: Path) -> list[str]:
     """Temporary build folders (``.NAME.tmp-PID``, ``.NAME.old-PID``) left in ``folder``."""
     return sorted(p.name for p in folder.iterdir() if ".tmp-" in p.name or ".old-" in p.name)
+
+
+def star_store(root, n: int, clouds: int | None = None):
+    """A store of ``n`` nodes on a 1 m grid, every node joined to node 0; the first ``clouds`` nodes
+    (default: all) with a 30-point cloud."""
+    from datagraph_cli.io.ply import write_ply
+
+    (root / "nodes").mkdir(parents=True)
+    side = int(np.ceil(np.sqrt(n)))
+    rng = np.random.default_rng(0)
+    nodes = []
+    for i in range(n):
+        x, y = float(i % side), float(i // side)
+        if clouds is None or i < clouds:
+            pts = np.array([x, y, 0.0]) + rng.uniform(-0.4, 0.4, (30, 3))
+            write_ply(root / "nodes" / f"{i}.ply", pts)
+        nodes.append(
+            {
+                "id": i,
+                "position": [x, y, 0.0],
+                "orientation": [0, 0, 0, 1],
+                "time_range": [i, i + 1],
+                "scans": 1,
+                "points": 30,
+                "ply": f"nodes/{i}.ply",
+            }
+        )
+    edges = [{"source": 0, "target": i, "distance_m": 1.0, "kind": "traversed"} for i in range(1, n)]
+    graph = {"directed": False, "multigraph": False, "graph": {"format_version": 1}, "nodes": nodes, "edges": edges}
+    (root / "graph.json").write_text(json.dumps(graph))
+    return root

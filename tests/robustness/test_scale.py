@@ -17,47 +17,16 @@ import subprocess
 import time
 import weakref
 
-import numpy as np
 import pytest
-from robust_helpers import CLI, clean_env
+from robust_helpers import CLI, clean_env, star_store
 
 from datagraph_cli.graph.store import load_store
-from datagraph_cli.io.ply import write_ply
 from datagraph_cli.render.map import render_store_map
 
 N = 20_000
 CPU_S = 90  # CPU seconds a command may use on a 20k/100k-node store
 HANG_S = 900  # wall-clock seconds: only a hang comes near this, on a machine however loaded
 PEAK_MB = 2048
-
-
-def _star(root, n: int, clouds: int | None = None):
-    """A store of ``n`` nodes on a 1 m grid, every node joined to node 0; the first ``clouds`` nodes
-    (default: all) with a 30-point cloud."""
-    (root / "nodes").mkdir(parents=True)
-    side = int(np.ceil(np.sqrt(n)))
-    rng = np.random.default_rng(0)
-    nodes = []
-    for i in range(n):
-        x, y = float(i % side), float(i // side)
-        if clouds is None or i < clouds:
-            pts = np.array([x, y, 0.0]) + rng.uniform(-0.4, 0.4, (30, 3))
-            write_ply(root / "nodes" / f"{i}.ply", pts)
-        nodes.append(
-            {
-                "id": i,
-                "position": [x, y, 0.0],
-                "orientation": [0, 0, 0, 1],
-                "time_range": [i, i + 1],
-                "scans": 1,
-                "points": 30,
-                "ply": f"nodes/{i}.ply",
-            }
-        )
-    edges = [{"source": 0, "target": i, "distance_m": 1.0, "kind": "traversed"} for i in range(1, n)]
-    graph = {"directed": False, "multigraph": False, "graph": {"format_version": 1}, "nodes": nodes, "edges": edges}
-    (root / "graph.json").write_text(json.dumps(graph))
-    return root
 
 
 def _limits() -> None:  # in the child: its CPU bound, and a machine-safe ceiling on what a runaway takes
@@ -86,8 +55,8 @@ def _run_measured(tmp_path, *args) -> tuple[int, str, str, int]:
 
 
 @pytest.mark.slow  # writes a 100k-node graph.json
-def test_info_and_a_query_of_a_100k_node_star(tmp_path):
-    store = _star(tmp_path / "star.datagraph", 100_000, clouds=50)
+def test_info_and_a_query_of_a_100k_nodestar_store(tmp_path):
+    store = star_store(tmp_path / "star.datagraph", 100_000, clouds=50)
     code, out, err, _ = _run_measured(tmp_path, "info", store, "--json")
     assert code == 0, err
     info = json.loads(out)
@@ -102,8 +71,8 @@ def test_info_and_a_query_of_a_100k_node_star(tmp_path):
 
 
 @pytest.mark.slow  # writes 20k clouds
-def test_render_of_a_20k_node_star(tmp_path):
-    store = _star(tmp_path / "star.datagraph", N)
+def test_render_of_a_20k_nodestar_store(tmp_path):
+    store = star_store(tmp_path / "star.datagraph", N)
     png = tmp_path / "map.png"
     code, _, err, peak_mb = _run_measured(tmp_path, "render", store, "-o", png)
     assert code == 0, err
@@ -112,7 +81,7 @@ def test_render_of_a_20k_node_star(tmp_path):
 
 
 def test_render_holds_one_cloud_at_a_time(tmp_path, monkeypatch):
-    store = load_store(_star(tmp_path / "s.datagraph", 300))
+    store = load_store(star_store(tmp_path / "s.datagraph", 300))
     alive: set[int] = set()
     most = 0
     load = store.load_points
