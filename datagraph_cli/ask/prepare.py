@@ -20,6 +20,7 @@ Workers ignore SIGINT once started: a Ctrl-C at the terminal reaches the parent,
 from __future__ import annotations
 
 import atexit
+import errno
 import multiprocessing
 import os
 import signal
@@ -37,7 +38,7 @@ from datagraph_cli.backends.base import PreparingBackend
 from datagraph_cli.backends.openai import PROMPT_VERSION
 from datagraph_cli.backends.payload import Prepared, check_image_size, make_payload, payload_key
 from datagraph_cli.blas import single_thread as _blas_single_thread
-from datagraph_cli.errors import DatagraphError, StoreError
+from datagraph_cli.errors import DatagraphError, InputError, StoreError
 from datagraph_cli.graph.store import Store, load_store, sha256_file
 from datagraph_cli.types import NodeSnapshot
 
@@ -213,6 +214,14 @@ class PayloadWorkers:
             _stop_pool(pool)
 
 
+def view_write_error(exc: OSError, path: Path) -> InputError:
+    """A view that cannot be saved (a full disk, a folder gone): the query stops, naming the file."""
+    why = "no space left on the device" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
+    return InputError(
+        f"cannot save the view {path}: {why}; free space or choose another `save_views`", param="save_views"
+    )
+
+
 class StorePayloads:
     """A preparing backend's payloads on one store, for the query engine (``payloads=``).
 
@@ -230,13 +239,17 @@ class StorePayloads:
     ) -> None:
         self.backend, self.cache, self.workers, self.save_views = backend, cache, workers, save_views
         if save_views is not None:
-            Path(save_views).mkdir(parents=True, exist_ok=True)
+            Path(save_views).mkdir(exist_ok=True)
 
     def get(self, snapshot: NodeSnapshot) -> Prepared:
         prepared = self._cached(snapshot)
         if self.save_views is not None:
             for name, _w, _h, png in prepared.views:
-                (self.save_views / f"node{snapshot.node_id:05d}_{name}.png").write_bytes(png)
+                path = self.save_views / f"node{snapshot.node_id:05d}_{name}.png"
+                try:
+                    path.write_bytes(png)
+                except OSError as exc:
+                    raise view_write_error(exc, path) from None
         return prepared
 
     def _cached(self, snapshot: NodeSnapshot) -> Prepared:

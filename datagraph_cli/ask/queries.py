@@ -34,7 +34,7 @@ from datagraph_cli.ask.aggregate import (
 )
 from datagraph_cli.ask.cache import AnswerCache, open_cache
 from datagraph_cli.ask.engine import QueryResult, QueryRun, QueryStats, run_query
-from datagraph_cli.ask.prepare import PayloadWorkers, StorePayloads, default_payload_workers
+from datagraph_cli.ask.prepare import PayloadWorkers, StorePayloads, default_payload_workers, view_write_error
 from datagraph_cli.backends.base import Backend, Prepared, PreparingBackend
 from datagraph_cli.errors import InputError
 from datagraph_cli.graph.store import Store
@@ -130,14 +130,18 @@ def _loader(store: Store, asking: Asking) -> Callable[[int], NodeSnapshot]:
     if asking.save_views is None or isinstance(asking.backend, PreparingBackend):
         return store.snapshot
     folder = Path(asking.save_views)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder.mkdir(exist_ok=True)
 
     def load(node_id: int) -> NodeSnapshot:
         from datagraph_cli.render.views import render_node_views
 
         snap = store.snapshot(node_id)
         for name, img in render_node_views(snap.points, snap.position, snap.orientation, size=asking.image_size):
-            img.save(folder / f"node{node_id:05d}_{name}.png")
+            path = folder / f"node{node_id:05d}_{name}.png"
+            try:
+                img.save(path)
+            except OSError as exc:
+                raise view_write_error(exc, path) from None
         return snap
 
     return load

@@ -43,6 +43,7 @@ from datagraph_cli.cli.options import (
 from datagraph_cli.cli.output import (
     AnswerPrinter,
     ProgressBar,
+    StdoutClosed,
     data,
     emit_json,
     error,
@@ -678,9 +679,9 @@ def prepare(
     if as_json:
         emit_json(res.to_json())
     else:
-        sys.stdout.write(
+        data(
             f"{res.prepared} node payload(s) prepared, {res.cached} already cached, {len(res.failed)} failed "
-            f"({res.bytes / 1e6:.1f} MB, {res.workers} worker(s), {res.elapsed_s:.1f} s)\n"
+            f"({res.bytes / 1e6:.1f} MB, {res.workers} worker(s), {res.elapsed_s:.1f} s)"
         )
     if res.failed:
         first = min(res.failed)
@@ -747,6 +748,8 @@ def render(
     if size is not None and not lo <= size <= hi:
         raise InputError(f"--size must be {lo}..{hi} px for {what}, got {size}")
     st = load_store(store)
+    if not output.parent.is_dir() and file_in_the_way(output.parent) is None:  # said before the drawing
+        raise InputError(f"-o {output}: the folder {output.parent} does not exist; create it or choose another -o")
     if node is not None:
         if answers is not None:
             raise InputError("--answers colours the map; it does not go with --node")
@@ -756,7 +759,6 @@ def render(
         drawn = read_answers(answers, store_id=st.store_id) if answers else None
         img, _ = render_store_map(st, answers=drawn, size=size or 1600)
     try:
-        output.parent.mkdir(parents=True, exist_ok=True)
         img.save(output)
     except OSError as exc:
         if output.is_file():
@@ -851,10 +853,15 @@ def eval_cmd(
 
 def main() -> None:
     """Console-script entry point: an expected error is one line and its exit code, a bug one line and
-    exit 1 (the traceback with DATAGRAPH_DEBUG=1). Typer itself exits 130 on Ctrl-C and quietly on a
-    closed stdout (``| head``)."""
+    exit 1 (the traceback with DATAGRAPH_DEBUG=1), a closed stdout (``| head``) a quiet exit 0. Typer
+    itself exits 130 on Ctrl-C."""
     try:
         app()
+    except StdoutClosed:
+        # What is still buffered for the gone reader is dropped, so the interpreter's last flush is quiet.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        sys.exit(0)
     except DatagraphError as exc:
         error(exc)
         sys.exit(exc.exit_code)

@@ -251,8 +251,13 @@ def _views_folder(path: Path) -> None:
         raise InputError(
             f"`save_views` {path}: {blocker} is a file, not a folder; give a new or existing folder", param="save_views"
         )
+    if not path.parent.is_dir():  # the views folder is made, never the folders above it
+        raise InputError(
+            f"`save_views` {path}: the folder {path.parent} does not exist; create it or give an existing folder",
+            param="save_views",
+        )
     try:
-        path.mkdir(parents=True, exist_ok=True)
+        path.mkdir(exist_ok=True)
     except OSError as exc:
         raise InputError(
             f"cannot make the `save_views` folder {path}: {exc.strerror or exc}", param="save_views"

@@ -85,16 +85,27 @@ def note(message: str) -> None:
     err.print(printable(message), markup=False)
 
 
+class StdoutClosed(Exception):
+    """The reader of stdout has gone (``datagraph info st | head -1``): the command stops, exit 0, as
+    ``cat`` does. Not an OSError, so that nothing on the way up takes it for a failure to handle."""
+
+
+def _emit(text: str) -> None:
+    try:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        raise StdoutClosed() from None
+
+
 def data(line: str) -> None:
     """One line of data on stdout (a summary of a command), printable, flushed."""
-    sys.stdout.write(printable(line) + "\n")
-    sys.stdout.flush()
+    _emit(printable(line) + "\n")
 
 
 def tsv(*fields: object) -> None:
     """One tab-separated line on stdout, each field printable (no tab or line break inside), flushed."""
-    sys.stdout.write("\t".join(printable(f) for f in fields) + "\n")
-    sys.stdout.flush()
+    _emit("\t".join(printable(f) for f in fields) + "\n")
 
 
 def json_default(o: Any) -> Any:
@@ -112,8 +123,14 @@ def json_default(o: Any) -> Any:
 
 def emit_json(obj: Any) -> None:
     """One JSON line on stdout, flushed (a reader of the pipe sees each answer as it comes)."""
-    sys.stdout.write(jsonio.dumps(obj, default=json_default) + "\n")
-    sys.stdout.flush()
+    _emit(jsonio.dumps(obj, default=json_default) + "\n")
+
+
+def _print_table(t: Table) -> None:
+    try:
+        out.print(t)
+    except BrokenPipeError:
+        raise StdoutClosed() from None
 
 
 def table(*columns: str, rows: list[list[str]], title: str, show_header: bool = True) -> None:
@@ -125,7 +142,7 @@ def table(*columns: str, rows: list[list[str]], title: str, show_header: bool = 
     t = Table(*columns, title=cell(title), show_header=show_header)
     for row in rows:
         t.add_row(*(cell(c) for c in row))
-    out.print(t)
+    _print_table(t)
 
 
 class ProgressBar:
@@ -247,4 +264,4 @@ def print_aggregate(agg: Any, as_json: bool, extra: dict[str, Any]) -> None:
     t = Table(*columns, title=cell(f"aggregate: {d['question']}"))
     one_per_line = Text("\n").join(cell(o) for o in objects) if objects else cell("-")
     t.add_row(cell(d["mode"]), cell(agg.count_text), one_per_line, cell(asked), *(cell(c) for c in rest))
-    out.print(t)
+    _print_table(t)

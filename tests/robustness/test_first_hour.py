@@ -1,0 +1,80 @@
+"""A new user's first hour (issue 26): a closed pipe, a missing output folder, and the like.
+
+Stores are written by hand (robust_helpers.star_store: a real graph.json and real PLY files), so these
+run without a KISS-ICP build.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+from robust_helpers import CLI, assert_error, clean_env, run_cli, star_store
+
+
+@pytest.fixture
+def store(tmp_path):
+    return star_store(tmp_path / "s.datagraph", 6)
+
+
+def _into_closed_pipe(*args) -> subprocess.CompletedProcess:
+    """The CLI writing into a pipe whose reader has already gone (``| head -1`` that has read its line)."""
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        return subprocess.run(
+            [*CLI, *map(str, args)], stdout=w, stderr=subprocess.PIPE, text=True, env=clean_env(), timeout=120
+        )
+    finally:
+        os.close(w)
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["info", "{store}"],
+        ["info", "{store}", "--json"],
+        ["query-near", "{store}", "is there a table?", "--node", "0"],
+        ["query-all", "{store}", "how many tables?", "--json"],
+    ],
+)
+def test_a_closed_stdout_ends_the_command_quietly_with_exit_0(store, args):
+    proc = _into_closed_pipe(*(a.format(store=store) for a in args))
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr and "error" not in proc.stderr.lower(), proc.stderr
+
+
+def test_render_into_a_missing_folder_names_it_and_creates_nothing(store, tmp_path):
+    target = tmp_path / "nope" / "deeper" / "map.png"
+    proc = run_cli("render", store, "-o", target)
+    assert_error(proc, 2, f"the folder {target.parent} does not exist", "-o")
+    assert not (tmp_path / "nope").exists()
+
+
+def test_build_into_a_missing_folder_names_it_and_creates_nothing(tmp_path):
+    target = tmp_path / "nope" / "st.datagraph"
+    proc = run_cli("build", "sample_logs/building.mcap", "-o", target, cwd=Path(__file__).parents[2])
+    assert_error(proc, 2, f"the folder {target.parent} does not exist", "-o")
+    assert not (tmp_path / "nope").exists()
+
+
+def test_save_views_into_a_missing_folder_names_it_and_creates_nothing(store, tmp_path):
+    views = tmp_path / "nope" / "views"
+    proc = run_cli("query-near", store, "is there a table?", "--node", "0", "--save-views", views)
+    assert_error(proc, 2, f"the folder {views.parent} does not exist", "--save-views")
+    assert not (tmp_path / "nope").exists()
+    proc = run_cli(
+        "query-near", store, "is there a table?", "--node", "0", "--max-nodes", "1", "--save-views", tmp_path / "views"
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in (tmp_path / "views").iterdir())  # the folder itself is made
+
+
+def test_save_views_onto_a_full_disk_is_one_line(store, tmp_path):
+    views = tmp_path / "views"
+    views.mkdir()
+    (views / "node00000_top.png").symlink_to("/dev/full")  # every write: ENOSPC
+    proc = run_cli("query-near", store, "is there a table?", "--node", "0", "--save-views", views)
+    assert_error(proc, 2, "cannot save the view", "no space left on the device", "--save-views")
