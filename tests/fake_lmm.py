@@ -184,6 +184,7 @@ class FakeLMM(ThreadingHTTPServer):
         self.dripped = 0  # bytes of "drip" replies actually sent
         self.bomb_bytes = 512 * 1024 * 1024  # what a "gzip-bomb" body inflates to
         self.by_node: dict[int, str] = {}  # node -> the "ok" reply text for it
+        self.delay_by_node: dict[int, float] = {}  # node -> seconds its "ok" reply takes (else ``delay``)
         self.targets: list[tuple[str, float, float]] = []  # what "ok" replies point at, where seen
         self.point_by = "id"  # "id": a listed object near the target (else its pixel); "pixel": always
         self.match_m = 0.3  # a listed object this near a target is the target
@@ -307,7 +308,8 @@ class _Handler(BaseHTTPRequestHandler):
         srv = self.server
         token = (req.auth or "").removeprefix("Bearer ")
         if action == "ok":
-            srv.stop.wait(max(0.0, srv.delay - (time.monotonic() - req.t)))  # the model "thinking"
+            delay = srv.delay_by_node.get(req.node, srv.delay) if req.node is not None else srv.delay
+            srv.stop.wait(max(0.0, delay - (time.monotonic() - req.t)))  # the model "thinking"
             if srv.gate is not None:  # held until the test opens it (or the server stops)
                 while not srv.gate.wait(0.05) and not srv.stop.is_set():
                     pass

@@ -200,18 +200,26 @@ def test_stop_on_found_stops_and_cancels():
     assert len(backend.calls) == calls_at_end < 60  # nothing new started after the stop
 
 
-def test_stop_on_found_discards_calls_in_flight():
+def test_stop_on_found_caches_the_calls_in_flight():
+    # Nodes 1 and 2 are being asked when node 0 is found: the calls are paid for, so the run waits for
+    # them and caches their answers (a repeat of the query makes no call), but does not yield them.
     gate = threading.Event()
+    cache = DictCache()
     backend = FakeBackend(found={0}, gates={1: gate, 2: gate})
-    run = run_query(visits(range(10)), Loader(), backend, "q", concurrency=3, stop_on_found=True)
+    run = run_query(visits(range(10)), Loader(), backend, "q", cache=cache, concurrency=3, stop_on_found=True)
     first = next(run)
     assert first.found is True
     assert backend.started[1].wait(WAIT) and backend.started[2].wait(WAIT)
+    threading.Timer(0.1, gate.set).start()  # the calls return after the stop
     with pytest.raises(StopIteration):
         next(run)
-    gate.set()
     assert run.stats.stopped == "found"
-    assert run.stats.discarded >= 2  # nodes 1 and 2 were being asked; their answers are dropped
+    assert run.stats.discarded >= 2  # not yielded
+    assert {k[0] for k in cache.data} >= {"sha-0", "sha-1", "sha-2"}
+    again = FakeBackend(found={0})
+    rerun = run_query(visits(range(10)), Loader(), again, "q", cache=cache, concurrency=3, stop_on_found=True)
+    assert [r.node for r in rerun] == [0]
+    assert not set(again.calls) & {0, 1, 2}, again.calls  # they come from the cache
     assert settled(run, backend) < 10
 
 

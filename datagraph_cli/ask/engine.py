@@ -16,8 +16,9 @@ results come out strictly in traversal order, each as soon as it and every node 
 * A cache that cannot store an answer (disk full, I/O error: StoreError from ``put``) stops the run
   too, but after the answer in hand is yielded: an answer received is never dropped.
 * ``stop_on_found``: the run ends after the first result (in traversal order) with ``found`` True.
-  Nothing new is submitted, pending work is cancelled; calls already running for later nodes may
-  finish, but their results are dropped (they are counted in ``stats.discarded``).
+  Nothing new is submitted, pending work is cancelled; calls already running for later nodes are
+  waited for and their answers cached (a call is paid for: the next run of the query finds it), but
+  not yielded (they are counted in ``stats.discarded``).
 * The same node visited twice (a path that comes back) is asked once; the repeat reuses the answer.
 
 A ``PreparingBackend`` (``backends.base``; the openai backend: geometry summary, renders, PNG
@@ -34,6 +35,7 @@ small machine slow the preparation down.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import time
@@ -445,6 +447,11 @@ class QueryRun:
                 stats.discarded = len(self._started - reported)
             for _, fut, _ in window:
                 fut.cancel()
+            if stats.stopped == "found":
+                for _, fut, _ in window:  # the calls under way: cached as they return
+                    if not fut.cancelled():
+                        with contextlib.suppress(Exception):
+                            fut.result()
             pool.shutdown(wait=False, cancel_futures=True)
             if prep_pool is not None:
                 prep_pool.shutdown(wait=False, cancel_futures=True)

@@ -11,7 +11,10 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from fake_lmm import FAKE_KEY, FakeLMM
 from robust_helpers import CLI, assert_error, clean_env, run_cli, star_store
+
+from datagraph_cli.ask.cache import AnswerCache
 
 
 @pytest.fixture
@@ -78,3 +81,29 @@ def test_save_views_onto_a_full_disk_is_one_line(store, tmp_path):
     (views / "node00000_top.png").symlink_to("/dev/full")  # every write: ENOSPC
     proc = run_cli("query-near", store, "is there a table?", "--node", "0", "--save-views", views)
     assert_error(proc, 2, "cannot save the view", "no space left on the device", "--save-views")
+
+
+def _ask_openai(store, url, *extra):
+    return run_cli(
+        "query-near", store, "is there a table?", "--node", "0", "--json", "--lmm", "openai", "--lmm-url", url,
+        "--model", "m", "--lmm-image-size", "64", "--concurrency", "2", *extra,
+        env={"DATAGRAPH_API_KEY": FAKE_KEY},
+    )  # fmt: skip
+
+
+def test_stop_on_found_caches_the_call_it_started_ahead(store):
+    # Node 0 (the centre of the star) is found at once; node 1, asked beside it, answers 2 s later,
+    # after the stop. That call is paid for: it is cached, and no later run asks a node again.
+    with FakeLMM() as srv:
+        srv.by_node = {0: '{"answer": "a table by the door", "found": true}'}
+        srv.delay_by_node = {1: 2.0}
+        first = _ask_openai(store, srv.url, "--stop-on-found")
+        assert first.returncode == 0, first.stderr
+        asked = [r.node for r in srv.requests]
+        assert 1 in asked
+        with AnswerCache(store / "cache.sqlite") as cache:
+            assert len(cache) == len(asked), "a call started ahead of the stop was not cached"
+        again = _ask_openai(store, srv.url, "--stop-on-found")
+        assert again.returncode == 0, again.stderr
+        repeated = [r.node for r in srv.requests[len(asked) :] if r.node in asked]
+    assert repeated == [], f"asked again: {repeated} ({again.stderr.strip()})"
