@@ -131,7 +131,8 @@ def test_nodes_that_cannot_be_counted_make_the_count_a_lower_bound():
     assert (agg.count, agg.count_text, agg.unknown_nodes) == (1, "at least 1", [2, 3, 4])
     d = agg.to_dict()
     assert list(d) == [
-        "question", "mode", "count", "objects", "nodes_asked", "nodes_total", "unknown_nodes", "calls", "cached"
+        "question", "mode", "count", "objects", "nodes_asked", "nodes_total", "unknown_nodes", "calls", "cached",
+        "stopped",
     ]  # fmt: skip
     assert d["objects"] == [
         {"label": "gas cylinder", "position": [0.0, 0.0, 0.2], "size": None, "nodes": [0], "confidence": None}

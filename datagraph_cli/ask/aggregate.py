@@ -156,6 +156,7 @@ class Aggregate:
     unknown_nodes: list[int]
     calls: int
     cached: int
+    stopped: str | None = None  # why the run ended early: "found", "interrupted", "error"; None: it did not
 
     @property
     def count(self) -> int:
@@ -168,8 +169,10 @@ class Aggregate:
 
     @property
     def count_text(self) -> str:
-        """``3``, or ``at least 3`` when the count is a lower bound."""
-        return f"at least {self.count}" if self.at_least else str(self.count)
+        """``3``, or ``at least 3`` when the count is a lower bound (``at least 3, interrupted`` when
+        Ctrl-C ended the run)."""
+        text = f"at least {self.count}" if self.at_least else str(self.count)
+        return f"{text}, interrupted" if self.stopped == "interrupted" else text
 
     @property
     def found(self) -> bool | None:
@@ -190,6 +193,7 @@ class Aggregate:
             "unknown_nodes": self.unknown_nodes,
             "calls": self.calls,
             "cached": self.cached,
+            "stopped": self.stopped,
         }
 
 
@@ -202,6 +206,7 @@ def aggregate_answers(
     calls: int,
     cached: int,
     merge_radius: float = MERGE_RADIUS,
+    stopped: str | None = None,
 ) -> Aggregate:
     """The aggregate of per-node results (``QueryResult``: ``node``, ``found``, ``error``,
     ``detections``; a node asked twice counts once), by the module's rules."""
@@ -221,4 +226,5 @@ def aggregate_answers(
         unknown_nodes=unknown,
         calls=calls,
         cached=cached,
+        stopped=stopped,
     )

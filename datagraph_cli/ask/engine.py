@@ -124,7 +124,7 @@ class QueryStats:
     calls: backend calls started (including discarded ones); cache_hits: answers taken from the cache;
     repeats: visits that reused an earlier visit's answer; discarded: calls or cache look-ups whose
     result was never yielded (stop_on_found or an error ended the run first);
-    remaining: visits never reported; stopped: "found", "error", "closed" or None when all were asked.
+    remaining: visits never reported; stopped: "found", "interrupted", "error", "closed" or None when all were asked.
     """
 
     total: int = 0
@@ -437,6 +437,9 @@ class QueryRun:
                 fill()
         except GeneratorExit:
             stats.stopped = "closed"
+            raise
+        except KeyboardInterrupt:  # Ctrl-C (and SIGTERM, which the CLI raises as it)
+            stats.stopped = "interrupted"
             raise
         except BaseException:
             stats.stopped = "error"

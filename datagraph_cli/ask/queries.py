@@ -295,6 +295,7 @@ def all_aggregate(question: str, plan: AllPlan, run: QueryRun, answers: Sequence
         calls=s.calls,
         cached=s.cache_hits,
         merge_radius=plan.merge_radius,
+        stopped=s.stopped,
     )
 
 

@@ -44,7 +44,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from datagraph_cli.backends.deadline import attempt_deadline, deadline_transport
+from datagraph_cli.backends.deadline import DeadlineBackend, attempt_deadline, deadline_transport
 from datagraph_cli.backends.payload import (
     DescribeFn,
     Prepared,
@@ -413,8 +413,9 @@ class OpenAIBackend:
         # A plain-http endpoint never uses TLS (and redirects are not followed): no CA bundle to load.
         # The transport keeps one deadline over each attempt, headers included (``deadline``).
         remote = not _is_loopback(self.url.host)
+        self._sockets: DeadlineBackend | None = None
         if transport is None:
-            transport = deadline_transport(
+            transport, self._sockets = deadline_transport(
                 verify=self.url.scheme != "http", trust_env=remote, proxy=_env_proxy(self.url) if remote else None
             )
         self._client = httpx.Client(
@@ -427,6 +428,8 @@ class OpenAIBackend:
     def close(self) -> None:
         if not self._closed.is_set():
             self._closed.set()
+            if self._sockets is not None:  # calls still under way (Ctrl-C) end now, not at their timeout
+                self._sockets.abort()
             self._client.close()
 
     def __enter__(self) -> OpenAIBackend:
@@ -585,7 +588,8 @@ class OpenAIBackend:
                 break
             delay = backoff_delay(attempt, retry_after, self.backoff_base, self.backoff_max)
             log.info("LMM %s: %s; retry %d/%d in %.2f s", self._where, last, attempt, self.max_retries, delay)
-            time.sleep(delay)
+            if self._closed.wait(delay):
+                break  # closed while waiting to retry
         hint = (
             "the server is rate-limiting: lower `concurrency` or wait"
             if last.startswith("HTTP 429")

@@ -6,8 +6,12 @@ run without a KISS-ICP build.
 
 from __future__ import annotations
 
+import json
 import os
+import signal
 import subprocess
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -107,3 +111,31 @@ def test_stop_on_found_caches_the_call_it_started_ahead(store):
         assert again.returncode == 0, again.stderr
         repeated = [r.node for r in srv.requests[len(asked) :] if r.node in asked]
     assert repeated == [], f"asked again: {repeated} ({again.stderr.strip()})"
+
+
+def test_ctrl_c_mid_query_says_interrupted_and_marks_the_aggregate(store):
+    with FakeLMM() as srv:
+        srv.gate = threading.Event()  # every reply held: the query is mid-way when Ctrl-C comes
+        proc = subprocess.Popen(
+            [*CLI, "query-all", str(store), "how many tables?", "--json", "--lmm", "openai", "--lmm-url", srv.url,
+             "--model", "m", "--lmm-image-size", "64", "--concurrency", "1"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env({"DATAGRAPH_API_KEY": FAKE_KEY}),
+        )  # fmt: skip
+        try:
+            deadline = time.monotonic() + 60
+            while not srv.requests and time.monotonic() < deadline and proc.poll() is None:
+                time.sleep(0.02)
+            assert srv.requests, proc.poll() is not None and proc.communicate()
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=60)
+        finally:
+            srv.gate.set()
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 130, err
+    assert "stopped: interrupted" in err and "stopped: error" not in err, err
+    assert "Traceback" not in err
+    agg = [json.loads(ln)["aggregate"] for ln in out.splitlines() if '"aggregate"' in ln]
+    assert len(agg) == 1 and agg[0]["stopped"] == "interrupted", out
+    assert agg[0]["nodes_asked"] < agg[0]["nodes_total"]
