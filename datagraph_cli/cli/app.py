@@ -9,6 +9,7 @@ the library's DatagraphError through and ``main`` prints it in the CLI's option 
 
 import contextlib
 import errno
+import functools
 import os
 import shlex
 import signal
@@ -38,7 +39,6 @@ from datagraph_cli.cli.options import (
     WorkersOpt,
     ask_options,
     file_in_the_way,
-    validation_message,
 )
 from datagraph_cli.cli.output import (
     AnswerPrinter,
@@ -93,7 +93,9 @@ def _main(
     pass
 
 
-LogArg = Annotated[Path, typer.Argument(help="ROS 2 .mcap, ROS 1 .mcap, ROS 1 .bag, or ROS 2 bag folder")]
+LOG_HELP = "ROS 2 .mcap, ROS 1 .mcap, ROS 1 .bag, or ROS 2 bag folder"
+LogArg = Annotated[Path, typer.Argument(help=LOG_HELP)]
+BuildLogArg = Annotated[Path | None, typer.Argument(help=f"{LOG_HELP} (none with --print-config)", show_default=False)]
 
 
 class Terminated(KeyboardInterrupt):
@@ -153,12 +155,26 @@ def _parse_floats(text: str, name: str, n: tuple[int, ...]) -> list[float]:
 # ---------------------------------------------------------------------------------------------
 # build / topics / info / simulate
 # ---------------------------------------------------------------------------------------------
+# Long only by its options (one typer declaration each); the work is the library's.
 @app.command(cls=Command)
 def build(
-    log: LogArg,
+    ctx: typer.Context,
+    log: BuildLogArg = None,
     output: Annotated[
         Path | None, typer.Option("-o", "--output", help="store folder (default: <log stem>.datagraph here)")
     ] = None,
+    config_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--config",
+            help="YAML file of the build's configuration (as --print-config prints it); options given beside "
+            "it override its values",
+        ),
+    ] = None,
+    print_config: Annotated[
+        bool,
+        typer.Option("--print-config", help="print the effective configuration as YAML (a --config file) and exit"),
+    ] = False,
     topic: Annotated[str | None, typer.Option(help="PointCloud2 topic (default: the only one in the log)")] = None,
     voxel_size: Annotated[float, typer.Option(help="KISS-ICP voxel size, m (indoor default; cost ~1/voxel^2)")] = 0.3,
     max_range: Annotated[float, typer.Option(help="ignore points farther than this, m")] = 30.0,
@@ -188,27 +204,23 @@ def build(
     trajectory into a datagraph store.
 
     Example: [bold]datagraph build sample_logs/building.mcap -o building.datagraph[/bold]
+
+    The configuration: [bold]datagraph build --print-config > build.yaml[/bold], edit it, then
+    [bold]datagraph build sample_logs/building.mcap --config build.yaml[/bold]
     """
-    from pydantic import ValidationError
+    from datagraph_cli.build.config_file import config_yaml
+    from datagraph_cli.build.pipeline import build_datagraph
+    from datagraph_cli.cli.options import build_config, given_build_options
 
-    from datagraph_cli.build.loop_closure import LoopClosureConfig
-    from datagraph_cli.build.odometry import OdometryConfig
-    from datagraph_cli.build.pipeline import BuildConfig, build_datagraph
-    from datagraph_cli.build.places import SegmentConfig
-
-    try:
-        config = BuildConfig(
-            topic=topic,
-            odometry=OdometryConfig(
-                voxel_size=voxel_size, max_range=max_range, min_range=min_range, deskew=not no_deskew
-            ),
-            segment=SegmentConfig(
-                node_spacing=node_spacing, snapshot_radius=snapshot_radius, max_points_per_node=max_points_per_node
-            ),
-            loop_closure=LoopClosureConfig(enabled=not no_loop_closure, local_map_length=local_map_length),
-        )
-    except ValidationError as exc:
-        raise InputError(f"bad build option: {validation_message(exc)}") from None
+    # Every option of the configuration is read from ctx (which says whether it was given): the
+    # parameters above are what typer shows in --help.
+    config = build_config(config_file, given_build_options(ctx))
+    if print_config:
+        for line in config_yaml(config).splitlines():
+            data(line)
+        return
+    if log is None:
+        raise InputError("no LOG to build; give one, e.g. datagraph build sample_logs/building.mcap")
     progress = None if quiet else ProgressBar()
     try:
         with _sigterm_as_interrupt():
@@ -849,6 +861,92 @@ def eval_cmd(
             note(f"short: {s['id']}: " + "; ".join(s["why"]))
     c = report.cost
     note(f"eval: {len(report.questions)} questions, {c.calls} LMM calls, {c.cache_hits} cache hits, {c.seconds:.1f} s")
+
+
+# ---------------------------------------------------------------------------------------------
+# mcp
+# ---------------------------------------------------------------------------------------------
+@app.command("mcp", cls=Command)
+def mcp_cmd(
+    stores: Annotated[list[Path], typer.Argument(help="store folders to serve (each called by its folder name)")],
+    http: Annotated[
+        str | None,
+        typer.Option(
+            "--http",
+            help="serve the streamable HTTP transport at [HOST:]PORT (host 127.0.0.1 unless given) instead of "
+            "stdio; the endpoint is http://HOST:PORT/mcp",
+        ),
+    ] = None,
+    lmm: LmmOpt = None,
+    lmm_url: UrlOpt = None,
+    model: ModelOpt = None,
+    concurrency: ConcOpt = 4,
+    timeout: TimeoutOpt = 120.0,
+    retries: RetryOpt = 4,
+    image_size: ImgOpt = 512,
+    no_cache: NoCacheOpt = False,
+    payload_workers: WorkersOpt = None,
+) -> None:
+    """Serve stores to an LLM agent as MCP tools (places, routes, views, and the three queries) over stdio.
+
+    Answers come from the same backend and cache as the queries (--lmm, DATAGRAPH_LMM_URL, ...); with
+    the builtin analyst nothing leaves the machine. Logs go to stderr. Tools and a client set-up: docs/mcp.md.
+
+    Example: [bold]datagraph build sample_logs/building.mcap && datagraph mcp building.datagraph < /dev/null[/bold]
+    """
+    import logging
+
+    import anyio
+
+    from datagraph_cli.graph.store import load_store
+    from datagraph_cli.serve.mcp import serve_http, serve_stdio
+    from datagraph_cli.serve.tools import Served, Tools
+
+    host, port = _parse_http(http) if http is not None else (None, None)
+    ask = AskOptions(
+        lmm=lmm,
+        lmm_url=lmm_url,
+        model=model,
+        concurrency=concurrency,
+        timeout=timeout,
+        retries=retries,
+        image_size=image_size,
+        no_cache=no_cache,
+        payload_workers=payload_workers,
+    )
+    settings = ask.check()  # bad options and settings are said now; each store's backend and cache are made
+    # by the first call that asks it, so that the tool list waits only on the stores' graphs
+    logging.basicConfig(stream=sys.stderr, level=logging.WARNING, format="datagraph mcp: %(levelname)s: %(message)s")
+    with contextlib.ExitStack() as stack:
+        served: list[Served] = []
+        for path in stores:
+            st = load_store(path)
+            name, n = path.resolve().name, 2
+            while name in {s.name for s in served}:
+                name, n = f"{path.resolve().name}-{n}", n + 1
+            served.append(Served(name, st, functools.partial(stack.enter_context, ask.asking(st))))
+        tools = Tools(served)
+        where = f"http://{host}:{port}/mcp" if host is not None else "stdio"
+        backend = f"{settings.name} backend" + (f" {settings.model}" if settings.model else "")
+        note(f"datagraph mcp: serving {', '.join(s.name for s in served)} on {where} ({backend})")
+        if host is not None and host not in ("127.0.0.1", "localhost", "::1"):
+            warning(f"--http {http}: the stores and their answers are served to every machine that reaches {host}")
+        try:
+            if host is not None and port is not None:
+                anyio.run(serve_http, tools, host, port)  # uvicorn stops on SIGINT and SIGTERM itself
+            else:
+                with _sigterm_as_interrupt():  # the stores' caches are closed on the way out
+                    anyio.run(serve_stdio, tools)
+        except KeyboardInterrupt:
+            note("datagraph mcp: stopped")
+
+
+def _parse_http(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    host = host.strip("[]") or "127.0.0.1"
+    if not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(f"--http {text!r} is not [HOST:]PORT with a port 1..65535, e.g. --http 127.0.0.1:8765")
+    return host, int(port)
 
 
 def main() -> None:
