@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import json
 import logging
 import threading
 from typing import Any
@@ -30,7 +29,7 @@ import anyio.to_thread
 import mcp_types as types
 from mcp.server import Server, ServerRequestContext
 
-from datagraph_cli import __version__
+from datagraph_cli import __version__, jsonio
 from datagraph_cli.serve.tools import Call, Cancelled, ToolFailure, Tools
 
 log = logging.getLogger("datagraph.mcp")
@@ -62,7 +61,7 @@ def _listing(tools: Tools) -> list[types.Tool]:
 
 
 def _result(data: dict[str, Any], images: list[tuple[str, bytes]]) -> types.CallToolResult:
-    content: list[Any] = [types.TextContent(text=json.dumps(data, ensure_ascii=False))]
+    content: list[Any] = [types.TextContent(text=jsonio.dumps(data, ensure_ascii=False))]
     for _, png in images:
         content.append(types.ImageContent(data=base64.b64encode(png).decode("ascii"), mime_type="image/png"))
     return types.CallToolResult(content=content, structured_content=data)
