@@ -30,7 +30,8 @@ object list and the pixel transform the request carries; ``unknown_nodes`` answe
 view, too).
 
 Hostile replies: ``echo-headers`` (the answer quotes every request header, Authorization included),
-``drip`` (a good reply sent one byte every ``drip_s`` seconds), ``gzip-bomb`` (a gzip body that
+``drip`` (a good reply sent one byte every ``drip_s`` seconds), ``drip-headers`` (the status line,
+then one header line every ``drip_s`` seconds, 200 of them, then a good reply), ``gzip-bomb`` (a gzip body that
 inflates to ``bomb_bytes`` of zeros), ``big-body`` (a 5 MB reply), ``huge-answer`` (a 1 MB answer
 text), ``nan-usage`` (NaN token counts), ``surrogate`` / ``surrogate-text`` (an escaped lone
 surrogate in a JSON answer / in prose), ``nested-body`` / ``nested-content`` / ``nested-error`` (JSON
@@ -183,6 +184,7 @@ class FakeLMM(ThreadingHTTPServer):
         self.dripped = 0  # bytes of "drip" replies actually sent
         self.bomb_bytes = 512 * 1024 * 1024  # what a "gzip-bomb" body inflates to
         self.by_node: dict[int, str] = {}  # node -> the "ok" reply text for it
+        self.delay_by_node: dict[int, float] = {}  # node -> seconds its "ok" reply takes (else ``delay``)
         self.targets: list[tuple[str, float, float]] = []  # what "ok" replies point at, where seen
         self.point_by = "id"  # "id": a listed object near the target (else its pixel); "pixel": always
         self.match_m = 0.3  # a listed object this near a target is the target
@@ -306,7 +308,8 @@ class _Handler(BaseHTTPRequestHandler):
         srv = self.server
         token = (req.auth or "").removeprefix("Bearer ")
         if action == "ok":
-            srv.stop.wait(max(0.0, srv.delay - (time.monotonic() - req.t)))  # the model "thinking"
+            delay = srv.delay_by_node.get(req.node, srv.delay) if req.node is not None else srv.delay
+            srv.stop.wait(max(0.0, delay - (time.monotonic() - req.t)))  # the model "thinking"
             if srv.gate is not None:  # held until the test opens it (or the server stops)
                 while not srv.gate.wait(0.05) and not srv.stop.is_set():
                     pass
@@ -353,6 +356,8 @@ class _Handler(BaseHTTPRequestHandler):
             self._json(200, completion(json.dumps({"answer": f"you sent {seen}", "found": None})))
         elif action == "drip":
             self._drip(json.dumps(completion('{"answer": "slowly", "found": false}')).encode())
+        elif action == "drip-headers":
+            self._drip_headers(json.dumps(completion('{"answer": "eventually", "found": false}')).encode())
         elif action == "gzip-bomb":
             self._send(200, gzip_bomb(srv.bomb_bytes), headers=(("Content-Encoding", "gzip"),))
         elif action == "big-body":
@@ -394,6 +399,26 @@ class _Handler(BaseHTTPRequestHandler):
                     srv.dripped += 1
         except (BrokenPipeError, ConnectionResetError):
             self.close_connection = True
+
+    def _drip_headers(self, body: bytes, lines: int = 200) -> None:
+        """The status line now, then one header line every ``drip_s`` seconds, then the body."""
+        srv = self.server
+        try:
+            self.wfile.write(b"HTTP/1.1 200 OK\r\n")
+            self.wfile.flush()
+            for i in range(lines):
+                if srv.stop.wait(srv.drip_s):
+                    return
+                self.wfile.write(f"X-Filler-{i}: waiting\r\n".encode())
+                self.wfile.flush()
+                with srv.lock:
+                    srv.dripped += 1
+            self.wfile.write(f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n".encode())
+            self.wfile.write(body)
+            self.wfile.flush()
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        self.close_connection = True
 
 
 def _pointing(srv: FakeLMM, req: Request) -> dict[str, Any]:

@@ -9,9 +9,8 @@ Layout::
       trajectory.kitti  the same poses, 12 values (row-major 3x4) a line
       cache.sqlite      answers of earlier queries (created by the first query)
 
-Writing is atomic: everything goes into a temporary folder beside the target, renamed at the end.
-Only an empty folder or a folder that loads as a datagraph store is ever replaced; temporary folders
-left by builds that died are swept at the next build of the same target.
+Writing (``graph.writer``) is atomic: everything goes into a temporary folder beside the target,
+renamed at the end, under a lock; only what a store consists of is ever replaced.
 
 Reading validates ``graph.json`` against a schema before use (finite numbers, typed provenance) and
 refuses any graph.json or node cloud that is not a regular file inside the store: a symlink out of
@@ -23,20 +22,17 @@ folder; reading a node after the folder was replaced (a ``build --force`` during
 from __future__ import annotations
 
 import hashlib
-import json
 import os
-import re
 import shlex
-import shutil
 import stat
 import threading
-import uuid
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, StrictInt, ValidationError, field_validator
 
+from datagraph_cli import jsonio
 from datagraph_cli.errors import StoreError
 from datagraph_cli.io.ply import parse_ply
 from datagraph_cli.types import NodeSnapshot
@@ -46,7 +42,11 @@ GRAPH_FILE = "graph.json"
 MAX_GRAPH_BYTES = 64 * 1024 * 1024
 MAX_PLY_BYTES = 256 * 1024 * 1024
 
-Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+# Odometry-frame coordinates and edge lengths: a mission spans kilometres, never 10,000 km; a bound
+# keeps extents, distances and their sums finite (and a render's pixels in range).
+MAX_COORD_M = 1e7
+Coord = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_COORD_M, le=MAX_COORD_M)]
+Vec3 = tuple[Coord, Coord, Coord]
 Quat = tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat]
 
 
@@ -84,7 +84,7 @@ class EdgeRecord(BaseModel):
 
     source: int
     target: int
-    distance_m: FiniteFloat = Field(ge=0)
+    distance_m: FiniteFloat = Field(ge=0, le=MAX_COORD_M)
     kind: Literal["traversed", "proximity"]
 
 
@@ -155,11 +155,13 @@ class Store:
         self.meta: dict[str, Any] = data.graph.model_dump()
         self._identity = _folder_identity(root)
         self.nodes: dict[int, NodeRecord] = {n.id: n for n in data.nodes}
-        self.neighbours: dict[int, list[int]] = {n: [] for n in self.nodes}
+        # Each node's neighbours once, in the order of the edges (dicts as ordered sets: linear in edges).
+        adjacent: dict[int, dict[int, None]] = {n: {} for n in self.nodes}
         for e in data.edges:
-            for a, b in ((e.source, e.target), (e.target, e.source)):
-                if b not in self.neighbours[a]:
-                    self.neighbours[a].append(b)
+            adjacent[e.source][e.target] = None
+            adjacent[e.target][e.source] = None
+        self.neighbours: dict[int, list[int]] = {n: list(adj) for n, adj in adjacent.items()}
+        self._near_index: Any = None  # (ids, KD-tree of horizontal positions), built on first use
         self._graph = None
         self._graph_lock = threading.Lock()
 
@@ -259,12 +261,15 @@ class Store:
 
     def nearby_nodes(self, node_id: int, radius: float = 12.0) -> dict[int, list[float]]:
         """Other nodes within ``radius`` m (horizontal) of this one: their snapshots overlap this one's."""
-        here = np.array(self.nodes[node_id].position[:2])
-        return {
-            nid: list(rec.position)
-            for nid, rec in self.nodes.items()
-            if nid != node_id and float(np.linalg.norm(np.array(rec.position[:2]) - here)) <= radius
-        }
+        if self._near_index is None:
+            from scipy.spatial import cKDTree
+
+            ids = list(self.nodes)
+            xy = np.array([self.nodes[i].position[:2] for i in ids], dtype=float).reshape(-1, 2)
+            self._near_index = (ids, cKDTree(xy))
+        ids, tree = self._near_index
+        found = sorted(tree.query_ball_point(self.nodes[node_id].position[:2], radius))
+        return {ids[k]: list(self.nodes[ids[k]].position) for k in found if ids[k] != node_id}
 
     def check_node(self, node_id: int) -> None:
         if node_id not in self.nodes:
@@ -364,7 +369,7 @@ def load_store(path: str | os.PathLike) -> Store:
     if size > MAX_GRAPH_BYTES:
         raise StoreError(f"{gfile} is {size} bytes, over the {MAX_GRAPH_BYTES} byte limit; refused")
     try:
-        raw = json.loads(gfile.read_bytes())
+        raw = jsonio.loads(gfile.read_bytes())
     except RecursionError:
         raise StoreError(f"{gfile} is nested too deeply to be a datagraph; refused") from None
     except (ValueError, UnicodeDecodeError) as exc:
@@ -396,118 +401,6 @@ def load_store(path: str | os.PathLike) -> Store:
         if e.source not in known or e.target not in known:
             raise StoreError(f"{gfile}: edge {e.source}-{e.target} names a node that does not exist; rebuild the store")
     return Store(root, data)
-
-
-class StoreWriter:
-    """Builds a store in a temporary folder beside ``target`` and renames it into place on commit.
-
-    The target may be absent, an empty folder, or (with ``force``) a folder that loads as a datagraph
-    store; anything else is refused before anything is written. A symlinked target is written where
-    the link points, and the link is kept.
-    """
-
-    def __init__(self, target: str | os.PathLike, force: bool = False) -> None:
-        self.target = _writable_target(Path(target), force)
-        self.target.parent.mkdir(parents=True, exist_ok=True)
-        sweep_dead_builds(self.target)
-        self.tmp = self.target.parent / f".{self.target.name}.tmp-{os.getpid()}"
-        if self.tmp.exists():
-            shutil.rmtree(self.tmp)
-        (self.tmp / "nodes").mkdir(parents=True)
-
-    @property
-    def nodes_dir(self) -> Path:
-        return self.tmp / "nodes"
-
-    def commit(self, graph_data: dict[str, Any]) -> Path:
-        graph_data["graph"].setdefault("store_id", uuid.uuid4().hex)
-        GraphFile.model_validate(graph_data)  # never write what we would refuse to read
-        with open(self.tmp / GRAPH_FILE, "w") as f:
-            json.dump(graph_data, f, indent=1, allow_nan=False)
-            f.flush()
-            os.fsync(f.fileno())
-        old = None
-        if self.target.exists():
-            old = self.target.parent / f".{self.target.name}.old-{os.getpid()}"
-            os.replace(self.target, old)
-        os.replace(self.tmp, self.target)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-        return self.target
-
-    def abort(self) -> None:
-        shutil.rmtree(self.tmp, ignore_errors=True)
-
-    def __enter__(self) -> StoreWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if self.tmp.exists():
-            self.abort()
-
-
-def _writable_target(target: Path, force: bool) -> Path:
-    """The folder a build may write to, or a StoreError saying what is in the way."""
-    if target.is_symlink():
-        target = target.resolve()
-    if not target.exists():
-        return target
-    if not target.is_dir():
-        raise StoreError(f"{target} is a file, not a store folder; choose another `output`", param="output")
-    entries = sorted(p.name for p in target.iterdir())
-    if not entries:
-        return target
-    if GRAPH_FILE not in entries:
-        shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
-        raise StoreError(
-            f"{target} is not a datagraph store (it holds {len(entries)} other entries: {shown}); "
-            "refusing to replace it, choose another `output`"
-        )
-    try:
-        load_store(target)
-    except StoreError as exc:
-        raise StoreError(
-            f"{target} holds a {GRAPH_FILE} that does not load as a datagraph store ({exc}); refusing to "
-            "replace it: remove it yourself or choose another `output`"
-        ) from None
-    if not force:
-        raise StoreError(
-            f"{target} already holds a datagraph store; pass `force` to replace it or choose another `output`",
-            param="force",
-        )
-    return target
-
-
-_LEFTOVER = re.compile(r"\.(?P<name>.+)\.(?:tmp|old)-(?P<pid>\d+)$")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def sweep_dead_builds(target: Path) -> list[Path]:
-    """Remove the temporary folders (``.NAME.tmp-PID``, ``.NAME.old-PID``) that builds of ``target``
-    left when they died: their process is gone. Returns what was removed."""
-    removed: list[Path] = []
-    parent = target.parent
-    if not parent.is_dir():
-        return removed
-    for p in parent.iterdir():
-        m = _LEFTOVER.match(p.name)
-        if not m or m["name"] != target.name or int(m["pid"]) == os.getpid() or _alive(int(m["pid"])):
-            continue
-        if p.is_symlink() or not p.is_dir():
-            p.unlink(missing_ok=True)
-        else:
-            shutil.rmtree(p, ignore_errors=True)
-        removed.append(p)
-    return removed
 
 
 def sha256_file(path: Path) -> str:
