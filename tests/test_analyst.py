@@ -218,6 +218,81 @@ def test_vocabulary(question, found_full, found_empty, furnished_surface):
             assert "only answer geometric questions" in text
 
 
+# Twenty questions outside the vocabulary: colours, text, materials, states, and counts or presence of
+# classes the analyst cannot tell apart by size and shape. Each is unknown, with the reason, whatever
+# the node holds (a furnished room with a person, a cylinder and a table: a count of 3 objects).
+OUT_OF_VOCABULARY = [
+    "What colour is the door?",
+    "Is there a red object?",
+    "What does the sign on the wall say?",
+    "Is there any text written on the crates?",
+    "What material is the floor made of?",
+    "Is the table wooden or metal?",
+    "Is it hot in here?",
+    "Is there a fire?",
+    "Is the door open?",
+    "Is the person alive?",
+    "Are the lights switched on?",
+    "How many rooms are there?",
+    "How many doors are there?",
+    "How many chairs are there?",
+    "How many cars are there?",
+    "How many tables are in this room?",
+    "Is there a car?",
+    "Is there a window?",
+    "Who owns this building?",
+    "Is there a chair taller than 1 m?",
+]
+
+
+@pytest.mark.parametrize("question", OUT_OF_VOCABULARY)
+def test_questions_outside_the_vocabulary_are_unknown_with_the_reason(question, furnished_surface):
+    assert len(OUT_OF_VOCABULARY) == 20
+    text, found, details = answer_question(question, furnished_surface)
+    assert found is None, (question, text)
+    assert details["topic"] in ("unknown", "unanswerable") and details["reason"], details
+    assert text.startswith(f"Unknown: {details['reason']}.") and "only answer geometric questions" in text
+    assert "object_ids" not in details  # nothing counted: no detections for query-all to count
+
+
+def test_counting_what_it_does_not_count_is_unknown_not_a_count(furnished_surface):
+    # The room topic measures one area: "how many rooms?" is no count of anything measured.
+    for q in ("How many rooms?", "count the rooms", "number of doors"):
+        text, found, details = answer_question(q, furnished_surface)
+        assert found is None and "it counts only" in details["reason"], (q, text)
+    # What it does count stays counted.
+    assert answer_question("How many objects?", furnished_surface)[2]["count"] == 3
+    assert answer_question("How many people are lying here?", furnished_surface)[1] is True
+
+
+def test_every_floor_dependent_answer_is_unknown_on_an_unreliable_floor(furnished_surface):
+    m = furnished_surface.model_copy(update={"floor_unreliable": "14% of the points lie more than 10 cm below it"})
+    for q in ("Is there a person lying on the floor?", "How many objects?", "How high is the ceiling?",
+              "How big is the room?", "Is the corridor blocked?", "Are there gas cylinders?",
+              "anything taller than 1 m"):  # fmt: skip
+        text, found, details = answer_question(q, m)
+        assert found is None and text.startswith("Unknown: the floor estimate is unreliable (14% "), (q, text)
+
+
+def test_objects_seen_too_sparsely_make_a_no_unknown(furnished_surface):
+    thin = [o.model_copy(update={"density": 20.0}) for o in furnished_surface.objects]
+    m = furnished_surface.model_copy(update={"objects": thin})
+    text, found, details = answer_question("Is there a person lying on the floor?", m)
+    assert found is None and "too sparsely" in details["reason"] and "20 points per m2" in text
+    # the objects are still there to count: their existence does not rest on their shape
+    assert answer_question("How many objects?", m)[2]["count"] == 3
+
+
+def test_a_degraded_node_says_so():
+    p = surface_cloud(furnished_room(), seed=9)
+    snap = NodeSnapshot(node_id=1, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p)
+    plain = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
+    snap.extra["degraded"] = True
+    a = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
+    assert a.answer.startswith("Degraded node: ") and a.answer.endswith(plain.answer)
+    assert a.details["degraded"] is True and a.found is plain.found is True
+
+
 @pytest.fixture(scope="module")
 def one_cylinder() -> Measurements:
     return measure(lidar_cloud(room() + [CYLINDER], PATH, beams=32, fov=45.0, seed=2), position=(0, 0, 0))
@@ -295,7 +370,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "3")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "4")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True

@@ -145,11 +145,45 @@ CYLINDERS = "Are there gas cylinders here?"
     ],
 )
 def test_shape_bounds(prim, shape):
+    assert only(measured(prim)).shape == shape
+
+
+# Classes by size and shape: round (a circle fits the cross-section better than a box's faces) and
+# 0.16-0.40 m across, 1.0-2.0 m high: a gas cylinder; round, 0.45-0.75 m, 0.6-1.15 m: a barrel; a solid
+# square-ish box 0.25-0.8 m, 0.2-0.8 m high: a crate.
+@pytest.mark.parametrize(
+    "prim, kind",
+    [
+        (cylinder(1.2, 1.1, 0.12, FLOOR, FLOOR + 1.4), "gas cylinder"),
+        (cylinder(1.2, 1.1, 0.12, FLOOR, FLOOR + 0.9), None),  # too low: a bin, a pot
+        (cylinder(1.2, 1.1, 0.25, FLOOR, FLOOR + 1.4), None),  # 0.5 m across and 1.4 m high: neither
+        (upright(0.25, 0.25, 1.4), None),  # a square post of a gas cylinder's size: its faces are flat
+        (upright(0.5, 0.2, 1.4), None),  # a board on edge ("vertical cylinder-like" in shape words)
+        (cylinder(1.2, 1.1, 0.29, FLOOR, FLOOR + 0.88), "barrel"),  # a 200-litre drum
+        (cylinder(1.2, 1.1, 0.29, FLOOR, FLOOR + 1.4), None),  # too high for a drum
+        (on_floor(0.5, 0.45, 0.45), "crate"),
+        (on_floor(0.6, 0.6, 0.6), "crate"),
+        (on_floor(0.55, 0.55, 0.95), None),  # too high: a cabinet
+        (on_floor(1.2, 0.45, 0.45), None),  # too long: a bench
+    ],
+)
+def test_class_bounds(prim, kind):
     m = measured(prim)
     o = only(m)
-    assert o.shape == shape
-    assert answer_question(CYLINDERS, m)[1] is (shape == "vertical cylinder-like")
-    assert answer_question("Are there boxes or crates?", m)[1] is ("box" in shape)
+    assert o.kind == kind, o.model_dump()
+    assert answer_question(CYLINDERS, m)[1] is (kind == "gas cylinder")
+    assert answer_question("Are there any barrels?", m)[1] is (kind == "barrel")
+    assert answer_question("Are there boxes or crates?", m)[1] is (kind == "crate")
+
+
+def test_a_chair_is_no_crate():
+    # seat 0.5 x 0.5 m at 0.45 m on a central stem, a back up to 0.95 m: too high; without its back, legs
+    # under a seat are not a solid box
+    seat = obox(1.4, -1.35, 0.5, 0.5, FLOOR + 0.42, FLOOR + 0.47)
+    stem = obox(1.4, -1.35, 0.06, 0.06, FLOOR, FLOOR + 0.42)
+    m = measured(seat, stem)
+    (o,) = m.objects
+    assert o.kind is None and o.solid < 0.75, o.model_dump()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -131,7 +131,8 @@ def test_nodes_that_cannot_be_counted_make_the_count_a_lower_bound():
     assert (agg.count, agg.count_text, agg.unknown_nodes) == (1, "at least 1", [2, 3, 4])
     d = agg.to_dict()
     assert list(d) == [
-        "question", "mode", "count", "objects", "nodes_asked", "nodes_total", "unknown_nodes", "calls", "cached"
+        "question", "mode", "count", "objects", "nodes_asked", "nodes_total", "unknown_nodes", "calls", "cached",
+        "count_unknown",
     ]  # fmt: skip
     assert d["objects"] == [
         {"label": "gas cylinder", "position": [0.0, 0.0, 0.2], "size": None, "nodes": [0], "confidence": None}
@@ -324,8 +325,9 @@ def test_a_plain_answer_reply_stays_valid_without_detections(sample_store_copy):
     with FakeLMM(content=json.dumps({"answer": "yes, three cylinders", "found": True})) as srv:
         res = _openai_all(sample_store_copy, srv)
     assert all(r.found is True and r.detections == [] for r in res.answers)
-    assert (res.aggregate.count, res.aggregate.count_text) == (0, "at least 0")
-    assert res.aggregate.unknown_nodes == list(range(8))
+    # Every node said yes without saying where: nothing was counted, the count is unknown.
+    assert (res.aggregate.count, res.aggregate.count_text) == (0, "unknown")
+    assert res.aggregate.count_unknown and res.aggregate.unknown_nodes == list(range(8))
 
 
 def test_after_a_backend_failure_the_aggregate_sums_up_the_answers_printed(sample_store_copy):

@@ -9,7 +9,9 @@ Rules (``query-all``, ``query_all``):
 * **What counts.** The detections of the answers that say yes (``found`` true). A node whose answer is
   undecided (``found`` null), that could not be asked (an error), or that says yes without saying
   where (no detections) cannot be counted: it is listed in ``unknown_nodes``, and the count is then a
-  lower bound ("at least N"), as it is when some nodes were not asked (an early stop).
+  lower bound ("at least N"), as it is when some nodes were not asked (an early stop). When every
+  node asked is unknown and nothing was found, the count is ``unknown`` (not "at least 0": nothing
+  was counted at all, e.g. a question outside the analyst's vocabulary).
 * **Merging.** Detections of one label (compared without case, spacing and plural s) are one object
   when their footprints overlap (both sizes known: discs of the mean of length and width across), or,
   where a size is missing, when their centres are within ``merge_radius`` (0.75 m) of each other, in
@@ -167,8 +169,15 @@ class Aggregate:
         return bool(self.unknown_nodes) or self.nodes_asked < self.nodes_total
 
     @property
+    def count_unknown(self) -> bool:
+        """Nothing was counted: no object, and every node asked answered unknown (or failed)."""
+        return not self.objects and self.nodes_asked > 0 and len(self.unknown_nodes) >= self.nodes_asked
+
+    @property
     def count_text(self) -> str:
-        """``3``, or ``at least 3`` when the count is a lower bound."""
+        """``3``, ``at least 3`` when the count is a lower bound, ``unknown`` when nothing was counted."""
+        if self.count_unknown:
+            return "unknown"
         return f"at least {self.count}" if self.at_least else str(self.count)
 
     @property
@@ -190,6 +199,7 @@ class Aggregate:
             "unknown_nodes": self.unknown_nodes,
             "calls": self.calls,
             "cached": self.cached,
+            "count_unknown": self.count_unknown,
         }
 
 

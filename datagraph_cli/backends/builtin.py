@@ -1,77 +1,157 @@
 """The offline ``builtin`` backend: a geometric analyst that answers from measurements of a node's cloud.
 
 It never guesses semantics: ``datagraph_cli.geometry.measure`` measures the cloud (floor, ceiling,
-extent, free floor, objects, clearance) and this module answers a small vocabulary of geometric
-questions from those numbers (``VOCABULARY``). Colour, text, material and object identity are out of
-reach (``CANNOT_ANSWER``); such questions get ``found=None`` and the measurement summary.
+extent, free floor, objects, clearance) and this module answers the topics of ``TOPICS`` from those
+numbers. Every other question is unknown (``found=None``) with the reason: colour, text, material and
+the identity of what it does not measure by size and shape (``CANNOT_ANSWER``), counts of what it cannot
+tell apart (rooms, doors, chairs), answers resting on an unreliable floor or on objects seen too sparsely.
 """
 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from typing import Any
 
 from datagraph_cli.geometry.measure import Measurements, ObjectInfo, measure, summary_text
+from datagraph_cli.geometry.objects import GAS_CYLINDER
 from datagraph_cli.types import Answer, Detection, NodeSnapshot
 
 # --------------------------------------------------------------------------------------------------
 # Question vocabulary
 
+
+@dataclass(frozen=True)
+class Topic:
+    """One thing the analyst answers: the questions that select it (``pattern``), what it measures to
+    answer, and where that measurement is known to fail. docs/backends.md prints this table."""
+
+    name: str
+    pattern: str  # matched case-insensitively, in the order of TOPICS: the first match decides
+    measures: str
+    fails: str
+
+
 _NUM = r"(\d+(?:[.,]\d+)?)\s*(mm|cm|m|metres?|meters?)\b"
 _UNITS = {"mm": 0.001, "cm": 0.01}
+_GENERIC = r"\b(anything|something|objects?|obstacles?|things?|items?|stuff|clutter|debris)\b"
+_GAS_WORDS = r"gas|oxygen|propane|acetylene|welding|nitrogen|argon|co2|lpg|butane|hydrogen|helium"
 
-# (pattern, description): matched in this order, case-insensitive; the README prints this table.
-VOCABULARY: list[tuple[str, str]] = [
-    (
-        r"\b(colou?rs?|red|green|blue|yellow|orange|white|black|text|signs?|labels?|read|writ\w*|materials?|"
-        r"made of|temperature|hot|cold|smell\w*|sounds?|brand|open|closed|damaged?|leak\w*|fire|smoke|lights?)\b",
-        "not answerable from geometry (colour, text, material, state): found=None and the measurements",
+TOPICS: list[Topic] = [
+    Topic(
+        "unanswerable",
+        r"\b(colou?rs?|red|green|blue|yellow|orange|white|black|grey|gray|text|written|writing|signs?|labels?|"
+        r"read|materials?|made of|wood(en)?|metal(lic)?|plastic|glass|concrete|steel|temperature|hot|cold|warm|"
+        r"smell\w*|sounds?|noise|brand|open|closed|locked|switched|damaged?|broken|leak\w*|fire|smoke|lights?|"
+        r"alive|breathing|conscious|moving|hazard\w*|danger\w*|toxic|explosive)\b",
+        "nothing: colour, text, material, temperature, states (open, switched on, damaged, alive) and hazards "
+        "are not in a point cloud's geometry",
+        "-",
     ),
-    (
-        r"\b(person|persons|people|human|body|bodies|casualt\w*|victims?|someone|somebody|injured|man|woman)\b",
-        "person-sized objects: lying (length 1.3-2.2 m, width 0.25-0.9 m, height 0.12-0.65 m) or standing "
-        "(height 1.5-2.05 m, footprint 0.3-0.85 x >= 0.2 m, free-standing); 'lying'/'floor' or 'standing' narrows it",
+    Topic(
+        "person",
+        r"\b(person|persons|people|human|humans|body|bodies|casualt\w*|victims?|someone|somebody|anyone|"
+        r"anybody|injured|man|woman|men|women|child)\b",
+        "person-sized objects: lying (1.3-2.2 x 0.25-0.9 m, 0.16-0.65 m high, on the floor along at least "
+        "half its length) or standing (1.5-2.05 m high on 0.3-0.85 x 0.2-0.85 m, free-standing); "
+        "'lying', 'floor', 'down' or 'standing', 'upright' narrow it",
+        "a person curled up (shorter than 1.3 m) or half hidden behind furniture is missed; a low bag, a "
+        "rolled mat or a coat on the floor of a person's size passes as one; a person against a wall is "
+        "taken as part of it",
     ),
-    (
+    Topic(
+        "gas cylinders",
+        rf"(?=.*\b({_GAS_WORDS})\b).*\b(cylinders?|bottles?|tanks?|canisters?)\b",
+        "free-standing objects with a round cross-section (a circle fitted to the middle of their height) "
+        "0.16-0.40 m across and 1.0-2.0 m high",
+        "cylinders standing within ~0.2 m of a wall are taken into the wall; touching cylinders that cannot "
+        "be split are one object; a round post, pipe or rolled carpet of that size passes as one",
+    ),
+    Topic(
+        "barrels",
+        r"\b(barrels?|drums?|kegs?)\b",
+        "free-standing objects with a round cross-section 0.45-0.75 m across and 0.6-1.15 m high",
+        "a round bin, pot or table base of that size passes as one; barrels against a wall or touching "
+        "other things are not round to it",
+    ),
+    Topic(
+        "crates",
+        r"\b(crates?|box|boxes|cartons?|cubes?|packing cases?)\b",
+        "solid box-shaped objects: footprint sides 0.25-0.8 m within 0.55 of each other, 0.2-0.8 m high, "
+        "seen filled from the floor to their top",
+        "a stool, a low cabinet, a pile of bags or a debris block of that size passes as one; crates "
+        "stacked higher than 0.8 m or pushed together are one larger object",
+    ),
+    Topic(
+        "cylinders",
+        r"\b(cylinders?|columns?|poles?|pillars?|posts?|cylindrical)\b",
+        "free-standing objects with a round cross-section at least as tall as they are wide",
+        "what a round object is (a gas cylinder, a post, a bin) is not verifiable; round objects against "
+        "walls are not found",
+    ),
+    Topic(
+        "ceiling",
         r"\bceilings?\b",
-        "ceiling height above the floor; 'ceiling lower/higher than X m' compares (found=None if no ceiling seen)",
+        "the ceiling's height above the floor; 'lower / higher than X m' compares",
+        "no ceiling is seen by a narrow-field lidar in a high room, or outdoors (then unknown)",
     ),
-    (
-        r"(taller|higher|bigger|larger|wider|longer|shorter|lower|smaller|narrower|over|above|under|below|"
-        r"more than|less than|exceed\w*)\s+(than\s+)?" + _NUM,
-        "objects compared by size: taller/higher (height), wider/longer (footprint length), "
-        "bigger/larger (largest dimension); shorter/lower/smaller/narrower for the reverse",
+    Topic(
+        "size",
+        rf"(?=.*{_GENERIC}).*(taller|higher|bigger|larger|wider|longer|shorter|lower|smaller|narrower|over|"
+        r"above|under|below|more than|less than|exceed\w*)\s+(than\s+)?" + _NUM,
+        "objects on the floor compared by height (taller, higher, shorter, lower, over, under), footprint "
+        "length (wider, longer, narrower) or largest dimension (bigger, larger, more / less than)",
+        "lidar sees the sensor-facing side: sizes are lower bounds; touching objects are one",
     ),
-    (
-        r"\bpassable|\bpass\b|get through|drive through|go through|traversable|blocked|block|obstruct|clearance|"
-        r"gap|narrow|fit through|wide enough",
-        "narrowest gap on the widest path through the area and whether a robot of the configured width passes",
+    Topic(
+        "clearance",
+        r"\bpassable|\bpass\b|get through|drive through|go through|traversable|blocked|block|obstruct|"
+        r"clearance|gap|narrow|fit through|wide enough",
+        "the narrowest gap on the widest path through the node's own room or corridor (not through door "
+        "openings into other rooms) and whether a robot of the configured width passes",
+        "a furnished room whose free floor is narrower than the robot reads as blocked; overhangs above "
+        "the robot's height are ignored; unknown where the floor around the robot was not seen",
     ),
-    (
-        r"\b(cylinder|column|pole|pillar|post|pipe|tank|bottle|barrel|box|boxes|crate|cube)s?\b",
-        "objects of that SHAPE (vertical cylinder-like, box-like); 'gas' (or oxygen, propane, acetylene, welding) "
-        "narrows cylinders to a gas cylinder's height (1.0-2.0 m); identity (gas cylinder vs pipe) is not verifiable",
+    Topic(
+        "objects",
+        _GENERIC,
+        "objects standing on the floor (not walls): whether there are any, how many, their sizes",
+        "objects that touch are one; objects flush with a wall are taken as wall",
     ),
-    (
-        r"\b(obstacles?|objects?|things?|items?|clutter|debris|anything|something|stuff|how many|count|furniture)\b",
-        "objects standing on the floor (not walls): whether there are any and how many, with sizes",
-    ),
-    (
+    Topic(
+        "room",
         r"\b(rooms?|floor area|area|space|size|how big|how large|dimensions?|extent|floor)\b",
-        "size of the area seen (x/y extent), floor area seen and free, ceiling height",
+        "the size of the area seen from the node, the floor seen and free of objects, the ceiling height",
+        "the area seen, not the room's walls: a room seen through its door is larger than what is seen",
     ),
 ]
+"""The analyst's vocabulary, in matching order. A question matching none is unknown."""
 
-CANNOT_ANSWER = (
-    "colour, text and signs, material, temperature, open/closed or damaged states, and object identity "
-    "(it can say 'vertical cylinder-like object 1.40 m high, 0.25 m across' but not whether it is a gas "
-    "cylinder or a pipe); objects merge when they touch, and lidar sees only the sensor-facing side"
+VOCABULARY: list[tuple[str, str]] = [(t.pattern, t.measures) for t in TOPICS]
+_COMPILED = {t.name: re.compile(t.pattern, re.IGNORECASE) for t in TOPICS}
+_COUNTING = re.compile(r"\b(how many|count|counts|counting|number of)\b", re.IGNORECASE)
+_COUNTS = ("person", "gas cylinders", "barrels", "crates", "cylinders", "size", "objects")  # topics that count
+MEASURABLE = (
+    "people lying or standing, gas cylinders, barrels and crates (by size and shape), round columns, "
+    "objects on the floor and their sizes, the ceiling height, the clearance for the robot and the area seen"
 )
 
-_COMPILED = [re.compile(p, re.IGNORECASE) for p, _ in VOCABULARY]
+CANNOT_ANSWER = (
+    "colour, text and signs, material, temperature, open/closed or damaged states, hazards, and the "
+    "identity of anything it does not measure by size and shape (rooms, doors, chairs, tables, cars ...): "
+    "it can say 'a round object 0.24 m across, 1.40 m high: a gas cylinder's size and shape' but not "
+    "whether it holds gas; objects merge when they touch, and lidar sees only the sensor-facing side"
+)
 
-GAS_CYLINDER_HEIGHT = (1.0, 2.0)  # m: an industrial gas cylinder stands 1.0-2.0 m (a chair, a bin: lower)
-_GAS = re.compile(r"\b(gas|oxygen|propane|acetylene|welding)\b", re.IGNORECASE)
+GAS_CYLINDER_HEIGHT = GAS_CYLINDER["height"]  # m: an industrial gas cylinder stands 1.0-2.0 m
+MIN_DENSITY = 60.0  # points per m2 on an object: sparser, its size and shape cannot be told (a far
+# object on a few lidar rings), so a class answer that would rest on it is unknown
+_CLASSES = {"gas cylinders": "gas cylinder", "barrels": "barrel", "crates": "crate"}
+
+
+def topic_of(question: str) -> str | None:
+    """The name of the topic a question selects (``TOPICS`` in order), None when none matches."""
+    return next((t.name for t in TOPICS if _COMPILED[t.name].search(question)), None)
 
 
 def _metres(value: str, unit: str) -> float:
@@ -80,9 +160,11 @@ def _metres(value: str, unit: str) -> float:
 
 def _obj_line(o: ObjectInfo) -> str:
     x, y, _ = o.centre
+    what = o.shape + (f", round {o.diameter:.2f} m across" if o.round and o.diameter is not None else "")
+    tags = (", person-sized" if o.person_sized else "") + (f", {o.kind}-sized" if o.kind else "")
     return (
-        f"object {o.id} at ({x:.1f}, {y:.1f}): {o.shape}, {o.length:.2f} x {o.width:.2f} m footprint, "
-        f"{o.height:.2f} m high, {o.posture}{', person-sized' if o.person_sized else ''}"
+        f"object {o.id} at ({x:.1f}, {y:.1f}): {what}, {o.length:.2f} x {o.width:.2f} m footprint, "
+        f"{o.height:.2f} m high, {o.posture}{tags}"
     )
 
 
@@ -96,38 +178,68 @@ def _listing(hits: list[ObjectInfo], what: str, after: str, none: str, most: int
     return f"{len(hits)} {what}: " + "; ".join(_obj_line(o) for o in shown) + more + after
 
 
-def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, dict[str, Any]]:
-    """Answer ``question`` from the measurements: (text, found, details). See ``VOCABULARY``."""
-    q = question.strip()
-    summary = summary_text(m)
-    if m.floor_z is None:
-        return f"Cannot measure this node: {summary}", None, {"topic": "unmeasurable"}
-    hit = next((i for i, rx in enumerate(_COMPILED) if rx.search(q)), None)
-    topic = (
-        [
-            "unanswerable",
-            "person",
-            "ceiling",
-            "size",
-            "clearance",
-            "shape",
-            "objects",
-            "room",
-        ][hit]
-        if hit is not None
-        else None
+def _elsewhere(far: list[ObjectInfo]) -> str:
+    if not far:
+        return ""
+    return (
+        " Seen nearby but counted elsewhere: "
+        + "; ".join(
+            _obj_line(o)
+            + (f" (nearer node {o.nearer_node})" if o.nearer_node is not None else " (beyond a wall or door opening)")
+            for o in far
+        )
+        + "."
     )
 
-    if topic in (None, "unanswerable"):
-        why = "that is not measurable from geometry" if topic else "the question is outside its vocabulary"
+
+def _unknown(reason: str, summary: str, topic: str = "unknown") -> tuple[str, None, dict[str, Any]]:
+    return (
+        f"Unknown: {reason}. The builtin analyst can only answer geometric questions: it measures {MEASURABLE}. "
+        f"Measurements: {summary}",
+        None,
+        {"topic": topic, "reason": reason},
+    )
+
+
+def _sparse_reason(sparse: list[ObjectInfo], what: str) -> str:
+    d = max(o.density for o in sparse)
+    return (
+        f"no {what} measured, and {len(sparse)} object(s) here are seen too sparsely to tell their size and "
+        f"shape (at most {d:.0f} points per m2 on the object, {MIN_DENSITY:.0f} needed)"
+    )
+
+
+def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, dict[str, Any]]:
+    """Answer ``question`` from the measurements: (text, found, details). See ``TOPICS``."""
+    q = question.strip()
+    summary = summary_text(m)
+    topic = topic_of(q)
+    if topic == "unanswerable":
+        return _unknown("that is not measurable from geometry (colour, text, material, state)", summary, topic)
+    if _COUNTING.search(q) and topic not in _COUNTS:
+        # rooms, doors, chairs: what it cannot tell apart is not counted as "objects"
+        return _unknown(
+            "it counts only people, gas cylinders, barrels, crates, round columns and objects, not what the "
+            "question counts",
+            summary,
+        )
+    if topic is None:
+        return _unknown("the question is outside its vocabulary", summary)
+    if m.floor_z is None:
+        return f"Cannot measure this node: {summary}", None, {"topic": "unmeasurable"}
+    if m.floor_unreliable is not None:
         return (
-            f"The builtin analyst can only answer geometric questions ({why}). Measurements: {summary}",
+            f"Unknown: the floor estimate is unreliable ({m.floor_unreliable}), and every height, size and gap "
+            "is measured from it.",
             None,
-            {"topic": topic or "unknown"},
+            {"topic": topic, "reason": f"the floor estimate is unreliable ({m.floor_unreliable})"},
         )
 
     objs = [o for o in m.objects if o.in_node_area]  # beyond walls / through doors: another node's
     beyond = [o for o in m.objects if not o.in_node_area]
+    dense = [o for o in objs if o.density >= MIN_DENSITY]
+    sparse = [o for o in objs if o.density < MIN_DENSITY]
+
     if topic == "person":
         ql = q.lower()
         want = (
@@ -135,30 +247,52 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
             if re.search(r"lying|lie|floor|ground|down|fallen", ql)
             else ("standing" if re.search(r"standing|stand|upright", ql) else None)
         )
-        hits = [o for o in objs if o.person_sized and (want is None or o.posture == want)]
-        ids = [o.id for o in hits]
+
+        def match(o: ObjectInfo) -> bool:
+            return o.person_sized and (want is None or o.posture == want)
+
+        hits = [o for o in dense if match(o)]
+        what = f"person-sized object{' ' + want if want else ''}"
+        if not hits and sparse:
+            return _unknown(_sparse_reason(sparse, what), summary, topic)
         text = _listing(
             hits,
             "person-sized object(s)",
             ". Geometry only: it has the size and posture of a person, identity is not verifiable.",
-            f"No person-sized object{' ' + want if want else ''} measured among {len(objs)} object(s) here.",
+            f"No {what} measured among {len(objs)} object(s) here.",
         )
-        far = [o for o in beyond if o.person_sized and (want is None or o.posture == want)]
-        if far:
-            text += (
-                " Seen nearby but counted elsewhere: "
-                + "; ".join(
-                    _obj_line(o)
-                    + (
-                        f" (nearer node {o.nearer_node})"
-                        if o.nearer_node is not None
-                        else " (beyond a wall or door opening)"
-                    )
-                    for o in far
-                )
-                + "."
-            )
+        far = [o for o in beyond if match(o)]
+        text += _elsewhere(far)
+        ids = [o.id for o in hits]
         return text, bool(hits), {"topic": topic, "posture": want, "object_ids": ids, "beyond_ids": [o.id for o in far]}
+
+    if topic in _CLASSES:
+        kind = _CLASSES[topic]
+        hits = [o for o in dense if o.kind == kind]
+        if not hits and sparse:
+            return _unknown(_sparse_reason(sparse, kind), summary, topic)
+        text = _listing(
+            hits,
+            f"object(s) of a {kind}'s size and shape",
+            f". Size and shape only: that they are {topic} is not verifiable from geometry.",
+            f"No object of a {kind}'s size and shape measured among {len(objs)} object(s) here.",
+        )
+        far = [o for o in beyond if o.kind == kind]
+        text += _elsewhere(far)
+        ids, far_ids = [o.id for o in hits], [o.id for o in far]
+        return text, bool(hits), {"topic": topic, "kind": kind, "object_ids": ids, "beyond_ids": far_ids}
+
+    if topic == "cylinders":
+        hits = [o for o in dense if o.round and not o.touches_structure and o.height >= (o.diameter or 0.0)]
+        if not hits and sparse:
+            return _unknown(_sparse_reason(sparse, "round object"), summary, topic)
+        text = _listing(
+            hits,
+            "free-standing round object(s)",
+            ". Shape only: what the objects are (e.g. gas cylinder or post) is not verifiable from geometry.",
+            f"No free-standing round object measured among {len(objs)} object(s).",
+        )
+        return text, bool(hits), {"topic": topic, "shape": "round", "object_ids": [o.id for o in hits]}
 
     if topic == "ceiling":
         cmp = re.search(r"(lower|less|below|under|smaller|higher|more|above|over|greater)\s+(than\s+)?" + _NUM, q, re.I)
@@ -181,10 +315,10 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         )
 
     if topic == "size":
-        mt = _COMPILED[3].search(q)
+        mt = _COMPILED["size"].search(q)
         assert mt is not None  # the topic is "size" because this pattern matched
-        word = mt.group(1).lower()
-        limit = _metres(mt.group(3), mt.group(4))
+        word = mt.group(2).lower()
+        limit = _metres(mt.group(4), mt.group(5))
         smaller = word in ("shorter", "lower", "smaller", "narrower", "under", "below", "less than")
         if word in ("taller", "higher", "shorter", "lower", "over", "above", "under", "below"):
             dim = "height"
@@ -196,8 +330,10 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         def value(o: ObjectInfo) -> float:
             return o.height if dim == "height" else o.length if dim == "length" else max(o.height, o.length)
 
-        hits = [o for o in objs if (value(o) < limit if smaller else value(o) > limit)]
+        hits = [o for o in dense if (value(o) < limit if smaller else value(o) > limit)]
         rel = "smaller" if smaller else "larger"
+        if not hits and sparse:
+            return _unknown(_sparse_reason(sparse, f"object with {dim} {rel} than {limit:.2f} m"), summary, topic)
         text = _listing(
             hits,
             f"object(s) with {dim} {rel} than {limit:.2f} m",
@@ -225,26 +361,6 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         )
         found = True if asks_gap else (not m.passable if asks_blocked else m.passable)
         return text, bool(found), {"topic": topic, "clearance_m": m.clearance_m, "passable": m.passable}
-
-    if topic == "shape":
-        ql = q.lower()
-        if re.search(r"box|crate|cube", ql):
-            hits = [o for o in objs if "box" in o.shape]
-            kind = "box-like"
-        else:
-            hits = [o for o in objs if o.shape == "vertical cylinder-like"]
-            kind = "vertical cylinder-like"
-            if _GAS.search(ql):
-                lo, hi = GAS_CYLINDER_HEIGHT
-                hits = [o for o in hits if lo <= o.height <= hi]
-                kind = f"vertical cylinder-like, {lo:.1f}-{hi:.1f} m high (a gas cylinder's size)"
-        text = _listing(
-            hits,
-            f"{kind} object(s)",
-            ". Shape only: what the objects are (e.g. gas cylinder or pipe) is not verifiable from geometry.",
-            f"No {kind} object measured among {len(objs)} object(s).",
-        )
-        return text, bool(hits), {"topic": topic, "shape": kind, "object_ids": [o.id for o in hits]}
 
     if topic == "objects":
         text = _listing(objs, "object(s) on the floor", ".", "No objects on the floor here (walls excluded).", most=8)
@@ -275,14 +391,27 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
 # --------------------------------------------------------------------------------------------------
 # Detections
 
-_FINDS = ("person", "size", "shape", "objects")  # the topics whose answer is a set of measured objects
+_FINDS = ("person", "gas cylinders", "barrels", "crates", "cylinders", "size", "objects")
+"""The topics whose answer is a set of measured objects."""
+
+
+def _label(topic: str, o: ObjectInfo) -> str:
+    if topic == "person":
+        return f"person-sized object, {o.posture}"
+    if topic in _CLASSES:
+        return f"{_CLASSES[topic]}-sized object"
+    if topic == "cylinders":
+        return "round object"
+    return f"{o.shape} object"
 
 
 def detections(details: dict[str, Any], m: Measurements) -> list[Detection]:
     """The measured objects an answer counted (``details["object_ids"]`` of the topics that count
-    objects), as detections: the analyst's own words for what each is (its shape, or person-sized and
-    its posture), its measured centre and size. The analyst gives no confidence (None): it measures."""
-    if details.get("topic") not in _FINDS:
+    objects), as detections: the analyst's own words for what each is (person-sized and its posture, a
+    class's size and shape, or its shape), its measured centre and size. The analyst gives no
+    confidence (None): it measures."""
+    topic = details.get("topic")
+    if topic not in _FINDS:
         return []
     by_id = {o.id: o for o in m.objects}
     out = []
@@ -290,9 +419,9 @@ def detections(details: dict[str, Any], m: Measurements) -> list[Detection]:
         o = by_id.get(oid)
         if o is None:
             continue
-        label = f"person-sized object, {o.posture}" if details["topic"] == "person" else f"{o.shape} object"
-        evidence = f"measured: {o.shape}, {o.length:.2f} x {o.width:.2f} m footprint, {o.height:.2f} m high"
-        out.append(Detection(label, list(o.centre), [o.length, o.width, o.height], None, evidence))
+        round_ = f", round {o.diameter:.2f} m across" if o.round and o.diameter is not None else ""
+        evidence = f"measured: {o.shape}{round_}, {o.length:.2f} x {o.width:.2f} m footprint, {o.height:.2f} m high"
+        out.append(Detection(_label(str(topic), o), list(o.centre), [o.length, o.width, o.height], None, evidence))
     return out
 
 
@@ -300,12 +429,18 @@ def detections(details: dict[str, Any], m: Measurements) -> list[Detection]:
 # Backend
 
 
+DEGRADED = (
+    "Degraded node: it was mapped from scans where the odometry was degraded, so its cloud may be "
+    "smeared or doubled and what follows may be wrong."
+)
+
+
 class BuiltinBackend:
     """Offline backend: answers each node from ``measure`` + ``answer_question``. Deterministic."""
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "3"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "4"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model
@@ -333,6 +468,10 @@ class BuiltinBackend:
     def answer(self, snapshot: NodeSnapshot, question: str) -> Answer:
         m = self.measure(snapshot)
         text, found, details = answer_question(question, m)
+        if snapshot.extra.get("degraded"):
+            # The odometry was degraded while this place was mapped: its cloud may be smeared or doubled.
+            text = f"{DEGRADED} {text}"
+            details = {**details, "degraded": True}
         return Answer(
             answer=text,
             found=found,

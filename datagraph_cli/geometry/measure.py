@@ -41,7 +41,7 @@ from datagraph_cli.geometry.grid import (
     label,
     neighbour_count,
 )
-from datagraph_cli.geometry.objects import ObjectInfo, measure_object, split_columns
+from datagraph_cli.geometry.objects import ObjectInfo, kind_of, measure_object, split_columns
 from datagraph_cli.geometry.walls import hough_walls, near_lines
 
 __all__ = ["Extent", "Measurements", "ObjectInfo", "measure", "summary_text"]
@@ -94,6 +94,7 @@ class Measurements(BaseModel):
     clearance_axis_deg: float | None = None  # direction the path crosses the area, degrees from +x
     observed_near: float | None = None  # share of the area within 3 m of the position observed (None: no position)
     clearance_unknown: str | None = None  # why clearance_m is None (the floor around the robot not seen ...)
+    floor_unreliable: str | None = None  # why the floor plane is no floor (then every height is unknown)
     passable: bool | None = None
     robot_width_m: float = 0.6
     notes: list[str] = Field(default_factory=list)
@@ -110,6 +111,12 @@ def _door_leaf(o: ObjectInfo, touches: bool, wall_dir: float | None) -> bool:
         return False
     dev = abs((o.yaw_deg - wall_dir + 45) % 90 - 45)  # yaw vs the wall normals (mod 90)
     return dev <= 15
+
+
+def _set_touches(o: ObjectInfo, touches: bool) -> None:
+    """Record whether the object touches structure; its class follows (round classes stand free)."""
+    o.touches_structure = touches
+    o.kind = kind_of(o)
 
 
 def _node_area(known: np.ndarray, structure: np.ndarray, origin: np.ndarray, position) -> np.ndarray | None:
@@ -292,7 +299,9 @@ def measure(
                     if sub is not None and depth < 3:
                         nxt.extend(idx[k] for k in sub)
                         continue
-                    part.person_sized = part.person_sized and not (touches and part.posture == "standing")
+                    part_touches = bool(near_structure[ij[idx, 1], ij[idx, 0]].any())
+                    part.person_sized = part.person_sized and not (part_touches and part.posture == "standing")
+                    _set_touches(part, part_touches)
                     objects.append(part)
                 todo, depth = nxt, depth + 1
             continue
@@ -301,6 +310,7 @@ def measure(
             continue
         if obj.posture == "standing" and touches:
             obj.person_sized = False  # door jambs, pilasters, pipes and panels on walls look the same
+        _set_touches(obj, touches)
         objects.append(obj)
     objects.sort(key=lambda o: (round(o.centre[0], 1), round(o.centre[1], 1)))
     area = _node_area(known, structure, origin, pos)
@@ -329,10 +339,8 @@ def measure(
         m.observed_near = round(observed_fraction(floor_seen, obstacle, origin + CELL / 2, pos), 3)
     below = float(np.mean(h < -BELOW_FLOOR))
     if below > MAX_BELOW_FLOOR:
-        m.clearance_unknown = (
-            f"the floor estimate is unreliable ({100 * below:.0f}% of the points lie more than "
-            f"{100 * BELOW_FLOOR:.0f} cm below it)"
-        )
+        m.floor_unreliable = f"{100 * below:.0f}% of the points lie more than {100 * BELOW_FLOOR:.0f} cm below it"
+        m.clearance_unknown = f"the floor estimate is unreliable ({m.floor_unreliable})"
     elif m.observed_near is not None and m.observed_near < MIN_OBSERVED:
         m.clearance_unknown = (
             "the floor around the robot is not seen well enough to measure a gap "

@@ -1,5 +1,12 @@
 """One object standing on the floor: its footprint, height, posture and shape, measured from its
-points, and whether it has a person's size; rows of touching columns split into their columns."""
+points, whether it has a person's size, and the classes it can be told as by size and shape alone (a
+gas cylinder, a barrel, a crate); rows of touching columns split into their columns.
+
+Round or square is told from the horizontal cross-section of the object's middle band: a circle
+fitted to it (Kasa's algebraic fit) against the sides of its footprint rectangle. Lidar sees the
+sensor-facing side, so an arc of a round object and one or two faces of a box: the arc lies off the
+rectangle's sides (up to 0.29 r at 45 degrees), the faces on them.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +20,18 @@ PERSON_LYING = {"length": (1.3, 2.2), "width": (0.25, 0.9), "height": (0.12, 0.6
 # Standing: free-standing (not touching a wall) and >= 0.2 m deep: a 1.4 m gas cylinder, a door jamb,
 # an open door leaf or a pipe are not one.
 PERSON_STANDING = {"height": (1.5, 2.05), "length": (0.3, 0.85), "width": (0.2, 0.85)}
+LYING_SUPPORT = 0.5  # of a lying person's length, 5 cm slices whose lowest point is within 0.25 m of the
+# floor: a body lies on the floor; a shelf board, a bed's mattress or a bench seat is held above it
+
+# Classes told by size and shape (the object must be round for the first two, square and solid for
+# crates). Ranges are inclusive and allow for partial views (lidar sees a side, sizes are lower bounds).
+GAS_CYLINDER = {"diameter": (0.16, 0.40), "height": (1.0, 2.0)}  # industrial cylinders: 0.2-0.3 m, 1.0-1.7 m
+BARREL = {"diameter": (0.45, 0.75), "height": (0.6, 1.15)}  # a 200-litre drum: 0.58 m across, 0.88 m high
+CRATE = {"length": (0.25, 0.8), "height": (0.2, 0.8), "aspect": 0.55, "solid": 0.75}
+# crates: 0.3-0.7 m boxes, footprint sides within 0.55 of each other, seen solid from the floor to the
+# top (a chair is legs under a seat, a table legs under a top)
+ROUND_MAX_RMS = 0.025  # m: a round object's cross-section stays this close to its circle (range noise 1-2 cm)
+ROUND_GAIN = 0.8  # ... and closer than this share of its distance to the footprint rectangle's sides
 
 
 class ObjectInfo(BaseModel):
@@ -30,6 +49,13 @@ class ObjectInfo(BaseModel):
     n_points: int
     in_node_area: bool = True  # False: seen beyond a wall or through a door opening (another room)
     nearer_node: int | None = None  # in the same open space but nearer this other place: counted there
+    diameter: float | None = None  # m: the circle fitted to its cross-section, when it is round
+    round: bool = False  # its cross-section is a circle's arc, not a box's faces
+    solid: float = 0.0  # share of 5 cm height levels from 0.1 m to its top that hold its points
+    density: float = 0.0  # points per m2 of its sensor-facing surface (footprint + front face)
+    touches_structure: bool = False  # it touches a wall (or what was taken as structure)
+    kind: str | None = None  # the class its size and shape tell: "gas cylinder", "barrel", "crate", or None
+    box_size: list[float] | None = None  # [length, width] m of the rectangle its points lie closest to
 
 
 def _bin_medians(bins: np.ndarray, values: np.ndarray, nb: int, min_count: int) -> np.ndarray:
@@ -123,6 +149,96 @@ def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = N
     return parts if len(parts) >= 2 else None
 
 
+def _kasa(xy: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Centre and radius of the circle fitted to (N,2) points (algebraic least squares), None if degenerate."""
+    A = np.c_[2 * xy, np.ones(len(xy))]
+    b = (xy**2).sum(axis=1)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    c = sol[:2]
+    r2 = sol[2] + c @ c
+    if not np.isfinite(r2) or r2 <= 0:
+        return None
+    return c, float(np.sqrt(r2))
+
+
+def best_rectangle(xy: np.ndarray) -> tuple[float, float, float, float]:
+    """The rectangle whose sides the (N,2) points lie closest to, over orientations in 5 degree steps:
+    (yaw in degrees, rms distance of the points to its nearest side, its length, its width). A box seen
+    from a corner shows two faces at right angles; the principal axes of those points run diagonally."""
+    best = (0.0, float("inf"), 0.0, 0.0)
+    for deg in range(0, 90, 5):
+        a = np.radians(deg)
+        uv = xy @ np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        lo, hi = np.percentile(uv, [2, 98], axis=0)
+        d = np.minimum(np.abs(uv - lo), np.abs(uv - hi)).min(axis=1)
+        rms = float(np.sqrt(np.mean(np.minimum(d, 0.3) ** 2)))
+        if rms < best[1]:
+            ext = hi - lo + CELL
+            best = (float(deg), rms, float(ext.max()), float(ext.min()))
+    return best
+
+
+def cross_section(pts: np.ndarray, h: np.ndarray, top: float) -> tuple[float | None, float, float]:
+    """(diameter of the fitted circle or None, its rms residual, the rms distance to the best
+    rectangle's nearest side) of the points in the middle band (20-80 % of the height)."""
+    band = (h >= 0.2 * top) & (h <= 0.8 * top)
+    xy = pts[band, :2]
+    if len(xy) < 12:
+        return None, float("inf"), 0.0
+    xy = xy - xy.mean(axis=0)
+    rect_rms = best_rectangle(xy)[1]
+    fit = _kasa(xy)
+    if fit is None:
+        return None, float("inf"), rect_rms
+    c, r = fit
+    res = np.hypot(*(xy - c).T) - r
+    return 2 * r, float(np.sqrt(np.mean(res**2))), rect_rms
+
+
+def solidity(pts: np.ndarray, h: np.ndarray, top: float, yaw_deg: float, length: float) -> float:
+    """Share of the 5 cm height levels from 0.1 m to 0.1 m under ``top`` whose points run on along the
+    object's long side (``yaw_deg``) over at least 60 % of ``length`` with no gap over 0.15 m: a box's
+    faces do, the stem or legs under a chair's seat do not."""
+    levels = np.arange(0.1, top - 0.1, 0.05)
+    if len(levels) == 0:
+        return 1.0
+    a = np.radians(yaw_deg)
+    s = pts[:, :2] @ np.array([np.cos(a), np.sin(a)])
+    full = 0
+    for z in levels:
+        sel = np.sort(s[(h >= z) & (h < z + 0.05)])
+        if len(sel) >= 2 and sel[-1] - sel[0] >= 0.6 * length - CELL and np.diff(sel).max() <= 0.15:
+            full += 1
+    return full / len(levels)
+
+
+def kind_of(o: ObjectInfo) -> str | None:
+    """The class an object's size and shape tell (``GAS_CYLINDER``, ``BARREL``, ``CRATE``), else None.
+    Round classes need a round cross-section and a free stand (not touching a wall: a jamb, a pipe, a
+    shelf's upright are part of something larger); crates a solid box."""
+
+    def within(rng, v):
+        return rng[0] <= v <= rng[1]
+
+    if o.round and o.diameter is not None:
+        if o.touches_structure:
+            return None
+        if within(GAS_CYLINDER["diameter"], o.diameter) and within(GAS_CYLINDER["height"], o.height):
+            return "gas cylinder"
+        if within(BARREL["diameter"], o.diameter) and within(BARREL["height"], o.height):
+            return "barrel"
+        return None
+    length, width = o.box_size or (o.length, o.width)
+    if (
+        within(CRATE["length"], length)
+        and width >= CRATE["aspect"] * length
+        and within(CRATE["height"], o.height)
+        and o.solid >= CRATE["solid"]
+    ):
+        return "crate"
+    return None
+
+
 def describe(length: float, width: float, height: float) -> tuple[str, str, bool]:
     if height >= 1.5 * length:
         posture = "standing"
@@ -172,9 +288,25 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
     mid_uv = 0.5 * (lo + hi)
     cxy = mu + rot @ mid_uv
     posture, shape, person = describe(length, width, top)
+    if person and posture == "lying":
+        # support: along its length, the 5 cm slices (holding points) whose lowest point is near the floor
+        s = np.clip(np.floor((uv[:, 0] - lo[0]) / CELL).astype(np.int64), 0, None)
+        lowest = np.full(int(s.max()) + 1, np.inf)
+        np.minimum.at(lowest, s, h)
+        held = lowest[np.isfinite(lowest)]
+        person = bool(np.mean(held <= 0.25) >= LYING_SUPPORT)
     yaw = float(np.degrees(np.arctan2(major[1], major[0])) % 180.0)
     cz = float(floor_z_at(cxy[None, :])[0] + top / 2)
-    return ObjectInfo(
+    diameter, circle_rms, rect_rms = cross_section(pts, h, top)
+    is_round = bool(
+        diameter is not None
+        and circle_rms <= ROUND_MAX_RMS
+        and circle_rms <= ROUND_GAIN * rect_rms
+        and 0.6 * length <= diameter <= 1.6 * length
+    )
+    surface = length * width + length * top
+    box_yaw, _, box_l, box_w = best_rectangle(xy - mu)
+    o = ObjectInfo(
         id=oid,
         centre=[round(float(cxy[0]), 3), round(float(cxy[1]), 3), round(cz, 3)],
         length=round(length, 3),
@@ -185,4 +317,11 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         shape=shape,
         person_sized=person,
         n_points=int(len(pts)),
+        diameter=round(float(diameter), 3) if is_round and diameter is not None else None,
+        round=is_round,
+        solid=round(solidity(pts, h, top, box_yaw, box_l), 3),
+        box_size=[round(box_l, 3), round(box_w, 3)],
+        density=round(len(pts) / max(surface, 1e-6), 1),
     )
+    o.kind = kind_of(o)
+    return o

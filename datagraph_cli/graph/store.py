@@ -253,6 +253,7 @@ class Store:
             extra={
                 "neighbours": sorted(self.neighbours[node_id]),
                 "scans": rec.scans,
+                "degraded": rec.degraded,  # mapped (in part) from scans where the odometry was degraded
                 "nearby_nodes": self.nearby_nodes(node_id),
             },
         )
