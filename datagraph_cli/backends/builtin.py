@@ -238,7 +238,14 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
     objs = [o for o in m.objects if o.in_node_area]  # beyond walls / through doors: another node's
     beyond = [o for o in m.objects if not o.in_node_area]
     dense = [o for o in objs if o.density >= MIN_DENSITY]
-    sparse = [o for o in objs if o.density < MIN_DENSITY]
+
+    def sparse_like(lo_h: float, hi_h: float, max_len: float, min_len: float = 0.0) -> list[ObjectInfo]:
+        """The objects seen too sparsely whose rough size could be what is asked (heights lo-hi, length)."""
+        return [
+            o for o in objs if o.density < MIN_DENSITY and lo_h <= o.height <= hi_h and min_len <= o.length <= max_len
+        ]
+
+    sparse = sparse_like(0.0, 9.0, 99.0)
 
     if topic == "person":
         ql = q.lower()
@@ -253,6 +260,9 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
 
         hits = [o for o in dense if match(o)]
         what = f"person-sized object{' ' + want if want else ''}"
+        sparse = (sparse_like(0.1, 0.9, 2.8, 0.9) if want != "standing" else []) + (
+            sparse_like(1.2, 2.3, 1.1) if want != "lying" else []
+        )
         if not hits and sparse:
             return _unknown(_sparse_reason(sparse, what), summary, topic)
         text = _listing(
@@ -269,6 +279,11 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
     if topic in _CLASSES:
         kind = _CLASSES[topic]
         hits = [o for o in dense if o.kind == kind]
+        sparse = {
+            "gas cylinder": lambda: sparse_like(0.8, 2.3, 0.6),
+            "barrel": lambda: sparse_like(0.5, 1.3, 0.9),
+            "crate": lambda: sparse_like(0.15, 1.0, 1.0),
+        }[kind]()
         if not hits and sparse:
             return _unknown(_sparse_reason(sparse, kind), summary, topic)
         text = _listing(
@@ -284,6 +299,7 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
 
     if topic == "cylinders":
         hits = [o for o in dense if o.round and not o.touches_structure and o.height >= (o.diameter or 0.0)]
+        sparse = sparse_like(0.3, 9.0, 0.8)
         if not hits and sparse:
             return _unknown(_sparse_reason(sparse, "round object"), summary, topic)
         text = _listing(

@@ -42,7 +42,7 @@ from datagraph_cli.geometry.grid import (
     neighbour_count,
 )
 from datagraph_cli.geometry.objects import ObjectInfo, kind_of, measure_object, split_columns
-from datagraph_cli.geometry.walls import hough_walls, near_lines
+from datagraph_cli.geometry.walls import hough_walls, wall_band
 
 __all__ = ["Extent", "Measurements", "ObjectInfo", "measure", "summary_text"]
 
@@ -53,6 +53,7 @@ PANEL_WIDTH = 0.3  # m: thin, >= 0.9 m long and >= 1 m high footprints are wall 
 # (a box taller than the sensor shows only its facing side: a thin footprint alone is no wall)
 WALL_BAND = 0.22  # m either side of a fitted wall line: wall (thickened by noise and drift)
 WALL_EXTEND = 0.4  # m: wall lines are prolonged this far past their ends (corners, jambs)
+LOW_AGAINST_WALL = 1.0  # m: columns lower than this in front of a wall's face are objects against it
 BOUNDARY = 0.3  # m: components with most cells this close to never-observed space are walls
 BOUNDARY_WIDTH = 0.35  # m: ... if they are this thin (what hides the space behind a box is the box)
 AREA_CUT = 0.55  # m: openings narrower than 2 x this (doors) separate the node's area from the next
@@ -139,7 +140,8 @@ def _node_area(known: np.ndarray, structure: np.ndarray, origin: np.ndarray, pos
 
 
 def _split_with_other_nodes(objects, area: np.ndarray | None, origin: np.ndarray, pos, other_nodes) -> None:
-    """Hand objects nearer another place of the same open space to that place (duplicate detections).
+    """Hand objects nearer another place of the same open space to that place (duplicate detections),
+    except the persons and classes this node tells (see below).
 
     The places that compete are those standing in the node's own area; without an area (no room or
     corridor cut out: outdoors, or the node's floor unseen) every nearby place does, a plain Voronoi
@@ -153,7 +155,10 @@ def _split_with_other_nodes(objects, area: np.ndarray | None, origin: np.ndarray
         return
     own = np.asarray(pos[:2], dtype=float)
     for o in objects:
-        if not o.in_node_area:
+        if not o.in_node_area or o.person_sized or o.kind is not None:
+            # An object this node tells as a person or a class stays its own: the nearer place may not
+            # tell it (seen along a wall, cut by another line), and a hand-over it does not take up
+            # reports the object nowhere. Places that both report it are merged by query-all.
             continue
         c = np.asarray(o.centre[:2], dtype=float)
         d_own = float(np.linalg.norm(c - own))
@@ -246,7 +251,8 @@ def measure(
     # Walls are seen 10-20 cm thick (range noise, drift between visits) and broken at corners and
     # door jambs: everything within WALL_BAND of a wall line (extended WALL_EXTEND past its ends,
     # through corners) is wall too.
-    band_cells = near_lines(centres, lines, WALL_BAND, WALL_EXTEND)
+    towards = None if pos is None else np.asarray(pos[:2]) - origin  # the node, in the cells' frame
+    band_cells = wall_band(centres, lines, WALL_BAND, WALL_EXTEND, colmax[cy, cx] < LOW_AGAINST_WALL, towards)
     structure[cy[band_cells], cx[band_cells]] = True
     candidates = occupied & ~structure
     lab = label(dilate(candidates, 2)) if candidates.any() else np.full((H, W), -1)  # gaps <= 0.2 m

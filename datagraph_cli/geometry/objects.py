@@ -25,13 +25,14 @@ LYING_SUPPORT = 0.5  # of a lying person's length, 5 cm slices whose lowest poin
 
 # Classes told by size and shape (the object must be round for the first two, square and solid for
 # crates). Ranges are inclusive and allow for partial views (lidar sees a side, sizes are lower bounds).
-GAS_CYLINDER = {"diameter": (0.16, 0.40), "height": (1.0, 2.0)}  # industrial cylinders: 0.2-0.3 m, 1.0-1.7 m
-BARREL = {"diameter": (0.45, 0.75), "height": (0.6, 1.15)}  # a 200-litre drum: 0.58 m across, 0.88 m high
-CRATE = {"length": (0.25, 0.8), "height": (0.2, 0.8), "aspect": 0.55, "solid": 0.75}
-# crates: 0.3-0.7 m boxes, footprint sides within 0.55 of each other, seen solid from the floor to the
-# top (a chair is legs under a seat, a table legs under a top)
-ROUND_MAX_RMS = 0.025  # m: a round object's cross-section stays this close to its circle (range noise 1-2 cm)
-ROUND_GAIN = 0.8  # ... and closer than this share of its distance to the footprint rectangle's sides
+GAS_CYLINDER = {"diameter": (0.14, 0.40), "height": (1.0, 2.0)}  # industrial cylinders: 0.2-0.3 m, 1.0-1.7 m
+BARREL = {"diameter": (0.42, 0.75), "height": (0.6, 1.15)}  # a 200-litre drum: 0.58 m across, 0.88 m high
+CRATE = {"length": (0.25, 0.8), "height": (0.2, 0.8)}  # crates: 0.3-0.7 m boxes
+CRATE_ASPECT = 0.55  # a crate's footprint: its short side at least this share of its long side
+CRATE_SOLID = 0.75  # ... seen solid from the floor to its top (a chair is a stem under a seat)
+ROUND_MAX_RMS = 0.05  # m: a round object's cross-section stays this close to its circle (range noise 1-2 cm,
+# and a node's cloud holds scans from several passes, each a little off)
+ROUND_GAIN = 0.75  # ... and closer than this share of its distance to the best rectangle's sides
 
 
 class ObjectInfo(BaseModel):
@@ -231,9 +232,9 @@ def kind_of(o: ObjectInfo) -> str | None:
     length, width = o.box_size or (o.length, o.width)
     if (
         within(CRATE["length"], length)
-        and width >= CRATE["aspect"] * length
+        and width >= CRATE_ASPECT * length
         and within(CRATE["height"], o.height)
-        and o.solid >= CRATE["solid"]
+        and o.solid >= CRATE_SOLID
     ):
         return "crate"
     return None

@@ -115,3 +115,24 @@ def near_lines(xy: np.ndarray, lines: list, tol: float, extend: float) -> np.nda
         sv = -xy[:, 0] * s_ + xy[:, 1] * c
         out |= (d <= tol) & (sv >= lo - extend) & (sv <= hi + extend)
     return out
+
+
+def wall_band(
+    xy: np.ndarray, lines: list, tol: float, extend: float, low: np.ndarray, towards: np.ndarray | None
+) -> np.ndarray:
+    """``near_lines``, except on the side of each wall facing ``towards`` (the node's position): there
+    cells more than one cell in front of the wall's face whose column stays low (``low``: under 1 m, no
+    wall is that low) are what lies or stands against the wall (a body, a crate, a barrel), not the
+    wall. The face is where the wall's other cells end on that side (their 90th percentile)."""
+    if towards is None:
+        return near_lines(xy, lines, tol, extend)
+    out = np.zeros(len(xy), dtype=bool)
+    for c, s_, rho, lo, hi in lines:
+        d = xy[:, 0] * c + xy[:, 1] * s_ - rho
+        sv = -xy[:, 0] * s_ + xy[:, 1] * c
+        near = (np.abs(d) <= tol) & (sv >= lo - extend) & (sv <= hi + extend)
+        front = d if towards[0] * c + towards[1] * s_ - rho >= 0 else -d
+        wall = near & ~low
+        face = float(np.percentile(front[wall], 90)) if wall.sum() >= 5 else 0.0
+        out |= near & ~((front > face + CELL) & low)
+    return out
