@@ -140,8 +140,7 @@ def _node_area(known: np.ndarray, structure: np.ndarray, origin: np.ndarray, pos
 
 
 def _split_with_other_nodes(objects, area: np.ndarray | None, origin: np.ndarray, pos, other_nodes) -> None:
-    """Hand objects nearer another place of the same open space to that place (duplicate detections),
-    except the persons and classes this node tells (see below).
+    """Hand objects nearer another place of the same open space to that place (duplicate detections).
 
     The places that compete are those standing in the node's own area; without an area (no room or
     corridor cut out: outdoors, or the node's floor unseen) every nearby place does, a plain Voronoi
@@ -155,10 +154,7 @@ def _split_with_other_nodes(objects, area: np.ndarray | None, origin: np.ndarray
         return
     own = np.asarray(pos[:2], dtype=float)
     for o in objects:
-        if not o.in_node_area or o.person_sized or o.kind is not None:
-            # An object this node tells as a person or a class stays its own: the nearer place may not
-            # tell it (seen along a wall, cut by another line), and a hand-over it does not take up
-            # reports the object nowhere. Places that both report it are merged by query-all.
+        if not o.in_node_area:
             continue
         c = np.asarray(o.centre[:2], dtype=float)
         d_own = float(np.linalg.norm(c - own))
