@@ -162,3 +162,28 @@ def test_a_pole_between_two_places_of_an_open_area_is_counted_once():
     assert handed.in_node_area is False and handed.nearer_node == 1
     assert answer_question("Are there poles?", a)[1] is False
     assert answer_question("Are there poles?", b)[1] is True
+
+
+# --------------------------------------------------------------------------------------------------
+# Real recordings: no confident count of a class the analyst does not measure
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("question", ["how many cars?", "how many chairs?", "how many rooms?", "how many doors?"])
+def test_kitti_counts_of_classes_it_does_not_measure_are_unknown(kitti_store, question):
+    *rows, last = _ask("query-all", str(kitti_store), question)
+    assert rows and all(r["found"] is None and r["answer"].startswith("Unknown: it counts only") for r in rows)
+    assert last["count_text"] == "unknown" and last["aggregate"]["count_unknown"] is True
+    assert last["aggregate"]["objects"] == []
+
+
+@pytest.mark.slow
+def test_ouster_answers_nothing_confidently_from_an_unreliable_floor(shared_real, tmp_path):
+    # Default settings: the lowest wide surface is a raised one (14 % of the points lie well below it).
+    store = build_datagraph(shared_real / "ouster_os1_ros1mcap" / "test.mcap", tmp_path / "o.datagraph").store
+    for q in ("is there a person lying on the floor?", "how big is the room?", "how many gas cylinders?"):
+        *rows, last = _ask("query-all", str(store), q)
+        assert all(r["found"] is None for r in rows), [r["answer"] for r in rows]
+        assert last["count_text"] == "unknown"
+    *rows, last = _ask("query-all", str(store), "how many cars?")
+    assert all(r["found"] is None for r in rows) and last["count_text"] == "unknown"
