@@ -32,7 +32,7 @@ CRATE_ASPECT = 0.55  # a crate's footprint: its short side at least this share o
 CRATE_SOLID = 0.75  # ... seen solid from the floor to its top (a chair is a stem under a seat)
 ROUND_MAX_RMS = 0.05  # m: a round object's cross-section stays this close to its circle (range noise 1-2 cm,
 # and a node's cloud holds scans from several passes, each a little off)
-ROUND_GAIN = 0.75  # ... and closer than this share of its distance to the best rectangle's sides
+ROUND_GAIN = 0.8  # ... and closer than this share of its distance to the best rectangle's sides
 
 
 class ObjectInfo(BaseModel):
@@ -151,7 +151,9 @@ def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = N
 
 
 def _kasa(xy: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """Centre and radius of the circle fitted to (N,2) points (algebraic least squares), None if degenerate."""
+    """Centre and radius of the circle fitted to (N,2) points, None if degenerate: the algebraic fit
+    (Kasa), then a few Gauss-Newton steps of the geometric fit (the algebraic one comes out small on
+    a noisy arc, which is all lidar sees of a cylinder)."""
     A = np.c_[2 * xy, np.ones(len(xy))]
     b = (xy**2).sum(axis=1)
     sol, *_ = np.linalg.lstsq(A, b, rcond=None)
@@ -159,7 +161,20 @@ def _kasa(xy: np.ndarray) -> tuple[np.ndarray, float] | None:
     r2 = sol[2] + c @ c
     if not np.isfinite(r2) or r2 <= 0:
         return None
-    return c, float(np.sqrt(r2))
+    r = float(np.sqrt(r2))
+    for _ in range(10):
+        d = xy - c
+        dist = np.hypot(d[:, 0], d[:, 1])
+        if (dist < 1e-9).any():
+            break
+        J = np.c_[-d / dist[:, None], -np.ones(len(xy))]
+        step, *_ = np.linalg.lstsq(J, -(dist - r), rcond=None)
+        c, r = c + step[:2], r + float(step[2])
+        if not (np.isfinite(r) and r > 0) or r > 10.0:
+            return None
+        if np.abs(step).max() < 1e-5:
+            break
+    return c, float(r)
 
 
 def best_rectangle(xy: np.ndarray) -> tuple[float, float, float, float]:
@@ -303,7 +318,7 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         diameter is not None
         and circle_rms <= ROUND_MAX_RMS
         and circle_rms <= ROUND_GAIN * rect_rms
-        and 0.6 * length <= diameter <= 1.6 * length
+        and 0.5 * length <= diameter <= 1.6 * length
     )
     surface = length * width + length * top
     box_yaw, _, box_l, box_w = best_rectangle(xy - mu)
