@@ -268,10 +268,12 @@ def test_counting_what_it_does_not_count_is_unknown_not_a_count(furnished_surfac
 def test_every_floor_dependent_answer_is_unknown_on_an_unreliable_floor(furnished_surface):
     m = furnished_surface.model_copy(update={"floor_unreliable": "14% of the points lie more than 10 cm below it"})
     for q in ("Is there a person lying on the floor?", "How many objects?", "How high is the ceiling?",
-              "How big is the room?", "Is the corridor blocked?", "Are there gas cylinders?",
-              "anything taller than 1 m"):  # fmt: skip
+              "How big is the room?", "Are there gas cylinders?", "anything taller than 1 m"):  # fmt: skip
         text, found, details = answer_question(q, m)
         assert found is None and text.startswith("Unknown: the floor estimate is unreliable (14% "), (q, text)
+    # clearance says it in its own words (measure sets clearance_unknown with the same reason)
+    m = m.model_copy(update={"clearance_m": None, "passable": None, "clearance_unknown": "the floor estimate is unreliable"})
+    assert answer_question("Is the corridor blocked?", m)[:2] == ("Clearance unknown: the floor estimate is unreliable.", None)
 
 
 def test_objects_seen_too_sparsely_make_a_no_unknown(furnished_surface):

@@ -14,7 +14,7 @@ from logwriters import write_ros2_mcap
 from scenes import FLOOR, ROOM_H, box, cylinder, lidar_cloud
 
 from datagraph_cli import BuildConfig, OdometryConfig, build_datagraph, load_store
-from datagraph_cli.backends.builtin import answer_question
+from datagraph_cli.backends.builtin import DEGRADED, answer_question
 from datagraph_cli.geometry.clearance import MIN_OBSERVED
 from datagraph_cli.geometry.measure import measure, summary_text
 
@@ -47,8 +47,15 @@ def kitti_store(shared_real, tmp_path_factory):
 
 
 def _ask(*args: str) -> list[dict]:
+    """The JSON lines of a query; answers of degraded nodes (KITTI's first frames) without the note
+    that says so (checked where it is asserted)."""
     r = subprocess.run([*CLI, *args, "--json"], capture_output=True, text=True, check=True)
-    return [json.loads(line) for line in r.stdout.splitlines()]
+    rows = [json.loads(line) for line in r.stdout.splitlines()]
+    for row in rows:
+        if "answer" in row and row["answer"].startswith(DEGRADED):
+            assert row["details"]["degraded"] is True
+            row["answer"] = row["answer"].removeprefix(DEGRADED + " ")
+    return rows
 
 
 @pytest.mark.slow

@@ -227,7 +227,7 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         return _unknown("the question is outside its vocabulary", summary)
     if m.floor_z is None:
         return f"Cannot measure this node: {summary}", None, {"topic": "unmeasurable"}
-    if m.floor_unreliable is not None:
+    if m.floor_unreliable is not None and topic != "clearance":  # (clearance says it in its own words)
         return (
             f"Unknown: the floor estimate is unreliable ({m.floor_unreliable}), and every height, size and gap "
             "is measured from it.",
