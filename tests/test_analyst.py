@@ -272,8 +272,9 @@ def test_every_floor_dependent_answer_is_unknown_on_an_unreliable_floor(furnishe
         text, found, details = answer_question(q, m)
         assert found is None and text.startswith("Unknown: the floor estimate is unreliable (14% "), (q, text)
     # clearance says it in its own words (measure sets clearance_unknown with the same reason)
-    m = m.model_copy(update={"clearance_m": None, "passable": None, "clearance_unknown": "the floor estimate is unreliable"})
-    assert answer_question("Is the corridor blocked?", m)[:2] == ("Clearance unknown: the floor estimate is unreliable.", None)
+    why = "the floor estimate is unreliable"
+    m = m.model_copy(update={"clearance_m": None, "passable": None, "clearance_unknown": why})
+    assert answer_question("Is the corridor blocked?", m)[:2] == (f"Clearance unknown: {why}.", None)
 
 
 def test_objects_seen_too_sparsely_make_a_no_unknown(furnished_surface):
