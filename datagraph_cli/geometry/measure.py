@@ -41,8 +41,8 @@ from datagraph_cli.geometry.grid import (
     label,
     neighbour_count,
 )
-from datagraph_cli.geometry.objects import ObjectInfo, measure_object, split_columns
-from datagraph_cli.geometry.walls import hough_walls, near_lines
+from datagraph_cli.geometry.objects import ObjectInfo, kind_of, measure_object, split_columns
+from datagraph_cli.geometry.walls import hough_walls, wall_band
 
 __all__ = ["Extent", "Measurements", "ObjectInfo", "measure", "summary_text"]
 
@@ -53,6 +53,7 @@ PANEL_WIDTH = 0.3  # m: thin, >= 0.9 m long and >= 1 m high footprints are wall 
 # (a box taller than the sensor shows only its facing side: a thin footprint alone is no wall)
 WALL_BAND = 0.22  # m either side of a fitted wall line: wall (thickened by noise and drift)
 WALL_EXTEND = 0.4  # m: wall lines are prolonged this far past their ends (corners, jambs)
+LOW_AGAINST_WALL = 1.0  # m: columns lower than this in front of a wall's face are objects against it
 BOUNDARY = 0.3  # m: components with most cells this close to never-observed space are walls
 BOUNDARY_WIDTH = 0.35  # m: ... if they are this thin (what hides the space behind a box is the box)
 AREA_CUT = 0.55  # m: openings narrower than 2 x this (doors) separate the node's area from the next
@@ -94,6 +95,7 @@ class Measurements(BaseModel):
     clearance_axis_deg: float | None = None  # direction the path crosses the area, degrees from +x
     observed_near: float | None = None  # share of the area within 3 m of the position observed (None: no position)
     clearance_unknown: str | None = None  # why clearance_m is None (the floor around the robot not seen ...)
+    floor_unreliable: str | None = None  # why the floor plane is no floor (then every height is unknown)
     passable: bool | None = None
     robot_width_m: float = 0.6
     notes: list[str] = Field(default_factory=list)
@@ -110,6 +112,12 @@ def _door_leaf(o: ObjectInfo, touches: bool, wall_dir: float | None) -> bool:
         return False
     dev = abs((o.yaw_deg - wall_dir + 45) % 90 - 45)  # yaw vs the wall normals (mod 90)
     return dev <= 15
+
+
+def _set_touches(o: ObjectInfo, touches: bool) -> None:
+    """Record whether the object touches structure; its class follows (round classes stand free)."""
+    o.touches_structure = touches
+    o.kind = kind_of(o)
 
 
 def _node_area(known: np.ndarray, structure: np.ndarray, origin: np.ndarray, position) -> np.ndarray | None:
@@ -239,7 +247,8 @@ def measure(
     # Walls are seen 10-20 cm thick (range noise, drift between visits) and broken at corners and
     # door jambs: everything within WALL_BAND of a wall line (extended WALL_EXTEND past its ends,
     # through corners) is wall too.
-    band_cells = near_lines(centres, lines, WALL_BAND, WALL_EXTEND)
+    towards = None if pos is None else np.asarray(pos[:2]) - origin  # the node, in the cells' frame
+    band_cells = wall_band(centres, lines, WALL_BAND, WALL_EXTEND, colmax[cy, cx] < LOW_AGAINST_WALL, towards)
     structure[cy[band_cells], cx[band_cells]] = True
     candidates = occupied & ~structure
     lab = label(dilate(candidates, 2)) if candidates.any() else np.full((H, W), -1)  # gaps <= 0.2 m
@@ -292,7 +301,9 @@ def measure(
                     if sub is not None and depth < 3:
                         nxt.extend(idx[k] for k in sub)
                         continue
-                    part.person_sized = part.person_sized and not (touches and part.posture == "standing")
+                    part_touches = bool(near_structure[ij[idx, 1], ij[idx, 0]].any())
+                    part.person_sized = part.person_sized and not (part_touches and part.posture == "standing")
+                    _set_touches(part, part_touches)
                     objects.append(part)
                 todo, depth = nxt, depth + 1
             continue
@@ -301,6 +312,7 @@ def measure(
             continue
         if obj.posture == "standing" and touches:
             obj.person_sized = False  # door jambs, pilasters, pipes and panels on walls look the same
+        _set_touches(obj, touches)
         objects.append(obj)
     objects.sort(key=lambda o: (round(o.centre[0], 1), round(o.centre[1], 1)))
     area = _node_area(known, structure, origin, pos)
@@ -329,10 +341,8 @@ def measure(
         m.observed_near = round(observed_fraction(floor_seen, obstacle, origin + CELL / 2, pos), 3)
     below = float(np.mean(h < -BELOW_FLOOR))
     if below > MAX_BELOW_FLOOR:
-        m.clearance_unknown = (
-            f"the floor estimate is unreliable ({100 * below:.0f}% of the points lie more than "
-            f"{100 * BELOW_FLOOR:.0f} cm below it)"
-        )
+        m.floor_unreliable = f"{100 * below:.0f}% of the points lie more than {100 * BELOW_FLOOR:.0f} cm below it"
+        m.clearance_unknown = f"the floor estimate is unreliable ({m.floor_unreliable})"
     elif m.observed_near is not None and m.observed_near < MIN_OBSERVED:
         m.clearance_unknown = (
             "the floor around the robot is not seen well enough to measure a gap "
