@@ -44,6 +44,8 @@ _EXPORTS = {
     "open_cache": "datagraph_cli.ask.cache",
     "make_backend": "datagraph_cli.backends.registry",
     "render_store_map": "datagraph_cli.render.map",
+    "export_mcap": "datagraph_cli.review.foxglove",
+    "ExportResult": "datagraph_cli.review.foxglove",
     # eval
     "evaluate": "datagraph_cli.eval.run",
     "EvalReport": "datagraph_cli.eval.run",
@@ -74,6 +76,8 @@ __all__ = [
     "open_cache",
     "make_backend",
     "render_store_map",
+    "export_mcap",
+    "ExportResult",
     "evaluate",
     "EvalReport",
     "load_truth",
@@ -98,6 +102,7 @@ if TYPE_CHECKING:
     from datagraph_cli.graph.store import Store, load_store
     from datagraph_cli.io.logs import open_log
     from datagraph_cli.render.map import render_store_map
+    from datagraph_cli.review.foxglove import ExportResult, export_mcap
     from datagraph_cli.sim.simulate import simulate_log
 
 

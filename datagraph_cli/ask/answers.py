@@ -28,19 +28,22 @@ from typing import NamedTuple
 
 from datagraph_cli.ask.aggregate import merge_detections
 from datagraph_cli.errors import InputError
-from datagraph_cli.types import Detection
+from datagraph_cli.types import Detection, finite_floats
 
 RANK = {"found": 3, "error": 2, "not_found": 1, "unknown": 0}
 """How telling a status is: a node asked more than once keeps its highest."""
 
 
 class Found(NamedTuple):
-    """One thing the answers found, where the map draws it."""
+    """One thing the answers found, where the map draws it (``z``: its mid-height; ``size``: length,
+    width, height when the answer gave one)."""
 
     label: str
     x: float
     y: float
     nodes: tuple[int, ...]
+    z: float = 0.0
+    size: tuple[float, float, float] | None = None
 
 
 class Answers(NamedTuple):
@@ -50,6 +53,7 @@ class Answers(NamedTuple):
     start: int | None
     routes: list[list[int]]
     found: tuple[Found, ...] = ()  # the things found (merged), with their positions
+    question: str | None = None  # the question, where the file says it (query-all's aggregate line)
 
 
 def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
@@ -60,6 +64,7 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
     steps: dict[int, list[tuple[int, int]]] = {}
     detections: list[tuple[int, Detection]] = []
     merged: list[Found] | None = None  # the aggregate line's objects
+    question = None
     try:
         lines = Path(path).read_text(encoding="utf-8").splitlines()
     except (OSError, UnicodeDecodeError) as exc:
@@ -91,6 +96,8 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
         if "node" not in row:
             if isinstance(row.get("aggregate"), dict):
                 merged = _aggregate_objects(row["aggregate"])
+                if isinstance(row["aggregate"].get("question"), str):
+                    question = row["aggregate"]["question"]
             continue  # a route summary, or the aggregate
         try:
             node = int(row["node"])
@@ -118,8 +125,8 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
         start = routes[0][0]
     if merged is None:
         objects = merge_detections(detections)  # a node asked twice: its detections once
-        merged = [Found(o.label, o.position[0], o.position[1], tuple(o.nodes)) for o in objects]
-    return Answers(status, start, routes, tuple(merged))
+        merged = [_found(o.label, o.position, o.size, o.nodes) for o in objects]
+    return Answers(status, start, routes, tuple(merged), question)
 
 
 def _aggregate_objects(agg: dict) -> list[Found]:
@@ -129,6 +136,18 @@ def _aggregate_objects(agg: dict) -> list[Found]:
         d = Detection.from_json({**o, "size": None, "confidence": None}) if isinstance(o, dict) else None
         nodes = o.get("nodes") if isinstance(o, dict) else None
         if d is not None:
-            ids = tuple(n for n in nodes if isinstance(n, int)) if isinstance(nodes, list) else ()
-            out.append(Found(d.label, d.position[0], d.position[1], ids))
+            ids = [n for n in nodes if isinstance(n, int)] if isinstance(nodes, list) else []
+            size = finite_floats(o.get("size"), 3)
+            out.append(_found(d.label, d.position, size if size and min(size) > 0 else None, ids))
     return out
+
+
+def _found(label: str, position: list[float], size: list[float] | None, nodes: list[int]) -> Found:
+    return Found(
+        label,
+        position[0],
+        position[1],
+        tuple(nodes),
+        position[2],
+        None if size is None else (size[0], size[1], size[2]),
+    )

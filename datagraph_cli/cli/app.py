@@ -849,6 +849,49 @@ def eval_cmd(
     note(f"eval: {len(report.questions)} questions, {c.calls} LMM calls, {c.cache_hits} cache hits, {c.seconds:.1f} s")
 
 
+# ---------------------------------------------------------------------------------------------
+# export
+# ---------------------------------------------------------------------------------------------
+@app.command(cls=Command)
+def export(
+    store: StoreArg,
+    output: Annotated[Path, typer.Option("-o", "--output", help="the .mcap file to write, to open in Foxglove")],
+    answers: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--answers",
+            help="the --json output of query-near/query-path/query-all: colour nodes by answer, draw routes and "
+            "the objects found (repeat for several files)",
+        ),
+    ] = None,
+    no_clouds: Annotated[bool, typer.Option("--no-clouds", help="leave out the nodes' point clouds")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
+) -> None:
+    """Write the store (places, edges, trajectories, point clouds) and its answers as an MCAP of
+    Foxglove's schemas, stamped with the log's own times: open it in Foxglove beside the log.
+
+    Example: [bold]datagraph query-all building.datagraph "how many gas cylinders?" --json > cylinders.jsonl && datagraph export building.datagraph -o review.mcap --answers cylinders.jsonl[/bold]
+    """  # noqa: E501 - the example is one command line
+    from datagraph_cli.review.foxglove import export_mcap
+
+    try:
+        with _sigterm_as_interrupt():
+            res = export_mcap(store, output, answers or [], clouds=not no_clouds)
+    except KeyboardInterrupt as exc:
+        note(f"interrupted: {output} was not written")
+        raise typer.Exit(_interrupted_code(exc)) from None
+    if as_json:
+        emit_json(res.to_json())
+        return
+    data(
+        f"wrote {res.output}: {res.nodes} nodes, {res.edges} edges, {res.routes} routes, {res.objects} objects, "
+        f"{res.clouds} clouds, {sum(res.messages.values())} messages ({res.bytes / 1e6:.1f} MB), "
+        f"log time {res.start_ns / 1e9:.3f} - {res.end_ns / 1e9:.3f} s"
+    )
+    for name in res.skipped:
+        warning(f"the store has no {name} (built by an older datagraph): its trajectory is not in the export")
+
+
 def main() -> None:
     """Console-script entry point: an expected error is one line and its exit code, a bug one line and
     exit 1 (the traceback with DATAGRAPH_DEBUG=1). Typer itself exits 130 on Ctrl-C and quietly on a

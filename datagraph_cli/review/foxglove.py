@@ -1,0 +1,397 @@
+"""A review scene (``review.scene``) written as an MCAP of Foxglove's well-known protobuf schemas, to
+open in Foxglove beside the original log.
+
+Topics (every message stamped with the log's own time, written in time order):
+
+=============================== ================ ==========================================================
+topic                           schema           what
+=============================== ================ ==========================================================
+/datagraph/nodes                SceneUpdate      a sphere and a text label per node, coloured by answer
+/datagraph/edges                SceneUpdate      a line per edge, traversed and proximity apart
+/datagraph/routes               SceneUpdate      a line strip per route of each path query's answers
+/datagraph/detections           SceneUpdate      a cube and a label per merged object that the answers found
+/datagraph/trajectory           PosesInFrame     trajectory.tum: the poses the nodes use (optimised)
+/datagraph/trajectory_odometry  PosesInFrame     trajectory_odometry.tum: KISS-ICP's poses as registered
+/datagraph/clouds               PointCloud       each node's snapshot, at the start of its first visit
+/datagraph/tf                   FrameTransforms  the sensor's pose at every scan, both trajectories
+=============================== ================ ==========================================================
+
+Frames: everything lies in ``datagraph_map``, the store's odometry frame (the first scan's sensor
+frame). ``/datagraph/tf`` ties the sensor to it: ``datagraph_sensor`` (optimised poses) and
+``datagraph_sensor_odometry`` (as registered). Writing goes to a temporary file beside the target,
+renamed into place at the end: a failed or interrupted export leaves no file behind.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import os
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
+from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.writer import CompressionType
+from mcap_protobuf.writer import Writer
+
+from datagraph_cli.errors import InputError, StoreError
+from datagraph_cli.graph.store import Store
+from datagraph_cli.review.scene import (
+    DEGRADED_COLOUR,
+    OBJECT_COLOUR,
+    RGBA,
+    EdgeMark,
+    NodeMark,
+    ObjectMark,
+    ReviewScene,
+    RouteMark,
+    Vec3,
+    build_scene,
+)
+
+MAP_FRAME = "datagraph_map"
+SENSOR_FRAME = "datagraph_sensor"
+SENSOR_ODOMETRY_FRAME = "datagraph_sensor_odometry"
+TOPICS = {
+    "nodes": "/datagraph/nodes",
+    "edges": "/datagraph/edges",
+    "routes": "/datagraph/routes",
+    "detections": "/datagraph/detections",
+    "trajectory": "/datagraph/trajectory",
+    "trajectory_odometry": "/datagraph/trajectory_odometry",
+    "clouds": "/datagraph/clouds",
+    "tf": "/datagraph/tf",
+}
+TRAJECTORIES = {"trajectory": "trajectory.tum", "trajectory_odometry": "trajectory_odometry.tum"}
+NODE_DIAMETER_M = 0.5
+OBJECT_SIZE_M = 0.4  # the cube of an object found without a size
+LABEL_LIFT_M = 0.6  # labels float this far above what they name
+ROUTE_LIFT_M = 0.15  # routes run this far above the edges, so both show
+
+Message = tuple[int, str, Any]  # (log time ns, topic, protobuf message)
+
+
+@dataclass
+class ExportResult:
+    """What an export wrote: the file, its size, the messages per topic, the log span they cover."""
+
+    output: Path
+    bytes: int
+    messages: dict[str, int]
+    nodes: int
+    edges: int
+    routes: int
+    objects: int
+    clouds: int
+    start_ns: int
+    end_ns: int
+    skipped: list[str] = field(default_factory=list)  # what the store lacks (an older store's trajectory)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "output": str(self.output),
+            "bytes": self.bytes,
+            "messages": self.messages,
+            "nodes": self.nodes,
+            "edges": self.edges,
+            "routes": self.routes,
+            "objects": self.objects,
+            "clouds": self.clouds,
+            "time_span": [self.start_ns / 1e9, self.end_ns / 1e9],
+            "skipped": self.skipped,
+        }
+
+
+def export_mcap(
+    store: str | os.PathLike | Store,
+    output: str | os.PathLike,
+    answers: Sequence[str | os.PathLike] = (),
+    *,
+    clouds: bool = True,
+) -> ExportResult:
+    """Write the review of ``store`` (with the ``--json`` answers files ``answers``) to the MCAP file
+    ``output`` for Foxglove (see the module's topics). ``clouds``: include each node's point cloud.
+    Bad input (no store, an answers file that is not one, an output that cannot be written) is an
+    InputError before anything is written; the file appears only when complete."""
+    scene = build_scene(store, answers)
+    target = _check_output(Path(output))
+    trajectories, skipped = _read_trajectories(scene.store)
+    streams: list[Iterator[Message]] = [
+        _scene_updates(TOPICS["nodes"], scene.nodes, _node_entity),
+        _scene_updates(TOPICS["edges"], scene.edges, _edge_entity),
+        _scene_updates(TOPICS["routes"], scene.routes, lambda m: _route_entity(m, scene)),
+        _scene_updates(TOPICS["detections"], scene.objects, _object_entity),
+        _trajectory_messages(trajectories),
+        _transform_messages(trajectories),
+    ]
+    if clouds:
+        streams.append(_cloud_messages(scene))
+    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
+    counts: dict[str, int] = {}
+    try:
+        with open(tmp, "wb") as f:
+            _write(f, scene, heapq.merge(*streams, key=lambda m: m[0]), counts)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except OSError as exc:
+        raise _write_error(exc, target) from None
+    finally:
+        tmp.unlink(missing_ok=True)
+    return ExportResult(
+        output=target,
+        bytes=target.stat().st_size,
+        messages=counts,
+        nodes=len(scene.nodes),
+        edges=len(scene.edges),
+        routes=len(scene.routes),
+        objects=len(scene.objects),
+        clouds=counts.get(TOPICS["clouds"], 0),
+        start_ns=scene.start_ns,
+        end_ns=scene.end_ns,
+        skipped=skipped,
+    )
+
+
+def _check_output(target: Path) -> Path:
+    if target.suffix.lower() != ".mcap":
+        raise InputError(f"`output` {target}: the review is written as MCAP; name it something.mcap", param="output")
+    if target.is_dir():
+        raise InputError(f"`output` {target} is a folder; give the file to write, e.g. {target / 'review.mcap'}")
+    if not target.parent.is_dir():
+        raise InputError(
+            f"`output` {target}: the folder {target.parent} does not exist; create it or choose another `output`"
+        )
+    return target
+
+
+def _write_error(exc: OSError, target: Path) -> InputError:
+    reason = "no space left on the device" if exc.strerror and exc.errno == 28 else exc.strerror or str(exc)
+    return InputError(f"cannot write {target}: {reason}; choose another `output`", param="output")
+
+
+def _write(f: Any, scene: ReviewScene, messages: Iterable[Message], counts: dict[str, int]) -> None:
+    from datagraph_cli import __version__
+
+    writer = Writer(f, compression=CompressionType.ZSTD)
+    st = scene.store
+    writer.add_metadata(
+        "datagraph",
+        {
+            "datagraph_version": __version__,
+            "store": str(st.root),
+            "store_id": st.store_id or "",
+            "log": str(st.data.graph.log.name or st.data.graph.log.path or ""),
+            "log_sha256": st.data.graph.log.sha256 or "",
+            "frame": MAP_FRAME,
+            **{f"answers_{k}": a.title for k, a in enumerate(scene.answers)},
+        },
+    )
+    for stamp, topic, message in messages:
+        writer.write_message(topic, message, log_time=stamp, publish_time=stamp)
+        counts[topic] = counts.get(topic, 0) + 1
+    writer.finish()
+
+
+# -- the protobuf messages -------------------------------------------------------------------------
+def _stamp(ns: int) -> Any:
+    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+
+
+def _colour(c: RGBA) -> Any:
+    return Color(r=c[0], g=c[1], b=c[2], a=c[3])
+
+
+def _pose(p: Vec3 = (0.0, 0.0, 0.0), q: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)) -> Any:
+    return Pose(
+        position=Vector3(x=p[0], y=p[1], z=p[2]),
+        orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]),
+    )
+
+
+def _point(p: Vec3, lift: float = 0.0) -> Any:
+    return Point3(x=p[0], y=p[1], z=p[2] + lift)
+
+
+def _label(p: Vec3, text: str, lift: float = LABEL_LIFT_M) -> Any:
+    return TextPrimitive(
+        pose=_pose((p[0], p[1], p[2] + lift)),
+        billboard=True,
+        font_size=14.0,
+        scale_invariant=True,
+        color=_colour((1.0, 1.0, 1.0, 1.0)),
+        text=text,
+    )
+
+
+def _entity(entity_id: str, stamp_ns: int, metadata: dict[str, str], **primitives: Any) -> Any:
+    return SceneEntity(
+        timestamp=_stamp(stamp_ns),
+        frame_id=MAP_FRAME,
+        id=entity_id,
+        metadata=[KeyValuePair(key=k, value=v) for k, v in metadata.items()],
+        **primitives,
+    )
+
+
+def _scene_updates(topic: str, marks: Sequence[Any], entity: Callable[[Any], Any]) -> Iterator[Message]:
+    """One SceneUpdate per stamp, holding the entities of the marks that appear then (marks in stamp order)."""
+    for stamp, group in itertools.groupby(marks, key=lambda m: m.stamp_ns):
+        yield stamp, topic, SceneUpdate(entities=[entity(m) for m in group])
+
+
+def _node_entity(m: NodeMark) -> Any:
+    size = Vector3(x=NODE_DIAMETER_M, y=NODE_DIAMETER_M, z=NODE_DIAMETER_M)
+    lines = []
+    if m.degraded:  # a black ring around the sphere
+        angles = np.linspace(0.0, 2.0 * np.pi, 25)
+        r = NODE_DIAMETER_M
+        ring = [_point((m.position[0] + r * np.cos(a), m.position[1] + r * np.sin(a), m.position[2])) for a in angles]
+        lines.append(
+            LinePrimitive(
+                type=LinePrimitive.LINE_STRIP,
+                thickness=4.0,
+                scale_invariant=True,
+                points=ring,
+                color=_colour(DEGRADED_COLOUR),
+            )
+        )
+    metadata = {"node": str(m.id), "status": m.status, "degraded": str(m.degraded).lower(), "visits": str(m.visits)}
+    return _entity(
+        f"node/{m.id}",
+        m.stamp_ns,
+        metadata,
+        spheres=[SpherePrimitive(pose=_pose(m.position), size=size, color=_colour(m.colour))],
+        texts=[_label(m.position, m.label)],
+        lines=lines,
+    )
+
+
+def _edge_entity(m: EdgeMark) -> Any:
+    line = LinePrimitive(
+        type=LinePrimitive.LINE_LIST,
+        thickness=3.0 if m.kind == "traversed" else 1.5,
+        scale_invariant=True,
+        points=[_point(p) for p in m.points],
+        color=_colour(m.colour),
+    )
+    metadata = {"kind": m.kind, "distance_m": f"{m.distance_m:.3f}"}
+    return _entity(f"edge/{m.kind}/{m.source}-{m.target}", m.stamp_ns, metadata, lines=[line])
+
+
+def _route_entity(m: RouteMark, scene: ReviewScene) -> Any:
+    line = LinePrimitive(
+        type=LinePrimitive.LINE_STRIP,
+        thickness=6.0,
+        scale_invariant=True,
+        points=[_point(p, ROUTE_LIFT_M) for p in m.points],
+        color=_colour(m.colour),
+    )
+    title = scene.answers[m.answers].title
+    metadata = {"answers": title, "route": str(m.route), "nodes": ",".join(map(str, m.nodes))}
+    text = _label(m.points[0], f"route {m.route}: {title}", lift=LABEL_LIFT_M + 0.4)
+    return _entity(f"answers{m.answers}/route{m.route}", m.stamp_ns, metadata, lines=[line], texts=[text])
+
+
+def _object_entity(m: ObjectMark) -> Any:
+    sx, sy, sz = m.size if m.size is not None else (OBJECT_SIZE_M,) * 3
+    cube = CubePrimitive(pose=_pose(m.position), size=Vector3(x=sx, y=sy, z=sz), color=_colour(OBJECT_COLOUR))
+    metadata = {"label": m.label, "count": f"{m.index}/{m.count}", "nodes": ",".join(map(str, m.nodes))}
+    text = _label(m.position, m.text, lift=sz / 2 + 0.3)
+    return _entity(f"answers{m.answers}/object{m.index}", m.stamp_ns, metadata, cubes=[cube], texts=[text])
+
+
+def _read_trajectories(st: Store) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str]]:
+    """The store's trajectories that exist (stamps ns, poses 4x4), and the names of those it lacks."""
+    from datagraph_cli.io.trajectory import read_tum
+
+    out, skipped = {}, []
+    for name, file in TRAJECTORIES.items():
+        path = st.own_file(file)
+        if not path.is_file():
+            skipped.append(file)
+            continue
+        try:
+            out[name] = read_tum(path)
+        except InputError as exc:
+            raise StoreError(f"{path}: {exc}; rebuild the store") from None
+    return out, skipped
+
+
+def _quaternions(poses: np.ndarray) -> list[tuple[float, float, float, float]]:
+    from datagraph_cli.io.trajectory import rotation_to_quaternion
+
+    return [rotation_to_quaternion(T[:3, :3]) for T in poses]
+
+
+def _trajectory_messages(trajectories: dict[str, tuple[np.ndarray, np.ndarray]]) -> Iterator[Message]:
+    """Each trajectory whole, once, at its first stamp: the path is drawn all along the timeline."""
+    for name, (stamps, poses) in trajectories.items():
+        if len(stamps) == 0:
+            continue
+        pis = [_pose(tuple(T[:3, 3]), q) for T, q in zip(poses, _quaternions(poses))]
+        yield (
+            int(stamps[0]),
+            TOPICS[name],
+            PosesInFrame(timestamp=_stamp(int(stamps[0])), frame_id=MAP_FRAME, poses=pis),
+        )
+
+
+def _transform_messages(trajectories: dict[str, tuple[np.ndarray, np.ndarray]]) -> Iterator[Message]:
+    """The sensor's pose at every scan: one FrameTransforms per stamp, both trajectories' poses in it."""
+    frames = {"trajectory": SENSOR_FRAME, "trajectory_odometry": SENSOR_ODOMETRY_FRAME}
+    by_stamp: list[tuple[int, str, np.ndarray, tuple[float, float, float, float]]] = []
+    for name, (stamps, poses) in trajectories.items():
+        by_stamp += [(int(t), frames[name], T, q) for t, T, q in zip(stamps, poses, _quaternions(poses))]
+    by_stamp.sort(key=lambda r: (r[0], r[1]))
+    for stamp, group in itertools.groupby(by_stamp, key=lambda r: r[0]):
+        transforms = [
+            FrameTransform(
+                timestamp=_stamp(stamp),
+                parent_frame_id=MAP_FRAME,
+                child_frame_id=child,
+                translation=Vector3(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+                rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]),
+            )
+            for _, child, T, q in group
+        ]
+        yield stamp, TOPICS["tf"], FrameTransforms(transforms=transforms)
+
+
+def _cloud_messages(scene: ReviewScene) -> Iterator[Message]:
+    """Each node's snapshot (odometry frame) at the start of its first visit, read one at a time."""
+    fields = [PackedElementField(name=n, offset=4 * i, type=PackedElementField.FLOAT32) for i, n in enumerate("xyz")]
+    for m in scene.nodes:
+        points, _ = scene.store.load_points(m.id)
+        yield (
+            m.stamp_ns,
+            TOPICS["clouds"],
+            PointCloud(
+                timestamp=_stamp(m.stamp_ns),
+                frame_id=MAP_FRAME,
+                pose=_pose(),
+                point_stride=12,
+                fields=fields,
+                data=np.ascontiguousarray(points, dtype="<f4").tobytes(),
+            ),
+        )
