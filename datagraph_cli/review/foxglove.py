@@ -24,6 +24,7 @@ renamed into place at the end: a failed or interrupted export leaves no file beh
 
 from __future__ import annotations
 
+import errno
 import heapq
 import itertools
 import os
@@ -149,7 +150,11 @@ def export_mcap(
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
     counts: dict[str, int] = {}
     try:
-        with open(tmp, "wb") as f:
+        f = open(tmp, "wb")
+    except OSError as exc:
+        raise _write_error(exc, target) from None
+    try:
+        with f:
             _write(f, scene, heapq.merge(*streams, key=lambda m: m[0]), counts)
             f.flush()
             os.fsync(f.fileno())
@@ -157,7 +162,7 @@ def export_mcap(
     except OSError as exc:
         raise _write_error(exc, target) from None
     finally:
-        tmp.unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)  # ours (opened above): gone once renamed, removed when anything failed
     return ExportResult(
         output=target,
         bytes=target.stat().st_size,
@@ -178,6 +183,8 @@ def _check_output(target: Path) -> Path:
         raise InputError(f"`output` {target}: the review is written as MCAP; name it something.mcap", param="output")
     if target.is_dir():
         raise InputError(f"`output` {target} is a folder; give the file to write, e.g. {target / 'review.mcap'}")
+    if target.parent.exists() and not target.parent.is_dir():
+        raise InputError(f"`output` {target}: {target.parent} is a file, not a folder; choose another `output`")
     if not target.parent.is_dir():
         raise InputError(
             f"`output` {target}: the folder {target.parent} does not exist; create it or choose another `output`"
@@ -186,7 +193,7 @@ def _check_output(target: Path) -> Path:
 
 
 def _write_error(exc: OSError, target: Path) -> InputError:
-    reason = "no space left on the device" if exc.strerror and exc.errno == 28 else exc.strerror or str(exc)
+    reason = "no space left on the device" if exc.errno == errno.ENOSPC else exc.strerror or str(exc)
     return InputError(f"cannot write {target}: {reason}; choose another `output`", param="output")
 
 
