@@ -302,7 +302,7 @@ MEMORY_PROBE = textwrap.dedent(
     from datagraph_cli.graph.store import load_store
     store = load_store(sys.argv[1])
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    res = fx.export_mcap(store, sys.argv[2])
+    res = fx.export_mcap(store, sys.argv[2], clouds=sys.argv[3] == "clouds")
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     print(before, after, res.clouds)
     """
@@ -344,19 +344,25 @@ def write_synthetic_store(root: Path, n_nodes: int, points_per_node: int) -> int
     return n_nodes * points_per_node * 12
 
 
+@pytest.mark.slow  # two whole export processes of 2,000 clouds
 def test_a_store_of_2000_nodes_exports_in_bounded_memory(tmp_path):
     cloud_bytes = write_synthetic_store(tmp_path / "big.datagraph", 2000, 2000)  # 48 MB of points
-    r = subprocess.run(
-        [sys.executable, "-c", MEMORY_PROBE, str(tmp_path / "big.datagraph"), str(tmp_path / "big.mcap")],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        check=True,
-    )
-    before_kb, after_kb, clouds = (int(v) for v in r.stdout.split())
-    assert clouds == 2000
-    assert (tmp_path / "big.mcap").stat().st_size > cloud_bytes // 2  # the clouds are in it (zstd: random floats)
-    # Nodes are read, encoded and written one at a time: the peak grows by far less than the clouds
-    # (48 MB as float32, 96 MB as the float64 a reader returns) would take if they were held.
-    grown_mb = (after_kb - before_kb) / 1024
-    assert grown_mb < 0.5 * cloud_bytes / 2**20, f"peak RSS grew {grown_mb:.0f} MB over the export"
+    grown_mb = {}
+    for clouds in ("clouds", "no-clouds"):
+        out = tmp_path / f"{clouds}.mcap"
+        r = subprocess.run(
+            [sys.executable, "-c", MEMORY_PROBE, str(tmp_path / "big.datagraph"), str(out), clouds],
+            capture_output=True,
+            text=True,
+            timeout=900,
+            check=True,
+        )
+        before_kb, after_kb, n = (int(v) for v in r.stdout.split())
+        assert n == (2000 if clouds == "clouds" else 0)
+        grown_mb[clouds] = (after_kb - before_kb) / 1024
+    assert (tmp_path / "clouds.mcap").stat().st_size > cloud_bytes // 2  # the clouds are in it (zstd: random floats)
+    # The graph and the 20,000 scans' poses take what they take (generously bounded); the clouds are
+    # read, encoded and written one at a time: they add far less to the peak than the 48 MB (96 MB as
+    # the float64 a reader returns) they would take if they were held.
+    assert grown_mb["no-clouds"] < 200, grown_mb
+    assert grown_mb["clouds"] - grown_mb["no-clouds"] < 0.25 * cloud_bytes / 2**20, grown_mb

@@ -92,13 +92,23 @@ def write_tum(path, stamps_ns, poses) -> None:
 
 def read_tum(path) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory: ``(stamps_ns int64 (M,), poses (M, 4, 4))``. ``#`` comments and blank lines skipped."""
+    stamps, values = read_tum_values(path)
+    poses = np.broadcast_to(np.eye(4), (len(values), 4, 4)).copy()
+    poses[:, :3, :3] = _quaternions_to_rotations(values[:, 3:])
+    poses[:, :3, 3] = values[:, :3]
+    return stamps, poses
+
+
+def read_tum_values(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory as written: ``(stamps_ns int64 (M,), values (M, 7))``, a row ``x y z qx qy
+    qz qw`` per pose with its quaternion normalised. ``#`` comments and blank lines skipped."""
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as err:
         raise InputError(f"cannot read trajectory {path}: {err.strerror}") from err
     stamps: list[int] = []
-    poses: list[np.ndarray] = []
+    rows: list[list[float]] = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
@@ -108,14 +118,12 @@ def read_tum(path) -> tuple[np.ndarray, np.ndarray]:
             raise InputError(f"{path}:{lineno}: expected 8 TUM fields 't x y z qx qy qz qw', got {len(fields)}")
         stamps.append(_parse_stamp(fields[0]))
         try:
-            vals = [float(v) for v in fields[1:]]
+            rows.append([float(v) for v in fields[1:]])
         except ValueError as err:
             raise InputError(f"{path}:{lineno}: non-numeric TUM field: {err}") from err
-        T = np.eye(4)
-        T[:3, :3] = quaternion_to_rotation(vals[3:])
-        T[:3, 3] = vals[:3]
-        poses.append(T)
-    return np.array(stamps, dtype=np.int64), np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
+    values = np.array(rows, dtype=np.float64).reshape(-1, 7)
+    values[:, 3:] /= np.linalg.norm(values[:, 3:], axis=1, keepdims=True)
+    return np.array(stamps, dtype=np.int64), values
 
 
 def write_kitti(path, poses) -> None:

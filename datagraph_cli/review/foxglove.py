@@ -36,7 +36,6 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
-from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
@@ -328,9 +327,18 @@ def _object_entity(m: ObjectMark) -> Any:
     return _entity(f"answers{m.answers}/object{m.index}", m.stamp_ns, metadata, cubes=[cube], texts=[text])
 
 
-def _read_trajectories(st: Store) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str]]:
-    """The store's trajectories that exist (stamps ns, poses 4x4), and the names of those it lacks."""
-    from datagraph_cli.io.trajectory import read_tum
+@dataclass(frozen=True)
+class Trajectory:
+    """A trajectory file's poses as plain lists (protobuf takes Python floats fastest)."""
+
+    stamps: list[int]  # ns
+    xyz: list[list[float]]
+    quat: list[list[float]]  # qx qy qz qw
+
+
+def _read_trajectories(st: Store) -> tuple[dict[str, Trajectory], list[str]]:
+    """The store's trajectories that exist, and the names of those it lacks."""
+    from datagraph_cli.io.trajectory import read_tum_values
 
     out, skipped = {}, []
     for name, file in TRAJECTORIES.items():
@@ -339,56 +347,55 @@ def _read_trajectories(st: Store) -> tuple[dict[str, tuple[np.ndarray, np.ndarra
             skipped.append(file)
             continue
         try:
-            out[name] = read_tum(path)
+            stamps, values = read_tum_values(path)
         except InputError as exc:
             raise StoreError(f"{path}: {exc}; rebuild the store") from None
+        out[name] = Trajectory(stamps.tolist(), values[:, :3].tolist(), values[:, 3:].tolist())
     return out, skipped
 
 
-def _quaternions(poses: np.ndarray) -> list[tuple[float, float, float, float]]:
-    from datagraph_cli.io.trajectory import rotation_to_quaternion
+# The two messages below hold one pose per scan: they are filled in place (``add()``), in one protobuf
+# arena, rather than built from a Pose message per scan (an arena each, ~1.5 kB a pose).
+def _set_pose(pose: Any, xyz: list[float], q: list[float]) -> None:
+    pose.position.x, pose.position.y, pose.position.z = xyz
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = q
 
-    return [rotation_to_quaternion(T[:3, :3]) for T in poses]
 
-
-def _trajectory_messages(trajectories: dict[str, tuple[np.ndarray, np.ndarray]]) -> Iterator[Message]:
+def _trajectory_messages(trajectories: dict[str, Trajectory]) -> Iterator[Message]:
     """Each trajectory whole, once, at its first stamp: the path is drawn all along the timeline."""
-    for name, (stamps, poses) in trajectories.items():
-        if len(stamps) == 0:
+    for name, tr in trajectories.items():
+        if not tr.stamps:
             continue
-        pis = [_pose(tuple(T[:3, 3]), q) for T, q in zip(poses, _quaternions(poses))]
-        yield (
-            int(stamps[0]),
-            TOPICS[name],
-            PosesInFrame(timestamp=_stamp(int(stamps[0])), frame_id=MAP_FRAME, poses=pis),
-        )
+        msg = PosesInFrame(timestamp=_stamp(tr.stamps[0]), frame_id=MAP_FRAME)
+        for xyz, q in zip(tr.xyz, tr.quat):
+            _set_pose(msg.poses.add(), xyz, q)
+        yield tr.stamps[0], TOPICS[name], msg
 
 
-def _transform_messages(trajectories: dict[str, tuple[np.ndarray, np.ndarray]]) -> Iterator[Message]:
+def _transform_messages(trajectories: dict[str, Trajectory]) -> Iterator[Message]:
     """The sensor's pose at every scan: one FrameTransforms per stamp, both trajectories' poses in it."""
     frames = {"trajectory": SENSOR_FRAME, "trajectory_odometry": SENSOR_ODOMETRY_FRAME}
-    by_stamp: list[tuple[int, str, np.ndarray, tuple[float, float, float, float]]] = []
-    for name, (stamps, poses) in trajectories.items():
-        by_stamp += [(int(t), frames[name], T, q) for t, T, q in zip(stamps, poses, _quaternions(poses))]
-    by_stamp.sort(key=lambda r: (r[0], r[1]))
-    for stamp, group in itertools.groupby(by_stamp, key=lambda r: r[0]):
-        transforms = [
-            FrameTransform(
-                timestamp=_stamp(stamp),
-                parent_frame_id=MAP_FRAME,
-                child_frame_id=child,
-                translation=Vector3(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                rotation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]),
-            )
-            for _, child, T, q in group
-        ]
-        yield stamp, TOPICS["tf"], FrameTransforms(transforms=transforms)
+    per_file = [((t, frames[n], p, q) for t, p, q in zip(tr.stamps, tr.xyz, tr.quat)) for n, tr in trajectories.items()]
+    rows = heapq.merge(*per_file)
+    for stamp, group in itertools.groupby(rows, key=lambda r: r[0]):
+        msg = FrameTransforms()
+        for _, child, xyz, q in group:
+            tf = msg.transforms.add()
+            tf.timestamp.seconds, tf.timestamp.nanos = divmod(stamp, 1_000_000_000)
+            tf.parent_frame_id, tf.child_frame_id = MAP_FRAME, child
+            tf.translation.x, tf.translation.y, tf.translation.z = xyz
+            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
+        yield stamp, TOPICS["tf"], msg
 
 
 def _cloud_messages(scene: ReviewScene) -> Iterator[Message]:
     """Each node's snapshot (odometry frame) at the start of its first visit, read one at a time."""
-    fields = [PackedElementField(name=n, offset=4 * i, type=PackedElementField.FLOAT32) for i, n in enumerate("xyz")]
     for m in scene.nodes:
+        # New field messages for every cloud: a submessage shared between messages would fuse their
+        # protobuf (upb) arenas, and every cloud written would stay in memory as long as it lives.
+        fields = [
+            PackedElementField(name=n, offset=4 * i, type=PackedElementField.FLOAT32) for i, n in enumerate("xyz")
+        ]
         points, _ = scene.store.load_points(m.id)
         yield (
             m.stamp_ns,
