@@ -216,7 +216,9 @@ def test_every_message_is_stamped_inside_the_log_span(exported):
     assert [p.position.x for p in raw.poses] == pytest.approx(odo_poses[:, 0, 3])
     assert [p.position.y for p in path.poses] == pytest.approx(poses[:, 1, 3])
     tfs = by_topic["/datagraph/tf"]
-    assert [t for t, _ in tfs] == stamps.tolist()
+    kept = [t for t, _ in tfs]  # scans' stamps, twice a second, the first and the last
+    assert set(kept) <= set(stamps.tolist()) and (kept[0], kept[-1]) == (stamps[0], stamps[-1])
+    assert min(np.diff(kept[:-1])) >= 5e8 and len(kept) >= (stamps[-1] - stamps[0]) / 1e9 * 2 - 1
     assert {tf.child_frame_id for _, m in tfs for tf in m.transforms} == {
         "datagraph_sensor",
         "datagraph_sensor_odometry",

@@ -13,7 +13,7 @@ topic                           schema           what
 /datagraph/trajectory           PosesInFrame     trajectory.tum: the poses the nodes use (optimised)
 /datagraph/trajectory_odometry  PosesInFrame     trajectory_odometry.tum: KISS-ICP's poses as registered
 /datagraph/clouds               PointCloud       each node's snapshot, at the start of its first visit
-/datagraph/tf                   FrameTransforms  the sensor's pose at every scan, both trajectories
+/datagraph/tf                   FrameTransforms  the sensor's pose, both trajectories, twice a second
 =============================== ================ ==========================================================
 
 Frames: everything lies in ``datagraph_map``, the store's odometry frame (the first scan's sensor
@@ -87,6 +87,7 @@ NODE_DIAMETER_M = 0.5
 OBJECT_SIZE_M = 0.4  # the cube of an object found without a size
 LABEL_LIFT_M = 0.6  # labels float this far above what they name
 ROUTE_LIFT_M = 0.15  # routes run this far above the edges, so both show
+TF_RATE_HZ = 2.0  # sensor transforms a second: a robot's path between two is near enough straight
 
 Message = tuple[int, str, Any]  # (log time ns, topic, protobuf message)
 
@@ -372,12 +373,27 @@ def _trajectory_messages(trajectories: dict[str, Trajectory]) -> Iterator[Messag
         yield tr.stamps[0], TOPICS[name], msg
 
 
+def _paced(stamps: list[int], period_ns: int) -> list[int]:
+    """Indices of the stamps kept at one per ``period_ns``: the first, each one at least ``period_ns``
+    after the last kept, and the last."""
+    keep: list[int] = []
+    for i, t in enumerate(stamps):
+        if not keep or t - stamps[keep[-1]] >= period_ns or i == len(stamps) - 1:
+            keep.append(i)
+    return keep
+
+
 def _transform_messages(trajectories: dict[str, Trajectory]) -> Iterator[Message]:
-    """The sensor's pose at every scan: one FrameTransforms per stamp, both trajectories' poses in it."""
+    """The sensor's pose at the scans, ``TF_RATE_HZ`` of them a second (Foxglove interpolates between
+    transforms; every scan's pose is in the PosesInFrame): one FrameTransforms per stamp, both
+    trajectories' poses in it."""
     frames = {"trajectory": SENSOR_FRAME, "trajectory_odometry": SENSOR_ODOMETRY_FRAME}
-    per_file = [((t, frames[n], p, q) for t, p, q in zip(tr.stamps, tr.xyz, tr.quat)) for n, tr in trajectories.items()]
-    rows = heapq.merge(*per_file)
-    for stamp, group in itertools.groupby(rows, key=lambda r: r[0]):
+    period = int(1e9 / TF_RATE_HZ)
+    per_file = [
+        ((tr.stamps[i], frames[n], tr.xyz[i], tr.quat[i]) for i in _paced(tr.stamps, period))
+        for n, tr in trajectories.items()
+    ]
+    for stamp, group in itertools.groupby(heapq.merge(*per_file), key=lambda r: r[0]):
         msg = FrameTransforms()
         for _, child, xyz, q in group:
             tf = msg.transforms.add()
