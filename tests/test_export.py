@@ -9,9 +9,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -257,6 +259,9 @@ def test_bad_input_is_one_line_exit_2_and_no_file(asked, tmp_path):
     store, files = asked
     not_answers = tmp_path / "notes.jsonl"
     not_answers.write_text('{"note": "not an answer"}\n')
+    other = tmp_path / "other.jsonl"  # answers about another store
+    rows = [json.loads(line) for line in files["all"].read_text().splitlines()]
+    other.write_text("".join(json.dumps({**r, "store_id": "0" * 32}) + "\n" for r in rows))
     cases = [
         ((tmp_path / "none.datagraph", "-o", tmp_path / "a.mcap"), "no store at"),
         ((store, "-o", tmp_path / "missing" / "a.mcap"), "the folder"),
@@ -264,6 +269,7 @@ def test_bad_input_is_one_line_exit_2_and_no_file(asked, tmp_path):
         ((store, "-o", tmp_path / "a.png"), "name it something.mcap"),
         ((store, "-o", tmp_path / "a.mcap", "--answers", not_answers), "is not a query answer"),
         ((store, "-o", tmp_path / "a.mcap", "--answers", store / "graph.json"), "is not JSON"),
+        ((store, "-o", tmp_path / "a.mcap", "--answers", files["all"], "--answers", other), "not this store"),
     ]
     for args, said in cases:
         r = run("export", *args)
@@ -368,3 +374,25 @@ def test_a_store_of_2000_nodes_exports_in_bounded_memory(tmp_path):
     # the float64 a reader returns) they would take if they were held.
     assert grown_mb["no-clouds"] < 200, grown_mb
     assert grown_mb["clouds"] - grown_mb["no-clouds"] < 0.25 * cloud_bytes / 2**20, grown_mb
+
+
+@pytest.mark.slow  # a whole export process, stopped midway
+def test_sigterm_midway_leaves_no_file(tmp_path):
+    write_synthetic_store(tmp_path / "big.datagraph", 600, 2000)
+    target = tmp_path / "review.mcap"
+    proc = subprocess.Popen(
+        [*CLI, "export", str(tmp_path / "big.datagraph"), "-o", str(target)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    partial = tmp_path / f".review.mcap.tmp-{proc.pid}"
+    deadline = time.monotonic() + 300
+    while not (partial.exists() and partial.stat().st_size > 0) and proc.poll() is None:
+        assert time.monotonic() < deadline, "the export never started writing"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 143, err
+    assert err == f"interrupted: {target} was not written\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["big.datagraph"]
