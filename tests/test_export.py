@@ -212,7 +212,7 @@ def test_every_message_is_stamped_inside_the_log_span(exported):
     by_topic: dict[str, list] = {}
     for topic, t, m in messages:
         by_topic.setdefault(topic, []).append((t, m))
-    # Both trajectories whole, at the first scan; the sensor's transforms at every scan.
+    # Both trajectories whole, at the first scan; the sensor's transforms twice a second.
     (t, path), (t2, raw) = by_topic["/datagraph/trajectory"][0], by_topic["/datagraph/trajectory_odometry"][0]
     assert t == t2 == stamps[0] and len(path.poses) == len(poses) and len(raw.poses) == len(odo_poses)
     assert [p.position.x for p in raw.poses] == pytest.approx(odo_poses[:, 0, 3])
@@ -220,12 +220,20 @@ def test_every_message_is_stamped_inside_the_log_span(exported):
     tfs = by_topic["/datagraph/tf"]
     kept = [t for t, _ in tfs]  # scans' stamps, twice a second, the first and the last
     assert set(kept) <= set(stamps.tolist()) and (kept[0], kept[-1]) == (stamps[0], stamps[-1])
-    assert min(np.diff(kept[:-1])) >= 5e8 and len(kept) >= (stamps[-1] - stamps[0]) / 1e9 * 2 - 1
+    index = {t: i for i, t in enumerate(stamps.tolist())}
+    for a, b in zip(kept, kept[1:-1]):  # each the first scan 0.5 s or more after the one before
+        assert b - a >= 5e8 and stamps[index[b] - 1] - a < 5e8
     assert {tf.child_frame_id for _, m in tfs for tf in m.transforms} == {
         "datagraph_sensor",
         "datagraph_sensor_odometry",
     }
     assert all(tf.parent_frame_id == "datagraph_map" for _, m in tfs for tf in m.transforms)
+    files = {"datagraph_sensor": (stamps, poses), "datagraph_sensor_odometry": (odo_stamps, odo_poses)}
+    for t, m in tfs:  # each frame the pose of its own trajectory at that scan
+        for tf in m.transforms:
+            at, of = files[tf.child_frame_id]
+            T = of[at.tolist().index(t)]
+            assert (tf.translation.x, tf.translation.y, tf.translation.z) == pytest.approx(T[:3, 3])
     # A cloud per node, stamped at its visit, its points the node's PLY.
     store = load_store(store_path)
     clouds = by_topic["/datagraph/clouds"]

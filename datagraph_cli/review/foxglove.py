@@ -389,10 +389,12 @@ def _transform_messages(trajectories: dict[str, Trajectory]) -> Iterator[Message
     trajectories' poses in it."""
     frames = {"trajectory": SENSOR_FRAME, "trajectory_odometry": SENSOR_ODOMETRY_FRAME}
     period = int(1e9 / TF_RATE_HZ)
-    per_file = [
-        ((tr.stamps[i], frames[n], tr.xyz[i], tr.quat[i]) for i in _paced(tr.stamps, period))
-        for n, tr in trajectories.items()
-    ]
+
+    def rows(child: str, tr: Trajectory) -> Iterator[tuple[int, str, list[float], list[float]]]:
+        for i in _paced(tr.stamps, period):
+            yield tr.stamps[i], child, tr.xyz[i], tr.quat[i]
+
+    per_file = [rows(frames[name], tr) for name, tr in trajectories.items()]
     for stamp, group in itertools.groupby(heapq.merge(*per_file), key=lambda r: r[0]):
         msg = FrameTransforms()
         for _, child, xyz, q in group:
