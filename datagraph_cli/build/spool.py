@@ -9,41 +9,34 @@ Only what the segmenter can use is written: a scan once the robot moved ``distan
 ``angle`` since the last one kept (half the keyframe spacing, so every keyframe of the corrected
 trajectory has a kept scan within half a spacing), its points within ``reach`` (horizontal, sensor
 frame) of the sensor, thinned to ``voxel`` when dense, as float32. The file is deleted with the
-temporary folder, before the store is committed.
+temporary folder, before the store is committed; ``with KeyframeSpool(...) as spool:`` deletes it on the
+way out, whether the build finished or failed.
 """
 
 from __future__ import annotations
 
-import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from datagraph_cli.build.places import voxel_downsample
+from datagraph_cli.build.kiss import voxel_downsample
+from datagraph_cli.build.places import Segmenter
 
 
 class KeyframeSpool:
     def __init__(self, path: Path, distance: float, angle_deg: float, reach: float, voxel: float, thin_at: int) -> None:
         self.path = path
-        self._file = open(path, "wb")  # closed by close() or at the end of replay()
+        self._file = open(path, "wb")  # closed by close(): at the end of replay() or of the with block
         self.distance, self.angle, self.reach, self.voxel, self.thin_at = distance, angle_deg, reach, voxel, thin_at
         self._index: dict[int, tuple[int, int]] = {}  # scan index -> (offset, points)
         self._last: np.ndarray | None = None
         self.bytes = 0
 
-    def _due(self, pose: np.ndarray) -> bool:
-        last = self._last
-        if last is None:
-            return True
-        d = pose[:3, 3] - last[:3, 3]
-        if math.sqrt(float(d @ d)) >= self.distance:
-            return True
-        cos = (float(np.einsum("ij,ij->", last[:3, :3], pose[:3, :3])) - 1.0) / 2.0
-        return math.degrees(math.acos(min(1.0, max(-1.0, cos)))) >= self.angle
-
     def add(self, index: int, pose: np.ndarray, points: np.ndarray) -> None:
         """Scan ``index`` (registered order) at its odometry pose; kept when it can be a keyframe."""
-        if not self._due(pose):
+        # The segmenter's own keyframe rule, at half its spacing (the module's docstring says why).
+        if not Segmenter._moved(self._last, pose, self.distance, self.angle):
             return
         self._last = pose
         near = np.compress(points[:, 0] ** 2 + points[:, 1] ** 2 <= self.reach * self.reach, points, axis=0)
@@ -54,7 +47,7 @@ class KeyframeSpool:
         self._file.write(data)
         self.bytes += len(data)
 
-    def replay(self, count: int):
+    def replay(self, count: int) -> Iterator[np.ndarray | None]:
         """For every scan index below ``count``: its kept points (float64, sensor frame) or None.
 
         Read record by record in file order (not memory-mapped: mapped pages would count as the
@@ -74,5 +67,12 @@ class KeyframeSpool:
             self.close()
 
     def close(self) -> None:
+        """Close and delete the file (idempotent)."""
         self._file.close()
         self.path.unlink(missing_ok=True)
+
+    def __enter__(self) -> KeyframeSpool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
