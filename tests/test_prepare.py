@@ -19,6 +19,7 @@ from datagraph_cli.ask.prepare import prepare_store
 from datagraph_cli.ask.queries import Asking, query_near
 from datagraph_cli.backends.openai import PROMPT_VERSION, OpenAIBackend
 from datagraph_cli.backends.payload import Prepared, make_payload, payload_key
+from datagraph_cli.errors import InputError
 
 pytestmark = pytest.mark.slow  # the sample store's build, and whole processes
 
@@ -302,3 +303,55 @@ def test_prepare_ends_when_a_worker_dies(store_copy):
     errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1 and "a payload worker process died" in errors[0] and "--workers" in errors[0]
     assert _all_end(kids)
+
+
+def test_prepare_takes_the_backend_and_keys_its_payloads_by_it(store_copy):
+    # The payloads made for a given backend are cached under that backend's own key (its image size
+    # and prompt version): what its queries then look up.
+    store = load_store(store_copy)
+    backend = OpenAIBackend("http://127.0.0.1:9/v1", "m", image_size=SIZE)
+    try:
+        res = prepare_store(store, backend, workers=1)
+        assert res.prepared == len(store.nodes)
+        with open_cache(store) as cache:
+            assert cache.get_payload(backend.payload_key(store.snapshot(0))) is not None
+        # A backend whose payloads are not cached by content has nothing to prepare: said, not done.
+        custom = OpenAIBackend("http://127.0.0.1:9/v1", "m", image_size=SIZE, describe=lambda snap: "x")
+        with pytest.raises(InputError, match="nothing to prepare"):
+            prepare_store(store, custom, workers=1)
+        custom.close()
+        with pytest.raises(InputError, match="`image_size` 64 is not the backend's"):
+            prepare_store(store, backend, image_size=64)
+    finally:
+        backend.close()
+
+
+def test_a_builtin_query_imports_no_http_client(sample_store):
+    # The ask half is backend-neutral: a query with the builtin analyst never loads httpx.
+    probe = (
+        "import sys\n"
+        "from datagraph_cli import load_store\n"
+        "from datagraph_cli.ask.queries import Asking, query_all, query_near, query_path\n"
+        "from datagraph_cli.backends.registry import make_backend\n"
+        "store = load_store(sys.argv[1])\n"
+        "asking = Asking(backend=make_backend('builtin'), concurrency=2)\n"
+        "run, _ = query_near(store, 'is there a table?', asking, node=0)\n"
+        "assert list(run)\n"
+        "run, _ = query_path(store, 'is there a table?', asking, path=[0, 1])\n"
+        "assert list(run)\n"
+        "print('httpx' in sys.modules)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", probe, sample_store], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == "False\n"
+    # the CLI's query commands too
+    cli = (
+        "import sys\nfrom datagraph_cli.cli.app import app\ntry:\n    app(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
+    )
+    cli += "print('httpx' in sys.modules, file=sys.stderr)\n"
+    for args in (
+        ["query-near", sample_store, "is there a table?", "--node", "0", "--no-cache", "--json"],
+        ["query-all", sample_store, "how many tables?", "--no-cache", "--json"],
+    ):
+        r = subprocess.run([sys.executable, "-c", cli, *map(str, args)], capture_output=True, text=True, timeout=300)
+        assert r.stderr.strip().splitlines()[-1] == "False", r.stderr

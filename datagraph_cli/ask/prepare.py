@@ -34,10 +34,9 @@ from typing import Any
 
 from datagraph_cli.ask.cache import CACHE_FILE, AnswerCache
 from datagraph_cli.backends.base import PreparingBackend
-from datagraph_cli.backends.openai import PROMPT_VERSION
 from datagraph_cli.backends.payload import Prepared, check_image_size, make_payload, payload_key
 from datagraph_cli.blas import single_thread as _blas_single_thread
-from datagraph_cli.errors import DatagraphError, StoreError
+from datagraph_cli.errors import DatagraphError, InputError, StoreError
 from datagraph_cli.graph.store import Store, load_store, sha256_file
 from datagraph_cli.types import NodeSnapshot
 
@@ -131,13 +130,15 @@ class PayloadWorkers:
     same bytes as the thread's (same code, same node content, cached under the same key); if a worker
     fails or the pool breaks, the node is made in the thread, which raises its errors.
 
-    ``made`` counts the payloads the workers made. ``close()`` stops them; they also stop when the
+    ``backend``: whose payloads they are (its ``image_size`` and ``prompt_version`` key them; a payload
+    whose key is not the backend's ``payload_key`` is not taken). ``made`` counts the payloads the
+    workers made. ``close()`` stops them; they also stop when the
     process exits, and by themselves when it is killed.
     """
 
-    def __init__(self, root: str | Path, count: int, image_size: int, prompt_version: str) -> None:
+    def __init__(self, root: str | Path, count: int, backend: PreparingBackend) -> None:
         self._root, self._count = str(root), int(count)
-        self._image_size, self._prompt_version = int(image_size), prompt_version
+        self._image_size, self._prompt_version = int(backend.image_size), backend.prompt_version
         self._lock = threading.Lock()
         self._pool: ProcessPoolExecutor | None = None
         self._ready: Future[int] | None = None  # done once a worker has started
@@ -287,24 +288,65 @@ class PrepareResult:
 
 def prepare_store(
     store: Store,
+    backend: PreparingBackend | None = None,
     *,
-    image_size: int = 512,
+    image_size: int | None = None,
     workers: int | None = None,
     cache: AnswerCache | None = None,
     on_progress: Callable[[int, int], None] | None = None,
 ) -> PrepareResult:
-    """Render every node's LMM payload (geometry summary + PNG views, as ``OpenAIBackend`` sends
-    them) into the store's cache, so the first question on the store waits only on the model.
+    """Render every node's LMM payload (geometry summary + PNG views) for ``backend`` into the
+    store's cache, so the first question on the store waits only on the model.
 
-    Question- and model-independent; nodes already cached are skipped. ``workers`` processes (default:
-    one per CPU core) share the CPU work; the cache is written by this process only. A node that
-    cannot be read is reported in ``failed`` and the others are still prepared; what was prepared
-    before an interrupt stays cached. ``on_progress(done, total)`` after each node.
+    ``backend``: a preparing backend whose payloads are the default ones (``make_payload``), keyed by
+    its ``payload_key``; None: the openai backend's, at ``image_size`` px (default 512). Given a
+    backend, ``image_size`` is its own. Question- and model-independent; nodes already cached are
+    skipped. ``workers`` processes (default: one per CPU core) share the CPU work; the cache is written
+    by this process only. A node that cannot be read is reported in ``failed`` and the others are still
+    prepared; what was prepared before an interrupt stays cached. ``on_progress(done, total)`` after
+    each node.
     """
-    image_size = check_image_size(image_size)
+    image_size, prompt_version = _payload_version(store, backend, image_size)
     if cache is None:
         with AnswerCache(store.root / CACHE_FILE) as own:
-            return prepare_store(store, image_size=image_size, workers=workers, cache=own, on_progress=on_progress)
+            return _prepare(store, image_size, prompt_version, workers, own, on_progress)
+    return _prepare(store, image_size, prompt_version, workers, cache, on_progress)
+
+
+def _payload_version(store: Store, backend: PreparingBackend | None, image_size: int | None) -> tuple[int, str]:
+    """(image size, prompt version) that key the payloads ``prepare_store`` makes for ``backend``."""
+    if backend is None:
+        from datagraph_cli.backends.openai import PROMPT_VERSION  # the default backend (imports httpx)
+
+        return check_image_size(512 if image_size is None else image_size), PROMPT_VERSION
+    if image_size is not None and image_size != backend.image_size:
+        raise InputError(
+            f"`image_size` {image_size} is not the backend's ({backend.image_size}): leave it out when giving a "
+            "backend",
+            param="image_size",
+        )
+    for n in sorted(store.nodes):  # the workers make the default payload: it must be what the backend caches
+        try:
+            snap = store.snapshot(n)
+        except StoreError:
+            continue  # an unreadable node is reported in `failed`; the next one says
+        if backend.payload_key(snap) != payload_key(snap.content_hash, backend.image_size, backend.prompt_version):
+            raise InputError(
+                f"the {backend.name} backend's payloads are not the default ones cached by content (custom "
+                "describe or render functions): there is nothing to prepare ahead for it"
+            )
+        break
+    return backend.image_size, backend.prompt_version
+
+
+def _prepare(
+    store: Store,
+    image_size: int,
+    prompt_version: str,
+    workers: int | None,
+    cache: AnswerCache,
+    on_progress: Callable[[int, int], None] | None,
+) -> PrepareResult:
     t0 = time.monotonic()
     ids = sorted(store.nodes)
     failed: dict[int, str] = {}
@@ -318,7 +360,7 @@ def prepare_store(
                 str(exc) if isinstance(exc, StoreError) else f"node {n}: cannot read {path.name}: {exc.strerror or exc}"
             )
             continue
-        if cache.get_payload(payload_key(digest, image_size, PROMPT_VERSION)) is not None:
+        if cache.get_payload(payload_key(digest, image_size, prompt_version)) is not None:
             cached += 1
         else:
             todo.append(n)
@@ -342,14 +384,14 @@ def prepare_store(
     root = str(store.root)
     if workers == 1:
         for n in todo:
-            take(_payload_job(root, n, image_size, PROMPT_VERSION))
+            take(_payload_job(root, n, image_size, prompt_version))
     else:
         # The query's payload workers' start: each loads the store once, and exits with this process
         # if it is killed. However the loop ends early, the workers are stopped before this returns:
         # a pool left to the interpreter's exit handler waits on them.
         pool = _spawn_pool(root, workers)
         try:
-            futures = [pool.submit(_payload_job, root, n, image_size, PROMPT_VERSION) for n in todo]
+            futures = [pool.submit(_payload_job, root, n, image_size, prompt_version) for n in todo]
             for fut in as_completed(futures):
                 take(fut.result())
         except BrokenProcessPool:

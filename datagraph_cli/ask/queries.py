@@ -114,7 +114,7 @@ class Asking:
             return None
         root = str(store.root)
         if root not in self._workers:
-            self._workers[root] = PayloadWorkers(root, count, backend.image_size, backend.prompt_version)
+            self._workers[root] = PayloadWorkers(root, count, backend)
         return self._workers[root]
 
     def close(self) -> None:
