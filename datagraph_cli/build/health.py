@@ -23,10 +23,10 @@ from __future__ import annotations
 import statistics
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
+from datagraph_cli.formats.graph import OdometryHealthRecord
 from datagraph_cli.io.trajectory import rotation_angle_deg
 
 JUMP_M, JUMP_DEG = 0.5, 10.0  # one scan's departure from the constant-velocity prediction
@@ -113,29 +113,31 @@ class OdometryHealth:
         """True when any visit [t0, t1] (ns) overlaps any span."""
         return any(v0 <= s.t1 and s.t0 <= v1 for v0, v1 in visits for s in spans)
 
-    def provenance(self, start_ns: int, largest_m: float, largest_deg: float) -> dict[str, Any]:
+    def record(self, start_ns: int, largest_m: float, largest_deg: float) -> OdometryHealthRecord:
         """``odometry_health`` in the store: spans in log seconds and seconds from the first scan."""
         spans = self.spans()
-        return {
-            "degraded": bool(spans),
-            "spans": [
-                {
-                    "time": [s.t0 / 1e9, s.t1 / 1e9],
-                    "from_start_s": [round((s.t0 - start_ns) / 1e9, 1), round((s.t1 - start_ns) / 1e9, 1)],
-                    "reasons": s.reasons,
-                    "correction_m": round(s.correction_m, 3),
-                    "correction_deg": round(s.correction_deg, 2),
-                }
-                for s in spans
-            ],
-            "largest_correction_m": round(largest_m, 3),
-            "largest_correction_deg": round(largest_deg, 2),
-            "largest_registration_jump_m": round(self.largest_jump_m, 3),
-            "largest_registration_jump_deg": round(self.largest_jump_deg, 2),
-            "thresholds": {
-                "registration_jump_m": JUMP_M,
-                "registration_jump_deg": JUMP_DEG,
-                "local_map_correction_m": CORRECTION_M,
-                "local_map_correction_deg": CORRECTION_DEG,
-            },
-        }
+        return OdometryHealthRecord.model_validate(
+            {
+                "degraded": bool(spans),
+                "spans": [
+                    {
+                        "time": [s.t0 / 1e9, s.t1 / 1e9],
+                        "from_start_s": [round((s.t0 - start_ns) / 1e9, 1), round((s.t1 - start_ns) / 1e9, 1)],
+                        "reasons": s.reasons,
+                        "correction_m": round(s.correction_m, 3),
+                        "correction_deg": round(s.correction_deg, 2),
+                    }
+                    for s in spans
+                ],
+                "largest_correction_m": round(largest_m, 3),
+                "largest_correction_deg": round(largest_deg, 2),
+                "largest_registration_jump_m": round(self.largest_jump_m, 3),
+                "largest_registration_jump_deg": round(self.largest_jump_deg, 2),
+                "thresholds": {
+                    "registration_jump_m": JUMP_M,
+                    "registration_jump_deg": JUMP_DEG,
+                    "local_map_correction_m": CORRECTION_M,
+                    "local_map_correction_deg": CORRECTION_DEG,
+                },
+            }
+        )

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from datagraph_cli.formats.graph import LoopClosureRecord
 from datagraph_cli.io.trajectory import interpolate_poses, rotation_angle_deg
 
 
@@ -298,7 +299,7 @@ class LoopCloser:
         anchors = np.array([m.anchor_stamp for m in self.maps], dtype=np.int64)
         return np.einsum("nij,njk->nik", interpolate_poses(anchors, C, stamps_ns), poses)
 
-    def provenance(self) -> dict[str, Any]:
+    def record(self) -> LoopClosureRecord:
         """What the store records: settings, libraries, local maps, every candidate and the corrections."""
         C = self.corrections() if self.maps else np.zeros((0, 4, 4))
         shifts = [float(np.linalg.norm(c[:3, 3])) for c in C]
@@ -307,32 +308,34 @@ class LoopCloser:
         def span(m: LocalMap) -> list[float]:
             return [m.anchor_stamp / 1e9, m.t1 / 1e9]
 
-        return {
-            "enabled": True,
-            "libraries": {"map_closures": version("map-closures"), "gtsam": version("gtsam")},
-            "settings": self.config.model_dump(exclude={"enabled"}),
-            "local_maps": len(self.maps),
-            "candidates": len(self.candidates),
-            "closures": [
-                {
-                    "times": [
-                        round((self.maps[c.ref].anchor_stamp + self.maps[c.ref].t1) / 2e9, 3),
-                        round((self.maps[c.query].anchor_stamp + self.maps[c.query].t1) / 2e9, 3),
-                    ],
-                    "spans": [span(self.maps[c.ref]), span(self.maps[c.query])],
-                    "maps": [c.ref, c.query],
-                    "correction_m": c.correction_m,
-                    "correction_deg": c.correction_deg,
-                    "inliers": c.inliers,
-                    "overlap": c.overlap,
-                    "accepted": c.accepted,
-                    "reason": c.reason,
-                }
-                for c in self.candidates
-            ],
-            "accepted": sum(c.accepted for c in self.candidates),
-            "final_correction_m": round(shifts[-1], 4) if shifts else 0.0,
-            "final_correction_deg": round(turns[-1], 3) if turns else 0.0,
-            "largest_correction_m": round(max(shifts), 4) if shifts else 0.0,
-            "largest_correction_deg": round(max(turns), 3) if turns else 0.0,
-        }
+        return LoopClosureRecord.model_validate(
+            {
+                "enabled": True,
+                "libraries": {"map_closures": version("map-closures"), "gtsam": version("gtsam")},
+                "settings": self.config.model_dump(exclude={"enabled"}),
+                "local_maps": len(self.maps),
+                "candidates": len(self.candidates),
+                "closures": [
+                    {
+                        "times": [
+                            round((self.maps[c.ref].anchor_stamp + self.maps[c.ref].t1) / 2e9, 3),
+                            round((self.maps[c.query].anchor_stamp + self.maps[c.query].t1) / 2e9, 3),
+                        ],
+                        "spans": [span(self.maps[c.ref]), span(self.maps[c.query])],
+                        "maps": [c.ref, c.query],
+                        "correction_m": c.correction_m,
+                        "correction_deg": c.correction_deg,
+                        "inliers": c.inliers,
+                        "overlap": c.overlap,
+                        "accepted": c.accepted,
+                        "reason": c.reason,
+                    }
+                    for c in self.candidates
+                ],
+                "accepted": sum(c.accepted for c in self.candidates),
+                "final_correction_m": round(shifts[-1], 4) if shifts else 0.0,
+                "final_correction_deg": round(turns[-1], 3) if turns else 0.0,
+                "largest_correction_m": round(max(shifts), 4) if shifts else 0.0,
+                "largest_correction_deg": round(max(turns), 3) if turns else 0.0,
+            }
+        )

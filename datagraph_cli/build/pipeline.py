@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -27,7 +27,21 @@ from datagraph_cli.build.places import SegmentConfig, Segmenter
 from datagraph_cli.build.spool import KeyframeSpool
 from datagraph_cli.build.stages import Background, InOrder, ReadAhead, prefetch
 from datagraph_cli.errors import LogError
-from datagraph_cli.graph.store import FORMAT_VERSION, StoreWriter
+from datagraph_cli.formats.graph import (
+    FORMAT_VERSION,
+    EdgeRecord,
+    FramesRecord,
+    GraphFile,
+    KissIcpRecord,
+    LogRecord,
+    LoopClosureRecord,
+    NodeRecord,
+    OdometryHealthRecord,
+    Provenance,
+    ScanCounts,
+    SegmentationRecord,
+)
+from datagraph_cli.graph.store import StoreWriter
 from datagraph_cli.io.logs import LogReader, log_fingerprint, open_log
 from datagraph_cli.io.trajectory import rotation_to_quaternion, write_kitti, write_tum
 from datagraph_cli.types import Scan
@@ -279,7 +293,7 @@ def build_datagraph(
                     f"odometry degraded from {(s.t0 - stamps[0]) / 1e9:.1f} s to {(s.t1 - stamps[0]) / 1e9:.1f} s "
                     f"into the log ({'; '.join(s.reasons)}): nodes built from those scans are marked degraded"
                 )
-            lc_record = closer.provenance() if closer is not None else {"enabled": False}
+            lc_record = closer.record() if closer is not None else LoopClosureRecord(enabled=False)
             graph = _graph_json(
                 log,
                 topic,
@@ -296,8 +310,8 @@ def build_datagraph(
                 list(unread),
                 lc_record,
                 spans,
-                health.provenance(
-                    stamps[0], lc_record.get("largest_correction_m", 0.0), lc_record.get("largest_correction_deg", 0.0)
+                health.record(
+                    stamps[0], lc_record.largest_correction_m or 0.0, lc_record.largest_correction_deg or 0.0
                 ),
             )
             timings["write"] = time.perf_counter() - t3
@@ -311,7 +325,7 @@ def build_datagraph(
         scans_registered=len(poses),
         path_length_m=path_length,
         truncated=truncated,
-        loop_closures=graph["graph"]["loop_closure"].get("accepted"),
+        loop_closures=lc_record.accepted,
         timings=timings,
     )
 
@@ -361,54 +375,58 @@ def _graph_json(
     truncated,
     log_sha256,
     unread_time_fields,
-    loop_closure,
+    loop_closure: LoopClosureRecord,
     degraded_spans: list[Span],
-    odometry_health: dict,
-) -> dict:
+    odometry_health: OdometryHealthRecord,
+) -> GraphFile:
     nodes = []
     for p in seg.places:
         ply = seg.ply_name(p.id)
         data = (seg.nodes_dir.parent / ply).read_bytes()
         visits = [[t0 / 1e9, t1 / 1e9] for t0, t1 in p.visits]
         nodes.append(
-            {
-                "id": p.id,
-                "position": [round(float(v), 4) for v in p.final_pose[:3, 3]],
-                "orientation": [round(v, 6) for v in rotation_to_quaternion(p.final_pose[:3, :3])],
-                "anchor_position": [round(float(v), 4) for v in p.position],
-                "time_range": [min(v[0] for v in visits), max(v[1] for v in visits)],
-                "visits": visits,
-                "scans": p.scans,
-                "points": p.points,
-                "voxel_size": round(p.voxel, 4),
-                "ply": ply,
-                "content_hash": hashlib.sha256(data).hexdigest(),
-                "degraded": OdometryHealth.overlaps(degraded_spans, p.visits),
-            }
+            NodeRecord.model_validate(
+                {
+                    "id": p.id,
+                    "position": [round(float(v), 4) for v in p.final_pose[:3, 3]],
+                    "orientation": [round(v, 6) for v in rotation_to_quaternion(p.final_pose[:3, :3])],
+                    "anchor_position": [round(float(v), 4) for v in p.position],
+                    "time_range": [min(v[0] for v in visits), max(v[1] for v in visits)],
+                    "visits": visits,
+                    "scans": p.scans,
+                    "points": p.points,
+                    "voxel_size": round(p.voxel, 4),
+                    "ply": ply,
+                    "content_hash": hashlib.sha256(data).hexdigest(),
+                    "degraded": OdometryHealth.overlaps(degraded_spans, p.visits),
+                }
+            )
         )
     t0, t1 = stamps[0] / 1e9, stamps[-1] / 1e9
-    provenance = {
-        "format_version": FORMAT_VERSION,
-        "datagraph_version": __version__,
-        "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "log": {"path": str(log.resolve()), "name": log.name, "sha256": log_sha256},
-        "topic": topic,
-        "truncated": truncated,
-        "kiss_icp": config.odometry.kiss_settings(),
-        "segmentation": config.segment.model_dump(),
-        "loop_closure": loop_closure,
-        "odometry_health": odometry_health,
-        "sensor_height_m": seg.map.sensor_height(),
-        "scans": {"read": read, **odom.stats.as_dict(), "unread_time_fields": unread_time_fields, "reader": rstats},
-        "time_span": [t0, t1],
-        "duration_s": t1 - t0,
-        "path_length_m": round(path_length, 3),
-        "frames": FRAMES,
-    }
-    return {
-        "directed": False,
-        "multigraph": False,
-        "graph": provenance,
-        "nodes": nodes,
-        "edges": [{"source": u, "target": v, "distance_m": round(d, 4), "kind": k} for u, v, d, k in edges],
-    }
+    provenance = Provenance(
+        format_version=FORMAT_VERSION,
+        datagraph_version=__version__,
+        created=datetime.now(UTC).isoformat(timespec="seconds"),
+        log=LogRecord(path=str(log.resolve()), name=log.name, sha256=log_sha256),
+        topic=topic,
+        truncated=truncated,
+        kiss_icp=KissIcpRecord.model_validate(config.odometry.kiss_settings()),
+        segmentation=SegmentationRecord.model_validate(config.segment.model_dump()),
+        loop_closure=loop_closure,
+        odometry_health=odometry_health,
+        sensor_height_m=seg.map.sensor_height(),
+        scans=ScanCounts.model_validate(
+            {"read": read, **asdict(odom.stats), "unread_time_fields": unread_time_fields, "reader": rstats}
+        ),
+        time_span=(t0, t1),
+        duration_s=t1 - t0,
+        path_length_m=round(path_length, 3),
+        frames=FramesRecord(**FRAMES),
+    )
+    return GraphFile(
+        directed=False,
+        multigraph=False,
+        graph=provenance,
+        nodes=nodes,
+        edges=[EdgeRecord(source=u, target=v, distance_m=round(d, 4), kind=k) for u, v, d, k in edges],
+    )

@@ -15,7 +15,7 @@ import signal
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated, Any, Literal, cast
+from typing import TYPE_CHECKING, Annotated, Any, Literal, cast
 
 import typer
 
@@ -54,6 +54,9 @@ from datagraph_cli.cli.output import (
     warning,
 )
 from datagraph_cli.errors import DatagraphError, InputError, LMMError, StoreError
+
+if TYPE_CHECKING:  # the formats import pydantic: only where a command runs
+    from datagraph_cli.formats.graph import HealthSummary, LoopClosureSummary
 
 app = typer.Typer(
     name="datagraph",
@@ -288,55 +291,65 @@ def info(
 
     summary = load_store(store).info()
     if as_json:
-        emit_json(summary)
+        emit_json(summary.to_json())
         return
-    scans = summary.get("scans") or {}
-    skipped = {k[len("skipped_") :]: v for k, v in scans.items() if k.startswith("skipped_") and v}
-    log = summary.get("log") or {}
-    t0, t1 = summary.get("time_span") or (None, None)
-    edges_by_kind = ", ".join(f"{v} {k}" for k, v in summary["edges_by_kind"].items()) or "none"
+    scans, log = summary.scans, summary.log
+    skipped = scans.skipped()
+    edges_by_kind = ", ".join(f"{v} {k}" for k, v in summary.edges_by_kind.items()) or "none"
     rows = [
-        ("nodes", str(summary["nodes"])),
-        ("edges", f"{summary['edges']} ({edges_by_kind})"),
-        ("components", str(summary["components"])),
-        ("node extent", " x ".join(f"{v:.1f}" for v in summary["extent_m"]) + " m"),
-        ("path length", f"{summary['path_length_m']:.1f} m" if summary.get("path_length_m") is not None else "?"),
+        ("nodes", str(summary.nodes)),
+        ("edges", f"{summary.edges} ({edges_by_kind})"),
+        ("components", str(summary.components)),
+        ("node extent", " x ".join(f"{v:.1f}" for v in summary.extent_m) + " m"),
+        ("path length", f"{summary.path_length_m:.1f} m" if summary.path_length_m is not None else "?"),
         (
             "scans",
-            f"{scans.get('read', '?')} read, {scans.get('registered', '?')} registered"
+            f"{_or_unknown(scans.read)} read, {_or_unknown(scans.registered)} registered"
             + (f", skipped: {', '.join(f'{v} {k}' for k, v in skipped.items())}" if skipped else ""),
         ),
-        ("time span", f"{t0:.3f} - {t1:.3f} s ({summary.get('duration_s') or 0:.1f} s)" if t0 is not None else "?"),
-        ("log", f"{log.get('path', '?')} (sha256 {str(log.get('sha256', ''))[:12]})"),
-        ("topic", str(summary.get("topic"))),
-        ("points", f"{summary['points']} in node snapshots"),
-        ("truncated", "yes: built from the complete messages before the cut" if summary.get("truncated") else "no"),
-        ("loop closure", _loop_closure_line(summary.get("loop_closure"))),
-        ("odometry", _health_line(summary.get("odometry_health"))),
-        ("format", f"store format {summary.get('format_version')}, datagraph {summary.get('datagraph_version')}"),
+        ("time span", _time_span(summary.time_span, summary.duration_s)),
+        ("log", f"{_or_unknown(log.path)} (sha256 {(log.sha256 or '')[:12]})"),
+        ("topic", str(summary.topic)),
+        ("points", f"{summary.points} in node snapshots"),
+        ("truncated", "yes: built from the complete messages before the cut" if summary.truncated else "no"),
+        ("loop closure", _loop_closure_line(summary.loop_closure)),
+        ("odometry", _health_line(summary.odometry_health)),
+        ("format", f"store format {summary.format_version}, datagraph {summary.datagraph_version}"),
     ]
     table("field", "value", rows=[list(r) for r in rows], title=str(store), show_header=False)
 
 
-def _loop_closure_line(lc: dict | None) -> str:
+def _or_unknown(value: object) -> str:
+    return "?" if value is None else str(value)
+
+
+def _time_span(span: tuple[float, float] | None, duration_s: float | None) -> str:
+    if span is None:
+        return "?"
+    return f"{span[0]:.3f} - {span[1]:.3f} s ({duration_s or 0:.1f} s)"
+
+
+def _loop_closure_line(lc: "LoopClosureSummary | None") -> str:
+    """None: a store built before loop closure was recorded."""
     if lc is None:
         return "not recorded (store built before loop closure)"
-    if not lc.get("enabled"):
+    if not lc.enabled:
         return "off"
     return (
-        f"{lc.get('accepted', 0)} closures of {lc.get('candidates', 0)} candidates between "
-        f"{lc.get('local_maps', 0)} local maps; largest correction {lc.get('largest_correction_m', 0):.2f} m / "
-        f"{lc.get('largest_correction_deg', 0):.1f} deg"
+        f"{lc.accepted or 0} closures of {lc.candidates or 0} candidates between "
+        f"{lc.local_maps or 0} local maps; largest correction {lc.largest_correction_m or 0:.2f} m / "
+        f"{lc.largest_correction_deg or 0:.1f} deg"
     )
 
 
-def _health_line(health: dict | None) -> str:
+def _health_line(health: "HealthSummary | None") -> str:
+    """None: a store built before odometry health was recorded."""
     if health is None:
         return "not recorded (store built before odometry health)"
-    if not health.get("degraded"):
+    if not health.degraded:
         return "no degraded span found"
-    spans = ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in health.get("spans", []))
-    nodes = health.get("degraded_nodes") or []
+    spans = ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in health.spans)
+    nodes = health.degraded_nodes
     return f"DEGRADED at {spans} into the log; {len(nodes)} node(s) marked degraded ({', '.join(map(str, nodes))})"
 
 

@@ -32,99 +32,32 @@ import stat
 import threading
 import uuid
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, StrictInt, ValidationError, field_validator
+from pydantic import ValidationError
 
 from datagraph_cli.errors import StoreError
+from datagraph_cli.formats.base import dumps, refuse_constant
+from datagraph_cli.formats.graph import (
+    FORMAT_VERSION,
+    GraphFile,
+    HealthSummary,
+    LoopClosureSummary,
+    NodeRecord,
+    Provenance,
+    StoreInfo,
+)
 from datagraph_cli.io.ply import parse_ply
 from datagraph_cli.types import NodeSnapshot
 
-FORMAT_VERSION = 1
 GRAPH_FILE = "graph.json"
 MAX_GRAPH_BYTES = 64 * 1024 * 1024
 MAX_PLY_BYTES = 256 * 1024 * 1024
 
-Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
-Quat = tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat]
-
 
 class StoreChangedError(StoreError):
     """The store folder was replaced (rebuilt) after it was loaded: its graph and clouds no longer match."""
-
-
-class NodeRecord(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    id: int = Field(ge=0)
-    position: Vec3
-    orientation: Quat
-    time_range: tuple[FiniteFloat, FiniteFloat]
-    scans: int = Field(ge=0)
-    points: int = Field(ge=0)
-    ply: str = Field(max_length=4096)
-    content_hash: str = ""
-    visits: list[tuple[FiniteFloat, FiniteFloat]] = []
-    degraded: bool = False  # built (in part) from scans where the odometry was degraded
-
-    @field_validator("ply")
-    @classmethod
-    def _relative_inside(cls, v: str) -> str:
-        if any(ord(c) < 32 or ord(c) == 127 for c in v):
-            raise ValueError(f"ply path {v!r} contains a control character (NUL, newline, ...)")
-        p = Path(v)
-        if p.is_absolute() or v.startswith(("/", "\\")) or ".." in p.parts or ":" in v:
-            raise ValueError(f"ply path {v!r} must be relative to the store and stay inside it")
-        return v
-
-
-class EdgeRecord(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    source: int
-    target: int
-    distance_m: FiniteFloat = Field(ge=0)
-    kind: Literal["traversed", "proximity"]
-
-
-class LogRecord(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    path: str | None = None
-    name: str | None = None
-    sha256: str | None = None
-
-
-class Provenance(BaseModel):
-    """The graph attributes of graph.json: how the store was built. The fields that datagraph reads
-    are typed; anything else a newer version writes is kept as it is."""
-
-    model_config = ConfigDict(extra="allow")
-
-    format_version: StrictInt | None = None
-    datagraph_version: str | None = None
-    store_id: str | None = None
-    created: str | None = None
-    log: LogRecord = LogRecord()
-    topic: str | None = None
-    truncated: bool = False
-    scans: dict[str, Any] = {}
-    time_span: tuple[FiniteFloat, FiniteFloat] | None = None
-    duration_s: FiniteFloat | None = None
-    path_length_m: FiniteFloat | None = None
-    loop_closure: dict[str, Any] = {}
-    odometry_health: dict[str, Any] = {}
-
-
-class GraphFile(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    directed: bool = False
-    multigraph: bool = False
-    graph: Provenance
-    nodes: list[NodeRecord]
-    edges: list[EdgeRecord]
 
 
 def _components(graph) -> int:
@@ -152,7 +85,8 @@ class Store:
     def __init__(self, root: Path, data: GraphFile) -> None:
         self.root = root
         self.data = data
-        self.meta: dict[str, Any] = data.graph.model_dump()
+        self.provenance: Provenance = data.graph
+        self.meta: dict[str, Any] = data.graph.model_dump()  # the same as plain data (networkx's graph attributes)
         self._identity = _folder_identity(root)
         self.nodes: dict[int, NodeRecord] = {n.id: n for n in data.nodes}
         self.neighbours: dict[int, list[int]] = {n: [] for n in self.nodes}
@@ -271,58 +205,38 @@ class Store:
             raise StoreError(f"no node {node_id} in {self.root}; nodes are {_fmt_ids(list(self.nodes))}")
 
     # -- summary -------------------------------------------------------------------------------
-    def info(self) -> dict[str, Any]:
+    def info(self) -> StoreInfo:
+        """The store summed up: counts, extent, provenance (``datagraph info``)."""
         pos = np.array([n.position for n in self.data.nodes]) if self.nodes else np.zeros((0, 3))
         kinds: dict[str, int] = {}
         for e in self.data.edges:
             kinds[e.kind] = kinds.get(e.kind, 0) + 1
-        m = self.meta
-        return {
-            "store": str(self.root),
-            "nodes": len(self.nodes),
-            "edges": len(self.data.edges),
-            "edges_by_kind": kinds,
-            "components": _components(self.graph) if self.nodes else 0,
-            "extent_m": (pos.max(axis=0) - pos.min(axis=0)).round(3).tolist() if len(pos) else [0, 0, 0],
-            "path_length_m": m.get("path_length_m"),
-            "scans": m.get("scans", {}),
-            "time_span": m.get("time_span"),
-            "duration_s": m.get("duration_s"),
-            "log": m.get("log", {}),
-            "topic": m.get("topic"),
-            "points": int(sum(n.points for n in self.data.nodes)),
-            "truncated": m.get("truncated", False),
-            "format_version": m.get("format_version"),
-            "datagraph_version": m.get("datagraph_version"),
-            "store_id": m.get("store_id"),
-            "loop_closure": _loop_closure_summary(m.get("loop_closure") or {}),
-            "odometry_health": _health_summary(m.get("odometry_health") or {}, self.degraded_nodes()),
-        }
+        m = self.provenance
+        return StoreInfo(
+            store=str(self.root),
+            nodes=len(self.nodes),
+            edges=len(self.data.edges),
+            edges_by_kind=kinds,
+            components=_components(self.graph) if self.nodes else 0,
+            extent_m=tuple((pos.max(axis=0) - pos.min(axis=0)).round(3).tolist()) if len(pos) else (0.0, 0.0, 0.0),
+            path_length_m=m.path_length_m,
+            scans=m.scans,
+            time_span=m.time_span,
+            duration_s=m.duration_s,
+            log=m.log,
+            topic=m.topic,
+            points=int(sum(n.points for n in self.data.nodes)),
+            truncated=m.truncated,
+            format_version=m.format_version,
+            datagraph_version=m.datagraph_version,
+            store_id=m.store_id,
+            loop_closure=LoopClosureSummary.of(m.loop_closure),
+            odometry_health=HealthSummary.of(m.odometry_health, self.degraded_nodes()),
+        )
 
     def degraded_nodes(self) -> list[int]:
         """Ids of the nodes built (in part) from scans where the odometry was degraded."""
         return [n.id for n in self.data.nodes if n.degraded]
-
-
-def _loop_closure_summary(lc: dict[str, Any]) -> dict[str, Any] | None:
-    """What ``info`` shows of the loop closure record; None for stores built before it existed."""
-    if not lc:
-        return None
-    keys = ("enabled", "local_maps", "candidates", "accepted", "largest_correction_m", "largest_correction_deg")
-    return {k: lc[k] for k in keys if k in lc}
-
-
-def _health_summary(health: dict[str, Any], degraded_nodes: list[int]) -> dict[str, Any] | None:
-    """What ``info`` shows of the odometry health record; None for stores built before it existed."""
-    if not health:
-        return None
-    return {
-        "degraded": bool(health.get("degraded")),
-        "spans": [s.get("from_start_s") for s in health.get("spans", [])],
-        "largest_correction_m": health.get("largest_correction_m"),
-        "largest_correction_deg": health.get("largest_correction_deg"),
-        "degraded_nodes": degraded_nodes,
-    }
 
 
 def _folder_identity(root: Path) -> tuple[int, int]:
@@ -364,7 +278,7 @@ def load_store(path: str | os.PathLike) -> Store:
     if size > MAX_GRAPH_BYTES:
         raise StoreError(f"{gfile} is {size} bytes, over the {MAX_GRAPH_BYTES} byte limit; refused")
     try:
-        raw = json.loads(gfile.read_bytes())
+        raw = json.loads(gfile.read_bytes(), parse_constant=refuse_constant)
     except RecursionError:
         raise StoreError(f"{gfile} is nested too deeply to be a datagraph; refused") from None
     except (ValueError, UnicodeDecodeError) as exc:
@@ -419,11 +333,14 @@ class StoreWriter:
     def nodes_dir(self) -> Path:
         return self.tmp / "nodes"
 
-    def commit(self, graph_data: dict[str, Any]) -> Path:
-        graph_data["graph"].setdefault("store_id", uuid.uuid4().hex)
-        GraphFile.model_validate(graph_data)  # never write what we would refuse to read
+    def commit(self, graph: GraphFile | dict[str, Any]) -> Path:
+        """Write ``graph.json`` (a new ``store_id`` unless it has one) and rename the store into place."""
+        # Validated either way: never write what we would refuse to read.
+        graph = GraphFile.model_validate(graph if isinstance(graph, dict) else graph.model_dump())
+        if graph.graph.store_id is None:
+            graph.graph.store_id = uuid.uuid4().hex
         with open(self.tmp / GRAPH_FILE, "w") as f:
-            json.dump(graph_data, f, indent=1, allow_nan=False)
+            f.write(dumps(graph.to_json(), indent=1))
             f.flush()
             os.fsync(f.fileno())
         old = None

@@ -1,0 +1,368 @@
+"""``graph.json``: a store's graph (networkx node-link JSON, edges under ``edges``) and its provenance
+(the graph attributes: how the store was built), and the summary ``datagraph info`` prints of it.
+
+The build writes a ``GraphFile`` (``build.pipeline``), the store validates every graph.json it loads
+against it (``graph.store.load_store``), and ``Store.info`` returns a ``StoreInfo``. Every part of
+the provenance is a record of its own (scans, loop closure, odometry health, segmentation, frames,
+...): a part added later is a new record and a new field with a default, so that stores written
+before it still load. A store written before a part existed has it as ``None`` (``loop_closure``,
+``odometry_health``) or at its defaults.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from datagraph_cli.formats.base import Count, Flag, Num, Quat, Record, Text, Vec2, Vec3
+
+FORMAT_VERSION = 1
+
+
+# -- nodes and edges ------------------------------------------------------------------------------
+class NodeRecord(Record):
+    """One node: a place, its pose and its cloud (``nodes/<id>.ply``)."""
+
+    id: Count
+    position: Vec3 = Field(description="sensor position of the member scan nearest the node's centre, m")
+    orientation: Quat = Field(description="quaternion qx qy qz qw of that scan")
+    anchor_position: Vec3 | None = Field(default=None, description="position of the scan that opened the node")
+    time_range: Vec2 = Field(description="first and last scan time of the node, s")
+    visits: list[Vec2] = Field(default=[], description="[start, end] s of each visit (the robot came back)")
+    scans: Count
+    points: Count
+    voxel_size: Num | None = Field(default=None, description="voxel (m) the node's cloud was thinned to")
+    ply: str = Field(max_length=4096, description="the cloud's path, relative to the store")
+    content_hash: Text = Field(default="", description="sha256 of the PLY bytes")
+    degraded: Flag = Field(default=False, description="built (in part) from scans where the odometry was degraded")
+
+    @field_validator("ply")
+    @classmethod
+    def _relative_inside(cls, v: str) -> str:
+        if any(ord(c) < 32 or ord(c) == 127 for c in v):
+            raise ValueError(f"ply path {v!r} contains a control character (NUL, newline, ...)")
+        p = Path(v)
+        if p.is_absolute() or v.startswith(("/", "\\")) or ".." in p.parts or ":" in v:
+            raise ValueError(f"ply path {v!r} must be relative to the store and stay inside it")
+        return v
+
+
+class EdgeRecord(Record):
+    """An edge between two nodes: driven between (traversed) or near and clear (proximity)."""
+
+    source: Count
+    target: Count
+    distance_m: Num = Field(ge=0)
+    kind: Literal["traversed", "proximity"]
+
+
+# -- provenance parts -----------------------------------------------------------------------------
+class LogRecord(Record):
+    """The log the store was built from."""
+
+    path: Text | None = None
+    name: Text | None = None
+    sha256: Text | None = None
+
+
+class KissIcpData(Record):
+    max_range: Num | None = None
+    min_range: Num | None = None
+    deskew: Flag | None = None
+
+
+class KissIcpRegistration(Record):
+    max_num_iterations: Count | None = None
+    convergence_criterion: Num | None = None
+    max_num_threads: Count | None = None
+
+
+class KissIcpMapping(Record):
+    voxel_size: Num | None = None
+    max_points_per_voxel: Count | None = None
+
+
+class KissIcpThreshold(Record):
+    fixed_threshold: Num | None = None
+    initial_threshold: Num | None = None
+    min_motion_th: Num | None = None
+
+
+class KissIcpRecord(Record):
+    """KISS-ICP's whole configuration, as its ``KISSConfig.model_dump()`` gives it."""
+
+    data: KissIcpData = KissIcpData()
+    registration: KissIcpRegistration = KissIcpRegistration()
+    mapping: KissIcpMapping = KissIcpMapping()
+    adaptive_threshold: KissIcpThreshold = KissIcpThreshold()
+
+
+class SegmentationRecord(Record):
+    """The settings places were cut with (``build.places.SegmentConfig``; a test keeps the two in step)."""
+
+    node_spacing: Num | None = None
+    snapshot_radius: Num | None = None
+    node_voxel: Num | None = None
+    max_points_per_node: Count | None = None
+    proximity_radius: Num | None = None
+    robot_radius: Num | None = None
+    robot_height: Num | None = None
+    grid_cell: Num | None = None
+    keyframe_distance: Num | None = None
+    keyframe_angle: Num | None = None
+    saturated_keyframe_factor: Num | None = None
+    map_keyframe_distance: Num | None = None
+    map_keyframe_angle: Num | None = None
+
+
+class LoopClosureSettings(Record):
+    """The settings loops were closed with (``build.loop_closure.LoopClosureConfig`` but ``enabled``)."""
+
+    local_map_length: Num | None = None
+    local_map_voxel: Num | None = None
+    density_map_resolution: Num | None = None
+    density_threshold: Num | None = None
+    hamming_distance_threshold: Count | None = None
+    inliers_threshold: Count | None = None
+    top_k: Count | None = None
+    max_verified: Count | None = None
+    ground_voxel: Num | None = None
+    icp_voxel: Num | None = None
+    icp_distance: Num | None = None
+    overlap_voxel: Num | None = None
+    overlap_threshold: Num | None = None
+    gate_m: Num | None = None
+    gate_fraction: Num | None = None
+    gate_deg: Num | None = None
+    gate_deg_per_m: Num | None = None
+
+
+class LibrariesRecord(Record):
+    """Versions of the loop-closure libraries."""
+
+    map_closures: Text | None = None
+    gtsam: Text | None = None
+
+
+class ClosureRecord(Record):
+    """One loop-closure candidate between two local maps, accepted or not and why."""
+
+    times: Vec2 = Field(description="the two maps' middle times, s")
+    spans: tuple[Vec2, Vec2] = Field(description="the two maps' [start, end] times, s")
+    maps: tuple[Count, Count] = Field(description="the two maps' indices (reference, query)")
+    correction_m: Num | None = None
+    correction_deg: Num | None = None
+    inliers: Count | None = None
+    overlap: Num | None = None
+    accepted: Flag
+    reason: Text = ""
+
+
+class LoopClosureRecord(Record):
+    """What loop closure did: settings, libraries, local maps, every candidate and the corrections."""
+
+    enabled: Flag = False
+    libraries: LibrariesRecord | None = None
+    settings: LoopClosureSettings | None = None
+    local_maps: Count | None = None
+    candidates: Count | None = None
+    closures: list[ClosureRecord] = []
+    accepted: Count | None = None
+    final_correction_m: Num | None = None
+    final_correction_deg: Num | None = None
+    largest_correction_m: Num | None = None
+    largest_correction_deg: Num | None = None
+
+
+class HealthSpan(Record):
+    """A stretch of the log where the odometry cannot be trusted."""
+
+    time: Vec2 = Field(description="[start, end] in log time, s")
+    from_start_s: Vec2 = Field(description="[start, end] s from the first scan")
+    reasons: list[Text] = []
+    correction_m: Num = 0.0
+    correction_deg: Num = 0.0
+
+
+class HealthThresholds(Record):
+    registration_jump_m: Num | None = None
+    registration_jump_deg: Num | None = None
+    local_map_correction_m: Num | None = None
+    local_map_correction_deg: Num | None = None
+
+
+class OdometryHealthRecord(Record):
+    """Where the registered trajectory cannot be trusted (``build.health``)."""
+
+    degraded: Flag = False
+    spans: list[HealthSpan] = []
+    largest_correction_m: Num | None = None
+    largest_correction_deg: Num | None = None
+    largest_registration_jump_m: Num | None = None
+    largest_registration_jump_deg: Num | None = None
+    thresholds: HealthThresholds | None = None
+
+
+class DecodeFailure(Record):
+    index: Count
+    reason: Text
+
+
+class ReaderCounts(Record):
+    """The log reader's counts."""
+
+    messages_read: Count | None = None
+    scans_decoded: Count | None = None
+    decode_failures: Count = 0
+    decode_failure_examples: list[DecodeFailure] = []
+    empty_scans: Count = 0
+    skipped_chunks: Count = 0
+    skipped_chunk_examples: list[Text] = []
+
+
+class ScanCounts(Record):
+    """Scans read, registered, and skipped or not deskewed, and why."""
+
+    read: Count | None = None
+    registered: Count | None = None
+    skipped_too_few_points: Count = 0
+    skipped_out_of_order: Count = 0
+    no_deskew_equal_times: Count = 0
+    no_deskew_time_count_mismatch: Count = 0
+    no_deskew_no_times: Count = 0
+    no_deskew_absurd_times: Count = 0
+    unread_time_fields: list[Text] = []
+    reader: ReaderCounts | None = None
+
+    def skipped(self) -> dict[str, int]:
+        """The scans skipped, by reason (``too_few_points``, ``out_of_order``), those with any."""
+        out = {k[len("skipped_") :]: v for k, v in self.to_json().items() if k.startswith("skipped_")}
+        return {k: v for k, v in out.items() if isinstance(v, int) and not isinstance(v, bool) and v}
+
+
+class FramesRecord(Record):
+    """What each coordinate and time in the store means, in words."""
+
+    odometry_frame: Text | None = None
+    node_position: Text | None = None
+    node_orientation: Text | None = None
+    node_anchor_position: Text | None = None
+    ply: Text | None = None
+    trajectory_stamps: Text | None = None
+    trajectories: Text | None = None
+
+
+class Provenance(Record):
+    """The graph attributes of graph.json: how the store was built."""
+
+    format_version: Count | None = None
+    datagraph_version: Text | None = None
+    created: Text | None = None
+    log: LogRecord = LogRecord()
+    topic: Text | None = None
+    truncated: Flag = False
+    kiss_icp: KissIcpRecord | None = None
+    segmentation: SegmentationRecord | None = None
+    loop_closure: LoopClosureRecord | None = None
+    odometry_health: OdometryHealthRecord | None = None
+    sensor_height_m: Num | None = None
+    scans: ScanCounts = ScanCounts()
+    time_span: Vec2 | None = None
+    duration_s: Num | None = None
+    path_length_m: Num | None = None
+    frames: FramesRecord | None = None
+    store_id: Text | None = None
+
+    @field_validator("loop_closure", "odometry_health", mode="before")
+    @classmethod
+    def _empty_is_absent(cls, v: object) -> object:
+        return None if v == {} else v  # stores of an early version wrote {} before the part existed
+
+
+class GraphFile(Record):
+    """A whole graph.json."""
+
+    directed: Flag = False
+    multigraph: Flag = False
+    graph: Provenance
+    nodes: list[NodeRecord]
+    edges: list[EdgeRecord]
+
+
+# -- what `info` shows ----------------------------------------------------------------------------
+class LoopClosureSummary(Record):
+    """What ``info`` shows of the loop closure record."""
+
+    enabled: Flag | None = None
+    local_maps: Count | None = None
+    candidates: Count | None = None
+    accepted: Count | None = None
+    largest_correction_m: Num | None = None
+    largest_correction_deg: Num | None = None
+
+    @classmethod
+    def of(cls, lc: LoopClosureRecord | None) -> LoopClosureSummary | None:
+        """None for stores built before loop closure was recorded; only the fields the store has."""
+        if lc is None:
+            return None
+        return cls.model_validate(lc.model_dump(include=set(cls.model_fields), exclude_unset=True))
+
+    def to_json(self) -> dict:
+        return self.model_dump(mode="json", exclude_unset=True)
+
+
+class HealthSummary(Record):
+    """What ``info`` shows of the odometry health record."""
+
+    degraded: Flag
+    spans: list[Vec2] = Field(description="[start, end] s from the first scan of each degraded span")
+    largest_correction_m: Num | None = None
+    largest_correction_deg: Num | None = None
+    degraded_nodes: list[Count] = []
+
+    @classmethod
+    def of(cls, health: OdometryHealthRecord | None, degraded_nodes: list[int]) -> HealthSummary | None:
+        if health is None:
+            return None
+        return cls(
+            degraded=health.degraded,
+            spans=[s.from_start_s for s in health.spans],
+            largest_correction_m=health.largest_correction_m,
+            largest_correction_deg=health.largest_correction_deg,
+            degraded_nodes=degraded_nodes,
+        )
+
+
+class StoreInfo(Record):
+    """``Store.info()``: a store summed up (``datagraph info``; ``--json`` prints ``to_json``)."""
+
+    store: Text
+    nodes: Count
+    edges: Count
+    edges_by_kind: dict[str, Count]
+    components: Count
+    extent_m: Vec3
+    path_length_m: Num | None = None
+    scans: ScanCounts = ScanCounts()
+    time_span: Vec2 | None = None
+    duration_s: Num | None = None
+    log: LogRecord = LogRecord()
+    topic: Text | None = None
+    points: Count
+    truncated: Flag = False
+    format_version: Count | None = None
+    datagraph_version: Text | None = None
+    store_id: Text | None = None
+    loop_closure: LoopClosureSummary | None = None
+    odometry_health: HealthSummary | None = None
+
+    def to_json(self) -> dict:
+        """As stored: the scans and log records with the fields the store has, no defaults added."""
+        out = self.model_dump(mode="json")
+        out["scans"] = self.scans.model_dump(mode="json", exclude_unset=True)
+        out["log"] = self.log.model_dump(mode="json", exclude_unset=True)
+        if self.loop_closure is not None:
+            out["loop_closure"] = self.loop_closure.to_json()
+        return out
