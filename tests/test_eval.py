@@ -85,7 +85,7 @@ def test_near_hit_nearest_owner_and_false_alarm():
     t = _truth()
     distances = {0: 0.0, 1: 4.0, 2: 8.0}
     hit = score_near(0, (2, 8.0), distances, asked=3, nodes_total=3, calls=3, truth=t, labels=["barrel"])
-    assert hit.hit is True and hit.nearest_node == 2 and hit.to_dict()["travel_ratio"] == 1.0
+    assert hit.hit is True and hit.nearest_node == 2 and hit.to_json()["travel_ratio"] == 1.0
     early = score_near(0, (0, 0.0), distances, asked=1, nodes_total=3, calls=1, truth=t, labels=["barrel"])
     assert early.hit is False  # node 0 owns no barrel and lies 7.7 m from the nearest
     beside = _truth()
@@ -224,7 +224,7 @@ def test_the_ground_truth_scores_one_and_always_yes_its_known_precision(sample_s
     store = load_store(sample_store)
     truth = load_truth(store, SAMPLE_SCENE)
     qs = parse_questions(SAMPLE_QUESTIONS)
-    oracle = evaluate(store, Asking(Oracle(truth, qs), concurrency=2), qs, truth=truth).to_dict()
+    oracle = evaluate(store, Asking(Oracle(truth, qs), concurrency=2), qs, truth=truth).to_json()
     node = oracle["overall"]["node"]
     assert (node["precision"], node["recall"], node["f1"]) == (1.0, 1.0, 1.0)
     assert oracle["overall"]["near"]["hit_rate"] == 1.0 and oracle["overall"]["path"]["accuracy"] == 1.0
@@ -234,7 +234,7 @@ def test_the_ground_truth_scores_one_and_always_yes_its_known_precision(sample_s
     assert near["stopped_at"] == 6 and near["nearest_node"] == 6 and near["travel_ratio"] == 1.0
     assert oracle["shortfalls"] == []
 
-    yes = evaluate(store, Asking(AlwaysYes(), concurrency=2), qs, truth=truth).to_dict()
+    yes = evaluate(store, Asking(AlwaysYes(), concurrency=2), qs, truth=truth).to_json()
     rows = {q["id"]: q for q in yes["questions"]}
     n = len(store.nodes)
     assert rows["person_lying-1"]["node"]["precision"] == pytest.approx(1 / n)  # one owner of the person among 8
@@ -256,7 +256,7 @@ def test_counts_from_query_all_on_the_sample(sample_store):
             {"wording": "how many people are lying on the floor?", "labels": ["person_lying"], "kind": "count"},
         ]
     )
-    rows = evaluate(store, Asking(datagraph_cli.make_backend("builtin")), qs, scene=SAMPLE_SCENE).to_dict()["questions"]
+    rows = evaluate(store, Asking(datagraph_cli.make_backend("builtin")), qs, scene=SAMPLE_SCENE).to_json()["questions"]
     cylinders, person = rows[0]["count"], rows[1]["count"]
     assert (cylinders["counted"], cylinders["true_count"], cylinders["duplicates"]) == (3, 3, 0)
     assert cylinders["matched"] == 3 and cylinders["position_error_m"] < 0.5

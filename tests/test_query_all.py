@@ -129,7 +129,7 @@ def test_nodes_that_cannot_be_counted_make_the_count_a_lower_bound():
     ]
     agg = aggregate_answers("how many gas cylinders?", "count", rows, nodes_total=6, calls=5, cached=1)
     assert (agg.count, agg.count_text, agg.unknown_nodes) == (1, "at least 1", [2, 3, 4])
-    d = agg.to_dict()
+    d = agg.to_json()
     assert list(d) == [
         "question", "mode", "count", "objects", "nodes_asked", "nodes_total", "unknown_nodes", "calls", "cached"
     ]  # fmt: skip
@@ -293,7 +293,7 @@ def test_openai_detections_by_id_and_by_pixel_merge_to_the_truth(sample_store_co
         srv.point_by = point_by
         res = _openai_all(sample_store_copy, srv)
     agg = res.aggregate
-    assert (agg.count, agg.count_text, agg.unknown_nodes) == (3, "3", []), agg.to_dict()
+    assert (agg.count, agg.count_text, agg.unknown_nodes) == (3, "3", []), agg.to_json()
     assert_each_listed_once(agg.objects, CYLINDERS)
     for truth in CYLINDERS:
         o = agg.objects[nearest(agg.objects, truth)[0]]

@@ -78,7 +78,7 @@ class MergedObject:
     confidence: float | None
     detections: list[tuple[int, Detection]] = field(default_factory=list, repr=False)
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, Any]:
         return {
             "label": self.label,
             "position": [round(float(c), 3) for c in self.position],
@@ -146,7 +146,7 @@ def merge_detections(found: Iterable[tuple[int, Detection]], merge_radius: float
 
 @dataclass
 class Aggregate:
-    """The building-wide answer of one question (``to_dict``: the ``aggregate`` JSON object)."""
+    """The building-wide answer of one question (``to_json``: the ``aggregate`` JSON object)."""
 
     question: str
     mode: AggregateMode
@@ -179,12 +179,12 @@ class Aggregate:
             return True
         return None if self.at_least else False
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, Any]:
         return {
             "question": self.question,
             "mode": self.mode,
             "count": self.count,
-            "objects": [o.to_dict() for o in self.objects],
+            "objects": [o.to_json() for o in self.objects],
             "nodes_asked": self.nodes_asked,
             "nodes_total": self.nodes_total,
             "unknown_nodes": self.unknown_nodes,

@@ -24,11 +24,17 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
+
+from pydantic import ValidationError
 
 from datagraph_cli.ask.aggregate import merge_detections
 from datagraph_cli.errors import InputError
+from datagraph_cli.formats.answers import AggregateLine, DetectionRecord, Line, NodeRow
+from datagraph_cli.formats.base import refuse_constant
 from datagraph_cli.types import Detection
+
+L = TypeVar("L", bound=Line)
 
 RANK = {"found": 3, "error": 2, "not_found": 1, "unknown": 0}
 """How telling a status is: a node asked more than once keeps its highest."""
@@ -71,7 +77,7 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
         if not line.strip():
             continue
         try:
-            row = json.loads(line)
+            row = json.loads(line, parse_constant=refuse_constant)
         except ValueError:
             raise InputError(
                 f"{path} line {i} is not JSON; give the JSON-lines answers of query-near/query-path"
@@ -90,24 +96,17 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
             )
         if "node" not in row:
             if isinstance(row.get("aggregate"), dict):
-                merged = _aggregate_objects(row["aggregate"])
+                merged = _aggregate_objects(_line(AggregateLine, row, path, i))
             continue  # a route summary, or the aggregate
-        try:
-            node = int(row["node"])
-            step = int(row["step"]) if "step" in row else None
-            route = int(row.get("route") or 0)
-        except (TypeError, ValueError):
-            raise InputError(
-                f"{path} line {i} is not a query answer: its node, step and route must be integers"
-            ) from None
-        found = row.get("found")
-        s = "error" if row.get("error") else "found" if found is True else "not_found" if found is False else "unknown"
-        if s == "found" and isinstance(row.get("detections"), list) and node not in {n for n, _ in detections}:
-            detections += [(node, d) for d in map(Detection.from_json, row["detections"]) if d is not None]
+        r = _line(NodeRow, row, path, i)
+        node, step, route = r.node, r.step, r.route or 0
+        s = r.status
+        if s == "found" and node not in {n for n, _ in detections}:
+            detections += [(node, d) for d in map(_detection, r.detections) if d is not None]
         if RANK[s] >= RANK[status.get(node, "unknown")]:
             status[node] = s
         if step is None:
-            if row.get("hop") == 0:
+            if r.hop == 0:
                 start = node
         else:
             steps.setdefault(route, []).append((step, node))
@@ -122,13 +121,23 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
     return Answers(status, start, routes, tuple(merged))
 
 
-def _aggregate_objects(agg: dict) -> list[Found]:
-    """The objects of an ``aggregate`` line that have a label and a position."""
-    out = []
-    for o in agg.get("objects") or []:
-        d = Detection.from_json({**o, "size": None, "confidence": None}) if isinstance(o, dict) else None
-        nodes = o.get("nodes") if isinstance(o, dict) else None
-        if d is not None:
-            ids = tuple(n for n in nodes if isinstance(n, int)) if isinstance(nodes, list) else ()
-            out.append(Found(d.label, d.position[0], d.position[1], ids))
-    return out
+def _line(model: type[L], row: dict, path: str | Path, i: int) -> L:
+    """Line ``i`` of the file as a ``model``, or an InputError naming the file, the line and the field."""
+    try:
+        return model.model_validate(row)
+    except ValidationError as exc:
+        loc = [str(x) for x in exc.errors()[0]["loc"]]
+        if loc and loc[0] in ("node", "step", "route"):
+            reason = "its node, step and route must be integers"
+        else:
+            reason = f"{'.'.join(loc)}: {exc.errors()[0]['msg']}"
+        raise InputError(f"{path} line {i} is not a query answer: {reason}") from None
+
+
+def _detection(d: DetectionRecord) -> Detection | None:
+    return Detection.from_json(d.to_json())
+
+
+def _aggregate_objects(line: AggregateLine) -> list[Found]:
+    """The objects of an ``aggregate`` line (those with a label and a position)."""
+    return [Found(o.label, o.position[0], o.position[1], tuple(o.nodes)) for o in line.aggregate.objects]

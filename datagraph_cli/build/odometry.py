@@ -89,9 +89,6 @@ class OdometryStats:
     no_deskew_no_times: int = 0
     no_deskew_absurd_times: int = 0  # a per-point time beyond MAX_POINT_TIME_S from the stamp
 
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
-
 
 @dataclass
 class Registered:

@@ -395,7 +395,7 @@ def simulate(
         force=force,
         layout=layout,
     )
-    emit_json({k: (str(v) if isinstance(v, Path) else v) for k, v in vars(res).items()})
+    emit_json(res.to_json())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -567,8 +567,10 @@ def query_path_cmd(
     # or a failure: routes not asked to the end are "unknown"), as JSON lines, TSV lines or a table.
     verdicts = route_verdicts(plan, printer.rows) if routes is not None else []
     if ask.as_json:
+        from datagraph_cli.formats.answers import RouteSummaryLine
+
         for v in verdicts:
-            emit_json({"route_summary": v, "store_id": st.store_id})
+            emit_json(RouteSummaryLine.model_validate({"route_summary": v, "store_id": st.store_id}).to_json())
     elif verdicts and not sys.stdout.isatty():
         for v in verdicts:
             tsv(
@@ -850,7 +852,7 @@ def eval_cmd(
     with ask.asking(st) as asking:
         report = evaluate(st, asking, qs, truth=truth, on_question=progress)
     if as_json:
-        emit_json(report.to_dict())
+        emit_json(report.to_json())
     elif markdown:
         for line in as_markdown(report).splitlines():
             data(line)

@@ -20,7 +20,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import (
@@ -70,12 +69,6 @@ def error(exc: DatagraphError, suffix: str = "") -> None:
     err.print(f"[red]error:[/red] {escape(printable(in_cli_words(exc) + suffix))}")
 
 
-def fail(exc: DatagraphError) -> typer.Exit:
-    """Print the error; the exit to raise (with the error's exit code)."""
-    error(exc)
-    return typer.Exit(exc.exit_code)
-
-
 def warning(message: str) -> None:
     err.print(f"[yellow]warning:[/yellow] {escape(printable(message))}")
 
@@ -112,7 +105,7 @@ def json_default(o: Any) -> Any:
 
 def emit_json(obj: Any) -> None:
     """One JSON line on stdout, flushed (a reader of the pipe sees each answer as it comes)."""
-    sys.stdout.write(json.dumps(obj, default=json_default) + "\n")
+    sys.stdout.write(json.dumps(obj, default=json_default, allow_nan=False) + "\n")
     sys.stdout.flush()
 
 
@@ -198,7 +191,9 @@ class AnswerPrinter:
     def __call__(self, r: Any) -> None:
         self.rows.append(r)
         if self.as_json:
-            emit_json({**r.to_json(), **self.extra})
+            from datagraph_cli.formats.answers import NodeRow
+
+            emit_json(NodeRow.model_validate({**r.to_json(), **self.extra}).to_json())
             return
         found = {True: "yes", False: "no", None: "?"}[r.found]
         text = (f"[{r.error}] " if r.error else "") + r.answer
@@ -233,9 +228,11 @@ def print_aggregate(agg: Any, as_json: bool, extra: dict[str, Any]) -> None:
     """The aggregate of a query over many nodes (``ask.aggregate.Aggregate``) after its answers: a JSON
     line ``{"aggregate": {...}, **extra}``, a table row on a terminal, else one TSV line ``aggregate mode
     count objects asked/total unknown_nodes calls cached``."""
-    d = agg.to_dict()
+    d = agg.to_json()
     if as_json:
-        emit_json({"aggregate": d, **extra, "count_text": agg.count_text})
+        from datagraph_cli.formats.answers import AggregateLine
+
+        emit_json(AggregateLine.model_validate({"aggregate": d, **extra, "count_text": agg.count_text}).to_json())
         return
     objects = object_texts(d["objects"])
     asked = f"{d['nodes_asked']}/{d['nodes_total']}"

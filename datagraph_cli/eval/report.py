@@ -1,6 +1,6 @@
 """An eval report as rows (the terminal table and the TSV lines) and as Markdown (a report to paste).
 
-The ``--json`` object is ``EvalReport.to_dict()``; this module only lays the same numbers out.
+The ``--json`` object is ``EvalReport.to_json()``; this module only lays the same numbers out.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def rows(report: EvalReport) -> list[list[str]]:
     """One row per question, then one per topic and the overall row (question = ``topic: ...`` / ``all``)."""
     out = []
     for r in report.questions:
-        d = r.to_dict()
+        d = r.to_json()
         n, near, path = d["node"], d["near"], d["path"]
         out.append(
             [
@@ -67,7 +67,7 @@ def rows(report: EvalReport) -> list[list[str]]:
 
 def markdown(report: EvalReport) -> str:
     """The report as Markdown: setup, the table, the shortfalls, the cost."""
-    d = report.to_dict()
+    d = report.to_json()
     a, c = d["alignment"], d["cost"]
     lines = [
         f"# datagraph eval: {d['store']}",

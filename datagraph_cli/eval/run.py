@@ -39,6 +39,7 @@ from datagraph_cli.eval.score import (
     score_path,
 )
 from datagraph_cli.eval.truth import Truth, load_truth
+from datagraph_cli.formats.report import EvalReportFile
 from datagraph_cli.graph.store import Store
 from datagraph_cli.graph.traverse import plan_near
 
@@ -61,7 +62,7 @@ class Cost:
             if isinstance(tokens, (int, float)) and not isinstance(tokens, bool):
                 self.estimated_tokens += int(tokens)
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, Any]:
         return {
             "calls": self.calls,
             "cache_hits": self.cache_hits,
@@ -86,7 +87,7 @@ class QuestionResult:
     false_positive_example: str | None = None  # the first yes at a node that owns none, as answered
     missed_example: str | None = None  # the answer of the first owner that did not say yes
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, Any]:
         q = self.question
         return {
             "id": q.id,
@@ -94,19 +95,19 @@ class QuestionResult:
             "kind": q.kind,
             "wording": q.wording,
             "labels": q.labels,
-            "node": self.node.to_dict(),
+            "node": self.node.to_json(),
             "false_positive_nodes": self.false_positive_nodes,
             "missed_nodes": self.missed_nodes,
-            "near": None if self.near is None else self.near.to_dict(),
-            "path": None if self.path is None else self.path.to_dict(),
-            "count": None if self.count is None else self.count.to_dict(),
-            "cost": self.cost.to_dict(),
+            "near": None if self.near is None else self.near.to_json(),
+            "path": None if self.path is None else self.path.to_json(),
+            "count": None if self.count is None else self.count.to_json(),
+            "cost": self.cost.to_json(),
         }
 
 
 @dataclass
 class EvalReport:
-    """Everything eval measured; ``to_dict`` is the ``--json`` object."""
+    """Everything eval measured; ``to_json`` is the ``--json`` object."""
 
     store: Store
     truth: Truth
@@ -159,24 +160,27 @@ class EvalReport:
                 out.append({"id": r.question.id, "f1": None if f1 is None else round(f1, 4), "why": why})
         return out
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, Any]:
+        """The ``--json`` object, checked against its format (``formats.report``)."""
         t = self.truth
-        return {
-            "store": str(self.store.root),
-            "store_id": self.store.store_id,
-            "scene": str(t.scene_path),
-            "gt": str(t.gt_path),
-            "alignment": {"residual_m": round(t.residual_m, 4), "pairs": t.pairs, "log_checked": t.log_checked},
-            "backend": self.backend,
-            "model": self.model,
-            "nodes": len(self.store.nodes),
-            "overall": self.overall(),
-            "topics": self.topics(),
-            "questions": [r.to_dict() for r in self.questions],
-            "shortfalls": self.shortfalls(),
-            "cost": self.cost.to_dict(),
-            "warnings": list(t.warnings),
-        }
+        return EvalReportFile.model_validate(
+            {
+                "store": str(self.store.root),
+                "store_id": self.store.store_id,
+                "scene": str(t.scene_path),
+                "gt": str(t.gt_path),
+                "alignment": {"residual_m": round(t.residual_m, 4), "pairs": t.pairs, "log_checked": t.log_checked},
+                "backend": self.backend,
+                "model": self.model,
+                "nodes": len(self.store.nodes),
+                "overall": self.overall(),
+                "topics": self.topics(),
+                "questions": [r.to_json() for r in self.questions],
+                "shortfalls": self.shortfalls(),
+                "cost": self.cost.to_json(),
+                "warnings": list(t.warnings),
+            }
+        ).to_json()
 
 
 def _ids(ids: list[int], most: int = 8) -> str:
@@ -196,7 +200,7 @@ def _summary(rows: list[QuestionResult]) -> dict[str, Any]:
     routes = [x for r in rows if r.path is not None for x in r.path.routes]
     counts = [r.count for r in rows if r.count is not None]
     return {
-        "node": node.to_dict(),
+        "node": node.to_json(),
         "near": {
             "runs": len(near),
             "hits": sum(1 for n in with_target if n.hit),
@@ -288,7 +292,7 @@ def _ask_count(
     """query-all over every node: its answers (the node-level ones too) and the count, scored."""
     result = query_all(store, q.wording, asking, aggregate="count")
     cost.add(result.stats, result.answers)
-    return result.answers, score_count(result.aggregate.to_dict(), truth, q.labels)
+    return result.answers, score_count(result.aggregate.to_json(), truth, q.labels)
 
 
 def _ask_path(store: Store, q: Question, asking: Asking, truth: Truth, cost: Cost) -> PathScore:

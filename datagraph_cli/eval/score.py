@@ -66,7 +66,7 @@ class NodeScore:
     def __add__(self, other: NodeScore) -> NodeScore:
         return NodeScore(*(getattr(self, f) + getattr(other, f) for f in _NODE_FIELDS))
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, Any]:
         return {f: getattr(self, f) for f in _NODE_FIELDS} | {
             "precision": _round(self.precision),
             "recall": _round(self.recall),
@@ -122,7 +122,7 @@ class NearScore:
     def false_alarm(self) -> bool:
         return self.nearest_node is None and self.stopped_at is not None
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, Any]:
         return {
             "start": self.start,
             "stopped_at": self.stopped_at,
@@ -190,7 +190,7 @@ class PathScore:
     def accuracy(self) -> float | None:
         return _ratio(self.correct, len(self.routes))
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, Any]:
         return {"routes": self.routes, "correct": self.correct, "accuracy": _round(self.accuracy)}
 
 
@@ -237,7 +237,7 @@ class CountScore:
     def relative_error(self) -> float | None:
         return _ratio(self.count_error, self.true_count)
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, Any]:
         return {
             "counted": self.counted,
             "true_count": self.true_count,

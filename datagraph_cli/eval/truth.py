@@ -33,9 +33,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, FiniteFloat, ValidationError
+from pydantic import ValidationError
 
 from datagraph_cli.errors import InputError
+from datagraph_cli.formats.base import refuse_constant
+from datagraph_cli.formats.scene import Box, SceneFile
 from datagraph_cli.graph.store import Store
 from datagraph_cli.io.trajectory import align_umeyama, interpolate_poses, read_tum
 
@@ -45,40 +47,6 @@ MAX_RESIDUAL_FRACTION = 0.03
 not the scene's log, or its odometry failed; either way node truth would be guesswork."""
 WARN_RESIDUAL_M = 0.5
 DEFAULT_SNAPSHOT_RADIUS = 5.0
-
-Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
-
-
-class _Box(BaseModel):
-    model_config = ConfigDict(extra="allow")
-    min: Vec3
-    max: Vec3
-
-
-class _Room(_Box):
-    index: int
-    name: str = ""
-    kind: str = "office"
-    space: int | None = None  # the open space it is part of (a hall's halves share one); None: its own
-
-
-class _Object(BaseModel):
-    model_config = ConfigDict(extra="allow")
-    label: str
-    room: int | None = None
-    center: Vec3
-    size: Vec3
-
-
-class SceneFile(BaseModel):
-    """The fields of a simulator scene file that eval reads; the rest is kept as it is."""
-
-    model_config = ConfigDict(extra="allow")
-    corridor: _Box
-    rooms: list[_Room]
-    objects: list[_Object]
-    log_sha256: str | None = None
-    gt: str | None = None  # the ground-truth trajectory's file name, beside the scene
 
 
 @dataclass(frozen=True)
@@ -170,8 +138,8 @@ def _read_scene(path: Path) -> SceneFile:
         reason = getattr(exc, "strerror", None) or exc
         raise InputError(f"cannot read the scene file {path}: {reason}", param="scene") from None
     try:
-        return SceneFile.model_validate(json.loads(text))
-    except (json.JSONDecodeError, ValidationError) as exc:
+        return SceneFile.model_validate(json.loads(text, parse_constant=refuse_constant))
+    except ValueError as exc:  # not JSON, NaN, or not the scene schema (a ValidationError)
         first = exc.errors()[0] if isinstance(exc, ValidationError) else None
         loc = ".".join(map(str, first["loc"])) if first else ""
         where = ((loc + ": " if loc else "") + first["msg"]) if first else str(exc)
@@ -185,7 +153,7 @@ def _log_sha256(store: Store) -> str | None:
 
 def _space_of(xy: np.ndarray, scene: SceneFile) -> int | None:
     """The space of the room whose box holds the point, else the corridor (None), else the nearest box's."""
-    boxes: list[tuple[int | None, _Box]] = [(r.index, r) for r in scene.rooms] + [(None, scene.corridor)]
+    boxes: list[tuple[int | None, Box]] = [(r.index, r) for r in scene.rooms] + [(None, scene.corridor)]
     best, best_d = None, float("inf")
     for key, b in boxes:
         gap = np.maximum(np.maximum(np.asarray(b.min[:2]) - xy, xy - np.asarray(b.max[:2])), 0.0)

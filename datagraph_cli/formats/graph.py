@@ -359,10 +359,9 @@ class StoreInfo(Record):
     odometry_health: HealthSummary | None = None
 
     def to_json(self) -> dict:
-        """As stored: the scans and log records with the fields the store has, no defaults added."""
+        """The scans and loop-closure records with the fields the store has (no defaults added)."""
         out = self.model_dump(mode="json")
         out["scans"] = self.scans.model_dump(mode="json", exclude_unset=True)
-        out["log"] = self.log.model_dump(mode="json", exclude_unset=True)
         if self.loop_closure is not None:
             out["loop_closure"] = self.loop_closure.to_json()
         return out

@@ -13,17 +13,19 @@ The pieces: ``sim/building.py`` (the scene), ``sim/drive.py`` (route, drive, sen
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from datagraph_cli.errors import InputError
+from datagraph_cli.formats.base import dumps
+from datagraph_cli.formats.scene import SceneFile
 from datagraph_cli.io.logs import log_fingerprint
 from datagraph_cli.io.trajectory import write_tum
 from datagraph_cli.sim.building import CEILING_Z, CORRIDOR_HALF, END_MARGIN, ROOM_W, build_scene
@@ -45,6 +47,10 @@ class SimulationResult:
     bytes: int
     rooms: int
     seconds: float  # wall-clock generation time
+
+    def to_json(self) -> dict[str, Any]:
+        """What ``datagraph simulate`` prints: every field, paths as text."""
+        return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}
 
 
 def _transform(T: np.ndarray, p) -> list[float]:
@@ -211,5 +217,6 @@ def simulate_log(
             "bytes": result.bytes,
         },
     }
-    scene_path.write_text(json.dumps(doc, indent=1) + "\n")
+    SceneFile.model_validate(doc)  # never write a scene that eval would refuse to read
+    scene_path.write_text(dumps(doc, indent=1) + "\n")
     return result
