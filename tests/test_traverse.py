@@ -22,7 +22,6 @@ from datagraph_cli.graph.traverse import (
     route_length,
     route_visits,
     shortest_path,
-    unreachable_nodes,
 )
 
 
@@ -137,7 +136,6 @@ def test_disconnected_parts_are_not_visited_but_counted():
     plan = plan_near(G, 1)
     assert ids(plan.visits) == [1, 0, 2]
     assert (plan.reachable, plan.unreachable, plan.limited) == (3, 5, 0)
-    assert unreachable_nodes(G, 1) == [10, 11, 20, 21, 30]
 
 
 def test_start_without_edges_yields_itself():

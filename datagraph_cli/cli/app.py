@@ -765,7 +765,9 @@ def render(
     if node is not None:
         if answers is not None:
             raise InputError("--answers colours the map; it does not go with --node")
-        st.check_node(node)
+        from datagraph_cli.graph.ids import check_node
+
+        check_node(st.nodes, node)
         img = render_node_sheet(st, node, size=size or 512)
     else:
         drawn = read_answers(answers, store_id=st.store_id) if answers else None

@@ -40,6 +40,7 @@ from datagraph_cli.eval.score import (
 )
 from datagraph_cli.eval.truth import Truth, load_truth
 from datagraph_cli.formats.report import EvalReportFile
+from datagraph_cli.graph.ids import format_ids
 from datagraph_cli.graph.store import Store
 from datagraph_cli.graph.traverse import plan_near
 
@@ -140,10 +141,10 @@ class EvalReport:
             if (f1 is not None and f1 < target) or (precision is not None and precision < target):
                 if r.missed_nodes:
                     said = f" (node {r.missed_nodes[0]}: {r.missed_example!r})" if r.missed_example else ""
-                    why.append(f"missed at node(s) {_ids(r.missed_nodes)} that own one{said}")
+                    why.append(f"missed at node(s) {format_ids(r.missed_nodes, 8)} that own one{said}")
                 if r.false_positive_nodes:
                     said = f", e.g. {r.false_positive_example!r}" if r.false_positive_example else ""
-                    why.append(f"said yes at node(s) {_ids(r.false_positive_nodes)} that own none{said}")
+                    why.append(f"said yes at node(s) {format_ids(r.false_positive_nodes, 8)} that own none{said}")
             if r.node.unknown and r.unknown_example:
                 why.append(f"{r.node.unknown} unknown answer(s), e.g. {r.unknown_example!r}")
             if r.near is not None and r.near.hit is False:
@@ -181,11 +182,6 @@ class EvalReport:
                 "warnings": list(t.warnings),
             }
         ).to_json()
-
-
-def _ids(ids: list[int], most: int = 8) -> str:
-    shown = ", ".join(map(str, ids[:most]))
-    return shown + (f" (+{len(ids) - most} more)" if len(ids) > most else "")
 
 
 def _mean(values: list[float]) -> float | None:

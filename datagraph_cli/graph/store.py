@@ -66,19 +66,6 @@ def _components(graph) -> int:
     return nx.number_connected_components(graph)
 
 
-def _fmt_ids(ids: list[int]) -> str:
-    """Compact id list: 0-12, 15, 20-30."""
-    ids = sorted(ids)
-    out, i = [], 0
-    while i < len(ids):
-        j = i
-        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
-            j += 1
-        out.append(f"{ids[i]}-{ids[j]}" if j > i else str(ids[i]))
-        i = j + 1
-    return ", ".join(out)
-
-
 class Store:
     """A loaded datagraph store. ``graph`` is a networkx Graph with the node/edge attributes of graph.json."""
 
@@ -140,7 +127,7 @@ class Store:
         if path.is_symlink() or (path.exists() and not path.is_file()):
             raise StoreError(
                 f"{path} is not a regular file of the store (a link, a FIFO or a folder); refused: remove it, "
-                "or ask with --no-cache"
+                "or ask without the cache (`cache`)"
             )
         return path
 
@@ -199,10 +186,6 @@ class Store:
             for nid, rec in self.nodes.items()
             if nid != node_id and float(np.linalg.norm(np.array(rec.position[:2]) - here)) <= radius
         }
-
-    def check_node(self, node_id: int) -> None:
-        if node_id not in self.nodes:
-            raise StoreError(f"no node {node_id} in {self.root}; nodes are {_fmt_ids(list(self.nodes))}")
 
     # -- summary -------------------------------------------------------------------------------
     def info(self) -> StoreInfo:

@@ -17,9 +17,7 @@ validates, and turns bad ids into one-line InputErrors (``param``: the query par
 from __future__ import annotations
 
 import math
-import numbers
-import operator
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import islice
 from typing import Literal
@@ -27,6 +25,7 @@ from typing import Literal
 import networkx as nx
 
 from datagraph_cli.errors import InputError, StoreError
+from datagraph_cli.graph.ids import check_node, format_ids
 from datagraph_cli.types import Visit
 
 WEIGHT = "distance_m"
@@ -62,70 +61,6 @@ class RouteList(list):
     requested: int
     exhausted: bool
     lengths_m: list[float]
-
-
-# ---------------------------------------------------------------------------------------------
-# Node ids and their messages
-
-
-def format_ids(ids: Iterable[int], max_groups: int = 12) -> str:
-    """Compact range list of ids: ``[0,1,2,3,5,7,8]`` -> ``"0-3, 5, 7-8"`` (long lists are cut)."""
-    values = sorted(set(ids))
-    groups: list[str] = []
-    i = 0
-    while i < len(values):
-        j = i
-        while j + 1 < len(values) and values[j + 1] == values[j] + 1:
-            j += 1
-        groups.append(str(values[i]) if i == j else f"{values[i]}-{values[j]}")
-        i = j + 1
-    if not groups:
-        return "none"
-    if len(groups) > max_groups:
-        return ", ".join(groups[:max_groups]) + f", ... ({len(groups) - max_groups} more ranges)"
-    return ", ".join(groups)
-
-
-def _nearest_ids(G: nx.Graph, node: int, n: int = 3) -> list[int]:
-    return sorted(G.nodes, key=lambda v: (abs(v - node), v))[:n]
-
-
-def _as_id(node: object) -> int | None:
-    """``node`` as an int id (ints, numpy integers, integral floats, digit strings), None if it is none."""
-    if isinstance(node, str):
-        try:
-            return int(node.strip())
-        except ValueError:
-            return None
-    if isinstance(node, bool):
-        return None
-    if isinstance(node, numbers.Integral):
-        return operator.index(node)
-    if isinstance(node, numbers.Real) and float(node).is_integer():
-        return int(float(node))
-    return None
-
-
-def check_node(G: nx.Graph, node: object, *, param: str = "node") -> int:
-    """Return ``node`` as an int id of G, or raise InputError naming the ids that exist.
-
-    ``param``: the parameter the id came from (``node``, ``source``, ``target``, ``path``)."""
-    nid = _as_id(node)
-    if nid is None:
-        raise InputError(f"node id {node!r} is not an integer; give a node id such as 0", param=param)
-    if G.number_of_nodes() == 0:
-        raise InputError(
-            f"node {nid} does not exist: the graph has no nodes; rebuild the store from a log with more data",
-            param=param,
-        )
-    if nid not in G:
-        near = ", ".join(map(str, _nearest_ids(G, nid)))
-        raise InputError(
-            f"node {nid} does not exist; the graph has {G.number_of_nodes()} nodes "
-            f"with ids {format_ids(G.nodes)} (nearest ids: {near})",
-            param=param,
-        )
-    return nid
 
 
 def _position(G: nx.Graph, node: int) -> tuple[float, float, float] | None:
@@ -212,14 +147,6 @@ def plan_near(
         unreachable=G.number_of_nodes() - reachable,
         limited=reachable - len(visits),
     )
-
-
-def unreachable_nodes(G: nx.Graph, start: object) -> list[int]:
-    """Nodes in other connected components than ``start`` (near_order never visits them)."""
-
-    start = check_node(G, start)
-    comp = nx.node_connected_component(G, start)
-    return sorted(v for v in G.nodes if v not in comp)
 
 
 def nearest_node(G: nx.Graph, xyz: Sequence[float]) -> tuple[int, float]:
