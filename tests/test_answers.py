@@ -99,9 +99,7 @@ def test_a_file_without_answers_is_refused(tmp_path):
     for path in (write(tmp_path), write(tmp_path, {"route_summary": {"route": 0}}, raw="\n")):
         with pytest.raises(InputError) as err:
             read_answers(path)
-        assert str(err.value) == (
-            f"{path} holds no answers; give the JSON-lines answers of query-near/query-path (--json)"
-        )
+        assert str(err.value) == (f"{path} holds no answers; give the JSON-lines answers of query-near/query-path")
 
 
 def test_answers_of_another_store_are_refused(tmp_path):

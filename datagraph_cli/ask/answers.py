@@ -111,7 +111,7 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
         else:
             steps.setdefault(route, []).append((step, node))
     if not status:
-        raise InputError(f"{path} holds no answers; give the JSON-lines answers of query-near/query-path (--json)")
+        raise InputError(f"{path} holds no answers; give the JSON-lines answers of query-near/query-path")
     routes = [[n for _, n in sorted(v)] for _, v in sorted(steps.items())]
     if routes and start is None:
         start = routes[0][0]

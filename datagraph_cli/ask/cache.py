@@ -138,7 +138,7 @@ def _code(exc: BaseException) -> int:
     return (getattr(exc, "sqlite_errorcode", 0) or 0) & 0xFF
 
 
-_NO_CACHE = "or ask without the cache (--no-cache)"
+_NO_CACHE = "or ask without the cache (`cache`)"  # the CLI says --no-cache
 
 
 class AnswerCache:

@@ -53,6 +53,7 @@ FLAGS = {
     "concurrency": "--concurrency",
     "save_views": "--save-views",
     "payload_workers": "--payload-workers",
+    "cache": "--no-cache",  # "ask without the `cache`"
     # prepare_store
     "workers": "--workers",
     # evaluate, load_truth
