@@ -99,26 +99,18 @@ class Frames:
 
 def score(objects: list, truth: list[np.ndarray], frames: Frames, match: float) -> dict:
     """Duplicates, objects near no truth, truths missed and position errors (in the ground truth's
-    frame, horizontal). Merged objects and true ones are paired one to one, nearest overall
-    (``linear_sum_assignment``), within ``match``; an object left unpaired within ``match`` of a true
-    one is a duplicate, farther from all of them a stray."""
-    from scipy.optimize import linear_sum_assignment
+    frame, horizontal), by eval's counting rule (``eval.score.match_objects``: one to one, least
+    total distance, within ``match``; an object left over near a true one is a duplicate, farther
+    from all of them a stray)."""
+    from datagraph_cli.eval.score import match_objects
 
-    if not objects or not truth:
-        return {"duplicates": 0, "stray": len(objects), "missed": len(truth), "median_error_m": None}
-    pos = np.array([frames.to_truth(o.position)[:2] for o in objects])
-    ref = np.array([q[:2] for q in truth])
-    d = np.hypot(*(pos[:, None, :] - ref[None, :, :]).transpose(2, 0, 1))
-    rows, cols = linear_sum_assignment(np.where(d <= match, d, 1e6))
-    pairs = [(i, j) for i, j in zip(rows, cols) if d[i, j] <= match]
-    paired = {i for i, _ in pairs}
-    left = [i for i in range(len(objects)) if i not in paired]
-    near = [i for i in left if d[i].min() <= match]
-    errors = [float(d[i, j]) for i, j in pairs]
+    pos = np.array([frames.to_truth(o.position)[:2] for o in objects]).reshape(-1, 2)
+    m = match_objects(pos, np.array([q[:2] for q in truth]).reshape(-1, 2), match)
+    errors = [d for _, _, d in m.pairs]
     return {
-        "duplicates": len(near),
-        "stray": len(left) - len(near),
-        "missed": len(truth) - len(pairs),
+        "duplicates": m.duplicates,
+        "stray": m.unmatched,
+        "missed": len(truth) - len(m.pairs),
         "median_error_m": statistics.median(errors) if errors else None,
     }
 

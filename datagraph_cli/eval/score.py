@@ -255,6 +255,41 @@ class CountScore:
         }
 
 
+@dataclass
+class ObjectMatch:
+    """Detections paired with true objects: ``pairs`` (detection, object, horizontal distance m),
+    ``duplicates`` (detections left over within the radius of a true object: it was matched by
+    another), ``unmatched`` (detections farther than the radius from every true object)."""
+
+    pairs: list[tuple[int, int, float]]
+    duplicates: int
+    unmatched: int
+
+
+def match_objects(found_xy: np.ndarray, true_xy: np.ndarray, radius: float) -> ObjectMatch:
+    """The counting rule of eval and bench/bench_count.py: found objects (N,2) and true ones (M,2),
+    horizontal positions in one frame, paired one to one with the least total distance
+    (``scipy.optimize.linear_sum_assignment``), a pair only within ``radius``. A found object left
+    unpaired within ``radius`` of a true one is a duplicate (with the least total distance that true
+    one is paired: had it been free, the left-over one would have taken it), farther than ``radius``
+    from all of them unmatched."""
+    from scipy.optimize import linear_sum_assignment
+
+    found = np.asarray(found_xy, dtype=float).reshape(-1, 2)
+    true = np.asarray(true_xy, dtype=float).reshape(-1, 2)
+    if not len(found) or not len(true):
+        return ObjectMatch([], 0, len(found))
+    d = np.hypot(*(found[:, None, :] - true[None, :, :]).transpose(2, 0, 1))
+    # Pairs beyond the radius cost more than any set of pairs within it: they are never preferred.
+    far = 1.0 + radius * (len(found) + len(true))
+    rows, cols = linear_sum_assignment(np.where(d <= radius, d, far))
+    pairs = [(int(i), int(j), float(d[i, j])) for i, j in zip(rows, cols) if d[i, j] <= radius]
+    paired = {i for i, _, _ in pairs}
+    left = [i for i in range(len(found)) if i not in paired]
+    duplicates = sum(1 for i in left if d[i].min() <= radius)
+    return ObjectMatch(pairs, duplicates, len(left) - duplicates)
+
+
 def _first_node(detection: dict[str, Any]) -> int | None:
     """The first node that saw a merged detection (its position is in that node's cloud)."""
     nodes = detection.get("nodes")
@@ -265,9 +300,8 @@ def _first_node(detection: dict[str, Any]) -> int | None:
 def score_count(aggregate: dict[str, Any], truth: Truth, labels: Sequence[str]) -> CountScore:
     """Score a query-all aggregate (``{"count", "objects": [{"label", "position", ...}], "unknown_nodes",
     ...}``, positions in the odometry frame, taken into the truth through the local transform of the
-    first node that saw each). Detections are matched to true objects nearest first
-    (horizontal distance within ``MATCH_RADIUS_M``); a second detection of a matched object is a
-    duplicate. The detection's label is not trusted to be a scene label (a model names things its own
+    first node that saw each). Detections are matched to true objects by ``match_objects`` within
+    ``MATCH_RADIUS_M``. The detection's label is not trusted to be a scene label (a model names things its own
     way): every detection the aggregate returns for the question is matched against the question's
     objects."""
     objs = truth.matching(labels)
@@ -277,26 +311,7 @@ def score_count(aggregate: dict[str, Any], truth: Truth, labels: Sequence[str]) 
         [truth.to_truth_frame(np.asarray(d["position"], dtype=float)[:3], _first_node(d)) for d in dets]
     ).reshape(-1, 3)
     centres = np.array([o.center for o in objs], dtype=float).reshape(-1, 3)
-    pairs = []
-    for i in range(len(pos)):
-        for j in range(len(centres)):
-            d = float(np.hypot(*(pos[i, :2] - centres[j, :2])))
-            if d <= MATCH_RADIUS_M:
-                pairs.append((d, i, j))
-    pairs.sort()
-    first: dict[int, float] = {}
-    det_used: set[int] = set()
-    for d, i, j in pairs:  # one object per detection, nearest first; the first detection of an object is its match
-        if i in det_used or j in first:
-            continue
-        det_used.add(i)
-        first[j] = d
-    duplicates = 0
-    for _, i, j in pairs:  # a detection left over that lies on an object already matched is a duplicate
-        if i not in det_used and j in first:
-            det_used.add(i)
-            duplicates += 1
-    unmatched = len(pos) - len(det_used)
+    m = match_objects(pos[:, :2], centres[:, :2], MATCH_RADIUS_M)
     count = aggregate.get("count")
     counted = int(count) if isinstance(count, (int, float)) and not isinstance(count, bool) else len(dets)
     return CountScore(
@@ -304,10 +319,10 @@ def score_count(aggregate: dict[str, Any], truth: Truth, labels: Sequence[str]) 
         true_count=len(owned),
         in_scene=len(objs),
         at_least=bool(aggregate.get("unknown_nodes")),
-        matched=len(first),
-        duplicates=duplicates,
-        unmatched=unmatched,
-        position_error_m=float(np.mean(list(first.values()))) if first else None,
+        matched=len(m.pairs),
+        duplicates=m.duplicates,
+        unmatched=m.unmatched,
+        position_error_m=float(np.mean([d for _, _, d in m.pairs])) if m.pairs else None,
         calls=aggregate.get("calls"),
         cached=aggregate.get("cached"),
     )
