@@ -241,7 +241,7 @@ def test_readme_figures_are_the_samples(sample_build):
 
     # What the sample is ...
     assert result.scans_registered == result.scans_read
-    assert info["edges_by_kind"] == {"traversed": result.edges} and info["components"] == 1
+    assert info.edges_by_kind == {"traversed": result.edges} and info.components == 1
     found = [r for r in near if r.found]
     assert len(found) == 1 and near[-1] is found[0]  # the near query stopped at its one yes
     hit = found[0]

@@ -125,7 +125,8 @@ def test_the_odometry_glitches_are_reported_as_degraded_spans_and_reach_the_answ
     assert degraded and len(degraded) < len(meta["nodes"])
     # ... and every answer from such a node says so in its details, the others do not
     loaded = load_store(store)
-    assert set(loaded.info()["odometry_health"]["degraded_nodes"]) == degraded
+    health_summary = loaded.info().odometry_health
+    assert health_summary is not None and set(health_summary.degraded_nodes) == degraded
     asking = Asking(backend=BuiltinBackend(), cache=None, concurrency=2)
     run, _ = query_near(loaded, "is there a person lying on the floor?", asking, node=0)
     answered = {r.node: r.details.get("degraded", False) for r in run}

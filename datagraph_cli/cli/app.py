@@ -416,11 +416,8 @@ def _load_asked_store(command: str, store: Path, question: str) -> Any:
 
 def _node_spacing(store: Any) -> float | None:
     """The --node-spacing the store was built with (its provenance), or None when it does not say."""
-    seg = store.meta.get("segmentation")
-    spacing = seg.get("node_spacing") if isinstance(seg, dict) else None
-    if isinstance(spacing, (int, float)) and not isinstance(spacing, bool) and 0 < spacing < float("inf"):
-        return float(spacing)
-    return None
+    seg = store.provenance.segmentation
+    return None if seg is None or seg.node_spacing is None or seg.node_spacing <= 0 else seg.node_spacing
 
 
 def _print_answers(run: Any, printer: AnswerPrinter, what: str) -> int:

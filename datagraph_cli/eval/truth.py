@@ -119,7 +119,7 @@ class Truth:
 
 def default_scene_path(store: Store) -> Path | None:
     """``<log stem>_scene.json`` beside the log the store was built from, when the store names it."""
-    log = (store.meta.get("log") or {}).get("path")
+    log = store.provenance.log.path
     if not isinstance(log, str) or not log:
         return None
     p = Path(log)
@@ -147,7 +147,7 @@ def _read_scene(path: Path) -> SceneFile:
 
 
 def _log_sha256(store: Store) -> str | None:
-    sha = (store.meta.get("log") or {}).get("sha256")
+    sha = store.provenance.log.sha256
     return sha if isinstance(sha, str) and sha else None
 
 
@@ -258,8 +258,8 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
         here = [n for n, s in node_space.items() if s == space]
         c = np.asarray(o.center[:2])
         owner[o.index] = min(here, key=lambda n: (float(np.hypot(*(node_xyz[n][:2] - c))), n)) if here else None
-    seg = store.meta.get("segmentation")
-    radius = seg.get("snapshot_radius") if isinstance(seg, dict) else None
+    seg = store.provenance.segmentation
+    radius = seg.snapshot_radius if seg is not None else None
     return Truth(
         scene_path=scene_path,
         gt_path=gt_path,
