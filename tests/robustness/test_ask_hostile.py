@@ -28,6 +28,7 @@ from robust_helpers import CLI, assert_error, clean_env, run_cli
 from datagraph_cli.ask.cache import AnswerCache, cache_key
 from datagraph_cli.backends.openai import ANSWER_CUT, MAX_ANSWER_CHARS, PROMPT_VERSION
 from datagraph_cli.backends.payload import Prepared, payload_key
+from datagraph_cli.cli.options import in_cli_words
 from datagraph_cli.errors import StoreError
 from datagraph_cli.graph.store import load_store
 from datagraph_cli.types import Answer
@@ -381,9 +382,11 @@ def test_a_foreign_cache_is_left_alone_and_cache_clear_replaces_it(small_copy):
 
 def test_an_unusable_cache_folder_advises_what_exists(tmp_path):
     (tmp_path / "file").write_text("x")
-    with pytest.raises(StoreError, match="--no-cache") as err:
+    # The library names its own parameter; the CLI says the option that sets it.
+    with pytest.raises(StoreError, match="or ask without the cache \\(`cache`\\)") as err:
         AnswerCache(tmp_path / "file" / "cache.sqlite")
-    assert "--cache" not in str(err.value).replace("--no-cache", "")
+    assert "--" not in str(err.value)
+    assert in_cli_words(err.value).endswith("or ask without the cache (--no-cache)")
 
 
 # ------------------------------------------------------------------ payloads of a received store
