@@ -70,11 +70,25 @@ def test_a_corrupt_provenance_part_is_a_one_line_load_error(tmp_path, provenance
 
 
 @pytest.mark.parametrize("constant", ["NaN", "Infinity", "-Infinity"])
-def test_nan_and_infinity_are_refused_at_load(tmp_path, constant):
+@pytest.mark.parametrize(
+    ("part", "where"),
+    [
+        ('"loop_closure": {"enabled": true, "largest_correction_m": X}', "graph.loop_closure.largest_correction_m"),
+        (
+            '"odometry_health": {"spans": [{"time": [0, X], "from_start_s": [0, 1]}]}',
+            "graph.odometry_health.spans.0.time.1",
+        ),
+        ('"duration_s": X', "graph.duration_s"),
+    ],
+)
+def test_nan_and_infinity_in_a_provenance_part_are_refused_at_load(tmp_path, constant, part, where):
+    # Before, the untyped parts (loop_closure, odometry_health, scans) took them as they came.
     store = _store(tmp_path)
-    text = (store / "graph.json").read_text().replace('"format_version": 1', f'"format_version": 1, "x": {constant}')
-    (store / "graph.json").write_text(text)
-    with pytest.raises(StoreError, match=f"not valid JSON \\({constant} is not a number JSON allows\\)"):
+    text = (store / "graph.json").read_text()
+    (store / "graph.json").write_text(
+        text.replace('"format_version": 1', f'"format_version": 1, {part.replace("X", constant)}')
+    )
+    with pytest.raises(StoreError, match=f"fails the store schema at {where}: Input should be a finite number"):
         load_store(store)
 
 

@@ -31,7 +31,6 @@ from pydantic import ValidationError
 from datagraph_cli.ask.aggregate import merge_detections
 from datagraph_cli.errors import InputError
 from datagraph_cli.formats.answers import AggregateLine, DetectionRecord, Line, NodeRow
-from datagraph_cli.formats.base import refuse_constant
 from datagraph_cli.types import Detection
 
 L = TypeVar("L", bound=Line)
@@ -77,7 +76,7 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
         if not line.strip():
             continue
         try:
-            row = json.loads(line, parse_constant=refuse_constant)
+            row = json.loads(line)
         except ValueError:
             raise InputError(
                 f"{path} line {i} is not JSON; give the JSON-lines answers of query-near/query-path"

@@ -36,7 +36,6 @@ import numpy as np
 from pydantic import ValidationError
 
 from datagraph_cli.errors import InputError
-from datagraph_cli.formats.base import refuse_constant
 from datagraph_cli.formats.scene import Box, SceneFile
 from datagraph_cli.graph.store import Store
 from datagraph_cli.io.trajectory import align_umeyama, interpolate_poses, read_tum
@@ -138,8 +137,8 @@ def _read_scene(path: Path) -> SceneFile:
         reason = getattr(exc, "strerror", None) or exc
         raise InputError(f"cannot read the scene file {path}: {reason}", param="scene") from None
     try:
-        return SceneFile.model_validate(json.loads(text, parse_constant=refuse_constant))
-    except ValueError as exc:  # not JSON, NaN, or not the scene schema (a ValidationError)
+        return SceneFile.model_validate(json.loads(text))
+    except ValueError as exc:  # not JSON, or not the scene schema (a ValidationError)
         first = exc.errors()[0] if isinstance(exc, ValidationError) else None
         loc = ".".join(map(str, first["loc"])) if first else ""
         where = ((loc + ": " if loc else "") + first["msg"]) if first else str(exc)

@@ -51,8 +51,3 @@ def _undeclared(value: Any, where: str) -> list[str]:
 def dumps(obj: Any, **kwargs: Any) -> str:
     """JSON text of a value (a record's ``to_json``, a dict of them), NaN and Infinity refused."""
     return json.dumps(obj, allow_nan=False, **kwargs)
-
-
-def refuse_constant(name: str) -> float:
-    """``json.loads(..., parse_constant=refuse_constant)``: NaN, Infinity and -Infinity are no JSON."""
-    raise ValueError(f"{name} is not a number JSON allows")

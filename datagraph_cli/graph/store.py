@@ -38,7 +38,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from datagraph_cli.errors import StoreError
-from datagraph_cli.formats.base import dumps, refuse_constant
+from datagraph_cli.formats.base import dumps
 from datagraph_cli.formats.graph import (
     FORMAT_VERSION,
     GraphFile,
@@ -261,7 +261,7 @@ def load_store(path: str | os.PathLike) -> Store:
     if size > MAX_GRAPH_BYTES:
         raise StoreError(f"{gfile} is {size} bytes, over the {MAX_GRAPH_BYTES} byte limit; refused")
     try:
-        raw = json.loads(gfile.read_bytes(), parse_constant=refuse_constant)
+        raw = json.loads(gfile.read_bytes())
     except RecursionError:
         raise StoreError(f"{gfile} is nested too deeply to be a datagraph; refused") from None
     except (ValueError, UnicodeDecodeError) as exc:
