@@ -110,7 +110,7 @@ def call_overheads(store_path: Path, rounds: int, cached: bool) -> dict[str, dic
             else:
                 res = query_all(store, COUNT, asking)
                 [r.to_json() for r in res.answers]
-                res.aggregate.to_dict()
+                res.aggregate.to_json()
 
         args = {"ask_near": {"question": QUESTION, "node": 0}, "ask_all": {"question": COUNT}}
 

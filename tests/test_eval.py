@@ -96,9 +96,9 @@ def test_a_near_hit_is_a_stop_where_the_node_sees_one_and_its_detections_are_on_
     first = score_near(0, (1, 4.0), distances, asked=2, nodes_total=3, calls=2, truth=t, labels=["barrel"])
     # node 1 sees a barrel it does not own: a responder sent there finds one; and it is the best possible
     assert first.hit is True and first.nearest_node == 1 and first.best_asked == 2
-    assert first.to_dict()["travel_ratio"] == 1.0 and first.to_dict()["calls_ratio"] == 1.0
+    assert first.to_json()["travel_ratio"] == 1.0 and first.to_json()["calls_ratio"] == 1.0
     later = score_near(0, (2, 8.0), distances, asked=3, nodes_total=3, calls=3, truth=t, labels=["barrel"])
-    assert later.hit is True and later.to_dict()["travel_ratio"] == 2.0 and later.to_dict()["calls_ratio"] == 1.5
+    assert later.hit is True and later.to_json()["travel_ratio"] == 2.0 and later.to_json()["calls_ratio"] == 1.5
     early = score_near(0, (0, 0.0), distances, asked=1, nodes_total=3, calls=1, truth=t, labels=["barrel"])
     assert early.hit is False  # node 0 sees no barrel
     on_it = [[8.3, 0.4, 0.4]]
@@ -159,7 +159,7 @@ def test_a_count_below_the_truth_is_off_by_as_much_as_one_above_it():
     t = _truth()
     one = score_count({"count": 1, "objects": [{"label": "barrel", "position": [8.0, 0.5, 0.4]}]}, t, ["barrel"])
     assert (one.counted, one.true_count, one.count_error, one.relative_error) == (1, 2, 1, 0.5)
-    assert one.to_dict()["count_error"] == 1
+    assert one.to_json()["count_error"] == 1
     zero = score_count({"count": 0, "objects": []}, t, ["barrel"])
     assert zero.count_error == 2 and zero.relative_error == 1.0
 
@@ -258,7 +258,7 @@ def test_sample_truth_aligns_and_the_person_is_seen_from_four_nodes_and_owned_by
 
 
 def _oracle_figures(store, truth, qs) -> dict:
-    return evaluate(store, Asking(OracleBackend(truth, qs), concurrency=2), qs, truth=truth).to_dict()
+    return evaluate(store, Asking(OracleBackend(truth, qs), concurrency=2), qs, truth=truth).to_json()
 
 
 def test_the_oracle_scores_one_and_always_yes_its_known_precision_on_the_sample(sample_store):
@@ -278,7 +278,7 @@ def test_the_oracle_scores_one_and_always_yes_its_known_precision_on_the_sample(
     assert near["travel_ratio"] == 1.0 and near["asked"] == near["best_asked"]
     assert oracle["shortfalls"] == []
 
-    yes = evaluate(store, Asking(ConstantBackend(True), concurrency=2), qs, truth=truth).to_dict()
+    yes = evaluate(store, Asking(ConstantBackend(True), concurrency=2), qs, truth=truth).to_json()
     rows = {q["id"]: q for q in yes["questions"]}
     for qid, label in (("person_lying-1", "person_lying"), ("gas_cylinder-1", "gas_cylinder")):
         judged = [n for n in store.nodes if truth.node_truth(n, [label]) is not None]
@@ -289,7 +289,7 @@ def test_the_oracle_scores_one_and_always_yes_its_known_precision_on_the_sample(
     # no node of the route 0, 1, 3 sees a crate: "found" is wrong
     assert rows["crate-1"]["path"]["routes"][0]["truth"] == "not found" and rows["crate-1"]["path"]["accuracy"] == 0.0
     assert {s["id"] for s in yes["shortfalls"]} >= {"person_lying-1", "gas_cylinder-1"}
-    no = evaluate(store, Asking(ConstantBackend(False)), qs, truth=truth).to_dict()
+    no = evaluate(store, Asking(ConstantBackend(False)), qs, truth=truth).to_json()
     assert no["overall"]["node"]["recall"] == 0.0 and no["overall"]["near"]["hit_rate"] == 0.0
 
 
@@ -349,7 +349,7 @@ def test_counts_from_query_all_on_the_sample(sample_store):
             {"wording": "how many people are lying on the floor?", "labels": ["person_lying"], "kind": "count"},
         ]
     )
-    rows = evaluate(store, Asking(datagraph_cli.make_backend("builtin")), qs, scene=SAMPLE_SCENE).to_dict()["questions"]
+    rows = evaluate(store, Asking(datagraph_cli.make_backend("builtin")), qs, scene=SAMPLE_SCENE).to_json()["questions"]
     cylinders, person = rows[0]["count"], rows[1]["count"]
     assert (cylinders["counted"], cylinders["true_count"], cylinders["duplicates"]) == (3, 3, 0)
     assert cylinders["matched"] == 3 and cylinders["position_error_m"] < 0.5

@@ -23,12 +23,17 @@ Rules:
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
+
+from pydantic import ValidationError
 
 from datagraph_cli import jsonio
 from datagraph_cli.ask.aggregate import merge_detections
 from datagraph_cli.errors import InputError
-from datagraph_cli.types import Detection, finite_floats
+from datagraph_cli.formats.answers import AggregateLine, DetectionRecord, Line, NodeRow
+from datagraph_cli.types import Detection
+
+L = TypeVar("L", bound=Line)
 
 RANK = {"found": 3, "error": 2, "not_found": 1, "unknown": 0}
 """How telling a status is: a node asked more than once keeps its highest."""
@@ -96,31 +101,25 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
             )
         if "node" not in row:
             if isinstance(row.get("aggregate"), dict):
-                merged = _aggregate_objects(row["aggregate"])
-                if isinstance(row["aggregate"].get("question"), str):
-                    question = row["aggregate"]["question"]
+                agg = _line(AggregateLine, row, path, i)
+                merged = _aggregate_objects(agg)
+                if agg.aggregate.question is not None:
+                    question = agg.aggregate.question
             continue  # a route summary, or the aggregate
-        try:
-            node = int(row["node"])
-            step = int(row["step"]) if "step" in row else None
-            route = int(row.get("route") or 0)
-        except (TypeError, ValueError):
-            raise InputError(
-                f"{path} line {i} is not a query answer: its node, step and route must be integers"
-            ) from None
-        found = row.get("found")
-        s = "error" if row.get("error") else "found" if found is True else "not_found" if found is False else "unknown"
-        if s == "found" and isinstance(row.get("detections"), list) and node not in {n for n, _ in detections}:
-            detections += [(node, d) for d in map(Detection.from_json, row["detections"]) if d is not None]
+        r = _line(NodeRow, row, path, i)
+        node, step, route = r.node, r.step, r.route or 0
+        s = r.status
+        if s == "found" and node not in {n for n, _ in detections}:
+            detections += [(node, d) for d in map(_detection, r.detections) if d is not None]
         if RANK[s] >= RANK[status.get(node, "unknown")]:
             status[node] = s
         if step is None:
-            if row.get("hop") == 0:
+            if r.hop == 0:
                 start = node
         else:
             steps.setdefault(route, []).append((step, node))
     if not status:
-        raise InputError(f"{path} holds no answers; give the JSON-lines answers of query-near/query-path (--json)")
+        raise InputError(f"{path} holds no answers; give the JSON-lines answers of query-near/query-path")
     routes = [[n for _, n in sorted(v)] for _, v in sorted(steps.items())]
     if routes and start is None:
         start = routes[0][0]
@@ -130,16 +129,29 @@ def read_answers(path: str | Path, store_id: str | None = None) -> Answers:
     return Answers(status, start, routes, tuple(merged), question)
 
 
-def _aggregate_objects(agg: dict) -> list[Found]:
-    """The objects of an ``aggregate`` line that have a label and a position."""
+def _line(model: type[L], row: dict, path: str | Path, i: int) -> L:
+    """Line ``i`` of the file as a ``model``, or an InputError naming the file, the line and the field."""
+    try:
+        return model.model_validate(row)
+    except ValidationError as exc:
+        loc = [str(x) for x in exc.errors()[0]["loc"]]
+        if loc and loc[0] in ("node", "step", "route"):
+            reason = "its node, step and route must be integers"
+        else:
+            reason = f"{'.'.join(loc)}: {exc.errors()[0]['msg']}"
+        raise InputError(f"{path} line {i} is not a query answer: {reason}") from None
+
+
+def _detection(d: DetectionRecord) -> Detection | None:
+    return Detection.from_json(d.to_json())
+
+
+def _aggregate_objects(line: AggregateLine) -> list[Found]:
+    """The objects of an ``aggregate`` line (those with a label and a position)."""
     out = []
-    for o in agg.get("objects") or []:
-        d = Detection.from_json({**o, "size": None, "confidence": None}) if isinstance(o, dict) else None
-        nodes = o.get("nodes") if isinstance(o, dict) else None
-        if d is not None:
-            ids = [n for n in nodes if isinstance(n, int)] if isinstance(nodes, list) else []
-            size = finite_floats(o.get("size"), 3)
-            out.append(_found(d.label, d.position, size if size and min(size) > 0 else None, ids))
+    for o in line.aggregate.objects:
+        size = [float(v) for v in o.size] if o.size is not None and min(o.size) > 0 else None
+        out.append(_found(o.label, [float(v) for v in o.position], size, list(o.nodes)))
     return out
 
 

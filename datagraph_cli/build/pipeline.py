@@ -18,7 +18,7 @@ import contextlib
 import hashlib
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -42,7 +42,20 @@ from datagraph_cli.build.places import Place, SegmentConfig, Segmenter
 from datagraph_cli.build.spool import KeyframeSpool
 from datagraph_cli.build.stages import Background, InOrder, ReadAhead, prefetch
 from datagraph_cli.errors import LogError
-from datagraph_cli.graph.store import FORMAT_VERSION
+from datagraph_cli.formats.graph import (
+    FORMAT_VERSION,
+    EdgeRecord,
+    FramesRecord,
+    GraphFile,
+    KissIcpRecord,
+    LogRecord,
+    LoopClosureRecord,
+    NodeRecord,
+    OdometryHealthRecord,
+    Provenance,
+    ScanCounts,
+    SegmentationRecord,
+)
 from datagraph_cli.graph.writer import StoreWriter
 from datagraph_cli.io.logs import LogReader, log_fingerprint, open_log
 from datagraph_cli.io.trajectory import rotation_to_quaternion, write_kitti, write_tum
@@ -125,17 +138,17 @@ class ClosedLoops:
     """Stage 2's result: the poses the places are cut from, and the store's ``loop_closure`` record."""
 
     poses: np.ndarray  # (N, 4, 4): the odometry corrected by the pose graph (as registered when off)
-    record: dict[str, Any]
+    record: LoopClosureRecord
 
     @property
     def accepted(self) -> int | None:
         """Loop closures accepted; None when loop closure was off."""
-        return self.record.get("accepted")
+        return self.record.accepted
 
     @property
     def largest_correction(self) -> tuple[float, float]:
         """(m, deg): the largest correction of a local map's anchor (0, 0 when off)."""
-        return self.record.get("largest_correction_m", 0.0), self.record.get("largest_correction_deg", 0.0)
+        return self.record.largest_correction_m or 0.0, self.record.largest_correction_deg or 0.0
 
     @property
     def path_length_m(self) -> float:
@@ -171,7 +184,7 @@ class BuildRecord:
     odometry_stats: dict[str, int]
     unread_time_fields: list[str]
     reader_stats: dict[str, Any]
-    odometry_health: dict[str, Any]
+    odometry_health: OdometryHealthRecord
     degraded: list[Span]
 
 
@@ -219,7 +232,7 @@ def build_datagraph(
                 trajectory, closed = _with_loop_closure(scans, config, odom, health, seg, writer.tmp, timings)
             else:
                 trajectory = _without_loop_closure(scans, config, odom, health, seg, timings)
-                closed = ClosedLoops(trajectory.poses, {"enabled": False})
+                closed = ClosedLoops(trajectory.poses, LoopClosureRecord(enabled=False))
             t_write = time.perf_counter()
             record = BuildRecord(
                 log=log,
@@ -230,10 +243,10 @@ def build_datagraph(
                 trajectory=trajectory,
                 closed=closed,
                 places=segment(seg),
-                odometry_stats=odom.stats.as_dict(),
+                odometry_stats=asdict(odom.stats),
                 unread_time_fields=list(reader.stats.unread_time_fields),
                 reader_stats=_reader_stats(reader),
-                odometry_health=health.provenance(trajectory.stamps[0], *closed.largest_correction),
+                odometry_health=health.record(trajectory.stamps[0], *closed.largest_correction),
                 degraded=health.spans(),
             )
             _warn(report, record, reader.truncation)
@@ -429,7 +442,7 @@ def close_loops(closer: LoopCloser, trajectory: Trajectory, health: OdometryHeal
     closer.finish()
     poses = closer.corrected(trajectory.stamp_array(), trajectory.poses)
     health.local_maps([m.anchor_stamp for m in closer.maps], [m.anchor for m in closer.maps], closer.estimates)
-    return ClosedLoops(poses, closer.provenance())
+    return ClosedLoops(poses, closer.record())
 
 
 def segment(seg: Segmenter) -> Places:
@@ -489,7 +502,7 @@ def _warn(report: BuildReport, record: BuildRecord, truncation: str) -> None:
         )
 
 
-def write_store(folder: Path, record: BuildRecord) -> dict[str, Any]:
+def write_store(folder: Path, record: BuildRecord) -> GraphFile:
     """Stage 4: the trajectories into ``folder`` (the store being written); returns its graph.json."""
     stamps = record.trajectory.stamp_array()
     write_tum(folder / "trajectory.tum", stamps, record.closed.poses)
@@ -529,9 +542,9 @@ def _reader_stats(reader: LogReader) -> dict[str, Any]:
     }
 
 
-def graph_json(record: BuildRecord) -> dict[str, Any]:
+def graph_json(record: BuildRecord) -> GraphFile:
     """graph.json of the build ``record`` describes (networkx's node-link layout, with the provenance in
-    ``graph``): the one place it is assembled."""
+    ``graph``; ``formats.graph`` is its schema): the one place it is assembled."""
     places, degraded = record.places, record.degraded
     nodes = []
     for p, ply in zip(places.places, places.plys):
@@ -539,51 +552,53 @@ def graph_json(record: BuildRecord) -> dict[str, Any]:
         visits = [[t0 / 1e9, t1 / 1e9] for t0, t1 in p.visits]
         assert p.final_pose is not None  # settled by ``segment``
         nodes.append(
-            {
-                "id": p.id,
-                "position": [round(float(v), 4) for v in p.final_pose[:3, 3]],
-                "orientation": [round(v, 6) for v in rotation_to_quaternion(p.final_pose[:3, :3])],
-                "anchor_position": [round(float(v), 4) for v in p.position],
-                "time_range": [min(v[0] for v in visits), max(v[1] for v in visits)],
-                "visits": visits,
-                "scans": p.scans,
-                "points": p.points,
-                "voxel_size": round(p.voxel, 4),
-                "ply": ply,
-                "content_hash": hashlib.sha256(data).hexdigest(),
-                "degraded": OdometryHealth.overlaps(degraded, p.visits),
-            }
+            NodeRecord.model_validate(
+                {
+                    "id": p.id,
+                    "position": [round(float(v), 4) for v in p.final_pose[:3, 3]],
+                    "orientation": [round(v, 6) for v in rotation_to_quaternion(p.final_pose[:3, :3])],
+                    "anchor_position": [round(float(v), 4) for v in p.position],
+                    "time_range": [min(v[0] for v in visits), max(v[1] for v in visits)],
+                    "visits": visits,
+                    "scans": p.scans,
+                    "points": p.points,
+                    "voxel_size": round(p.voxel, 4),
+                    "ply": ply,
+                    "content_hash": hashlib.sha256(data).hexdigest(),
+                    "degraded": OdometryHealth.overlaps(degraded, p.visits),
+                }
+            )
         )
     stamps = record.trajectory.stamps
     t0, t1 = stamps[0] / 1e9, stamps[-1] / 1e9
     config, log = record.config, record.log
-    provenance = {
-        "format_version": FORMAT_VERSION,
-        "datagraph_version": __version__,
-        "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "log": {"path": str(log.resolve()), "name": log.name, "sha256": record.log_sha256},
-        "topic": record.topic,
-        "truncated": record.truncated,
-        "kiss_icp": config.odometry.kiss_settings(),
-        "segmentation": config.segment.model_dump(),
-        "loop_closure": record.closed.record,
-        "odometry_health": record.odometry_health,
-        "sensor_height_m": places.sensor_height_m,
-        "scans": {
-            "read": record.trajectory.scans_read,
-            **record.odometry_stats,
-            "unread_time_fields": record.unread_time_fields,
-            "reader": record.reader_stats,
-        },
-        "time_span": [t0, t1],
-        "duration_s": t1 - t0,
-        "path_length_m": round(record.closed.path_length_m, 3),
-        "frames": FRAMES,
-    }
-    return {
-        "directed": False,
-        "multigraph": False,
-        "graph": provenance,
-        "nodes": nodes,
-        "edges": [{"source": u, "target": v, "distance_m": round(d, 4), "kind": k} for u, v, d, k in places.edges],
-    }
+    provenance = Provenance(
+        format_version=FORMAT_VERSION,
+        datagraph_version=__version__,
+        created=datetime.now(UTC).isoformat(timespec="seconds"),
+        log=LogRecord(path=str(log.resolve()), name=log.name, sha256=record.log_sha256),
+        topic=record.topic,
+        truncated=record.truncated,
+        kiss_icp=KissIcpRecord.model_validate(config.odometry.kiss_settings()),
+        segmentation=SegmentationRecord.model_validate(config.segment.model_dump()),
+        loop_closure=record.closed.record,
+        odometry_health=record.odometry_health,
+        sensor_height_m=places.sensor_height_m,
+        scans=ScanCounts.model_validate(
+            {
+                "read": record.trajectory.scans_read,
+                **record.odometry_stats,
+                "unread_time_fields": record.unread_time_fields,
+                "reader": record.reader_stats,
+            }
+        ),
+        time_span=(t0, t1),
+        duration_s=t1 - t0,
+        path_length_m=round(record.closed.path_length_m, 3),
+        frames=FramesRecord(**FRAMES),
+    )
+    edges = [
+        EdgeRecord.model_validate({"source": u, "target": v, "distance_m": round(d, 4), "kind": k})
+        for u, v, d, k in places.edges
+    ]
+    return GraphFile(directed=False, multigraph=False, graph=provenance, nodes=nodes, edges=edges)

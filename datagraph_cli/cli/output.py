@@ -208,7 +208,9 @@ class AnswerPrinter:
     def __call__(self, r: Any) -> None:
         self.rows.append(r)
         if self.as_json:
-            emit_json({**r.to_json(), **self.extra})
+            from datagraph_cli.formats.answers import NodeRow
+
+            emit_json(NodeRow.model_validate({**r.to_json(), **self.extra}).to_json())
             return
         found = {True: "yes", False: "no", None: "?"}[r.found]
         text = (f"[{r.error}] " if r.error else "") + r.answer
@@ -243,9 +245,11 @@ def print_aggregate(agg: Any, as_json: bool, extra: dict[str, Any]) -> None:
     """The aggregate of a query over many nodes (``ask.aggregate.Aggregate``) after its answers: a JSON
     line ``{"aggregate": {...}, **extra}``, a table row on a terminal, else one TSV line ``aggregate mode
     count objects asked/total unknown_nodes calls cached``."""
-    d = agg.to_dict()
+    d = agg.to_json()
     if as_json:
-        emit_json({"aggregate": d, **extra, "count_text": agg.count_text})
+        from datagraph_cli.formats.answers import AggregateLine
+
+        emit_json(AggregateLine.model_validate({"aggregate": d, **extra, "count_text": agg.count_text}).to_json())
         return
     objects = object_texts(d["objects"])
     asked = f"{d['nodes_asked']}/{d['nodes_total']}"

@@ -35,10 +35,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, FiniteFloat, ValidationError
+from pydantic import ValidationError
 
 from datagraph_cli import jsonio
 from datagraph_cli.errors import InputError
+from datagraph_cli.formats.scene import Box, SceneFile
 from datagraph_cli.graph.store import Store
 from datagraph_cli.io.trajectory import align_umeyama, interpolate_poses, read_tum
 
@@ -54,41 +55,6 @@ model to tell what it is (a person at 5 m on a 16-beam sensor leaves a few dozen
 BOX_MARGIN_M = 0.06
 """An object's box is grown by this much each way (range noise, the drift within a node), and its
 bottom raised by as much: the floor it stands on is not the object."""
-
-Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
-
-
-class _Box(BaseModel):
-    model_config = ConfigDict(extra="allow")
-    min: Vec3
-    max: Vec3
-
-
-class _Room(_Box):
-    index: int
-    name: str = ""
-    kind: str = "office"
-    space: int | None = None  # the open space it is part of (a hall's halves share one); None: its own
-
-
-class _Object(BaseModel):
-    model_config = ConfigDict(extra="allow")
-    label: str
-    room: int | None = None
-    center: Vec3
-    size: Vec3
-    yaw: FiniteFloat = 0.0  # rotates the world-axis size into the first-scan frame, about z
-
-
-class SceneFile(BaseModel):
-    """The fields of a simulator scene file that eval reads; the rest is kept as it is."""
-
-    model_config = ConfigDict(extra="allow")
-    corridor: _Box
-    rooms: list[_Room]
-    objects: list[_Object]
-    log_sha256: str | None = None
-    gt: str | None = None  # the ground-truth trajectory's file name, beside the scene
 
 
 @dataclass(frozen=True)
@@ -184,7 +150,7 @@ class Truth:
 
 def default_scene_path(store: Store) -> Path | None:
     """``<log stem>_scene.json`` beside the log the store was built from, when the store names it."""
-    log = (store.meta.get("log") or {}).get("path")
+    log = store.provenance.log.path
     if not isinstance(log, str) or not log:
         return None
     p = Path(log)
@@ -214,13 +180,13 @@ def _read_scene(path: Path) -> SceneFile:
 
 
 def _log_sha256(store: Store) -> str | None:
-    sha = (store.meta.get("log") or {}).get("sha256")
+    sha = store.provenance.log.sha256
     return sha if isinstance(sha, str) and sha else None
 
 
 def _space_of(xy: np.ndarray, scene: SceneFile) -> int | None:
     """The space of the room whose box holds the point, else the corridor (None), else the nearest box's."""
-    boxes: list[tuple[int | None, _Box]] = [(r.index, r) for r in scene.rooms] + [(None, scene.corridor)]
+    boxes: list[tuple[int | None, Box]] = [(r.index, r) for r in scene.rooms] + [(None, scene.corridor)]
     best, best_d = None, float("inf")
     for key, b in boxes:
         gap = np.maximum(np.maximum(np.asarray(b.min[:2]) - xy, xy - np.asarray(b.max[:2])), 0.0)
@@ -316,7 +282,7 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
         node_xyz[nid] = p @ T[:3, :3].T + T[:3, 3] if T is not None else p @ R.T + t
     node_space = {nid: _space_of(xyz[:2], scene) for nid, xyz in node_xyz.items()}
     objects = [
-        TruthObject(i, o.label, o.room, tuple(map(float, o.center)), tuple(map(float, o.size)), float(o.yaw))  # type: ignore[arg-type]
+        TruthObject(i, o.label, o.room, tuple(map(float, o.center)), tuple(map(float, o.size)), float(o.yaw or 0.0))  # type: ignore[arg-type]
         for i, o in enumerate(scene.objects)
     ]
     points_in = {}
@@ -332,8 +298,8 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
         seeing = [n for n, counts in points_in.items() if counts.get(o.index, 0) >= SEEN_POINTS]
         c = np.asarray(o.center[:2])
         owner[o.index] = min(seeing, key=lambda n: (float(np.hypot(*(node_xyz[n][:2] - c))), n)) if seeing else None
-    seg = store.meta.get("segmentation")
-    radius = seg.get("snapshot_radius") if isinstance(seg, dict) else None
+    seg = store.provenance.segmentation
+    radius = seg.snapshot_radius if seg is not None else None
     return Truth(
         scene_path=scene_path,
         gt_path=gt_path,

@@ -18,7 +18,6 @@ The rules, each there because losing a user's data is worse than refusing a buil
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import re
 import shutil
@@ -30,7 +29,9 @@ from pathlib import Path
 from typing import Any
 
 from datagraph_cli.errors import StoreError
-from datagraph_cli.graph.store import GRAPH_FILE, GraphFile, load_store
+from datagraph_cli.formats.base import dumps
+from datagraph_cli.formats.graph import GraphFile
+from datagraph_cli.graph.store import GRAPH_FILE, load_store
 
 # What a store consists of: everything else found in a target is a user's and is never deleted.
 STORE_FILES = re.compile(
@@ -80,11 +81,14 @@ class StoreWriter:
     def nodes_dir(self) -> Path:
         return self.tmp / "nodes"
 
-    def commit(self, graph_data: dict[str, Any]) -> Path:
-        graph_data["graph"].setdefault("store_id", uuid.uuid4().hex)
-        GraphFile.model_validate(graph_data)  # never write what we would refuse to read
+    def commit(self, graph: GraphFile | dict[str, Any]) -> Path:
+        """Write ``graph.json`` (a new ``store_id`` unless it has one) and rename the store into place."""
+        # Validated either way: never write what we would refuse to read.
+        graph = GraphFile.model_validate(graph if isinstance(graph, dict) else graph.to_json())
+        if graph.graph.store_id is None:
+            graph.graph.store_id = uuid.uuid4().hex
         with open(self.tmp / GRAPH_FILE, "w") as f:
-            json.dump(graph_data, f, indent=1, allow_nan=False)
+            f.write(dumps(graph.to_json(), indent=1))
             f.flush()
             os.fsync(f.fileno())
         # Checked again: a program that does not take the lock may have written there meanwhile.

@@ -562,7 +562,7 @@ class Tools:
 
     def _info(self, args: InfoArgs, call: Call) -> ToolOutput:
         s = self._served(args.store)
-        return ToolOutput(jsonable({"name": s.name, **s.store.info()}))
+        return ToolOutput(jsonable({"name": s.name, **s.store.info().to_json()}))
 
     # -- places ----------------------------------------------------------------------------------
     def _nodes_near(self, args: NodesNearArgs, call: Call) -> ToolOutput:
@@ -848,7 +848,7 @@ class Tools:
         )
         results = self._drain(run, call)
         agg = all_aggregate(args.question, plan, run, results)
-        summary = jsonable(agg.to_dict())
+        summary = jsonable(agg.to_json())
         summary["count_text"] = agg.count_text
         if len(summary.get("objects", [])) > MAX_LIMIT:
             summary["objects_total"] = len(summary["objects"])
