@@ -22,12 +22,13 @@ folder; reading a node after the folder was replaced (a ``build --force`` during
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shlex
 import stat
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 from pydantic import ValidationError
@@ -261,8 +262,11 @@ def load_store(path: str | os.PathLike) -> Store:
     size = gfile.stat().st_size
     if size > MAX_GRAPH_BYTES:
         raise StoreError(f"{gfile} is {size} bytes, over the {MAX_GRAPH_BYTES} byte limit; refused")
+    text = gfile.read_bytes()
     try:
-        raw = jsonio.loads(gfile.read_bytes())
+        raw = jsonio.loads(text)
+    except jsonio.NonFiniteNumber as exc:
+        _refuse_non_finite(gfile, text, exc)
     except RecursionError:
         raise StoreError(f"{gfile} is nested too deeply to be a datagraph; refused") from None
     except (ValueError, UnicodeDecodeError) as exc:
@@ -294,6 +298,21 @@ def load_store(path: str | os.PathLike) -> Store:
         if e.source not in known or e.target not in known:
             raise StoreError(f"{gfile}: edge {e.source}-{e.target} names a node that does not exist; rebuild the store")
     return Store(root, data)
+
+
+def _refuse_non_finite(gfile: Path, text: bytes, exc: jsonio.NonFiniteNumber) -> NoReturn:
+    """A NaN or Infinity in graph.json: a StoreError naming the field where the schema declares it."""
+    try:
+        GraphFile.model_validate(json.loads(text))
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        raise StoreError(
+            f"{gfile} fails the store schema at {where}: {first['msg']} ({exc}); rebuild the store"
+        ) from None
+    except (ValueError, RecursionError):
+        pass
+    raise StoreError(f"{gfile} is not valid JSON ({exc}); the store is corrupt, rebuild it") from None
 
 
 def sha256_file(path: Path) -> str:

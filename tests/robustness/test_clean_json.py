@@ -61,7 +61,8 @@ def test_a_non_finite_number_anywhere_in_graph_json_is_refused(store, bad):
         .replace('"format_version": 1', f'"format_version": 1, "scans": {{"read": {bad}}}')
     )
     (store / "graph.json").write_text(text)
-    line = assert_error(run_cli("info", store, "--json"), 2, "not valid JSON", bad)
+    # A declared field names itself (the schema); anywhere else the JSON is refused as not valid.
+    line = assert_error(run_cli("info", store, "--json"), 2, "graph.scans.read", bad)
     assert "rebuild" in line
 
 
@@ -96,3 +97,10 @@ def test_jsonio_refuses_what_json_reads_leniently():
         with pytest.raises(jsonio.NonFiniteNumber):
             jsonio.loads(text)
     assert jsonio.loads('{"x": 1e308}') == {"x": 1e308}
+
+
+def test_a_non_finite_number_in_a_field_no_schema_declares_is_refused_too(store):
+    text = (store / "graph.json").read_text().replace('"format_version": 1', '"format_version": 1, "zz_extra": NaN')
+    (store / "graph.json").write_text(text)
+    line = assert_error(run_cli("info", store, "--json"), 2, "not valid JSON", "NaN")
+    assert "rebuild" in line
