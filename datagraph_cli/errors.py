@@ -39,6 +39,13 @@ class StoreError(InputError):
     """A store cannot be read or written (missing, corrupt, hostile, newer format)."""
 
 
+class ImplausibleMapError(DatagraphError):
+    """``build --strict``: the loop closer had to drop closures because the trajectory optimised with
+    them was implausible; without ``--strict`` the build warns and those stretches follow the odometry."""
+
+    exit_code = 2
+
+
 class LMMError(DatagraphError):
     """The LMM backend failed (server down, timeout, HTTP error, malformed reply)."""
 

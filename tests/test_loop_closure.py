@@ -131,6 +131,14 @@ def test_the_odometry_glitches_are_reported_as_degraded_spans_and_reach_the_answ
     answered = {r.node: r.details.get("degraded", False) for r in run}
     asking.close()
     assert answered == {n["id"]: n["degraded"] for n in meta["nodes"]}
+    # ... and piped, every answer line says it in its degraded column (before the answer)
+    import subprocess
+    import sys
+
+    cli = [sys.executable, "-m", "datagraph_cli", "query-all", str(store), "is there a person lying on the floor?"]
+    lines = subprocess.run(cli, capture_output=True, text=True, timeout=600).stdout.splitlines()
+    column = {int(f[0]): f[3] == "yes" for f in (ln.split("\t") for ln in lines) if f[0] != "aggregate"}
+    assert column == {n["id"]: n["degraded"] for n in meta["nodes"]}
 
 
 def _region(scene: dict, p) -> str:
@@ -253,13 +261,13 @@ def _yaw(deg: float) -> np.ndarray:
     return T
 
 
-def test_the_drift_gate_grows_with_the_path_between_the_maps():
-    closer = LoopCloser(LoopClosureConfig())  # gate: 1 m + 5% of the path, 5 deg + 0.2 deg/m
+def test_the_drift_gate_grows_with_the_path_between_the_maps_up_to_a_cap():
+    closer = LoopCloser(LoopClosureConfig())  # gate: 1 m + 5% of the path, 5 deg + 0.2 deg/m, at most 3 m / 15 deg
     _straight_maps(closer, 6, 10.0)
-    # what the graph predicts for map 0 seen from map 5 (50 m of path apart): 3.5 m and 15 deg of slack
+    # what the graph predicts for map 0 seen from map 5 (50 m of path apart): 3 m (the cap) and 15 deg
     predicted = np.linalg.inv(closer.estimates[5]) @ closer.estimates[0]
     shifted = predicted.copy()
-    shifted[1, 3] += 3.4
+    shifted[1, 3] += 2.9
     assert closer._within_gate(0, 5, shifted)
     shifted[1, 3] += 0.2
     assert not closer._within_gate(0, 5, shifted)
@@ -269,6 +277,100 @@ def test_the_drift_gate_grows_with_the_path_between_the_maps():
     near = np.linalg.inv(closer.estimates[4]) @ closer.estimates[3]
     near[1, 3] += 1.6
     assert not closer._within_gate(3, 4, near)
+
+
+def test_a_look_alike_room_a_kilometre_back_is_no_closure():
+    # The issue's 100-room mission: a closure 1 km of path back that moved the map 16 m and turned it
+    # 37 deg passed a gate that grew with the path (1 m + 5% = 51 m, 5 + 0.2 deg/m = 205 deg).
+    closer = LoopCloser(LoopClosureConfig())
+    _straight_maps(closer, 101, 10.0)
+    false = np.linalg.inv(closer.estimates[100]) @ closer.estimates[0] @ _yaw(37.0)
+    false[1, 3] += 16.0
+    assert not closer._within_gate(0, 100, false)
+    false = np.linalg.inv(closer.estimates[100]) @ closer.estimates[0]
+    false[0, 3] += 4.0  # the next room along the corridor, 4 m on
+    assert not closer._within_gate(0, 100, false)
+
+
+def _out_and_back(closer: LoopCloser, drift_y: float) -> list[np.ndarray]:
+    """Maps 0-5 east along a corridor (10 m apart), maps 6-10 back west to the start; the odometry of
+    the way back drifted ``drift_y`` metres sideways. Returns the true anchor poses."""
+    truth = []
+    for i in range(11):
+        x = 10.0 * i if i <= 5 else 10.0 * (10 - i)
+        true = _yaw(0.0 if i <= 5 else 180.0)
+        true[0, 3] = x
+        truth.append(true)
+        odo = true.copy()
+        if i > 5:
+            odo[1, 3] += drift_y
+        closer.path = 10.0 * i
+        closer._open(i * 1_000_000_000, odo)
+        closer.maps[-1].t1 = i * 1_000_000_000 + 999_000_000
+    return truth
+
+
+def _closure(closer: LoopCloser, ref: int, query: int, pose: np.ndarray):
+    from datagraph_cli.build.loop_closure import Closure
+
+    dm, dd = closer._against_graph(ref, query, pose)
+    return Closure(ref, query, 20, dm, dd, 0.6, False, "unconfirmed", pose)
+
+
+def test_a_large_correction_needs_a_second_consistent_closure():
+    closer = LoopCloser(LoopClosureConfig())
+    truth = _out_and_back(closer, drift_y=1.2)  # 1.2 m of drift: more than confirm_m (0.5 m)
+    true = [_closure(closer, r, q, np.linalg.inv(truth[q]) @ truth[r]) for r, q in ((4, 6), (3, 7))]
+    closer._accept(6, [true[0]])
+    assert not true[0].accepted and true[0].reason == "unconfirmed"  # one piece of evidence is not enough
+    # a look-alike: map 7 matched to map 3 one room (4 m) along the corridor
+    alias = _closure(closer, 3, 7, np.linalg.inv(truth[7]) @ truth[3] @ _shift(4.0, 0.0))
+    closer._accept(7, [alias])
+    assert not alias.accepted and not true[0].accepted  # it does not agree with the first
+    closer._accept(7, [true[1]])
+    assert true[0].accepted and true[1].accepted and not alias.accepted  # two that agree
+    assert closer.fallbacks == []
+    # the graph is now corrected: the next true closure is small and goes straight in
+    true.append(_closure(closer, 2, 8, np.linalg.inv(truth[8]) @ truth[2]))
+    assert true[2].correction_m < 0.5
+    closer._accept(8, [true[2]])
+    assert true[2].accepted
+    assert np.abs(closer.estimates[8][:3, 3] - truth[8][:3, 3]).max() < 0.1
+
+
+def _shift(x: float, y: float) -> np.ndarray:
+    T = np.eye(4)
+    T[0, 3], T[1, 3] = x, y
+    return T
+
+
+def test_closures_that_would_wreck_the_map_are_dropped_warned_about_and_refused_by_strict():
+    from datagraph_cli.errors import ImplausibleMapError
+
+    closer = LoopCloser(LoopClosureConfig())
+    truth = _out_and_back(closer, drift_y=0.2)
+    good = [_closure(closer, r, q, np.linalg.inv(truth[q]) @ truth[r]) for r, q in ((4, 6), (3, 7))]
+    closer._accept(7, good)
+    assert all(c.accepted for c in good)
+    before = [X.copy() for X in closer.estimates]
+    # two look-alike closures that agree with each other, 2.8 m off the two accepted ones a map away:
+    # the optimiser can only meet all four by stretching the odometry between them
+    bad = [_closure(closer, r, q, np.linalg.inv(truth[q]) @ truth[r] @ _shift(0.0, 2.8)) for r, q in ((2, 8), (1, 9))]
+    closer._accept(9, bad)
+    assert not any(c.accepted for c in bad) and {c.reason for c in bad} == {"inconsistent"}
+    assert all(np.allclose(a, b) for a, b in zip(before, closer.estimates))  # the trajectory kept
+    assert len(closer.fallbacks) == 1
+    record = closer.provenance()
+    assert record["plausible"] is False and record["accepted"] == 0  # candidates only count the detector's
+    assert record["fallbacks"][0]["closures"] == [[2, 8], [1, 9]]
+    assert record["fallbacks"][0]["worst"]["what"] in {"closure residual", "odometry stretch"}
+    warned: list[str] = []
+    closer.report(warned.append)
+    assert len(warned) == 1 and warned[0].startswith("loop closure: 2 closure(s) dropped in 1 place(s)")
+    assert "\n" not in warned[0]
+    with pytest.raises(ImplausibleMapError) as err:
+        closer.report(warned.append, strict=True)
+    assert err.value.exit_code == 2 and "--strict" in str(err.value)
 
 
 def test_corrections_are_interpolated_in_time_between_the_anchors():

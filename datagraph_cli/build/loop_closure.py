@@ -1,5 +1,6 @@
 """Loop closure and pose-graph optimisation over the odometry: KISS-SLAM's design on maintained libraries,
-tuned for buildings.
+tuned for buildings, with the gates a building needs (its rooms look alike: one false closure bends the
+whole map).
 
 The odometry is cut into *local maps* every ``local_map_length`` metres of path (the scan that ends one
 map anchors the next). When a map closes, map-closures (PRBonn) compares its ground-aligned density
@@ -7,17 +8,29 @@ image with every earlier map's (ORB features, a Hamming tree, 2D RANSAC) and pro
 matches. A candidate becomes a closure only when
 
 1. it agrees with the current graph (the *drift gate*): the closure may move the older map by at most
-   ``gate_m`` + ``gate_fraction`` x the path between the two maps, and turn it by ``gate_deg`` +
-   ``gate_deg_per_m`` x that path; a building's rooms look alike, and one false closure bends the whole
-   map, while drift stays within a fraction of the path driven;
+   ``gate_m`` + ``gate_fraction`` x the path between the two maps *through the pose graph* (closures are
+   shortcuts: once a loop is closed, the drift between its maps is small again), and never more than
+   ``gate_max_m``; it may turn it by ``gate_deg`` + ``gate_deg_per_m`` x that path, at most
+   ``gate_max_deg``. A bound that grew with the path would gate nothing on a long mission, and the
+   neighbouring room of a corridor is one room width away;
 2. KISS-ICP's own registration, started from the RANSAC pose, aligns the two maps and they then share
-   more than ``overlap_threshold`` of their voxels (KISS-SLAM's test).
+   more than ``overlap_threshold`` of their voxels (KISS-SLAM's test);
+3. it corrects the graph by no more than ``confirm_m`` / ``confirm_deg``, or a second closure from
+   another map pair, within ``confirm_window`` maps, is consistent with it (pairwise consistency: the
+   loop closure A, odometry, closure B^-1, odometry^-1 returns to where it started, within the drift
+   gate of the path it spans). A large correction on one piece of evidence is how a look-alike room
+   wrecks a map;
+4. the solution holds: after optimising with it, no closure is left more than ``max_residual_m`` /
+   ``max_residual_deg`` from what it measured and no odometry edge (one local map) is stretched more
+   than ``max_stretch_m`` / ``max_stretch_deg``. Otherwise the new closures are dropped, the stretch
+   keeps the trajectory it had (the odometry's, where no other closure holds it), and the event is
+   recorded (``fallbacks``): the build warns, and ``--strict`` makes it an error.
 
 The gate is checked first (on the RANSAC pose, with slack, and again after ICP) because it costs nothing
-and ICP is the expensive step. Each accepted closure adds an edge to a pose graph of the map anchors
-(odometry edges between consecutive anchors, identity information as in KISS-SLAM), solved with gtsam's
-Levenberg-Marquardt. At the end every scan pose is corrected by its anchors' corrections, interpolated in
-time between consecutive anchors (``corrected``).
+and ICP is the expensive step. The pose graph holds the map anchors: odometry edges between consecutive
+anchors with a noise that grows with their path, closure edges stiffer (ICP on two 10 m maps is good to
+centimetres), solved with gtsam's Levenberg-Marquardt. At the end every scan pose is corrected by its
+anchors' corrections, interpolated in time between consecutive anchors (``corrected``).
 
 Upstream defaults are for cars (100 m local maps, 0.5 m density pixels); indoors ORB finds no feature in
 a density image that coarse (its patch is 31 px), so pixels are 0.1 m. map-closures never compares a map
@@ -28,6 +41,7 @@ RANSAC is seeded from ``std::random_device``: the same log can give slightly dif
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import version
 from typing import Any
@@ -35,6 +49,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from datagraph_cli.errors import ImplausibleMapError
 from datagraph_cli.io.trajectory import interpolate_poses, rotation_angle_deg
 
 
@@ -61,11 +76,34 @@ class LoopClosureConfig(BaseModel):
     gate_fraction: float = Field(default=0.05, ge=0, description="... this fraction of the path between the maps")
     gate_deg: float = Field(default=5.0, ge=0, description="drift gate: degrees a closure may turn a map, plus ...")
     gate_deg_per_m: float = Field(default=0.2, ge=0, description="... this many per metre of path between them")
+    gate_max_m: float = Field(
+        default=3.0, gt=0, description="drift gate: never more than this (m), however long the path (a room is 4 m)"
+    )
+    gate_max_deg: float = Field(default=15.0, gt=0, description="drift gate: never more than this (degrees)")
+    confirm_m: float = Field(
+        default=0.5, ge=0, description="a closure correcting more than this (m) needs a second one consistent with it"
+    )
+    confirm_deg: float = Field(default=3.0, ge=0, description="... or more than this (degrees)")
+    confirm_window: int = Field(default=6, ge=1, description="local maps within which the second closure must come")
+    max_residual_m: float = Field(
+        default=0.5, gt=0, description="after optimising, no closure farther than this (m) from its measurement ..."
+    )
+    max_residual_deg: float = Field(default=3.0, gt=0, description="... or this (degrees)")
+    max_stretch_m: float = Field(
+        default=1.0, gt=0, description="... and no local map's odometry stretched more than this (m) ..."
+    )
+    max_stretch_deg: float = Field(default=10.0, gt=0, description="... or this (degrees)")
 
 
 # The gate is first checked on the RANSAC pose, which lies within about 0.2 m / 2 deg of the ICP result.
 _RANSAC_SLACK_M, _RANSAC_SLACK_DEG = 0.5, 3.0
 _ICP_ITERATIONS = 10  # the RANSAC pose is close (about 0.2 m): ICP converges in a few steps
+# The pose graph's noise. An odometry edge: KISS-ICP indoors drifts about 1% of the path and a fraction
+# of a degree per metre; its sigma grows with the edge's path. A closure: ICP between two local maps,
+# good to centimetres, so the optimiser bends the odometry rather than the closures.
+_ODOMETRY_SIGMA_M, _ODOMETRY_SIGMA_M_PER_M = 0.05, 0.02
+_ODOMETRY_SIGMA_DEG, _ODOMETRY_SIGMA_DEG_PER_M = 0.5, 0.1
+_CLOSURE_SIGMA_M, _CLOSURE_SIGMA_DEG = 0.05, 0.5
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -73,6 +111,12 @@ def _inv(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = T[:3, :3].T
     out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
     return out
+
+
+def _noise(gtsam: Any, sigma_m: float, sigma_deg: float) -> Any:
+    """A diagonal gtsam noise for a Pose3 edge (its tangent is rotation first, then translation)."""
+    r = np.radians(sigma_deg)
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([r, r, r, sigma_m, sigma_m, sigma_m]))
 
 
 def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -103,8 +147,20 @@ class Closure:
     correction_deg: float
     overlap: float | None
     accepted: bool
-    reason: str  # "accepted", "drift gate", "overlap"
+    reason: str  # "accepted", "drift gate", "overlap", "unconfirmed", "inconsistent"
     pose: np.ndarray = field(repr=False)
+
+
+@dataclass
+class Fallback:
+    """Closures dropped because the trajectory optimised with them was implausible: the worst thing the
+    solution did (``what``: "closure residual" or "odometry stretch", between maps ``maps``)."""
+
+    closures: list[Closure]
+    what: str
+    maps: tuple[int, int]
+    m: float
+    deg: float
 
 
 class LoopCloser:
@@ -132,9 +188,12 @@ class LoopCloser:
         )
         self._voxels = VoxelMap(config.local_map_voxel, 1e4)
         self._registration = kiss_icp_pybind._Registration(_ICP_ITERATIONS, 1e-4, max_threads)
-        # The pose graph's edges (i, j, X_i^-1 X_j): odometry between consecutive anchors, then closures.
-        # The graph is optimised only when a closure is accepted: most short logs have none.
+        # The pose graph: odometry edges (i, i + 1, X_i^-1 X_i+1) between consecutive anchors, and the
+        # accepted closures. It is optimised only when a closure is tried: most short logs have none.
         self._edges: list[tuple[int, int, np.ndarray]] = []
+        self._accepted: list[Closure] = []
+        self._pending: list[Closure] = []  # passed gate and overlap, waiting for a consistent second closure
+        self.fallbacks: list[Fallback] = []
         self.maps: list[LocalMap] = []
         self.estimates: list[np.ndarray] = []  # optimised anchor poses, one per map
         self.candidates: list[Closure] = []
@@ -199,7 +258,7 @@ class LoopCloser:
             key=lambda c: -c.number_of_inliers,
         )
         target = None
-        accepted: list[Closure] = []
+        passed: list[Closure] = []
         verified = 0
         for c in candidates:
             ref = int(c.source_id)
@@ -225,15 +284,80 @@ class LoopCloser:
             dm, dd = self._against_graph(ref, lm.id, T)
             gate_ok = self._within_gate(ref, lm.id, T)
             ok = gate_ok and overlap > self.config.overlap_threshold
-            reason = "accepted" if ok else ("drift gate" if not gate_ok else "overlap")
-            closure = Closure(ref, lm.id, int(c.number_of_inliers), dm, dd, round(overlap, 3), ok, reason, T)
+            reason = "unconfirmed" if ok else ("drift gate" if not gate_ok else "overlap")
+            closure = Closure(ref, lm.id, int(c.number_of_inliers), dm, dd, round(overlap, 3), False, reason, T)
             self.candidates.append(closure)
             if ok:
-                accepted.append(closure)
-        if accepted:
-            for closure in accepted:  # the closure pose is X_query^-1 X_ref
-                self._edges.append((closure.query, closure.ref, closure.pose))
-            self._optimise()
+                passed.append(closure)
+        self._accept(lm.id, passed)
+
+    # -- accepting closures: confirmation, then the solution's check
+    def _accept(self, query: int, passed: list[Closure]) -> None:
+        """Closures of map ``query`` that passed the gate and the overlap: those with a small correction,
+        or confirmed by a consistent second closure, are tried in the graph; kept when the solution holds."""
+        c = self.config
+        self._pending = [p for p in self._pending if query - p.query <= c.confirm_window]
+        new: list[Closure] = []
+        for closure in passed:
+            if closure.correction_m <= c.confirm_m and closure.correction_deg <= c.confirm_deg:
+                new.append(closure)
+                continue
+            partner = next((p for p in self._pending if p.ref != closure.ref and self._consistent(p, closure)), None)
+            if partner is None:
+                self._pending.append(closure)  # stays "unconfirmed" unless a later closure agrees
+                continue
+            self._pending.remove(partner)
+            new += [partner, closure]
+        if not new:
+            return
+        tried = self._accepted + new
+        t = time.perf_counter()
+        solution = self._optimise(tried)
+        self.busy["optimise"] += time.perf_counter() - t
+        worst = self._worst(solution, tried)
+        if worst is None:
+            self.estimates = solution
+            self._accepted = tried
+            for closure in new:
+                closure.accepted, closure.reason = True, "accepted"
+            return
+        for closure in new:
+            closure.reason = "inconsistent"
+        self.fallbacks.append(Fallback(new, *worst))
+
+    def _graph_path(self, source: int) -> np.ndarray:
+        """Metres of path from map ``source`` to every map through the pose graph: an odometry edge weighs
+        the path between its anchors, an accepted closure nothing (it ties the two maps together)."""
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        n = len(self.maps)
+        if n < 2:
+            return np.zeros(n)
+        path = np.array([m.path_at_anchor for m in self.maps])
+        rows = list(range(n - 1)) + [x.ref for x in self._accepted]
+        cols = list(range(1, n)) + [x.query for x in self._accepted]
+        # csgraph drops explicit zeros: a closure weighs a millimetre
+        weights = list(np.maximum(np.diff(path), 1e-3)) + [1e-3] * len(self._accepted)
+        graph = coo_matrix((weights, (rows, cols)), shape=(n, n)).tocsr()
+        return dijkstra(graph, directed=False, indices=source)
+
+    def _bounds(self, between: float) -> tuple[float, float]:
+        """The drift gate (m, deg) for ``between`` metres of path: it grows with the path, up to a cap."""
+        c = self.config
+        return (
+            min(c.gate_m + c.gate_fraction * between, c.gate_max_m),
+            min(c.gate_deg + c.gate_deg_per_m * between, c.gate_max_deg),
+        )
+
+    def _consistent(self, a: Closure, b: Closure) -> bool:
+        """Pairwise consistency: closure a, the graph from a's older map to b's, closure b backwards and
+        the graph back to a's newer map make a loop; it must close within the drift gate of its path."""
+        X = self.estimates
+        cycle = a.pose @ _inv(X[a.ref]) @ X[b.ref] @ _inv(b.pose) @ _inv(_inv(X[a.query]) @ X[b.query])
+        between = float(self._graph_path(a.ref)[b.ref] + self._graph_path(a.query)[b.query])
+        bound_m, bound_deg = self._bounds(between)
+        return float(np.linalg.norm(cycle[:3, 3])) <= bound_m and rotation_angle_deg(cycle) <= bound_deg
 
     def _verify(self, ref: LocalMap, T0: np.ndarray, target: Any, target_keys: np.ndarray) -> tuple[np.ndarray, float]:
         """KISS-ICP's registration of the older map onto the query map from the RANSAC pose, then the
@@ -257,33 +381,84 @@ class LoopCloser:
         return round(float(np.linalg.norm(D[:3, 3])), 4), round(rotation_angle_deg(D), 3)
 
     def _within_gate(self, ref: int, query: int, T: np.ndarray, slack_m: float = 0.0, slack_deg: float = 0.0) -> bool:
-        c = self.config
-        between = self.maps[query].path_at_anchor - self.maps[ref].path_at_anchor
+        bound_m, bound_deg = self._bounds(float(self._graph_path(query)[ref]))
         dm, dd = self._against_graph(ref, query, T)
-        return (
-            dm <= c.gate_m + c.gate_fraction * between + slack_m
-            and dd <= c.gate_deg + c.gate_deg_per_m * between + slack_deg
-        )
+        return dm <= bound_m + slack_m and dd <= bound_deg + slack_deg
 
-    def _optimise(self) -> None:
-        t = time.perf_counter()
+    def _optimise(self, closures: list[Closure]) -> list[np.ndarray]:
+        """The anchors' poses optimised over the odometry edges and ``closures`` (from the current estimates)."""
         g = self._gtsam
         graph, values = g.NonlinearFactorGraph(), g.Values()
         graph.add(g.PriorFactorPose3(0, g.Pose3(self.estimates[0]), g.noiseModel.Constrained.All(6)))
-        noise = g.noiseModel.Unit.Create(6)  # identity information, as KISS-SLAM
         for i, j, T in self._edges:  # gtsam's factor measures X_i^-1 X_j
-            graph.add(g.BetweenFactorPose3(i, j, g.Pose3(T), noise))
+            length = self.maps[j].path_at_anchor - self.maps[i].path_at_anchor
+            sigma_m = _ODOMETRY_SIGMA_M + _ODOMETRY_SIGMA_M_PER_M * length
+            sigma_deg = _ODOMETRY_SIGMA_DEG + _ODOMETRY_SIGMA_DEG_PER_M * length
+            graph.add(g.BetweenFactorPose3(i, j, g.Pose3(T), _noise(g, sigma_m, sigma_deg)))
+        closure_noise = _noise(g, _CLOSURE_SIGMA_M, _CLOSURE_SIGMA_DEG)
+        for c in closures:  # the closure pose is X_query^-1 X_ref
+            graph.add(g.BetweenFactorPose3(c.query, c.ref, g.Pose3(c.pose), closure_noise))
         for i, X in enumerate(self.estimates):
             values.insert(i, g.Pose3(X))
         result = g.LevenbergMarquardtOptimizer(graph, values, g.LevenbergMarquardtParams()).optimize()
-        self.estimates = [result.atPose3(i).matrix() for i in range(len(self.maps))]
-        self.busy["optimise"] += time.perf_counter() - t
+        return [result.atPose3(i).matrix() for i in range(len(self.maps))]
+
+    def _worst(self, X: list[np.ndarray], closures: list[Closure]) -> tuple[str, tuple[int, int], float, float] | None:
+        """The check of a solution: the closure left farthest from its measurement beyond
+        ``max_residual_*``, else the local map whose odometry is stretched most beyond ``max_stretch_*``:
+        (what, (map, map), m, deg); None when the solution holds."""
+        c = self.config
+        found: list[tuple[float, str, tuple[int, int], float, float]] = []
+        for closure in closures:
+            D = _inv(closure.pose) @ _inv(X[closure.query]) @ X[closure.ref]
+            dm, dd = float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D)
+            found.append(
+                (
+                    max(dm / c.max_residual_m, dd / c.max_residual_deg),
+                    "closure residual",
+                    (closure.ref, closure.query),
+                    dm,
+                    dd,
+                )
+            )
+        for i, j, T in self._edges:
+            D = _inv(T) @ _inv(X[i]) @ X[j]
+            dm, dd = float(np.linalg.norm(D[:3, 3])), rotation_angle_deg(D)
+            found.append((max(dm / c.max_stretch_m, dd / c.max_stretch_deg), "odometry stretch", (i, j), dm, dd))
+        score, what, maps, dm, dd = max(found, key=lambda f: f[0], default=(0.0, "", (0, 0), 0.0, 0.0))
+        return None if score <= 1 else (what, maps, round(dm, 3), round(dd, 2))
 
     # -- the end
     def finish(self) -> None:
         """Close the last local map (it is compared like the others)."""
         if self.maps and self.maps[-1].points is None:
             self._close(self.maps[-1])
+
+    def fallback_warning(self) -> str | None:
+        """One line on the closures dropped because the trajectory optimised with them was implausible
+        (None: none was). Seconds count from the first registered scan."""
+        if not self.fallbacks:
+            return None
+        start = self.maps[0].anchor_stamp
+        worst = max(self.fallbacks, key=lambda f: (f.m / self.config.max_stretch_m, f.deg))
+        a, b = self.maps[worst.maps[0]], self.maps[worst.maps[1]]
+        dropped = sum(len(f.closures) for f in self.fallbacks)
+        return (
+            f"loop closure: {dropped} closure(s) dropped in {len(self.fallbacks)} place(s), the trajectory optimised "
+            f"with them was implausible (worst: {worst.what} {worst.m:.2f} m / {worst.deg:.1f} deg between "
+            f"{(min(a.anchor_stamp, b.anchor_stamp) - start) / 1e9:.1f} s and "
+            f"{(max(a.t1, b.t1) - start) / 1e9:.1f} s into the log); those stretches follow the odometry "
+            "(graph.json: loop_closure.fallbacks)"
+        )
+
+    def report(self, warn: Callable[[str], None], strict: bool = False) -> None:
+        """Say when closures were dropped (``fallback_warning``); ``strict``: refuse the map instead."""
+        message = self.fallback_warning()
+        if message is None:
+            return
+        if strict:
+            raise ImplausibleMapError(f"{message}; --strict: no store written (build without --strict to keep it)")
+        warn(message)
 
     def corrections(self) -> np.ndarray:
         """Per map, the correction of its anchor: optimised pose x odometry pose^-1 (4x4 each)."""
@@ -331,6 +506,17 @@ class LoopCloser:
                 for c in self.candidates
             ],
             "accepted": sum(c.accepted for c in self.candidates),
+            # Closures dropped because the solution with them failed its check (class docstring, rule 4).
+            "fallbacks": [
+                {
+                    "maps": sorted({m for c in f.closures for m in (c.ref, c.query)}),
+                    "spans": [span(self.maps[m]) for m in sorted({m for c in f.closures for m in (c.ref, c.query)})],
+                    "closures": [[c.ref, c.query] for c in f.closures],
+                    "worst": {"what": f.what, "maps": list(f.maps), "m": f.m, "deg": f.deg},
+                }
+                for f in self.fallbacks
+            ],
+            "plausible": not self.fallbacks,
             "final_correction_m": round(shifts[-1], 4) if shifts else 0.0,
             "final_correction_deg": round(turns[-1], 3) if turns else 0.0,
             "largest_correction_m": round(max(shifts), 4) if shifts else 0.0,

@@ -53,6 +53,9 @@ class BuildConfig(BaseModel):
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     segment: SegmentConfig = Field(default_factory=SegmentConfig)
     loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
+    strict: bool = Field(
+        default=False, description="fail (no store) where the build would warn that loop closures were dropped"
+    )
     # Off by default: KISS-ICP's TBB threads keep every core of a small machine busy and the helper
     # threads' Python work contends for the GIL, so overlapping pays only where cores are spare
     # (bench/bench_build.py measures both ways).
@@ -219,6 +222,7 @@ def build_datagraph(
             if closer is not None and spool is not None:
                 t3 = time.perf_counter()
                 closer.finish()
+                closer.report(warn, strict=config.strict)
                 pose_arr = closer.corrected(stamp_arr, odometry_poses)
                 health.local_maps(
                     [m.anchor_stamp for m in closer.maps], [m.anchor for m in closer.maps], closer.estimates

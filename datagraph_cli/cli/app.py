@@ -179,6 +179,13 @@ def build(
     local_map_length: Annotated[
         float, typer.Option(help="loop closure compares local maps of this much path, m (buildings: 5-10)")
     ] = 10.0,
+    strict: Annotated[
+        bool,
+        typer.Option(
+            "--strict",
+            help="exit 2 (no store) where the build would warn that loop closures were dropped as implausible",
+        ),
+    ] = False,
     force: Annotated[bool, typer.Option("--force", help="replace an existing store")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
@@ -205,6 +212,7 @@ def build(
                 node_spacing=node_spacing, snapshot_radius=snapshot_radius, max_points_per_node=max_points_per_node
             ),
             loop_closure=LoopClosureConfig(enabled=not no_loop_closure, local_map_length=local_map_length),
+            strict=strict,
         )
     except ValidationError as exc:
         raise InputError(f"bad build option: {validation_message(exc)}") from None
