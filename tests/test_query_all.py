@@ -222,7 +222,11 @@ def test_query_all_piped_prints_tsv_and_one_aggregate_line(sample_store_copy):
     r = run("query-all", sample_store_copy, "is there a person lying on the floor?", "--nodes", "5,6,7")
     assert r.returncode == 0, r.stderr
     *answers, last = [line.split("\t") for line in r.stdout.splitlines()]
-    assert [(a[0], a[1], a[2]) for a in answers] == [("5", "no", "0"), ("6", "yes", "1"), ("7", "no", "0")]
+    assert [(a[0], a[1], a[2], a[3]) for a in answers] == [
+        ("5", "no", "0", "no"),
+        ("6", "yes", "1", "no"),
+        ("7", "no", "0", "no"),
+    ]
     assert last[:3] == ["aggregate", "list", "1"] and last[3].startswith("person-sized object, lying (11.7, -1.0)")
     assert last[4:] == ["3/3", "-", "3", "0"]
 

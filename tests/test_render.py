@@ -365,3 +365,19 @@ def test_map_draws_each_thing_found_as_a_marker():
     plain, _ = render_map(nodes, edges, traj, answers={2: "found"}, size=800)
     u, v = T.world_to_pixel((12.0, -0.5))
     assert tuple(np.asarray(plain)[int(round(v)), int(round(u))]) != DETECTION_COLOUR
+
+
+def test_a_degraded_node_is_crossed_out_on_the_map_and_named_in_the_key():
+    nodes, edges, traj = small_graph()
+    plain, _ = render_map(nodes, edges, traj, size=800)
+    nodes[2]["degraded"] = True
+    img, T = render_map(nodes, edges, traj, size=800)
+    arr = np.asarray(img)
+    u, v = T.world_to_pixel(nodes[2]["position"][:2])
+    assert tuple(arr[int(round(v)), int(round(u))]) == (0, 0, 0)  # the cross's centre, over the marker
+    u, v = T.world_to_pixel(nodes[3]["position"][:2])
+    assert tuple(arr[int(round(v)), int(round(u))]) == MARKER_FILL  # the others as they were
+    # the key has one more row: "degraded odometry", with the crossed marker
+    key, key_plain = key_region(img, T), key_region(plain, T)
+    dark = lambda k: int(((k == 0).all(axis=-1)).sum())  # noqa: E731
+    assert dark(key) > dark(key_plain)

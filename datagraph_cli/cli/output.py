@@ -188,9 +188,9 @@ class AnswerPrinter:
             from rich.live import Live
 
             if all_mode:
-                cols = ["node", "found", "detections", "answer"]
+                cols = ["node", "found", "detections", "degraded", "answer"]
             else:
-                cols = [*(["route", "step"] if path_mode else ["hop"]), "node", "dist m", "found", "answer"]
+                cols = [*(["route", "step"] if path_mode else ["hop"]), "node", "dist m", "found", "degraded", "answer"]
             self.table = Table(*cols, title=cell(title), expand=True)
             self.live = Live(self.table, console=out, refresh_per_second=8)
             self.live.start()
@@ -202,11 +202,13 @@ class AnswerPrinter:
             return
         found = {True: "yes", False: "no", None: "?"}[r.found]
         text = (f"[{r.error}] " if r.error else "") + r.answer
+        # A node built where the odometry was degraded: its cloud may be smeared or misplaced.
+        degraded = "yes" if r.details.get("degraded") else "no"
         if self.all_mode:
-            fields = [str(r.node), found, str(len(r.detections))]
+            fields = [str(r.node), found, str(len(r.detections)), degraded]
         else:
             where = [str(r.route if r.route is not None else 0), str(r.step)] if self.path_mode else [str(r.hop)]
-            fields = [*where, str(r.node), f"{r.distance_m:.1f}", found]
+            fields = [*where, str(r.node), f"{r.distance_m:.1f}", found, degraded]
         if self.live is not None:
             style = {"yes": "bold green", "no": "", "?": "yellow"}[found]
             self.table.add_row(

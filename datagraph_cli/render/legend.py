@@ -85,6 +85,23 @@ def diamond_symbol(fill: tuple[int, int, int], radius: int) -> Symbol:
     return draw
 
 
+def cross(d: ImageDraw.ImageDraw, cx: float, cy: float, radius: int, width: int) -> None:
+    """A black X with a white rim over a node marker: the node was built where the odometry was degraded."""
+    for colour, w in (((255, 255, 255), width + 2), ((0, 0, 0), width)):
+        d.line([cx - radius, cy - radius, cx + radius, cy + radius], fill=colour, width=w)
+        d.line([cx - radius, cy + radius, cx + radius, cy - radius], fill=colour, width=w)
+
+
+def degraded_symbol(fill: tuple[int, int, int], radius: int, outline: tuple[int, int, int], width: int) -> Symbol:
+    disc = disc_symbol(fill, radius, outline, width)
+
+    def draw(d: ImageDraw.ImageDraw, box: Box) -> None:
+        disc(d, box)
+        cross(d, (box[0] + box[2]) // 2, (box[1] + box[3]) // 2, radius, max(1, width))
+
+    return draw
+
+
 def ring_symbol(radius: int, width: int) -> Symbol:
     def draw(d: ImageDraw.ImageDraw, box: Box) -> None:
         cx, cy = (box[0] + box[2]) // 2, (box[1] + box[3]) // 2

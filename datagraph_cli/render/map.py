@@ -19,6 +19,8 @@ from scipy.spatial import cKDTree
 from datagraph_cli.geometry.floor import FLOOR_BAND
 from datagraph_cli.render.legend import (
     colour_bar_block,
+    cross,
+    degraded_symbol,
     diamond,
     diamond_symbol,
     disc_symbol,
@@ -122,6 +124,7 @@ def _key_blocks(
     found: Sequence,
     font: Any,
     fs: int,
+    degraded: bool = False,
 ) -> list[Image.Image]:
     """The key's blocks: the scale, the height colours, the lines, the nodes and (with routes) the routes,
     each symbol drawn as the map draws it."""
@@ -140,6 +143,8 @@ def _key_blocks(
         nodes.append((ring_symbol(min(rm + 5, row_height(fs) // 2 - 1), 3), "start"))
     if found:
         nodes.append((diamond_symbol(DETECTION_COLOUR, rm), f"found here ({len(found)}, merged)"))
+    if degraded:
+        nodes.append((degraded_symbol(MARKER_FILL, rm, MARKER_OUTLINE, lw), "degraded odometry"))
     blocks = [
         scale_block(scale, plot_width, font, fs),
         colour_bar_block(font, fs),
@@ -169,8 +174,9 @@ def render_map(
     max_points: int = 1_500_000,
 ) -> tuple[Image.Image, MapTransform]:
     """Top-down map of the datagraph with its key, ``size`` px on the long side; ``found``: things the
-    answers found (``label``, ``x``, ``y``: ``ask.answers.Found``), drawn as labelled markers. Returns
-    (image, MapTransform of the plot, which is the image's top left)."""
+    answers found (``label``, ``x``, ``y``: ``ask.answers.Found``), drawn as labelled markers; a node
+    with ``degraded`` true is crossed out (built where the odometry was degraded). Returns (image,
+    MapTransform of the plot, which is the image's top left)."""
     answers = answers or {}
     routes = routes or []
     found = found or []
@@ -178,6 +184,7 @@ def render_map(
         np.asarray(trajectory, float).reshape(-1, 3) if trajectory is not None and len(trajectory) else np.zeros((0, 3))
     )
     pos = {n["id"]: np.asarray(n["position"], float).ravel()[:3] for n in nodes}
+    degraded = {n["id"] for n in nodes if n.get("degraded")}
     if start not in pos:
         start = None
 
@@ -240,6 +247,7 @@ def render_map(
             found=found,
             font=key_font,
             fs=fs,
+            degraded=bool(degraded),
         )
         key_w, key_h, at = lay_out(blocks, 0 if beside else W, fs)  # beside: one column
         if (key_w if beside else key_h) <= room:
@@ -298,6 +306,8 @@ def render_map(
         fill = ANSWER_COLOURS.get(answers.get(nid, ""), MARKER_FILL)
         rr = r + 1 if nid in answered else r
         draw.ellipse([cx - rr, cy - rr, cx + rr, cy + rr], fill=fill, outline=MARKER_OUTLINE, width=lw)
+        if nid in degraded:
+            cross(draw, cx, cy, rr, lw)
     if start is not None:
         cx, cy = T.world_to_pixel(pos[start][:2])
         R0 = r + 5
@@ -352,7 +362,7 @@ def render_store_map(
             pts, _ = store.load_points(nid)
         except Exception:  # an unreadable node is still drawn as a marker
             pts = np.zeros((0, 3))
-        nodes.append({"id": nid, "position": rec.position, "points": pts})
+        nodes.append({"id": nid, "position": rec.position, "points": pts, "degraded": rec.degraded})
     edges = [(e.source, e.target, e.kind) for e in store.data.edges]
     traj_file = store.root / "trajectory.tum"
     trajectory = read_tum(traj_file)[1][:, :3, 3] if traj_file.is_file() else None
