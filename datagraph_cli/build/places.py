@@ -267,6 +267,10 @@ class Place:
     points: int = 0
     voxel: float = 0.0
     saturated: bool = False  # its cloud is known to exceed the point budget (coarsened to fit)
+    # Points of scans taken where the odometry was degraded: the cloud only when no trusted scan saw
+    # the place (held apart, thinned, in memory: degraded stretches are short).
+    untrusted: list[np.ndarray] = field(default_factory=list)
+    trusted_cloud: bool = True  # False: its cloud comes from degraded scans only
     final_pose: np.ndarray | None = None  # set by Segmenter.finish: the medoid member pose
 
     @property
@@ -357,8 +361,10 @@ class Segmenter:
         ``sensor_points`` None: the scan's points were not kept (a replay of spooled keyframes): it
         joins a place, and the next scan with points is a keyframe if this one would have had to be.
         ``map_trusted`` False: the scan's pose is known to be unreliable (a degraded stretch of
-        odometry): its points go into the place's cloud but not into the free-space map, where a
-        misplaced wall would cut sight lines across a corridor."""
+        odometry): its points stay out of the free-space map, where a misplaced wall would cut sight
+        lines across a corridor, and out of the place's cloud when a trusted scan saw the place too
+        (a smeared copy of a room blended with a sharp one): only a place no trusted scan saw is
+        built from them."""
         pos = pose[:3, 3]
         self.map.mark_traversed(pos[:2])
         place = self._choose_place(pos)
@@ -414,6 +420,11 @@ class Segmenter:
             world = np.compress(
                 np.hypot(world[:, 0] - pos[0], world[:, 1] - pos[1]) <= self.config.snapshot_radius, world, axis=0
             )
+        if not map_trusted:
+            place.untrusted.append(world)
+            if sum(len(c) for c in place.untrusted) > 8 * self.config.max_points_per_node:
+                place.untrusted = [voxel_downsample(np.concatenate(place.untrusted), self.config.node_voxel)]
+            return place.id
         place.chunks.append(world)
         place.pending += len(world)
         if place.pending > 8 * self.config.max_points_per_node:  # a long stay: thin what is held
@@ -435,15 +446,92 @@ class Segmenter:
         place.points, place.voxel = len(cloud), voxel
         place.saturated |= voxel > self.config.node_voxel
 
+    def _merge_near(self) -> bool:
+        """Places whose settled poses stand within ``NEAR_FRACTION`` x the spacing with no wall between
+        become one (the lower id keeps it); True when any did. Joining compares a scan with the places' *anchors*; the
+        settled poses are the places' medoids, and on a mission driven several times two visits' places
+        can settle side by side in one room: one place, one cloud, one object seen on every lap."""
+        near = self.NEAR_FRACTION * self.config.node_spacing
+        pairs = []
+        for i, a in enumerate(self.places):
+            for b in self.places[i + 1 :]:
+                assert a.final_pose is not None and b.final_pose is not None
+                d = float(np.linalg.norm(a.final_pose[:2, 3] - b.final_pose[:2, 3]))
+                if d <= near:
+                    pairs.append((d, a.id, b.id))
+        gone: dict[int, int] = {}  # merged place id -> the id it went into
+        for _, i, j in sorted(pairs):
+            if i in gone or j in gone:
+                continue
+            a, b = self.places[i], self.places[j]
+            assert a.final_pose is not None and b.final_pose is not None
+            pa, pb = a.final_pose[:3, 3], b.final_pose[:3, 3]
+            if not (self.map.segment_clear(pa, pb, radius=0.0, skip_ends=0.25) or self._sight_beside(pa, pb)):
+                continue  # a wall between: two rooms
+            self._absorb(a, b)
+            gone[j] = i
+        if gone:
+            self._renumber(gone)
+        return bool(gone)
+
+    def _absorb(self, a: Place, b: Place) -> None:
+        """Place ``b``'s scans and cloud into place ``a`` (both flushed); ``b``'s PLY is removed."""
+        pa, pb = self.nodes_dir.parent / self.ply_name(a.id), self.nodes_dir.parent / self.ply_name(b.id)
+        # A cloud from trusted scans is not blended with one from degraded scans only.
+        use = [(p, place) for p, place in ((pa, a), (pb, b)) if place.on_disk]
+        if any(place.trusted_cloud for _, place in use):
+            use = [(p, place) for p, place in use if place.trusted_cloud]
+        parts = [read_ply(p) for p, _ in use]
+        if parts:
+            cloud, voxel = fit_budget(np.concatenate(parts), self.config.node_voxel, self.config.max_points_per_node)
+            write_ply(pa, cloud)
+            a.on_disk, a.points, a.voxel = True, len(cloud), voxel
+        pb.unlink(missing_ok=True)
+        a.trusted_cloud = a.trusted_cloud or b.trusted_cloud
+        a.visits = sorted(a.visits + b.visits)
+        a.scans += b.scans
+        a.poses += b.poses
+        a.final_pose = a.medoid_pose()
+
+    def _renumber(self, gone: dict[int, int]) -> None:
+        """Drop the merged places and number the others 0..n-1 again (their PLYs and edges with them)."""
+
+        def root(i: int) -> int:
+            while i in gone:
+                i = gone[i]
+            return i
+
+        keep = [p for p in self.places if p.id not in gone]
+        new_id = {p.id: k for k, p in enumerate(keep)}
+        for p in keep:  # in id order: a lower new name is free (merged away or already renamed)
+            if new_id[p.id] != p.id:
+                src = self.nodes_dir.parent / self.ply_name(p.id)
+                if src.exists():
+                    src.rename(self.nodes_dir.parent / self.ply_name(new_id[p.id]))
+        traversed: dict[tuple[int, int], int] = {}
+        for u, v in self.traversed:
+            nu, nv = new_id[root(u)], new_id[root(v)]
+            if nu != nv:
+                traversed[(min(nu, nv), max(nu, nv))] = 1
+        for p in keep:
+            p.id = new_id[p.id]
+        self.places, self.traversed = keep, traversed
+        self._positions = np.array([p.position for p in keep]).reshape(-1, 3)
+
     def finish(self) -> list[tuple[int, int, float, str]]:
         """Flush every place, settle each on its representative pose, and return the edges as
         (u, v, distance_m, kind)."""
-        positions = []
         for place in self.places:
             self._flush(place)
+            if not place.on_disk and place.untrusted:  # no trusted scan saw it: the degraded ones must do
+                place.chunks = place.untrusted
+                self._flush(place)
+                place.trusted_cloud = False
+            place.untrusted = []
             place.final_pose = place.medoid_pose()
-            positions.append(place.final_pose[:3, 3])
-        final = np.array(positions)
+        while self._merge_near():  # a merged place settles anew: it may now stand near another
+            pass
+        final = np.array([p.final_pose[:3, 3] for p in self.places if p.final_pose is not None]).reshape(-1, 3)
         edges = []
         for u, v in sorted(self.traversed):
             edges.append((u, v, float(np.linalg.norm(final[u] - final[v])), "traversed"))
