@@ -335,6 +335,7 @@ def _loop_closure_line(lc: dict | None) -> str:
         f"{lc.get('accepted', 0)} closures of {lc.get('candidates', 0)} candidates between "
         f"{lc.get('local_maps', 0)} local maps; largest correction {lc.get('largest_correction_m', 0):.2f} m / "
         f"{lc.get('largest_correction_deg', 0):.1f} deg"
+        + ("; closures dropped as implausible (loop_closure.fallbacks)" if lc.get("plausible") is False else "")
     )
 
 

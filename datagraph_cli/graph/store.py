@@ -308,7 +308,15 @@ def _loop_closure_summary(lc: dict[str, Any]) -> dict[str, Any] | None:
     """What ``info`` shows of the loop closure record; None for stores built before it existed."""
     if not lc:
         return None
-    keys = ("enabled", "local_maps", "candidates", "accepted", "largest_correction_m", "largest_correction_deg")
+    keys = (
+        "enabled",
+        "local_maps",
+        "candidates",
+        "accepted",
+        "largest_correction_m",
+        "largest_correction_deg",
+        "plausible",
+    )
     return {k: lc[k] for k in keys if k in lc}
 
 
