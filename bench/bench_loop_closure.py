@@ -1,6 +1,18 @@
-"""Loop closure over a whole mission: one lap against four laps of the same simulated building.
+"""Loop closure over a whole mission: one lap against four laps of the same simulated building, or a
+matrix of testbed logs.
 
     .venv/bin/python bench/bench_loop_closure.py [--runs 2] [--rooms 8] [--laps 4]
+    .venv/bin/python bench/bench_loop_closure.py --log /work/testbeds/offices_r100_l2.mcap [--log ...]
+
+With ``--log`` (repeated: the testbed matrix, sensors x laps x rooms, each log with the simulator's
+``_gt.tum`` and ``_scene.json`` beside it) every log is built once with loop closure and once without,
+beside the bare loop (``--runs`` rounds), and one row per log gives: ATE of both trajectories, the
+largest correction and whether the solution held (``plausible``), nodes, the closest same-room pair,
+rooms entered without a node, lying persons found by the builtin analyst / in the scene, build / bare
+loop (both builds) and peak RSS. Targets per log: ATE with loop closure <= the odometry's; no
+same-room pair closer than 0.4 x the spacing; every entered room has a node; every lying person
+found; build / bare <= 1.15 and --no-loop-closure / bare <= 1.05 on logs of 1,000+ scans. Between a
+log and the 1-lap log of the same building in the matrix: nodes <= 1.3x, ATE <= 1.5x, RSS <= 1.2x.
 
 Per log (the building driven once, and ``--laps`` times), interleaved round by round in fresh
 processes: the bare loop (bench/_child.py bare: decode + ``KissICP.register_frame``), ``datagraph
@@ -70,12 +82,104 @@ def _evaluate(store: Path, log: Path) -> dict:
     }
 
 
+def _lying_found(store: Path, log: Path) -> tuple[int, int]:
+    """(lying persons the builtin analyst found, within 1.5 m of one; lying persons in the scene)."""
+    from datagraph_cli import Asking, load_store, query_all
+    from datagraph_cli.backends.builtin import BuiltinBackend
+
+    scene = json.loads(log.with_name(log.stem + "_scene.json").read_text())
+    truth = [np.array(o["center"][:2]) for o in scene["objects"] if o["label"] == "person_lying"]
+    asking = Asking(backend=BuiltinBackend(), cache=None, concurrency=2)
+    try:
+        result = query_all(load_store(store), "is there a person lying on the floor?", asking)
+        found = [np.array(o.position[:2]) for o in result.aggregate.objects]
+    finally:
+        asking.close()
+    hit = sum(any(np.linalg.norm(t - f) <= 1.5 for f in found) for t in truth)
+    return hit, len(truth)
+
+
+def _matrix(logs: list[Path], runs: int) -> int:
+    child = str(BENCH / "_child.py")
+    rows, meta = [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for log in logs:
+            params = json.loads(log.with_name(log.stem + "_scene.json").read_text())["parameters"]
+            out = Path(tmp) / f"{log.stem}.datagraph"
+            cmds = {
+                "bare": [PY, child, "bare", str(log), str(out)],
+                "lc": [DATAGRAPH, "build", str(log), "-o", str(out), "--force", "-q", "--json"],
+                "nolc": [DATAGRAPH, "build", str(log), "-o", str(out), "--force", "-q", "--json", "--no-loop-closure"],
+            }
+            got: dict[str, list[dict]] = {}
+            ev: dict[str, dict] = {}
+            for r in range(runs):
+                order = list(cmds)
+                for name in order[r % 3 :] + order[: r % 3]:
+                    m = run_measured(cmds[name])
+                    got.setdefault(name, []).append(m)
+                    if name != "bare" and name not in ev:
+                        ev[name] = _evaluate(out, log)
+                        graph = json.loads((out / "graph.json").read_text())["graph"]
+                        lc = graph.get("loop_closure", {})
+                        ev[name]["largest_m"] = lc.get("largest_correction_m", 0.0)
+                        ev[name]["plausible"] = lc.get("plausible", True)
+                        ev[name]["lying"] = _lying_found(out, log) if name == "lc" else None
+                    line = f"{log.name} round {r + 1}/{runs} {name:<5} {m['wall_s']:7.1f} s"
+                    print(line, file=sys.stderr, flush=True)
+            best = {k: min(m["wall_s"] for m in v) for k, v in got.items()}
+            rss = {k: min(m["rss_mib"] for m in v) for k, v in got.items()}
+            meta[log] = (params, ev, best, rss)
+    ok = True
+    for log, (params, ev, best, rss) in meta.items():
+        lc, nolc = ev["lc"], ev["nolc"]
+        info = log_summary(log)
+        same = ("rooms", "seed", "layout", "columns")
+        ones = [m for m in meta.values() if m[0]["laps"] == 1 and all(m[0].get(k) == params.get(k) for k in same)]
+        one = ones[0] if ones else None
+        lying_hit, lying_all = lc["lying"]
+        checks = {
+            "ate<=odometry": lc["ate"] <= lc["ate_odometry"],
+            "pair>=0.4s": lc["closest_same_region"] >= PAIR_FRACTION * lc["spacing"],
+            "rooms": not lc["rooms_without_node"],
+            "lying": lying_hit == lying_all,
+        }
+        if info["scans"] >= 1000:
+            checks["build/bare<=1.15"] = best["lc"] / best["bare"] <= TIME_TARGET
+            checks["nolc/bare<=1.05"] = best["nolc"] / best["bare"] <= 1.05
+        if one is not None and params["laps"] > 1:
+            checks["nodes<=1.3x"] = lc["nodes"] <= NODE_FACTOR * one[1]["lc"]["nodes"]
+            checks["ate<=1.5x"] = lc["ate"] <= ATE_FACTOR * one[1]["lc"]["ate"]
+            checks["rss<=1.2x"] = rss["lc"] / one[3]["lc"] <= RSS_TARGET
+        ok &= all(checks.values())
+        rows.append(
+            (
+                f"{log.name} ({info['scans']} scans, {info['path_length_m']:.0f} m, {params['laps']} lap(s))",
+                f"ATE {lc['ate']:.3f} (odometry {lc['ate_odometry']:.3f}) m; largest correction "
+                f"{lc['largest_m']:.2f} m{'' if lc['plausible'] else ' (closures dropped)'}; nodes {lc['nodes']} "
+                f"(no LC {nolc['nodes']}); closest same-room pair {lc['closest_same_region']:.2f} m; rooms without a "
+                f"node {len(lc['rooms_without_node'])}; lying found {lying_hit}/{lying_all}; "
+                f"closures {lc['closures']}; "
+                f"build/bare {best['lc'] / best['bare']:.3f}, no LC {best['nolc'] / best['bare']:.3f}; RSS "
+                f"{rss['lc']:.0f} MiB",
+                ", ".join(k for k, v in checks.items() if not v) or "all met",
+                all(checks.values()),
+            )
+        )
+    print(f"\nbench_loop_closure (matrix): {runs} round(s); {machine()}\n")
+    table(rows)
+    return 0 if ok else 1
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=2, help="rounds (each runs every variant on every log once)")
     ap.add_argument("--rooms", type=int, default=8, help="simulated building size")
     ap.add_argument("--laps", type=int, default=4, help="laps of the long log")
+    ap.add_argument("--log", type=Path, action="append", help="a testbed log (repeat: the matrix); see above")
     args = ap.parse_args()
+    if args.log:
+        return _matrix(args.log, args.runs)
     logs = {
         1: cached_log("lc", rooms=args.rooms, seed=7, laps=1),
         args.laps: cached_log("lc", rooms=args.rooms, seed=7, laps=args.laps),
