@@ -58,7 +58,7 @@ def test_four_laps_close_loops_and_the_optimised_trajectory_is_far_nearer_the_tr
         older, newer = c["times"]
         assert t0 <= older < newer <= t1
         assert c["correction_m"] >= 0 and c["correction_deg"] >= 0
-        assert c["reason"] in {"accepted", "drift gate", "overlap"}
+        assert c["reason"] in {"accepted", "drift gate", "overlap", "unconfirmed", "inconsistent"}
     for c in accepted:
         assert c["overlap"] > lc["settings"]["overlap_threshold"]
     # the correction of the last local map undoes most of the drift the odometry accumulated
@@ -262,12 +262,12 @@ def _yaw(deg: float) -> np.ndarray:
 
 
 def test_the_drift_gate_grows_with_the_path_between_the_maps_up_to_a_cap():
-    closer = LoopCloser(LoopClosureConfig())  # gate: 1 m + 5% of the path, 5 deg + 0.2 deg/m, at most 3 m / 15 deg
-    _straight_maps(closer, 6, 10.0)
-    # what the graph predicts for map 0 seen from map 5 (50 m of path apart): 3 m (the cap) and 15 deg
+    closer = LoopCloser(LoopClosureConfig())  # gate: 1 m + 5% of the path, 5 deg + 0.2 deg/m, at most 5 m / 30 deg
+    _straight_maps(closer, 101, 10.0)
+    # what the graph predicts for map 0 seen from map 5 (50 m of path apart): 3.5 m and 15 deg of slack
     predicted = np.linalg.inv(closer.estimates[5]) @ closer.estimates[0]
     shifted = predicted.copy()
-    shifted[1, 3] += 2.9
+    shifted[1, 3] += 3.4
     assert closer._within_gate(0, 5, shifted)
     shifted[1, 3] += 0.2
     assert not closer._within_gate(0, 5, shifted)
@@ -277,6 +277,11 @@ def test_the_drift_gate_grows_with_the_path_between_the_maps_up_to_a_cap():
     near = np.linalg.inv(closer.estimates[4]) @ closer.estimates[3]
     near[1, 3] += 1.6
     assert not closer._within_gate(3, 4, near)
+    # 1 km apart the gate stops growing: 5 m and 30 deg, not 51 m and 205 deg
+    far = np.linalg.inv(closer.estimates[100]) @ closer.estimates[0]
+    assert closer._within_gate(0, 100, far @ _shift(0.0, 4.9))
+    assert not closer._within_gate(0, 100, far @ _shift(0.0, 5.1))
+    assert closer._within_gate(0, 100, far @ _yaw(29.5)) and not closer._within_gate(0, 100, far @ _yaw(30.5))
 
 
 def test_a_look_alike_room_a_kilometre_back_is_no_closure():
@@ -287,8 +292,7 @@ def test_a_look_alike_room_a_kilometre_back_is_no_closure():
     false = np.linalg.inv(closer.estimates[100]) @ closer.estimates[0] @ _yaw(37.0)
     false[1, 3] += 16.0
     assert not closer._within_gate(0, 100, false)
-    false = np.linalg.inv(closer.estimates[100]) @ closer.estimates[0]
-    false[0, 3] += 4.0  # the next room along the corridor, 4 m on
+    false = np.linalg.inv(closer.estimates[100]) @ closer.estimates[0] @ _shift(22.0, 0.0)
     assert not closer._within_gate(0, 100, false)
 
 

@@ -8,18 +8,18 @@ image with every earlier map's (ORB features, a Hamming tree, 2D RANSAC) and pro
 matches. A candidate becomes a closure only when
 
 1. it agrees with the current graph (the *drift gate*): the closure may move the older map by at most
-   ``gate_m`` + ``gate_fraction`` x the path between the two maps *through the pose graph* (closures are
-   shortcuts: once a loop is closed, the drift between its maps is small again), and never more than
-   ``gate_max_m``; it may turn it by ``gate_deg`` + ``gate_deg_per_m`` x that path, at most
-   ``gate_max_deg``. A bound that grew with the path would gate nothing on a long mission, and the
-   neighbouring room of a corridor is one room width away;
+   ``gate_m`` + ``gate_fraction`` x the path between the two maps, and never more than ``gate_max_m``;
+   it may turn it by ``gate_deg`` + ``gate_deg_per_m`` x that path, at most ``gate_max_deg``. A bound
+   that grew with the path would gate nothing on a long mission (200 degrees at 1 km); the cap is what
+   the odometry's slips need (KISS-ICP turns the heading by up to 10 degrees in one scan, and the
+   lever arm of a turn adds metres), not what a look-alike room far away gets;
 2. KISS-ICP's own registration, started from the RANSAC pose, aligns the two maps and they then share
    more than ``overlap_threshold`` of their voxels (KISS-SLAM's test);
 3. it corrects the graph by no more than ``confirm_m`` / ``confirm_deg``, or a second closure from
    another map pair, within ``confirm_window`` maps, is consistent with it (pairwise consistency: the
-   loop closure A, odometry, closure B^-1, odometry^-1 returns to where it started, within the drift
-   gate of the path it spans). A large correction on one piece of evidence is how a look-alike room
-   wrecks a map;
+   loop closure A, graph, closure B^-1, graph^-1 returns to where it started, within the drift gate of
+   its path through the pose graph, where accepted closures are shortcuts). A large correction on one
+   piece of evidence is how a look-alike room (the next one along a corridor is 4 m away) wrecks a map;
 4. the solution holds: after optimising with it, no closure is left more than ``max_residual_m`` /
    ``max_residual_deg`` from what it measured and no odometry edge (one local map) is stretched more
    than ``max_stretch_m`` / ``max_stretch_deg``. Otherwise the new closures are dropped, the stretch
@@ -77,9 +77,9 @@ class LoopClosureConfig(BaseModel):
     gate_deg: float = Field(default=5.0, ge=0, description="drift gate: degrees a closure may turn a map, plus ...")
     gate_deg_per_m: float = Field(default=0.2, ge=0, description="... this many per metre of path between them")
     gate_max_m: float = Field(
-        default=3.0, gt=0, description="drift gate: never more than this (m), however long the path (a room is 4 m)"
+        default=5.0, gt=0, description="drift gate: never more than this (m), however long the path"
     )
-    gate_max_deg: float = Field(default=15.0, gt=0, description="drift gate: never more than this (degrees)")
+    gate_max_deg: float = Field(default=30.0, gt=0, description="drift gate: never more than this (degrees)")
     confirm_m: float = Field(
         default=0.5, ge=0, description="a closure correcting more than this (m) needs a second one consistent with it"
     )
@@ -92,7 +92,7 @@ class LoopClosureConfig(BaseModel):
     max_stretch_m: float = Field(
         default=1.0, gt=0, description="... and no local map's odometry stretched more than this (m) ..."
     )
-    max_stretch_deg: float = Field(default=10.0, gt=0, description="... or this (degrees)")
+    max_stretch_deg: float = Field(default=25.0, gt=0, description="... or this (degrees)")
 
 
 # The gate is first checked on the RANSAC pose, which lies within about 0.2 m / 2 deg of the ICP result.
@@ -381,7 +381,9 @@ class LoopCloser:
         return round(float(np.linalg.norm(D[:3, 3])), 4), round(rotation_angle_deg(D), 3)
 
     def _within_gate(self, ref: int, query: int, T: np.ndarray, slack_m: float = 0.0, slack_deg: float = 0.0) -> bool:
-        bound_m, bound_deg = self._bounds(float(self._graph_path(query)[ref]))
+        # The odometry's path between the maps, not the graph's: a slip (a heading turned by 10 degrees
+        # in one scan) is no drift, and the closures after it must still be able to correct it.
+        bound_m, bound_deg = self._bounds(self.maps[query].path_at_anchor - self.maps[ref].path_at_anchor)
         dm, dd = self._against_graph(ref, query, T)
         return dm <= bound_m + slack_m and dd <= bound_deg + slack_deg
 
