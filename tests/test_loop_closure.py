@@ -357,9 +357,9 @@ def test_closures_that_would_wreck_the_map_are_dropped_warned_about_and_refused_
     closer._accept(7, good)
     assert all(c.accepted for c in good)
     before = [X.copy() for X in closer.estimates]
-    # two look-alike closures that agree with each other, 2.8 m off the two accepted ones a map away:
+    # two look-alike closures (the next room, 4 m on) that agree with each other, a map from the accepted ones:
     # the optimiser can only meet all four by stretching the odometry between them
-    bad = [_closure(closer, r, q, np.linalg.inv(truth[q]) @ truth[r] @ _shift(0.0, 2.8)) for r, q in ((2, 8), (1, 9))]
+    bad = [_closure(closer, r, q, np.linalg.inv(truth[q]) @ truth[r] @ _shift(4.0, 0.0)) for r, q in ((2, 8), (1, 9))]
     closer._accept(9, bad)
     assert not any(c.accepted for c in bad) and {c.reason for c in bad} == {"inconsistent"}
     assert all(np.allclose(a, b) for a, b in zip(before, closer.estimates))  # the trajectory kept

@@ -98,12 +98,14 @@ class LoopClosureConfig(BaseModel):
 # The gate is first checked on the RANSAC pose, which lies within about 0.2 m / 2 deg of the ICP result.
 _RANSAC_SLACK_M, _RANSAC_SLACK_DEG = 0.5, 3.0
 _ICP_ITERATIONS = 10  # the RANSAC pose is close (about 0.2 m): ICP converges in a few steps
-# The pose graph's noise. An odometry edge: KISS-ICP indoors drifts about 1% of the path and a fraction
-# of a degree per metre; its sigma grows with the edge's path. A closure: ICP between two local maps,
-# good to centimetres, so the optimiser bends the odometry rather than the closures.
+# The pose graph's noise. An odometry edge: KISS-ICP indoors drifts about 1% of the path, but its heading
+# slips by degrees in a turn, so rotation is soft (a slip's correction lands in the map where it
+# happened; stiffer, it bent the whole loop: 4-lap log ATE 0.35 m against 0.27 m). Sigmas grow with the
+# edge's path. A closure: ICP between two local maps, good to centimetres, so the optimiser bends the
+# odometry rather than the closures.
 _ODOMETRY_SIGMA_M, _ODOMETRY_SIGMA_M_PER_M = 0.05, 0.02
-_ODOMETRY_SIGMA_DEG, _ODOMETRY_SIGMA_DEG_PER_M = 0.5, 0.1
-_CLOSURE_SIGMA_M, _CLOSURE_SIGMA_DEG = 0.05, 0.5
+_ODOMETRY_SIGMA_DEG, _ODOMETRY_SIGMA_DEG_PER_M = 1.0, 0.5
+_CLOSURE_SIGMA_M, _CLOSURE_SIGMA_DEG = 0.1, 1.0
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
