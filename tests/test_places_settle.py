@@ -57,8 +57,25 @@ def test_near_places_with_a_wall_between_stay_two(tmp_path):
     seg.places[0].poses, seg.places[1].poses = [_at(0.9)], [_at(1.9)]
     seg.map.blocking = {FreeSpaceMap._key(14, iy) for iy in range(-20, 20)}  # a wall at x = 1.4 m
     seg.map.occupied = set(seg.map.blocking)
+    seg.traversed = {}  # the robot went round, through a door elsewhere
     seg.finish()
     assert len(seg.places) == 2
+
+
+def test_near_places_the_robot_drove_between_are_one_though_their_sight_line_runs_along_a_wall(tmp_path):
+    # The 4-lap log: two places 0.6 m apart at a doorway, the line between them along the wall's edge
+    from datagraph_cli.build.places import FreeSpaceMap, SegmentConfig
+
+    (tmp_path / "nodes").mkdir()
+    seg = Segmenter(SegmentConfig(), tmp_path / "nodes")
+    for k, x in enumerate([0.0, 0.2, 3.1, 3.0, 2.9, 2.8, 2.7]):
+        seg.add(k, _at(x), None)
+    assert (0, 1) in seg.traversed
+    seg.places[0].poses, seg.places[1].poses = [_at(0.9)], [_at(1.5)]
+    seg.map.blocking = {FreeSpaceMap._key(ix, iy) for ix in range(0, 30) for iy in range(-3, 4)}  # the wall's edge
+    seg.map.occupied = set(seg.map.blocking)
+    seg.finish()
+    assert len(seg.places) == 1
 
 
 def test_a_place_s_cloud_comes_from_its_trusted_visits(tmp_path):

@@ -436,7 +436,8 @@ class Segmenter:
 
     def _merge_near(self) -> bool:
         """Places whose settled poses stand within ``NEAR_FRACTION`` x the spacing with no wall between
-        become one (the lower id keeps it); True when any did. Joining compares a scan with the places' *anchors*; the
+        become one (the lower id keeps it), and so do two the robot drove between directly; True when
+        any did. Joining compares a scan with the places' *anchors*; the
         settled poses are the places' medoids, and on a mission driven several times two visits' places
         can settle side by side in one room: one place, one cloud, one object seen on every lap."""
         near = self.NEAR_FRACTION * self.config.node_spacing
@@ -454,7 +455,10 @@ class Segmenter:
             a, b = self.places[i], self.places[j]
             assert a.final_pose is not None and b.final_pose is not None
             pa, pb = a.final_pose[:3, 3], b.final_pose[:3, 3]
-            if not (self.map.segment_clear(pa, pb, radius=0.0, skip_ends=0.25) or self._sight_beside(pa, pb)):
+            # The robot drove straight from one to the other, or no wall stands between (a line along a
+            # wall at a doorway is blocked on every side, though both places are in one room).
+            driven = (i, j) in self.traversed
+            if not (driven or self.map.segment_clear(pa, pb, radius=0.0, skip_ends=0.25) or self._sight_beside(pa, pb)):
                 continue  # a wall between: two rooms
             self._absorb(a, b)
             gone[j] = i
