@@ -68,9 +68,6 @@ class BuildConfig(BaseModel):
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     segment: SegmentConfig = Field(default_factory=SegmentConfig)
     loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
-    strict: bool = Field(
-        default=False, description="fail (no store) where the build would warn that loop closures were dropped"
-    )
     # Off by default: KISS-ICP's TBB threads keep every core of a small machine busy and the helper
     # threads' Python work contends for the GIL, so overlapping pays only where cores are spare
     # (bench/bench_build.py measures both ways).
@@ -79,6 +76,9 @@ class BuildConfig(BaseModel):
         description="read+decode ahead and segment on two helper threads beside "
         "registration (for machines with cores to spare); False: on the caller's "
         "thread, segmenting in batches",
+    )
+    strict: bool = Field(
+        default=False, description="fail (no store) where the build would warn that loop closures were dropped"
     )
 
 
