@@ -91,6 +91,9 @@ class BuildConfig(BaseModel):
         "registration (for machines with cores to spare); False: on the caller's "
         "thread, segmenting in batches",
     )
+    strict: bool = Field(
+        default=False, description="fail (no store) where the build would warn that loop closures were dropped"
+    )
 
 
 @dataclass
@@ -229,7 +232,7 @@ def build_datagraph(
             odom, health = Odometry(config.odometry), OdometryHealth()
             scans = _Scans(reader, log, topic, total, config.overlap, on_progress)
             if config.loop_closure.enabled:
-                trajectory, closed = _with_loop_closure(scans, config, odom, health, seg, writer.tmp, timings)
+                trajectory, closed = _with_loop_closure(scans, config, odom, health, seg, writer.tmp, timings, report)
             else:
                 trajectory = _without_loop_closure(scans, config, odom, health, seg, timings)
                 closed = ClosedLoops(trajectory.poses, LoopClosureRecord(enabled=False))
@@ -285,6 +288,7 @@ def _with_loop_closure(
     seg: Segmenter,
     tmp: Path,
     timings: dict[str, float],
+    report: BuildReport,
 ) -> tuple[Trajectory, ClosedLoops]:
     """Stages 1-3 with loop closure: register while feeding the loop closer and the keyframe spool,
     close the loops, then replay the keyframes into the places at their corrected poses."""
@@ -306,6 +310,7 @@ def _with_loop_closure(
         trajectory = read_and_register(scans, odom, health, keep, timings, then_timing="loop_closure")
         with _timed(timings, "loop_closure"):
             closed = close_loops(closer, trajectory, health)
+        closer.report(report.warn, strict=config.strict)  # closures dropped as implausible: said, or refused
         with _timed(timings, "segment"):
             # The free-space map only from scans outside the degraded spans.
             trusted = ~health.inside(trajectory.stamp_array())

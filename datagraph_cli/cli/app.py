@@ -199,6 +199,13 @@ def build(
     local_map_length: Annotated[
         float, typer.Option(help="loop closure compares local maps of this much path, m (buildings: 5-10)")
     ] = 10.0,
+    strict: Annotated[
+        bool,
+        typer.Option(
+            "--strict",
+            help="exit 2 (no store) where the build would warn that loop closures were dropped as implausible",
+        ),
+    ] = False,
     force: Annotated[bool, typer.Option("--force", help="replace an existing store")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
@@ -352,6 +359,7 @@ def _loop_closure_line(lc: "LoopClosureSummary | None") -> str:
         f"{lc.accepted or 0} closures of {lc.candidates or 0} candidates between "
         f"{lc.local_maps or 0} local maps; largest correction {lc.largest_correction_m or 0:.2f} m / "
         f"{lc.largest_correction_deg or 0:.1f} deg"
+        + ("; closures dropped as implausible (loop_closure.fallbacks)" if lc.plausible is False else "")
     )
 
 

@@ -99,6 +99,7 @@ BUILD_OPTIONS = {
     "max_points_per_node": "segment.max_points_per_node",
     "no_loop_closure": "loop_closure.enabled",
     "local_map_length": "loop_closure.local_map_length",
+    "strict": "strict",
 }
 """``datagraph build``'s configuration options (by parameter name) -> the ``BuildConfig`` key each sets,
 ``section.field`` as in a ``--config`` file; a ``no_`` option sets its key to false."""

@@ -143,6 +143,15 @@ class LoopClosureSettings(Record):
     gate_fraction: Num | None = None
     gate_deg: Num | None = None
     gate_deg_per_m: Num | None = None
+    gate_max_m: Num | None = None
+    gate_max_deg: Num | None = None
+    confirm_m: Num | None = None
+    confirm_deg: Num | None = None
+    confirm_window: Count | None = None
+    max_residual_m: Num | None = None
+    max_residual_deg: Num | None = None
+    max_stretch_m: Num | None = None
+    max_stretch_deg: Num | None = None
 
 
 class LibrariesRecord(Record):
@@ -166,6 +175,24 @@ class ClosureRecord(Record):
     reason: Text = ""
 
 
+class FallbackWorst(Record):
+    """The check a solution failed worst: a closure's residual or a local map's stretch."""
+
+    what: Text
+    maps: tuple[Count, Count]
+    m: Num
+    deg: Num
+
+
+class FallbackRecord(Record):
+    """Closures dropped because the optimised solution with them failed its check."""
+
+    maps: list[Count] = []
+    spans: list[Vec2] = []
+    closures: list[tuple[Count, Count]] = []
+    worst: FallbackWorst | None = None
+
+
 class LoopClosureRecord(Record):
     """What loop closure did: settings, libraries, local maps, every candidate and the corrections."""
 
@@ -176,6 +203,8 @@ class LoopClosureRecord(Record):
     candidates: Count | None = None
     closures: list[ClosureRecord] = []
     accepted: Count | None = None
+    fallbacks: list[FallbackRecord] = []
+    plausible: Flag | None = Field(default=None, description="false when closures were dropped as implausible")
     final_correction_m: Num | None = None
     final_correction_deg: Num | None = None
     largest_correction_m: Num | None = None
@@ -307,6 +336,7 @@ class LoopClosureSummary(Record):
     accepted: Count | None = None
     largest_correction_m: Num | None = None
     largest_correction_deg: Num | None = None
+    plausible: Flag | None = None
 
     @classmethod
     def of(cls, lc: LoopClosureRecord | None) -> LoopClosureSummary | None:
