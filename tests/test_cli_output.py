@@ -31,7 +31,7 @@ def test_a_piped_path_query_prints_data_lines_only(sample_store_copy):
     lines = r.stdout.splitlines()
     answers = [ln.split("\t") for ln in lines if not ln.startswith("route_summary\t")]
     summaries = [ln.split("\t") for ln in lines if ln.startswith("route_summary\t")]
-    assert all(len(f) == 7 and f[5] == "no" for f in answers) and len(answers) == 13
+    assert all(len(f) == 7 and f[6] == "no" for f in answers) and len(answers) == 13
     assert [s[:2] for s in summaries] == [["route_summary", "0"], ["route_summary", "1"]]
     assert all(len(s) == 7 and s[-1] in ("found", "not found", "unknown") for s in summaries)
     assert lines[-2:] == ["\t".join(s) for s in summaries]  # after the answers

@@ -132,13 +132,13 @@ def test_the_odometry_glitches_are_reported_as_degraded_spans_and_reach_the_answ
     answered = {r.node: r.details.get("degraded", False) for r in run}
     asking.close()
     assert answered == {n["id"]: n["degraded"] for n in meta["nodes"]}
-    # ... and piped, every answer line says it in its degraded column (before the answer)
+    # ... and piped, every answer line says it in its degraded column (the last)
     import subprocess
     import sys
 
     cli = [sys.executable, "-m", "datagraph_cli", "query-all", str(store), "is there a person lying on the floor?"]
     lines = subprocess.run(cli, capture_output=True, text=True, timeout=600).stdout.splitlines()
-    column = {int(f[0]): f[3] == "yes" for f in (ln.split("\t") for ln in lines) if f[0] != "aggregate"}
+    column = {int(f[0]): f[-1] == "yes" for f in (ln.split("\t") for ln in lines) if f[0] != "aggregate"}
     assert column == {n["id"]: n["degraded"] for n in meta["nodes"]}
 
 

@@ -224,7 +224,7 @@ def test_query_all_piped_prints_tsv_and_one_aggregate_line(sample_store_copy):
     r = run("query-all", sample_store_copy, "is there a person lying on the floor?", "--nodes", "5,6,7")
     assert r.returncode == 0, r.stderr
     *answers, last = [line.split("\t") for line in r.stdout.splitlines()]
-    assert [(a[0], a[1], a[2], a[3]) for a in answers] == [
+    assert [(a[0], a[1], a[2], a[-1]) for a in answers] == [
         ("5", "no", "0", "no"),
         ("6", "yes", "1", "no"),
         ("7", "no", "0", "no"),

@@ -217,17 +217,18 @@ class AnswerPrinter:
         # A node built where the odometry was degraded: its cloud may be smeared or misplaced.
         degraded = "yes" if r.details.get("degraded") else "no"
         if self.all_mode:
-            fields = [str(r.node), found, str(len(r.detections)), degraded]
+            fields = [str(r.node), found, str(len(r.detections))]
         else:
             where = [str(r.route if r.route is not None else 0), str(r.step)] if self.path_mode else [str(r.hop)]
-            fields = [*where, str(r.node), f"{r.distance_m:.1f}", found, degraded]
+            fields = [*where, str(r.node), f"{r.distance_m:.1f}", found]
         if self.live is not None:
             style = {"yes": "bold green", "no": "", "?": "yellow"}[found]
             self.table.add_row(
-                *fields, cell(text + (" (cached)" if r.cached else "")), style="red" if r.error else style
+                *fields, degraded, cell(text + (" (cached)" if r.cached else "")), style="red" if r.error else style
             )
         else:
-            tsv(*fields, text)
+            # Piped, the degraded column comes last: scripts that read the answer by its field keep it.
+            tsv(*fields, text, degraded)
 
     def close(self) -> None:
         if self.live is not None:

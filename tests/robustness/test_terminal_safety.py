@@ -93,7 +93,7 @@ def test_a_hostile_answer_keeps_its_tsv_columns_and_its_exact_json(small_copy, h
     lines = tsv.stdout.splitlines()
     assert len(lines) == 2  # one line per node: no line break inside an answer
     for line in lines:
-        hop, node, dist, found, degraded, answer = line.split("\t")  # no tab inside an answer
+        hop, node, dist, found, answer, degraded = line.split("\t")  # no tab inside an answer
         assert (found, answer) == ("no", SHOWN)
     assert "\x1b" not in tsv.stdout and "\r" not in tsv.stdout
 
