@@ -84,11 +84,14 @@ class StoreWriter:
     def commit(self, graph: GraphFile | dict[str, Any]) -> Path:
         """Write ``graph.json`` (a new ``store_id`` unless it has one) and rename the store into place."""
         # Validated either way: never write what we would refuse to read.
-        graph = GraphFile.model_validate(graph if isinstance(graph, dict) else graph.to_json())
+        # Only the fields the build gave are written (no defaults added: a record of loop closure that
+        # was off stays `{"enabled": false}`).
+        data = graph if isinstance(graph, dict) else graph.model_dump(mode="json", exclude_unset=True)
+        graph = GraphFile.model_validate(data)
         if graph.graph.store_id is None:
             graph.graph.store_id = uuid.uuid4().hex
         with open(self.tmp / GRAPH_FILE, "w") as f:
-            f.write(dumps(graph.to_json(), indent=1))
+            f.write(dumps(graph.model_dump(mode="json", exclude_unset=True), indent=1))
             f.flush()
             os.fsync(f.fileno())
         # Checked again: a program that does not take the lock may have written there meanwhile.
