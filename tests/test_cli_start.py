@@ -64,8 +64,8 @@ def test_a_query_leaves_its_cache_closed(sample_store_copy):
 
 
 def test_a_closed_stdout_ends_a_query_quietly(sample_store_copy):
-    # `datagraph query-near ... | head -1`: once the reader is gone, the query stops with exit code 1,
-    # without a traceback or a complaint about flushing stdout, and still closes its cache.
+    # `datagraph query-near ... | head -1`: once the reader is gone, the query stops with exit code 0
+    # (as `cat` does), without a traceback or a complaint about flushing stdout, and still closes its cache.
     proc = subprocess.Popen(
         [*CLI, "query-near", str(sample_store_copy), QUESTION, "--node", "0", "--json"],
         stdout=subprocess.PIPE,
@@ -74,6 +74,6 @@ def test_a_closed_stdout_ends_a_query_quietly(sample_store_copy):
     )
     proc.stdout.close()  # before the first answer is written
     stderr = proc.stderr.read()
-    assert proc.wait(timeout=300) == 1
+    assert proc.wait(timeout=300) == 0
     assert stderr == ""
     assert "cache.sqlite-wal" not in [p.name for p in sample_store_copy.iterdir()]
