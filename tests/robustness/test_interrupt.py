@@ -62,7 +62,9 @@ def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
     assert proc.returncode == 130, stderr
     *progress, last = stderr.splitlines()
     assert last == "interrupted: the partial store was removed, nothing written"
-    assert all(line.startswith("registering ") for line in progress), stderr  # the progress bar, if drawn
+    # Before it: the progress bar, if drawn, and any warning the build gave on the way (an odometry
+    # span, a loop closure note); never a traceback.
+    assert not any("Traceback" in line or line.startswith(("error", "Error")) for line in progress), stderr
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == [], "the .tmp- folder must be removed"
     assert stdout == ""
