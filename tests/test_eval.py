@@ -393,7 +393,7 @@ def test_a_models_words_reach_the_report_as_one_printable_line(sample_store_copy
             "--lmm-url", srv.url, "--model", "m", "--payload-workers", "0",
         )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    (line,) = [x for x in proc.stdout.splitlines() if "missed at node(s) 3, 4, 6, 7 that see one" in x]
+    (line,) = [x for x in proc.stdout.splitlines() if "missed at node(s) 3-4, 6-7 that see one" in x]
     assert "\x1b" not in proc.stdout and "\u202e" not in proc.stdout
     assert "no\\x1b[2J one | two three\\u202e" in line
 

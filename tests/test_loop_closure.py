@@ -379,10 +379,11 @@ def test_closures_that_would_wreck_the_map_are_dropped_warned_about_and_refused_
     assert not any(c.accepted for c in bad) and {c.reason for c in bad} == {"inconsistent"}
     assert all(np.allclose(a, b) for a, b in zip(before, closer.estimates))  # the trajectory kept
     assert len(closer.fallbacks) == 1
-    record = closer.provenance()
-    assert record["plausible"] is False and record["accepted"] == 0  # candidates only count the detector's
-    assert record["fallbacks"][0]["closures"] == [[2, 8], [1, 9]]
-    assert record["fallbacks"][0]["worst"]["what"] in {"closure residual", "odometry stretch"}
+    record = closer.record()
+    assert record.plausible is False and record.accepted == 0  # candidates only count the detector's
+    assert record.fallbacks[0].closures == [(2, 8), (1, 9)]
+    assert record.fallbacks[0].worst is not None
+    assert record.fallbacks[0].worst.what in {"closure residual", "odometry stretch"}
     warned: list[str] = []
     closer.report(warned.append)
     assert len(warned) == 1 and warned[0].startswith("loop closure: 2 closure(s) dropped in 1 place(s)")

@@ -29,6 +29,7 @@ rooms and the corridor as boxes, every labelled object with its box) and a groun
 
 from __future__ import annotations
 
+import json
 from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +38,6 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from datagraph_cli import jsonio
 from datagraph_cli.errors import InputError
 from datagraph_cli.formats.scene import Box, SceneFile
 from datagraph_cli.graph.store import Store
@@ -169,10 +169,11 @@ def _read_scene(path: Path) -> SceneFile:
         reason = getattr(exc, "strerror", None) or exc
         raise InputError(f"cannot read the scene file {path}: {reason}", param="scene") from None
     try:
-        return SceneFile.model_validate(jsonio.loads(text))
+        # plain json.loads: a NaN or Infinity reaches the typed model, which refuses it naming the field
+        return SceneFile.model_validate(json.loads(text))
     except RecursionError:
         raise InputError(f"{path} is nested too deeply to be a simulator scene file", param="scene") from None
-    except ValueError as exc:  # not JSON, a NaN or Infinity in it, or the schema fails (ValidationError)
+    except ValueError as exc:  # not JSON, or the schema fails (ValidationError)
         first = exc.errors()[0] if isinstance(exc, ValidationError) else None
         loc = ".".join(map(str, first["loc"])) if first else ""
         where = ((loc + ": " if loc else "") + first["msg"]) if first else str(exc)
