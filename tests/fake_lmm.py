@@ -25,7 +25,8 @@ Answers with detections: ``by_node`` maps a node id to the "ok" reply text for t
 (``[(label, x, y)]``, odometry frame) makes every "ok" reply point at the targets this node's top
 view shows (points drawn at its pixel), as a model would: by the id of a listed object within ``match_m`` of the target
 (``point_by = "id"``, the default) or by its top-view pixel (``point_by = "pixel"``), read from the
-object list and the pixel transform the request carries; ``unknown_nodes`` answer found null;
+object list and the pixel transform the request carries (with ``pixel_size`` as their ``size``, when
+set); ``unknown_nodes`` answer found null;
 ``outside`` maps a node to extra ``(label, x, y)`` it reports by pixel wherever they are (outside its
 view, too).
 
@@ -190,6 +191,7 @@ class FakeLMM(ThreadingHTTPServer):
         self.match_m = 0.3  # a listed object this near a target is the target
         self.unknown_nodes: set[int] = set()  # with targets: these nodes answer found null
         self.outside: dict[int, list[tuple[str, float, float]]] = {}  # node -> reported by pixel, anywhere
+        self.pixel_size: list[float] | None = None  # the size [l, w, h] pixel detections give (None: none)
         self._log = open(log, "a", encoding="utf-8") if log is not None else None  # closed in close()
         self._thread = threading.Thread(target=self.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
 
@@ -434,6 +436,8 @@ def _pointing(srv: FakeLMM, req: Request) -> dict[str, Any]:
             found.append({"label": label, "object": min(near)[1], "confidence": 0.9, "evidence": "listed"})
         elif uv is not None and req.shows(*uv):
             found.append({"label": label, "pixel": [round(uv[0], 1), round(uv[1], 1)], "confidence": 0.7})
+            if srv.pixel_size is not None:
+                found[-1]["size"] = srv.pixel_size
     for label, x, y in srv.outside.get(req.node or -1, []):
         uv = req.pixel(x, y)
         if uv is not None:

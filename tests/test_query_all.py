@@ -313,6 +313,26 @@ def test_openai_detections_by_id_and_by_pixel_merge_to_the_truth(sample_store_co
         assert all(d.size is None for r in reporting for d in r.detections)
 
 
+@pytest.mark.parametrize("size", [[300, 300, 1500], [1e308, 1e308, 1e308]])
+def test_a_reply_size_larger_than_its_node_is_not_believed(sample_store_copy, size):
+    # A reply in millimetres (a 0.3 m cylinder as [300, 300, 1500]) or an absurd one: believed, its
+    # footprint would overlap every other and the building's cylinders merge into one object (and z,
+    # the floor plus half the height, would be 5e307). The detection keeps its place, not its size.
+    with FakeLMM() as srv:
+        srv.targets = [("gas cylinder", c[0], c[1]) for c in CYLINDERS]
+        srv.point_by, srv.pixel_size = "pixel", size
+        res = _openai_all(sample_store_copy, srv)
+    agg = res.aggregate
+    assert (agg.count, agg.count_text) == (3, "3"), agg.to_json()
+    assert_each_listed_once(agg.objects, CYLINDERS)
+    reporting = [r for r in res.answers if r.detections]
+    assert len(reporting) >= 2
+    for r in reporting:
+        assert all(d.size is None and abs(d.position[2]) < 3 for d in r.detections), r.detections
+        why = r.details["detections_dropped"]
+        assert len(why) == len(r.detections) and all("larger than the node" in w for w in why), why
+
+
 def test_openai_detection_outside_its_node_is_dropped_and_unknown_nodes_make_it_at_least(sample_store_copy):
     with FakeLMM() as srv:
         srv.targets = [("gas cylinder", c[0], c[1]) for c in CYLINDERS]

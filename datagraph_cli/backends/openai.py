@@ -161,12 +161,13 @@ def parse_reply_object(content: str) -> tuple[str, bool | None, str, dict | None
 
 def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tuple[list[Detection], list[str]]:
     """A reply's ``detections`` checked and placed in the odometry frame: (detections, why each
-    dropped one was dropped).
+    dropped one was dropped or its size not believed).
 
     ``{"object": id}`` takes the listed object's measured centre and size; ``{"pixel": [u, v]}`` is a
     pixel of the top view, turned into x, y by its transform, dropped when it lies outside the image
     or farther than ``SNAPSHOT_MARGIN_M`` from every point of the node (outside its snapshot); its z
-    is the floor's (plus half its ``size`` [l, w, h] when given). A detection needs a ``label``;
+    is the floor's (plus half its ``size`` [l, w, h] when given; a size larger than the node's
+    snapshot is not believed, the detection kept without it). A detection needs a ``label``;
     ``confidence`` outside 0-1 is dropped to None; ``evidence`` is cut to a short text."""
     if not isinstance(raw, list):
         return [], [] if raw is None else ["detections is not a list"]
@@ -206,6 +207,9 @@ def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tup
             if not near:
                 dropped.append(f"{label}: pixel {uv[0]:g}, {uv[1]:g} is at ({x:.1f}, {y:.1f}), outside the node")
                 continue
+            if size is not None and (larger := _larger_than_node(size, points)):
+                dropped.append(f"{label}: size {' x '.join(f'{v:.3g}' for v in size)} m is {larger}: kept without it")
+                size = None
             position = [x, y, floor + (size[2] / 2 if size else 0.0)]
         confidence = finite_floats([item.get("confidence")], 1)
         conf = confidence[0] if confidence is not None else None
@@ -220,6 +224,18 @@ def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tup
             )
         )
     return found, dropped
+
+
+def _larger_than_node(size: list[float], points: np.ndarray) -> str | None:
+    """Why a reply's ``size`` [l, w, h] cannot be an object of the node's snapshot (None: it can): a
+    footprint side longer than the snapshot is across, or a height above its height (each with
+    ``SNAPSHOT_MARGIN_M`` to spare). A size in millimetres would otherwise merge a building's objects."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    across = float(np.hypot(*(hi[:2] - lo[:2]))) + 2 * SNAPSHOT_MARGIN_M
+    height = float(hi[2] - lo[2]) + 2 * SNAPSHOT_MARGIN_M
+    if max(size[0], size[1]) > across or size[2] > height:
+        return f"larger than the node ({across:.1f} m across, {height:.1f} m high)"
+    return None
 
 
 def _answer_text(value: Any) -> str:
