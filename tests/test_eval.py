@@ -248,7 +248,7 @@ SAMPLE_QUESTIONS = [
 
 def test_sample_truth_aligns_and_the_person_is_seen_from_four_nodes_and_owned_by_one(sample_store):
     truth = load_truth(load_store(sample_store), SAMPLE_SCENE)
-    assert truth.residual_m < 0.2 and truth.pairs > 300 and not truth.log_checked  # the sample scene has no hash
+    assert truth.residual_m < 0.2 and truth.pairs > 300 and truth.log_checked and not truth.warnings
     person = next(o for o in truth.objects if o.label == "person_lying")
     assert truth.owner[person.index] == 6  # the nearest node that sees it, for counting
     assert truth.seers(["person_lying"]) == {3, 4, 6, 7}  # in the corridor: seen from along it
@@ -429,6 +429,43 @@ def test_bad_inputs_exit_2_with_one_line(sample_store, other_scene, tmp_path):
         assert proc.returncode == 2, (args, proc.stderr)
         assert proc.stdout == "" and len(proc.stderr.splitlines()) == 1, proc.stderr
         assert proc.stderr.startswith("error: ") and message in proc.stderr, proc.stderr
+
+
+def _without_hash(scene: Path, dst: Path, *drop: str) -> Path:
+    """A copy of a scene without its log hash (as scenes before the hash were), and without ``drop``."""
+    doc = json.loads(scene.read_text())
+    for key in ("log_sha256", *drop):
+        doc.pop(key, None)
+    out = dst / "x_scene.json"
+    out.write_text(json.dumps(doc))
+    (dst / "x_gt.tum").write_bytes(scene.with_name(scene.name.replace("_scene.json", "_gt.tum")).read_bytes())
+    return out
+
+
+def test_a_scene_without_a_log_hash_of_another_log_is_refused(sample_store, other_scene, tmp_path):
+    # The other log starts at rest, as the sample does: its 12 poses align with the sample's to 5 cm,
+    # so the trajectories alone cannot tell; its scan count (12, the sample's store read 371) can, and
+    # without one the store's trajectory reaching past the ground truth's end does.
+    store = load_store(sample_store)
+    with pytest.raises(InputError, match=r"records 12 scans, this store read 371: it belongs to another log"):
+        load_truth(store, _without_hash(other_scene, tmp_path))
+    with pytest.raises(InputError, match=r"covers 11 of the store's 371 poses: it belongs to another log"):
+        load_truth(store, _without_hash(other_scene, tmp_path, "summary"))
+
+
+def test_a_scene_without_a_log_hash_must_align_more_tightly_and_says_the_log_was_not_checked(sample_store, tmp_path):
+    store = load_store(sample_store)
+    truth = load_truth(store, _without_hash(SAMPLE_SCENE, tmp_path))
+    assert not truth.log_checked and truth.residual_m < 0.1
+    assert any("records no log hash" in w for w in truth.warnings), truth.warnings
+    stamps, poses = read_tum(SAMPLE_SCENE.with_name("building_gt.tum"))
+    bent = poses.copy()
+    bent[:, 1, 3] += 0.15 * bent[:, 0, 3]  # 0.3 m off after alignment: within the bound for a checked log
+    write_tum(tmp_path / "x_gt.tum", stamps, bent)
+    with pytest.raises(InputError, match=r"more than 0.15 m, the bound for a scene without a log hash"):
+        load_truth(store, tmp_path / "x_scene.json")
+    (tmp_path / "x_scene.json").write_text(SAMPLE_SCENE.read_text())  # with its hash: the same truth is taken
+    assert 0.15 < load_truth(store, tmp_path / "x_scene.json").residual_m < 0.5
 
 
 def test_a_backend_that_fails_is_exit_3_in_one_line(sample_store_copy):

@@ -5,7 +5,9 @@ rooms and the corridor as boxes, every labelled object with its box) and a groun
 (``<stem>_gt.tum``), both in the first scan's sensor frame. ``load_truth`` reads them for a store:
 
 1. **The right log.** A scene that records its log's sha256 (``log_sha256``) must name the log the
-   store was built from; older scenes carry no hash, and then the alignment below is the check.
+   store was built from. Older scenes carry no hash: then the scan count the scene records must be
+   the store's, the ground truth must span the store's trajectory, the alignment below must be
+   tighter (``UNCHECKED_MAX_RESIDUAL_M``), and a warning says the log could not be checked.
 2. **Alignment.** The store's trajectory (KISS-ICP, stamped at the end of each sweep) is paired with
    the ground truth interpolated to the same stamps and aligned to it by Umeyama (rotation and
    translation). A residual above ``max(MAX_RESIDUAL_M, MAX_RESIDUAL_FRACTION * path length)`` means
@@ -47,6 +49,12 @@ MAX_RESIDUAL_M = 1.5
 MAX_RESIDUAL_FRACTION = 0.03
 """A store whose trajectory stays further than this (RMSE after alignment) from the ground truth is
 not the scene's log, or its odometry failed; either way node truth would be guesswork."""
+UNCHECKED_MAX_RESIDUAL_M = 0.15
+"""The bound instead when the log cannot be checked (the scene or the store records no log hash): the
+trajectories' fit is then the check, so it must be close. The sample's own scene aligns to 0.06 m;
+scenes of other 8-room buildings, driven the same way, to 0.19-0.38 m."""
+UNCHECKED_MIN_COVER = 0.95
+"""Without a log hash the ground truth must also span this share of the store's poses."""
 WARN_RESIDUAL_M = 0.5
 DEFAULT_SNAPSHOT_RADIUS = 5.0
 SEEN_POINTS = 20
@@ -230,6 +238,15 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
             param="scene",
         )
     log_checked = bool(scene.log_sha256 and store_sha)
+    unchecked = "the scene records no log hash" if not scene.log_sha256 else "the store records no hash of its log"
+    read = store.provenance.scans.read
+    if not log_checked and scene.summary is not None and None not in (scene.summary.scans, read):
+        if scene.summary.scans != read:
+            raise InputError(
+                f"the scene {scene_path} records {scene.summary.scans} scans, this store read {read}: it belongs "
+                "to another log; give the scene written beside this store's log",
+                param="scene",
+            )
 
     if gt_path is None:
         # beside the scene under the simulator's naming, else the name the scene recorded (files renamed
@@ -256,17 +273,31 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
             "another log; give the scene written beside this store's log",
             param="scene",
         )
+    if not log_checked and inside.sum() < UNCHECKED_MIN_COVER * len(est_stamps):
+        raise InputError(
+            f"{unchecked} and {gt_path.name} covers {int(inside.sum())} of the store's {len(est_stamps)} poses: "
+            f"it belongs to another log; give the scene written beside this store's log",
+            param="scene",
+        )
     est_xyz = est_poses[inside, :3, 3]
     gt_xyz = interpolate_poses(gt_stamps, gt_poses, est_stamps[inside])[:, :3, 3]
     R, t, _ = align_umeyama(est_xyz, gt_xyz)
     residual = float(np.sqrt((((est_xyz @ R.T + t) - gt_xyz) ** 2).sum(axis=1).mean()))
     path_len = float(np.linalg.norm(np.diff(gt_xyz, axis=0), axis=1).sum())
-    limit = max(MAX_RESIDUAL_M, MAX_RESIDUAL_FRACTION * path_len)
+    limit = max(MAX_RESIDUAL_M, MAX_RESIDUAL_FRACTION * path_len) if log_checked else UNCHECKED_MAX_RESIDUAL_M
     if residual > limit:
+        bound = "" if log_checked else ", the bound for a scene without a log hash"
         raise InputError(
             f"the store's trajectory does not align with {gt_path.name} ({residual:.2f} m RMSE after alignment, "
-            f"more than {limit:.2f} m): the scene {scene_path} belongs to another log, or the odometry failed",
+            f"more than {limit:.2f} m{bound}): the scene {scene_path} belongs to another log, or the odometry "
+            "failed",
             param="scene",
+        )
+    if not log_checked:
+        warnings.append(
+            f"{unchecked}: the store could not be checked against its log, only by its trajectory "
+            f"({residual:.2f} m RMSE after alignment) and scan count; a scene `datagraph simulate` writes now "
+            "records the hash"
         )
     if residual > WARN_RESIDUAL_M:
         warnings.append(

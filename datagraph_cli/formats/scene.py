@@ -59,6 +59,12 @@ class SceneParameters(Record):
     sensor_height: Num | None = None
     max_scans: Count | None = None
     layout: Text | None = None
+    sensor: Text | None = None
+    designs: Count | None = None
+    vibration_deg: Num | None = None
+    azimuth_jitter_deg: Num | None = None
+    range_noise: Num | None = None
+    dropout: Num | None = None
 
 
 class SceneFrames(Record):
@@ -85,6 +91,10 @@ class SceneLidar(Record):
     vertical_fov_deg: tuple[Num, Num] | None = None
     topic: Text | None = None
     frame_id: Text | None = None
+    sensor: Text | None = None
+    point_step: Count | None = None
+    azimuth_jitter_deg: Num | None = None
+    dropout: Num | None = None
 
 
 class SceneSummary(Record):
