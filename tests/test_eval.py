@@ -417,9 +417,18 @@ def other_scene(tmp_path_factory) -> Path:
 def test_bad_inputs_exit_2_with_one_line(sample_store, other_scene, tmp_path):
     bad_label = tmp_path / "q.yaml"
     bad_label.write_text("- wording: any unicorns?\n  labels: [unicorn]\n")
+    zero_quaternions = tmp_path / "zero_gt.tum"  # before: every node scored 0, exit 0
+    lines = SAMPLE_SCENE.with_name("building_gt.tum").read_text().splitlines()
+    zero_quaternions.write_text("".join(" ".join(line.split()[:4] + ["0"] * 4) + "\n" for line in lines))
+    backwards = tmp_path / "backwards_gt.tum"  # before: "share no time span"; empty: IndexError, exit 1
+    backwards.write_text("\n".join(reversed(lines)) + "\n")
+    (tmp_path / "empty_gt.tum").write_text("")
     cases = [
         (["--scene", tmp_path / "none_scene.json"], "no scene file"),
         (["--scene", other_scene], "belongs to another log"),
+        (["--scene", SAMPLE_SCENE, "--gt", zero_quaternions], "the quaternion 0 0 0 0 is not a rotation"),
+        (["--scene", SAMPLE_SCENE, "--gt", backwards], "needs 2 or more poses in increasing time order"),
+        (["--scene", SAMPLE_SCENE, "--gt", tmp_path / "empty_gt.tum"], "needs 2 or more poses"),
         (["--scene", SAMPLE_SCENE, "--questions", bad_label], "'unicorn', which the scene does not have"),
         (["--scene", SAMPLE_SCENE, "--questions", tmp_path / "missing.yaml"], "no question set"),
         (["--json", "--markdown"], "--json and --markdown do not combine"),

@@ -96,6 +96,27 @@ def test_read_tum_rejects_bad_lines(tmp_path):
         read_tum(tmp_path / "missing.tum")
 
 
+@pytest.mark.parametrize(
+    "line, message",
+    [
+        ("1e30 1 2 3 0 0 0 1", "timestamp '1e30' is out of range"),
+        ("NaN 1 2 3 0 0 0 1", "bad TUM timestamp 'NaN'"),
+        ("Infinity 1 2 3 0 0 0 1", "bad TUM timestamp 'Infinity'"),
+        ("1.0 NaN 2 3 0 0 0 1", "x y z qx qy qz qw must be finite numbers"),
+        ("1.0 1 2 3 0 0 inf 1", "x y z qx qy qz qw must be finite numbers"),
+        ("1.0 1e308 2 3 0 0 0 1", "a position beyond 10000 km"),
+        ("1.0 1 2 3 0 0 0 0", "the quaternion 0 0 0 0 is not a rotation"),
+    ],
+)
+def test_read_tum_refuses_values_no_pose_has_naming_the_line(tmp_path, line, message):
+    # Before: OverflowError, ValueError, a silent NaN pose (LinAlgError or everything scored 0 downstream).
+    path = tmp_path / "t.tum"
+    path.write_text(f"0.5 0 0 0 0 0 0 1\n{line}\n")
+    with pytest.raises(InputError) as err:
+        read_tum(path)
+    assert str(err.value).startswith(f"{path}:2: ") and message in str(err.value), err.value
+
+
 def test_write_tum_requires_matching_lengths(tmp_path):
     with pytest.raises(InputError):
         write_tum(tmp_path / "t.tum", [1, 2], np.tile(np.eye(4), (3, 1, 1)))

@@ -262,6 +262,11 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
             f"no ground-truth trajectory {gt_path} beside the scene: give `gt` (the <log>_gt.tum)", param="gt"
         )
     gt_stamps, gt_poses = read_tum(gt_path)
+    if len(gt_stamps) < 2 or np.any(np.diff(gt_stamps) <= 0):
+        raise InputError(
+            f"{gt_path} is not a ground-truth trajectory: it needs 2 or more poses in increasing time order",
+            param="gt",
+        )
     try:
         est_stamps, est_poses = read_tum(store.own_file("trajectory.tum"))
     except InputError as exc:

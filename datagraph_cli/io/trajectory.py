@@ -10,14 +10,17 @@ Conventions (the same as evo):
 
 from __future__ import annotations
 
+import math
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
 
 import numpy as np
 
 from datagraph_cli.errors import InputError
+from datagraph_cli.formats.graph import MAX_COORD_M
 
 _NS_PER_S = 1_000_000_000
+_MIN_QUATERNION_NORM = 1e-6  # a quaternion shorter than this has no direction to normalise to
 
 
 def _format_stamp(ns: int) -> str:
@@ -27,12 +30,21 @@ def _format_stamp(ns: int) -> str:
     return f"{sign}{sec}.{frac:09d}"
 
 
+_MAX_STAMP_S = Decimal(2**63 - 1) / _NS_PER_S  # integer nanoseconds in an int64: about 292 years either way
+
+
 def _parse_stamp(text: str) -> int:
-    """Seconds (any number of decimals, or exponent form) to integer nanoseconds, exactly."""
+    """Seconds (any number of decimals, or exponent form) to integer nanoseconds, exactly; ValueError
+    saying why for a stamp that is not finite seconds or does not fit in int64 nanoseconds."""
     try:
-        return int((Decimal(text) * _NS_PER_S).to_integral_value())
-    except InvalidOperation as err:
-        raise InputError(f"bad TUM timestamp {text!r}: expected seconds such as 1700000000.123456789") from err
+        seconds = Decimal(text)
+    except InvalidOperation:
+        seconds = Decimal("NaN")
+    if not seconds.is_finite():
+        raise ValueError(f"bad TUM timestamp {text!r}: expected seconds such as 1700000000.123456789")
+    if abs(seconds) > _MAX_STAMP_S:
+        raise ValueError(f"timestamp {text!r} is out of range: expected seconds such as 1700000000.123456789")
+    return int((seconds * _NS_PER_S).to_integral_value())
 
 
 def rotation_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -101,7 +113,9 @@ def read_tum(path) -> tuple[np.ndarray, np.ndarray]:
 
 def read_tum_values(path) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory as written: ``(stamps_ns int64 (M,), values (M, 7))``, a row ``x y z qx qy
-    qz qw`` per pose with its quaternion normalised. ``#`` comments and blank lines skipped."""
+    qz qw`` per pose with its quaternion normalised. ``#`` comments and blank lines skipped; a line
+    that is no pose (a stamp that is not finite seconds, a value that is not a finite number, a
+    position beyond ``MAX_COORD_M``, a zero quaternion) is refused naming it."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -116,11 +130,21 @@ def read_tum_values(path) -> tuple[np.ndarray, np.ndarray]:
         fields = line.replace(",", " ").split()
         if len(fields) != 8:
             raise InputError(f"{path}:{lineno}: expected 8 TUM fields 't x y z qx qy qz qw', got {len(fields)}")
-        stamps.append(_parse_stamp(fields[0]))
         try:
-            rows.append([float(v) for v in fields[1:]])
+            stamps.append(_parse_stamp(fields[0]))
+            row = [float(v) for v in fields[1:]]
         except ValueError as err:
-            raise InputError(f"{path}:{lineno}: non-numeric TUM field: {err}") from err
+            raise InputError(f"{path}:{lineno}: {err}") from None
+        if not all(math.isfinite(v) for v in row):
+            raise InputError(f"{path}:{lineno}: x y z qx qy qz qw must be finite numbers, got {' '.join(fields[1:])}")
+        if max(map(abs, row[:3])) > MAX_COORD_M:
+            raise InputError(f"{path}:{lineno}: a position beyond {MAX_COORD_M / 1000:.0f} km is not a robot's pose")
+        if math.hypot(*row[3:]) < _MIN_QUATERNION_NORM:
+            raise InputError(
+                f"{path}:{lineno}: the quaternion {' '.join(fields[4:])} is not a rotation: give qx qy qz qw of "
+                "unit length (0 0 0 1: none)"
+            )
+        rows.append(row)
     values = np.array(rows, dtype=np.float64).reshape(-1, 7)
     values[:, 3:] /= np.linalg.norm(values[:, 3:], axis=1, keepdims=True)
     return np.array(stamps, dtype=np.int64), values
