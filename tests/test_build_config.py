@@ -91,6 +91,7 @@ def test_merged_keeps_the_other_keys_of_a_section():
         ("- odometry\n", "the top level should be a mapping of keys (topic, odometry, segment, loop_closure"),
         ("odometry: [\n", "is not YAML: expected the node content, but found '<stream end>' (line 2, column 1)"),
         ("a: b: c\n", "is not YAML: mapping values are not allowed here (line 1, column 5)"),
+        ("odometry: " + "[" * 5000 + "\n", "is not YAML: nested too deeply"),  # was RecursionError, exit 1
     ],
 )
 def test_a_bad_config_file_is_one_line_naming_the_key(tmp_path, text, problem):

@@ -223,6 +223,13 @@ def test_a_bad_question_set_is_one_line_naming_the_question(doc, message):
     assert message in str(err.value) and "\n" not in str(err.value)
 
 
+def test_a_question_file_nested_too_deeply_is_one_line(tmp_path):
+    path = tmp_path / "q.yaml"
+    path.write_text("- wording: " + "[" * 5000 + "\n")  # was RecursionError, exit 1
+    with pytest.raises(InputError, match=r"q.yaml is not valid YAML or JSON \(nested too deeply\)$"):
+        load_questions(path)
+
+
 def test_a_label_the_scene_does_not_have_is_refused_with_the_labels_it_has():
     q = parse_questions([{"wording": "any unicorns?", "labels": ["unicorn"]}])
     with pytest.raises(InputError, match=r"'unicorn', which the scene does not have; its labels are: crate, person"):

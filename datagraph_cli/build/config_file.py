@@ -28,13 +28,15 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     (every key known, every value valid). Raises InputError naming the file and the key at fault."""
     import yaml
 
+    from datagraph_cli import yamlio
+
     path = Path(path)
     try:
         text = path.read_bytes()
     except OSError as exc:
         raise InputError(f"cannot read the config file {path}: {exc.strerror or exc}") from None
     try:
-        data = yaml.safe_load(text)
+        data = yamlio.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""

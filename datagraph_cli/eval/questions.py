@@ -29,6 +29,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from datagraph_cli import yamlio
 from datagraph_cli.errors import InputError
 
 Kind = Literal["near", "path", "count", "node"]
@@ -128,11 +129,12 @@ def load_questions(path: str | Path) -> list[Question]:
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"cannot read the question set {path}: {getattr(exc, 'strerror', None) or exc}") from None
     try:
-        doc = yaml.safe_load(text)
+        doc = yamlio.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise InputError(f"{path} is not valid YAML or JSON{at}", param="questions") from None
+        why = f" ({exc.problem})" if isinstance(exc, yamlio.NestedTooDeeply) else ""
+        raise InputError(f"{path} is not valid YAML or JSON{at}{why}", param="questions") from None
     return parse_questions(doc, str(path))
 
 
