@@ -99,7 +99,7 @@ class McapLog(LogBackend):
         self._topics: list[TopicInfo] | None = None
         self._summary_read: tuple[Any] | None = None  # (summary or None) once read
         self._prefetch: Prefetch | None = None
-        size = path.stat().st_size
+        size = self._size = path.stat().st_size
         with path.open("rb") as f:
             head = f.read(8)
             if size >= 16:
@@ -158,7 +158,8 @@ class McapLog(LogBackend):
                         self._cut(offset, "a record header")
                     return
                 opcode, length = struct.unpack("<BQ", head)
-                body = f.read(length)
+                # never ask for more than the file holds: a corrupt length of 2^62 is a cut, not a read
+                body = f.read(min(length, max(self._size - offset - 9, 0)))
                 if len(body) < length:
                     self._cut(offset, f"a record (opcode 0x{opcode:02x}, {length} bytes)")
                     if opcode == 0x06 and len(body) > 40:

@@ -129,6 +129,22 @@ def test_every_flipped_chunk_is_skipped_or_read_never_a_crash(tmp_path, scans, k
         assert detected > 0
 
 
+@pytest.mark.parametrize("length", [2**62, 2**64 - 1])
+def test_a_record_length_past_the_end_of_the_file_is_where_the_log_ends(tmp_path, scans, length):
+    # A chunk's record length corrupted to 2^62: the read asked for that many bytes (MemoryError)
+    # before seeing that the file is shorter. Now the log ends there, as a cut one does.
+    log, chunks = write_log("zstd_mcap", tmp_path, scans)
+    record = chunks[2][0]
+    data = bytearray(log.read_bytes())
+    struct.pack_into("<Q", data, record + 1, length)
+    bad = log.with_name("long.mcap")
+    bad.write_bytes(bytes(data))
+    with open_log(bad) as reader:
+        n = sum(1 for _ in reader.scans())
+        assert reader.truncated and reader.truncated_at == record, (reader.truncated, reader.truncated_at)
+    assert 4 <= n <= N  # the scans of the two chunks before it, and what the rest gives
+
+
 def _build(tmp_path: Path, log: Path):
     out = tmp_path / "s.datagraph"
     proc = run_cli("build", log, "-o", out, "--json", *BUILD_OPTS)
