@@ -201,6 +201,24 @@ def test_cli_refuses_to_overwrite_a_log_without_force(tmp_path):
     assert out.read_bytes() == ref.log_path.read_bytes()
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full (a disk that is always full)")
+def test_a_log_that_cannot_be_written_is_one_line_and_leaves_no_half_written_file(tmp_path):
+    # Before: an OSError traceback, exit 1, and the log written before the ground truth failed left behind.
+    proc = subprocess.run(
+        [*CLI, "/dev/full", "--rooms", "6", "--max-scans", "3", "--force"], capture_output=True, text=True
+    )
+    assert (proc.returncode, proc.stdout) == (2, ""), proc.stderr
+    said = [line for line in proc.stderr.splitlines() if not line.startswith("simulating ")]  # the progress bar
+    assert said == ["error: cannot write the simulated log /dev/full: No space left on device"], proc.stderr
+    (tmp_path / "x_gt.tum").symlink_to("/dev/full")  # the log is written, then its ground truth cannot be
+    proc = subprocess.run(
+        [*CLI, str(tmp_path / "x.mcap"), "--rooms", "6", "--max-scans", "3", "--force"], capture_output=True, text=True
+    )
+    said = [line for line in proc.stderr.splitlines() if not line.startswith("simulating ")]
+    assert proc.returncode == 2 and len(said) == 1 and "No space left on device" in said[0], proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x_gt.tum"]  # the new log removed, the link left
+
+
 def test_library_refuses_existing_files_without_force(tmp_path):
     out = tmp_path / "x.mcap"
     gt = tmp_path / "x_gt.tum"

@@ -20,7 +20,8 @@ sample log, byte for byte.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -62,6 +63,22 @@ class SimulationResult:
 
 def _transform(T: np.ndarray, p) -> list[float]:
     return [round(float(v), 4) for v in (T[:3, :3] @ np.asarray(p, float) + T[:3, 3])]
+
+
+@contextmanager
+def _written_or_removed(out: Path, new: list[Path]) -> Iterator[None]:
+    """The files are written, or an OSError (a folder that cannot be written, a full disk) is one line
+    naming it and the files in ``new`` (those the run creates) are removed: none is left half-written."""
+    try:
+        yield
+    except OSError as exc:
+        for p in new:
+            if p.is_file() and not p.is_symlink():
+                p.unlink()
+        where = f" ({exc.filename})" if exc.filename and Path(exc.filename) != out else ""
+        raise InputError(
+            f"cannot write the simulated log {out}{where}: {exc.strerror or exc}", param="out_path"
+        ) from None
 
 
 def simulate_log(
@@ -152,145 +169,148 @@ def simulate_log(
     rng = np.random.default_rng(seed)
     # refuses too few rooms, bad layouts
     scene, plan = build_scene(rooms, np.random.default_rng([seed, 1]), layout, designs)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    w_max = 0.6
-    drive = drive_path(plan_route(plan, laps), v_max=speed, w_max=w_max)
-    motion = SensorMotion(
-        drive,
-        sensor_height,
-        np.random.default_rng([seed, 2]),
-        speed,
-        w_max,
-        vibration_deg,
-        np.random.default_rng([seed, 3]),
-    )
-    lidar = Lidar(
-        rate_hz=rate_hz,
-        columns=columns,
-        max_range=max_range,
-        range_noise=range_noise,
-        azimuth_jitter_deg=azimuth_jitter_deg,
-        dropout=dropout,
-        model=sensor,
-    )
-    caster = RayCaster(scene)
-    period_ns = int(round(1e9 / rate_hz))
-    n_scans = int((drive.t[-1] - 1.0 / rate_hz) * rate_hz) + 1
-    if max_scans is not None:
-        n_scans = max(1, min(n_scans, int(max_scans)))
-
-    # frames: world -> first scan's sensor pose (at its header stamp)
-    p0, y0, pi0, r0 = motion.at(np.array([0.0]))
-    T_w_first = pose_matrix(p0[0], y0[0], pi0[0], r0[0])
-    T_first_w = np.linalg.inv(T_w_first)
-
-    stamps, poses = [], []
-    n_points = 0
-    with open(out, "wb") as fh:
-        writer = Ros2Writer(fh, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
-        schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", POINTCLOUD2_MSGDEF)
-        topic, frame_id = model.topic, model.frame_id
-        for k in range(n_scans):
-            t0 = k * period_ns / 1e9
-            stamp = START_NS + k * period_ns
-            cloud = scan_points(caster, motion, lidar, t0, rng)
-            n_points += int(np.count_nonzero(cloud["range"])) if "range" in (cloud.dtype.names or ()) else len(cloud)
-            log_time = stamp + period_ns + int(rng.integers(8_000_000, 25_000_000))  # driver latency
-            msg = pointcloud2_message(stamp, frame_id, cloud)
-            writer.write_message(topic, schema, msg, log_time=log_time, publish_time=log_time, sequence=k)
-            p, yw, pt, rl = motion.at(np.array([t0]))
-            stamps.append(stamp)
-            poses.append(T_first_w @ pose_matrix(p[0], yw[0], pt[0], rl[0]))
-            if progress is not None:
-                progress(k + 1, n_scans)
-        writer.finish()
-    write_tum(gt_path, stamps, np.array(poses))
-
-    xy = np.array([p[:3, 3] for p in poses])
-    path_length = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
-    yaw_first = round(float(-y0[0]), 6)  # world axes -> first-scan axes, about z
-    objects = []
-    for obj in scene.objects:
-        objects.append(
-            {
-                "label": obj.label,
-                "room": obj.room,
-                "center": _transform(T_first_w, obj.center),
-                "size": [round(float(v), 4) for v in obj.size],
-                "yaw": yaw_first,
-                "world_center": [round(float(v), 4) for v in obj.center],
-                "world_size": [round(float(v), 4) for v in obj.size],
-            }
+    new = [p for p in (out, gt_path, scene_path) if not (p.exists() or p.is_symlink())]
+    with _written_or_removed(out, new):
+        out.parent.mkdir(parents=True, exist_ok=True)
+        w_max = 0.6
+        drive = drive_path(plan_route(plan, laps), v_max=speed, w_max=w_max)
+        motion = SensorMotion(
+            drive,
+            sensor_height,
+            np.random.default_rng([seed, 2]),
+            speed,
+            w_max,
+            vibration_deg,
+            np.random.default_rng([seed, 3]),
         )
+        lidar = Lidar(
+            rate_hz=rate_hz,
+            columns=columns,
+            max_range=max_range,
+            range_noise=range_noise,
+            azimuth_jitter_deg=azimuth_jitter_deg,
+            dropout=dropout,
+            model=sensor,
+        )
+        caster = RayCaster(scene)
+        period_ns = int(round(1e9 / rate_hz))
+        n_scans = int((drive.t[-1] - 1.0 / rate_hz) * rate_hz) + 1
+        if max_scans is not None:
+            n_scans = max(1, min(n_scans, int(max_scans)))
 
-    def local_bounds(lo, hi) -> dict:
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        local = corners @ T_first_w[:3, :3].T + T_first_w[:3, 3]
-        return {
-            "min": [round(float(v), 4) for v in local.min(axis=0)],
-            "max": [round(float(v), 4) for v in local.max(axis=0)],
-        }
+        # frames: world -> first scan's sensor pose (at its header stamp)
+        p0, y0, pi0, r0 = motion.at(np.array([0.0]))
+        T_w_first = pose_matrix(p0[0], y0[0], pi0[0], r0[0])
+        T_first_w = np.linalg.inv(T_w_first)
 
-    rooms_out = [room | local_bounds(room["world_min"], room["world_max"]) for room in scene.rooms]
-    corridor_lo = [0.0, -CORRIDOR_HALF, 0.0]
-    corridor_hi = [2 * END_MARGIN + plan.n_side * ROOM_W, CORRIDOR_HALF, CEILING_Z]
-    result = SimulationResult(
-        out, gt_path, scene_path, n_scans, n_points, n_scans / rate_hz, path_length, out.stat().st_size, rooms, 0.0
-    )
-    result.seconds = round(time.perf_counter() - started, 2)
-    doc = {
-        "generator": "datagraph_cli.sim.simulate",
-        "parameters": {
-            "rooms": rooms,
-            "seed": seed,
-            "laps": laps,
-            "rate_hz": rate_hz,
-            "columns": columns,
-            "max_range": max_range,
-            "speed": speed,
+        stamps, poses = [], []
+        n_points = 0
+        with open(out, "wb") as fh:
+            writer = Ros2Writer(fh, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
+            schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", POINTCLOUD2_MSGDEF)
+            topic, frame_id = model.topic, model.frame_id
+            for k in range(n_scans):
+                t0 = k * period_ns / 1e9
+                stamp = START_NS + k * period_ns
+                cloud = scan_points(caster, motion, lidar, t0, rng)
+                ranged = "range" in (cloud.dtype.names or ())
+                n_points += int(np.count_nonzero(cloud["range"])) if ranged else len(cloud)
+                log_time = stamp + period_ns + int(rng.integers(8_000_000, 25_000_000))  # driver latency
+                msg = pointcloud2_message(stamp, frame_id, cloud)
+                writer.write_message(topic, schema, msg, log_time=log_time, publish_time=log_time, sequence=k)
+                p, yw, pt, rl = motion.at(np.array([t0]))
+                stamps.append(stamp)
+                poses.append(T_first_w @ pose_matrix(p[0], yw[0], pt[0], rl[0]))
+                if progress is not None:
+                    progress(k + 1, n_scans)
+            writer.finish()
+        write_tum(gt_path, stamps, np.array(poses))
+
+        xy = np.array([p[:3, 3] for p in poses])
+        path_length = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
+        yaw_first = round(float(-y0[0]), 6)  # world axes -> first-scan axes, about z
+        objects = []
+        for obj in scene.objects:
+            objects.append(
+                {
+                    "label": obj.label,
+                    "room": obj.room,
+                    "center": _transform(T_first_w, obj.center),
+                    "size": [round(float(v), 4) for v in obj.size],
+                    "yaw": yaw_first,
+                    "world_center": [round(float(v), 4) for v in obj.center],
+                    "world_size": [round(float(v), 4) for v in obj.size],
+                }
+            )
+
+        def local_bounds(lo, hi) -> dict:
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            local = corners @ T_first_w[:3, :3].T + T_first_w[:3, 3]
+            return {
+                "min": [round(float(v), 4) for v in local.min(axis=0)],
+                "max": [round(float(v), 4) for v in local.max(axis=0)],
+            }
+
+        rooms_out = [room | local_bounds(room["world_min"], room["world_max"]) for room in scene.rooms]
+        corridor_lo = [0.0, -CORRIDOR_HALF, 0.0]
+        corridor_hi = [2 * END_MARGIN + plan.n_side * ROOM_W, CORRIDOR_HALF, CEILING_Z]
+        result = SimulationResult(
+            out, gt_path, scene_path, n_scans, n_points, n_scans / rate_hz, path_length, out.stat().st_size, rooms, 0.0
+        )
+        result.seconds = round(time.perf_counter() - started, 2)
+        doc = {
+            "generator": "datagraph_cli.sim.simulate",
+            "parameters": {
+                "rooms": rooms,
+                "seed": seed,
+                "laps": laps,
+                "rate_hz": rate_hz,
+                "columns": columns,
+                "max_range": max_range,
+                "speed": speed,
+                "sensor_height": sensor_height,
+                "max_scans": max_scans,
+                "layout": layout,
+                "sensor": sensor,
+                "designs": designs,
+                "vibration_deg": vibration_deg,
+                "azimuth_jitter_deg": azimuth_jitter_deg,
+                "range_noise": range_noise,
+                "dropout": dropout,
+            },
+            "frames": {
+                "note": "'center'/'min'/'max' are in the first scan's sensor frame (= KISS-ICP's odometry frame); "
+                "'world_*' in the building frame (x along the corridor, z up, floor z=0); sizes are world-axis "
+                "extents, 'yaw' rotates them into the first-scan frame",
+                "T_world_first_scan": np.round(T_w_first, 9).tolist(),
+            },
+            "floor_z": {"world": 0.0, "first_scan": round(float(-T_w_first[2, 3]), 4)},
+            "ceiling_z": {"world": CEILING_Z, "first_scan": round(float(CEILING_Z - T_w_first[2, 3]), 4)},
             "sensor_height": sensor_height,
-            "max_scans": max_scans,
-            "layout": layout,
-            "sensor": sensor,
-            "designs": designs,
-            "vibration_deg": vibration_deg,
-            "azimuth_jitter_deg": azimuth_jitter_deg,
-            "range_noise": range_noise,
-            "dropout": dropout,
-        },
-        "frames": {
-            "note": "'center'/'min'/'max' are in the first scan's sensor frame (= KISS-ICP's odometry frame); "
-            "'world_*' in the building frame (x along the corridor, z up, floor z=0); sizes are world-axis "
-            "extents, 'yaw' rotates them into the first-scan frame",
-            "T_world_first_scan": np.round(T_w_first, 9).tolist(),
-        },
-        "floor_z": {"world": 0.0, "first_scan": round(float(-T_w_first[2, 3]), 4)},
-        "ceiling_z": {"world": CEILING_Z, "first_scan": round(float(CEILING_Z - T_w_first[2, 3]), 4)},
-        "sensor_height": sensor_height,
-        "lidar": asdict(lidar)
-        | {
-            "sensor": sensor,
-            "model": model.name,
-            "rings": model.rings,
-            "vertical_fov_deg": [min(model.elevations_deg), max(model.elevations_deg)],
-            "point_step": lidar.point_step,
-            "topic": model.topic,
-            "frame_id": model.frame_id,
-        },
-        "corridor": {"world_min": corridor_lo, "world_max": corridor_hi} | local_bounds(corridor_lo, corridor_hi),
-        "rooms": rooms_out,
-        "objects": objects,
-        "log_sha256": log_fingerprint(out),  # eval refuses this scene for a store built from another log
-        "gt": gt_path.name,
-        "summary": {
-            "log": out.name,
-            "scans": n_scans,
-            "points": n_points,
-            "duration_s": result.duration_s,
-            "path_length_m": round(path_length, 3),
-            "bytes": result.bytes,
-        },
-    }
-    SceneFile.model_validate(doc)  # never write a scene that eval would refuse to read
-    scene_path.write_text(jsonio.dumps(doc, indent=1) + "\n")
-    return result
+            "lidar": asdict(lidar)
+            | {
+                "sensor": sensor,
+                "model": model.name,
+                "rings": model.rings,
+                "vertical_fov_deg": [min(model.elevations_deg), max(model.elevations_deg)],
+                "point_step": lidar.point_step,
+                "topic": model.topic,
+                "frame_id": model.frame_id,
+            },
+            "corridor": {"world_min": corridor_lo, "world_max": corridor_hi} | local_bounds(corridor_lo, corridor_hi),
+            "rooms": rooms_out,
+            "objects": objects,
+            "log_sha256": log_fingerprint(out),  # eval refuses this scene for a store built from another log
+            "gt": gt_path.name,
+            "summary": {
+                "log": out.name,
+                "scans": n_scans,
+                "points": n_points,
+                "duration_s": result.duration_s,
+                "path_length_m": round(path_length, 3),
+                "bytes": result.bytes,
+            },
+        }
+        SceneFile.model_validate(doc)  # never write a scene that eval would refuse to read
+        scene_path.write_text(jsonio.dumps(doc, indent=1) + "\n")
+        return result
