@@ -48,6 +48,9 @@ def test_build_kitti_frames(tmp_path, kitti_scans, writer):
     store = load_store(res.store)
     assert store.graph.number_of_nodes() == res.nodes >= 2
     assert nx.is_connected(store.graph)
+    # an ordinary drive: the car moving at the first frame is no registration jump (it was: every node
+    # degraded, from -0.9 s into the log)
+    assert not store.provenance.odometry_health.degraded and not any("degraded" in w for w in res.warnings)
     stamps, poses = read_tum(res.store / "trajectory.tum")
     assert len(stamps) == 11
     assert stamps[0] == kitti_scans[0][0]  # no per-point time: the pose is at the header stamp

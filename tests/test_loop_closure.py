@@ -245,6 +245,27 @@ def test_health_merges_jumps_and_corrections_into_spans():
     assert OdometryHealth.overlaps(spans, [[0, 4 * s]]) and not OdometryHealth.overlaps(spans, [[0, 3 * s]])
 
 
+def test_a_span_lies_within_the_log_and_the_motion_models_first_prediction_is_no_jump():
+    # KITTI's car is moving at the first frame: the model starts at rest, so the second scan departs
+    # from its prediction by a whole period's motion (0.69 m there). That made every node of an
+    # ordinary 1 s drive degraded, in a span from -0.9 s; a later jump's span is clipped to the scans.
+    s = 100_000_000  # 10 Hz
+    health = OdometryHealth()
+    moving, jump = np.eye(4), np.eye(4)
+    moving[0, 3], jump[0, 3] = 0.69, 0.8
+    for k in range(11):
+        health.scan(k * s, np.eye(4) if k == 0 else moving if k == 1 else jump if k == 9 else np.eye(4))
+    assert [(sp.t0, sp.t1) for sp in health.spans()] == [(0, 10 * s)]  # the jump at 0.9 s, not from 0.1 s
+    health = OdometryHealth()
+    for k in range(11):
+        health.scan(k * s, moving if k in (1, 2) else np.eye(4))  # the third scan's prediction knew the speed
+    assert [(sp.t0, sp.t1) for sp in health.spans()] == [(0, 10 * s)]
+    health = OdometryHealth()
+    for k in range(11):
+        health.scan(k * s, moving if k == 1 else np.eye(4))
+    assert health.spans() == []
+
+
 def test_a_jump_on_a_slightly_late_scan_is_flagged_and_one_after_a_gap_is_not():
     """Only a real gap (dropped scans, over 1.5 periods) excuses a large correction: a scan 30 % late
     was predicted over nearly its period, and its jump is the registration's."""

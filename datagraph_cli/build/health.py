@@ -6,7 +6,9 @@ Two kinds of evidence, both from the build itself:
   prediction (the model deviation its adaptive threshold is fed) by more than ``JUMP_M`` or
   ``JUMP_DEG``: a robot does not change its motion that much in one sweep, the registration slipped.
   Not after a gap in the scans (more than 1.5 x the usual period: dropped messages): the prediction
-  assumed one period, so a large correction is expected there;
+  assumed one period, so a large correction is expected there; nor on the log's first two scans:
+  the model starts at rest, so a log that starts moving (a car's) departs from its first prediction
+  by a whole period's motion. A jump's span is the second either side of it, within the log;
 * **loop-closure corrections**: a local map whose optimised extent (anchor to next anchor) differs
   from what the odometry measured by more than ``CORRECTION_M`` or ``CORRECTION_DEG``. Over a 10 m
   map sound odometry drifts centimetres and a degree or two; a larger correction means the odometry
@@ -50,18 +52,24 @@ class OdometryHealth:
         self._spans: list[Span] = []
         self.largest_jump_m = 0.0
         self.largest_jump_deg = 0.0
+        self._first_stamp: int | None = None
         self._last_stamp: int | None = None
+        self._scans = 0
         self._periods: deque[int] = deque(maxlen=21)  # the latest scan-to-scan intervals, ns
 
     def scan(self, stamp_ns: int, deviation: np.ndarray) -> None:
         """One registered scan and its model deviation (4x4: prediction^-1 x ICP result)."""
         last, self._last_stamp = self._last_stamp, stamp_ns
+        self._first_stamp = stamp_ns if self._first_stamp is None else self._first_stamp
+        self._scans += 1
+        after_gap = False
         if last is not None:
             gap = stamp_ns - last
             usual = statistics.median(self._periods) if self._periods else gap
             self._periods.append(gap)
-            if gap > 1.5 * usual:
-                return
+            after_gap = gap > 1.5 * usual
+        if after_gap or self._scans <= 2:  # the first two: no map yet, then a prediction at rest
+            return
         dm, dd = float(np.linalg.norm(deviation[:3, 3])), rotation_angle_deg(deviation)
         self.largest_jump_m, self.largest_jump_deg = max(self.largest_jump_m, dm), max(self.largest_jump_deg, dd)
         if dm > JUMP_M or dd > JUMP_DEG:
@@ -86,9 +94,12 @@ class OdometryHealth:
                 )
 
     def spans(self) -> list[Span]:
-        """The degraded spans, in time order, merged where they overlap."""
+        """The degraded spans, in time order, merged where they overlap, within the scans' time."""
         merged: list[Span] = []
+        lo = self._first_stamp if self._first_stamp is not None else -(2**63)
+        hi = self._last_stamp if self._last_stamp is not None else 2**63 - 1
         for s in sorted(self._spans, key=lambda s: s.t0):
+            s = Span(max(s.t0, lo), min(s.t1, hi), s.reasons, s.correction_m, s.correction_deg)
             if merged and s.t0 <= merged[-1].t1:
                 m = merged[-1]
                 m.t1 = max(m.t1, s.t1)
