@@ -29,6 +29,7 @@ from datagraph_cli.cli.options import (
     ImgOpt,
     LmmOpt,
     ModelOpt,
+    NearAllOpt,
     NearOpt,
     NoCacheOpt,
     QuestionArg,
@@ -68,6 +69,8 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    suggest_commands=False,  # click suggests a near command name itself: once is enough
+    context_settings={"help_option_names": ["-h", "--help"]},  # the subcommands inherit it
     cls=Group,
 )
 cache_app = typer.Typer(
@@ -666,7 +669,7 @@ def query_all_cmd(
         ),
     ] = None,
     nodes: Annotated[str | None, typer.Option("--nodes", help="ask only these node ids, e.g. 1,2,5")] = None,
-    near: NearOpt = None,
+    near: NearAllOpt = None,
     radius: Annotated[
         float | None, typer.Option("--radius", help="ask only nodes within this straight distance of --near, m")
     ] = None,

@@ -193,13 +193,10 @@ def build_config(config_file: Path | None, options: dict[str, Any]) -> "BuildCon
 StoreArg = Annotated[Path, typer.Argument(help="store folder written by `datagraph build`")]
 QuestionArg = Annotated[str, typer.Argument(help="the question put to every node, e.g. 'any gas cylinder?'")]
 
-NearOpt = Annotated[
-    str | None,
-    typer.Option(
-        "--near",
-        help="a point X,Y[,Z] (odometry frame, m): query-near starts at the node nearest it; query-all asks the "
-        "nodes by distance from it",
-    ),
+_NEAR_POINT = "a point X,Y[,Z] (odometry frame, m)"
+NearOpt = Annotated[str | None, typer.Option("--near", help=f"{_NEAR_POINT}: start at the node nearest it")]
+NearAllOpt = Annotated[
+    str | None, typer.Option("--near", help=f"{_NEAR_POINT}: ask the nodes by distance from it, nearest first")
 ]
 StopOpt = Annotated[
     bool, typer.Option("--stop-on-found", help="stop at the first node whose answer satisfies the question")

@@ -163,6 +163,10 @@ def open_log(path: str | Path) -> LogReader:
     if not path.exists():
         raise LogError(f"no such file or folder: {path} — {EXPECTED}")
     if path.is_dir():
+        from datagraph_cli.graph.store import GRAPH_FILE
+
+        if (path / GRAPH_FILE).is_file() and not (path / "metadata.yaml").is_file():
+            raise LogError(f"{path} is a datagraph store, not a log: give the log (.mcap, .bag or bag folder) to build")
         if (path / "metadata.yaml").is_file():
             return LogReader(path, AnyReaderLog(path))
         mcaps = sorted(path.glob("*.mcap"))

@@ -139,3 +139,22 @@ def test_ctrl_c_mid_query_says_interrupted_and_marks_the_aggregate(store):
     agg = [json.loads(ln)["aggregate"] for ln in out.splitlines() if '"aggregate"' in ln]
     assert len(agg) == 1 and agg[0]["stopped"] == "interrupted", out
     assert agg[0]["nodes_asked"] < agg[0]["nodes_total"]
+
+
+def test_build_of_a_store_says_it_is_a_store(store, tmp_path):
+    # was: "not a ROS 2 bag folder (no metadata.yaml)"
+    proc = run_cli("build", store, "-o", tmp_path / "again.datagraph")
+    assert_error(proc, 2, f"{store} is a datagraph store, not a log: give the log")
+    assert not (tmp_path / "again.datagraph").exists()
+
+
+def test_a_mistyped_command_is_suggested_once_and_h_is_help(store):
+    proc = run_cli("querynear")
+    assert proc.returncode == 2 and proc.stderr.count("Did you mean") == 1, proc.stderr
+    assert "query-near" in proc.stderr
+    for args in (["-h"], ["query-near", "-h"], ["cache", "clear", "-h"]):
+        proc = run_cli(*args)
+        assert proc.returncode == 0 and "Usage: " in proc.stdout and "Options" in proc.stdout, (args, proc.stderr)
+    proc = run_cli("query-near", "--help")
+    near = proc.stdout[proc.stdout.index("--near") : proc.stdout.index("--order")]
+    assert "nearest" in near and "query-all" not in near, near  # it described query-all's --near too
