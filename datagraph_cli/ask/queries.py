@@ -239,7 +239,8 @@ def query_path(
         else:
             r = shortest_path(g, source, target)
             plan = PathPlan([r], [check_path(g, r)[-1].distance_m])
-        visits = route_visits(g, plan.routes) if len(plan.routes) > 1 else check_path(g, plan.routes[0])
+        # K routes asked for: every visit names its route, also when only one exists
+        visits = route_visits(g, plan.routes) if routes > 1 else check_path(g, plan.routes[0])
     return _run(store, question, asking, visits, stop_on_found), plan
 
 

@@ -500,8 +500,13 @@ def _print_answers(run: Any, printer: AnswerPrinter, what: str) -> int:
         finally:
             printer.close()
     s = run.stats
+    asked = f"{s.nodes}/{s.total} nodes asked, {s.found} found"
+    if s.repeats:  # routes share nodes: a node is asked once, its answer repeated along the other routes
+        distinct = {r.node for r in printer.rows}
+        found = {r.node for r in printer.rows if r.found}
+        asked = f"{len(distinct)} distinct nodes asked in {s.nodes}/{s.total} steps along the routes, {len(found)} found"
     note(
-        f"{what}: {s.nodes}/{s.total} nodes asked, {s.found} found, {s.calls} LMM calls, "
+        f"{what}: {asked}, {s.calls} LMM calls, "
         f"{s.cache_hits} cache hits, {s.errors} node errors"
         + (f", stopped: {s.stopped}" if s.stopped else "")
         + f", {s.elapsed_s:.2f} s"

@@ -158,3 +158,21 @@ def test_a_mistyped_command_is_suggested_once_and_h_is_help(store):
     proc = run_cli("query-near", "--help")
     near = proc.stdout[proc.stdout.index("--near") : proc.stdout.index("--order")]
     assert "nearest" in near and "query-all" not in near, near  # it described query-all's --near too
+
+
+def test_routes_name_their_route_even_when_one_exists_and_the_summary_counts_distinct_nodes(store, tmp_path):
+    # A star: from leaf 1 to leaf 2 there is one route (1, 0, 2). Before: "route": null on its rows.
+    proc = run_cli("query-path", store, "anything here?", "--from", "1", "--to", "2", "--routes", "3", "--json")
+    assert proc.returncode == 0, proc.stderr
+    rows = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [r["route"] for r in rows if "node" in r] == [0, 0, 0], rows
+    assert [r["route_summary"]["route"] for r in rows if "route_summary" in r] == [0]
+    # Routes sharing nodes: 1-0-2 and 1-0-... share 1 and 0 (a node is asked once, repeated on the
+    # other route). Before: "5/5 nodes asked" for 4 distinct nodes.
+    big = star_store(tmp_path / "big.datagraph", 6)
+    g = json.loads((big / "graph.json").read_text())
+    g["edges"].append({"source": 1, "target": 2, "distance_m": 1.0, "kind": "traversed"})
+    (big / "graph.json").write_text(json.dumps(g))
+    proc = run_cli("query-path", big, "anything here?", "--from", "1", "--to", "2", "--routes", "2", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert "query-path: 3 distinct nodes asked in 5/5 steps along the routes, " in proc.stderr, proc.stderr
