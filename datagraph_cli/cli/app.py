@@ -504,7 +504,8 @@ def _print_answers(run: Any, printer: AnswerPrinter, what: str) -> int:
     if s.repeats:  # routes share nodes: a node is asked once, its answer repeated along the other routes
         distinct = {r.node for r in printer.rows}
         found = {r.node for r in printer.rows if r.found}
-        asked = f"{len(distinct)} distinct nodes asked in {s.nodes}/{s.total} steps along the routes, {len(found)} found"
+        asked = f"{len(distinct)} distinct nodes asked in {s.nodes}/{s.total} steps along the routes"
+        asked += f", {len(found)} found"
     note(
         f"{what}: {asked}, {s.calls} LMM calls, "
         f"{s.cache_hits} cache hits, {s.errors} node errors"
