@@ -75,6 +75,7 @@ class OdometryStats:
     registered: int = 0
     skipped_too_few_points: int = 0
     skipped_out_of_order: int = 0
+    skipped_duplicate: int = 0  # the stamp of the scan before again: the same message recorded twice
     no_deskew_equal_times: int = 0
     no_deskew_time_count_mismatch: int = 0
     no_deskew_no_times: int = 0
@@ -122,7 +123,8 @@ class Odometry:
         return times, tmax
 
     def register(self, scan: Scan) -> Registered | None:
-        """Register one scan; None when the scan is skipped (too few points, out of time order)."""
+        """Register one scan; None when the scan is skipped (too few points, out of time order, a
+        duplicate: the stamp of the scan registered before it)."""
         points = scan.points
         if points is None or len(points) < MIN_POINTS:
             self.stats.skipped_too_few_points += 1
@@ -132,7 +134,10 @@ class Odometry:
         if np.count_nonzero(in_range) < MIN_POINTS:
             self.stats.skipped_too_few_points += 1
             return None
-        if self._last_stamp is not None and scan.stamp_ns <= self._last_stamp:
+        if self._last_stamp is not None and scan.stamp_ns == self._last_stamp:
+            self.stats.skipped_duplicate += 1
+            return None
+        if self._last_stamp is not None and scan.stamp_ns < self._last_stamp:
             self.stats.skipped_out_of_order += 1
             return None
         usable = self._usable_times(scan) if self.config.deskew else None

@@ -435,6 +435,11 @@ def _nothing_registered(scans: _Scans, read: int, stats: OdometryStats) -> LogEr
             f"no scan of {topic} in {log} could be decoded: {len(reader.stats.failures)} message(s) "
             f"failed (first: message {first.index}: {first.reason})"
         )
+    if not read and reader.stats.empty:
+        return LogError(
+            f"no scan of {topic} in {log} has a point: all {len(reader.stats.empty)} scan(s) are empty (every "
+            "point NaN, infinite or 0, 0, 0); the lidar returned nothing"
+        )
     return LogError(
         f"no scan of {topic} in {log} could be registered ({read} read, "
         f"{stats.skipped_too_few_points} with too few points); is this the lidar topic?"
@@ -495,9 +500,12 @@ def _warn(report: BuildReport, record: BuildRecord, truncation: str) -> None:
             f"{MAX_POINT_TIME_S:g} s from their stamp and were registered without deskew"
         )
     too_few, out_of_order = stats["skipped_too_few_points"], stats["skipped_out_of_order"]
-    if too_few + out_of_order:
+    duplicate = stats["skipped_duplicate"]
+    if too_few + out_of_order + duplicate:
         report.warn(
-            f"{too_few + out_of_order} scan(s) skipped: {too_few} with too few points, {out_of_order} out of time order"
+            f"{too_few + out_of_order + duplicate} scan(s) skipped: {too_few} with too few points, "
+            f"{out_of_order} out of time order"
+            + (f", {duplicate} duplicated (the stamp of the scan before again)" if duplicate else "")
         )
     start = record.trajectory.stamps[0]
     for s in record.degraded:

@@ -264,6 +264,7 @@ class ScanCounts(Record):
     registered: Count | None = None
     skipped_too_few_points: Count = 0
     skipped_out_of_order: Count = 0
+    skipped_duplicate: Count = Field(default=0, description="the stamp of the scan before again (a repeated message)")
     no_deskew_equal_times: Count = 0
     no_deskew_time_count_mismatch: Count = 0
     no_deskew_no_times: Count = 0

@@ -157,6 +157,28 @@ def test_log_where_no_scan_can_be_registered_is_an_error_without_store(tmp_path,
     assert leftovers(tmp_path) == []
 
 
+def test_a_log_of_empty_scans_says_they_were_empty(tmp_path, scans):
+    # was: "(0 read, 0 with too few points); is this the lidar topic?"
+    log = write_ros2_mcap(tmp_path / "void.mcap", TOPIC, [(s, np.zeros((0, 3)), None) for s, _, _ in scans[:5]])
+    line = _refused(tmp_path, log)
+    assert line == (
+        f"error: no scan of {TOPIC} in {log} has a point: all 5 scan(s) are empty (every point NaN, infinite "
+        "or 0, 0, 0); the lidar returned nothing"
+    )
+
+
+def test_a_duplicated_message_is_counted_as_one_not_as_out_of_time_order(tmp_path, scans):
+    twice = [x for i, sc in enumerate(scans) for x in ([sc, sc] if i in (4, 7) else [sc])]
+    log = write_ros2_mcap(tmp_path / "twice.mcap", TOPIC, twice)
+    proc, summary, graph = _build(tmp_path, log)
+    assert (graph["scans"]["skipped_duplicate"], graph["scans"]["skipped_out_of_order"]) == (2, 0)
+    assert summary["scans_registered"] == N
+    assert _warnings(proc) == [
+        "warning: 2 scan(s) skipped: 0 with too few points, 0 out of time order, 2 duplicated (the stamp of the "
+        "scan before again)"
+    ]
+
+
 def test_equal_per_point_timestamps_do_not_abort_kiss_icp(tmp_path, scans):
     """KISS-ICP's deskew asserts (process abort) on all-equal times: every scan here has them."""
     same = [(s, p, np.full(len(p), 0.05)) for s, p, t in scans]
