@@ -90,8 +90,10 @@ def parse_ply(data: bytes, name: str = "<bytes>") -> np.ndarray:
                 props.append((words[2], _TYPES[words[1]]))
     except (ValueError, IndexError):
         raise StoreError(f"malformed PLY header in {name}; rebuild the store") from None
-    if fmt not in ("binary_little_endian", "binary_big_endian") or count is None or count < 0:
+    if fmt not in ("binary_little_endian", "binary_big_endian") or count is None:
         raise StoreError(f"unsupported PLY format in {name}: {fmt}; expected binary PLY with vertices")
+    if count < 0:
+        raise StoreError(f"malformed PLY header in {name}: a vertex count of {count}; rebuild the store")
     order = "<" if fmt == "binary_little_endian" else ">"
     dtype = np.dtype([(n, order + t) for n, t in props])
     if not {"x", "y", "z"} <= set(dtype.names or ()):

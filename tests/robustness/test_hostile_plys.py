@@ -94,3 +94,12 @@ def test_parse_ply_refuses_repeated_and_absurd_vertices_in_one_line():
         "rebuild the store"
     )
     assert "\n" not in str(err.value)
+
+
+def test_a_negative_vertex_count_is_a_malformed_header_not_an_unsupported_format(tmp_path):
+    path = tmp_path / "neg.ply"
+    write_ply(path, np.zeros((3, 3)))
+    path.write_bytes(path.read_bytes().replace(b"element vertex 3", b"element vertex -5"))
+    with pytest.raises(StoreError) as err:  # was: "unsupported PLY format in ...: binary_little_endian"
+        read_ply(path)
+    assert str(err.value) == f"malformed PLY header in {path}: a vertex count of -5; rebuild the store"
