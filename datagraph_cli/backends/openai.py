@@ -24,7 +24,8 @@ text is never refused for its characters (lone surrogates become U+FFFD), nor a 
 The API key is sent as ``Authorization: Bearer`` and is never printed, logged, put in error
 messages, reprs or ``Answer.details`` (so it never reaches the answer cache either). A server that
 echoes it (or the URL's ``user:password``, which httpx sends as Basic auth) in its answer or its
-errors gets each secret replaced by ``***`` before the answer is returned or the error raised.
+errors gets each secret replaced by ``***`` before the answer is returned or the error raised. A URL
+with ``user:password`` and an API key together are refused: both would be the Authorization header.
 """
 
 from __future__ import annotations
@@ -410,6 +411,12 @@ class OpenAIBackend:
         if max_retries < 0:
             raise InputError(f"`max_retries` must be >= 0, got {max_retries}", param="max_retries")
         self.url = chat_completions_url(url)
+        if self.url.userinfo and api_key:  # both would be the Authorization header: one would win unseen
+            raise InputError(
+                "the LMM URL carries user:password and an API key is set (DATAGRAPH_API_KEY): both go as the "
+                "Authorization header; drop one of them",
+                param="url",
+            )
         self.model = str(model).strip()
         self.prompt_version = PROMPT_VERSION
         self.timeout = float(timeout)

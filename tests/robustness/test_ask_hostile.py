@@ -203,7 +203,7 @@ def test_credentials_echoed_by_the_server_are_never_printed_or_cached(small_copy
     with FakeLMM() as srv:
         srv.script = ["echo-headers"] * 2
         url = srv.url.replace("http://", "http://robot:hunter2-secret@")
-        proc = _ask(small_copy, url, "--max-nodes", "1")
+        proc = _ask(small_copy, url, "--max-nodes", "1", env={})  # the URL's user:password, no key
         proc2 = _ask(small_copy, srv.url, "--max-nodes", "2")
         auths = [r.auth for r in srv.requests]
     assert proc.returncode == 0 and proc2.returncode == 0, (proc.stderr, proc2.stderr)
@@ -218,6 +218,15 @@ def test_credentials_echoed_by_the_server_are_never_printed_or_cached(small_copy
         raw = f.read_bytes()
         for secret in (FAKE_KEY, "hunter2-secret", basic):
             assert secret.encode() not in raw, f"{secret} written to {f.name}"
+
+
+def test_a_url_with_user_password_and_an_api_key_is_refused_naming_both(small_copy):
+    # Before: the URL's Basic auth replaced the Bearer key without a word.
+    with FakeLMM() as srv:
+        proc = _ask(small_copy, srv.url.replace("http://", "http://robot:hunter2-secret@"), "--max-nodes", "1")
+        assert srv.requests == []
+    assert_error(proc, 2, "user:password and an API key is set (DATAGRAPH_API_KEY)", "drop one of them")
+    assert "hunter2-secret" not in proc.stderr and FAKE_KEY not in proc.stderr
 
 
 # ------------------------------------------------------------------ the question
