@@ -15,7 +15,11 @@ When stdout is not a terminal it carries data lines only (TSV or JSON); tables a
 """
 
 import re
+import signal
 import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -138,8 +142,29 @@ def table(*columns: str, rows: list[list[str]], title: str, show_header: bool = 
     _print_table(t)
 
 
+@contextmanager
+def _signals_held() -> Iterator[None]:
+    """Ctrl-C (SIGINT) and SIGTERM held until the block is done, then raised as they would have been.
+
+    rich's display start and stop are not safe against an exception mid-way: a Ctrl-C inside them
+    left the console's hooks half set, and the stop after it failed (IndexError, exit 1)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers run in the main thread only
+        return
+    held: list[int] = []
+    previous = {sig: signal.signal(sig, lambda s, _f: held.append(s)) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if held:
+            signal.raise_signal(held[0])  # to the handler it was meant for (KeyboardInterrupt, Terminated)
+
+
 class ProgressBar:
-    """A rich progress bar on stderr: items done, items/s, ETA when the count is known."""
+    """A rich progress bar on stderr: items done, items/s, ETA when the count is known. Its display is
+    started, updated and stopped with Ctrl-C held (``_signals_held``): an interrupt lands between."""
 
     def __init__(self, label: str = "registering", unit: str = "scans", transient: bool = False) -> None:
         self._p = Progress(
@@ -157,17 +182,20 @@ class ProgressBar:
         self._label = label
 
     def update(self, done: int, total: int | None) -> None:
-        if self._task is None:
-            self._p.start()
-            self._task = self._p.add_task(self._label, total=total, rate="-")
-        task = self._p.tasks[0]
-        rate = f"{done / task.elapsed:.1f}" if task.elapsed else "-"
-        self._p.update(self._task, completed=done, rate=rate)
+        with _signals_held():
+            if self._task is None:
+                # The task before the display: a bar started without its task prints an empty line.
+                self._task = self._p.add_task(self._label, total=total, rate="-")
+                self._p.start()
+            task = self._p.tasks[0]
+            rate = f"{done / task.elapsed:.1f}" if task.elapsed else "-"
+            self._p.update(self._task, completed=done, rate=rate)
 
     def close(self) -> None:
         """Stop the bar (its last state stays on stderr unless transient); again: nothing."""
-        if self._p.live.is_started:  # stopping prints a line break on a non-terminal, each time
-            self._p.stop()
+        with _signals_held():
+            if self._p.live.is_started:  # stopping prints a line break on a non-terminal, each time
+                self._p.stop()
 
 
 class AnswerPrinter:

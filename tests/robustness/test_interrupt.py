@@ -37,9 +37,29 @@ def _mid_way(folder):
     return any((tmps[0] / "nodes").glob("*.ply")) or (spool.exists() and spool.stat().st_size > 0)
 
 
+def _registering(folder) -> bool:
+    """Mid-way and still registering: the spool has data, no node cloud is written yet (with loop
+    closure they come after the whole log), so the build has printed nothing but its progress."""
+    tmps = [p for p in folder.iterdir() if p.name.startswith(".long.datagraph.tmp-")]
+    return _mid_way(folder) and not any((tmps[0] / "nodes").glob("*.ply"))
+
+
+def _interrupt_while_registering(proc, folder, sig) -> None:
+    """Send ``sig`` to the build while it registers, the state checked with the build stopped: under
+    load the test may be descheduled between its check and its signal, and the build must not run on
+    past registration (printing the warnings that come after it) in between."""
+    assert _wait_for(lambda: _mid_way(folder), proc), "the build ended before it was mid-way; use a longer log"
+    proc.send_signal(signal.SIGSTOP)
+    try:
+        assert _registering(folder), "the build was past registration when stopped; use a longer log"
+        proc.send_signal(sig)  # pending until the build runs again
+    finally:
+        proc.send_signal(signal.SIGCONT)
+
+
 def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
     out = tmp_path / "long.datagraph"
-    opts = [o for o in BUILD_OPTS if o != "-q"]
+    opts = [o for o in BUILD_OPTS if o != "-q"]  # with the progress bar: it must stop cleanly, once
     proc = subprocess.Popen(
         [*CLI, "build", str(long_log), "-o", str(out), *opts],
         stdout=subprocess.PIPE,
@@ -48,12 +68,7 @@ def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
         env=clean_env(),
     )
     try:
-
-        def mid_way():
-            return _mid_way(tmp_path)
-
-        assert _wait_for(mid_way, proc), "the build ended before it was mid-way; use a longer log"
-        proc.send_signal(signal.SIGINT)
+        _interrupt_while_registering(proc, tmp_path, signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -62,9 +77,7 @@ def test_sigint_mid_build_removes_the_partial_store(tmp_path, long_log):
     assert proc.returncode == 130, stderr
     *progress, last = stderr.splitlines()
     assert last == "interrupted: the partial store was removed, nothing written"
-    # Before it: the progress bar, if drawn, and any warning the build gave on the way (an odometry
-    # span, a loop closure note); never a traceback.
-    assert not any("Traceback" in line or line.startswith(("error", "Error")) for line in progress), stderr
+    assert len(progress) <= 1 and all(line.startswith("registering ") for line in progress), stderr  # the bar
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == [], "the .tmp- folder must be removed"
     assert stdout == ""
@@ -83,12 +96,7 @@ def test_sigterm_mid_build_is_handled_as_ctrl_c(tmp_path, long_log):
         env=clean_env(),
     )
     try:
-
-        def mid_way():
-            return _mid_way(tmp_path)
-
-        assert _wait_for(mid_way, proc), "the build ended before it was mid-way; use a longer log"
-        proc.send_signal(signal.SIGTERM)
+        _interrupt_while_registering(proc, tmp_path, signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
