@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from datagraph_cli.build.align import moved, register_onto
 from datagraph_cli.build.kiss import voxel_downsample
 from datagraph_cli.geometry.cloud import remove_outliers
 from datagraph_cli.geometry.floor import FLOOR_BAND, estimate_floor
@@ -291,6 +292,7 @@ class Segmenter:
         self._last_key: np.ndarray | None = None  # pose of the last keyframe
         self._last_map: np.ndarray | None = None  # pose of the last free-space map update
         self._key_due = False  # a place was entered on a scan without points: the next one is a keyframe
+        self.unfitted_views = 0  # revisits of a place whose points did not fit its cloud (left out)
 
     def ply_name(self, place_id: int) -> str:
         return f"nodes/{place_id}.ply"
@@ -426,13 +428,25 @@ class Segmenter:
         if not place.chunks:
             return
         path = self.nodes_dir.parent / self.ply_name(place.id)
-        # A revisit merges with what the earlier visits wrote (theirs first: one point per voxel is kept).
-        parts = ([read_ply(path)] if place.on_disk else []) + place.chunks
+        # A revisit merges with what the earlier visits wrote (theirs first: one point per voxel is
+        # kept), laid onto it first; a visit that does not fit stays out (build.align).
+        parts = place.chunks
+        if place.on_disk:
+            parts = self._blend(read_ply(path), np.concatenate(place.chunks))
         cloud, voxel = fit_budget(np.concatenate(parts), self.config.node_voxel, self.config.max_points_per_node)
         write_ply(path, cloud)
         place.on_disk, place.chunks, place.pending = True, [], 0
         place.points, place.voxel = len(cloud), voxel
         place.saturated |= voxel > self.config.node_voxel
+
+    def _blend(self, cloud: np.ndarray, other: np.ndarray) -> list[np.ndarray]:
+        """The parts of one place's cloud: ``cloud``, and ``other`` (another visit's view) laid onto it
+        when it fits (build.align); when it does not, the larger of the two is kept (and counted)."""
+        move = register_onto(cloud, other)
+        if move is None:
+            self.unfitted_views += 1
+            return [cloud] if len(cloud) >= len(other) else [other]
+        return [cloud, moved(other, move)]
 
     def _merge_near(self) -> bool:
         """Places whose settled poses stand within ``NEAR_FRACTION`` x the spacing with no wall between
@@ -474,6 +488,8 @@ class Segmenter:
         if any(place.trusted_cloud for _, place in use):
             use = [(p, place) for p, place in use if place.trusted_cloud]
         parts = [read_ply(p) for p, _ in use]
+        if len(parts) == 2:
+            parts = self._blend(*parts)
         if parts:
             cloud, voxel = fit_budget(np.concatenate(parts), self.config.node_voxel, self.config.max_points_per_node)
             write_ply(pa, cloud)
