@@ -13,34 +13,37 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
+from open3d.pipelines import registration
 
 from datagraph_cli.build.kiss import voxel_downsample
 
-VOXEL = 0.1  # both clouds are thinned to this for the registration (m): the fit, not the points
+TARGET_VOXEL = 0.15  # the earlier cloud, thinned for the registration (m): the fit, not the points
+SOURCE_VOXEL = 0.25  # the revisit's points, thinner still: they only have to pull
 MAX_SHIFT = 1.0  # a larger move is not a residual of the corrected poses but a wrong match (m)
 MAX_TURN_DEG = 10.0
 MIN_FITNESS = 0.6  # share of the revisit's thinned points within FINE of the earlier cloud after the move
 COARSE, FINE = 0.6, 0.15  # correspondence distances of the two ICP rounds (m)
+ROUNDS = registration.ICPConvergenceCriteria(relative_fitness=1e-5, relative_rmse=1e-5, max_iteration=20)
 
 
-def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+def _cloud(points: np.ndarray, voxel: float) -> o3d.geometry.PointCloud:
+    thin = np.ascontiguousarray(voxel_downsample(points, voxel), dtype=np.float64)
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(thin))
 
 
 def register_onto(fixed: np.ndarray, moving: np.ndarray) -> np.ndarray | None:
     """The rigid move (4x4) that lays ``moving`` onto ``fixed`` (both (N,3), one frame), or None
     when it does not fit: too few points, too little of it on ``fixed``, or a move too large to be a
     pose residual."""
-    a, b = voxel_downsample(fixed, VOXEL), voxel_downsample(moving, VOXEL)
-    if len(a) < 100 or len(b) < 100:
+    target, source = _cloud(fixed, TARGET_VOXEL), _cloud(moving, SOURCE_VOXEL)
+    if len(target.points) < 100 or len(source.points) < 50:
         return None
-    target, source = _cloud(a), _cloud(b)
-    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * VOXEL, max_nn=20))
-    plane = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * TARGET_VOXEL, max_nn=20))
+    plane = registration.TransformationEstimationPointToPlane()
     move = np.eye(4)
     for distance in (COARSE, FINE):
-        move = o3d.pipelines.registration.registration_icp(source, target, distance, move, plane).transformation
-    fit = o3d.pipelines.registration.evaluate_registration(source, target, FINE, move)
+        move = registration.registration_icp(source, target, distance, move, plane, ROUNDS).transformation
+    fit = registration.evaluate_registration(source, target, FINE, move)
     cos = np.clip((np.trace(move[:3, :3]) - 1) / 2, -1.0, 1.0)
     if (
         fit.fitness < MIN_FITNESS

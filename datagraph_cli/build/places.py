@@ -292,7 +292,6 @@ class Segmenter:
         self._last_key: np.ndarray | None = None  # pose of the last keyframe
         self._last_map: np.ndarray | None = None  # pose of the last free-space map update
         self._key_due = False  # a place was entered on a scan without points: the next one is a keyframe
-        self.unfitted_views = 0  # revisits of a place whose points did not fit its cloud (left out)
 
     def ply_name(self, place_id: int) -> str:
         return f"nodes/{place_id}.ply"
@@ -441,10 +440,9 @@ class Segmenter:
 
     def _blend(self, cloud: np.ndarray, other: np.ndarray) -> list[np.ndarray]:
         """The parts of one place's cloud: ``cloud``, and ``other`` (another visit's view) laid onto it
-        when it fits (build.align); when it does not, the larger of the two is kept (and counted)."""
+        when it fits (build.align); when it does not, the larger of the two is kept."""
         move = register_onto(cloud, other)
         if move is None:
-            self.unfitted_views += 1
             return [cloud] if len(cloud) >= len(other) else [other]
         return [cloud, moved(other, move)]
 
