@@ -11,7 +11,8 @@ nodes); ``proximity`` between places within ``proximity_radius`` that the robot 
 only where the free-space map shows a robot-wide, obstacle-free corridor over observed floor.
 
 Node clouds are flushed to their PLY file when the robot leaves the place (and merged again on a
-revisit), so memory stays flat however long the log is.
+revisit, the revisit's points first laid onto the earlier cloud: build.align), so memory stays flat
+however long the log is.
 """
 
 from __future__ import annotations

@@ -24,20 +24,12 @@ from datagraph_cli.ask.aggregate import MERGE_RADIUS
 from datagraph_cli.cli.options import (
     AskOptions,
     Command,
-    ConcOpt,
     Group,
-    ImgOpt,
-    LmmOpt,
-    ModelOpt,
     NearOpt,
-    NoCacheOpt,
     QuestionArg,
-    RetryOpt,
     StoreArg,
-    TimeoutOpt,
-    UrlOpt,
-    WorkersOpt,
     ask_options,
+    backend_options,
     file_in_the_way,
 )
 from datagraph_cli.cli.output import (
@@ -840,6 +832,7 @@ def render(
 # eval
 # ---------------------------------------------------------------------------------------------
 @app.command("eval", cls=Command)
+@backend_options
 def eval_cmd(
     store: StoreArg,
     scene: Annotated[
@@ -857,15 +850,8 @@ def eval_cmd(
         bool, typer.Option("--json", help="one JSON object: every metric and the per-question rows")
     ] = False,
     markdown: Annotated[bool, typer.Option("--markdown", help="a Markdown report to paste")] = False,
-    lmm: LmmOpt = None,
-    lmm_url: UrlOpt = None,
-    model: ModelOpt = None,
-    concurrency: ConcOpt = 4,
-    timeout: TimeoutOpt = 120.0,
-    retries: RetryOpt = 4,
-    image_size: ImgOpt = 512,
-    no_cache: NoCacheOpt = False,
-    payload_workers: WorkersOpt = None,
+    *,
+    ask: AskOptions,
 ) -> None:
     """Measure how well a datagraph answers: put a question set to every node and score the answers
     against the simulator's ground truth (found node by node, stop-on-found hits, route verdicts, counts).
@@ -890,22 +876,11 @@ def eval_cmd(
         warning(w)
     qs = load_questions(questions) if questions is not None else None
     reference = None
-    name = (lmm or "").strip().lower()
+    name = (ask.lmm or "").strip().lower()
     if name in REFERENCE_BACKENDS:  # eval only: they answer from the ground truth
         if qs is None:
             qs = default_questions(truth.seen_labels)
         reference = reference_backend(name, truth, qs)
-    ask = AskOptions(
-        lmm=lmm,
-        lmm_url=lmm_url,
-        model=model,
-        concurrency=concurrency,
-        timeout=timeout,
-        retries=retries,
-        image_size=image_size,
-        no_cache=no_cache,
-        payload_workers=payload_workers,
-    )
 
     def progress(row: Any) -> None:
         f1 = row.node.f1
@@ -933,6 +908,7 @@ def eval_cmd(
 # mcp
 # ---------------------------------------------------------------------------------------------
 @app.command("mcp", cls=Command)
+@backend_options
 def mcp_cmd(
     stores: Annotated[list[Path], typer.Argument(help="store folders to serve (each called by its folder name)")],
     http: Annotated[
@@ -943,15 +919,8 @@ def mcp_cmd(
             "stdio; the endpoint is http://HOST:PORT/mcp",
         ),
     ] = None,
-    lmm: LmmOpt = None,
-    lmm_url: UrlOpt = None,
-    model: ModelOpt = None,
-    concurrency: ConcOpt = 4,
-    timeout: TimeoutOpt = 120.0,
-    retries: RetryOpt = 4,
-    image_size: ImgOpt = 512,
-    no_cache: NoCacheOpt = False,
-    payload_workers: WorkersOpt = None,
+    *,
+    ask: AskOptions,
 ) -> None:
     """Serve stores to an LLM agent as MCP tools (places, routes, views, and the three queries) over stdio.
 
@@ -969,17 +938,6 @@ def mcp_cmd(
     from datagraph_cli.serve.tools import Served, Tools
 
     host, port = _parse_http(http) if http is not None else (None, None)
-    ask = AskOptions(
-        lmm=lmm,
-        lmm_url=lmm_url,
-        model=model,
-        concurrency=concurrency,
-        timeout=timeout,
-        retries=retries,
-        image_size=image_size,
-        no_cache=no_cache,
-        payload_workers=payload_workers,
-    )
     settings = ask.check()  # bad options and settings are said now; each store's backend and cache are made
     # by the first call that asks it, so that the tool list waits only on the stores' graphs
     logging.basicConfig(stream=sys.stderr, level=logging.WARNING, format="datagraph mcp: %(levelname)s: %(message)s")

@@ -336,15 +336,39 @@ def _views_folder(path: Path) -> None:
 _Command = TypeVar("_Command", bound=Callable[..., Any])
 
 
+# Who answers and how: what eval and mcp take of the queries' options (they print no answer lines).
+BACKEND_OPTIONS = (
+    "lmm",
+    "lmm_url",
+    "model",
+    "concurrency",
+    "timeout",
+    "retries",
+    "image_size",
+    "no_cache",
+    "payload_workers",
+)
+
+
 def ask_options(command: _Command) -> _Command:
     """Give a typer command the ``AskOptions`` (after its own options, in the order declared there) and
     call it with them gathered into its ``ask`` parameter."""
-    names = [f.name for f in fields(AskOptions)]
+    return _gathered(command, [f.name for f in fields(AskOptions)])
+
+
+def backend_options(command: _Command) -> _Command:
+    """``ask_options`` for a command that asks but prints no answer lines: only ``BACKEND_OPTIONS``
+    (the others keep their defaults in its ``ask``)."""
+    return _gathered(command, list(BACKEND_OPTIONS))
+
+
+def _gathered(command: _Command, names: list[str]) -> _Command:
     hints = get_type_hints(AskOptions, include_extras=True)
     own = [p for name, p in inspect.signature(command).parameters.items() if name != "ask"]
     shared = [
         inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=f.default, annotation=hints[f.name])
         for f in fields(AskOptions)
+        if f.name in names
     ]
 
     @functools.wraps(command)
