@@ -13,6 +13,7 @@ import os
 import pty
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -237,19 +238,25 @@ def test_query_all_on_a_terminal_draws_the_aggregate_as_a_table_row(sample_store
     parent, child = pty.openpty()
     env = {**os.environ, "COLUMNS": "200"}
     cmd = [*CLI, "query-all", str(sample_store_copy), "how many gas cylinders?", "--near", "5,5", "--radius", "4"]
+    chunks: list[bytes] = []
+
+    def drain() -> None:  # read as the terminal would: a live table outgrows the pty's buffer
+        while True:
+            try:
+                chunk = os.read(parent, 65536)
+            except OSError:  # EIO: every writer has closed the pty
+                return
+            if not chunk:
+                return
+            chunks.append(chunk)
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
     proc = subprocess.run(cmd, stdout=child, stderr=subprocess.PIPE, env=env, timeout=300)
     os.close(child)
-    shown = b""
-    while True:
-        try:
-            chunk = os.read(parent, 65536)
-        except OSError:
-            break
-        if not chunk:
-            break
-        shown += chunk
+    reader.join(timeout=30)
     os.close(parent)
-    text = shown.decode("utf-8", "replace")
+    text = b"".join(chunks).decode("utf-8", "replace")
     assert proc.returncode == 0, proc.stderr
     assert "aggregate: how many gas cylinders?" in text and "nodes asked" in text
     assert text.count("nodes 2") == 3 and "1/1" in text
