@@ -40,6 +40,33 @@ class NodeSnapshot:
     points: np.ndarray  # (N, 3) float64, odometry frame
     content_hash: str = ""  # sha256 of the node's PLY bytes (cache key)
     extra: dict[str, Any] = field(default_factory=dict)
+    images: list[KeyframeImage] = field(default_factory=list)  # its camera keyframes (store order)
+
+    def content_key(self) -> str:
+        """What the node's data hashes to for an answer cache: the PLY's sha256, with its keyframes'
+        when it has any (a backend that reads images answers anew when they change)."""
+        if not self.images or not self.content_hash:
+            return self.content_hash
+        import hashlib
+
+        parts = [self.content_hash, *(f"{i.file}:{i.sha256}" for i in self.images)]
+        return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
+@dataclass(frozen=True, slots=True)
+class KeyframeImage:
+    """One camera keyframe of a node, as a backend reads it: the JPEG (``path``; its ``sha256``, checked
+    when read) and where it was taken (``stamp`` s, the robot's ``heading_deg`` in the odometry frame)."""
+
+    path: Any  # pathlib.Path of the JPEG in the store
+    file: str  # as graph.json names it (relative to the store)
+    sha256: str
+    width: int
+    height: int
+    topic: str
+    camera: str
+    stamp: float
+    heading_deg: float
 
 
 MAX_LABEL_CHARS = 80  # a detection's label: a few words

@@ -120,6 +120,22 @@ class Request:
         box = img.crop((max(0, x - radius), max(0, y - radius), x + radius + 1, y + radius + 1))
         return any(c != tuple(BACKGROUND) for _, c in box.getcolors(box.width * box.height) or [])
 
+    @property
+    def photos(self) -> list[bytes]:
+        """The JPEG images the request carried (camera keyframes; the lidar views are PNG)."""
+        return [b for b in self.images if b.startswith(b"\xff\xd8\xff")]
+
+    def colour_pixels(self, rgb: tuple[int, int, int], tolerance: int) -> list[int]:
+        """Per photograph, how many of its pixels are within ``tolerance`` (each channel) of ``rgb``."""
+        import numpy as np
+        from PIL import Image
+
+        out = []
+        for jpeg in self.photos:
+            px = np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB"), dtype=np.int16)
+            out.append(int(np.all(np.abs(px - np.array(rgb, dtype=np.int16)) <= tolerance, axis=-1).sum()))
+        return out
+
     def summary(self) -> dict[str, Any]:
         """What the benchmark logs: sizes and counts, not the bytes."""
         return {
@@ -190,6 +206,11 @@ class FakeLMM(ThreadingHTTPServer):
         self.match_m = 0.3  # a listed object this near a target is the target
         self.unknown_nodes: set[int] = set()  # with targets: these nodes answer found null
         self.outside: dict[int, list[tuple[str, float, float]]] = {}  # node -> reported by pixel, anywhere
+        # A "vision" model: "ok" replies say found when a photograph (a JPEG image part) shows at least
+        # ``min_pixels`` pixels within ``tolerance`` of ``(label, (r, g, b))``; it never looks at the text.
+        self.vision: tuple[str, tuple[int, int, int]] | None = None
+        self.vision_min_pixels = 20
+        self.vision_tolerance = 60
         self._log = open(log, "a", encoding="utf-8") if log is not None else None  # closed in close()
         self._thread = threading.Thread(target=self.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
 
@@ -317,6 +338,8 @@ class _Handler(BaseHTTPRequestHandler):
             content = srv.content if srv.content is not None else json.dumps(reply)
             if req.node in srv.by_node:
                 content = srv.by_node[req.node]
+            elif srv.vision is not None:
+                content = json.dumps(_looking(srv, req))
             elif srv.targets or srv.outside:
                 content = json.dumps(_pointing(srv, req))
             self._json(200, completion(content))
@@ -419,6 +442,23 @@ class _Handler(BaseHTTPRequestHandler):
         except (BrokenPipeError, ConnectionResetError):
             pass
         self.close_connection = True
+
+
+def _looking(srv: FakeLMM, req: Request) -> dict[str, Any]:
+    """A vision model's reply: found when a photograph shows the colour of ``srv.vision``."""
+    assert srv.vision is not None
+    label, rgb = srv.vision
+    counts = req.colour_pixels(rgb, srv.vision_tolerance)
+    if not counts:
+        return {"answer": "no photograph to look at", "found": None}
+    seen = [i for i, n in enumerate(counts) if n >= srv.vision_min_pixels]
+    if not seen:
+        return {"answer": f"no {label} in the {len(counts)} photographs", "found": False}
+    return {
+        "answer": f"a {label} in photograph(s) {', '.join(map(str, seen))} ({max(counts)} pixels)",
+        "found": True,
+        "detections": [{"label": label, "confidence": 0.9, "evidence": f"{max(counts)} pixels of its colour"}],
+    }
 
 
 def _pointing(srv: FakeLMM, req: Request) -> dict[str, Any]:

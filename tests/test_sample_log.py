@@ -271,7 +271,13 @@ def test_topics_lists_the_sample_log(tmp_path):
     assert r.returncode == 0
     rows = [json.loads(line) for line in r.stdout.splitlines()]
     assert rows == [
-        {"topic": "/velodyne_points", "type": "sensor_msgs/msg/PointCloud2", "count": 371, "encoding": "cdr"}
+        {
+            "topic": "/velodyne_points",
+            "type": "sensor_msgs/msg/PointCloud2",
+            "count": 371,
+            "encoding": "cdr",
+            "role": "lidar",
+        }
     ]
 
 

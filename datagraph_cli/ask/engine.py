@@ -280,7 +280,9 @@ class QueryRun:
         if self.cache is not None and snap.content_hash:
             # No content hash, no key: an unhashed snapshot could change under the same id.
             b = self.backend
-            key = self.cache.key(snap.content_hash, self.question, b.name, b.model, b.prompt_version)
+            # A backend that sends the node's camera keyframes keys them too (``answer_content``).
+            content = b.answer_content(snap) if hasattr(b, "answer_content") else snap.content_hash
+            key = self.cache.key(content, self.question, b.name, b.model, b.prompt_version)
             try:
                 with self._cache_lock:
                     hit = self.cache.get(key)

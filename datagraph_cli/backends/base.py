@@ -31,6 +31,10 @@ class Backend(Protocol):
 
     def answer(self, snapshot: NodeSnapshot, question: str) -> Answer: ...
 
+    # Optional: ``answer_content(snapshot) -> str``, what the answer cache keys the node's data by when
+    # the backend reads more than its cloud (the openai backend: the camera keyframes it sends);
+    # without it, the PLY's ``content_hash``.
+
 
 @runtime_checkable
 class PreparingBackend(Backend, Protocol):

@@ -449,6 +449,10 @@ DEGRADED = (
     "Degraded node: it was mapped from scans where the odometry was degraded, so its cloud may be "
     "smeared or doubled and what follows may be wrong."
 )
+NO_IMAGES = (
+    "(The builtin analyst measures the lidar cloud only; it does not read this node's {n} camera "
+    "keyframe(s): ask an image model with --lmm openai for what they show.)"
+)
 
 
 class BuiltinBackend:
@@ -481,6 +485,10 @@ class BuiltinBackend:
             self._cache[key] = m
         return m
 
+    def answer_content(self, snapshot: NodeSnapshot) -> str:
+        """The answer cache's key of the node's data: its answer says how many keyframes it did not read."""
+        return snapshot.content_key()
+
     def answer(self, snapshot: NodeSnapshot, question: str) -> Answer:
         m = self.measure(snapshot)
         text, found, details = answer_question(question, m)
@@ -488,6 +496,10 @@ class BuiltinBackend:
             # The odometry was degraded while this place was mapped: its cloud may be smeared or doubled.
             text = f"{DEGRADED} {text}"
             details = {**details, "degraded": True}
+        if snapshot.images:
+            # Said, so that nobody takes its answer for one that looked at the photographs.
+            text = f"{text} {NO_IMAGES.format(n=len(snapshot.images))}"
+            details = {**details, "camera_keyframes_read": 0}
         return Answer(
             answer=text,
             found=found,

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import base64
 import email.utils
+import hashlib
 import json
 import logging
 import math
@@ -46,10 +47,14 @@ import numpy as np
 
 from datagraph_cli.backends.deadline import DeadlineBackend, attempt_deadline, deadline_transport
 from datagraph_cli.backends.payload import (
+    CAMERA_PROMPT_VERSION,
     DescribeFn,
     Prepared,
     RenderFn,
+    camera_views,
     check_image_size,
+    check_max_images,
+    check_views,
     image_tokens,
     make_payload,
     payload_key,
@@ -73,6 +78,23 @@ SYSTEM_PROMPT = (
     "about is here (true), clearly absent (false), or you cannot tell (null); detections: each thing "
     'found, once: {"label": "<what>", "object": <listed id>} or, if not listed, {"label": "<what>", '
     '"pixel": [u, v]} in the top view; add "confidence" (0-1) and a short "evidence".'
+)
+
+# Said after SYSTEM_PROMPT when the request carries camera keyframes.
+CAMERA_PROMPT = (
+    " Some images are photographs from the robot's camera, taken while it was in this area (named "
+    "'camera ...' in the list of images, with the time and the robot's heading): use them for what a "
+    "point cloud cannot show (colour, text, a door's state, smoke). A thing seen only in a photograph "
+    "is reported by its listed object id when one matches, else with no pixel."
+)
+CAMERA_ONLY_PROMPT = (
+    "You are reviewing a robot's camera images after a mission. You see ONE area (one place) of the map: "
+    "a summary of its measured geometry and objects, and photographs from the robot's camera taken there. "
+    "Answer only from what this area shows; if it does not show enough to decide, say so and use null. "
+    'Reply with one JSON object only: {"answer": "<one or two sentences>", "found": true | false | null, '
+    '"detections": [...]}; found: the thing asked about is here (true), clearly absent (false), or you '
+    'cannot tell (null); detections: each thing found, once: {"label": "<what>", "object": <listed id>} or '
+    '{"label": "<what>"}; add "confidence" (0-1) and a short "evidence".'
 )
 
 MAX_DETECTIONS = 50  # detections read from one reply
@@ -358,7 +380,10 @@ class OpenAIBackend:
     ``backoff_base * 2**k`` seconds (k = 0, 1, ...; equal jitter: half fixed, half random), or the
     server's Retry-After, both capped at ``backoff_max`` (``backoff_delay``); ``image_size`` px of
     each rendered view; ``describe`` and ``render`` make the payload (``payload.make_payload``;
-    default: the geometry summary and ``render.views``). ``max_tokens`` bounds the reply (None: the
+    default: the geometry summary and ``render.views``). ``views``: ``lidar`` (the rendered views),
+    ``camera`` (the node's camera keyframes, scaled to ``image_size``) or ``both``; None: both when the
+    node has keyframes. ``max_images``: the request's image budget (lidar views first, then as many
+    keyframes as fit, spread over the node's). ``max_tokens`` bounds the reply (None: the
     server's default). ``transport`` is an optional ``httpx.BaseTransport`` (tests, custom TLS).
 
     It is a ``PreparingBackend`` (``backends.base``): the query engine makes each node's payload
@@ -381,6 +406,8 @@ class OpenAIBackend:
         max_tokens: int | None = 1024,
         backoff_base: float = 1.0,
         backoff_max: float = 30.0,
+        views: str | None = None,
+        max_images: int = 6,
         describe: DescribeFn | None = None,
         render: RenderFn | None = None,
         transport: httpx.BaseTransport | None = None,
@@ -399,6 +426,8 @@ class OpenAIBackend:
         self.timeout = float(timeout)
         self.max_retries = int(max_retries)
         self.image_size = check_image_size(image_size)
+        self.views = check_views(views)
+        self.max_images = check_max_images(max_images)
         self.temperature = float(temperature)
         self.max_tokens = max_tokens
         self.backoff_base = float(backoff_base)
@@ -448,6 +477,22 @@ class OpenAIBackend:
         """The question-independent part of a node's request: summary text and PNG views (CPU work)."""
         return make_payload(snapshot, self.image_size, self._describe, self._render)
 
+    def sends(self, snapshot: NodeSnapshot) -> tuple[bool, bool]:
+        """(lidar views, camera keyframes) this backend sends for the node: ``views``, and the lidar
+        views for a node without keyframes whatever ``views`` says."""
+        mode = self.views or ("both" if snapshot.images else "lidar")
+        camera = mode in ("camera", "both") and bool(snapshot.images)
+        return (mode != "camera" or not camera), camera
+
+    def answer_content(self, snapshot: NodeSnapshot) -> str:
+        """What the answer cache keys the node's data by: the PLY's hash, and when keyframes are sent
+        theirs with how they are sent (views, budget, size)."""
+        lidar, camera = self.sends(snapshot)
+        if not camera or not snapshot.content_hash:
+            return snapshot.content_hash
+        parts = [snapshot.content_key(), lidar, self.max_images, self.image_size, CAMERA_PROMPT_VERSION]
+        return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
+
     def payload_key(self, snapshot: NodeSnapshot) -> str | None:
         """The cache key of this node's payload, or None: no content hash, or custom describe or
         render functions (nothing says their output depends only on the node's content)."""
@@ -461,10 +506,16 @@ class OpenAIBackend:
         """The chat messages for one node, and facts about them (images, sizes, token estimate)."""
         if prepared is None:
             prepared = self.prepare(snapshot)
+        send_lidar, send_camera = self.sends(snapshot)
+        lidar_views = prepared.views if send_lidar else []
+        budget = self.max_images - len(lidar_views)
+        cams = camera_views(snapshot.images, budget, self.image_size) if send_camera else []
         summary = prepared.summary
         pos = np.asarray(snapshot.position, dtype=float).reshape(-1)[:3]
-        names = ", ".join(view[0] for view in prepared.views)
+        names = ", ".join([view[0] for view in lidar_views] + [c.caption for c in cams])
         listed = "".join(f"{part}\n" for part in (prepared.object_lines(), prepared.top_line()) if part)
+        if not send_lidar:
+            listed = prepared.object_lines() + "\n" if prepared.objects else ""
         text = (
             f"Question: {question.strip()}\n\n"
             f"Area: node {snapshot.node_id}, centre "
@@ -475,21 +526,31 @@ class OpenAIBackend:
         parts: list[dict[str, Any]] = [{"type": "text", "text": text}]
         images = []
         img_tokens = 0
-        for name, w, h, png in prepared.views:
+        for name, w, h, png in lidar_views:
             img_tokens += image_tokens(w, h)
             images.append({"view": name, "width": w, "height": h, "png_bytes": len(png)})
             url = "data:image/png;base64," + base64.b64encode(png).decode("ascii")
             parts.append({"type": "image_url", "image_url": {"url": url}})
+        for c in cams:
+            img_tokens += image_tokens(c.width, c.height)
+            images.append({"view": c.name, "width": c.width, "height": c.height, "jpeg_bytes": len(c.jpeg)})
+            url = "data:image/jpeg;base64," + base64.b64encode(c.jpeg).decode("ascii")
+            parts.append({"type": "image_url", "image_url": {"url": url}})
+        system = SYSTEM_PROMPT if send_lidar else CAMERA_ONLY_PROMPT
+        if cams and send_lidar:
+            system += CAMERA_PROMPT
         messages: list[dict[str, Any]] = [
-            {"role": "system", "content": SYSTEM_PROMPT},
+            {"role": "system", "content": system},
             {"role": "user", "content": parts},
         ]
         facts = {
             "images": images,
-            "estimated_input_tokens": text_tokens(SYSTEM_PROMPT) + text_tokens(text) + img_tokens,
+            "estimated_input_tokens": text_tokens(system) + text_tokens(text) + img_tokens,
             "estimated_image_tokens": img_tokens,
-            "estimated_text_tokens": text_tokens(SYSTEM_PROMPT) + text_tokens(text),
+            "estimated_text_tokens": text_tokens(system) + text_tokens(text),
         }
+        if snapshot.images:
+            facts["camera_keyframes"] = {"sent": len(cams), "of": len(snapshot.images)}
         return messages, facts
 
     # -- the call --------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -208,3 +209,79 @@ def image_tokens(width: int, height: int) -> int:
 def text_tokens(text: str) -> int:
     """Estimated tokens of text: characters / 4 (the usual rule of thumb for English)."""
     return math.ceil(len(text) / 4)
+
+
+# --------------------------------------------------------------------------------------------------
+# Camera keyframes
+
+VIEWS = ("lidar", "camera", "both")
+CAMERA_PROMPT_VERSION = "camera-1"  # bump when the keyframes' part of a request changes
+
+
+def check_views(views: str | None) -> str | None:
+    """``views`` as given (None: both when the node has keyframes, else lidar), InputError otherwise."""
+    if views is None:
+        return None
+    v = str(views).strip().lower()
+    if v not in VIEWS:
+        raise InputError(f"`views` must be one of {', '.join(VIEWS)}, got {views!r}", param="views")
+    return v
+
+
+def check_max_images(max_images: int) -> int:
+    if not 1 <= int(max_images) <= 32:
+        raise InputError(f"`max_images` must be 1..32 images per request, got {max_images}", param="max_images")
+    return int(max_images)
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """One keyframe as sent: its name in the request, size, JPEG bytes and what it shows."""
+
+    name: str
+    width: int
+    height: int
+    jpeg: bytes
+    caption: str
+
+
+def pick_keyframes(images: Sequence[Any], budget: int) -> list[Any]:
+    """At most ``budget`` of a node's keyframes, spread evenly over them (store order: by camera,
+    then time)."""
+    if budget <= 0:
+        return []
+    if len(images) <= budget:
+        return list(images)
+    step = len(images) / budget
+    return [images[int(i * step)] for i in range(budget)]
+
+
+def camera_views(images: Sequence[Any], budget: int, size: int) -> list[CameraView]:
+    """The keyframes to send (``pick_keyframes``), each read from the store, checked against its
+    sha256 (StoreError otherwise: the store was changed after it was built) and scaled to at most
+    ``size`` px on its long side (a JPEG already that small is sent as stored)."""
+    import io
+
+    from PIL import Image
+
+    from datagraph_cli.errors import StoreError
+
+    out = []
+    for k in pick_keyframes(images, budget):
+        try:
+            data = k.path.read_bytes()
+        except OSError as exc:
+            raise StoreError(f"cannot read the keyframe {k.file}: {exc.strerror or exc}; rebuild the store") from None
+        if hashlib.sha256(data).hexdigest() != k.sha256:
+            raise StoreError(f"the keyframe {k.file} does not match its sha256 in graph.json; rebuild the store")
+        width, height = k.width, k.height
+        if max(width, height) > size:
+            img = Image.open(io.BytesIO(data))
+            img.thumbnail((size, size), Image.Resampling.LANCZOS)
+            buf = io.BytesIO()
+            img.convert("RGB" if img.mode != "L" else "L").save(buf, "JPEG", quality=85)
+            data, (width, height) = buf.getvalue(), img.size
+        name = f"camera {k.camera} {Path(k.file).stem.rsplit('_', 1)[-1]}"
+        caption = f"{name} (t = {k.stamp:.1f} s, robot heading {k.heading_deg:.0f} deg)"
+        out.append(CameraView(name, int(width), int(height), data, caption))
+    return out

@@ -28,6 +28,7 @@ from pydantic import BaseModel, Field
 
 from datagraph_cli import __version__
 from datagraph_cli.blas import single_thread as single_thread_blas
+from datagraph_cli.build.camera import CameraConfig, CameraResult, collect_keyframes
 from datagraph_cli.build.health import OdometryHealth, Span
 from datagraph_cli.build.loop_closure import LoopCloser, LoopClosureConfig
 from datagraph_cli.build.odometry import (
@@ -44,6 +45,8 @@ from datagraph_cli.build.stages import Background, InOrder, ReadAhead, prefetch
 from datagraph_cli.errors import LogError
 from datagraph_cli.formats.graph import (
     FORMAT_VERSION,
+    CameraRecord,
+    CameraTopicRecord,
     EdgeRecord,
     FramesRecord,
     GraphFile,
@@ -82,6 +85,7 @@ class BuildConfig(BaseModel):
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
     segment: SegmentConfig = Field(default_factory=SegmentConfig)
     loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
+    camera: CameraConfig = Field(default_factory=CameraConfig)
     # Off by default: KISS-ICP's TBB threads keep every core of a small machine busy and the helper
     # threads' Python work contends for the GIL, so overlapping pays only where cores are spare
     # (bench/bench_build.py measures both ways).
@@ -106,6 +110,7 @@ class BuildResult:
     path_length_m: float
     truncated: bool
     loop_closures: int | None = None  # closures accepted; None: loop closure was off
+    keyframes: int | None = None  # camera keyframes written; None: no camera topic was read
     timings: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
 
@@ -189,6 +194,7 @@ class BuildRecord:
     reader_stats: dict[str, Any]
     odometry_health: OdometryHealthRecord
     degraded: list[Span]
+    cameras: CameraResult | None = None  # None: no camera topic read
 
 
 def default_store_path(log: str | Path) -> Path:
@@ -218,13 +224,14 @@ def build_datagraph(
     log = Path(log)
     out = Path(out) if out is not None else default_store_path(log)
     report = BuildReport(on_warning)
-    timings = dict.fromkeys(("decode", "register", "segment", "loop_closure", "write", "wait"), 0.0)
+    timings = dict.fromkeys(("decode", "register", "segment", "loop_closure", "camera", "write", "wait"), 0.0)
     t_start = time.perf_counter()
     with open_log(log) as reader:
         # The log's sha256 (provenance) on a lowest-priority thread: it runs when KISS-ICP leaves a core
         # idle instead of adding its reads to the build's own (hashlib and file reads release the GIL).
         fingerprint = Background(log_fingerprint, log, nice=19, name="datagraph-fingerprint")
         topic = reader.select_topic(config.topic)
+        cameras = reader.select_cameras(config.camera.topics) if config.camera.enabled else []
         total = reader.scan_count(topic)
         # BLAS on one thread: KISS-ICP's TBB pool has the cores, and with overlap two threads call BLAS.
         with StoreWriter(out, force=force) as writer, single_thread_blas():
@@ -236,6 +243,20 @@ def build_datagraph(
             else:
                 trajectory = _without_loop_closure(scans, config, odom, health, seg, timings)
                 closed = ClosedLoops(trajectory.poses, LoopClosureRecord(enabled=False))
+            places = segment(seg)
+            camera_result = None
+            if cameras:
+                with _timed(timings, "camera"):
+                    camera_result = collect_keyframes(
+                        reader,
+                        cameras,
+                        config.camera,
+                        trajectory.stamp_array(),
+                        closed.poses,
+                        places.places,
+                        writer.tmp,
+                    )
+                _warn_cameras(report, camera_result)
             t_write = time.perf_counter()
             record = BuildRecord(
                 log=log,
@@ -245,12 +266,13 @@ def build_datagraph(
                 config=config,
                 trajectory=trajectory,
                 closed=closed,
-                places=segment(seg),
+                places=places,
                 odometry_stats=asdict(odom.stats),
                 unread_time_fields=list(reader.stats.unread_time_fields),
                 reader_stats=_reader_stats(reader),
                 odometry_health=health.record(trajectory.stamps[0], *closed.largest_correction),
                 degraded=health.spans(),
+                cameras=camera_result,
             )
             _warn(report, record, reader.truncation)
             graph = write_store(writer.tmp, record)
@@ -266,6 +288,7 @@ def build_datagraph(
         path_length_m=closed.path_length_m,
         truncated=record.truncated,
         loop_closures=closed.accepted,
+        keyframes=camera_result.total if camera_result is not None else None,
         timings=timings,
         warnings=report.warnings,
     )
@@ -507,6 +530,24 @@ def _warn(report: BuildReport, record: BuildRecord, truncation: str) -> None:
         )
 
 
+def _warn_cameras(report: BuildReport, cameras: CameraResult) -> None:
+    """A camera topic that gave no keyframe, or whose images failed to decode, is said."""
+    for t in cameras.topics:
+        if t.decode_failures:
+            report.warn(
+                f"{t.decode_failures} image(s) on {t.topic} failed to decode and were skipped "
+                f"(first: {t.first_failure})"
+            )
+        if not t.keyframes:
+            why = (
+                "it has no image"
+                if not t.images
+                else f"none of its {t.images} image(s) was stamped while the robot was in a node "
+                f"({t.outside_trajectory} outside the trajectory's time)"
+            )
+            report.warn(f"camera topic {t.topic} gave no keyframe: {why}")
+
+
 def write_store(folder: Path, record: BuildRecord) -> GraphFile:
     """Stage 4: the trajectories into ``folder`` (the store being written); returns its graph.json."""
     stamps = record.trajectory.stamp_array()
@@ -547,10 +588,22 @@ def _reader_stats(reader: LogReader) -> dict[str, Any]:
     }
 
 
+def _camera_record(cameras: CameraResult | None) -> CameraRecord | None:
+    if cameras is None:
+        return None
+    return CameraRecord(
+        topics=[CameraTopicRecord.model_validate(asdict(t)) for t in cameras.topics],
+        keyframes_per_node=cameras.config.keyframes,
+        max_size=cameras.config.max_size,
+        keyframes=cameras.total,
+    )
+
+
 def graph_json(record: BuildRecord) -> GraphFile:
     """graph.json of the build ``record`` describes (networkx's node-link layout, with the provenance in
     ``graph``; ``formats.graph`` is its schema): the one place it is assembled."""
     places, degraded = record.places, record.degraded
+    keyframes = record.cameras.keyframes if record.cameras is not None else {}
     nodes = []
     for p, ply in zip(places.places, places.plys):
         data = (places.root / ply).read_bytes()
@@ -571,6 +624,7 @@ def graph_json(record: BuildRecord) -> GraphFile:
                     "ply": ply,
                     "content_hash": hashlib.sha256(data).hexdigest(),
                     "degraded": OdometryHealth.overlaps(degraded, p.visits),
+                    "keyframes": [k.record() for k in keyframes.get(p.id, [])],
                 }
             )
         )
@@ -601,6 +655,7 @@ def graph_json(record: BuildRecord) -> GraphFile:
         duration_s=t1 - t0,
         path_length_m=round(record.closed.path_length_m, 3),
         frames=FramesRecord(**FRAMES),
+        camera=_camera_record(record.cameras),
     )
     edges = [
         EdgeRecord.model_validate({"source": u, "target": v, "distance_m": round(d, 4), "kind": k})

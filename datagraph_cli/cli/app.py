@@ -206,6 +206,15 @@ def build(
             help="exit 2 (no store) where the build would warn that loop closures were dropped as implausible",
         ),
     ] = False,
+    camera: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--camera",
+            help="Image/CompressedImage topic whose keyframes the nodes keep (repeatable; default: every image topic)",
+        ),
+    ] = None,
+    no_camera: Annotated[bool, typer.Option("--no-camera", help="read no camera image")] = False,
+    camera_keyframes: Annotated[int, typer.Option(help="camera keyframes per node and camera")] = 4,
     force: Annotated[bool, typer.Option("--force", help="replace an existing store")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
@@ -262,6 +271,7 @@ def build(
         "path_length_m": round(result.path_length_m, 2),
         "truncated": result.truncated,
         "loop_closures": result.loop_closures,
+        "keyframes": result.keyframes,
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
     }
     if as_json:
@@ -271,6 +281,7 @@ def build(
             f"built {result.store}: {result.nodes} nodes, {result.edges} edges from "
             f"{result.scans_registered}/{result.scans_read} scans, path {result.path_length_m:.1f} m"
             + (f", {result.loop_closures} loop closures" if result.loop_closures is not None else "")
+            + (f", {result.keyframes} camera keyframes" if result.keyframes is not None else "")
             + f" in {result.timings['total']:.1f} s"
         )
 
@@ -284,18 +295,39 @@ def topics(
 
     Example: [bold]datagraph topics sample_logs/building.mcap[/bold]
     """
+    from datagraph_cli.io.backend import POINTCLOUD2
+    from datagraph_cli.io.images import IMAGE_TYPES
     from datagraph_cli.io.logs import open_log
 
     with open_log(log) as reader:
         infos = reader.topics()
+
+    def role(msgtype: str) -> str | None:  # what `build` reads it as
+        return "lidar" if msgtype == POINTCLOUD2 else "camera" if msgtype in IMAGE_TYPES else None
+
     if as_json:
         for t in infos:
-            emit_json({"topic": t.name, "type": t.msgtype, "count": t.count, "encoding": getattr(t, "encoding", None)})
+            emit_json(
+                {
+                    "topic": t.name,
+                    "type": t.msgtype,
+                    "count": t.count,
+                    "encoding": getattr(t, "encoding", None),
+                    "role": role(t.msgtype),
+                }
+            )
         return
     rows = [
-        [t.name, t.msgtype, "?" if t.count is None else str(t.count), getattr(t, "encoding", None) or ""] for t in infos
+        [
+            t.name,
+            t.msgtype,
+            "?" if t.count is None else str(t.count),
+            getattr(t, "encoding", None) or "",
+            role(t.msgtype) or "",
+        ]
+        for t in infos
     ]
-    table("topic", "type", "count", "encoding", rows=rows, title=str(log))
+    table("topic", "type", "count", "encoding", "role", rows=rows, title=str(log))
 
 
 @app.command(cls=Command)
@@ -413,6 +445,14 @@ def simulate(
     dropout: Annotated[float, typer.Option(help="share of returns lost (0-0.9)")] = 0.0,
     speed: Annotated[float, typer.Option(help="the robot's top speed (m/s)")] = 1.0,
     max_scans: Annotated[int | None, typer.Option(help="stop after this many scans (default: the whole route)")] = None,
+    camera: Annotated[
+        bool,
+        typer.Option(
+            "--camera",
+            help="also a forward RGB camera (320x240 JPEG CompressedImage on /camera/front/image/compressed)",
+        ),
+    ] = False,
+    camera_rate: Annotated[float, typer.Option(help="the camera's frame rate with --camera, Hz (2-5)")] = 2.0,
     force: Annotated[bool, typer.Option("--force", help="replace existing output files")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:
@@ -420,6 +460,8 @@ def simulate(
     eval and benchmarks; the summary as JSON on stdout, a progress bar on stderr.
 
     Example: [bold]datagraph simulate sim.mcap --rooms 6 --max-scans 50[/bold]
+
+    With a camera: [bold]datagraph simulate cam.mcap --rooms 6 --max-scans 30 --camera[/bold]
 
     A hard testbed, cut short: [bold]datagraph simulate ward.mcap --layout ward --rooms 13 --laps 3 --sensor
     os-32 --columns 512 --vibration 2 --azimuth-jitter 0.05 --max-scans 20[/bold]
@@ -447,6 +489,8 @@ def simulate(
             azimuth_jitter_deg=azimuth_jitter,
             range_noise=range_noise,
             dropout=dropout,
+            camera=camera,
+            camera_rate_hz=camera_rate,
         )
     finally:
         if progress:

@@ -85,6 +85,10 @@ FLAGS = {
     "azimuth_jitter_deg": "--azimuth-jitter",
     "range_noise": "--range-noise",
     "dropout": "--dropout",
+    "camera_rate_hz": "--camera-rate",
+    # asking with images
+    "views": "--views",
+    "max_images": "--lmm-max-images",
 }
 """Library parameter -> the option that sets it."""
 
@@ -100,6 +104,9 @@ BUILD_OPTIONS = {
     "no_loop_closure": "loop_closure.enabled",
     "local_map_length": "loop_closure.local_map_length",
     "strict": "strict",
+    "camera": "camera.topics",
+    "no_camera": "camera.enabled",
+    "camera_keyframes": "camera.keyframes",
 }
 """``datagraph build``'s configuration options (by parameter name) -> the ``BuildConfig`` key each sets,
 ``section.field`` as in a ``--config`` file; a ``no_`` option sets its key to false."""
@@ -168,7 +175,7 @@ def given_build_options(ctx: Any) -> dict[str, Any]:
         section = out
         for s in sections:
             section = section.setdefault(s, {})
-        section[name] = not value if param.startswith("no_") else value
+        section[name] = not value if param.startswith("no_") else list(value) if isinstance(value, tuple) else value
     return out
 
 
@@ -219,6 +226,17 @@ ConcOpt = Annotated[int, typer.Option("--concurrency", help="parallel LMM reques
 TimeoutOpt = Annotated[float, typer.Option("--lmm-timeout", help="seconds per HTTP attempt")]
 RetryOpt = Annotated[int, typer.Option("--lmm-retries", help="retries on 429/5xx/connection reset, with backoff")]
 ImgOpt = Annotated[int, typer.Option("--lmm-image-size", help="pixel size of each rendered view sent to the LMM")]
+ViewsModeOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--views",
+        help="what the openai backend sends of each node: lidar (rendered views), camera (its keyframes) or both "
+        "(default: both when the store has camera keyframes)",
+    ),
+]
+MaxImagesOpt = Annotated[
+    int, typer.Option("--lmm-max-images", help="images per request at most (lidar views first, then keyframes)")
+]
 NoCacheOpt = Annotated[bool, typer.Option("--no-cache", help="bypass the store's answer cache")]
 ViewsOpt = Annotated[
     Path | None,
@@ -248,6 +266,8 @@ class AskOptions:
     timeout: TimeoutOpt = 120.0
     retries: RetryOpt = 4
     image_size: ImgOpt = 512
+    views: ViewsModeOpt = None
+    max_images: MaxImagesOpt = 6
     no_cache: NoCacheOpt = False
     save_views: ViewsOpt = None
     payload_workers: WorkersOpt = None
@@ -261,6 +281,10 @@ class AskOptions:
         return resolve_backend_settings(self.lmm, self.lmm_url, self.model)
 
     def _check_values(self) -> None:
+        from datagraph_cli.backends.payload import check_max_images, check_views
+
+        check_views(self.views)
+        check_max_images(self.max_images)
         if self.concurrency < 1:
             raise InputError(f"`concurrency` must be at least 1, got {self.concurrency}", param="concurrency")
         if self.payload_workers is not None and self.payload_workers < 0:
@@ -282,7 +306,19 @@ class AskOptions:
             settings = self.check()
             opts: dict[str, Any] = {}
             if settings.name == "openai":
-                opts = {"timeout": self.timeout, "max_retries": self.retries, "image_size": self.image_size}
+                opts = {
+                    "timeout": self.timeout,
+                    "max_retries": self.retries,
+                    "image_size": self.image_size,
+                    "views": self.views,
+                    "max_images": self.max_images,
+                }
+            if self.views == "camera" and not store.has_images:
+                raise InputError(
+                    f"`views` camera: the store {store.root} has no camera keyframes (built from a log without an "
+                    "image topic, or with --no-camera); ask with --views lidar",
+                    param="views",
+                )
             backend = make_backend(
                 settings.name, url=settings.url, model=settings.model, api_key=settings.api_key, **opts
             )

@@ -28,6 +28,37 @@ Position = tuple[Coord, Coord, Coord]
 
 
 # -- nodes and edges ------------------------------------------------------------------------------
+def _store_relative(v: str, what: str) -> str:
+    """``v`` as a path relative to the store that stays inside it (ValueError otherwise)."""
+    if any(ord(c) < 32 or ord(c) == 127 for c in v):
+        raise ValueError(f"{what} path {v!r} contains a control character (NUL, newline, ...)")
+    p = Path(v)
+    if p.is_absolute() or v.startswith(("/", "\\")) or ".." in p.parts or ":" in v:
+        raise ValueError(f"{what} path {v!r} must be relative to the store and stay inside it")
+    return v
+
+
+class KeyframeRecord(Record):
+    """One camera keyframe of a node: ``nodes/NNNNN_<camera>_<k>.jpg`` and where it was taken."""
+
+    file: str = Field(max_length=4096, description="the JPEG's path, relative to the store")
+    topic: Text = Field(description="the Image or CompressedImage topic it was read from")
+    camera: Text = Field(description="the camera's short name in the file name")
+    stamp: Num = Field(description="the image's header stamp, s")
+    frame_id: Text = Field(default="", description="the image's header frame_id")
+    position: Position = Field(description="the robot's (lidar's) position at the stamp, odometry frame, m")
+    orientation: Quat = Field(description="the robot's orientation at the stamp, quaternion qx qy qz qw")
+    width: Count = Field(description="px")
+    height: Count = Field(description="px")
+    sha256: Text = Field(description="sha256 of the JPEG bytes")
+    sharpness: Num | None = Field(default=None, description="variance of the Laplacian (grey, <= 320 px)")
+
+    @field_validator("file")
+    @classmethod
+    def _relative_inside(cls, v: str) -> str:
+        return _store_relative(v, "keyframe")
+
+
 class NodeRecord(Record):
     """One node: a place, its pose and its cloud (``nodes/<id>.ply``)."""
 
@@ -43,16 +74,14 @@ class NodeRecord(Record):
     ply: str = Field(max_length=4096, description="the cloud's path, relative to the store")
     content_hash: Text = Field(default="", description="sha256 of the PLY bytes")
     degraded: Flag = Field(default=False, description="built (in part) from scans where the odometry was degraded")
+    keyframes: list[KeyframeRecord] = Field(
+        default=[], description="camera images taken while the robot was in this place (none: no camera read)"
+    )
 
     @field_validator("ply")
     @classmethod
     def _relative_inside(cls, v: str) -> str:
-        if any(ord(c) < 32 or ord(c) == 127 for c in v):
-            raise ValueError(f"ply path {v!r} contains a control character (NUL, newline, ...)")
-        p = Path(v)
-        if p.is_absolute() or v.startswith(("/", "\\")) or ".." in p.parts or ":" in v:
-            raise ValueError(f"ply path {v!r} must be relative to the store and stay inside it")
-        return v
+        return _store_relative(v, "ply")
 
 
 class EdgeRecord(Record):
@@ -289,6 +318,30 @@ class FramesRecord(Record):
     trajectories: Text | None = None
 
 
+class CameraTopicRecord(Record):
+    """What one camera topic gave the build."""
+
+    topic: Text
+    camera: Text = Field(description="its short name in the keyframes' file names")
+    frame_id: Text = ""
+    images: Count = Field(description="messages read on the topic")
+    decode_failures: Count = 0
+    first_failure: Text | None = None
+    outside_trajectory: Count = Field(default=0, description="images stamped outside the trajectory")
+    in_no_place: Count = Field(default=0, description="images stamped in no node's visit")
+    placed: Count = Field(default=0, description="images that fell in a node's visit")
+    keyframes: Count = 0
+
+
+class CameraRecord(Record):
+    """The camera images read into the nodes (``build.camera``)."""
+
+    topics: list[CameraTopicRecord] = []
+    keyframes_per_node: Count | None = Field(default=None, description="at most, per node and camera")
+    max_size: Count | None = Field(default=None, description="a keyframe's long side at most, px")
+    keyframes: Count = Field(default=0, description="keyframes in the store")
+
+
 class Provenance(Record):
     """The graph attributes of graph.json: how the store was built."""
 
@@ -309,6 +362,7 @@ class Provenance(Record):
     path_length_m: Num | None = None
     frames: FramesRecord | None = None
     store_id: Text | None = None
+    camera: CameraRecord | None = Field(default=None, description="None: built without camera images")
 
     @field_validator("loop_closure", "odometry_health", mode="before")
     @classmethod

@@ -5,6 +5,7 @@ Layout::
     STORE/
       graph.json        networkx node-link JSON (edges key "edges"); graph attributes = provenance
       nodes/<id>.ply    one binary PLY per node (nodes/0.ply, nodes/1.ply, ...), odometry frame, metres
+      nodes/NNNNN_<camera>_<k>.jpg  camera keyframes of node NNNNN (five digits), k in time order
       trajectory.tum    every registered scan: t x y z qx qy qz qw (t in s, ns precision)
       trajectory.kitti  the same poses, 12 values (row-major 3x4) a line
       cache.sqlite      answers of earlier queries (created by the first query)
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shlex
 import stat
@@ -45,7 +47,7 @@ from datagraph_cli.formats.graph import (
     StoreInfo,
 )
 from datagraph_cli.io.ply import parse_ply
-from datagraph_cli.types import NodeSnapshot
+from datagraph_cli.types import KeyframeImage, NodeSnapshot
 
 GRAPH_FILE = "graph.json"
 MAX_GRAPH_BYTES = 64 * 1024 * 1024
@@ -175,7 +177,30 @@ class Store:
                 "degraded": rec.degraded,  # mapped (in part) from scans where the odometry was degraded
                 "nearby_nodes": self.nearby_nodes(node_id),
             },
+            images=self.keyframes(node_id),
         )
+
+    def keyframes(self, node_id: int) -> list[KeyframeImage]:
+        """The node's camera keyframes (none for a store built without a camera); a file that resolves
+        outside the store is refused."""
+        out = []
+        root = self.root.resolve()
+        for k in self.nodes[node_id].keyframes:
+            path = self.root / k.file
+            real = path.resolve()
+            if root not in real.parents:
+                raise StoreError(f"node {node_id}: keyframe {k.file!r} resolves outside the store ({real}); refused")
+            qx, qy, qz, qw = k.orientation
+            heading = math.degrees(math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz)))
+            out.append(
+                KeyframeImage(path, k.file, k.sha256, k.width, k.height, k.topic, k.camera, k.stamp, round(heading, 1))
+            )
+        return out
+
+    @property
+    def has_images(self) -> bool:
+        """Whether any node has camera keyframes."""
+        return any(rec.keyframes for rec in self.nodes.values())
 
     def nearby_nodes(self, node_id: int, radius: float = 12.0) -> dict[int, list[float]]:
         """Other nodes within ``radius`` m (horizontal) of this one: their snapshots overlap this one's."""

@@ -21,6 +21,7 @@ from pathlib import Path
 from datagraph_cli.errors import LogError
 from datagraph_cli.io.anyreader import AnyReaderLog
 from datagraph_cli.io.backend import EXPECTED, POINTCLOUD2, LogBackend, Prefetch, TopicInfo, bad_log
+from datagraph_cli.io.images import IMAGE_TYPES, CameraFrame, decode_frame
 from datagraph_cli.io.mcap import MAGIC as MCAP_MAGIC
 from datagraph_cli.io.mcap import McapLog
 from datagraph_cli.io.pointcloud2 import decode_pointcloud2, header_stamp_ns, unread_time_fields
@@ -117,6 +118,42 @@ class LogReader:
         raise LogError(
             f"{self.path.name} has {len(clouds)} PointCloud2 topics: {listing}; pass `topic` to pick one", param="topic"
         )
+
+    def image_topics(self) -> list[TopicInfo]:
+        """The camera topics: ``sensor_msgs/Image`` and ``sensor_msgs/CompressedImage``."""
+        return [t for t in self.topics() if t.msgtype in IMAGE_TYPES]
+
+    def select_cameras(self, topics: list[str] | None = None) -> list[str]:
+        """The image topics to read: ``topics`` if each is one (LogError naming the first that is not),
+        else every image topic of the log (none: an empty list)."""
+        cameras = self.image_topics()
+        if topics is None:
+            return [t.name for t in cameras]
+        for topic in topics:
+            if not any(t.name == topic for t in cameras):
+                other = next((t for t in self.topics() if t.name == topic), None)
+                what = f"topic {topic} is {other.msgtype}, not an image" if other else f"no topic {topic}"
+                listing = ", ".join(f"{t.name} ({t.count} msgs)" for t in cameras)
+                hint = f"image topics: {listing}" if cameras else "it has no Image or CompressedImage topic"
+                raise LogError(f"{what} in {self.path.name}; {hint}", param="camera")
+        return list(dict.fromkeys(topics))
+
+    def frames(self, topic: str, stats: ReadStats | None = None) -> Iterator[CameraFrame]:
+        """The images on ``topic`` in log order, streaming (decoded on demand: ``CameraFrame``). Bad
+        messages are recorded in ``stats`` (when given) and skipped."""
+        msgtype = next(t.msgtype for t in self.image_topics() if t.name == topic)
+        stats = stats if stats is not None else ReadStats()
+        for index, msg in enumerate(self._backend.messages(topic)):
+            stats.messages_read += 1
+            try:
+                if isinstance(msg, Exception):
+                    raise msg
+                frame = decode_frame(msg, msgtype, index)
+            except Exception as err:  # noqa: BLE001 - one bad image must not end the log
+                stats.failures.append(DecodeFailure(index, f"{type(err).__name__}: {err}"))
+                continue
+            stats.scans += 1
+            yield frame
 
     def scan_count(self, topic: str) -> int | None:
         return next((t.count for t in self.topics() if t.name == topic), None)

@@ -34,6 +34,7 @@ from datagraph_cli.errors import InputError
 from datagraph_cli.formats.scene import SceneFile
 from datagraph_cli.io.logs import log_fingerprint
 from datagraph_cli.io.trajectory import write_tum
+from datagraph_cli.sim import camera as sim_camera
 from datagraph_cli.sim.building import CEILING_Z, CORRIDOR_HALF, END_MARGIN, ROOM_W, build_scene
 from datagraph_cli.sim.drive import SensorMotion, drive_path, plan_route, pose_matrix
 from datagraph_cli.sim.lidar import POINTCLOUD2_MSGDEF, SENSORS, Lidar, pointcloud2_message, scan_points
@@ -58,6 +59,31 @@ class SimulationResult:
     def to_json(self) -> dict[str, Any]:
         """What ``datagraph simulate`` prints: every field, paths as text."""
         return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}
+
+
+class _CameraStream:
+    """The simulated camera's frames into the log, in time order, as the lidar's scans are written."""
+
+    def __init__(self, writer: Ros2Writer, scene: Any, caster: RayCaster, motion: SensorMotion, rate_hz: float):
+        self.writer, self.motion = writer, motion
+        self.renderer = sim_camera.CameraRenderer(scene, caster, sim_camera.PinholeCamera(rate_hz=rate_hz))
+        self.schema = writer.register_msgdef("sensor_msgs/msg/CompressedImage", sim_camera.COMPRESSED_IMAGE_MSGDEF)
+        self.period_ns = int(round(1e9 / rate_hz))
+        self.frames = 0
+
+    def write_until(self, end_ns: int) -> None:
+        """Every frame stamped before ``end_ns`` not written yet."""
+        while START_NS + self.frames * self.period_ns < end_ns:
+            t = self.frames * self.period_ns / 1e9
+            p, yaw, pitch, roll = self.motion.at(np.array([t]))
+            jpeg = sim_camera.jpeg_bytes(self.renderer.render(pose_matrix(p[0], yaw[0], pitch[0], roll[0])))
+            stamp = START_NS + self.frames * self.period_ns
+            log_time = stamp + 30_000_000  # encoding latency
+            msg = sim_camera.compressed_image_message(stamp, sim_camera.FRAME_ID, jpeg)
+            self.writer.write_message(
+                sim_camera.TOPIC, self.schema, msg, log_time=log_time, publish_time=log_time, sequence=self.frames
+            )
+            self.frames += 1
 
 
 def _transform(T: np.ndarray, p) -> list[float]:
@@ -85,6 +111,8 @@ def simulate_log(
     azimuth_jitter_deg: float = 0.0,
     range_noise: float | None = None,
     dropout: float = 0.0,
+    camera: bool = False,
+    camera_rate_hz: float = 2.0,
 ) -> SimulationResult:
     """Simulate a drive through a ``rooms``-room building; write the MCAP, ``<stem>_gt.tum`` and
     ``<stem>_scene.json``. ``progress(scans_done, scans_total)`` is called after every scan.
@@ -100,7 +128,9 @@ def simulate_log(
     this many designs in turn; 0: every room its own); ``vibration_deg``: the platform's pitch and
     roll oscillation at 3-9 Hz (degrees, 0: none); ``azimuth_jitter_deg``: each column's azimuth
     error (1 sigma); ``range_noise``: metres, 1 sigma (default: the sensor's, 0.015 m VLP-16-like,
-    0.02 m Ouster-like); ``dropout``: the share of returns lost; ``force``: replace files that
+    0.02 m Ouster-like); ``dropout``: the share of returns lost; ``camera``: also a forward pinhole
+    RGB camera (``sim.camera``: 320 x 240, 90 degrees, JPEG ``CompressedImage`` on
+    ``/camera/front/image/compressed``) at ``camera_rate_hz`` (2-5 Hz); ``force``: replace files that
     already exist (without it an existing log, ground truth or scene file is refused and left
     untouched, as a build refuses an existing store). InputError for a value out of range.
     """
@@ -138,6 +168,8 @@ def simulate_log(
     ):
         if not 0.0 <= value <= top:
             raise InputError(f"`{name}` must be 0-{top:g}{unit}, got {value}", param=name)
+    if camera and not 2.0 <= camera_rate_hz <= 5.0:
+        raise InputError(f"`camera_rate_hz` must be 2-5 Hz, got {camera_rate_hz}", param="camera_rate_hz")
     started = time.perf_counter()
     out = Path(out_path)
     gt_path = out.with_name(out.stem + "_gt.tum")
@@ -189,6 +221,7 @@ def simulate_log(
     with open(out, "wb") as fh:
         writer = Ros2Writer(fh, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
         schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", POINTCLOUD2_MSGDEF)
+        cam = _CameraStream(writer, scene, caster, motion, camera_rate_hz) if camera else None
         topic, frame_id = model.topic, model.frame_id
         for k in range(n_scans):
             t0 = k * period_ns / 1e9
@@ -198,6 +231,8 @@ def simulate_log(
             log_time = stamp + period_ns + int(rng.integers(8_000_000, 25_000_000))  # driver latency
             msg = pointcloud2_message(stamp, frame_id, cloud)
             writer.write_message(topic, schema, msg, log_time=log_time, publish_time=log_time, sequence=k)
+            if cam is not None:
+                cam.write_until(stamp + period_ns)  # the frames taken during this revolution
             p, yw, pt, rl = motion.at(np.array([t0]))
             stamps.append(stamp)
             poses.append(T_first_w @ pose_matrix(p[0], yw[0], pt[0], rl[0]))
@@ -291,6 +326,19 @@ def simulate_log(
             "bytes": result.bytes,
         },
     }
+    if cam is not None:
+        model_cam = cam.renderer.camera
+        doc["camera"] = {
+            "topic": sim_camera.TOPIC,
+            "frame_id": sim_camera.FRAME_ID,
+            "width": model_cam.width,
+            "height": model_cam.height,
+            "hfov_deg": model_cam.hfov_deg,
+            "rate_hz": model_cam.rate_hz,
+            "frames": cam.frames,
+            "mount": "at the lidar's pose, optical axis along the sensor's x (forward)",
+            "label_colours": {k: list(v) for k, v in sim_camera.LABEL_COLOURS.items()},
+        }
     SceneFile.model_validate(doc)  # never write a scene that eval would refuse to read
     scene_path.write_text(jsonio.dumps(doc, indent=1) + "\n")
     return result

@@ -1,0 +1,378 @@
+"""Camera keyframes per node: the images taken while the robot was in each place, a few of them.
+
+After the places are cut (``build.pipeline``'s stage 3), each camera topic is read once more, in log
+order. An image belongs to the place whose visit spans its header stamp (a visit's ends padded by
+``VISIT_PAD_S``: the camera and the lidar do not tick together); where two places' visits span it, to
+the one nearest the robot's position then (the final trajectory, interpolated). Images outside the
+trajectory, or in no place's visit, are counted and left out.
+
+Choosing (``KeyframeChoice``): per place a few candidates are kept as the images stream by, spread in
+heading and time: when there are more than ``CANDIDATES_PER_KEYFRAME`` x keyframes, the two nearest
+in (heading, time) are merged into the sharper (variance of the Laplacian: motion blur lowers it). At
+the end, candidates much blurrier than the place's sharpest are dropped, and the keyframes are picked
+farthest-first from the sharpest. So memory holds a bounded number of small records per place; the
+candidates' image bytes wait in the store's temporary folder, not in memory.
+
+Each keyframe is written as ``nodes/NNNNN_<camera>_<k>.jpg`` (node id on five digits, ``k`` in time
+order), at most ``max_size`` px on its long side; a JPEG that fits is copied as logged.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import math
+import re
+import shutil
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from datagraph_cli.io.images import CameraFrame, sharpness
+from datagraph_cli.io.logs import LogReader, ReadStats
+from datagraph_cli.io.trajectory import rotation_to_quaternion
+
+VISIT_PAD_S = 0.3  # an image up to this long before or after a visit's scans still belongs to it
+CANDIDATES_PER_KEYFRAME = 3  # candidates kept per place, per keyframe wanted
+HEADING_SCALE_DEG = 45.0  # (heading, time) distance: 45 degrees of heading count as ...
+TIME_SCALE_S = 2.0  # ... 2 s of time
+BLUR_RATIO = 0.35  # a candidate below this share of the place's sharpest is taken as blurred
+JPEG_QUALITY = 90
+
+
+class CameraConfig(BaseModel):
+    """Which camera topics are read and how many keyframes each node keeps."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+
+    enabled: bool = Field(default=True, description="read camera images into the nodes (False: --no-camera)")
+    topics: list[str] | None = Field(
+        default=None, description="Image/CompressedImage topics to read; default: every image topic of the log"
+    )
+    keyframes: int = Field(default=4, ge=1, le=32, description="keyframes per node and camera")
+    max_size: int = Field(default=1024, ge=64, le=8192, description="a keyframe's long side at most, px")
+
+
+@dataclass
+class Keyframe:
+    """A keyframe written into the store: what graph.json records of it."""
+
+    node: int
+    file: str  # relative to the store
+    topic: str
+    camera: str
+    stamp_ns: int
+    frame_id: str
+    pose: np.ndarray  # the robot's 4x4 pose at the stamp (final trajectory, odometry frame)
+    width: int
+    height: int
+    sha256: str
+    sharpness: float
+
+    def record(self) -> dict[str, Any]:
+        return {
+            "file": self.file,
+            "topic": self.topic,
+            "camera": self.camera,
+            "stamp": self.stamp_ns / 1e9,
+            "frame_id": self.frame_id,
+            "position": [round(float(v), 4) for v in self.pose[:3, 3]],
+            "orientation": [round(v, 6) for v in rotation_to_quaternion(self.pose[:3, :3])],
+            "width": self.width,
+            "height": self.height,
+            "sha256": self.sha256,
+            "sharpness": round(self.sharpness, 2),
+        }
+
+
+@dataclass
+class TopicCounts:
+    """What one camera topic gave: images read, decoded, placed; why the others were left out."""
+
+    topic: str
+    camera: str
+    frame_id: str = ""
+    images: int = 0
+    decode_failures: int = 0
+    first_failure: str | None = None
+    outside_trajectory: int = 0
+    in_no_place: int = 0
+    placed: int = 0
+    keyframes: int = 0
+
+
+@dataclass
+class CameraResult:
+    """The keyframes of every node, and each topic's counts."""
+
+    keyframes: dict[int, list[Keyframe]] = field(default_factory=dict)
+    topics: list[TopicCounts] = field(default_factory=list)
+    config: CameraConfig = field(default_factory=CameraConfig)
+
+    @property
+    def total(self) -> int:
+        return sum(len(v) for v in self.keyframes.values())
+
+
+def camera_names(topics: Sequence[str]) -> dict[str, str]:
+    """A short file-safe name per topic: ``/front/image_raw/compressed`` -> ``front``; topics whose
+    short names clash keep their whole name (``/a/image`` and ``/b/image``: ``a``, ``b``)."""
+    generic = {"image", "image_raw", "image_color", "image_rect", "image_rect_color", "compressed", "color", "rgb"}
+
+    def short(topic: str) -> str:
+        parts = [p for p in topic.split("/") if p]
+        kept = [p for p in parts if p.lower() not in generic] or parts or ["camera"]
+        return _safe("_".join(kept[:2])) or "camera"
+
+    names = {t: short(t) for t in topics}
+    if len(set(names.values())) < len(names):
+        names = {t: _safe("_".join(p for p in t.split("/") if p)) or "camera" for t in topics}
+    taken = list(names.values())
+    for i, t in enumerate(topics):  # still clashing (names differing only in punctuation): numbered
+        if taken.count(names[t]) > 1:
+            names[t] = f"{names[t]}{i}"
+    return names
+
+
+def _safe(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_-]+", "_", text).strip("_")[:40]
+
+
+@dataclass(slots=True)
+class _Candidate:
+    stamp_ns: int
+    heading_deg: float
+    sharpness: float
+    path: Path  # the source bytes, in the temporary folder
+    kind: str
+    frame_id: str
+    width: int
+    height: int
+
+
+def _distance(a: _Candidate, b: _Candidate) -> float:
+    dh = abs((a.heading_deg - b.heading_deg + 180.0) % 360.0 - 180.0)
+    return dh / HEADING_SCALE_DEG + abs(a.stamp_ns - b.stamp_ns) / 1e9 / TIME_SCALE_S
+
+
+class KeyframeChoice:
+    """One place's candidates, kept spread in heading and time as images arrive (see the module)."""
+
+    def __init__(self, keyframes: int) -> None:
+        self.keyframes = keyframes
+        self.capacity = CANDIDATES_PER_KEYFRAME * keyframes
+        self.candidates: list[_Candidate] = []
+
+    def offer(self, cand: _Candidate) -> _Candidate | None:
+        """Take ``cand``; returns the candidate dropped to stay within capacity (maybe ``cand``)."""
+        self.candidates.append(cand)
+        if len(self.candidates) <= self.capacity:
+            return None
+        c = self.candidates
+        best = (math.inf, 0, 0)
+        for i in range(len(c)):
+            for j in range(i + 1, len(c)):
+                d = _distance(c[i], c[j])
+                if d < best[0]:
+                    best = (d, i, j)
+        _, i, j = best
+        drop = i if c[i].sharpness < c[j].sharpness else j
+        return c.pop(drop)
+
+    def chosen(self) -> list[_Candidate]:
+        """Up to ``keyframes`` candidates: the sharpest, then farthest-first among the sharp enough;
+        in time order."""
+        if not self.candidates:
+            return []
+        top = max(c.sharpness for c in self.candidates)
+        pool = [c for c in self.candidates if c.sharpness >= BLUR_RATIO * top]
+        picked = [max(pool, key=lambda c: c.sharpness)]
+        rest = [c for c in pool if c is not picked[0]]
+        while rest and len(picked) < self.keyframes:
+            far = max(rest, key=lambda c: (min(_distance(c, p) for p in picked), c.sharpness))
+            picked.append(far)
+            rest.remove(far)
+        return sorted(picked, key=lambda c: c.stamp_ns)
+
+
+class PlaceIndex:
+    """Which place an image stamp belongs to, and the robot's pose then (the final trajectory)."""
+
+    def __init__(self, stamps: np.ndarray, poses: np.ndarray, places: Sequence[Any]) -> None:
+        self.stamps = np.asarray(stamps, dtype=np.int64)
+        self.poses = np.asarray(poses, dtype=np.float64)
+        rows = [(t0, t1, i) for i, p in enumerate(places) for t0, t1 in p.visits]
+        rows.sort()
+        pad = int(VISIT_PAD_S * 1e9)
+        self.t0 = np.array([r[0] - pad for r in rows], dtype=np.int64)
+        self.t1 = np.array([r[1] + pad for r in rows], dtype=np.int64)
+        self.which = np.array([r[2] for r in rows], dtype=np.int64)
+        self.ids = [p.id for p in places]
+        self.positions = np.array([(p.final_pose if p.final_pose is not None else p.pose)[:3, 3] for p in places])
+
+    def pose_at(self, stamp_ns: int) -> np.ndarray | None:
+        """The robot's pose at ``stamp_ns``: position interpolated between the two poses around it,
+        rotation of the nearer; None outside the trajectory (beyond half a second of its ends)."""
+        s = self.stamps
+        if stamp_ns < s[0] - 500_000_000 or stamp_ns > s[-1] + 500_000_000:
+            return None
+        k = int(np.searchsorted(s, stamp_ns))
+        if k <= 0 or k >= len(s):
+            return self.poses[0 if k <= 0 else -1].copy()
+        a, b = s[k - 1], s[k]
+        w = 0.0 if b == a else (stamp_ns - a) / (b - a)
+        pose = (self.poses[k - 1] if w < 0.5 else self.poses[k]).copy()
+        pose[:3, 3] = (1 - w) * self.poses[k - 1][:3, 3] + w * self.poses[k][:3, 3]
+        return pose
+
+    def place_at(self, stamp_ns: int, position: np.ndarray) -> int | None:
+        """The index of the place whose (padded) visit spans ``stamp_ns``, the nearest of several."""
+        hit = np.flatnonzero((self.t0 <= stamp_ns) & (self.t1 >= stamp_ns))
+        if not len(hit):
+            return None
+        cands = np.unique(self.which[hit])
+        d = np.linalg.norm(self.positions[cands, :2] - position[:2], axis=1)
+        return int(cands[int(np.argmin(d))])
+
+
+def collect_keyframes(
+    reader: LogReader,
+    topics: Sequence[str],
+    config: CameraConfig,
+    stamps: np.ndarray,
+    poses: np.ndarray,
+    places: Sequence[Any],
+    store_tmp: Path,
+    on_image: Callable[[], None] | None = None,
+) -> CameraResult:
+    """Read each camera topic once and write every node's keyframes under ``store_tmp/nodes``."""
+    result = CameraResult(config=config)
+    if not topics or not places:
+        return result
+    index = PlaceIndex(stamps, poses, places)
+    names = camera_names(topics)
+    spool = store_tmp / "camera.spool"
+    spool.mkdir(exist_ok=True)
+    try:
+        for topic in topics:
+            counts = TopicCounts(topic, names[topic])
+            result.topics.append(counts)
+            choices = _choose(reader, topic, config, index, counts, spool, on_image)
+            for place_idx, choice in choices.items():
+                node = index.ids[place_idx]
+                for k, cand in enumerate(choice.chosen()):
+                    kf = _write(store_tmp, node, counts.camera, k, cand, topic, index, config.max_size)
+                    result.keyframes.setdefault(node, []).append(kf)
+                    counts.keyframes += 1
+    finally:
+        shutil.rmtree(spool, ignore_errors=True)
+    return result
+
+
+def _choose(
+    reader: LogReader,
+    topic: str,
+    config: CameraConfig,
+    index: PlaceIndex,
+    counts: TopicCounts,
+    spool: Path,
+    on_image: Callable[[], None] | None,
+) -> dict[int, KeyframeChoice]:
+    choices: dict[int, KeyframeChoice] = {}
+    stats = ReadStats()
+    for frame in reader.frames(topic, stats):
+        counts.images += 1
+        if on_image is not None:
+            on_image()
+        counts.frame_id = counts.frame_id or frame.frame_id
+        pose = index.pose_at(frame.stamp_ns)
+        if pose is None:
+            counts.outside_trajectory += 1
+            continue
+        place = index.place_at(frame.stamp_ns, pose[:3, 3])
+        if place is None:
+            counts.in_no_place += 1
+            continue
+        counts.placed += 1
+        heading = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
+        path = spool / f"{counts.camera}_{frame.index}.{frame.kind}"
+        cand = _Candidate(
+            frame.stamp_ns,
+            heading,
+            sharpness(frame.gray()),
+            path,
+            frame.kind,
+            frame.frame_id,
+            frame.width,
+            frame.height,
+        )
+        dropped = choices.setdefault(place, KeyframeChoice(config.keyframes)).offer(cand)
+        if dropped is not cand:
+            _spill(frame, path)
+        if dropped is not None and dropped is not cand:
+            dropped.path.unlink(missing_ok=True)
+    counts.images += len(stats.failures)
+    counts.decode_failures = len(stats.failures)
+    if stats.failures:
+        first = stats.failures[0]
+        counts.first_failure = f"message {first.index}: {first.reason}"
+    return choices
+
+
+def _spill(frame: CameraFrame, path: Path) -> None:
+    """A candidate's source into the temporary folder: compressed bytes as logged, raw pixels as .npy."""
+    if frame.compressed is not None:
+        path.write_bytes(frame.compressed)
+    else:
+        assert frame.pixels is not None
+        with path.open("wb") as f:
+            np.save(f, frame.pixels, allow_pickle=False)
+
+
+def _write(
+    store_tmp: Path,
+    node: int,
+    camera: str,
+    k: int,
+    cand: _Candidate,
+    topic: str,
+    index: PlaceIndex,
+    max_size: int,
+) -> Keyframe:
+    from PIL import Image
+
+    from datagraph_cli.io.images import _open_compressed
+
+    rel = f"nodes/{node:05d}_{camera}_{k}.jpg"
+    if cand.kind == "jpeg" and max(cand.width, cand.height) <= max_size:
+        data = cand.path.read_bytes()  # as logged: no second compression
+        width, height = cand.width, cand.height
+    else:
+        if cand.kind == "raw":
+            img = Image.fromarray(np.load(cand.path, allow_pickle=False))
+        else:
+            img = _open_compressed(cand.path.read_bytes())
+        img.thumbnail((max_size, max_size), Image.Resampling.LANCZOS)
+        buf = io.BytesIO()
+        img.convert("RGB" if img.mode != "L" else "L").save(buf, "JPEG", quality=JPEG_QUALITY)
+        data, (width, height) = buf.getvalue(), img.size
+    (store_tmp / rel).write_bytes(data)
+    pose = index.pose_at(cand.stamp_ns)
+    assert pose is not None  # it had one when it was placed
+    return Keyframe(
+        node=node,
+        file=rel,
+        topic=topic,
+        camera=camera,
+        stamp_ns=cand.stamp_ns,
+        frame_id=cand.frame_id,
+        pose=pose,
+        width=int(width),
+        height=int(height),
+        sha256=hashlib.sha256(data).hexdigest(),
+        sharpness=cand.sharpness,
+    )

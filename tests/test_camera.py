@@ -1,0 +1,371 @@
+"""Camera images as node data (issue 28): reading Image/CompressedImage from every log form with the
+real writers, choosing keyframes, the simulator's camera, and asking with images through a local
+"vision" fake that decides from the pixels it is sent."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from datagraph_cli.build.camera import KeyframeChoice, _Candidate, camera_names
+from datagraph_cli.io.images import COMPRESSED_IMAGE, IMAGE, raw_pixels, sharpness
+from datagraph_cli.io.logs import open_log
+
+T0 = 1_700_000_000_000_000_000
+
+
+def _pattern(h: int = 24, w: int = 32) -> np.ndarray:
+    """A deterministic RGB test image: horizontal red ramp, vertical green ramp, blue checker."""
+    y, x = np.mgrid[0:h, 0:w]
+    return np.stack([x * 255 // (w - 1), y * 255 // (h - 1), ((x // 4 + y // 4) % 2) * 255], axis=-1).astype(np.uint8)
+
+
+def _encoded(kind: str, rgb: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, "JPEG" if kind == "jpeg" else "PNG", quality=95)
+    return buf.getvalue()
+
+
+# One message of each kind: (topic, msgtype, fields as a dict), the pixels a reader must give back.
+def _messages() -> list[tuple[str, str, dict, np.ndarray, int]]:
+    rgb = _pattern()
+    h, w = rgb.shape[:2]
+    mono16 = (np.arange(h * w, dtype=np.uint16).reshape(h, w) * 40 + 1000).astype(np.uint16)
+    lo, hi = np.percentile(mono16[mono16 > 0].astype(np.float32), [0.5, 99.5])
+    want16 = np.clip((mono16.astype(np.float32) - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+    gray = rgb[:, :, 0]
+    raw = [
+        ("/cam/rgb", "rgb8", rgb.tobytes(), 3 * w, rgb, 0),
+        ("/cam/bgr", "bgr8", rgb[:, :, ::-1].tobytes(), 3 * w, rgb, 0),
+        ("/cam/mono", "mono8", gray.tobytes(), w, gray, 0),
+        ("/cam/depth", "mono16", mono16.tobytes(), 2 * w, want16, 1),
+    ]
+    out = []
+    for topic, enc, data, step, want, tol in raw:
+        fields = {"height": h, "width": w, "encoding": enc, "is_bigendian": 0, "step": step, "data": data}
+        out.append((topic, IMAGE, fields, want, tol))
+    for kind in ("jpeg", "png"):
+        data = _encoded(kind, rgb)
+        want = np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))  # JPEG: as it decodes, lossy
+        fields = {"format": kind, "data": data}
+        out.append((f"/cam/{kind}/compressed", COMPRESSED_IMAGE, fields, want, 0))
+    assert np.abs(out[-2][3].astype(int) - rgb).mean() < 30  # the JPEG is still the pattern (4 px checker: lossy)
+    return out
+
+
+def _write_ros2_mcap(path: Path, msgs) -> None:
+    from mcap_ros2.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    with path.open("wb") as f:
+        w = Writer(f)
+        schemas = {t: w.register_msgdef(t, ts.generate_msgdef(t, ros_version=2)[0]) for t in (IMAGE, COMPRESSED_IMAGE)}
+        for k in range(3):
+            for topic, msgtype, fields, *_ in msgs:
+                stamp = T0 + k * 100_000_000
+                header = {"stamp": {"sec": stamp // 10**9, "nanosec": stamp % 10**9}, "frame_id": "cam"}
+                w.write_message(topic, schemas[msgtype], {"header": header, **fields}, log_time=stamp)
+        w.finish()
+
+
+def _rosbags_msgs(ts, msgs, ros1: bool):
+    T = ts.types
+    for k in range(3):
+        for topic, msgtype, fields, *_ in msgs:
+            stamp = T0 + k * 100_000_000
+            st = T["builtin_interfaces/msg/Time"](sec=stamp // 10**9, nanosec=stamp % 10**9)
+            hdr = T["std_msgs/msg/Header"](**({"seq": k} if ros1 else {}), stamp=st, frame_id="cam")
+            f = dict(fields)
+            f["data"] = np.frombuffer(f["data"], dtype=np.uint8)
+            yield topic, msgtype, stamp, T[msgtype](header=hdr, **f)
+
+
+def _write_ros1_bag(path: Path, msgs) -> None:
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    with Writer(path) as w:
+        conns = {}
+        for topic, msgtype, stamp, msg in _rosbags_msgs(ts, msgs, True):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
+            w.write(conns[topic], stamp, ts.serialize_ros1(msg, msgtype))
+
+
+def _write_ros2_bag(path: Path, msgs) -> None:
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    with Writer(path, version=9) as w:
+        conns = {}
+        for topic, msgtype, stamp, msg in _rosbags_msgs(ts, msgs, False):
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
+            w.write(conns[topic], stamp, ts.serialize_cdr(msg, msgtype))
+
+
+WRITERS = {
+    "ros2_mcap": (_write_ros2_mcap, "log.mcap"),
+    "ros1_bag": (_write_ros1_bag, "log.bag"),
+    "ros2_bag": (_write_ros2_bag, "bag"),
+}
+
+
+@pytest.mark.parametrize("form", sorted(WRITERS))
+def test_images_read_from_every_log_form(tmp_path, form):
+    """rgb8, bgr8, mono8, mono16 (scaled), JPEG and PNG read back as the pixels written, with stamps."""
+    write, name = WRITERS[form]
+    msgs = _messages()
+    write(tmp_path / name, msgs)
+    with open_log(tmp_path / name) as reader:
+        topics = {t.name: t for t in reader.image_topics()}
+        assert set(topics) == {m[0] for m in msgs}
+        assert reader.select_cameras(None) == sorted(topics)
+        for topic, msgtype, _fields, want, tol in msgs:
+            assert topics[topic].msgtype == msgtype
+            frames = list(reader.frames(topic))
+            assert [f.stamp_ns for f in frames] == [T0, T0 + 100_000_000, T0 + 200_000_000]
+            got = np.asarray(frames[0].image(), dtype=np.int16)
+            assert got.shape == want.shape, topic
+            assert np.abs(got - want.astype(np.int16)).max() <= tol, topic
+            assert frames[0].frame_id == "cam"
+
+
+def test_a_topic_that_is_no_camera_is_refused_by_name(tmp_path):
+    from datagraph_cli.errors import LogError
+
+    _write_ros2_mcap(tmp_path / "log.mcap", _messages()[:1])
+    with open_log(tmp_path / "log.mcap") as reader, pytest.raises(LogError, match=r"no topic /nope .*/cam/rgb"):
+        reader.select_cameras(["/nope"])
+
+
+def test_an_unsupported_encoding_is_named():
+    with pytest.raises(ValueError, match="yuv422"):
+        raw_pixels("yuv422", 2, 2, 4, False, b"\0" * 8)
+
+
+def test_sharpness_falls_with_motion_blur():
+    from PIL import ImageFilter
+
+    img = Image.fromarray(_pattern(120, 160))
+    sharp = sharpness(np.asarray(img.convert("L"), dtype=np.float32))
+    blurred = sharpness(np.asarray(img.filter(ImageFilter.BoxBlur(3)).convert("L"), dtype=np.float32))
+    assert blurred < 0.3 * sharp
+
+
+def test_keyframes_are_spread_in_heading_and_time_and_blur_is_refused(tmp_path):
+    """A place seen while the robot turns on the spot: four headings, each seen sharp and blurred.
+    The choice keeps one sharp frame per heading, never a blurred one."""
+    choice = KeyframeChoice(4)
+    n = 0
+    for heading in (0.0, 90.0, 180.0, -90.0):
+        for k, sharp in enumerate((100.0, 15.0, 95.0, 10.0)):
+            t = T0 + n * 250_000_000
+            cand = _Candidate(t, heading + k, sharp, tmp_path / f"{n}.jpeg", "jpeg", "cam", 4, 3)
+            n += 1
+            dropped = choice.offer(cand)
+            assert dropped is None or len(choice.candidates) == choice.capacity
+    chosen = choice.chosen()
+    assert len(chosen) == 4
+    assert sorted(round(c.heading_deg / 90) % 4 for c in chosen) == [0, 1, 2, 3]
+    assert all(c.sharpness >= 95 for c in chosen)
+    assert [c.stamp_ns for c in chosen] == sorted(c.stamp_ns for c in chosen)
+
+
+def test_camera_names_are_short_and_distinct():
+    assert camera_names(["/camera/front/image/compressed"]) == {"/camera/front/image/compressed": "camera_front"}
+    names = camera_names(["/a/image_raw", "/b/image_raw"])
+    assert names == {"/a/image_raw": "a", "/b/image_raw": "b"}
+    assert all(re.fullmatch(r"[A-Za-z0-9_-]+", v) for v in camera_names(["/x y/image", "/;/image"]).values())
+
+
+def test_a_store_without_keyframes_still_loads():
+    """graph.json of a store built before cameras (no ``keyframes``, no ``camera``) validates."""
+    from datagraph_cli.formats.graph import NodeRecord, Provenance
+
+    rec = NodeRecord.model_validate(
+        {"id": 0, "position": [0, 0, 0], "orientation": [0, 0, 0, 1], "time_range": [0, 1], "scans": 1,
+         "points": 1, "ply": "nodes/0.ply"}
+    )  # fmt: skip
+    assert rec.keyframes == []
+    assert Provenance.model_validate({}).camera is None
+
+
+def test_a_keyframe_path_out_of_the_store_is_refused():
+    from pydantic import ValidationError
+
+    from datagraph_cli.formats.graph import KeyframeRecord
+
+    base = {"topic": "/c", "camera": "c", "stamp": 1.0, "position": [0, 0, 0], "orientation": [0, 0, 0, 1],
+            "width": 4, "height": 3, "sha256": "x"}  # fmt: skip
+    assert KeyframeRecord.model_validate({**base, "file": "nodes/00001_c_0.jpg"}).file == "nodes/00001_c_0.jpg"
+    with pytest.raises(ValidationError, match="inside"):
+        KeyframeRecord.model_validate({**base, "file": "../x.jpg"})
+
+
+def test_the_simulated_camera_sees_a_person_in_its_colour():
+    """Facing a standing person 2 m ahead the frame shows the person's red; facing away it does not."""
+    from datagraph_cli.sim.building import Scene
+    from datagraph_cli.sim.camera import LABEL_COLOURS, CameraRenderer, PinholeCamera
+    from datagraph_cli.sim.drive import pose_matrix
+    from datagraph_cli.sim.raycast import RayCaster
+
+    scene = Scene()
+    scene.box((-5, -5, 0), (-4.9, 5, 3))  # walls around
+    scene.box((4.9, -5, 0), (5, 5, 3))
+    scene.box((-5, -5, 0), (5, -4.9, 3))
+    scene.box((-5, 4.9, 0), (5, 5, 3))
+    scene.box((1.8, -0.2, 0), (2.2, 0.2, 1.7), 120)
+    scene.label("person_standing", (1.8, -0.2, 0), (2.2, 0.2, 1.7), None)
+    scene.freeze()
+    cam = PinholeCamera()
+    renderer = CameraRenderer(scene, RayCaster(scene), cam)
+    red = np.array(LABEL_COLOURS["person_standing"], dtype=np.int16)
+
+    def reds(yaw: float) -> int:
+        img = renderer.render(pose_matrix(np.array([0.0, 0.0, 0.6]), yaw, 0.0, 0.0)).astype(np.int16)
+        assert img.shape == (cam.height, cam.width, 3)
+        hue = (img[..., 0] > 2 * img[..., 1] + 20) & (img[..., 0] > 2 * img[..., 2] + 20)  # red, any shade
+        return int(hue.sum())
+
+    assert reds(0.0) > 0.05 * cam.width * cam.height
+    assert reds(np.pi) == 0
+    assert red[0] > 3 * red[1]
+
+
+# -- end to end: simulate --camera, build, ask a vision fake -------------------------------------
+
+
+@pytest.fixture(scope="module")
+def camera_store(tmp_path_factory):
+    """A simulated 6-room drive with a camera (real MCAP writer, real KISS-ICP build)."""
+    from datagraph_cli import build_datagraph
+    from datagraph_cli.sim.simulate import simulate_log
+
+    d = tmp_path_factory.mktemp("camera")
+    sim = simulate_log(d / "cam.mcap", rooms=6, seed=3, max_scans=120, camera=True, camera_rate_hz=2.0)
+    result = build_datagraph(sim.log_path, d / "cam.datagraph")
+    return sim, result
+
+
+@pytest.mark.slow
+def test_build_keeps_keyframes_taken_in_each_node(camera_store):
+    from datagraph_cli.graph.store import load_store
+
+    sim, result = camera_store
+    store = load_store(result.store)
+    graph = json.loads((result.store / "graph.json").read_text())
+    cam = graph["graph"]["camera"]
+    assert cam["topics"][0]["topic"] == "/camera/front/image/compressed"
+    assert cam["topics"][0]["images"] == json.loads(sim.scene_path.read_text())["camera"]["frames"]
+    assert result.keyframes == cam["keyframes"] > 0
+    for node in graph["nodes"]:
+        kfs = node["keyframes"]
+        assert len(kfs) <= 4
+        visits = node["visits"]
+        for k, kf in enumerate(kfs):
+            assert kf["file"] == f"nodes/{node['id']:05d}_camera_front_{k}.jpg"
+            data = (result.store / kf["file"]).read_bytes()
+            assert hashlib.sha256(data).hexdigest() == kf["sha256"]
+            assert Image.open(io.BytesIO(data)).size == (kf["width"], kf["height"]) == (320, 240)
+            # taken while the robot was in this node's place
+            assert any(a - 0.31 <= kf["stamp"] <= b + 0.31 for a, b in visits)
+        assert [kf["stamp"] for kf in kfs] == sorted(kf["stamp"] for kf in kfs)
+    assert store.has_images
+    snap = store.snapshot(graph["nodes"][0]["id"])
+    assert [i.file for i in snap.images] == [k["file"] for k in graph["nodes"][0]["keyframes"]]
+    assert snap.content_key() != snap.content_hash
+
+
+@pytest.mark.slow
+def test_build_cli_camera_options(camera_store, tmp_path):
+    sim, _ = camera_store
+    exe = [sys.executable, "-m", "datagraph_cli"]
+    bad = subprocess.run(
+        [*exe, "build", str(sim.log_path), "-o", str(tmp_path / "x"), "--camera", "/nope", "-q"],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2
+    assert "--camera" in bad.stderr or "/nope" in bad.stderr
+    assert "Traceback" not in bad.stderr
+    assert not (tmp_path / "x").exists()
+    none = subprocess.run(
+        [*exe, "build", str(sim.log_path), "-o", str(tmp_path / "y"), "--no-camera", "-q", "--json"],
+        capture_output=True,
+        text=True,
+    )
+    assert none.returncode == 0, none.stderr
+    assert json.loads(none.stdout)["keyframes"] is None
+    assert not list((tmp_path / "y" / "nodes").glob("*.jpg"))
+    topics = subprocess.run([*exe, "topics", str(sim.log_path), "--json"], capture_output=True, text=True)
+    roles = {json.loads(line)["topic"]: json.loads(line)["role"] for line in topics.stdout.splitlines()}
+    assert roles == {"/camera/front/image/compressed": "camera", "/velodyne_points": "lidar"}
+
+
+def _pixels_of(jpeg: bytes, rgb: tuple[int, int, int], tolerance: int) -> int:
+    px = np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB"), dtype=np.int16)
+    return int(np.all(np.abs(px - np.array(rgb)) <= tolerance, axis=-1).sum())
+
+
+@pytest.mark.slow
+def test_a_vision_model_is_sent_each_nodes_own_keyframes(camera_store):
+    """The fake decides from the photographs' pixels alone (a gas cylinder's green in the simulated
+    camera): every request carries exactly its node's keyframes, the nodes it finds one in are those
+    whose photographs show it (not all of them), and the node that shows it most stands beside a gas
+    cylinder of the ground truth."""
+    from fake_lmm import FakeLMM
+
+    from datagraph_cli.ask.queries import Asking, query_all
+    from datagraph_cli.backends.openai import OpenAIBackend
+    from datagraph_cli.graph.store import load_store
+    from datagraph_cli.sim.camera import LABEL_COLOURS
+
+    sim, result = camera_store
+    store = load_store(result.store)
+    scene = json.loads(sim.scene_path.read_text())
+    cylinders = np.array([o["center"][:2] for o in scene["objects"] if o["label"] == "gas_cylinder"])
+    green = LABEL_COLOURS["gas_cylinder"]
+    with FakeLMM() as srv:
+        srv.vision = ("gas cylinder", green)
+        srv.vision_tolerance = 40
+        backend = OpenAIBackend(srv.url, "vision-fake", max_retries=0)
+        asking = Asking(backend=backend, cache=None, concurrency=2)
+        try:
+            res = query_all(store, "is there a gas cylinder?", asking)
+        finally:
+            asking.close()
+            backend.close()
+        requests = {r.node: r for r in srv.requests}
+    assert not [r.error for r in res.answers if r.error]
+    found = {r.node for r in res.answers if r.found}
+    expected, most = set(), (0, None)
+    for n in sorted(store.nodes):
+        files = [(result.store / k.file).read_bytes() for k in store.nodes[n].keyframes]
+        assert requests[n].photos == files, f"node {n} was not sent its own keyframes"
+        assert len(requests[n].images) == 2 + len(files)  # the two lidar views first
+        seen = [_pixels_of(f, green, 40) for f in files]
+        if any(c >= srv.vision_min_pixels for c in seen):
+            expected.add(n)
+        if sum(seen) > most[0]:
+            most = (sum(seen), n)
+    assert found == expected
+    assert found and found != set(store.nodes)
+    # ... the node nearest the gas cylinders, which lie within its snapshot radius (5 m)
+    near = {n: np.linalg.norm(cylinders - np.array(store.nodes[n].position[:2]), axis=1).min() for n in store.nodes}
+    assert most[1] == min(near, key=near.__getitem__)
+    assert near[most[1]] < 5.0
+    one = next(r for r in res.answers if r.node == most[1])
+    assert one.details["camera_keyframes"]["sent"] == len(store.nodes[most[1]].keyframes)
