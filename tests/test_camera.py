@@ -369,3 +369,102 @@ def test_a_vision_model_is_sent_each_nodes_own_keyframes(camera_store):
     assert near[most[1]] < 5.0
     one = next(r for r in res.answers if r.node == most[1])
     assert one.details["camera_keyframes"]["sent"] == len(store.nodes[most[1]].keyframes)
+
+
+# -- the openai request with keyframes (no build: a node snapshot with JPEGs on disk) -------------
+
+
+def _keyframed_snapshot(tmp_path: Path, n: int = 4, size: tuple[int, int] = (1024, 768)):
+    from test_lmm_openai import snapshot
+
+    from datagraph_cli.types import KeyframeImage
+
+    snap = snapshot()
+    for k in range(n):
+        rgb = np.zeros((size[1], size[0], 3), np.uint8)
+        rgb[:, :, 0] = 40 * k  # each keyframe its own red level
+        rgb[100:300, 200:500, 1] = 170
+        path = tmp_path / f"00003_front_{k}.jpg"
+        path.write_bytes(_encoded("jpeg", rgb))
+        sha = hashlib.sha256(path.read_bytes()).hexdigest()
+        kf = KeyframeImage(path, f"nodes/{path.name}", sha, size[0], size[1], "/front", "front", 10.0 + k, 90.0 * k)
+        snap.images.append(kf)
+    return snap
+
+
+def test_keyframes_are_sent_after_the_lidar_views_within_the_budget(tmp_path):
+    from datagraph_cli.backends.openai import OpenAIBackend
+
+    snap = _keyframed_snapshot(tmp_path)
+    with OpenAIBackend("http://127.0.0.1:9/v1", "m", image_size=512) as backend:
+        messages, facts = backend.build_messages(snap, "any gas cylinder?")
+    urls = [p["image_url"]["url"] for p in messages[1]["content"] if p["type"] == "image_url"]
+    assert [u.split(";")[0] for u in urls] == ["data:image/png"] * 2 + ["data:image/jpeg"] * 4
+    assert [i["view"] for i in facts["images"]][2:] == [f"camera front {k}" for k in range(4)]
+    assert all(max(i["width"], i["height"]) <= 512 for i in facts["images"])
+    # the issue's target: 4 keyframes at 512 px stay under 2,500 estimated input tokens
+    assert facts["estimated_input_tokens"] < 2500
+    assert facts["camera_keyframes"] == {"sent": 4, "of": 4}
+    assert "camera front 0 (t = 10.0 s, robot heading 0 deg)" in messages[1]["content"][0]["text"]
+    assert "photographs" in messages[0]["content"]
+    with OpenAIBackend("http://127.0.0.1:9/v1", "m", max_images=4) as small:
+        _, facts = small.build_messages(snap, "any gas cylinder?")
+    assert [i["view"] for i in facts["images"]] == ["top", "oblique", "camera front 0", "camera front 2"]
+
+
+def test_views_choose_what_is_sent(tmp_path):
+    from datagraph_cli.backends.openai import OpenAIBackend
+
+    snap = _keyframed_snapshot(tmp_path, n=2)
+    with OpenAIBackend("http://127.0.0.1:9/v1", "m", views="lidar") as lidar:
+        _, facts = lidar.build_messages(snap, "q?")
+        assert [i["view"] for i in facts["images"]] == ["top", "oblique"]
+        assert lidar.answer_content(snap) == snap.content_hash
+    with OpenAIBackend("http://127.0.0.1:9/v1", "m", views="camera") as camera:
+        messages, facts = camera.build_messages(snap, "q?")
+        assert [i["view"] for i in facts["images"]] == ["camera front 0", "camera front 1"]
+        assert "Top view pixel" not in messages[1]["content"][0]["text"]
+        only_camera = camera.answer_content(snap)
+    with OpenAIBackend("http://127.0.0.1:9/v1", "m") as both:
+        both_key = both.answer_content(snap)
+        bare = _keyframed_snapshot(tmp_path, n=0)
+        assert both.answer_content(bare) == bare.content_hash  # no keyframes: as before cameras
+        _, facts = both.build_messages(bare, "q?")
+        assert [i["view"] for i in facts["images"]] == ["top", "oblique"]
+    assert len({snap.content_hash, only_camera, both_key}) == 3
+
+
+def test_the_answer_key_follows_the_keyframes_bytes(tmp_path):
+    """A keyframe changed in the store changes the answer's cache key, and one that no longer matches
+    its sha256 is refused when read (never sent)."""
+    import dataclasses
+
+    from datagraph_cli.backends.openai import OpenAIBackend
+    from datagraph_cli.errors import StoreError
+
+    snap = _keyframed_snapshot(tmp_path, n=2)
+    with OpenAIBackend("http://127.0.0.1:9/v1", "m") as backend:
+        before = backend.answer_content(snap)
+        snap.images[1] = dataclasses.replace(snap.images[1], sha256="0" * 64)
+        assert backend.answer_content(snap) != before
+        with pytest.raises(StoreError, match="sha256"):
+            backend.build_messages(snap, "q?")
+
+
+def test_bad_views_are_refused_by_name():
+    from datagraph_cli.backends.openai import OpenAIBackend
+    from datagraph_cli.errors import InputError
+
+    with pytest.raises(InputError, match="`views` must be one of lidar, camera, both"):
+        OpenAIBackend("http://127.0.0.1:9/v1", "m", views="photos")
+    with pytest.raises(InputError, match="`max_images`"):
+        OpenAIBackend("http://127.0.0.1:9/v1", "m", max_images=0)
+
+
+def test_the_builtin_analyst_says_it_does_not_read_images(tmp_path):
+    from datagraph_cli.backends.builtin import BuiltinBackend
+
+    snap = _keyframed_snapshot(tmp_path, n=3, size=(64, 48))
+    answer = BuiltinBackend().answer(snap, "any person?")
+    assert "does not read this node's 3 camera keyframe(s)" in answer.answer
+    assert BuiltinBackend().answer_content(snap) == snap.content_key() != snap.content_hash
