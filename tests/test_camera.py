@@ -284,6 +284,8 @@ def test_build_keeps_keyframes_taken_in_each_node(camera_store):
             assert any(a - 0.31 <= kf["stamp"] <= b + 0.31 for a, b in visits)
         assert [kf["stamp"] for kf in kfs] == sorted(kf["stamp"] for kf in kfs)
     assert store.has_images
+    info = store.info()
+    assert (info.keyframes, info.camera_topics) == (result.keyframes, ["/camera/front/image/compressed"])
     snap = store.snapshot(graph["nodes"][0]["id"])
     assert [i.file for i in snap.images] == [k["file"] for k in graph["nodes"][0]["keyframes"]]
     assert snap.content_key() != snap.content_hash

@@ -366,6 +366,12 @@ def info(
         ("truncated", "yes: built from the complete messages before the cut" if summary.truncated else "no"),
         ("loop closure", _loop_closure_line(summary.loop_closure)),
         ("odometry", _health_line(summary.odometry_health)),
+        (
+            "camera",
+            f"{summary.keyframes} keyframes from {', '.join(summary.camera_topics)}"
+            if summary.camera_topics
+            else "none (built without camera images)",
+        ),
         ("format", f"store format {summary.format_version}, datagraph {summary.datagraph_version}"),
     ]
     table("field", "value", rows=[list(r) for r in rows], title=str(store), show_header=False)

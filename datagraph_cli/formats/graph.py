@@ -447,6 +447,8 @@ class StoreInfo(Record):
     store_id: Text | None = None
     loop_closure: LoopClosureSummary | None = None
     odometry_health: HealthSummary | None = None
+    camera_topics: list[Text] = Field(default=[], description="the image topics the nodes' keyframes come from")
+    keyframes: Count = Field(default=0, description="camera keyframes in the store")
 
     def to_json(self) -> dict:
         """The scans and loop-closure records with the fields the store has (no defaults added)."""

@@ -242,6 +242,8 @@ class Store:
             store_id=m.store_id,
             loop_closure=LoopClosureSummary.of(m.loop_closure),
             odometry_health=HealthSummary.of(m.odometry_health, self.degraded_nodes()),
+            camera_topics=[t.topic for t in m.camera.topics] if m.camera is not None else [],
+            keyframes=sum(len(n.keyframes) for n in self.data.nodes),
         )
 
     def degraded_nodes(self) -> list[int]:
