@@ -81,7 +81,10 @@ def test_merged_keeps_the_other_keys_of_a_section():
     "text, problem",
     [
         ("odometry:\n  voxel: 0.5\n", "unknown key odometry.voxel; known keys there: voxel_size, max_range,"),
-        ("wheels: 4\n", "unknown key wheels; known keys there: topic, odometry, segment, loop_closure, overlap"),
+        (
+            "wheels: 4\n",
+            "unknown key wheels; known keys there: topic, odometry, segment, loop_closure, camera, overlap",
+        ),
         ("odometry:\n  voxel_size: -1\n", "odometry.voxel_size: Input should be greater than 0 (got -1)"),
         ("odometry:\n  voxel_size: .inf\n", "odometry.voxel_size: Input should be a finite number (got inf)"),
         ("segment:\n  max_points_per_node: 10\n", "segment.max_points_per_node: Input should be greater than or"),
