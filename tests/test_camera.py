@@ -284,6 +284,11 @@ def test_build_keeps_keyframes_taken_in_each_node(camera_store):
             assert any(a - 0.31 <= kf["stamp"] <= b + 0.31 for a, b in visits)
         assert [kf["stamp"] for kf in kfs] == sorted(kf["stamp"] for kf in kfs)
     assert store.has_images
+    from datagraph_cli.render.map import render_node_sheet
+
+    sheet = render_node_sheet(store, graph["nodes"][0]["id"], size=256)
+    assert sheet.size == (512, 256 + round(512 / (4 * 320 / 240)))  # 4 keyframes in a row below the views
+    assert max(sheet.crop((0, 256, 512, sheet.height)).getextrema()[0]) > 0  # they are drawn
     info = store.info()
     assert (info.keyframes, info.camera_topics) == (result.keyframes, ["/camera/front/image/compressed"])
     snap = store.snapshot(graph["nodes"][0]["id"])

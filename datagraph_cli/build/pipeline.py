@@ -10,6 +10,8 @@ loop closer and spools the keyframes; stage 2 solves the pose graph; stage 3 rep
 keyframes into the segmenter at their corrected poses. Without it, stage 1 hands each registered scan
 to the segmenter at once, stage 2 keeps the poses as registered and stage 3 only settles the places.
 What the build warns about is collected in a ``BuildReport`` (``BuildResult.warnings``).
+Between stages 3 and 4, each camera topic is read once and every node keeps its keyframes
+(``build.camera``): they need the final trajectory and the places' visits.
 """
 
 from __future__ import annotations

@@ -842,7 +842,8 @@ def render(
         ),
     ] = None,
     node: Annotated[
-        int | None, typer.Option("--node", help="render this node's views exactly as the LMM receives them")
+        int | None,
+        typer.Option("--node", help="render this node's views (and camera keyframes) exactly as the LMM receives them"),
     ] = None,
     size: Annotated[
         int | None,

@@ -403,12 +403,26 @@ def render_store_map(
 
 
 def render_node_sheet(store: Store, node_id: int, size: int = 512) -> Image.Image:
-    """The views of one node exactly as the LMM backends receive them, side by side in one image."""
+    """The views of one node exactly as the LMM backends receive them, side by side in one image; its
+    camera keyframes (as the openai backend sends them, at most ``size`` px) in a row below, scaled
+    together to the sheet's width."""
+    import io
+
+    from datagraph_cli.backends.payload import camera_views
+
     snap = store.snapshot(node_id)
     views = render_node_views(snap.points, snap.position, snap.orientation, size=size)
-    sheet = Image.new("RGB", (sum(v.width for _, v in views), max(v.height for _, v in views)), "white")
+    width, height = sum(v.width for _, v in views), max(v.height for _, v in views)
+    photos = [Image.open(io.BytesIO(c.jpeg)).convert("RGB") for c in camera_views(snap.images, 32, size)]
+    row = round(width / sum(p.width / p.height for p in photos)) if photos else 0
+    sheet = Image.new("RGB", (width, height + row), "white")
     x = 0
     for _, v in views:
         sheet.paste(v, (x, 0))
         x += v.width
+    x = 0
+    for p in photos:
+        w = min(round(p.width * row / p.height), width - x)
+        sheet.paste(p.resize((w, row), Image.Resampling.LANCZOS), (x, height))
+        x += w
     return sheet
