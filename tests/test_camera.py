@@ -475,3 +475,62 @@ def test_the_builtin_analyst_says_it_does_not_read_images(tmp_path):
     answer = BuiltinBackend().answer(snap, "any person?")
     assert "does not read this node's 3 camera keyframe(s)" in answer.answer
     assert BuiltinBackend().answer_content(snap) == snap.content_key() != snap.content_hash
+
+
+def test_keyframes_of_a_raw_camera_are_resized_and_placed_by_visit(tmp_path):
+    """collect_keyframes on a real MCAP of 640 x 480 rgb8 images (no build): each image goes to the
+    place whose visit spans its stamp (the nearer place where two visits' margins meet), blurred
+    frames are not chosen, and the JPEGs are bounded (here to 320 px)."""
+    from types import SimpleNamespace
+
+    from PIL import ImageFilter
+
+    from datagraph_cli.build.camera import CameraConfig, collect_keyframes
+
+    sharp = np.asarray(Image.fromarray(_pattern(96, 128)).resize((640, 480), Image.Resampling.NEAREST))
+    blurred = np.asarray(Image.fromarray(sharp).filter(ImageFilter.GaussianBlur(4)))
+    msgs = []
+    for k in range(20):  # 10 Hz for 2 s; every other frame blurred
+        rgb = blurred if k % 2 else sharp
+        fields = {"height": 480, "width": 640, "encoding": "rgb8", "is_bigendian": 0, "step": 1920}
+        msgs.append((k, {**fields, "data": rgb.tobytes()}))
+    from mcap_ros2.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    with (tmp_path / "cam.mcap").open("wb") as f:
+        w = Writer(f)
+        schema = w.register_msgdef(IMAGE, ts.generate_msgdef(IMAGE, ros_version=2)[0])
+        for k, fields in msgs:
+            stamp = T0 + k * 100_000_000
+            header = {"stamp": {"sec": stamp // 10**9, "nanosec": stamp % 10**9}, "frame_id": "cam"}
+            w.write_message("/cam/image_raw", schema, {"header": header, **fields}, log_time=stamp)
+        w.finish()
+    stamps = np.array([T0 + k * 50_000_000 for k in range(41)])  # the robot drives along x, turning
+    poses = np.repeat(np.eye(4)[None], len(stamps), axis=0)
+    poses[:, 0, 3] = np.linspace(0, 4, len(stamps))
+    place = lambda i, t0, t1, x: SimpleNamespace(id=i, visits=[[t0, t1]], final_pose=None, pose=_at(x))  # noqa: E731
+    places = [place(0, T0, T0 + 950_000_000, 0.5), place(7, T0 + 1_000_000_000, T0 + 2_000_000_000, 3.0)]
+    (tmp_path / "store" / "nodes").mkdir(parents=True)
+    config = CameraConfig(keyframes=3, max_size=320)
+    with open_log(tmp_path / "cam.mcap") as reader:
+        res = collect_keyframes(reader, ["/cam/image_raw"], config, stamps, poses, places, tmp_path / "store")
+    assert sorted(res.keyframes) == [0, 7]
+    for node, kfs in res.keyframes.items():
+        assert 1 <= len(kfs) <= 3
+        for k, kf in enumerate(kfs):
+            assert kf.file == f"nodes/{node:05d}_cam_{k}.jpg"
+            img = Image.open(tmp_path / "store" / kf.file)
+            assert img.size == (kf.width, kf.height) == (320, 240)
+            frame = round((kf.stamp_ns - T0) / 100_000_000)
+            assert frame % 2 == 0, "a blurred frame was chosen"
+            assert (frame < 10) == (node == 0)  # by the visit its stamp falls in
+    t = res.topics[0]
+    assert (t.images, t.placed, t.keyframes) == (20, 20, res.total)
+    assert not (tmp_path / "store" / "camera.spool").exists()
+
+
+def _at(x: float) -> np.ndarray:
+    pose = np.eye(4)
+    pose[0, 3] = x
+    return pose
