@@ -141,6 +141,7 @@ def test_images_read_from_every_log_form(tmp_path, form):
             assert got.shape == want.shape, topic
             assert np.abs(got - want.astype(np.int16)).max() <= tol, topic
             assert frames[0].frame_id == "cam"
+            assert (frames[0].width, frames[0].height) == (32, 24)
 
 
 def test_a_topic_that_is_no_camera_is_refused_by_name(tmp_path):

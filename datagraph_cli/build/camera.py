@@ -173,14 +173,13 @@ class KeyframeChoice:
         if len(self.candidates) <= self.capacity:
             return None
         c = self.candidates
-        best = (math.inf, 0, 0)
-        for i in range(len(c)):
-            for j in range(i + 1, len(c)):
-                d = _distance(c[i], c[j])
-                if d < best[0]:
-                    best = (d, i, j)
-        _, i, j = best
-        drop = i if c[i].sharpness < c[j].sharpness else j
+        heading = np.array([x.heading_deg for x in c])
+        seconds = np.array([(x.stamp_ns - c[0].stamp_ns) / 1e9 for x in c])
+        d = np.abs((heading[:, None] - heading[None, :] + 180.0) % 360.0 - 180.0) / HEADING_SCALE_DEG
+        d += np.abs(seconds[:, None] - seconds[None, :]) / TIME_SCALE_S  # _distance, every pair
+        d[np.tril_indices(len(c))] = np.inf
+        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        drop = int(i) if c[i].sharpness < c[j].sharpness else int(j)
         return c.pop(drop)
 
     def chosen(self) -> list[_Candidate]:

@@ -51,7 +51,7 @@ class KeyframeRecord(Record):
     width: Count = Field(description="px")
     height: Count = Field(description="px")
     sha256: Text = Field(description="sha256 of the JPEG bytes")
-    sharpness: Num | None = Field(default=None, description="variance of the Laplacian (grey, <= 320 px)")
+    sharpness: Num | None = Field(default=None, description="variance of the Laplacian (grey, <= 160 px)")
 
     @field_validator("file")
     @classmethod

@@ -26,6 +26,9 @@ IMAGE_TYPES = (IMAGE, COMPRESSED_IMAGE)
 
 RAW_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8", "8uc1", "mono16", "16uc1")
 JPEG_MAGIC = b"\xff\xd8\xff"
+# Frames are judged (sharpness) at this long side: a JPEG decodes at 1/2, 1/4 or 1/8 scale for the
+# price of a fraction of its pixels, and motion blur of a few pixels at full size still shows.
+GRAY_SIDE = 160
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -54,7 +57,7 @@ class CameraFrame:
         assert self.compressed is not None
         return _open_compressed(self.compressed)
 
-    def gray(self, max_side: int = 320) -> np.ndarray:
+    def gray(self, max_side: int = GRAY_SIDE) -> np.ndarray:
         """The image in grey (float32, 0-255), at most about ``max_side`` px on its long side (a JPEG
         is decoded at a reduced scale straight away, which is what makes looking at every frame cheap)."""
         from PIL import Image
@@ -94,15 +97,43 @@ def decode_frame(msg: Any, msgtype: str, index: int) -> CameraFrame:
         kind = "jpeg" if data.startswith(JPEG_MAGIC) else "png" if data.startswith(PNG_MAGIC) else ""
         if not kind:
             raise ValueError(f"compressed image format {str(msg.format)!r} is neither JPEG nor PNG")
-        from PIL import Image
-
-        with Image.open(io.BytesIO(data)) as img:  # reads the header only
-            width, height = img.size
-        return CameraFrame(stamp_ns, frame_id, index, int(width), int(height), kind, compressed=data)
+        width, height = jpeg_size(data) if kind == "jpeg" else png_size(data)
+        return CameraFrame(stamp_ns, frame_id, index, width, height, kind, compressed=data)
     pixels = raw_pixels(
         str(msg.encoding), int(msg.height), int(msg.width), int(msg.step), bool(msg.is_bigendian), msg.data
     )
     return CameraFrame(stamp_ns, frame_id, index, pixels.shape[1], pixels.shape[0], "raw", pixels=pixels)
+
+
+def png_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from a PNG's IHDR chunk."""
+    if len(data) < 24 or data[12:16] != b"IHDR":
+        raise ValueError("PNG without an IHDR chunk")
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def jpeg_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from a JPEG's first start-of-frame marker (ValueError when it has none)."""
+    pos, n = 2, len(data)
+    while pos + 9 <= n:
+        if data[pos] != 0xFF:
+            raise ValueError("JPEG markers out of step")
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            pos += 2
+            continue
+        length = int.from_bytes(data[pos + 2 : pos + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # SOFn
+            height = int.from_bytes(data[pos + 5 : pos + 7], "big")
+            width = int.from_bytes(data[pos + 7 : pos + 9], "big")
+            if not width or not height:
+                raise ValueError("JPEG with a zero-sized frame")
+            return width, height
+        pos += 2 + length
+    raise ValueError("JPEG without a frame header (SOF marker)")
 
 
 def raw_pixels(encoding: str, height: int, width: int, step: int, bigendian: bool, data: Any) -> np.ndarray:
