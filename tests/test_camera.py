@@ -323,6 +323,24 @@ def test_build_cli_camera_options(camera_store, tmp_path):
     assert roles == {"/camera/front/image/compressed": "camera", "/velodyne_points": "lidar"}
 
 
+@pytest.mark.slow
+def test_force_replaces_a_store_with_keyframes_but_not_a_users_file(camera_store, tmp_path):
+    """The keyframes are the store's own files: --force may replace them (it refused before), and a
+    file a user put beside them is still named and kept."""
+    import shutil
+
+    from datagraph_cli.errors import StoreError
+    from datagraph_cli.graph.writer import check_writable
+
+    _, result = camera_store
+    copy = tmp_path / "cam.datagraph"
+    shutil.copytree(result.store, copy)
+    check_writable(copy, force=True)
+    (copy / "nodes" / "notes.txt").write_text("mine")
+    with pytest.raises(StoreError, match=r"nodes/notes.txt"):
+        check_writable(copy, force=True)
+
+
 def _pixels_of(jpeg: bytes, rgb: tuple[int, int, int], tolerance: int) -> int:
     px = np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB"), dtype=np.int16)
     return int(np.all(np.abs(px - np.array(rgb)) <= tolerance, axis=-1).sum())

@@ -156,7 +156,9 @@ def check_writable(target: Path, force: bool) -> None:
             f"{target} already holds a datagraph store; pass `force` to replace it or choose another `output`",
             param="force",
         )
-    foreign = _foreign_entries(target, entries, {n.ply for n in store.data.nodes})
+    # The store's own files in nodes/: each node's PLY and its camera keyframes, as graph.json names them.
+    own = {n.ply for n in store.data.nodes} | {k.file for n in store.data.nodes for k in n.keyframes}
+    foreign = _foreign_entries(target, entries, own)
     if foreign:
         shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         raise StoreError(
@@ -165,13 +167,14 @@ def check_writable(target: Path, force: bool) -> None:
         )
 
 
-def _foreign_entries(target: Path, entries: list[str], plys: set[str]) -> list[str]:
-    """The entries of a store folder that a build did not write: a user's files."""
+def _foreign_entries(target: Path, entries: list[str], own: set[str]) -> list[str]:
+    """The entries of a store folder that a build did not write (``own``: the files of nodes/ that
+    graph.json names): a user's files."""
     foreign = [e for e in entries if not STORE_FILES.match(e)]
     nodes = target / "nodes"
     if nodes.is_dir() and not nodes.is_symlink():
         foreign += [
-            f"nodes/{p.name}" for p in sorted(nodes.iterdir()) if f"nodes/{p.name}" not in plys or not p.is_file()
+            f"nodes/{p.name}" for p in sorted(nodes.iterdir()) if f"nodes/{p.name}" not in own or not p.is_file()
         ]
     for e in entries:
         p = target / e
