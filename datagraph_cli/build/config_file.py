@@ -21,25 +21,14 @@ from pydantic import BaseModel, ValidationError
 
 from datagraph_cli.build.pipeline import BuildConfig
 from datagraph_cli.errors import InputError
+from datagraph_cli.yamlio import read_yaml
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
     """The configuration in the YAML file ``path``, as a nested mapping checked against ``BuildConfig``
     (every key known, every value valid). Raises InputError naming the file and the key at fault."""
-    import yaml
-
     path = Path(path)
-    try:
-        text = path.read_bytes()
-    except OSError as exc:
-        raise InputError(f"cannot read the config file {path}: {exc.strerror or exc}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise InputError(f"config file {path} is not YAML: {problem}{where}") from None
+    data = read_yaml(path, "config file")
     if data is None:  # an empty file: every default
         return {}
     if not isinstance(data, dict):

@@ -26,10 +26,10 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from datagraph_cli.errors import InputError
+from datagraph_cli.yamlio import read_yaml
 
 Kind = Literal["near", "path", "count", "node"]
 
@@ -121,18 +121,8 @@ def parse_questions(doc: Any, source: str = "the question set") -> list[Question
 def load_questions(path: str | Path) -> list[Question]:
     """A question set from a YAML or JSON file (YAML reads both)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"no question set {path}: give a YAML or JSON file of questions", param="questions") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read the question set {path}: {getattr(exc, 'strerror', None) or exc}") from None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise InputError(f"{path} is not valid YAML or JSON{at}", param="questions") from None
+    missing = f"no question set {path}: give a YAML or JSON file of questions"
+    doc = read_yaml(path, "question set", param="questions", missing=missing)
     return parse_questions(doc, str(path))
 
 
