@@ -48,9 +48,12 @@ def finite_or_null(obj: Any) -> Any:
     return obj
 
 
-def dumps(obj: Any, **kwargs: Any) -> str:
-    """``json.dumps`` that never writes NaN or Infinity: a non-finite value is written as null."""
+def dumps(obj: Any, *, strict: bool = False, **kwargs: Any) -> str:
+    """``json.dumps`` that never writes NaN or Infinity: a non-finite value is written as null, or with
+    ``strict`` raises ValueError (a store's file, whose typed model refuses them: one there is a bug)."""
     try:
         return json.dumps(obj, allow_nan=False, **kwargs)
     except ValueError:
+        if strict:
+            raise
         return json.dumps(finite_or_null(obj), allow_nan=False, **kwargs)

@@ -7,7 +7,6 @@ Lists are accepted where a tuple is declared (JSON has no tuples).
 
 from __future__ import annotations
 
-import json
 from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, Strict
@@ -46,8 +45,3 @@ def _undeclared(value: Any, where: str) -> list[str]:
     if isinstance(value, (list, tuple)):
         return [p for i, v in enumerate(value) for p in _undeclared(v, f"{where}{i}.")]
     return []
-
-
-def dumps(obj: Any, **kwargs: Any) -> str:
-    """JSON text of a value (a record's ``to_json``, a dict of them), NaN and Infinity refused."""
-    return json.dumps(obj, allow_nan=False, **kwargs)

@@ -28,8 +28,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from datagraph_cli import jsonio
 from datagraph_cli.errors import StoreError
-from datagraph_cli.formats.base import dumps
 from datagraph_cli.formats.graph import GraphFile
 from datagraph_cli.graph.store import GRAPH_FILE, load_store
 
@@ -91,7 +91,7 @@ class StoreWriter:
         if graph.graph.store_id is None:
             graph.graph.store_id = uuid.uuid4().hex
         with open(self.tmp / GRAPH_FILE, "w") as f:
-            f.write(dumps(graph.model_dump(mode="json", exclude_unset=True), indent=1))
+            f.write(jsonio.dumps(graph.model_dump(mode="json", exclude_unset=True), strict=True, indent=1))
             f.flush()
             os.fsync(f.fileno())
         # Checked again: a program that does not take the lock may have written there meanwhile.
