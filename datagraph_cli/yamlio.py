@@ -1,31 +1,38 @@
-"""YAML in under one rule: a document too deeply nested to read is a YAML error like any other.
+"""YAML files a user writes (a build's config file, eval's question set), read under one rule.
 
-PyYAML composes nested sequences and mappings recursively, so ``[`` repeated a few thousand times
-raises RecursionError (neither a YAMLError nor a ValueError) from ``yaml.safe_load``; ``safe_load``
-here turns it into ``NestedTooDeeply``, a ``yaml.YAMLError`` whose ``problem`` says so, so that every
-reader's handler of bad YAML names it in one line.
+A file that cannot be read, or is not YAML, is one line naming the file and, for a syntax error,
+the problem with its line and column: the user fixes the file without a traceback to read. JSON is
+YAML, so a question set may be either.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
-import yaml
+from datagraph_cli.errors import InputError
 
 
-class NestedTooDeeply(yaml.YAMLError):
-    """A YAML text nested deeper than the parser can follow."""
+def read_yaml(path: Path, what: str, param: str | None = None, missing: str | None = None) -> Any:
+    """The document in the YAML file ``path`` (None for an empty file). ``what`` names the file in
+    errors ("config file"); ``missing``, when given, is the error for a file that does not exist."""
+    import yaml
 
-    problem = "nested too deeply"
-    problem_mark = None
-
-    def __str__(self) -> str:
-        return self.problem
-
-
-def safe_load(text: str | bytes) -> Any:
-    """``yaml.safe_load``, with a document nested too deeply raised as ``NestedTooDeeply``."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        if missing is not None:
+            raise InputError(missing, param=param) from None
+        raise InputError(f"cannot read the {what} {path}: No such file or directory", param=param) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = getattr(exc, "strerror", None) or exc
+        raise InputError(f"cannot read the {what} {path}: {reason}", param=param) from None
     try:
         return yaml.safe_load(text)
-    except RecursionError:
-        raise NestedTooDeeply() from None
+    except RecursionError:  # PyYAML composes nested sequences recursively: "[" a few thousand times
+        raise InputError(f"{what} {path} is not YAML: nested too deeply", param=param) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise InputError(f"{what} {path} is not YAML: {problem}{where}", param=param) from None

@@ -226,7 +226,7 @@ def test_a_bad_question_set_is_one_line_naming_the_question(doc, message):
 def test_a_question_file_nested_too_deeply_is_one_line(tmp_path):
     path = tmp_path / "q.yaml"
     path.write_text("- wording: " + "[" * 5000 + "\n")  # was RecursionError, exit 1
-    with pytest.raises(InputError, match=r"q.yaml is not valid YAML or JSON \(nested too deeply\)$"):
+    with pytest.raises(InputError, match=r"q.yaml is not YAML: nested too deeply$"):
         load_questions(path)
 
 
