@@ -219,8 +219,9 @@ class InOrder:
 
 class Background(Generic[T]):
     """``fn(*args)`` on a daemon thread, started at once; ``result()`` waits for it and returns its
-    value or raises its error. ``nice``: the thread's own scheduling niceness, where the OS has
-    per-thread niceness (Linux), so the work runs on cores the rest of the build leaves idle."""
+    value or raises its error. ``nice``: added to the thread's own scheduling niceness (a build run
+    under ``nice`` stays below it), where the OS has per-thread niceness (Linux), so the work runs on
+    cores the rest of the build leaves idle."""
 
     def __init__(self, fn: Callable[..., T], *args: Any, nice: int = 0, name: str = "datagraph-background") -> None:
         self._out: tuple[bool, Any] = (False, None)
@@ -231,7 +232,8 @@ class Background(Generic[T]):
     def _run(self, fn: Callable[..., T], args: tuple[Any, ...]) -> None:
         if self._nice and sys.platform.startswith("linux"):
             try:  # Linux: PRIO_PROCESS with a thread id sets that thread alone
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self._nice)
+                tid = threading.get_native_id()
+                os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + self._nice))
             except OSError:
                 pass
         try:
