@@ -18,24 +18,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagraph_cli.sim.building import I_CEIL, I_FLOOR, Scene
+from datagraph_cli.sim.lidar import HEADER_MSGDEFS
 from datagraph_cli.sim.raycast import RayCaster
 
 TOPIC = "/camera/front/image/compressed"
 FRAME_ID = "camera_front"
 
-COMPRESSED_IMAGE_MSGDEF = """\
+COMPRESSED_IMAGE_MSGDEF = (
+    """\
 std_msgs/Header header
 string format
 uint8[] data
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
 """
+    + HEADER_MSGDEFS
+)
 
 # Labelled objects' colours (RGB): distinct, and a person's red is nowhere else in the building.
 LABEL_COLOURS: dict[str, tuple[int, int, int]] = {

@@ -129,7 +129,20 @@ _DTYPES = {"velodyne": _VELODYNE_DTYPE, "ouster": _OUSTER_DTYPE}
 _DATATYPE = {"f4": 7, "u4": 6, "u2": 4}  # sensor_msgs/PointField codes
 
 
-POINTCLOUD2_MSGDEF = """\
+# The definitions a ROS 2 message with a std_msgs/Header carries after its own (the MCAP schema text).
+HEADER_MSGDEFS = """\
+================================================================================
+MSG: std_msgs/Header
+builtin_interfaces/Time stamp
+string frame_id
+================================================================================
+MSG: builtin_interfaces/Time
+int32 sec
+uint32 nanosec
+"""
+
+POINTCLOUD2_MSGDEF = (
+    """\
 # This message holds a collection of N-dimensional points
 std_msgs/Header header
 uint32 height
@@ -140,15 +153,9 @@ uint32  point_step
 uint32  row_step
 uint8[] data
 bool is_dense
-================================================================================
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-================================================================================
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-================================================================================
+"""
+    + HEADER_MSGDEFS
+    + """================================================================================
 MSG: sensor_msgs/PointField
 uint8 INT8    = 1
 uint8 UINT8   = 2
@@ -163,6 +170,7 @@ uint32 offset
 uint8  datatype
 uint32 count
 """
+)
 
 
 def pointcloud2_message(stamp_ns: int, frame_id: str, cloud: np.ndarray) -> dict:
