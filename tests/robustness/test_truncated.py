@@ -61,7 +61,9 @@ def test_topics_on_cut_mcap_counts_what_is_there(tmp_path, hall_scans):
         complete = sum(1 for _ in reader.scans())
     assert 0 < complete < len(hall_scans)
     rows = [json.loads(line) for line in proc.stdout.splitlines()]
-    assert rows == [{"topic": TOPIC, "type": "sensor_msgs/msg/PointCloud2", "count": complete, "encoding": "cdr"}]
+    assert rows == [
+        {"topic": TOPIC, "type": "sensor_msgs/msg/PointCloud2", "count": complete, "encoding": "cdr", "role": "lidar"}
+    ]
 
 
 def test_ros1_bag_cut_short(tmp_path, hall_scans):
