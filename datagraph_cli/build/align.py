@@ -13,7 +13,6 @@ blend of views that disagree.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from datagraph_cli.build import kiss
 from datagraph_cli.io.trajectory import rotation_angle_deg
@@ -32,6 +31,8 @@ def register_onto(fixed: np.ndarray, moving: np.ndarray) -> np.ndarray | None:
     """The rigid move (4x4) that lays ``moving`` onto ``fixed`` (both (N,3), one frame), or None
     when it does not fit: too few points, too little of it on ``fixed``, or a move too large to be a
     pose residual."""
+    from scipy.spatial import cKDTree  # here: the build half loads scipy only when a place is revisited
+
     target = kiss.voxel_downsample(fixed, TARGET_VOXEL)
     source = kiss.voxel_downsample(moving, SOURCE_VOXEL)
     if len(target) < 100 or len(source) < 50:
