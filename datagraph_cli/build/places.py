@@ -429,7 +429,7 @@ class Segmenter:
             return
         path = self.nodes_dir.parent / self.ply_name(place.id)
         # A revisit merges with what the earlier visits wrote (theirs first: one point per voxel is
-        # kept), laid onto it first; a visit that does not fit stays out (build.align).
+        # kept), laid onto it first; when it does not fit, the larger of the two views is kept (_blend).
         parts = place.chunks
         if place.on_disk:
             parts = self._blend(read_ply(path), np.concatenate(place.chunks))
