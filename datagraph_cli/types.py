@@ -67,6 +67,23 @@ class KeyframeImage:
     camera: str
     stamp: float
     heading_deg: float
+    frame_id: str = ""  # the image's header frame_id (the camera's frame in the log)
+
+    def read(self) -> bytes:
+        """The JPEG's bytes, checked against graph.json's sha256 (StoreError otherwise: the store was
+        changed after it was built)."""
+        import hashlib
+
+        from datagraph_cli.errors import StoreError
+
+        try:
+            data: bytes = self.path.read_bytes()
+        except OSError as exc:
+            reason = exc.strerror or exc
+            raise StoreError(f"cannot read the keyframe {self.file}: {reason}; rebuild the store") from None
+        if hashlib.sha256(data).hexdigest() != self.sha256:
+            raise StoreError(f"the keyframe {self.file} does not match its sha256 in graph.json; rebuild the store")
+        return data
 
 
 MAX_LABEL_CHARS = 80  # a detection's label: a few words

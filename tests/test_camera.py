@@ -341,6 +341,52 @@ def test_force_replaces_a_store_with_keyframes_but_not_a_users_file(camera_store
         check_writable(copy, force=True)
 
 
+@pytest.mark.slow
+def test_export_writes_every_keyframe_as_a_compressed_image(camera_store, tmp_path):
+    """`datagraph export` puts each node's keyframes on /datagraph/camera/<camera> as Foxglove
+    CompressedImages at their own stamps (they were left out before); --no-images leaves them out,
+    and a keyframe changed after the build is one line, exit 2, no file."""
+    import shutil
+
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from mcap.reader import make_reader
+
+    _, result = camera_store
+    graph = json.loads((result.store / "graph.json").read_text())
+    expected = sorted(
+        (round(k["stamp"] * 1e9), f"/datagraph/camera/{k['camera']}", k["file"])
+        for n in graph["nodes"]
+        for k in n["keyframes"]
+    )
+    out = tmp_path / "review.mcap"
+    cli = [sys.executable, "-m", "datagraph_cli", "export", str(result.store), "--json", "--no-clouds"]
+    done = subprocess.run([*cli, "-o", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["images"] == len(expected) == result.keyframes > 0
+    images = []
+    with open(out, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if schema.name == "foxglove.CompressedImage":
+                img = CompressedImage.FromString(message.data)
+                images.append((message.log_time, channel.topic, img))
+    assert [(t, topic) for t, topic, _ in images] == [(t, topic) for t, topic, _ in expected]
+    for (t, _, img), (_, _, file) in zip(images, expected):
+        assert img.format == "jpeg" and img.data == (result.store / file).read_bytes()
+        assert img.timestamp.seconds * 10**9 + img.timestamp.nanos == t
+        assert img.frame_id  # the camera's frame from the log, or the sensor's
+    done = subprocess.run([*cli, "--no-images", "-o", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and json.loads(done.stdout)["images"] == 0, done.stderr
+
+    copy = tmp_path / "cam.datagraph"
+    shutil.copytree(result.store, copy)
+    (copy / expected[0][2]).write_bytes(b"not the jpeg it was")
+    bad = tmp_path / "bad.mcap"
+    cli[4] = str(copy)
+    done = subprocess.run([*cli, "-o", str(bad)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "sha256" in done.stderr and len(done.stderr.strip().splitlines()) == 1
+    assert not bad.exists() and [p.name for p in tmp_path.iterdir() if p.name.startswith(".bad")] == []
+
+
 def _pixels_of(jpeg: bytes, rgb: tuple[int, int, int], tolerance: int) -> int:
     px = np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB"), dtype=np.int16)
     return int(np.all(np.abs(px - np.array(rgb)) <= tolerance, axis=-1).sum())

@@ -264,16 +264,9 @@ def camera_views(images: Sequence[Any], budget: int, size: int) -> list[CameraVi
 
     from PIL import Image
 
-    from datagraph_cli.errors import StoreError
-
     out = []
     for k in pick_keyframes(images, budget):
-        try:
-            data = k.path.read_bytes()
-        except OSError as exc:
-            raise StoreError(f"cannot read the keyframe {k.file}: {exc.strerror or exc}; rebuild the store") from None
-        if hashlib.sha256(data).hexdigest() != k.sha256:
-            raise StoreError(f"the keyframe {k.file} does not match its sha256 in graph.json; rebuild the store")
+        data = k.read()
         width, height = k.width, k.height
         if max(width, height) > size:
             img = Image.open(io.BytesIO(data))

@@ -1049,9 +1049,10 @@ def export(
         ),
     ] = None,
     no_clouds: Annotated[bool, typer.Option("--no-clouds", help="leave out the nodes' point clouds")] = False,
+    no_images: Annotated[bool, typer.Option("--no-images", help="leave out the nodes' camera keyframes")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
 ) -> None:
-    """Write the store (places, edges, trajectories, point clouds) and its answers as an MCAP of
+    """Write the store (places, edges, trajectories, point clouds, camera keyframes) and its answers as an MCAP of
     Foxglove's schemas, stamped with the log's own times: open it in Foxglove beside the log.
 
     Example: [bold]datagraph query-all building.datagraph "how many gas cylinders?" --json > cylinders.jsonl && datagraph export building.datagraph -o review.mcap --answers cylinders.jsonl[/bold]
@@ -1060,7 +1061,7 @@ def export(
 
     try:
         with _sigterm_as_interrupt():
-            res = export_mcap(store, output, answers or [], clouds=not no_clouds)
+            res = export_mcap(store, output, answers or [], clouds=not no_clouds, images=not no_images)
     except KeyboardInterrupt as exc:
         note(f"interrupted: {output} was not written")
         raise typer.Exit(_interrupted_code(exc)) from None
@@ -1069,7 +1070,7 @@ def export(
         return
     data(
         f"wrote {res.output}: {res.nodes} nodes, {res.edges} edges, {res.routes} routes, {res.objects} objects, "
-        f"{res.clouds} clouds, {sum(res.messages.values())} messages ({res.bytes / 1e6:.1f} MB), "
+        f"{res.clouds} clouds, {res.images} images, {sum(res.messages.values())} messages ({res.bytes / 1e6:.1f} MB), "
         f"log time {res.start_ns / 1e9:.3f} - {res.end_ns / 1e9:.3f} s"
     )
     for name in res.skipped:

@@ -193,7 +193,9 @@ class Store:
             qx, qy, qz, qw = k.orientation
             heading = math.degrees(math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz)))
             out.append(
-                KeyframeImage(path, k.file, k.sha256, k.width, k.height, k.topic, k.camera, k.stamp, round(heading, 1))
+                KeyframeImage(
+                    path, k.file, k.sha256, k.width, k.height, k.topic, k.camera, k.stamp, round(heading, 1), k.frame_id
+                )
             )
         return out
 

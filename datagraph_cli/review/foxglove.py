@@ -13,6 +13,7 @@ topic                           schema           what
 /datagraph/trajectory           PosesInFrame     trajectory.tum: the poses the nodes use (optimised)
 /datagraph/trajectory_odometry  PosesInFrame     trajectory_odometry.tum: KISS-ICP's poses as registered
 /datagraph/clouds               PointCloud       each node's snapshot, at the start of its first visit
+/datagraph/camera/<camera>      CompressedImage  each camera keyframe of the nodes (JPEG), at its own stamp
 /datagraph/tf                   FrameTransforms  the sensor's pose, both trajectories, twice a second
 =============================== ================ ==========================================================
 
@@ -35,6 +36,7 @@ from typing import Any
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
@@ -82,6 +84,7 @@ TOPICS = {
     "clouds": "/datagraph/clouds",
     "tf": "/datagraph/tf",
 }
+CAMERA_TOPIC = "/datagraph/camera/"  # + the camera's short name (the keyframes' file names)
 TRAJECTORIES = {"trajectory": "trajectory.tum", "trajectory_odometry": "trajectory_odometry.tum"}
 NODE_DIAMETER_M = 0.5
 OBJECT_SIZE_M = 0.4  # the cube of an object found without a size
@@ -106,6 +109,7 @@ class ExportResult:
     clouds: int
     start_ns: int
     end_ns: int
+    images: int = 0
     skipped: list[str] = field(default_factory=list)  # what the store lacks (an older store's trajectory)
 
     def to_json(self) -> dict[str, Any]:
@@ -118,6 +122,7 @@ class ExportResult:
             "routes": self.routes,
             "objects": self.objects,
             "clouds": self.clouds,
+            "images": self.images,
             "time_span": [self.start_ns / 1e9, self.end_ns / 1e9],
             "skipped": self.skipped,
         }
@@ -129,9 +134,11 @@ def export_mcap(
     answers: Sequence[str | os.PathLike] = (),
     *,
     clouds: bool = True,
+    images: bool = True,
 ) -> ExportResult:
     """Write the review of ``store`` (with the ``--json`` answers files ``answers``) to the MCAP file
-    ``output`` for Foxglove (see the module's topics). ``clouds``: include each node's point cloud.
+    ``output`` for Foxglove (see the module's topics). ``clouds``: include each node's point cloud;
+    ``images``: each camera keyframe the store has.
     Bad input (no store, an answers file that is not one, an output that cannot be written) is an
     InputError before anything is written; the file appears only when complete."""
     scene = build_scene(store, answers)
@@ -147,6 +154,8 @@ def export_mcap(
     ]
     if clouds:
         streams.append(_cloud_messages(scene))
+    if images:
+        streams.append(_image_messages(scene.store))
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
     counts: dict[str, int] = {}
     try:
@@ -172,6 +181,7 @@ def export_mcap(
         routes=len(scene.routes),
         objects=len(scene.objects),
         clouds=counts.get(TOPICS["clouds"], 0),
+        images=sum(n for topic, n in counts.items() if topic.startswith(CAMERA_TOPIC)),
         start_ns=scene.start_ns,
         end_ns=scene.end_ns,
         skipped=skipped,
@@ -426,4 +436,19 @@ def _cloud_messages(scene: ReviewScene) -> Iterator[Message]:
                 fields=fields,
                 data=np.ascontiguousarray(points, dtype="<f4").tobytes(),
             ),
+        )
+
+
+def _image_messages(st: Store) -> Iterator[Message]:
+    """Every node's camera keyframes, one topic per camera, in time order (a keyframe is stamped with
+    its image's own header stamp), each JPEG read (and checked) when its turn comes."""
+    frames = sorted(
+        ((round(k.stamp * 1e9), k) for node_id in st.nodes for k in st.keyframes(node_id)), key=lambda fk: fk[0]
+    )
+    for stamp, k in frames:
+        frame = k.frame_id or SENSOR_FRAME
+        yield (
+            stamp,
+            CAMERA_TOPIC + k.camera,
+            CompressedImage(timestamp=_stamp(stamp), frame_id=frame, data=k.read(), format="jpeg"),
         )
