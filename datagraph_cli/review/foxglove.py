@@ -25,7 +25,6 @@ renamed into place at the end: a failed or interrupted export leaves no file beh
 
 from __future__ import annotations
 
-import errno
 import heapq
 import itertools
 import os
@@ -56,8 +55,8 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.writer import CompressionType
 from mcap_protobuf.writer import Writer
 
-from datagraph_cli.errors import InputError, StoreError
 from datagraph_cli.graph.store import Store
+from datagraph_cli.review.files import check_output, temporary_beside, write_error
 from datagraph_cli.review.scene import (
     DEGRADED_COLOUR,
     OBJECT_COLOUR,
@@ -69,6 +68,7 @@ from datagraph_cli.review.scene import (
     RouteMark,
     Vec3,
     build_scene,
+    read_trajectories,
 )
 
 MAP_FRAME = "datagraph_map"
@@ -85,7 +85,6 @@ TOPICS = {
     "tf": "/datagraph/tf",
 }
 CAMERA_TOPIC = "/datagraph/camera/"  # + the camera's short name (the keyframes' file names)
-TRAJECTORIES = {"trajectory": "trajectory.tum", "trajectory_odometry": "trajectory_odometry.tum"}
 NODE_DIAMETER_M = 0.5
 OBJECT_SIZE_M = 0.4  # the cube of an object found without a size
 LABEL_LIFT_M = 0.6  # labels float this far above what they name
@@ -142,7 +141,7 @@ def export_mcap(
     Bad input (no store, an answers file that is not one, an output that cannot be written) is an
     InputError before anything is written; the file appears only when complete."""
     scene = build_scene(store, answers)
-    target = _check_output(Path(output))
+    target = check_output(Path(output), ".mcap")
     trajectories, skipped = _read_trajectories(scene.store)
     streams: list[Iterator[Message]] = [
         _scene_updates(TOPICS["nodes"], scene.nodes, _node_entity),
@@ -156,12 +155,12 @@ def export_mcap(
         streams.append(_cloud_messages(scene))
     if images:
         streams.append(_image_messages(scene.store))
-    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
+    tmp = temporary_beside(target)
     counts: dict[str, int] = {}
     try:
         f = open(tmp, "wb")
     except OSError as exc:
-        raise _write_error(exc, target) from None
+        raise write_error(exc, target) from None
     try:
         with f:
             _write(f, scene, heapq.merge(*streams, key=lambda m: m[0]), counts)
@@ -169,7 +168,7 @@ def export_mcap(
             os.fsync(f.fileno())
         os.replace(tmp, target)
     except OSError as exc:
-        raise _write_error(exc, target) from None
+        raise write_error(exc, target) from None
     finally:
         tmp.unlink(missing_ok=True)  # ours (opened above): gone once renamed, removed when anything failed
     return ExportResult(
@@ -186,25 +185,6 @@ def export_mcap(
         end_ns=scene.end_ns,
         skipped=skipped,
     )
-
-
-def _check_output(target: Path) -> Path:
-    if target.suffix.lower() != ".mcap":
-        raise InputError(f"`output` {target}: the review is written as MCAP; name it something.mcap", param="output")
-    if target.is_dir():
-        raise InputError(f"`output` {target} is a folder; give the file to write, e.g. {target / 'review.mcap'}")
-    if target.parent.exists() and not target.parent.is_dir():
-        raise InputError(f"`output` {target}: {target.parent} is a file, not a folder; choose another `output`")
-    if not target.parent.is_dir():
-        raise InputError(
-            f"`output` {target}: the folder {target.parent} does not exist; create it or choose another `output`"
-        )
-    return target
-
-
-def _write_error(exc: OSError, target: Path) -> InputError:
-    reason = "no space left on the device" if exc.errno == errno.ENOSPC else exc.strerror or str(exc)
-    return InputError(f"cannot write {target}: {reason}; choose another `output`", param="output")
 
 
 def _write(f: Any, scene: ReviewScene, messages: Iterable[Message], counts: dict[str, int]) -> None:
@@ -340,7 +320,7 @@ def _object_entity(m: ObjectMark) -> Any:
 
 @dataclass(frozen=True)
 class Trajectory:
-    """A trajectory file's poses as plain lists (protobuf takes Python floats fastest)."""
+    """A trajectory's poses as plain lists (protobuf takes Python floats fastest)."""
 
     stamps: list[int]  # ns
     xyz: list[list[float]]
@@ -348,20 +328,8 @@ class Trajectory:
 
 
 def _read_trajectories(st: Store) -> tuple[dict[str, Trajectory], list[str]]:
-    """The store's trajectories that exist, and the names of those it lacks."""
-    from datagraph_cli.io.trajectory import read_tum_values
-
-    out, skipped = {}, []
-    for name, file in TRAJECTORIES.items():
-        path = st.own_file(file)
-        if not path.is_file():
-            skipped.append(file)
-            continue
-        try:
-            stamps, values = read_tum_values(path)
-        except InputError as exc:
-            raise StoreError(f"{path}: {exc}; rebuild the store") from None
-        out[name] = Trajectory(stamps.tolist(), values[:, :3].tolist(), values[:, 3:].tolist())
+    trajectories, skipped = read_trajectories(st)
+    out = {name: Trajectory(t.stamps.tolist(), t.xyz.tolist(), t.quat.tolist()) for name, t in trajectories.items()}
     return out, skipped
 
 

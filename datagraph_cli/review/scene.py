@@ -28,13 +28,17 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from datagraph_cli.ask.answers import RANK, Answers, read_answers
+from datagraph_cli.errors import InputError, StoreError
 from datagraph_cli.graph.store import Store, load_store
 from datagraph_cli.render.style import ANSWER_COLOURS, EDGE_COLOUR, MARKER_FILL, ROUTE_COLOURS
 
 Vec3 = tuple[float, float, float]
 RGBA = tuple[float, float, float, float]
 NOT_ASKED = "not_asked"
+TRAJECTORIES = {"trajectory": "trajectory.tum", "trajectory_odometry": "trajectory_odometry.tum"}
 
 
 def _rgba(rgb: tuple[int, int, int], alpha: float = 1.0) -> RGBA:
@@ -205,3 +209,31 @@ def build_scene(store: str | os.PathLike | Store, answers: Sequence[str | os.Pat
         start_ns=start,
         end_ns=end,
     )
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A trajectory file's poses: the scans' stamps and the sensor's pose at each."""
+
+    stamps: np.ndarray  # int64 ns (M,)
+    xyz: np.ndarray  # (M, 3)
+    quat: np.ndarray  # (M, 4) qx qy qz qw
+
+
+def read_trajectories(st: Store) -> tuple[dict[str, Trajectory], list[str]]:
+    """The store's trajectories that exist (``TRAJECTORIES``: the optimised poses the nodes use, and
+    KISS-ICP's as registered), and the file names of those it lacks (an older store)."""
+    from datagraph_cli.io.trajectory import read_tum_values
+
+    out, skipped = {}, []
+    for name, file in TRAJECTORIES.items():
+        path = st.own_file(file)
+        if not path.is_file():
+            skipped.append(file)
+            continue
+        try:
+            stamps, values = read_tum_values(path)
+        except InputError as exc:
+            raise StoreError(f"{path}: {exc}; rebuild the store") from None
+        out[name] = Trajectory(stamps, values[:, :3], values[:, 3:])
+    return out, skipped

@@ -1,0 +1,38 @@
+"""Where a review file is written: its target checked before anything is written (bad input is one
+line and no file), and write errors said in the user's words. Each writer writes to a temporary file
+beside the target and renames it into place when complete, so a failed or interrupted export leaves
+no file behind."""
+
+from __future__ import annotations
+
+import errno
+import os
+from pathlib import Path
+
+from datagraph_cli.errors import InputError
+
+
+def check_output(target: Path, suffix: str, param: str = "output") -> Path:
+    """``target`` if a file of type ``suffix`` (".mcap") can be written there, else an InputError."""
+    kind = suffix.lstrip(".").upper()
+    if target.suffix.lower() != suffix:
+        raise InputError(f"`{param}` {target}: the review is written as {kind}; name it something{suffix}", param=param)
+    if target.is_dir():
+        raise InputError(f"`{param}` {target} is a folder; give the file to write, e.g. {target / ('review' + suffix)}")
+    if target.parent.exists() and not target.parent.is_dir():
+        raise InputError(f"`{param}` {target}: {target.parent} is a file, not a folder; choose another `{param}`")
+    if not target.parent.is_dir():
+        raise InputError(
+            f"`{param}` {target}: the folder {target.parent} does not exist; create it or choose another `{param}`"
+        )
+    return target
+
+
+def temporary_beside(target: Path) -> Path:
+    """The temporary file a writer fills before renaming it to ``target`` (hidden, this process's)."""
+    return target.parent / f".{target.name}.tmp-{os.getpid()}"
+
+
+def write_error(exc: OSError, target: Path, param: str = "output") -> InputError:
+    reason = "no space left on the device" if exc.errno == errno.ENOSPC else exc.strerror or str(exc)
+    return InputError(f"cannot write {target}: {reason}; choose another `{param}`", param=param)
