@@ -1,6 +1,6 @@
 """Export: wall time and peak RSS of ``datagraph export`` (whole process) with and without the clouds.
 
-    .venv/bin/python bench/bench_export.py [--runs 3] [--store STORE ...] [--no-synthetic]
+    .venv/bin/python bench/bench_export.py [--runs 3] [--store STORE ...] [--no-synthetic] [--rerun]
 
 Stores measured: each ``--store`` given (a real build, e.g. of a testbed log), and unless
 ``--no-synthetic`` a synthetic store shaped like the 200-room benchmark store: 260 nodes of 26,000
@@ -8,7 +8,8 @@ points (the sample's mean per node) and 9,300 scans (46 a room, the sample's rat
 package's own PLY writer into bench/.cache/. Each run is a fresh process; with and without clouds
 alternate, the best of N is kept; the CPU time (user + sys) of that run is printed beside its wall
 time, the figure to read on a loaded machine. Targets (issue 30, for the ~260-node store): under 10 s with the
-clouds, under 1 s with ``--no-clouds``. Exits 1 when the synthetic store misses one.
+clouds, under 1 s with ``--no-clouds``. Exits 1 when the synthetic store misses one. ``--rerun``
+measures ``export --rerun`` (the Rerun recording, .rrd) instead of the MCAP, against the same targets.
 """
 
 from __future__ import annotations
@@ -77,6 +78,7 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--store", type=Path, action="append", default=[], help="a real store to measure too")
     ap.add_argument("--no-synthetic", action="store_true", help="measure only the --store stores")
+    ap.add_argument("--rerun", action="store_true", help="measure `export --rerun` (.rrd) instead of the MCAP")
     args = ap.parse_args()
     stores = [("synthetic", synthetic_store())] if not args.no_synthetic else []
     stores += [(s.name, s) for s in args.store]
@@ -87,9 +89,13 @@ def main() -> int:
             for r in range(args.runs):
                 for variant in ("clouds", "no-clouds") if r % 2 == 0 else ("no-clouds", "clouds"):
                     flags = ["--no-clouds"] if variant == "no-clouds" else []
-                    out = str(Path(tmp) / f"{variant}.mcap")
+                    out = (
+                        ["--rerun", str(Path(tmp) / f"{variant}.rrd")]
+                        if args.rerun
+                        else ["-o", f"{tmp}/{variant}.mcap"]
+                    )
                     cpu = _children_cpu()
-                    m = run_measured([DATAGRAPH, "export", str(store), "-o", out, "--json", *flags])
+                    m = run_measured([DATAGRAPH, "export", str(store), *out, "--json", *flags])
                     m["cpu_s"] = _children_cpu() - cpu
                     m["json"] = json.loads(m["stdout"].strip().splitlines()[-1])
                     print(f"{name} round {r + 1} {variant}: {m['wall_s']:.2f} s", file=sys.stderr, flush=True)
@@ -97,11 +103,11 @@ def main() -> int:
                         best[variant] = m
             info = best["clouds"]["json"]
             scans = sum(1 for line in (store / "trajectory.tum").read_text().splitlines() if line.strip())
-            what = f"{name} ({info['nodes']} nodes, {scans} scans)"
+            what = f"{name} ({info['nodes']} nodes, {scans} scans){', .rrd' if args.rerun else ''}"
             for variant, m in best.items():
                 checked = name == "synthetic"
                 ok = m["wall_s"] < TARGETS[variant] if checked else None
-                mb = m["json"]["bytes"] / 1e6
+                mb = (m["json"]["rerun"] if args.rerun else m["json"])["bytes"] / 1e6
                 target = f"< {TARGETS[variant]:g} s"
                 rows.append((f"{what}, {variant}: wall, best of {args.runs}", f"{m['wall_s']:.2f} s", target, ok))
                 rows.append((f"{what}, {variant}: CPU (user+sys) of that run", f"{m['cpu_s']:.2f} s", "", None))

@@ -387,6 +387,38 @@ def test_export_writes_every_keyframe_as_a_compressed_image(camera_store, tmp_pa
     assert not bad.exists() and [p.name for p in tmp_path.iterdir() if p.name.startswith(".bad")] == []
 
 
+@pytest.mark.slow
+def test_export_rerun_writes_every_keyframe_as_an_encoded_image(camera_store, tmp_path):
+    """`datagraph export --rerun` logs each node's keyframes to camera/<camera> as EncodedImages at
+    their own stamps on the log_time timeline, read back with the SDK's reader; --no-images leaves them out."""
+    from rerun.chunk import RrdReader
+
+    _, result = camera_store
+    graph = json.loads((result.store / "graph.json").read_text())
+    expected = sorted(
+        (round(k["stamp"] * 1e9), f"/camera/{k['camera']}", k["file"]) for n in graph["nodes"] for k in n["keyframes"]
+    )
+    out = tmp_path / "review.rrd"
+    cli = [sys.executable, "-m", "datagraph_cli", "export", str(result.store), "--json", "--no-clouds"]
+    done = subprocess.run([*cli, "--rerun", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["images"] == len(expected) == result.keyframes > 0
+    images = []
+    for chunk in RrdReader(out).stream().to_chunks():
+        if chunk.entity_path.startswith("/camera/"):
+            batch = chunk.to_record_batch()
+            times = batch.column("log_time").cast("int64").to_pylist()
+            blobs, media = (batch.column(f"EncodedImage:{c}").to_pylist() for c in ("blob", "media_type"))
+            for t, (blob,), (kind,) in zip(times, blobs, media):
+                images.append((t, chunk.entity_path, bytes(blob), kind))
+    images.sort()
+    assert [(t, path) for t, path, _, _ in images] == [(t, path) for t, path, _ in expected]
+    for (_, _, blob, media), (_, _, file) in zip(images, expected):
+        assert media == "image/jpeg" and blob == (result.store / file).read_bytes()
+    done = subprocess.run([*cli, "--no-images", "--rerun", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and json.loads(done.stdout)["images"] == 0, done.stderr
+
+
 def _pixels_of(jpeg: bytes, rgb: tuple[int, int, int], tolerance: int) -> int:
     px = np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB"), dtype=np.int16)
     return int(np.all(np.abs(px - np.array(rgb)) <= tolerance, axis=-1).sum())

@@ -1,11 +1,12 @@
 """The package runs on its runtime dependencies alone: no module imports what only the test extra
-installs (open3d, pytest, hypothesis). A user's `scripts/setup.sh` (no --test) has none of them: an
-import of one in the build half broke `datagraph build` for every user while the suite passed."""
+installs (open3d, pytest, hypothesis) or an optional extra (rerun: `datagraph[rerun]`, also in the
+test extra). A user's `scripts/setup.sh` (no --test) has none of them: an import of one in the build
+half broke `datagraph build` for every user while the suite passed."""
 
 import subprocess
 import sys
 
-TEST_ONLY = ("open3d", "pytest", "hypothesis")
+TEST_ONLY = ("open3d", "pytest", "hypothesis", "rerun")
 
 BLOCK_AND_IMPORT = f"""
 import importlib, importlib.abc, pkgutil, sys

@@ -1039,7 +1039,16 @@ def _parse_http(text: str) -> tuple[str, int]:
 @app.command(cls=Command)
 def export(
     store: StoreArg,
-    output: Annotated[Path, typer.Option("-o", "--output", help="the .mcap file to write, to open in Foxglove")],
+    output: Annotated[
+        Path | None, typer.Option("-o", "--output", help="the .mcap file to write, to open in Foxglove")
+    ] = None,
+    rerun: Annotated[
+        Path | None,
+        typer.Option(
+            "--rerun",
+            help="the .rrd file to write, for the Rerun viewer (needs: pip install 'datagraph[rerun]')",
+        ),
+    ] = None,
     answers: Annotated[
         list[Path] | None,
         typer.Option(
@@ -1053,28 +1062,67 @@ def export(
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
 ) -> None:
     """Write the store (places, edges, trajectories, point clouds, camera keyframes) and its answers as an MCAP of
-    Foxglove's schemas, stamped with the log's own times: open it in Foxglove beside the log.
+    Foxglove's schemas (-o) and/or a Rerun recording (--rerun), stamped with the log's own times: open it beside the
+    log.
 
     Example: [bold]datagraph query-all building.datagraph "how many gas cylinders?" --json > cylinders.jsonl && datagraph export building.datagraph -o review.mcap --answers cylinders.jsonl[/bold]
     """  # noqa: E501 - the example is one command line
-    from datagraph_cli.review.foxglove import export_mcap
+    from datagraph_cli.review.foxglove import ExportResult, export_mcap
 
+    if output is None and rerun is None:
+        raise InputError("nothing to write: give -o review.mcap (Foxglove), --rerun review.rrd (Rerun), or both")
+    if rerun is not None:
+        # Everything that can be refused is refused before either file is written.
+        from datagraph_cli.review.files import check_output
+        from datagraph_cli.review.rerun import RerunResult, check_rerun_output, export_rerun, import_sdk
+
+        import_sdk()
+        check_rerun_output(rerun)
+        if output is not None:
+            check_output(output, ".mcap")
+    res: ExportResult | None = None
+    rrd: RerunResult | None = None
+    writing = output
     try:
         with _sigterm_as_interrupt():
-            res = export_mcap(store, output, answers or [], clouds=not no_clouds, images=not no_images)
+            if output is not None:
+                res = export_mcap(store, output, answers or [], clouds=not no_clouds, images=not no_images)
+            if rerun is not None:
+                writing = rerun
+                rrd = export_rerun(store, rerun, answers or [], clouds=not no_clouds, images=not no_images)
     except KeyboardInterrupt as exc:
-        note(f"interrupted: {output} was not written")
+        note(f"interrupted: {writing} was not written")
         raise typer.Exit(_interrupted_code(exc)) from None
     if as_json:
-        emit_json(res.to_json())
+        emit_json(_export_summary(res, rrd))
         return
-    data(
-        f"wrote {res.output}: {res.nodes} nodes, {res.edges} edges, {res.routes} routes, {res.objects} objects, "
-        f"{res.clouds} clouds, {res.images} images, {sum(res.messages.values())} messages ({res.bytes / 1e6:.1f} MB), "
-        f"log time {res.start_ns / 1e9:.3f} - {res.end_ns / 1e9:.3f} s"
-    )
-    for name in res.skipped:
+    if res is not None:
+        data(
+            f"wrote {res.output}: {res.nodes} nodes, {res.edges} edges, {res.routes} routes, {res.objects} objects, "
+            f"{res.clouds} clouds, {res.images} images, {sum(res.messages.values())} messages "
+            f"({res.bytes / 1e6:.1f} MB), log time {res.start_ns / 1e9:.3f} - {res.end_ns / 1e9:.3f} s"
+        )
+    if rrd is not None:
+        data(
+            f"wrote {rrd.output}: {rrd.nodes} nodes, {rrd.edges} edges, {rrd.routes} routes, {rrd.objects} objects, "
+            f"{rrd.clouds} clouds, {rrd.images} images, {rrd.entities} entities ({rrd.bytes / 1e6:.1f} MB), "
+            f"log time {rrd.start_ns / 1e9:.3f} - {rrd.end_ns / 1e9:.3f} s"
+        )
+    skipped = res.skipped if res is not None else rrd.skipped if rrd is not None else []
+    for name in skipped:
         warning(f"the store has no {name} (built by an older datagraph): its trajectory is not in the export")
+
+
+def _export_summary(res: Any, rrd: Any) -> dict[str, Any]:
+    """The MCAP's summary (``output``, ``bytes``, ``messages`` null/empty when only --rerun was given),
+    with ``rerun``: the .rrd's ``output``, ``bytes`` and ``entities`` (null without --rerun)."""
+    if res is not None:
+        out = res.to_json()
+    else:
+        out = {**rrd.to_json(), "output": None, "bytes": None, "messages": {}}
+        out.pop("entities")
+    out["rerun"] = None if rrd is None else {"output": str(rrd.output), "bytes": rrd.bytes, "entities": rrd.entities}
+    return out
 
 
 def main() -> None:

@@ -70,6 +70,8 @@ FLAGS = {
     # render
     "size": "--size",
     "answers": "--answers",
+    # export
+    "rerun": "--rerun",
     # simulate_log
     "max_range": "--max-range",
     "rooms": "--rooms",
