@@ -47,6 +47,8 @@ _EXPORTS = {
     "render_store_map": "datagraph_cli.render.map",
     "export_mcap": "datagraph_cli.review.foxglove",
     "ExportResult": "datagraph_cli.review.foxglove",
+    "export_rerun": "datagraph_cli.review.rerun",  # needs the extra datagraph[rerun] when called
+    "RerunResult": "datagraph_cli.review.rerun",
     # eval
     "evaluate": "datagraph_cli.eval.run",
     "EvalReport": "datagraph_cli.eval.run",
@@ -80,6 +82,8 @@ __all__ = [
     "render_store_map",
     "export_mcap",
     "ExportResult",
+    "export_rerun",
+    "RerunResult",
     "evaluate",
     "EvalReport",
     "load_truth",
@@ -106,6 +110,7 @@ if TYPE_CHECKING:
     from datagraph_cli.io.logs import open_log
     from datagraph_cli.render.map import render_store_map
     from datagraph_cli.review.foxglove import ExportResult, export_mcap
+    from datagraph_cli.review.rerun import RerunResult, export_rerun
     from datagraph_cli.sim.simulate import simulate_log
 
 

@@ -209,7 +209,10 @@ def _rgba8(c: RGBA) -> list[int]:
 
 
 class _Writer:
-    """Logs the scene's marks to one RecordingStream, in log-time order within each kind."""
+    """Logs the scene's marks to one RecordingStream, in log-time order within each kind. Nodes and
+    edges carry their facts in their label and entity path only: the SDK's AnyValues costs more than
+    the rest of a node's logging (bench/RESULTS.md), so only routes and objects, a few per answers
+    file, carry them as values too."""
 
     def __init__(self, rr: Any, rec: Any, scene: ReviewScene) -> None:
         self.rr, self.rec, self.scene = rr, rec, scene
@@ -247,7 +250,6 @@ class _Writer:
                 path,
                 m.stamp_ns,
                 rr.Points3D([m.position], radii=NODE_RADIUS_M, colors=[_rgba8(m.colour)], labels=[m.label]),
-                rr.AnyValues(node=m.id, status=m.status, degraded=m.degraded, visits=m.visits),
             )
             if m.degraded:  # a black ring round the node
                 r = 2 * NODE_RADIUS_M
@@ -273,7 +275,6 @@ class _Writer:
                 f"world/edges/{m.kind}/{m.source}-{m.target}",
                 m.stamp_ns,
                 rr.LineStrips3D([list(m.points)], colors=[_rgba8(m.colour)], radii=rr.Radius.ui_points(width)),
-                rr.AnyValues(kind=m.kind, distance_m=m.distance_m),
             )
 
     def _routes(self) -> None:
