@@ -1046,7 +1046,7 @@ def export(
         Path | None,
         typer.Option(
             "--rerun",
-            help="the .rrd file to write, for the Rerun viewer (needs: pip install 'datagraph[rerun]')",
+            help="the .rrd file to write, for the Rerun viewer (needs: pip install 'datagraph\\[rerun]')",
         ),
     ] = None,
     answers: Annotated[
