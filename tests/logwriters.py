@@ -238,13 +238,20 @@ def _rosbags_msg(ts: Any, c: Cloud, ros1: bool) -> Any:
 
 
 def write_ros2_mcap(path: str | Path, topic: str, scans: Iterable[Any], **opts: Any) -> Path:
-    """A bare ``.mcap`` with ROS 2 (cdr) messages, written by mcap_ros2.writer.Writer."""
+    """A bare ``.mcap`` with ROS 2 (cdr) messages, written by mcap_ros2.writer.Writer
+    (``compression``: "zstd" or "none"; ``crcs=False``: chunks without CRCs, as the spec allows)."""
+    from mcap.writer import CompressionType
     from mcap_ros2.writer import Writer
 
     ts = _typestore(False)
     path = Path(path)
     with path.open("wb") as f:
-        w = Writer(f, chunk_size=opts.get("chunk_size", 1024 * 1024))
+        w = Writer(
+            f,
+            chunk_size=opts.get("chunk_size", 1024 * 1024),
+            compression=CompressionType[opts.get("compression", "zstd").upper()],
+            enable_crcs=opts.get("crcs", True),
+        )
         pc2 = w.register_msgdef(POINTCLOUD2, ts.generate_msgdef(POINTCLOUD2, ros_version=2)[0])
         string = w.register_msgdef("std_msgs/msg/String", "string data")
         for log_time, name, item in _plan(topic, scans, opts):

@@ -13,6 +13,7 @@ runs beside the decoding; whether it pays depends on what the caller does meanwh
 
 from __future__ import annotations
 
+import contextlib
 import io
 import struct
 from collections.abc import Generator, Iterator
@@ -274,16 +275,29 @@ class McapLog(LogBackend):
                 yield err
 
     def _decoder(self, channel: Any, schema: Any) -> Any:
+        """The channel's decoder, made once; a schema that does not parse fails every message of the
+        channel with one LogError, made once too."""
         dec = self._decoders.get(channel.id)
         if dec is None:
+            try:
+                dec = self._make_decoder(channel, schema)
+            except LogError as err:
+                dec = err
+            except Exception as err:  # noqa: BLE001 - the schema parsers raise many types on a damaged schema
+                name = schema.name if schema else "?"
+                dec = LogError(f"schema {name!r} of {channel.topic} does not parse ({_one_line(err)})")
+            self._decoders[channel.id] = dec
+        if isinstance(dec, LogError):
+            raise dec
+        return dec
+
+    def _make_decoder(self, channel: Any, schema: Any) -> Any:
+        # The ROS 2 schema parser prints each line it rejects to stderr before it raises: the error
+        # is reported once, in the reader's own words, not as raw lines on the terminal.
+        with contextlib.redirect_stderr(io.StringIO()):
             for factory in self._factories:
                 dec = factory.decoder_for(channel.message_encoding, schema)
                 if dec is not None:
-                    break
-            else:
-                enc = schema.encoding if schema else "none"
-                raise LogError(
-                    f"no decoder for message encoding {channel.message_encoding!r} (schema encoding {enc!r})"
-                )
-            self._decoders[channel.id] = dec
-        return dec
+                    return dec
+        enc = schema.encoding if schema else "none"
+        raise LogError(f"no decoder for message encoding {channel.message_encoding!r} (schema encoding {enc!r})")
