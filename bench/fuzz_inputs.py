@@ -356,13 +356,13 @@ def main(argv: list[str] | None = None) -> int:
             res = run_case(case, root / "work", args.timeout)
             outcomes.append(res)
             if res.problems:
-                print(f"FAIL {_describe(res)}", file=sys.stderr, flush=True)
+                print(f"FAIL {describe(res)}", file=sys.stderr, flush=True)
             if n % 25 == 0:
                 print(f"  {n}/{len(wanted)} cases, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
     return report(outcomes)
 
 
-def _describe(res: Outcome) -> str:
+def describe(res: Outcome) -> str:
     c = res.case
     return (
         f"{c.kind}:{c.index} {c.source} offset {c.offset} {c.what}: exit {res.exit}, "
@@ -389,7 +389,7 @@ def report(outcomes: list[Outcome]) -> int:
     if failing:
         print(f"\n{len(failing)} failing case(s) (reproduce one: --only KIND:INDEX --keep DIR):")
         for o in failing:
-            print(f"  {_describe(o)}")
+            print(f"  {describe(o)}")
         return 1
     print(f"\nall {len(outcomes)} cases passed")
     return 0

@@ -73,6 +73,7 @@ SLOW_MODULES = frozenset(
         "test_bad_logs.py",
         "test_bad_scans.py",
         "test_corrupt_chunks.py",
+        "test_fuzz_cases.py",
         "test_hostile_stores.py",
         "test_interrupt.py",
         "test_option_ranges.py",

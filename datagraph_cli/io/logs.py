@@ -174,6 +174,7 @@ class LogReader:
                     unread = unread_time_fields(list(names))
                     stats.unread_time_fields += [n for n in unread if n not in stats.unread_time_fields]
                 stamp_ns = header_stamp_ns(msg)
+                frame_id = str(msg.header.frame_id)  # in the try: a damaged definition may lack it
                 points, times = decode_pointcloud2(msg, stamp_ns)
             except Exception as err:  # noqa: BLE001 - one bad message must not end the log
                 stats.failures.append(DecodeFailure(index, f"{type(err).__name__}: {err}"))
@@ -182,7 +183,7 @@ class LogReader:
                 stats.empty.append(index)
                 continue
             stats.scans += 1
-            yield Scan(stamp_ns, points, times, str(msg.header.frame_id), index)
+            yield Scan(stamp_ns, points, times, frame_id, index)
 
     def close(self) -> None:
         self._backend.close()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import bz2
 import io
-import itertools
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -68,7 +67,9 @@ class Ros1SequentialLog(LogBackend):
                 header, _ = _bag_record(f)
             except _Truncated:
                 raise bad_log(path, "ROS 1 bag cut inside its header") from None
-        self.index_pos: int = struct.unpack("<Q", header.get("index_pos", b"\0" * 8))[0]
+        index_pos = header.get("index_pos", b"")
+        # a damaged field (missing, or not 8 bytes) is a bag without an index: read record by record
+        self.index_pos: int = struct.unpack("<Q", index_pos)[0] if len(index_pos) == 8 else 0
 
     def _records(self) -> Iterator[tuple[dict[str, bytes], bytes]]:
         """Top-level records, chunks opened, up to the index section or the cut. A chunk that does not
@@ -119,28 +120,38 @@ class Ros1SequentialLog(LogBackend):
     def _iter(self, topic: str | None) -> Iterator[tuple[str, str, int, bytes]]:
         """(topic, msgtype, time ns, data) of the messages in file order."""
         conns: dict[int, tuple[str, str]] = {}
-        # The index section repeats the connection records: messages after a skipped chunk that held
-        # their connection's definition still decode.
-        for header, data in itertools.chain(self._index_connections(), self._records()):
+        # The index section repeats the connection records: a message whose connection was defined
+        # in a skipped chunk still decodes by the index's copy. The chunks' own records come first, so
+        # a damaged copy in the index never overrides a definition the chunks hold intact.
+        spare: dict[bytes, tuple[dict[str, bytes], bytes]] = {}
+        for header, data in self._index_connections():
+            spare.setdefault(header.get("conn", b""), (header, data))
+        for header, data in self._records():
             op = header.get("op")
             try:
                 if op == b"\x07":
-                    conn = struct.unpack("<I", header["conn"])[0]
-                    fields = _bag_fields(data)
-                    msgtype = normalize_msgtype(fields["type"].decode())
-                    conns[conn] = (header["topic"].decode(), msgtype)
-                    if msgtype not in self._known:
-                        from rosbags.typesys import get_types_from_msg
-
-                        self._typestore.register(get_types_from_msg(fields["message_definition"].decode(), msgtype))
-                        self._known.add(msgtype)
+                    self._connect(conns, header, data)
                 elif op == b"\x02":
                     conn = struct.unpack("<I", header["conn"])[0]
+                    if conn not in conns and header["conn"] in spare:
+                        self._connect(conns, *spare.pop(header["conn"]))
                     if conn in conns and (topic is None or conns[conn][0] == topic):
                         secs, nsecs = struct.unpack("<II", header["time"])
                         yield conns[conn][0], conns[conn][1], secs * 1_000_000_000 + nsecs, data
             except Exception as err:  # noqa: BLE001 - a damaged record (bags have no checksum): skip it
                 self.skipped_chunks.append(f"unreadable record (op {op!r}): {_one_line(err)}")
+
+    def _connect(self, conns: dict[int, tuple[str, str]], header: dict[str, bytes], data: bytes) -> None:
+        """Record a connection (op 0x07) and register its message type, once per type."""
+        conn = struct.unpack("<I", header["conn"])[0]
+        fields = _bag_fields(data)
+        msgtype = normalize_msgtype(fields["type"].decode())
+        conns[conn] = (header["topic"].decode(), msgtype)
+        if msgtype not in self._known:
+            from rosbags.typesys import get_types_from_msg
+
+            self._typestore.register(get_types_from_msg(fields["message_definition"].decode(), msgtype))
+            self._known.add(msgtype)
 
     def _index_connections(self) -> list[tuple[dict[str, bytes], bytes]]:
         """The connection records of the index section (none when the bag has no index)."""
@@ -215,7 +226,7 @@ def _bag_fields(buf: bytes) -> dict[str, bytes]:
     while pos + 4 <= len(buf):
         (n,) = struct.unpack_from("<I", buf, pos)
         name, _, value = buf[pos + 4 : pos + 4 + n].partition(b"=")
-        out[name.decode()] = value
+        out[name.decode(errors="replace")] = value  # a damaged name matches none we look for
         pos += 4 + n
     return out
 
