@@ -94,9 +94,7 @@ def make_inputs(folder: Path, seed: int) -> dict[str, Path]:
                 channels[channel.id] = w.register_channel(
                     channel.topic, channel.message_encoding, schemas.get(channel.schema_id, 0), channel.metadata
                 )
-            w.add_message(
-                channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence
-            )
+            w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence)
         w.finish()
     scans = []
     for k in range(10):
