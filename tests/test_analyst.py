@@ -373,7 +373,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "4")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "5")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -477,7 +477,8 @@ def test_real_kitti_scan_measures_the_road(shared_real):
 
 
 def test_objects_through_a_door_belong_to_the_other_room():
-    """Two rooms joined by a 0.9 m door: the node in the empty one does not count the other's body."""
+    """Two rooms joined by a 0.9 m door: the node in the empty one does not count the other's body,
+    but it sees it: "is there ...?" is yes, with where it is; "how many ...?" counts none here."""
     a = room(sx=5.0, sy=4.0, door=(0.0, 0.9))  # door in the +y wall (y = 2)
     b = [
         box(-2.5, 2.1, FLOOR - 0.1, 2.5, 6.1, FLOOR),
@@ -492,7 +493,10 @@ def test_objects_through_a_door_belong_to_the_other_room():
     bodies = [o for o in m.objects if o.person_sized]
     assert len(bodies) == 1 and bodies[0].in_node_area is False
     text, found, details = answer_question("Is there a person lying on the floor?", m)
-    assert found is False and details["beyond_ids"] == [bodies[0].id] and "door opening" in text
+    assert found is True and details["beyond_ids"] == details["object_ids"] == [bodies[0].id]
+    assert "door opening" in text and "own area" in text
+    text, found, details = answer_question("How many people are lying here?", m)
+    assert found is False and details["object_ids"] == [] and details["beyond_ids"] == [bodies[0].id]
     assert answer_question("any obstacles?", m)[1] is False
     # The same cloud seen from a node in the other room counts it.
     m2 = measure(p, position=(0.0, 3.5, 0.0))

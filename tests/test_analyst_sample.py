@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from datagraph_cli import load_store
+from datagraph_cli.backends.builtin import BuiltinBackend
 from datagraph_cli.geometry.clearance import MIN_OBSERVED
 from datagraph_cli.geometry.measure import measure
 
@@ -52,6 +53,31 @@ def test_person_found_only_at_its_nearest_node(nodes):
     assert with_person == [target]
     hit = next(o for o in nodes[target][1] if o.person_sized)
     assert np.hypot(*(np.array(hit.centre[:2]) - c)) < 0.5
+
+
+def test_every_node_that_measures_the_person_says_so_and_one_counts_it(sample_store):
+    """A question "is there ...?" is about what a node sees: every node whose cloud measures the person answers
+    yes with a detection on it (the handed-over ones used to say no, and stop-on-found passed them);
+    "how many ...?" counts it at one node only, and no node says yes where there is no person."""
+    store = load_store(sample_store)
+    backend = BuiltinBackend()
+    person = next(o for o in SCENE["objects"] if o["label"] == "person_lying")
+    c = np.array(person["center"][:2])
+    seeing, counting = [], []
+    for nid in store.nodes:
+        snap = store.snapshot(nid)
+        m = backend.measure(snap)
+        measured = [o for o in m.objects if o.person_sized and o.posture == "lying"]
+        assert all(np.hypot(*(np.array(o.centre[:2]) - c)) < 0.5 for o in measured), nid
+        yes = backend.answer(snap, "Is there a person lying on the floor?")
+        assert yes.found is bool(measured), (nid, yes.answer)
+        assert all(np.hypot(*(np.array(d.position[:2]) - c)) < 0.5 for d in yes.detections)
+        assert len(yes.detections) == len(measured)
+        seeing += [nid] if measured else []
+        n = backend.answer(snap, "How many people are lying on the floor?")
+        counting += [nid] * len(n.detections)
+    assert len(seeing) >= 2  # the sample's person is measured from more than its own node
+    assert len(counting) == 1 and counting[0] in seeing
 
 
 def test_gas_cylinders_are_standing_columns(nodes):

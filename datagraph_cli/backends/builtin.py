@@ -54,10 +54,12 @@ TOPICS: list[Topic] = [
         r"anybody|injured|man|woman|men|women|child)\b",
         "person-sized objects: lying (1.3-2.2 x 0.25-0.9 m, 0.16-0.65 m high, on the floor along at least "
         "half its length) or standing (1.5-2.05 m high on 0.3-0.85 x 0.2-0.85 m, free-standing); "
-        "'lying', 'floor', 'down' or 'standing', 'upright' narrow it",
-        "a person curled up (shorter than 1.3 m) or half hidden behind furniture is missed; a low bag, a "
-        "rolled mat or a coat on the floor of a person's size passes as one; a person against a wall is "
-        "taken as part of it",
+        "'lying', 'floor', 'down' or 'standing', 'upright' narrow it; yes where the node sees one, also "
+        "one counted by another place (a count counts its own)",
+        "a person curled up (shorter than 1.3 m) or half hidden behind furniture, a bed end or a door jamb "
+        "(seen shorter than 1.3 m) is missed; a low bag, a rolled mat or a coat on the floor of a person's "
+        "size passes as one; a person within ~0.15 m of a wall or of furniture is one object with it; in a "
+        "node whose cloud is doubled by a poorly registered revisit the body is wider and may merge",
     ),
     Topic(
         "gas cylinders",
@@ -182,13 +184,28 @@ def _elsewhere(far: list[ObjectInfo]) -> str:
     if not far:
         return ""
     return (
-        " Seen nearby but counted elsewhere: "
+        " Also seen from here, counted by the place it belongs to: "
         + "; ".join(
             _obj_line(o)
             + (f" (nearer node {o.nearer_node})" if o.nearer_node is not None else " (beyond a wall or door opening)")
             for o in far
         )
         + "."
+    )
+
+
+def _seen_answer(
+    text: str, hits: list[ObjectInfo], far: list[ObjectInfo], counting: bool, details: dict[str, Any]
+) -> tuple[str, bool, dict[str, Any]]:
+    """The answer of a topic that finds objects. A count counts the node's own (``hits``): an object
+    seen from several places is counted once, by the place it belongs to. "Is there ...?" is about what
+    the node sees: the objects it measures beyond a door or nearer another place make it a yes too,
+    and are its detections (``query-all`` merges them with the other places' into one object)."""
+    shown = hits if counting else hits + far
+    return (
+        text,
+        bool(shown),
+        {**details, "object_ids": [o.id for o in shown], "beyond_ids": [o.id for o in far]},
     )
 
 
@@ -235,6 +252,7 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
             {"topic": topic, "reason": f"the floor estimate is unreliable ({m.floor_unreliable})"},
         )
 
+    counting = bool(_COUNTING.search(q))
     objs = [o for o in m.objects if o.in_node_area]  # beyond walls / through doors: another node's
     beyond = [o for o in m.objects if not o.in_node_area]
     dense = [o for o in objs if o.density >= MIN_DENSITY]
@@ -263,18 +281,24 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         sparse = (sparse_like(0.1, 0.9, 2.8, 0.9) if want != "standing" else []) + (
             sparse_like(1.2, 2.3, 1.1) if want != "lying" else []
         )
-        if not hits and sparse:
+        # Seen from here but another place's: nearer another place of this open space, or, lying on
+        # the floor, through a door opening (a standing column beyond a wall is as often a jamb, a
+        # shelf's end or a cabinet's edge, which that room's walls, unseen from here, would explain).
+        far = [
+            o
+            for o in beyond
+            if match(o) and o.density >= MIN_DENSITY and (o.nearer_node is not None or o.posture == "lying")
+        ]
+        if not hits and not (far and not counting) and sparse:
             return _unknown(_sparse_reason(sparse, what), summary, topic)
         text = _listing(
             hits,
             "person-sized object(s)",
             ". Geometry only: it has the size and posture of a person, identity is not verifiable.",
-            f"No {what} measured among {len(objs)} object(s) here.",
+            f"No {what} measured among {len(objs)} object(s) in this node's own area.",
         )
-        far = [o for o in beyond if match(o)]
         text += _elsewhere(far)
-        ids = [o.id for o in hits]
-        return text, bool(hits), {"topic": topic, "posture": want, "object_ids": ids, "beyond_ids": [o.id for o in far]}
+        return _seen_answer(text, hits, far, counting, {"topic": topic, "posture": want})
 
     if topic in _CLASSES:
         kind = _CLASSES[topic]
@@ -284,18 +308,17 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
             "barrel": lambda: sparse_like(0.5, 1.3, 0.9),
             "crate": lambda: sparse_like(0.15, 1.0, 1.0),
         }[kind]()
-        if not hits and sparse:
+        far = [o for o in beyond if o.kind == kind and o.density >= MIN_DENSITY and o.nearer_node is not None]
+        if not hits and not (far and not counting) and sparse:
             return _unknown(_sparse_reason(sparse, kind), summary, topic)
         text = _listing(
             hits,
             f"object(s) of a {kind}'s size and shape",
             f". Size and shape only: that they are {topic} is not verifiable from geometry.",
-            f"No object of a {kind}'s size and shape measured among {len(objs)} object(s) here.",
+            f"No object of a {kind}'s size and shape measured among {len(objs)} object(s) in this node's own area.",
         )
-        far = [o for o in beyond if o.kind == kind]
         text += _elsewhere(far)
-        ids, far_ids = [o.id for o in hits], [o.id for o in far]
-        return text, bool(hits), {"topic": topic, "kind": kind, "object_ids": ids, "beyond_ids": far_ids}
+        return _seen_answer(text, hits, far, counting, {"topic": topic, "kind": kind})
 
     if topic == "cylinders":
         hits = [o for o in dense if o.round and not o.touches_structure and o.height >= (o.diameter or 0.0)]
@@ -460,7 +483,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "4"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "5"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model

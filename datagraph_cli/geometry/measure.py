@@ -63,6 +63,22 @@ MAX_BELOW_FLOOR = 0.05  # ... when more than this share of the points are there 
 FLOOR_SEEN = 0.05  # m either side of the floor plane: a cell holding such a point is observed floor
 # (tighter than FLOOR_BAND: low clutter beside the floor is not floor the robot has seen)
 
+MAX_LIFT = 0.2  # m: a floor seen thicker than this is noise no lying person stands out of (a body is
+# 0.2-0.35 m high); the cap keeps such a person an object
+
+
+def floor_lift(h: np.ndarray) -> float:
+    """How high above the floor plane a point must lie to be more than the floor's own spread: the
+    depth that 0.5 % of the points just under the plane reach (range noise, and the tilt a vibrating
+    platform leaves in each sweep, which lifts whole lidar rings on the floor as far as it lowers
+    others), mirrored above it; at least ``FLOOR_BAND``, at most ``MAX_LIFT``. Ring fragments lifted
+    off the floor are no objects: counted, they join a body to the beds beside it or to the wall."""
+    under = -h[(h < 0) & (h > -2 * MAX_LIFT)]
+    if len(under) < 50:
+        return FLOOR_BAND
+    return float(np.clip(np.percentile(under, 99.5), FLOOR_BAND, MAX_LIFT))
+
+
 # --------------------------------------------------------------------------------------------------
 # Measurement model
 
@@ -233,7 +249,10 @@ def measure(
     wall_h = WALL_HEIGHT if ceil_h is None else min(WALL_HEIGHT, ceil_h - 0.3)
     top_band = 2.5 if ceil_h is None else ceil_h - 0.15
     band = (h >= FLOOR_BAND) & (h <= top_band)
-    occupied = grid(band)
+    # A cell holds an object where its points rise above the floor by more than the floor's own
+    # spread; the lower points of such a cell are the object's too.
+    lift = floor_lift(h)
+    occupied = grid(band & (h >= lift))
     colmax = np.full((H, W), -np.inf)
     np.maximum.at(colmax, (ij[band, 1], ij[band, 0]), h[band])
     tall = occupied & (colmax >= wall_h)
