@@ -54,8 +54,8 @@ TOPICS: list[Topic] = [
         r"anybody|injured|man|woman|men|women|child)\b",
         "person-sized objects: lying (1.3-2.2 x 0.25-0.9 m, 0.16-0.65 m high, on the floor along at least "
         "half its length) or standing (1.5-2.05 m high on 0.3-0.85 x 0.2-0.85 m, free-standing); "
-        "'lying', 'floor', 'down' or 'standing', 'upright' narrow it; yes where the node sees one, also "
-        "one counted by another place (a count counts its own)",
+        "'lying', 'floor', 'down' or 'standing', 'upright' narrow it; a body lying seen from here but "
+        "counted by another place is a yes too (a count counts its own)",
         "a person curled up (shorter than 1.3 m) or half hidden behind furniture, a bed end or a door jamb "
         "(seen shorter than 1.3 m) is missed; a low bag, a rolled mat or a coat on the floor of a person's "
         "size passes as one; a person within ~0.15 m of a wall or of furniture is one object with it; in a "
@@ -281,14 +281,10 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         sparse = (sparse_like(0.1, 0.9, 2.8, 0.9) if want != "standing" else []) + (
             sparse_like(1.2, 2.3, 1.1) if want != "lying" else []
         )
-        # Seen from here but another place's: nearer another place of this open space, or, lying on
-        # the floor, through a door opening (a standing column beyond a wall is as often a jamb, a
-        # shelf's end or a cabinet's edge, which that room's walls, unseen from here, would explain).
-        far = [
-            o
-            for o in beyond
-            if match(o) and o.density >= MIN_DENSITY and (o.nearer_node is not None or o.posture == "lying")
-        ]
+        # Seen from here but another place's (nearer another place, or through a door opening): a body
+        # lying on the floor. A standing person-sized column outside the node's own area is as often a
+        # jamb, a shelf's end, a cabinet's edge or a lamp, which walls unseen from here would explain.
+        far = [o for o in beyond if match(o) and o.density >= MIN_DENSITY and o.posture == "lying"]
         if not hits and not (far and not counting) and sparse:
             return _unknown(_sparse_reason(sparse, what), summary, topic)
         text = _listing(
