@@ -133,7 +133,12 @@ def test_person_lying_in_corridor_found_at_its_node_from_far_away(built, scene):
     rows = [json.loads(line) for line in r.stdout.splitlines()]
     assert [row["hop"] for row in rows] == sorted(row["hop"] for row in rows)
     assert all(row["found"] is False for row in rows[:-1])
-    assert rows[-1]["found"] is True and rows[-1]["node"] == target
+    # It stops at the first node that measures the body (one that sees it from further along the
+    # corridor, or the body's own), and says where it lies.
+    hop = {row["node"]: row["hop"] for row in rows}
+    assert rows[-1]["found"] is True and rows[-1]["hop"] <= hops and hop.get(target, hops) >= rows[-1]["hop"]
+    (det,) = rows[-1]["detections"]
+    assert np.hypot(*(np.array(det["position"][:2]) - np.array(person["center"][:2]))) < 0.5
     assert rows[-1]["backend"] == "builtin" and len(rows) < len(store.nodes) + 1
     assert "stopped: found" in r.stderr
 
