@@ -248,7 +248,8 @@ def test_readme_figures_are_the_samples(sample_build):
     found = [r for r in near if r.found]
     assert len(found) == 1 and near[-1] is found[0]  # the near query stopped at its one yes
     hit = found[0]
-    assert [r.node for r in every if r.found] == [hit.node]  # the only yes without stopping too
+    yes = [r.node for r in every if r.found]  # every node that measures the body, without stopping
+    assert yes[0] == hit.node and len(yes) >= 2
     person = next(o for o in hit.details["measurements"]["objects"] if o["person_sized"])
     route = plan.routes[0]
     assert [r.node for r in path_rows] == route and all(r.found is False for r in path_rows)
@@ -263,7 +264,7 @@ def test_readme_figures_are_the_samples(sample_build):
         f"one person-sized object lying at ({_num(person['centre'][0])}, {_num(person['centre'][1])}), "
         f"{person['length']:.2f} \N{MULTIPLICATION SIGN} {person['width']:.2f} m, {person['height']:.2f} m high",
         f"{len(near)} of {result.nodes} nodes asked",
-        f"without `--stop-on-found` node {hit.node} is still the only node that reports it",
+        f"without `--stop-on-found` nodes {', '.join(map(str, sorted(yes)))} report it",
         f"the shortest route {ARROW.join(map(str, route))}; every node answers that a 0.6 m wide "
         "robot can pass (`found: false`",
     ]

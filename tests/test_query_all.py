@@ -228,7 +228,7 @@ def test_query_all_piped_prints_tsv_and_one_aggregate_line(sample_store_copy):
     assert [(a[0], a[1], a[2], a[-1]) for a in answers] == [
         ("5", "no", "0", "no"),
         ("6", "yes", "1", "no"),
-        ("7", "no", "0", "no"),
+        ("7", "yes", "1", "no"),  # it sees the body through the door opening; one object merged
     ]
     assert last[:3] == ["aggregate", "list", "1"] and last[3].startswith("person-sized object, lying (11.7, -1.0)")
     assert last[4:] == ["3/3", "-", "3", "0"]
@@ -266,9 +266,10 @@ def test_aggregate_any_stops_at_the_first_yes(sample_store_copy):
     r = run("query-all", sample_store_copy, "is there a person lying on the floor?", "--aggregate", "any", "--json")
     assert r.returncode == 0, r.stderr
     *answers, last = [json.loads(line) for line in r.stdout.splitlines()]
-    assert [a["node"] for a in answers] == [0, 1, 2, 3, 4, 5, 6] and answers[-1]["found"] is True
+    # node 3 sees the body down the corridor (node 6 is its own)
+    assert [a["node"] for a in answers] == [0, 1, 2, 3] and answers[-1]["found"] is True
     agg = last["aggregate"]
-    assert (agg["mode"], agg["count"], agg["nodes_asked"], agg["nodes_total"]) == ("any", 1, 7, 8)
+    assert (agg["mode"], agg["count"], agg["nodes_asked"], agg["nodes_total"]) == ("any", 1, 4, 8)
     assert last["count_text"] == "at least 1"
 
 
