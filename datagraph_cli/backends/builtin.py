@@ -184,7 +184,7 @@ def _elsewhere(far: list[ObjectInfo]) -> str:
     if not far:
         return ""
     return (
-        " Also seen from here, counted by the place it belongs to: "
+        " Seen from here in another place's area (that place counts it): "
         + "; ".join(
             _obj_line(o)
             + (f" (nearer node {o.nearer_node})" if o.nearer_node is not None else " (beyond a wall or door opening)")
