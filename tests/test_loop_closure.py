@@ -169,15 +169,17 @@ def test_four_laps_give_the_places_of_one_lap(four_laps, sample_store):
     # every room the robot entered has a node of its own
     entered = {r["name"] for r in scene["rooms"] if r["visited"]}
     assert entered and entered <= set(where.values())
-    # ... and the lying person is still found at exactly one node
+    # ... and the lying person is still one person: nodes that see it say so, and exactly one node
+    # (the place it lies in) counts it, as on one lap
     from datagraph_cli import Asking, load_store, query_near
     from datagraph_cli.backends.builtin import BuiltinBackend
 
     asking = Asking(backend=BuiltinBackend(), cache=None, concurrency=2)
-    run, _ = query_near(load_store(store), "is there a person lying on the floor?", asking, node=0)
-    found = [r.node for r in run if r.found]
+    seen, _ = query_near(load_store(store), "is there a person lying on the floor?", asking, node=0)
+    counted, _ = query_near(load_store(store), "how many people are lying on the floor?", asking, node=0)
     asking.close()
-    assert len(found) == 1
+    assert len([r for r in counted if r.found]) == 1
+    assert {r.node for r in counted if r.found} <= {r.node for r in seen if r.found}
 
 
 def test_a_scan_sees_a_place_over_an_obstacle_lower_than_the_sensor(tmp_path):
