@@ -38,4 +38,4 @@ def test_the_docstring_example_asks_the_sample_store(sample_store_copy):
     asking = Asking(backend=make_backend("builtin"), cache=open_cache(store))
     run, plan = query_near(store, "is there a person lying on the floor?", asking, node=0)
     found = [r.node for r in run if r.found]
-    assert found == [6]
+    assert found == [3, 4, 6, 7]  # every node that measures the person (README: the sample's answers)
