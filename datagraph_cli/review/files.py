@@ -1,13 +1,15 @@
-"""Where a review file is written: its target checked before anything is written (bad input is one
-line and no file), and write errors said in the user's words. Each writer writes to a temporary file
-beside the target and renames it into place when complete, so a failed or interrupted export leaves
-no file behind."""
+"""Where a review file is written, and what it wrote (``Written``): the target checked before anything
+is written (bad input is one line and no file), and write errors said in the user's words. Each writer
+writes to a temporary file beside the target and renames it into place when complete, so a failed or
+interrupted export leaves no file behind."""
 
 from __future__ import annotations
 
 import errno
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from datagraph_cli.errors import InputError
 
@@ -36,3 +38,39 @@ def temporary_beside(target: Path) -> Path:
 def write_error(exc: OSError, target: Path, param: str = "output") -> InputError:
     reason = "no space left on the device" if exc.errno == errno.ENOSPC else exc.strerror or str(exc)
     return InputError(f"cannot write {target}: {reason}; choose another `{param}`", param=param)
+
+
+@dataclass(kw_only=True)
+class Written:
+    """What a review writer wrote: the file, its size, what it holds, the log span it covers."""
+
+    output: Path
+    bytes: int
+    nodes: int
+    edges: int
+    routes: int
+    objects: int
+    clouds: int
+    images: int = 0
+    start_ns: int
+    end_ns: int
+    skipped: list[str] = field(default_factory=list)  # what the store lacks (an older store's trajectory)
+
+    def _held(self) -> dict[str, Any]:
+        """The writer's own count of what the file holds (messages per topic, entities)."""
+        return {}
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "output": str(self.output),
+            "bytes": self.bytes,
+            **self._held(),
+            "nodes": self.nodes,
+            "edges": self.edges,
+            "routes": self.routes,
+            "objects": self.objects,
+            "clouds": self.clouds,
+            "images": self.images,
+            "time_span": [self.start_ns / 1e9, self.end_ns / 1e9],
+            "skipped": self.skipped,
+        }

@@ -29,7 +29,7 @@ import heapq
 import itertools
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +56,7 @@ from mcap.writer import CompressionType
 from mcap_protobuf.writer import Writer
 
 from datagraph_cli.graph.store import Store
-from datagraph_cli.review.files import check_output, temporary_beside, write_error
+from datagraph_cli.review.files import Written, check_output, temporary_beside, write_error
 from datagraph_cli.review.scene import (
     DEGRADED_COLOUR,
     OBJECT_COLOUR,
@@ -94,37 +94,14 @@ TF_RATE_HZ = 2.0  # sensor transforms a second: a robot's path between two is ne
 Message = tuple[int, str, Any]  # (log time ns, topic, protobuf message)
 
 
-@dataclass
-class ExportResult:
-    """What an export wrote: the file, its size, the messages per topic, the log span they cover."""
+@dataclass(kw_only=True)
+class ExportResult(Written):
+    """What an MCAP export wrote: the file, its size, the messages per topic, the log span they cover."""
 
-    output: Path
-    bytes: int
     messages: dict[str, int]
-    nodes: int
-    edges: int
-    routes: int
-    objects: int
-    clouds: int
-    start_ns: int
-    end_ns: int
-    images: int = 0
-    skipped: list[str] = field(default_factory=list)  # what the store lacks (an older store's trajectory)
 
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "output": str(self.output),
-            "bytes": self.bytes,
-            "messages": self.messages,
-            "nodes": self.nodes,
-            "edges": self.edges,
-            "routes": self.routes,
-            "objects": self.objects,
-            "clouds": self.clouds,
-            "images": self.images,
-            "time_span": [self.start_ns / 1e9, self.end_ns / 1e9],
-            "skipped": self.skipped,
-        }
+    def _held(self) -> dict[str, Any]:
+        return {"messages": self.messages}
 
 
 def export_mcap(

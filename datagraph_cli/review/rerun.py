@@ -32,7 +32,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +40,7 @@ import numpy as np
 
 from datagraph_cli.errors import DatagraphError, InputError
 from datagraph_cli.graph.store import Store
-from datagraph_cli.review.files import check_output, temporary_beside, write_error
+from datagraph_cli.review.files import Written, check_output, temporary_beside, write_error
 from datagraph_cli.review.scene import (
     DEGRADED_COLOUR,
     OBJECT_COLOUR,
@@ -68,37 +68,14 @@ class MissingSDKError(InputError):
     """``--rerun`` without the Rerun SDK installed (the optional extra ``datagraph[rerun]``)."""
 
 
-@dataclass
-class RerunResult:
+@dataclass(kw_only=True)
+class RerunResult(Written):
     """What a Rerun export wrote: the file, its size, the entities, the log span they cover."""
 
-    output: Path
-    bytes: int
     entities: int
-    nodes: int
-    edges: int
-    routes: int
-    objects: int
-    clouds: int
-    images: int
-    start_ns: int
-    end_ns: int
-    skipped: list[str] = field(default_factory=list)  # what the store lacks (an older store's trajectory)
 
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "output": str(self.output),
-            "bytes": self.bytes,
-            "entities": self.entities,
-            "nodes": self.nodes,
-            "edges": self.edges,
-            "routes": self.routes,
-            "objects": self.objects,
-            "clouds": self.clouds,
-            "images": self.images,
-            "time_span": [self.start_ns / 1e9, self.end_ns / 1e9],
-            "skipped": self.skipped,
-        }
+    def _held(self) -> dict[str, Any]:
+        return {"entities": self.entities}
 
 
 def import_sdk() -> Any:
