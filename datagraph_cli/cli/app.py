@@ -1096,18 +1096,9 @@ def export(
     if as_json:
         emit_json(_export_summary(res, rrd))
         return
-    if res is not None:
-        data(
-            f"wrote {res.output}: {res.nodes} nodes, {res.edges} edges, {res.routes} routes, {res.objects} objects, "
-            f"{res.clouds} clouds, {res.images} images, {sum(res.messages.values())} messages "
-            f"({res.bytes / 1e6:.1f} MB), log time {res.start_ns / 1e9:.3f} - {res.end_ns / 1e9:.3f} s"
-        )
-    if rrd is not None:
-        data(
-            f"wrote {rrd.output}: {rrd.nodes} nodes, {rrd.edges} edges, {rrd.routes} routes, {rrd.objects} objects, "
-            f"{rrd.clouds} clouds, {rrd.images} images, {rrd.entities} entities ({rrd.bytes / 1e6:.1f} MB), "
-            f"log time {rrd.start_ns / 1e9:.3f} - {rrd.end_ns / 1e9:.3f} s"
-        )
+    for written in (res, rrd):
+        if written is not None:
+            data(written.summary())
     skipped = res.skipped if res is not None else rrd.skipped if rrd is not None else []
     for name in skipped:
         warning(f"the store has no {name} (built by an older datagraph): its trajectory is not in the export")

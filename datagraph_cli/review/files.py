@@ -60,6 +60,17 @@ class Written:
         """The writer's own count of what the file holds (messages per topic, entities)."""
         return {}
 
+    def _held_text(self) -> str:
+        return ""
+
+    def summary(self) -> str:
+        """One line for the terminal: the file written and what it holds."""
+        return (
+            f"wrote {self.output}: {self.nodes} nodes, {self.edges} edges, {self.routes} routes, "
+            f"{self.objects} objects, {self.clouds} clouds, {self.images} images, {self._held_text()} "
+            f"({self.bytes / 1e6:.1f} MB), log time {self.start_ns / 1e9:.3f} - {self.end_ns / 1e9:.3f} s"
+        )
+
     def to_json(self) -> dict[str, Any]:
         return {
             "output": str(self.output),

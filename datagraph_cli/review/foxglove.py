@@ -68,6 +68,7 @@ from datagraph_cli.review.scene import (
     RouteMark,
     Vec3,
     build_scene,
+    keyframes_in_time,
     read_trajectories,
 )
 
@@ -102,6 +103,9 @@ class ExportResult(Written):
 
     def _held(self) -> dict[str, Any]:
         return {"messages": self.messages}
+
+    def _held_text(self) -> str:
+        return f"{sum(self.messages.values())} messages"
 
 
 def export_mcap(
@@ -385,12 +389,8 @@ def _cloud_messages(scene: ReviewScene) -> Iterator[Message]:
 
 
 def _image_messages(st: Store) -> Iterator[Message]:
-    """Every node's camera keyframes, one topic per camera, in time order (a keyframe is stamped with
-    its image's own header stamp), each JPEG read (and checked) when its turn comes."""
-    frames = sorted(
-        ((round(k.stamp * 1e9), k) for node_id in st.nodes for k in st.keyframes(node_id)), key=lambda fk: fk[0]
-    )
-    for stamp, k in frames:
+    """Every node's camera keyframes, one topic per camera, in time order."""
+    for stamp, k in keyframes_in_time(st):
         frame = k.frame_id or SENSOR_FRAME
         yield (
             stamp,

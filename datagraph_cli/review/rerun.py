@@ -48,6 +48,7 @@ from datagraph_cli.review.scene import (
     ReviewScene,
     Trajectory,
     build_scene,
+    keyframes_in_time,
     read_trajectories,
 )
 
@@ -76,6 +77,9 @@ class RerunResult(Written):
 
     def _held(self) -> dict[str, Any]:
         return {"entities": self.entities}
+
+    def _held_text(self) -> str:
+        return f"{self.entities} entities"
 
 
 def import_sdk() -> Any:
@@ -315,12 +319,8 @@ class _Writer:
             self.clouds += 1
 
     def _images(self) -> None:
-        """Every node's camera keyframes, one entity per camera, in time order (a keyframe is stamped
-        with its image's own header stamp), each JPEG read (and checked) when its turn comes."""
-        rr, st = self.rr, self.scene.store
-        frames = sorted(
-            ((round(k.stamp * 1e9), k) for node_id in st.nodes for k in st.keyframes(node_id)), key=lambda fk: fk[0]
-        )
-        for stamp, k in frames:
+        """Every node's camera keyframes, one entity per camera, in time order."""
+        rr = self.rr
+        for stamp, k in keyframes_in_time(self.scene.store):
             self.log(f"camera/{k.camera}", stamp, rr.EncodedImage(contents=k.read(), media_type="image/jpeg"))
             self.images += 1

@@ -34,6 +34,7 @@ from datagraph_cli.ask.answers import RANK, Answers, read_answers
 from datagraph_cli.errors import InputError, StoreError
 from datagraph_cli.graph.store import Store, load_store
 from datagraph_cli.render.style import ANSWER_COLOURS, EDGE_COLOUR, MARKER_FILL, ROUTE_COLOURS
+from datagraph_cli.types import KeyframeImage
 
 Vec3 = tuple[float, float, float]
 RGBA = tuple[float, float, float, float]
@@ -237,3 +238,11 @@ def read_trajectories(st: Store) -> tuple[dict[str, Trajectory], list[str]]:
             raise StoreError(f"{path}: {exc}; rebuild the store") from None
         out[name] = Trajectory(stamps, values[:, :3], values[:, 3:])
     return out, skipped
+
+
+def keyframes_in_time(st: Store) -> list[tuple[int, KeyframeImage]]:
+    """Every node's camera keyframes as (stamp ns, keyframe), in time order: a keyframe is shown at
+    its image's own header stamp. Their JPEGs are read (``KeyframeImage.read``) by the writer, one at
+    a time."""
+    frames = ((round(k.stamp * 1e9), k) for node_id in st.nodes for k in st.keyframes(node_id))
+    return sorted(frames, key=lambda fk: fk[0])
