@@ -68,6 +68,11 @@ class KeyframeImage:
     stamp: float
     heading_deg: float
     frame_id: str = ""  # the image's header frame_id (the camera's frame in the log)
+    # The robot's (lidar's) pose at the stamp, odometry frame: 4x4, or None (not known).
+    pose: Any = None
+    # The camera's calibration and extrinsic at this keyframe's size (``geometry.camera.CameraGeometry``),
+    # or a text saying why there is none (no CameraInfo, no extrinsic ...).
+    geometry: Any = None
 
     def read(self) -> bytes:
         """The JPEG's bytes, checked against graph.json's sha256 (StoreError otherwise: the store was
@@ -99,7 +104,12 @@ class Detection:
     position:   [x, y, z] metres, odometry frame (the store's frame); z is the object's mid-height;
     size:       [length, width, height] metres (footprint's long side, short side, height), or None;
     confidence: 0-1, or None when the backend gives none;
-    evidence:   a short text saying why.
+    evidence:   a short text saying why;
+    image:      the camera keyframe it was pointed at in (its file in the store), or None; then
+    pixel:      [u, v] px in that keyframe (from its top left), and
+    placed_by:  "lidar" (the node's lidar points that pixel shows) or "node" (the node's position:
+                the camera's calibration or extrinsic is unknown, or no point projects there), and
+    placement:  a short text saying how, or why not.
     """
 
     label: str
@@ -107,15 +117,25 @@ class Detection:
     size: list[float] | None = None
     confidence: float | None = None
     evidence: str = ""
+    image: str | None = None
+    pixel: list[float] | None = None
+    placed_by: str | None = None
+    placement: str = ""
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "label": self.label,
             "position": [round(float(c), 3) for c in self.position],
             "size": None if self.size is None else [round(float(c), 3) for c in self.size],
             "confidence": None if self.confidence is None else round(float(self.confidence), 3),
             "evidence": self.evidence,
         }
+        if self.image is not None:  # a detection pointed at in a photograph says where and how placed
+            out["image"] = self.image
+            out["pixel"] = None if self.pixel is None else [round(float(c), 1) for c in self.pixel]
+            out["placed_by"] = self.placed_by
+            out["placement"] = self.placement
+        return out
 
     @classmethod
     def from_json(cls, data: Any) -> Detection | None:
@@ -137,7 +157,13 @@ class Detection:
             if c is None or not 0.0 <= c[0] <= 1.0:
                 return None
             confidence = c[0]
-        return cls(label.strip()[:MAX_LABEL_CHARS], position, size, confidence, evidence[:MAX_EVIDENCE_CHARS])
+        out = cls(label.strip()[:MAX_LABEL_CHARS], position, size, confidence, evidence[:MAX_EVIDENCE_CHARS])
+        image, placed_by, placement = data.get("image"), data.get("placed_by"), data.get("placement", "")
+        if isinstance(image, str) and image:
+            out.image, out.pixel = image, finite_floats(data.get("pixel"), 2)
+            out.placed_by = placed_by if placed_by in ("lidar", "node") else None
+            out.placement = placement[:MAX_EVIDENCE_CHARS] if isinstance(placement, str) else ""
+        return out
 
 
 def finite_floats(value: Any, n: int) -> list[float] | None:

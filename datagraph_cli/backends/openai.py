@@ -40,7 +40,8 @@ import random
 import re
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import httpx
@@ -49,6 +50,7 @@ import numpy as np
 from datagraph_cli.backends.deadline import DeadlineBackend, attempt_deadline, deadline_transport
 from datagraph_cli.backends.payload import (
     CAMERA_PROMPT_VERSION,
+    CameraView,
     DescribeFn,
     Prepared,
     RenderFn,
@@ -85,8 +87,10 @@ SYSTEM_PROMPT = (
 CAMERA_PROMPT = (
     " Some images are photographs from the robot's camera, taken while it was in this area (named "
     "'camera ...' in the list of images, with the time and the robot's heading): use them for what a "
-    "point cloud cannot show (colour, text, a door's state, smoke). A thing seen only in a photograph "
-    "is reported by its listed object id when one matches, else with no pixel."
+    "point cloud cannot show (colour, text, a door's state, smoke). A thing seen in a photograph is "
+    "reported by its listed object id when one matches, else as "
+    '{"label": "<what>", "image": "<the photograph\'s name, e.g. camera front 0>", "pixel": [u, v]} at the '
+    "thing in that photograph (u, v px from its top left)."
 )
 CAMERA_ONLY_PROMPT = (
     "You are reviewing a robot's camera images after a mission. You see ONE area (one place) of the map: "
@@ -95,7 +99,8 @@ CAMERA_ONLY_PROMPT = (
     'Reply with one JSON object only: {"answer": "<one or two sentences>", "found": true | false | null, '
     '"detections": [...]}; found: the thing asked about is here (true), clearly absent (false), or you '
     'cannot tell (null); detections: each thing found, once: {"label": "<what>", "object": <listed id>} or '
-    '{"label": "<what>"}; add "confidence" (0-1) and a short "evidence".'
+    '{"label": "<what>", "image": "<the photograph\'s name, e.g. camera front 0>", "pixel": [u, v]} at the '
+    'thing in that photograph (u, v px from its top left); add "confidence" (0-1) and a short "evidence".'
 )
 
 MAX_DETECTIONS = 50  # detections read from one reply
@@ -182,11 +187,14 @@ def parse_reply_object(content: str) -> tuple[str, bool | None, str, dict | None
     return text, None, "text", None
 
 
-def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tuple[list[Detection], list[str]]:
+def read_detections(
+    raw: Any, snapshot: NodeSnapshot, prepared: Prepared, photos: Sequence[CameraView] = ()
+) -> tuple[list[Detection], list[str]]:
     """A reply's ``detections`` checked and placed in the odometry frame: (detections, why each
     dropped one was dropped or its size not believed).
 
-    ``{"object": id}`` takes the listed object's measured centre and size; ``{"pixel": [u, v]}`` is a
+    ``{"object": id}`` takes the listed object's measured centre and size; ``{"image": name,
+    "pixel": [u, v]}`` is a pixel of one of the ``photos`` sent (``photo_detection``); ``{"pixel": [u, v]}`` is a
     pixel of the top view, turned into x, y by its transform, dropped when it lies outside the image
     or farther than ``SNAPSHOT_MARGIN_M`` from every point of the node (outside its snapshot); its z
     is the floor's (plus half its ``size`` [l, w, h] when given; a size larger than the node's
@@ -208,12 +216,20 @@ def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tup
         size = finite_floats(item.get("size"), 3)
         size = size if size is not None and min(size) > 0 else None
         oid = item.get("object")
+        placed: PhotoPlace | None = None
         if oid is not None and not isinstance(oid, bool) and isinstance(oid, (int, float)) and oid in objects:
             o = objects[oid]
             position, size = [float(c) for c in o["centre"]], [float(c) for c in o["size"]]
         elif oid is not None:
             dropped.append(f"{label}: object {str(oid)[:20]} is not in the node's object list")
             continue
+        elif item.get("image") is not None:
+            at = photo_detection(label, item, photos, snapshot, points)
+            if isinstance(at, str):
+                dropped.append(at)
+                continue
+            placed, size = at, _believed_size(label, size, points, dropped)
+            position = placed.position
         else:
             uv = finite_floats(item.get("pixel"), 2)
             top = prepared.top
@@ -230,23 +246,78 @@ def read_detections(raw: Any, snapshot: NodeSnapshot, prepared: Prepared) -> tup
             if not near:
                 dropped.append(f"{label}: pixel {uv[0]:g}, {uv[1]:g} is at ({x:.1f}, {y:.1f}), outside the node")
                 continue
-            if size is not None and (larger := _larger_than_node(size, points)):
-                dropped.append(f"{label}: size {' x '.join(f'{v:.3g}' for v in size)} m is {larger}: kept without it")
-                size = None
+            size = _believed_size(label, size, points, dropped)
             position = [x, y, floor + (size[2] / 2 if size else 0.0)]
         confidence = finite_floats([item.get("confidence")], 1)
         conf = confidence[0] if confidence is not None else None
         evidence = item.get("evidence")
-        found.append(
-            Detection(
-                label,
-                position,
-                size,
-                conf if conf is not None and 0.0 <= conf <= 1.0 else None,
-                _text(evidence).strip()[:MAX_EVIDENCE_CHARS] if isinstance(evidence, str) else "",
-            )
+        det = Detection(
+            label,
+            position,
+            size,
+            conf if conf is not None and 0.0 <= conf <= 1.0 else None,
+            _text(evidence).strip()[:MAX_EVIDENCE_CHARS] if isinstance(evidence, str) else "",
         )
+        if placed is not None:
+            det.image, det.pixel, det.placed_by, det.placement = placed.image, placed.pixel, placed.by, placed.note
+        found.append(det)
     return found, dropped
+
+
+@dataclass(frozen=True)
+class PhotoPlace:
+    """Where a detection pointed at in a photograph was put: ``by`` "lidar" (the node's points the
+    pixel shows) or "node" (its position, ``note`` says why), the keyframe and its pixel."""
+
+    position: list[float]
+    by: str
+    note: str
+    image: str
+    pixel: list[float]
+
+
+def photo_detection(
+    label: str, item: Mapping[str, Any], photos: Sequence[CameraView], snapshot: NodeSnapshot, points: np.ndarray
+) -> PhotoPlace | str:
+    """A detection ``{"image": name, "pixel": [u, v]}`` placed by the photograph's keyframe, or why it
+    is dropped (text): no photograph of that name was sent, or the pixel is not in it.
+
+    The pixel (in the photograph as sent, maybe scaled down) is taken to the keyframe's size; with the
+    camera's calibration and extrinsic the detection is at the node's lidar points that project
+    nearest it (``geometry.camera.place_at_pixel``: the front surface along the pixel's ray), else at
+    the node's position, saying why."""
+    from datagraph_cli.geometry.camera import place_at_pixel
+
+    name = item.get("image")
+    wanted = _text(name).strip().lower() if isinstance(name, str) else ""
+    photo = next((p for p in photos if wanted and wanted in (p.name.lower(), str(p.keyframe.file).lower())), None)
+    if photo is None or photo.keyframe is None:
+        return f"{label}: image {str(name)[:40]!r} is not one of the photographs sent"
+    uv = finite_floats(item.get("pixel"), 2)
+    if uv is None:
+        return f"{label}: in {photo.name} with no pixel [u, v]"
+    if not (0 <= uv[0] < photo.width and 0 <= uv[1] < photo.height):
+        return f"{label}: pixel {uv[0]:g}, {uv[1]:g} is outside {photo.name} ({photo.width}x{photo.height})"
+    kf = photo.keyframe
+    # pixel centres onto pixel centres: the photograph was sent scaled from the keyframe
+    pixel = [(uv[0] + 0.5) * kf.width / photo.width - 0.5, (uv[1] + 0.5) * kf.height / photo.height - 0.5]
+    node_at = [float(c) for c in np.asarray(snapshot.position, dtype=float).ravel()[:3]]
+    geometry = kf.geometry
+    if geometry is None or isinstance(geometry, str) or kf.pose is None:
+        why = geometry if isinstance(geometry, str) else "the keyframe has no camera geometry"
+        return PhotoPlace(node_at, "node", f"kept the node's position: {why}", kf.file, pixel)
+    place = place_at_pixel(points, kf.pose, geometry, pixel[0], pixel[1])
+    if place.position is None:
+        return PhotoPlace(node_at, "node", f"kept the node's position: {place.note}", kf.file, pixel)
+    return PhotoPlace(place.position, "lidar", place.note, kf.file, pixel)
+
+
+def _believed_size(label: str, size: list[float] | None, points: np.ndarray, dropped: list[str]) -> list[float] | None:
+    """``size``, or None (and why, in ``dropped``) when it is larger than the node (``_larger_than_node``)."""
+    if size is not None and (larger := _larger_than_node(size, points)):
+        dropped.append(f"{label}: size {' x '.join(f'{v:.3g}' for v in size)} m is {larger}: kept without it")
+        return None
+    return size
 
 
 def _larger_than_node(size: list[float], points: np.ndarray) -> str | None:
@@ -527,6 +598,13 @@ class OpenAIBackend:
         self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None
     ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
         """The chat messages for one node, and facts about them (images, sizes, token estimate)."""
+        messages, facts, _ = self._request(snapshot, question, prepared)
+        return messages, facts
+
+    def _request(
+        self, snapshot: NodeSnapshot, question: str, prepared: Prepared | None = None
+    ) -> tuple[list[dict[str, Any]], dict[str, Any], list[CameraView]]:
+        """``build_messages``, and the photographs sent (what a detection may point at)."""
         if prepared is None:
             prepared = self.prepare(snapshot)
         send_lidar, send_camera = self.sends(snapshot)
@@ -574,7 +652,7 @@ class OpenAIBackend:
         }
         if snapshot.images:
             facts["camera_keyframes"] = {"sent": len(cams), "of": len(snapshot.images)}
-        return messages, facts
+        return messages, facts, cams
 
     # -- the call --------------------------------------------------------------------------------
 
@@ -582,7 +660,7 @@ class OpenAIBackend:
         """Ask about one node; ``prepared`` (from ``prepare``, or the cache) skips making the payload."""
         if prepared is None:
             prepared = self.prepare(snapshot)
-        messages, facts = self.build_messages(snapshot, question, prepared)
+        messages, facts, photos = self._request(snapshot, question, prepared)
         body: dict[str, Any] = {
             "model": self.model,
             "messages": messages,
@@ -599,7 +677,7 @@ class OpenAIBackend:
         choice = data["choices"][0] if isinstance(data["choices"][0], Mapping) else {}
         content = _message_text(choice.get("message"))
         text, found, how, obj = parse_reply_object(content)
-        seen, dropped = read_detections(obj.get("detections") if obj else None, snapshot, prepared)
+        seen, dropped = read_detections(obj.get("detections") if obj else None, snapshot, prepared, photos)
         finish = choice.get("finish_reason")
         finish = self._scrub(finish)[:40] if isinstance(finish, str) else None
         if not text:

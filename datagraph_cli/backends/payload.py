@@ -215,7 +215,7 @@ def text_tokens(text: str) -> int:
 # Camera keyframes
 
 VIEWS = ("lidar", "camera", "both")
-CAMERA_PROMPT_VERSION = "camera-1"  # bump when the keyframes' part of a request changes
+CAMERA_PROMPT_VERSION = "camera-2"  # bump when the keyframes' part of a request changes
 
 
 def check_views(views: str | None) -> str | None:
@@ -236,13 +236,15 @@ def check_max_images(max_images: int) -> int:
 
 @dataclass(frozen=True)
 class CameraView:
-    """One keyframe as sent: its name in the request, size, JPEG bytes and what it shows."""
+    """One keyframe as sent: its name in the request, size, JPEG bytes, what it shows, and the
+    keyframe it is (``types.KeyframeImage``: a detection pointed at in it is placed by it)."""
 
     name: str
     width: int
     height: int
     jpeg: bytes
     caption: str
+    keyframe: Any = None
 
 
 def pick_keyframes(images: Sequence[Any], budget: int) -> list[Any]:
@@ -276,5 +278,5 @@ def camera_views(images: Sequence[Any], budget: int, size: int) -> list[CameraVi
             data, (width, height) = buf.getvalue(), img.size
         name = f"camera {k.camera} {Path(k.file).stem.rsplit('_', 1)[-1]}"
         caption = f"{name} (t = {k.stamp:.1f} s, robot heading {k.heading_deg:.0f} deg)"
-        out.append(CameraView(name, int(width), int(height), data, caption))
+        out.append(CameraView(name, int(width), int(height), data, caption, k))
     return out

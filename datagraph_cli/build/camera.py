@@ -30,8 +30,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from datagraph_cli.build.extrinsic import EXTRINSIC_FORM, CameraModel, camera_model, check_extrinsic, parse_extrinsic
+from datagraph_cli.errors import LogError
 from datagraph_cli.io.images import CameraFrame, sharpness
 from datagraph_cli.io.logs import LogReader, ReadStats
 from datagraph_cli.io.trajectory import rotation_to_quaternion
@@ -55,6 +57,23 @@ class CameraConfig(BaseModel):
     )
     keyframes: int = Field(default=4, ge=1, le=32, description="keyframes per node and camera")
     max_size: int = Field(default=1024, ge=64, le=8192, description="a keyframe's long side at most, px")
+    extrinsics: dict[str, tuple[float, float, float, float, float, float, float]] = Field(
+        default={},
+        description="camera topic -> x, y, z, qx, qy, qz, qw: the image's (optical) frame in the lidar frame "
+        "(m, unit quaternion); wins over the log's /tf_static (on the command line: --camera-extrinsic "
+        f"{EXTRINSIC_FORM})",
+    )
+
+    @field_validator("extrinsics", mode="before")
+    @classmethod
+    def _extrinsics(cls, v: Any) -> Any:
+        """``TOPIC=x,y,z,qx,qy,qz,qw`` texts (the command line's) or a mapping (a config file's)."""
+        if isinstance(v, (list, tuple)):
+            pairs = [parse_extrinsic(t) if isinstance(t, str) else t for t in v]
+            v = dict(pairs) if all(isinstance(p, tuple) and len(p) == 2 for p in pairs) else v
+        if isinstance(v, dict):
+            return {str(k): check_extrinsic(x, what=f"the extrinsic of {k}") for k, x in v.items()}
+        return v
 
 
 @dataclass
@@ -111,6 +130,7 @@ class CameraResult:
 
     keyframes: dict[int, list[Keyframe]] = field(default_factory=dict)
     topics: list[TopicCounts] = field(default_factory=list)
+    models: dict[str, CameraModel] = field(default_factory=dict)  # by topic: calibration and extrinsic
     config: CameraConfig = field(default_factory=CameraConfig)
 
     @property
@@ -247,8 +267,10 @@ def collect_keyframes(
     places: Sequence[Any],
     store_tmp: Path,
     on_image: Callable[[], None] | None = None,
+    lidar_frame: str = "",
 ) -> CameraResult:
-    """Read each camera topic once and write every node's keyframes under ``store_tmp/nodes``."""
+    """Read each camera topic once and write every node's keyframes under ``store_tmp/nodes``; then
+    each camera's CameraInfo and its extrinsic in ``lidar_frame`` (``build.extrinsic``)."""
     result = CameraResult(config=config)
     if not topics or not places:
         return result
@@ -269,7 +291,24 @@ def collect_keyframes(
                     counts.keyframes += 1
     finally:
         shutil.rmtree(spool, ignore_errors=True)
+    transforms = reader.static_transforms()
+    for counts in result.topics:
+        info, why = reader.camera_info(counts.topic, counts.frame_id)
+        result.models[counts.topic] = camera_model(
+            counts.topic, counts.frame_id, lidar_frame, info, transforms, config.extrinsics, why
+        )
     return result
+
+
+def check_extrinsic_topics(config: CameraConfig, topics: Sequence[str]) -> None:
+    """LogError when ``--camera-extrinsic`` names a topic that is not a camera topic read."""
+    for topic in config.extrinsics:
+        if topic not in topics:
+            read = ", ".join(topics) or "none"
+            raise LogError(
+                f"`camera_extrinsic` names {topic}, which is not a camera topic read (camera topics read: {read})",
+                param="camera_extrinsic",
+            )
 
 
 def _choose(

@@ -30,7 +30,7 @@ from pydantic import BaseModel, Field
 
 from datagraph_cli import __version__
 from datagraph_cli.blas import single_thread as single_thread_blas
-from datagraph_cli.build.camera import CameraConfig, CameraResult, collect_keyframes
+from datagraph_cli.build.camera import CameraConfig, CameraResult, check_extrinsic_topics, collect_keyframes
 from datagraph_cli.build.health import OdometryHealth, Span
 from datagraph_cli.build.loop_closure import LoopCloser, LoopClosureConfig
 from datagraph_cli.build.odometry import (
@@ -234,6 +234,8 @@ def build_datagraph(
         fingerprint = Background(log_fingerprint, log, nice=19, name="datagraph-fingerprint")
         topic = reader.select_topic(config.topic)
         cameras = reader.select_cameras(config.camera.topics) if config.camera.enabled else []
+        if cameras:
+            check_extrinsic_topics(config.camera, cameras)
         total = reader.scan_count(topic)
         # BLAS on one thread: KISS-ICP's TBB pool has the cores, and with overlap two threads call BLAS.
         with StoreWriter(out, force=force) as writer, single_thread_blas():
@@ -257,6 +259,7 @@ def build_datagraph(
                         closed.poses,
                         places.places,
                         writer.tmp,
+                        lidar_frame=scans.frame_id,
                     )
                 _warn_cameras(report, camera_result)
             t_write = time.perf_counter()
@@ -385,6 +388,7 @@ class _Scans:
     total: int | None
     overlap: bool
     on_progress: Callable[[int, int | None], None] | None
+    frame_id: str = ""  # the first scan's header frame_id: the lidar's frame
 
 
 def read_and_register(
@@ -414,6 +418,7 @@ def read_and_register(
             if scan is None:
                 break
             read += 1
+            scans.frame_id = scans.frame_id or scan.frame_id
             if not reader.read_ahead and len(scan.points) >= NUMPY_DESKEW_FROM:
                 # Dense scans: their chunks' decompression is worth a thread, and there is a core for it
                 # while this one deskews in numpy. Sparse scans are deskewed by KISS-ICP's TBB pool on
@@ -556,6 +561,12 @@ def _warn_cameras(report: BuildReport, cameras: CameraResult) -> None:
                 f"({t.outside_trajectory} outside the trajectory's time)"
             )
             report.warn(f"camera topic {t.topic} gave no keyframe: {why}")
+        model = cameras.models.get(t.topic)
+        if t.keyframes and model is not None and model.notes:
+            report.warn(
+                f"camera topic {t.topic}: {'; '.join(model.notes)}: what a model points at in its images keeps "
+                "the node's position"
+            )
 
 
 def write_store(folder: Path, record: BuildRecord) -> GraphFile:
@@ -602,11 +613,21 @@ def _camera_record(cameras: CameraResult | None) -> CameraRecord | None:
     if cameras is None:
         return None
     return CameraRecord(
-        topics=[CameraTopicRecord.model_validate(asdict(t)) for t in cameras.topics],
+        topics=[CameraTopicRecord.model_validate(asdict(t) | _model_fields(cameras, t.topic)) for t in cameras.topics],
         keyframes_per_node=cameras.config.keyframes,
         max_size=cameras.config.max_size,
         keyframes=cameras.total,
     )
+
+
+def _model_fields(cameras: CameraResult, topic: str) -> dict:
+    """A camera topic's calibration, extrinsic and notes, as its record's fields."""
+    model = cameras.models.get(topic)
+    if model is None:
+        return {}
+    info = asdict(model.info) if model.info is not None else None
+    extrinsic = model.extrinsic.record() if model.extrinsic is not None else None
+    return {"info": info, "extrinsic": extrinsic, "notes": list(model.notes)}
 
 
 def graph_json(record: BuildRecord) -> GraphFile:

@@ -210,6 +210,15 @@ def build(
     ] = None,
     no_camera: Annotated[bool, typer.Option("--no-camera", help="read no camera image")] = False,
     camera_keyframes: Annotated[int, typer.Option(help="camera keyframes per node and camera")] = 4,
+    camera_extrinsic: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--camera-extrinsic",
+            metavar="TOPIC=x,y,z,qx,qy,qz,qw",
+            help="the camera of image TOPIC in the lidar frame: its optical frame's position (m) and unit quaternion "
+            "(z along the optical axis, x right, y down); wins over the log's /tf_static (repeatable)",
+        ),
+    ] = None,
     force: Annotated[bool, typer.Option("--force", help="replace an existing store")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as one JSON object")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,

@@ -88,6 +88,7 @@ FLAGS = {
     "range_noise": "--range-noise",
     "dropout": "--dropout",
     "camera_rate_hz": "--camera-rate",
+    "camera_extrinsic": "--camera-extrinsic",
     # asking with images
     "views": "--views",
     "max_images": "--lmm-max-images",
@@ -109,6 +110,7 @@ BUILD_OPTIONS = {
     "camera": "camera.topics",
     "no_camera": "camera.enabled",
     "camera_keyframes": "camera.keyframes",
+    "camera_extrinsic": "camera.extrinsics",
 }
 """``datagraph build``'s configuration options (by parameter name) -> the ``BuildConfig`` key each sets,
 ``section.field`` as in a ``--config`` file; a ``no_`` option sets its key to false."""
@@ -159,7 +161,7 @@ def validation_message(exc: Exception) -> str:
     e = errors()[0]
     key = ".".join(str(x) for x in e["loc"])
     where = FLAGS.get(key, key) if key else "value"
-    return f"{where}: {e['msg']}"
+    return f"{where}: {str(e['msg']).removeprefix('Value error, ')}"
 
 
 def given_build_options(ctx: Any) -> dict[str, Any]:

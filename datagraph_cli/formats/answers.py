@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 from pydantic import Field, ValidationError, field_validator
 
-from datagraph_cli.formats.base import Count, Flag, Num, Record, Text, Vec3
+from datagraph_cli.formats.base import Count, Flag, Num, Record, Text, Vec2, Vec3
 
 
 class DetectionRecord(Record):
@@ -31,6 +31,12 @@ class DetectionRecord(Record):
     size: Vec3 | None = Field(default=None, description="length, width, height, m")
     confidence: Num | None = Field(default=None, ge=0, le=1)
     evidence: Text = ""
+    image: Text | None = Field(default=None, description="the camera keyframe it was pointed at in (store path)")
+    pixel: Vec2 | None = Field(default=None, description="[u, v] px in that keyframe, from its top left")
+    placed_by: Literal["lidar", "node"] | None = Field(
+        default=None, description="lidar: at the node's lidar points the pixel shows; node: at the node's position"
+    )
+    placement: Text = Field(default="", description="how it was placed, or why not at the pixel")
 
 
 def _valid(model: type[Record], value: Any) -> list[Any]:

@@ -319,6 +319,35 @@ class FramesRecord(Record):
     trajectories: Text | None = None
 
 
+class CameraInfoRecord(Record):
+    """A camera's calibration, as its ``sensor_msgs/CameraInfo`` gives it (the first message read)."""
+
+    topic: Text = Field(description="the CameraInfo topic")
+    frame_id: Text = ""
+    width: Count = Field(description="the calibrated image's width, px (keyframes of another size are scaled)")
+    height: Count = Field(description="px")
+    distortion_model: Text = Field(default="", description="plumb_bob, rational_polynomial, equidistant, ...")
+    d: list[Num] = Field(default=[], description="distortion coefficients")
+    k: Annotated[list[Num], Field(min_length=9, max_length=9)] = Field(
+        description="intrinsic matrix, 3x3 row-major: fx 0 cx, 0 fy cy, 0 0 1 (px)"
+    )
+    p: list[Num] = Field(default=[], description="projection matrix of the rectified image, 3x4 row-major")
+
+
+class ExtrinsicRecord(Record):
+    """Where a camera sits: the pose of the image's frame in the lidar's frame, p_lidar = R p_camera + t.
+
+    The image's frame is the optical frame of ROS's convention (z along the optical axis, x right, y
+    down in the image)."""
+
+    parent_frame: Text = Field(description="the lidar's frame (the scans' frame_id)")
+    child_frame: Text = Field(description="the camera's frame (the images' frame_id)")
+    translation: Vec3 = Field(description="t, m")
+    rotation: Quat = Field(description="R as a quaternion qx qy qz qw")
+    source: Literal["tf_static", "option"] = Field(description="the log's /tf_static, or --camera-extrinsic")
+    chain: list[Text] = Field(default=[], description="the /tf_static frames passed, lidar's first")
+
+
 class CameraTopicRecord(Record):
     """What one camera topic gave the build."""
 
@@ -332,6 +361,9 @@ class CameraTopicRecord(Record):
     in_no_place: Count = Field(default=0, description="images stamped in no node's visit")
     placed: Count = Field(default=0, description="images that fell in a node's visit")
     keyframes: Count = 0
+    info: CameraInfoRecord | None = Field(default=None, description="None: the log has no CameraInfo for it")
+    extrinsic: ExtrinsicRecord | None = Field(default=None, description="None: neither /tf_static nor given")
+    notes: list[Text] = Field(default=[], description="why the calibration or the extrinsic is missing")
 
 
 class CameraRecord(Record):

@@ -46,7 +46,10 @@ from datagraph_cli.formats.graph import (
     Provenance,
     StoreInfo,
 )
+from datagraph_cli.geometry.camera import CameraGeometry
+from datagraph_cli.io.camera_info import image_name
 from datagraph_cli.io.ply import parse_ply
+from datagraph_cli.io.trajectory import quaternion_to_rotation
 from datagraph_cli.types import KeyframeImage, NodeSnapshot
 
 GRAPH_FILE = "graph.json"
@@ -192,12 +195,39 @@ class Store:
                 raise StoreError(f"node {node_id}: keyframe {k.file!r} resolves outside the store ({real}); refused")
             qx, qy, qz, qw = k.orientation
             heading = math.degrees(math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz)))
+            pose = np.eye(4)
+            pose[:3, :3] = quaternion_to_rotation(k.orientation)
+            pose[:3, 3] = k.position
+            geometry = self.camera_geometry(k.topic)
+            if not isinstance(geometry, str):
+                geometry = geometry.at_size(k.width, k.height)
             out.append(
                 KeyframeImage(
-                    path, k.file, k.sha256, k.width, k.height, k.topic, k.camera, k.stamp, round(heading, 1), k.frame_id
+                    path,
+                    k.file,
+                    k.sha256,
+                    k.width,
+                    k.height,
+                    k.topic,
+                    k.camera,
+                    k.stamp,
+                    round(heading, 1),
+                    k.frame_id,
+                    pose=pose,
+                    geometry=geometry,
                 )
             )
         return out
+
+    def camera_geometry(self, topic: str) -> CameraGeometry | str:
+        """The calibrated camera of an image topic (its CameraInfo and extrinsic as graph.json holds
+        them), or why there is none (a store built before they were read has neither)."""
+        cam = self.data.graph.camera
+        rec = next((t for t in cam.topics if t.topic == topic), None) if cam is not None else None
+        if rec is None:
+            return f"the store records no camera for {topic}"
+        rectified = "rect" in image_name(topic)
+        return CameraGeometry.of(rec.info, rec.extrinsic, rectified=rectified)
 
     @property
     def has_images(self) -> bool:

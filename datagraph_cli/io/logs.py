@@ -21,6 +21,17 @@ from pathlib import Path
 from datagraph_cli.errors import LogError
 from datagraph_cli.io.anyreader import AnyReaderLog
 from datagraph_cli.io.backend import EXPECTED, POINTCLOUD2, LogBackend, Prefetch, TopicInfo, bad_log
+from datagraph_cli.io.camera_info import (
+    CAMERA_INFO,
+    TF_MESSAGE,
+    TF_STATIC,
+    CameraInfo,
+    StaticTransform,
+    decode_camera_info,
+    decode_transforms,
+    frame_name,
+    info_topic_for,
+)
 from datagraph_cli.io.images import IMAGE_TYPES, CameraFrame, decode_frame
 from datagraph_cli.io.mcap import MAGIC as MCAP_MAGIC
 from datagraph_cli.io.mcap import McapLog
@@ -154,6 +165,50 @@ class LogReader:
                 continue
             stats.scans += 1
             yield frame
+
+    def camera_info(self, image_topic: str, frame_id: str = "") -> tuple[CameraInfo | None, str]:
+        """The calibration of ``image_topic``'s camera: the first readable CameraInfo on the topic the
+        ROS convention pairs with it (``<ns>/camera_info``), else on the one CameraInfo topic whose
+        frame_id is the image's ``frame_id``; (None, why) when there is none."""
+        infos = [t.name for t in self.topics() if t.msgtype == CAMERA_INFO]
+        paired = info_topic_for(image_topic)
+        if paired in infos:
+            return self._first_camera_info(paired)
+        if frame_id:
+            same = [(info, why) for t in infos for info, why in [self._first_camera_info(t)] if info is not None]
+            same = [(info, why) for info, why in same if info.frame_id == frame_name(frame_id)]
+            if len(same) == 1:
+                return same[0]
+        listing = ", ".join(infos) or "none"
+        return None, f"no CameraInfo for {image_topic} (looked for {paired}; CameraInfo topics: {listing})"
+
+    def _first_camera_info(self, topic: str) -> tuple[CameraInfo | None, str]:
+        why = f"no message on {topic}"
+        for msg in self._backend.messages(topic):  # the first readable one: a camera's calibration is fixed
+            try:
+                if isinstance(msg, Exception):
+                    raise msg
+                return decode_camera_info(msg, topic), ""
+            except Exception as err:  # noqa: BLE001 - a bad CameraInfo is a note, not the end of the build
+                why = f"CameraInfo on {topic} unreadable ({type(err).__name__}: {err})"
+        return None, why
+
+    def static_transforms(self) -> list[StaticTransform]:
+        """Every transform on ``/tf_static`` (``tf2_msgs/TFMessage``), in log order; none without it.
+        The topic's message count bounds the read: it stops at the last one (near the log's start)."""
+        topic = next((t for t in self.topics() if t.name == TF_STATIC and t.msgtype == TF_MESSAGE), None)
+        if topic is None:
+            return []
+        out: list[StaticTransform] = []
+        for n, msg in enumerate(self._backend.messages(TF_STATIC), start=1):
+            if not isinstance(msg, Exception):
+                try:
+                    out += decode_transforms(msg)
+                except Exception:  # noqa: BLE001 - a damaged TFMessage gives no transform
+                    pass
+            if n >= topic.count:
+                break
+        return out
 
     def scan_count(self, topic: str) -> int | None:
         return next((t.count for t in self.topics() if t.name == topic), None)

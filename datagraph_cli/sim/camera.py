@@ -1,12 +1,17 @@
 """A pinhole RGB camera in the simulated building: ray cast, coloured by label, simply shaded.
 
-The camera sits at the lidar's pose and looks along the robot's heading (x forward; the image's optical
-axis), ``hfov_deg`` wide. Each pixel's ray is cast with the lidar's ``RayCaster``; what it hits is
-coloured by the labelled object whose box holds the hit point (``LABEL_COLOURS``: a person is red, a
-gas cylinder green, ...), else as floor, ceiling or wall. Shading is Lambert's cosine between the ray
-and the surface normal (from the neighbouring pixels' hit points) with a little fall-off with distance,
-so edges and faces read as in a photograph. The frames are written as ``sensor_msgs/CompressedImage``
-(JPEG) by ``datagraph simulate --camera``.
+The camera sits ``mount`` from the lidar (in the lidar's axes: a little ahead of it and below) and
+looks along the robot's heading (x forward; the image's optical axis), ``hfov_deg`` wide. The log says
+so as a robot's driver would: a ``sensor_msgs/CameraInfo`` beside every image (``INFO_TOPIC``, the
+pinhole's intrinsics) and ``/tf_static`` with the mount (``static_transforms``: base_link -> the
+lidar, base_link -> ``camera_front_link`` -> ``camera_front``, the optical frame the images name).
+
+Each pixel's ray is cast with the lidar's ``RayCaster``; what it hits is coloured by the labelled object
+whose box holds the hit point (``LABEL_COLOURS``: a person is red, a gas cylinder green, ...), else as
+floor, ceiling or wall. Shading is Lambert's cosine between the ray and the surface normal (from the
+neighbouring pixels' hit points) with a little fall-off with distance, so edges and faces read as in a
+photograph. The frames are written as ``sensor_msgs/CompressedImage`` (JPEG) by ``datagraph simulate
+--camera``.
 """
 
 from __future__ import annotations
@@ -22,7 +27,12 @@ from datagraph_cli.sim.lidar import HEADER_MSGDEFS
 from datagraph_cli.sim.raycast import RayCaster
 
 TOPIC = "/camera/front/image/compressed"
-FRAME_ID = "camera_front"
+INFO_TOPIC = "/camera/front/camera_info"  # ROS's pairing: <ns>/image... with <ns>/camera_info
+FRAME_ID = "camera_front"  # the optical frame: z along the optical axis, x right, y down
+LINK_FRAME = "camera_front_link"  # the camera's body: x forward, as the robot's
+BASE_FRAME = "base_link"
+LIDAR_HEIGHT_ON_BASE = 0.5  # m: the lidar above base_link (the camera's place follows from its mount)
+OPTICAL_IN_LINK = (-0.5, 0.5, -0.5, 0.5)  # qx qy qz qw: x forward, y left, z up -> z forward, x right, y down
 
 COMPRESSED_IMAGE_MSGDEF = (
     """\
@@ -67,10 +77,23 @@ class PinholeCamera:
     height: int = 240
     hfov_deg: float = 90.0
     rate_hz: float = 2.0
+    mount: tuple[float, float, float] = (0.10, 0.0, -0.08)  # the camera in the lidar's axes, m
 
     @property
     def focal_px(self) -> float:
         return self.width / 2 / math.tan(math.radians(self.hfov_deg) / 2)
+
+    def pose(self, lidar_pose: np.ndarray) -> np.ndarray:
+        """The camera body's pose (x forward) for the lidar's pose ``lidar_pose`` (4x4, world)."""
+        T = np.array(lidar_pose, dtype=np.float64, copy=True)
+        T[:3, 3] = T[:3, :3] @ np.asarray(self.mount) + T[:3, 3]
+        return T
+
+    def intrinsics(self) -> tuple[float, float, float, float]:
+        """fx, fy, cx, cy as ``CameraInfo`` states them (a pixel's centre at its index: a ray through
+        pixel column i is at i + 0.5 - width / 2 from the axis in ``rays``)."""
+        f = self.focal_px
+        return f, f, self.width / 2 - 0.5, self.height / 2 - 0.5
 
     def rays(self) -> np.ndarray:
         """(H*W, 3) unit ray directions in the sensor frame (x forward, y left, z up), row by row."""
@@ -145,6 +168,59 @@ class CameraRenderer:
         return np.where(norm > 0, cos, 1.0)
 
 
+def _header(stamp_ns: int, frame_id: str) -> dict:
+    return {"stamp": {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000}, "frame_id": frame_id}
+
+
+def camera_info_message(stamp_ns: int, camera: PinholeCamera) -> dict:
+    """The camera's ``sensor_msgs/msg/CameraInfo`` (a distortion-free pinhole, plumb_bob zeros)."""
+    fx, fy, cx, cy = camera.intrinsics()
+    return {
+        "header": _header(stamp_ns, FRAME_ID),
+        "height": camera.height,
+        "width": camera.width,
+        "distortion_model": "plumb_bob",
+        "d": [0.0] * 5,
+        "k": [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+        "r": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        "p": [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+        "binning_x": 0,
+        "binning_y": 0,
+        "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+    }
+
+
+def static_transforms(stamp_ns: int, lidar_frame: str, camera: PinholeCamera) -> dict:
+    """``/tf_static``'s ``tf2_msgs/msg/TFMessage``: base_link -> lidar, base_link -> camera link ->
+    optical frame (so the camera's pose in the lidar frame is a chain up and down the tree)."""
+
+    def tf(parent: str, child: str, xyz: tuple[float, float, float], q: tuple[float, ...]) -> dict:
+        return {
+            "header": _header(stamp_ns, parent),
+            "child_frame_id": child,
+            "transform": {
+                "translation": dict(zip("xyz", map(float, xyz))),
+                "rotation": dict(zip("xyzw", map(float, q))),
+            },
+        }
+
+    mx, my, mz = camera.mount
+    return {
+        "transforms": [
+            tf(BASE_FRAME, lidar_frame, (0.0, 0.0, LIDAR_HEIGHT_ON_BASE), (0.0, 0.0, 0.0, 1.0)),
+            tf(BASE_FRAME, LINK_FRAME, (mx, my, mz + LIDAR_HEIGHT_ON_BASE), (0.0, 0.0, 0.0, 1.0)),
+            tf(LINK_FRAME, FRAME_ID, (0.0, 0.0, 0.0), OPTICAL_IN_LINK),
+        ]
+    }
+
+
+def msgdef(msgtype: str) -> str:
+    """The ROS 2 message definition of ``msgtype`` (with its dependencies) for the MCAP writer."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return str(get_typestore(Stores.ROS2_HUMBLE).generate_msgdef(msgtype, ros_version=2)[0])
+
+
 def jpeg_bytes(rgb: np.ndarray, quality: int = 85) -> bytes:
     from PIL import Image
 
@@ -156,10 +232,7 @@ def jpeg_bytes(rgb: np.ndarray, quality: int = 85) -> bytes:
 def compressed_image_message(stamp_ns: int, frame_id: str, jpeg: bytes) -> dict:
     """A ``sensor_msgs/msg/CompressedImage`` (as a dict for the ROS 2 encoder)."""
     return {
-        "header": {
-            "stamp": {"sec": stamp_ns // 1_000_000_000, "nanosec": stamp_ns % 1_000_000_000},
-            "frame_id": frame_id,
-        },
+        "header": _header(stamp_ns, frame_id),
         "format": "jpeg",
         "data": jpeg,
     }

@@ -65,10 +65,17 @@ class SimulationResult:
 class _CameraStream:
     """The simulated camera's frames into the log, in time order, as the lidar's scans are written."""
 
-    def __init__(self, writer: Ros2Writer, scene: Any, caster: RayCaster, motion: SensorMotion, rate_hz: float):
+    def __init__(
+        self, writer: Ros2Writer, scene: Any, caster: RayCaster, motion: SensorMotion, rate_hz: float, lidar_frame: str
+    ):
         self.writer, self.motion = writer, motion
         self.renderer = sim_camera.CameraRenderer(scene, caster, sim_camera.PinholeCamera(rate_hz=rate_hz))
         self.schema = writer.register_msgdef("sensor_msgs/msg/CompressedImage", sim_camera.COMPRESSED_IMAGE_MSGDEF)
+        info = "sensor_msgs/msg/CameraInfo"
+        self.info_schema = writer.register_msgdef(info, sim_camera.msgdef(info))
+        tf_schema = writer.register_msgdef("tf2_msgs/msg/TFMessage", sim_camera.msgdef("tf2_msgs/msg/TFMessage"))
+        tf = sim_camera.static_transforms(START_NS, lidar_frame, self.renderer.camera)
+        writer.write_message("/tf_static", tf_schema, tf, log_time=START_NS, publish_time=START_NS, sequence=0)
         self.period_ns = int(round(1e9 / rate_hz))
         self.frames = 0
 
@@ -77,12 +84,18 @@ class _CameraStream:
         while START_NS + self.frames * self.period_ns < end_ns:
             t = self.frames * self.period_ns / 1e9
             p, yaw, pitch, roll = self.motion.at(np.array([t]))
-            jpeg = sim_camera.jpeg_bytes(self.renderer.render(pose_matrix(p[0], yaw[0], pitch[0], roll[0])))
+            camera = self.renderer.camera
+            lidar_pose = pose_matrix(p[0], yaw[0], pitch[0], roll[0])
+            jpeg = sim_camera.jpeg_bytes(self.renderer.render(camera.pose(lidar_pose)))
             stamp = START_NS + self.frames * self.period_ns
             log_time = stamp + 30_000_000  # encoding latency
             msg = sim_camera.compressed_image_message(stamp, sim_camera.FRAME_ID, jpeg)
             self.writer.write_message(
                 sim_camera.TOPIC, self.schema, msg, log_time=log_time, publish_time=log_time, sequence=self.frames
+            )
+            info, k = sim_camera.camera_info_message(stamp, camera), self.frames
+            self.writer.write_message(
+                sim_camera.INFO_TOPIC, self.info_schema, info, log_time=log_time, publish_time=log_time, sequence=k
             )
             self.frames += 1
 
@@ -240,8 +253,8 @@ def simulate_log(
         with open(out, "wb") as fh:
             writer = Ros2Writer(fh, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
             schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", POINTCLOUD2_MSGDEF)
-            cam = _CameraStream(writer, scene, caster, motion, camera_rate_hz) if camera else None
             topic, frame_id = model.topic, model.frame_id
+            cam = _CameraStream(writer, scene, caster, motion, camera_rate_hz, frame_id) if camera else None
             for k in range(n_scans):
                 t0 = k * period_ns / 1e9
                 stamp = START_NS + k * period_ns
@@ -356,7 +369,9 @@ def simulate_log(
                 "hfov_deg": model_cam.hfov_deg,
                 "rate_hz": model_cam.rate_hz,
                 "frames": cam.frames,
-                "mount": "at the lidar's pose, optical axis along the sensor's x (forward)",
+                "info_topic": sim_camera.INFO_TOPIC,
+                "mount": "offset from the lidar in its axes, optical axis along the sensor's x (forward)",
+                "mount_m": list(model_cam.mount),
                 "label_colours": {k: list(v) for k, v in sim_camera.LABEL_COLOURS.items()},
             }
         SceneFile.model_validate(doc)  # never write a scene that eval would refuse to read
