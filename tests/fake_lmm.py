@@ -38,6 +38,10 @@ text), ``nan-usage`` (NaN token counts), ``surrogate`` / ``surrogate-text`` (an 
 surrogate in a JSON answer / in prose), ``nested-body`` / ``nested-content`` / ``nested-error`` (JSON
 nested 100000 deep as the body, inside the answer text, or as a 400's error message). An "ok" reply
 waits for ``gate`` when one is set. Every wait is bounded and ends when the server stops.
+
+A "vision" model (``vision = (label, (r, g, b))``) looks only at the photographs (JPEG parts): found
+when one shows the colour; with ``vision_point`` its detection points at the colour's middle pixel
+in the photograph that shows most of it, by that photograph's name.
 """
 
 from __future__ import annotations
@@ -63,6 +67,7 @@ FAKE_KEY = "sk-test-DISTINCTIVE-9f3b2c7e1a"  # a key the tests send and then loo
 MAX_BODY = 64 * 1024 * 1024
 _NODE = re.compile(r"Area: node (\d+)")
 _OBJECT = re.compile(r"^(\d+): \((-?[\d.]+), (-?[\d.]+)\)", re.MULTILINE)
+_PHOTO = re.compile(r"(camera \S+ \d+) \(t = ")
 _TOP = re.compile(r"x = (-?[\d.]+) \+ u / ([\d.]+), y = (-?[\d.]+) - v / ([\d.]+) m")
 
 
@@ -125,6 +130,25 @@ class Request:
     def photos(self) -> list[bytes]:
         """The JPEG images the request carried (camera keyframes; the lidar views are PNG)."""
         return [b for b in self.images if b.startswith(b"\xff\xd8\xff")]
+
+    @property
+    def photo_names(self) -> list[str]:
+        """The photographs' names, in the order the user text lists them ("camera front 0 (t = ...")."""
+        return _PHOTO.findall(self.text)
+
+    def colour_at(self, rgb: tuple[int, int, int], tolerance: int) -> tuple[int, float, float] | None:
+        """(photograph index, u, v): the photograph with most pixels of the colour, and the median
+        column and row of them there (None when no photograph shows it)."""
+        import numpy as np
+        from PIL import Image
+
+        best = None
+        for i, jpeg in enumerate(self.photos):
+            px = np.asarray(Image.open(io.BytesIO(jpeg)).convert("RGB"), dtype=np.int16)
+            rows, cols = np.nonzero(np.all(np.abs(px - np.array(rgb, dtype=np.int16)) <= tolerance, axis=-1))
+            if len(rows) and (best is None or len(rows) > best[0]):
+                best = (len(rows), i, float(np.median(cols)), float(np.median(rows)))
+        return None if best is None else best[1:]
 
     def colour_pixels(self, rgb: tuple[int, int, int], tolerance: int) -> list[int]:
         """Per photograph, how many of its pixels are within ``tolerance`` (each channel) of ``rgb``."""
@@ -213,6 +237,9 @@ class FakeLMM(ThreadingHTTPServer):
         self.vision: tuple[str, tuple[int, int, int]] | None = None
         self.vision_min_pixels = 20
         self.vision_tolerance = 60
+        # With ``vision``: point at the colour in the photograph that shows most of it, by the
+        # photograph's name and the pixel at the middle of its colour ({"image", "pixel"}).
+        self.vision_point = False
         self._log = open(log, "a", encoding="utf-8") if log is not None else None  # closed in close()
         self._thread = threading.Thread(target=self.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
 
@@ -456,10 +483,14 @@ def _looking(srv: FakeLMM, req: Request) -> dict[str, Any]:
     seen = [i for i, n in enumerate(counts) if n >= srv.vision_min_pixels]
     if not seen:
         return {"answer": f"no {label} in the {len(counts)} photographs", "found": False}
+    detection: dict[str, Any] = {"label": label, "confidence": 0.9, "evidence": f"{max(counts)} pixels of its colour"}
+    at = req.colour_at(rgb, srv.vision_tolerance) if srv.vision_point else None
+    if at is not None:
+        detection |= {"image": req.photo_names[at[0]], "pixel": [round(at[1], 1), round(at[2], 1)]}
     return {
         "answer": f"a {label} in photograph(s) {', '.join(map(str, seen))} ({max(counts)} pixels)",
         "found": True,
-        "detections": [{"label": label, "confidence": 0.9, "evidence": f"{max(counts)} pixels of its colour"}],
+        "detections": [detection],
     }
 
 

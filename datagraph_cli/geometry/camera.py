@@ -149,36 +149,39 @@ class PixelPlace:
 def place_at_pixel(
     points: np.ndarray, robot_pose: np.ndarray, camera: CameraGeometry, u: float, v: float
 ) -> PixelPlace:
-    """The nearest surface of ``points`` (odometry frame) the keyframe's pixel (u, v) shows: the points
-    projecting within ``PIXEL_RADIUS`` of the image's width of it (widened up to ``MAX_PIXEL_RADIUS``
-    until ``MIN_POINTS`` are there), of them the front-most ``MIN_POINTS`` or more within
-    ``DEPTH_BAND_M`` of one another along the ray; their median is the place."""
+    """The nearest surface of ``points`` (odometry frame) the keyframe's pixel (u, v) shows; its
+    points' median is the place.
+
+    A surface is ``MIN_POINTS`` or more of the points projecting near the pixel within ``DEPTH_BAND_M``
+    of one another along the ray; the nearest such is what the camera sees there. Near starts at
+    ``PIXEL_RADIUS`` of the image's width and widens (up to ``MAX_PIXEL_RADIUS``) while no surface is
+    found or a few points lie in front of the one found: a near object is sparser in the lidar's cloud
+    than the wall behind it, and only a wider look tells it from a stray return."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     uv, _, seen = camera.project(pts, robot_pose)
     if not seen.any():
         return PixelPlace(None, 0, None, "no lidar point of the node is in the keyframe's view")
     idx = np.flatnonzero(seen)
     dist = np.hypot(uv[idx, 0] - u, uv[idx, 1] - v)
-    origin = camera.camera_pose(robot_pose)[:3, 3]
-    radius = PIXEL_RADIUS * camera.width
+    ranges_all = np.linalg.norm(pts[idx] - camera.camera_pose(robot_pose)[:3, 3], axis=1)
+    radius, widest = PIXEL_RADIUS * camera.width, MAX_PIXEL_RADIUS * camera.width
     while True:
-        near = idx[dist <= radius]
-        if len(near) >= MIN_POINTS or radius >= MAX_PIXEL_RADIUS * camera.width:
+        inside = dist <= radius
+        ranges = np.sort(ranges_all[inside])
+        ends = np.searchsorted(ranges, ranges + DEPTH_BAND_M, side="right")
+        surfaces = np.flatnonzero(ends - np.arange(len(ranges)) >= MIN_POINTS)
+        last = radius >= widest
+        if len(surfaces) and (surfaces[0] == 0 or last):
+            front = int(surfaces[0])
             break
-        radius *= 1.5
-    if len(near) < MIN_POINTS:
-        return PixelPlace(None, len(near), None, f"no lidar surface projects within {radius:.0f} px of the pixel")
-    ranges = np.linalg.norm(pts[near] - origin, axis=1)
-    order = np.argsort(ranges)
-    r = ranges[order]
-    # the front-most point with MIN_POINTS - 1 others behind it within the band: the visible surface
-    ends = np.searchsorted(r, r + DEPTH_BAND_M, side="right")
-    surfaces = np.flatnonzero(ends - np.arange(len(r)) >= MIN_POINTS)
-    if not len(surfaces):
-        return PixelPlace(None, len(near), None, "the points near the pixel make no surface (scattered in depth)")
-    front = int(surfaces[0])
-    surface = near[order[front : ends[front]]]
+        if last:
+            return PixelPlace(
+                None, int(inside.sum()), None, f"no lidar surface projects within {radius:.0f} px of the pixel"
+            )
+        radius = min(widest, radius * 1.5)
+    lo, hi = ranges[front], ranges[ends[front] - 1]
+    surface = idx[inside][(ranges_all[inside] >= lo) & (ranges_all[inside] <= hi)]
     position = np.median(pts[surface], axis=0)
-    rng = float(np.median(ranges[order[front : ends[front]]]))
+    rng = float(np.median(ranges[front : ends[front]]))
     note = f"{len(surface)} lidar points {rng:.1f} m along the pixel's ray"
     return PixelPlace([float(c) for c in position], len(surface), rng, note)
