@@ -467,3 +467,68 @@ def test_older_records_load_and_a_photo_detection_survives_the_cache_and_answers
     assert row.detections[0].placed_by == "lidar" and row.detections[0].pixel == (120.0, 88.5)
     plain = Detection("chair", [0.0, 0.0, 0.0]).to_json()
     assert "image" not in plain and "placed_by" not in plain  # answers without photographs: as before
+
+
+# -- image coverage in the eval -----------------------------------------------------------------------
+
+
+def test_an_object_is_in_the_picture_only_when_nothing_stands_between():
+    """The simulator's camera model counts the rays ending on each object: a cylinder 3 m ahead is in
+    the picture, the same behind a wall is not, nor one behind the camera."""
+    from datagraph_cli.sim.building import Scene
+    from datagraph_cli.sim.camera import CameraRenderer, PinholeCamera
+    from datagraph_cli.sim.drive import pose_matrix
+    from datagraph_cli.sim.raycast import RayCaster
+
+    scene = Scene()
+    scene.box((-8, -5, 0), (-7.9, 5, 3))
+    scene.box((7.9, -5, 0), (8, 5, 3))
+    scene.box((-8, -5, 0), (8, -4.9, 3))
+    scene.box((-8, 4.9, 0), (8, 5, 3))
+    scene.box((4.0, -3, 0), (4.1, 3, 3))  # a wall 4 m ahead
+    for x in (3.0, 5.0, -3.0):  # ahead, behind the wall, behind the camera
+        scene.box((x - 0.15, -0.15, 0), (x + 0.15, 0.15, 1.2), 120)
+        scene.label("gas_cylinder", (x - 0.15, -0.15, 0), (x + 0.15, 0.15, 1.2), None)
+    scene.freeze()
+    renderer = CameraRenderer(scene, RayCaster(scene), PinholeCamera())
+    rays = renderer.visible(pose_matrix(np.array([0.0, 0.0, 0.6]), 0.0, 0.0, 0.0), step=4)
+    assert rays[0] >= 10 and rays[1] == 0 and rays[2] == 0
+
+
+@pytest.mark.slow
+def test_eval_reports_image_coverage_of_a_store_with_keyframes(sim_store, tmp_path):
+    import shutil
+
+    from datagraph_cli.ask.queries import Asking
+    from datagraph_cli.eval.coverage import image_coverage
+    from datagraph_cli.eval.questions import parse_questions
+    from datagraph_cli.eval.reference import ConstantBackend
+    from datagraph_cli.eval.report import markdown
+    from datagraph_cli.eval.run import evaluate
+    from datagraph_cli.eval.truth import SEEN_POINTS, load_truth, read_scene
+    from datagraph_cli.graph.store import load_store
+
+    sim, result = sim_store
+    store = load_store(result.store)
+    truth = load_truth(store, sim.scene_path)
+    qs = parse_questions([{"wording": "any gas cylinder?", "labels": ["gas_cylinder"], "kind": "near"}])
+    report = evaluate(store, Asking(ConstantBackend(True)), qs, truth=truth)
+    cov = report.to_json()["image_coverage"]
+    seen = [o for o in truth.objects if any(c.get(o.index, 0) >= SEEN_POINTS for c in truth.points_in.values())]
+    assert cov["objects_seen"] == len(seen) > 0
+    assert cov["keyframes"] == result.keyframes
+    assert cov["objects_in_keyframes"] == len(seen) - len(cov["missed_objects"])
+    assert 0.3 < cov["coverage"] <= 1.0
+    assert sum(v["seen"] for v in cov["by_label"].values()) == len(seen)
+    # the gas cylinders the vision fake finds green in a node's photographs are in its keyframes
+    assert cov["by_label"]["gas_cylinder"]["in_keyframes"] >= 1
+    assert "- image coverage: " in markdown(report)
+
+    copy = tmp_path / "nokf.datagraph"
+    shutil.copytree(result.store, copy)
+    graph = json.loads((copy / "graph.json").read_text())
+    for n in graph["nodes"]:
+        n["keyframes"] = []
+    (copy / "graph.json").write_text(json.dumps(graph))
+    bare = load_store(copy)
+    assert image_coverage(bare, load_truth(bare, sim.scene_path), read_scene(sim.scene_path)) is None

@@ -969,6 +969,13 @@ def eval_cmd(
         table(*COLUMNS, rows=rows(report), title=f"eval: {store} ({report.backend})")
         for s in report.shortfalls():
             note(f"short: {s['id']}: " + "; ".join(s["why"]))
+    cov = report.image_coverage
+    if cov is not None and not as_json and not markdown:
+        share = "n/a" if cov.share is None else f"{cov.share:.2f}"
+        note(
+            f"image coverage: {share} ({cov.covered} of the {cov.seen} objects seen are in a keyframe of a node "
+            "that sees them)"
+        )
     c = report.cost
     note(f"eval: {len(report.questions)} questions, {c.calls} LMM calls, {c.cache_hits} cache hits, {c.seconds:.1f} s")
 

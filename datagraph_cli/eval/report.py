@@ -65,6 +65,17 @@ def rows(report: EvalReport) -> list[list[str]]:
     return out
 
 
+def _coverage_line(cov: dict[str, Any] | None) -> list[str]:
+    """The image coverage line (none for a store without keyframes)."""
+    if cov is None:
+        return []
+    share = "n/a" if cov["coverage"] is None else f"{cov['coverage']:.2f}"
+    return [
+        f"- image coverage: {share} ({cov['objects_in_keyframes']} of the {cov['objects_seen']} objects the lidar "
+        f"snapshots see are in a keyframe of a node that sees them; {cov['keyframes']} keyframes)"
+    ]
+
+
 def markdown(report: EvalReport) -> str:
     """The report as Markdown: setup, the table, the shortfalls, the cost."""
     d = report.to_json()
@@ -77,6 +88,7 @@ def markdown(report: EvalReport) -> str:
         f"{a['pairs']} poses; log hash {'checked' if a['log_checked'] else 'not recorded in the scene'}",
         f"- cost: {c['calls']} LMM calls, {c['cache_hits']} cache hits, ~{c['estimated_tokens']} input tokens, "
         f"{c['seconds']:.1f} s",
+        *_coverage_line(d.get("image_coverage")),
         "",
         "| " + " | ".join(COLUMNS) + " |",
         "|" + "---|" * len(COLUMNS),

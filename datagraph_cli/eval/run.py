@@ -27,6 +27,7 @@ import networkx as nx
 from datagraph_cli.ask.engine import QueryResult, QueryRun, QueryStats
 from datagraph_cli.ask.queries import Asking, query_all, query_near, query_path, route_verdicts
 from datagraph_cli.errors import InputError
+from datagraph_cli.eval.coverage import ImageCoverage, image_coverage
 from datagraph_cli.eval.questions import Question, check_against, default_questions
 from datagraph_cli.eval.score import (
     CountScore,
@@ -38,7 +39,7 @@ from datagraph_cli.eval.score import (
     score_nodes,
     score_path,
 )
-from datagraph_cli.eval.truth import Truth, load_truth
+from datagraph_cli.eval.truth import Truth, load_truth, read_scene
 from datagraph_cli.formats.report import EvalReportFile
 from datagraph_cli.graph.ids import format_ids
 from datagraph_cli.graph.store import Store
@@ -116,6 +117,7 @@ class EvalReport:
     model: str
     questions: list[QuestionResult]
     cost: Cost
+    image_coverage: ImageCoverage | None = None  # a store with keyframes of a simulate --camera log
 
     def topics(self) -> list[dict[str, Any]]:
         """The questions summed up per topic (its wordings together)."""
@@ -182,6 +184,7 @@ class EvalReport:
                 "shortfalls": self.shortfalls(),
                 "cost": self.cost.to_json(),
                 "warnings": list(t.warnings),
+                "image_coverage": None if self.image_coverage is None else self.image_coverage.to_json(),
             }
         ).to_json()
 
@@ -377,4 +380,5 @@ def evaluate(
         if on_question is not None:
             on_question(row)
     total.seconds = time.perf_counter() - started
-    return EvalReport(store, truth, asking.backend.name, asking.backend.model, out, total)
+    coverage = image_coverage(store, truth, read_scene(truth.scene_path))
+    return EvalReport(store, truth, asking.backend.name, asking.backend.model, out, total, coverage)

@@ -165,7 +165,7 @@ def default_scene_path(store: Store) -> Path | None:
     return p.with_name(p.stem + "_scene.json")
 
 
-def _read_scene(path: Path) -> SceneFile:
+def read_scene(path: Path) -> SceneFile:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -227,7 +227,7 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
                 param="scene",
             )
     scene_path = Path(scene_path)
-    scene = _read_scene(scene_path)
+    scene = read_scene(scene_path)
     warnings: list[str] = []
 
     store_sha = _log_sha256(store)

@@ -157,6 +157,23 @@ class Alignment(Record):
     log_checked: Flag = Field(description="the scene's log hash matched the store's")
 
 
+class LabelCoverage(Record):
+    in_keyframes: Count
+    seen: Count
+
+
+class ImageCoverageRecord(Record):
+    """Image coverage (``eval.coverage``): objects the lidar snapshots see that a keyframe of a node
+    that sees them shows too."""
+
+    keyframes: Count = Field(description="keyframes looked at (those within the ground truth's time)")
+    objects_seen: Count = Field(description="labelled objects some node's snapshot sees")
+    objects_in_keyframes: Count = Field(description="of them, in at least one keyframe of a node that sees them")
+    coverage: Num | None = Field(description="objects_in_keyframes / objects_seen (null: none seen)")
+    by_label: dict[str, LabelCoverage] = {}
+    missed_objects: list[Count] = Field(default=[], description="indices (scene objects) seen but in no keyframe")
+
+
 class EvalReportFile(Record):
     """The whole ``datagraph eval --json`` object."""
 
@@ -174,3 +191,6 @@ class EvalReportFile(Record):
     shortfalls: list[Shortfall]
     cost: CostRecord
     warnings: list[Text] = []
+    image_coverage: ImageCoverageRecord | None = Field(
+        default=None, description="a store with camera keyframes of a simulate --camera log (else null)"
+    )

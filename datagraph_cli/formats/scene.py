@@ -97,6 +97,24 @@ class SceneLidar(Record):
     dropout: Num | None = None
 
 
+class SceneCamera(Record):
+    """The simulated camera (``sim.camera.PinholeCamera``) and where it is on the log."""
+
+    topic: Text | None = None
+    frame_id: Text | None = None
+    info_topic: Text | None = None
+    width: Count
+    height: Count
+    hfov_deg: Num
+    rate_hz: Num | None = None
+    frames: Count | None = None
+    mount: Text | None = None
+    mount_m: Vec3 = Field(
+        default=(0.0, 0.0, 0.0), description="the camera in the lidar's axes, m (absent: at the lidar)"
+    )
+    label_colours: dict[str, list[Count]] = {}
+
+
 class SceneSummary(Record):
     log: Text | None = None
     scans: Count | None = None
@@ -122,3 +140,4 @@ class SceneFile(Record):
     log_sha256: Text | None = Field(default=None, description="eval refuses the scene for a store of another log")
     gt: Text | None = Field(default=None, description="the ground-truth trajectory's file name, beside the scene")
     summary: SceneSummary | None = None
+    camera: SceneCamera | None = Field(default=None, description="simulate --camera: the camera's model")

@@ -95,11 +95,12 @@ class PinholeCamera:
         f = self.focal_px
         return f, f, self.width / 2 - 0.5, self.height / 2 - 0.5
 
-    def rays(self) -> np.ndarray:
-        """(H*W, 3) unit ray directions in the sensor frame (x forward, y left, z up), row by row."""
+    def rays(self, step: int = 1) -> np.ndarray:
+        """(H*W, 3) unit ray directions in the sensor frame (x forward, y left, z up), row by row;
+        ``step`` > 1: through every ``step``-th pixel of every ``step``-th row only."""
         f = self.focal_px
-        u = np.arange(self.width) + 0.5 - self.width / 2
-        v = np.arange(self.height) + 0.5 - self.height / 2
+        u = np.arange(0, self.width, step) + 0.5 - self.width / 2
+        v = np.arange(0, self.height, step) + 0.5 - self.height / 2
         uu, vv = np.meshgrid(u, v)
         d = np.stack([np.full_like(uu, f), -uu, -vv], axis=-1).reshape(-1, 3)
         return d / np.linalg.norm(d, axis=1, keepdims=True)
@@ -142,16 +143,33 @@ class CameraRenderer:
         return np.clip(colour, 0, 255).astype(np.uint8).reshape(cam.height, cam.width, 3)
 
     def _label(self, points: np.ndarray, colour: np.ndarray, at: np.ndarray) -> np.ndarray:
-        """``colour`` with the hits inside a labelled box in its colour (the smallest box wins where
-        boxes overlap)."""
+        """``colour`` with the hits inside a labelled box in its colour."""
+        which = self.objects_at(points)
+        colour[which >= 0] = self._colour[which[which >= 0]]
+        return colour
+
+    def objects_at(self, points: np.ndarray) -> np.ndarray:
+        """The index (in ``scene.objects``) of the labelled box holding each hit point, -1 for none
+        (the smallest box wins where boxes overlap)."""
+        which = np.full(len(points), -1, dtype=np.int64)
         if not len(self._lo) or not len(points):
-            return colour
+            return which
         lo, hi = points.min(axis=0), points.max(axis=0)
         near = np.flatnonzero(np.all(self._hi >= lo, axis=1) & np.all(self._lo <= hi, axis=1))
         for k in near[np.argsort(-self._volume[near])]:  # largest first: smaller ones paint over
-            inside = np.all((points >= self._lo[k]) & (points <= self._hi[k]), axis=1)
-            colour[inside] = self._colour[k]
-        return colour
+            which[np.all((points >= self._lo[k]) & (points <= self._hi[k]), axis=1)] = k
+        return which
+
+    def visible(self, pose: np.ndarray, step: int = 4) -> np.ndarray:
+        """How many of the rays through every ``step``-th pixel (in both directions) seen from the
+        camera pose ``pose`` (4x4, world) end on each labelled object: (len(scene.objects),) counts.
+        What occludes it is the ray caster's building, as in ``render``."""
+        dirs = self.camera.rays(step) @ pose[:3, :3].T
+        origins = np.broadcast_to(pose[:3, 3], dirs.shape).copy()
+        t, inten = self.caster.cast(origins, dirs, MAX_RANGE)
+        solid = np.flatnonzero(np.isfinite(t) & (inten != I_FLOOR) & (inten != I_CEIL))
+        which = self.objects_at(origins[solid] + dirs[solid] * t[solid, None])
+        return np.bincount(which[which >= 0], minlength=len(self.scene.objects))
 
     @staticmethod
     def _lambert(p: np.ndarray, d: np.ndarray) -> np.ndarray:

@@ -100,6 +100,16 @@ class _CameraStream:
             self.frames += 1
 
 
+def scene_of(parameters: Any) -> Any:
+    """The building (``sim.building.Scene``, world frame) a scene file's ``parameters`` describe: the
+    same rooms, seed, layout and designs build the same building, walls and doors included."""
+    if parameters is None or parameters.rooms is None or parameters.seed is None:
+        raise InputError("the scene file records no simulate parameters (rooms, seed): its building cannot be rebuilt")
+    rng = np.random.default_rng([parameters.seed, 1])
+    scene, _ = build_scene(parameters.rooms, rng, parameters.layout or "offices", parameters.designs or 0)
+    return scene
+
+
 def _transform(T: np.ndarray, p) -> list[float]:
     return [round(float(v), 4) for v in (T[:3, :3] @ np.asarray(p, float) + T[:3, 3])]
 
