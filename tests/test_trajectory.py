@@ -103,6 +103,8 @@ def test_read_tum_rejects_bad_lines(tmp_path):
         ("NaN 1 2 3 0 0 0 1", "bad TUM timestamp 'NaN'"),
         ("Infinity 1 2 3 0 0 0 1", "bad TUM timestamp 'Infinity'"),
         ("1.0 NaN 2 3 0 0 0 1", "x y z qx qy qz qw must be finite numbers"),
+        ("1.0 1 two 3 0 0 0 1", "x y z qx qy qz qw must be numbers, got 1 two 3 0 0 0 1"),
+        ("9223372036.854775808 1 2 3 0 0 0 1", "is out of range"),
         ("1.0 1 2 3 0 0 inf 1", "x y z qx qy qz qw must be finite numbers"),
         ("1.0 1e308 2 3 0 0 0 1", "a position beyond 10000 km"),
         ("1.0 1 2 3 0 0 0 0", "the quaternion 0 0 0 0 is not a rotation"),
@@ -115,6 +117,24 @@ def test_read_tum_refuses_values_no_pose_has_naming_the_line(tmp_path, line, mes
     with pytest.raises(InputError) as err:
         read_tum(path)
     assert str(err.value).startswith(f"{path}:2: ") and message in str(err.value), err.value
+
+
+@pytest.mark.parametrize(
+    "text, ns",
+    [
+        ("1700000000.123456789", 1_700_000_000_123_456_789),
+        ("1700000000.5", 1_700_000_000_500_000_000),
+        ("12", 12_000_000_000),
+        ("1.5e3", 1_500_000_000_000),
+        ("-1.25", -1_250_000_000),
+        ("0.0000000015", 2),  # beyond nanoseconds: rounded half to even, as Decimal does
+        ("9223372036.854775807", 2**63 - 1),
+    ],
+)
+def test_stamps_read_exactly_in_every_form(tmp_path, text, ns):
+    path = tmp_path / "t.tum"
+    path.write_text(f"{text} 0 0 0 0 0 0 1\n")
+    assert read_tum(path)[0].tolist() == [ns]
 
 
 def test_write_tum_requires_matching_lengths(tmp_path):

@@ -10,7 +10,6 @@ Conventions (the same as evo):
 
 from __future__ import annotations
 
-import math
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
 
@@ -36,6 +35,11 @@ _MAX_STAMP_S = Decimal(2**63 - 1) / _NS_PER_S  # integer nanoseconds in an int64
 def _parse_stamp(text: str) -> int:
     """Seconds (any number of decimals, or exponent form) to integer nanoseconds, exactly; ValueError
     saying why for a stamp that is not finite seconds or does not fit in int64 nanoseconds."""
+    sec, _, frac = text.partition(".")
+    if (sec + frac).isascii() and sec.isdigit() and frac.isdigit() and len(frac) <= 9:
+        ns = int(sec) * _NS_PER_S + int(frac.ljust(9, "0"))  # the form write_tum writes, in integers alone
+        if ns <= 2**63 - 1:
+            return ns
     try:
         seconds = Decimal(text)
     except InvalidOperation:
@@ -121,33 +125,52 @@ def read_tum_values(path) -> tuple[np.ndarray, np.ndarray]:
         text = path.read_text()
     except OSError as err:
         raise InputError(f"cannot read trajectory {path}: {err.strerror}") from err
-    stamps: list[int] = []
-    rows: list[list[float]] = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        fields = line.replace(",", " ").split()
+    numbered = [(n, line.strip()) for n, line in enumerate(text.splitlines(), start=1)]
+    numbered = [(n, line) for n, line in numbered if line and not line.startswith("#")]
+    linenos = [n for n, _ in numbered]
+    rows = [line.replace(",", " ").split() for _, line in numbered]
+    for lineno, fields in zip(linenos, rows):
         if len(fields) != 8:
             raise InputError(f"{path}:{lineno}: expected 8 TUM fields 't x y z qx qy qz qw', got {len(fields)}")
+    stamps: list[int] = []
+    for lineno, fields in zip(linenos, rows):
         try:
             stamps.append(_parse_stamp(fields[0]))
-            row = [float(v) for v in fields[1:]]
         except ValueError as err:
             raise InputError(f"{path}:{lineno}: {err}") from None
-        if not all(math.isfinite(v) for v in row):
-            raise InputError(f"{path}:{lineno}: x y z qx qy qz qw must be finite numbers, got {' '.join(fields[1:])}")
-        if max(map(abs, row[:3])) > MAX_COORD_M:
-            raise InputError(f"{path}:{lineno}: a position beyond {MAX_COORD_M / 1000:.0f} km is not a robot's pose")
-        if math.hypot(*row[3:]) < _MIN_QUATERNION_NORM:
-            raise InputError(
-                f"{path}:{lineno}: the quaternion {' '.join(fields[4:])} is not a rotation: give qx qy qz qw of "
-                "unit length (0 0 0 1: none)"
-            )
-        rows.append(row)
-    values = np.array(rows, dtype=np.float64).reshape(-1, 7)
-    values[:, 3:] /= np.linalg.norm(values[:, 3:], axis=1, keepdims=True)
+    # The checks below run on whole columns; a failing one names its first line.
+    try:
+        values = np.array([fields[1:] for fields in rows], dtype=np.float64).reshape(-1, 7)
+    except ValueError:
+        lineno, fields = next((n, f) for n, f in zip(linenos, rows) if not _all_floats(f[1:]))
+        raise InputError(f"{path}:{lineno}: x y z qx qy qz qw must be numbers, got {' '.join(fields[1:])}") from None
+
+    def first_bad(bad: np.ndarray) -> tuple[int, list[str]] | None:
+        i = np.flatnonzero(bad)
+        return (linenos[i[0]], rows[i[0]]) if len(i) else None
+
+    if where := first_bad(~np.all(np.isfinite(values), axis=1)):
+        lineno, fields = where
+        raise InputError(f"{path}:{lineno}: x y z qx qy qz qw must be finite numbers, got {' '.join(fields[1:])}")
+    if where := first_bad(np.any(np.abs(values[:, :3]) > MAX_COORD_M, axis=1)):
+        raise InputError(f"{path}:{where[0]}: a position beyond {MAX_COORD_M / 1000:.0f} km is not a robot's pose")
+    norms = np.linalg.norm(values[:, 3:], axis=1)
+    if where := first_bad(norms < _MIN_QUATERNION_NORM):
+        lineno, fields = where
+        raise InputError(
+            f"{path}:{lineno}: the quaternion {' '.join(fields[4:])} is not a rotation: give qx qy qz qw of "
+            "unit length (0 0 0 1: none)"
+        )
+    values[:, 3:] /= norms[:, None]
     return np.array(stamps, dtype=np.int64), values
+
+
+def _all_floats(fields: list[str]) -> bool:
+    try:
+        [float(v) for v in fields]
+    except ValueError:
+        return False
+    return True
 
 
 def write_kitti(path, poses) -> None:
