@@ -385,16 +385,17 @@ def test_a_store_of_2000_nodes_exports_in_bounded_memory(tmp_path):
 
 
 @pytest.mark.slow  # a whole export process, stopped midway
-def test_sigterm_midway_leaves_no_file(tmp_path):
+@pytest.mark.parametrize("flag, name", [("-o", "review.mcap"), ("--rerun", "review.rrd")])
+def test_sigterm_midway_leaves_no_file(tmp_path, flag, name):
     write_synthetic_store(tmp_path / "big.datagraph", 600, 2000)
-    target = tmp_path / "review.mcap"
+    target = tmp_path / name
     proc = subprocess.Popen(
-        [*CLI, "export", str(tmp_path / "big.datagraph"), "-o", str(target)],
+        [*CLI, "export", str(tmp_path / "big.datagraph"), flag, str(target)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    partial = tmp_path / f".review.mcap.tmp-{proc.pid}"
+    partial = tmp_path / f".{name}.tmp-{proc.pid}"
     deadline = time.monotonic() + 300
     while not (partial.exists() and partial.stat().st_size > 0) and proc.poll() is None:
         assert time.monotonic() < deadline, "the export never started writing"

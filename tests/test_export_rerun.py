@@ -9,11 +9,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -298,27 +296,3 @@ def test_nothing_leaves_the_machine_where_the_environment_names_a_telemetry_endp
         server.settimeout(30)
         conn, _ = server.accept()  # the control: the plain SDK did send
         conn.close()
-
-
-@pytest.mark.slow  # a whole export process, stopped midway
-def test_sigterm_midway_leaves_no_file(tmp_path):
-    from test_export import write_synthetic_store
-
-    write_synthetic_store(tmp_path / "big.datagraph", 600, 2000)
-    target = tmp_path / "review.rrd"
-    proc = subprocess.Popen(
-        [*CLI, "export", str(tmp_path / "big.datagraph"), "--rerun", str(target)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    partial = tmp_path / f".review.rrd.tmp-{proc.pid}"
-    deadline = time.monotonic() + 300
-    while not (partial.exists() and partial.stat().st_size > 0) and proc.poll() is None:
-        assert time.monotonic() < deadline, "the export never started writing"
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 143, err
-    assert err == f"interrupted: {target} was not written\n"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["big.datagraph"]
