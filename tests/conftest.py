@@ -52,6 +52,32 @@ def sample_store_copy(sample_store, tmp_path) -> Path:
     return dst
 
 
+@pytest.fixture(scope="session")
+def sample_answers(sample_store, tmp_path_factory) -> tuple[Path, dict[str, Path]]:
+    """A copy of the sample store and three real answers files (``--json``) of the builtin analyst on
+    it: ``all`` (query-all), ``path`` (query-path, two routes) and ``near`` (query-near, stopped at the
+    first yes). Read-only, like the sample store."""
+    import subprocess
+    import sys
+
+    work = tmp_path_factory.mktemp("answers")
+    store = work / "building.datagraph"
+    shutil.copytree(sample_store, store, ignore=shutil.ignore_patterns("cache.sqlite*"))
+    files = {
+        "all": ("query-all", "how many gas cylinders?", "--json"),
+        "path": ("query-path", "any gas cylinders?", "--from", "0", "--to", "7", "--routes", "2", "--json"),
+        "near": ("query-near", "how many people lying on the floor?", "--node", "6", "--stop-on-found", "--json"),
+    }
+    out = {}
+    for name, (command, *rest) in files.items():
+        cmd = [sys.executable, "-m", "datagraph_cli", command, str(store), *rest]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        out[name] = work / f"{name}.jsonl"
+        out[name].write_text(r.stdout)
+    return store, out
+
+
 # The fast subset (`pytest -m "not slow"`) leaves out what builds a store with KISS-ICP or drives
 # many whole CLI builds: every test that takes one of these fixtures, the modules below (they build
 # logs and stores of their own through the CLI), and tests marked slow where they stand.

@@ -63,29 +63,9 @@ def rgb(colour) -> tuple[int, int, int]:
 
 
 @pytest.fixture(scope="module")
-def asked(sample_store, tmp_path_factory):
-    """A copy of the sample store and three real answers files of the builtin analyst on it."""
-    work = tmp_path_factory.mktemp("export")
-    store = work / "building.datagraph"
-    shutil.copytree(sample_store, store, ignore=shutil.ignore_patterns("cache.sqlite*"))
-    files = {
-        "all": ("query-all", "how many gas cylinders?", "--json"),
-        "path": ("query-path", "any gas cylinders?", "--from", "0", "--to", "7", "--routes", "2", "--json"),
-        "near": ("query-near", "how many people lying on the floor?", "--node", "6", "--stop-on-found", "--json"),
-    }
-    out = {}
-    for name, (command, *rest) in files.items():
-        r = run(command, store, *rest)
-        assert r.returncode == 0, r.stderr
-        out[name] = work / f"{name}.jsonl"
-        out[name].write_text(r.stdout)
-    return store, out
-
-
-@pytest.fixture(scope="module")
-def exported(asked, tmp_path_factory):
+def exported(sample_answers, tmp_path_factory):
     """The export of the sample store with its query-all answers, read back."""
-    store, files = asked
+    store, files = sample_answers
     target = tmp_path_factory.mktemp("review") / "review.mcap"
     r = run("export", store, "-o", target, "--answers", files["all"], "--json")
     assert r.returncode == 0, r.stderr
@@ -126,8 +106,8 @@ def test_edges_are_line_lists_of_their_kind(exported):
     assert all(len(c) == 1 for c in colours.values()) and len(set().union(*colours.values())) == len(colours)
 
 
-def test_each_merged_detection_of_query_all_is_a_cube_with_its_label_and_count(asked, exported):
-    _, files = asked
+def test_each_merged_detection_of_query_all_is_a_cube_with_its_label_and_count(sample_answers, exported):
+    _, files = sample_answers
     _, summary, messages = exported
     *_, last = [json.loads(line) for line in files["all"].read_text().splitlines()]
     objects = last["aggregate"]["objects"]
@@ -143,8 +123,8 @@ def test_each_merged_detection_of_query_all_is_a_cube_with_its_label_and_count(a
         assert text.text.startswith(f"{o['label']} ({i}/3)") and f"node {o['nodes'][0]}" in text.text
 
 
-def test_nodes_are_coloured_by_answer(asked, exported, tmp_path):
-    store, files = asked
+def test_nodes_are_coloured_by_answer(sample_answers, exported, tmp_path):
+    store, files = sample_answers
     _, _, messages = exported
     rows = [json.loads(line) for line in files["all"].read_text().splitlines()]
     found = {r["node"]: r["found"] for r in rows if "node" in r}
@@ -168,8 +148,8 @@ def test_nodes_are_coloured_by_answer(asked, exported, tmp_path):
         assert {n: rgb(nodes[f"node/{n}"][1].spheres[0].color) for n in found} == {n: colour_of(n) for n in found}
 
 
-def test_a_degraded_node_is_marked(asked, tmp_path):
-    store, _ = asked
+def test_a_degraded_node_is_marked(sample_answers, tmp_path):
+    store, _ = sample_answers
     copy = tmp_path / "degraded.datagraph"
     shutil.copytree(store, copy, ignore=shutil.ignore_patterns("cache.sqlite*"))
     graph = json.loads((copy / "graph.json").read_text())
@@ -183,8 +163,8 @@ def test_a_degraded_node_is_marked(asked, tmp_path):
     assert rgb(nodes["node/3"][1].spheres[0].color) == MARKER_FILL  # not asked, and degraded
 
 
-def test_every_route_of_a_path_query_is_a_line_strip(asked, tmp_path):
-    store, files = asked
+def test_every_route_of_a_path_query_is_a_line_strip(sample_answers, tmp_path):
+    store, files = sample_answers
     rows = [json.loads(line) for line in files["path"].read_text().splitlines()]
     summaries = [r["route_summary"] for r in rows if "route_summary" in r]
     res = export_mcap(store, tmp_path / "r.mcap", [files["all"], files["path"]], clouds=False)
@@ -245,8 +225,8 @@ def test_every_message_is_stamped_inside_the_log_span(exported):
         np.testing.assert_array_equal(points, store.load_points(n)[0].astype("<f4"))
 
 
-def test_no_clouds_leaves_the_clouds_out(asked, tmp_path):
-    store, _ = asked
+def test_no_clouds_leaves_the_clouds_out(sample_answers, tmp_path):
+    store, _ = sample_answers
     r = run("export", store, "-o", tmp_path / "r.mcap", "--no-clouds")
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith(f"wrote {tmp_path / 'r.mcap'}: 8 nodes, 8 edges, 0 routes, 0 objects, 0 clouds")
@@ -263,8 +243,8 @@ def _unwritable(tmp_path: Path) -> Path:
     return folder / "review.mcap"
 
 
-def test_bad_input_is_one_line_exit_2_and_no_file(asked, tmp_path):
-    store, files = asked
+def test_bad_input_is_one_line_exit_2_and_no_file(sample_answers, tmp_path):
+    store, files = sample_answers
     not_answers = tmp_path / "notes.jsonl"
     not_answers.write_text('{"note": "not an answer"}\n')
     other = tmp_path / "other.jsonl"  # answers about another store
@@ -286,8 +266,8 @@ def test_bad_input_is_one_line_exit_2_and_no_file(asked, tmp_path):
     assert not (tmp_path / "a.mcap").exists() and not (tmp_path / "missing").exists()
 
 
-def test_a_failure_while_writing_leaves_the_old_file_and_no_partial_one(asked, tmp_path):
-    store, _ = asked
+def test_a_failure_while_writing_leaves_the_old_file_and_no_partial_one(sample_answers, tmp_path):
+    store, _ = sample_answers
     copy = tmp_path / "broken.datagraph"
     shutil.copytree(store, copy, ignore=shutil.ignore_patterns("cache.sqlite*"))
     target = tmp_path / "review.mcap"

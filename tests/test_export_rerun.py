@@ -54,37 +54,18 @@ def rgb(packed: int) -> tuple[int, int, int]:
 
 
 @pytest.fixture(scope="module")
-def asked(sample_store, tmp_path_factory):
-    """A copy of the sample store and two real answers files of the builtin analyst on it."""
-    work = tmp_path_factory.mktemp("export-rerun")
-    store = work / "building.datagraph"
-    shutil.copytree(sample_store, store, ignore=shutil.ignore_patterns("cache.sqlite*"))
-    files = {
-        "all": ("query-all", "how many gas cylinders?", "--json"),
-        "path": ("query-path", "any gas cylinders?", "--from", "0", "--to", "7", "--routes", "2", "--json"),
-    }
-    out = {}
-    for name, (command, *rest) in files.items():
-        r = run(command, store, *rest)
-        assert r.returncode == 0, r.stderr
-        out[name] = work / f"{name}.jsonl"
-        out[name].write_text(r.stdout)
-    return store, out
-
-
-@pytest.fixture(scope="module")
-def exported(asked, tmp_path_factory):
+def exported(sample_answers, tmp_path_factory):
     """The Rerun export of the sample store with its query-all and query-path answers, read back."""
-    store, files = asked
+    store, files = sample_answers
     target = tmp_path_factory.mktemp("review") / "review.rrd"
     r = run("export", store, "--rerun", target, "--answers", files["all"], "--answers", files["path"], "--json")
     assert r.returncode == 0, r.stderr
     return store, json.loads(r.stdout), read_rrd(target), target
 
 
-def test_one_entity_per_node_at_its_place_coloured_by_answer(asked, exported):
+def test_one_entity_per_node_at_its_place_coloured_by_answer(sample_answers, exported):
     store_path, summary, entities, target = exported
-    _, files = asked
+    _, files = sample_answers
     store = load_store(store_path)
     nodes = {p: rows for p, rows in entities.items() if p.startswith("/world/nodes/") and p.count("/") == 3}
     assert sorted(nodes) == sorted(f"/world/nodes/{n}" for n in store.nodes) and summary["nodes"] == len(store.nodes)
@@ -104,9 +85,9 @@ def test_one_entity_per_node_at_its_place_coloured_by_answer(asked, exported):
     assert summary["output"] is None and summary["bytes"] is None
 
 
-def test_edges_and_routes_are_line_strips(asked, exported):
+def test_edges_and_routes_are_line_strips(sample_answers, exported):
     store_path, summary, entities, _ = exported
-    _, files = asked
+    _, files = sample_answers
     store = load_store(store_path)
     edges = {p for p in entities if p.startswith("/world/edges/")}
     assert len(edges) == len(store.data.edges) == summary["edges"]
@@ -130,8 +111,8 @@ def test_edges_and_routes_are_line_strips(asked, exported):
         assert row["LineStrips3D:labels"][0].startswith(f"route {s['route']}: ")
 
 
-def test_each_merged_detection_is_a_box_with_its_label_and_count(asked, exported):
-    _, files = asked
+def test_each_merged_detection_is_a_box_with_its_label_and_count(sample_answers, exported):
+    _, files = sample_answers
     _, summary, entities, _ = exported
     *_, last = [json.loads(line) for line in files["all"].read_text().splitlines()]
     objects = last["aggregate"]["objects"]
@@ -175,8 +156,8 @@ def test_everything_is_stamped_inside_the_log_span_in_the_odometry_frame(exporte
         np.testing.assert_array_equal(points, store.load_points(n)[0].astype("<f4"))
 
 
-def test_both_files_at_once_and_no_clouds(asked, tmp_path):
-    store, files = asked
+def test_both_files_at_once_and_no_clouds(sample_answers, tmp_path):
+    store, files = sample_answers
     r = run("export", store, "-o", tmp_path / "r.mcap", "--rerun", tmp_path / "r.rrd", "--no-clouds")
     assert r.returncode == 0, r.stderr
     mcap_line, rrd_line = r.stdout.splitlines()
@@ -186,8 +167,8 @@ def test_both_files_at_once_and_no_clouds(asked, tmp_path):
     assert not any(p.startswith("/world/clouds") for p in entities) and "/world/nodes/0" in entities
 
 
-def test_bad_input_is_one_line_exit_2_and_no_file(asked, tmp_path):
-    store, files = asked
+def test_bad_input_is_one_line_exit_2_and_no_file(sample_answers, tmp_path):
+    store, files = sample_answers
     not_answers = tmp_path / "notes.jsonl"
     not_answers.write_text('{"note": "not an answer"}\n')
     read_only = tmp_path / "read-only"
@@ -210,8 +191,8 @@ def test_bad_input_is_one_line_exit_2_and_no_file(asked, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.jsonl", "read-only"]
 
 
-def test_a_failure_while_writing_leaves_the_old_file_and_no_partial_one(asked, tmp_path):
-    store, _ = asked
+def test_a_failure_while_writing_leaves_the_old_file_and_no_partial_one(sample_answers, tmp_path):
+    store, _ = sample_answers
     copy = tmp_path / "broken.datagraph"
     shutil.copytree(store, copy, ignore=shutil.ignore_patterns("cache.sqlite*"))
     target = tmp_path / "review.rrd"
