@@ -320,7 +320,12 @@ def test_build_cli_camera_options(camera_store, tmp_path):
     assert not list((tmp_path / "y" / "nodes").glob("*.jpg"))
     topics = subprocess.run([*exe, "topics", str(sim.log_path), "--json"], capture_output=True, text=True)
     roles = {json.loads(line)["topic"]: json.loads(line)["role"] for line in topics.stdout.splitlines()}
-    assert roles == {"/camera/front/image/compressed": "camera", "/velodyne_points": "lidar"}
+    assert roles == {
+        "/camera/front/image/compressed": "camera",
+        "/camera/front/camera_info": "calibration",
+        "/tf_static": "extrinsic",
+        "/velodyne_points": "lidar",
+    }
 
 
 @pytest.mark.slow

@@ -300,14 +300,18 @@ def topics(
     Example: [bold]datagraph topics sample_logs/building.mcap[/bold]
     """
     from datagraph_cli.io.backend import POINTCLOUD2
+    from datagraph_cli.io.camera_info import CAMERA_INFO, TF_MESSAGE, TF_STATIC
     from datagraph_cli.io.images import IMAGE_TYPES
     from datagraph_cli.io.logs import open_log
 
     with open_log(log) as reader:
         infos = reader.topics()
 
-    def role(msgtype: str) -> str | None:  # what `build` reads it as
-        return "lidar" if msgtype == POINTCLOUD2 else "camera" if msgtype in IMAGE_TYPES else None
+    def role(name: str, msgtype: str) -> str | None:  # what `build` reads it as
+        if msgtype == TF_MESSAGE and name == TF_STATIC:
+            return "extrinsic"
+        roles = {POINTCLOUD2: "lidar", CAMERA_INFO: "calibration"}
+        return "camera" if msgtype in IMAGE_TYPES else roles.get(msgtype)
 
     if as_json:
         for t in infos:
@@ -317,7 +321,7 @@ def topics(
                     "type": t.msgtype,
                     "count": t.count,
                     "encoding": getattr(t, "encoding", None),
-                    "role": role(t.msgtype),
+                    "role": role(t.name, t.msgtype),
                 }
             )
         return
@@ -327,7 +331,7 @@ def topics(
             t.msgtype,
             "?" if t.count is None else str(t.count),
             getattr(t, "encoding", None) or "",
-            role(t.msgtype) or "",
+            role(t.name, t.msgtype) or "",
         ]
         for t in infos
     ]
