@@ -354,6 +354,32 @@ def write_ros2_bag(
     return folder
 
 
+def write_ros1_messages(path: str | Path, ts: Any, messages: Iterable[tuple[str, str, int, Any]]) -> Path:
+    """A ROS 1 ``.bag`` of any messages: (topic, msgtype, log time ns, rosbags message of ``ts``)."""
+    from rosbags.rosbag1 import Writer
+
+    with Writer(Path(path)) as w:
+        conns: dict[str, Any] = {}
+        for topic, msgtype, stamp, msg in messages:
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
+            w.write(conns[topic], stamp, ts.serialize_ros1(msg, msgtype))
+    return Path(path)
+
+
+def write_ros2_messages(folder: str | Path, ts: Any, messages: Iterable[tuple[str, str, int, Any]]) -> Path:
+    """A ROS 2 bag folder (sqlite3) of any messages: (topic, msgtype, log time ns, rosbags message)."""
+    from rosbags.rosbag2 import Writer
+
+    with Writer(Path(folder), version=9) as w:
+        conns: dict[str, Any] = {}
+        for topic, msgtype, stamp, msg in messages:
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
+            w.write(conns[topic], stamp, ts.serialize_cdr(msg, msgtype))
+    return Path(folder)
+
+
 WRITERS = {
     "ros2_mcap": lambda d, topic, scans, **o: write_ros2_mcap(d / "log.mcap", topic, scans, **o),
     "ros1_mcap": lambda d, topic, scans, **o: write_ros1_mcap(d / "log.mcap", topic, scans, **o),

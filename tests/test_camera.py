@@ -91,29 +91,19 @@ def _rosbags_msgs(ts, msgs, ros1: bool):
 
 
 def _write_ros1_bag(path: Path, msgs) -> None:
-    from rosbags.rosbag1 import Writer
+    from logwriters import write_ros1_messages
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC)
-    with Writer(path) as w:
-        conns = {}
-        for topic, msgtype, stamp, msg in _rosbags_msgs(ts, msgs, True):
-            if topic not in conns:
-                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
-            w.write(conns[topic], stamp, ts.serialize_ros1(msg, msgtype))
+    write_ros1_messages(path, ts, _rosbags_msgs(ts, msgs, True))
 
 
 def _write_ros2_bag(path: Path, msgs) -> None:
-    from rosbags.rosbag2 import Writer
+    from logwriters import write_ros2_messages
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
-    with Writer(path, version=9) as w:
-        conns = {}
-        for topic, msgtype, stamp, msg in _rosbags_msgs(ts, msgs, False):
-            if topic not in conns:
-                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
-            w.write(conns[topic], stamp, ts.serialize_cdr(msg, msgtype))
+    write_ros2_messages(path, ts, _rosbags_msgs(ts, msgs, False))
 
 
 WRITERS = {

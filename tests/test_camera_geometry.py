@@ -122,27 +122,17 @@ def _as_dict(msg):
 
 
 def _write_ros1_bag(path: Path) -> None:
-    from rosbags.rosbag1 import Writer
+    from logwriters import write_ros1_messages
 
     ts = _typestore(True)
-    with Writer(path) as w:
-        conns = {}
-        for topic, msgtype, stamp, msg in _ros_messages(ts, True):
-            if topic not in conns:
-                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
-            w.write(conns[topic], stamp, ts.serialize_ros1(msg, msgtype))
+    write_ros1_messages(path, ts, _ros_messages(ts, True))
 
 
 def _write_ros2_bag(path: Path) -> None:
-    from rosbags.rosbag2 import Writer
+    from logwriters import write_ros2_messages
 
     ts = _typestore(False)
-    with Writer(path, version=9) as w:
-        conns = {}
-        for topic, msgtype, stamp, msg in _ros_messages(ts, False):
-            if topic not in conns:
-                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
-            w.write(conns[topic], stamp, ts.serialize_cdr(msg, msgtype))
+    write_ros2_messages(path, ts, _ros_messages(ts, False))
 
 
 WRITERS = {
