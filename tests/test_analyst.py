@@ -373,7 +373,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "5")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "6")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -400,6 +400,36 @@ def test_gas_cylinders_are_cylinders_of_a_gas_cylinder_height():
         text, found, details = answer_question(question, m)
         hits = [o for o in m.objects if o.id in details["object_ids"]]
         assert sorted(round(o.height, 1) for o in hits) == heights, (question, text)
+
+
+@pytest.mark.parametrize("beams,fov,seed", [(16, 15.0, 0), (32, 22.5, 1)])
+def test_a_gas_cylinder_beside_a_wall_is_one_but_a_square_post_is_not(beams, fov, seed):
+    # 10 cm in front of the -x wall: its back lies in the wall band, so it touches structure. Its
+    # round arc tells it from a square post of the same size there (a jamb's stub, a pilaster).
+    prims = room() + [
+        cylinder(-2.78, 0.6, 0.12, FLOOR, FLOOR + 1.4),
+        box(-2.9, -1.12, FLOOR, -2.66, -0.88, FLOOR + 1.4),
+    ]
+    m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
+    (cyl,) = [o for o in m.objects if near(o, (-2.78, 0.6), 0.15)]
+    assert cyl.touches_structure and cyl.round and cyl.kind == "gas cylinder"
+    assert all(o.kind is None for o in m.objects if near(o, (-2.78, -1.0), 0.3))
+    text, found, details = answer_question("how many gas cylinders are there?", m)
+    assert found is True and details["object_ids"] == [cyl.id], text
+
+
+@pytest.mark.parametrize("gap", [0.12, 0.2])
+def test_a_barrel_beside_a_crate_is_a_barrel_and_a_crate(gap):
+    # Joined across the gap into one component, they are cut apart where the surface recedes; the
+    # crate is lower, but it stands on the floor: two objects, not a desk with a monitor on it.
+    prims = room() + [
+        cylinder(1.0, 1.2, 0.29, FLOOR, FLOOR + 0.88),
+        box(1.29 + gap, 0.95, FLOOR, 1.79 + gap, 1.45, FLOOR + 0.45),
+    ]
+    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
+        m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
+        assert sorted(str(o.kind) for o in m.objects) == ["barrel", "crate"], [o.model_dump() for o in m.objects]
+        assert answer_question("how many barrels are there?", m)[2]["object_ids"] != []
 
 
 def test_too_few_points_is_undecided():
@@ -437,8 +467,8 @@ def test_person_lying_in_a_corridor_seen_by_16_beams(sensor_height):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known limit: cylinders 3 cm from a wall fall inside the fixed 0.22 m "
-    "wall band and are absorbed as wall; a per-wall thickness estimate is needed",
+    reason="known limit: cylinders 3 cm from a wall are split apart, but what the room side sees of "
+    "each is a shallow arc at the 5 cm voxel, which fits the rectangle as well as the circle (not round)",
 )
 def test_row_of_gas_cylinders_is_counted_as_columns():
     prims = room() + [cylinder(-2.85, 0.3 * k, 0.12, FLOOR, FLOOR + 1.4) for k in range(3)]

@@ -234,6 +234,15 @@ def test_door_leaves_are_wall(prim, is_object):
     assert bool(measured(prim).objects) is is_object
 
 
+def test_a_row_of_cylinders_along_a_wall_is_no_door_leaf():
+    # Seen as their front arcs, three cylinders side by side 3 cm from the wall are one thin run
+    # 0.8 m long: the size of an open door leaf, but along the wall, not out of it.
+    m = measured(*[cylinder(WALL + 0.15, 0.3 * k, 0.12, FLOOR, FLOOR + 1.4) for k in range(3)])
+    assert len(m.objects) == 3, [o.model_dump() for o in m.objects]
+    assert sorted(round(o.centre[1] / 0.3) for o in m.objects) == [0, 1, 2]
+    assert all(1.2 <= o.height <= 1.45 for o in m.objects)
+
+
 @pytest.mark.parametrize(
     "prim, is_object",
     [

@@ -64,17 +64,20 @@ TOPICS: list[Topic] = [
     Topic(
         "gas cylinders",
         rf"(?=.*\b({_GAS_WORDS})\b).*\b(cylinders?|bottles?|tanks?|canisters?)\b",
-        "free-standing objects with a round cross-section (a circle fitted to the middle of their height) "
-        "0.16-0.40 m across and 1.0-2.0 m high",
-        "cylinders standing within ~0.2 m of a wall are taken into the wall; touching cylinders that cannot "
-        "be split are one object; a round post, pipe or rolled carpet of that size passes as one",
+        "objects standing on the floor with a round cross-section (a circle fitted to the middle of their "
+        "height) 0.16-0.40 m across and 1.0-2.0 m high, free-standing or beside a wall",
+        "cylinders standing within ~0.2 m of a wall are mostly taken into the wall, and in a doorway under "
+        "the lintel; in a cloud of several passes a 0.24 m cylinder's arc is too noisy to be round (missed); "
+        "touching cylinders that cannot be split are one object; a round post, pipe or rolled carpet of that "
+        "size passes as one",
     ),
     Topic(
         "barrels",
         r"\b(barrels?|drums?|kegs?)\b",
-        "free-standing objects with a round cross-section 0.45-0.75 m across and 0.6-1.15 m high",
-        "a round bin, pot or table base of that size passes as one; barrels against a wall or touching "
-        "other things are not round to it",
+        "objects standing on the floor with a round cross-section 0.45-0.75 m across and 0.6-1.15 m high, "
+        "free-standing or against a wall; cut from a lower crate or box standing beside it",
+        "a round bin, pot or table base of that size passes as one; barrels touching each other or a shelf "
+        "are one object that is not round to it",
     ),
     Topic(
         "crates",
@@ -479,7 +482,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "5"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "6"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model

@@ -42,7 +42,7 @@ from datagraph_cli.geometry.grid import (
     neighbour_count,
 )
 from datagraph_cli.geometry.objects import ObjectInfo, kind_of, measure_object, split_columns
-from datagraph_cli.geometry.walls import hough_walls, wall_band
+from datagraph_cli.geometry.walls import hough_walls, nearest_wall_direction, wall_band
 
 __all__ = ["Extent", "Measurements", "ObjectInfo", "measure", "summary_text"]
 
@@ -53,6 +53,7 @@ PANEL_WIDTH = 0.3  # m: thin, >= 0.9 m long and >= 1 m high footprints are wall 
 # (a box taller than the sensor shows only its facing side: a thin footprint alone is no wall)
 WALL_BAND = 0.22  # m either side of a fitted wall line: wall (thickened by noise and drift)
 WALL_EXTEND = 0.4  # m: wall lines are prolonged this far past their ends (corners, jambs)
+LEAF_REACH = 0.5  # m: a thin panel's centre this close to a wall piece stands beside that wall
 LOW_AGAINST_WALL = 1.0  # m: columns lower than this in front of a wall's face are objects against it
 BOUNDARY = 0.3  # m: components with most cells this close to never-observed space are walls
 BOUNDARY_WIDTH = 0.35  # m: ... if they are this thin (what hides the space behind a box is the box)
@@ -121,12 +122,16 @@ class Measurements(BaseModel):
 # Steps 3-4: door leaves are structure; the node's own room or corridor
 
 
-def _door_leaf(o: ObjectInfo, touches: bool, wall_dir: float | None) -> bool:
+def _door_leaf(o: ObjectInfo, touches: bool, wall_dir: float | None, along: float | None) -> bool:
     """A thin panel >= 0.5 m long and >= 0.9 m high standing out from a wall at right angles (an open
-    door leaf, a wall stub): structure."""
+    door leaf, a wall stub): structure. ``along``: the direction of the wall piece beside it (degrees
+    mod 180, None: none found); a thin run along that wall is a row of things standing against it
+    (cylinders side by side, seen as their front arcs), not a leaf."""
     if not touches or wall_dir is None or o.width > PANEL_WIDTH or o.length < 0.5 or o.height < 0.9:
         return False
     dev = abs((o.yaw_deg - wall_dir + 45) % 90 - 45)  # yaw vs the wall normals (mod 90)
+    if along is not None and abs((o.yaw_deg - along + 90) % 180 - 90) <= 15:
+        return False
     return dev <= 15
 
 
@@ -306,7 +311,8 @@ def measure(
             return split_columns(p[idx], h[idx], p[ctx])
 
         boundary = near_unknown[comp_mask].mean() >= 0.5 and obj.height >= 1.0 and obj.width <= BOUNDARY_WIDTH
-        if boundary or _door_leaf(obj, touches, wall_dir):
+        along = nearest_wall_direction(np.asarray(obj.centre[:2]) - origin, lines, LEAF_REACH)
+        if boundary or _door_leaf(obj, touches, wall_dir, along):
             structure |= comp_mask  # the outer boundary of what was observed (walls), or a door leaf
             continue
         parts = split(np.flatnonzero(sel), obj)

@@ -33,6 +33,8 @@ CRATE_SOLID = 0.75  # ... seen solid from the floor to its top (a chair is a ste
 ROUND_MAX_RMS = 0.05  # m: a round object's cross-section stays this close to its circle (range noise 1-2 cm,
 # and a node's cloud holds scans from several passes, each a little off)
 ROUND_GAIN = 0.8  # ... and closer than this share of its distance to the best rectangle's sides
+ON_FLOOR = 0.15  # m: a row's part whose lowest points are this close to the floor stands on it (a crate
+# beside a barrel is its own object; a monitor on a desk is held above the floor)
 
 
 class ObjectInfo(BaseModel):
@@ -144,8 +146,9 @@ def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = N
         idx = np.flatnonzero((b >= bins[0]) & (b <= bins[-1]))  # a segment's bins are consecutive
         if len(idx) < 10 or len(bins) * binw < 0.08:
             continue
-        if np.sort(h[idx])[-min(3, len(idx))] < 0.6 * top and not see_through.any():
-            return None  # parts of different heights: one object (a chair, a desk with a monitor)
+        low_part = np.sort(h[idx])[-min(3, len(idx))] < 0.6 * top
+        if low_part and not see_through.any() and np.percentile(h[idx], 2) > ON_FLOOR:
+            return None  # a lower part held above the floor: one object (a desk with a monitor)
         parts.append(idx)
     return parts if len(parts) >= 2 else None
 
@@ -230,15 +233,14 @@ def solidity(pts: np.ndarray, h: np.ndarray, top: float, yaw_deg: float, length:
 
 def kind_of(o: ObjectInfo) -> str | None:
     """The class an object's size and shape tell (``GAS_CYLINDER``, ``BARREL``, ``CRATE``), else None.
-    Round classes need a round cross-section and a free stand (not touching a wall: a jamb, a pipe, a
-    shelf's upright are part of something larger); crates a solid box."""
+    Round classes need a round cross-section: an arc standing out of the wall behind it (a cylinder or
+    a barrel may stand against a wall), not the flat faces of a jamb, a door leaf or a shelf's upright;
+    crates a solid box."""
 
     def within(rng, v):
         return rng[0] <= v <= rng[1]
 
     if o.round and o.diameter is not None:
-        if o.touches_structure:
-            return None
         if within(GAS_CYLINDER["diameter"], o.diameter) and within(GAS_CYLINDER["height"], o.height):
             return "gas cylinder"
         if within(BARREL["diameter"], o.diameter) and within(BARREL["height"], o.height):

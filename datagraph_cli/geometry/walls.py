@@ -136,3 +136,15 @@ def wall_band(
         face = float(np.percentile(front[wall], 90)) if wall.sum() >= 5 else 0.0
         out |= near & ~((front > face + CELL) & low)
     return out
+
+
+def nearest_wall_direction(xy, lines: list, reach: float) -> float | None:
+    """The direction (degrees from +x, mod 180) of the wall piece (``hough_walls``) nearest the point
+    ``xy`` (cells' frame), if one lies within ``reach`` of it (beside the piece, not past its ends)."""
+    best, best_d = None, reach
+    for c, s_, rho, lo, hi in lines:
+        d = abs(xy[0] * c + xy[1] * s_ - rho)
+        sv = -xy[0] * s_ + xy[1] * c
+        if lo <= sv <= hi and d <= best_d:
+            best, best_d = float(np.degrees(np.arctan2(c, -s_)) % 180.0), d
+    return best
