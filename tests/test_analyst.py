@@ -432,6 +432,16 @@ def test_a_barrel_beside_a_crate_is_a_barrel_and_a_crate(gap):
         assert answer_question("how many barrels are there?", m)[2]["object_ids"] != []
 
 
+def test_a_barrel_cut_by_a_ring_gap_is_one_barrel():
+    # 3 cm from the wall, seen by 32 beams: a sparse band across its front cut it into two halves,
+    # each fitting a 0.55-0.60 m circle (two barrels). Arcs of one circle share its centre.
+    prims = room() + [cylinder(-2.68, 0.6, 0.29, FLOOR, FLOOR + 0.88)]
+    m = measure(lidar_cloud(prims, PATH, beams=32, fov=22.5, seed=1), position=(0, 0, 0))
+    (barrel,) = m.objects
+    assert barrel.kind == "barrel" and barrel.diameter == pytest.approx(0.58, abs=0.04)
+    assert answer_question("how many barrels are there?", m)[2]["object_ids"] == [barrel.id]
+
+
 def test_too_few_points_is_undecided():
     m = measure(np.zeros((5, 3)))
     assert m.floor_z is None
