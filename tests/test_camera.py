@@ -626,3 +626,26 @@ def _at(x: float) -> np.ndarray:
     pose = np.eye(4)
     pose[0, 3] = x
     return pose
+
+
+@pytest.mark.slow  # two builds of the real recording
+def test_a_spinning_lidars_own_pictures_are_no_camera_unless_named(shared_real, tmp_path):
+    # The real Ouster recording publishes its range, intensity and noise as 2048 x 64 images (one row
+    # per beam). Before: every one became a camera keyframe, to be sent to a vision model as a photograph.
+    from datagraph_cli import BuildConfig, build_datagraph
+    from datagraph_cli.build.camera import CameraConfig
+
+    log = shared_real / "ouster_os1_ros1mcap" / "test.mcap"
+    warnings: list[str] = []
+    store = build_datagraph(log, tmp_path / "default.datagraph", on_warning=warnings.append).store
+    assert json.loads((store / "graph.json").read_text())["graph"].get("camera") is None
+    assert not any((store / "nodes").glob("*.jpg"))
+    (line,) = [w for w in warnings if "image topics left out" in w]
+    for topic in ("/img_node/intensity_image", "/img_node/noise_image", "/img_node/range_image"):
+        assert f"{topic} (2048 x 64)" in line
+    assert "--camera" in line
+    # Named, one is kept: the user decides.
+    named = BuildConfig(camera=CameraConfig(topics=["/img_node/range_image"]))
+    store = build_datagraph(log, tmp_path / "named.datagraph", named, on_warning=warnings.append).store
+    keyframes = [k for n in json.loads((store / "graph.json").read_text())["nodes"] for k in n.get("keyframes", [])]
+    assert {k["topic"] for k in keyframes} == {"/img_node/range_image"} and len(keyframes) == 2

@@ -42,6 +42,7 @@ VISIT_PAD_S = 0.3  # an image up to this long before or after a visit's scans st
 CANDIDATES_PER_KEYFRAME = 3  # candidates kept per place, per keyframe wanted
 HEADING_SCALE_DEG = 45.0  # (heading, time) distance: 45 degrees of heading count as ...
 TIME_SCALE_S = 2.0  # ... 2 s of time
+LIDAR_PICTURE_ASPECT = 8  # an image this many times as wide as tall is a lidar's picture, not a photograph
 BLUR_RATIO = 0.35  # a candidate below this share of the place's sharpest is taken as blurred
 JPEG_QUALITY = 90
 
@@ -256,6 +257,20 @@ class PlaceIndex:
         cands = np.unique(self.which[hit])
         d = np.linalg.norm(self.positions[cands, :2] - position[:2], axis=1)
         return int(cands[int(np.argmin(d))])
+
+
+def lidar_pictures(reader: LogReader, topics: Sequence[str]) -> dict[str, tuple[int, int]]:
+    """The topics among ``topics`` whose first image is a spinning lidar's own picture, with its
+    (width, height). An Ouster driver publishes its range, intensity and noise as images of one row
+    per beam (16-128) by one column per azimuth step (512-4096): at least ``LIDAR_PICTURE_ASPECT``
+    times as wide as tall, where a camera's photograph is 4:3 to 2:1 and a panorama's up to 4:1.
+    Sent to a vision model as a photograph, such a picture would mislead it."""
+    out = {}
+    for topic in topics:
+        first = next(reader.frames(topic), None)  # the generator, dropped, closes its read
+        if first is not None and first.width >= LIDAR_PICTURE_ASPECT * first.height:
+            out[topic] = (first.width, first.height)
+    return out
 
 
 def collect_keyframes(

@@ -30,7 +30,13 @@ from pydantic import BaseModel, Field
 
 from datagraph_cli import __version__
 from datagraph_cli.blas import single_thread as single_thread_blas
-from datagraph_cli.build.camera import CameraConfig, CameraResult, check_extrinsic_topics, collect_keyframes
+from datagraph_cli.build.camera import (
+    CameraConfig,
+    CameraResult,
+    check_extrinsic_topics,
+    collect_keyframes,
+    lidar_pictures,
+)
 from datagraph_cli.build.health import OdometryHealth, Span
 from datagraph_cli.build.loop_closure import LoopCloser, LoopClosureConfig
 from datagraph_cli.build.odometry import (
@@ -234,6 +240,8 @@ def build_datagraph(
         fingerprint = Background(log_fingerprint, log, nice=19, name="datagraph-fingerprint")
         topic = reader.select_topic(config.topic)
         cameras = reader.select_cameras(config.camera.topics) if config.camera.enabled else []
+        if config.camera.topics is None:  # every image topic: a lidar's own pictures are no camera
+            cameras = _without_lidar_pictures(reader, cameras, config.camera, report)
         if cameras:
             check_extrinsic_topics(config.camera, cameras)
         total = reader.scan_count(topic)
@@ -543,6 +551,21 @@ def _warn(report: BuildReport, record: BuildRecord, truncation: str) -> None:
             f"odometry degraded from {(s.t0 - start) / 1e9:.1f} s to {(s.t1 - start) / 1e9:.1f} s "
             f"into the log ({'; '.join(s.reasons)}): nodes built from those scans are marked degraded"
         )
+
+
+def _without_lidar_pictures(
+    reader: LogReader, topics: list[str], config: CameraConfig, report: BuildReport
+) -> list[str]:
+    """``topics`` without the spinning lidar's own pictures (``camera.lidar_pictures``), said in one
+    line; a topic given an extrinsic is kept (the user named it)."""
+    left_out = {t: size for t, size in lidar_pictures(reader, topics).items() if t not in config.extrinsics}
+    if left_out:
+        listed = ", ".join(f"{t} ({w} x {h})" for t, (w, h) in left_out.items())
+        report.warn(
+            f"image topics left out: {listed}: a spinning lidar's range or intensity pictures (a row per "
+            "beam), not a camera's; name one with --camera to keep it"
+        )
+    return [t for t in topics if t not in left_out]
 
 
 def _warn_cameras(report: BuildReport, cameras: CameraResult) -> None:

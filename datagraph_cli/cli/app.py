@@ -205,7 +205,8 @@ def build(
         list[str] | None,
         typer.Option(
             "--camera",
-            help="Image/CompressedImage topic whose keyframes the nodes keep (repeatable; default: every image topic)",
+            help="Image/CompressedImage topic whose keyframes the nodes keep (repeatable; default: every image "
+            "topic but a lidar's own range/intensity pictures)",
         ),
     ] = None,
     no_camera: Annotated[bool, typer.Option("--no-camera", help="read no camera image")] = False,
