@@ -18,8 +18,9 @@ Per log (the building driven once, and ``--laps`` times), interleaved round by r
 processes: the bare loop (bench/_child.py bare: decode + ``KissICP.register_frame``), ``datagraph
 build`` (loop closure on, the default) and ``datagraph build --no-loop-closure``. For each build: the
 ATE of ``trajectory.tum`` against the simulator's ground truth, nodes, the closest pair of nodes in the
-same room or corridor (ground truth: no wall between them), visited rooms without a node, the loop
-closures, peak RSS. Wall times are whole processes, best of N. Exits 1 when a target is missed:
+same room or corridor and the visited rooms without a node (each node where the ground truth had its
+scan: eval.truth), the loop closures, peak RSS. Wall times are whole processes, best of N. Exits 1 when
+a target is missed:
 
 - ATE with loop closure, N laps <= 1.5 x the 1-lap ATE with loop closure;
 - nodes, N laps <= 1.3 x the 1-lap count;
@@ -32,7 +33,6 @@ closures, peak RSS. Wall times are whole processes, best of N. Exits 1 when a ta
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import sys
 import tempfile
@@ -46,16 +46,13 @@ from common import BENCH, DATAGRAPH, PY, cached_log, log_summary, machine, run_m
 ATE_FACTOR, NODE_FACTOR, PAIR_FRACTION, TIME_TARGET, RSS_TARGET = 1.5, 1.3, 0.4, 1.15, 1.2
 
 
-def _region(scene: dict, p) -> str:
-    for r in scene["rooms"]:
-        if r["min"][0] <= p[0] <= r["max"][0] and r["min"][1] <= p[1] <= r["max"][1]:
-            return r["name"]
-    c = scene["corridor"]
-    return "corridor" if c["min"][0] <= p[0] <= c["max"][0] and c["min"][1] <= p[1] <= c["max"][1] else "outside"
-
-
 def _evaluate(store: Path, log: Path) -> dict:
-    """ATE, nodes, the closest same-region pair and rooms without a node, against ground truth."""
+    """ATE, nodes, the closest same-space pair and rooms without a node, against ground truth. Each node
+    stands where the ground truth had the scan it is the pose of (``eval.truth``): the odometry frame
+    drifts (a degree of yaw over a 200 m corridor moves its far end by metres), and a node's position
+    in it against the scene's rooms would put room nodes in the corridor."""
+    from datagraph_cli import load_store
+    from datagraph_cli.eval.truth import load_truth
     from datagraph_cli.io.trajectory import ate_rmse, interpolate_poses, read_tum
 
     gs, gp = read_tum(log.with_name(log.stem + "_gt.tum"))
@@ -63,40 +60,40 @@ def _evaluate(store: Path, log: Path) -> dict:
     for name in ("trajectory.tum", "trajectory_odometry.tum"):
         s, p = read_tum(store / name)
         out[name] = ate_rmse(p, interpolate_poses(gs, gp, s))
-    scene = json.loads(log.with_name(log.stem + "_scene.json").read_text())
+    truth = load_truth(load_store(store), log.with_name(log.stem + "_scene.json"))
     graph = json.loads((store / "graph.json").read_text())
-    pos = {n["id"]: np.array(n["position"][:2]) for n in graph["nodes"]}
-    where = {i: _region(scene, p) for i, p in pos.items()}
-    same = [float(np.linalg.norm(pos[a] - pos[b])) for a, b in itertools.combinations(pos, 2) if where[a] == where[b]]
-    entered = {r["name"] for r in scene["rooms"] if r["visited"]}
     lc = graph["graph"].get("loop_closure", {})
+    closest = truth.closest_same_space()
     return {
         "ate": out["trajectory.tum"],
         "ate_odometry": out["trajectory_odometry.tum"],
-        "nodes": len(pos),
-        "closest_same_region": min(same) if same else float("inf"),
+        "nodes": len(truth.node_xyz),
+        "closest_same_region": closest[0] if closest else float("inf"),
         "spacing": graph["graph"]["segmentation"]["node_spacing"],
-        "rooms_without_node": sorted(entered - set(where.values())),
+        "rooms_without_node": truth.rooms_without_node(),
         "closures": lc.get("accepted"),
         "degraded_spans": len(graph["graph"].get("odometry_health", {}).get("spans", [])),
     }
 
 
 def _lying_found(store: Path, log: Path) -> tuple[int, int]:
-    """(lying persons the builtin analyst found, within 1.5 m of one; lying persons in the scene)."""
+    """(lying persons the builtin analyst found, within 1.5 m of one; lying persons in the scene). A
+    detection is carried into the ground truth by the node that saw it (``eval.truth``), as ``eval`` does."""
     from datagraph_cli import Asking, load_store, query_all
     from datagraph_cli.backends.builtin import BuiltinBackend
+    from datagraph_cli.eval.truth import load_truth
 
-    scene = json.loads(log.with_name(log.stem + "_scene.json").read_text())
-    truth = [np.array(o["center"][:2]) for o in scene["objects"] if o["label"] == "person_lying"]
+    loaded = load_store(store)
+    truth = load_truth(loaded, log.with_name(log.stem + "_scene.json"))
+    lying = [np.array(o.center[:2]) for o in truth.objects if o.label == "person_lying"]
     asking = Asking(backend=BuiltinBackend(), cache=None, concurrency=2)
     try:
-        result = query_all(load_store(store), "is there a person lying on the floor?", asking)
-        found = [np.array(o.position[:2]) for o in result.aggregate.objects]
+        result = query_all(loaded, "is there a person lying on the floor?", asking)
+        found = [truth.to_truth_frame(o.position[:3], o.nodes[0])[:2] for o in result.aggregate.objects]
     finally:
         asking.close()
-    hit = sum(any(np.linalg.norm(t - f) <= 1.5 for f in found) for t in truth)
-    return hit, len(truth)
+    hit = sum(any(np.linalg.norm(t - f) <= 1.5 for f in found) for t in lying)
+    return hit, len(lying)
 
 
 def _matrix(logs: list[Path], runs: int) -> int:

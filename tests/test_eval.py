@@ -10,6 +10,7 @@ its known precision) and the CLI against the fake LMM server over HTTP.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -508,6 +509,55 @@ def test_a_node_is_where_the_ground_truth_was_at_its_own_scan_whatever_the_drift
         assert np.allclose(truth.node_xyz[node], expected, atol=1e-3), node  # graph.json keeps 0.1 mm
         # a point of the node's cloud at the node's own position lands there too
         assert np.allclose(truth.to_truth_frame(rec.position, node), expected, atol=1e-3)
+
+
+def test_rooms_without_a_node_and_the_closest_pair_are_by_space():
+    truth = _truth()
+    truth.node_space = {0: None, 1: 5, 2: None}
+    truth.entered = {5: "N1", 7: "N3"}
+    assert truth.rooms_without_node() == ["N3"]
+    assert truth.closest_same_space() == (8.0, 0, 2)  # nodes 0 and 2 share the corridor; node 1 is alone in N1
+    truth.node_space = {0: None, 1: 5, 2: 7}
+    assert truth.rooms_without_node() == [] and truth.closest_same_space() is None
+
+
+def _turned(src: Path, dst: Path, yaw_deg: float) -> None:
+    """A copy of the store ``src`` whose odometry frame is turned by ``yaw_deg`` about its origin (a
+    yaw drift before the first scan): its trajectory and its nodes' poses, nothing else."""
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("cache.sqlite*"))
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    T = np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    stamps, poses = read_tum(dst / "trajectory.tum")
+    write_tum(dst / "trajectory.tum", stamps, T @ poses)
+    graph = json.loads((dst / "graph.json").read_text())
+    for node in graph["nodes"]:
+        for key in ("position", "anchor_position"):
+            node[key] = [round(float(v), 6) for v in T[:3, :3] @ np.asarray(node[key])]
+        x, y, z, w = node["orientation"]  # qz about z composed with the node's own rotation
+        hc, hs = np.cos(np.radians(yaw_deg) / 2), np.sin(np.radians(yaw_deg) / 2)
+        node["orientation"] = [hc * x - hs * y, hc * y + hs * x, hc * z + hs * w, hc * w - hs * z]
+    (dst / "graph.json").write_text(json.dumps(graph))
+
+
+def test_a_node_stays_in_its_room_however_the_odometry_frame_turned(sample_store, tmp_path):
+    # The bench counted a room's node by its position in the odometry frame: on the 100-room testbed a
+    # degree of yaw drift over 200 m put 7 rooms' nodes in the corridor ("7 rooms without a node").
+    scene = json.loads(SAMPLE_SCENE.read_text())
+    truth = load_truth(load_store(sample_store))
+    assert sorted(truth.entered.values()) == ["N1", "N3", "S2"] and truth.rooms_without_node() == []
+    _turned(sample_store, tmp_path / "turned.datagraph", -6.0)
+    turned = load_store(tmp_path / "turned.datagraph")
+    moved = load_truth(turned, SAMPLE_SCENE)
+    assert moved.node_space == truth.node_space and moved.rooms_without_node() == []
+    assert moved.closest_same_space() == pytest.approx(truth.closest_same_space(), abs=1e-3)
+
+    def box_of(xy) -> str | None:
+        inside = (r["name"] for r in scene["rooms"] if np.all(xy >= r["min"][:2]) and np.all(xy <= r["max"][:2]))
+        return next(inside, None)
+
+    # the test can fail: by the turned frame's positions a room the robot entered has no node
+    held = {box_of(np.asarray(rec.position[:2])) for rec in turned.nodes.values()}
+    assert set(truth.entered.values()) - held
 
 
 def test_a_scene_file_that_is_not_one_is_refused_in_one_line(sample_store, tmp_path):

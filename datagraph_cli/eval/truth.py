@@ -26,7 +26,10 @@ rooms and the corridor as boxes, every labelled object with its box) and a groun
    it: one object, one node, so that a count counts each once. An object no node sees is owned by
    none, and counts leave it out (``in_scene`` still counts it). Each node also stands in one space
    (``node_space``: the room whose box holds it, else the corridor, else the nearest box), reported
-   beside the figures.
+   beside the figures. From the same spaces: the rooms the robot entered where no node stands
+   (``rooms_without_node``) and the nearest two nodes of one space (``closest_same_space``), the
+   place rule's figures, measured where the ground truth had each node so that drift moves no node
+   out of its room.
 """
 
 from __future__ import annotations
@@ -96,6 +99,25 @@ class Truth:
     warnings: list[str] = field(default_factory=list)
     local: dict[int, np.ndarray] = field(default_factory=dict)  # node -> 4x4 odometry -> ground truth near it
     points_in: dict[int, dict[int, int]] = field(default_factory=dict)  # node -> object index -> points in its box
+    entered: dict[int, str] = field(default_factory=dict)  # space -> the names of the rooms the robot entered there
+
+    def rooms_without_node(self) -> list[str]:
+        """The rooms the robot entered (the scene's ``visited``) in whose space no node stands, by name."""
+        held = set(self.node_space.values())
+        return sorted(name for space, name in self.entered.items() if space not in held)
+
+    def closest_same_space(self) -> tuple[float, int, int] | None:
+        """(horizontal distance m, node, node): the nearest two nodes standing in one space (a room, a
+        hall, the corridor); None when no space holds two."""
+        best = None
+        nodes = sorted(self.node_xyz)
+        for i, a in enumerate(nodes):
+            for b in nodes[i + 1 :]:
+                if self.node_space[a] == self.node_space[b]:
+                    d = float(np.hypot(*(self.node_xyz[a][:2] - self.node_xyz[b][:2])))
+                    if best is None or d < best[0]:
+                        best = (d, a, b)
+        return best
 
     @property
     def labels(self) -> set[str]:
@@ -353,7 +375,18 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
         warnings=warnings,
         local=local,
         points_in=points_in,
+        entered=_entered(scene),
     )
+
+
+def _entered(scene: SceneFile) -> dict[int, str]:
+    """Space -> the names (joined by '+') of the rooms the robot entered in it."""
+    names: dict[int, list[str]] = {}
+    for r in scene.rooms:
+        space = _space(scene, r.index)
+        if r.visited and space is not None:
+            names.setdefault(space, []).append(r.name or str(r.index))
+    return {space: "+".join(n) for space, n in names.items()}
 
 
 def points_in_boxes(points: np.ndarray, objects: list[TruthObject]) -> dict[int, int]:
