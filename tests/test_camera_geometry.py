@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 
 from datagraph_cli.build.extrinsic import camera_model, chain, check_extrinsic, parse_extrinsic
 from datagraph_cli.geometry.camera import CameraGeometry, place_at_pixel, transform_matrix
+from datagraph_cli.graph.store import load_store
 from datagraph_cli.io.camera_info import StaticTransform, image_namespace, info_topic_for
 from datagraph_cli.io.logs import open_log
 
@@ -316,6 +318,37 @@ def test_the_store_keeps_the_cameras_calibration_and_extrinsic(sim_store):
     assert np.allclose(ext["translation"], cam.mount, atol=1e-6)
     assert np.allclose(ext["rotation"], OPTICAL, atol=1e-6)
     assert topic["notes"] == []
+    # info says whether what a model points at in the photographs can be placed by the lidar.
+    (status,) = load_store(result.store).info().cameras
+    assert (status.topic, status.calibrated, status.extrinsic) == (topic["topic"], True, "tf_static")
+    assert status.keyframes == topic["keyframes"] > 0
+
+
+@pytest.mark.slow
+def test_info_says_a_camera_without_calibration_cannot_place_what_is_pointed_at(sim_store, tmp_path):
+    import subprocess
+    import sys
+
+    _, result = sim_store
+    copy = tmp_path / "nocal.datagraph"
+    shutil.copytree(result.store, copy)
+    graph = json.loads((copy / "graph.json").read_text())
+    graph["graph"]["camera"]["topics"][0]["info"] = None  # as a log without CameraInfo builds it
+    (copy / "graph.json").write_text(json.dumps(graph))
+    r = subprocess.run([sys.executable, "-m", "datagraph_cli", "info", str(copy)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    (line,) = [row for row in r.stdout.splitlines() if row.startswith("camera\t")]
+    topic = graph["graph"]["camera"]["topics"][0]
+    assert line == (
+        f"camera\t{topic['topic']}: {topic['keyframes']} keyframes, no CameraInfo, extrinsic from /tf_static "
+        "(what a model points at keeps the node's position)"
+    )
+    info = json.loads(
+        subprocess.run([sys.executable, "-m", "datagraph_cli", "info", str(copy), "--json"], capture_output=True).stdout
+    )
+    assert info["cameras"] == [
+        {"topic": topic["topic"], "keyframes": topic["keyframes"], "calibrated": False, "extrinsic": "tf_static"}
+    ]
 
 
 def _ask_pointing(store, label: str, rgb):

@@ -50,7 +50,7 @@ from datagraph_cli.cli.output import (
 from datagraph_cli.errors import DatagraphError, InputError, LMMError, StoreError
 
 if TYPE_CHECKING:  # the formats import pydantic: only where a command runs
-    from datagraph_cli.formats.graph import HealthSummary, LoopClosureSummary
+    from datagraph_cli.formats.graph import HealthSummary, LoopClosureSummary, StoreInfo
 
 app = typer.Typer(
     name="datagraph",
@@ -375,15 +375,25 @@ def info(
         ("truncated", "yes: built from the complete messages before the cut" if summary.truncated else "no"),
         ("loop closure", _loop_closure_line(summary.loop_closure)),
         ("odometry", _health_line(summary.odometry_health)),
-        (
-            "camera",
-            f"{summary.keyframes} keyframes from {', '.join(summary.camera_topics)}"
-            if summary.camera_topics
-            else "none (built without camera images)",
-        ),
+        ("camera", _camera_line(summary)),
         ("format", f"store format {summary.format_version}, datagraph {summary.datagraph_version}"),
     ]
     table("field", "value", rows=[list(r) for r in rows], title=str(store), show_header=False)
+
+
+def _camera_line(summary: "StoreInfo") -> str:
+    """Each camera's keyframes, and whether what a model points at in them can be placed by the lidar."""
+    if not summary.camera_topics:
+        return "none (built without camera images)"
+    if not summary.cameras:  # a store from before the calibration was recorded
+        return f"{summary.keyframes} keyframes from {', '.join(summary.camera_topics)}"
+    extrinsic = {"tf_static": "extrinsic from /tf_static", "option": "extrinsic given", None: "no extrinsic"}
+    return "; ".join(
+        f"{c.topic}: {c.keyframes} keyframes, {'calibrated' if c.calibrated else 'no CameraInfo'}, "
+        f"{extrinsic[c.extrinsic]}"
+        + ("" if c.calibrated and c.extrinsic else " (what a model points at keeps the node's position)")
+        for c in summary.cameras
+    )
 
 
 def _or_unknown(value: object) -> str:

@@ -458,6 +458,16 @@ class HealthSummary(Record):
         )
 
 
+class CameraStatus(Record):
+    """What ``datagraph info`` says of one camera: whether a detection pointed at in its photographs
+    can be placed by the lidar (it needs the calibration and the extrinsic)."""
+
+    topic: Text
+    keyframes: Count = Field(description="this camera's keyframes in the store")
+    calibrated: Flag = Field(description="the log's CameraInfo for it was read")
+    extrinsic: Literal["tf_static", "option"] | None = Field(description="where its extrinsic came from; None: none")
+
+
 class StoreInfo(Record):
     """``Store.info()``: a store summed up (``datagraph info``; ``--json`` prints ``to_json``)."""
 
@@ -482,6 +492,7 @@ class StoreInfo(Record):
     odometry_health: HealthSummary | None = None
     camera_topics: list[Text] = Field(default=[], description="the image topics the nodes' keyframes come from")
     keyframes: Count = Field(default=0, description="camera keyframes in the store")
+    cameras: list[CameraStatus] = Field(default=[], description="each camera topic's keyframes and calibration")
 
     def to_json(self) -> dict:
         """The scans and loop-closure records with the fields the store has (no defaults added)."""

@@ -39,6 +39,7 @@ from datagraph_cli import jsonio
 from datagraph_cli.errors import StoreError
 from datagraph_cli.formats.graph import (
     FORMAT_VERSION,
+    CameraStatus,
     GraphFile,
     HealthSummary,
     LoopClosureSummary,
@@ -276,6 +277,15 @@ class Store:
             odometry_health=HealthSummary.of(m.odometry_health, self.degraded_nodes()),
             camera_topics=[t.topic for t in m.camera.topics] if m.camera is not None else [],
             keyframes=sum(len(n.keyframes) for n in self.data.nodes),
+            cameras=[
+                CameraStatus(
+                    topic=t.topic,
+                    keyframes=t.keyframes,
+                    calibrated=t.info is not None,
+                    extrinsic=t.extrinsic.source if t.extrinsic is not None else None,
+                )
+                for t in (m.camera.topics if m.camera is not None else [])
+            ],
         )
 
     def degraded_nodes(self) -> list[int]:
