@@ -383,10 +383,8 @@ def info(
 
 def _camera_line(summary: "StoreInfo") -> str:
     """Each camera's keyframes, and whether what a model points at in them can be placed by the lidar."""
-    if not summary.camera_topics:
+    if not summary.cameras:
         return "none (built without camera images)"
-    if not summary.cameras:  # a store from before the calibration was recorded
-        return f"{summary.keyframes} keyframes from {', '.join(summary.camera_topics)}"
     extrinsic = {"tf_static": "extrinsic from /tf_static", "option": "extrinsic given", None: "no extrinsic"}
     return "; ".join(
         f"{c.topic}: {c.keyframes} keyframes, {'calibrated' if c.calibrated else 'no CameraInfo'}, "

@@ -188,18 +188,20 @@ class Store:
         """The node's camera keyframes (none for a store built without a camera); a file that resolves
         outside the store is refused."""
         out = []
+        cameras: dict[str, CameraGeometry | str] = {}
         root = self.root.resolve()
         for k in self.nodes[node_id].keyframes:
             path = self.root / k.file
             real = path.resolve()
             if root not in real.parents:
                 raise StoreError(f"node {node_id}: keyframe {k.file!r} resolves outside the store ({real}); refused")
-            qx, qy, qz, qw = k.orientation
-            heading = math.degrees(math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz)))
             pose = np.eye(4)
             pose[:3, :3] = quaternion_to_rotation(k.orientation)
             pose[:3, 3] = k.position
-            geometry = self.camera_geometry(k.topic)
+            heading = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
+            if k.topic not in cameras:  # one calibrated camera per topic, not one per keyframe
+                cameras[k.topic] = self.camera_geometry(k.topic)
+            geometry = cameras[k.topic]
             if not isinstance(geometry, str):
                 geometry = geometry.at_size(k.width, k.height)
             out.append(
