@@ -42,7 +42,7 @@ from datagraph_cli.geometry.grid import (
     neighbour_count,
 )
 from datagraph_cli.geometry.objects import ObjectInfo, kind_of, measure_object, split_columns
-from datagraph_cli.geometry.walls import hough_walls, nearest_wall_direction, wall_band
+from datagraph_cli.geometry.walls import LOW_COLUMN, hough_walls, nearest_wall_direction, wall_band
 
 __all__ = ["Extent", "Measurements", "ObjectInfo", "measure", "summary_text"]
 
@@ -54,7 +54,6 @@ PANEL_WIDTH = 0.3  # m: thin, >= 0.9 m long and >= 1 m high footprints are wall 
 WALL_BAND = 0.22  # m either side of a fitted wall line: wall (thickened by noise and drift)
 WALL_EXTEND = 0.4  # m: wall lines are prolonged this far past their ends (corners, jambs)
 LEAF_REACH = 0.5  # m: a thin panel's centre this close to a wall piece stands beside that wall
-LOW_AGAINST_WALL = 1.0  # m: columns lower than this in front of a wall's face are objects against it
 BOUNDARY = 0.3  # m: components with most cells this close to never-observed space are walls
 BOUNDARY_WIDTH = 0.35  # m: ... if they are this thin (what hides the space behind a box is the box)
 AREA_CUT = 0.55  # m: openings narrower than 2 x this (doors) separate the node's area from the next
@@ -272,7 +271,7 @@ def measure(
     # door jambs: everything within WALL_BAND of a wall line (extended WALL_EXTEND past its ends,
     # through corners) is wall too.
     towards = None if pos is None else np.asarray(pos[:2]) - origin  # the node, in the cells' frame
-    band_cells = wall_band(centres, lines, WALL_BAND, WALL_EXTEND, colmax[cy, cx] < LOW_AGAINST_WALL, towards)
+    band_cells = wall_band(centres, lines, WALL_BAND, WALL_EXTEND, colmax[cy, cx] < LOW_COLUMN, towards)
     structure[cy[band_cells], cx[band_cells]] = True
     candidates = occupied & ~structure
     lab = label(dilate(candidates, 2)) if candidates.any() else np.full((H, W), -1)  # gaps <= 0.2 m

@@ -6,6 +6,11 @@ import numpy as np
 
 from datagraph_cli.geometry.grid import CELL
 
+LOW_COLUMN = 1.0  # m: no wall is seen lower than this next to a wall seen higher; a lower column is
+# what lies or stands against the wall (a body, a crate, a barrel)
+LOW_TAIL = 0.7  # m: ends of a wall piece past a wall crossing it, this short and low, are what lies
+# there (a body is 0.5 m wide), not the wall going on
+
 
 def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tuple[np.ndarray, list, float | None]:
     """Boolean per cell (centres (K,2) m, column heights (K,)): on a wall line; the wall pieces found,
@@ -36,6 +41,7 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
     flat_all = ri_all  # (K, T) accumulator bins of each cell
     acc = np.bincount(flat_all.ravel(), minlength=T * nr)
     meta: list[tuple[int, bool, np.ndarray]] = []  # per piece: angle index, pieces across gaps?, cells
+    wall_angle = np.zeros(len(cells), dtype=np.int64)  # per cell on a wall: that wall's angle index
     for _ in range(60):
         free = ~on_wall
         if free.sum() < min_votes:
@@ -63,6 +69,9 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
         g_last = np.append(g_first[1:], len(starts)) - 1
         long_cells = np.where(last_s - first_s >= 0.6, ends - starts, 0)  # runs that can be wall pieces
         taken: list[np.ndarray] = []  # cells put on a wall now (all of them free before)
+        across = np.abs((wall_angle - t + 90) % 180 - 90) >= 45  # walls at right angles to this line
+        crossing = on_wall & across & (np.abs(cells[:, 0] * cos[t] + cells[:, 1] * sin[t] - r0) <= 0.08)
+        s_cross = -cells[crossing, 0] * sin[t] + cells[crossing, 1] * cos[t]
         for g0, g1 in zip(g_first, g_last):
             span = last_s[g1] - first_s[g0]
             if span < min_length:
@@ -77,8 +86,10 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
             covered = sum(len(gs) for gs, _ in pieces) * CELL
             if pieces and covered >= 0.5 * min_length:
                 for gs, gi in pieces:
-                    if len(gs) * CELL / max(gs[-1] - gs[0], CELL) >= 0.5:
+                    gs, gi = _trim_low_tails(gs, gi, s_cross, heights)
+                    if len(gs) and len(gs) * CELL / max(gs[-1] - gs[0], CELL) >= 0.5:
                         on_wall[gi] = True
+                        wall_angle[gi] = t
                         taken.append(gi)
                         rho = float(np.median(cells[gi, 0] * cos[t] + cells[gi, 1] * sin[t]))
                         lines.append((float(cos[t]), float(sin[t]), rho, float(gs[0]), float(gs[-1])))
@@ -107,30 +118,45 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
     return on_wall, keep, float(dom)
 
 
-def near_lines(xy: np.ndarray, lines: list, tol: float, extend: float) -> np.ndarray:
-    """Boolean per cell centre (K,2): within ``tol`` of a wall piece (``hough_walls``) prolonged by ``extend``."""
-    out = np.zeros(len(xy), dtype=bool)
-    for c, s_, rho, lo, hi in lines:
-        d = np.abs(xy[:, 0] * c + xy[:, 1] * s_ - rho)
-        sv = -xy[:, 0] * s_ + xy[:, 1] * c
-        out |= (d <= tol) & (sv >= lo - extend) & (sv <= hi + extend)
-    return out
+def _trim_low_tails(gs: np.ndarray, gi: np.ndarray, s_cross: np.ndarray, heights: np.ndarray):
+    """A wall piece (cells ``gi`` at positions ``gs`` along its line, sorted) without its ends past a
+    wall crossing it (at ``s_cross``) that are short (<= ``LOW_TAIL``) and low (every column under
+    ``LOW_COLUMN``): a partition meeting a corridor wall from the room behind it ends at that wall,
+    and what lies in line with it on the corridor's side (a body along the corridor wall) is no more
+    of the partition. A long run past the crossing is the wall going on (seen low near the sensor)."""
+    inside = s_cross[(s_cross > gs[0]) & (s_cross < gs[-1])]
+    if len(inside) == 0:
+        return gs, gi
+    keep = np.ones(len(gs), dtype=bool)
+    head, tail = gs < inside.min(), gs > inside.max()
+    for end in (head, tail):
+        if end.any() and np.ptp(gs[end]) <= LOW_TAIL and (heights[gi[end]] < LOW_COLUMN).all():
+            keep &= ~end
+    return gs[keep], gi[keep]
 
 
 def wall_band(
     xy: np.ndarray, lines: list, tol: float, extend: float, low: np.ndarray, towards: np.ndarray | None
 ) -> np.ndarray:
-    """``near_lines``, except on the side of each wall facing ``towards`` (the node's position): there
-    cells more than one cell in front of the wall's face whose column stays low (``low``: under 1 m, no
-    wall is that low) are what lies or stands against the wall (a body, a crate, a barrel), not the
-    wall. The face is where the wall's other cells end on that side (their 90th percentile)."""
-    if towards is None:
-        return near_lines(xy, lines, tol, extend)
+    """Boolean per cell centre (K,2): wall, within ``tol`` of a wall piece (``hough_walls``) prolonged
+    by ``extend`` past its ends, except what stands against a wall or past its end:
+
+    - past a piece's ends the prolongation takes only columns that rise to ``LOW_COLUMN`` or more
+      (``low``: lower than that). It is there to join a wall broken at a corner or a door jamb,
+      and runs on through whatever lies beyond the end: a partition meeting a corridor wall from the
+      room behind it would cut a body lying along the corridor wall in two;
+    - on the side of each wall facing ``towards`` (the node's position, None: no side), low cells more than one cell
+      in front of the wall's face are what lies or stands against the wall (a body, a crate, a
+      barrel). The face is where the wall's other cells end on that side (their 90th percentile)."""
     out = np.zeros(len(xy), dtype=bool)
     for c, s_, rho, lo, hi in lines:
         d = xy[:, 0] * c + xy[:, 1] * s_ - rho
         sv = -xy[:, 0] * s_ + xy[:, 1] * c
         near = (np.abs(d) <= tol) & (sv >= lo - extend) & (sv <= hi + extend)
+        near &= ((sv >= lo) & (sv <= hi)) | ~low
+        if towards is None:
+            out |= near
+            continue
         front = d if towards[0] * c + towards[1] * s_ - rho >= 0 else -d
         wall = near & ~low
         face = float(np.percentile(front[wall], 90)) if wall.sum() >= 5 else 0.0
