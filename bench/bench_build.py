@@ -3,6 +3,7 @@
     .venv/bin/python bench/bench_build.py [--runs 5] [--rooms 8] [--columns 150] [--rate 5]
     .venv/bin/python bench/bench_build.py --runs 5 --rooms 6 --columns 900 --rate 10   # VLP-16-like density
     .venv/bin/python bench/bench_build.py --runs 3 --rooms 6 --columns 4000 --rate 10  # 32-beam density
+    .venv/bin/python bench/bench_build.py --runs 3 --log my_testbed.mcap  # 1,000+ dense scans
 
 Runs, interleaved round by round in fresh processes (order rotated each round): the bare loop
 (bench/_child.py bare; it reads the log in line, no helper thread), the CLI ``datagraph build -q --json``
@@ -10,7 +11,9 @@ Runs, interleaved round by round in fresh processes (order rotated each round): 
 (``BuildConfig(overlap=True)``). Wall times are whole processes (interpreter start, imports, work); the
 table gives best-of-N and the median per-round ratio, and the CLI's own split. Exits 1 when the
 best-of-N ratio misses its target: 1.15 for the build with loop closure (issue 17), 1.05 for the
-single-pass build (``--no-loop-closure``).
+single-pass build (``--no-loop-closure``). Beside the wall times it gives the CPU times (user + system of
+each whole process), which a machine loaded by other work disturbs far less; ``--log`` measures a
+testbed log of your own (the issue's targets are set for logs of 1,000+ dense scans).
 """
 
 from __future__ import annotations
@@ -46,12 +49,20 @@ def main() -> int:
         help="build without loop closure (the single-pass build the 1.05 target was set for; "
         "bench_loop_closure.py holds the build with loop closure to 1.15)",
     )
+    ap.add_argument(
+        "--log",
+        type=Path,
+        help="measure this log (a simulated one with its _scene.json beside it) instead of generating one",
+    )
     args = ap.parse_args()
     target = TARGET_NO_LOOP_CLOSURE if args.no_loop_closure else TARGET
-    sim = {"rooms": args.rooms, "seed": 7}
-    if args.columns != 150 or args.rate != 5.0:  # the default keeps the cached name of the sample-density log
-        sim.update(columns=args.columns, rate_hz=args.rate)
-    log = cached_log("build", **sim)
+    if args.log:
+        log = args.log.resolve()
+    else:
+        sim = {"rooms": args.rooms, "seed": 7}
+        if args.columns != 150 or args.rate != 5.0:  # the default keeps the cached name of the sample-density log
+            sim.update(columns=args.columns, rate_hz=args.rate)
+        log = cached_log("build", **sim)
     info = log_summary(log)
     child = str(BENCH / "_child.py")
     runs: dict[str, list[dict]] = {"bare": [], "build": [], "threads": []}
@@ -72,6 +83,8 @@ def main() -> int:
                 print(f"round {r + 1}/{args.runs} {name:<6} {m['wall_s']:6.2f} s", file=sys.stderr, flush=True)
 
     best = {k: min(m["wall_s"] for m in v) for k, v in runs.items()}
+    best_cpu = {k: min(m["cpu_s"] for m in v) for k, v in runs.items()}
+    cpu_ratio = best_cpu["build"] / best_cpu["bare"]
     med_ratio = statistics.median(b["wall_s"] / a["wall_s"] for a, b in zip(runs["bare"], runs["build"]))
     med_thr = statistics.median(b["wall_s"] / a["wall_s"] for a, b in zip(runs["bare"], runs["threads"]))
     ratio, ratio_thr = best["build"] / best["bare"], best["threads"] / best["bare"]
@@ -91,6 +104,13 @@ def main() -> int:
             ("datagraph build (CLI), best", f"{best['build']:.2f} s", "", None),
             ("build / bare, best-of-N", f"{ratio:.3f}", f"<= {target}", ratio <= target),
             ("build / bare, median of rounds", f"{med_ratio:.3f}", f"<= {target} (info)", None),
+            (
+                "CPU (user + sys), bare / build, best",
+                f"{best_cpu['bare']:.2f} / {best_cpu['build']:.2f} s",
+                "",
+                None,
+            ),
+            ("build / bare CPU, best-of-N", f"{cpu_ratio:.3f}", f"<= {target} (info)", None),
             ("build / bare, in-process work only", f"{in_ratio:.3f}", "(info)", None),
             ("split of fastest CLI build: decode", f"{split['decode']:.2f} s", "", None),
             ("  register (KISS-ICP)", f"{split['register']:.2f} s", "", None),
