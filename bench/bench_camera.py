@@ -31,7 +31,7 @@ TOPIC = "/camera/front/image/compressed"
 
 def remux_10hz(src: Path) -> Path:
     """``src`` with its 2 Hz camera replaced by a 10 Hz 640 x 480 one (see the module), cached."""
-    out = CACHE / f"{src.stem}_cam10hz.mcap"
+    out = CACHE / f"{src.stem}_cam10hz_tf.mcap"  # the images keep their frame_id
     if out.exists():
         return out
     import numpy as np
@@ -58,6 +58,7 @@ def remux_10hz(src: Path) -> Path:
             if channel.topic == TOPIC:
                 msg = ts.deserialize_cdr(message.data, "sensor_msgs/msg/CompressedImage")
                 frames.append((msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec, bytes(msg.data)))
+                frame_id = msg.header.frame_id  # kept: /tf_static chains the lidar to it (the extrinsic)
                 continue
             w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
         assert image_channel is not None, f"{src} has no camera"
@@ -72,7 +73,7 @@ def remux_10hz(src: Path) -> Path:
             buf = io.BytesIO()
             img.save(buf, "JPEG", quality=85)
             hdr = T["std_msgs/msg/Header"](
-                stamp=T["builtin_interfaces/msg/Time"](sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id="camera"
+                stamp=T["builtin_interfaces/msg/Time"](sec=stamp // 10**9, nanosec=stamp % 10**9), frame_id=frame_id
             )
             msg = T["sensor_msgs/msg/CompressedImage"](
                 header=hdr, format="jpeg", data=np.frombuffer(buf.getvalue(), dtype=np.uint8)

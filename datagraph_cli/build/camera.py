@@ -6,12 +6,19 @@ order. An image belongs to the place whose visit spans its header stamp (a visit
 the one nearest the robot's position then (the final trajectory, interpolated). Images outside the
 trajectory, or in no place's visit, are counted and left out.
 
-Choosing (``KeyframeChoice``): per place a few candidates are kept as the images stream by, spread in
-heading and time: when there are more than ``CANDIDATES_PER_KEYFRAME`` x keyframes, the two nearest
-in (heading, time) are merged into the sharper (variance of the Laplacian: motion blur lowers it). At
-the end, candidates much blurrier than the place's sharpest are dropped, and the keyframes are picked
-farthest-first from the sharpest. So memory holds a bounded number of small records per place; the
-candidates' image bytes wait in the store's temporary folder, not in memory.
+Choosing: per place a few candidates are kept as the images stream by (at most
+``CANDIDATES_PER_KEYFRAME`` x keyframes), and candidates much blurrier than the place's sharpest
+(variance of the Laplacian: motion blur lowers it) are never keyframes.
+
+* A calibrated camera (CameraInfo) with an extrinsic: the keyframes that together show the most of
+  the node's own lidar cloud (``build.cover.CoverChoice``), judged from each image's pose before it is
+  decoded; where coverage cannot tell them apart, the spread below picks.
+* Otherwise (``KeyframeChoice``), spread in heading and time: past the capacity, the two nearest in
+  (heading, time) are merged into the sharper; at the end the keyframes are picked farthest-first
+  from the sharpest.
+
+So memory holds a bounded number of small records per place; the candidates' image bytes wait in the
+store's temporary folder, not in memory.
 
 Each keyframe is written as ``nodes/NNNNN_<camera>_<k>.jpg`` (node id on five digits, ``k`` in time
 order), at most ``max_size`` px on its long side; a JPEG that fits is copied as logged.
@@ -27,13 +34,15 @@ import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from datagraph_cli.build.cover import CoverChoice, CoverTarget, in_view
 from datagraph_cli.build.extrinsic import EXTRINSIC_FORM, CameraModel, camera_model, check_extrinsic, parse_extrinsic
 from datagraph_cli.errors import LogError
+from datagraph_cli.geometry.camera import CameraGeometry
 from datagraph_cli.io.images import CameraFrame, sharpness
 from datagraph_cli.io.logs import LogReader, ReadStats
 from datagraph_cli.io.trajectory import rotation_to_quaternion
@@ -57,6 +66,12 @@ class CameraConfig(BaseModel):
         default=None, description="Image/CompressedImage topics to read; default: every image topic of the log"
     )
     keyframes: int = Field(default=4, ge=1, le=32, description="keyframes per node and camera")
+    choice: Literal["cover", "spread"] = Field(
+        default="cover",
+        description="cover: a calibrated camera's keyframes (CameraInfo and an extrinsic) are those that show the "
+        "most of the node's lidar cloud; spread: every camera's are spread in heading and time (as a camera "
+        "without calibration or extrinsic always is)",
+    )
     max_size: int = Field(default=1024, ge=64, le=8192, description="a keyframe's long side at most, px")
     extrinsics: dict[str, tuple[float, float, float, float, float, float, float]] = Field(
         default={},
@@ -122,7 +137,9 @@ class TopicCounts:
     outside_trajectory: int = 0
     in_no_place: int = 0
     placed: int = 0
+    judged: int = 0  # placed images decoded for their sharpness
     keyframes: int = 0
+    choice: str = "spread"  # "cover" or "spread" (CameraConfig.choice)
 
 
 @dataclass
@@ -188,7 +205,15 @@ class KeyframeChoice:
         self.capacity = CANDIDATES_PER_KEYFRAME * keyframes
         self.candidates: list[_Candidate] = []
 
-    def offer(self, cand: _Candidate) -> _Candidate | None:
+    def wants(self, seen: np.ndarray | None = None) -> bool:
+        """Every image is judged: the spread needs each one's sharpness (``CoverChoice.wants``'s peer)."""
+        return True
+
+    def blurred(self, sharpness: float) -> bool:
+        """None is refused as it comes: the blur test is made at the end, against the place's sharpest."""
+        return False
+
+    def offer(self, cand: _Candidate, seen: np.ndarray | None = None) -> _Candidate | None:
         """Take ``cand``; returns the candidate dropped to stay within capacity (maybe ``cand``)."""
         self.candidates.append(cand)
         if len(self.candidates) <= self.capacity:
@@ -209,14 +234,21 @@ class KeyframeChoice:
         if not self.candidates:
             return []
         top = max(c.sharpness for c in self.candidates)
-        pool = [c for c in self.candidates if c.sharpness >= BLUR_RATIO * top]
-        picked = [max(pool, key=lambda c: c.sharpness)]
-        rest = [c for c in pool if c is not picked[0]]
+        rest = [c for c in self.candidates if c.sharpness >= BLUR_RATIO * top]
+        picked: list[_Candidate] = []
         while rest and len(picked) < self.keyframes:
-            far = max(rest, key=lambda c: (min(_distance(c, p) for p in picked), c.sharpness))
+            far = spread_next(picked, rest)
             picked.append(far)
             rest.remove(far)
         return sorted(picked, key=lambda c: c.stamp_ns)
+
+
+def spread_next(picked: Sequence[_Candidate], rest: Sequence[_Candidate]) -> _Candidate:
+    """The next keyframe by spread: the sharpest first, then the one farthest in (heading, time) from
+    those picked (the sharper of equals)."""
+    if not picked:
+        return max(rest, key=lambda c: c.sharpness)
+    return max(rest, key=lambda c: (min(_distance(c, p) for p in picked), c.sharpness))
 
 
 class PlaceIndex:
@@ -283,21 +315,37 @@ def collect_keyframes(
     store_tmp: Path,
     on_image: Callable[[], None] | None = None,
     lidar_frame: str = "",
+    clouds: Sequence[Path] | None = None,
 ) -> CameraResult:
-    """Read each camera topic once and write every node's keyframes under ``store_tmp/nodes``; then
-    each camera's CameraInfo and its extrinsic in ``lidar_frame`` (``build.extrinsic``)."""
+    """Read each camera topic once and write every node's keyframes under ``store_tmp/nodes``, with
+    each camera's CameraInfo and its extrinsic in ``lidar_frame`` (``build.extrinsic``). ``clouds``:
+    each place's PLY (by place index), which a calibrated camera's keyframes are chosen to show
+    (``build.cover``); without them, or for a camera without calibration or extrinsic, the keyframes
+    are spread in heading and time."""
     result = CameraResult(config=config)
     if not topics or not places:
         return result
     index = PlaceIndex(stamps, poses, places)
     names = camera_names(topics)
+    transforms = reader.static_transforms()
+    targets = CoverTarget(clouds) if clouds is not None else None
     spool = store_tmp / "camera.spool"
     spool.mkdir(exist_ok=True)
     try:
         for topic in topics:
             counts = TopicCounts(topic, names[topic])
             result.topics.append(counts)
-            choices = _choose(reader, topic, config, index, counts, spool, on_image)
+            first = next(reader.frames(topic), None)  # the images' frame: the extrinsic's child
+            counts.frame_id = first.frame_id if first is not None else ""
+            info, why = reader.camera_info(topic, counts.frame_id)
+            model = camera_model(topic, counts.frame_id, lidar_frame, info, transforms, config.extrinsics, why)
+            result.models[topic] = model
+            camera = CameraGeometry.of_topic(topic, model.info, model.extrinsic)
+            cover = None
+            if config.choice == "cover" and targets is not None and not isinstance(camera, str):
+                cover = (camera, targets)
+                counts.choice = "cover"
+            choices = _choose(reader, topic, config, index, counts, spool, on_image, cover)
             for place_idx, choice in choices.items():
                 node = index.ids[place_idx]
                 for k, cand in enumerate(choice.chosen()):
@@ -306,12 +354,6 @@ def collect_keyframes(
                     counts.keyframes += 1
     finally:
         shutil.rmtree(spool, ignore_errors=True)
-    transforms = reader.static_transforms()
-    for counts in result.topics:
-        info, why = reader.camera_info(counts.topic, counts.frame_id)
-        result.models[counts.topic] = camera_model(
-            counts.topic, counts.frame_id, lidar_frame, info, transforms, config.extrinsics, why
-        )
     return result
 
 
@@ -334,14 +376,25 @@ def _choose(
     counts: TopicCounts,
     spool: Path,
     on_image: Callable[[], None] | None,
-) -> dict[int, KeyframeChoice]:
-    choices: dict[int, KeyframeChoice] = {}
+    cover: tuple[CameraGeometry, CoverTarget] | None = None,
+) -> dict[int, KeyframeChoice | CoverChoice]:
+    """Every placed image of ``topic`` offered to its place's choice: by what it shows of the place's
+    cloud with ``cover`` (the calibrated camera and the clouds), else by spread. An image the choice
+    does not want by its pose is never decoded; one it wants is judged for sharpness at a small size."""
+    capacity = CANDIDATES_PER_KEYFRAME * config.keyframes
+
+    def new_choice() -> KeyframeChoice | CoverChoice:
+        if cover is None:
+            return KeyframeChoice(config.keyframes)
+        return CoverChoice(config.keyframes, capacity, BLUR_RATIO, spread_next)
+
+    choices: dict[int, KeyframeChoice | CoverChoice] = {}
+    sized: dict[tuple[int, int], CameraGeometry | str] = {}  # the calibration at each image size met
     stats = ReadStats()
     for frame in reader.frames(topic, stats):
         counts.images += 1
         if on_image is not None:
             on_image()
-        counts.frame_id = counts.frame_id or frame.frame_id
         pose = index.pose_at(frame.stamp_ns)
         if pose is None:
             counts.outside_trajectory += 1
@@ -351,19 +404,24 @@ def _choose(
             counts.in_no_place += 1
             continue
         counts.placed += 1
+        choice = choices.setdefault(place, new_choice())
+        seen = None
+        if cover is not None:
+            size = (frame.width, frame.height)
+            camera = sized[size] if size in sized else sized.setdefault(size, cover[0].at_size(*size))
+            points = cover[1].points(place)
+            # an image not of the calibration's aspect shows nothing known: it only fills a pool with room
+            seen = in_view(points, camera, pose) if isinstance(camera, CameraGeometry) else np.zeros(len(points), bool)
+        if not choice.wants(seen):
+            continue
+        sharp = sharpness(frame.gray())
+        counts.judged += 1
+        if choice.blurred(sharp):
+            continue
         heading = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
         path = spool / f"{counts.camera}_{frame.index}.{frame.kind}"
-        cand = _Candidate(
-            frame.stamp_ns,
-            heading,
-            sharpness(frame.gray()),
-            path,
-            frame.kind,
-            frame.frame_id,
-            frame.width,
-            frame.height,
-        )
-        dropped = choices.setdefault(place, KeyframeChoice(config.keyframes)).offer(cand)
+        cand = _Candidate(frame.stamp_ns, heading, sharp, path, frame.kind, frame.frame_id, frame.width, frame.height)
+        dropped = choice.offer(cand, seen)
         if dropped is not cand:
             _spill(frame, path)
         if dropped is not None and dropped is not cand:

@@ -98,12 +98,21 @@ class Extrinsic:
     source: str  # "option" or "tf_static"
     frames: list[str] = field(default_factory=list)  # the chain, lidar frame first
 
+    @property
+    def translation(self) -> np.ndarray:
+        return self.T[:3, 3]
+
+    @property
+    def rotation(self) -> tuple[float, float, float, float]:
+        """qx, qy, qz, qw."""
+        return rotation_to_quaternion(self.T[:3, :3])
+
     def record(self) -> dict[str, Any]:
         return {
             "parent_frame": self.parent,
             "child_frame": self.child,
-            "translation": [round(float(v), 6) for v in self.T[:3, 3]],
-            "rotation": [round(float(v), 8) for v in rotation_to_quaternion(self.T[:3, :3])],
+            "translation": [round(float(v), 6) for v in self.translation],
+            "rotation": [round(float(v), 8) for v in self.rotation],
             "source": self.source,
             "chain": list(self.frames),
         }

@@ -268,6 +268,7 @@ def build_datagraph(
                         places.places,
                         writer.tmp,
                         lidar_frame=scans.frame_id,
+                        clouds=[places.root / ply for ply in places.plys],
                     )
                 _warn_cameras(report, camera_result)
             t_write = time.perf_counter()

@@ -360,7 +360,15 @@ class CameraTopicRecord(Record):
     outside_trajectory: Count = Field(default=0, description="images stamped outside the trajectory")
     in_no_place: Count = Field(default=0, description="images stamped in no node's visit")
     placed: Count = Field(default=0, description="images that fell in a node's visit")
+    judged: Count | None = Field(
+        default=None, description="placed images decoded and judged for sharpness (the others left out by their pose)"
+    )
     keyframes: Count = 0
+    choice: Literal["cover", "spread"] | None = Field(
+        default=None,
+        description="how the keyframes were chosen: cover (to show the most of the node's lidar cloud: a calibrated "
+        "camera with an extrinsic) or spread (in heading and time)",
+    )
     info: CameraInfoRecord | None = Field(default=None, description="None: the log has no CameraInfo for it")
     extrinsic: ExtrinsicRecord | None = Field(default=None, description="None: neither /tf_static nor given")
     notes: list[Text] = Field(default=[], description="why the calibration or the extrinsic is missing")

@@ -57,7 +57,8 @@ class CameraGeometry:
 
     @classmethod
     def of(cls, info: Any, extrinsic: Any, rectified: bool = False) -> CameraGeometry | str:
-        """From a CameraInfoRecord and an ExtrinsicRecord (``formats.graph``), or why not (text):
+        """From a CameraInfoRecord and an ExtrinsicRecord (``formats.graph``; or the build's
+        ``io.camera_info.CameraInfo`` and ``build.extrinsic.Extrinsic``), or why not (text):
         either missing, or a distortion model not read. ``rectified``: the images are rectified
         (an ``image_rect`` topic), so ``P`` projects them and there is no distortion."""
         if info is None:
@@ -76,6 +77,14 @@ class CameraGeometry:
             return f"the camera's distortion model {info.distortion_model!r} is not read"
         T = transform_matrix(extrinsic.translation, extrinsic.rotation)
         return cls(int(info.width), int(info.height), fx, fy, cx, cy, model, d, T)
+
+    @classmethod
+    def of_topic(cls, topic: str, info: Any, extrinsic: Any) -> CameraGeometry | str:
+        """``of`` for the images of ``topic``: a rectified topic (its image's name says ``rect``, as
+        ``image_rect_color``) is projected by ``P``."""
+        from datagraph_cli.io.camera_info import image_name
+
+        return cls.of(info, extrinsic, rectified="rect" in image_name(topic))
 
     def at_size(self, width: int, height: int) -> CameraGeometry | str:
         """The same camera for its images resized to ``width`` x ``height`` (a keyframe's size), or why

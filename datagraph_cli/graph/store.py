@@ -48,7 +48,6 @@ from datagraph_cli.formats.graph import (
     StoreInfo,
 )
 from datagraph_cli.geometry.camera import CameraGeometry
-from datagraph_cli.io.camera_info import image_name
 from datagraph_cli.io.ply import parse_ply
 from datagraph_cli.io.trajectory import quaternion_to_rotation
 from datagraph_cli.types import KeyframeImage, NodeSnapshot
@@ -229,8 +228,7 @@ class Store:
         rec = next((t for t in cam.topics if t.topic == topic), None) if cam is not None else None
         if rec is None:
             return f"the store records no camera for {topic}"
-        rectified = "rect" in image_name(topic)
-        return CameraGeometry.of(rec.info, rec.extrinsic, rectified=rectified)
+        return CameraGeometry.of_topic(topic, rec.info, rec.extrinsic)
 
     @property
     def has_images(self) -> bool:
