@@ -7,8 +7,10 @@ The logs: ``simulate --camera`` (6 rooms, seed 3; 1 and 3 laps) renders its came
 (ray casting costs ~0.3 s a frame). For a 10 Hz, 640 x 480 camera, the benchmark remuxes each log
 with every 0.1 s a frame made from the nearest rendered one, upscaled to 640 x 480 and shifted by a
 few pixels (so that no two JPEGs are alike): the decoding, sharpness and spooling cost of a 10 Hz
-VGA camera, on the simulator's pictures. Each build runs in a fresh process (``common.run_measured``);
-with and without camera alternate, the best of ``--runs`` is kept.
+VGA camera, on the simulator's pictures (each keeping its frame_id, so that /tf_static gives the
+camera's extrinsic and the calibrated keyframe choice runs, as on the simulator's own logs). Each build
+runs in a fresh process (``common.run_measured``); with and without camera alternate, the best of
+``--runs`` is kept; on a loaded machine read the CPU-time rows.
 """
 
 from __future__ import annotations
@@ -90,8 +92,9 @@ def remux_10hz(src: Path) -> Path:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=2)
+    ap.add_argument("--laps", type=int, nargs="+", default=[1, 3], help="the logs: 1 and 3 laps (RSS needs both)")
     args = ap.parse_args()
-    logs = {laps: remux_10hz(cached_log("cam", rooms=6, seed=3, laps=laps, camera=True)) for laps in (1, 3)}
+    logs = {laps: remux_10hz(cached_log("cam", rooms=6, seed=3, laps=laps, camera=True)) for laps in args.laps}
     res: dict[tuple[int, str], list[dict]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.runs):
@@ -108,6 +111,7 @@ def main() -> int:
                         flush=True,
                     )
     best = {k: min(v, key=lambda m: m["wall_s"]) for k, v in res.items()}
+    cpu = {k: min(m["cpu_s"] for m in v) for k, v in res.items()}
     rss = {k: min(m["rss_mib"] for m in v) for k, v in res.items()}
     print(f"\nbench_camera: {machine()}\n")
     rows = []
@@ -123,7 +127,16 @@ def main() -> int:
                 ratio <= TARGET_TIME,
             )
         )
-    for mode in ("camera", "lidar"):
+        rows.append(
+            (
+                f"{laps} lap(s): CPU time (user + system) with the camera / without (the figure under load)",
+                f"{cpu[(laps, 'camera')]:.1f} / {cpu[(laps, 'lidar')]:.1f} s = "
+                f"{cpu[(laps, 'camera')] / cpu[(laps, 'lidar')]:.3f}x",
+                f"<= {TARGET_TIME}x",
+                cpu[(laps, "camera")] / cpu[(laps, "lidar")] <= TARGET_TIME,
+            )
+        )
+    for mode in ("camera", "lidar") if {1, 3} <= set(logs) else ():
         ratio = rss[(3, mode)] / rss[(1, mode)]
         rows.append(
             (

@@ -25,7 +25,8 @@ _RSS_WRAPPER = (
     "import resource, subprocess, sys, time\n"
     "t = time.perf_counter(); p = subprocess.run(sys.argv[1:], stdout=subprocess.PIPE, text=True)\n"
     "wall = time.perf_counter() - t; rc = p.returncode; sys.stdout.write(p.stdout)\n"
-    "print('\\n__BENCH__ %d %.6f %d' % (rc, wall, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss))\n"
+    "r = resource.getrusage(resource.RUSAGE_CHILDREN)\n"
+    "print('\\n__BENCH__ %d %.6f %d %.6f' % (rc, wall, r.ru_maxrss, r.ru_utime + r.ru_stime))\n"
 )
 
 
@@ -58,13 +59,14 @@ def log_summary(path: Path) -> dict:
 
 
 def run_measured(cmd: list[str]) -> dict:
-    """Run ``cmd`` in a fresh process: its wall time (s), peak RSS (MiB), exit code and stdout."""
+    """Run ``cmd`` in a fresh process: its wall time (s), CPU time (user + system, s: on a loaded
+    machine the figure to compare), peak RSS (MiB), exit code and stdout."""
     out = subprocess.run([PY, "-c", _RSS_WRAPPER, *cmd], stdout=subprocess.PIPE, text=True, check=True).stdout
     body, _, tail = out.rpartition("\n__BENCH__ ")
-    rc, wall, rss_kib = tail.split()
+    rc, wall, rss_kib, cpu = tail.split()
     if int(rc) != 0:
         raise SystemExit(f"benchmark child failed (exit {rc}): {' '.join(cmd)}")
-    return {"wall_s": float(wall), "rss_mib": int(rss_kib) / 1024, "stdout": body}
+    return {"wall_s": float(wall), "cpu_s": float(cpu), "rss_mib": int(rss_kib) / 1024, "stdout": body}
 
 
 def machine() -> str:

@@ -210,7 +210,7 @@ class KeyframeChoice:
         return True
 
     def blurred(self, sharpness: float) -> bool:
-        """None is refused as it comes: the blur test is made at the end, against the place's sharpest."""
+        """No image is refused as it comes: the blur test is made at the end, against the place's sharpest."""
         return False
 
     def offer(self, cand: _Candidate, seen: np.ndarray | None = None) -> _Candidate | None:
