@@ -321,6 +321,7 @@ def test_the_store_keeps_the_cameras_calibration_and_extrinsic(sim_store):
     # info says whether what a model points at in the photographs can be placed by the lidar.
     (status,) = load_store(result.store).info().cameras
     assert (status.topic, status.calibrated, status.extrinsic) == (topic["topic"], True, "tf_static")
+    assert status.choice == topic["choice"] == "cover"  # calibrated, with an extrinsic: chosen by what it shows
     assert status.keyframes == topic["keyframes"] > 0
 
 
@@ -340,14 +341,21 @@ def test_info_says_a_camera_without_calibration_cannot_place_what_is_pointed_at(
     (line,) = [row for row in r.stdout.splitlines() if row.startswith("camera\t")]
     topic = graph["graph"]["camera"]["topics"][0]
     assert line == (
-        f"camera\t{topic['topic']}: {topic['keyframes']} keyframes, no CameraInfo, extrinsic from /tf_static "
+        f"camera\t{topic['topic']}: {topic['keyframes']} keyframes, chosen to show the lidar cloud, no CameraInfo, "
+        "extrinsic from /tf_static "
         "(what a model points at keeps the node's position)"
     )
     info = json.loads(
         subprocess.run([sys.executable, "-m", "datagraph_cli", "info", str(copy), "--json"], capture_output=True).stdout
     )
     assert info["cameras"] == [
-        {"topic": topic["topic"], "keyframes": topic["keyframes"], "calibrated": False, "extrinsic": "tf_static"}
+        {
+            "topic": topic["topic"],
+            "keyframes": topic["keyframes"],
+            "calibrated": False,
+            "extrinsic": "tf_static",
+            "choice": "cover",
+        }
     ]
 
 

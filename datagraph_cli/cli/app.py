@@ -386,8 +386,9 @@ def _camera_line(summary: "StoreInfo") -> str:
     if not summary.cameras:
         return "none (built without camera images)"
     extrinsic = {"tf_static": "extrinsic from /tf_static", "option": "extrinsic given", None: "no extrinsic"}
+    choice = {"cover": ", chosen to show the lidar cloud", "spread": ", spread in heading and time", None: ""}
     return "; ".join(
-        f"{c.topic}: {c.keyframes} keyframes, {'calibrated' if c.calibrated else 'no CameraInfo'}, "
+        f"{c.topic}: {c.keyframes} keyframes{choice[c.choice]}, {'calibrated' if c.calibrated else 'no CameraInfo'}, "
         f"{extrinsic[c.extrinsic]}"
         + ("" if c.calibrated and c.extrinsic else " (what a model points at keeps the node's position)")
         for c in summary.cameras

@@ -474,6 +474,9 @@ class CameraStatus(Record):
     keyframes: Count = Field(description="this camera's keyframes in the store")
     calibrated: Flag = Field(description="the log's CameraInfo for it was read")
     extrinsic: Literal["tf_static", "option"] | None = Field(description="where its extrinsic came from; None: none")
+    choice: Literal["cover", "spread"] | None = Field(
+        default=None, description="how its keyframes were chosen (graph.camera.topics[].choice); None: not recorded"
+    )
 
 
 class StoreInfo(Record):

@@ -283,6 +283,7 @@ class Store:
                     keyframes=t.keyframes,
                     calibrated=t.info is not None,
                     extrinsic=t.extrinsic.source if t.extrinsic is not None else None,
+                    choice=t.choice,
                 )
                 for t in (m.camera.topics if m.camera is not None else [])
             ],
