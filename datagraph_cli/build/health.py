@@ -17,7 +17,8 @@ Two kinds of evidence, both from the build itself:
 
 Stretches without closures carry no correction evidence: there the report can only say what the
 registration showed. Spans are merged where they touch, and a node is degraded when any of its
-visits overlaps a span.
+visits overlaps a span. A span that ``build.repair`` re-registered onto the trusted map around it is
+no longer degraded (``repaired``): ``spans()`` leaves it out, the record keeps its outcome.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datagraph_cli.formats.graph import OdometryHealthRecord
+from datagraph_cli.formats.graph import OdometryHealthRecord, SpanRepairRecord
 from datagraph_cli.io.trajectory import rotation_angle_deg
 
 JUMP_M, JUMP_DEG = 0.5, 10.0  # one scan's departure from the constant-velocity prediction
@@ -56,6 +57,7 @@ class OdometryHealth:
         self._last_stamp: int | None = None
         self._scans = 0
         self._periods: deque[int] = deque(maxlen=21)  # the latest scan-to-scan intervals, ns
+        self._repaired: set[tuple[int, int]] = set()  # (t0, t1) of the spans repaired
 
     def scan(self, stamp_ns: int, deviation: np.ndarray) -> None:
         """One registered scan and its model deviation (4x4: prediction^-1 x ICP result)."""
@@ -93,8 +95,16 @@ class OdometryHealth:
                     Span(stamps[i], stamps[i + 1], [f"loop closure corrected {dm:.2f} m / {dd:.1f} deg"], dm, dd)
                 )
 
+    def repaired(self, span: Span) -> None:
+        """``span`` (one of ``found()``) was repaired: it is no longer degraded."""
+        self._repaired.add((span.t0, span.t1))
+
     def spans(self) -> list[Span]:
-        """The degraded spans, in time order, merged where they overlap, within the scans' time."""
+        """The degraded spans, in time order, without those repaired."""
+        return [s for s in self.found() if (s.t0, s.t1) not in self._repaired]
+
+    def found(self) -> list[Span]:
+        """Every degraded span found, in time order, merged where they overlap, within the scans' time."""
         merged: list[Span] = []
         lo = self._first_stamp if self._first_stamp is not None else -(2**63)
         hi = self._last_stamp if self._last_stamp is not None else 2**63 - 1
@@ -124,8 +134,11 @@ class OdometryHealth:
         """True when any visit [t0, t1] (ns) overlaps any span."""
         return any(v0 <= s.t1 and s.t0 <= v1 for v0, v1 in visits for s in spans)
 
-    def record(self, start_ns: int, largest_m: float, largest_deg: float) -> OdometryHealthRecord:
-        """``odometry_health`` in the store: spans in log seconds and seconds from the first scan."""
+    def record(
+        self, start_ns: int, largest_m: float, largest_deg: float, repairs: list[SpanRepairRecord] | None = None
+    ) -> OdometryHealthRecord:
+        """``odometry_health`` in the store: the spans still degraded in log seconds and seconds from the
+        first scan, and what the repair made of each span found (``repairs``)."""
         spans = self.spans()
         return OdometryHealthRecord.model_validate(
             {
@@ -140,6 +153,7 @@ class OdometryHealth:
                     }
                     for s in spans
                 ],
+                "repairs": [r.model_dump(mode="json") for r in repairs or []],
                 "largest_correction_m": round(largest_m, 3),
                 "largest_correction_deg": round(largest_deg, 2),
                 "largest_registration_jump_m": round(self.largest_jump_m, 3),

@@ -1,13 +1,14 @@
 """The build pipeline: four named stages, each with a typed result.
 
 1. ``read_and_register``: read the log's scans and register them with KISS-ICP -> ``Trajectory``;
-2. ``close_loops``: close loops (map-closures + gtsam) and correct every pose -> ``ClosedLoops``;
+2. ``close_loops``: close loops (map-closures + gtsam) and correct every pose -> ``ClosedLoops``, then
+   ``repair_degraded``: re-register each degraded span onto the trusted map around it (``build.repair``);
 3. ``segment``: cut the final trajectory into places and join them -> ``Places``;
 4. ``write_store``: the trajectories and graph.json (``graph_json``) -> the store.
 
 With loop closure (the default) the places are cut from the optimised trajectory: stage 1 feeds the
 loop closer and spools the keyframes; stage 2 solves the pose graph; stage 3 replays the spooled
-keyframes into the segmenter at their corrected poses. Without it, stage 1 hands each registered scan
+keyframes into the segmenter at their corrected (and repaired) poses. Without it, stage 1 hands each registered scan
 to the segmenter at once, stage 2 keeps the poses as registered and stage 3 only settles the places.
 What the build warns about is collected in a ``BuildReport`` (``BuildResult.warnings``).
 Between stages 3 and 4, each camera topic is read once and every node keeps its keyframes
@@ -48,6 +49,7 @@ from datagraph_cli.build.odometry import (
     Registered,
 )
 from datagraph_cli.build.places import Place, SegmentConfig, Segmenter
+from datagraph_cli.build.repair import SpanRepair, repair_spans
 from datagraph_cli.build.spool import KeyframeSpool
 from datagraph_cli.build.stages import Background, InOrder, ReadAhead, prefetch
 from datagraph_cli.errors import LogError
@@ -155,6 +157,7 @@ class ClosedLoops:
 
     poses: np.ndarray  # (N, 4, 4): the odometry corrected by the pose graph (as registered when off)
     record: LoopClosureRecord
+    repairs: list[SpanRepair] = field(default_factory=list)  # each degraded span's repair (loop closure on)
 
     @property
     def accepted(self) -> int | None:
@@ -225,14 +228,17 @@ def build_datagraph(
     ``on_progress(scans_done, scans_total_or_None)`` is called after every scan (on the caller's thread).
     ``on_warning(message)`` for each warning as it is found (all of them: ``BuildResult.warnings``).
     ``timings``: seconds spent reading+decoding, registering, segmenting (each on its own thread with
-    ``overlap``, so they can add up to more than ``total``), closing loops, writing the graph, and the
-    caller's thread waiting on the other two (``wait``).
+    ``overlap``, so they can add up to more than ``total``), closing loops, repairing degraded spans
+    (``repair``; ``repair_cpu``: its CPU seconds, every thread), writing the graph, and the caller's
+    thread waiting on the other two (``wait``).
     """
     config = config or BuildConfig()
     log = Path(log)
     out = Path(out) if out is not None else default_store_path(log)
     report = BuildReport(on_warning)
-    timings = dict.fromkeys(("decode", "register", "segment", "loop_closure", "camera", "write", "wait"), 0.0)
+    timings = dict.fromkeys(
+        ("decode", "register", "segment", "loop_closure", "repair", "repair_cpu", "camera", "write", "wait"), 0.0
+    )
     t_start = time.perf_counter()
     with open_log(log) as reader:
         # The log's sha256 (provenance) on a lowest-priority thread: it runs when KISS-ICP leaves a core
@@ -283,7 +289,11 @@ def build_datagraph(
                 odometry_stats=asdict(odom.stats),
                 unread_time_fields=list(reader.stats.unread_time_fields),
                 reader_stats=_reader_stats(reader),
-                odometry_health=health.record(trajectory.stamps[0], *closed.largest_correction),
+                odometry_health=health.record(
+                    trajectory.stamps[0],
+                    *closed.largest_correction,
+                    [r.record(trajectory.stamps[0]) for r in closed.repairs],
+                ),
                 degraded=health.spans(),
                 cameras=camera_result,
             )
@@ -347,6 +357,10 @@ def _with_loop_closure(
         with _timed(timings, "loop_closure"):
             closed = close_loops(closer, trajectory, health)
         closer.report(report.warn, strict=config.strict)  # closures dropped as implausible: said, or refused
+        cpu = time.process_time()
+        with _timed(timings, "repair"):
+            closed = repair_degraded(closed, trajectory, health, spool)
+        timings["repair_cpu"] = time.process_time() - cpu
         with _timed(timings, "segment"):
             # The free-space map only from scans outside the degraded spans.
             trusted = ~health.inside(trajectory.stamp_array())
@@ -493,6 +507,21 @@ def close_loops(closer: LoopCloser, trajectory: Trajectory, health: OdometryHeal
     return ClosedLoops(poses, closer.record())
 
 
+def repair_degraded(
+    closed: ClosedLoops, trajectory: Trajectory, health: OdometryHealth, spool: KeyframeSpool
+) -> ClosedLoops:
+    """Stage 2's end: each degraded span re-registered onto the trusted map around it (``build.repair``);
+    a span repaired is no longer degraded (``health.repaired``), its scans' poses are the repaired ones."""
+    spans = health.found()
+    if not spans:
+        return closed
+    poses, repairs = repair_spans(spans, trajectory.stamp_array(), closed.poses, spool)
+    for r in repairs:
+        if r.repaired:
+            health.repaired(r.span)
+    return ClosedLoops(poses, closed.record, repairs)
+
+
 def segment(seg: Segmenter) -> Places:
     """Stage 3's end: every place flushed to its PLY and settled on its representative pose, and the
     edges between them."""
@@ -546,11 +575,22 @@ def _warn(report: BuildReport, record: BuildRecord, truncation: str) -> None:
             + (f", {duplicate} duplicated (the stamp of the scan before again)" if duplicate else "")
         )
     start = record.trajectory.stamps[0]
+    not_repaired = {(r.span.t0, r.span.t1): r.why for r in record.closed.repairs if not r.repaired}
     for s in record.degraded:
+        why = not_repaired.get((s.t0, s.t1))
         report.warn(
             f"odometry degraded from {(s.t0 - start) / 1e9:.1f} s to {(s.t1 - start) / 1e9:.1f} s "
             f"into the log ({'; '.join(s.reasons)}): nodes built from those scans are marked degraded"
+            + (f" (not repaired: {why})" if why else "")
         )
+    for r in record.closed.repairs:
+        if r.repaired:
+            report.warn(
+                f"odometry repaired from {(r.span.t0 - start) / 1e9:.1f} s to {(r.span.t1 - start) / 1e9:.1f} s "
+                f"into the log ({'; '.join(r.span.reasons)}): its {r.scans} kept scan(s) fit the trusted map "
+                f"around it after at most {r.largest_correction_m:.2f} m / {r.largest_correction_deg:.1f} deg; "
+                "their poses are re-registered and their nodes are not marked degraded"
+            )
 
 
 def _without_lidar_pictures(

@@ -3,7 +3,8 @@
 With loop closure the places are cut from the optimised trajectory, which exists only once the whole
 log is registered. Rather than holding the scans (memory would grow with the mission) or decoding and
 deskewing the log a second time, the build writes each scan that can become a keyframe to one file in
-the store's temporary folder and replays it after the optimisation.
+the store's temporary folder and replays it after the optimisation (``read`` gives one scan back
+before that: the repair of degraded spans looks at a few).
 
 Only what the segmenter can use is written: a scan once the robot moved ``distance`` or turned
 ``angle`` since the last one kept (half the keyframe spacing, so every keyframe of the corrected
@@ -46,6 +47,18 @@ class KeyframeSpool:
         self._index[index] = (self.bytes, len(near))
         self._file.write(data)
         self.bytes += len(data)
+
+    def read(self, index: int) -> np.ndarray | None:
+        """Scan ``index``'s kept points (float64, sensor frame), or None when it was not kept: for a
+        look at a few scans before the replay (the repair of degraded spans, ``build.repair``)."""
+        kept = self._index.get(index)
+        if kept is None:
+            return None
+        self._file.flush()
+        offset, n = kept
+        with open(self.path, "rb") as f:
+            f.seek(offset)
+            return np.fromfile(f, dtype=np.float32, count=3 * n).astype(np.float64).reshape(n, 3)
 
     def replay(self, count: int) -> Iterator[np.ndarray | None]:
         """For every scan index below ``count``: its kept points (float64, sensor frame) or None.

@@ -422,11 +422,19 @@ def _health_line(health: "HealthSummary | None") -> str:
     """None: a store built before odometry health was recorded."""
     if health is None:
         return "not recorded (store built before odometry health)"
+    repaired = (
+        f"; repaired at {', '.join(f'{a:.1f}-{b:.1f} s' for a, b in health.repaired)} (re-registered: not degraded)"
+        if health.repaired
+        else ""
+    )
     if not health.degraded:
-        return "no degraded span found"
+        return ("no degraded span left" if health.repaired else "no degraded span found") + repaired
     spans = ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in health.spans)
     nodes = health.degraded_nodes
-    return f"DEGRADED at {spans} into the log; {len(nodes)} node(s) marked degraded ({', '.join(map(str, nodes))})"
+    return (
+        f"DEGRADED at {spans} into the log; {len(nodes)} node(s) marked degraded ({', '.join(map(str, nodes))})"
+        + repaired
+    )
 
 
 @app.command(cls=Command)

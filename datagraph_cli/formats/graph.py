@@ -250,6 +250,22 @@ class HealthSpan(Record):
     correction_deg: Num = 0.0
 
 
+class SpanRepairRecord(Record):
+    """What the repair of degraded odometry (``build.repair``) made of one degraded span."""
+
+    time: Vec2 = Field(description="[start, end] in log time, s")
+    from_start_s: Vec2 = Field(description="[start, end] s from the first scan")
+    reasons: list[Text] = []
+    repaired: Flag = Field(description="its scans were re-registered onto the trusted map around it: not degraded")
+    why: Text = Field(description="'repaired', or why not")
+    scans: Count = Field(default=0, description="kept scans of the span re-registered")
+    fitted: Count = Field(default=0, description="of them, those that fit the map within the bounds")
+    map_scans: Count = Field(default=0, description="trusted keyframes around the span in its map")
+    worst_fitness: Num | None = Field(default=None, description="the lowest share of a scan's points on the map")
+    largest_correction_m: Num = Field(default=0.0, description="the largest move of a fitting scan, m")
+    largest_correction_deg: Num = 0.0
+
+
 class HealthThresholds(Record):
     registration_jump_m: Num | None = None
     registration_jump_deg: Num | None = None
@@ -261,7 +277,10 @@ class OdometryHealthRecord(Record):
     """Where the registered trajectory cannot be trusted (``build.health``)."""
 
     degraded: Flag = False
-    spans: list[HealthSpan] = []
+    spans: list[HealthSpan] = Field(default=[], description="the spans still degraded (not repaired)")
+    repairs: list[SpanRepairRecord] = Field(
+        default=[], description="every degraded span found and whether it was repaired (absent: before repair)"
+    )
     largest_correction_m: Num | None = None
     largest_correction_deg: Num | None = None
     largest_registration_jump_m: Num | None = None
@@ -441,6 +460,7 @@ class HealthSummary(Record):
 
     degraded: Flag
     spans: list[Vec2] = Field(description="[start, end] s from the first scan of each degraded span")
+    repaired: list[Vec2] = Field(default=[], description="[start, end] s from the first scan of each span repaired")
     largest_correction_m: Num | None = None
     largest_correction_deg: Num | None = None
     degraded_nodes: list[Count] = []
@@ -452,6 +472,7 @@ class HealthSummary(Record):
         return cls(
             degraded=health.degraded,
             spans=[s.from_start_s for s in health.spans],
+            repaired=[r.from_start_s for r in health.repairs if r.repaired],
             largest_correction_m=health.largest_correction_m,
             largest_correction_deg=health.largest_correction_deg,
             degraded_nodes=degraded_nodes,
