@@ -146,4 +146,12 @@ def test_a_build_repairs_a_span_whose_scans_fit_and_its_nodes_are_not_degraded(t
     said = [w for w in result.warnings if w.startswith("odometry repaired from")]
     assert len(said) == len(repaired)
     summary = load_store(tmp_path / "s.datagraph").info().odometry_health
-    assert summary is not None and summary.repaired == [r["from_start_s"] for r in repaired]
+    assert summary is not None and summary.repaired == [tuple(r["from_start_s"]) for r in repaired]
+    assert set(summary.degraded_nodes) == {n["id"] for n in meta["nodes"] if n["degraded"]}
+    # a node visited in a repaired span, and in no span left degraded, is not degraded
+    spared = [
+        n
+        for n in meta["nodes"]
+        if any(v0 <= s1 and s0 <= v1 for v0, v1 in n["visits"] for s0, s1 in (r["time"] for r in repaired))
+    ]
+    assert spared and any(not n["degraded"] for n in spared)
