@@ -96,7 +96,7 @@ def test_a_span_that_does_not_fit_or_has_no_trusted_map_stays_as_it_was(register
     # off by more than a slip: the correction needed is beyond the bound, or the ICP cannot find it
     far = _slipped(stamps, poses, span, _slip(0.0, MAX_SHIFT_M + 1.5, 0.8))
     kept, [outcome] = repair_spans([span], stamps, far, spool)
-    assert not outcome.repaired and "do not fit" in outcome.why
+    assert not outcome.repaired and "does not fit the trusted map" in outcome.why
     assert outcome.fitted < outcome.scans
     assert np.array_equal(kept, far)
     # the whole stretch degraded: nothing trusted around it to vouch for it

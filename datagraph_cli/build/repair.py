@@ -15,7 +15,8 @@ and loop closure has placed them in the final frame, so each span is checked aga
    no slip of a few scans but a wrong match);
 3. the span is repaired only when every one of its kept scans fits: one that does not means the map
    around the span cannot vouch for its neighbours either (the robot saw something there the trusted
-   scans did not, or the odometry is off by more than a slip). A scan without kept points (the robot
+   scans did not, or the odometry is off by more than a slip), so the scans are tried in time order
+   and the first that does not fit ends the span's repair. A scan without kept points (the robot
    had not moved enough since the last keyframe) takes the correction interpolated in time between
    its neighbours', and the span's borders none, so the trajectory stays continuous.
 
@@ -52,8 +53,8 @@ class SpanRepair:
     span: Span
     repaired: bool
     why: str  # "repaired", or why not
-    scans: int = 0  # kept scans of the span re-registered
-    fitted: int = 0  # of them, those that fit
+    scans: int = 0  # kept scans of the span
+    fitted: int = 0  # those that fit, in time order, before the first that did not (all: repaired)
     map_scans: int = 0  # trusted keyframes in the local map
     worst_fitness: float | None = None
     largest_correction_m: float = 0.0
@@ -115,22 +116,25 @@ def _repair(
         return outcome, {}
     target = np.concatenate(local)
     moves: dict[int, np.ndarray] = {}
-    fitness = []
     for i, cloud in scans:
         result = align.fit(target, cloud, max_distance=MAX_DISTANCE)
-        fitness.append(result.fitness if result is not None else 0.0)
+        fitness = result.fitness if result is not None else 0.0
+        outcome.worst_fitness = fitness if outcome.worst_fitness is None else min(outcome.worst_fitness, fitness)
         if result is None or not result.good(MAX_SHIFT_M, MAX_TURN_DEG):
-            continue
+            # The span is repaired whole or not at all: the scans after this one need not be tried.
+            at = (int(stamps[i]) - span.t0) / 1e9
+            outcome.why = f"its scan {at:.1f} s into it does not fit the trusted map around it (" + (
+                f"{fitness:.0%} of its points on the map after a move of {result.shift_m:.2f} m / "
+                f"{result.turn_deg:.1f} deg)"
+                if result is not None
+                else "too few points to tell)"
+            )
+            return outcome, {}
         moves[i] = result.move
+        outcome.fitted += 1
         outcome.largest_correction_m = max(outcome.largest_correction_m, result.shift_m)
         outcome.largest_correction_deg = max(outcome.largest_correction_deg, result.turn_deg)
-    outcome.fitted, outcome.worst_fitness = len(moves), min(fitness)
-    outcome.repaired = len(moves) == len(scans)
-    outcome.why = (
-        "repaired"
-        if outcome.repaired
-        else f"{len(scans) - len(moves)} of its {len(scans)} scans do not fit the trusted map around it"
-    )
+    outcome.repaired, outcome.why = True, "repaired"
     return outcome, moves
 
 

@@ -258,8 +258,10 @@ class SpanRepairRecord(Record):
     reasons: list[Text] = []
     repaired: Flag = Field(description="its scans were re-registered onto the trusted map around it: not degraded")
     why: Text = Field(description="'repaired', or why not")
-    scans: Count = Field(default=0, description="kept scans of the span re-registered")
-    fitted: Count = Field(default=0, description="of them, those that fit the map within the bounds")
+    scans: Count = Field(default=0, description="kept scans (keyframes) of the span")
+    fitted: Count = Field(
+        default=0, description="those that fit the map, in time order, before the first that did not (all: repaired)"
+    )
     map_scans: Count = Field(default=0, description="trusted keyframes around the span in its map")
     worst_fitness: Num | None = Field(default=None, description="the lowest share of a scan's points on the map")
     largest_correction_m: Num = Field(default=0.0, description="the largest move of a fitting scan, m")
