@@ -386,8 +386,9 @@ def _camera_line(summary: "StoreInfo") -> str:
     if not summary.cameras:
         return "none (built without camera images)"
     extrinsic = {"tf_static": "extrinsic from /tf_static", "option": "extrinsic given", None: "no extrinsic"}
+    choice = {"cover": ", chosen to show the lidar cloud", "spread": ", spread in heading and time", None: ""}
     return "; ".join(
-        f"{c.topic}: {c.keyframes} keyframes, {'calibrated' if c.calibrated else 'no CameraInfo'}, "
+        f"{c.topic}: {c.keyframes} keyframes{choice[c.choice]}, {'calibrated' if c.calibrated else 'no CameraInfo'}, "
         f"{extrinsic[c.extrinsic]}"
         + ("" if c.calibrated and c.extrinsic else " (what a model points at keeps the node's position)")
         for c in summary.cameras
@@ -422,11 +423,19 @@ def _health_line(health: "HealthSummary | None") -> str:
     """None: a store built before odometry health was recorded."""
     if health is None:
         return "not recorded (store built before odometry health)"
+    repaired = (
+        f"; repaired at {', '.join(f'{a:.1f}-{b:.1f} s' for a, b in health.repaired)} (re-registered: not degraded)"
+        if health.repaired
+        else ""
+    )
     if not health.degraded:
-        return "no degraded span found"
+        return ("no degraded span left" if health.repaired else "no degraded span found") + repaired
     spans = ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in health.spans)
     nodes = health.degraded_nodes
-    return f"DEGRADED at {spans} into the log; {len(nodes)} node(s) marked degraded ({', '.join(map(str, nodes))})"
+    return (
+        f"DEGRADED at {spans} into the log; {len(nodes)} node(s) marked degraded ({', '.join(map(str, nodes))})"
+        + repaired
+    )
 
 
 @app.command(cls=Command)
