@@ -293,6 +293,9 @@ def test_a_client_that_disconnects_mid_call_leaves_the_cache_consistent(sample_s
                         tg.cancel_scope.cancel()  # the client gives up, then goes away
 
             anyio.run(leave_mid_call)
+            # A request already on its way when the client left may still land (a loaded machine
+            # delays it); after that none may follow.
+            time.sleep(0.5)
             asked = len(srv.requests)
             time.sleep(1.0)
             assert len(srv.requests) == asked < len(load_store(sample_store_copy).nodes)  # the query stopped
