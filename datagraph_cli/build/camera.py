@@ -408,7 +408,9 @@ def _choose(
         seen = None
         if cover is not None:
             size = (frame.width, frame.height)
-            camera = sized[size] if size in sized else sized.setdefault(size, cover[0].at_size(*size))
+            if size not in sized:
+                sized[size] = cover[0].at_size(*size)
+            camera = sized[size]
             points = cover[1].points(place)
             # an image not of the calibration's aspect shows nothing known: it only fills a pool with room
             seen = in_view(points, camera, pose) if isinstance(camera, CameraGeometry) else np.zeros(len(points), bool)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -55,10 +56,8 @@ class KeyframeSpool:
         if kept is None:
             return None
         self._file.flush()
-        offset, n = kept
         with open(self.path, "rb") as f:
-            f.seek(offset)
-            return np.fromfile(f, dtype=np.float32, count=3 * n).astype(np.float64).reshape(n, 3)
+            return _points_at(f, *kept)
 
     def replay(self, count: int) -> Iterator[np.ndarray | None]:
         """For every scan index below ``count``: its kept points (float64, sensor frame) or None.
@@ -73,9 +72,7 @@ class KeyframeSpool:
                     if kept is None:
                         yield None
                         continue
-                    offset, n = kept
-                    f.seek(offset)
-                    yield np.fromfile(f, dtype=np.float32, count=3 * n).astype(np.float64).reshape(n, 3)
+                    yield _points_at(f, *kept)
         finally:
             self.close()
 
@@ -89,3 +86,9 @@ class KeyframeSpool:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _points_at(f: BinaryIO, offset: int, n: int) -> np.ndarray:
+    """The ``n`` points (float64) of the record at ``offset`` of the open spool file ``f``."""
+    f.seek(offset)
+    return np.fromfile(f, dtype=np.float32, count=3 * n).astype(np.float64).reshape(n, 3)
