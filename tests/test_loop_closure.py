@@ -474,6 +474,65 @@ def test_the_spool_is_deleted_when_the_build_fails_before_the_replay(tmp_path):
     assert not (tmp_path / "k.spool").exists()
 
 
+def _array_bytes(obj: object, seen: set[int] | None = None) -> int:
+    """Bytes of the numpy arrays reachable from ``obj`` through datagraph's own objects, lists, tuples
+    and dicts (not into the libraries': map-closures' and gtsam's state is theirs)."""
+    seen = set() if seen is None else seen
+    if id(obj) in seen:
+        return 0
+    seen.add(id(obj))
+    if isinstance(obj, np.ndarray):
+        return obj.nbytes
+    if isinstance(obj, (list, tuple)):
+        return sum(_array_bytes(x, seen) for x in obj)
+    if isinstance(obj, dict):
+        return sum(_array_bytes(x, seen) for x in obj.values())
+    if type(obj).__module__.startswith("datagraph_cli") and hasattr(obj, "__dict__"):
+        return _array_bytes(vars(obj), seen)
+    return 0
+
+
+def test_closed_local_maps_wait_for_verification_on_disk_not_in_memory(tmp_path):
+    # A closed local map's points are needed again only when a later map's closure candidate against
+    # it is verified; held in memory, a mission of dense scans grew the build by a megabyte a map.
+    from datagraph_cli.build.odometry import Odometry, OdometryConfig
+    from datagraph_cli.io.logs import open_log
+
+    closer = LoopCloser(LoopClosureConfig(local_map_length=4.0), tmp=tmp_path)
+    odom = Odometry(OdometryConfig())
+    with open_log(SAMPLE_LOG) as reader:
+        for scan in reader.scans(reader.select_topic(None)):
+            reg = odom.register(scan)
+            if reg is not None:
+                closer.add(reg.stamp_ns, reg.pose, reg.points)
+            if len(closer.maps) == 5:  # four closed
+                break
+    closed = [m for m in closer.maps if m.closed]
+    assert len(closed) == 4
+    kept = [closer._points.read(m.id) for m in closed]
+    assert all(p is not None and len(p) > 1000 for p in kept)  # every closed map's points, in the file
+    assert (tmp_path / "local_maps.spool").exists()
+    # what the closer holds in memory: anchors and estimates, less than one map's points
+    assert _array_bytes(closer) < min(p.nbytes for p in kept if p is not None)
+    closer.finish()  # the last map closed too; nothing is verified after it
+    assert not (tmp_path / "local_maps.spool").exists()
+
+
+def test_point_records_give_back_the_points_written(tmp_path):
+    from datagraph_cli.build.spool import PointRecords
+
+    rng = np.random.default_rng(3)
+    clouds = {k: rng.uniform(-30, 30, (n, 3)).astype(np.float32) for k, n in ((4, 700), (1, 0), (9, 12_000))}
+    with PointRecords(tmp_path / "r.spool") as records:
+        for k, cloud in clouds.items():
+            records.write(k, cloud)
+        for k, cloud in clouds.items():  # read back while still being written, any order
+            out = records.read(k)
+            assert out is not None and out.dtype == np.float64 and np.array_equal(out, cloud)
+        assert records.read(2) is None
+    assert not (tmp_path / "r.spool").exists()
+
+
 def test_a_large_correction_after_dropped_scans_is_no_jump():
     s = 100_000_000  # 10 Hz
     health = OdometryHealth()

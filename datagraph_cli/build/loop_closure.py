@@ -32,6 +32,9 @@ anchors with a noise that grows with their path, closure edges stiffer (ICP on t
 centimetres), solved with gtsam's Levenberg-Marquardt. At the end every scan pose is corrected by its
 anchors' corrections, interpolated in time between consecutive anchors (``corrected``).
 
+A closed map's points wait for verification on disk (``build.spool``), not in memory: a map of dense
+scans holds about a megabyte at ``local_map_voxel``, and a mission makes one every ``local_map_length``.
+
 Upstream defaults are for cars (100 m local maps, 0.5 m density pixels); indoors ORB finds no feature in
 a density image that coarse (its patch is 31 px), so pixels are 0.1 m. map-closures never compares a map
 with its three predecessors, so closures come from real revisits, not from the last few metres. Its
@@ -40,16 +43,19 @@ RANSAC is seeded from ``std::random_device``: the same log can give slightly dif
 
 from __future__ import annotations
 
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import version
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from datagraph_cli.build import kiss
+from datagraph_cli.build.spool import PointRecords
 from datagraph_cli.errors import ImplausibleMapError
 from datagraph_cli.formats.graph import LoopClosureRecord
 from datagraph_cli.io.trajectory import interpolate_poses, rotation_angle_deg
@@ -136,7 +142,7 @@ class LocalMap:
     anchor_stamp: int
     path_at_anchor: float  # path length (m) from the start to the anchor
     t1: int = 0  # stamp of its last scan
-    points: np.ndarray | None = None  # float32, anchor frame, kept for verification (local_map_voxel)
+    closed: bool = False  # its points (anchor frame, local_map_voxel) are in the closer's file
 
 
 @dataclass
@@ -168,9 +174,12 @@ class Fallback:
 
 
 class LoopCloser:
-    """Collects local maps from the registered scans, closes loops, and corrects the trajectory."""
+    """Collects local maps from the registered scans, closes loops, and corrects the trajectory.
 
-    def __init__(self, config: LoopClosureConfig, max_threads: int = 0) -> None:
+    ``tmp``: the folder where the closed maps' points wait for verification (``local_maps.spool``,
+    deleted by ``finish`` or ``close``); None: a temporary folder of the closer's own."""
+
+    def __init__(self, config: LoopClosureConfig, max_threads: int = 0, tmp: Path | None = None) -> None:
         # Imported with the loop closer, not at the first accepted closure, so that a build's memory
         # does not depend on whether a closure was found.
         import gtsam
@@ -189,6 +198,11 @@ class LoopCloser:
             )
         )
         self._voxels = VoxelMap(config.local_map_voxel, 1e4)
+        self._own_tmp: tempfile.TemporaryDirectory[str] | None = None
+        if tmp is None:
+            self._own_tmp = tempfile.TemporaryDirectory(prefix="datagraph-loop-closure-")
+            tmp = Path(self._own_tmp.name)
+        self._points = PointRecords(tmp / "local_maps.spool")
         self._registration = kiss.Aligner(_ICP_ITERATIONS, 1e-4, max_threads)
         # The pose graph: odometry edges (i, i + 1, X_i^-1 X_i+1) between consecutive anchors, and the
         # accepted closures. It is optimised only when a closure is tried: most short logs have none.
@@ -238,7 +252,8 @@ class LoopCloser:
         points = self._voxels.point_cloud()
         self._voxels.clear()
         # Kept for verification: one point per voxel (the map holds up to 20), float32.
-        lm.points = np.asarray(kiss.voxel_downsample(points, self.config.local_map_voxel), np.float32)
+        self._points.write(lm.id, kiss.voxel_downsample(points, self.config.local_map_voxel))
+        lm.closed = True
         if len(points) < 10:
             return
         # Ground alignment from coarse voxels: map-closures' own estimate runs on voxels of the density
@@ -360,8 +375,8 @@ class LoopCloser:
     ) -> tuple[np.ndarray, float]:
         """KISS-ICP's registration of the older map onto the query map from the RANSAC pose, then the
         share of voxels they have in common (of the smaller map)."""
-        assert ref.points is not None
-        src = ref.points.astype(np.float64)
+        src = self._points.read(ref.id)
+        assert src is not None  # every closed map's points are kept
         dist = self.config.icp_distance
         T = self._registration.align(src, self.config.icp_voxel, target, T0, max_distance=dist, kernel=dist / 3)
         keys = _voxel_keys(src @ T[:3, :3].T + T[:3, 3], self.config.overlap_voxel)
@@ -426,9 +441,17 @@ class LoopCloser:
 
     # -- the end
     def finish(self) -> None:
-        """Close the last local map (it is compared like the others)."""
-        if self.maps and self.maps[-1].points is None:
+        """Close the last local map (it is compared like the others); no map is verified after it, so
+        their points are deleted."""
+        if self.maps and not self.maps[-1].closed:
             self._close(self.maps[-1])
+        self.close()
+
+    def close(self) -> None:
+        """Delete the closed maps' points (idempotent)."""
+        self._points.close()
+        if self._own_tmp is not None:
+            self._own_tmp.cleanup()
 
     def fallback_warning(self) -> str | None:
         """One line on the closures dropped because the trajectory optimised with them was implausible

@@ -340,15 +340,18 @@ def _with_loop_closure(
     """Stages 1-3 with loop closure: register while feeding the loop closer and the keyframe spool,
     close the loops, then replay the keyframes into the places at their corrected poses."""
     sc = config.segment
-    closer = LoopCloser(config.loop_closure, config.odometry.max_threads)
-    with KeyframeSpool(
-        tmp / "keyframes.spool",
-        distance=sc.keyframe_distance / 2,
-        angle_deg=sc.keyframe_angle / 2,
-        reach=max(sc.snapshot_radius, seg.map.OBSERVE_RANGE) + 1.0,
-        voxel=sc.node_voxel,
-        thin_at=seg.THIN_AT,
-    ) as spool:
+    closer = LoopCloser(config.loop_closure, config.odometry.max_threads, tmp)
+    with (
+        contextlib.closing(closer),
+        KeyframeSpool(
+            tmp / "keyframes.spool",
+            distance=sc.keyframe_distance / 2,
+            angle_deg=sc.keyframe_angle / 2,
+            reach=max(sc.snapshot_radius, seg.map.OBSERVE_RANGE) + 1.0,
+            voxel=sc.node_voxel,
+            thin_at=seg.THIN_AT,
+        ) as spool,
+    ):
 
         def keep(index: int, reg: Registered) -> None:  # the places wait for the final poses
             closer.add(reg.stamp_ns, reg.pose, reg.points)

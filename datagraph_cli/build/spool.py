@@ -1,17 +1,22 @@
-"""The keyframe spool: the scans places may need, kept on disk until the trajectory is final.
+"""Point clouds a build needs again later, kept on disk instead of in memory.
 
-With loop closure the places are cut from the optimised trajectory, which exists only once the whole
-log is registered. Rather than holding the scans (memory would grow with the mission) or decoding and
-deskewing the log a second time, the build writes each scan that can become a keyframe to one file in
-the store's temporary folder and replays it after the optimisation (``read`` gives one scan back
-before that: the repair of degraded spans looks at a few).
+``PointRecords`` is the file: point clouds appended as float32 records, read back by key. Two parts of
+the build keep clouds this way, so that memory does not grow with the mission:
 
-Only what the segmenter can use is written: a scan once the robot moved ``distance`` or turned
-``angle`` since the last one kept (half the keyframe spacing, so every keyframe of the corrected
+- the keyframe spool (``KeyframeSpool``): with loop closure the places are cut from the optimised
+  trajectory, which exists only once the whole log is registered. Rather than holding the scans or
+  decoding and deskewing the log a second time, the build writes each scan that can become a keyframe
+  and replays it after the optimisation (``read`` gives one scan back before that: the repair of
+  degraded spans looks at a few);
+- the loop closer's closed local maps (``build.loop_closure``), read back when a later map's closure
+  candidate against one of them is verified.
+
+The keyframe spool writes only what the segmenter can use: a scan once the robot moved ``distance`` or
+turned ``angle`` since the last one kept (half the keyframe spacing, so every keyframe of the corrected
 trajectory has a kept scan within half a spacing), its points within ``reach`` (horizontal, sensor
-frame) of the sensor, thinned to ``voxel`` when dense, as float32. The file is deleted with the
-temporary folder, before the store is committed; ``with KeyframeSpool(...) as spool:`` deletes it on the
-way out, whether the build finished or failed.
+frame) of the sensor, thinned to ``voxel`` when dense. A file lives in the store's temporary folder and
+is deleted by ``close`` (``with ...:`` deletes it on the way out, whether the build finished or failed),
+and with that folder before the store is committed.
 """
 
 from __future__ import annotations
@@ -26,14 +31,50 @@ from datagraph_cli.build.kiss import voxel_downsample
 from datagraph_cli.build.places import Segmenter
 
 
-class KeyframeSpool:
-    def __init__(self, path: Path, distance: float, angle_deg: float, reach: float, voxel: float, thin_at: int) -> None:
+class PointRecords:
+    """Point clouds in one file at ``path``, one float32 record per key, read back as float64."""
+
+    def __init__(self, path: Path) -> None:
         self.path = path
-        self._file = open(path, "wb")  # closed by close(): at the end of replay() or of the with block
-        self.distance, self.angle, self.reach, self.voxel, self.thin_at = distance, angle_deg, reach, voxel, thin_at
-        self._index: dict[int, tuple[int, int]] = {}  # scan index -> (offset, points)
-        self._last: np.ndarray | None = None
+        self._file = open(path, "wb")  # closed by close()
+        self._index: dict[int, tuple[int, int]] = {}  # key -> (offset, points)
         self.bytes = 0
+
+    def write(self, key: int, points: np.ndarray) -> None:
+        """Keep ``points`` (N,3) under ``key`` (float32 on disk)."""
+        data = np.ascontiguousarray(points, dtype=np.float32).tobytes()
+        self._index[key] = (self.bytes, len(points))
+        self._file.write(data)
+        self.bytes += len(data)
+
+    def read(self, key: int) -> np.ndarray | None:
+        """The points kept under ``key`` (float64), or None when none were."""
+        kept = self._index.get(key)
+        if kept is None:
+            return None
+        self._file.flush()
+        with open(self.path, "rb") as f:
+            return _points_at(f, *kept)
+
+    def close(self) -> None:
+        """Close and delete the file (idempotent)."""
+        self._file.close()
+        self.path.unlink(missing_ok=True)
+
+    def __enter__(self) -> PointRecords:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class KeyframeSpool(PointRecords):
+    """The scans that can become keyframes, by scan index (registered order), in the sensor frame."""
+
+    def __init__(self, path: Path, distance: float, angle_deg: float, reach: float, voxel: float, thin_at: int) -> None:
+        super().__init__(path)
+        self.distance, self.angle, self.reach, self.voxel, self.thin_at = distance, angle_deg, reach, voxel, thin_at
+        self._last: np.ndarray | None = None
 
     def add(self, index: int, pose: np.ndarray, points: np.ndarray) -> None:
         """Scan ``index`` (registered order) at its odometry pose; kept when it can be a keyframe."""
@@ -44,20 +85,7 @@ class KeyframeSpool:
         near = np.compress(points[:, 0] ** 2 + points[:, 1] ** 2 <= self.reach * self.reach, points, axis=0)
         if len(near) > self.thin_at:
             near = voxel_downsample(near, self.voxel)
-        data = np.ascontiguousarray(near, dtype=np.float32).tobytes()
-        self._index[index] = (self.bytes, len(near))
-        self._file.write(data)
-        self.bytes += len(data)
-
-    def read(self, index: int) -> np.ndarray | None:
-        """Scan ``index``'s kept points (float64, sensor frame), or None when it was not kept: for a
-        look at a few scans before the replay (the repair of degraded spans, ``build.repair``)."""
-        kept = self._index.get(index)
-        if kept is None:
-            return None
-        self._file.flush()
-        with open(self.path, "rb") as f:
-            return _points_at(f, *kept)
+        self.write(index, near)
 
     def replay(self, count: int) -> Iterator[np.ndarray | None]:
         """For every scan index below ``count``: its kept points (float64, sensor frame) or None.
@@ -76,16 +104,8 @@ class KeyframeSpool:
         finally:
             self.close()
 
-    def close(self) -> None:
-        """Close and delete the file (idempotent)."""
-        self._file.close()
-        self.path.unlink(missing_ok=True)
-
     def __enter__(self) -> KeyframeSpool:
         return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def _points_at(f: BinaryIO, offset: int, n: int) -> np.ndarray:
