@@ -518,6 +518,28 @@ def test_closed_local_maps_wait_for_verification_on_disk_not_in_memory(tmp_path)
     assert not (tmp_path / "local_maps.spool").exists()
 
 
+def test_the_overlap_keys_of_a_dense_local_map_take_less_memory_than_its_points():
+    # The verification keys the query map's whole cloud (up to 20 points a 0.1 m voxel: a million on
+    # dense scans); all at once, the temporaries were twice the points' size, at the build's peak.
+    import tracemalloc
+
+    from datagraph_cli.build.loop_closure import _voxel_keys
+
+    rng = np.random.default_rng(5)
+    surface = rng.uniform(-20, 20, (40_000, 3))
+    points = surface[rng.integers(0, len(surface), 900_000)] + rng.normal(0, 0.03, (900_000, 3))
+    tracemalloc.start()
+    try:
+        keys = _voxel_keys(points, 0.2)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 0.8 * points.nbytes
+    k = np.floor(points / 0.2).astype(np.int64) + (1 << 20)  # every point's voxel, at once
+    assert np.array_equal(keys, np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]))
+    assert _voxel_keys(np.zeros((0, 3)), 0.2).size == 0
+
+
 def test_point_records_give_back_the_points_written(tmp_path):
     from datagraph_cli.build.spool import PointRecords
 

@@ -129,10 +129,17 @@ def _noise(gtsam: Any, sigma_m: float, sigma_deg: float) -> Any:
     return gtsam.noiseModel.Diagonal.Sigmas(np.array([r, r, r, sigma_m, sigma_m, sigma_m]))
 
 
+_KEY_BLOCK = 100_000  # points keyed at a time: a local map of dense scans holds a million
+
+
 def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
-    """One int64 per voxel (21 bits an axis: |coordinate| < 2**20 voxels)."""
-    k = np.floor(points / voxel).astype(np.int64) + (1 << 20)
-    return np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2])
+    """One int64 per voxel (21 bits an axis: |coordinate| < 2**20 voxels), sorted. Block by block, so
+    that the temporaries (several times the points' size) stay small beside the points."""
+    blocks = [np.zeros(0, np.int64)]
+    for i in range(0, len(points), _KEY_BLOCK):
+        k = np.floor(points[i : i + _KEY_BLOCK] / voxel).astype(np.int64) + (1 << 20)
+        blocks.append(np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]))
+    return np.unique(np.concatenate(blocks))
 
 
 @dataclass
