@@ -581,23 +581,7 @@ def test_keyframes_of_a_raw_camera_are_resized_and_placed_by_visit(tmp_path):
 
     sharp = np.asarray(Image.fromarray(_pattern(96, 128)).resize((640, 480), Image.Resampling.NEAREST))
     blurred = np.asarray(Image.fromarray(sharp).filter(ImageFilter.GaussianBlur(4)))
-    msgs = []
-    for k in range(20):  # 10 Hz for 2 s; every other frame blurred
-        rgb = blurred if k % 2 else sharp
-        fields = {"height": 480, "width": 640, "encoding": "rgb8", "is_bigendian": 0, "step": 1920}
-        msgs.append((k, {**fields, "data": rgb.tobytes()}))
-    from mcap_ros2.writer import Writer
-    from rosbags.typesys import Stores, get_typestore
-
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    with (tmp_path / "cam.mcap").open("wb") as f:
-        w = Writer(f)
-        schema = w.register_msgdef(IMAGE, ts.generate_msgdef(IMAGE, ros_version=2)[0])
-        for k, fields in msgs:
-            stamp = T0 + k * 100_000_000
-            header = {"stamp": {"sec": stamp // 10**9, "nanosec": stamp % 10**9}, "frame_id": "cam"}
-            w.write_message("/cam/image_raw", schema, {"header": header, **fields}, log_time=stamp)
-        w.finish()
+    _raw_camera_mcap(tmp_path / "cam.mcap", [blurred if k % 2 else sharp for k in range(20)])  # every other blurred
     stamps = np.array([T0 + k * 50_000_000 for k in range(41)])  # the robot drives along x, turning
     poses = np.repeat(np.eye(4)[None], len(stamps), axis=0)
     poses[:, 0, 3] = np.linspace(0, 4, len(stamps))
@@ -620,6 +604,58 @@ def test_keyframes_of_a_raw_camera_are_resized_and_placed_by_visit(tmp_path):
     t = res.topics[0]
     assert (t.images, t.placed, t.keyframes) == (20, 20, res.total)
     assert not (tmp_path / "store" / "camera.spool").exists()
+
+
+def _raw_camera_mcap(path: Path, images: list[np.ndarray]) -> None:
+    """A real MCAP of rgb8 images on /cam/image_raw at 10 Hz from T0."""
+    from mcap_ros2.writer import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    with path.open("wb") as f:
+        w = Writer(f)
+        schema = w.register_msgdef(IMAGE, ts.generate_msgdef(IMAGE, ros_version=2)[0])
+        for k, rgb in enumerate(images):
+            stamp = T0 + k * 100_000_000
+            header = {"stamp": {"sec": stamp // 10**9, "nanosec": stamp % 10**9}, "frame_id": "cam"}
+            h, wd = rgb.shape[:2]
+            fields = {"height": h, "width": wd, "encoding": "rgb8", "is_bigendian": 0, "step": 3 * wd}
+            fields["data"] = rgb.tobytes()
+            w.write_message("/cam/image_raw", schema, {"header": header, **fields}, log_time=stamp)
+        w.finish()
+
+
+def test_the_spread_decodes_one_frame_per_step_and_still_refuses_blur(tmp_path):
+    """A 10 Hz camera driven straight through one place for 8 s, its frames 30-44 blurred (a bump):
+    past the first pool, only about one frame per ``JUDGE_STEP`` (0.5 s here) is decoded, but the
+    blurred stretch is looked at frame by frame; no blurred frame is a keyframe, and the four spread
+    over the visit."""
+    from types import SimpleNamespace
+
+    from PIL import ImageFilter
+
+    from datagraph_cli.build.camera import CANDIDATES_PER_KEYFRAME, CameraConfig, collect_keyframes
+
+    sharp = _pattern(120, 160)
+    blurred = np.asarray(Image.fromarray(sharp).filter(ImageFilter.GaussianBlur(4)))
+    bump = range(30, 45)
+    _raw_camera_mcap(tmp_path / "cam.mcap", [blurred if k in bump else sharp for k in range(80)])
+    stamps = np.array([T0 + k * 50_000_000 for k in range(161)])
+    poses = np.repeat(np.eye(4)[None], len(stamps), axis=0)
+    poses[:, 0, 3] = np.linspace(0, 4, len(stamps))
+    places = [SimpleNamespace(id=3, visits=[[T0, T0 + 8_000_000_000]], final_pose=None, pose=_at(2.0))]
+    (tmp_path / "store" / "nodes").mkdir(parents=True)
+    config = CameraConfig(choice="spread")
+    with open_log(tmp_path / "cam.mcap") as reader:
+        res = collect_keyframes(reader, ["/cam/image_raw"], config, stamps, poses, places, tmp_path / "store")
+    t = res.topics[0]
+    assert t.placed == 80
+    pool = CANDIDATES_PER_KEYFRAME * config.keyframes
+    assert t.judged < pool + 15 + (80 - pool - 15) // 3  # the pool, the bump, a third of the rest at most
+    frames = [round((kf.stamp_ns - T0) / 100_000_000) for kf in res.keyframes[3]]
+    assert len(frames) == 4
+    assert not set(frames) & set(bump), "a blurred frame was chosen"
+    assert frames[0] <= 5 and frames[-1] >= 70  # spread over the visit's 8 s
 
 
 def _at(x: float) -> np.ndarray:

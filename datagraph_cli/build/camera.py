@@ -15,7 +15,12 @@ Choosing: per place a few candidates are kept as the images stream by (at most
   decoded; where coverage cannot tell them apart, the spread below picks.
 * Otherwise (``KeyframeChoice``), spread in heading and time: past the capacity, the two nearest in
   (heading, time) are merged into the sharper; at the end the keyframes are picked farthest-first
-  from the sharpest.
+  from the sharpest. Once a place's pool is full, an image within ``JUDGE_STEP`` in (heading, time)
+  of the last one judged there is not decoded, unless that one was blurred (below ``BLUR_RATIO`` of
+  the place's sharpest so far): at 10 Hz consecutive frames have nearly the same heading, time and
+  motion blur, the merge would keep only one of such twins, and a full pool's candidates lie much
+  farther apart than the step. So the spread decodes one frame per step of the way, not every frame,
+  and a blurred stretch is still looked at frame by frame until a sharp one comes.
 
 So memory holds a bounded number of small records per place; the candidates' image bytes wait in the
 store's temporary folder, not in memory.
@@ -51,6 +56,7 @@ VISIT_PAD_S = 0.3  # an image up to this long before or after a visit's scans st
 CANDIDATES_PER_KEYFRAME = 3  # candidates kept per place, per keyframe wanted
 HEADING_SCALE_DEG = 45.0  # (heading, time) distance: 45 degrees of heading count as ...
 TIME_SCALE_S = 2.0  # ... 2 s of time
+JUDGE_STEP = 0.25  # the spread decodes one image per this (heading, time) distance (0.5 s, or 11 degrees)
 LIDAR_PICTURE_ASPECT = 8  # an image this many times as wide as tall is a lidar's picture, not a photograph
 BLUR_RATIO = 0.35  # a candidate below this share of the place's sharpest is taken as blurred
 JPEG_QUALITY = 90
@@ -193,8 +199,13 @@ class _Candidate:
 
 
 def _distance(a: _Candidate, b: _Candidate) -> float:
-    dh = abs((a.heading_deg - b.heading_deg + 180.0) % 360.0 - 180.0)
-    return dh / HEADING_SCALE_DEG + abs(a.stamp_ns - b.stamp_ns) / 1e9 / TIME_SCALE_S
+    return _apart(a.stamp_ns, a.heading_deg, b.stamp_ns, b.heading_deg)
+
+
+def _apart(stamp_a: int, heading_a: float, stamp_b: int, heading_b: float) -> float:
+    """The (heading, time) distance: ``HEADING_SCALE_DEG`` of heading and ``TIME_SCALE_S`` each count 1."""
+    dh = abs((heading_a - heading_b + 180.0) % 360.0 - 180.0)
+    return dh / HEADING_SCALE_DEG + abs(stamp_a - stamp_b) / 1e9 / TIME_SCALE_S
 
 
 class KeyframeChoice:
@@ -204,10 +215,17 @@ class KeyframeChoice:
         self.keyframes = keyframes
         self.capacity = CANDIDATES_PER_KEYFRAME * keyframes
         self.candidates: list[_Candidate] = []
+        self.last: _Candidate | None = None  # the last image judged (offered)
+        self.sharpest = 0.0  # of the images judged so far
 
-    def wants(self, seen: np.ndarray | None = None) -> bool:
-        """Every image is judged: the spread needs each one's sharpness (``CoverChoice.wants``'s peer)."""
-        return True
+    def wants(self, seen: np.ndarray | None, stamp_ns: int, heading_deg: float) -> bool:
+        """Whether the image taken at ``stamp_ns`` facing ``heading_deg`` is worth decoding (``seen``:
+        the cover's, unused): the pool has room, the last image judged was blurred, or this one is at
+        least ``JUDGE_STEP`` from it in (heading, time) (the module says why)."""
+        last = self.last
+        if last is None or len(self.candidates) < self.capacity or last.sharpness < BLUR_RATIO * self.sharpest:
+            return True
+        return _apart(stamp_ns, heading_deg, last.stamp_ns, last.heading_deg) >= JUDGE_STEP
 
     def blurred(self, sharpness: float) -> bool:
         """No image is refused as it comes: the blur test is made at the end, against the place's sharpest."""
@@ -215,6 +233,8 @@ class KeyframeChoice:
 
     def offer(self, cand: _Candidate, seen: np.ndarray | None = None) -> _Candidate | None:
         """Take ``cand``; returns the candidate dropped to stay within capacity (maybe ``cand``)."""
+        self.last = cand
+        self.sharpest = max(self.sharpest, cand.sharpness)
         self.candidates.append(cand)
         if len(self.candidates) <= self.capacity:
             return None
@@ -380,7 +400,8 @@ def _choose(
 ) -> dict[int, KeyframeChoice | CoverChoice]:
     """Every placed image of ``topic`` offered to its place's choice: by what it shows of the place's
     cloud with ``cover`` (the calibrated camera and the clouds), else by spread. An image the choice
-    does not want by its pose is never decoded; one it wants is judged for sharpness at a small size."""
+    does not want by its pose and stamp is never decoded; one it wants is judged for sharpness at a
+    small size."""
     capacity = CANDIDATES_PER_KEYFRAME * config.keyframes
 
     def new_choice() -> KeyframeChoice | CoverChoice:
@@ -414,13 +435,13 @@ def _choose(
             points = cover[1].points(place)
             # an image not of the calibration's aspect shows nothing known: it only fills a pool with room
             seen = in_view(points, camera, pose) if isinstance(camera, CameraGeometry) else np.zeros(len(points), bool)
-        if not choice.wants(seen):
+        heading = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
+        if not choice.wants(seen, frame.stamp_ns, heading):
             continue
         sharp = sharpness(frame.gray())
         counts.judged += 1
         if choice.blurred(sharp):
             continue
-        heading = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
         path = spool / f"{counts.camera}_{frame.index}.{frame.kind}"
         cand = _Candidate(frame.stamp_ns, heading, sharp, path, frame.kind, frame.frame_id, frame.width, frame.height)
         dropped = choice.offer(cand, seen)

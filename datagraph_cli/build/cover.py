@@ -128,9 +128,10 @@ class CoverChoice:
     def _union(self) -> np.ndarray | None:
         return np.logical_or.reduce([c.seen for c in self.pool]) if self.pool else None
 
-    def wants(self, seen: np.ndarray | None) -> bool:
+    def wants(self, seen: np.ndarray | None, stamp_ns: int = 0, heading_deg: float = 0.0) -> bool:
         """Whether an image seeing ``seen`` is worth decoding: the pool has room, or it shows at least
-        ``MIN_GAIN`` of the pool's view (and one point) that no candidate shows."""
+        ``MIN_GAIN`` of the pool's view (and one point) that no candidate shows. The stamp and the
+        heading are the spread's measure (``camera.KeyframeChoice.wants``), unused here."""
         if len(self.pool) < self.capacity:
             return True
         assert seen is not None
