@@ -382,7 +382,8 @@ class CameraTopicRecord(Record):
     in_no_place: Count = Field(default=0, description="images stamped in no node's visit")
     placed: Count = Field(default=0, description="images that fell in a node's visit")
     judged: Count | None = Field(
-        default=None, description="placed images decoded and judged for sharpness (the others left out by their pose)"
+        default=None,
+        description="placed images decoded and judged for sharpness (the others left undecoded, by pose and stamp)",
     )
     keyframes: Count = 0
     choice: Literal["cover", "spread"] | None = Field(
