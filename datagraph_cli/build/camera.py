@@ -18,9 +18,10 @@ Choosing: per place a few candidates are kept as the images stream by (at most
   from the sharpest. Once a place's pool is full, an image within ``JUDGE_STEP`` in (heading, time)
   of the last one judged there is not decoded, unless that one was blurred (below ``BLUR_RATIO`` of
   the place's sharpest so far): at 10 Hz consecutive frames have nearly the same heading, time and
-  motion blur, the merge would keep only one of such twins, and a full pool's candidates lie much
-  farther apart than the step. So the spread decodes one frame per step of the way, not every frame,
-  and a blurred stretch is still looked at frame by frame until a sharp one comes.
+  motion blur, the merge would keep only one of such twins, and on a visit of more than a few
+  seconds a full pool's candidates lie farther apart than the step. So the spread decodes one frame
+  per step of the way, not every frame, and a blurred stretch is still looked at frame by frame until
+  a sharp one comes.
 
 So memory holds a bounded number of small records per place; the candidates' image bytes wait in the
 store's temporary folder, not in memory.
