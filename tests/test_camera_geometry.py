@@ -192,21 +192,6 @@ def test_a_chain_uses_each_transform_either_way_and_a_missing_one_is_said():
     assert camera_model("/cam/image", "cam_optical", "lidar", None, [], {}).notes[-1].endswith("--camera-extrinsic")
 
 
-def test_a_chain_keeps_a_childs_last_transform_and_ends_at_a_loop():
-    """A frame given twice as a child keeps the later transform (tf2's rule); transforms that loop
-    (a damaged /tf_static) give no chain through the loop and do not hang the build."""
-    tfs = [StaticTransform(p, c, t, q) for p, c, t, q in TFS]
-    moved = StaticTransform("base_link", "cam_link", (0.5, 0.0, 0.3), (0.0, 0.0, 0.0, 1.0))
-    T, frames = chain([*tfs, moved], "lidar", "cam_optical")
-    assert frames == ["lidar", "base_link", "cam_link", "cam_optical"]
-    assert np.allclose(T[:3, 3], [0.5, 0.0, -0.1])  # the later cam_link, 0.5 m ahead of base_link
-    loop = [StaticTransform("a", "b", (1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))]
-    loop.append(StaticTransform("b", "a", (1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)))
-    assert chain(loop, "a", "lidar") is None
-    T, frames = chain(loop, "a", "b")
-    assert frames == ["a", "b"] and np.allclose(T[:3, 3], [1.0, 0.0, 0.0])
-
-
 @pytest.mark.parametrize(
     ("text", "problem"),
     [

@@ -64,38 +64,28 @@ def check_extrinsic(values: Sequence[Any], what: str = "the extrinsic") -> tuple
 
 
 def chain(transforms: Sequence[StaticTransform], source: str, target: str) -> tuple[np.ndarray, list[str]] | None:
-    """The pose of frame ``target`` in frame ``source`` through the static transforms, and the frames
-    passed; None when no chain joins them. As tf2 looks a transform up: from each of the two frames up
-    its parents to the first frame both reach, so the chain goes up from ``source`` and down to
-    ``target`` (each transform used either way). A frame given twice as a child keeps its last
-    transform, as tf2 does."""
+    """The pose of frame ``target`` in frame ``source`` through the static transforms (each used
+    either way), and the frames passed; None when no chain joins them. A frame given twice as a child
+    keeps its last transform, as tf2 does."""
+    import networkx as nx
+
     source, target = frame_name(source), frame_name(target)
-    parent = {t.child: t for t in transforms}  # later transforms of a child replace earlier ones
-    up_source, up_target = _ancestors(parent, source), _ancestors(parent, target)
-    common = next((f for f in up_source if f in up_target), None)
-    if common is None:
+    if source == target:
+        return np.eye(4), [source]
+    tree = nx.Graph()
+    for t in transforms:  # later transforms of a child replace earlier ones
+        for old in [e for e in tree.edges(t.child, data=True) if e[2]["child"] == t.child]:
+            tree.remove_edge(old[0], old[1])
+        tree.add_edge(t.parent, t.child, child=t.child, T=transform_matrix(t.translation, t.rotation))
+    if source not in tree or target not in tree or not nx.has_path(tree, source, target):
         return None
-    i, j = up_source.index(common), up_target.index(common)
-    T_common_source = _down_to(parent, up_source[: i + 1])
-    T_common_target = _down_to(parent, up_target[: j + 1])
-    return np.linalg.inv(T_common_source) @ T_common_target, up_source[: i + 1] + up_target[:j][::-1]
-
-
-def _ancestors(parent: Mapping[str, StaticTransform], frame: str) -> list[str]:
-    """``frame``, its parent, and so on up to the root of its tree (a loop in the transforms ends it)."""
-    out = [frame]
-    while out[-1] in parent and parent[out[-1]].parent not in out:
-        out.append(parent[out[-1]].parent)
-    return out
-
-
-def _down_to(parent: Mapping[str, StaticTransform], frames: Sequence[str]) -> np.ndarray:
-    """The pose of ``frames[0]`` in ``frames[-1]``, its ancestor ``len(frames) - 1`` levels up."""
+    frames = nx.shortest_path(tree, source, target)
     T = np.eye(4)
-    for child in frames[:-1]:
-        t = parent[child]
-        T = transform_matrix(t.translation, t.rotation) @ T
-    return T
+    for a, b in zip(frames, frames[1:]):
+        edge = tree.edges[a, b]
+        step = edge["T"] if edge["child"] == b else np.linalg.inv(edge["T"])  # a -> b: down, or up
+        T = T @ step
+    return T, frames
 
 
 @dataclass
