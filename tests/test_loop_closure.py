@@ -380,6 +380,31 @@ def test_a_large_correction_needs_a_second_consistent_closure():
     assert np.abs(closer.estimates[8][:3, 3] - truth[8][:3, 3]).max() < 0.1
 
 
+def test_closures_that_only_confirm_the_odometry_leave_it_as_it_is():
+    # 3 cm of drift on the way back: under a closure's own precision (10 cm, 1 deg), so the closures show
+    # no drift and the optimiser would only spread their noise over the odometry
+    closer = LoopCloser(LoopClosureConfig())
+    truth = _out_and_back(closer, drift_y=0.03)
+    odometry = [m.anchor.copy() for m in closer.maps]
+    noisy = _shift(0.0, 0.05) @ _yaw(0.5)  # each closure measured 5 cm / 0.5 deg off the truth
+    closures = [_closure(closer, r, q, np.linalg.inv(truth[q]) @ truth[r] @ noisy) for r, q in ((4, 6), (3, 7))]
+    closer._accept(7, closures)
+    assert all(c.accepted for c in closures)
+    assert not all(np.allclose(X, A) for X, A in zip(closer.estimates, odometry))  # the optimiser moved it
+    closer.finish()
+    assert all(np.allclose(X, A) for X, A in zip(closer.estimates, odometry))  # the odometry is kept
+    record = closer.record()
+    assert record.applied is False and record.largest_correction_m == 0.0
+    # 20 cm of drift: the closures correct it
+    closer = LoopCloser(LoopClosureConfig())
+    truth = _out_and_back(closer, drift_y=0.2)
+    closures = [_closure(closer, r, q, np.linalg.inv(truth[q]) @ truth[r]) for r, q in ((4, 6), (3, 7))]
+    closer._accept(7, closures)
+    closer.finish()
+    assert closer.record().applied is True
+    assert np.abs(closer.estimates[8][:3, 3] - truth[8][:3, 3]).max() < 0.1
+
+
 def _shift(x: float, y: float) -> np.ndarray:
     T = np.eye(4)
     T[0, 3], T[1, 3] = x, y

@@ -32,6 +32,11 @@ anchors with a noise that grows with their path, closure edges stiffer (ICP on t
 centimetres), solved with gtsam's Levenberg-Marquardt. At the end every scan pose is corrected by its
 anchors' corrections, interpolated in time between consecutive anchors (``corrected``).
 
+The correction is applied only when the closures show drift (``applied``). When every accepted closure
+agrees with the odometry alone to within a closure's own precision (its noise in the pose graph), the
+closures confirm the odometry rather than correct it: optimising would only spread their measurement
+noise over a trajectory already right to that precision, so the odometry is kept as registered.
+
 Upstream defaults are for cars (100 m local maps, 0.5 m density pixels); indoors ORB finds no feature in
 a density image that coarse (its patch is 31 px), so pixels are 0.1 m. map-closures never compares a map
 with its three predecessors, so closures come from real revisits, not from the last few metres. Its
@@ -201,6 +206,7 @@ class LoopCloser:
         self.candidates: list[Closure] = []
         self.path = 0.0
         self._last_pos: np.ndarray | None = None
+        self.applied = False  # the optimised anchors replaced the odometry's (``finish``)
         self.busy = {"integrate": 0.0, "detect": 0.0, "verify": 0.0, "optimise": 0.0}  # seconds
 
     # -- per scan
@@ -426,9 +432,19 @@ class LoopCloser:
 
     # -- the end
     def finish(self) -> None:
-        """Close the last local map (it is compared like the others)."""
+        """Close the last local map (it is compared like the others), then keep the odometry unless a
+        closure shows drift (module docstring: the correction is applied only when the closures show drift)."""
         if self.maps and self.maps[-1].points is None:
             self._close(self.maps[-1])
+        self.applied = any(self._shows_drift(c) for c in self._accepted)
+        if not self.applied:
+            self.estimates = [m.anchor.copy() for m in self.maps]
+
+    def _shows_drift(self, closure: Closure) -> bool:
+        """Whether ``closure`` disagrees with the odometry alone by more than a closure's noise."""
+        odometry = _inv(self.maps[closure.query].anchor) @ self.maps[closure.ref].anchor
+        error = _inv(closure.pose) @ odometry
+        return float(np.linalg.norm(error[:3, 3])) > _CLOSURE_SIGMA_M or rotation_angle_deg(error) > _CLOSURE_SIGMA_DEG
 
     def fallback_warning(self) -> str | None:
         """One line on the closures dropped because the trajectory optimised with them was implausible
@@ -513,6 +529,7 @@ class LoopCloser:
                 for f in self.fallbacks
             ],
             "plausible": not self.fallbacks,
+            "applied": self.applied,
             "final_correction_m": round(shifts[-1], 4) if shifts else 0.0,
             "final_correction_deg": round(turns[-1], 3) if turns else 0.0,
             "largest_correction_m": round(max(shifts), 4) if shifts else 0.0,

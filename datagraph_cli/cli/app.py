@@ -416,6 +416,11 @@ def _loop_closure_line(lc: "LoopClosureSummary | None") -> str:
         f"{lc.local_maps or 0} local maps; largest correction {lc.largest_correction_m or 0:.2f} m / "
         f"{lc.largest_correction_deg or 0:.1f} deg"
         + ("; closures dropped as implausible (loop_closure.fallbacks)" if lc.plausible is False else "")
+        + (
+            "; every closure agrees with the odometry within its precision: the odometry is kept"
+            if lc.applied is False and lc.accepted
+            else ""
+        )
     )
 
 

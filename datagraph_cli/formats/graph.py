@@ -234,6 +234,11 @@ class LoopClosureRecord(Record):
     accepted: Count | None = None
     fallbacks: list[FallbackRecord] = []
     plausible: Flag | None = Field(default=None, description="false when closures were dropped as implausible")
+    applied: Flag | None = Field(
+        default=None,
+        description="true when the optimised trajectory replaced the odometry's; false when every accepted "
+        "closure agreed with the odometry within a closure's precision (the odometry is kept)",
+    )
     final_correction_m: Num | None = None
     final_correction_deg: Num | None = None
     largest_correction_m: Num | None = None
@@ -453,6 +458,7 @@ class LoopClosureSummary(Record):
     largest_correction_m: Num | None = None
     largest_correction_deg: Num | None = None
     plausible: Flag | None = None
+    applied: Flag | None = None
 
     @classmethod
     def of(cls, lc: LoopClosureRecord | None) -> LoopClosureSummary | None:
