@@ -217,14 +217,16 @@ class KeyframeChoice:
         self.capacity = CANDIDATES_PER_KEYFRAME * keyframes
         self.candidates: list[_Candidate] = []
         self.last: _Candidate | None = None  # the last image judged (offered)
-        self.sharpest = 0.0  # of the images judged so far
 
     def wants(self, seen: np.ndarray | None, stamp_ns: int, heading_deg: float) -> bool:
         """Whether the image taken at ``stamp_ns`` facing ``heading_deg`` is worth decoding (``seen``:
         the cover's, unused): the pool has room, the last image judged was blurred, or this one is at
         least ``JUDGE_STEP`` from it in (heading, time) (the module says why)."""
         last = self.last
-        if last is None or len(self.candidates) < self.capacity or last.sharpness < BLUR_RATIO * self.sharpest:
+        if last is None or len(self.candidates) < self.capacity:
+            return True
+        # The merge always keeps the sharper of two, so the pool holds the sharpest image judged so far.
+        if last.sharpness < BLUR_RATIO * max(c.sharpness for c in self.candidates):
             return True
         return _apart(stamp_ns, heading_deg, last.stamp_ns, last.heading_deg) >= JUDGE_STEP
 
@@ -235,7 +237,6 @@ class KeyframeChoice:
     def offer(self, cand: _Candidate, seen: np.ndarray | None = None) -> _Candidate | None:
         """Take ``cand``; returns the candidate dropped to stay within capacity (maybe ``cand``)."""
         self.last = cand
-        self.sharpest = max(self.sharpest, cand.sharpness)
         self.candidates.append(cand)
         if len(self.candidates) <= self.capacity:
             return None
