@@ -115,7 +115,8 @@ def lidar_cloud(prims, path, beams=16, fov=15.0, seed=0, n_outliers=15, max_rang
 
 
 def surface_cloud(prims, density=600, seed=0, n_outliers=15):
-    """Uniformly sampled visible surfaces (box tops/sides, cylinder sides) with 1 cm noise; no ``obox``."""
+    """Uniformly sampled visible surfaces (box tops/sides, cylinder sides, the floor but under what stands on
+    it) with 1 cm noise; no ``obox``."""
     rng = np.random.default_rng(seed)
     out = []
     for prim in prims:
@@ -144,6 +145,15 @@ def surface_cloud(prims, density=600, seed=0, n_outliers=15):
         else:
             raise ValueError(f"surface_cloud samples boxes and cylinders, not {prim[0]!r}")
     p = np.concatenate(out)
+    # The floor under an object standing on it is hidden from every viewpoint, as from a lidar.
+    on_floor = np.abs(p[:, 2] - FLOOR) < 1e-9
+    for prim in prims:
+        if prim[0] == "box" and prim[1][2] <= FLOOR + 1e-6 < prim[2][2] and (prim[2] - prim[1])[:2].max() < 3.0:
+            (x0, y0), (x1, y1) = prim[1][:2], prim[2][:2]
+            on_floor &= ~((p[:, 0] > x0) & (p[:, 0] < x1) & (p[:, 1] > y0) & (p[:, 1] < y1))
+        elif prim[0] == "cyl" and prim[3] <= FLOOR + 1e-6:
+            on_floor &= np.hypot(p[:, 0] - prim[1][0], p[:, 1] - prim[1][1]) >= prim[2]
+    p = p[~(np.abs(p[:, 2] - FLOOR) < 1e-9) | on_floor]
     p += rng.normal(0, 0.01, p.shape)
     lo, hi = p.min(0), p.max(0)
     p = np.concatenate([p, rng.uniform(lo, hi, (n_outliers, 3))])

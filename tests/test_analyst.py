@@ -373,7 +373,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "6")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "7")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -541,3 +541,86 @@ def test_objects_through_a_door_belong_to_the_other_room():
     # The same cloud seen from a node in the other room counts it.
     m2 = measure(p, position=(0.0, 3.5, 0.0))
     assert answer_question("Is there a person lying on the floor?", m2)[1] is True
+
+
+# --------------------------------------------------------------------------------------------------
+# A body seen in part here and measured whole from a nearby place
+
+
+def _two_places(crop_x: float, degraded: bool = False) -> tuple[NodeSnapshot, NodeSnapshot]:
+    """Place 1 sees the furnished room whole; place 2's snapshot is the same cloud cut at ``crop_x``
+    (a snapshot's radius ending across the body, which lies from x 0.6 to 2.35)."""
+    cloud = lidar_cloud(furnished_room(), PATH, beams=32, fov=45.0)
+    snaps: dict[int, NodeSnapshot] = {}
+    for nid, pts, pos in ((1, cloud, (0.0, 0.0, 0.0)), (2, cloud[cloud[:, 0] <= crop_x], (-1.5, 0.0, 0.0))):
+        other = 2 if nid == 1 else 1
+        snaps[nid] = NodeSnapshot(
+            node_id=nid,
+            position=np.array(pos),
+            orientation=np.array([0, 0, 0, 1.0]),
+            points=pts,
+            extra={
+                "nearby_nodes": {other: [0.0, 0.0, 0.0] if other == 1 else [-1.5, 0.0, 0.0]},
+                "nearby_snapshot": lambda n: snaps[n],
+                "nearby_digest": lambda n: f"digest of {n}",
+                "degraded": degraded and nid == 1,
+            },
+        )
+    return snaps[1], snaps[2]
+
+
+def test_a_body_seen_in_part_is_found_where_a_nearby_place_measures_it_whole():
+    whole, part = _two_places(crop_x=1.2)
+    backend = BuiltinBackend()
+    assert not [o for o in backend.measure(part).objects if o.person_sized]  # 0.6 m of it: not a person's size
+    a = backend.answer(part, "Is there a person lying on the floor?")
+    assert a.found is True and "measured at node 1" in a.answer, a.answer
+    assert a.details["carried"][0]["node"] == 1 and a.details["carried"][0]["points"] >= 20
+    (d,) = a.detections
+    assert d.label == "person-sized object, lying" and "at node 1" in d.evidence
+    assert d.position[0] < 1.2 and abs(d.position[1] - (-1.375)) < 0.3  # where this place's cloud holds it
+    assert d.size is not None and d.size[0] > 1.3  # the size the nearby place measures
+    assert backend.answer(part, "Is there anyone here?").found is True  # a person question of either posture
+
+
+def test_a_carried_body_is_not_counted_nor_taken_for_a_standing_person_nor_from_a_degraded_place():
+    whole, part = _two_places(crop_x=1.2)
+    backend = BuiltinBackend()
+    counted = backend.answer(part, "How many people are lying on the floor?")
+    assert counted.found is not True and counted.detections == []  # the place that measures it counts it
+    assert len(backend.answer(whole, "How many people are lying on the floor?").detections) == 1
+    assert backend.answer(part, "Is someone standing here?").found is not True
+    _, part_of_degraded = _two_places(crop_x=1.2, degraded=True)
+    assert backend.answer(part_of_degraded, "Is there a person lying on the floor?").found is not True
+    _, beside = _two_places(crop_x=0.3)  # none of the body in this place's cloud
+    assert backend.answer(beside, "Is there a person lying on the floor?").found is not True
+
+
+def test_the_answer_cache_keys_the_nearby_places_clouds():
+    """A carried body rests on a nearby place's cloud: when that cloud changes, the cached answer must not
+    be taken (before, the key was this node's PLY alone)."""
+    _, part = _two_places(crop_x=1.2)
+    part.content_hash = "own"
+    backend = BuiltinBackend()
+    before = backend.answer_content(part)
+    part.extra["nearby_digest"] = lambda n: "another digest"
+    assert backend.answer_content(part) != before
+    alone = NodeSnapshot(node_id=3, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=part.points)
+    alone.content_hash = "own"
+    assert backend.answer_content(alone) == "own"  # no nearby places: the node's own content key
+
+
+def test_floor_seen_spread_upwards_is_not_a_body():
+    """A patch of floor a vibrating sensor (or passes registered a little apart) spreads over 0.4 m of height
+    has a lying body's footprint and height, but the floor is seen all through it: a body hides the floor
+    under it. Before, it was person-sized (and a nearby place carried it as a body)."""
+    rng = np.random.default_rng(3)
+    n = 900
+    patch = np.c_[rng.uniform(0.5, 2.25, n), rng.uniform(-1.6, -1.0, n), FLOOR + rng.uniform(-0.1, 0.33, n)]
+    m = measure(np.r_[surface_cloud(room(), seed=4), patch], position=(0.0, 0.0, 0.0))
+    (o,) = m.objects
+    assert o.posture == "lying" and 1.3 <= o.length <= 2.2 and o.height < 0.65  # a body's size and posture
+    assert not o.person_sized
+    assert answer_question("Is there a person lying on the floor?", m)[1] is False
+    body = measure(surface_cloud(room() + [PERSON], seed=4), position=(0.0, 0.0, 0.0))
+    assert [o.posture for o in persons(body)] == ["lying"]  # a body on the same floor still is one

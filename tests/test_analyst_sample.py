@@ -57,26 +57,32 @@ def test_person_found_only_at_its_nearest_node(nodes):
 
 def test_every_node_that_measures_the_person_says_so_and_one_counts_it(sample_store):
     """A question "is there ...?" is about what a node sees: every node whose cloud measures the person answers
-    yes with a detection on it (the handed-over ones used to say no, and stop-on-found passed them);
-    "how many ...?" counts it at one node only, and no node says yes where there is no person."""
+    yes with a detection on it (the handed-over ones used to say no, and stop-on-found passed them), and
+    so does a node that holds part of it where a nearby node measures it whole (carried); "how many ...?"
+    counts it at one node only, and no node says yes where there is no person."""
     store = load_store(sample_store)
     backend = BuiltinBackend()
     person = next(o for o in SCENE["objects"] if o["label"] == "person_lying")
     c = np.array(person["center"][:2])
-    seeing, counting = [], []
+    seeing, counting, sources = [], [], []
     for nid in store.nodes:
         snap = store.snapshot(nid)
         m = backend.measure(snap)
         measured = [o for o in m.objects if o.person_sized and o.posture == "lying"]
         assert all(np.hypot(*(np.array(o.centre[:2]) - c)) < 0.5 for o in measured), nid
         yes = backend.answer(snap, "Is there a person lying on the floor?")
-        assert yes.found is bool(measured), (nid, yes.answer)
-        assert all(np.hypot(*(np.array(d.position[:2]) - c)) < 0.5 for d in yes.detections)
-        assert len(yes.detections) == len(measured)
+        carried = yes.details.get("carried") or []
+        assert yes.found is bool(measured or carried), (nid, yes.answer)
+        assert not (measured and carried)  # a node that measures it does not carry it
+        assert len(yes.detections) == len(measured) + len(carried)
+        # A carried body is placed where this node holds it: the part it sees, up to half a body off its centre.
+        assert all(np.hypot(*(np.array(d.position[:2]) - c)) < (1.0 if carried else 0.5) for d in yes.detections)
+        sources += [k["node"] for k in carried]
         seeing += [nid] if measured else []
         n = backend.answer(snap, "How many people are lying on the floor?")
         counting += [nid] * len(n.detections)
     assert len(seeing) >= 2  # the sample's person is measured from more than its own node
+    assert set(sources) <= set(seeing)  # carried from a node that measures it
     assert len(counting) == 1 and counting[0] in seeing
 
 
@@ -120,3 +126,17 @@ def test_every_node_measures_its_clearance(sample_store):
         assert m.clearance_unknown is None and m.clearance_m is not None, (nid, m.notes)
         if nid in (1, 3, 4, 6):  # along the corridor
             assert m.passable is True, (nid, m.clearance_m)
+
+
+def test_a_node_snapshot_reads_its_nearby_places_for_the_analyst(sample_store):
+    """The builtin analyst carries a body from a nearby place: a node's snapshot gives it those places'
+    snapshots and PLY digests (the answer cache keys them)."""
+    store = load_store(sample_store)
+    nid = min(store.nodes)
+    snap = store.snapshot(nid)
+    near = sorted(snap.extra["nearby_nodes"])
+    assert near
+    assert snap.extra["nearby_digest"](near[0]) == store.snapshot(near[0]).content_hash
+    assert snap.extra["nearby_snapshot"](near[0]).node_id == near[0]
+    key = BuiltinBackend().answer_content(snap)
+    assert key != snap.content_key() and key == BuiltinBackend().answer_content(store.snapshot(nid))

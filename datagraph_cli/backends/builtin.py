@@ -5,14 +5,24 @@ extent, free floor, objects, clearance) and this module answers the topics of ``
 numbers. Every other question is unknown (``found=None``) with the reason: colour, text, material and
 the identity of what it does not measure by size and shape (``CANNOT_ANSWER``), counts of what it cannot
 tell apart (rooms, doors, chairs), answers resting on an unreliable floor or on objects seen too sparsely.
+
+A node answers from its own cloud, with one exception: a lying body that a nearby place measures whole
+and that this node's cloud holds part of is a yes here too (``BuiltinBackend.carried``), because a body
+is long and a place often sees only its end.
 """
 
 from __future__ import annotations
 
+import hashlib
 import re
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
+import numpy as np
+
+from datagraph_cli.errors import DatagraphError
+from datagraph_cli.geometry.floor import FLOOR_BAND
 from datagraph_cli.geometry.measure import Measurements, ObjectInfo, measure, summary_text
 from datagraph_cli.geometry.objects import GAS_CYLINDER
 from datagraph_cli.types import Answer, Detection, NodeSnapshot
@@ -55,11 +65,13 @@ TOPICS: list[Topic] = [
         "person-sized objects: lying (1.3-2.2 x 0.25-0.9 m, 0.16-0.65 m high, on the floor along at least "
         "half its length) or standing (1.5-2.05 m high on 0.3-0.85 x 0.2-0.85 m, free-standing); "
         "'lying', 'floor', 'down' or 'standing', 'upright' narrow it; a body lying seen from here but "
-        "counted by another place is a yes too (a count counts its own)",
+        "counted by another place is a yes too (a count counts its own), and so is part of a body that a "
+        "nearby place measures whole (carried from it)",
         "a person curled up (shorter than 1.3 m) or half hidden behind furniture, a bed end or a door jamb "
         "(seen shorter than 1.3 m) is missed; a low bag, a rolled mat or a coat on the floor of a person's "
         "size passes as one; a person within ~0.15 m of a wall or of furniture is one object with it; in a "
-        "node whose cloud is doubled by a poorly registered revisit the body is wider and may merge",
+        "node whose cloud is doubled by a poorly registered revisit the body is wider and may merge; a false "
+        "body a nearby place measures is carried with it",
     ),
     Topic(
         "gas cylinders",
@@ -229,6 +241,14 @@ def _sparse_reason(sparse: list[ObjectInfo], what: str) -> str:
     )
 
 
+def _posture_asked(question: str) -> str | None:
+    """The posture a person question narrows to: "lying", "standing", or None (either)."""
+    ql = question.lower()
+    if re.search(r"lying|lie|floor|ground|down|fallen", ql):
+        return "lying"
+    return "standing" if re.search(r"standing|stand|upright", ql) else None
+
+
 def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, dict[str, Any]]:
     """Answer ``question`` from the measurements: (text, found, details). See ``TOPICS``."""
     q = question.strip()
@@ -269,12 +289,7 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
     sparse = sparse_like(0.0, 9.0, 99.0)
 
     if topic == "person":
-        ql = q.lower()
-        want = (
-            "lying"
-            if re.search(r"lying|lie|floor|ground|down|fallen", ql)
-            else ("standing" if re.search(r"standing|stand|upright", ql) else None)
-        )
+        want = _posture_asked(q)
 
         def match(o: ObjectInfo) -> bool:
             return o.person_sized and (want is None or o.posture == want)
@@ -452,15 +467,49 @@ def detections(details: dict[str, Any], m: Measurements) -> list[Detection]:
     if topic not in _FINDS:
         return []
     by_id = {o.id: o for o in m.objects}
-    out = []
-    for oid in details.get("object_ids") or []:
-        o = by_id.get(oid)
-        if o is None:
-            continue
-        round_ = f", round {o.diameter:.2f} m across" if o.round and o.diameter is not None else ""
-        evidence = f"measured: {o.shape}{round_}, {o.length:.2f} x {o.width:.2f} m footprint, {o.height:.2f} m high"
-        out.append(Detection(_label(str(topic), o), list(o.centre), [o.length, o.width, o.height], None, evidence))
-    return out
+    return [_detection(str(topic), by_id[oid]) for oid in details.get("object_ids") or [] if oid in by_id]
+
+
+def _detection(topic: str, o: ObjectInfo, where: str = "") -> Detection:
+    round_ = f", round {o.diameter:.2f} m across" if o.round and o.diameter is not None else ""
+    evidence = f"measured{where}: {o.shape}{round_}, {o.length:.2f} x {o.width:.2f} m footprint, {o.height:.2f} m high"
+    return Detection(_label(topic, o), list(o.centre), [o.length, o.width, o.height], None, evidence)
+
+
+# --------------------------------------------------------------------------------------------------
+# A body seen in part here and measured whole from a nearby place
+
+CARRY_MIN_POINTS = 20
+"""A lying body that a nearby place measures whole is a yes here too when at least this many of this
+node's points lie in its box: a body is long, and a place that sees only its end (past a bed, through a
+door opening, cut by the corridor's edge) measures a piece too short for a person; those points are the
+evidence a model shown this snapshot has (eval's truth counts a node that holds 20 as seeing it)."""
+CARRY_MARGIN = 0.1  # m: the body's box is grown by this much around its footprint and above its top
+
+
+@dataclass(frozen=True)
+class Carried:
+    """A lying body measured at a nearby place (``node``: its id and ``obj``: its measurement there),
+    ``points`` of this node's cloud in its box, whose centroid is ``centre`` (this node's cloud: a node
+    mapped at another time may hold the body a little off, by the drift between the two)."""
+
+    node: int
+    obj: ObjectInfo
+    points: int
+    centre: list[float]
+
+
+def in_box(points: np.ndarray, o: ObjectInfo, margin: float = CARRY_MARGIN) -> np.ndarray:
+    """Which of ``points`` (N,3, odometry frame) lie in the object's box: its footprint rectangle (along
+    ``yaw_deg``) grown by ``margin``, from ``FLOOR_BAND`` above its floor (the floor is not the object) to
+    ``margin`` above its top."""
+    a = np.radians(o.yaw_deg)
+    along, across = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+    d = points[:, :2] - np.asarray(o.centre[:2])
+    bottom = o.centre[2] - o.height / 2  # its floor: the centre is at mid-height above it
+    inside = (np.abs(d @ along) <= o.length / 2 + margin) & (np.abs(d @ across) <= o.width / 2 + margin)
+    inside &= (points[:, 2] >= bottom + FLOOR_BAND) & (points[:, 2] <= bottom + o.height + margin)
+    return inside
 
 
 # --------------------------------------------------------------------------------------------------
@@ -482,7 +531,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "6"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "7"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model
@@ -508,12 +557,59 @@ class BuiltinBackend:
         return m
 
     def answer_content(self, snapshot: NodeSnapshot) -> str:
-        """The answer cache's key of the node's data: its answer says how many keyframes it did not read."""
-        return snapshot.content_key()
+        """The answer cache's key of the node's data: its answer says how many keyframes it did not read,
+        and a body may be carried from a nearby place (``carried``), so their PLYs key it too."""
+        digest: Callable[[int], str] | None = snapshot.extra.get("nearby_digest")
+        near = sorted(snapshot.extra.get("nearby_nodes") or {})
+        if digest is None or not near or not snapshot.content_hash:
+            return snapshot.content_key()
+        parts = [snapshot.content_key(), *(f"{n}:{digest(n)}" for n in near)]
+        return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+    def carried(self, snapshot: NodeSnapshot, question: str) -> list[Carried]:
+        """The lying bodies that nearby places answer ``question`` with (their own measurements, not what
+        they carry in turn) and that this node's cloud holds at least ``CARRY_MIN_POINTS`` points of.
+        A degraded place (its cloud may be doubled) or one that cannot be read carries nothing."""
+        load: Callable[[int], NodeSnapshot] | None = snapshot.extra.get("nearby_snapshot")
+        near = snapshot.extra.get("nearby_nodes") or {}
+        if load is None:
+            return []
+        here = np.asarray(snapshot.position, dtype=float)[:2]
+        out: list[Carried] = []
+        for nid in sorted(near, key=lambda n: (float(np.hypot(*(np.asarray(near[n][:2]) - here))), n)):
+            try:
+                other = load(nid)
+            except DatagraphError:
+                continue
+            if other.extra.get("degraded"):
+                continue
+            m = self.measure(other)
+            _text, found, details = answer_question(question, m)
+            if not found:
+                continue
+            ids = set(details.get("object_ids") or [])
+            for o in m.objects:
+                if o.id not in ids or o.posture != "lying" or any(_same_body(o, c.obj) for c in out):
+                    continue
+                inside = in_box(snapshot.points, o)
+                if inside.sum() >= CARRY_MIN_POINTS:
+                    x, y = snapshot.points[inside, :2].mean(axis=0)
+                    centre = [round(float(x), 3), round(float(y), 3), o.centre[2]]
+                    out.append(Carried(nid, o, int(inside.sum()), centre))
+        return out
 
     def answer(self, snapshot: NodeSnapshot, question: str) -> Answer:
         m = self.measure(snapshot)
         text, found, details = answer_question(question, m)
+        carried: list[Carried] = []
+        if found is not True and _may_carry(question, m, details):
+            carried = self.carried(snapshot, question)
+        if carried:
+            text, found = _carried_text(carried), True
+            details = {
+                **details,
+                "carried": [{"node": c.node, "object_id": c.obj.id, "points": c.points} for c in carried],
+            }
         if snapshot.extra.get("degraded"):
             # The odometry was degraded while this place was mapped: its cloud may be smeared or doubled.
             text = f"{DEGRADED} {text}"
@@ -528,5 +624,42 @@ class BuiltinBackend:
             backend=self.name,
             model=self.model,
             details={**details, "measurements": m.model_dump()},
-            detections=detections(details, m),
+            detections=detections(details, m) + [_carried_detection(c) for c in carried],
         )
+
+
+def _may_carry(question: str, m: Measurements, details: dict[str, Any]) -> bool:
+    """Whether a body may be carried into this answer: "is there a person (lying)?" on a measurable
+    floor; never a count (the place that measures a body counts it) and never a standing person (a
+    column seen from elsewhere is as often a jamb or a shelf's end)."""
+    return (
+        details.get("topic") == "person"
+        and _posture_asked(question) != "standing"
+        and not _COUNTING.search(question)
+        and m.floor_z is not None
+        and m.floor_unreliable is None
+    )
+
+
+def _carried_detection(c: Carried) -> Detection:
+    """A carried body where this node's cloud holds it, with the size the nearby place measures."""
+    d = _detection("person", c.obj, f" at node {c.node}")
+    return replace(d, position=list(c.centre), evidence=f"{d.evidence}; {c.points} of this node's points in its box")
+
+
+def _same_body(a: ObjectInfo, b: ObjectInfo) -> bool:
+    """Two places' measurements of one body: centres closer than half the longer one's length."""
+    return float(np.hypot(a.centre[0] - b.centre[0], a.centre[1] - b.centre[1])) < max(a.length, b.length) / 2
+
+
+def _carried_text(carried: list[Carried]) -> str:
+    parts = "; ".join(
+        f"{_obj_line(c.obj)}, measured at node {c.node} ({c.points} of this node's points in its box, centred "
+        f"at ({c.centre[0]:.1f}, {c.centre[1]:.1f}))"
+        for c in carried
+    )
+    return (
+        f"{len(carried)} person-sized object(s) lying seen in part from here and measured whole from a nearby "
+        f"place (that place counts it): {parts}. Geometry only: it has the size and posture of a person, "
+        "identity is not verifiable."
+    )

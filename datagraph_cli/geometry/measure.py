@@ -41,7 +41,14 @@ from datagraph_cli.geometry.grid import (
     label,
     neighbour_count,
 )
-from datagraph_cli.geometry.objects import ObjectInfo, kind_of, measure_object, split_columns
+from datagraph_cli.geometry.objects import (
+    LYING_HIDES_FLOOR,
+    ObjectInfo,
+    floor_under,
+    kind_of,
+    measure_object,
+    split_columns,
+)
 from datagraph_cli.geometry.walls import LOW_COLUMN, hough_walls, nearest_wall_direction, wall_band
 
 __all__ = ["Extent", "Measurements", "ObjectInfo", "measure", "summary_text"]
@@ -339,6 +346,9 @@ def measure(
         _set_touches(obj, touches)
         objects.append(obj)
     objects.sort(key=lambda o: (round(o.centre[0], 1), round(o.centre[1], 1)))
+    for o in objects:
+        if o.person_sized and o.posture == "lying" and floor_under(o, p, h) >= LYING_HIDES_FLOOR:
+            o.person_sized = False  # the floor is seen through it: floor spread upwards, not a body
     area = _node_area(known, structure, origin, pos)
     for i, o in enumerate(objects):
         o.id = i

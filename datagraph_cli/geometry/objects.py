@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel
 
+from datagraph_cli.geometry.floor import FLOOR_BAND
 from datagraph_cli.geometry.grid import CELL
 
 # Person-sized footprints (slightly wider than a body's, partial lidar views shrink them).
@@ -20,6 +21,9 @@ PERSON_LYING = {"length": (1.3, 2.2), "width": (0.25, 0.9), "height": (0.12, 0.6
 # Standing: free-standing (not touching a wall) and >= 0.2 m deep: a 1.4 m gas cylinder, a door jamb,
 # an open door leaf or a pipe are not one.
 PERSON_STANDING = {"height": (1.5, 2.05), "length": (0.3, 0.85), "width": (0.2, 0.85)}
+LYING_HIDES_FLOOR = 0.4  # a body lying on the floor hides the floor under it: when this share of the returns
+# within its footprint (5 cm in from its edges) is floor, it is floor (spread upwards by a vibrating sensor or
+# by passes registered a little apart), not a body. Bodies measure 0.11-0.33, a patch of such floor 0.5.
 LYING_SUPPORT = 0.5  # of a lying person's length, 5 cm slices whose lowest point is within 0.25 m of the
 # floor: a body lies on the floor; a shelf board, a bed's mattress or a bench seat is held above it
 
@@ -370,3 +374,17 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
     )
     o.kind = kind_of(o)
     return o
+
+
+def floor_under(o: ObjectInfo, points: np.ndarray, heights: np.ndarray) -> float:
+    """The share of floor returns (within 0.15 m below ``FLOOR_BAND``) among the returns up to the object's
+    top inside its footprint, 5 cm in from its edges: what is seen through it. ``points`` (N,3) and their
+    ``heights`` above the floor: the whole cloud."""
+    a = np.radians(o.yaw_deg)
+    d = points[:, :2] - np.asarray(o.centre[:2])
+    along, across = d @ np.array([np.cos(a), np.sin(a)]), d @ np.array([-np.sin(a), np.cos(a)])
+    foot = (np.abs(along) <= o.length / 2 - 0.05) & (np.abs(across) <= o.width / 2 - 0.05)
+    floor = foot & (heights > -0.15) & (heights < FLOOR_BAND)
+    body = foot & (heights >= FLOOR_BAND) & (heights <= o.height + 0.05)
+    n = int(floor.sum() + body.sum())
+    return float(floor.sum()) / n if n else 0.0

@@ -165,6 +165,14 @@ class Store:
         self.check_unchanged()  # the folder may have been swapped while the file was read
         return points, hashlib.sha256(data).hexdigest()
 
+    def node_digest(self, node_id: int) -> str:
+        """The sha256 of the node's PLY bytes (its snapshot's ``content_hash``), without parsing it."""
+        path = self.node_path(node_id)
+        try:
+            return sha256_file(path)
+        except OSError as exc:
+            raise StoreError(f"node {node_id}: cannot read {self.nodes[node_id].ply}: {exc.strerror or exc}") from None
+
     def snapshot(self, node_id: int) -> NodeSnapshot:
         rec = self.nodes[node_id]
         points, digest = self.load_points(node_id)
@@ -179,6 +187,10 @@ class Store:
                 "scans": rec.scans,
                 "degraded": rec.degraded,  # mapped (in part) from scans where the odometry was degraded
                 "nearby_nodes": self.nearby_nodes(node_id),
+                # The nearby places' own snapshots and PLY digests, read only when a backend asks
+                # (the builtin analyst carries a body a nearby place measures whole: backends.builtin).
+                "nearby_snapshot": self.snapshot,
+                "nearby_digest": self.node_digest,
             },
             images=self.keyframes(node_id),
         )
