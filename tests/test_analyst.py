@@ -560,7 +560,10 @@ def _two_places(crop_x: float, degraded: bool = False) -> tuple[NodeSnapshot, No
             orientation=np.array([0, 0, 0, 1.0]),
             points=pts,
             extra={
+                "neighbours": [other],
                 "nearby_nodes": {other: [0.0, 0.0, 0.0] if other == 1 else [-1.5, 0.0, 0.0]},
+                "nearby_edges": {other: [nid]},
+                "nearby_degraded": [1] if degraded and nid == 2 else [],
                 "nearby_snapshot": lambda n: snaps[n],
                 "nearby_digest": lambda n: f"digest of {n}",
                 "degraded": degraded and nid == 1,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
@@ -484,7 +485,11 @@ CARRY_MIN_POINTS = 20
 node's points lie in its box: a body is long, and a place that sees only its end (past a bed, through a
 door opening, cut by the corridor's edge) measures a piece too short for a person; those points are the
 evidence a model shown this snapshot has (eval's truth counts a node that holds 20 as seeing it)."""
-CARRY_MARGIN = 0.1  # m: the body's box is grown by this much around its footprint and above its top
+CARRY_MARGIN = 0.05  # m: the body's box is grown by this much around its footprint and above its top (range
+# noise and the 5 cm voxel; the box is what the other place measured the body to be)
+CARRY_HOPS = 2
+"""A body is carried from the places at most this many edges away: the places next to this one and theirs
+(a body past a bed or through a door is measured whole from the next place or the one after)."""
 
 
 @dataclass(frozen=True)
@@ -538,23 +543,43 @@ class BuiltinBackend:
         self.robot_width = float(robot_width)
         self.robot_height = float(robot_height)
         self._cache: dict[str, Measurements] = {}
+        self._lock = threading.Lock()
+        self._measuring: dict[str, threading.Lock] = {}  # one lock per node being measured
 
     def measure(self, snapshot: NodeSnapshot) -> Measurements:
         key = snapshot.content_hash
-        if key and key in self._cache:
-            return self._cache[key]
-        m = measure(
+        if not key:
+            return self._measure(snapshot)
+        with self._lock:
+            if key in self._cache:
+                return self._cache[key]
+            busy = self._measuring.setdefault(key, threading.Lock())
+        with busy:  # threads asking for one node (itself, or as another's nearby place) measure it once
+            with self._lock:
+                if key in self._cache:
+                    return self._cache[key]
+            m = self._measure(snapshot)
+            with self._lock:
+                if len(self._cache) > 256:
+                    self._cache.clear()
+                self._cache[key] = m
+                self._measuring.pop(key, None)
+        return m
+
+    def _measure(self, snapshot: NodeSnapshot) -> Measurements:
+        return measure(
             snapshot.points,
             snapshot.position,
             robot_width=self.robot_width,
             robot_height=self.robot_height,
             other_nodes=snapshot.extra.get("nearby_nodes"),
         )
-        if key:
-            if len(self._cache) > 256:
-                self._cache.clear()
-            self._cache[key] = m
-        return m
+
+    def _measured(self, node: int, digest: Callable[[int], str], load: Callable[[int], NodeSnapshot]) -> Measurements:
+        """A nearby place's measurements: from the cache by its PLY's digest, else loaded and measured."""
+        with self._lock:
+            m = self._cache.get(digest(node))
+        return m if m is not None else self.measure(load(node))
 
     def answer_content(self, snapshot: NodeSnapshot) -> str:
         """The answer cache's key of the node's data: its answer says how many keyframes it did not read,
@@ -567,23 +592,29 @@ class BuiltinBackend:
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
     def carried(self, snapshot: NodeSnapshot, question: str) -> list[Carried]:
-        """The lying bodies that nearby places answer ``question`` with (their own measurements, not what
-        they carry in turn) and that this node's cloud holds at least ``CARRY_MIN_POINTS`` points of.
-        A degraded place (its cloud may be doubled) or one that cannot be read carries nothing."""
-        load: Callable[[int], NodeSnapshot] | None = snapshot.extra.get("nearby_snapshot")
-        near = snapshot.extra.get("nearby_nodes") or {}
-        if load is None:
+        """The lying bodies that the places within ``CARRY_HOPS`` edges answer ``question`` with (their own
+        measurements, not what they carry in turn) and that this node's cloud holds at least
+        ``CARRY_MIN_POINTS`` points of. A degraded place (its cloud may be doubled) or one that cannot be
+        read carries nothing."""
+        extra = snapshot.extra
+        load: Callable[[int], NodeSnapshot] | None = extra.get("nearby_snapshot")
+        digest: Callable[[int], str] | None = extra.get("nearby_digest")
+        near, edges = extra.get("nearby_nodes") or {}, extra.get("nearby_edges") or {}
+        if load is None or digest is None:
             return []
+        places: set[int] = set()
+        ring = {n for n in extra.get("neighbours") or [] if n in near}
+        for _hop in range(CARRY_HOPS):  # the places within CARRY_HOPS edges (and the nearby radius)
+            places |= ring
+            ring = {n for p in ring for n in edges.get(p, []) if n in near and n not in places}
+        places -= set(extra.get("nearby_degraded") or [])
         here = np.asarray(snapshot.position, dtype=float)[:2]
         out: list[Carried] = []
-        for nid in sorted(near, key=lambda n: (float(np.hypot(*(np.asarray(near[n][:2]) - here))), n)):
+        for nid in sorted(places, key=lambda n: (float(np.hypot(*(np.asarray(near[n][:2]) - here))), n)):
             try:
-                other = load(nid)
+                m = self._measured(nid, digest, load)
             except DatagraphError:
-                continue
-            if other.extra.get("degraded"):
-                continue
-            m = self.measure(other)
+                continue  # a place that cannot be read carries nothing
             _text, found, details = answer_question(question, m)
             if not found:
                 continue

@@ -176,6 +176,7 @@ class Store:
     def snapshot(self, node_id: int) -> NodeSnapshot:
         rec = self.nodes[node_id]
         points, digest = self.load_points(node_id)
+        near = self.nearby_nodes(node_id)
         return NodeSnapshot(
             node_id=node_id,
             position=np.array(rec.position),
@@ -186,9 +187,11 @@ class Store:
                 "neighbours": sorted(self.neighbours[node_id]),
                 "scans": rec.scans,
                 "degraded": rec.degraded,  # mapped (in part) from scans where the odometry was degraded
-                "nearby_nodes": self.nearby_nodes(node_id),
-                # The nearby places' own snapshots and PLY digests, read only when a backend asks
-                # (the builtin analyst carries a body a nearby place measures whole: backends.builtin).
+                "nearby_nodes": near,
+                # The nearby places' edges and state, and their snapshots and PLY digests read only when a
+                # backend asks (the builtin analyst carries a body a nearby place measures whole).
+                "nearby_edges": {n: sorted(self.neighbours[n]) for n in near},
+                "nearby_degraded": sorted(n for n in near if self.nodes[n].degraded),
                 "nearby_snapshot": self.snapshot,
                 "nearby_digest": self.node_digest,
             },
