@@ -11,6 +11,7 @@ import pytest
 from scenes import FLOOR, PATH, ROOM_H, box, cylinder, lidar_cloud, room, surface_cloud, voxelize
 
 from datagraph_cli.backends.builtin import VOCABULARY, BuiltinBackend, answer_question
+from datagraph_cli.errors import StoreError
 from datagraph_cli.geometry.measure import Measurements, measure, summary_text
 from datagraph_cli.types import Answer, NodeSnapshot
 
@@ -627,3 +628,18 @@ def test_floor_seen_spread_upwards_is_not_a_body():
     assert answer_question("Is there a person lying on the floor?", m)[1] is False
     body = measure(surface_cloud(room() + [PERSON], seed=4), position=(0.0, 0.0, 0.0))
     assert [o.posture for o in persons(body)] == ["lying"]  # a body on the same floor still is one
+
+
+def test_a_nearby_place_that_cannot_be_read_carries_nothing_and_the_node_still_answers():
+    whole, part = _two_places(crop_x=1.2)
+
+    def unreadable(n: int) -> NodeSnapshot:
+        raise StoreError(f"node {n}: its cloud n.ply is missing; rebuild the store")
+
+    part.content_hash = "own"
+    part.extra["nearby_snapshot"] = unreadable
+    part.extra["nearby_digest"] = unreadable
+    backend = BuiltinBackend()
+    assert backend.answer_content(part) != "own"  # keyed, not raised
+    a = backend.answer(part, "Is there a person lying on the floor?")
+    assert a.found is not True and "carried" not in a.details

@@ -588,7 +588,7 @@ class BuiltinBackend:
         near = sorted(snapshot.extra.get("nearby_nodes") or {})
         if digest is None or not near or not snapshot.content_hash:
             return snapshot.content_key()
-        parts = [snapshot.content_key(), *(f"{n}:{digest(n)}" for n in near)]
+        parts = [snapshot.content_key(), *(f"{n}:{_digest_or_why(digest, n)}" for n in near)]
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
     def carried(self, snapshot: NodeSnapshot, question: str) -> list[Carried]:
@@ -657,6 +657,14 @@ class BuiltinBackend:
             details={**details, "measurements": m.model_dump()},
             detections=detections(details, m) + [_carried_detection(c) for c in carried],
         )
+
+
+def _digest_or_why(digest: Callable[[int], str], node: int) -> str:
+    """A nearby place's PLY digest, or why it cannot be read (it then carries nothing; this node still answers)."""
+    try:
+        return digest(node)
+    except DatagraphError as exc:
+        return f"unreadable: {exc}"
 
 
 def _may_carry(question: str, m: Measurements, details: dict[str, Any]) -> bool:
