@@ -145,6 +145,18 @@ class Store:
 
     def load_points(self, node_id: int) -> tuple[np.ndarray, str]:
         """The node's points (N,3) and the sha256 of its PLY bytes."""
+        data = self._node_bytes(node_id)
+        points = parse_ply(data, f"node {node_id} ({self.nodes[node_id].ply})")
+        self.check_unchanged()  # the folder may have been swapped while the file was read
+        return points, hashlib.sha256(data).hexdigest()
+
+    def node_digest(self, node_id: int) -> str:
+        """The sha256 of the node's PLY bytes (its snapshot's ``content_hash``), without parsing it."""
+        return hashlib.sha256(self._node_bytes(node_id)).hexdigest()
+
+    def _node_bytes(self, node_id: int) -> bytes:
+        """The node's PLY bytes; a file that is not a regular file (a FIFO would block), is over the size
+        limit, is missing or cannot be read is refused with the reason."""
         self.check_unchanged()
         path = self.node_path(node_id)
         try:
@@ -154,22 +166,11 @@ class Store:
             size = st.st_size
             if size > MAX_PLY_BYTES:
                 raise StoreError(f"node {node_id}: {path.name} is {size} bytes, over the {MAX_PLY_BYTES} limit")
-            data = path.read_bytes()
+            return path.read_bytes()
         except FileNotFoundError:
             raise StoreError(
                 f"node {node_id}: its cloud {self.nodes[node_id].ply} is missing; rebuild the store"
             ) from None
-        except OSError as exc:
-            raise StoreError(f"node {node_id}: cannot read {self.nodes[node_id].ply}: {exc.strerror or exc}") from None
-        points = parse_ply(data, f"node {node_id} ({self.nodes[node_id].ply})")
-        self.check_unchanged()  # the folder may have been swapped while the file was read
-        return points, hashlib.sha256(data).hexdigest()
-
-    def node_digest(self, node_id: int) -> str:
-        """The sha256 of the node's PLY bytes (its snapshot's ``content_hash``), without parsing it."""
-        path = self.node_path(node_id)
-        try:
-            return sha256_file(path)
         except OSError as exc:
             raise StoreError(f"node {node_id}: cannot read {self.nodes[node_id].ply}: {exc.strerror or exc}") from None
 
