@@ -102,7 +102,7 @@ def test_odometry_matches_kiss_icp_with_its_own_deskew(deskewed, max_range):
     and its cropped, deskewed points."""
     from kiss_icp.kiss_icp import KissICP
 
-    ours = Odometry(OdometryConfig(deskew=deskewed, max_range=max_range))
+    ours = Odometry(OdometryConfig(deskew=deskewed, max_range=max_range, redeskew_deg=0))
     cropped = 0
     theirs = KissICP(config=ours.config.kiss_config())
     with open_log(SAMPLE) as reader:
@@ -136,7 +136,7 @@ def test_odometry_matches_kiss_icp_on_real_hdl64_frames(shared_real):
     frames as KissICP with its own deskew."""
     from kiss_icp.kiss_icp import KissICP
 
-    ours = Odometry(OdometryConfig(max_range=60.0))
+    ours = Odometry(OdometryConfig(max_range=60.0, redeskew_deg=0))
     theirs = KissICP(config=ours.config.kiss_config())
     files = sorted((shared_real / "kitti00" / "velodyne").glob("*.bin"))[:6]
     assert len(files) == 6
@@ -148,3 +148,45 @@ def test_odometry_matches_kiss_icp_on_real_hdl64_frames(shared_real):
         frame = _register_both(ours, theirs, Scan(stamp_ns=(i + 1) * 100_000_000, points=pts, times=times))
         assert len(frame) < len(pts)  # 60 m crops a KITTI frame
     assert np.linalg.norm(theirs.last_pose[:3, 3]) > 2.0, theirs.last_pose  # the car moved
+
+
+def _heading_errors(log, gt_path, config: OdometryConfig) -> tuple[np.ndarray, Odometry]:
+    """Each pose's heading error (deg) over the 2 s before it, against the ground truth."""
+    from datagraph_cli.io.trajectory import interpolate_poses, read_tum, rotation_angle_deg
+
+    odom = Odometry(config)
+    stamps, poses = [], []
+    with open_log(log) as reader:
+        for scan in reader.scans():
+            reg = odom.register(scan)
+            assert reg is not None
+            stamps.append(reg.stamp_ns)
+            poses.append(reg.pose)
+    gt_stamps, gt = read_tum(gt_path)
+    kept = np.array(stamps) <= gt_stamps[-1]  # a pose at its sweep's end: the last is past the truth
+    truth = interpolate_poses(gt_stamps, gt, np.array(stamps)[kept])
+    poses = [p for p, k in zip(poses, kept) if k]
+    lag = 10  # scans: 2 s at 5 Hz
+    errors = [
+        rotation_angle_deg(
+            np.linalg.inv(np.linalg.inv(truth[k - lag]) @ truth[k]) @ np.linalg.inv(poses[k - lag]) @ poses[k]
+        )
+        for k in range(lag, len(poses))
+    ]
+    return np.array(errors), odom
+
+
+@pytest.mark.slow  # two KISS-ICP runs over 460 simulated scans
+def test_turns_on_the_spot_keep_their_heading_when_each_scan_is_deskewed_with_its_own_motion(tmp_path):
+    """A sparse 5 Hz lidar (VLP-16-like, 150 columns) turning on the spot in the mixed building's rooms.
+    KISS-ICP deskews each scan with the motion of the scan before, so where a turn starts or stops the
+    scan is smeared by the turn's change; from its 75th second on this log the heading then swings
+    7-17 deg within 2 s. Each scan deskewed again with its own motion stays within 6 deg throughout."""
+    from datagraph_cli.sim.simulate import simulate_log
+
+    sim = simulate_log(tmp_path / "turns.mcap", rooms=8, seed=1, layout="mixed", max_scans=460)
+    once, _ = _heading_errors(sim.log_path, sim.gt_path, OdometryConfig(redeskew_deg=0))
+    again, odom = _heading_errors(sim.log_path, sim.gt_path, OdometryConfig())
+    assert np.count_nonzero(once > 6.0) >= 20  # the failure is there to be fixed
+    assert np.count_nonzero(again > 6.0) <= 2, np.sort(again)[-5:]
+    assert 0 < odom.stats.redeskewed < odom.stats.registered  # only where the motion changed

@@ -175,27 +175,51 @@ class KissCore:
     def register_frame(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         """Register an (N,3) float64 scan (deskewed with ``times`` unless None); returns the deskewed
         scan cropped to the range limits, in the sensor frame at the new ``last_pose``."""
-        kiss = self._kiss
-        frame = self.preprocessor._preprocess(
-            kiss._Vector3dVector(points), _NO_TIMES if times is None else times, self.last_delta
-        )
-        fine = kiss._voxel_down_sample(frame, self.voxel * 0.5)  # what the map keeps
-        source = kiss._voxel_down_sample(fine, self.voxel * 1.5)  # what ICP aligns
-        sigma = self.threshold._compute_threshold()
-        initial_guess = self.last_pose @ self.last_delta
-        new_pose = self.registration._align_points_to_map(
-            points=source,
-            voxel_map=self.local_map,
-            initial_guess=initial_guess,
-            max_correspondance_distance=3 * sigma,
-            kernel=sigma,
-        )
-        self.last_deviation = np.linalg.inv(initial_guess) @ new_pose
-        self.threshold._update_model_deviation(model_deviation=self.last_deviation)
-        self.local_map._update(fine, new_pose)
-        self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
-        self.last_pose = new_pose
+        frame = self.preprocess(points, times, self.last_delta)
+        fine, guess = self.map_points(frame), self.prediction()
+        self.update(fine, self.align(fine, guess), guess)
         return np.asarray(frame)
+
+    # register_frame's steps, for a caller that deskews a scan again before the map takes it
+
+    def preprocess(self, points: np.ndarray, times: np.ndarray | None, motion: np.ndarray) -> Any:
+        """The scan deskewed with ``motion`` (4x4, the scan's start to its end) unless ``times`` is None,
+        and cropped to the range limits: a C++ point vector."""
+        kiss = self._kiss
+        return self.preprocessor._preprocess(
+            kiss._Vector3dVector(points), _NO_TIMES if times is None else times, motion
+        )
+
+    def prediction(self) -> np.ndarray:
+        """The constant-velocity guess of the next pose: the last motion once more."""
+        return self.last_pose @ self.last_delta
+
+    def map_points(self, frame: Any) -> Any:
+        """``frame`` (``preprocess``'s) downsampled to what the map keeps."""
+        return self._kiss._voxel_down_sample(frame, self.voxel * 0.5)
+
+    def align(self, fine: Any, initial_guess: np.ndarray) -> np.ndarray:
+        """The pose that puts ``fine`` (``map_points``') onto the local map, from ``initial_guess``."""
+        source = self._kiss._voxel_down_sample(fine, self.voxel * 1.5)  # what ICP aligns
+        sigma = self.threshold._compute_threshold()
+        return np.asarray(
+            self.registration._align_points_to_map(
+                points=source,
+                voxel_map=self.local_map,
+                initial_guess=initial_guess,
+                max_correspondance_distance=3 * sigma,
+                kernel=sigma,
+            )
+        )
+
+    def update(self, fine: Any, pose: np.ndarray, prediction: np.ndarray) -> None:
+        """Take ``fine`` (``map_points``') registered at ``pose``, predicted at ``prediction``: the
+        threshold's model deviation, the map and the motion."""
+        self.last_deviation = np.linalg.inv(prediction) @ pose
+        self.threshold._update_model_deviation(model_deviation=self.last_deviation)
+        self.local_map._update(fine, pose)
+        self.last_delta = np.linalg.inv(self.last_pose) @ pose
+        self.last_pose = pose
 
 
 _NO_TIMES = np.array([])

@@ -11,6 +11,14 @@ Deskewing is KISS-ICP's own constant-velocity model: for dense scans computed he
 preprocessor, whichever is faster inside a build (``NUMPY_DESKEW_FROM``). The range crop is
 the preprocessor's, and the scan then stays in KISS-ICP's C++ point type through the voxel grids, the
 ICP and the map update.
+
+One departure from KISS-ICP: the constant-velocity model deskews a scan with the motion of the scan
+before, which is wrong where a turn starts or stops. A sparse, slow lidar turning on the spot then lags or
+overshoots the heading by degrees, and can lose it altogether (bench/RESULTS.md). So a scan whose registered
+motion turns more than ``redeskew_deg`` away from the one it was deskewed with is deskewed again with its
+own motion and registered again from there (at most ``REDESKEW_PASSES`` times), before the map takes it,
+as KISS-ICP's own family deskews after registration (4DMOS, MapMOS). ``redeskew_deg: 0`` is KISS-ICP's
+single pass.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from datagraph_cli.build import kiss
+from datagraph_cli.io.trajectory import rotation_angle_deg
 from datagraph_cli.types import Scan
 
 # Fewer points than this cannot be registered meaningfully (and a near-empty voxel map breaks ICP).
@@ -37,6 +46,8 @@ MAX_POINT_TIME_S = 60.0
 # (the sample log, 2,400) KISS-ICP's parallel deskew builds faster. The threshold lies between the
 # two (whole builds compared in bench/RESULTS.md).
 NUMPY_DESKEW_FROM = 6000
+# A scan is deskewed again with its own motion at most this many times (each pass: a deskew and an ICP).
+REDESKEW_PASSES = 2
 
 
 class OdometryConfig(BaseModel):
@@ -48,6 +59,13 @@ class OdometryConfig(BaseModel):
     max_range: float = Field(default=30.0, gt=0, description="points farther than this (m) are ignored")
     min_range: float = Field(default=0.4, ge=0, description="points nearer than this (m) are ignored (robot body)")
     deskew: bool = Field(default=True, description="motion-compensate scans with their per-point times")
+    redeskew_deg: float = Field(
+        default=1.0,
+        ge=0,
+        description="deskew a scan again with its own registered motion, and register it again, when that "
+        "motion turns more than this (deg) away from the scan before's, as where a turn starts or stops; "
+        "0 = never (KISS-ICP's one pass with the scan before's motion)",
+    )
     max_points_per_voxel: int = Field(default=20, gt=0)
     max_threads: int = Field(
         default=0, ge=0, description="0 = all cores (process-wide: the first instance's value counts)"
@@ -80,6 +98,7 @@ class OdometryStats:
     no_deskew_time_count_mismatch: int = 0
     no_deskew_no_times: int = 0
     no_deskew_absurd_times: int = 0  # a per-point time beyond MAX_POINT_TIME_S from the stamp
+    redeskewed: int = 0  # passes that deskewed a scan again with its own motion (OdometryConfig.redeskew_deg)
 
 
 @dataclass
@@ -122,6 +141,13 @@ class Odometry:
             return None
         return times, tmax
 
+    def _preprocess(self, points: np.ndarray, times: np.ndarray | None, motion: np.ndarray) -> Any:
+        """``points`` deskewed with ``motion`` (unless ``times`` is None) and range-cropped: dense scans
+        deskewed here in numpy, sparse ones by KISS-ICP's preprocessor (``NUMPY_DESKEW_FROM``)."""
+        if times is not None and len(points) >= NUMPY_DESKEW_FROM:
+            points, times = deskew(points, times, motion), None
+        return self._kiss.preprocess(points, times, motion)
+
     def register(self, scan: Scan) -> Registered | None:
         """Register one scan; None when the scan is skipped (too few points, out of time order, a
         duplicate: the stamp of the scan registered before it)."""
@@ -142,10 +168,25 @@ class Odometry:
             return None
         usable = self._usable_times(scan) if self.config.deskew else None
         points = np.ascontiguousarray(points, dtype=np.float64)
-        kiss_times = None if usable is None else usable[0]  # what KISS-ICP's preprocessor deskews with
-        if kiss_times is not None and len(points) >= NUMPY_DESKEW_FROM:
-            points, kiss_times = deskew(points, kiss_times, self._kiss.last_delta), None
-        frame = self._kiss.register_frame(points, kiss_times)
+        times = None if usable is None else usable[0]
+        core = self._kiss
+        motion = core.last_delta  # KISS-ICP deskews with the motion of the scan before
+        frame = self._preprocess(points, times, motion)
+        fine, guess = core.map_points(frame), core.prediction()
+        pose = core.align(fine, guess)
+        for _ in range(REDESKEW_PASSES if times is not None and self.config.redeskew_deg > 0 else 0):
+            # Where a turn starts or stops, the scan before moved otherwise than this one: the scan is
+            # deskewed with its own registered motion and registered again before the map takes it.
+            own = np.linalg.inv(core.last_pose) @ pose
+            if rotation_angle_deg(np.linalg.inv(motion) @ own) <= self.config.redeskew_deg:
+                break
+            motion = own
+            frame = self._preprocess(points, times, motion)
+            fine = core.map_points(frame)
+            pose = core.align(fine, pose)
+            self.stats.redeskewed += 1
+        core.update(fine, pose, guess)
+        frame = np.asarray(frame)
         self._last_stamp = scan.stamp_ns
         self.stats.registered += 1
         # KISS-ICP deskews to the end of the scan (the latest point), and last_pose is the pose then.

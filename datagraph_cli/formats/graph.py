@@ -134,6 +134,12 @@ class KissIcpRecord(Record):
     adaptive_threshold: KissIcpThreshold = KissIcpThreshold()
 
 
+class OdometryRecord(Record):
+    """datagraph's own odometry settings beside KISS-ICP's (``build.odometry.OdometryConfig``)."""
+
+    redeskew_deg: Num | None = None
+
+
 class SegmentationRecord(Record):
     """The settings places were cut with (``build.places.SegmentConfig``; a test keeps the two in step)."""
 
@@ -324,6 +330,7 @@ class ScanCounts(Record):
     no_deskew_time_count_mismatch: Count = 0
     no_deskew_no_times: Count = 0
     no_deskew_absurd_times: Count = 0
+    redeskewed: Count = 0  # passes that deskewed a scan again with its own motion
     unread_time_fields: list[Text] = []
     reader: ReaderCounts | None = None
 
@@ -420,6 +427,7 @@ class Provenance(Record):
     topic: Text | None = None
     truncated: Flag = False
     kiss_icp: KissIcpRecord | None = None
+    odometry: OdometryRecord | None = Field(default=None, description="None: built before the record existed")
     segmentation: SegmentationRecord | None = None
     loop_closure: LoopClosureRecord | None = None
     odometry_health: OdometryHealthRecord | None = None
