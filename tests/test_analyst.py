@@ -13,6 +13,7 @@ from scenes import FLOOR, PATH, ROOM_H, box, cylinder, lidar_cloud, room, surfac
 from datagraph_cli.backends.builtin import VOCABULARY, BuiltinBackend, answer_question
 from datagraph_cli.errors import StoreError
 from datagraph_cli.geometry.measure import Measurements, measure, summary_text
+from datagraph_cli.geometry.objects import ObjectInfo, kind_of
 from datagraph_cli.types import Answer, NodeSnapshot
 
 PERSON = box(0.6, -1.6, FLOOR, 2.35, -1.15, FLOOR + 0.30)  # lying, 1.75 x 0.45 x 0.30, centre (1.475, -1.375)
@@ -401,6 +402,46 @@ def test_gas_cylinders_are_cylinders_of_a_gas_cylinder_height():
         text, found, details = answer_question(question, m)
         hits = [o for o in m.objects if o.id in details["object_ids"]]
         assert sorted(round(o.height, 1) for o in hits) == heights, (question, text)
+
+
+# Measured on the 100-room offices testbed (1 lap, nodes 5, 64, 76 and 78): the foot of an open door
+# leaf against its jamb and a shelf's post with its boards, each fitting a narrow circle on a longer
+# footprint: (footprint length, fitted diameter, height). None is a gas cylinder; their arcs are no chord of it.
+ROUND_EDGES_OF_LARGER_THINGS = [
+    (0.357, 0.187, 1.027),
+    (0.386, 0.236, 1.064),
+    (0.301, 0.172, 1.537),
+    (0.365, 0.232, 1.569),
+]
+
+
+@pytest.mark.parametrize("length,diameter,height", ROUND_EDGES_OF_LARGER_THINGS)
+def test_a_narrow_circle_on_a_longer_footprint_is_no_gas_cylinder(length, diameter, height):
+    o = ObjectInfo(
+        id=0,
+        centre=[0.0, 0.0, height / 2],
+        length=length,
+        width=0.3,
+        height=height,
+        yaw_deg=0.0,
+        posture="standing",
+        shape="vertical cylinder-like",
+        person_sized=False,
+        n_points=200,
+        diameter=diameter,
+        round=True,
+    )
+    assert kind_of(o) is None
+    assert kind_of(o.model_copy(update={"diameter": length - 0.05})) == "gas cylinder"  # the same, a full arc
+
+
+def test_a_gas_cylinder_seen_twice_a_little_apart_is_still_one():
+    # A node's cloud holds several passes, each registered a little off: the cylinder doubled 6 cm
+    # apart still spans no more than its fitted circle.
+    prims = room() + [cylinder(1.0, 1.2, 0.12, FLOOR, FLOOR + 1.4), cylinder(1.05, 1.24, 0.12, FLOOR, FLOOR + 1.4)]
+    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
+        m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
+        assert [o.kind for o in m.objects] == ["gas cylinder"], [o.model_dump() for o in m.objects]
 
 
 @pytest.mark.parametrize("beams,fov,seed", [(16, 15.0, 0), (32, 22.5, 1)])

@@ -37,6 +37,9 @@ CRATE_SOLID = 0.75  # ... seen solid from the floor to its top (a chair is a ste
 ROUND_MAX_RMS = 0.05  # m: a round object's cross-section stays this close to its circle (range noise 1-2 cm,
 # and a node's cloud holds scans from several passes, each a little off)
 ROUND_GAIN = 0.8  # ... and closer than this share of its distance to the best rectangle's sides
+CHORD_SHARE = 0.85  # a gas cylinder's footprint is the chord of its arc, no longer than its circle's diameter
+# (the footprint's length is measured one cell long); a narrow circle fitted to a longer footprint is a
+# round edge of something larger (a door leaf's foot against its jamb, a shelf's post and board)
 ON_FLOOR = 0.15  # m: a row's part whose lowest points are this close to the floor stands on it (a crate
 # beside a barrel is its own object; a monitor on a desk is held above the floor)
 
@@ -265,14 +268,18 @@ def solidity(pts: np.ndarray, h: np.ndarray, top: float, yaw_deg: float, length:
 def kind_of(o: ObjectInfo) -> str | None:
     """The class an object's size and shape tell (``GAS_CYLINDER``, ``BARREL``, ``CRATE``), else None.
     Round classes need a round cross-section: an arc standing out of the wall behind it (a cylinder or
-    a barrel may stand against a wall), not the flat faces of a jamb, a door leaf or a shelf's upright;
-    crates a solid box."""
+    a barrel may stand against a wall), not the flat faces of a jamb, a door leaf or a shelf's upright,
+    and a gas cylinder's footprint no longer than its circle (``CHORD_SHARE``); crates a solid box."""
 
     def within(rng, v):
         return rng[0] <= v <= rng[1]
 
     if o.round and o.diameter is not None:
-        if within(GAS_CYLINDER["diameter"], o.diameter) and within(GAS_CYLINDER["height"], o.height):
+        if (
+            within(GAS_CYLINDER["diameter"], o.diameter)
+            and within(GAS_CYLINDER["height"], o.height)
+            and o.diameter >= CHORD_SHARE * (o.length - CELL)
+        ):
             return "gas cylinder"
         if within(BARREL["diameter"], o.diameter) and within(BARREL["height"], o.height):
             return "barrel"
