@@ -474,6 +474,30 @@ def test_a_barrel_beside_a_crate_is_a_barrel_and_a_crate(gap):
         assert answer_question("how many barrels are there?", m)[2]["object_ids"] != []
 
 
+@pytest.mark.parametrize("gap,off_wall", [(0.2, 0.03), (0.12, 0.02)])
+def test_a_row_of_barrels_and_crates_along_a_back_wall_is_counted_one_by_one(gap, off_wall):
+    # A storage room's back wall: barrels and crates in a row a few cm from it, 0.12-0.2 m apart. The
+    # row is a straight low run 2.4 m and more long with no gap over 0.25 m: the line finder took it
+    # for a second wall just in front of the first and none of them was counted.
+    y = 2.5 - off_wall
+    prims, x, barrels, crates = room(door=(2.4, 0.9)), -2.6, [], []
+    for kind in ["barrel", "crate", "barrel", "crate", "barrel"]:
+        if kind == "barrel":
+            prims.append(cylinder(x + 0.29, y - 0.29, 0.29, FLOOR, FLOOR + 0.88))
+            barrels.append(x + 0.29)
+            x += 0.58 + gap
+        else:
+            prims.append(box(x, y - 0.5, FLOOR, x + 0.5, y, FLOOR + 0.45))
+            crates.append(x + 0.25)
+            x += 0.5 + gap
+    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
+        m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
+        for kind, xs, question in [("barrel", barrels, "how many barrels?"), ("crate", crates, "how many crates?")]:
+            found = sorted(o.centre[0] for o in m.objects if o.kind == kind)
+            assert found == pytest.approx(xs, abs=0.15), (beams, kind, [o.model_dump() for o in m.objects])
+            assert len(answer_question(question, m)[2]["object_ids"]) == len(xs)
+
+
 def test_a_barrel_cut_by_a_ring_gap_is_one_barrel():
     # 3 cm from the wall, seen by 32 beams: a sparse band across its front cut it into two halves,
     # each fitting a 0.55-0.60 m circle (two barrels). Arcs of one circle share its centre.

@@ -157,34 +157,38 @@ def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = N
         if low_part and not see_through.any() and np.percentile(h[idx], 2) > ON_FLOOR:
             return None  # a lower part held above the floor: one object (a desk with a monitor)
         parts.append(idx)
-    if len(parts) < 2 or _arcs_of_one_circle(pts, h, parts):
-        return None
-    return parts
+    parts = _join_arcs(pts, h, parts) if parts else parts
+    return parts if len(parts) >= 2 else None
 
 
-def _arcs_of_one_circle(pts: np.ndarray, h: np.ndarray, parts: list[np.ndarray]) -> bool:
-    """Whether the parts are arcs of one round object (a barrel cut where a sparse lidar ring left a
-    gap): the circle fitted to each part's middle band fits it (``ROUND_MAX_RMS``) and all the circles'
-    centres lie within a quarter of their diameter of each other. Side by side, two cylinders' centres
-    are a diameter apart."""
+def _join_arcs(pts: np.ndarray, h: np.ndarray, parts: list[np.ndarray]) -> list[np.ndarray]:
+    """The parts (in order along the row) with neighbours that are arcs of one round object joined (a
+    barrel cut where a sparse lidar ring left a gap, or at its front where the surface turns): the
+    circle fitted to each one's middle band fits it (``ROUND_MAX_RMS``) and their centres lie within
+    a quarter of their diameter of each other. Side by side, two cylinders' centres are a diameter apart."""
     ref = pts[:, :2].mean(axis=0)
     top = float(np.sort(h)[-min(3, len(h))])
-    centres, radii = [], []
-    for idx in parts:
+
+    def circle(idx: np.ndarray) -> tuple[np.ndarray, float] | None:
         band = idx[(h[idx] >= 0.2 * top) & (h[idx] <= 0.8 * top)]
         if len(band) < 12:
-            return False
+            return None
         xy = pts[band, :2] - ref
         fit = _kasa(xy)
-        if fit is None:
-            return False
-        c, r = fit
-        if np.sqrt(np.mean((np.hypot(*(xy - c).T) - r) ** 2)) > ROUND_MAX_RMS:
-            return False
-        centres.append(c)
-        radii.append(r)
-    spread = max(float(np.hypot(*(a - b))) for a in centres for b in centres)
-    return spread <= 0.5 * float(np.mean(radii))
+        if fit is None or np.sqrt(np.mean((np.hypot(*(xy - fit[0]).T) - fit[1]) ** 2)) > ROUND_MAX_RMS:
+            return None
+        return fit
+
+    joined = [parts[0]]
+    last = circle(parts[0])
+    for idx in parts[1:]:
+        fit = circle(idx)
+        if last is not None and fit is not None and np.hypot(*(last[0] - fit[0])) <= 0.25 * (last[1] + fit[1]):
+            joined[-1] = np.concatenate([joined[-1], idx])
+        else:
+            joined.append(idx)
+        last = fit
+    return joined
 
 
 def _kasa(xy: np.ndarray) -> tuple[np.ndarray, float] | None:
