@@ -13,7 +13,7 @@ from scenes import FLOOR, PATH, ROOM_H, box, cylinder, lidar_cloud, room, surfac
 from datagraph_cli.backends.builtin import VOCABULARY, BuiltinBackend, answer_question
 from datagraph_cli.errors import StoreError
 from datagraph_cli.geometry.measure import Measurements, measure, summary_text
-from datagraph_cli.geometry.objects import ObjectInfo, kind_of
+from datagraph_cli.geometry.objects import ROUND_GAIN, ObjectInfo, kind_of
 from datagraph_cli.types import Answer, NodeSnapshot
 
 PERSON = box(0.6, -1.6, FLOOR, 2.35, -1.15, FLOOR + 0.30)  # lying, 1.75 x 0.45 x 0.30, centre (1.475, -1.375)
@@ -433,6 +433,21 @@ def test_a_narrow_circle_on_a_longer_footprint_is_no_gas_cylinder(length, diamet
     )
     assert kind_of(o) is None
     assert kind_of(o.model_copy(update={"diameter": length - 0.05})) == "gas cylinder"  # the same, a full arc
+
+
+def test_a_column_of_a_gas_cylinders_size_and_untold_shape_is_unknown_not_none():
+    # 3 cm from the wall, 16 beams see a shallow arc that fits circle and rectangle about alike: not
+    # counted, and not a "no" either. A square post of that size is told square: no gas cylinder.
+    wall_cylinder = room() + [cylinder(-2.85, 0.6, 0.12, FLOOR, FLOOR + 1.4)]
+    m = measure(lidar_cloud(wall_cylinder, PATH, beams=16, fov=15.0, seed=0), position=(0, 0, 0))
+    (o,) = m.objects
+    assert o.kind is None and ROUND_GAIN < o.roundness < 1 / ROUND_GAIN
+    text, found, details = answer_question("how many gas cylinders are there?", m)
+    assert found is None and "cannot be told round or square" in text and details["topic"] == "gas cylinders"
+    post = room() + [box(0.88, 1.08, FLOOR, 1.12, 1.32, FLOOR + 1.4)]
+    m = measure(lidar_cloud(post, PATH, beams=16, fov=15.0, seed=0), position=(0, 0, 0))
+    assert [o.roundness >= 1 / ROUND_GAIN for o in m.objects] == [True]
+    assert answer_question("how many gas cylinders are there?", m)[1] is False
 
 
 def test_a_gas_cylinder_seen_twice_a_little_apart_is_still_one():

@@ -61,6 +61,8 @@ class ObjectInfo(BaseModel):
     nearer_node: int | None = None  # in the same open space but nearer this other place: counted there
     diameter: float | None = None  # m: the circle fitted to its cross-section, when it is round
     round: bool = False  # its cross-section is a circle's arc, not a box's faces
+    roundness: float | None = None  # rms distance of its cross-section to the fitted circle over that to the
+    # best rectangle's sides (None: too few points): <= ROUND_GAIN round, >= 1 / ROUND_GAIN square, between untold
     solid: float = 0.0  # share of 5 cm height levels from 0.1 m to its top that hold its points
     density: float = 0.0  # points per m2 of its sensor-facing surface (footprint + front face)
     touches_structure: bool = False  # it touches a wall (or what was taken as structure)
@@ -299,6 +301,29 @@ def kind_of(o: ObjectInfo) -> str | None:
     return None
 
 
+def of_untold_shape(o: ObjectInfo) -> str | None:
+    """The class whose size an object has but whose shape does not tell it: "gas cylinder" for a
+    column 1.0-2.0 m high, at most 0.5 m across and 0.1 m or more deep, whose cross-section fits
+    neither the circle nor the rectangle clearly better (``roundness`` between ``ROUND_GAIN`` and its
+    inverse). Seen from one side a 0.12 m radius arc bulges 3-4 cm, under the noise of a cloud of
+    several passes: such a column may be a gas cylinder as well as a square post or a door leaf's edge.
+    Barrels (their arcs bulge 0.1-0.15 m) and crates are told by their shape or not at all."""
+    if (
+        o.kind is None
+        and o.roundness is not None
+        and o.roundness < 1 / ROUND_GAIN
+        and within_range(GAS_CYLINDER["height"], o.height)
+        and o.length <= 0.5
+        and o.width >= 0.1
+    ):
+        return "gas cylinder"
+    return None
+
+
+def within_range(rng: tuple[float, float], v: float) -> bool:
+    return rng[0] <= v <= rng[1]
+
+
 def describe(length: float, width: float, height: float) -> tuple[str, str, bool]:
     if height >= 1.5 * length:
         posture = "standing"
@@ -379,6 +404,7 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         n_points=int(len(pts)),
         diameter=round(float(diameter), 3) if is_round and diameter is not None else None,
         round=is_round,
+        roundness=round(circle_rms / rect_rms, 2) if diameter is not None and rect_rms > 0 else None,
         solid=round(solidity(pts, h, top, box_yaw, box_l), 3),
         box_size=[round(box_l, 3), round(box_w, 3)],
         density=round(len(pts) / max(surface, 1e-6), 1),
