@@ -14,24 +14,23 @@ ICP and the map update.
 
 One departure from KISS-ICP: the constant-velocity model deskews a scan with the motion of the scan
 before, which is wrong where a turn starts or stops. A sparse, slow lidar turning on the spot then lags or
-overshoots the heading by degrees, and can lose it altogether (bench/RESULTS.md). So a scan whose registered
-motion turns more than ``redeskew_deg`` away from the one it was deskewed with is deskewed again with its
-own motion and registered again from there (at most ``REDESKEW_PASSES`` times), before the map takes it,
-as KISS-ICP's own family deskews after registration (4DMOS, MapMOS). ``redeskew_deg: 0`` is KISS-ICP's
-single pass.
+overshoots the heading by degrees, and can lose it altogether (bench/RESULTS.md). So a scan whose
+registered motion turns more than ``redeskew_deg`` about the lidar's z axis away from the motion it was
+deskewed with, or travels ``REDESKEW_M`` more or less, is deskewed again with its own motion and
+registered again from there (at most ``REDESKEW_PASSES`` times) before the map takes it, as KISS-ICP's
+own family deskews after registration (4DMOS, MapMOS). ``redeskew_deg: 0`` is KISS-ICP's single pass.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from math import atan2, factorial, sin, sqrt
+from math import atan2, degrees, factorial, sin, sqrt
 from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from datagraph_cli.build import kiss
-from datagraph_cli.io.trajectory import rotation_angle_deg
 from datagraph_cli.types import Scan
 
 # Fewer points than this cannot be registered meaningfully (and a near-empty voxel map breaks ICP).
@@ -48,6 +47,8 @@ MAX_POINT_TIME_S = 60.0
 NUMPY_DESKEW_FROM = 6000
 # A scan is deskewed again with its own motion at most this many times (each pass: a deskew and an ICP).
 REDESKEW_PASSES = 2
+# ... or when its own motion moves this much (m) farther or less far than that: a drive starts or stops.
+REDESKEW_M = 0.1
 
 
 class OdometryConfig(BaseModel):
@@ -63,8 +64,9 @@ class OdometryConfig(BaseModel):
         default=1.0,
         ge=0,
         description="deskew a scan again with its own registered motion, and register it again, when that "
-        "motion turns more than this (deg) away from the scan before's, as where a turn starts or stops; "
-        "0 = never (KISS-ICP's one pass with the scan before's motion)",
+        "motion turns more than this (deg, about the lidar's z axis) away from the motion it was deskewed with, "
+        "or travels 0.1 m more or less, as where a turn or a drive starts or stops; 0 = never (KISS-ICP's one "
+        "pass with the scan before's motion)",
     )
     max_points_per_voxel: int = Field(default=20, gt=0)
     max_threads: int = Field(
@@ -148,6 +150,15 @@ class Odometry:
             points, times = deskew(points, times, motion), None
         return self._kiss.preprocess(points, times, motion)
 
+    def _turns_or_starts(self, change: np.ndarray) -> bool:
+        """True when ``change`` (4x4, the motion deskewed with to the scan's own) turns more than
+        ``redeskew_deg`` about the lidar's z axis or moves more than ``REDESKEW_M``: a turn or a drive
+        starts or stops. About z only: a vibrating platform's pitch and roll change from scan to scan
+        within the scan too, which no one motion deskews, and deskewing again for them would register most
+        scans of such a log twice."""
+        yaw = abs(degrees(float(se3_log(change)[1][2])))
+        return yaw > self.config.redeskew_deg or float(np.linalg.norm(change[:3, 3])) > REDESKEW_M
+
     def register(self, scan: Scan) -> Registered | None:
         """Register one scan; None when the scan is skipped (too few points, out of time order, a
         duplicate: the stamp of the scan registered before it)."""
@@ -178,7 +189,7 @@ class Odometry:
             # Where a turn starts or stops, the scan before moved otherwise than this one: the scan is
             # deskewed with its own registered motion and registered again before the map takes it.
             own = np.linalg.inv(core.last_pose) @ pose
-            if rotation_angle_deg(np.linalg.inv(motion) @ own) <= self.config.redeskew_deg:
+            if not self._turns_or_starts(np.linalg.inv(motion) @ own):
                 break
             motion = own
             frame = self._preprocess(points, times, motion)
