@@ -150,6 +150,11 @@ class Odometry:
             points, times = deskew(points, times, motion), None
         return self._kiss.preprocess(points, times, motion)
 
+    def _follows_on(self, stamp_ns: int, sweep_s: float) -> bool:
+        """True when the scan at ``stamp_ns`` follows the last one registered within 1.5 sweeps: its
+        motion from that scan's pose is then one sweep's (after dropped scans it spans several)."""
+        return self._last_stamp is not None and (stamp_ns - self._last_stamp) <= 1.5 * sweep_s * 1e9
+
     def _turns_or_starts(self, change: np.ndarray) -> bool:
         """True when ``change`` (4x4, the motion deskewed with to the scan's own) turns more than
         ``redeskew_deg`` about the lidar's z axis or moves more than ``REDESKEW_M``: a turn or a drive
@@ -185,16 +190,25 @@ class Odometry:
         frame = self._preprocess(points, times, motion)
         fine, guess = core.map_points(frame), core.prediction()
         pose = core.align(fine, guess)
-        for _ in range(REDESKEW_PASSES if times is not None and self.config.redeskew_deg > 0 else 0):
+        # The motion from the pose before is the sweep's own only when no scan is missing in between.
+        consecutive = times is not None and self._follows_on(scan.stamp_ns, float(times.max() - times.min()))
+        for _ in range(REDESKEW_PASSES if consecutive and self.config.redeskew_deg > 0 else 0):
             # Where a turn starts or stops, the scan before moved otherwise than this one: the scan is
             # deskewed with its own registered motion and registered again before the map takes it.
             own = np.linalg.inv(core.last_pose) @ pose
-            if not self._turns_or_starts(np.linalg.inv(motion) @ own):
+            change = np.linalg.inv(motion) @ own
+            if not self._turns_or_starts(change):
                 break
-            motion = own
-            frame = self._preprocess(points, times, motion)
-            fine = core.map_points(frame)
-            pose = core.align(fine, pose)
+            again = self._preprocess(points, times, own)
+            again_fine = core.map_points(again)
+            refined = core.align(again_fine, pose)
+            # Deskewing again moves each point by at most the change of motion, so the pose may move
+            # as far: farther is another minimum of the registration (a corridor's length), not a
+            # sharper scan, and the scan keeps its first registration.
+            step = np.linalg.inv(pose) @ refined
+            if np.linalg.norm(step[:3, 3]) > np.linalg.norm(change[:3, 3]) + REDESKEW_M:
+                break
+            motion, frame, fine, pose = own, again, again_fine, refined
             self.stats.redeskewed += 1
         core.update(fine, pose, guess)
         frame = np.asarray(frame)

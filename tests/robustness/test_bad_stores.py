@@ -235,10 +235,17 @@ def test_ply_path_with_nul_byte_is_refused(store_copy):
 # ------------------------------------------------------------------------------ bad ids
 
 
+def _ids_that_exist(store) -> str:
+    """What an unknown-id error says of the store's ids (the hall drive's odometry sets how many)."""
+    n = len(_graph(store)["nodes"])
+    assert n >= 4
+    return f"the graph has {n} nodes with ids 0-{n - 1} (nearest ids: {n - 1}, {n - 2}, {n - 3})"
+
+
 def test_unknown_node_id_names_the_ids_that_exist(hall_store):
     proc = run_cli("query-near", hall_store, Q, "--node", "99", "--json")
     line = assert_error(proc, 2)
-    assert line == "error: --node: node 99 does not exist; the graph has 6 nodes with ids 0-5 (nearest ids: 5, 4, 3)"
+    assert line == f"error: --node: node 99 does not exist; {_ids_that_exist(hall_store)}"
     assert proc.stdout == ""
 
 
@@ -255,18 +262,21 @@ def test_path_with_a_non_edge_names_the_pair(hall_store):
 def test_path_with_unknown_node_names_the_ids(hall_store):
     proc = run_cli("query-path", hall_store, Q, "--path", "0,1,42", "--json")
     line = assert_error(proc, 2)
-    assert line == "error: --path: node 42 does not exist; the graph has 6 nodes with ids 0-5 (nearest ids: 5, 4, 3)"
+    assert line == f"error: --path: node 42 does not exist; {_ids_that_exist(hall_store)}"
 
 
 def test_from_to_in_different_components(store_copy):
     g = _graph(store_copy)
     g["edges"] = [e for e in g["edges"] if {e["source"], e["target"]} != {2, 3}]
     _put_graph(store_copy, g)
-    proc = run_cli("query-path", store_copy, Q, "--from", "0", "--to", "5", "--json")
+    last = len(g["nodes"]) - 1
+    assert last >= 4
+    proc = run_cli("query-path", store_copy, Q, "--from", "0", "--to", str(last), "--json")
     line = assert_error(proc, 2)
     assert line == (
-        "error: no route joins nodes 0 and 5: they are in different parts of the graph "
-        "(0 is in a part of 3 nodes (0-2); 5 is in a part of 3 nodes (3-5)); pick ends in the same part"
+        f"error: no route joins nodes 0 and {last}: they are in different parts of the graph "
+        f"(0 is in a part of 3 nodes (0-2); {last} is in a part of {last - 2} nodes (3-{last})); "
+        "pick ends in the same part"
     )
     assert proc.stdout == ""
 
