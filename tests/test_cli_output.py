@@ -75,13 +75,15 @@ def test_every_json_answer_names_its_store_and_start(sample_store_copy):
 
 
 def test_near_says_where_it_starts_and_warns_when_far(sample_store_copy):
-    # The sample's node 0 is at (0.62, 0.02): --near 0.6,0 starts there; --near 1000,1000 starts 1.4 km
-    # away, which a user must be told.
-    r = run("query-near", sample_store_copy, QUESTION, "--near", "0.62,0.02", "--max-nodes", "1", "--json")
+    # --near at the sample's node 0 starts there; --near 1000,1000 starts 1.4 km away, which a user must
+    # be told.
+    graph = json.loads((sample_store_copy / "graph.json").read_text())
+    x, y = (round(v, 2) for v in next(n for n in graph["nodes"] if n["id"] == 0)["position"][:2])
+    r = run("query-near", sample_store_copy, QUESTION, "--near", f"{x},{y}", "--max-nodes", "1", "--json")
     assert r.returncode == 0, r.stderr
     row = json.loads(r.stdout)
     assert row["start"]["node"] == 0 and row["start"]["distance_m"] < 0.01
-    assert r.stderr.startswith("query-near from node 0 (0.0 m from --near 0.62,0.02): 1/1 nodes asked, ")
+    assert r.stderr.startswith(f"query-near from node 0 (0.0 m from --near {x},{y}): 1/1 nodes asked, ")
     far = run("query-near", sample_store_copy, QUESTION, "--near", "1000,1000", "--max-nodes", "1", "--json")
     assert far.returncode == 0, far.stderr
     start = json.loads(far.stdout)["start"]
