@@ -61,9 +61,7 @@ def test_a_body_by_the_wall_is_measured_through_the_floor_a_vibrating_sensor_lif
         (det,) = ans.detections
         where = truth.to_truth_frame(np.array(det.position), nid)[:2]
         assert np.hypot(*(where - np.array(body.center[:2]))) < 0.4, (nid, det)
-        # 0.5 m wide: the odometry's second deskew leaves it up to 0.77 m at two places of this log
-        # (0.48-0.59 with KISS-ICP's single pass), still person-sized and where it lies.
-        assert 1.3 <= det.size[0] <= 2.2 and det.size[1] <= 0.8 and det.size[2] <= 0.65, (nid, det)
+        assert 1.3 <= det.size[0] <= 2.2 and det.size[1] <= 0.7 and det.size[2] <= 0.65, (nid, det)
         found.append(nid)
     assert len(found) >= len(well) - 1, (well, found)
     # one of them counts it

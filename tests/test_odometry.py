@@ -186,7 +186,7 @@ def test_turns_on_the_spot_keep_their_heading_when_each_scan_is_deskewed_with_it
 
     sim = simulate_log(tmp_path / "turns.mcap", rooms=8, seed=1, layout="mixed", max_scans=460)
     once, _ = _heading_errors(sim.log_path, sim.gt_path, OdometryConfig(redeskew_deg=0))
-    again, odom = _heading_errors(sim.log_path, sim.gt_path, OdometryConfig())
+    again, odom = _heading_errors(sim.log_path, sim.gt_path, OdometryConfig(redeskew_deg=1.0))
     assert np.count_nonzero(once > 6.0) >= 20  # the failure is there to be fixed
     assert np.count_nonzero(again > 6.0) <= 2, np.sort(again)[-5:]
     assert 0 < odom.stats.redeskewed < odom.stats.registered  # only where the motion changed
