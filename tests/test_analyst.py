@@ -13,7 +13,6 @@ from scenes import FLOOR, PATH, ROOM_H, box, cylinder, lidar_cloud, room, surfac
 from datagraph_cli.backends.builtin import VOCABULARY, BuiltinBackend, answer_question
 from datagraph_cli.errors import StoreError
 from datagraph_cli.geometry.measure import Measurements, measure, summary_text
-from datagraph_cli.geometry.objects import ROUND_GAIN, ObjectInfo, kind_of
 from datagraph_cli.types import Answer, NodeSnapshot
 
 PERSON = box(0.6, -1.6, FLOOR, 2.35, -1.15, FLOOR + 0.30)  # lying, 1.75 x 0.45 x 0.30, centre (1.475, -1.375)
@@ -404,61 +403,6 @@ def test_gas_cylinders_are_cylinders_of_a_gas_cylinder_height():
         assert sorted(round(o.height, 1) for o in hits) == heights, (question, text)
 
 
-# Measured on the 100-room offices testbed (1 lap, nodes 5, 64, 76 and 78): the foot of an open door
-# leaf against its jamb and a shelf's post with its boards, each fitting a narrow circle on a longer
-# footprint: (footprint length, fitted diameter, height). None is a gas cylinder; their arcs are no chord of it.
-ROUND_EDGES_OF_LARGER_THINGS = [
-    (0.357, 0.187, 1.027),
-    (0.386, 0.236, 1.064),
-    (0.301, 0.172, 1.537),
-    (0.365, 0.232, 1.569),
-]
-
-
-@pytest.mark.parametrize("length,diameter,height", ROUND_EDGES_OF_LARGER_THINGS)
-def test_a_narrow_circle_on_a_longer_footprint_is_no_gas_cylinder(length, diameter, height):
-    o = ObjectInfo(
-        id=0,
-        centre=[0.0, 0.0, height / 2],
-        length=length,
-        width=0.3,
-        height=height,
-        yaw_deg=0.0,
-        posture="standing",
-        shape="vertical cylinder-like",
-        person_sized=False,
-        n_points=200,
-        diameter=diameter,
-        round=True,
-    )
-    assert kind_of(o) is None
-    assert kind_of(o.model_copy(update={"diameter": length - 0.05})) == "gas cylinder"  # the same, a full arc
-
-
-def test_a_column_of_a_gas_cylinders_size_and_untold_shape_is_unknown_not_none():
-    # 3 cm from the wall, 16 beams see a shallow arc that fits circle and rectangle about alike: not
-    # counted, and not a "no" either. A square post of that size is told square: no gas cylinder.
-    wall_cylinder = room() + [cylinder(-2.85, 0.6, 0.12, FLOOR, FLOOR + 1.4)]
-    m = measure(lidar_cloud(wall_cylinder, PATH, beams=16, fov=15.0, seed=0), position=(0, 0, 0))
-    (o,) = m.objects
-    assert o.kind is None and ROUND_GAIN < o.roundness < 1 / ROUND_GAIN
-    text, found, details = answer_question("how many gas cylinders are there?", m)
-    assert found is None and "cannot be told round or square" in text and details["topic"] == "gas cylinders"
-    post = room() + [box(0.88, 1.08, FLOOR, 1.12, 1.32, FLOOR + 1.4)]
-    m = measure(lidar_cloud(post, PATH, beams=16, fov=15.0, seed=0), position=(0, 0, 0))
-    assert [o.roundness >= 1 / ROUND_GAIN for o in m.objects] == [True]
-    assert answer_question("how many gas cylinders are there?", m)[1] is False
-
-
-def test_a_gas_cylinder_seen_twice_a_little_apart_is_still_one():
-    # A node's cloud holds several passes, each registered a little off: the cylinder doubled 6 cm
-    # apart still spans no more than its fitted circle.
-    prims = room() + [cylinder(1.0, 1.2, 0.12, FLOOR, FLOOR + 1.4), cylinder(1.05, 1.24, 0.12, FLOOR, FLOOR + 1.4)]
-    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
-        m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
-        assert [o.kind for o in m.objects] == ["gas cylinder"], [o.model_dump() for o in m.objects]
-
-
 @pytest.mark.parametrize("beams,fov,seed", [(16, 15.0, 0), (32, 22.5, 1)])
 def test_a_gas_cylinder_beside_a_wall_is_one_but_a_square_post_is_not(beams, fov, seed):
     # 10 cm in front of the -x wall: its back lies in the wall band, so it touches structure. Its
@@ -487,30 +431,6 @@ def test_a_barrel_beside_a_crate_is_a_barrel_and_a_crate(gap):
         m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
         assert sorted(str(o.kind) for o in m.objects) == ["barrel", "crate"], [o.model_dump() for o in m.objects]
         assert answer_question("how many barrels are there?", m)[2]["object_ids"] != []
-
-
-@pytest.mark.parametrize("gap,off_wall", [(0.2, 0.03), (0.12, 0.02)])
-def test_a_row_of_barrels_and_crates_along_a_back_wall_is_counted_one_by_one(gap, off_wall):
-    # A storage room's back wall: barrels and crates in a row a few cm from it, 0.12-0.2 m apart. The
-    # row is a straight low run 2.4 m and more long with no gap over 0.25 m: the line finder took it
-    # for a second wall just in front of the first and none of them was counted.
-    y = 2.5 - off_wall
-    prims, x, barrels, crates = room(door=(2.4, 0.9)), -2.6, [], []
-    for kind in ["barrel", "crate", "barrel", "crate", "barrel"]:
-        if kind == "barrel":
-            prims.append(cylinder(x + 0.29, y - 0.29, 0.29, FLOOR, FLOOR + 0.88))
-            barrels.append(x + 0.29)
-            x += 0.58 + gap
-        else:
-            prims.append(box(x, y - 0.5, FLOOR, x + 0.5, y, FLOOR + 0.45))
-            crates.append(x + 0.25)
-            x += 0.5 + gap
-    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
-        m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
-        for kind, xs, question in [("barrel", barrels, "how many barrels?"), ("crate", crates, "how many crates?")]:
-            found = sorted(o.centre[0] for o in m.objects if o.kind == kind)
-            assert found == pytest.approx(xs, abs=0.15), (beams, kind, [o.model_dump() for o in m.objects])
-            assert len(answer_question(question, m)[2]["object_ids"]) == len(xs)
 
 
 def test_a_barrel_cut_by_a_ring_gap_is_one_barrel():

@@ -25,7 +25,7 @@ import numpy as np
 from datagraph_cli.errors import DatagraphError
 from datagraph_cli.geometry.floor import FLOOR_BAND
 from datagraph_cli.geometry.measure import Measurements, ObjectInfo, measure, summary_text
-from datagraph_cli.geometry.objects import GAS_CYLINDER, of_untold_shape
+from datagraph_cli.geometry.objects import GAS_CYLINDER
 from datagraph_cli.types import Answer, Detection, NodeSnapshot
 
 # --------------------------------------------------------------------------------------------------
@@ -80,10 +80,9 @@ TOPICS: list[Topic] = [
         "objects standing on the floor with a round cross-section (a circle fitted to the middle of their "
         "height) 0.16-0.40 m across and 1.0-2.0 m high, free-standing or beside a wall",
         "cylinders standing within ~0.2 m of a wall are mostly taken into the wall, and in a doorway under "
-        "the lintel; in a cloud of several passes a 0.24 m cylinder's arc is too noisy to be round (missed: "
-        "a column of its size that is neither told round nor square makes the answer unknown); touching "
-        "cylinders that cannot be split are one object; a round post, pipe or rolled carpet of that size "
-        "passes as one",
+        "the lintel; in a cloud of several passes a 0.24 m cylinder's arc is too noisy to be round (missed); "
+        "touching cylinders that cannot be split are one object; a round post, pipe or rolled carpet of that "
+        "size passes as one",
     ),
     Topic(
         "barrels",
@@ -327,14 +326,6 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         far = [o for o in beyond if o.kind == kind and o.density >= MIN_DENSITY and o.nearer_node is not None]
         if not hits and not (far and not counting) and sparse:
             return _unknown(_sparse_reason(sparse, kind), summary, topic)
-        untold = [o for o in dense if of_untold_shape(o) == kind]
-        if not hits and not (far and not counting) and untold:
-            return _unknown(
-                f"no {kind} measured, but {len(untold)} column(s) here have a {kind}'s size and a shape that "
-                f"cannot be told round or square at this noise ({_obj_line(untold[0])})",
-                summary,
-                topic,
-            )
         text = _listing(
             hits,
             f"object(s) of a {kind}'s size and shape",

@@ -37,9 +37,6 @@ CRATE_SOLID = 0.75  # ... seen solid from the floor to its top (a chair is a ste
 ROUND_MAX_RMS = 0.05  # m: a round object's cross-section stays this close to its circle (range noise 1-2 cm,
 # and a node's cloud holds scans from several passes, each a little off)
 ROUND_GAIN = 0.8  # ... and closer than this share of its distance to the best rectangle's sides
-CHORD_SHARE = 0.85  # a gas cylinder's footprint is the chord of its arc, no longer than its circle's diameter
-# (the footprint's length is measured one cell long); a narrow circle fitted to a longer footprint is a
-# round edge of something larger (a door leaf's foot against its jamb, a shelf's post and board)
 ON_FLOOR = 0.15  # m: a row's part whose lowest points are this close to the floor stands on it (a crate
 # beside a barrel is its own object; a monitor on a desk is held above the floor)
 
@@ -61,8 +58,6 @@ class ObjectInfo(BaseModel):
     nearer_node: int | None = None  # in the same open space but nearer this other place: counted there
     diameter: float | None = None  # m: the circle fitted to its cross-section, when it is round
     round: bool = False  # its cross-section is a circle's arc, not a box's faces
-    roundness: float | None = None  # rms distance of its cross-section to the fitted circle over that to the
-    # best rectangle's sides (None: too few points): <= ROUND_GAIN round, >= 1 / ROUND_GAIN square, between untold
     solid: float = 0.0  # share of 5 cm height levels from 0.1 m to its top that hold its points
     density: float = 0.0  # points per m2 of its sensor-facing surface (footprint + front face)
     touches_structure: bool = False  # it touches a wall (or what was taken as structure)
@@ -159,38 +154,34 @@ def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = N
         if low_part and not see_through.any() and np.percentile(h[idx], 2) > ON_FLOOR:
             return None  # a lower part held above the floor: one object (a desk with a monitor)
         parts.append(idx)
-    parts = _join_arcs(pts, h, parts) if parts else parts
-    return parts if len(parts) >= 2 else None
+    if len(parts) < 2 or _arcs_of_one_circle(pts, h, parts):
+        return None
+    return parts
 
 
-def _join_arcs(pts: np.ndarray, h: np.ndarray, parts: list[np.ndarray]) -> list[np.ndarray]:
-    """The parts (in order along the row) with neighbours that are arcs of one round object joined (a
-    barrel cut where a sparse lidar ring left a gap, or at its front where the surface turns): the
-    circle fitted to each one's middle band fits it (``ROUND_MAX_RMS``) and their centres lie within
-    a quarter of their diameter of each other. Side by side, two cylinders' centres are a diameter apart."""
+def _arcs_of_one_circle(pts: np.ndarray, h: np.ndarray, parts: list[np.ndarray]) -> bool:
+    """Whether the parts are arcs of one round object (a barrel cut where a sparse lidar ring left a
+    gap): the circle fitted to each part's middle band fits it (``ROUND_MAX_RMS``) and all the circles'
+    centres lie within a quarter of their diameter of each other. Side by side, two cylinders' centres
+    are a diameter apart."""
     ref = pts[:, :2].mean(axis=0)
     top = float(np.sort(h)[-min(3, len(h))])
-
-    def circle(idx: np.ndarray) -> tuple[np.ndarray, float] | None:
+    centres, radii = [], []
+    for idx in parts:
         band = idx[(h[idx] >= 0.2 * top) & (h[idx] <= 0.8 * top)]
         if len(band) < 12:
-            return None
+            return False
         xy = pts[band, :2] - ref
         fit = _kasa(xy)
-        if fit is None or np.sqrt(np.mean((np.hypot(*(xy - fit[0]).T) - fit[1]) ** 2)) > ROUND_MAX_RMS:
-            return None
-        return fit
-
-    joined = [parts[0]]
-    last = circle(parts[0])
-    for idx in parts[1:]:
-        fit = circle(idx)
-        if last is not None and fit is not None and np.hypot(*(last[0] - fit[0])) <= 0.25 * (last[1] + fit[1]):
-            joined[-1] = np.concatenate([joined[-1], idx])
-        else:
-            joined.append(idx)
-        last = fit
-    return joined
+        if fit is None:
+            return False
+        c, r = fit
+        if np.sqrt(np.mean((np.hypot(*(xy - c).T) - r) ** 2)) > ROUND_MAX_RMS:
+            return False
+        centres.append(c)
+        radii.append(r)
+    spread = max(float(np.hypot(*(a - b))) for a in centres for b in centres)
+    return spread <= 0.5 * float(np.mean(radii))
 
 
 def _kasa(xy: np.ndarray) -> tuple[np.ndarray, float] | None:
@@ -274,18 +265,14 @@ def solidity(pts: np.ndarray, h: np.ndarray, top: float, yaw_deg: float, length:
 def kind_of(o: ObjectInfo) -> str | None:
     """The class an object's size and shape tell (``GAS_CYLINDER``, ``BARREL``, ``CRATE``), else None.
     Round classes need a round cross-section: an arc standing out of the wall behind it (a cylinder or
-    a barrel may stand against a wall), not the flat faces of a jamb, a door leaf or a shelf's upright,
-    and a gas cylinder's footprint no longer than its circle (``CHORD_SHARE``); crates a solid box."""
+    a barrel may stand against a wall), not the flat faces of a jamb, a door leaf or a shelf's upright;
+    crates a solid box."""
 
     def within(rng, v):
         return rng[0] <= v <= rng[1]
 
     if o.round and o.diameter is not None:
-        if (
-            within(GAS_CYLINDER["diameter"], o.diameter)
-            and within(GAS_CYLINDER["height"], o.height)
-            and o.diameter >= CHORD_SHARE * (o.length - CELL)
-        ):
+        if within(GAS_CYLINDER["diameter"], o.diameter) and within(GAS_CYLINDER["height"], o.height):
             return "gas cylinder"
         if within(BARREL["diameter"], o.diameter) and within(BARREL["height"], o.height):
             return "barrel"
@@ -299,29 +286,6 @@ def kind_of(o: ObjectInfo) -> str | None:
     ):
         return "crate"
     return None
-
-
-def of_untold_shape(o: ObjectInfo) -> str | None:
-    """The class whose size an object has but whose shape does not tell it: "gas cylinder" for a
-    column 1.0-2.0 m high, at most 0.5 m across and 0.1 m or more deep, whose cross-section fits
-    neither the circle nor the rectangle clearly better (``roundness`` between ``ROUND_GAIN`` and its
-    inverse). Seen from one side a 0.12 m radius arc bulges 3-4 cm, under the noise of a cloud of
-    several passes: such a column may be a gas cylinder as well as a square post or a door leaf's edge.
-    Barrels (their arcs bulge 0.1-0.15 m) and crates are told by their shape or not at all."""
-    if (
-        o.kind is None
-        and o.roundness is not None
-        and o.roundness < 1 / ROUND_GAIN
-        and within_range(GAS_CYLINDER["height"], o.height)
-        and o.length <= 0.5
-        and o.width >= 0.1
-    ):
-        return "gas cylinder"
-    return None
-
-
-def within_range(rng: tuple[float, float], v: float) -> bool:
-    return rng[0] <= v <= rng[1]
 
 
 def describe(length: float, width: float, height: float) -> tuple[str, str, bool]:
@@ -404,7 +368,6 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         n_points=int(len(pts)),
         diameter=round(float(diameter), 3) if is_round and diameter is not None else None,
         round=is_round,
-        roundness=round(circle_rms / rect_rms, 2) if diameter is not None and rect_rms > 0 else None,
         solid=round(solidity(pts, h, top, box_yaw, box_l), 3),
         box_size=[round(box_l, 3), round(box_w, 3)],
         density=round(len(pts) / max(surface, 1e-6), 1),

@@ -10,8 +10,6 @@ LOW_COLUMN = 1.0  # m: no wall is seen lower than this next to a wall seen highe
 # what lies or stands against the wall (a body, a crate, a barrel)
 LOW_TAIL = 0.7  # m: ends of a wall piece past a wall crossing it, this short and low, are what lies
 # there (a body is 0.5 m wide), not the wall going on
-ROW_BEFORE_WALL = 1.0  # m: a low straight run this near a higher wall parallel to it is what stands along that
-# wall (barrels and crates in a row, 0.6 m deep at most), not a second wall
 
 
 def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tuple[np.ndarray, list, float | None]:
@@ -113,34 +111,11 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
     for k, (t, grouped, gi) in enumerate(meta):
         dev = abs((t - dom + 45) % 90 - 45)
         # off-axis lines: joined pieces, or a shallow diagonal through thick walls and a corner
-        if (dev > 4 and (grouped or dev < 20)) or _row_before_wall(k, lines, meta, heights):
+        if dev > 4 and (grouped or dev < 20):
             on_wall[gi] = False
         else:
             keep.append(lines[k])
     return on_wall, keep, float(dom)
-
-
-def _row_before_wall(k: int, lines: list, meta: list, heights: np.ndarray) -> bool:
-    """Whether wall piece ``k`` is a row of low things standing along a wall (barrels, crates and
-    the shelves' ends along a storage room's back wall, 0.1-0.35 m apart): its columns are mostly
-    under ``LOW_COLUMN`` and a wall piece parallel to it, ``ROW_BEFORE_WALL`` away or nearer and
-    beside it along its length, stands higher. A wall seen low (near the sensor's beam fan) has no
-    higher wall just behind it."""
-    t, _, gi = meta[k]
-    if np.median(heights[gi]) >= LOW_COLUMN:
-        return False
-    _, _, rho, lo, hi = lines[k]
-    for j, (t2, _, gj) in enumerate(meta):
-        if j == k or abs((t2 - t + 90) % 180 - 90) > 2 or np.median(heights[gj]) < LOW_COLUMN:
-            continue
-        c2, s2, rho2, lo2, hi2 = lines[j]
-        same = c2 * lines[k][0] + s2 * lines[k][1] > 0  # the two normals point the same way
-        gap = abs(rho - (rho2 if same else -rho2))
-        if 0.1 <= gap <= ROW_BEFORE_WALL and min(hi, hi2 if same else -lo2) - max(lo, lo2 if same else -hi2) > 0.5 * (
-            hi - lo
-        ):
-            return True
-    return False
 
 
 def _trim_low_tails(gs: np.ndarray, gi: np.ndarray, s_cross: np.ndarray, heights: np.ndarray):
