@@ -48,7 +48,7 @@ MAX_POINT_TIME_S = 60.0
 NUMPY_DESKEW_FROM = 6000
 # A scan is deskewed again with its own motion at most this many times (each pass: a deskew and an ICP).
 REDESKEW_PASSES = 2
-# ... or when its own motion moves this much (m) farther or less far than that: a drive starts or stops.
+# ... or when its own motion travels this much (m) more or less than that: a drive starts or stops.
 REDESKEW_M = 0.1
 
 
@@ -66,8 +66,9 @@ class OdometryConfig(BaseModel):
         ge=0,
         description="deskew a scan again with its own registered motion, and register it again, when that "
         "motion turns more than this (deg, about the lidar's z axis) away from the motion it was deskewed with, "
-        "or travels 0.1 m more or less, as where a turn or a drive starts or stops; 0 = never (KISS-ICP's one "
-        "pass with the scan before's motion); 1 keeps a sparse, slow lidar turning on the spot on its heading",
+        f"or travels {REDESKEW_M:g} m more or less, as where a turn or a drive starts or stops; 0 = never "
+        "(KISS-ICP's one pass with the scan before's motion); 1 keeps a sparse, slow lidar turning on the spot "
+        "on its heading",
     )
     max_points_per_voxel: int = Field(default=20, gt=0)
     max_threads: int = Field(
@@ -192,8 +193,12 @@ class Odometry:
         fine, guess = core.map_points(frame), core.prediction()
         pose = core.align(fine, guess)
         # The motion from the pose before is the sweep's own only when no scan is missing in between.
-        consecutive = times is not None and self._follows_on(scan.stamp_ns, float(times.max() - times.min()))
-        for _ in range(REDESKEW_PASSES if consecutive and self.config.redeskew_deg > 0 else 0):
+        consecutive = (  # the option first: it is off by default, and this runs on every scan
+            self.config.redeskew_deg > 0
+            and times is not None
+            and self._follows_on(scan.stamp_ns, float(times.max() - times.min()))
+        )
+        for _ in range(REDESKEW_PASSES if consecutive else 0):
             # Where a turn starts or stops, the scan before moved otherwise than this one: the scan is
             # deskewed with its own registered motion and registered again before the map takes it.
             own = np.linalg.inv(core.last_pose) @ pose
