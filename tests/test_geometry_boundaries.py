@@ -42,7 +42,7 @@ def only(m: Measurements):
 
 
 # --------------------------------------------------------------------------------------------------
-# Person-sized: lying 1.3-2.2 x 0.25-0.9 x 0.12-0.65 m; standing 1.5-2.05 m high, 0.3-0.85 x >= 0.2 m
+# Person-sized: lying 1.3-2.2 x 0.25-0.9 x 0.12-0.5 m (its top surface); standing 1.5-2.05 m high, 0.3-0.85 x >= 0.2 m
 
 
 LYING = "Is there a person lying on the floor?"
@@ -53,7 +53,8 @@ LYING = "Is there a person lying on the floor?"
     [
         ((1.75, 0.45, 0.30), True),  # a body
         ((1.8, 0.6, 0.7), False),  # a crate: above the height bound
-        ((1.8, 0.6, 0.6), True),
+        ((1.8, 0.6, 0.58), False),  # a fallen cabinet, a mattress: its top surface above a body's
+        ((1.8, 0.6, 0.45), True),  # a body on its side
         ((1.8, 0.6, 0.2), True),
         ((1.15, 0.45, 0.3), False),  # too short: measured 1.23 m
         ((1.4, 0.45, 0.3), True),
@@ -70,6 +71,37 @@ def test_person_lying_bounds(dims, person):
     o = only(m)
     assert o.posture == "lying" and o.person_sized is person
     assert answer_question(LYING, m)[1] is person
+
+
+def test_a_few_points_above_a_body_do_not_make_it_taller_than_a_person():
+    # On the mixed 8-room building a corridor body measured 0.78 m high from a handful of points a
+    # return pass left above it, and no longer answered as a person.
+    import numpy as np
+
+    cloud = lidar_cloud(room() + [on_floor(1.75, 0.45, 0.30)], PATH, beams=32, fov=45.0, seed=4)
+    rng = np.random.default_rng(1)
+    stray = np.c_[rng.uniform(1.0, 1.8, 8), rng.uniform(-1.45, -1.25, 8), FLOOR + rng.uniform(0.6, 0.8, 8)]
+    m = measure(np.vstack([cloud, stray]), position=(0, 0, 0))
+    o = only(m)
+    assert o.height >= 0.6  # the points are there, and measured
+    assert o.posture == "lying" and o.person_sized and answer_question(LYING, m)[1] is True
+
+
+def test_part_of_a_body_whose_far_end_runs_into_unseen_floor_is_unknown_not_no():
+    # In the mixed buildings' wards a body lies between two beds, seen from the door: its far half lies in
+    # its own shadow, and the place measures 0.86-0.97 m of it. Where the floor past an end of such a low,
+    # body-wide object was not seen it may go on: the answer is unknown, with the reason.
+    import numpy as np
+
+    cloud = lidar_cloud(room() + [on_floor(0.9, 0.5, 0.30)], PATH, beams=32, fov=45.0, seed=4)
+    seen = measure(cloud, position=(0, 0, 0))
+    assert answer_question(LYING, seen)[1] is False  # the floor around it seen: a low box, no body
+    beyond = (cloud[:, 0] > 1.88) & (cloud[:, 0] < 2.6) & (np.abs(cloud[:, 1] + 1.3) < 0.55)  # its shadow
+    hidden = measure(cloud[~(beyond & (cloud[:, 2] < FLOOR + 0.1))], position=(0, 0, 0))
+    (o,) = [o for o in hidden.objects if o.end_unseen]
+    text, found, details = answer_question(LYING, hidden)
+    assert found is None and "seen in part" in details["reason"], text
+    assert answer_question("Are there any barrels?", hidden)[1] is False  # other questions are unchanged
 
 
 def test_what_is_lower_than_an_object_is_floor():

@@ -63,14 +63,16 @@ TOPICS: list[Topic] = [
         "person",
         r"\b(person|persons|people|human|humans|body|bodies|casualt\w*|victims?|someone|somebody|anyone|"
         r"anybody|injured|man|woman|men|women|child)\b",
-        "person-sized objects: lying (1.3-2.2 x 0.25-0.9 m, 0.16-0.65 m high, on the floor along at least "
-        "half its length) or standing (1.5-2.05 m high on 0.3-0.85 x 0.2-0.85 m, free-standing); "
+        "person-sized objects: lying (1.3-2.2 x 0.25-0.9 m, its top surface 0.12-0.5 m high, on the floor "
+        "along at least half its length) or standing (1.5-2.05 m high on 0.3-0.85 x 0.2-0.85 m, free-standing); "
         "'lying', 'floor', 'down' or 'standing', 'upright' narrow it; a body lying seen from here but "
         "counted by another place is a yes too (a count counts its own), and so is part of a body that a "
-        "nearby place measures whole (carried from it)",
+        "nearby place measures whole (carried from it); an object of a body's width and height, shorter than "
+        "one, that runs into floor not seen is unknown (a body seen in part)",
         "a person curled up (shorter than 1.3 m) or half hidden behind furniture, a bed end or a door jamb "
         "(seen shorter than 1.3 m) is missed; a low bag, a rolled mat or a coat on the floor of a person's "
-        "size passes as one; a person within ~0.15 m of a wall or of furniture is one object with it; in a "
+        "size passes as one; a person lying on a mattress on the floor or on low debris (top over 0.5 m) is "
+        "missed; a person within ~0.15 m of a wall or of furniture is one object with it; in a "
         "node whose cloud is doubled by a poorly registered revisit the body is wider and may merge; a false "
         "body a nearby place measures is carried with it",
     ),
@@ -242,6 +244,15 @@ def _sparse_reason(sparse: list[ObjectInfo], what: str) -> str:
     )
 
 
+def _partial_reason(partial: list[ObjectInfo], what: str) -> str:
+    o = partial[0]
+    return (
+        f"no {what} measured, but {len(partial)} object(s) here have a lying body's width and height and run "
+        f"into floor not seen from here, so they may go on: seen in part, they may be a person "
+        f"({_obj_line(o)}, its top surface at {o.top_surface:.2f} m)"
+    )
+
+
 def _posture_asked(question: str) -> str | None:
     """The posture a person question narrows to: "lying", "standing", or None (either)."""
     ql = question.lower()
@@ -306,6 +317,10 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         far = [o for o in beyond if match(o) and o.density >= MIN_DENSITY and o.posture == "lying"]
         if not hits and not (far and not counting) and sparse:
             return _unknown(_sparse_reason(sparse, what), summary, topic)
+        # A body's width and height, shorter than a body, running into floor not seen: a body seen in part.
+        partial = [o for o in dense if o.end_unseen] if want != "standing" else []
+        if not hits and not (far and not counting) and partial:
+            return _unknown(_partial_reason(partial, what), summary, topic)
         text = _listing(
             hits,
             "person-sized object(s)",
@@ -536,7 +551,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "8"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "9"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model

@@ -13,7 +13,8 @@ The steps of ``measure``:
      column reaches wall height, long straight lines (Hough), thin fragments beside them.
   4. Label the remaining cells into objects and measure each (footprint, height, posture, shape);
      split rows of touching columns; mark objects outside the node's own room/corridor (beyond walls,
-     through door openings) as ``in_node_area=False``: answers count only the node's own.
+     through door openings) as ``in_node_area=False``: answers count only the node's own; mark a low
+     object of a body's width that runs into floor not seen (``end_unseen``: a body seen in part).
   5. Clearance: the widest path across the observed floor along its main axis (largest disc that
      travels from one end to the other without touching an obstacle point); passable if >= robot width.
      Unknown (``clearance_unknown`` says why) where the floor plane is unreliable (more than 5 % of the
@@ -46,6 +47,7 @@ from datagraph_cli.geometry.objects import (
     ObjectInfo,
     floor_under,
     kind_of,
+    may_be_part_of_a_body,
     measure_object,
     split_columns,
 )
@@ -145,6 +147,30 @@ def _set_touches(o: ObjectInfo, touches: bool) -> None:
     """Record whether the object touches structure; its class follows (round classes stand free)."""
     o.touches_structure = touches
     o.kind = kind_of(o)
+
+
+END_REACH = 0.4  # m past each end of an object's long side where the floor tells whether it ends there
+END_SEEN = 0.1  # ... the share of those cells that must hold a return (floor or something standing there):
+# floor seen between lidar rings fills 0.3-0.7 of them, the shadow past a body's hidden end 0.01-0.03
+
+
+def _an_end_unseen(o: ObjectInfo, seen: np.ndarray, origin: np.ndarray) -> bool:
+    """Whether past one end of ``o``'s long side (``END_REACH``, across its width) less than ``END_SEEN``
+    of the cells hold a return (``seen``: floor or occupied cells): the object may go on there, hidden."""
+    a = np.radians(o.yaw_deg)
+    u, n = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+    along = np.arange(o.length / 2 + CELL, o.length / 2 + END_REACH + 1e-9, CELL)
+    across = np.arange(-o.width / 2, o.width / 2 + 1e-9, CELL)
+    H, W = seen.shape
+    for sign in (-1.0, 1.0):
+        xy = np.asarray(o.centre[:2]) + sign * along[:, None, None] * u + across[None, :, None] * n
+        ij = np.floor((xy.reshape(-1, 2) - origin) / CELL).astype(np.int64)
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < W) & (ij[:, 1] >= 0) & (ij[:, 1] < H)
+        hit = np.zeros(len(ij), dtype=bool)
+        hit[inside] = seen[ij[inside, 1], ij[inside, 0]]
+        if hit.mean() < END_SEEN:
+            return True
+    return False
 
 
 def _node_area(known: np.ndarray, structure: np.ndarray, origin: np.ndarray, position) -> np.ndarray | None:
@@ -356,6 +382,9 @@ def measure(
             cx_, cy_ = np.floor((np.asarray(o.centre[:2]) - origin) / CELL).astype(int)
             y0, y1, x0, x1 = max(cy_ - 2, 0), cy_ + 3, max(cx_ - 2, 0), cx_ + 3
             o.in_node_area = bool(area[y0:y1, x0:x1].any())
+    seen = floor_seen | occupied
+    for o in objects:
+        o.end_unseen = may_be_part_of_a_body(o) and _an_end_unseen(o, seen, origin)
     if pos is not None and other_nodes:
         _split_with_other_nodes(objects, area, origin, pos, other_nodes)
     m.objects = objects

@@ -17,7 +17,12 @@ from datagraph_cli.geometry.floor import FLOOR_BAND
 from datagraph_cli.geometry.grid import CELL
 
 # Person-sized footprints (slightly wider than a body's, partial lidar views shrink them).
-PERSON_LYING = {"length": (1.3, 2.2), "width": (0.25, 0.9), "height": (0.12, 0.65)}
+PERSON_LYING = {"length": (1.3, 2.2), "width": (0.25, 0.9), "height": (0.12, 0.5)}
+# A lying body's height is its top surface's: the height under which 95 % of its points lie. A few
+# points above it (range noise, a pass registered a little apart, a hand) do not make it higher, and a
+# body on its back or side is at most ~0.5 m high where a fallen cabinet, a mattress or a pile of debris
+# shows a top at 0.55-0.6 m (measured: bodies 0.29-0.36, those 0.54-0.58; bench/RESULTS.md).
+LYING_TOP_PERCENTILE = 95
 # Standing: free-standing (not touching a wall) and >= 0.2 m deep: a 1.4 m gas cylinder, a door jamb,
 # an open door leaf or a pipe are not one.
 PERSON_STANDING = {"height": (1.5, 2.05), "length": (0.3, 0.85), "width": (0.2, 0.85)}
@@ -60,6 +65,9 @@ class ObjectInfo(BaseModel):
     round: bool = False  # its cross-section is a circle's arc, not a box's faces
     solid: float = 0.0  # share of 5 cm height levels from 0.1 m to its top that hold its points
     density: float = 0.0  # points per m2 of its sensor-facing surface (footprint + front face)
+    top_surface: float | None = None  # m: the height under which 95 % of its points lie (a lying body's height)
+    end_unseen: bool = False  # a body's width and height but shorter than one, and the floor beyond an end of
+    # its long side was not seen: it may go on there (a body seen in part, its far half in its own shadow)
     touches_structure: bool = False  # it touches a wall (or what was taken as structure)
     kind: str | None = None  # the class its size and shape tell: "gas cylinder", "barrel", "crate", or None
     box_size: list[float] | None = None  # [length, width] m of the rectangle its points lie closest to
@@ -288,7 +296,10 @@ def kind_of(o: ObjectInfo) -> str | None:
     return None
 
 
-def describe(length: float, width: float, height: float) -> tuple[str, str, bool]:
+def describe(length: float, width: float, height: float, surface: float | None = None) -> tuple[str, str, bool]:
+    """(posture, shape, person-sized) of a footprint ``length`` x ``width`` whose points reach ``height``;
+    ``surface`` (default ``height``) is the top surface a lying person is measured by
+    (``LYING_TOP_PERCENTILE``)."""
     if height >= 1.5 * length:
         posture = "standing"
     elif length >= 2.0 * height:
@@ -311,7 +322,7 @@ def describe(length: float, width: float, height: float) -> tuple[str, str, bool
         posture == "lying"
         and within(PERSON_LYING["length"], length)
         and within(PERSON_LYING["width"], width)
-        and within(PERSON_LYING["height"], height)
+        and within(PERSON_LYING["height"], height if surface is None else surface)
     ) or (
         posture == "standing"
         and within(PERSON_STANDING["height"], height)
@@ -336,7 +347,8 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
     top = float(np.sort(h)[-min(3, len(h))])  # third-highest: robust to stray points
     mid_uv = 0.5 * (lo + hi)
     cxy = mu + rot @ mid_uv
-    posture, shape, person = describe(length, width, top)
+    surface = float(np.percentile(h, LYING_TOP_PERCENTILE))
+    posture, shape, person = describe(length, width, top, surface)
     if person and posture == "lying":
         # support: along its length, the 5 cm slices (holding points) whose lowest point is near the floor
         s = np.clip(np.floor((uv[:, 0] - lo[0]) / CELL).astype(np.int64), 0, None)
@@ -353,7 +365,7 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         and circle_rms <= ROUND_GAIN * rect_rms
         and 0.5 * length <= diameter <= 1.6 * length
     )
-    surface = length * width + length * top
+    facing = length * width + length * top
     box_yaw, _, box_l, box_w = best_rectangle(xy - mu)
     o = ObjectInfo(
         id=oid,
@@ -370,10 +382,25 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         round=is_round,
         solid=round(solidity(pts, h, top, box_yaw, box_l), 3),
         box_size=[round(box_l, 3), round(box_w, 3)],
-        density=round(len(pts) / max(surface, 1e-6), 1),
+        density=round(len(pts) / max(facing, 1e-6), 1),
+        top_surface=round(surface, 3),
     )
     o.kind = kind_of(o)
     return o
+
+
+def may_be_part_of_a_body(o: ObjectInfo) -> bool:
+    """A low object of a lying body's width and top surface, at least half a body long but shorter than
+    ``PERSON_LYING`` allows: what a place sees of a body whose far part is hidden."""
+    lo, hi = PERSON_LYING["length"]
+    return (
+        not o.person_sized
+        and o.posture == "lying"
+        and 0.5 * lo <= o.length < lo
+        and PERSON_LYING["width"][0] <= o.width <= PERSON_LYING["width"][1]
+        and o.top_surface is not None
+        and PERSON_LYING["height"][0] <= o.top_surface <= PERSON_LYING["height"][1]
+    )
 
 
 def floor_under(o: ObjectInfo, points: np.ndarray, heights: np.ndarray) -> float:
