@@ -385,7 +385,12 @@ def test_cli_json_against_an_always_yes_server_over_http(sample_store_copy, tmp_
     (row,) = doc["questions"]
     assert set(row) >= {"id", "topic", "kind", "wording", "labels", "node", "near", "path", "count", "cost"}
     assert set(row["node"]) >= {"tp", "fp", "fn", "precision", "recall", "f1", "unknown_rate"}
-    assert row["node"]["precision"] == pytest.approx(4 / 6, abs=1e-4)  # seen from 4 nodes, glimpsed from 2 others
+    store = load_store(sample_store_copy)
+    truth = load_truth(store, SAMPLE_SCENE)
+    judged = [n for n in store.nodes if truth.node_truth(n, ["person_lying"]) is not None]
+    seeing = [n for n in judged if truth.node_truth(n, ["person_lying"])]
+    assert len(seeing) == 4 and len(judged) < len(store.nodes)  # seen from 4 nodes, glimpsed (not judged) from others
+    assert row["node"]["precision"] == pytest.approx(len(seeing) / len(judged), abs=1e-4)
     assert row["near"]["stopped_at"] == 0 and row["near"]["hit"] is False
     assert doc["cost"]["calls"] == len(srv.requests) == 8  # the near run's one call, then the 7 others
     assert doc["cost"]["estimated_tokens"] > 0
@@ -497,7 +502,7 @@ def test_a_node_is_where_the_ground_truth_was_at_its_own_scan_whatever_the_drift
     store = load_store(sample_store)
     stamps, poses = read_tum(SAMPLE_SCENE.with_name("building_gt.tum"))
     drifted = poses.copy()
-    drifted[:, 1, 3] += 0.05 * drifted[:, 0, 3]  # a truth that bends away from the odometry, 5 cm per metre
+    drifted[:, 1, 3] += 0.1 * drifted[:, 0, 3]  # a truth that bends away from the odometry, 10 cm per metre
     (tmp_path / "x_scene.json").write_text(SAMPLE_SCENE.read_text())
     write_tum(tmp_path / "x_gt.tum", stamps, drifted)
     truth = load_truth(store, tmp_path / "x_scene.json")
@@ -545,7 +550,7 @@ def test_a_node_stays_in_its_room_however_the_odometry_frame_turned(sample_store
     scene = json.loads(SAMPLE_SCENE.read_text())
     truth = load_truth(load_store(sample_store))
     assert sorted(truth.entered.values()) == ["N1", "N3", "S2"] and truth.rooms_without_node() == []
-    _turned(sample_store, tmp_path / "turned.datagraph", -6.0)
+    _turned(sample_store, tmp_path / "turned.datagraph", -10.0)
     turned = load_store(tmp_path / "turned.datagraph")
     moved = load_truth(turned, SAMPLE_SCENE)
     assert moved.node_space == truth.node_space and moved.rooms_without_node() == []

@@ -190,3 +190,26 @@ def test_turns_on_the_spot_keep_their_heading_when_each_scan_is_deskewed_with_it
     assert np.count_nonzero(once > 6.0) >= 20  # the failure is there to be fixed
     assert np.count_nonzero(again > 6.0) <= 2, np.sort(again)[-5:]
     assert 0 < odom.stats.redeskewed < odom.stats.registered  # only where the motion changed
+
+
+@pytest.mark.slow  # three KISS-ICP runs over 120 simulated scans
+def test_no_second_deskew_after_dropped_scans(tmp_path, monkeypatch):
+    """After a dropped scan the motion from the pose before spans two sweeps, not the scan's own: the
+    scan keeps KISS-ICP's single pass. The same scans in full are deskewed again where the drive starts."""
+    from datagraph_cli.sim.simulate import simulate_log
+
+    sim = simulate_log(tmp_path / "drive.mcap", rooms=8, seed=1, layout="mixed", max_scans=120)
+
+    def run(every: int) -> Odometry:
+        odom = Odometry(OdometryConfig(redeskew_deg=1.0))
+        with open_log(sim.log_path) as reader:
+            for k, scan in enumerate(reader.scans()):
+                if k % every == 0:
+                    assert odom.register(scan) is not None
+        return odom
+
+    assert run(1).stats.redeskewed > 0
+    assert run(2).stats.redeskewed == 0  # every other scan dropped
+    # the test can fail: without the check, the two-sweep motions ask for a second deskew
+    monkeypatch.setattr(Odometry, "_follows_on", lambda self, stamp_ns, sweep_s: True)
+    assert run(2).stats.redeskewed > 0
