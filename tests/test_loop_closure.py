@@ -29,12 +29,16 @@ def _ate(store, name, gt_path) -> float:
 
 @pytest.fixture(scope="session")
 def four_laps(tmp_path_factory):
-    """(simulation, BuildResult, store) of the default building driven four times, loop closure on."""
+    """(simulation, BuildResult, store) of the default building driven four times, loop closure on,
+    over KISS-ICP's single pass (``redeskew_deg: 0``, whatever the default): its glitches in this log's
+    turns are the drift and the degraded spans these tests need."""
     root = tmp_path_factory.mktemp("laps4")
     sim = simulate_log(root / "laps4.mcap", laps=4)
     out = root / "laps4.datagraph"
     warnings: list[str] = []
-    result = build_datagraph(sim.log_path, out, on_warning=warnings.append)
+    config = BuildConfig()
+    config.odometry.redeskew_deg = 0.0
+    result = build_datagraph(sim.log_path, out, config, on_warning=warnings.append)
     assert result.warnings == warnings  # BuildResult.warnings: what on_warning was told, in order
     return sim, result, out
 
