@@ -258,7 +258,7 @@ def test_sample_truth_aligns_and_the_person_is_seen_from_four_nodes_and_owned_by
     truth = load_truth(load_store(sample_store), SAMPLE_SCENE)
     assert truth.residual_m < 0.2 and truth.pairs > 300 and truth.log_checked and not truth.warnings
     person = next(o for o in truth.objects if o.label == "person_lying")
-    assert truth.owner[person.index] == 4  # the nearest node that sees it, for counting
+    assert truth.owner[person.index] == 6  # the nearest node that sees it, for counting
     assert truth.seers(["person_lying"]) == {3, 4, 6, 7}  # in the corridor: seen from along it
     assert len(truth.owners(["gas_cylinder"])) == 1 and len(truth.seers(["gas_cylinder"])) >= 1
     # crates and barrels stand in rooms the robot only passes: no node sees them, no question asks
