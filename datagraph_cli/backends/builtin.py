@@ -315,12 +315,13 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         # lying on the floor. A standing person-sized column outside the node's own area is as often a
         # jamb, a shelf's end, a cabinet's edge or a lamp, which walls unseen from here would explain.
         far = [o for o in beyond if match(o) and o.density >= MIN_DENSITY and o.posture == "lying"]
-        if not hits and not (far and not counting) and sparse:
-            return _unknown(_sparse_reason(sparse, what), summary, topic)
         # A body's width and height, shorter than a body, running into floor not seen: a body seen in part.
         partial = [o for o in dense if o.end_unseen] if want != "standing" else []
-        if not hits and not (far and not counting) and partial:
-            return _unknown(_partial_reason(partial, what), summary, topic)
+        if not hits and not (far and not counting):
+            if sparse:
+                return _unknown(_sparse_reason(sparse, what), summary, topic)
+            if partial:
+                return _unknown(_partial_reason(partial, what), summary, topic)
         text = _listing(
             hits,
             "person-sized object(s)",

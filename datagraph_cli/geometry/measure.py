@@ -382,9 +382,11 @@ def measure(
             cx_, cy_ = np.floor((np.asarray(o.centre[:2]) - origin) / CELL).astype(int)
             y0, y1, x0, x1 = max(cy_ - 2, 0), cy_ + 3, max(cx_ - 2, 0), cx_ + 3
             o.in_node_area = bool(area[y0:y1, x0:x1].any())
-    seen = floor_seen | occupied
-    for o in objects:
-        o.end_unseen = may_be_part_of_a_body(o) and _an_end_unseen(o, seen, origin)
+    partial = [o for o in objects if may_be_part_of_a_body(o)]
+    if partial:
+        seen = floor_seen | occupied
+        for o in partial:
+            o.end_unseen = _an_end_unseen(o, seen, origin)
     if pos is not None and other_nodes:
         _split_with_other_nodes(objects, area, origin, pos, other_nodes)
     m.objects = objects

@@ -296,10 +296,9 @@ def kind_of(o: ObjectInfo) -> str | None:
     return None
 
 
-def describe(length: float, width: float, height: float, surface: float | None = None) -> tuple[str, str, bool]:
+def describe(length: float, width: float, height: float, surface: float) -> tuple[str, str, bool]:
     """(posture, shape, person-sized) of a footprint ``length`` x ``width`` whose points reach ``height``;
-    ``surface`` (default ``height``) is the top surface a lying person is measured by
-    (``LYING_TOP_PERCENTILE``)."""
+    ``surface`` is the top surface a lying person is measured by (``LYING_TOP_PERCENTILE``)."""
     if height >= 1.5 * length:
         posture = "standing"
     elif length >= 2.0 * height:
@@ -322,7 +321,7 @@ def describe(length: float, width: float, height: float, surface: float | None =
         posture == "lying"
         and within(PERSON_LYING["length"], length)
         and within(PERSON_LYING["width"], width)
-        and within(PERSON_LYING["height"], height if surface is None else surface)
+        and within(PERSON_LYING["height"], surface)
     ) or (
         posture == "standing"
         and within(PERSON_STANDING["height"], height)
@@ -392,11 +391,11 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
 def may_be_part_of_a_body(o: ObjectInfo) -> bool:
     """A low object of a lying body's width and top surface, at least half a body long but shorter than
     ``PERSON_LYING`` allows: what a place sees of a body whose far part is hidden."""
-    lo, hi = PERSON_LYING["length"]
+    shortest = PERSON_LYING["length"][0]
     return (
         not o.person_sized
         and o.posture == "lying"
-        and 0.5 * lo <= o.length < lo
+        and 0.5 * shortest <= o.length < shortest
         and PERSON_LYING["width"][0] <= o.width <= PERSON_LYING["width"][1]
         and o.top_surface is not None
         and PERSON_LYING["height"][0] <= o.top_surface <= PERSON_LYING["height"][1]
