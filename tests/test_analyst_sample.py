@@ -24,11 +24,12 @@ PRECISION_BOUND = 0.8
 
 @pytest.fixture(scope="module")
 def nodes(sample_store):
+    """Each node's own objects, as the analyst decides who owns them: with the nearby places' measurements."""
     store = load_store(sample_store)
+    backend = BuiltinBackend()
     res = {}
     for nid, rec in store.nodes.items():
-        pts, _ = store.load_points(nid)
-        m = measure(pts, rec.position, other_nodes=store.nearby_nodes(nid))
+        m = backend.measure(store.snapshot(nid))
         res[nid] = (np.array(rec.position), [o for o in m.objects if o.in_node_area])
     return res
 

@@ -14,9 +14,10 @@ from logwriters import write_ros2_mcap
 from scenes import FLOOR, ROOM_H, box, cylinder, lidar_cloud
 
 from datagraph_cli import BuildConfig, OdometryConfig, build_datagraph, load_store
-from datagraph_cli.backends.builtin import DEGRADED, answer_question
+from datagraph_cli.backends.builtin import DEGRADED, BuiltinBackend, answer_question
 from datagraph_cli.geometry.clearance import MIN_OBSERVED
 from datagraph_cli.geometry.measure import measure, summary_text
+from datagraph_cli.types import NodeSnapshot
 
 CLI = [sys.executable, "-m", "datagraph_cli"]
 UNKNOWN = "Clearance unknown: the floor around the robot is not seen well enough to measure a gap ("
@@ -169,6 +170,47 @@ def test_a_pole_between_two_places_of_an_open_area_is_counted_once():
     assert handed.in_node_area is False and handed.nearer_node == 1
     assert answer_question("Are there poles?", a)[1] is False
     assert answer_question("Are there poles?", b)[1] is True
+
+
+def _places(clouds: dict[int, np.ndarray], positions: dict[int, tuple]) -> dict[int, NodeSnapshot]:
+    """Places of one store: each its own cloud, the others nearby (their snapshots read on demand)."""
+    snaps: dict[int, NodeSnapshot] = {}
+    for nid, pts in clouds.items():
+        snaps[nid] = NodeSnapshot(
+            node_id=nid,
+            position=np.array(positions[nid], dtype=float),
+            orientation=np.array([0, 0, 0, 1.0]),
+            points=pts,
+            content_hash=f"cloud {nid}",
+            extra={
+                "nearby_nodes": {k: list(v) for k, v in positions.items() if k != nid},
+                "nearby_snapshot": lambda n: snaps[n],
+                "nearby_digest": lambda n: f"cloud {n}",
+            },
+        )
+    return snaps
+
+
+def test_a_pole_on_the_boundary_of_two_places_is_counted_by_exactly_one():
+    """Each place sees the pole's near side, so each measures its centre a few cm nearer itself: judged
+    alone, both count it. Judged from the mean of the two centres, which both compute, one does."""
+    pole = cylinder(2.0, -2.5, 0.1, -ROOF, -ROOF + 1.5)  # on the bisector of (0, 0) and (4, 0)
+    clouds = {
+        0: roof_lidar(open_area(pole), [(0.5 * i - 1.0, 0.0) for i in range(5)], seed=5),
+        1: roof_lidar(open_area(pole), [(3.0 + 0.5 * i, 0.0) for i in range(5)], seed=6),
+    }
+    positions = {0: (0.0, 0.0, 0.0), 1: (4.0, 0.0, 0.0)}
+    alone = [measure(clouds[n], positions[n], other_nodes={1 - n: positions[1 - n]}) for n in (0, 1)]
+    assert [len(_poles(m)) for m in alone] == [1, 1]  # each centre on its own side of the bisector
+    backend = BuiltinBackend()
+    snaps = _places(clouds, positions)
+    owned = {n: backend.measure(snaps[n]) for n in (0, 1)}
+    assert sorted(len(_poles(m)) for m in owned.values()) == [0, 1]
+    (counter,) = [n for n, m in owned.items() if _poles(m)]
+    (handed,) = [o for o in owned[1 - counter].objects if o.shape == "vertical cylinder-like"]
+    assert handed.nearer_node == counter
+    answers = [backend.answer(snaps[n], "How many poles are there?") for n in (0, 1)]
+    assert sorted(len(a.detections) for a in answers) == [0, 1]
 
 
 # --------------------------------------------------------------------------------------------------

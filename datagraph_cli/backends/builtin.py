@@ -24,7 +24,7 @@ import numpy as np
 
 from datagraph_cli.errors import DatagraphError
 from datagraph_cli.geometry.floor import FLOOR_BAND
-from datagraph_cli.geometry.measure import Measurements, ObjectInfo, measure, summary_text
+from datagraph_cli.geometry.measure import Measurements, ObjectInfo, hand_over, measure, summary_text
 from datagraph_cli.geometry.objects import GAS_CYLINDER
 from datagraph_cli.types import Answer, Detection, NodeSnapshot
 
@@ -552,7 +552,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "9"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "10"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model
@@ -563,20 +563,43 @@ class BuiltinBackend:
         self._measuring: dict[str, threading.Lock] = {}  # one lock per node being measured
 
     def measure(self, snapshot: NodeSnapshot) -> Measurements:
-        key = snapshot.content_hash
-        if not key:
-            return self._measure(snapshot)
+        """The node's measurements, its objects' owners decided with the nearby places that measure them
+        too (``hand_over``); without its nearby places' snapshots, each place judges alone."""
+        extra = snapshot.extra
+        load: Callable[[int], NodeSnapshot] | None = extra.get("nearby_snapshot")
+        digest: Callable[[int], str] | None = extra.get("nearby_digest")
+        if load is None or digest is None:
+            return self._cached("alone", snapshot, lambda: self._measure(snapshot))
+
+        def measured_at(node: int) -> Measurements | None:
+            try:
+                return self._measured(node, digest, load)
+            except DatagraphError:
+                return None  # a place that cannot be read measures nothing: this one keeps its objects
+
+        places = extra.get("nearby_nodes") or {}
+        return self._cached("owned", snapshot, lambda: hand_over(self._alone(snapshot), places, measured_at))
+
+    def _alone(self, snapshot: NodeSnapshot) -> Measurements:
+        return self._cached("alone", snapshot, lambda: self._measure(snapshot))
+
+    def _cached(self, kind: str, snapshot: NodeSnapshot, compute: Callable[[], Measurements]) -> Measurements:
+        """``compute()`` kept by the node's PLY digest: threads asking for one node (itself, or as another's
+        nearby place) measure it once."""
+        if not snapshot.content_hash:
+            return compute()
+        key = f"{kind}:{snapshot.content_hash}"
         with self._lock:
             if key in self._cache:
                 return self._cache[key]
             busy = self._measuring.setdefault(key, threading.Lock())
-        with busy:  # threads asking for one node (itself, or as another's nearby place) measure it once
+        with busy:
             with self._lock:
                 if key in self._cache:
                     return self._cache[key]
-            m = self._measure(snapshot)
+            m = compute()
             with self._lock:
-                if len(self._cache) > 256:
+                if len(self._cache) > 512:
                     self._cache.clear()
                 self._cache[key] = m
                 self._measuring.pop(key, None)
@@ -592,10 +615,11 @@ class BuiltinBackend:
         )
 
     def _measured(self, node: int, digest: Callable[[int], str], load: Callable[[int], NodeSnapshot]) -> Measurements:
-        """A nearby place's measurements: from the cache by its PLY's digest, else loaded and measured."""
+        """A nearby place's own measurements (not handed over): from the cache by its PLY's digest, else
+        loaded and measured."""
         with self._lock:
-            m = self._cache.get(digest(node))
-        return m if m is not None else self.measure(load(node))
+            m = self._cache.get(f"alone:{digest(node)}")
+        return m if m is not None else self._alone(load(node))
 
     def answer_content(self, snapshot: NodeSnapshot) -> str:
         """The answer cache's key of the node's data: its answer says how many keyframes it did not read,

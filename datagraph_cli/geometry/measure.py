@@ -24,6 +24,7 @@ The steps of ``measure``:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -123,6 +124,7 @@ class Measurements(BaseModel):
     floor_unreliable: str | None = None  # why the floor plane is no floor (then every height is unknown)
     passable: bool | None = None
     robot_width_m: float = 0.6
+    same_space: list[int] = Field(default_factory=list)  # the nearby places that compete for its objects
     notes: list[str] = Field(default_factory=list)
 
 
@@ -192,19 +194,22 @@ def _node_area(known: np.ndarray, structure: np.ndarray, origin: np.ndarray, pos
     return disk_dilate(lab == lab[cy[k], cx[k]], (AREA_CUT + 0.1) / CELL) & region
 
 
-def _split_with_other_nodes(objects, area: np.ndarray | None, origin: np.ndarray, pos, other_nodes) -> None:
-    """Hand objects nearer another place of the same open space to that place (duplicate detections).
+def _split_with_other_nodes(objects, area: np.ndarray | None, origin: np.ndarray, pos, other_nodes) -> list[int]:
+    """Hand objects nearer another place of the same open space to that place (duplicate detections);
+    the places that compete, returned.
 
     The places that compete are those standing in the node's own area; without an area (no room or
     corridor cut out: outdoors, or the node's floor unseen) every nearby place does, a plain Voronoi
-    split, so that an object between two places is counted by exactly one."""
+    split, so that an object between two places is counted by exactly one. Each place judges from the
+    centre it measures itself: ``hand_over`` decides the near-boundary cases with the rivals' own
+    measurements."""
     rivals = []
     for nid, xyz in other_nodes.items():
         cx, cy = np.floor((np.asarray(xyz[:2], dtype=float) - origin) / CELL).astype(int)
         if area is None or (0 <= cx < area.shape[1] and 0 <= cy < area.shape[0] and area[cy, cx]):
             rivals.append((int(nid), np.asarray(xyz[:2], dtype=float)))
     if not rivals:
-        return
+        return []
     own = np.asarray(pos[:2], dtype=float)
     for o in objects:
         if not o.in_node_area:
@@ -215,6 +220,71 @@ def _split_with_other_nodes(objects, area: np.ndarray | None, origin: np.ndarray
         if float(np.linalg.norm(c - best[1])) < d_own:
             o.in_node_area = False
             o.nearer_node = best[0]
+    return sorted(r[0] for r in rivals)
+
+
+CONTEST = 1.5  # m: an object whose centre is this much nearer this place than a rival's is this place's
+# without asking the rival. No more than the reach of ``_one_object``, so that the rival, judging from
+# its own centre of the object, cannot think it its own (the two centres are at most that far apart).
+
+
+def _one_object(a: ObjectInfo, b: ObjectInfo) -> bool:
+    """Two places' measurements of one object: centres nearer than half the longer one's length (at
+    least 0.5 m: a column's centre moves with the side seen; at most ``CONTEST``). What each takes it
+    for may differ (a jamb from one side, a free-standing column from the other): the place nearer it
+    describes it."""
+    reach = min(max(0.5, max(a.length, b.length) / 2), CONTEST)
+    return float(np.hypot(a.centre[0] - b.centre[0], a.centre[1] - b.centre[1])) < reach
+
+
+def hand_over(
+    m: Measurements,
+    places: dict[int, Any],
+    measured_at: Callable[[int], Measurements | None],
+) -> Measurements:
+    """``m`` with each of its own objects' owner decided with the places it competes with
+    (``m.same_space``, positions in ``places``), from what they measure themselves (``measured_at(id)``:
+    that place's ``measure``, None when it cannot be read).
+
+    An object goes to a rival that measures it too (``_one_object``) and stands nearer the mean of the two
+    places' centres of it. Both places compute the same mean, so they decide alike: exactly one of
+    them counts it, where each judging from its own centre may both count it (or neither). An object
+    nearer (by this place's centre) a place that measures no object there stays that place's, as
+    ``measure`` decided: its nearer view takes the points for no object (a wall's end, a jamb, the floor)."""
+    out = m.model_copy(deep=True)
+    rivals = [(n, np.asarray(places[n][:2], dtype=float)) for n in out.same_space if n in places]
+    if out.position is None or not rivals:
+        return out
+    here = np.asarray(out.position[:2], dtype=float)
+    theirs: dict[int, Measurements | None] = {}
+    for o in out.objects:
+        if not (o.in_node_area or o.nearer_node is not None):
+            continue  # beyond a wall or a door opening: not this place's to hand over
+        c = np.asarray(o.centre[:2], dtype=float)
+        owner, owner_d, measuring = None, 0.0, set()
+        for nid, at in rivals:
+            if float(np.linalg.norm(c - at) - np.linalg.norm(c - here)) >= CONTEST:
+                continue
+            if nid not in theirs:
+                theirs[nid] = measured_at(nid)
+            other = theirs[nid]
+            same = [
+                t
+                for t in (other.objects if other is not None else [])
+                if (t.in_node_area or t.nearer_node is not None) and _one_object(o, t)
+            ]
+            if not same:
+                continue
+            measuring.add(nid)
+            t = min(same, key=lambda t: float(np.hypot(t.centre[0] - c[0], t.centre[1] - c[1])))
+            mid = (c + np.asarray(t.centre[:2], dtype=float)) / 2
+            d = float(np.linalg.norm(mid - at))
+            if d < float(np.linalg.norm(mid - here)) and (owner is None or d < owner_d):
+                owner, owner_d = nid, d
+        if owner is None and o.nearer_node is not None and o.nearer_node not in measuring:
+            owner = o.nearer_node
+        o.in_node_area, o.nearer_node = owner is None, owner
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
@@ -235,7 +305,9 @@ def measure(
     object near the boundary of two places in the same open space (a corridor) is seen by both; it is
     counted only by the place it is nearest to (a Voronoi split), the other reports it as
     ``nearer_node``. Places beyond walls (not in this node's area) do not compete; where no area is cut
-    out (outdoors, no walls or doors), every place in ``other_nodes`` does.
+    out (outdoors, no walls or doors), every place in ``other_nodes`` does. The places that compete are
+    ``same_space``. Each place judges here from the centre it measures itself; ``hand_over`` decides
+    again from what the competing places measure, so that two places decide alike.
     """
     p = finite_points(points)
     pos = None if position is None else [float(v) for v in np.asarray(position, dtype=float).ravel()[:3]]
@@ -388,7 +460,7 @@ def measure(
         for o in partial:
             o.end_unseen = _an_end_unseen(o, seen, origin)
     if pos is not None and other_nodes:
-        _split_with_other_nodes(objects, area, origin, pos, other_nodes)
+        m.same_space = _split_with_other_nodes(objects, area, origin, pos, other_nodes)
     m.objects = objects
     m.structure_cells_m2 = round(float(structure.sum()) * CELL * CELL, 2)
 
