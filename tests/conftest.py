@@ -66,7 +66,8 @@ def sample_answers(sample_store, tmp_path_factory) -> tuple[Path, dict[str, Path
     files = {
         "all": ("query-all", "how many gas cylinders?", "--json"),
         "path": ("query-path", "any gas cylinders?", "--from", "0", "--to", "7", "--routes", "2", "--json"),
-        "near": ("query-near", "how many people lying on the floor?", "--node", "6", "--stop-on-found", "--json"),
+        # node 4 counts the sample's person
+        "near": ("query-near", "how many people lying on the floor?", "--node", "4", "--stop-on-found", "--json"),
     }
     out = {}
     for name, (command, *rest) in files.items():

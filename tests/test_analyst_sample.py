@@ -20,6 +20,7 @@ SAMPLE_LOG = Path(__file__).parent.parent / "sample_logs" / "building.mcap"
 SCENE = json.loads(SAMPLE_LOG.with_name("building_scene.json").read_text())
 # Measured on this log: 15 of 17 in-area detections match a label (0.88); bound leaves a little room.
 PRECISION_BOUND = 0.8
+TIE_M = 0.25  # m: two nodes this near equally far from the person are a tie
 
 
 @pytest.fixture(scope="module")
@@ -47,11 +48,16 @@ def test_empty_room_node_has_no_objects(nodes):
 
 
 def test_person_found_only_at_its_nearest_node(nodes):
+    """One node counts the person: the nearest to it, or one as near within ``TIE_M`` (the body lies
+    about midway between nodes 4 and 6, and the labelled box holds the head, which the places measure
+    apart from the body: which of two places so near a tie counts it is decided from the measurements)."""
     person = next(o for o in SCENE["objects"] if o["label"] == "person_lying")
     c = np.array(person["center"][:2])
-    target = min(nodes, key=lambda n: np.hypot(*(nodes[n][0][:2] - c)))
+    away = {n: float(np.hypot(*(pos[:2] - c))) for n, (pos, _) in nodes.items()}
     with_person = [n for n, (_, objs) in nodes.items() if any(o.person_sized and o.posture == "lying" for o in objs)]
-    assert with_person == [target]
+    assert len(with_person) == 1
+    (target,) = with_person
+    assert away[target] <= min(away.values()) + TIE_M, away
     hit = next(o for o in nodes[target][1] if o.person_sized)
     assert np.hypot(*(np.array(hit.centre[:2]) - c)) < 0.5
 

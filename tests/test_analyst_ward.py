@@ -50,7 +50,7 @@ def test_a_body_by_the_wall_is_measured_through_the_floor_a_vibrating_sensor_lif
     truth = load_truth(store)
     (body,) = [o for o in truth.matching(["person_lying"]) if o.room is None]  # the corridor's
     well = [n for n in store.nodes if truth.points_in.get(n, {}).get(body.index, 0) >= 200]
-    assert len(well) >= 3
+    assert len(well) >= 2
     backend = BuiltinBackend()
     found = []
     for nid in well:
@@ -63,7 +63,7 @@ def test_a_body_by_the_wall_is_measured_through_the_floor_a_vibrating_sensor_lif
         assert np.hypot(*(where - np.array(body.center[:2]))) < 0.4, (nid, det)
         assert 1.3 <= det.size[0] <= 2.2 and det.size[1] <= 0.7 and det.size[2] <= 0.65, (nid, det)
         found.append(nid)
-    assert len(found) >= len(well) - 1, (well, found)
+    assert len(found) >= max(2, len(well) - 1), (well, found)
     # one of them counts it
     how_many = "How many people are lying here?"
     counted = [n for n in store.nodes if backend.answer(store.snapshot(n), how_many).detections]

@@ -244,7 +244,8 @@ def test_readme_figures_are_the_samples(sample_build):
 
     # What the sample is ...
     assert result.scans_registered == result.scans_read
-    assert info.edges_by_kind == {"traversed": result.edges} and info.components == 1
+    assert sum(info.edges_by_kind.values()) == result.edges and info.components == 1
+    kinds = ", ".join(f"{n} `{kind}`" for kind, n in sorted(info.edges_by_kind.items(), key=lambda kv: -kv[1]))
     found = [r for r in near if r.found]
     assert len(found) == 1 and near[-1] is found[0]  # the near query stopped at its one yes
     hit = found[0]
@@ -257,7 +258,7 @@ def test_readme_figures_are_the_samples(sample_build):
     readme = _readme()
     stated = [
         f"all {result.scans_read} scans registered",
-        f"{result.nodes} nodes and {result.edges} edges (all `traversed`), one connected component",
+        f"{result.nodes} nodes and {result.edges} edges ({kinds}), one connected component",
         f"The trajectory is {result.path_length_m:.1f} m long",
         f"nodes {', '.join(str(r.node) for r in near[:-1])} answer no; **node {hit.node}**, {hit.hop} hops and "
         f"{hit.distance_m:.1f} m of travel from node {near[0].node}, answers yes",

@@ -3,7 +3,7 @@
 The fast tests score hand-made answers against a hand-made truth (numbers known by construction);
 the slow ones run the real queries on the sample store (8 nodes built by KISS-ICP from the sample
 log, whose scene is known exactly: the person lying is seen from nodes 3, 4, 6 and 7 and owned by
-node 6) and on a mixed building, with the reference backends (the oracle must score 1.0, always-yes
+node 4) and on a mixed building, with the reference backends (the oracle must score 1.0, always-yes
 its known precision) and the CLI against the fake LMM server over HTTP.
 """
 
@@ -258,7 +258,7 @@ def test_sample_truth_aligns_and_the_person_is_seen_from_four_nodes_and_owned_by
     truth = load_truth(load_store(sample_store), SAMPLE_SCENE)
     assert truth.residual_m < 0.2 and truth.pairs > 300 and truth.log_checked and not truth.warnings
     person = next(o for o in truth.objects if o.label == "person_lying")
-    assert truth.owner[person.index] == 6  # the nearest node that sees it, for counting
+    assert truth.owner[person.index] == 4  # the nearest node that sees it, for counting
     assert truth.seers(["person_lying"]) == {3, 4, 6, 7}  # in the corridor: seen from along it
     assert len(truth.owners(["gas_cylinder"])) == 1 and len(truth.seers(["gas_cylinder"])) >= 1
     # crates and barrels stand in rooms the robot only passes: no node sees them, no question asks
@@ -281,7 +281,7 @@ def test_the_oracle_scores_one_and_always_yes_its_known_precision_on_the_sample(
     ends = oracle["questions"][4]["path"]["routes"]  # the sample's dead ends: rooms S2 (node 5) and N3 (node 7)
     assert [(r["nodes"][0], r["nodes"][-1], r["truth"]) for r in ends] == [(0, 5, "found"), (0, 7, "found")]
     near = oracle["questions"][0]["near"]
-    # Algorithm 1 stops at the first node that sees the person: node 3, not its owner (node 6)
+    # Algorithm 1 stops at the first node that sees the person: node 3, not its owner (node 4)
     assert near["stopped_at"] == near["nearest_node"] == 3 and near["hit"] is True
     assert near["travel_ratio"] == 1.0 and near["asked"] == near["best_asked"]
     assert oracle["shortfalls"] == []

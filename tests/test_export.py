@@ -135,7 +135,7 @@ def test_nodes_are_coloured_by_answer(sample_answers, exported, tmp_path):
     # A stop at the first yes leaves nodes not asked; an undecided answer is unknown.
     near = [json.loads(line) for line in files["near"].read_text().splitlines()]
     asked_nodes = {r["node"] for r in near}
-    assert asked_nodes == {6}  # the person is found at the start
+    assert asked_nodes == {4}  # the person is found at the start
     unsure = [dict(r, found=None) if r.get("node") == 3 else r for r in rows]
     undecided = tmp_path / "undecided.jsonl"
     undecided.write_text("".join(json.dumps(r) + "\n" for r in unsure))

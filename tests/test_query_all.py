@@ -214,9 +214,9 @@ def test_query_all_json_ends_with_the_aggregate_and_every_answer_carries_detecti
     assert last["store_id"] == answers[0]["store_id"]
     assert r.stderr.startswith("query-all (count): 8/8 nodes asked")
     # The other queries' JSON lines carry detections too.
-    near = run("query-near", sample_store_copy, "how many people lying on the floor?", "--node", "6", "--json")
+    near = run("query-near", sample_store_copy, "how many people lying on the floor?", "--node", "4", "--json")
     first = json.loads(near.stdout.splitlines()[0])
-    assert first["node"] == 6 and first["detections"][0]["label"] == "person-sized object, lying"
+    assert first["node"] == 4 and first["detections"][0]["label"] == "person-sized object, lying"
     path = run("query-path", sample_store_copy, "any gas cylinders?", "--path", "2,3", "--json")
     assert [len(json.loads(line)["detections"]) for line in path.stdout.splitlines()] == [3, 0]
 
@@ -266,7 +266,7 @@ def test_aggregate_any_stops_at_the_first_yes(sample_store_copy):
     r = run("query-all", sample_store_copy, "is there a person lying on the floor?", "--aggregate", "any", "--json")
     assert r.returncode == 0, r.stderr
     *answers, last = [json.loads(line) for line in r.stdout.splitlines()]
-    # node 3 sees the body down the corridor (node 6 is its own)
+    # node 3 sees the body down the corridor (node 4 counts it)
     assert [a["node"] for a in answers] == [0, 1, 2, 3] and answers[-1]["found"] is True
     agg = last["aggregate"]
     assert (agg["mode"], agg["count"], agg["nodes_asked"], agg["nodes_total"]) == ("any", 1, 4, 8)

@@ -18,8 +18,9 @@ overshoots the heading by degrees, and can lose it altogether (bench/RESULTS.md)
 registered motion turns more than ``redeskew_deg`` about the lidar's z axis away from the motion it was
 deskewed with, or travels ``REDESKEW_M`` more or less, is deskewed again with its own motion and
 registered again from there (at most ``REDESKEW_PASSES`` times) before the map takes it, as KISS-ICP's
-own family deskews after registration (4DMOS, MapMOS). ``redeskew_deg: 0``, the default for now, is
-KISS-ICP's single pass.
+own family deskews after registration (4DMOS, MapMOS). ``redeskew_deg: 0`` is KISS-ICP's single pass;
+the default, 3, keeps the sample log's figures and most of what 1 buys on the mixed buildings
+(bench/RESULTS.md).
 """
 
 from __future__ import annotations
@@ -62,12 +63,12 @@ class OdometryConfig(BaseModel):
     min_range: float = Field(default=0.4, ge=0, description="points nearer than this (m) are ignored (robot body)")
     deskew: bool = Field(default=True, description="motion-compensate scans with their per-point times")
     redeskew_deg: float = Field(
-        default=0.0,
+        default=3.0,
         ge=0,
         description="deskew a scan again with its own registered motion, and register it again, when that "
         "motion turns more than this (deg, about the lidar's z axis) away from the motion it was deskewed with, "
         f"or travels {REDESKEW_M:g} m more or less, as where a turn or a drive starts or stops; 0 = never "
-        "(KISS-ICP's one pass with the scan before's motion); 1 keeps a sparse, slow lidar turning on the spot "
+        "(KISS-ICP's one pass with the scan before's motion); 1-3 keep a sparse, slow lidar turning on the spot "
         "on its heading",
     )
     max_points_per_voxel: int = Field(default=20, gt=0)
@@ -193,7 +194,7 @@ class Odometry:
         fine, guess = core.map_points(frame), core.prediction()
         pose = core.align(fine, guess)
         # The motion from the pose before is the sweep's own only when no scan is missing in between.
-        consecutive = (  # the option first: it is off by default, and this runs on every scan
+        consecutive = (  # the option first: 0 turns the whole check off
             self.config.redeskew_deg > 0
             and times is not None
             and self._follows_on(scan.stamp_ns, float(times.max() - times.min()))
