@@ -246,9 +246,9 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _prepare_with_workers(store_copy):
-    """`datagraph prepare` with 2 workers in its own process group, once its workers are busy:
-    (the process, its children's pids)."""
+def _prepare_with_workers(store_copy, settle: float = 0.5):
+    """`datagraph prepare` with 2 workers in its own process group, ``settle`` s after they are
+    started (0.5 s: busy making payloads; 0: still starting Python): (the process, its children's pids)."""
     proc = subprocess.Popen(
         # The largest views, so that the store's payloads keep both workers busy for seconds.
         [*CLI, "prepare", str(store_copy), "--workers", "2", "--lmm-image-size", "4096", "-q"],
@@ -260,7 +260,7 @@ def _prepare_with_workers(store_copy):
     deadline = time.monotonic() + 120
     while len(_children(proc.pid)) < 2 and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(0.5)  # the workers have loaded the store and are making payloads (no timing is asserted)
+    time.sleep(settle)  # no timing is asserted: either way the Ctrl-C below must end it cleanly
     return proc, _children(proc.pid)
 
 
@@ -281,6 +281,27 @@ def test_prepare_ends_on_ctrl_c_with_its_workers(store_copy):
     assert proc.returncode == 130, err
     assert err.splitlines()[-1] == "interrupted: the payloads prepared so far stay in the cache"
     assert _all_end(kids)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
+def test_a_ctrl_c_while_the_workers_start_prints_no_traceback(store_copy):
+    """A Ctrl-C reaches the whole process group, the workers too: one still starting Python (before
+    its initializer ignores SIGINT) died of it with a traceback on the terminal, in about one run in
+    six of these, whose Ctrl-C falls at moments spread over the workers' start."""
+    import os
+    import signal
+
+    for settle in (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5):
+        proc, _kids = _prepare_with_workers(store_copy, settle=settle)
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            _out, err = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+            pytest.fail("datagraph prepare did not exit after Ctrl-C")
+        assert proc.returncode == 130, err
+        assert err.splitlines() == ["interrupted: the payloads prepared so far stay in the cache"], err
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")

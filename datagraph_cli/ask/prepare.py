@@ -26,9 +26,10 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,7 @@ def _payload_worker_init(root: str) -> None:
     """A payload worker's start: it exits with its parent (however the parent ends: a killed query
     must not leave workers behind), then the payload code is imported and the store loaded."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops its workers
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # born blocked (_ctrl_c_held): now ignored
     parent = multiprocessing.parent_process()
     if parent is not None:
         threading.Thread(target=_exit_with, args=(parent.sentinel,), name="datagraph-parent-watch", daemon=True).start()
@@ -96,6 +98,20 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
         proc.kill()  # ProcessPoolExecutor has no public terminate before Python 3.14
     for proc in procs:
         proc.join(timeout=5)
+
+
+@contextmanager
+def _ctrl_c_held() -> Iterator[None]:
+    """SIGINT blocked in this thread while it may start worker processes (a pool's ``submit`` starts
+    them). A Ctrl-C reaches the whole process group: a worker still starting Python, before its
+    initializer ignores SIGINT, died of it with a traceback on the terminal. A worker inherits the
+    blocked mask through fork and exec and lifts it once SIGINT is ignored (as multiprocessing's own
+    resource tracker is started); this process takes a Ctrl-C held here when the block ends."""
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
 
 def _spawn_pool(root: str, count: int) -> ProcessPoolExecutor:
@@ -186,7 +202,8 @@ class PayloadWorkers:
             self._busy += 1
             pool = self._pool
         try:
-            return pool.submit(_payload_job, self._root, node_id, self._image_size, self._prompt_version)
+            with _ctrl_c_held():
+                return pool.submit(_payload_job, self._root, node_id, self._image_size, self._prompt_version)
         except Exception:  # noqa: BLE001 - the pool is shut down or broken
             with self._lock:
                 self._busy -= 1
@@ -204,7 +221,8 @@ class PayloadWorkers:
 
     def _start(self) -> None:
         self._pool = _spawn_pool(self._root, self._count)
-        self._ready = self._pool.submit(int, 0)  # done once a worker is up (its initializer has run)
+        with _ctrl_c_held():
+            self._ready = self._pool.submit(int, 0)  # done once a worker is up (its initializer has run)
         atexit.register(self.close)
 
     def close(self) -> None:
@@ -404,7 +422,8 @@ def _prepare(
         # a pool left to the interpreter's exit handler waits on them.
         pool = _spawn_pool(root, workers)
         try:
-            futures = [pool.submit(_payload_job, root, n, image_size, prompt_version) for n in todo]
+            with _ctrl_c_held():
+                futures = [pool.submit(_payload_job, root, n, image_size, prompt_version) for n in todo]
             for fut in as_completed(futures):
                 take(fut.result())
         except BrokenProcessPool:
