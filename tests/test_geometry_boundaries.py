@@ -104,6 +104,23 @@ def test_part_of_a_body_whose_far_end_runs_into_unseen_floor_is_unknown_not_no()
     assert answer_question("Are there any barrels?", hidden)[1] is False  # other questions are unchanged
 
 
+def test_part_of_a_body_whose_legs_hide_the_floor_only_in_line_with_it_is_unknown():
+    # Seen from the door, a ward's body shows its torso; its legs, narrower and lower, lie in its shadow, and
+    # the floor beside them is seen. Past the torso's end only the strip in line with its middle is hidden.
+    import numpy as np
+
+    cloud = lidar_cloud(room() + [on_floor(0.9, 0.5, 0.30)], PATH, beams=32, fov=45.0, seed=4)
+    (torso,) = measure(cloud, position=(0, 0, 0)).objects
+    a = np.radians(torso.yaw_deg)
+    rel = cloud[:, :2] - torso.centre[:2]
+    along, across = rel @ [np.cos(a), np.sin(a)], rel @ [-np.sin(a), np.cos(a)]
+    legs = (np.abs(along) > torso.length / 2) & (np.abs(along) < torso.length / 2 + 0.7) & (np.abs(across) < 0.18)
+    m = measure(cloud[~(legs & (cloud[:, 2] < FLOOR + 0.1))], position=(0, 0, 0))
+    assert 0.18 < torso.width / 2  # the floor beside the legs is seen, within the torso's width
+    (o,) = [o for o in m.objects if o.end_unseen]
+    assert answer_question(LYING, m)[1] is None
+
+
 def test_what_is_lower_than_an_object_is_floor():
     # 10 cm (a mat, a doorstep) is below the objects' 12 cm minimum; the same footprint 20 cm high is a body.
     m = measured(on_floor(1.8, 0.6, 0.10))

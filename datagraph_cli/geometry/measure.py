@@ -157,12 +157,14 @@ END_SEEN = 0.1  # ... the share of those cells that must hold a return (floor or
 
 
 def _an_end_unseen(o: ObjectInfo, seen: np.ndarray, origin: np.ndarray) -> bool:
-    """Whether past one end of ``o``'s long side (``END_REACH``, across its width) less than ``END_SEEN``
-    of the cells hold a return (``seen``: floor or occupied cells): the object may go on there, hidden."""
+    """Whether past one end of ``o``'s long side (``END_REACH``, across the middle half of its width)
+    less than ``END_SEEN`` of the cells hold a return (``seen``: floor or occupied cells): the object
+    may go on there, hidden. The middle half: a body narrows past its torso (legs 0.3-0.4 m across),
+    and beside its hidden legs the floor shows."""
     a = np.radians(o.yaw_deg)
     u, n = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
     along = np.arange(o.length / 2 + CELL, o.length / 2 + END_REACH + 1e-9, CELL)
-    across = np.arange(-o.width / 2, o.width / 2 + 1e-9, CELL)
+    across = np.arange(-o.width / 4, o.width / 4 + 1e-9, CELL)
     H, W = seen.shape
     for sign in (-1.0, 1.0):
         xy = np.asarray(o.centre[:2]) + sign * along[:, None, None] * u + across[None, :, None] * n
