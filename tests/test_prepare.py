@@ -264,6 +264,19 @@ def _prepare_with_workers(store_copy, settle: float = 0.5):
     return proc, _children(proc.pid)
 
 
+def _stderr_once_ended(proc, after: str) -> str:
+    """The stderr of ``proc`` once it has exited; not within 60 s: it is killed and the test fails."""
+    import os
+    import signal
+
+    try:
+        return proc.communicate(timeout=60)[1]
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"datagraph prepare did not exit after {after}")
+
+
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
 def test_prepare_ends_on_ctrl_c_with_its_workers(store_copy):
     import os
@@ -272,12 +285,7 @@ def test_prepare_ends_on_ctrl_c_with_its_workers(store_copy):
     proc, kids = _prepare_with_workers(store_copy)
     assert len(kids) >= 2
     os.killpg(proc.pid, signal.SIGINT)  # as a terminal's Ctrl-C: the whole process group
-    try:
-        _out, err = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.communicate()
-        pytest.fail("datagraph prepare did not exit after Ctrl-C")
+    err = _stderr_once_ended(proc, "Ctrl-C")
     assert proc.returncode == 130, err
     assert err.splitlines()[-1] == "interrupted: the payloads prepared so far stay in the cache"
     assert _all_end(kids)
@@ -294,12 +302,7 @@ def test_a_ctrl_c_while_the_workers_start_prints_no_traceback(store_copy):
     for settle in (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5):
         proc, _kids = _prepare_with_workers(store_copy, settle=settle)
         os.killpg(proc.pid, signal.SIGINT)
-        try:
-            _out, err = proc.communicate(timeout=60)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
-            pytest.fail("datagraph prepare did not exit after Ctrl-C")
+        err = _stderr_once_ended(proc, "Ctrl-C")
         assert proc.returncode == 130, err
         assert err.splitlines() == ["interrupted: the payloads prepared so far stay in the cache"], err
 
@@ -313,12 +316,7 @@ def test_prepare_ends_when_a_worker_dies(store_copy):
     workers = [k for k in kids if "resource_tracker" not in Path(f"/proc/{k}/cmdline").read_text()]
     assert workers
     os.kill(workers[0], signal.SIGKILL)  # a worker killed (out of memory, say)
-    try:
-        _out, err = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.communicate()
-        pytest.fail("datagraph prepare did not exit after a worker died")
+    err = _stderr_once_ended(proc, "a worker died")
     assert proc.returncode == 1, err
     assert "Traceback" not in err and "internal error" not in err, err
     errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
