@@ -32,7 +32,7 @@ from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from datagraph_cli.ask.cache import CACHE_FILE, AnswerCache
 from datagraph_cli.backends.base import PreparingBackend
@@ -45,6 +45,7 @@ from datagraph_cli.types import NodeSnapshot
 # --------------------------------------------------------------------------------------------------
 # The worker processes' side
 
+_T = TypeVar("_T")
 _JobResult = tuple[int, str | None, bytes | None, str | None]  # (node, cache key, payload bytes, error)
 _job_stores: dict[str, Store] = {}  # per worker process: the store, loaded once
 
@@ -102,9 +103,9 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
 
 @contextmanager
 def _ctrl_c_held() -> Iterator[None]:
-    """SIGINT blocked in this thread while it may start worker processes (a pool's ``submit`` starts
-    them). A Ctrl-C reaches the whole process group: a worker still starting Python, before its
-    initializer ignores SIGINT, died of it with a traceback on the terminal. A worker inherits the
+    """SIGINT blocked in this thread while it may start worker processes (``_WorkerPool.submit``). A
+    Ctrl-C reaches the whole process group: a worker still starting Python, before its initializer
+    ignores SIGINT, died of it with a traceback on the terminal. A worker inherits the
     blocked mask through fork and exec and lifts it once SIGINT is ignored (as multiprocessing's own
     resource tracker is started); this process takes a Ctrl-C held here when the block ends."""
     held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
@@ -114,8 +115,17 @@ def _ctrl_c_held() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, held)
 
 
+class _WorkerPool(ProcessPoolExecutor):
+    """The payload workers' pool: ``submit`` (which starts worker processes as they are needed) holds
+    Ctrl-C back in the submitting thread (``_ctrl_c_held``)."""
+
+    def submit(self, fn: Callable[..., _T], /, *args: Any, **kwargs: Any) -> Future[_T]:
+        with _ctrl_c_held():
+            return super().submit(fn, *args, **kwargs)
+
+
 def _spawn_pool(root: str, count: int) -> ProcessPoolExecutor:
-    return ProcessPoolExecutor(
+    return _WorkerPool(
         max_workers=count,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_payload_worker_init,
@@ -202,8 +212,7 @@ class PayloadWorkers:
             self._busy += 1
             pool = self._pool
         try:
-            with _ctrl_c_held():
-                return pool.submit(_payload_job, self._root, node_id, self._image_size, self._prompt_version)
+            return pool.submit(_payload_job, self._root, node_id, self._image_size, self._prompt_version)
         except Exception:  # noqa: BLE001 - the pool is shut down or broken
             with self._lock:
                 self._busy -= 1
@@ -221,8 +230,7 @@ class PayloadWorkers:
 
     def _start(self) -> None:
         self._pool = _spawn_pool(self._root, self._count)
-        with _ctrl_c_held():
-            self._ready = self._pool.submit(int, 0)  # done once a worker is up (its initializer has run)
+        self._ready = self._pool.submit(int, 0)  # done once a worker is up (its initializer has run)
         atexit.register(self.close)
 
     def close(self) -> None:
@@ -422,8 +430,7 @@ def _prepare(
         # a pool left to the interpreter's exit handler waits on them.
         pool = _spawn_pool(root, workers)
         try:
-            with _ctrl_c_held():
-                futures = [pool.submit(_payload_job, root, n, image_size, prompt_version) for n in todo]
+            futures = [pool.submit(_payload_job, root, n, image_size, prompt_version) for n in todo]
             for fut in as_completed(futures):
                 take(fut.result())
         except BrokenProcessPool:

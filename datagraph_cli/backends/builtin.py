@@ -569,7 +569,7 @@ class BuiltinBackend:
         load: Callable[[int], NodeSnapshot] | None = extra.get("nearby_snapshot")
         digest: Callable[[int], str] | None = extra.get("nearby_digest")
         if load is None or digest is None:
-            return self._cached("alone", snapshot, lambda: self._measure(snapshot))
+            return self._alone(snapshot)
 
         def measured_at(node: int) -> Measurements | None:
             try:
@@ -588,7 +588,7 @@ class BuiltinBackend:
         nearby place) measure it once."""
         if not snapshot.content_hash:
             return compute()
-        key = f"{kind}:{snapshot.content_hash}"
+        key = _cache_key(kind, snapshot.content_hash)
         with self._lock:
             if key in self._cache:
                 return self._cache[key]
@@ -618,7 +618,7 @@ class BuiltinBackend:
         """A nearby place's own measurements (not handed over): from the cache by its PLY's digest, else
         loaded and measured."""
         with self._lock:
-            m = self._cache.get(f"alone:{digest(node)}")
+            m = self._cache.get(_cache_key("alone", digest(node)))
         return m if m is not None else self._alone(load(node))
 
     def answer_content(self, snapshot: NodeSnapshot) -> str:
@@ -697,6 +697,11 @@ class BuiltinBackend:
             details={**details, "measurements": m.model_dump()},
             detections=detections(details, m) + [_carried_detection(c) for c in carried],
         )
+
+
+def _cache_key(kind: str, content_hash: str) -> str:
+    """The measurement cache's key: a node's own measurements ("alone") or with owners decided ("owned")."""
+    return f"{kind}:{content_hash}"
 
 
 def _digest_or_why(digest: Callable[[int], str], node: int) -> str:

@@ -230,6 +230,11 @@ CONTEST = 1.5  # m: an object whose centre is this much nearer this place than a
 # its own centre of the object, cannot think it its own (the two centres are at most that far apart).
 
 
+def _in_own_space(o: ObjectInfo) -> bool:
+    """In the place's own room or corridor (counted there, or handed to a place of the same space)."""
+    return o.in_node_area or o.nearer_node is not None
+
+
 def _one_object(a: ObjectInfo, b: ObjectInfo) -> bool:
     """Two places' measurements of one object: centres nearer than half the longer one's length (at
     least 0.5 m: a column's centre moves with the side seen; at most ``CONTEST``). What each takes it
@@ -237,6 +242,12 @@ def _one_object(a: ObjectInfo, b: ObjectInfo) -> bool:
     describes it."""
     reach = min(max(0.5, max(a.length, b.length) / 2), CONTEST)
     return float(np.hypot(a.centre[0] - b.centre[0], a.centre[1] - b.centre[1])) < reach
+
+
+def _its_measurement(o: ObjectInfo, other: Measurements | None) -> ObjectInfo | None:
+    """The object of another place's own space that is ``o`` (``_one_object``; the nearest if several)."""
+    same = [t for t in (other.objects if other is not None else []) if _in_own_space(t) and _one_object(o, t)]
+    return min(same, key=lambda t: float(np.hypot(t.centre[0] - o.centre[0], t.centre[1] - o.centre[1])), default=None)
 
 
 def hand_over(
@@ -260,7 +271,7 @@ def hand_over(
     here = np.asarray(out.position[:2], dtype=float)
     theirs: dict[int, Measurements | None] = {}
     for o in out.objects:
-        if not (o.in_node_area or o.nearer_node is not None):
+        if not _in_own_space(o):
             continue  # beyond a wall or a door opening: not this place's to hand over
         c = np.asarray(o.centre[:2], dtype=float)
         owner, owner_d, measuring = None, 0.0, set()
@@ -269,16 +280,10 @@ def hand_over(
                 continue
             if nid not in theirs:
                 theirs[nid] = measured_at(nid)
-            other = theirs[nid]
-            same = [
-                t
-                for t in (other.objects if other is not None else [])
-                if (t.in_node_area or t.nearer_node is not None) and _one_object(o, t)
-            ]
-            if not same:
+            t = _its_measurement(o, theirs[nid])
+            if t is None:
                 continue
             measuring.add(nid)
-            t = min(same, key=lambda t: float(np.hypot(t.centre[0] - c[0], t.centre[1] - c[1])))
             mid = (c + np.asarray(t.centre[:2], dtype=float)) / 2
             d = float(np.linalg.norm(mid - at))
             if d < float(np.linalg.norm(mid - here)) and (owner is None or d < owner_d):
