@@ -374,7 +374,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "10")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "11")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -405,15 +405,16 @@ def test_gas_cylinders_are_cylinders_of_a_gas_cylinder_height():
 
 @pytest.mark.parametrize("beams,fov,seed", [(16, 15.0, 0), (32, 22.5, 1)])
 def test_a_gas_cylinder_beside_a_wall_is_one_but_a_square_post_is_not(beams, fov, seed):
-    # 10 cm in front of the -x wall: its back lies in the wall band, so it touches structure. Its
-    # round arc tells it from a square post of the same size there (a jamb's stub, a pilaster).
+    # 10 cm in front of the -x wall: its back lies in the wall band, which gives it back (it stands
+    # out of the band and stops under the wall's height). Its round arc tells it from a square post
+    # of the same size there (a jamb's stub, a pilaster).
     prims = room() + [
         cylinder(-2.78, 0.6, 0.12, FLOOR, FLOOR + 1.4),
         box(-2.9, -1.12, FLOOR, -2.66, -0.88, FLOOR + 1.4),
     ]
     m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
     (cyl,) = [o for o in m.objects if near(o, (-2.78, 0.6), 0.15)]
-    assert cyl.touches_structure and cyl.round and cyl.kind == "gas cylinder"
+    assert cyl.round and cyl.kind == "gas cylinder" and cyl.diameter == pytest.approx(0.24, abs=0.06)
     assert all(o.kind is None for o in m.objects if near(o, (-2.78, -1.0), 0.3))
     text, found, details = answer_question("how many gas cylinders are there?", m)
     assert found is True and details["object_ids"] == [cyl.id], text
@@ -476,12 +477,23 @@ def test_person_lying_in_a_corridor_seen_by_16_beams(sensor_height):
     assert found is True and "person-sized" in text
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known limit: cylinders 3 cm from a wall are split apart, but what the room side sees of "
-    "each is a shallow arc at the 5 cm voxel, which fits the rectangle as well as the circle (not round)",
-)
+def test_a_pair_of_gas_cylinders_2_cm_from_a_wall_is_two_gas_cylinders():
+    # As the simulator leaves them in a corridor, 8 cm apart: what stood in front of the wall's band
+    # was a shallow arc of each (not round), or less.
+    prims = room() + [cylinder(x, 2.5 - 0.02 - 0.12, 0.12, FLOOR, FLOOR + 1.52) for x in (0.3, 0.62)]
+    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
+        m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
+        assert sorted(round(o.centre[0], 1) for o in m.objects if o.kind == "gas cylinder") == [0.3, 0.6], [
+            o.model_dump() for o in m.objects
+        ]
+        text, found, details = answer_question("how many gas cylinders are there?", m)
+        assert found is True and len(details["object_ids"]) == 2, text
+
+
 def test_row_of_gas_cylinders_is_counted_as_columns():
+    # 3 cm from the wall, their backs lie in its band: given back (they stand out of it), each is a
+    # half circle, flanks and all; the row is cut between them, not through a cylinder's middle where
+    # the voxel grid leaves a sparse slice with the wall behind it.
     prims = room() + [cylinder(-2.85, 0.3 * k, 0.12, FLOOR, FLOOR + 1.4) for k in range(3)]
     prims.append(cylinder(1.0, 1.5, 0.12, FLOOR, FLOOR + 1.4))
     for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):

@@ -261,9 +261,10 @@ def test_thin_panels_are_wall_segments(prim, is_object):
     [
         (against_wall(0.5, 0.5, 1.95), False),  # 1.9 m or higher beside a wall: part of it
         (against_wall(0.5, 0.5, 1.8), True),
-        (against_wall(0.15, 0.35, 1.85, gap=0.22), False),  # a thin fragment 1.8 m or higher beside it
-        (against_wall(0.15, 0.35, 1.7, gap=0.22), True),
+        (against_wall(0.15, 0.35, 1.85, gap=0.12), False),  # a thin fragment 1.8 m or higher beside it
+        (against_wall(0.15, 0.35, 1.7, gap=0.12), True),
         (against_wall(0.4, 0.35, 1.85, gap=0.22), True),  # thicker than 0.25 m
+        (against_wall(0.15, 0.35, 1.85, gap=0.22), True),  # 22 cm clear of the wall: standing there, whole
     ],
 )
 def test_remnants_beside_walls_are_wall(prim, is_object):

@@ -383,7 +383,9 @@ def measure(
     # door jambs: everything within WALL_BAND of a wall line (extended WALL_EXTEND past its ends,
     # through corners) is wall too.
     towards = None if pos is None else np.asarray(pos[:2]) - origin  # the node, in the cells' frame
-    band_cells = wall_band(centres, lines, WALL_BAND, WALL_EXTEND, colmax[cy, cx] < LOW_COLUMN, towards)
+    band_cells = wall_band(
+        centres, lines, WALL_BAND, WALL_EXTEND, colmax[cy, cx] < LOW_COLUMN, towards, colmax[cy, cx] < wall_h
+    )
     structure[cy[band_cells], cx[band_cells]] = True
     candidates = occupied & ~structure
     lab = label(dilate(candidates, 2)) if candidates.any() else np.full((H, W), -1)  # gaps <= 0.2 m
@@ -419,7 +421,7 @@ def measure(
             (x0, y0), (x1, y1) = p[idx, :2].min(axis=0) - 0.6, p[idx, :2].max(axis=0) + 0.6
             ctx = ctx_pool[(ctx_x >= x0) & (ctx_x <= x1) & (ctx_y >= y0) & (ctx_y <= y1)]
             ctx = ctx[~np.isin(ctx, idx)]
-            return split_columns(p[idx], h[idx], p[ctx])
+            return split_columns(p[idx], h[idx], p[ctx], None if pos is None else np.asarray(pos[:2]))
 
         boundary = near_unknown[comp_mask].mean() >= 0.5 and obj.height >= 1.0 and obj.width <= BOUNDARY_WIDTH
         along = nearest_wall_direction(np.asarray(obj.centre[:2]) - origin, lines, LEAF_REACH)

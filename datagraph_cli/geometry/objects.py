@@ -88,12 +88,16 @@ def _bin_medians(bins: np.ndarray, values: np.ndarray, nb: int, min_count: int) 
     return out
 
 
-def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = None) -> list[np.ndarray] | None:
+def split_columns(
+    pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = None, viewer: np.ndarray | None = None
+) -> list[np.ndarray] | None:
     """Split a tall object along its long side into >= 2 similar columns (a row of cylinders), else None.
 
     Cuts where the surface facing the sensor recedes by >= 8 cm between two bulges (the gap between
     round columns; ``context`` (M,2): other points around the object, e.g. the wall seen through the
-    gaps, count for the surface) or where >= 5 cm along the side holds (almost) no points.
+    gaps, count for the surface) or where >= 5 cm along the side holds (almost) no points. The sensor's
+    side is the side of ``viewer`` (an (x, y) the object was seen from); without it, the side most of
+    the points lie on (a shallow arc's cap), which a row seen whole, flanks and all, can turn round.
     """
     mu = pts[:, :2].mean(axis=0)
     xy = pts[:, :2] - mu
@@ -111,11 +115,19 @@ def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = N
         ok_c = (cs >= s.min()) & (cs < s.min() + nb * binw) & (ct >= t.min() - 0.6) & (ct <= t.max() + 0.6)
         cb = np.floor((cs[ok_c] - s.min()) / binw).astype(np.int64)
         dt, db = np.r_[t, ct[ok_c]], np.r_[b, cb]
-    depth = _bin_medians(db, dt, nb, min_count=3)
+    # The surface a bin shows: the object's own where it holds points there (a sparse bin of its own
+    # beside the wall's many returns is still its surface), else what is seen through (the wall).
+    own_depth = _bin_medians(b, t, nb, min_count=3)
+    own_any = _bin_medians(b, t, nb, min_count=1)
+    depth = np.where(np.isfinite(own_any), own_any, _bin_medians(db, dt, nb, min_count=3))
     ok = np.isfinite(depth)
     if ok.sum() < 6:
         return None
-    front = 1.0 if np.median(t) > 0.5 * (t.min() + t.max()) else -1.0  # arcs bulge towards the sensor
+    # Arcs bulge towards the sensor.
+    if viewer is not None:
+        front = 1.0 if float((np.asarray(viewer[:2]) - mu) @ v[:, 0]) >= 0 else -1.0
+    else:
+        front = 1.0 if np.median(t) > 0.5 * (t.min() + t.max()) else -1.0
     rec = np.where(ok, np.nanmax(front * depth) - front * depth, np.nan)  # recession from the front
     # Cut at bin k (2 <= k < nb - 2) where the recession peaks (the largest within 2 bins) and the
     # surface comes back to the front (< 3 cm) within 6 bins on either side. Bins without a depth
@@ -130,7 +142,6 @@ def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = N
         cut[ks] = ok[ks] & (rec[ks] >= 0.08) & (rec[ks] >= peak[ks - 2]) & (back[ks] < 0.03) & (back[ks + 7] < 0.03)
     # See-through gaps: (almost) none of the object's own points, and what is seen there (a wall) lies
     # >= 15 cm behind the surface on both sides: separate objects standing side by side.
-    own_depth = _bin_medians(b, t, nb, min_count=3)
     see_through = np.zeros(nb, dtype=bool)
     tall_row = float(np.sort(h)[-min(3, len(h))]) >= 1.2  # columns, not chairs (see between their legs)
     for k in range(2, nb - 2 if tall_row else 2):
@@ -152,7 +163,7 @@ def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = N
         return None
     seg = np.cumsum(cut)  # segment index per bin; cut bins belong to no segment
     top = float(np.sort(h)[-min(3, len(h))])
-    parts = []
+    spans: list[tuple[int, int, bool]] = []  # (first bin, last bin, low) of each part along the side
     for g in np.unique(seg[~cut]):
         bins = np.flatnonzero((seg == g) & ~cut)
         idx = np.flatnonzero((b >= bins[0]) & (b <= bins[-1]))  # a segment's bins are consecutive
@@ -161,7 +172,11 @@ def split_columns(pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = N
         low_part = np.sort(h[idx])[-min(3, len(idx))] < 0.6 * top
         if low_part and not see_through.any() and np.percentile(h[idx], 2) > ON_FLOOR:
             return None  # a lower part held above the floor: one object (a desk with a monitor)
-        parts.append(idx)
+        if low_part and spans and spans[-1][2]:
+            spans[-1] = (spans[-1][0], int(bins[-1]), True)  # the cuts are for gaps between columns:
+            continue  # low parts side by side are one low thing (a body beside a column is one body)
+        spans.append((int(bins[0]), int(bins[-1]), low_part))
+    parts = [np.flatnonzero((b >= first) & (b <= last)) for first, last, _ in spans]
     if len(parts) < 2 or _arcs_of_one_circle(pts, h, parts):
         return None
     return parts

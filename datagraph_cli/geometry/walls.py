@@ -8,6 +8,8 @@ from datagraph_cli.geometry.grid import CELL
 
 LOW_COLUMN = 1.0  # m: no wall is seen lower than this next to a wall seen higher; a lower column is
 # what lies or stands against the wall (a body, a crate, a barrel)
+AGAINST_RUN = 0.7  # m: what stands against a wall lower than it is this short along it (a pair of gas
+# cylinders, a cabinet); a longer run is the wall seen doubled
 LOW_TAIL = 0.7  # m: ends of a wall piece past a wall crossing it, this short and low, are what lies
 # there (a body is 0.5 m wide), not the wall going on
 
@@ -136,7 +138,13 @@ def _trim_low_tails(gs: np.ndarray, gi: np.ndarray, s_cross: np.ndarray, heights
 
 
 def wall_band(
-    xy: np.ndarray, lines: list, tol: float, extend: float, low: np.ndarray, towards: np.ndarray | None
+    xy: np.ndarray,
+    lines: list,
+    tol: float,
+    extend: float,
+    low: np.ndarray,
+    towards: np.ndarray | None,
+    short: np.ndarray | None = None,
 ) -> np.ndarray:
     """Boolean per cell centre (K,2): wall, within ``tol`` of a wall piece (``hough_walls``) prolonged
     by ``extend`` past its ends, except what stands against a wall or past its end:
@@ -145,9 +153,12 @@ def wall_band(
       (``low``: lower than that). It is there to join a wall broken at a corner or a door jamb,
       and runs on through whatever lies beyond the end: a partition meeting a corridor wall from the
       room behind it would cut a body lying along the corridor wall in two;
-    - on the side of each wall facing ``towards`` (the node's position, None: no side), low cells more than one cell
-      in front of the wall's face are what lies or stands against the wall (a body, a crate, a
-      barrel). The face is where the wall's other cells end on that side (their 90th percentile)."""
+    - on the side of each wall facing ``towards`` (the node's position, None: no side), low cells more than one
+      cell in front of the wall's face are what lies or stands against the wall (a body, a crate, a
+      barrel). The face is where the wall's other cells end on that side (their 90th percentile);
+    - and so are ``short`` cells (their column stops under the wall's height: a gas cylinder, a
+      cabinet) more than two cells in front of the face as ``_face`` finds it, in runs along the
+      wall that go on out of the band and are short along it (``_short_runs``)."""
     out = np.zeros(len(xy), dtype=bool)
     for c, s_, rho, lo, hi in lines:
         d = xy[:, 0] * c + xy[:, 1] * s_ - rho
@@ -160,8 +171,51 @@ def wall_band(
         front = d if towards[0] * c + towards[1] * s_ - rho >= 0 else -d
         wall = near & ~low
         face = float(np.percentile(front[wall], 90)) if wall.sum() >= 5 else 0.0
-        out |= near & ~((front > face + CELL) & low)
+        standing_against = near & (front > face + CELL) & low
+        if short is not None:
+            # Cells that are not low: the wall's face found slice by slice, for a row of them does not
+            # move it; a wall seen low near the sensor is short too: clear of its noisy face.
+            standing = short & ~low
+            in_front = near & (front > _face(front, sv, wall) + 2 * CELL) & standing
+            out_of_band = standing & (front > tol) & (front <= tol + 2 * CELL) & (sv >= lo) & (sv <= hi)
+            standing_against |= _short_runs(in_front, sv, out_of_band)
+        out |= near & ~standing_against
     return out
+
+
+def _short_runs(cells: np.ndarray, along: np.ndarray, beyond: np.ndarray) -> np.ndarray:
+    """The ``cells`` (boolean per cell) in runs along a wall (gaps <= two cells) that go on out of
+    the wall's band (a cell of ``beyond``, as high, beside the run) and are no longer than
+    ``AGAINST_RUN``: what stands against the wall. A run held inside the band, or a longer one, is
+    the wall itself, smeared or seen twice a little apart (drift between two visits)."""
+    out = np.zeros(len(cells), dtype=bool)
+    idx = np.flatnonzero(cells)
+    if len(idx) == 0 or not beyond.any():
+        return out
+    idx = idx[np.argsort(along[idx])]
+    s = along[idx]
+    s_out = along[beyond]
+    starts = np.flatnonzero(np.diff(s, prepend=-np.inf) > 2 * CELL)
+    ends = np.append(starts[1:], len(s))
+    for a, b in zip(starts, ends):
+        lo, hi = s[a], s[b - 1]
+        if hi - lo <= AGAINST_RUN and ((s_out >= lo - CELL) & (s_out <= hi + CELL)).any():
+            out[idx[a:b]] = True
+    return out
+
+
+def _face(front: np.ndarray, along: np.ndarray, wall: np.ndarray) -> float:
+    """Where a wall's face lies on its front side: per cell-wide slice along the wall, the front-most of
+    its ``wall`` cells; the median of those over the slices. What stands against the wall (a row of
+    cylinders, a shelf) stands out of a minority of the slices and does not move it; 0 (the wall's
+    line) with fewer than five cells."""
+    if wall.sum() < 5:
+        return 0.0
+    k = np.floor(along[wall] / CELL).astype(np.int64)
+    k -= k.min()
+    front_most = np.full(int(k.max()) + 1, -np.inf)
+    np.maximum.at(front_most, k, front[wall])
+    return float(np.median(front_most[np.isfinite(front_most)]))
 
 
 def nearest_wall_direction(xy, lines: list, reach: float) -> float | None:
