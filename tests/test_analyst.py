@@ -374,7 +374,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "11")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "12")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -560,10 +560,10 @@ def test_objects_through_a_door_belong_to_the_other_room():
 # A body seen in part here and measured whole from a nearby place
 
 
-def _two_places(crop_x: float, degraded: bool = False) -> tuple[NodeSnapshot, NodeSnapshot]:
-    """Place 1 sees the furnished room whole; place 2's snapshot is the same cloud cut at ``crop_x``
-    (a snapshot's radius ending across the body, which lies from x 0.6 to 2.35)."""
-    cloud = lidar_cloud(furnished_room(), PATH, beams=32, fov=45.0)
+def _two_places(crop_x: float, degraded: bool = False, prims: list | None = None) -> tuple[NodeSnapshot, NodeSnapshot]:
+    """Place 1 sees the furnished room (or ``prims``) whole; place 2's snapshot is the same cloud cut at
+    ``crop_x`` (a snapshot's radius ending across the body, which lies from x 0.6 to 2.35)."""
+    cloud = lidar_cloud(furnished_room() if prims is None else prims, PATH, beams=32, fov=45.0)
     snaps: dict[int, NodeSnapshot] = {}
     for nid, pts, pos in ((1, cloud, (0.0, 0.0, 0.0)), (2, cloud[cloud[:, 0] <= crop_x], (-1.5, 0.0, 0.0))):
         other = 2 if nid == 1 else 1
@@ -610,6 +610,20 @@ def test_a_carried_body_is_not_counted_nor_taken_for_a_standing_person_nor_from_
     assert backend.answer(part_of_degraded, "Is there a person lying on the floor?").found is not True
     _, beside = _two_places(crop_x=0.3)  # none of the body in this place's cloud
     assert backend.answer(beside, "Is there a person lying on the floor?").found is not True
+
+
+def test_a_standing_person_seen_in_part_is_found_where_a_nearby_place_measures_them_whole():
+    # Through a door opening or past a shelf a place sees a slice of a standing person, too thin for one;
+    # the place whose room they stand in measures them whole (free-standing: no jamb or shelf's end).
+    _, part = _two_places(crop_x=1.15, prims=room() + [box(1.0, 1.0, FLOOR, 1.45, 1.25, FLOOR + 1.75)])
+    backend = BuiltinBackend()
+    assert not [o for o in backend.measure(part).objects if o.person_sized]
+    a = backend.answer(part, "Is someone standing here?")
+    assert a.found is True and "measured at node 1" in a.answer, a.answer
+    (d,) = a.detections
+    assert d.label == "person-sized object, standing" and d.position[0] < 1.15
+    assert backend.answer(part, "Is there a person lying on the floor?").found is not True
+    assert backend.answer(part, "How many people are standing here?").detections == []
 
 
 def test_the_answer_cache_keys_the_nearby_places_clouds():

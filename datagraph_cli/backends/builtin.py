@@ -66,7 +66,7 @@ TOPICS: list[Topic] = [
         "person-sized objects: lying (1.3-2.2 x 0.25-0.9 m, its top surface 0.12-0.5 m high, on the floor "
         "along at least half its length) or standing (1.5-2.05 m high on 0.3-0.85 x 0.2-0.85 m, free-standing); "
         "'lying', 'floor', 'down' or 'standing', 'upright' narrow it; a body lying seen from here but "
-        "counted by another place is a yes too (a count counts its own), and so is part of a body that a "
+        "counted by another place is a yes too (a count counts its own), and so is part of a person that a "
         "nearby place measures whole (carried from it); an object of a body's width and height, shorter than "
         "one, that runs into floor not seen is unknown (a body seen in part)",
         "a person curled up (shorter than 1.3 m) or half hidden behind furniture, a bed end or a door jamb "
@@ -497,9 +497,10 @@ def _detection(topic: str, o: ObjectInfo, where: str = "") -> Detection:
 # A body seen in part here and measured whole from a nearby place
 
 CARRY_MIN_POINTS = 20
-"""A lying body that a nearby place measures whole is a yes here too when at least this many of this
-node's points lie in its box: a body is long, and a place that sees only its end (past a bed, through a
-door opening, cut by the corridor's edge) measures a piece too short for a person; those points are the
+"""A person that a nearby place measures whole is a yes here too when at least this many of this
+node's points lie in their box: a body is long, and a place that sees only its end (past a bed, through a
+door opening, cut by the corridor's edge) measures a piece too short for a person, as it does a slice of
+someone standing beyond a door jamb; those points are the
 evidence a model shown this snapshot has (eval's truth counts a node that holds 20 as seeing it)."""
 CARRY_MARGIN = 0.05  # m: the body's box is grown by this much around its footprint and above its top (range
 # noise and the 5 cm voxel; the box is what the other place measured the body to be)
@@ -552,7 +553,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "11"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "12"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model
@@ -632,7 +633,7 @@ class BuiltinBackend:
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()
 
     def carried(self, snapshot: NodeSnapshot, question: str) -> list[Carried]:
-        """The lying bodies that the places within ``CARRY_HOPS`` edges answer ``question`` with (their own
+        """The persons that the places within ``CARRY_HOPS`` edges answer ``question`` with (their own
         measurements, not what they carry in turn) and that this node's cloud holds at least
         ``CARRY_MIN_POINTS`` points of. A degraded place (its cloud may be doubled) or one that cannot be
         read carries nothing."""
@@ -660,7 +661,7 @@ class BuiltinBackend:
                 continue
             ids = set(details.get("object_ids") or [])
             for o in m.objects:
-                if o.id not in ids or o.posture != "lying" or any(_same_body(o, c.obj) for c in out):
+                if o.id not in ids or any(_same_body(o, c.obj) for c in out):
                     continue
                 inside = in_box(snapshot.points, o)
                 if inside.sum() >= CARRY_MIN_POINTS:
@@ -713,12 +714,10 @@ def _digest_or_why(digest: Callable[[int], str], node: int) -> str:
 
 
 def _may_carry(question: str, m: Measurements, details: dict[str, Any]) -> bool:
-    """Whether a body may be carried into this answer: "is there a person (lying)?" on a measurable
-    floor; never a count (the place that measures a body counts it) and never a standing person (a
-    column seen from elsewhere is as often a jamb or a shelf's end)."""
+    """Whether a person may be carried into this answer: "is there a person?" on a measurable floor;
+    never a count (the place that measures a person counts it)."""
     return (
         details.get("topic") == "person"
-        and _posture_asked(question) != "standing"
         and not _COUNTING.search(question)
         and m.floor_z is not None
         and m.floor_unreliable is None
@@ -743,7 +742,7 @@ def _carried_text(carried: list[Carried]) -> str:
         for c in carried
     )
     return (
-        f"{len(carried)} person-sized object(s) lying seen in part from here and measured whole from a nearby "
+        f"{len(carried)} person-sized object(s) seen in part from here and measured whole from a nearby "
         f"place (that place counts it): {parts}. Geometry only: it has the size and posture of a person, "
         "identity is not verifiable."
     )
