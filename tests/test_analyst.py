@@ -374,7 +374,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "12")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "13")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -560,29 +560,42 @@ def test_objects_through_a_door_belong_to_the_other_room():
 # A body seen in part here and measured whole from a nearby place
 
 
-def _two_places(crop_x: float, degraded: bool = False, prims: list | None = None) -> tuple[NodeSnapshot, NodeSnapshot]:
-    """Place 1 sees the furnished room (or ``prims``) whole; place 2's snapshot is the same cloud cut at
-    ``crop_x`` (a snapshot's radius ending across the body, which lies from x 0.6 to 2.35)."""
+def _places(
+    crops: list[float], degraded: bool = False, prims: list | None = None, step: float = 1.5
+) -> list[NodeSnapshot]:
+    """Places 1..n in a row along the robot's path, ``step`` m apart from x = 0 back, each the next
+    one's neighbour: place 1 sees the furnished room (or ``prims``) whole, place k + 1 the same cloud cut
+    at ``crops[k]`` (a snapshot's radius ending across the body, which lies from x 0.6 to 2.35).
+    ``degraded``: place 1 was mapped from degraded scans."""
     cloud = lidar_cloud(furnished_room() if prims is None else prims, PATH, beams=32, fov=45.0)
+    clouds = [cloud] + [cloud[cloud[:, 0] <= x] for x in crops]
+    ids = list(range(1, len(clouds) + 1))
+    pos = {nid: [-step * (nid - 1), 0.0, 0.0] for nid in ids}
+    edges = {nid: [m for m in (nid - 1, nid + 1) if m in pos] for nid in ids}
     snaps: dict[int, NodeSnapshot] = {}
-    for nid, pts, pos in ((1, cloud, (0.0, 0.0, 0.0)), (2, cloud[cloud[:, 0] <= crop_x], (-1.5, 0.0, 0.0))):
-        other = 2 if nid == 1 else 1
+    for nid, pts in zip(ids, clouds):
         snaps[nid] = NodeSnapshot(
             node_id=nid,
-            position=np.array(pos),
+            position=np.array(pos[nid]),
             orientation=np.array([0, 0, 0, 1.0]),
             points=pts,
             extra={
-                "neighbours": [other],
-                "nearby_nodes": {other: [0.0, 0.0, 0.0] if other == 1 else [-1.5, 0.0, 0.0]},
-                "nearby_edges": {other: [nid]},
-                "nearby_degraded": [1] if degraded and nid == 2 else [],
+                "neighbours": edges[nid],
+                "nearby_nodes": {m: pos[m] for m in ids if m != nid},
+                "nearby_edges": {m: edges[m] for m in ids if m != nid},
+                "nearby_degraded": [1] if degraded and nid != 1 else [],
                 "nearby_snapshot": lambda n: snaps[n],
                 "nearby_digest": lambda n: f"digest of {n}",
                 "degraded": degraded and nid == 1,
             },
         )
-    return snaps[1], snaps[2]
+    return [snaps[nid] for nid in ids]
+
+
+def _two_places(crop_x: float, degraded: bool = False, prims: list | None = None) -> tuple[NodeSnapshot, NodeSnapshot]:
+    """Place 1 sees the room whole, place 2 (1.5 m back) the cloud cut at ``crop_x`` (``_places``)."""
+    whole, part = _places([crop_x], degraded, prims)
+    return whole, part
 
 
 def test_a_body_seen_in_part_is_found_where_a_nearby_place_measures_it_whole():
@@ -597,6 +610,16 @@ def test_a_body_seen_in_part_is_found_where_a_nearby_place_measures_it_whole():
     assert d.position[0] < 1.2 and abs(d.position[1] - (-1.375)) < 0.3  # where this place's cloud holds it
     assert d.size is not None and d.size[0] > 1.3  # the size the nearby place measures
     assert backend.answer(part, "Is there anyone here?").found is True  # a person question of either posture
+
+
+def test_a_body_is_carried_from_a_place_three_edges_away():
+    # Along a corridor a place can see a body through a door that only a place three edges on (in the
+    # room, past the corridor's places beside the door) measures whole; the places between see none of it.
+    whole, beside, _, part = _places([0.3, 0.3, 1.2], step=0.5)
+    backend = BuiltinBackend()
+    assert backend.answer(beside, "Is there a person lying on the floor?").found is not True
+    a = backend.answer(part, "Is there a person lying on the floor?")
+    assert a.found is True and a.details["carried"][0]["node"] == 1, a.answer
 
 
 def test_a_carried_body_is_not_counted_nor_taken_for_a_standing_person_nor_from_a_degraded_place():

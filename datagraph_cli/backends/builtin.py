@@ -504,9 +504,10 @@ someone standing beyond a door jamb; those points are the
 evidence a model shown this snapshot has (eval's truth counts a node that holds 20 as seeing it)."""
 CARRY_MARGIN = 0.05  # m: the body's box is grown by this much around its footprint and above its top (range
 # noise and the 5 cm voxel; the box is what the other place measured the body to be)
-CARRY_HOPS = 2
-"""A body is carried from the places at most this many edges away: the places next to this one and theirs
-(a body past a bed or through a door is measured whole from the next place or the one after)."""
+CARRY_HOPS = 3
+"""A body is carried from the places at most this many edges away (and within the nearby radius): a body
+past a bed or through a door is measured whole from the next place, the one after, or, seen from a room
+across the corridor, from the room beyond the corridor's two places at the door."""
 
 
 @dataclass(frozen=True)
@@ -553,7 +554,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "12"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "13"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model
