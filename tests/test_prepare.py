@@ -307,6 +307,24 @@ def test_a_ctrl_c_while_the_workers_start_prints_no_traceback(store_copy):
         assert err.splitlines() == ["interrupted: the payloads prepared so far stay in the cache"], err
 
 
+def test_a_stopped_pool_leaves_no_thread_to_race_the_exit_handler(store_copy):
+    """On a Ctrl-C the pool is stopped; its manager thread, left running, closed its wake-up pipe while
+    the interpreter's exit handler wrote to it: "OSError: [Errno 9] Bad file descriptor" after the last
+    line, now and then (the test above, once in a full run)."""
+    from datagraph_cli.ask import prepare
+
+    root = str(store_copy)
+    for settle in (0.0, 0.2, 0.4):
+        pool = prepare._spawn_pool(root, 2)
+        for n in range(4):
+            pool.submit(prepare._payload_job, root, n, SIZE, PROMPT_VERSION)
+        manager, wakeup = pool._executor_manager_thread, pool._executor_manager_thread_wakeup
+        time.sleep(settle)
+        prepare._stop_pool(pool)
+        assert manager is not None and not manager.is_alive(), settle
+        assert wakeup is not None and wakeup._closed, settle
+
+
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads process states from /proc")
 def test_prepare_ends_when_a_worker_dies(store_copy):
     import os

@@ -92,13 +92,19 @@ def _payload_job(root: str, node_id: int, image_size: int, prompt_version: str) 
 
 
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
-    """Stop a pool now: pending jobs cancelled, worker processes killed (their jobs dropped) and reaped."""
+    """Stop a pool now: pending jobs cancelled, worker processes killed (their jobs dropped) and reaped,
+    and the pool's manager thread ended. Left running, that thread closes its wake-up pipe while the
+    interpreter's exit handler writes to it (not locked in Python 3.11; CPython gh-125451): a
+    traceback on the terminal after the last line, now and then."""
     procs = list((getattr(pool, "_processes", None) or {}).values())  # shutdown forgets them
+    manager = getattr(pool, "_executor_manager_thread", None)  # and this
     pool.shutdown(wait=False, cancel_futures=True)
     for proc in procs:
         proc.kill()  # ProcessPoolExecutor has no public terminate before Python 3.14
     for proc in procs:
         proc.join(timeout=5)
+    if manager is not None:
+        manager.join(timeout=5)
 
 
 @contextmanager
