@@ -117,8 +117,8 @@ def split_columns(
         dt, db = np.r_[t, ct[ok_c]], np.r_[b, cb]
     # The surface a bin shows: the object's own where it holds points there (a sparse bin of its own
     # beside the wall's many returns is still its surface), else what is seen through (the wall).
-    own_depth = _bin_medians(b, t, nb, min_count=3)
     own_any = _bin_medians(b, t, nb, min_count=1)
+    own_depth = np.where(hist >= 3, own_any, np.nan)  # where 3 or more of its own points say it
     depth = np.where(np.isfinite(own_any), own_any, _bin_medians(db, dt, nb, min_count=3))
     ok = np.isfinite(depth)
     if ok.sum() < 6:

@@ -64,8 +64,7 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
         s, near = s[order], near[order]
         # Runs: gaps <= 0.25 m. A wall continues across door gaps (<= 1.2 m): the runs of a group
         # count together, and only a group spanning min_length can hold a wall.
-        starts = np.flatnonzero(np.diff(s, prepend=-np.inf) > 0.25)  # the first cell of each run
-        ends = np.append(starts[1:], len(s))
+        starts, ends = _runs(s, 0.25)
         first_s, last_s = s[starts], s[ends - 1]
         g_first = np.flatnonzero(first_s - np.append(-np.inf, last_s[:-1]) > 1.2)  # first run of each group
         g_last = np.append(g_first[1:], len(starts)) - 1
@@ -118,6 +117,13 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
         else:
             keep.append(lines[k])
     return on_wall, keep, float(dom)
+
+
+def _runs(s: np.ndarray, gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """The runs of sorted positions ``s`` broken where they jump by more than ``gap``: each run's first
+    index and the index past its last."""
+    starts = np.flatnonzero(np.diff(s, prepend=-np.inf) > gap)
+    return starts, np.append(starts[1:], len(s))
 
 
 def _trim_low_tails(gs: np.ndarray, gi: np.ndarray, s_cross: np.ndarray, heights: np.ndarray):
@@ -195,9 +201,7 @@ def _short_runs(cells: np.ndarray, along: np.ndarray, beyond: np.ndarray) -> np.
     idx = idx[np.argsort(along[idx])]
     s = along[idx]
     s_out = along[beyond]
-    starts = np.flatnonzero(np.diff(s, prepend=-np.inf) > 2 * CELL)
-    ends = np.append(starts[1:], len(s))
-    for a, b in zip(starts, ends):
+    for a, b in zip(*_runs(s, 2 * CELL)):
         lo, hi = s[a], s[b - 1]
         if hi - lo <= AGAINST_RUN and ((s_out >= lo - CELL) & (s_out <= hi + CELL)).any():
             out[idx[a:b]] = True
