@@ -26,7 +26,7 @@ from datagraph_cli.eval.questions import Question, check_against, default_questi
 from datagraph_cli.eval.reference import ConstantBackend, OracleBackend
 from datagraph_cli.eval.run import QuestionResult, _summary, evaluate
 from datagraph_cli.eval.score import NodeScore, score_count, score_near, score_nodes
-from datagraph_cli.eval.truth import SEEN_POINTS, Truth, TruthObject, load_truth
+from datagraph_cli.eval.truth import SEEN_POINTS, Truth, TruthObject, load_truth, points_in_boxes
 from datagraph_cli.io.trajectory import interpolate_poses, read_tum, write_tum
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -73,6 +73,33 @@ def test_node_truth_is_what_the_node_sees_and_excuses_a_glimpse():
     assert t.node_truth(1, ["barrel"]) is None
     t.points_in[1] = {1: SEEN_POINTS - 1}
     assert t.node_truth(1, ["barrel"]) is None  # one point short of seeing it
+
+
+def test_a_body_whose_far_half_no_point_reaches_is_seen_in_part():
+    # A body 1.75 m long on the floor along y, its near 0.9 m seen (the far half in the shadow of the
+    # near one, as a ward's body between two beds is seen from the door), beside one seen end to end.
+    body = TruthObject(0, "person_lying", 4, (0.0, -5.0, 0.15), (0.5, 1.75, 0.3))
+    rng = np.random.default_rng(0)
+    near_half = np.c_[rng.uniform(-0.25, 0.25, 300), rng.uniform(-5.0, -4.125, 300), np.full(300, 0.29)]
+    counts, spans = points_in_boxes(near_half, [body])
+    assert counts == {0: 300} and spans[0] == pytest.approx(0.5, abs=0.06)
+    whole = np.c_[rng.uniform(-0.25, 0.25, 300), rng.uniform(-5.875, -4.125, 300), np.full(300, 0.29)]
+    assert points_in_boxes(whole, [body])[1][0] == 1.0
+    t = _truth()
+    t.objects.append(TruthObject(4, "person_lying", 5, (4.0, 3.0, 0.15), (0.5, 1.75, 0.3)))
+    t.points_in.update({0: {4: 300}, 1: {4: 300}})
+    t.span_in.update({0: {4: spans[0]}, 1: {4: 1.0}})
+    assert t.seen_in_part(0, ["person_lying"]) and not t.seen_in_part(1, ["person_lying"])
+    assert not t.seen_in_part(2, ["person_lying"])  # sees none: not "in part"
+    answers = [(0, None), (1, True), (2, False)]
+    plain, whole_only = score_nodes(answers, t, ["person_lying"]), score_nodes(answers, t, ["person_lying"], whole=True)
+    assert (plain.tp, plain.fn, plain.excused) == (1, 1, 0)  # the unknown where it sees half is a miss
+    assert (whole_only.tp, whole_only.fn, whole_only.excused, whole_only.f1) == (1, 0, 1, 1.0)
+    # a node that sees one body whole and another in part is not "in part"
+    t.points_in[1][5] = 300
+    t.objects.append(TruthObject(5, "person_lying", 5, (6.0, 3.0, 0.15), (0.5, 1.75, 0.3)))
+    t.span_in[1][5] = 0.3
+    assert not t.seen_in_part(1, ["person_lying"])
 
 
 def test_always_yes_scores_its_known_precision_and_perfect_answers_score_one():
@@ -285,6 +312,12 @@ def test_the_oracle_scores_one_and_always_yes_its_known_precision_on_the_sample(
     assert near["stopped_at"] == near["nearest_node"] == 3 and near["hit"] is True
     assert near["travel_ratio"] == 1.0 and near["asked"] == near["best_asked"]
     assert oracle["shortfalls"] == []
+    # every node that sees the person sees it end to end (node 3, the farthest, 83 % of its length):
+    # nothing is seen in part, so the score over the nodes that see it whole is the same
+    body = next(o for o in truth.objects if o.label == "person_lying")
+    assert min(truth.span_in[n][body.index] for n in (3, 4, 6, 7)) >= 0.8
+    assert oracle["overall"]["node_seen_whole"] == node
+    assert all(q["missed_in_part_nodes"] == [] for q in oracle["questions"])
 
     yes = evaluate(store, Asking(ConstantBackend(True), concurrency=2), qs, truth=truth).to_json()
     rows = {q["id"]: q for q in yes["questions"]}

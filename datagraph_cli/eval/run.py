@@ -79,12 +79,14 @@ class QuestionResult:
 
     question: Question
     node: NodeScore
+    node_seen_whole: NodeScore = field(default_factory=NodeScore)  # the nodes that see it only in part excused
     near: NearScore | None = None
     path: PathScore | None = None
     count: CountScore | None = None
     cost: Cost = field(default_factory=Cost)
     false_positive_nodes: list[int] = field(default_factory=list)
     missed_nodes: list[int] = field(default_factory=list)
+    missed_in_part_nodes: list[int] = field(default_factory=list)  # of those, the nodes that see it only in part
     unknown_example: str | None = None
     false_positive_example: str | None = None  # the first yes at a node that sees none, as answered
     missed_example: str | None = None  # the answer of the first node that sees one and did not say yes
@@ -98,8 +100,10 @@ class QuestionResult:
             "wording": q.wording,
             "labels": q.labels,
             "node": self.node.to_json(),
+            "node_seen_whole": self.node_seen_whole.to_json(),
             "false_positive_nodes": self.false_positive_nodes,
             "missed_nodes": self.missed_nodes,
+            "missed_in_part_nodes": self.missed_in_part_nodes,
             "near": None if self.near is None else self.near.to_json(),
             "path": None if self.path is None else self.path.to_json(),
             "count": None if self.count is None else self.count.to_json(),
@@ -143,7 +147,9 @@ class EvalReport:
             if (f1 is not None and f1 < target) or (precision is not None and precision < target):
                 if r.missed_nodes:
                     said = f" (node {r.missed_nodes[0]}: {r.missed_example!r})" if r.missed_example else ""
-                    why.append(f"missed at node(s) {format_ids(r.missed_nodes, 8)} that see one{said}")
+                    part = len(r.missed_in_part_nodes)
+                    part_said = f", {part} of them see it only in part" if part else ""
+                    why.append(f"missed at node(s) {format_ids(r.missed_nodes, 8)} that see one{part_said}{said}")
                 if r.false_positive_nodes:
                     said = f", e.g. {r.false_positive_example!r}" if r.false_positive_example else ""
                     why.append(f"said yes at node(s) {format_ids(r.false_positive_nodes, 8)} that see none{said}")
@@ -196,12 +202,14 @@ def _mean(values: list[float]) -> float | None:
 def _summary(rows: list[QuestionResult]) -> dict[str, Any]:
     """Node scores summed over the rows (micro average), near hit rate, path accuracy, count errors."""
     node = sum((r.node for r in rows), NodeScore())
+    whole = sum((r.node_seen_whole for r in rows), NodeScore())
     near = [r.near for r in rows if r.near is not None]
     with_target = [n for n in near if n.hit is not None]
     routes = [x for r in rows if r.path is not None for x in r.path.routes]
     counts = [r.count for r in rows if r.count is not None]
     return {
         "node": node.to_json(),
+        "node_seen_whole": whole.to_json(),
         "near": {
             "runs": len(near),
             "hits": sum(1 for n in with_target if n.hit),
@@ -326,8 +334,10 @@ def _score_answers(results: list[QueryResult], truth: Truth, q: Question) -> dic
     unknown = sorted(n for n, f in answers.items() if f is None)
     return {
         "node": score_nodes(sorted(answers.items()), truth, q.labels),
+        "node_seen_whole": score_nodes(sorted(answers.items()), truth, q.labels, whole=True),
         "false_positive_nodes": fp,
         "missed_nodes": missed,
+        "missed_in_part_nodes": [n for n in missed if truth.seen_in_part(n, q.labels)],
         "unknown_example": texts[unknown[0]] if unknown else None,
         "false_positive_example": texts[fp[0]] if fp else None,
         "missed_example": texts[missed[0]] if missed else None,

@@ -6,7 +6,8 @@ Answers are judged by what the node can see, as a model shown that node's snapsh
 * **found, node by node** (``NodeScore``): a yes at a node that sees such an object is a true
   positive, a yes at a node that sees none a false positive; a no or an unknown where it sees one is
   a miss. Nodes that only glimpse one (truth None) are left out. ``unknown`` is the share of answers
-  with ``found`` null.
+  with ``found`` null. Beside it, the same score over the nodes that see such an object whole
+  (``node_seen_whole``): how much of what is missed no snapshot shows whole.
 * **near with stop-on-found** (``NearScore``): a hit when the node the query stopped at sees such an
   object and, when its answer gives detections, one of them lies within ``MATCH_RADIUS_M`` of it; the
   nodes asked and the calls against the best possible (the first node in the query's order that sees
@@ -85,14 +86,19 @@ def _round(v: float | None, nd: int = 4) -> float | None:
     return None if v is None else round(float(v), nd)
 
 
-def score_nodes(answers: Iterable[tuple[int, bool | None]], truth: Truth, labels: Sequence[str]) -> NodeScore:
-    """(node, found) pairs, each node once, scored against what each node sees of ``labels``."""
+def score_nodes(
+    answers: Iterable[tuple[int, bool | None]], truth: Truth, labels: Sequence[str], whole: bool = False
+) -> NodeScore:
+    """(node, found) pairs, each node once, scored against what each node sees of ``labels``. With
+    ``whole``, a node that sees such objects only in part (``Truth.seen_in_part``) is excused too."""
     s = NodeScore()
     for node, found in answers:
         s.asked += 1
         if found is None:
             s.unknown += 1
         want = truth.node_truth(node, labels)
+        if want and whole and truth.seen_in_part(node, labels):
+            want = None
         if want is None:
             s.excused += 1
         elif want:

@@ -22,6 +22,10 @@ rooms and the corridor as boxes, every labelled object with its box) and a groun
    bottom raised by as much so that the floor under it does not count): a node **sees** an object
    when at least ``SEEN_POINTS`` of its points lie in the box, the evidence a model shown that
    snapshot has; it **glimpses** one with fewer (neither a yes nor a no about it is wrong there).
+   How much of the object it sees is reported beside: the share of the object's long side
+   (``SPAN_SLICE_M`` slices) that holds its points (``span_in``). Under ``SEEN_WHOLE`` the node sees
+   it **in part** (a body's near half, its far half in the shadow): a miss there is reported apart
+   (``missed_in_part_nodes``), since no one shown that snapshot can measure the whole object.
 4. **Ownership, for counting only.** An object is owned by the nearest node (horizontally) that sees
    it: one object, one node, so that a count counts each once. An object no node sees is owned by
    none, and counts leave it out (``in_scene`` still counts it). Each node also stands in one space
@@ -63,6 +67,10 @@ DEFAULT_SNAPSHOT_RADIUS = 5.0
 SEEN_POINTS = 20
 """A node sees an object when this many of its snapshot's points lie in the object's box: enough for a
 model to tell what it is (a person at 5 m on a 16-beam sensor leaves a few dozen)."""
+SEEN_WHOLE = 0.8
+"""A node sees an object whole when its points reach over this share of the object's long side."""
+SPAN_SLICE_M = 0.1
+"""The slices along an object's long side that ``span_in`` counts."""
 BOX_MARGIN_M = 0.06
 """An object's box is grown by this much each way (range noise, the drift within a node), and its
 bottom raised by as much: the floor it stands on is not the object."""
@@ -99,6 +107,7 @@ class Truth:
     warnings: list[str] = field(default_factory=list)
     local: dict[int, np.ndarray] = field(default_factory=dict)  # node -> 4x4 odometry -> ground truth near it
     points_in: dict[int, dict[int, int]] = field(default_factory=dict)  # node -> object index -> points in its box
+    span_in: dict[int, dict[int, float]] = field(default_factory=dict)  # node -> object index -> share of its long side
     entered: dict[int, str] = field(default_factory=dict)  # space -> the names of the rooms the robot entered there
 
     def rooms_without_node(self) -> list[str]:
@@ -153,6 +162,13 @@ class Truth:
         if any(counts.get(o.index, 0) > 0 for o in self.matching(labels)):
             return None
         return False
+
+    def seen_in_part(self, node: int, labels: Collection[str]) -> bool:
+        """Whether the node sees such objects (``seen_by``), each of them only in part: its points reach
+        over less than ``SEEN_WHOLE`` of the object's long side."""
+        seen = self.seen_by(node, labels)
+        spans = self.span_in.get(node, {})
+        return bool(seen) and all(spans.get(o.index, 1.0) < SEEN_WHOLE for o in seen)
 
     def to_truth_frame(self, xyz: Any, node: int | None = None) -> np.ndarray:
         """A point (or (N,3) points) in the odometry frame, in the ground-truth frame: through the
@@ -344,14 +360,14 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
         TruthObject(i, o.label, o.room, tuple(map(float, o.center)), tuple(map(float, o.size)), float(o.yaw or 0.0))  # type: ignore[arg-type]
         for i, o in enumerate(scene.objects)
     ]
-    points_in = {}
+    points_in, span_in = {}, {}
     for nid in store.nodes:
         T = local.get(nid)
         if T is None:
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R, t
         points, _ = store.load_points(nid)
-        points_in[nid] = points_in_boxes(points @ T[:3, :3].T + T[:3, 3], objects)
+        points_in[nid], span_in[nid] = points_in_boxes(points @ T[:3, :3].T + T[:3, 3], objects)
     owner: dict[int, int | None] = {}
     for o in objects:
         seeing = [n for n, counts in points_in.items() if counts.get(o.index, 0) >= SEEN_POINTS]
@@ -375,6 +391,7 @@ def load_truth(store: Store, scene_path: str | Path | None = None, gt_path: str 
         warnings=warnings,
         local=local,
         points_in=points_in,
+        span_in=span_in,
         entered=_entered(scene),
     )
 
@@ -389,12 +406,14 @@ def _entered(scene: SceneFile) -> dict[int, str]:
     return {space: "+".join(n) for space, n in names.items()}
 
 
-def points_in_boxes(points: np.ndarray, objects: list[TruthObject]) -> dict[int, int]:
+def points_in_boxes(points: np.ndarray, objects: list[TruthObject]) -> tuple[dict[int, int], dict[int, float]]:
     """Object index -> how many of the points (ground-truth frame) lie in its box, grown by
-    ``BOX_MARGIN_M`` with its bottom raised as much; objects with none are left out."""
-    out: dict[int, int] = {}
+    ``BOX_MARGIN_M`` with its bottom raised as much (objects with none are left out); and for the same
+    objects, the share of the box's long side whose ``SPAN_SLICE_M`` slices hold any of them."""
+    counts: dict[int, int] = {}
+    spans: dict[int, float] = {}
     if not len(points) or not objects:
-        return out
+        return counts, spans
     lo_xy, hi_xy = points[:, :2].min(axis=0), points[:, :2].max(axis=0)
     centres = np.array([o.center[:2] for o in objects])
     reach = np.array([np.hypot(o.size[0], o.size[1]) / 2 for o in objects]) + BOX_MARGIN_M
@@ -410,8 +429,13 @@ def points_in_boxes(points: np.ndarray, objects: list[TruthObject]) -> dict[int,
         inside &= (d[:, 2] >= -half[2] + BOX_MARGIN_M) & (d[:, 2] <= half[2] + BOX_MARGIN_M)
         n = int(np.count_nonzero(inside))
         if n:
-            out[o.index] = n
-    return out
+            counts[o.index] = n
+            axis = 0 if abs(half[0]) >= abs(half[1]) else 1  # the long side (a wall-mounted box's depth may be < 0)
+            length = 2 * abs(half[axis])
+            slices = max(1, int(np.ceil(length / SPAN_SLICE_M)))
+            at = np.clip(((d[inside, axis] + length / 2) / length * slices).astype(int), 0, slices - 1)
+            spans[o.index] = round(len(np.unique(at)) / slices, 3)
+    return counts, spans
 
 
 def _local_transforms(store: Store, est_stamps, est_poses, gt_stamps, gt_poses) -> dict[int, np.ndarray]:

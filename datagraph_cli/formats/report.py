@@ -93,8 +93,10 @@ class QuestionRecord(Record):
     wording: Text
     labels: list[Text]
     node: NodeScoreRecord
+    node_seen_whole: NodeScoreRecord | None = None  # the nodes that see such objects only in part excused
     false_positive_nodes: list[int] = []
     missed_nodes: list[int] = []
+    missed_in_part_nodes: list[int] = []
     near: NearScoreRecord | None = None
     path: PathScoreRecord | None = None
     count: CountScoreRecord | None = None
@@ -128,6 +130,7 @@ class Summary(Record):
     """Scores summed over some questions (micro average of the node scores)."""
 
     node: NodeScoreRecord
+    node_seen_whole: NodeScoreRecord | None = None  # the nodes that see such objects only in part excused
     near: NearSummary
     path: PathSummary
     count: CountSummary
@@ -140,6 +143,7 @@ class TopicSummary(Record):
     labels: list[Text] = []
     questions: list[Text] = []
     node: NodeScoreRecord
+    node_seen_whole: NodeScoreRecord | None = None  # the nodes that see such objects only in part excused
     near: NearSummary
     path: PathSummary
     count: CountSummary
