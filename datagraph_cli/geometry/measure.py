@@ -12,6 +12,7 @@ The steps of ``measure``:
   3. Grid the points in a height band above the floor (5 cm cells); remove structure: cells whose
      column reaches wall height, long straight lines (Hough), thin fragments beside them.
   4. Label the remaining cells into objects and measure each (footprint, height, posture, shape);
+     cut what a wall's remnant would swallow by column height (a shelf and the drum against it);
      split rows of touching columns; mark objects outside the node's own room/corridor (beyond walls,
      through door openings) as ``in_node_area=False``: answers count only the node's own; mark a low
      object of a body's width that runs into floor not seen (``end_unseen``: a body seen in part).
@@ -58,7 +59,8 @@ __all__ = ["Extent", "Measurements", "ObjectInfo", "measure", "summary_text"]
 
 WALL_HEIGHT = 2.1  # m above the floor: a column reaching this high is structure, not an object
 WALL_MIN_LENGTH = 2.4  # m: straight runs at least this long are walls (a lying person is <= 2.1 m)
-THIN = 0.25  # m: thin sparse footprints beside structure are wall remnants (as is anything >= 1.9 m high there)
+THIN = 0.25  # m: thin sparse footprints beside structure are wall remnants
+REMNANT_HEIGHT = 1.9  # m: ... as is anything this high there
 PANEL_WIDTH = 0.3  # m: thin, >= 0.9 m long and >= 1 m high footprints are wall segments
 # (a box taller than the sensor shows only its facing side: a thin footprint alone is no wall)
 WALL_BAND = 0.22  # m either side of a fitted wall line: wall (thickened by noise and drift)
@@ -225,6 +227,41 @@ def _split_with_other_nodes(objects, area: np.ndarray | None, origin: np.ndarray
     return sorted(r[0] for r in rivals)
 
 
+APART_HEIGHT = 1.1  # m: where shelf-high and barrel-high furniture merge into one footprint, the
+# columns under this are one part and the rest another
+APART_LENGTH = 1.5  # m: ... in a footprint at least this long (one object's two heights stay one)
+APART_CELLS = 8  # ... each part at least this many cells (0.02 m2)
+
+
+def _tall_apart_from_low(lab: np.ndarray, colmax: np.ndarray, near_structure: np.ndarray) -> np.ndarray:
+    """``lab`` (component labels, -1 outside) with each component that would be taken for a remnant of
+    the wall (``REMNANT_HEIGHT`` high, touching ``near_structure``) and joins tall columns to low ones
+    over ``APART_LENGTH`` or more cut in two by column height (``APART_HEIGHT``), each part labelled
+    apart. A shelf along a wall, a drum and a crate against its end are one footprint once a vibrating
+    sensor smears the 10 cm between them shut, and all of it was wall. The low cells beside tall ones
+    go with the tall part: a shelf's end whose top is unseen is the shelf's, not a column of its own."""
+    out = lab.copy()
+    nxt = int(lab.max()) + 1
+    for comp in np.flatnonzero(np.bincount(lab[lab >= 0])):
+        mask = lab == comp
+        ys, xs = np.nonzero(mask)
+        if max(int(np.ptp(xs)), int(np.ptp(ys))) * CELL < APART_LENGTH:
+            continue
+        if colmax[mask].max() < REMNANT_HEIGHT or not (mask & near_structure).any():
+            continue  # measured whole, as it is
+        tall = mask & (colmax >= APART_HEIGHT)
+        tall |= mask & dilate(tall, 1)
+        low = mask & ~tall
+        if tall.sum() < APART_CELLS or low.sum() < APART_CELLS:
+            continue
+        for part in (tall, low):
+            sub = np.where(part, label(dilate(part, 2)), -1)
+            for k in np.flatnonzero(np.bincount(sub[sub >= 0])):
+                out[sub == k] = nxt
+                nxt += 1
+    return out
+
+
 CONTEST = 1.5  # m: an object whose centre is this much nearer this place than a rival's is this place's
 # without asking the rival. No more than the reach of ``_one_object``, so that the rival, judging from
 # its own centre of the object, cannot think it its own (the two centres are at most that far apart).
@@ -387,8 +424,8 @@ def measure(
     structure[cy[band_cells], cx[band_cells]] = True
     candidates = occupied & ~structure
     lab = label(dilate(candidates, 2)) if candidates.any() else np.full((H, W), -1)  # gaps <= 0.2 m
-    lab = np.where(candidates, lab, -1)
     near_structure = dilate(structure, 2)
+    lab = _tall_apart_from_low(np.where(candidates, lab, -1), colmax, near_structure)
     # Never-observed space: beyond the walls. Cells next to it are the boundary of the observed area.
     known = fill_holes(close(floor_seen | occupied, 0.6))
     near_unknown = disk_dilate(~known, BOUNDARY / CELL)
@@ -408,7 +445,8 @@ def measure(
             continue  # floor bump, cable, noise
         comp_mask = lab == comp
         touches = bool((comp_mask & near_structure).any())
-        if touches and (obj.height >= 1.9 or (obj.width <= THIN and (obj.n_points < 60 or obj.height >= 1.8))):
+        thin_bit = obj.width <= THIN and (obj.n_points < 60 or obj.height >= 1.8)
+        if touches and (obj.height >= REMNANT_HEIGHT or thin_bit):
             structure |= comp_mask  # a remnant of the wall beside it (door jamb, sparse wall bit)
             continue
 

@@ -1,0 +1,35 @@
+"""The builtin analyst on a node cloud built from the realistic sensor (a vibrating Ouster-like
+32 x 512 lidar, KISS-ICP): a storage room whose shelf, drums and crate the smeared cloud joins into
+one footprint. ``tests/data/README.md`` says how the cloud was made and where the objects stand."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from datagraph_cli.backends.builtin import answer_question
+from datagraph_cli.geometry.measure import measure
+from datagraph_cli.io.ply import read_ply
+
+CLOUD = Path(__file__).resolve().parent / "data" / "storage_room_os32.ply"
+POSITION = (1.7942, 1.8919, -0.062)
+BARRELS = [(0.75, 5.70), (2.45, 5.73), (0.78, 4.36)]
+CRATE = (1.63, 5.73)
+
+
+def test_drums_and_a_crate_joined_to_a_shelf_by_a_vibrating_sensor_are_measured_apart():
+    # The shelf along the west wall reaches the drum by its end and the drum the crate: one footprint
+    # 5 m long and as high as the shelf, touching the wall, which was taken for the wall whole. Cut by
+    # column height, the shelf stays the wall's and the drums and the crate are measured on their own.
+    m = measure(read_ply(CLOUD), position=POSITION)
+    barrels = [o for o in m.objects if o.kind == "barrel"]
+    crates = [o for o in m.objects if o.kind == "crate"]
+    for x, y in BARRELS:
+        assert sum(np.hypot(o.centre[0] - x, o.centre[1] - y) < 0.35 for o in barrels) == 1, [
+            o.model_dump() for o in m.objects
+        ]
+    assert len(barrels) == 3
+    assert [np.hypot(o.centre[0] - CRATE[0], o.centre[1] - CRATE[1]) < 0.35 for o in crates] == [True]
+    text, found, details = answer_question("How many barrels are there?", m)
+    assert found is True and len(details["object_ids"]) == 3, text
