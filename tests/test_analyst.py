@@ -374,7 +374,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "14")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "15")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -506,6 +506,45 @@ def test_row_of_gas_cylinders_is_counted_as_columns():
         text, found, details = answer_question("Are there gas cylinders?", m)
         assert found is True and len(details["object_ids"]) == 4 and "not verifiable" in text
         assert answer_question("Is there a person?", m)[1] is False
+
+
+def _person(cx, cy):
+    """The simulator's person standing: two legs under a torso 0.45 m across, and a head (1.72 m)."""
+    out = [box(cx + dx - 0.07, cy - 0.08, FLOOR, cx + dx + 0.07, cy + 0.08, FLOOR + 0.85) for dx in (-0.11, 0.11)]
+    out.append(box(cx - 0.225, cy - 0.13, FLOOR + 0.85, cx + 0.225, cy + 0.13, FLOOR + 1.45))
+    out.append(box(cx - 0.1, cy - 0.11, FLOOR + 1.48, cx + 0.1, cy + 0.11, FLOOR + 1.72))
+    return out
+
+
+def test_a_person_is_not_cut_between_the_legs_into_two_columns():
+    # Between the legs the surface recedes as between two cylinders, but above them the torso runs on:
+    # no cut there. Cut, the person was a column and a gas cylinder (or two columns, neither a person).
+    prims = room() + _person(1.0, 1.2)
+    for passes in (1, 2):  # one pass, and two: the second 4 cm and 1 degree off (a node's cloud holds both)
+        clouds = []
+        for k in range(passes):
+            p = lidar_cloud(prims, PATH, beams=32, fov=22.5, seed=1 + 7 * k)
+            c, s = np.cos(np.deg2rad(k)), np.sin(np.deg2rad(k))
+            clouds.append(np.c_[p[:, 0] * c - p[:, 1] * s + 0.04 * k, p[:, 0] * s + p[:, 1] * c + 0.03 * k, p[:, 2]])
+        cloud = voxelize(np.concatenate(clouds))
+        m = measure(cloud, position=(0, 0, 0))
+        near_it = [o for o in m.objects if near(o, (1.0, 1.2), 0.6)]
+        assert len(near_it) == 1 and near_it[0].person_sized and near_it[0].posture == "standing", [
+            o.model_dump() for o in near_it
+        ]
+        assert answer_question("How many gas cylinders are there?", m)[1] is False
+
+
+def test_a_round_thing_held_above_the_floor_is_no_gas_cylinder():
+    # A round box on the wall from 0.6 m to 1.7 m up: a gas cylinder's size and shape, but nothing of it
+    # stands on the floor (a cylinder 1 m from a lidar 0.6 m up is seen from 0.33 m up).
+    held_up = cylinder(-2.7, 0.5, 0.12, FLOOR + 0.6, FLOOR + 1.7)
+    prims = room() + [held_up, cylinder(1.5, -1.0, 0.12, FLOOR, FLOOR + 1.5)]
+    m = measure(lidar_cloud(prims, PATH, beams=32, fov=22.5, seed=2), position=(0, 0, 0))
+    held = [o for o in m.objects if near(o, (-2.7, 0.5), 0.3)]
+    assert len(held) == 1 and held[0].round and held[0].bottom > 0.55 and held[0].kind is None, held
+    standing = [o for o in m.objects if near(o, (1.5, -1.0), 0.3)]
+    assert len(standing) == 1 and standing[0].kind == "gas cylinder" and standing[0].bottom < 0.3, standing
 
 
 def test_standing_person_sized_column():

@@ -39,6 +39,9 @@ BARREL = {"diameter": (0.42, 0.75), "height": (0.6, 1.15)}  # a 200-litre drum: 
 CRATE = {"length": (0.25, 0.8), "height": (0.2, 0.8)}  # crates: 0.3-0.7 m boxes
 CRATE_ASPECT = 0.55  # a crate's footprint: its short side at least this share of its long side
 CRATE_SOLID = 0.75  # ... seen solid from the floor to its top (a chair is a stem under a seat)
+ROUND_STANDS = 0.55  # m: a cylinder or a drum stands on the floor: its lowest returns lie this near it (a
+# lidar 0.6 m up sees a cylinder 1 m away from 0.33 m up, a drum behind a crate from 0.47 m; a box on a
+# wall starts 0.6 m up or more)
 ROUND_MAX_RMS = 0.05  # m: a round object's cross-section stays this close to its circle (range noise 1-2 cm,
 # and a node's cloud holds scans from several passes, each a little off)
 ROUND_GAIN = 0.8  # ... and closer than this share of its distance to the best rectangle's sides
@@ -66,6 +69,7 @@ class ObjectInfo(BaseModel):
     solid: float = 0.0  # share of 5 cm height levels from 0.1 m to its top that hold its points
     density: float = 0.0  # points per m2 of its sensor-facing surface (footprint + front face)
     top_surface: float | None = None  # m: the height under which 95 % of its points lie (a lying body's height)
+    bottom: float | None = None  # m: the height over which 95 % of its points lie (what stands on the floor starts low)
     end_unseen: bool = False  # a body's width and height but shorter than one, and the floor beyond an end of
     # its long side was not seen: it may go on there (a body seen in part, its far half in its own shadow)
     touches_structure: bool = False  # it touches a wall (or what was taken as structure)
@@ -159,6 +163,15 @@ def split_columns(
     for k in range(1, nb - 2):
         if sparse[k] and sparse[k + 1]:
             cut[k] = True
+    # No cut where the upper half runs on at the front: a person's legs part under a torso that does
+    # not (columns side by side part from the floor to their tops).
+    top_h = float(np.sort(h)[-min(3, len(h))])
+    upper = h >= 0.5 * top_h
+    up = front * _bin_medians(b[upper], t[upper], nb, min_count=3)
+    for k in np.flatnonzero(cut):
+        around = np.r_[up[max(0, k - 4) : k], up[k + 1 : k + 5]]
+        if np.isfinite(up[k]) and np.isfinite(around).any() and np.nanmedian(around) - up[k] < 0.04:
+            cut[k] = False
     if not cut.any():
         return None
     seg = np.cumsum(cut)  # segment index per bin; cut bins belong to no segment
@@ -295,6 +308,8 @@ def kind_of(o: ObjectInfo) -> str | None:
         return rng[0] <= v <= rng[1]
 
     if o.round and o.diameter is not None:
+        if o.bottom is not None and o.bottom > ROUND_STANDS:
+            return None  # held above the floor: a box on the wall, a lamp, a pipe's bend
         if within(GAS_CYLINDER["diameter"], o.diameter) and within(GAS_CYLINDER["height"], o.height):
             return "gas cylinder"
         if within(BARREL["diameter"], o.diameter) and within(BARREL["height"], o.height):
@@ -398,6 +413,7 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         box_size=[round(box_l, 3), round(box_w, 3)],
         density=round(len(pts) / max(facing, 1e-6), 1),
         top_surface=round(surface, 3),
+        bottom=round(float(np.percentile(h, 5)), 3),
     )
     o.kind = kind_of(o)
     return o
