@@ -374,7 +374,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "15")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "16")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -506,6 +506,30 @@ def test_row_of_gas_cylinders_is_counted_as_columns():
         text, found, details = answer_question("Are there gas cylinders?", m)
         assert found is True and len(details["object_ids"]) == 4 and "not verifiable" in text
         assert answer_question("Is there a person?", m)[1] is False
+
+
+def test_a_room_the_robot_stood_in_is_the_places_own_though_its_pose_is_at_the_door():
+    # A place whose pose (one scan's) lies in the corridor by the door, but whose scans were taken in the
+    # room too: the room's drum was "beyond a door", counted by no place when the room has none of its own.
+    corridor = [
+        box(-3.0, 2.6, FLOOR - 0.1, 3.0, 4.6, FLOOR),
+        box(-3.0, 2.6, FLOOR + ROOM_H, 3.0, 4.6, FLOOR + ROOM_H + 0.1),
+        box(-3.0, 4.6, FLOOR, 3.0, 4.7, FLOOR + ROOM_H),
+    ]
+    prims = room() + corridor + [cylinder(-1.5, -1.0, 0.29, FLOOR, FLOOR + 0.88)]
+    into_and_out = [(1.0 - 0.5 * i, 3.6) for i in range(4)] + [(1.0, 3.0), (1.0, 2.0), (1.0, 1.0), (0.5, 0.5)]
+    into_and_out += [(0.0, 0.0), (0.5, 0.5), (1.0, 1.5), (1.0, 3.0)]
+    cloud = lidar_cloud(prims, into_and_out, beams=16, fov=15.0, seed=1)
+    stood = np.repeat(np.array(into_and_out), 3, axis=0)  # three scans at each pose
+    (drum,) = [o for o in measure(cloud, position=(1.0, 3.4, 0.0)).objects if o.kind == "barrel"]
+    assert not drum.in_node_area  # by its pose alone, the corridor's place
+    m = measure(cloud, position=(1.0, 3.4, 0.0), stood_at=stood)
+    (drum,) = [o for o in m.objects if o.kind == "barrel"]
+    assert drum.in_node_area and near(drum, (-1.5, -1.0))
+    assert len(answer_question("How many barrels are there?", m)[2]["object_ids"]) == 1
+    # a few scans at the door (fewer than STOOD_MIN) do not make the room the place's
+    m = measure(cloud, position=(1.0, 3.4, 0.0), stood_at=np.array([(1.0, 3.6)] * 20 + [(0.0, 0.0)] * 2))
+    assert not [o for o in m.objects if o.kind == "barrel"][0].in_node_area
 
 
 def _person(cx, cy):

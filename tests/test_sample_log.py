@@ -78,6 +78,17 @@ def test_every_node_is_a_real_local_snapshot(built):
         assert rec.scans > 0 and rec.time_range[0] <= rec.time_range[1]
 
 
+def test_a_node_knows_where_the_robot_stood_for_its_scans(built):
+    # One position per scan of the node's visits, from the store's trajectory; the node's own pose is one
+    # of them (a scan's), and they lie where its cloud was seen from.
+    _, store = built
+    for nid, rec in store.nodes.items():
+        stood = store.stood_at(nid)
+        assert stood.shape == (rec.scans, 2)
+        assert np.hypot(*(stood - np.array(rec.position[:2])).T).min() < 1e-3
+        assert np.array_equal(store.snapshot(nid).extra["stood_at"], stood)
+
+
 def test_graph_connected_and_revisits_merged(built, scene):
     result, store = built
     g = store.graph

@@ -554,7 +554,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "15"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "16"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model
@@ -614,6 +614,7 @@ class BuiltinBackend:
             robot_width=self.robot_width,
             robot_height=self.robot_height,
             other_nodes=snapshot.extra.get("nearby_nodes"),
+            stood_at=snapshot.extra.get("stood_at"),
         )
 
     def _measured(self, node: int, digest: Callable[[int], str], load: Callable[[int], NodeSnapshot]) -> Measurements:

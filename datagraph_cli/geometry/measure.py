@@ -13,8 +13,9 @@ The steps of ``measure``:
      column reaches wall height, long straight lines (Hough), thin fragments beside them.
   4. Label the remaining cells into objects and measure each (footprint, height, posture, shape);
      cut what a wall's remnant would swallow by column height (a shelf and the drum against it);
-     split rows of touching columns; mark objects outside the node's own room/corridor (beyond walls,
-     through door openings) as ``in_node_area=False``: answers count only the node's own; mark a low
+     split rows of touching columns; mark objects outside the node's own rooms/corridor (the one its
+     position is in, and those the robot stood in for its scans; beyond walls, through door openings)
+     as ``in_node_area=False``: answers count only the node's own; mark a low
      object of a body's width that runs into floor not seen (``end_unseen``: a body seen in part).
   5. Clearance: the widest path across the observed floor along its main axis (largest disc that
      travels from one end to the other without touching an obstacle point); passable if >= robot width.
@@ -30,6 +31,7 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, Field
+from scipy import ndimage
 
 from datagraph_cli.geometry.clearance import MIN_OBSERVED, VIEW_RADIUS, clearance, observed_fraction
 from datagraph_cli.geometry.cloud import finite_points, remove_outliers
@@ -179,9 +181,18 @@ def _an_end_unseen(o: ObjectInfo, seen: np.ndarray, origin: np.ndarray) -> bool:
     return False
 
 
-def _node_area(known: np.ndarray, structure: np.ndarray, origin: np.ndarray, position) -> np.ndarray | None:
+STOOD_MIN = 5  # scans (1 s at 5 Hz): the robot stood in a room this long for the place's scans, so the
+# room is the place's own too (a place's pose is one scan's: at a room's door it lies outside the room)
+STOOD_REACH = 0.3  # m: a scan position this near a room's or corridor's core stands in it
+
+
+def _node_area(
+    known: np.ndarray, structure: np.ndarray, origin: np.ndarray, position, stood_at: np.ndarray | None = None
+) -> np.ndarray | None:
     """The room/corridor part the node stands in: the observed area minus walls, cut at openings
-    narrower than ~1.1 m (doors) by an erosion of 0.55 m, the part holding the node position grown back."""
+    narrower than ~1.1 m (doors) by an erosion of 0.55 m, the part holding the node position grown back;
+    with ``stood_at`` ((K,2) where the robot stood for the node's scans), every part it stood in for
+    ``STOOD_MIN`` scans or more too."""
     if position is None:
         return None
     region = known & ~dilate(structure, 1)
@@ -195,7 +206,16 @@ def _node_area(known: np.ndarray, structure: np.ndarray, origin: np.ndarray, pos
     k = int(np.argmin(d2))
     if d2[k] * CELL * CELL > 1.0:
         return None  # the node is not on the observed floor
-    return disk_dilate(lab == lab[cy[k], cx[k]], (AREA_CUT + 0.1) / CELL) & region
+    own = {int(lab[cy[k], cx[k]])}
+    if stood_at is not None and len(stood_at):
+        ij = np.floor((np.asarray(stood_at, dtype=float)[:, :2] - origin) / CELL).astype(int)
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < core.shape[1]) & (ij[:, 1] >= 0) & (ij[:, 1] < core.shape[0])
+        # each cell within reach of a core takes its label (-1: none within reach)
+        spread = ndimage.grey_dilation(np.where(core, lab, -1), size=2 * round(STOOD_REACH / CELL) + 1)
+        at = spread[ij[ok, 1], ij[ok, 0]]
+        counts = np.bincount(at[at >= 0])
+        own |= {int(s) for s in np.flatnonzero(counts >= STOOD_MIN)}
+    return disk_dilate(np.isin(lab, list(own)), (AREA_CUT + 0.1) / CELL) & region
 
 
 def _split_with_other_nodes(objects, area: np.ndarray | None, origin: np.ndarray, pos, other_nodes) -> list[int]:
@@ -342,8 +362,12 @@ def measure(
     robot_width: float = 0.6,
     robot_height: float = 1.2,
     other_nodes: dict[int, Any] | None = None,
+    stood_at: np.ndarray | None = None,
 ) -> Measurements:
     """Measure a node's cloud ((N,3) odometry frame, z up). Deterministic: the same points give the same numbers.
+
+    ``stood_at`` ((K,2)): where the robot stood for the node's scans; the rooms it stood in are the
+    node's own area with the one its position is in (``_node_area``).
 
     ``other_nodes`` ({id: position}) are the datagraph's other places nearby. Snapshots overlap, so an
     object near the boundary of two places in the same open space (a corridor) is seen by both; it is
@@ -492,7 +516,7 @@ def measure(
     for o in objects:
         if o.person_sized and o.posture == "lying" and floor_under(o, p, h) >= LYING_HIDES_FLOOR:
             o.person_sized = False  # the floor is seen through it: floor spread upwards, not a body
-    area = _node_area(known, structure, origin, pos)
+    area = _node_area(known, structure, origin, pos, stood_at)
     for i, o in enumerate(objects):
         o.id = i
         if area is not None:

@@ -36,7 +36,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from datagraph_cli import jsonio
-from datagraph_cli.errors import StoreError
+from datagraph_cli.errors import DatagraphError, StoreError
 from datagraph_cli.formats.graph import (
     FORMAT_VERSION,
     CameraStatus,
@@ -49,7 +49,7 @@ from datagraph_cli.formats.graph import (
 )
 from datagraph_cli.geometry.camera import CameraGeometry
 from datagraph_cli.io.ply import parse_ply
-from datagraph_cli.io.trajectory import quaternion_to_rotation
+from datagraph_cli.io.trajectory import quaternion_to_rotation, read_tum_values
 from datagraph_cli.types import KeyframeImage, NodeSnapshot
 
 GRAPH_FILE = "graph.json"
@@ -84,6 +84,8 @@ class Store:
             adjacent[e.target][e.source] = None
         self.neighbours: dict[int, list[int]] = {n: list(adj) for n, adj in adjacent.items()}
         self._near_index: Any = None  # (ids, KD-tree of horizontal positions), built on first use
+        self._trajectory: tuple[np.ndarray, np.ndarray] | None = None  # (stamps, positions), read on first use
+        self._trajectory_lock = threading.Lock()
         self._graph = None
         self._graph_lock = threading.Lock()
 
@@ -189,6 +191,7 @@ class Store:
                 "scans": rec.scans,
                 "degraded": rec.degraded,  # mapped (in part) from scans where the odometry was degraded
                 "nearby_nodes": near,
+                "stood_at": self.stood_at(node_id),  # where the robot stood for its scans
                 # The nearby places' edges and state, and their snapshots and PLY digests read only when a
                 # backend asks (the builtin analyst carries a body a nearby place measures whole).
                 "nearby_edges": {n: sorted(self.neighbours[n]) for n in near},
@@ -250,6 +253,22 @@ class Store:
     def has_images(self) -> bool:
         """Whether any node has camera keyframes."""
         return any(rec.keyframes for rec in self.nodes.values())
+
+    def stood_at(self, node_id: int) -> np.ndarray:
+        """(K,2) where the robot stood for the node's scans: the trajectory's positions within its visits
+        (empty when the store keeps no readable trajectory)."""
+        with self._trajectory_lock:
+            if self._trajectory is None:
+                try:
+                    stamps, values = read_tum_values(self.own_file("trajectory.tum"))
+                    self._trajectory = (stamps / 1e9, values[:, :2])
+                except (DatagraphError, OSError, ValueError):
+                    self._trajectory = (np.zeros(0), np.zeros((0, 2)))
+        stamps, xy = self._trajectory
+        keep = np.zeros(len(stamps), dtype=bool)
+        for t0, t1 in self.nodes[node_id].visits:
+            keep |= (stamps >= t0 - 1e-3) & (stamps <= t1 + 1e-3)
+        return xy[keep]
 
     def nearby_nodes(self, node_id: int, radius: float = 12.0) -> dict[int, list[float]]:
         """Other nodes within ``radius`` m (horizontal) of this one: their snapshots overlap this one's."""
