@@ -374,7 +374,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "16")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "17")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -530,6 +530,23 @@ def test_a_room_the_robot_stood_in_is_the_places_own_though_its_pose_is_at_the_d
     # a few scans at the door (fewer than STOOD_MIN) do not make the room the place's
     m = measure(cloud, position=(1.0, 3.4, 0.0), stood_at=np.array([(1.0, 3.6)] * 20 + [(0.0, 0.0)] * 2))
     assert not [o for o in m.objects if o.kind == "barrel"][0].in_node_area
+
+
+def test_a_drum_in_a_floor_seen_spread_upwards_is_unknown_not_none():
+    # A vibrating sensor's rings on the floor come out lifted 10-30 cm a few metres out; over 4 x 2 m they
+    # join the drum standing there into one mass 0.87 m high. "No barrel here" was said of it.
+    prims = room() + [cylinder(1.5, -1.2, 0.29, FLOOR, FLOOR + 0.88)]
+    cloud = lidar_cloud(prims, PATH, beams=32, fov=22.5, seed=3)
+    m = measure(cloud, position=(0, 0, 0))
+    assert answer_question("How many barrels are there?", m)[1] is True
+    rng = np.random.default_rng(0)
+    rings = np.c_[rng.uniform(-2.0, 2.0, 6000), rng.uniform(-2.0, 0.0, 6000), FLOOR + rng.uniform(0.1, 0.3, 6000)]
+    m = measure(voxelize(np.concatenate([cloud, rings])), position=(0, 0, 0))
+    (mass,) = m.objects
+    assert mass.length >= 3.5 and mass.width >= 1.5 and mass.kind is None
+    for question in ("How many barrels are there?", "Is there a person lying on the floor?", "Any gas cylinders?"):
+        text, found, details = answer_question(question, m)
+        assert found is None and "one mass" in text and details["reason"].startswith("no "), text
 
 
 def _person(cx, cy):

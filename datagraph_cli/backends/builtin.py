@@ -244,6 +244,26 @@ def _sparse_reason(sparse: list[ObjectInfo], what: str) -> str:
     )
 
 
+MASS_FOOTPRINT = (3.5, 1.5)  # m: a footprint this long and wide under MASS_HEIGHT is a mass, not an object
+MASS_HEIGHT = 1.3  # m (no furniture, body or drum is so long and wide and low: a bed is 2.0 x 0.95 m)
+
+
+def _masses(objs: list[ObjectInfo]) -> list[ObjectInfo]:
+    """The node's own "objects" that are a mass: the floor seen spread upwards by a vibrating or drifting
+    sensor (its rings lifted 10-30 cm) joining what stands on it, or a pile. What stands in it cannot be
+    told apart, so "none here" cannot be said."""
+    long_side, short_side = MASS_FOOTPRINT
+    return [o for o in objs if o.length >= long_side and o.width >= short_side and o.height < MASS_HEIGHT]
+
+
+def _mass_reason(masses: list[ObjectInfo], what: str) -> str:
+    o = max(masses, key=lambda o: o.length * o.width)
+    return (
+        f"no {what} measured, but {o.length:.1f} x {o.width:.1f} m of what stands up to {o.height:.2f} m here is one "
+        "mass (the floor seen spread upwards, or a pile): what stands in it cannot be told apart"
+    )
+
+
 def _partial_reason(partial: list[ObjectInfo], what: str) -> str:
     o = partial[0]
     return (
@@ -291,6 +311,7 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
     objs = [o for o in m.objects if o.in_node_area]  # beyond walls / through doors: another node's
     beyond = [o for o in m.objects if not o.in_node_area]
     dense = [o for o in objs if o.density >= MIN_DENSITY]
+    masses = _masses(objs)
 
     def sparse_like(lo_h: float, hi_h: float, max_len: float, min_len: float = 0.0) -> list[ObjectInfo]:
         """The objects seen too sparsely whose rough size could be what is asked (heights lo-hi, length)."""
@@ -322,6 +343,8 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
                 return _unknown(_sparse_reason(sparse, what), summary, topic)
             if partial:
                 return _unknown(_partial_reason(partial, what), summary, topic)
+            if masses:
+                return _unknown(_mass_reason(masses, what), summary, topic)
         text = _listing(
             hits,
             "person-sized object(s)",
@@ -342,6 +365,8 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         far = [o for o in beyond if o.kind == kind and o.density >= MIN_DENSITY and o.nearer_node is not None]
         if not hits and not (far and not counting) and sparse:
             return _unknown(_sparse_reason(sparse, kind), summary, topic)
+        if not hits and not (far and not counting) and masses:
+            return _unknown(_mass_reason(masses, kind), summary, topic)
         text = _listing(
             hits,
             f"object(s) of a {kind}'s size and shape",
@@ -356,6 +381,8 @@ def answer_question(question: str, m: Measurements) -> tuple[str, bool | None, d
         sparse = sparse_like(0.3, 9.0, 0.8)
         if not hits and sparse:
             return _unknown(_sparse_reason(sparse, "round object"), summary, topic)
+        if not hits and masses:
+            return _unknown(_mass_reason(masses, "round object"), summary, topic)
         text = _listing(
             hits,
             "free-standing round object(s)",
@@ -554,7 +581,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "16"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "17"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model
