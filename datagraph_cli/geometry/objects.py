@@ -92,6 +92,11 @@ def _bin_medians(bins: np.ndarray, values: np.ndarray, nb: int, min_count: int) 
     return out
 
 
+def _top(h: np.ndarray) -> float:
+    """How high points reach: the third-highest of ``h`` (robust to a stray point or two)."""
+    return float(np.sort(h)[-min(3, len(h))])
+
+
 def split_columns(
     pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = None, viewer: np.ndarray | None = None
 ) -> list[np.ndarray] | None:
@@ -147,7 +152,8 @@ def split_columns(
     # See-through gaps: (almost) none of the object's own points, and what is seen there (a wall) lies
     # >= 15 cm behind the surface on both sides: separate objects standing side by side.
     see_through = np.zeros(nb, dtype=bool)
-    tall_row = float(np.sort(h)[-min(3, len(h))]) >= 1.2  # columns, not chairs (see between their legs)
+    top = _top(h)
+    tall_row = top >= 1.2  # columns, not chairs (see between their legs)
     for k in range(2, nb - 2 if tall_row else 2):
         if hist[k] > max(2.0, 0.2 * med) or not ok[k]:
             continue
@@ -165,8 +171,7 @@ def split_columns(
             cut[k] = True
     # No cut where the upper half runs on at the front: a person's legs part under a torso that does
     # not (columns side by side part from the floor to their tops).
-    top_h = float(np.sort(h)[-min(3, len(h))])
-    upper = h >= 0.5 * top_h
+    upper = h >= 0.5 * top
     up = front * _bin_medians(b[upper], t[upper], nb, min_count=3)
     for k in np.flatnonzero(cut):
         around = np.r_[up[max(0, k - 4) : k], up[k + 1 : k + 5]]
@@ -175,14 +180,13 @@ def split_columns(
     if not cut.any():
         return None
     seg = np.cumsum(cut)  # segment index per bin; cut bins belong to no segment
-    top = float(np.sort(h)[-min(3, len(h))])
     spans: list[tuple[int, int, bool]] = []  # (first bin, last bin, low) of each part along the side
     for g in np.unique(seg[~cut]):
         bins = np.flatnonzero((seg == g) & ~cut)
         idx = np.flatnonzero((b >= bins[0]) & (b <= bins[-1]))  # a segment's bins are consecutive
         if len(idx) < 10 or len(bins) * binw < 0.08:
             continue
-        low_part = np.sort(h[idx])[-min(3, len(idx))] < 0.6 * top
+        low_part = _top(h[idx]) < 0.6 * top
         if low_part and not see_through.any() and np.percentile(h[idx], 2) > ON_FLOOR:
             return None  # a lower part held above the floor: one object (a desk with a monitor)
         if low_part and spans and spans[-1][2]:
@@ -201,7 +205,7 @@ def _arcs_of_one_circle(pts: np.ndarray, h: np.ndarray, parts: list[np.ndarray])
     centres lie within a quarter of their diameter of each other. Side by side, two cylinders' centres
     are a diameter apart."""
     ref = pts[:, :2].mean(axis=0)
-    top = float(np.sort(h)[-min(3, len(h))])
+    top = _top(h)
     centres, radii = [], []
     for idx in parts:
         band = idx[(h[idx] >= 0.2 * top) & (h[idx] <= 0.8 * top)]
@@ -373,7 +377,7 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
     length, width = float(hi[0] - lo[0] + CELL), float(hi[1] - lo[1] + CELL)
     if width > length:
         length, width = width, length
-    top = float(np.sort(h)[-min(3, len(h))])  # third-highest: robust to stray points
+    top = _top(h)
     mid_uv = 0.5 * (lo + hi)
     cxy = mu + rot @ mid_uv
     surface = float(np.percentile(h, LYING_TOP_PERCENTILE))
