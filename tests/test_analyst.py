@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from scenes import FLOOR, PATH, ROOM_H, box, cylinder, lidar_cloud, room, surface_cloud, voxelize
+from scenes import FLOOR, PATH, ROOM_H, box, cylinder, lidar_cloud, obox, room, surface_cloud, voxelize
 
 from datagraph_cli.backends.builtin import VOCABULARY, BuiltinBackend, answer_question
 from datagraph_cli.errors import StoreError
@@ -374,7 +374,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "17")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "18")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -432,6 +432,33 @@ def test_a_barrel_beside_a_crate_is_a_barrel_and_a_crate(gap):
         m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
         assert sorted(str(o.kind) for o in m.objects) == ["barrel", "crate"], [o.model_dump() for o in m.objects]
         assert answer_question("how many barrels are there?", m)[2]["object_ids"] != []
+
+
+@pytest.mark.parametrize("at,yaw", [((1.8, 1.2), 30), ((-2.4, -1.9), 60), ((2.5, 1.8), 0)])
+def test_a_crate_is_a_solid_box_whichever_of_its_faces_lidar_sees(at, yaw):
+    # Two passes of a 16-beam lidar see its faces run on at every height its rings reach. Measured
+    # along only its rectangle's first axis (the short side, when the long one is across it), or with
+    # the heights between two rings counted as gaps, it was no solid box: no crate.
+    crate = obox(at[0], at[1], 0.5, 0.45, FLOOR, FLOOR + 0.45, yaw)
+    cloud = lidar_cloud(room() + [crate], [(-1.0, 0.0), (0.0, 0.0)], beams=16, fov=15.0, seed=1)
+    m = measure(cloud, position=(0, 0, 0))
+    (o,) = [o for o in m.objects if near(o, at, 0.4)]
+    assert o.kind == "crate" and o.solid >= 0.75, o.model_dump()
+    assert answer_question("how many crates are there?", m)[2]["object_ids"] == [o.id]
+
+
+@pytest.mark.parametrize("gap", [0.15, 0.2])
+def test_two_crates_in_a_row_a_hand_apart_are_two_crates(gap):
+    # Grouped across the gap (what lies within 0.2 m is one footprint), they were one box 1.2 m long:
+    # too long for a crate. No point of theirs lies in the band between them, at any height.
+    prims = room() + [
+        box(0.5, -2.45, FLOOR, 1.0, -1.95, FLOOR + 0.45),
+        box(1.0 + gap, -2.45, FLOOR, 1.5 + gap, -1.95, FLOOR + 0.4),
+    ]
+    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
+        m = measure(lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed), position=(0, 0, 0))
+        assert [o.kind for o in m.objects] == ["crate", "crate"], [o.model_dump() for o in m.objects]
+        assert len(answer_question("how many crates are there?", m)[2]["object_ids"]) == 2
 
 
 def test_a_barrel_cut_by_a_ring_gap_is_one_barrel():

@@ -53,6 +53,7 @@ from datagraph_cli.geometry.objects import (
     kind_of,
     may_be_part_of_a_body,
     measure_object,
+    split_at_gaps,
     split_columns,
 )
 from datagraph_cli.geometry.walls import LOW_COLUMN, hough_walls, nearest_wall_direction, wall_band
@@ -489,6 +490,9 @@ def measure(
             structure |= comp_mask  # the outer boundary of what was observed (walls), or a door leaf
             continue
         parts = split(np.flatnonzero(sel), obj)
+        if parts is None and obj.height < 0.8 and not obj.person_sized:
+            # boxes in a row, 0.1-0.2 m apart (not a body: seen from its feet, its neck is such a gap)
+            parts = split_at_gaps(p[sel])
         if parts is not None:  # a row of columns standing close together (cylinders, posts)
             todo, depth = [np.flatnonzero(sel)[k] for k in parts], 0
             while todo and depth < 4:  # parts may be rows themselves (the first cut was across them)

@@ -45,6 +45,8 @@ ROUND_STANDS = 0.55  # m: a cylinder or a drum stands on the floor: its lowest r
 ROUND_MAX_RMS = 0.05  # m: a round object's cross-section stays this close to its circle (range noise 1-2 cm,
 # and a node's cloud holds scans from several passes, each a little off)
 ROUND_GAIN = 0.8  # ... and closer than this share of its distance to the best rectangle's sides
+GAP_BAND = 0.05  # m: a band along a low object's side with none of its points parts two objects ...
+GAP_PART = 0.25  # ... when each side is at least this long (a crate's side)
 ON_FLOOR = 0.15  # m: a row's part whose lowest points are this close to the floor stands on it (a crate
 # beside a barrel is its own object; a monitor on a desk is held above the floor)
 
@@ -199,6 +201,32 @@ def split_columns(
     return parts
 
 
+def split_at_gaps(pts: np.ndarray) -> list[np.ndarray] | None:
+    """Split a low object along its long side where a band ``GAP_BAND`` m wide, across the whole
+    footprint and at every height, holds none of its points, into parts each at least ``GAP_PART`` m
+    long (boxes in a row along a wall, 0.1-0.2 m apart, lie within the grouping's reach); else None."""
+    xy = pts[:, :2] - pts[:, :2].mean(axis=0)
+    _, v = np.linalg.eigh(np.cov(xy.T))
+    s = xy @ v[:, 1]
+    binw = 0.025
+    b = np.floor((s - s.min()) / binw).astype(np.int64)
+    empty = np.bincount(b) == 0
+    need = int(round(GAP_BAND / binw))
+    cuts, run = [], 0
+    for k, e in enumerate(empty):
+        run = run + 1 if e else 0
+        if run == need:
+            cuts.append(k)
+    if not cuts:
+        return None
+    edges = [0] + cuts + [len(empty)]
+    parts = [np.flatnonzero((b >= lo) & (b < hi)) for lo, hi in zip(edges[:-1], edges[1:])]
+    parts = [q for q in parts if len(q)]
+    if len(parts) < 2 or any(np.ptp(s[q]) + CELL < GAP_PART for q in parts):
+        return None
+    return parts
+
+
 def _arcs_of_one_circle(pts: np.ndarray, h: np.ndarray, parts: list[np.ndarray]) -> bool:
     """Whether the parts are arcs of one round object (a barrel cut where a sparse lidar ring left a
     gap): the circle fitted to each part's middle band fits it (``ROUND_MAX_RMS``) and all the circles'
@@ -253,8 +281,9 @@ def _kasa(xy: np.ndarray) -> tuple[np.ndarray, float] | None:
 
 def best_rectangle(xy: np.ndarray) -> tuple[float, float, float, float]:
     """The rectangle whose sides the (N,2) points lie closest to, over orientations in 5 degree steps:
-    (yaw in degrees, rms distance of the points to its nearest side, its length, its width). A box seen
-    from a corner shows two faces at right angles; the principal axes of those points run diagonally."""
+    (yaw of its long side in degrees, rms distance of the points to its nearest side, its length, its
+    width). A box seen from a corner shows two faces at right angles; the principal axes of those points
+    run diagonally."""
     best = (0.0, float("inf"), 0.0, 0.0)
     for deg in range(0, 90, 5):
         a = np.radians(deg)
@@ -264,7 +293,8 @@ def best_rectangle(xy: np.ndarray) -> tuple[float, float, float, float]:
         rms = float(np.sqrt(np.mean(np.minimum(d, 0.3) ** 2)))
         if rms < best[1]:
             ext = hi - lo + CELL
-            best = (float(deg), rms, float(ext.max()), float(ext.min()))
+            long_yaw = deg if ext[0] >= ext[1] else (deg + 90) % 180
+            best = (float(long_yaw), rms, float(ext.max()), float(ext.min()))
     return best
 
 
@@ -285,21 +315,33 @@ def cross_section(pts: np.ndarray, h: np.ndarray, top: float) -> tuple[float | N
     return 2 * r, float(np.sqrt(np.mean(res**2))), rect_rms
 
 
-def solidity(pts: np.ndarray, h: np.ndarray, top: float, yaw_deg: float, length: float) -> float:
-    """Share of the 5 cm height levels from 0.1 m to 0.1 m under ``top`` whose points run on along the
-    object's long side (``yaw_deg``) over at least 60 % of ``length`` with no gap over 0.15 m: a box's
-    faces do, the stem or legs under a chair's seat do not."""
+def solidity(pts: np.ndarray, h: np.ndarray, top: float, yaw_deg: float, length: float, width: float) -> float:
+    """Share of the 5 cm height levels from 0.1 m to 0.1 m under ``top`` whose points run on along a side
+    of the object's rectangle (``yaw_deg`` its long side's direction, ``length`` x ``width``) over at least
+    60 % of that side with no gap over 0.15 m: a box's faces do, the stem or legs under a chair's seat do
+    not. Either side will do: lidar may see a box by one face, the long one or the short one. Levels
+    with fewer than two points say nothing (a 16-beam lidar's rings lie 10 cm apart 3 m away) unless
+    no level holds two."""
     levels = np.arange(0.1, top - 0.1, 0.05)
     if len(levels) == 0:
         return 1.0
     a = np.radians(yaw_deg)
-    s = pts[:, :2] @ np.array([np.cos(a), np.sin(a)])
-    full = 0
+    along = pts[:, :2] @ np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    full = seen = 0
     for z in levels:
-        sel = np.sort(s[(h >= z) & (h < z + 0.05)])
-        if len(sel) >= 2 and sel[-1] - sel[0] >= 0.6 * length - CELL and np.diff(sel).max() <= 0.15:
+        level = along[(h >= z) & (h < z + 0.05)]
+        if len(level) < 2:
+            continue
+        seen += 1
+        if any(_runs_on(level[:, k], side) for k, side in ((0, length), (1, width))):
             full += 1
-    return full / len(levels)
+    return full / seen if seen else 0.0
+
+
+def _runs_on(s: np.ndarray, side: float) -> bool:
+    """Whether positions ``s`` along a side ``side`` m long cover 60 % of it with no gap over 0.15 m."""
+    s = np.sort(s)
+    return len(s) >= 2 and s[-1] - s[0] >= 0.6 * side - CELL and float(np.diff(s).max()) <= 0.15
 
 
 def kind_of(o: ObjectInfo) -> str | None:
@@ -413,7 +455,7 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         n_points=int(len(pts)),
         diameter=round(float(diameter), 3) if is_round and diameter is not None else None,
         round=is_round,
-        solid=round(solidity(pts, h, top, box_yaw, box_l), 3),
+        solid=round(solidity(pts, h, top, box_yaw, box_l, box_w), 3),
         box_size=[round(box_l, 3), round(box_w, 3)],
         density=round(len(pts) / max(facing, 1e-6), 1),
         top_surface=round(surface, 3),
