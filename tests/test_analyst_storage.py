@@ -1,6 +1,7 @@
-"""The builtin analyst on a node cloud built from the realistic sensor (a vibrating Ouster-like
-32 x 512 lidar, KISS-ICP): a storage room whose shelf, drums and crate the smeared cloud joins into
-one footprint. ``tests/data/README.md`` says how the cloud was made and where the objects stand."""
+"""The builtin analyst on node clouds as ``datagraph build`` wrote them: a storage room seen by the
+realistic sensor (a vibrating Ouster-like 32 x 512 lidar, KISS-ICP), whose shelf, drums and crate the
+smeared cloud joins into one footprint; a ward's door seen by a VLP-16, with a bedside cabinet.
+``tests/data/README.md`` says how each cloud was made and where the objects stand."""
 
 from __future__ import annotations
 
@@ -33,3 +34,19 @@ def test_drums_and_a_crate_joined_to_a_shelf_by_a_vibrating_sensor_are_measured_
     assert [np.hypot(o.centre[0] - CRATE[0], o.centre[1] - CRATE[1]) < 0.35 for o in crates] == [True]
     text, found, details = answer_question("How many barrels are there?", m)
     assert found is True and len(details["object_ids"]) == 3, text
+
+
+WARD = Path(__file__).resolve().parent / "data" / "ward_cabinet_vlp16.ply"
+WARD_POSITION = (25.7342, -2.2797, 0.5463)
+CABINET = (24.06, -1.30)
+
+
+def test_a_bedside_cabinet_seen_from_its_corner_is_no_barrel():
+    # Smeared by the passes the node holds, the cabinet's two faces fit a 0.58 m circle better than a
+    # rectangle (a barrel). Their distance from that circle follows the angle round it (the corner
+    # stands out, the faces' middles fall inside), where a drum's scatters about it.
+    m = measure(read_ply(WARD), position=WARD_POSITION)
+    (cabinet,) = [o for o in m.objects if np.hypot(o.centre[0] - CABINET[0], o.centre[1] - CABINET[1]) < 0.4]
+    assert not cabinet.round and cabinet.kind != "barrel", cabinet.model_dump()
+    text, found, details = answer_question("How many barrels are there?", m)
+    assert details["object_ids"] == [], text

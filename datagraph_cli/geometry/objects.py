@@ -47,6 +47,9 @@ ROUND_MAX_RMS = 0.05  # m: a round object's cross-section stays this close to it
 ROUND_GAIN = 0.8  # ... and closer than this share of its distance to the best rectangle's sides
 GAP_BAND = 0.05  # m: a band along a low object's side with none of its points parts two objects ...
 GAP_PART = 0.25  # ... when each side is at least this long (a crate's side)
+BOX_CORNER = 0.5  # an arc of a drum's size whose residuals follow the angle round its circle this much
+# (``sector_share``) is a box's corner: drums seen by a 16-beam lidar measure 0.1-0.45, boxes against a wall
+# (a bedside cabinet) 0.55-0.67. Narrower arcs hold too few points per sector to tell (0.3-0.57 on cylinders).
 ON_FLOOR = 0.15  # m: a row's part whose lowest points are this close to the floor stands on it (a crate
 # beside a barrel is its own object; a monitor on a desk is held above the floor)
 
@@ -298,21 +301,38 @@ def best_rectangle(xy: np.ndarray) -> tuple[float, float, float, float]:
     return best
 
 
-def cross_section(pts: np.ndarray, h: np.ndarray, top: float) -> tuple[float | None, float, float]:
+def cross_section(pts: np.ndarray, h: np.ndarray, top: float) -> tuple[float | None, float, float, float]:
     """(diameter of the fitted circle or None, its rms residual, the rms distance to the best
-    rectangle's nearest side) of the points in the middle band (20-80 % of the height)."""
+    rectangle's nearest side, the residuals' share that follows the angle round the circle
+    (``sector_share``)) of the points in the middle band (20-80 % of the height)."""
     band = (h >= 0.2 * top) & (h <= 0.8 * top)
     xy = pts[band, :2]
     if len(xy) < 12:
-        return None, float("inf"), 0.0
+        return None, float("inf"), 0.0, 0.0
     xy = xy - xy.mean(axis=0)
     rect_rms = best_rectangle(xy)[1]
     fit = _kasa(xy)
     if fit is None:
-        return None, float("inf"), rect_rms
+        return None, float("inf"), rect_rms, 0.0
     c, r = fit
-    res = np.hypot(*(xy - c).T) - r
-    return 2 * r, float(np.sqrt(np.mean(res**2))), rect_rms
+    d = xy - c
+    res = np.hypot(*d.T) - r
+    return 2 * r, float(np.sqrt(np.mean(res**2))), rect_rms, sector_share(res, np.arctan2(d[:, 1], d[:, 0]))
+
+
+def sector_share(res: np.ndarray, angle: np.ndarray) -> float:
+    """The rms of the mean residual per 15 degree sector round a fitted circle (sectors of 5 points or
+    more) over the rms of all the residuals: how much of the points' distance from the circle follows
+    the angle. Range noise and smear scatter about a drum's circle; the faces of a box seen from its
+    corner do not (its corner stands out of the circle, the middles of its faces fall inside)."""
+    sector = np.floor(np.degrees(angle) / 15.0).astype(np.int64)
+    sector -= sector.min()
+    n = np.bincount(sector)
+    mean = np.bincount(sector, weights=res) / np.maximum(n, 1)
+    total = float(np.sqrt(np.mean(res**2)))
+    if total == 0.0 or not (n >= 5).any():
+        return 0.0
+    return float(np.sqrt(np.mean(mean[n >= 5] ** 2))) / total
 
 
 def solidity(pts: np.ndarray, h: np.ndarray, top: float, yaw_deg: float, length: float, width: float) -> float:
@@ -433,12 +453,13 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         person = bool(np.mean(held <= 0.25) >= LYING_SUPPORT)
     yaw = float(np.degrees(np.arctan2(major[1], major[0])) % 180.0)
     cz = float(floor_z_at(cxy[None, :])[0] + top / 2)
-    diameter, circle_rms, rect_rms = cross_section(pts, h, top)
+    diameter, circle_rms, rect_rms, sectors = cross_section(pts, h, top)
     is_round = bool(
         diameter is not None
         and circle_rms <= ROUND_MAX_RMS
         and circle_rms <= ROUND_GAIN * rect_rms
         and 0.5 * length <= diameter <= 1.6 * length
+        and (diameter < BARREL["diameter"][0] or sectors <= BOX_CORNER)
     )
     facing = length * width + length * top
     box_yaw, _, box_l, box_w = best_rectangle(xy - mu)
