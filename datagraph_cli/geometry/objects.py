@@ -71,7 +71,7 @@ class ObjectInfo(BaseModel):
     nearer_node: int | None = None  # in the same open space but nearer this other place: counted there
     diameter: float | None = None  # m: the circle fitted to its cross-section, when it is round
     round: bool = False  # its cross-section is a circle's arc, not a box's faces
-    solid: float = 0.0  # share of 5 cm height levels from 0.1 m to its top that hold its points
+    solid: float = 0.0  # share of its 5 cm height levels whose points run along a side of its box (``solidity``)
     density: float = 0.0  # points per m2 of its sensor-facing surface (footprint + front face)
     top_surface: float | None = None  # m: the height under which 95 % of its points lie (a lying body's height)
     bottom: float | None = None  # m: the height over which 95 % of its points lie (what stands on the floor starts low)
@@ -339,9 +339,9 @@ def solidity(pts: np.ndarray, h: np.ndarray, top: float, yaw_deg: float, length:
     """Share of the 5 cm height levels from 0.1 m to 0.1 m under ``top`` whose points run on along a side
     of the object's rectangle (``yaw_deg`` its long side's direction, ``length`` x ``width``) over at least
     60 % of that side with no gap over 0.15 m: a box's faces do, the stem or legs under a chair's seat do
-    not. Either side will do: lidar may see a box by one face, the long one or the short one. Levels
-    with fewer than two points say nothing (a 16-beam lidar's rings lie 10 cm apart 3 m away) unless
-    no level holds two."""
+    not. Either side will do: lidar may see a box by one face, the long one or the short one. Only the
+    levels holding two of its points or more count (a 16-beam lidar's rings lie 10 cm apart 3 m away);
+    0 when none does."""
     levels = np.arange(0.1, top - 0.1, 0.05)
     if len(levels) == 0:
         return 1.0
