@@ -374,7 +374,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "19")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "20")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -469,6 +469,36 @@ def test_a_barrel_cut_by_a_ring_gap_is_one_barrel():
     (barrel,) = m.objects
     assert barrel.kind == "barrel" and barrel.diameter == pytest.approx(0.58, abs=0.04)
     assert answer_question("how many barrels are there?", m)[2]["object_ids"] == [barrel.id]
+
+
+@pytest.mark.parametrize("door", [0.8, 0.9])
+def test_a_gas_cylinder_left_in_a_doorway_is_no_wall(door):
+    # The cylinder stands in the wall's line, in the door opening: the wall's run bridged the gaps beside
+    # it (0.25 m or less), or the wall's line, prolonged past the jamb, took it. A node's cloud holds two
+    # passes a little apart (drift between visits).
+    beyond = [box(-3.0, 2.6, FLOOR - 0.1, 3.0, 5.6, FLOOR), box(-3.0, 5.6, FLOOR, 3.0, 5.7, FLOOR + ROOM_H)]
+    prims = room(door=(1.0, door)) + beyond + [cylinder(1.0, 2.55, 0.14, FLOOR, FLOOR + 1.52)]
+    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
+        first = lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed)
+        again = lidar_cloud(prims, [(x, y + 0.5) for x, y in PATH], beams=beams, fov=fov, seed=seed + 7)
+        for cloud in (first, np.concatenate([first, again + np.array([0.04, 0.03, 0.0])])):
+            m = measure(cloud, position=(0, 0, 0))
+            found = [o for o in m.objects if o.kind == "gas cylinder"]
+            assert [near(o, (1.0, 2.55), 0.15) for o in found] == [True], [o.model_dump() for o in m.objects]
+            assert answer_question("how many gas cylinders are there?", m)[2]["object_ids"] == [found[0].id]
+
+
+def test_what_stands_in_a_walls_line_is_told_from_the_wall_by_the_wall_running_on_past_its_gaps():
+    from datagraph_cli.geometry.walls import standing_in_line
+
+    def cells(*spans):  # positions of 5 cm cells along a line, over (start, end) spans
+        return np.concatenate([np.arange(a, b + 1e-9, 0.05) for a, b in spans])
+
+    assert standing_in_line(cells((0, 1.0), (1.2, 1.5), (1.7, 2.7))) == [pytest.approx((1.2, 1.5))]
+    assert standing_in_line(cells((0, 1.0), (1.2, 1.5), (1.7, 2.0))) == []  # the wall ends 0.3 m on
+    assert standing_in_line(cells((0, 1.0), (1.15, 1.5), (1.6, 2.7))) == []  # 0.1 m gaps: the wall, seen broken
+    assert standing_in_line(cells(*[(0.3 * k, 0.3 * k + 0.15) for k in range(10)])) == []  # a wall seen sparsely
+    assert standing_in_line(cells((0, 1.0), (1.2, 2.0), (2.2, 3.2))) == []  # 0.8 m: a wall between two doors
 
 
 def test_too_few_points_is_undecided():

@@ -1,6 +1,7 @@
 """The builtin analyst on node clouds as ``datagraph build`` wrote them: a storage room seen by the
 realistic sensor (a vibrating Ouster-like 32 x 512 lidar, KISS-ICP), whose shelf, drums and crate the
-smeared cloud joins into one footprint; a ward's door seen by a VLP-16, with a bedside cabinet.
+smeared cloud joins into one footprint; a ward's door seen by a VLP-16, with a bedside cabinet; an
+office's doorway seen by a VLP-16, a gas cylinder left standing in it.
 ``tests/data/README.md`` says how each cloud was made and where the objects stand."""
 
 from __future__ import annotations
@@ -50,3 +51,20 @@ def test_a_bedside_cabinet_seen_from_its_corner_is_no_barrel():
     assert not cabinet.round and cabinet.kind != "barrel", cabinet.model_dump()
     text, found, details = answer_question("How many barrels are there?", m)
     assert details["object_ids"] == [], text
+
+
+DOORWAY = Path(__file__).resolve().parent / "data" / "doorway_cylinder_vlp16.ply"
+DOORWAY_POSITION = (4.0463, 0.0079, 0.012)
+CYLINDER = (2.34, 0.92)
+
+
+def test_a_gas_cylinder_left_in_a_doorway_is_no_wall():
+    # The cylinder stands in the wall's line, 0.15-0.2 m from each jamb in this cloud (two passes a little
+    # apart): the wall's run went on through it, and every one of its cells was wall. The wall runs on
+    # unbroken on both sides of the gaps; what lies between them stands in the opening.
+    m = measure(read_ply(DOORWAY), position=DOORWAY_POSITION)
+    (cylinder,) = [o for o in m.objects if np.hypot(o.centre[0] - CYLINDER[0], o.centre[1] - CYLINDER[1]) < 0.3]
+    assert cylinder.kind == "gas cylinder" and cylinder.in_node_area, cylinder.model_dump()
+    assert cylinder.diameter is not None and abs(cylinder.diameter - 0.24) <= 0.05
+    text, found, details = answer_question("How many gas cylinders are there?", m)
+    assert found is True and details["object_ids"] == [cylinder.id], text

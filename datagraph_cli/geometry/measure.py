@@ -439,13 +439,15 @@ def measure(
     cy, cx = np.nonzero(occupied)
     centres, column = np.c_[cx, cy] * CELL, colmax[cy, cx]
     structure = tall.copy()
-    on_line, lines, wall_dir = hough_walls(centres, column, WALL_MIN_LENGTH)
+    on_line, lines, wall_dir, openings = hough_walls(centres, column, WALL_MIN_LENGTH, WALL_BAND)
     structure[cy[on_line], cx[on_line]] = True
     # Walls are seen 10-20 cm thick (range noise, drift between visits) and broken at corners and
     # door jambs: everything within WALL_BAND of a wall line (extended WALL_EXTEND past its ends,
     # through corners) is wall too.
     towards = None if pos is None else np.asarray(pos[:2]) - origin  # the node, in the cells' frame
-    band_cells = wall_band(centres, lines, WALL_BAND, WALL_EXTEND, column < LOW_COLUMN, towards, column < wall_h)
+    band_cells = wall_band(
+        centres, lines, WALL_BAND, WALL_EXTEND, column < LOW_COLUMN, towards, column < wall_h, openings
+    )
     structure[cy[band_cells], cx[band_cells]] = True
     candidates = occupied & ~structure
     lab = label(dilate(candidates, 2)) if candidates.any() else np.full((H, W), -1)  # gaps <= 0.2 m

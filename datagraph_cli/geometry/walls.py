@@ -12,19 +12,31 @@ AGAINST_RUN = 0.7  # m: what stands against a wall lower than it is this short a
 # cylinders, a cabinet); a longer run is the wall seen doubled
 LOW_TAIL = 0.7  # m: ends of a wall piece past a wall crossing it, this short and low, are what lies
 # there (a body is 0.5 m wide), not the wall going on
+IN_LINE_GAP = 0.12  # m: what stands in a wall's line is no wall (something left in a door opening: a
+# cylinder 0.15-0.25 m from each jamb, nearer than the 0.25 m a wall's run bridges): a stretch that gaps
+# wider than this part from the wall at both ends ...
+IN_LINE_RUN = (0.2, 0.7)  # m: ... this long ...
+IN_LINE_WALL = 0.5  # m: ... where the wall runs on unbroken this far past both gaps (a wall seen sparsely
+# breaks all along)
 
 
-def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tuple[np.ndarray, list, float | None]:
+def hough_walls(
+    cells: np.ndarray, heights: np.ndarray, min_length: float, thickness: float
+) -> tuple[np.ndarray, list, float | None, list]:
     """Boolean per cell (centres (K,2) m, column heights (K,)): on a wall line; the wall pieces found,
-    each (cos, sin, rho, s_lo, s_hi): points with x cos + y sin = rho, s = -x sin + y cos; and the
-    walls' main direction (normal angle mod 90, degrees; None without walls).
+    each (cos, sin, rho, s_lo, s_hi): points with x cos + y sin = rho, s = -x sin + y cos; the
+    walls' main direction (normal angle mod 90, degrees; None without walls); and the stretches of the
+    pieces where something stands in the wall's line (``standing_in_line``), each given as a piece is.
+    ``thickness``: how far either side of its line a wall is seen (range noise, drift between visits).
 
     A wall line is a straight run >= ``min_length`` (gaps <= 0.25 m), or pieces >= 0.6 m on one line
     whose columns stand >= 0.8 m high (median), with door-sized gaps (<= 1.2 m) between them."""
     on_wall = np.zeros(len(cells), dtype=bool)
+    in_line = np.zeros(len(cells), dtype=bool)  # cells of those stretches: no wall's, this one's or another's
     lines: list[tuple[float, float, float, float, float]] = []
+    openings: list[tuple[float, float, float, float, float]] = []
     if len(cells) < min_length / CELL * 0.5:
-        return on_wall, lines, None
+        return on_wall, lines, None, openings
     thetas = np.deg2rad(np.arange(0, 180, 1.0))
     cos, sin = np.cos(thetas), np.sin(thetas)
     rbin = 0.05
@@ -42,10 +54,11 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
     ri_all += (np.arange(T) * nr).astype(np.int32)
     flat_all = ri_all  # (K, T) accumulator bins of each cell
     acc = np.bincount(flat_all.ravel(), minlength=T * nr)
-    meta: list[tuple[int, bool, np.ndarray]] = []  # per piece: angle index, pieces across gaps?, cells
+    # per piece: angle index, pieces across gaps?, cells, its stretches where something stands in line
+    meta: list[tuple[int, bool, np.ndarray, list[tuple[float, float, float, float, float]]]] = []
     wall_angle = np.zeros(len(cells), dtype=np.int64)  # per cell on a wall: that wall's angle index
     for _ in range(60):
-        free = ~on_wall
+        free = ~(on_wall | in_line)
         if free.sum() < min_votes:
             break
         best = int(np.argmax(acc))
@@ -62,6 +75,8 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
         s = -cells[near, 0] * sin[t] + cells[near, 1] * cos[t]
         order = np.argsort(s)
         s, near = s[order], near[order]
+        band = np.flatnonzero(np.abs(d) <= thickness)  # the wall as seen, however thick (any piece's cells)
+        s_band = np.sort(-cells[band, 0] * sin[t] + cells[band, 1] * cos[t])
         # Runs: gaps <= 0.25 m. A wall continues across door gaps (<= 1.2 m): the runs of a group
         # count together, and only a group spanning min_length can hold a wall.
         starts, ends = _runs(s, 0.25)
@@ -86,21 +101,29 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
                 pieces = runs
             covered = sum(len(gs) for gs, _ in pieces) * CELL
             if pieces and covered >= 0.5 * min_length:
+                # within a piece or between two (in a door gap): what stands in the line is no wall
+                stretches = standing_in_line(s_band[(s_band >= first_s[g0]) & (s_band <= last_s[g1])])
+                given = stretches
                 for gs, gi in pieces:
                     gs, gi = _trim_low_tails(gs, gi, s_cross, heights)
                     if len(gs) and len(gs) * CELL / max(gs[-1] - gs[0], CELL) >= 0.5:
-                        on_wall[gi] = True
+                        standing = np.zeros(len(gs), dtype=bool)
+                        for lo, hi in stretches:
+                            standing |= (gs >= lo) & (gs <= hi)
+                        on_wall[gi[~standing]] = True
+                        in_line[gi[standing]] = True
                         wall_angle[gi] = t
                         taken.append(gi)
                         rho = float(np.median(cells[gi, 0] * cos[t] + cells[gi, 1] * sin[t]))
                         lines.append((float(cos[t]), float(sin[t]), rho, float(gs[0]), float(gs[-1])))
-                        meta.append((t, len(runs) > 1, gi))
+                        meta.append((t, len(runs) > 1, gi, [(*lines[-1][:3], lo, hi) for lo, hi in given]))
+                        given = []  # the group's stretches go with its first piece
         if taken:
             acc -= np.bincount(flat_all[np.concatenate(taken)].ravel(), minlength=T * nr)
         else:
             acc[best] = 0  # no wall on this line: do not try it again
     if not lines:
-        return on_wall, lines, None
+        return on_wall, lines, None, openings
     # Walls of a building run along two perpendicular directions. Pieces joined across gaps on a line
     # off those directions are rows of objects (cylinders, chairs) lined up by chance, not a wall.
     lengths = np.array([ln[4] - ln[3] for ln in lines])
@@ -109,14 +132,31 @@ def hough_walls(cells: np.ndarray, heights: np.ndarray, min_length: float) -> tu
     votes = votes + np.roll(votes, 1) + np.roll(votes, -1)
     dom = int(np.argmax(votes))
     keep = []
-    for k, (t, grouped, gi) in enumerate(meta):
+    for k, (t, grouped, gi, standing_at) in enumerate(meta):
         dev = abs((t - dom + 45) % 90 - 45)
         # off-axis lines: joined pieces, or a shallow diagonal through thick walls and a corner
         if dev > 4 and (grouped or dev < 20):
             on_wall[gi] = False
         else:
             keep.append(lines[k])
-    return on_wall, keep, float(dom)
+            openings.extend(standing_at)
+    return on_wall, keep, float(dom), openings
+
+
+def standing_in_line(s: np.ndarray) -> list[tuple[float, float]]:
+    """The stretches (first, last position) of a wall piece where something stands in the wall's line,
+    in an opening of it: runs of the cells near its line (``s``: their positions along it, sorted, from
+    the piece's first to its last) that gaps wider than ``IN_LINE_GAP`` part from runs of the wall
+    ``IN_LINE_WALL`` long or more on both sides, and ``IN_LINE_RUN`` long themselves. Every cell near
+    the line counts, whichever piece it went to: a wall seen doubled (two passes a little apart) has no
+    gap where one of its copies does."""
+    starts, ends = _runs(s, IN_LINE_GAP)
+    length = s[ends - 1] - s[starts] + CELL
+    return [
+        (float(s[starts[r]]), float(s[ends[r] - 1]))
+        for r in range(1, len(starts) - 1)
+        if IN_LINE_RUN[0] <= length[r] <= IN_LINE_RUN[1] and min(length[r - 1], length[r + 1]) >= IN_LINE_WALL
+    ]
 
 
 def _runs(s: np.ndarray, gap: float) -> tuple[np.ndarray, np.ndarray]:
@@ -151,6 +191,7 @@ def wall_band(
     low: np.ndarray,
     towards: np.ndarray | None,
     short: np.ndarray | None = None,
+    openings: list | None = None,
 ) -> np.ndarray:
     """Boolean per cell centre (K,2): wall, within ``tol`` of a wall piece (``hough_walls``) prolonged
     by ``extend`` past its ends, except what stands against a wall or past its end:
@@ -164,7 +205,9 @@ def wall_band(
       barrel). The face is where the wall's other cells end on that side (their 90th percentile);
     - and so are ``short`` cells (their column stops under the wall's height: a gas cylinder, a
       cabinet) more than two cells in front of the face as ``_face`` finds it, in runs along the
-      wall that go on out of the band and are short along it (``_short_runs``)."""
+      wall that go on out of the band and are short along it (``_short_runs``);
+    - within ``tol`` of an opening (``hough_walls``), beside the stretch of the line it holds, is what
+      stands in that opening, not a wall's."""
     out = np.zeros(len(xy), dtype=bool)
     for c, s_, rho, lo, hi in lines:
         d = xy[:, 0] * c + xy[:, 1] * s_ - rho
@@ -186,6 +229,9 @@ def wall_band(
             out_of_band = standing & (front > tol) & (front <= tol + 2 * CELL) & (sv >= lo) & (sv <= hi)
             standing_against |= _short_runs(in_front, sv, out_of_band)
         out |= near & ~standing_against
+    for c, s_, rho, lo, hi in openings or []:
+        sv = -xy[:, 0] * s_ + xy[:, 1] * c
+        out &= ~((np.abs(xy[:, 0] * c + xy[:, 1] * s_ - rho) <= tol) & (sv >= lo) & (sv <= hi))
     return out
 
 
