@@ -374,7 +374,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "20")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "21")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -491,14 +491,48 @@ def test_a_gas_cylinder_left_in_a_doorway_is_no_wall(door):
 def test_what_stands_in_a_walls_line_is_told_from_the_wall_by_the_wall_running_on_past_its_gaps():
     from datagraph_cli.geometry.walls import standing_in_line
 
-    def cells(*spans):  # positions of 5 cm cells along a line, over (start, end) spans
-        return np.concatenate([np.arange(a, b + 1e-9, 0.05) for a, b in spans])
+    def line(*spans):  # 5 cm cells along a line over (start, end, column height) spans
+        s = [np.arange(a, b + 1e-9, 0.05) for a, b, _ in spans]
+        return np.concatenate(s), np.concatenate([np.full(len(x), hh) for x, (_, _, hh) in zip(s, spans)])
 
-    assert standing_in_line(cells((0, 1.0), (1.2, 1.5), (1.7, 2.7))) == [pytest.approx((1.2, 1.5))]
-    assert standing_in_line(cells((0, 1.0), (1.2, 1.5), (1.7, 2.0))) == []  # the wall ends 0.3 m on
-    assert standing_in_line(cells((0, 1.0), (1.15, 1.5), (1.6, 2.7))) == []  # 0.1 m gaps: the wall, seen broken
-    assert standing_in_line(cells(*[(0.3 * k, 0.3 * k + 0.15) for k in range(10)])) == []  # a wall seen sparsely
-    assert standing_in_line(cells((0, 1.0), (1.2, 2.0), (2.2, 3.2))) == []  # 0.8 m: a wall between two doors
+    assert standing_in_line(*line((0, 1.0, 1.4), (1.2, 1.5, 1.3), (1.7, 2.7, 1.4))) == [pytest.approx((1.2, 1.5))]
+    assert standing_in_line(*line((0, 1.0, 1.4), (1.2, 1.5, 1.3), (1.7, 2.0, 1.4))) == []  # the wall ends 0.3 m on
+    assert standing_in_line(*line((0, 1.0, 1.4), (1.15, 1.5, 1.3), (1.6, 2.7, 1.4))) == []  # 0.1 m gaps: the wall
+    sparse = [(0.3 * k, 0.3 * k + 0.15, 1.4) for k in range(10)]
+    assert standing_in_line(*line(*sparse)) == []  # a wall seen sparsely breaks all along
+    assert (
+        standing_in_line(*line((0, 1.0, 1.4), (1.2, 2.0, 1.3), (2.2, 3.2, 1.4))) == []
+    )  # 0.85 m: a wall between doors
+
+
+def test_what_fills_a_door_opening_to_its_jambs_is_told_from_the_wall_by_standing_lower_than_it():
+    from datagraph_cli.geometry.walls import standing_in_line
+
+    def line(*spans):
+        s = [np.arange(a, b + 1e-9, 0.05) for a, b, _ in spans]
+        return np.concatenate(s), np.concatenate([np.full(len(x), hh) for x, (_, _, hh) in zip(s, spans)])
+
+    drum = line((0, 1.0, 1.4), (1.05, 1.6, 0.88), (1.65, 2.7, 1.5))
+    assert standing_in_line(*drum) == [pytest.approx((1.05, 1.6), abs=0.06)]  # to a cell
+    assert standing_in_line(*line((0, 1.0, 1.4), (1.05, 1.6, 1.2), (1.65, 2.7, 1.5))) == []  # the wall seen lower
+    assert standing_in_line(*line((0, 1.0, 1.4), (1.05, 1.6, 0.2), (1.65, 2.7, 1.5))) == []  # floor smear, no box
+    assert standing_in_line(*line((0, 1.0, 1.4), (1.05, 2.0, 0.88), (2.05, 3.0, 1.5))) == []  # 1 m: no box
+    assert standing_in_line(*line((0, 1.0, 0.9), (1.05, 1.6, 0.5), (1.65, 2.7, 0.9))) == []  # a wall seen low
+
+
+def test_a_crate_filling_a_door_opening_is_no_wall():
+    # 0.5 m wide in a 0.65 m opening: no gap beside it once a node's passes smear it, and the wall's run
+    # went on through it. Lidar sees the wall beside it higher than the crate stands.
+    beyond = [box(-3.0, 2.6, FLOOR - 0.1, 3.0, 5.6, FLOOR), box(-3.0, 5.6, FLOOR, 3.0, 5.7, FLOOR + ROOM_H)]
+    prims = room(door=(1.0, 0.65)) + beyond + [box(0.75, 2.35, FLOOR, 1.25, 2.75, FLOOR + 0.45)]
+    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
+        first = lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed)
+        again = lidar_cloud(prims, [(x, y + 0.5) for x, y in PATH], beams=beams, fov=fov, seed=seed + 7)
+        for cloud in (first, np.concatenate([first, again + np.array([0.04, 0.03, 0.0])])):
+            m = measure(cloud, position=(0, 0, 0))
+            found = [o for o in m.objects if o.kind == "crate"]
+            assert [near(o, (1.0, 2.55), 0.15) for o in found] == [True], [o.model_dump() for o in m.objects]
+            assert answer_question("how many crates are there?", m)[2]["object_ids"] == [found[0].id]
 
 
 def test_too_few_points_is_undecided():

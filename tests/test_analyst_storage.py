@@ -1,7 +1,8 @@
 """The builtin analyst on node clouds as ``datagraph build`` wrote them: a storage room seen by the
 realistic sensor (a vibrating Ouster-like 32 x 512 lidar, KISS-ICP), whose shelf, drums and crate the
 smeared cloud joins into one footprint; a ward's door seen by a VLP-16, with a bedside cabinet; an
-office's doorway seen by a VLP-16, a gas cylinder left standing in it.
+office's doorway seen by a VLP-16, a gas cylinder left standing in it; a storage room's doorway, a drum
+filling it.
 ``tests/data/README.md`` says how each cloud was made and where the objects stand."""
 
 from __future__ import annotations
@@ -68,3 +69,18 @@ def test_a_gas_cylinder_left_in_a_doorway_is_no_wall():
     assert cylinder.diameter is not None and abs(cylinder.diameter - 0.24) <= 0.05
     text, found, details = answer_question("How many gas cylinders are there?", m)
     assert found is True and details["object_ids"] == [cylinder.id], text
+
+
+DRUM_DOORWAY = Path(__file__).resolve().parent / "data" / "doorway_barrel_vlp16.ply"
+DRUM_DOORWAY_POSITION = (144.9938, 1.0707, 4.4366)
+DRUM = (145.14, -0.5)
+
+
+def test_a_drum_filling_a_doorway_is_no_wall():
+    # 0.58 m across in a 1.1 m opening, smeared to its jambs: no gap parts it from the wall, whose run went on
+    # through it. The wall beside it is seen 1.2-1.4 m high, the drum 0.9 m.
+    m = measure(read_ply(DRUM_DOORWAY), position=DRUM_DOORWAY_POSITION)
+    (drum,) = [o for o in m.objects if np.hypot(o.centre[0] - DRUM[0], o.centre[1] - DRUM[1]) < 0.4]
+    assert drum.kind == "barrel" and drum.in_node_area, drum.model_dump()
+    text, found, details = answer_question("How many barrels are there?", m)
+    assert found is True and details["object_ids"] == [drum.id], text

@@ -18,6 +18,14 @@ IN_LINE_GAP = 0.12  # m: what stands in a wall's line is no wall (something left
 IN_LINE_RUN = (0.2, 0.7)  # m: ... this long ...
 IN_LINE_WALL = 0.5  # m: ... where the wall runs on unbroken this far past both gaps (a wall seen sparsely
 # breaks all along)
+IN_LINE_LOWER = 0.3  # m: or, where no gap parts it (a drum or a crate filling the opening to its jambs), a
+# stretch whose columns all stand this much lower than the wall's beside both its ends (the median column
+# of the wall's slices within ``IN_LINE_FLANK``, at least ``LOW_COLUMN``) ...
+IN_LINE_FLANK = 0.3  # m
+IN_LINE_BOX = (0.3, 0.75)  # m: ... this long (a drum, a crate), with the wall going on ``IN_LINE_WALL`` past
+# both ends, its columns at least ``IN_LINE_TOP`` high (what stands there, not the floor's smear). A cabinet
+# or a radiator on a wall is no such stretch: lidar sees the wall above it as high as beside it.
+IN_LINE_TOP = 0.3  # m
 
 
 def hough_walls(
@@ -76,7 +84,9 @@ def hough_walls(
         order = np.argsort(s)
         s, near = s[order], near[order]
         band = np.flatnonzero(np.abs(d) <= thickness)  # the wall as seen, however thick (any piece's cells)
-        s_band = np.sort(-cells[band, 0] * sin[t] + cells[band, 1] * cos[t])
+        s_band = -cells[band, 0] * sin[t] + cells[band, 1] * cos[t]
+        order = np.argsort(s_band)
+        s_band, h_band = s_band[order], heights[band][order]
         # Runs: gaps <= 0.25 m. A wall continues across door gaps (<= 1.2 m): the runs of a group
         # count together, and only a group spanning min_length can hold a wall.
         starts, ends = _runs(s, 0.25)
@@ -102,7 +112,8 @@ def hough_walls(
             covered = sum(len(gs) for gs, _ in pieces) * CELL
             if pieces and covered >= 0.5 * min_length:
                 # within a piece or between two (in a door gap): what stands in the line is no wall
-                stretches = standing_in_line(s_band[(s_band >= first_s[g0]) & (s_band <= last_s[g1])])
+                group = (s_band >= first_s[g0]) & (s_band <= last_s[g1])
+                stretches = standing_in_line(s_band[group], h_band[group])
                 given = stretches
                 for gs, gi in pieces:
                     gs, gi = _trim_low_tails(gs, gi, s_cross, heights)
@@ -143,20 +154,60 @@ def hough_walls(
     return on_wall, keep, float(dom), openings
 
 
-def standing_in_line(s: np.ndarray) -> list[tuple[float, float]]:
+def standing_in_line(s: np.ndarray, h: np.ndarray) -> list[tuple[float, float]]:
     """The stretches (first, last position) of a wall piece where something stands in the wall's line,
-    in an opening of it: runs of the cells near its line (``s``: their positions along it, sorted, from
-    the piece's first to its last) that gaps wider than ``IN_LINE_GAP`` part from runs of the wall
-    ``IN_LINE_WALL`` long or more on both sides, and ``IN_LINE_RUN`` long themselves. Every cell near
-    the line counts, whichever piece it went to: a wall seen doubled (two passes a little apart) has no
-    gap where one of its copies does."""
+    in an opening of it. ``s``, ``h``: the positions along the line (sorted, from the piece's first to
+    its last) and the column heights of every cell near the line, whichever piece it went to: a wall
+    seen doubled (two passes a little apart) has no gap where one of its copies does, nor a low column
+    where one of them is seen higher. A stretch is parted from the wall by gaps (``IN_LINE_GAP``), or
+    else lower than the wall beside it (``IN_LINE_LOWER``)."""
     starts, ends = _runs(s, IN_LINE_GAP)
     length = s[ends - 1] - s[starts] + CELL
-    return [
+    parted = [
         (float(s[starts[r]]), float(s[ends[r] - 1]))
         for r in range(1, len(starts) - 1)
         if IN_LINE_RUN[0] <= length[r] <= IN_LINE_RUN[1] and min(length[r - 1], length[r + 1]) >= IN_LINE_WALL
     ]
+    # where gaps part a stretch, they bound it: lower slices past them are the jambs' ends
+    lower = [(lo, hi) for lo, hi in _lower_than_the_wall(s, h) if not any(lo <= b and a <= hi for a, b in parted)]
+    return parted + lower
+
+
+def _lower_than_the_wall(s: np.ndarray, h: np.ndarray) -> list[tuple[float, float]]:
+    """The stretches of ``standing_in_line`` whose columns stand ``IN_LINE_LOWER`` under the wall's on
+    both sides, over the 5 cm slices along the line that hold cells (each slice: its highest column)."""
+    k = np.floor((s - s[0]) / CELL).astype(np.int64)
+    highest_in = np.full(int(k[-1]) + 1, np.nan)
+    np.fmax.at(highest_in, k, h)
+    held = np.flatnonzero(~np.isnan(highest_in))
+    at, top = held * CELL, highest_in[held]
+
+    def wall_top(sel: np.ndarray) -> float:  # the wall's column beside a stretch (0: no wall there)
+        return float(np.median(top[sel])) if sel.any() else 0.0
+
+    out: list[tuple[float, float]] = []
+    i = 0
+    while i < len(held):
+        before = wall_top((at >= at[i] - IN_LINE_FLANK) & (at < at[i]))
+        if before < LOW_COLUMN or top[i] > before - IN_LINE_LOWER:
+            i += 1
+            continue
+        j = i
+        while j + 1 < len(held) and top[j + 1] <= before - IN_LINE_LOWER:
+            j += 1
+        after = wall_top((at > at[j]) & (at <= at[j] + IN_LINE_FLANK))
+        lo, hi = float(s[k == held[i]].min()), float(s[k == held[j]].max())
+        highest = float(top[i : j + 1].max())
+        if (
+            after >= LOW_COLUMN
+            and highest <= after - IN_LINE_LOWER
+            and highest >= IN_LINE_TOP
+            and IN_LINE_BOX[0] <= hi - lo + CELL <= IN_LINE_BOX[1]
+            and min(lo - s[0], s[-1] - hi) >= IN_LINE_WALL
+        ):
+            out.append((lo, hi))
+        i = j + 1
+    return out
 
 
 def _runs(s: np.ndarray, gap: float) -> tuple[np.ndarray, np.ndarray]:
