@@ -471,68 +471,72 @@ def test_a_barrel_cut_by_a_ring_gap_is_one_barrel():
     assert answer_question("how many barrels are there?", m)[2]["object_ids"] == [barrel.id]
 
 
-@pytest.mark.parametrize("door", [0.8, 0.9])
-def test_a_gas_cylinder_left_in_a_doorway_is_no_wall(door):
-    # The cylinder stands in the wall's line, in the door opening: the wall's run bridged the gaps beside
-    # it (0.25 m or less), or the wall's line, prolonged past the jamb, took it. A node's cloud holds two
-    # passes a little apart (drift between visits).
+def in_a_doorway(thing, door):
+    """A room whose +y wall has a ``door`` m wide opening at x = 1.0 (y 2.5-2.6), a room beyond it, and
+    ``thing`` standing in the opening."""
     beyond = [box(-3.0, 2.6, FLOOR - 0.1, 3.0, 5.6, FLOOR), box(-3.0, 5.6, FLOOR, 3.0, 5.7, FLOOR + ROOM_H)]
-    prims = room(door=(1.0, door)) + beyond + [cylinder(1.0, 2.55, 0.14, FLOOR, FLOOR + 1.52)]
+    return room(door=(1.0, door)) + beyond + [thing]
+
+
+def one_pass_and_two(prims):
+    """Clouds of ``prims`` seen by 16 and 32 beams, from one pass along ``PATH`` and from two: a node's cloud
+    holds passes a little apart (drift between visits)."""
     for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
         first = lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed)
         again = lidar_cloud(prims, [(x, y + 0.5) for x, y in PATH], beams=beams, fov=fov, seed=seed + 7)
-        for cloud in (first, np.concatenate([first, again + np.array([0.04, 0.03, 0.0])])):
-            m = measure(cloud, position=(0, 0, 0))
-            found = [o for o in m.objects if o.kind == "gas cylinder"]
-            assert [near(o, (1.0, 2.55), 0.15) for o in found] == [True], [o.model_dump() for o in m.objects]
-            assert answer_question("how many gas cylinders are there?", m)[2]["object_ids"] == [found[0].id]
+        yield first
+        yield np.concatenate([first, again + np.array([0.04, 0.03, 0.0])])
 
 
-def test_what_stands_in_a_walls_line_is_told_from_the_wall_by_the_wall_running_on_past_its_gaps():
-    from datagraph_cli.geometry.walls import standing_in_line
-
-    def line(*spans):  # 5 cm cells along a line over (start, end, column height) spans
-        s = [np.arange(a, b + 1e-9, 0.05) for a, b, _ in spans]
-        return np.concatenate(s), np.concatenate([np.full(len(x), hh) for x, (_, _, hh) in zip(s, spans)])
-
-    assert standing_in_line(*line((0, 1.0, 1.4), (1.2, 1.5, 1.3), (1.7, 2.7, 1.4))) == [pytest.approx((1.2, 1.5))]
-    assert standing_in_line(*line((0, 1.0, 1.4), (1.2, 1.5, 1.3), (1.7, 2.0, 1.4))) == []  # the wall ends 0.3 m on
-    assert standing_in_line(*line((0, 1.0, 1.4), (1.15, 1.5, 1.3), (1.6, 2.7, 1.4))) == []  # 0.1 m gaps: the wall
-    sparse = [(0.3 * k, 0.3 * k + 0.15, 1.4) for k in range(10)]
-    assert standing_in_line(*line(*sparse)) == []  # a wall seen sparsely breaks all along
-    assert (
-        standing_in_line(*line((0, 1.0, 1.4), (1.2, 2.0, 1.3), (2.2, 3.2, 1.4))) == []
-    )  # 0.85 m: a wall between doors
+def wall_line(*spans):
+    """5 cm cells along a wall line over (start, end, column height) spans: positions, heights."""
+    s = [np.arange(a, b + 1e-9, 0.05) for a, b, _ in spans]
+    return np.concatenate(s), np.concatenate([np.full(len(x), hh) for x, (_, _, hh) in zip(s, spans)])
 
 
-def test_what_fills_a_door_opening_to_its_jambs_is_told_from_the_wall_by_standing_lower_than_it():
-    from datagraph_cli.geometry.walls import standing_in_line
-
-    def line(*spans):
-        s = [np.arange(a, b + 1e-9, 0.05) for a, b, _ in spans]
-        return np.concatenate(s), np.concatenate([np.full(len(x), hh) for x, (_, _, hh) in zip(s, spans)])
-
-    drum = line((0, 1.0, 1.4), (1.05, 1.6, 0.88), (1.65, 2.7, 1.5))
-    assert standing_in_line(*drum) == [pytest.approx((1.05, 1.6), abs=0.06)]  # to a cell
-    assert standing_in_line(*line((0, 1.0, 1.4), (1.05, 1.6, 1.2), (1.65, 2.7, 1.5))) == []  # the wall seen lower
-    assert standing_in_line(*line((0, 1.0, 1.4), (1.05, 1.6, 0.2), (1.65, 2.7, 1.5))) == []  # floor smear, no box
-    assert standing_in_line(*line((0, 1.0, 1.4), (1.05, 2.0, 0.88), (2.05, 3.0, 1.5))) == []  # 1 m: no box
-    assert standing_in_line(*line((0, 1.0, 0.9), (1.05, 1.6, 0.5), (1.65, 2.7, 0.9))) == []  # a wall seen low
+@pytest.mark.parametrize("door", [0.8, 0.9])
+def test_a_gas_cylinder_left_in_a_doorway_is_no_wall(door):
+    # The cylinder stands in the wall's line, in the door opening: the wall's run bridged the gaps beside
+    # it (0.25 m or less), or the wall's line, prolonged past the jamb, took it.
+    for cloud in one_pass_and_two(in_a_doorway(cylinder(1.0, 2.55, 0.14, FLOOR, FLOOR + 1.52), door)):
+        m = measure(cloud, position=(0, 0, 0))
+        found = [o for o in m.objects if o.kind == "gas cylinder"]
+        assert [near(o, (1.0, 2.55), 0.15) for o in found] == [True], [o.model_dump() for o in m.objects]
+        assert answer_question("how many gas cylinders are there?", m)[2]["object_ids"] == [found[0].id]
 
 
 def test_a_crate_filling_a_door_opening_is_no_wall():
     # 0.5 m wide in a 0.65 m opening: no gap beside it once a node's passes smear it, and the wall's run
     # went on through it. Lidar sees the wall beside it higher than the crate stands.
-    beyond = [box(-3.0, 2.6, FLOOR - 0.1, 3.0, 5.6, FLOOR), box(-3.0, 5.6, FLOOR, 3.0, 5.7, FLOOR + ROOM_H)]
-    prims = room(door=(1.0, 0.65)) + beyond + [box(0.75, 2.35, FLOOR, 1.25, 2.75, FLOOR + 0.45)]
-    for seed, (beams, fov) in enumerate([(16, 15.0), (32, 22.5)]):
-        first = lidar_cloud(prims, PATH, beams=beams, fov=fov, seed=seed)
-        again = lidar_cloud(prims, [(x, y + 0.5) for x, y in PATH], beams=beams, fov=fov, seed=seed + 7)
-        for cloud in (first, np.concatenate([first, again + np.array([0.04, 0.03, 0.0])])):
-            m = measure(cloud, position=(0, 0, 0))
-            found = [o for o in m.objects if o.kind == "crate"]
-            assert [near(o, (1.0, 2.55), 0.15) for o in found] == [True], [o.model_dump() for o in m.objects]
-            assert answer_question("how many crates are there?", m)[2]["object_ids"] == [found[0].id]
+    for cloud in one_pass_and_two(in_a_doorway(box(0.75, 2.35, FLOOR, 1.25, 2.75, FLOOR + 0.45), 0.65)):
+        m = measure(cloud, position=(0, 0, 0))
+        found = [o for o in m.objects if o.kind == "crate"]
+        assert [near(o, (1.0, 2.55), 0.15) for o in found] == [True], [o.model_dump() for o in m.objects]
+        assert answer_question("how many crates are there?", m)[2]["object_ids"] == [found[0].id]
+
+
+def test_what_stands_in_a_walls_line_is_told_from_the_wall_by_the_wall_running_on_past_its_gaps():
+    from datagraph_cli.geometry.walls import standing_in_line
+
+    wall, door = (0, 1.0, 1.4), (1.2, 1.5, 1.3)
+    assert standing_in_line(*wall_line(wall, door, (1.7, 2.7, 1.4))) == [pytest.approx((1.2, 1.5))]
+    assert standing_in_line(*wall_line(wall, door, (1.7, 2.0, 1.4))) == []  # the wall ends 0.3 m on
+    assert standing_in_line(*wall_line(wall, (1.15, 1.5, 1.3), (1.6, 2.7, 1.4))) == []  # 0.1 m gaps: the wall
+    sparse = [(0.3 * k, 0.3 * k + 0.15, 1.4) for k in range(10)]
+    assert standing_in_line(*wall_line(*sparse)) == []  # a wall seen sparsely breaks all along
+    assert standing_in_line(*wall_line(wall, (1.2, 2.0, 1.3), (2.2, 3.2, 1.4))) == []  # 0.85 m: between doors
+
+
+def test_what_fills_a_door_opening_to_its_jambs_is_told_from_the_wall_by_standing_lower_than_it():
+    from datagraph_cli.geometry.walls import standing_in_line
+
+    wall, beyond = (0, 1.0, 1.4), (1.65, 2.7, 1.5)
+    drum = wall_line(wall, (1.05, 1.6, 0.88), beyond)
+    assert standing_in_line(*drum) == [pytest.approx((1.05, 1.6), abs=0.06)]  # to a cell
+    assert standing_in_line(*wall_line(wall, (1.05, 1.6, 1.2), beyond)) == []  # the wall seen a little lower
+    assert standing_in_line(*wall_line(wall, (1.05, 1.6, 0.2), beyond)) == []  # floor smear, no box
+    assert standing_in_line(*wall_line(wall, (1.05, 2.0, 0.88), (2.05, 3.0, 1.5))) == []  # 1 m: no box
+    assert standing_in_line(*wall_line((0, 1.0, 0.9), (1.05, 1.6, 0.5), (1.65, 2.7, 0.9))) == []  # a wall seen low
 
 
 def test_too_few_points_is_undecided():
