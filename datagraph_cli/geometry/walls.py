@@ -155,9 +155,10 @@ def hough_walls(
 
 
 def standing_in_line(s: np.ndarray, h: np.ndarray) -> list[tuple[float, float]]:
-    """The stretches (first, last position) of a wall piece where something stands in the wall's line,
-    in an opening of it. ``s``, ``h``: the positions along the line (sorted, from the piece's first to
-    its last) and the column heights of every cell near the line, whichever piece it went to: a wall
+    """The stretches (first, last position) of a wall line, over a group of its pieces and the door gaps
+    between them, where something stands in the line, in an opening of the wall. ``s``, ``h``: the
+    positions along the line (sorted, from the group's first cell to its last) and the column heights of
+    every cell near the line, whichever piece it went to: a wall
     seen doubled (two passes a little apart) has no gap where one of its copies does, nor a low column
     where one of them is seen higher. A stretch is parted from the wall by gaps (``IN_LINE_GAP``), or
     else lower than the wall beside it (``IN_LINE_LOWER``)."""
