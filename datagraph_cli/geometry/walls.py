@@ -83,10 +83,6 @@ def hough_walls(
         s = -cells[near, 0] * sin[t] + cells[near, 1] * cos[t]
         order = np.argsort(s)
         s, near = s[order], near[order]
-        band = np.flatnonzero(np.abs(d) <= thickness)  # the wall as seen, however thick (any piece's cells)
-        s_band = -cells[band, 0] * sin[t] + cells[band, 1] * cos[t]
-        order = np.argsort(s_band)
-        s_band, h_band = s_band[order], heights[band][order]
         # Runs: gaps <= 0.25 m. A wall continues across door gaps (<= 1.2 m): the runs of a group
         # count together, and only a group spanning min_length can hold a wall.
         starts, ends = _runs(s, 0.25)
@@ -111,9 +107,12 @@ def hough_walls(
                 pieces = runs
             covered = sum(len(gs) for gs, _ in pieces) * CELL
             if pieces and covered >= 0.5 * min_length:
-                # within a piece or between two (in a door gap): what stands in the line is no wall
-                group = (s_band >= first_s[g0]) & (s_band <= last_s[g1])
-                stretches = standing_in_line(s_band[group], h_band[group])
+                # within a piece or between two (in a door gap): what stands in the line is no wall. Every
+                # cell of the wall as seen, however thick, counts (any piece's)
+                along = -cells[:, 0] * sin[t] + cells[:, 1] * cos[t]
+                seen = np.flatnonzero((np.abs(d) <= thickness) & (along >= first_s[g0]) & (along <= last_s[g1]))
+                seen = seen[np.argsort(along[seen])]
+                stretches = standing_in_line(along[seen], heights[seen])
                 given = stretches
                 for gs, gi in pieces:
                     gs, gi = _trim_low_tails(gs, gi, s_cross, heights)
