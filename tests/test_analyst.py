@@ -13,6 +13,7 @@ from scenes import FLOOR, PATH, ROOM_H, box, cylinder, lidar_cloud, obox, room, 
 from datagraph_cli.backends.builtin import VOCABULARY, BuiltinBackend, answer_question
 from datagraph_cli.errors import StoreError
 from datagraph_cli.geometry.measure import Measurements, measure, summary_text
+from datagraph_cli.geometry.objects import split_drum_row
 from datagraph_cli.types import Answer, NodeSnapshot
 
 PERSON = box(0.6, -1.6, FLOOR, 2.35, -1.15, FLOOR + 0.30)  # lying, 1.75 x 0.45 x 0.30, centre (1.475, -1.375)
@@ -374,7 +375,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "21")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "22")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -469,6 +470,36 @@ def test_a_barrel_cut_by_a_ring_gap_is_one_barrel():
     (barrel,) = m.objects
     assert barrel.kind == "barrel" and barrel.diameter == pytest.approx(0.58, abs=0.04)
     assert answer_question("how many barrels are there?", m)[2]["object_ids"] == [barrel.id]
+
+
+def _front_arc(rng, cx, cy, viewer, n=400, r=0.29, top=0.9):
+    """Points on the side of a drum (``r`` m across, ``top`` m high) facing ``viewer``, smeared 3 cm."""
+    a = np.arctan2(viewer[1] - cy, viewer[0] - cx) + np.radians(rng.uniform(-100, 100, n))
+    rr = r + rng.normal(0, 0.03, n)
+    return np.c_[cx + rr * np.cos(a), cy + rr * np.sin(a), rng.uniform(0.05, top, n)]
+
+
+def _front_face(rng, x0, x1, y, n=400, top=0.9):
+    """Points on a box's face from x0 to x1 at y, smeared 3 cm."""
+    return np.c_[rng.uniform(x0, x1, n), y + rng.normal(0, 0.03, n), rng.uniform(0.05, top, n)]
+
+
+def test_a_row_of_drums_is_split_where_a_drum_stands_either_side_of_the_valley():
+    # Between two drums the surface facing the sensor recedes behind both their middles; each part must
+    # be a round drum's arc, so a recess between two boxes or one drum alone is not cut.
+    rng = np.random.default_rng(3)
+    viewer = np.array([0.4, -3.0])
+    pair = np.r_[_front_arc(rng, 0.0, 0.0, viewer), _front_arc(rng, 0.77, 0.05, viewer)]
+    parts = split_drum_row(pair, pair[:, 2], viewer)
+    assert parts is not None and sorted(sorted(q.tolist()) for q in parts) == [list(range(400)), list(range(400, 800))]
+    drum = _front_arc(rng, 0.0, 0.0, viewer)
+    assert split_drum_row(drum, drum[:, 2], viewer) is None
+    boxes = np.r_[
+        _front_face(rng, -0.3, 0.3, -0.3), _front_face(rng, 0.45, 1.05, -0.3), _front_face(rng, 0.3, 0.45, 0.0, 60)
+    ]
+    assert split_drum_row(boxes, boxes[:, 2], viewer) is None
+    low = np.r_[_front_arc(rng, 0.0, 0.0, viewer, top=0.5), _front_arc(rng, 0.77, 0.05, viewer, top=0.5)]
+    assert split_drum_row(low, low[:, 2], viewer) is None  # not drum-high
 
 
 def in_a_doorway(thing, door):

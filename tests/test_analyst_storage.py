@@ -2,7 +2,7 @@
 realistic sensor (a vibrating Ouster-like 32 x 512 lidar, KISS-ICP), whose shelf, drums and crate the
 smeared cloud joins into one footprint; a ward's door seen by a VLP-16, with a bedside cabinet; an
 office's doorway seen by a VLP-16, a gas cylinder left standing in it; a storage room's doorway, a drum
-filling it.
+filling it; two drums side by side, seen through a storage room's door.
 ``tests/data/README.md`` says how each cloud was made and where the objects stand."""
 
 from __future__ import annotations
@@ -84,3 +84,22 @@ def test_a_drum_filling_a_doorway_is_no_wall():
     assert drum.kind == "barrel" and drum.in_node_area, drum.model_dump()
     text, found, details = answer_question("How many barrels are there?", m)
     assert found is True and details["object_ids"] == [drum.id], text
+
+
+DRUM_PAIR = Path(__file__).resolve().parent / "data" / "drum_pair_vlp16.ply"
+DRUM_PAIR_POSITION = (149.5791, -2.0348, 4.6615)
+PAIR = [(149.93, -5.20), (150.70, -5.15)]
+
+
+def test_two_drums_side_by_side_seen_through_a_door_are_two_drums():
+    # 0.19 m apart against the back wall, seen from the corridor through the door over two passes: one
+    # footprint 1.4 m long. Each drum's arc comes back to the front only at its middle, 0.3 m from the
+    # valley between them, and the row stands askew: the cut between thin columns was never made.
+    m = measure(read_ply(DRUM_PAIR), position=DRUM_PAIR_POSITION)
+    barrels = [o for o in m.objects if o.kind == "barrel"]
+    for x, y in PAIR:
+        assert sum(np.hypot(o.centre[0] - x, o.centre[1] - y) < 0.35 for o in barrels) == 1, [
+            o.model_dump() for o in m.objects if o.centre[1] < -4.0
+        ]
+    text, found, details = answer_question("How many barrels are there?", m)
+    assert found is True and len(details["object_ids"]) == 2, text

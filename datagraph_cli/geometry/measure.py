@@ -55,6 +55,7 @@ from datagraph_cli.geometry.objects import (
     measure_object,
     split_at_gaps,
     split_columns,
+    split_drum_row,
 )
 from datagraph_cli.geometry.walls import LOW_COLUMN, hough_walls, nearest_wall_direction, wall_band
 
@@ -484,7 +485,8 @@ def measure(
             (x0, y0), (x1, y1) = p[idx, :2].min(axis=0) - 0.6, p[idx, :2].max(axis=0) + 0.6
             ctx = ctx_pool[(ctx_x >= x0) & (ctx_x <= x1) & (ctx_y >= y0) & (ctx_y <= y1)]
             ctx = ctx[~np.isin(ctx, idx)]
-            return split_columns(p[idx], h[idx], p[ctx], None if pos is None else np.asarray(pos[:2]))
+            viewer = None if pos is None else np.asarray(pos[:2])
+            return split_columns(p[idx], h[idx], p[ctx], viewer) or split_drum_row(p[idx], h[idx], viewer)
 
         boundary = near_unknown[comp_mask].mean() >= 0.5 and obj.height >= 1.0 and obj.width <= BOUNDARY_WIDTH
         along = nearest_wall_direction(np.asarray(obj.centre[:2]) - origin, lines, LEAF_REACH)

@@ -50,6 +50,9 @@ GAP_PART = 0.25  # ... when each side is at least this long (a crate's side)
 BOX_CORNER = 0.5  # an arc of a drum's size whose residuals follow the angle round its circle this much
 # (``sector_share``) is a box's corner: drums seen by a 16-beam lidar measure 0.1-0.45, boxes against a wall
 # (a bedside cabinet) 0.55-0.67. Narrower arcs hold too few points per sector to tell (0.3-0.57 on cylinders).
+DRUM_ROW_TOP = (0.8, 1.0)  # m: how high a row of drums is seen (a 200-litre drum stands 0.88 m)
+DRUM_PART = 0.4  # m: drums in a row are split into parts this long at least (0.58 m across, seen 0.6-0.7)
+DRUM_VALLEY = 0.08  # m: between two drums the surface recedes this far behind it on both sides
 ON_FLOOR = 0.15  # m: a row's part whose lowest points are this close to the floor stands on it (a crate
 # beside a barrel is its own object; a monitor on a desk is held above the floor)
 
@@ -102,6 +105,24 @@ def _top(h: np.ndarray) -> float:
     return float(np.sort(h)[-min(3, len(h))])
 
 
+def _long_axis(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(centre, axes, positions along the long side, positions across it) of points' footprint: the
+    axes are the columns of ``v`` (``v[:, 1]`` along, ``v[:, 0]`` across)."""
+    mu = pts[:, :2].mean(axis=0)
+    xy = pts[:, :2] - mu
+    _, v = np.linalg.eigh(np.cov(xy.T))
+    return mu, v, xy @ v[:, 1], xy @ v[:, 0]
+
+
+def _front_sign(t: np.ndarray, mu: np.ndarray, v: np.ndarray, viewer: np.ndarray | None) -> float:
+    """+1 or -1: the side across the footprint (``t``, along ``v[:, 0]``) the sensor saw it from, the
+    side of ``viewer`` (an (x, y)); without it, the side most of the points lie on (arcs bulge towards
+    the sensor: a shallow arc's cap)."""
+    if viewer is not None:
+        return 1.0 if float((np.asarray(viewer[:2]) - mu) @ v[:, 0]) >= 0 else -1.0
+    return 1.0 if np.median(t) > 0.5 * (t.min() + t.max()) else -1.0
+
+
 def split_columns(
     pts: np.ndarray, h: np.ndarray, context: np.ndarray | None = None, viewer: np.ndarray | None = None
 ) -> list[np.ndarray] | None:
@@ -113,10 +134,7 @@ def split_columns(
     side is the side of ``viewer`` (an (x, y) the object was seen from); without it, the side most of
     the points lie on (a shallow arc's cap), which a row seen whole, flanks and all, can turn round.
     """
-    mu = pts[:, :2].mean(axis=0)
-    xy = pts[:, :2] - mu
-    _, v = np.linalg.eigh(np.cov(xy.T))
-    s, t = xy @ v[:, 1], xy @ v[:, 0]
+    mu, v, s, t = _long_axis(pts)
     binw = 0.025
     b = np.floor((s - s.min()) / binw).astype(np.int64)
     nb = int(b.max()) + 1
@@ -137,11 +155,7 @@ def split_columns(
     ok = np.isfinite(depth)
     if ok.sum() < 6:
         return None
-    # Arcs bulge towards the sensor.
-    if viewer is not None:
-        front = 1.0 if float((np.asarray(viewer[:2]) - mu) @ v[:, 0]) >= 0 else -1.0
-    else:
-        front = 1.0 if np.median(t) > 0.5 * (t.min() + t.max()) else -1.0
+    front = _front_sign(t, mu, v, viewer)
     rec = np.where(ok, np.nanmax(front * depth) - front * depth, np.nan)  # recession from the front
     # Cut at bin k (2 <= k < nb - 2) where the recession peaks (the largest within 2 bins) and the
     # surface comes back to the front (< 3 cm) within 6 bins on either side. Bins without a depth
@@ -208,9 +222,7 @@ def split_at_gaps(pts: np.ndarray) -> list[np.ndarray] | None:
     """Split a low object along its long side where a band ``GAP_BAND`` m wide, across the whole
     footprint and at every height, holds none of its points, into parts each at least ``GAP_PART`` m
     long (boxes in a row along a wall, 0.1-0.2 m apart, lie within the grouping's reach); else None."""
-    xy = pts[:, :2] - pts[:, :2].mean(axis=0)
-    _, v = np.linalg.eigh(np.cov(xy.T))
-    s = xy @ v[:, 1]
+    s = _long_axis(pts)[2]
     binw = 0.025
     b = np.floor((s - s.min()) / binw).astype(np.int64)
     empty = np.bincount(b) == 0
@@ -226,6 +238,66 @@ def split_at_gaps(pts: np.ndarray) -> list[np.ndarray] | None:
     parts = [np.flatnonzero((b >= lo) & (b < hi)) for lo, hi in zip(edges[:-1], edges[1:])]
     parts = [q for q in parts if len(q)]
     if len(parts) < 2 or any(np.ptp(s[q]) + CELL < GAP_PART for q in parts):
+        return None
+    return parts
+
+
+def split_drum_row(pts: np.ndarray, h: np.ndarray, viewer: np.ndarray | None) -> list[np.ndarray] | None:
+    """Split a drum-high object (top ``DRUM_ROW_TOP``) along its long side between drums standing in a
+    row, each part at least ``DRUM_PART`` m long, when a part is round and drum-sized; else None.
+
+    Between two drums (or a drum and a crate) the surface facing the sensor recedes by
+    ``DRUM_VALLEY`` m or more from where it comes forward on either side, ``DRUM_PART`` m away at most:
+    a drum's arc comes back to its front only at its middle, 0.3 m from the valley, and not to the
+    row's front line when the row stands a little askew (``split_columns`` cuts thin columns,
+    whose fronts lie within 0.15 m of the gap between them). ``viewer``: an (x, y) it was seen from.
+    """
+    top = _top(h)
+    if not DRUM_ROW_TOP[0] <= top <= DRUM_ROW_TOP[1]:
+        return None
+    mu, v, s, t = _long_axis(pts)
+    binw = 0.025
+    part = int(round(DRUM_PART / binw))
+    b = np.floor((s - s.min()) / binw).astype(np.int64)
+    nb = int(b.max()) + 1
+    if nb < 2 * part:
+        return None
+    front = _front_sign(t, mu, v, viewer)
+    depth = _bin_medians(b, t, nb, min_count=1)
+    rec = np.nanmax(front * depth) - front * depth  # how far behind the row's front the surface lies
+    valleys: list[tuple[float, int]] = []
+    for k in range(part, nb - part):
+        if not np.isfinite(rec[k]) or rec[k] < np.nanmax(rec[max(0, k - 2) : k + 3]):
+            continue
+        left, right = rec[k - part : k], rec[k + 1 : k + 1 + part]
+        if np.isfinite(left).any() and np.isfinite(right).any():
+            valleys.append((rec[k] - max(np.nanmin(left), np.nanmin(right)), k))
+    hist = np.bincount(b, minlength=nb)
+    cuts: list[int] = []
+    for depth_k, k in sorted(valleys, reverse=True):  # the deepest first, a drum's length apart
+        if depth_k < DRUM_VALLEY or any(abs(k - c) < part for c in cuts):
+            continue
+        # The two sides meet where the valley holds the fewest points (between the drums' flanks).
+        floor_ = rec[k] - depth_k / 2
+        lo = hi = k
+        while lo > 0 and not rec[lo - 1] < floor_:  # NaN (no points) is in the valley
+            lo -= 1
+        while hi < nb - 1 and not rec[hi + 1] < floor_:
+            hi += 1
+        cuts.append(lo + int(np.argmin(hist[lo : hi + 1])))
+    if not cuts:
+        return None
+    edges = sorted(cuts)
+    parts = [np.flatnonzero(b < edges[0])]
+    parts += [np.flatnonzero((b > a) & (b < c)) for a, c in zip(edges[:-1], edges[1:])]
+    parts += [np.flatnonzero(b > edges[-1])]
+    drums = [
+        q
+        for q in parts
+        if (d := round_diameter(pts[q], h[q], _top(h[q]), float(np.ptp(s[q])) + CELL)) is not None
+        and BARREL["diameter"][0] <= d <= BARREL["diameter"][1]
+    ]
+    if not drums or _arcs_of_one_circle(pts, h, parts):
         return None
     return parts
 
@@ -318,6 +390,22 @@ def cross_section(pts: np.ndarray, h: np.ndarray, top: float) -> tuple[float | N
     d = xy - c
     res = np.hypot(*d.T) - r
     return 2 * r, float(np.sqrt(np.mean(res**2))), rect_rms, sector_share(res, np.arctan2(d[:, 1], d[:, 0]))
+
+
+def round_diameter(pts: np.ndarray, h: np.ndarray, top: float, length: float) -> float | None:
+    """The diameter of an object ``length`` m long whose points reach ``top`` if its cross-section is
+    round (a cylinder's or a drum's arc, not the flat faces of a jamb, a shelf's upright or a box's
+    corner), else None."""
+    diameter, circle_rms, rect_rms, sectors = cross_section(pts, h, top)
+    if (
+        diameter is not None
+        and circle_rms <= ROUND_MAX_RMS
+        and circle_rms <= ROUND_GAIN * rect_rms
+        and 0.5 * length <= diameter <= 1.6 * length
+        and (diameter < BARREL["diameter"][0] or sectors <= BOX_CORNER)
+    ):
+        return diameter
+    return None
 
 
 def sector_share(res: np.ndarray, angle: np.ndarray) -> float:
@@ -453,14 +541,8 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         person = bool(np.mean(held <= 0.25) >= LYING_SUPPORT)
     yaw = float(np.degrees(np.arctan2(major[1], major[0])) % 180.0)
     cz = float(floor_z_at(cxy[None, :])[0] + top / 2)
-    diameter, circle_rms, rect_rms, sectors = cross_section(pts, h, top)
-    is_round = bool(
-        diameter is not None
-        and circle_rms <= ROUND_MAX_RMS
-        and circle_rms <= ROUND_GAIN * rect_rms
-        and 0.5 * length <= diameter <= 1.6 * length
-        and (diameter < BARREL["diameter"][0] or sectors <= BOX_CORNER)
-    )
+    diameter = round_diameter(pts, h, top, length)
+    is_round = diameter is not None
     facing = length * width + length * top
     box_yaw, _, box_l, box_w = best_rectangle(xy - mu)
     o = ObjectInfo(
