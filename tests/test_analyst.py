@@ -375,7 +375,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "22")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "23")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -568,6 +568,9 @@ def test_what_fills_a_door_opening_to_its_jambs_is_told_from_the_wall_by_standin
     assert standing_in_line(*wall_line(wall, (1.05, 1.6, 0.2), beyond)) == []  # floor smear, no box
     assert standing_in_line(*wall_line(wall, (1.05, 2.0, 0.88), (2.05, 3.0, 1.5))) == []  # 1 m: no box
     assert standing_in_line(*wall_line((0, 1.0, 0.9), (1.05, 1.6, 0.5), (1.65, 2.7, 0.9))) == []  # a wall seen low
+    # The jamb's foot, seen lower than the wall and still higher than the crate beside it, is no crate's.
+    crate = wall_line(wall, (1.05, 1.15, 0.65), (1.2, 1.6, 0.45), beyond)
+    assert standing_in_line(*crate) == [pytest.approx((1.2, 1.6), abs=0.06)]
 
 
 def test_too_few_points_is_undecided():

@@ -2,7 +2,7 @@
 realistic sensor (a vibrating Ouster-like 32 x 512 lidar, KISS-ICP), whose shelf, drums and crate the
 smeared cloud joins into one footprint; a ward's door seen by a VLP-16, with a bedside cabinet; an
 office's doorway seen by a VLP-16, a gas cylinder left standing in it; a storage room's doorway, a drum
-filling it; two drums side by side, seen through a storage room's door.
+filling it; two drums side by side, seen through a storage room's door; a crate left in a doorway.
 ``tests/data/README.md`` says how each cloud was made and where the objects stand."""
 
 from __future__ import annotations
@@ -103,3 +103,18 @@ def test_two_drums_side_by_side_seen_through_a_door_are_two_drums():
         ]
     text, found, details = answer_question("How many barrels are there?", m)
     assert found is True and len(details["object_ids"]) == 2, text
+
+
+CRATE_DOORWAY = Path(__file__).resolve().parent / "data" / "doorway_crate_vlp16.ply"
+CRATE_DOORWAY_POSITION = (157.4075, 1.1529, 5.0361)
+DOORWAY_CRATE = (157.17, 2.12)
+
+
+def test_a_crate_in_a_doorway_is_measured_without_the_foot_of_the_jamb_beside_it():
+    # 0.45 m high in the 1.1 m opening, beside the jamb's foot, which lidar sees 0.6-0.7 m high: lower than
+    # the wall, so it went with the crate into one box 0.76 m long and 0.73 m high, too long for a crate.
+    m = measure(read_ply(CRATE_DOORWAY), position=CRATE_DOORWAY_POSITION)
+    (crate,) = [o for o in m.objects if np.hypot(o.centre[0] - DOORWAY_CRATE[0], o.centre[1] - DOORWAY_CRATE[1]) < 0.3]
+    assert crate.kind == "crate" and crate.height < 0.55, crate.model_dump()
+    text, found, details = answer_question("How many crates are there?", m)
+    assert found is True and crate.id in details["object_ids"], text

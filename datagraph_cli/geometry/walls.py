@@ -26,6 +26,8 @@ IN_LINE_BOX = (0.3, 0.75)  # m: ... this long (a drum, a crate), with the wall g
 # both ends, its columns at least ``IN_LINE_TOP`` high (what stands there, not the floor's smear). A cabinet
 # or a radiator on a wall is no such stretch: lidar sees the wall above it as high as beside it.
 IN_LINE_TOP = 0.3  # m
+IN_LINE_STEP = 0.15  # m: such a stretch's end slices standing this much above its median column are the
+# jamb's foot (lidar sees a jamb's edge lower than the wall, higher than the crate beside it), not the crate's
 
 
 def hough_walls(
@@ -195,9 +197,14 @@ def _lower_than_the_wall(s: np.ndarray, h: np.ndarray) -> list[tuple[float, floa
         j = i
         while j + 1 < len(held) and top[j + 1] <= before - IN_LINE_LOWER:
             j += 1
+        a, b = i, j  # without the jambs' feet (``IN_LINE_STEP``)
+        while b > a and top[a] > np.median(top[a : b + 1]) + IN_LINE_STEP:
+            a += 1
+        while b > a and top[b] > np.median(top[a : b + 1]) + IN_LINE_STEP:
+            b -= 1
         after = wall_top((at > at[j]) & (at <= at[j] + IN_LINE_FLANK))
-        lo, hi = float(s[k == held[i]].min()), float(s[k == held[j]].max())
-        highest = float(top[i : j + 1].max())
+        lo, hi = float(s[k == held[a]].min()), float(s[k == held[b]].max())
+        highest = float(top[a : b + 1].max())
         if (
             after >= LOW_COLUMN
             and highest <= after - IN_LINE_LOWER
