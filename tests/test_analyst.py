@@ -375,7 +375,7 @@ def test_backend_answers_deterministically():
         node_id=4, position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), points=p, content_hash="abc"
     )
     b = BuiltinBackend()
-    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "23")
+    assert (b.name, b.model, b.prompt_version) == ("builtin", "geometric-analyst-1", "24")
     a1 = b.answer(snap, "Is there a person lying on the floor?")
     a2 = BuiltinBackend().answer(snap, "Is there a person lying on the floor?")
     assert isinstance(a1, Answer) and a1.found is True
@@ -571,6 +571,9 @@ def test_what_fills_a_door_opening_to_its_jambs_is_told_from_the_wall_by_standin
     # The jamb's foot, seen lower than the wall and still higher than the crate beside it, is no crate's.
     crate = wall_line(wall, (1.05, 1.15, 0.65), (1.2, 1.6, 0.45), beyond)
     assert standing_in_line(*crate) == [pytest.approx((1.2, 1.6), abs=0.06)]
+    # A drum's end slice, its flank seen with the jamb's edge, is the drum's: a drum stands above a jamb's foot.
+    drum_by_jamb = wall_line(wall, (1.05, 1.5, 0.88), (1.55, 1.6, 1.07), beyond)
+    assert standing_in_line(*drum_by_jamb) == [pytest.approx((1.05, 1.6), abs=0.06)]
 
 
 def test_too_few_points_is_undecided():

@@ -581,7 +581,7 @@ class BuiltinBackend:
 
     name = "builtin"
     model = "geometric-analyst-1"
-    prompt_version = "23"  # the analyst's rules: a change makes cached builtin answers miss
+    prompt_version = "24"  # the analyst's rules: a change makes cached builtin answers miss
 
     def __init__(self, model: str = "geometric-analyst-1", robot_width: float = 0.6, robot_height: float = 1.2):
         self.model = model

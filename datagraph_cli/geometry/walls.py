@@ -26,8 +26,10 @@ IN_LINE_BOX = (0.3, 0.75)  # m: ... this long (a drum, a crate), with the wall g
 # both ends, its columns at least ``IN_LINE_TOP`` high (what stands there, not the floor's smear). A cabinet
 # or a radiator on a wall is no such stretch: lidar sees the wall above it as high as beside it.
 IN_LINE_TOP = 0.3  # m
-IN_LINE_STEP = 0.15  # m: such a stretch's end slices standing this much above its median column are the
-# jamb's foot (lidar sees a jamb's edge lower than the wall, higher than the crate beside it), not the crate's
+IN_LINE_STEP = 0.15  # m: a stretch lower than ``IN_LINE_FOOT`` (a crate's) ends short of its end slices
+# that stand this much above its median column: lidar sees a jamb's edge 0.6-0.7 m high, lower than the
+# wall, higher than a crate beside it (and lower than a drum, whose end slices are its own flanks)
+IN_LINE_FOOT = 0.6  # m
 
 
 def hough_walls(
@@ -187,6 +189,10 @@ def _lower_than_the_wall(s: np.ndarray, h: np.ndarray) -> list[tuple[float, floa
     def wall_top(sel: np.ndarray) -> float:  # the wall's column beside a stretch (0: no wall there)
         return float(np.median(top[sel])) if sel.any() else 0.0
 
+    def jamb_foot(end: int, a: int, b: int) -> bool:  # an end slice of slices a..b (``IN_LINE_STEP``)
+        middle = float(np.median(top[a : b + 1]))
+        return middle < IN_LINE_FOOT and top[end] > middle + IN_LINE_STEP
+
     out: list[tuple[float, float]] = []
     i = 0
     while i < len(held):
@@ -197,10 +203,10 @@ def _lower_than_the_wall(s: np.ndarray, h: np.ndarray) -> list[tuple[float, floa
         j = i
         while j + 1 < len(held) and top[j + 1] <= before - IN_LINE_LOWER:
             j += 1
-        a, b = i, j  # without the jambs' feet (``IN_LINE_STEP``)
-        while b > a and top[a] > np.median(top[a : b + 1]) + IN_LINE_STEP:
+        a, b = i, j  # without the jambs' feet
+        while b > a and jamb_foot(a, a, b):
             a += 1
-        while b > a and top[b] > np.median(top[a : b + 1]) + IN_LINE_STEP:
+        while b > a and jamb_foot(b, a, b):
             b -= 1
         after = wall_top((at > at[j]) & (at <= at[j] + IN_LINE_FLANK))
         lo, hi = float(s[k == held[a]].min()), float(s[k == held[b]].max())
