@@ -93,8 +93,8 @@ PAIR = [(149.93, -5.20), (150.70, -5.15)]
 
 def test_two_drums_side_by_side_seen_through_a_door_are_two_drums():
     # 0.19 m apart against the back wall, seen from the corridor through the door over two passes: one
-    # footprint 1.4 m long. Each drum's arc comes back to the front only at its middle, 0.3 m from the
-    # valley between them, and the row stands askew: the cut between thin columns was never made.
+    # footprint 1.4 m long. Each drum's arc comes back to the front only at its middle, 0.35-0.45 m from
+    # the valley between them: the cut between thin columns (a front within 0.15 m) was never made.
     m = measure(read_ply(DRUM_PAIR), position=DRUM_PAIR_POSITION)
     barrels = [o for o in m.objects if o.kind == "barrel"]
     for x, y in PAIR:

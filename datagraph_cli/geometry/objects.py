@@ -248,9 +248,9 @@ def split_drum_row(pts: np.ndarray, h: np.ndarray, viewer: np.ndarray | None) ->
 
     Between two drums (or a drum and a crate) the surface facing the sensor recedes by
     ``DRUM_VALLEY`` m or more from where it comes forward on either side, ``DRUM_PART`` m away at most:
-    a drum's arc comes back to its front only at its middle, 0.3 m from the valley, and not to the
-    row's front line when the row stands a little askew (``split_columns`` cuts thin columns,
-    whose fronts lie within 0.15 m of the gap between them). ``viewer``: an (x, y) it was seen from.
+    a drum's arc comes back to its front only at its middle, 0.3 m from the valley or more once passes
+    smear it (``split_columns`` cuts thin columns, whose fronts lie within 0.15 m of the gap between
+    them). ``viewer``: an (x, y) it was seen from.
     """
     top = _top(h)
     if not DRUM_ROW_TOP[0] <= top <= DRUM_ROW_TOP[1]:
