@@ -50,6 +50,7 @@ GAP_PART = 0.25  # ... when each side is at least this long (a crate's side)
 BOX_CORNER = 0.5  # an arc of a drum's size whose residuals follow the angle round its circle this much
 # (``sector_share``) is a box's corner: drums seen by a 16-beam lidar measure 0.1-0.45, boxes against a wall
 # (a bedside cabinet) 0.55-0.67. Narrower arcs hold too few points per sector to tell (0.3-0.57 on cylinders).
+SLICE = 0.025  # m: the slices a row is cut into along its long side (half a grid cell)
 DRUM_ROW_TOP = (0.8, 1.0)  # m: how high a row of drums is seen (a 200-litre drum stands 0.88 m)
 DRUM_PART = 0.4  # m: drums in a row are split into parts this long at least (0.58 m across, seen 0.6-0.7)
 DRUM_VALLEY = 0.08  # m: between two drums the surface recedes this far behind it on both sides
@@ -114,6 +115,12 @@ def _long_axis(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     return mu, v, xy @ v[:, 1], xy @ v[:, 0]
 
 
+def _slices(s: np.ndarray) -> tuple[np.ndarray, int]:
+    """The ``SLICE`` m slice each position ``s`` along a long side falls in (from its first), and how many."""
+    b = np.floor((s - s.min()) / SLICE).astype(np.int64)
+    return b, int(b.max()) + 1
+
+
 def _front_sign(t: np.ndarray, mu: np.ndarray, v: np.ndarray, viewer: np.ndarray | None) -> float:
     """+1 or -1: the side across the footprint (``t``, along ``v[:, 0]``) the sensor saw it from, the
     side of ``viewer`` (an (x, y)); without it, the side most of the points lie on (arcs bulge towards
@@ -135,17 +142,15 @@ def split_columns(
     the points lie on (a shallow arc's cap), which a row seen whole, flanks and all, can turn round.
     """
     mu, v, s, t = _long_axis(pts)
-    binw = 0.025
-    b = np.floor((s - s.min()) / binw).astype(np.int64)
-    nb = int(b.max()) + 1
+    b, nb = _slices(s)
     hist = np.bincount(b, minlength=nb)
     med = np.median(hist[hist > 0])
     _ds, dt, db = s, t, b
     if context is not None and len(context):
         cxy = context[:, :2] - mu
         cs, ct = cxy @ v[:, 1], cxy @ v[:, 0]
-        ok_c = (cs >= s.min()) & (cs < s.min() + nb * binw) & (ct >= t.min() - 0.6) & (ct <= t.max() + 0.6)
-        cb = np.floor((cs[ok_c] - s.min()) / binw).astype(np.int64)
+        ok_c = (cs >= s.min()) & (cs < s.min() + nb * SLICE) & (ct >= t.min() - 0.6) & (ct <= t.max() + 0.6)
+        cb = np.floor((cs[ok_c] - s.min()) / SLICE).astype(np.int64)
         dt, db = np.r_[t, ct[ok_c]], np.r_[b, cb]
     # The surface a bin shows: the object's own where it holds points there (a sparse bin of its own
     # beside the wall's many returns is still its surface), else what is seen through (the wall).
@@ -203,7 +208,7 @@ def split_columns(
     for g in np.unique(seg[~cut]):
         bins = np.flatnonzero((seg == g) & ~cut)
         idx = np.flatnonzero((b >= bins[0]) & (b <= bins[-1]))  # a segment's bins are consecutive
-        if len(idx) < 10 or len(bins) * binw < 0.08:
+        if len(idx) < 10 or len(bins) * SLICE < 0.08:
             continue
         low_part = _top(h[idx]) < 0.6 * top
         if low_part and not see_through.any() and np.percentile(h[idx], 2) > ON_FLOOR:
@@ -223,10 +228,9 @@ def split_at_gaps(pts: np.ndarray) -> list[np.ndarray] | None:
     footprint and at every height, holds none of its points, into parts each at least ``GAP_PART`` m
     long (boxes in a row along a wall, 0.1-0.2 m apart, lie within the grouping's reach); else None."""
     s = _long_axis(pts)[2]
-    binw = 0.025
-    b = np.floor((s - s.min()) / binw).astype(np.int64)
+    b, _ = _slices(s)
     empty = np.bincount(b) == 0
-    need = int(round(GAP_BAND / binw))
+    need = int(round(GAP_BAND / SLICE))
     cuts, run = [], 0
     for k, e in enumerate(empty):
         run = run + 1 if e else 0
@@ -256,10 +260,8 @@ def split_drum_row(pts: np.ndarray, h: np.ndarray, viewer: np.ndarray | None) ->
     if not DRUM_ROW_TOP[0] <= top <= DRUM_ROW_TOP[1]:
         return None
     mu, v, s, t = _long_axis(pts)
-    binw = 0.025
-    part = int(round(DRUM_PART / binw))
-    b = np.floor((s - s.min()) / binw).astype(np.int64)
-    nb = int(b.max()) + 1
+    part = int(round(DRUM_PART / SLICE))
+    b, nb = _slices(s)
     if nb < 2 * part:
         return None
     front = _front_sign(t, mu, v, viewer)
@@ -291,13 +293,12 @@ def split_drum_row(pts: np.ndarray, h: np.ndarray, viewer: np.ndarray | None) ->
     parts = [np.flatnonzero(b < edges[0])]
     parts += [np.flatnonzero((b > a) & (b < c)) for a, c in zip(edges[:-1], edges[1:])]
     parts += [np.flatnonzero(b > edges[-1])]
-    drums = [
-        q
-        for q in parts
-        if (d := round_diameter(pts[q], h[q], _top(h[q]), float(np.ptp(s[q])) + CELL)) is not None
-        and BARREL["diameter"][0] <= d <= BARREL["diameter"][1]
-    ]
-    if not drums or _arcs_of_one_circle(pts, h, parts):
+
+    def a_drum(q: np.ndarray) -> bool:
+        d = round_diameter(pts[q], h[q], _top(h[q]), float(np.ptp(s[q])) + CELL)
+        return d is not None and BARREL["diameter"][0] <= d <= BARREL["diameter"][1]
+
+    if not any(a_drum(q) for q in parts) or _arcs_of_one_circle(pts, h, parts):
         return None
     return parts
 
@@ -542,7 +543,6 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
     yaw = float(np.degrees(np.arctan2(major[1], major[0])) % 180.0)
     cz = float(floor_z_at(cxy[None, :])[0] + top / 2)
     diameter = round_diameter(pts, h, top, length)
-    is_round = diameter is not None
     facing = length * width + length * top
     box_yaw, _, box_l, box_w = best_rectangle(xy - mu)
     o = ObjectInfo(
@@ -556,8 +556,8 @@ def measure_object(oid: int, pts: np.ndarray, h: np.ndarray, floor_z_at) -> Obje
         shape=shape,
         person_sized=person,
         n_points=int(len(pts)),
-        diameter=round(float(diameter), 3) if is_round and diameter is not None else None,
-        round=is_round,
+        diameter=None if diameter is None else round(float(diameter), 3),
+        round=diameter is not None,
         solid=round(solidity(pts, h, top, box_yaw, box_l, box_w), 3),
         box_size=[round(box_l, 3), round(box_w, 3)],
         density=round(len(pts) / max(facing, 1e-6), 1),
